@@ -1,0 +1,33 @@
+"""Causal numerical differentiators, streaming and batch (pure numerics, no I/O).
+
+>>> import numpy as np, estimators
+>>> est = estimators.create("backward", h=1e-3)          # H = 100 h by default
+>>> out = est.update(np.zeros(10))                        # .position .velocity .acceleration
+"""
+
+from .base import Estimate, Estimator
+from .params import Param
+from .registry import (
+    METHODS,
+    REGISTRY,
+    create,
+    differentiate,
+    method_class,
+    param_specs,
+    register,
+    unregister,
+)
+
+__all__ = [
+    "METHODS",
+    "REGISTRY",
+    "Estimate",
+    "Estimator",
+    "Param",
+    "create",
+    "differentiate",
+    "method_class",
+    "param_specs",
+    "register",
+    "unregister",
+]

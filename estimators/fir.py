@@ -1,0 +1,64 @@
+"""Causal FIR filtering of a sample stream by a few kernels at once.
+
+Direct (sliding-window matrix product) for short blocks, FFT overlap-save for long
+ones; the two agree to ~1e-15 of the output's scale. A window that holds any
+non-finite sample gives NaN, so a NaN leaves the output once it leaves the window.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.fft as sfft
+from numpy.lib.stride_tricks import as_strided, sliding_window_view
+
+_DIRECT_MAX_WORK = 1 << 17  # samples * taps below which the direct product is used
+
+
+def fir_filter(ext: np.ndarray, kernels: np.ndarray, warmup: int = 0) -> np.ndarray:
+    """Filter ``ext`` (shape ``(m + n - 1, c)``, its first ``m - 1`` rows history) by
+    ``kernels`` (shape ``(k, m)``, tap ``i`` multiplies the sample ``i`` steps back).
+
+    Returns shape ``(k, n, c)``: ``out[j, t] = sum_i kernels[j, i] * ext[t + m - 1 - i]``;
+    the first ``warmup`` rows (windows reaching back before the first sample) are NaN.
+    """
+    k, m = kernels.shape
+    n = ext.shape[0] - (m - 1)
+    c = ext.shape[1]
+    if n <= 0:
+        return np.empty((k, 0, c))
+    any_bad = not np.isfinite(ext).all()
+    if any_bad:
+        bad = ~np.isfinite(ext)
+        clean = np.where(bad, 0.0, ext)
+    else:
+        clean = ext
+    if n * m <= _DIRECT_MAX_WORK:
+        s0, s1 = clean.strides  # (n, c, m) windows, oldest..newest, without a copy
+        win = as_strided(clean, (n, c, m), (s0, s1, s0), writeable=False)
+        out = np.moveaxis(win @ kernels[:, ::-1].T, 2, 0)  # (k, n, c)
+    else:
+        out = _overlap_save(clean, kernels, n)
+    if any_bad:
+        cs = np.concatenate((np.zeros((1, c), dtype=np.int64), np.cumsum(bad, axis=0)))
+        hit = (cs[m:] - cs[:-m]) > 0  # (n, c): window [t, t + m) holds a bad sample
+        out[:, hit] = np.nan
+    out[:, :warmup] = np.nan
+    return out
+
+
+def _overlap_save(x: np.ndarray, kernels: np.ndarray, n: int) -> np.ndarray:
+    k, m = kernels.shape
+    c = x.shape[1]
+    nfft = sfft.next_fast_len(max(8 * m, 512), real=True)
+    step = nfft - (m - 1)
+    nblocks = -(-n // step)
+    padded = np.zeros((c, nblocks * step + m - 1))
+    padded[:, : x.shape[0]] = x.T
+    blocks = sliding_window_view(padded, nfft, axis=1)[:, ::step][:, :nblocks]  # (c, nb, nfft)
+    spec = sfft.rfft(blocks, axis=-1, workers=-1)
+    kspec = sfft.rfft(kernels, n=nfft, axis=-1)  # (k, nfft//2+1)
+    out = np.empty((k, n, c))
+    for j in range(k):  # one kernel at a time keeps the peak memory at one block spectrum
+        yj = sfft.irfft(spec * kspec[j], n=nfft, axis=-1, workers=-1)[..., m - 1 :]
+        out[j] = yj.reshape(c, nblocks * step)[:, :n].T
+    return out

@@ -1,0 +1,140 @@
+"""Parameter specifications and their validation, shared by every method.
+
+A window-like parameter (``H``, ``T``) may be given in seconds (``H=0.1``) or in
+samples (``H_samples=100``); :func:`resolve` turns either into both, checks the
+allowed range and raises :class:`ValueError` naming the parameter otherwise.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+
+@dataclass(frozen=True)
+class Param:
+    """One tunable parameter of a method.
+
+    ``kind`` is ``"window"`` (a duration held as a whole number of samples, default
+    and bounds in samples), ``"float"``, ``"int"``, ``"choice"`` or ``"floats"``
+    (a tuple of positive floats, e.g. gains).
+    """
+
+    name: str
+    kind: str
+    default: Any
+    low: float | None = None
+    high: float | None = None
+    choices: tuple[str, ...] = ()
+    unit: str = ""
+    doc: str = ""
+    length: int | None = None  # for "floats"
+
+    def range_text(self, h: float | None = None) -> str:
+        if self.kind == "window":
+            return f"{self.name}_samples in [{int(self.low)}, {int(self.high)}]" + (
+                f" (i.e. {self.name} in [{self.low * h:g}, {self.high * h:g}] s)" if h else ""
+            )
+        if self.kind == "choice":
+            return f"one of {', '.join(self.choices)}"
+        if self.kind == "floats":
+            return f"{self.length} finite values > 0"
+        return f"[{self.low:g}, {self.high:g}]" + (f" {self.unit}" if self.unit else "")
+
+
+def check_h(h: float) -> float:
+    """Validate the sampling period ``h`` (s)."""
+    try:
+        h = float(h)
+    except (TypeError, ValueError):
+        raise ValueError(f"h must be a number of seconds > 0, got {h!r}") from None
+    if not math.isfinite(h) or h <= 0.0:
+        raise ValueError(f"h must be a finite number of seconds > 0, got {h!r}")
+    return h
+
+
+def _finite_number(name: str, value: Any, allowed: str) -> float:
+    if isinstance(value, bool):
+        raise ValueError(f"{name} must be a number in {allowed}, got {value!r}")
+    try:
+        x = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a number in {allowed}, got {value!r}") from None
+    if not math.isfinite(x):
+        raise ValueError(f"{name} must be finite, in {allowed}, got {value!r}")
+    return x
+
+
+def resolve(
+    method: str, specs: tuple[Param, ...], h: float, given: Mapping[str, Any]
+) -> dict[str, Any]:
+    """Resolve user parameters against ``specs`` for sampling period ``h`` (s).
+
+    Returns a dict with every parameter; a window parameter ``X`` appears as both
+    ``X`` (s) and ``X_samples`` (int).
+    """
+    h = check_h(h)
+    known = {}
+    for p in specs:
+        known[p.name] = p
+        if p.kind == "window":
+            known[p.name + "_samples"] = p
+    unknown = sorted(set(given) - set(known))
+    if unknown:
+        raise ValueError(
+            f"unknown parameter {unknown[0]!r} for method {method!r}; "
+            f"allowed: {', '.join(sorted(known))}"
+        )
+    out: dict[str, Any] = {"h": h}
+    for p in specs:
+        allowed = p.range_text(h)
+        if p.kind == "window":
+            secs, samp = given.get(p.name), given.get(p.name + "_samples")
+            if secs is not None and samp is not None:
+                raise ValueError(f"give {p.name} (s) or {p.name}_samples, not both")
+            if secs is not None:
+                x = _finite_number(p.name, secs, allowed)
+                n = round(x / h)
+                if abs(n * h - x) > 1e-6 * max(x, h):
+                    raise ValueError(
+                        f"{p.name} = {x:g} s is not a whole number of samples of h = {h:g} s; "
+                        f"allowed: {allowed}"
+                    )
+                label = p.name
+            elif samp is not None:
+                x = _finite_number(p.name + "_samples", samp, allowed)
+                if x != round(x):
+                    raise ValueError(f"{p.name}_samples must be a whole number, got {samp!r}")
+                n, label = int(x), p.name + "_samples"
+            else:
+                n, label = int(p.default), p.name
+            if not (p.low <= n <= p.high):
+                raise ValueError(f"{label} out of range: must satisfy {allowed}, got {n} samples")
+            out[p.name] = n * h
+            out[p.name + "_samples"] = n
+        elif p.kind == "choice":
+            v = given.get(p.name, p.default)
+            if v not in p.choices:
+                raise ValueError(f"{p.name} must be {allowed}, got {v!r}")
+            out[p.name] = v
+        elif p.kind == "floats":
+            v = given.get(p.name, p.default)
+            try:
+                vals = tuple(float(x) for x in v)
+            except (TypeError, ValueError):
+                raise ValueError(f"{p.name} must be {allowed}, got {v!r}") from None
+            if len(vals) != p.length or not all(math.isfinite(x) and x > 0 for x in vals):
+                raise ValueError(f"{p.name} must be {allowed}, got {v!r}")
+            out[p.name] = vals
+        else:
+            v = _finite_number(p.name, given.get(p.name, p.default), allowed)
+            if p.kind == "int":
+                if v != round(v):
+                    raise ValueError(f"{p.name} must be a whole number in {allowed}, got {v!r}")
+                v = int(v)
+            if not (p.low <= v <= p.high):
+                raise ValueError(f"{p.name} out of range: must be in {allowed}, got {v!r}")
+            out[p.name] = v
+    return out

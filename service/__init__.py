@@ -1,0 +1,1 @@
+"""derivscope service: Zenoh in, estimators, Zenoh and Rerun out; owns the CLI."""

@@ -1,0 +1,26 @@
+"""Shared test helpers: free loopback ports, a throwaway HOME for Rerun."""
+
+from __future__ import annotations
+
+import os
+import socket
+import tempfile
+
+import pytest
+
+# Keep Rerun's analytics off and its config out of the real HOME for every test process.
+_HOME = tempfile.mkdtemp(prefix="derivscope-test-home-")
+os.environ["HOME"] = _HOME
+os.environ.setdefault("RERUN_ANALYTICS", "false")
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that nothing listens on right now."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture
+def port() -> int:
+    return free_port()

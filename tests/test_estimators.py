@@ -1,0 +1,261 @@
+"""The four study methods against exact mathematics and streaming invariants."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import estimators
+from estimators.algebraic import continuous_kernels
+
+H_S = 1e-3
+STUDY = ["backward", "three_point", "algebraic", "sliding_mode"]
+SMALL = {  # short windows so the tests see steady state quickly
+    "backward": {"H_samples": 5},
+    "three_point": {"H_samples": 5},
+    "algebraic": {"T_samples": 20},
+    "sliding_mode": {},
+}
+ALL_VARIANTS = [
+    ("backward", {"H_samples": 5}),
+    ("three_point", {"H_samples": 5}),
+    ("algebraic", {"T_samples": 20}),
+    ("algebraic", {"T_samples": 20, "kernel": "exact"}),
+    ("algebraic", {"T_samples": 1000}),  # long enough for the FFT path in batch
+    ("sliding_mode", {}),
+    ("sliding_mode", {"discretization": "taylor"}),
+    ("sliding_mode", {"discretization": "implicit"}),
+]
+BIT_EXACT = {"backward", "three_point", "sliding_mode"}
+
+
+def _signal(n: int, channels: int | None = None, seed: int = 0) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    t = np.arange(n) * H_S
+    base = 0.04 * np.sin(2 * np.pi * 0.7 * t)
+    if channels is None:
+        return base + 1e-4 * rng.standard_normal(n)
+    return base[:, None] * (1 + np.arange(channels)) + 1e-4 * rng.standard_normal((n, channels))
+
+
+def _outputs(est, y):
+    out = est.update(y)
+    return np.stack([out.position, out.velocity, out.acceleration])
+
+
+def test_registry_lists_study_methods():
+    assert estimators.METHODS[:4] == STUDY
+
+
+@pytest.mark.parametrize(("method", "params"), ALL_VARIANTS)
+def test_causality(method, params):
+    y = _signal(3000)
+    base = _outputs(estimators.create(method, H_S, **params), y)
+    k = 2000
+    y2 = y.copy()
+    y2[k] += 0.01
+    pert = _outputs(estimators.create(method, H_S, **params), y2)
+    if method in BIT_EXACT:
+        np.testing.assert_array_equal(base[:, :k], pert[:, :k])
+    else:  # an FFT batch path mixes rounding across the block: causal to 1e-12 of scale
+        for q in range(3):
+            scale = np.nanmax(np.abs(base[q]))
+            np.testing.assert_allclose(pert[q, :k], base[q, :k], rtol=0, atol=1e-12 * scale)
+    assert not np.allclose(base[:, k:], pert[:, k:], equal_nan=True)
+
+
+@pytest.mark.parametrize(("method", "params"), ALL_VARIANTS)
+@pytest.mark.parametrize("chunk", [1, 7, 100])
+def test_chunk_invariance(method, params, chunk):
+    y = _signal(2500)
+    whole = _outputs(estimators.create(method, H_S, **params), y)
+    est = estimators.create(method, H_S, **params)
+    parts = np.concatenate(
+        [_outputs(est, y[i : i + chunk]) for i in range(0, len(y), chunk)], axis=1
+    )
+    assert np.array_equal(np.isnan(whole), np.isnan(parts))
+    if method in BIT_EXACT:
+        np.testing.assert_array_equal(parts, whole)
+    else:
+        for q in range(3):
+            scale = np.nanmax(np.abs(whole[q]))
+            np.testing.assert_allclose(parts[q], whole[q], rtol=0, atol=1e-12 * scale)
+
+
+@pytest.mark.parametrize(("method", "params"), ALL_VARIANTS)
+def test_channels_are_independent(method, params):
+    y = _signal(1500, channels=3)
+    multi = _outputs(estimators.create(method, H_S, **params), y)
+    for j in range(3):
+        single = _outputs(estimators.create(method, H_S, **params), y[:, j])
+        for q in range(3):
+            scale = np.nanmax(np.abs(single[q]))
+            np.testing.assert_allclose(multi[q, :, j], single[q], rtol=0, atol=1e-12 * scale)
+
+
+@pytest.mark.parametrize("method", STUDY)
+def test_output_shapes_and_reset(method):
+    est = estimators.create(method, H_S, **SMALL[method])
+    out = est.update(np.zeros((10, 2)))
+    assert out.velocity.shape == (10, 2)
+    with pytest.raises(ValueError, match="channels"):
+        est.update(np.zeros((10, 3)))
+    est.reset()
+    assert est.update(np.zeros(4)).acceleration.shape == (4,)
+
+
+# -- exact mathematics ----------------------------------------------------------
+A0, B, C = 0.3, -0.7, 1.9  # y = a + b t + c t^2
+
+
+def _quadratic(n=400, h=H_S):
+    t = np.arange(n) * h + 0.123
+    return t, A0 + B * t + C * t**2
+
+
+def test_backward_on_quadratic():
+    t, y = _quadratic()
+    m = 5
+    H = m * H_S
+    out = estimators.differentiate(y, H_S, "backward", H_samples=m)
+    assert np.isnan(out.velocity[:m]).all() and np.isnan(out.acceleration[: 2 * m]).all()
+    np.testing.assert_allclose(out.velocity[m:], B + 2 * C * (t[m:] - H / 2), atol=1e-9)
+    np.testing.assert_allclose(out.acceleration[2 * m :], 2 * C, atol=1e-6)
+    np.testing.assert_array_equal(out.position, y)
+
+
+def test_three_point_on_quadratic():
+    t, y = _quadratic()
+    m = 5
+    out = estimators.differentiate(y, H_S, "three_point", H_samples=m)
+    assert np.isnan(out.velocity[: 2 * m]).all() and np.isnan(out.acceleration[: 4 * m]).all()
+    np.testing.assert_allclose(out.velocity[2 * m :], B + 2 * C * t[2 * m :], atol=1e-9)
+    np.testing.assert_allclose(out.acceleration[4 * m :], 2 * C, atol=1e-6)
+
+
+def test_window_given_in_seconds_equals_samples():
+    a = estimators.create("backward", H_S, H=0.1)
+    b = estimators.create("backward", H_S, H_samples=100)
+    assert a.params == b.params == {"h": H_S, "H": pytest.approx(0.1), "H_samples": 100}
+
+
+@pytest.mark.parametrize("n_taps", [20, 200])
+def test_algebraic_impulse_response_is_closed_form(n_taps):
+    T = n_taps * H_S
+    est = estimators.create("algebraic", H_S, T_samples=n_taps)
+    est.update(np.zeros(n_taps))
+    imp = np.zeros(n_taps)
+    imp[0] = 1.0
+    out = est.update(imp)
+    s = (np.arange(n_taps) + 0.5) / n_taps
+    kv = H_S * (36 - 192 * s + 180 * s**2) / T**2
+    ka = H_S * (60 - 360 * s + 360 * s**2) / T**3
+    np.testing.assert_allclose(out.velocity, kv, rtol=1e-10, atol=1e-12 * np.abs(kv).max())
+    np.testing.assert_allclose(out.acceleration, ka, rtol=1e-10, atol=1e-12 * np.abs(ka).max())
+    # the general-N construction reproduces the same closed form
+    Kc = continuous_kernels(2, T, s * T)
+    np.testing.assert_allclose(Kc[1] * H_S, kv, rtol=1e-10)
+
+
+def test_algebraic_midpoint_leaks_constant_into_acceleration_exact_does_not():
+    n_taps, c0 = 200, 0.04
+    T = n_taps * H_S
+    y = np.full(600, c0)
+    mid = estimators.differentiate(y, H_S, "algebraic", T_samples=n_taps)
+    exact = estimators.differentiate(y, H_S, "algebraic", T_samples=n_taps, kernel="exact")
+    # midpoint rule on the quadratic kernel: sum = -(h^2/24) (K'(T) - K'(0)) = -30 h^2 / T^4
+    leak = -30 * H_S**2 / T**4 * c0
+    np.testing.assert_allclose(mid.acceleration[n_taps:], leak, rtol=1e-8)
+    np.testing.assert_allclose(exact.acceleration[n_taps:], 0.0, atol=1e-9)
+    np.testing.assert_allclose(exact.velocity[n_taps:], 0.0, atol=1e-11)
+
+
+def test_algebraic_exact_kernel_is_exact_on_quadratic():
+    t, y = _quadratic(n=300)
+    n = 50
+    out = estimators.differentiate(y, H_S, "algebraic", T_samples=n, kernel="exact")
+    s = slice(n - 1, None)
+    np.testing.assert_allclose(out.position[s], y[s], atol=1e-9)
+    np.testing.assert_allclose(out.velocity[s], B + 2 * C * t[s], atol=1e-7)
+    np.testing.assert_allclose(out.acceleration[s], 2 * C, atol=1e-4)
+    assert np.isnan(out.velocity[: n - 1]).all()
+
+
+def _sm_errors(discretization: str, h: float):
+    A, w = 0.04, 2 * np.pi * 0.5  # A w^3 = 1.24 < L = 10
+    t = np.arange(int(20 / h)) * h
+    y = A * np.sin(w * t)
+    out = estimators.differentiate(y, h, "sliding_mode", discretization=discretization)
+    s = t >= 5
+    return (
+        np.max(np.abs(out.velocity[s] - A * w * np.cos(w * t[s]))),
+        np.max(np.abs(out.acceleration[s] + A * w * w * np.sin(w * t[s]))),
+    )
+
+
+# Observed orders of the max error (velocity, acceleration) as h halves; see README.
+EXPECTED_ORDERS = {"explicit_euler": (1.0, 1.0), "taylor": (2.0, 1.0), "implicit": (1.0, 1.0)}
+
+
+@pytest.mark.parametrize("discretization", list(EXPECTED_ORDERS))
+def test_sliding_mode_converges_with_measured_orders(discretization):
+    e1 = np.array(_sm_errors(discretization, 1e-3))
+    e2 = np.array(_sm_errors(discretization, 5e-4))
+    assert e1[0] < 1e-3 and e1[1] < 0.05  # converged on the steady state
+    orders = np.log2(e1 / e2)
+    np.testing.assert_allclose(orders, EXPECTED_ORDERS[discretization], atol=0.25)
+
+
+def test_implicit_sliding_mode_has_no_discretisation_chattering():
+    h, A, w = 1e-3, 0.04, 2 * np.pi * 0.5
+    t = np.arange(20000) * h
+    y = A * np.sin(w * t)
+    s = t >= 5
+    acc = -A * w * w * np.sin(w * t[s])
+    errs = {}
+    for d in ("explicit_euler", "implicit"):
+        e = estimators.differentiate(y, h, "sliding_mode", discretization=d).acceleration[s] - acc
+        errs[d] = e
+    # implicit: a smooth lag of one sample, bounded by h * max|y'''|, no switching
+    assert np.max(np.abs(errs["implicit"])) <= 1.01 * h * A * w**3
+    tv = {d: np.sum(np.abs(np.diff(e))) for d, e in errs.items()}
+    assert tv["implicit"] < 0.01 * tv["explicit_euler"]
+
+
+# -- parameters and non-finite input ----------------------------------------------
+@pytest.mark.parametrize(
+    ("method", "params", "match"),
+    [
+        ("backward", {"h": 0.0}, "h must"),
+        ("backward", {"h": -1e-3}, "h must"),
+        ("backward", {"h": float("nan")}, "h must"),
+        ("backward", {"H": 0.5e-3}, "H"),
+        ("three_point", {"H_samples": 0}, "H_samples"),
+        ("algebraic", {"T_samples": 2}, r"T_samples in \[3"),
+        ("algebraic", {"T": 2e-3}, r"T_samples in \[3"),
+        ("algebraic", {"kernel": "simpson"}, "kernel"),
+        ("sliding_mode", {"L": 0.0}, "L"),
+        ("sliding_mode", {"L": -3.0}, "L"),
+        ("sliding_mode", {"L": float("inf")}, "L must be finite"),
+        ("sliding_mode", {"gains": (1, 2)}, "gains"),
+        ("sliding_mode", {"discretization": "rk4"}, "discretization"),
+        ("backward", {"Q": 1}, "unknown parameter 'Q'"),
+        ("nope", {}, "unknown method 'nope'"),
+    ],
+)
+def test_bad_parameters_raise_valueerror_naming_them(method, params, match):
+    params = dict(params)
+    h = params.pop("h", H_S)
+    with pytest.raises(ValueError, match=match):
+        estimators.create(method, h, **params)
+
+
+@pytest.mark.parametrize(("method", "params"), ALL_VARIANTS)
+def test_nonfinite_samples_do_not_poison_state(method, params):
+    y = _signal(4000)
+    y[1000:1010] = np.nan
+    y[1005] = np.inf
+    out = _outputs(estimators.create(method, H_S, **params), y)
+    assert np.isnan(out[:, 1000:1010]).all()
+    span = 4 * params.get("H_samples", 0) + params.get("T_samples", 0) + 1
+    assert np.isfinite(out[:, 1010 + span :]).all()

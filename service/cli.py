@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
+import threading
 
 
 def _bench(args: argparse.Namespace) -> int:
@@ -20,6 +22,67 @@ def _bench(args: argparse.Namespace) -> int:
     return 0
 
 
+def _stop_on_signals() -> threading.Event:
+    """An event set by SIGINT or SIGTERM (so commands flush and close, then exit)."""
+    stop = threading.Event()
+
+    def handler(signum, frame):  # noqa: ARG001
+        stop.set()
+
+    signal.signal(signal.SIGINT, handler)
+    signal.signal(signal.SIGTERM, handler)
+    return stop
+
+
+def make_source(args: argparse.Namespace):
+    """The sample source the rig options describe."""
+    from plant import sources
+
+    duration = None if args.duration is None or args.duration <= 0 else args.duration
+    if args.source == "replay":
+        if not args.file:
+            raise ValueError("--source replay needs --file FILE (.csv or .parquet)")
+        return sources.ReplaySource(path=args.file, rig_id=args.rig_id)
+    if not 1 <= args.rigs <= 1000:
+        raise ValueError(f"--rigs must be in [1, 1000], got {args.rigs}")
+    cls = sources.SimulatedRig if args.source == "rig" else sources.ReferenceSource
+    return cls(h=args.h, f=args.f, duration=duration, seed=args.seed, rigs=args.rigs)
+
+
+def add_source_arguments(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("source")
+    g.add_argument("--source", choices=["rig", "reference", "replay"], default="rig")
+    g.add_argument("--file", default=None, help="replay: a .csv or .parquet recording")
+    g.add_argument("--rig-id", default=None, help="replay: rig id (default: the file's stem)")
+    g.add_argument("--h", type=float, default=1e-3, help="sampling period, s (default 0.001)")
+    g.add_argument("--f", type=float, default=0.5, help="reference frequency, Hz (default 0.5)")
+    g.add_argument("--duration", type=float, default=20.0, help="s; 0 = endless (default 20)")
+    g.add_argument("--seed", type=int, default=0, help="sensor noise seed (rig i: seed + i)")
+    g.add_argument("--rigs", type=int, default=1, help="number of rigs rig0..rig{N-1}")
+
+
+def _rig(args: argparse.Namespace) -> int:
+    from plant.publisher import publish
+
+    from . import zenoh_session
+
+    source = make_source(args)
+    stop = _stop_on_signals()
+    session = zenoh_session.open_session(zenoh_session.config_from_args(args))
+    try:
+        wait = float("inf") if args.wait is None else args.wait
+        stats = publish(source, session, batch=args.batch, speed=args.speed, stop=stop, wait=wait)
+    finally:
+        session.close()
+    print(
+        f"published {stats.samples} samples x {len(source.rig_ids)} rig(s) in "
+        f"{stats.messages} messages over {stats.elapsed:.2f} s "
+        f"(worst lag {stats.max_lag * 1e3:.1f} ms)",
+        file=sys.stderr,
+    )
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="derivscope", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
@@ -33,6 +96,19 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--rigs", type=int, nargs="+", default=[1, 20], help="rig: rig counts")
     b.add_argument("--seconds", type=float, default=5.0, help="rig: simulated seconds")
     b.set_defaults(func=_bench)
+
+    from .zenoh_session import SERVICE_ENDPOINT, add_arguments
+
+    r = sub.add_parser("rig", help="stream a (simulated or replayed) rig over Zenoh")
+    add_source_arguments(r)
+    r.add_argument("--batch", type=int, default=10, help="samples per message (default 10)")
+    r.add_argument("--speed", type=float, default=1.0, help="x real time; 0 = flat out")
+    r.add_argument(
+        "--wait", type=float, default=None,
+        help="seconds to wait for a subscriber before the first sample (default: until one)",
+    )  # fmt: skip
+    add_arguments(r, listen=[], connect=[SERVICE_ENDPOINT])
+    r.set_defaults(func=_rig)
     return p
 
 

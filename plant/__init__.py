@@ -1,0 +1,1 @@
+"""The simulated electropneumatic rig, its sensor, other sample sources, and the publisher."""

@@ -1,0 +1,192 @@
+"""Equations of motion of the rig and their fixed-step RK4 integration (compiled).
+
+State per rig: ``[y, v, p_P, p_N, x]`` -- position (m), velocity (m/s), chamber
+pressures (Pa abs) and the normalised spool position ``x`` in [-1, 1] of the
+servodistributors (chamber P's valve at ``x``, chamber N's at ``-x``).
+
+    dy/dt   = v
+    dv/dt   = (S (p_P - p_N) - b_v v - F_c tanh(v/v_c) - F_ext(t) - F_stop(y, v)) / M
+    dp_P/dt = k (r T q_P - p_P S v) / V_P(y),   V_P = V_0 + S (l/2 + y)
+    dp_N/dt = k (r T q_N + p_N S v) / V_N(y),   V_N = V_0 + S (l/2 - y)
+    dx/dt   = (sat(u)/u_max - x) / tau_v
+
+Chamber mass flows follow ISO 6358 (choked below the critical ratio ``b``, elliptic
+subsonic law above it, linearised within 0.1 % of equal pressures to keep the
+right-hand side Lipschitz), through ``C (leak + (1 - leak) max(+-x, 0))``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+
+from .params import RHO_ANR, ControllerParams, RigParams
+
+# indices into the packed parameter vector (numba takes arrays, not dataclasses)
+(
+    I_M, I_S, I_L, I_BV, I_FC, I_VC, I_V0, I_KST, I_CST, I_PS, I_PE, I_RT, I_K,
+    I_UMAX, I_C, I_B, I_LEAK, I_TAU, I_FLA, I_FLW,
+) = range(20)  # fmt: skip
+
+(C_LAM, C_R1, C_R2, C_ADAPT, C_KAPPA, C_EPS, C_KMIN, C_KMAX) = range(8)
+
+_LIN = 1e-3  # relative pressure difference below which the orifice law is linearised
+
+
+def pack_rig(p: RigParams) -> np.ndarray:
+    """The rig parameters as the float64 vector the compiled code reads."""
+    return np.array(
+        [
+            p.M, p.S, p.stroke, p.b_v, p.F_coulomb, p.v_coulomb, p.V_dead, p.k_stop,
+            p.c_stop, p.p_supply, p.p_exhaust, p.r_air * p.T_air, p.k_poly, p.u_max,
+            p.sonic_conductance * RHO_ANR * math.sqrt(293.15 / p.T_air), p.b_critical,
+            p.leak_fraction, p.tau_valve, p.F_load_amplitude,
+            2 * math.pi * p.F_load_frequency,
+        ]
+    )  # fmt: skip
+
+
+def pack_controller(c: ControllerParams) -> np.ndarray:
+    """The controller gains as a float64 vector."""
+    return np.array(
+        [c.lam, c.r1, c.r2, 1.0 if c.adaptive else 0.0, c.kappa, c.eps, c.K_min, c.K_max]
+    )
+
+
+@numba.njit(cache=True, inline="always")
+def _phi(pr, b):
+    """ISO 6358 flow function of the downstream/upstream pressure ratio ``pr`` <= 1."""
+    if pr <= b:
+        return 1.0
+    if pr >= 1.0 - _LIN:
+        r = (1.0 - _LIN - b) / (1.0 - b)
+        return math.sqrt(1.0 - r * r) * (1.0 - pr) / _LIN
+    r = (pr - b) / (1.0 - b)
+    return math.sqrt(1.0 - r * r)
+
+
+@numba.njit(cache=True)
+def orifice_flow(p_up, p_dn, cg, b):
+    """Mass flow (kg/s) from ``p_up`` to ``p_dn`` (Pa) through conductance ``cg = C rho0``
+    (kg/(s Pa)); negative when the flow goes the other way."""
+    if p_up >= p_dn:
+        return cg * p_up * _phi(p_dn / p_up, b)
+    return -cg * p_dn * _phi(p_up / p_dn, b)
+
+
+@numba.njit(cache=True)
+def chamber_flow(p, x, P):
+    """Net mass flow into a chamber at pressure ``p`` whose valve spool is at ``x``."""
+    leak = P[I_LEAK]
+    c_in = P[I_C] * (leak + (1.0 - leak) * max(x, 0.0))
+    c_out = P[I_C] * (leak + (1.0 - leak) * max(-x, 0.0))
+    return orifice_flow(P[I_PS], p, c_in, P[I_B]) - orifice_flow(p, P[I_PE], c_out, P[I_B])
+
+
+@numba.njit(cache=True)
+def load_force(t, P):
+    """Perturbation actuator force (N) at time ``t`` (s)."""
+    return P[I_FLA] * math.sin(P[I_FLW] * t)
+
+
+@numba.njit(cache=True)
+def derivative(s, u, t, P, out):
+    """Write ``ds/dt`` of state ``s`` under valve command ``u`` (V) at time ``t`` into ``out``."""
+    y, v, pp, pn, x = s[0], s[1], s[2], s[3], s[4]
+    half = 0.5 * P[I_L]
+    f_stop = 0.0
+    if y > half:
+        f_stop = max(P[I_KST] * (y - half) + P[I_CST] * v, 0.0)
+    elif y < -half:
+        f_stop = min(P[I_KST] * (y + half) + P[I_CST] * v, 0.0)
+    force = (
+        P[I_S] * (pp - pn)
+        - P[I_BV] * v
+        - P[I_FC] * math.tanh(v / P[I_VC])
+        - load_force(t, P)
+        - f_stop
+    )
+    vp = P[I_V0] + P[I_S] * (half + y)
+    vn = P[I_V0] + P[I_S] * (half - y)
+    qp = chamber_flow(pp, x, P)
+    qn = chamber_flow(pn, -x, P)
+    um = P[I_UMAX]
+    us = min(max(u, -um), um)
+    out[0] = v
+    out[1] = force / P[I_M]
+    out[2] = P[I_K] * (P[I_RT] * qp - pp * P[I_S] * v) / vp
+    out[3] = P[I_K] * (P[I_RT] * qn + pn * P[I_S] * v) / vn
+    out[4] = (us / um - x) / P[I_TAU]
+
+
+@numba.njit(cache=True)
+def rk4_step(s, u, t, dt, P, k1, k2, k3, k4, tmp):
+    """One classical Runge-Kutta step of ``dt`` (s) with ``u`` held, in place on ``s``."""
+    derivative(s, u, t, P, k1)
+    for i in range(5):
+        tmp[i] = s[i] + 0.5 * dt * k1[i]
+    derivative(tmp, u, t + 0.5 * dt, P, k2)
+    for i in range(5):
+        tmp[i] = s[i] + 0.5 * dt * k2[i]
+    derivative(tmp, u, t + 0.5 * dt, P, k3)
+    for i in range(5):
+        tmp[i] = s[i] + dt * k3[i]
+    derivative(tmp, u, t + dt, P, k4)
+    for i in range(5):
+        s[i] += dt / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
+
+
+@numba.njit(cache=True)
+def _sign(x):
+    return 1.0 if x > 0 else (-1.0 if x < 0 else 0.0)
+
+
+@numba.njit(cache=True)
+def twisting(e, de, dde, gain, h, G):
+    """Twisting control (V) on ``sigma = de + lam e``; returns ``(u, new_gain)``.
+
+    ``u = -K sign(sigma) - K r2/r1 sign(dsigma)``; with adaptation (Plestan et al. 2010)
+    ``dK/dt = kappa |sigma| sign(|sigma| - eps)`` by one Euler step of ``h``.
+    """
+    sigma = de + G[C_LAM] * e
+    dsigma = dde + G[C_LAM] * de
+    k = gain
+    if G[C_ADAPT] > 0:
+        k = gain + h * G[C_KAPPA] * abs(sigma) * _sign(abs(sigma) - G[C_EPS])
+        k = min(max(k, G[C_KMIN]), G[C_KMAX])
+    return -k * _sign(sigma) - k * G[C_R2] / G[C_R1] * _sign(dsigma), k
+
+
+@numba.njit(cache=True)
+def simulate(state, gain, first, n, h, substeps, P, G, amp, omega, truth, ref, u_log):
+    """Advance every rig over samples ``first .. first + n - 1`` (time ``index * h``).
+
+    ``state`` (R, 5) and ``gain`` (R,) are updated in place. For each sample the true
+    ``[y, v, a]`` at the sampling instant go to ``truth`` (3, n, R), the reference to
+    ``ref`` (3, n, R) and the held command to ``u_log`` (n, R); the controller sees the
+    true states at the instant and its output is held over the period (zero-order hold).
+    """
+    R = state.shape[0]
+    dt = h / substeps
+    d = np.empty(5)
+    k1, k2, k3, k4, tmp = np.empty(5), np.empty(5), np.empty(5), np.empty(5), np.empty(5)
+    for r in range(R):
+        s = state[r]
+        for j in range(n):
+            t = (first + j) * h
+            yr = amp[r] * math.sin(omega[r] * t)
+            vr = amp[r] * omega[r] * math.cos(omega[r] * t)
+            ar = -omega[r] * omega[r] * yr
+            derivative(s, 0.0, t, P, d)  # acceleration does not depend on u directly
+            truth[0, j, r] = s[0]
+            truth[1, j, r] = s[1]
+            truth[2, j, r] = d[1]
+            ref[0, j, r] = yr
+            ref[1, j, r] = vr
+            ref[2, j, r] = ar
+            u, gain[r] = twisting(s[0] - yr, s[1] - vr, d[1] - ar, gain[r], h, G)
+            u_log[j, r] = u
+            for i in range(substeps):
+                rk4_step(s, u, t + i * dt, dt, P, k1, k2, k3, k4, tmp)

@@ -1,0 +1,125 @@
+"""Physical parameters of the simulated electropneumatic rig (SI units throughout).
+
+Defaults are of the class of the study's bench (method notes, section 4). Where a value
+is not given by the notes it is marked *assumed* with the reason it is plausible.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, fields
+
+RHO_ANR = 1.185  # kg/m^3, air density at ISO 8778 reference conditions (20 C, 1 atm)
+
+
+@dataclass(frozen=True)
+class RigParams:
+    """The bench. Positions are measured from mid-stroke (``y = 0``)."""
+
+    # load carriage and main actuator
+    M: float = 17.0  # kg, moving mass (notes)
+    S: float = 4.5e-3  # m^2, piston area (notes; 80 mm bore less the rod)
+    stroke: float = 0.5  # m (notes)
+    b_v: float = 70.0  # N s/m, viscous friction (notes)
+    F_coulomb: float = 100.0  # N, seal friction; notes: 50-200 N for an 80 mm bore
+    v_coulomb: float = 1e-3  # m/s, assumed: tanh regularisation of the Coulomb term
+    V_dead: float = 5e-5  # m^3, assumed: 50 cm^3 of dead volume (ports, hoses) per chamber
+    # end stops at +-stroke/2: assumed stiff spring-damper (steel stop with a pad)
+    k_stop: float = 1e7  # N/m
+    c_stop: float = 5e3  # N s/m
+    # air and supply
+    p_supply: float = 7e5  # Pa abs (notes)
+    p_exhaust: float = 1e5  # Pa abs (notes)
+    T_air: float = 293.0  # K (notes)
+    r_air: float = 287.0  # J/(kg K) (notes)
+    k_poly: float = 1.2  # polytropic exponent (notes)
+    # servodistributors: ISO 6358 orifices, one valve per chamber
+    u_max: float = 10.0  # V, command range +-u_max (notes)
+    q_nominal_lpm: float = 700.0  # L/min (ANR) at 6 bar gauge in, 1 bar drop (the class's rating)
+    b_critical: float = 0.3  # assumed critical pressure ratio, typical of spool valves
+    leak_fraction: float = 0.005  # assumed: 0.5 % of full conductance leaks at the null spool
+    tau_valve: float = 2e-3  # s, assumed first-order spool lag (~80 Hz bandwidth; notes 50-150)
+    # perturbation actuator (notes)
+    F_load_amplitude: float = 500.0  # N
+    F_load_frequency: float = 0.17  # Hz
+
+    @property
+    def sonic_conductance(self) -> float:
+        """ISO 6358 ``C`` (m^3/(s Pa)) that passes ``q_nominal_lpm`` at 7 -> 6 bar abs."""
+        p1, p2 = 7e5, 6e5
+        ratio = (p2 / p1 - self.b_critical) / (1.0 - self.b_critical)
+        subsonic = math.sqrt(1.0 - ratio * ratio)
+        return (self.q_nominal_lpm / 1000.0 / 60.0) / (p1 * subsonic)
+
+    def validate(self) -> None:
+        """ValueError naming the first parameter that is not physical."""
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if not math.isfinite(v):
+                raise ValueError(f"rig parameter {f.name} must be finite, got {v!r}")
+            if v < 0 or (v == 0 and f.name not in {"F_coulomb", "F_load_amplitude", "b_v"}):
+                raise ValueError(f"rig parameter {f.name} must be > 0, got {v!r}")
+        if not self.p_exhaust < self.p_supply:
+            raise ValueError("p_exhaust must be below p_supply")
+        if not 0 < self.b_critical < 1:
+            raise ValueError(f"b_critical must be in (0, 1), got {self.b_critical}")
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass(frozen=True)
+class ControllerParams:
+    """Position controller: twisting sliding mode on ``sigma = de/dt + lambda e``.
+
+    ``u = -r1 sign(sigma) - r2 sign(dsigma/dt)`` (V), ``r1 > r2 > 0``, computed from the
+    true states at each sample and held over the sampling period. With ``adaptive``
+    the gain scale ``K`` (``r1 = K``, ``r2 = ratio K``) follows Plestan et al. (2010):
+    ``dK/dt = kappa |sigma| sign(|sigma| - eps)``, kept in ``[K_min, K_max]``.
+    """
+
+    lam: float = 30.0  # 1/s
+    r1: float = 3.0  # V
+    r2: float = 1.5  # V
+    adaptive: bool = False
+    kappa: float = 2000.0  # V/(m/s) per s
+    eps: float = 2e-3  # m/s
+    K_min: float = 0.5  # V
+    K_max: float = 10.0  # V
+
+    def validate(self) -> None:
+        """ValueError naming the first gain that cannot work."""
+        for name in ("lam", "r1", "r2", "kappa", "eps", "K_min", "K_max"):
+            v = getattr(self, name)
+            if not math.isfinite(v) or v <= 0:
+                raise ValueError(f"controller parameter {name} must be finite and > 0, got {v!r}")
+        if not self.r1 > self.r2:
+            raise ValueError(f"twisting needs r1 > r2 > 0, got r1={self.r1}, r2={self.r2}")
+        if not self.K_min <= self.K_max:
+            raise ValueError("K_min must not exceed K_max")
+
+
+@dataclass(frozen=True)
+class SensorParams:
+    """Position sensor: 16-bit ADC over the stroke (7.6 um steps), white noise, bias."""
+
+    bits: int = 16
+    span: float = 0.5  # m, the ADC's full scale (the stroke)
+    noise_std: float = 5e-6  # m, assumed: below one LSB, as for a good linear potentiometer
+    bias: float = 0.0  # m
+
+    @property
+    def step(self) -> float:
+        """Quantisation step (m)."""
+        return self.span / 2**self.bits
+
+    def validate(self) -> None:
+        """ValueError naming the first parameter out of range."""
+        if not (isinstance(self.bits, int) and 1 <= self.bits <= 32):
+            raise ValueError(f"sensor bits must be an integer in [1, 32], got {self.bits!r}")
+        if not (math.isfinite(self.span) and self.span > 0):
+            raise ValueError(f"sensor span must be > 0 m, got {self.span!r}")
+        if not (math.isfinite(self.noise_std) and self.noise_std >= 0):
+            raise ValueError(f"sensor noise_std must be >= 0 m, got {self.noise_std!r}")
+        if not math.isfinite(self.bias):
+            raise ValueError(f"sensor bias must be finite, got {self.bias!r}")

@@ -1,0 +1,100 @@
+"""Stream a source's samples over Zenoh, paced against absolute deadlines."""
+
+from __future__ import annotations
+
+import math
+import sys
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import zenoh
+
+from service import wire
+
+from .sources import Source
+
+
+@dataclass
+class PublishStats:
+    messages: int = 0
+    samples: int = 0  # per rig
+    elapsed: float = 0.0  # wall seconds from the first deadline's origin
+    max_lag: float = 0.0  # worst lateness of a batch behind its deadline (s)
+
+
+def wait_for_subscribers(
+    publishers: list[zenoh.Publisher], timeout: float, stop: threading.Event
+) -> bool:
+    """Block until every publisher has a matching subscriber (or ``timeout`` s, or stop)."""
+    deadline = time.monotonic() + timeout
+    while not stop.is_set():
+        if all(p.matching_status.matching for p in publishers):
+            return True
+        if time.monotonic() >= deadline:
+            return False
+        time.sleep(0.01)
+    return False
+
+
+def publish(
+    source: Source,
+    session: zenoh.Session,
+    batch: int = 10,
+    speed: float = 1.0,
+    stop: threading.Event | None = None,
+    wait: float = math.inf,
+    log: Callable[[str], None] = lambda m: print(m, file=sys.stderr),
+) -> PublishStats:
+    """Publish every rig of ``source`` on ``derivscope/rig/<rig>/position``.
+
+    ``speed`` is the multiple of real time (0: as fast as possible). Batch ``k`` of
+    ``batch`` samples leaves when its last sample exists: at ``start + t_last / speed``,
+    so pacing never drifts. Holds a liveliness token per rig while it runs.
+    """
+    if not (isinstance(batch, int) and 1 <= batch <= 100_000):
+        raise ValueError(f"--batch must be an integer in [1, 100000], got {batch!r}")
+    if not (math.isfinite(speed) and speed >= 0):
+        raise ValueError(f"--speed must be >= 0 (0 = as fast as possible), got {speed!r}")
+    stop = stop or threading.Event()
+    pubs = {
+        rig: session.declare_publisher(
+            wire.position_key(rig),
+            encoding=zenoh.Encoding.APPLICATION_JSON,
+            congestion_control=zenoh.CongestionControl.BLOCK,
+            reliability=zenoh.Reliability.RELIABLE,
+        )
+        for rig in source.rig_ids
+    }
+    tokens = [session.liveliness().declare_token(wire.alive_key(r)) for r in source.rig_ids]
+    stats = PublishStats()
+    try:
+        if wait > 0:
+            log(f"waiting for a subscriber on {wire.POSITION_KEYS} ...")
+            if not wait_for_subscribers(list(pubs.values()), wait, stop) and not stop.is_set():
+                log(f"no subscriber after {wait:g} s; publishing anyway")
+        start = time.monotonic()
+        for batches in source.batches(batch):
+            if stop.is_set():
+                break
+            if speed > 0:
+                last = batches[0].seq + len(batches[0]) - 1
+                due = start + last * source.h / speed
+                now = time.monotonic()
+                if due > now:
+                    if stop.wait(due - now):
+                        break
+                else:
+                    stats.max_lag = max(stats.max_lag, now - due)
+            for b in batches:
+                pubs[b.rig].put(wire.encode_position(b))
+                stats.messages += 1
+            stats.samples += len(batches[0])
+        stats.elapsed = time.monotonic() - start
+    finally:
+        for tok in tokens:
+            tok.undeclare()
+        for p in pubs.values():
+            p.undeclare()
+    return stats

@@ -1,0 +1,218 @@
+"""Sample sources behind one interface: the simulated rig, the analytic reference
+through the sensor, and the replay of a recording. Each yields ``PositionBatch``es."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from service.wire import RIG_ID, PositionBatch, Signals
+
+from .params import ControllerParams, RigParams, SensorParams
+from .sensor import Sensor
+from .simulation import PlantSimulation
+
+REPLAY_TIME_TOLERANCE = 1e-3  # relative: every step must be within 0.1 % of the median h
+
+
+class Source:
+    """``read(n)`` returns the next ``n`` samples of every rig (fewer at the end, then [])."""
+
+    h: float
+    rig_ids: list[str]
+    total: int | None  # samples per rig, None for endless
+
+    def read(self, n: int) -> list[PositionBatch]:
+        raise NotImplementedError
+
+    def batches(self, n: int) -> Iterator[list[PositionBatch]]:
+        while True:
+            out = self.read(n)
+            if not out:
+                return
+            yield out
+
+
+def rig_names(count: int) -> list[str]:
+    return [f"rig{i}" for i in range(count)]
+
+
+def _remaining(total: int | None, index: int, n: int) -> int:
+    return n if total is None else max(0, min(n, total - index))
+
+
+@dataclass
+class SimulatedRig(Source):
+    """``rigs`` simulated benches; rig ``i`` uses sensor seed ``seed + i``."""
+
+    h: float = 1e-3
+    f: float = 0.5
+    A: float = 0.04
+    duration: float | None = 20.0
+    seed: int = 0
+    rigs: int = 1
+    rig: RigParams = field(default_factory=RigParams)
+    controller: ControllerParams = field(default_factory=ControllerParams)
+    sensor: SensorParams = field(default_factory=SensorParams)
+
+    def __post_init__(self) -> None:
+        self.sim = PlantSimulation(self.h, self.f, self.A, self.rigs, self.rig, self.controller)
+        self.sensors = [Sensor(self.sensor, self.seed + i) for i in range(self.rigs)]
+        self.rig_ids = rig_names(self.rigs)
+        self.total = None if self.duration is None else round(self.duration / self.h)
+
+    def read(self, n: int) -> list[PositionBatch]:
+        first = self.sim.index
+        n = _remaining(self.total, first, n)
+        if n == 0:
+            return []
+        truth, ref, _ = self.sim.advance(n)
+        t = (first + np.arange(n)) * self.h
+        return [
+            PositionBatch(
+                rig, first, self.h, t, self.sensors[i].measure(truth.y[:, i]),
+                Signals(ref.y[:, i], ref.v[:, i], ref.a[:, i]),
+                Signals(truth.y[:, i], truth.v[:, i], truth.a[:, i]),
+            )
+            for i, rig in enumerate(self.rig_ids)
+        ]  # fmt: skip
+
+
+@dataclass
+class ReferenceSource(Source):
+    """The analytic reference ``A sin(2 pi f t)`` through the sensor, no dynamics
+    (its truth is the reference itself)."""
+
+    h: float = 1e-3
+    f: float = 0.5
+    A: float = 0.04
+    duration: float | None = 20.0
+    seed: int = 0
+    rigs: int = 1
+    sensor: SensorParams = field(default_factory=SensorParams)
+
+    def __post_init__(self) -> None:
+        for name in ("h", "f", "A"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
+        self.sensors = [Sensor(self.sensor, self.seed + i) for i in range(self.rigs)]
+        self.rig_ids = rig_names(self.rigs)
+        self.total = None if self.duration is None else round(self.duration / self.h)
+        self.index = 0
+
+    def read(self, n: int) -> list[PositionBatch]:
+        n = _remaining(self.total, self.index, n)
+        if n == 0:
+            return []
+        t = (self.index + np.arange(n)) * self.h
+        w = 2 * math.pi * self.f
+        ref = Signals(
+            self.A * np.sin(w * t), self.A * w * np.cos(w * t), -self.A * w * w * np.sin(w * t)
+        )
+        first, self.index = self.index, self.index + n
+        return [
+            PositionBatch(rig, first, self.h, t, self.sensors[i].measure(ref.y), ref, ref)
+            for i, rig in enumerate(self.rig_ids)
+        ]
+
+
+REPLAY_COLUMNS = ("t", "y")
+OPTIONAL_GROUPS = {
+    "reference": ("reference_y", "reference_v", "reference_a"),
+    "truth": ("truth_y", "truth_v", "truth_a"),
+}
+
+
+def load_recording(path: str | Path) -> pd.DataFrame:
+    """Read and check a recording (.csv or .parquet): columns ``t`` (s), ``y`` (m) and
+    optionally ``reference_{y,v,a}`` and ``truth_{y,v,a}`` (SI units). Rows are
+    numbered from 0 (the first data row). Raises ValueError naming problem and row."""
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"{path}: no such file")
+    try:
+        if path.suffix.lower() in (".parquet", ".pq"):
+            df = pd.read_parquet(path)
+        else:
+            df = pd.read_csv(path)
+    except Exception as exc:  # pandas raises many types for unreadable files
+        raise ValueError(f"{path}: cannot read ({exc})") from None
+    missing = [c for c in REPLAY_COLUMNS if c not in df.columns]
+    if missing:
+        raise ValueError(
+            f"{path}: missing column(s) {missing}; need t (s) and y (m), got {list(df.columns)}"
+        )
+    for group, cols in OPTIONAL_GROUPS.items():
+        present = [c for c in cols if c in df.columns]
+        if present and len(present) != 3:
+            raise ValueError(f"{path}: {group} needs all of {list(cols)}, got {present}")
+    used = [c for c in df.columns if c in REPLAY_COLUMNS or c.split("_")[0] in OPTIONAL_GROUPS]
+    for c in used:
+        vals = pd.to_numeric(df[c], errors="coerce").to_numpy(dtype=float)
+        bad = ~np.isfinite(vals)
+        if bad.any():
+            i = int(np.flatnonzero(bad)[0])
+            raise ValueError(f"{path}: row {i}: column {c} is not a finite number ({df[c][i]!r})")
+        df[c] = vals
+    if len(df) < 2:
+        raise ValueError(f"{path}: needs at least 2 rows, got {len(df)}")
+    t = df["t"].to_numpy()
+    dt = np.diff(t)
+    if (dt <= 0).any():
+        i = int(np.flatnonzero(dt <= 0)[0]) + 1
+        raise ValueError(
+            f"{path}: row {i}: time {t[i]!r} s does not increase (previous {t[i - 1]!r})"
+        )
+    h = float(np.median(dt))
+    off = np.abs(dt - h) > REPLAY_TIME_TOLERANCE * h
+    if off.any():
+        i = int(np.flatnonzero(off)[0]) + 1
+        raise ValueError(
+            f"{path}: row {i}: time step {float(dt[i - 1]):.6g} s differs from the sampling "
+            f"period {h:.6g} s by more than {REPLAY_TIME_TOLERANCE:.1%} (non-uniform sampling)"
+        )
+    return df[used].reset_index(drop=True)
+
+
+@dataclass
+class ReplaySource(Source):
+    """A recorded rig, re-timed on its own uniform grid ``t_i = i h`` (``h`` the median step)."""
+
+    path: str | Path = ""
+    rig_id: str | None = None
+
+    def __post_init__(self) -> None:
+        self.df = load_recording(self.path)
+        t = self.df["t"].to_numpy()
+        self.h = float(np.median(np.diff(t)))
+        name = self.rig_id or Path(self.path).stem
+        if not RIG_ID.match(name):
+            raise ValueError(f"rig id {name!r} must match {RIG_ID.pattern} (use --rig-id)")
+        self.rig_ids = [name]
+        self.total = len(self.df)
+        self.index = 0
+        self._cols = {c: self.df[c].to_numpy() for c in self.df.columns}
+
+    def read(self, n: int) -> list[PositionBatch]:
+        n = _remaining(self.total, self.index, n)
+        if n == 0:
+            return []
+        sl = slice(self.index, self.index + n)
+        groups = {
+            g: Signals(*(self._cols[c][sl] for c in cols)) if cols[0] in self._cols else None
+            for g, cols in OPTIONAL_GROUPS.items()
+        }
+        first, self.index = self.index, self.index + n
+        t = (first + np.arange(n)) * self.h
+        return [
+            PositionBatch(
+                self.rig_ids[0], first, self.h, t, self._cols["y"][sl],
+                groups["reference"], groups["truth"],
+            )
+        ]  # fmt: skip

@@ -1,0 +1,70 @@
+"""Zenoh configuration shared by every command: loopback only, no multicast scouting.
+
+Default topology: the service listens on ``tcp/127.0.0.1:7447``; rigs and other tools
+connect to it. Nothing is exposed beyond loopback unless the user asks for it with
+``--listen``, ``--connect`` or ``--zenoh-config``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from collections.abc import Sequence
+from pathlib import Path
+
+import zenoh
+
+DEFAULT_PORT = 7447
+SERVICE_ENDPOINT = f"tcp/127.0.0.1:{DEFAULT_PORT}"
+
+
+def make_config(
+    listen: Sequence[str] | None = None,
+    connect: Sequence[str] | None = None,
+    config_file: str | Path | None = None,
+) -> zenoh.Config:
+    """A peer config: ``listen``/``connect`` endpoints (loopback ephemeral if none),
+    multicast scouting off. A ``config_file`` (JSON5) is loaded first; explicit
+    endpoints then override it."""
+    if config_file is not None:
+        path = Path(config_file)
+        if not path.is_file():
+            raise ValueError(f"--zenoh-config {path}: no such file")
+        conf = zenoh.Config.from_file(str(path))
+    else:
+        conf = zenoh.Config()
+        conf.insert_json5("mode", json.dumps("peer"))
+        conf.insert_json5("scouting/multicast/enabled", "false")
+        if not listen:
+            listen = ["tcp/127.0.0.1:0"]
+    if listen:
+        conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    if connect:
+        conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    return conf
+
+
+def add_arguments(p: argparse.ArgumentParser, listen: list[str], connect: list[str]) -> None:
+    """The Zenoh options every command shares, with this command's defaults."""
+    g = p.add_argument_group("zenoh")
+    g.add_argument(
+        "--listen", nargs="*", default=listen, metavar="ENDPOINT",
+        help=f"endpoints to listen on (default: {' '.join(listen) or 'tcp/127.0.0.1:0'})",
+    )  # fmt: skip
+    g.add_argument(
+        "--connect", nargs="*", default=connect, metavar="ENDPOINT",
+        help=f"endpoints to connect to (default: {' '.join(connect) or 'none'})",
+    )  # fmt: skip
+    g.add_argument("--zenoh-config", default=None, metavar="FILE", help="a Zenoh JSON5 config")
+
+
+def config_from_args(args: argparse.Namespace) -> zenoh.Config:
+    return make_config(args.listen, args.connect, args.zenoh_config)
+
+
+def open_session(conf: zenoh.Config) -> zenoh.Session:
+    """Open a session, turning Zenoh's error into a ValueError the CLI reports."""
+    try:
+        return zenoh.open(conf)
+    except zenoh.ZError as exc:
+        raise ValueError(f"cannot open a Zenoh session: {exc}") from None

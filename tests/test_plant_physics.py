@@ -1,0 +1,139 @@
+"""The simulated rig against physics: bounds, rest, polytropic compression, tracking."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from plant import dynamics
+from plant.chattering import measure
+from plant.params import RigParams, SensorParams
+from plant.sensor import Sensor
+from plant.simulation import PlantSimulation, rest_pressure
+from plant.sources import ReferenceSource, SimulatedRig
+
+
+def _integrate(params: RigParams, state: np.ndarray, u: float, seconds: float, dt=1e-4):
+    P = dynamics.pack_rig(params)
+    s = state.astype(float).copy()
+    scratch = [np.empty(5) for _ in range(5)]
+    for i in range(round(seconds / dt)):
+        dynamics.rk4_step(s, u, i * dt, dt, P, *scratch)
+    return s
+
+
+@pytest.mark.parametrize(("f", "h"), [(0.5, 1e-3), (1.0, 1e-3), (0.5, 5e-3)])
+def test_pressures_stay_between_exhaust_and_supply(f, h):
+    sim = PlantSimulation(h=h, f=f)
+    lo, hi = np.inf, -np.inf
+    for _ in range(round(10 / h) // 500):
+        sim.advance(500)
+        lo = min(lo, sim.state[:, 2:4].min())
+        hi = max(hi, sim.state[:, 2:4].max())
+    assert sim.rig.p_exhaust <= lo and hi <= sim.rig.p_supply
+    assert hi - lo > 1e5  # the valves really work the chambers
+
+
+def test_closed_valves_equal_pressures_no_load_stays_at_rest():
+    p = dataclasses.replace(RigParams(), leak_fraction=0.0, F_load_amplitude=0.0)
+    s0 = np.array([0.01, 0.0, 4e5, 4e5, 0.0])
+    s = _integrate(p, s0, u=0.0, seconds=1.0)
+    np.testing.assert_array_equal(s, s0)
+
+
+def test_closed_chamber_follows_the_polytropic_law():
+    # no flow, no friction, a huge mass coasting at 0.02 m/s: each chamber is a closed
+    # volume compressed (or expanded) by a known displacement, p V^k = const.
+    p = dataclasses.replace(
+        RigParams(), leak_fraction=0.0, F_load_amplitude=0.0, b_v=0.0, F_coulomb=0.0, M=1e12
+    )
+    s0 = np.array([0.0, 0.02, 3e5, 5e5, 0.0])
+    s = _integrate(p, s0, u=0.0, seconds=2.0)
+    dy = s[0] - s0[0]
+    assert dy == pytest.approx(0.04, rel=1e-6)
+    v0 = p.V_dead + p.S * p.stroke / 2
+    pp = s0[2] * (v0 / (v0 + p.S * dy)) ** p.k_poly
+    pn = s0[3] * (v0 / (v0 - p.S * dy)) ** p.k_poly
+    assert s[2] == pytest.approx(pp, rel=1e-9)
+    assert s[3] == pytest.approx(pn, rel=1e-9)
+    # isothermal hand figure for scale: the polytropic one compresses harder
+    assert s[3] > s0[3] * v0 / (v0 - p.S * dy)
+
+
+def test_rest_pressure_balances_the_leaks():
+    p = RigParams()
+    p0 = rest_pressure(p)
+    assert p.p_exhaust < p0 < p.p_supply
+    assert abs(dynamics.chamber_flow(p0, 0.0, dynamics.pack_rig(p))) < 1e-12
+
+
+def test_valve_flow_is_choked_below_the_critical_ratio():
+    p = RigParams()
+    P = dynamics.pack_rig(p)
+    cg = P[dynamics.I_C]
+    q1 = dynamics.orifice_flow(7e5, 1e5, cg, p.b_critical)
+    q2 = dynamics.orifice_flow(7e5, 2e5, cg, p.b_critical)
+    assert q1 == pytest.approx(q2) == pytest.approx(cg * 7e5)
+    # the rating: 700 L/min (ANR) at 7 -> 6 bar abs through the fully open valve
+    q_rated = dynamics.orifice_flow(7e5, 6e5, cg, p.b_critical)
+    # (ISO 6358 rates at 293.15 K; the air here is at T_air, hence the sqrt(T0/T) factor)
+    expected = 700.0 * np.sqrt(293.15 / p.T_air)
+    assert q_rated / 1.185 * 60e3 == pytest.approx(expected, rel=1e-9)
+    assert dynamics.orifice_flow(3e5, 5e5, cg, p.b_critical) < 0
+
+
+def test_tracking_at_half_a_hertz_and_the_controller_chatters():
+    c1 = measure(h=1e-3, f=0.5)
+    assert c1.rms_tracking_error < 2e-3
+    # sliding-mode switching through valve lag and friction: a sustained oscillation
+    # well above the reference frequency shows in the true velocity and acceleration
+    assert c1.frequency > 5.0
+    assert c1.velocity_amplitude > 1e-3 and c1.acceleration_amplitude > 0.1
+    c5 = measure(h=5e-3, f=0.5)
+    assert c5.frequency > 5.0
+    # a slower digital controller holds its switching longer: larger chattering
+    assert c5.velocity_amplitude > c1.velocity_amplitude
+
+
+def test_sensor_quantises_and_is_deterministic():
+    sp = SensorParams()
+    y = np.linspace(-0.05, 0.05, 1000)
+    a = Sensor(sp, seed=3).measure(y)
+    b = Sensor(sp, seed=3).measure(y)
+    np.testing.assert_array_equal(a, b)
+    np.testing.assert_allclose(a / sp.step, np.round(a / sp.step), atol=1e-6)
+    assert np.std(a - y) == pytest.approx(np.sqrt(sp.noise_std**2 + sp.step**2 / 12), rel=0.1)
+    assert not np.array_equal(a, Sensor(sp, seed=4).measure(y))
+
+
+def _read_all(src, n):
+    return [b for batches in src.batches(n) for b in batches]
+
+
+@pytest.mark.parametrize("cls", [SimulatedRig, ReferenceSource])
+def test_same_seed_same_samples_whatever_the_block_size(cls):
+    a = _read_all(cls(duration=0.5, seed=7, rigs=2), 10)
+    b = _read_all(cls(duration=0.5, seed=7, rigs=2), 137)
+    for rig in ("rig0", "rig1"):
+        ya = np.concatenate([x.y for x in a if x.rig == rig])
+        yb = np.concatenate([x.y for x in b if x.rig == rig])
+        np.testing.assert_array_equal(ya, yb)
+        assert len(ya) == 500
+    # rig i of a multi-rig run equals a single-rig run with seed + i
+    one = _read_all(cls(duration=0.5, seed=8, rigs=1), 50)
+    np.testing.assert_array_equal(
+        np.concatenate([x.y for x in one]), np.concatenate([x.y for x in a if x.rig == "rig1"])
+    )
+
+
+def test_bad_simulation_parameters_are_named():
+    with pytest.raises(ValueError, match="h must"):
+        PlantSimulation(h=0.0)
+    with pytest.raises(ValueError, match="A must"):
+        PlantSimulation(A=0.3)
+    with pytest.raises(ValueError, match="M must"):
+        PlantSimulation(rig=dataclasses.replace(RigParams(), M=-1.0))
+    with pytest.raises(ValueError, match="rigs must"):
+        PlantSimulation(rigs=0)

@@ -1,0 +1,115 @@
+"""`derivscope rig` over real Zenoh sessions on loopback, in another process."""
+
+from __future__ import annotations
+
+import json
+import signal
+import threading
+import time
+
+import numpy as np
+import zenoh
+
+from plant.sources import SimulatedRig
+from service import wire
+from service.zenoh_session import make_config
+
+from .procs import derivscope_cmd, running
+
+
+class Collector:
+    """A subscriber session listening on 127.0.0.1:port that keeps every position message."""
+
+    def __init__(self, port: int) -> None:
+        self.session = zenoh.open(make_config([f"tcp/127.0.0.1:{port}"]))
+        self.lock = threading.Lock()
+        self.messages: list[tuple[float, dict]] = []
+        self.alive: list[tuple[str, str]] = []
+        self.errors: list[Exception] = []
+        self.sub = self.session.declare_subscriber(wire.POSITION_KEYS, self._on)
+        self.live = self.session.liveliness().declare_subscriber(wire.ALIVE_KEYS, self._on_alive)
+
+    def _on(self, sample: zenoh.Sample) -> None:
+        try:
+            msg = json.loads(sample.payload.to_bytes())
+            assert str(sample.encoding) == wire.ENCODING
+            with self.lock:
+                self.messages.append((time.monotonic(), msg))
+        except Exception as exc:  # zenoh swallows callback errors: keep them
+            self.errors.append(exc)
+
+    def _on_alive(self, sample: zenoh.Sample) -> None:
+        self.alive.append((str(sample.key_expr), str(sample.kind)))
+
+    def close(self) -> None:
+        self.live.undeclare()
+        self.sub.undeclare()
+        self.session.close()
+
+
+def test_subscriber_gets_exactly_the_offline_simulation(port):
+    col = Collector(port)
+    try:
+        cmd = derivscope_cmd(
+            "rig", "--duration", "1", "--speed", "0", "--rigs", "2", "--seed", "5",
+            "--batch", "10", "--connect", f"tcp/127.0.0.1:{port}",
+        )  # fmt: skip
+        with running(cmd) as proc:
+            _, err = proc.communicate(timeout=120)
+            assert proc.returncode == 0, err
+        time.sleep(0.3)
+    finally:
+        col.close()
+    assert not col.errors
+    offline = [b for bs in SimulatedRig(duration=1, seed=5, rigs=2).batches(10) for b in bs]
+    for rig in ("rig0", "rig1"):
+        got = [m for _, m in col.messages if m["rig"] == rig]
+        assert [m["seq"] for m in got] == list(range(0, 1000, 10))  # contiguous, no gap
+        want = [b for b in offline if b.rig == rig]
+        for m, b in zip(got, want, strict=True):
+            decoded = wire.decode_position(json.dumps(m).encode(), rig)
+            np.testing.assert_array_equal(decoded.y, b.y)
+            np.testing.assert_array_equal(decoded.truth.v, b.truth.v)
+            np.testing.assert_array_equal(decoded.reference.a, b.reference.a)
+            assert m["schema"] == wire.POSITION_SCHEMA and m["h"] == 1e-3
+    keys = {k for k, _ in col.alive}
+    assert keys == {wire.alive_key("rig0"), wire.alive_key("rig1")}
+    assert {kind for _, kind in col.alive} == {"SampleKind.PUT", "SampleKind.DELETE"}
+
+
+def test_real_time_pacing_does_not_drift(port):
+    col = Collector(port)
+    try:
+        cmd = derivscope_cmd(
+            "rig", "--duration", "4", "--speed", "1", "--batch", "10",
+            "--connect", f"tcp/127.0.0.1:{port}",
+        )  # fmt: skip
+        with running(cmd) as proc:
+            _, err = proc.communicate(timeout=60)
+            assert proc.returncode == 0, err
+    finally:
+        col.close()
+    arrivals = np.array([t for t, _ in col.messages])
+    seqs = np.array([m["seq"] for _, m in col.messages])
+    assert len(seqs) == 400
+    # wall time since the first message against sample time since the first sample
+    drift = (arrivals - arrivals[0]) - (seqs - seqs[0]) * 1e-3
+    assert abs(drift[-1]) < 0.010  # within one batch (10 ms) at the end
+    assert np.abs(drift).max() < 0.050  # and no excursion beyond scheduling jitter
+
+
+def test_sigterm_stops_the_publisher_cleanly(port):
+    col = Collector(port)
+    try:
+        cmd = derivscope_cmd("rig", "--duration", "0", "--connect", f"tcp/127.0.0.1:{port}")
+        with running(cmd) as proc:
+            deadline = time.monotonic() + 30
+            while len(col.messages) < 20 and time.monotonic() < deadline:
+                time.sleep(0.05)
+            assert len(col.messages) >= 20
+            proc.send_signal(signal.SIGTERM)
+            _, err = proc.communicate(timeout=10)
+            assert proc.returncode == 0
+            assert "published" in err
+    finally:
+        col.close()

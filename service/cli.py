@@ -83,6 +83,80 @@ def _rig(args: argparse.Namespace) -> int:
     return 0
 
 
+def _service_config(args: argparse.Namespace):
+    from . import config
+
+    return config.load(
+        args.config, methods=args.methods, params=args.param, name=getattr(args, "name", None),
+        max_rigs=getattr(args, "max_rigs", None), max_payload=getattr(args, "max_payload", None),
+        metrics_window=args.window, steady_start=args.steady_start,
+    )  # fmt: skip
+
+
+def add_service_arguments(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("estimators and metrics")
+    g.add_argument("--config", default=None, metavar="FILE", help="TOML service config")
+    g.add_argument("--methods", nargs="+", default=None, help="methods to run (default: all)")
+    g.add_argument(
+        "--param", action="append", default=[], metavar="METHOD.PARAM=VALUE",
+        help="a method parameter, e.g. sliding_mode.L=20 (repeatable)",
+    )  # fmt: skip
+    g.add_argument("--window", type=float, default=None, help="rolling metrics window, s (5)")
+    g.add_argument("--steady-start", type=float, default=None, help="steady state from, s (5)")
+
+
+def _serve(args: argparse.Namespace) -> int:
+    from viewer.blueprint import attach_blueprint
+
+    from . import zenoh_session
+    from .app import Service
+    from .recorder import Recorder, open_recording
+
+    cfg = _service_config(args)
+    stop = _stop_on_signals()
+    rec, _ = open_recording(args.rrd, args.viewer, args.serve is not None,
+                            serve_port=args.serve or 9876, bind=args.bind)  # fmt: skip
+    recorder = Recorder(rec, [m.name for m in cfg.methods], cfg.log_interval)
+    attach_blueprint(recorder)
+    session = zenoh_session.open_session(zenoh_session.config_from_args(args))
+    interval = args.status_interval
+    if interval is None:
+        interval = 5.0 if sys.stderr.isatty() else 30.0
+    service = Service(cfg, session, recorder, status_interval=interval).start()
+    print(
+        f"derivscope serve: {', '.join(service.method_names)} on "
+        f"{' '.join(args.listen or [])} {' '.join(args.connect or [])}; status on "
+        f"derivscope/service/{cfg.name}/status. Ctrl-C to stop.",
+        file=sys.stderr,
+    )
+    try:
+        stop.wait()
+    finally:
+        service.stop()
+        session.close()
+        print(service.status_line(), file=sys.stderr)
+    return 0
+
+
+def _demo(args: argparse.Namespace) -> int:
+    from . import demo
+
+    cfg = _service_config(args)
+    source = make_source(args)
+    result = demo.run(source, cfg, rrd=args.rrd, batch=args.batch, speed=args.speed)
+    end = (source.total or 0) * source.h
+    print(demo.table(result.metrics, cfg.steady_start, end))
+    s = result.status
+    lat = s["latency_ms"] or {"p50": float("nan"), "p99": float("nan")}
+    print(
+        f"\n{s['samples_in']} samples in {s['messages_in']} messages, {s['estimates_out']} "
+        f"estimate messages out, rejected {sum(s['rejected'].values())}, latency p50 "
+        f"{lat['p50']:.2f} ms p99 {lat['p99']:.2f} ms"
+    )
+    print(f"recording: {result.path}\nopen it with: derivscope view {result.path}")
+    return 0 if result.complete else 1
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="derivscope", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
@@ -109,6 +183,46 @@ def build_parser() -> argparse.ArgumentParser:
     )  # fmt: skip
     add_arguments(r, listen=[], connect=[SERVICE_ENDPOINT])
     r.set_defaults(func=_rig)
+
+    s = sub.add_parser("serve", help="the estimator service: Zenoh in, Zenoh and Rerun out")
+    add_service_arguments(s)
+    g = s.add_argument_group("rerun sinks (combinable; default: a .rrd file)")
+    g.add_argument("--rrd", default=None, metavar="FILE", help="write a recording")
+    g.add_argument(
+        "--viewer",
+        default=None,
+        metavar="URL",
+        help="stream to a running viewer, e.g. rerun+http://127.0.0.1:9876/proxy",
+    )
+    g.add_argument(
+        "--serve",
+        nargs="?",
+        type=int,
+        const=9876,
+        default=None,
+        metavar="PORT",
+        help="host a gRPC server viewers can join late (default port 9876)",
+    )
+    g.add_argument("--bind", default="127.0.0.1", help="address --serve binds (127.0.0.1)")
+    s.add_argument("--name", default=None, help="service name in the status key")
+    s.add_argument("--max-rigs", type=int, default=None, help="cap on rigs served (64)")
+    s.add_argument("--max-payload", type=int, default=None, help="cap on a message, bytes")
+    s.add_argument(
+        "--status-interval",
+        type=float,
+        default=None,
+        help="seconds between status lines on stderr (0: none)",
+    )
+    add_arguments(s, listen=[SERVICE_ENDPOINT], connect=[])
+    s.set_defaults(func=_serve)
+
+    d = sub.add_parser("demo", help="rig + service on loopback, a recording and a summary")
+    add_source_arguments(d)
+    add_service_arguments(d)
+    d.add_argument("--rrd", default="demo.rrd", help="recording to write (demo.rrd)")
+    d.add_argument("--batch", type=int, default=10, help="samples per message (10)")
+    d.add_argument("--speed", type=float, default=0.0, help="x real time; 0 = flat out")
+    d.set_defaults(func=_demo)
     return p
 
 

@@ -39,6 +39,7 @@ REJECT_KINDS = (
     "duplicate",
     "h_change",
     "too_many_rigs",
+    "bad_params",
     "callback_error",
 )
 

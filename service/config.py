@@ -1,0 +1,152 @@
+"""Service configuration: which estimators to run with which parameters, and limits.
+
+Given by ``--methods``/``--param`` or a TOML file (``--config``), validated at start.
+TOML layout::
+
+    [service]
+    name = "derivscope"        # status key derivscope/service/<name>/status
+    metrics_window = 5.0       # s, rolling MSE/STD window
+    steady_start = 5.0         # s, steady-state metrics from this sample time
+    metrics_rate = 10.0        # Hz of sample time, derivscope/rig/<rig>/metrics
+    log_interval = 0.1         # s of sample time between Rerun batches
+    max_payload = 1048576      # bytes
+    max_rigs = 64
+
+    [methods.backward]         # a method with its parameters ...
+    H_samples = 100
+    [methods.sm_implicit]      # ... or a named variant of one
+    method = "sliding_mode"
+    discretization = "implicit"
+"""
+
+from __future__ import annotations
+
+import math
+import re
+import tomllib
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import estimators
+
+VALIDATION_H = 1e-3  # s: parameters are checked at start against this sampling period
+_NAME = re.compile(r"^[A-Za-z0-9_\-]{1,64}$")
+
+
+@dataclass(frozen=True)
+class MethodConfig:
+    """One estimator the service runs: its display/key name, registry method and params."""
+
+    name: str
+    method: str
+    params: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class ServiceConfig:
+    name: str = "derivscope"
+    methods: tuple[MethodConfig, ...] = ()
+    metrics_window: float = 5.0
+    steady_start: float = 5.0
+    metrics_rate: float = 10.0
+    log_interval: float = 0.1
+    max_payload: int = 1 << 20
+    max_rigs: int = 64
+
+    def __post_init__(self) -> None:
+        if not self.methods:
+            object.__setattr__(
+                self, "methods", tuple(MethodConfig(m, m) for m in estimators.METHODS)
+            )
+        validate(self)
+
+
+def _positive(name: str, v: Any, lo: float, hi: float) -> None:
+    if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+        raise ValueError(f"{name} must be a number in [{lo:g}, {hi:g}], got {v!r}")
+    if not lo <= v <= hi:
+        raise ValueError(f"{name} must be in [{lo:g}, {hi:g}], got {v!r}")
+
+
+def validate(cfg: ServiceConfig) -> None:
+    """Raise ValueError for the first setting that cannot work."""
+    if not _NAME.match(cfg.name):
+        raise ValueError(f"service name must match {_NAME.pattern}, got {cfg.name!r}")
+    _positive("metrics_window", cfg.metrics_window, 1e-3, 3600)
+    _positive("steady_start", cfg.steady_start, 0, 1e9)
+    _positive("metrics_rate", cfg.metrics_rate, 0.01, 1000)
+    _positive("log_interval", cfg.log_interval, 1e-3, 10)
+    _positive("max_payload", cfg.max_payload, 256, 1 << 30)
+    _positive("max_rigs", cfg.max_rigs, 1, 100_000)
+    seen = set()
+    for m in cfg.methods:
+        if not _NAME.match(m.name):
+            raise ValueError(f"method name must match {_NAME.pattern}, got {m.name!r}")
+        if m.name in seen:
+            raise ValueError(f"method {m.name!r} is configured twice")
+        seen.add(m.name)
+        try:
+            estimators.create(m.method, VALIDATION_H, **m.params)
+        except ValueError as exc:
+            raise ValueError(f"method {m.name!r}: {exc}") from None
+
+
+def parse_value(text: str) -> Any:
+    """A ``--param`` value: TOML literal when it parses (``10``, ``"implicit"``, ``[1,2,3]``),
+    else the bare string."""
+    try:
+        return tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        return text
+
+
+def with_params(cfg: ServiceConfig, assignments: list[str]) -> ServiceConfig:
+    """Apply ``METHOD.PARAM=VALUE`` assignments on top of ``cfg``."""
+    methods = {m.name: m for m in cfg.methods}
+    for a in assignments:
+        key, sep, value = a.partition("=")
+        name, dot, param = key.partition(".")
+        if not sep or not dot or not param:
+            raise ValueError(f"--param wants METHOD.PARAM=VALUE, got {a!r}")
+        if name not in methods:
+            raise ValueError(f"--param {a!r}: method {name!r} is not configured")
+        m = methods[name]
+        methods[name] = replace(m, params={**m.params, param: parse_value(value)})
+    return replace(cfg, methods=tuple(methods.values()))
+
+
+def load(path: str | Path | None = None, methods: list[str] | None = None,
+         params: list[str] | None = None, **overrides: Any) -> ServiceConfig:  # fmt: skip
+    """Config from a TOML file (optional), ``--methods`` selection, then ``--param``s."""
+    data: dict[str, Any] = {}
+    if path is not None:
+        p = Path(path)
+        try:
+            data = tomllib.loads(p.read_text())
+        except FileNotFoundError:
+            raise ValueError(f"--config {p}: no such file") from None
+        except tomllib.TOMLDecodeError as exc:
+            raise ValueError(f"--config {p}: not valid TOML ({exc})") from None
+    unknown = set(data) - {"service", "methods"}
+    if unknown:
+        raise ValueError(f"config: unknown table(s) {sorted(unknown)}; allowed: service, methods")
+    svc = dict(data.get("service", {}))
+    allowed = {f for f in ServiceConfig.__dataclass_fields__ if f != "methods"}
+    bad = set(svc) - allowed
+    if bad:
+        raise ValueError(
+            f"config [service]: unknown key(s) {sorted(bad)}; allowed: {sorted(allowed)}"
+        )
+    mconf = []
+    for name, table in data.get("methods", {}).items():
+        if not isinstance(table, dict):
+            raise ValueError(f"config [methods.{name}] must be a table")
+        table = dict(table)
+        mconf.append(MethodConfig(name, table.pop("method", name), table))
+    if methods:
+        by_name = {m.name: m for m in mconf}
+        mconf = [by_name.get(n, MethodConfig(n, n)) for n in methods]
+    svc.update({k: v for k, v in overrides.items() if v is not None})
+    cfg = ServiceConfig(methods=tuple(mconf), **svc)
+    return with_params(cfg, params or []) if params else cfg

@@ -1,0 +1,98 @@
+"""`derivscope demo`: a simulated rig and the service on loopback, in one process.
+
+Two embedded Zenoh peers (no router): the service listens on a free 127.0.0.1 port,
+the rig connects to it. Faster than real time by default; writes a recording and
+prints the steady-state table.
+"""
+
+from __future__ import annotations
+
+import math
+import socket
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+from plant.publisher import publish
+from plant.sources import Source
+
+from . import zenoh_session
+from .app import Service
+from .config import ServiceConfig
+from .pipeline import QUANTITIES, REFERENCES
+from .recorder import Recorder, open_recording
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@dataclass
+class DemoResult:
+    path: Path | None
+    status: dict
+    metrics: dict[str, dict]  # rig -> pipeline.metrics()
+    complete: bool
+
+
+def run(
+    source: Source,
+    config: ServiceConfig,
+    rrd: str | Path | None = "demo.rrd",
+    batch: int = 10,
+    speed: float = 0.0,
+    timeout: float = 300.0,
+    log=lambda m: print(m, file=sys.stderr),
+) -> DemoResult:
+    """Publish ``source`` to an embedded service and wait until it has handled it all."""
+    from viewer.blueprint import attach_blueprint
+
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    rec, path = open_recording(rrd=rrd, say=log)
+    recorder = Recorder(rec, [m.name for m in config.methods], config.log_interval)
+    attach_blueprint(recorder)
+    svc_session = zenoh_session.open_session(zenoh_session.make_config([endpoint]))
+    rig_session = None
+    try:
+        service = Service(config, svc_session, recorder, log=lambda m: None).start()
+        rig_session = zenoh_session.open_session(zenoh_session.make_config(None, [endpoint]))
+        stats = publish(source, rig_session, batch=batch, speed=speed, wait=10.0, log=log)
+        expected = stats.messages
+        complete = service.wait_for(expected, timeout)
+        service.stop()
+        status = service.status()
+        metrics = {rig: pipe.metrics() for rig, pipe in service.rigs.items()}
+    finally:
+        if rig_session is not None:
+            rig_session.close()
+        svc_session.close()
+    return DemoResult(path, status, metrics, complete)
+
+
+def _fmt(x: float) -> str:
+    return "       -" if x is None or not math.isfinite(x) else f"{x:9.3e}"
+
+
+def table(metrics: dict, start: float, end: float) -> str:
+    """Per-method steady-state MSE and STD, velocity and acceleration, both references."""
+    lines = []
+    for rig, per_method in metrics.items():
+        for q in QUANTITIES:
+            unit, sq = ("m/s", "(m/s)^2") if q == "velocity" else ("m/s^2", "(m/s^2)^2")
+            lines.append(
+                f"\n{rig}: {q} error over [{start:g}, {end:g}] s (STD in {unit}, MSE in {sq})"
+            )
+            head = f"{'method':16}" + "".join(
+                f" {r + ' MSE':>13} {r + ' STD':>13}" for r in REFERENCES
+            )
+            lines.append(head)
+            for m, per_q in per_method.items():
+                cells = []
+                for r in REFERENCES:
+                    st = per_q[q][r]["steady"]
+                    cells += [_fmt(st["mse"]).rjust(13), _fmt(st["std"]).rjust(13)]
+                lines.append(f"{m:16} " + " ".join(cells))
+    return "\n".join(lines)

@@ -1,0 +1,1 @@
+"""The derivscope dashboard: Rerun blueprint, styles, and the `derivscope view` command."""

@@ -13,7 +13,11 @@ import numpy as np
 
 
 class RollingMoments:
-    """Sum, sum of squares and count of the finite values among the last ``window`` rows."""
+    """Sum, sum of squares and count of the finite values among the last ``window`` rows.
+
+    The sums are of ``e - shift`` with ``shift`` near the window's mean (re-chosen at
+    every exact recompute), so the variance does not cancel catastrophically.
+    """
 
     def __init__(self, window: int, channels: int) -> None:
         if window < 1:
@@ -29,6 +33,7 @@ class RollingMoments:
         self.s1 = np.zeros(self.ring.shape[1])
         self.s2 = np.zeros(self.ring.shape[1])
         self.count = np.zeros(self.ring.shape[1])
+        self.shift = np.zeros(self.ring.shape[1])
 
     def update(self, e: np.ndarray) -> None:
         """Push rows ``e`` of shape ``(n, channels)``."""
@@ -38,14 +43,19 @@ class RollingMoments:
             self.pos = 0
             self._exact()
             return
+        empty = (self.count == 0) & np.isfinite(e).any(axis=0)
+        if empty.any():  # sums are zero there: the shift may change for free
+            with np.errstate(invalid="ignore"):
+                self.shift[empty] = np.nanmean(e[:, empty], axis=0)
         idx = (self.pos + np.arange(n)) % w
-        old = self.ring[idx]
+        old = self.ring[idx] - self.shift
         self.s1 -= np.nansum(old, axis=0)
         self.s2 -= np.nansum(old * old, axis=0)
         self.count -= np.isfinite(old).sum(axis=0)
         self.ring[idx] = e
-        self.s1 += np.nansum(e, axis=0)
-        self.s2 += np.nansum(e * e, axis=0)
+        d = e - self.shift
+        self.s1 += np.nansum(d, axis=0)
+        self.s2 += np.nansum(d * d, axis=0)
         self.count += np.isfinite(e).sum(axis=0)
         self.pos = (self.pos + n) % w
         self.since_exact += n
@@ -53,19 +63,22 @@ class RollingMoments:
             self._exact()
 
     def _exact(self) -> None:
-        self.s1 = np.nansum(self.ring, axis=0)
-        self.s2 = np.nansum(self.ring * self.ring, axis=0)
         self.count = np.isfinite(self.ring).sum(axis=0).astype(float)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            self.shift = np.where(self.count > 0, np.nansum(self.ring, axis=0) / self.count, 0.0)
+        d = self.ring - self.shift
+        self.s1 = np.nansum(d, axis=0)
+        self.s2 = np.nansum(d * d, axis=0)
         self.since_exact = 0
 
     def mse_std(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(mse, std, n)`` per channel; NaN where the window holds no finite value."""
         with np.errstate(invalid="ignore", divide="ignore"):
             c = np.where(self.count > 0, self.count, np.nan)
-            mse = np.maximum(self.s2 / c, 0.0)
-            mean = self.s1 / c
-            std = np.sqrt(np.maximum(mse - mean * mean, 0.0))
-        return mse, std, self.count.copy()
+            dm = self.s1 / c  # mean of e - shift
+            var = np.maximum(self.s2 / c - dm * dm, 0.0)
+            mean = self.shift + dm
+        return var + mean * mean, np.sqrt(var), self.count.copy()
 
 
 class SteadyMoments:

@@ -4,7 +4,10 @@ from __future__ import annotations
 
 import os
 import socket
+import subprocess
+import sys
 import tempfile
+from pathlib import Path
 
 import pytest
 
@@ -12,6 +15,16 @@ import pytest
 _HOME = tempfile.mkdtemp(prefix="derivscope-test-home-")
 os.environ["HOME"] = _HOME
 os.environ.setdefault("RERUN_ANALYTICS", "false")
+
+
+def _disable_rerun_analytics() -> None:
+    """The env var alone does not stop the first run writing its config (measured)."""
+    rerun = Path(sys.executable).with_name("rerun")
+    if rerun.exists():
+        subprocess.run([str(rerun), "analytics", "disable"], capture_output=True, timeout=60)
+
+
+_disable_rerun_analytics()
 
 
 def free_port() -> int:

@@ -93,9 +93,12 @@ def test_real_time_pacing_does_not_drift(port):
     seqs = np.array([m["seq"] for _, m in col.messages])
     assert len(seqs) == 400
     # wall time since the first message against sample time since the first sample
-    drift = (arrivals - arrivals[0]) - (seqs - seqs[0]) * 1e-3
-    assert abs(drift[-1]) < 0.010  # within one batch (10 ms) at the end
-    assert np.abs(drift).max() < 0.050  # and no excursion beyond scheduling jitter
+    lateness = (arrivals - arrivals[0]) - (seqs - seqs[0]) * 1e-3
+    # delivery delays only ever add lateness; the publisher's schedule is the lower
+    # envelope, which must not move by more than one batch (10 ms) over the run
+    drift = lateness[-50:].min() - lateness[:50].min()
+    assert abs(drift) < 0.010, drift
+    assert np.median(np.abs(lateness)) < 0.010
 
 
 def test_sigterm_stops_the_publisher_cleanly(port):

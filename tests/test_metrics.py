@@ -1,0 +1,62 @@
+"""Rolling and steady-state error metrics against brute force."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from service.metrics import RollingMoments, SteadyMoments
+
+
+def _brute(e):
+    ok = np.isfinite(e)
+    x = e[ok]
+    if x.size == 0:
+        return np.nan, np.nan
+    return np.mean(x**2), np.sqrt(np.mean((x - x.mean()) ** 2))
+
+
+@pytest.mark.parametrize("chunk", [1, 7, 64, 500])
+def test_rolling_matches_brute_force_with_nans(chunk):
+    rng = np.random.default_rng(1)
+    n, w = 3000, 250
+    e = 0.3 + rng.standard_normal((n, 3))
+    e[100:400, 1] = np.nan
+    e[::17, 2] = np.nan
+    r = RollingMoments(w, 3)
+    for i in range(0, n, chunk):
+        r.update(e[i : i + chunk])
+        end = min(i + chunk, n)
+        mse, std, cnt = r.mse_std()
+        for j in range(3):
+            bm, bs = _brute(e[max(0, end - w) : end, j])
+            np.testing.assert_allclose([mse[j], std[j]], [bm, bs], rtol=1e-10, equal_nan=True)
+
+
+def test_rolling_window_of_nans_is_nan():
+    r = RollingMoments(10, 1)
+    r.update(np.full((20, 1), np.nan))
+    mse, std, cnt = r.mse_std()
+    assert np.isnan(mse[0]) and np.isnan(std[0]) and cnt[0] == 0
+
+
+def test_steady_state_is_the_study_formula():
+    rng = np.random.default_rng(2)
+    t = np.arange(20000) * 1e-3
+    e = 0.05 + 0.2 * rng.standard_normal((t.size, 2))
+    e[:300, 0] = np.nan  # warm-up
+    s = SteadyMoments(5.0, 2)
+    for i in range(0, t.size, 333):
+        s.update(t[i : i + 333], e[i : i + 333])
+    mse, std, n = s.mse_std()
+    sel = e[t >= 5.0]
+    np.testing.assert_allclose(mse, np.mean(sel**2, axis=0), rtol=1e-12)
+    np.testing.assert_allclose(std, np.std(sel, axis=0), rtol=1e-10)
+    assert list(n) == [15000, 15000]
+
+
+def test_steady_state_before_start_is_nan():
+    s = SteadyMoments(5.0, 1)
+    s.update(np.arange(10) * 1e-3, np.ones((10, 1)))
+    mse, std, n = s.mse_std()
+    assert np.isnan(mse[0]) and n[0] == 0

@@ -1,0 +1,109 @@
+"""Per-rig stream checks and metrics, without Zenoh: gaps, duplicates, h changes."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import estimators
+from plant.sources import ReferenceSource, SimulatedRig
+from service.config import ServiceConfig, load
+from service.pipeline import RigPipeline
+
+
+def _batches(src, n=10):
+    return [bs[0] for bs in src.batches(n)]
+
+
+def test_estimates_equal_offline_batch():
+    cfg = ServiceConfig()
+    pipe = RigPipeline("rig0", cfg)
+    bs = _batches(SimulatedRig(duration=2.0, seed=1))
+    outs = [pipe.accept(b)[0] for b in bs]
+    y = np.concatenate([b.y for b in bs])
+    for m in estimators.METHODS:
+        got = np.concatenate([o.estimates[m].velocity for o in outs])
+        want = estimators.differentiate(y, 1e-3, m).velocity
+        np.testing.assert_allclose(got, want, rtol=0, atol=1e-12 * np.nanmax(np.abs(want)))
+        assert np.array_equal(np.isnan(got), np.isnan(want))
+
+
+def test_duplicate_and_older_batches_are_dropped():
+    pipe = RigPipeline("r", ServiceConfig())
+    bs = _batches(ReferenceSource(duration=0.1))
+    for b in bs[:5]:
+        assert pipe.accept(b)[2] is None
+    res, warn, rej = pipe.accept(bs[4])
+    assert res is None and rej.kind == "duplicate"
+    res, warn, rej = pipe.accept(bs[1])
+    assert res is None and rej.kind == "duplicate" and pipe.rejected["duplicate"] == 2
+    assert pipe.accept(bs[5])[2] is None and pipe.samples == 60
+
+
+def test_gap_resets_estimators_and_window():
+    cfg = ServiceConfig(methods=load(methods=["backward"]).methods)
+    pipe = RigPipeline("r", cfg)
+    bs = _batches(ReferenceSource(duration=1.0), n=50)
+    for b in bs[:6]:
+        pipe.accept(b)
+    res, warn, rej = pipe.accept(bs[8])
+    assert rej is None and [k for k, _ in warn] == ["gap"] and pipe.rejected["gap"] == 1
+    # after the reset the backward difference needs H = 100 samples of history again
+    assert np.isnan(res.estimates["backward"].velocity).all()
+    assert pipe.metrics()["backward"]["velocity"]["analytic"]["rolling"]["n"] == 0
+    assert pipe.next_seq == bs[8].seq + 50
+
+
+def test_h_change_restarts_with_the_new_period():
+    pipe = RigPipeline("r", ServiceConfig())
+    for b in _batches(ReferenceSource(duration=0.2, h=1e-3)):
+        pipe.accept(b)
+    b5 = _batches(ReferenceSource(duration=0.2, h=5e-3))[0]
+    res, warn, rej = pipe.accept(b5)
+    assert rej is None and warn[0][0] == "h_change" and pipe.h == 5e-3
+    assert pipe.bank["backward"].params["H"] == pytest.approx(0.5)  # still 100 samples
+
+
+def test_method_that_cannot_run_at_this_h_is_reported_not_fatal():
+    cfg = load(params=["algebraic.T=0.2"])  # 200 samples at 1 ms, but only 2 at 100 ms
+    pipe = RigPipeline("r", cfg)
+    b = _batches(ReferenceSource(duration=2.0, h=0.1))[0]
+    res, warn, rej = pipe.accept(b)
+    assert rej is None and "algebraic" not in res.estimates and "backward" in res.estimates
+    assert warn[0][0] == "bad_params" and "T" in warn[0][1]
+
+
+def test_steady_metrics_against_both_references():
+    pipe = RigPipeline("r", ServiceConfig(steady_start=0.5))
+    bs = _batches(SimulatedRig(duration=1.5, seed=2), n=100)
+    for b in bs:
+        pipe.accept(b)
+    m = pipe.metrics()["three_point"]["velocity"]
+    v_est = estimators.differentiate(np.concatenate([b.y for b in bs]), 1e-3, "three_point")
+    t = np.concatenate([b.t for b in bs])
+    for ref, arr in (("truth", np.concatenate([b.truth.v for b in bs])),
+                     ("analytic", np.concatenate([b.reference.v for b in bs]))):  # fmt: skip
+        e = (v_est.velocity - arr)[t >= 0.5]
+        assert m[ref]["steady"]["mse"] == pytest.approx(np.mean(e**2), rel=1e-10)
+        assert m[ref]["steady"]["std"] == pytest.approx(np.std(e), rel=1e-9)
+        assert m[ref]["steady"]["n"] == e.size
+
+
+def test_config_validation_names_the_problem(tmp_path):
+    with pytest.raises(ValueError, match="unknown method 'nope'"):
+        load(methods=["nope"])
+    with pytest.raises(ValueError, match="method 'sliding_mode': L out of range"):
+        load(params=["sliding_mode.L=-1"])
+    with pytest.raises(ValueError, match="metrics_window"):
+        load(metrics_window=0.0)
+    p = tmp_path / "c.toml"
+    p.write_text('[service]\nmax_rigs = 3\n[methods.sm_implicit]\nmethod = "sliding_mode"\n'
+                 'discretization = "implicit"\n[methods.backward]\nH_samples = 50\n')  # fmt: skip
+    cfg = load(p)
+    assert cfg.max_rigs == 3 and [m.name for m in cfg.methods] == ["sm_implicit", "backward"]
+    p.write_text("[service]\nbogus = 1\n")
+    with pytest.raises(ValueError, match="unknown key"):
+        load(p)
+    p.write_text("[methods.backward]\nH_samples = 0\n")
+    with pytest.raises(ValueError, match="H_samples"):
+        load(p)

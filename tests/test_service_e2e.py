@@ -1,0 +1,156 @@
+"""`derivscope serve` in its own process, a rig in another, bad input from the test:
+real Zenoh sessions on loopback, a real .rrd read back."""
+
+from __future__ import annotations
+
+import json
+import signal
+import threading
+import time
+
+import numpy as np
+import zenoh
+
+from service import wire
+from service.zenoh_session import make_config
+
+from . import rrd
+from .procs import derivscope_cmd, running
+
+
+class Client:
+    """The test's own session: collects estimates and metrics, sends bad input."""
+
+    def __init__(self, port: int) -> None:
+        self.session = zenoh.open(make_config(None, [f"tcp/127.0.0.1:{port}"]))
+        self.lock = threading.Lock()
+        self.estimates: dict[tuple[str, str], list[dict]] = {}
+        self.metrics: list[dict] = []
+        self.subs = [
+            self.session.declare_subscriber("derivscope/rig/*/estimate/*", self._on_est),
+            self.session.declare_subscriber("derivscope/rig/*/metrics", self._on_metrics),
+        ]
+
+    def _on_est(self, s: zenoh.Sample) -> None:
+        m = json.loads(s.payload.to_bytes())
+        with self.lock:
+            self.estimates.setdefault((m["rig"], m["method"]), []).append(m)
+
+    def _on_metrics(self, s: zenoh.Sample) -> None:
+        with self.lock:
+            self.metrics.append(json.loads(s.payload.to_bytes()))
+
+    def put(self, rig: str, payload: bytes) -> None:
+        self.session.put(wire.position_key(rig), payload)
+
+    def status(self, name: str = "derivscope", timeout: float = 5.0) -> dict:
+        for reply in self.session.get(wire.status_key(name), timeout=timeout):
+            if reply.ok is not None:
+                return json.loads(reply.ok.payload.to_bytes())
+        raise AssertionError("no status reply")
+
+    def close(self) -> None:
+        for s in self.subs:
+            s.undeclare()
+        self.session.close()
+
+
+def _msg(rig: str, seq: int, n: int = 10, h: float = 1e-3, **changes) -> dict:
+    t = ((seq + np.arange(n)) * h).tolist()
+    msg = {"schema": wire.POSITION_SCHEMA, "rig": rig, "seq": seq, "h": h, "t": t,
+           "y": [0.01] * n}  # fmt: skip
+    msg.update(changes)
+    return msg
+
+
+def _b(msg: dict) -> bytes:
+    return json.dumps(msg).encode()
+
+
+def _wait(pred, timeout=30.0):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if pred():
+            return True
+        time.sleep(0.05)
+    return False
+
+
+def test_service_survives_every_bad_input_and_keeps_serving(tmp_path, port):
+    out = tmp_path / "svc.rrd"
+    svc_cmd = derivscope_cmd(
+        "serve", "--rrd", str(out), "--listen", f"tcp/127.0.0.1:{port}", "--max-rigs", "3",
+        "--max-payload", "4096", "--status-interval", "0",
+    )  # fmt: skip
+    rig_cmd = derivscope_cmd(
+        "rig", "--duration", "0", "--speed", "1", "--connect", f"tcp/127.0.0.1:{port}"
+    )
+    with running(svc_cmd) as svc:
+        client = Client(port)
+        try:
+            assert _wait(lambda: _status_ok(client)), "service did not answer its status"
+            with running(rig_cmd) as rig:
+                assert _wait(lambda: len(client.estimates.get(("rig0", "backward"), [])) > 50)
+                good = 0
+                bad = [
+                    b"{not json",
+                    _b(_msg("bad", 0, schema="derivscope.position/9")),
+                    _b({k: v for k, v in _msg("bad", 0).items() if k != "h"}),
+                    _b(_msg("bad", 0, extra=True)),
+                    _b(_msg("bad", 0, y=[0.0] * 9)),
+                    _b(_msg("bad", 0, y=[float("nan")] * 10)),
+                    _b(_msg("bad", 0, t=[float("inf")] * 10)),
+                    _b(_msg("bad", 0, t=[0.0] * 10)),
+                    b"{" + b" " * 5000 + b"}",
+                ]
+                for p in bad:
+                    client.put("bad", p)
+                # a stream with a duplicate, a gap and an h change, then good data again
+                for seq in (0, 10, 10, 0, 40, 50):
+                    client.put("bad", _b(_msg("bad", seq)))
+                    good += 1
+                client.put("bad", _b(_msg("bad", 60, h=2e-3)))
+                for extra in ("x1", "x2"):  # rig0 and bad fill the cap of 3 with x1
+                    client.put(extra, _b(_msg(extra, 0)))
+                assert _wait(lambda: client.status()["rejected"]["h_change"] >= 1)
+                st = client.status()
+                n_before = len(client.estimates[("rig0", "backward")])
+                time.sleep(1.0)
+                assert len(client.estimates[("rig0", "backward")]) > n_before + 50  # still serving
+                svc.send_signal(signal.SIGTERM)  # mid-stream
+                _, err = svc.communicate(timeout=30)
+                assert svc.returncode == 0, err
+                assert rig.poll() is None  # the rig is unaffected
+        finally:
+            client.close()
+    rej = st["rejected"]
+    for kind in ("not_json", "schema", "fields", "length", "nonfinite", "time", "oversize",
+                 "duplicate", "gap", "h_change", "too_many_rigs"):  # fmt: skip
+        assert rej[kind] >= 1, (kind, rej)
+    assert rej["duplicate"] == 2 and rej["gap"] == 1 and rej["too_many_rigs"] == 1
+    assert st["rigs"]["bad"]["rejected"]["nonfinite"] == 2
+    assert st["rigs"]["x2"]["rejected"] == {"too_many_rigs": 1}
+    assert st["rigs"]["rig0"]["state"] == "online" and st["rigs"]["rig0"]["rejected"] == {}
+    assert st["latency_ms"]["p99"] > 0 and st["estimates_out"] > 0
+    for name in ("[bad] not_json", "[bad] gap", "[bad] duplicate", "[x2] too_many_rigs"):
+        assert name in err
+    # rig0's estimates are contiguous: nothing was lost while the bad rig misbehaved
+    seqs = [m["seq"] for m in client.estimates[("rig0", "sliding_mode")]]
+    assert seqs == list(range(seqs[0], seqs[0] + 10 * len(seqs), 10))
+    assert client.metrics and client.metrics[-1]["schema"] == wire.METRICS_SCHEMA
+    # the recording, cut by SIGTERM in mid-stream, verifies and reads back
+    v = rrd.verify(out)
+    assert v.returncode == 0, v.stderr
+    data = rrd.scalars(out)
+    t, vel = data["/rig/rig0/velocity/backward"]
+    assert len(t) > 500 and np.all(np.diff(t) > 0)
+    assert "/rig/rig0/metrics/mse/velocity/sliding_mode" in data
+    logs = rrd.texts(out, "TextLog:text")
+    assert any("gap" in x for x in logs["/rig/bad/warnings"])
+
+
+def _status_ok(client: Client) -> bool:
+    try:
+        return client.status(timeout=1.0)["schema"] == wire.STATUS_SCHEMA
+    except AssertionError:
+        return False

@@ -1,0 +1,77 @@
+"""The wire format: round trip and a named rejection for every kind of bad message."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from plant.sources import SimulatedRig
+from service import wire
+
+
+def _good(**changes) -> dict:
+    msg = {
+        "schema": wire.POSITION_SCHEMA, "rig": "r1", "seq": 20, "h": 1e-3,
+        "t": [0.020, 0.021, 0.022], "y": [0.1, 0.2, 0.3],
+    }  # fmt: skip
+    msg.update(changes)
+    return msg
+
+
+def _bytes(msg) -> bytes:
+    return json.dumps(msg).encode()
+
+
+def test_round_trip_is_exact():
+    b = SimulatedRig(duration=0.05, seed=3).read(50)[0]
+    back = wire.decode_position(wire.encode_position(b), "rig0")
+    np.testing.assert_array_equal(back.y, b.y)
+    np.testing.assert_array_equal(back.t, b.t)
+    np.testing.assert_array_equal(back.truth.a, b.truth.a)
+    np.testing.assert_array_equal(back.reference.v, b.reference.v)
+    assert (back.rig, back.seq, back.h) == ("rig0", 0, 1e-3)
+
+
+@pytest.mark.parametrize(
+    ("payload", "kind", "text"),
+    [
+        (b"{not json", "not_json", "not JSON"),
+        (b"[1, 2]", "not_json", "not a JSON object"),
+        (_bytes(_good(schema="derivscope.position/0")), "schema", "schema is"),
+        (_bytes({k: v for k, v in _good().items() if k != "schema"}), "schema", "schema is"),
+        (_bytes({k: v for k, v in _good().items() if k != "h"}), "fields", "missing fields ['h']"),
+        (_bytes(_good(extra=1)), "fields", "unexpected fields ['extra']"),
+        (_bytes(_good(rig="other")), "fields", "differs from the key"),
+        (_bytes(_good(seq=-1)), "fields", "seq must"),
+        (_bytes(_good(h=0)), "fields", "h must"),
+        (_bytes(_good(y=[0.1, 0.2])), "length", "t has 3 values, y has 2"),
+        (_bytes(_good(y=[0.1, float("nan"), 0.3])), "nonfinite", "y[1] is nan"),
+        (_bytes(_good(t=[0.020, float("inf"), 0.022])), "nonfinite", "t[1] is inf"),
+        (_bytes(_good(y=[0.1, "x", 0.3])), "fields", "numbers only"),
+        (_bytes(_good(t=[0.020, 0.021, 0.0235])), "time", "t[2]"),
+        (_bytes(_good(t=[0.0, 0.001, 0.002])), "time", "t[0]"),
+        (_bytes(_good(truth={"y": [1, 2, 3], "v": [1, 2]})), "fields", "exactly y, v, a"),
+        (_bytes(_good(truth={"y": [1, 2, 3], "v": [1, 2], "a": [1, 2, 3]})), "length", "truth.v"),
+        (b"x" * 2000, "oversize", "cap 1000"),
+    ],
+)
+def test_each_bad_message_is_named(payload, kind, text):
+    with pytest.raises(wire.WireError, match=None) as info:
+        wire.decode_position(payload, "r1", max_bytes=1000)
+    assert info.value.kind == kind
+    assert text in str(info.value)
+    assert kind in wire.REJECT_KINDS
+
+
+def test_rig_is_read_from_the_key():
+    assert wire.rig_from_key("derivscope/rig/abc/position") == "abc"
+    assert wire.rig_from_key("other/rig/abc/position") is None
+
+
+def test_estimate_nan_is_null():
+    raw = wire.encode_estimate("r", "m", 0, np.zeros(2), np.zeros(2), np.array([np.nan, 1.0]),
+                               np.zeros(2))  # fmt: skip
+    msg = json.loads(raw)
+    assert msg["velocity"] == [None, 1.0] and msg["schema"] == wire.ESTIMATE_SCHEMA

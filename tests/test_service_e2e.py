@@ -112,7 +112,9 @@ def test_service_survives_every_bad_input_and_keeps_serving(tmp_path, port):
                 client.put("bad", _b(_msg("bad", 60, h=2e-3)))
                 for extra in ("x1", "x2"):  # rig0 and bad fill the cap of 3 with x1
                     client.put(extra, _b(_msg(extra, 0)))
-                assert _wait(lambda: client.status()["rejected"]["h_change"] >= 1)
+                kinds = ("not_json", "schema", "fields", "length", "nonfinite", "time",
+                         "oversize", "duplicate", "gap", "h_change", "too_many_rigs")  # fmt: skip
+                assert _wait(lambda: all(client.status()["rejected"][k] for k in kinds))
                 st = client.status()
                 n_before = len(client.estimates[("rig0", "backward")])
                 time.sleep(1.0)
@@ -124,9 +126,7 @@ def test_service_survives_every_bad_input_and_keeps_serving(tmp_path, port):
         finally:
             client.close()
     rej = st["rejected"]
-    for kind in ("not_json", "schema", "fields", "length", "nonfinite", "time", "oversize",
-                 "duplicate", "gap", "h_change", "too_many_rigs"):  # fmt: skip
-        assert rej[kind] >= 1, (kind, rej)
+    assert all(rej[kind] >= 1 for kind in kinds), rej
     assert rej["duplicate"] == 2 and rej["gap"] == 1 and rej["too_many_rigs"] == 1
     assert st["rigs"]["bad"]["rejected"]["nonfinite"] == 2
     assert st["rigs"]["x2"]["rejected"] == {"too_many_rigs": 1}

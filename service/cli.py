@@ -157,6 +157,12 @@ def _demo(args: argparse.Namespace) -> int:
     return 0 if result.complete else 1
 
 
+def _view(args: argparse.Namespace) -> int:
+    from viewer import view
+
+    return view.main(args)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="derivscope", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
@@ -223,6 +229,32 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--batch", type=int, default=10, help="samples per message (10)")
     d.add_argument("--speed", type=float, default=0.0, help="x real time; 0 = flat out")
     d.set_defaults(func=_demo)
+
+    v = sub.add_parser("view", help="open a recording or a live stream with the dashboard")
+    v.add_argument("target", nargs="?", default=None, help="FILE.rrd or a rerun+http URL")
+    v.add_argument(
+        "--connect",
+        default=None,
+        metavar="URL",
+        help="join a serving service, e.g. rerun+http://127.0.0.1:9876/proxy",
+    )
+    v.add_argument("--web", action="store_true", help="serve the web viewer instead")
+    v.add_argument("--web-port", type=int, default=None, help="web viewer port (free one)")
+    v.add_argument("--bind", default="127.0.0.1", help="address the web viewer binds")
+    v.add_argument(
+        "--live-window",
+        type=float,
+        default=None,
+        help=f"scrolling window of a live view, s (live default {10.0:g})",
+    )
+    v.add_argument(
+        "--save-blueprint",
+        default=None,
+        metavar="FILE.rbl",
+        help="write the dashboard blueprint and exit",
+    )
+    v.add_argument("--rigs", nargs="+", default=None, help="rigs for --save-blueprint")
+    v.set_defaults(func=_view)
     return p
 
 

@@ -38,10 +38,11 @@ def summary(rig: str) -> str:
     return f"rig/{rig}/summary"
 
 
-def bars(rig: str, quantity: str) -> str:
-    """Bar chart of the current rolling MSE per method (in method order)."""
-    return f"rig/{rig}/bars/{quantity}"
+def bars(rig: str, quantity: str, method: str | None = None) -> str:
+    """Bar charts of the current rolling MSE: one bar per method, in method order."""
+    return f"rig/{rig}/bars/{quantity}" + (f"/{method}" if method else "")
 
 
-def warnings(rig: str | None) -> str:
-    return f"rig/{rig}/warnings" if rig else "service/warnings"
+def log(rig: str | None) -> str:
+    """Text log (rig events and warnings) of a rig, or of the service."""
+    return f"rig/{rig}/log" if rig else "service/log"

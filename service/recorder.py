@@ -122,6 +122,8 @@ class Recorder:
                 for s in ent.STATS:
                     self._series(ent.metric(rig, s, q, m), c, m, style.EST_WIDTH)
         self._last_flush[rig] = -np.inf
+        self.rec.reset_time()
+        self.rec.log(ent.log(rig), rr.TextLog(f"rig {rig} online", level="INFO"))
         if self.on_new_rig is not None:
             self.on_new_rig(list(self._rigs))
 
@@ -167,14 +169,12 @@ class Recorder:
         self.rec.set_time(ent.TIMELINE, duration=t)
         self.rec.log(ent.summary(rig), rr.TextDocument(summary_markdown(table, primary, t),
                                                         media_type="text/markdown"))  # fmt: skip
-        for i, q in enumerate(ent.QUANTITIES):
-            vals = np.array([table[m][q][0] for m in table], dtype=float)
-            self.rec.log(ent.bars(rig, q), rr.BarChart(np.nan_to_num(vals, nan=0.0),
-                                                       color=style.method_color(i)))  # fmt: skip
-
-    def log_document(self, path: str, t: float, archetype) -> None:
-        self.rec.set_time(ent.TIMELINE, duration=t)
-        self.rec.log(path, archetype)
+        for q in ent.QUANTITIES:
+            for i, m in enumerate(table):  # a bar per method at x = its index, in its colour
+                v = table[m][q][0]
+                bar = rr.BarChart([v if np.isfinite(v) else 0.0], abscissa=[i],
+                                  color=self.colors[m])  # fmt: skip
+                self.rec.log(ent.bars(rig, q, m), bar)
 
     def warn(self, rig: str | None, t: float | None, text: str) -> None:
         """A warning in the rig's (or the service's) text log."""
@@ -182,7 +182,7 @@ class Recorder:
             self.rec.set_time(ent.TIMELINE, duration=t)
         else:
             self.rec.reset_time()
-        self.rec.log(ent.warnings(rig), rr.TextLog(text, level="WARN"))
+        self.rec.log(ent.log(rig), rr.TextLog(text, level="WARN"))
 
     def maybe_flush(self, rig: str, t: float) -> bool:
         """Send the buffers if ``log_interval`` s of sample time passed since the last send."""

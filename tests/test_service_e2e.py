@@ -146,7 +146,7 @@ def test_service_survives_every_bad_input_and_keeps_serving(tmp_path, port):
     assert len(t) > 500 and np.all(np.diff(t) > 0)
     assert "/rig/rig0/metrics/mse/velocity/sliding_mode" in data
     logs = rrd.texts(out, "TextLog:text")
-    assert any("gap" in x for x in logs["/rig/bad/warnings"])
+    assert any("gap" in x for x in logs["/rig/bad/log"])
 
 
 def _status_ok(client: Client) -> bool:

@@ -47,17 +47,21 @@ def rig_view(rig: str, live_window: float | None = None) -> rrb.Container:
     now = [
         rrb.TextDocumentView(origin=ent.summary(rig), name="current figures"),
         *[
-            rrb.BarChartView(origin=ent.bars(rig, q), name=f"rolling MSE, {q}")
+            rrb.BarChartView(
+                origin=ent.bars(rig, q),
+                name=f"rolling MSE, {q}",
+                plot_legend=rrb.PlotLegend(visible=False),  # bars in table order and colour
+            )  # fmt: skip
             for q in ent.QUANTITIES
         ],
-        rrb.TextLogView(origin=ent.warnings(rig), name="warnings"),
+        rrb.TextLogView(origin=ent.log(rig), name="log"),
     ]
     return rrb.Vertical(
         rrb.Horizontal(*signals),
         rrb.Horizontal(*errors),
         rrb.Horizontal(*stats),
         rrb.Horizontal(*now, column_shares=[2, 1, 1, 1]),
-        row_shares=[3, 2, 2, 2],
+        row_shares=[3, 2, 2, 3],
         name=rig,
     )
 
@@ -65,7 +69,7 @@ def rig_view(rig: str, live_window: float | None = None) -> rrb.Container:
 def build(rigs: list[str], live_window: float | None = None) -> rrb.Blueprint:
     """A tab per rig (``live_window`` s scrolling window when live; whole range if None)."""
     tabs = [rig_view(r, live_window) for r in rigs] or [
-        rrb.TextLogView(origin=ent.warnings(None), name="waiting for rigs")
+        rrb.TextLogView(origin=ent.log(None), name="waiting for rigs")
     ]
     return rrb.Blueprint(
         rrb.Tabs(*tabs) if len(tabs) > 1 else tabs[0],
@@ -73,6 +77,21 @@ def build(rigs: list[str], live_window: float | None = None) -> rrb.Blueprint:
         rrb.SelectionPanel(expanded=False),
         collapse_panels=False,
     )
+
+
+def view_origins(bp: rrb.Blueprint) -> list[str]:
+    """Every view's origin entity path, depth first (for checks against a recording)."""
+    out: list[str] = []
+
+    def walk(node) -> None:
+        if hasattr(node, "origin"):
+            out.append(str(node.origin).strip("/"))
+        for child in getattr(node, "contents", None) or []:
+            if not isinstance(child, str):
+                walk(child)
+
+    walk(bp.root_container)
+    return out
 
 
 def save(path: str | Path, rigs: list[str], live_window: float | None = None) -> Path:

@@ -15,9 +15,10 @@ PALETTE = [
     (188, 189, 34),  # olive
     (140, 86, 75),  # brown
 ]
+# visible on the viewer's dark and light themes alike, and unlike any method colour
 MEASURED = (31, 119, 180)  # blue
-REFERENCE = (200, 200, 200)  # light grey, wide
-TRUTH = (255, 255, 255)  # white, wide
+REFERENCE = (140, 140, 140)  # mid grey, wide
+TRUTH = (240, 200, 0)  # gold, wide
 REF_WIDTH = 3.0
 EST_WIDTH = 1.5
 

@@ -1,0 +1,113 @@
+"""Headless Chromium (Debian's chromium + chromium-driver) driven by Selenium, and an
+image check that tells a drawn dashboard from a blank or loading page."""
+
+from __future__ import annotations
+
+import shutil
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
+CHROMEDRIVER = shutil.which("chromedriver") or "/usr/bin/chromedriver"
+WIDTH, HEIGHT = 1600, 1000
+
+
+def available() -> bool:
+    return Path(CHROMIUM).exists() and Path(CHROMEDRIVER).exists()
+
+
+def _driver(profile: str):
+    from selenium import webdriver
+    from selenium.webdriver.chrome.service import Service
+
+    opts = webdriver.ChromeOptions()
+    opts.binary_location = CHROMIUM
+    for flag in (
+        "--headless=new", "--no-sandbox", "--disable-gpu", "--enable-unsafe-swiftshader",
+        "--disable-dev-shm-usage", "--no-first-run", "--disable-quic",
+        "--disable-background-networking", "--disable-component-update", "--disable-sync",
+        f"--window-size={WIDTH},{HEIGHT}", f"--user-data-dir={profile}",
+        "--host-resolver-rules=MAP * ~NOTFOUND, EXCLUDE 127.0.0.1",
+    ):  # fmt: skip
+        opts.add_argument(flag)
+    drv = webdriver.Chrome(service=Service(CHROMEDRIVER), options=opts)
+    drv.execute_cdp_cmd(
+        "Emulation.setDeviceMetricsOverride",
+        {"width": WIDTH, "height": HEIGHT, "deviceScaleFactor": 1, "mobile": False},
+    )
+    return drv
+
+
+@dataclass
+class ColourCount:
+    pixels: int
+    spread: float  # fraction of the image width between the leftmost and rightmost pixel
+
+
+def count_colour(png: bytes, rgb: tuple[int, int, int], tol: int = 12) -> ColourCount:
+    """Pixels within ``tol`` of ``rgb`` in every channel, and their horizontal spread."""
+    import io
+
+    from PIL import Image
+
+    img = np.asarray(Image.open(io.BytesIO(png)).convert("RGB")).astype(int)
+    hit = np.all(np.abs(img - np.array(rgb)) <= tol, axis=2)
+    cols = np.flatnonzero(hit.any(axis=0))
+    spread = (cols[-1] - cols[0]) / img.shape[1] if cols.size else 0.0
+    return ColourCount(int(hit.sum()), float(spread))
+
+
+def plots_drawn(png: bytes, rgb: tuple[int, int, int]) -> bool:
+    """Lines of colour ``rgb`` were drawn: far more pixels than the legend swatches
+    (about 50 px each), spread over most of the width (plots stand side by side)."""
+    c = count_colour(png, rgb)
+    return c.pixels >= 1500 and c.spread >= 0.5
+
+
+def screenshot_when(
+    url: str,
+    rgb: tuple[int, int, int],
+    timeout: float = 150.0,
+    out: Path | None = None,
+    settle: float = 0.0,
+) -> tuple[bytes, bool, str]:
+    """Open ``url``, wait for the Rerun app, screenshot until ``plots_drawn`` or timeout
+    (then ``settle`` s more, for the rest of a recording to stream in).
+
+    Returns ``(last png, drawn?, note)``; fails fast if the viewer panicked.
+    """
+    with tempfile.TemporaryDirectory(prefix="chromium-profile-") as profile:
+        drv = _driver(profile)
+        try:
+            drv.get(url)
+            deadline = time.monotonic() + timeout
+            png, note = b"", "timeout"
+            while time.monotonic() < deadline:
+                state = drv.execute_script(
+                    "const h = window._handle;"
+                    "if (!h) return 'loading';"
+                    "try { if (h.has_panicked && h.has_panicked()) return 'panicked'; }"
+                    "catch (e) { return 'panicked'; }"
+                    "return 'running';"
+                )
+                if state == "panicked" or "Rerun crashed" in (drv.page_source or ""):
+                    png = drv.get_screenshot_as_png()
+                    note = "the web viewer panicked"
+                    break
+                png = drv.get_screenshot_as_png()
+                if state == "running" and plots_drawn(png, rgb):
+                    note = "drawn"
+                    if settle > 0:
+                        time.sleep(settle)
+                        png = drv.get_screenshot_as_png()
+                    break
+                time.sleep(0.5)
+            if out is not None and png:
+                out.write_bytes(png)
+            return png, note == "drawn", note
+        finally:
+            drv.quit()

@@ -1,0 +1,124 @@
+"""The dashboard: blueprint against a real recording, .rbl round trip, `derivscope view`,
+and the web viewer in headless Chromium."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+from pathlib import Path
+
+import pytest
+import rerun.chunk as rc
+
+from plant.sources import SimulatedRig
+from service import demo
+from service.config import ServiceConfig
+from viewer import blueprint, style, view
+
+from . import browser
+from .procs import derivscope_cmd
+
+VIEWS_PER_RIG = 13  # 3 signals, 2 errors, 4 metrics, table, 2 bar charts, log
+
+
+@pytest.fixture(scope="module")
+def two_rig_recording(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("rec") / "two.rrd"
+    res = demo.run(SimulatedRig(duration=2.0, rigs=2), ServiceConfig(), rrd=out,
+                   log=lambda m: None)  # fmt: skip
+    assert res.complete
+    return out
+
+
+def _entity_paths(path: Path) -> set[str]:
+    return {str(p).strip("/") for p in rc.RrdReader(str(path)).store().schema().entity_paths()}
+
+
+def test_blueprint_for_one_and_several_rigs():
+    one = blueprint.build(["rig0"])
+    assert len(blueprint.view_origins(one)) == VIEWS_PER_RIG
+    assert type(one.root_container).__name__ == "Vertical"
+    three = blueprint.build(["a", "b", "c"])
+    assert type(three.root_container).__name__ == "Tabs"
+    assert [str(c.name) for c in three.root_container.contents] == ["a", "b", "c"]
+    origins = blueprint.view_origins(three)
+    assert len(origins) == 3 * VIEWS_PER_RIG and len(set(origins)) == len(origins)
+
+
+def test_every_view_points_at_what_the_service_logs(two_rig_recording):
+    rigs = view.rigs_in(two_rig_recording)
+    assert rigs == ["rig0", "rig1"]
+    logged = _entity_paths(two_rig_recording)
+    for origin in blueprint.view_origins(blueprint.build(rigs)):
+        assert any(p == origin or p.startswith(origin + "/") for p in logged), origin
+    # every method's estimate is in the velocity view's subtree
+    for m in ServiceConfig().methods:
+        assert f"rig/rig1/velocity/{m.name}" in logged
+
+
+def test_recording_carries_the_blueprint(two_rig_recording):
+    assert rc.RrdReader(str(two_rig_recording)).blueprints()
+
+
+def _rbl_origins(path: Path) -> set[str]:
+    r = rc.RrdReader(str(path))
+    out = set()
+    for ch in r.store(store=r.blueprints()[0]).stream().to_chunks():
+        rb = ch.to_record_batch()
+        if "ViewBlueprint:space_origin" in rb.schema.names:
+            for v in rb.column("ViewBlueprint:space_origin").to_pylist():
+                out.add((v[0] if isinstance(v, list) else v).strip("/"))
+    return out
+
+
+def test_rbl_round_trips(tmp_path, two_rig_recording):
+    path = tmp_path / "dash.rbl"
+    proc = subprocess.run(
+        derivscope_cmd("view", str(two_rig_recording), "--save-blueprint", str(path)),
+        capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    assert _rbl_origins(path) == set(blueprint.view_origins(blueprint.build(["rig0", "rig1"])))
+
+
+def test_live_blueprint_scrolls():
+    live = blueprint.build(["rig0"], live_window=7.0)
+    ts = live.root_container.contents[0].contents[0]
+    ranges = ts.properties["VisibleTimeRanges"]  # the last 7 s before the time cursor
+    assert "-7000000000" in str(ranges) and "'end': 0" in str(ranges)
+    whole = blueprint.build(["rig0"]).root_container.contents[0].contents[0]
+    assert "VisibleTimeRanges" not in whole.properties  # a recording opens on its range
+
+
+def test_view_without_display_points_to_web(tmp_path, two_rig_recording):
+    env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
+    proc = subprocess.run(derivscope_cmd("view", str(two_rig_recording)), env=env,
+                          capture_output=True, text=True, timeout=120)  # fmt: skip
+    assert proc.returncode == 2 and "no display" in proc.stderr and "--web" in proc.stderr
+    bad = tmp_path / "nope.rrd"
+    proc = subprocess.run(derivscope_cmd("view", str(bad), "--web"), capture_output=True,
+                          text=True, timeout=120)  # fmt: skip
+    assert proc.returncode == 2 and "no such recording" in proc.stderr
+
+
+def test_web_viewer_draws_the_dashboard_in_headless_chromium(tmp_path, two_rig_recording):
+    if not browser.available():
+        if os.environ.get("CI"):
+            pytest.fail("chromium and chromium-driver must be installed in CI (.ci/run does)")
+        pytest.skip("Debian chromium + chromium-driver not installed")
+    artefacts = Path(os.environ.get("DERIVSCOPE_ARTIFACTS", tmp_path))
+    artefacts.mkdir(parents=True, exist_ok=True)
+    shot = artefacts / "dashboard.png"
+    colour = style.method_color(0)  # backward's orange, in every estimate view
+    with view.serve_web(recording=two_rig_recording) as web:
+        assert web.url.startswith("http://127.0.0.1:")
+        png, drawn, note = browser.screenshot_when(web.url, colour, out=shot, settle=5.0)
+        assert drawn, f"{note}; screenshot in {shot}: {browser.count_colour(png, colour)}"
+        # negative control: the same viewer without a recording shows no dashboard
+        welcome = web.url.split("?")[0] + "?renderer=webgl&persist=0"
+        png2, drawn2, _ = browser.screenshot_when(welcome, colour, timeout=20.0)
+        assert png2 and not drawn2
+    assert browser.plots_drawn(shot.read_bytes(), colour)
+    if os.environ.get("DERIVSCOPE_README_SHOT"):
+        shutil.copy(shot, os.environ["DERIVSCOPE_README_SHOT"])

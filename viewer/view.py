@@ -1,0 +1,213 @@
+"""`derivscope view`: open a recording or a live stream with the dashboard.
+
+* native viewer: ``rerun FILE.rrd DASHBOARD.rbl`` or ``rerun --connect URL``;
+* web viewer (``--web``): ``rerun --serve-web`` bound to 127.0.0.1 (``--bind`` to change),
+  the recording pushed into it over gRPC, the address printed for a browser.
+
+The ``rerun`` launcher in a venv starts the real binary as a child, so every viewer is
+started in its own process group and stopped as a group.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+import urllib.parse
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import rerun as rr
+import rerun.chunk as rc
+
+from . import blueprint
+
+
+def rerun_executable() -> str:
+    """The ``rerun`` CLI next to this interpreter (the venv's), else the one on PATH."""
+    local = Path(sys.executable).with_name("rerun")
+    if local.exists():
+        return str(local)
+    found = shutil.which("rerun")
+    if not found:
+        raise ValueError("the rerun viewer is not installed (pip install rerun-sdk)")
+    return found
+
+
+def rigs_in(path: str | Path) -> list[str]:
+    """The rig ids a recording holds data for (from its entity paths)."""
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"{path}: no such recording")
+    try:
+        paths = rc.RrdReader(str(path)).store().schema().entity_paths()
+    except Exception as exc:  # the reader raises its own error types
+        raise ValueError(f"{path}: not a readable Rerun recording ({exc})") from None
+    rigs = []
+    for p in paths:
+        parts = str(p).strip("/").split("/")
+        if len(parts) >= 2 and parts[0] == "rig" and parts[1] not in rigs:
+            rigs.append(parts[1])
+    return rigs
+
+
+def has_display() -> bool:
+    return sys.platform != "linux" or bool(
+        os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")
+    )
+
+
+def free_port(host: str = "127.0.0.1") -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind((host, 0))
+        return s.getsockname()[1]
+
+
+def _wait_port(host: str, port: int, timeout: float, proc: subprocess.Popen) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            raise ValueError(f"the viewer exited at start (code {proc.returncode})")
+        with contextlib.suppress(OSError), socket.create_connection((host, port), timeout=0.2):
+            return
+        time.sleep(0.1)
+    raise ValueError(f"the viewer did not open {host}:{port} within {timeout:g} s")
+
+
+def stop_group(proc: subprocess.Popen, timeout: float = 10.0) -> None:
+    """TERM, then KILL, the viewer's whole process group."""
+    if proc.poll() is None:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(proc.pid, signal.SIGTERM)
+        try:
+            proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait(timeout)
+    with contextlib.suppress(ProcessLookupError, PermissionError):
+        os.killpg(proc.pid, signal.SIGKILL)
+
+
+@dataclass
+class WebViewer:
+    """A running ``rerun --serve-web``: its process and the address for a browser."""
+
+    proc: subprocess.Popen
+    url: str  # the page to open
+    grpc_url: str  # rerun+http://.../proxy the recording goes to
+
+
+def web_url(host: str, web_port: int, source_url: str, renderer: str = "webgl") -> str:
+    """The page address that opens ``source_url`` (a ``rerun+http`` URL) in the web viewer.
+
+    ``renderer=webgl``: no WebGPU adapter on headless/software-GL machines."""
+    q = urllib.parse.urlencode({"url": source_url, "renderer": renderer, "persist": "0"})
+    return f"http://{host}:{web_port}/?{q}"
+
+
+@contextlib.contextmanager
+def serve_web(
+    recording: str | Path | None = None,
+    url: str | None = None,
+    bind: str = "127.0.0.1",
+    grpc_port: int | None = None,
+    web_port: int | None = None,
+    live_window: float | None = None,
+    timeout: float = 60.0,
+) -> Iterator[WebViewer]:
+    """Host the web viewer; with ``recording``, push it (and the dashboard) into it."""
+    host = "127.0.0.1" if bind in ("0.0.0.0", "::") else bind
+    web_port = web_port or free_port(host)
+    if url is None:
+        grpc_port = grpc_port or free_port(host)
+        cmd = [rerun_executable(), "--serve-web", "--bind", bind, "--port", str(grpc_port),
+               "--web-viewer-port", str(web_port)]  # fmt: skip
+        source = f"rerun+http://{host}:{grpc_port}/proxy"
+    else:
+        cmd = [rerun_executable(), "--serve-web", "--bind", bind, "--web-viewer-port",
+               str(web_port), url]  # fmt: skip
+        source = url
+    proc = subprocess.Popen(cmd, start_new_session=True, stdin=subprocess.DEVNULL,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)  # fmt: skip
+    try:
+        _wait_port(host, web_port, timeout, proc)
+        if recording is not None:
+            _wait_port(host, grpc_port, timeout, proc)
+            rigs = rigs_in(recording)
+            stores = rc.RrdReader(str(recording)).recordings()
+            rid = stores[0].recording_id if stores else None  # join the file's own recording
+            rec = rr.RecordingStream("derivscope", recording_id=rid, send_properties=False)
+            rec.connect_grpc(source, default_blueprint=blueprint.build(rigs, live_window))
+            rec.log_file_from_path(recording)
+            rec.flush(timeout_sec=timeout)
+            rec.disconnect()
+        yield WebViewer(proc, web_url(host, web_port, source), source)
+    finally:
+        stop_group(proc)
+
+
+def _run_until_stopped(proc: subprocess.Popen) -> int:
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    try:
+        while proc.poll() is None and not stop.wait(0.2):
+            pass
+    finally:
+        stop_group(proc)
+    return 0
+
+
+def open_native(recording: str | Path | None, url: str | None,
+                live_window: float | None) -> int:  # fmt: skip
+    """The native viewer on a recording (with the dashboard) or a serving service."""
+    if not has_display():
+        raise ValueError(
+            "no display available for the native viewer; use `derivscope view --web "
+            f"{recording or url or ''}` and open the printed address in a browser"
+        )
+    args = [rerun_executable()]
+    with tempfile.TemporaryDirectory() as tmp:
+        if recording is not None:
+            rbl = blueprint.save(Path(tmp) / "derivscope.rbl", rigs_in(recording), live_window)
+            args += [str(recording), str(rbl)]
+        else:
+            args += ["--connect", url]
+        proc = subprocess.Popen(args, start_new_session=True)
+        return _run_until_stopped(proc)
+
+
+def main(args) -> int:
+    """Entry of `derivscope view` (arguments parsed in service.cli)."""
+    if args.save_blueprint:
+        rigs = rigs_in(args.target) if args.target and Path(args.target).is_file() else (
+            args.rigs or ["rig0"])  # fmt: skip
+        path = blueprint.save(args.save_blueprint, rigs, args.live_window)
+        print(f"blueprint for {', '.join(rigs)} written to {path}")
+        return 0
+    target = args.target or args.connect
+    is_url = bool(target) and "://" in target
+    if args.web:
+        with serve_web(
+            recording=None if is_url or not target else target,
+            url=target if is_url else None, bind=args.bind, web_port=args.web_port,
+            live_window=args.live_window,
+        ) as web:  # fmt: skip
+            print(f"web viewer: open {web.url} in a browser (Ctrl-C to stop)", flush=True)
+            if args.bind not in ("127.0.0.1", "localhost", "::1"):
+                print(f"note: bound to {args.bind}: reachable from the network", flush=True)
+            return _run_until_stopped(web.proc)
+    if not target:
+        raise ValueError("give a recording (FILE.rrd), --connect URL, or --web")
+    if is_url:
+        return open_native(None, target, args.live_window or blueprint.LIVE_WINDOW)
+    return open_native(target, None, args.live_window)

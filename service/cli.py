@@ -163,6 +163,114 @@ def _view(args: argparse.Namespace) -> int:
     return view.main(args)
 
 
+def _study(args: argparse.Namespace) -> int:
+    import time
+    from pathlib import Path
+
+    from . import study, study_report
+
+    cfg = _service_config(args)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    for h in args.h:
+        for m in cfg.methods:  # every method must run at every h of the grid
+            estimators_check(m, h)
+    specs = [
+        study.RunSpec(h=h, f=f, duration=args.duration, start=args.start, seed=args.seed,
+                      source=args.source, methods=cfg.methods)
+        for h in args.h for f in args.f
+    ]  # fmt: skip
+    trace_f = min(args.f, key=lambda f: abs(f - 0.5))
+    t0 = time.perf_counter()
+    rows, traces = study.run_grid(specs, keep=lambda s: s.f == trace_f, workers=args.workers)
+    t_grid = time.perf_counter() - t0
+    names = [m.name for m in cfg.methods]
+    files = [study.write_csv(out / "metrics.csv", rows, study.METRIC_COLUMNS)]
+    sens = study.sensitivity(rows, min(args.h), max(args.h)) if len(args.h) > 1 else []
+    if sens:
+        files.append(study.write_csv(out / "sensitivity.csv", sens, study.SENSITIVITY_COLUMNS))
+    for h in args.h:
+        files.append(
+            study_report.plot_metrics_vs_f(rows, h, names, out / f"metrics_vs_f_h{h * 1e3:g}ms.png")
+        )
+    for spec, tr in traces:
+        files.append(
+            study_report.plot_traces(
+                tr, spec, names, out / f"traces_f{spec.f:g}_h{spec.h * 1e3:g}ms.png"
+            )
+        )
+    files.append(study_report.record_traces(traces, cfg, out / "study.rrd"))
+    md = study_report.summary_markdown(rows, sens, names, args.h, args.f, args.start, args.duration)
+    (out / "summary.md").write_text(md)
+    files.append(out / "summary.md")
+    print(f"{len(specs)} runs in {t_grid:.1f} s ({args.workers or 'all'} workers); wrote:")
+    for f in files:
+        print(f"  {f}")
+    return 0
+
+
+def _tune(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    import numpy as np
+
+    import estimators
+
+    from . import tune
+
+    if args.file:
+        from plant.sources import ReplaySource
+
+        src = ReplaySource(path=args.file)
+        what = f"recording {args.file}"
+    else:
+        args.rigs, args.rig_id = 1, None
+        src = make_source(args)
+        what = f"{args.source} at f = {args.f:g} Hz"
+    b = src.read(src.total)[0]
+    h, t = b.h, b.t
+    key = "v" if args.quantity == "velocity" else "a"
+    signals = {"truth": b.truth, "analytic": b.reference}
+    ref = args.reference
+    if ref == "auto":
+        ref = "truth" if b.truth is not None else "analytic" if b.reference else "smoother"
+    if ref == "smoother":
+        target = tune.smoother_target(b.y, h, args.quantity, args.smoother_window)
+    elif signals[ref] is None:
+        raise ValueError(f"--reference {ref}: the {what} has no {ref} signal (use smoother)")
+    else:
+        target = getattr(signals[ref], key)
+    start = min(args.start, t[-1] / 2)
+    sel = t >= start
+    methods = args.methods or list(estimators.METHODS)
+    results = []
+    for m in methods:
+        obj = tune.Objective(b.y, h, target, args.quantity, sel, m)
+        bounds = tune.search_bounds(m, h, len(t), int(np.argmax(sel)))
+        results.append(tune.tune_method(obj, bounds))
+    unit = "(m/s)^2" if args.quantity == "velocity" else "(m/s^2)^2"
+    print(f"{args.quantity} MSE vs {ref} over [{start:g}, {t[-1] + h:g}] s, {what}, "
+          f"h = {h:g} s ({unit})")  # fmt: skip
+    print(f"{'method':14} {'study MSE':>11} {'best MSE':>11}  best settings (study settings)")
+    for r in results:
+        print(f"{r.method:14} {r.default_mse:11.4e} {r.mse:11.4e}  {tune.param_text(r.params)} "
+              f"({tune.param_text(r.default_params)}; {r.evaluations} runs)")  # fmt: skip
+    header = (f"derivscope tune: {args.quantity} MSE vs {ref}, {what}, h = {h:g} s\n"
+              "load with: derivscope serve --config THIS_FILE")  # fmt: skip
+    Path(args.out).write_text(tune.config_toml(results, header))
+    print(f"wrote {args.out} (derivscope serve --config {args.out})")
+    return 0
+
+
+def estimators_check(m, h: float) -> None:
+    import estimators
+
+    try:
+        estimators.create(m.method, h, **m.params)
+    except ValueError as exc:
+        raise ValueError(f"method {m.name!r} at h = {h:g} s: {exc}") from None
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="derivscope", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
@@ -255,6 +363,44 @@ def build_parser() -> argparse.ArgumentParser:
     )
     v.add_argument("--rigs", nargs="+", default=None, help="rigs for --save-blueprint")
     v.set_defaults(func=_view)
+
+    st = sub.add_parser("study", help="the study's comparison protocol on the simulated rig")
+    add_service_arguments(st)
+    st.add_argument("--out", default="study", help="output folder (study/)")
+    st.add_argument("--h", type=float, nargs="+", default=[1e-3, 5e-3], help="s (1e-3 5e-3)")
+    st.add_argument("--f", type=float, nargs="+", default=[round(0.1 * k, 1) for k in
+                    range(1, 11)], help="Hz (0.1 .. 1.0)")  # fmt: skip
+    st.add_argument("--duration", type=float, default=20.0, help="s per run (20)")
+    st.add_argument("--start", type=float, default=5.0, help="steady state from, s (5)")
+    st.add_argument("--seed", type=int, default=0)
+    st.add_argument(
+        "--source",
+        choices=["rig", "reference"],
+        default="rig",
+        help="reference: no dynamics, separates estimation from tracking error",
+    )
+    st.add_argument("--workers", type=int, default=None, help="processes (one per core)")
+    st.set_defaults(func=_study)
+
+    tu = sub.add_parser("tune", help="search each method's parameters for the least MSE")
+    add_source_arguments(tu)
+    tu.add_argument("--quantity", choices=["velocity", "acceleration"], default="velocity")
+    tu.add_argument(
+        "--reference",
+        choices=["auto", "truth", "analytic", "smoother"],
+        default="auto",
+        help="auto: truth, else analytic, else smoother",
+    )
+    tu.add_argument(
+        "--smoother-window",
+        type=float,
+        default=0.1,
+        help="s, the non-causal Savitzky-Golay reference's window (0.1)",
+    )
+    tu.add_argument("--start", type=float, default=5.0, help="score from, s (5)")
+    tu.add_argument("--methods", nargs="+", default=None)
+    tu.add_argument("--out", default="tuned.toml", help="config file to write (tuned.toml)")
+    tu.set_defaults(func=_tune)
     return p
 
 

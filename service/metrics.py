@@ -114,3 +114,12 @@ class SteadyMoments:
             n = np.where(self.n > 0, self.n, np.nan)
             var = self.m2 / n
             return var + self.mean**2 * (n / n), np.sqrt(var), self.n.copy()
+
+
+def mse_std(e: np.ndarray) -> tuple[float, float]:
+    """The study's figures of one error trace, NaNs left out:
+    ``MSE = (1/n) sum e_i^2``, ``STD = sqrt((1/n) sum (e_i - mean e)^2)``."""
+    x = e[np.isfinite(e)]
+    if x.size == 0:
+        return float("nan"), float("nan")
+    return float(np.mean(x * x)), float(np.std(x))

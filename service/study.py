@@ -1,0 +1,151 @@
+"""`derivscope study`: the study's protocol (method notes, section 5) on the simulated rig.
+
+For every ``h`` and ``f_eq``: a seeded run, every method at its settings (window
+parameters held in samples, as in the study), MSE and STD of the velocity and
+acceleration errors over ``[start, duration]`` against the analytic reference and the
+truth. Runs go to a pool of processes (one per core).
+"""
+
+from __future__ import annotations
+
+import csv
+import os
+import sys
+import time
+from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+import estimators
+from plant.sources import ReferenceSource, SimulatedRig
+
+from .config import MethodConfig
+from .metrics import mse_std
+
+METRIC_COLUMNS = ("h", "f_eq", "method", "quantity", "reference", "mse", "std")
+SENSITIVITY_COLUMNS = (
+    "method", "f_eq", "quantity", "reference", "mse_1ms", "mse_5ms", "mse_change_pct",
+    "std_1ms", "std_5ms", "std_change_pct",
+)  # fmt: skip
+QUANTITIES = ("velocity", "acceleration")
+REFERENCES = ("analytic", "truth")
+DEFAULT_F = tuple(round(0.1 * k, 1) for k in range(1, 11))
+DEFAULT_H = (1e-3, 5e-3)
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    h: float
+    f: float
+    duration: float = 20.0
+    start: float = 5.0
+    seed: int = 0
+    source: str = "rig"  # or "reference": the analytic reference through the sensor
+    methods: tuple[MethodConfig, ...] = ()
+
+
+@dataclass
+class Traces:
+    """One run's samples and every method's estimates (SI units)."""
+
+    t: np.ndarray
+    y: np.ndarray
+    reference: dict[str, np.ndarray]  # y, v, a
+    truth: dict[str, np.ndarray]
+    estimates: dict[str, estimators.Estimate] = field(default_factory=dict)
+
+
+def simulate(spec: RunSpec) -> Traces:
+    """The run's samples, from the simulated rig or the reference through the sensor."""
+    cls = SimulatedRig if spec.source == "rig" else ReferenceSource
+    src = cls(h=spec.h, f=spec.f, duration=spec.duration, seed=spec.seed)
+    batch = src.read(src.total)[0]
+    sig = lambda s: {"y": s.y, "v": s.v, "a": s.a}  # noqa: E731
+    return Traces(batch.t, batch.y, sig(batch.reference), sig(batch.truth))
+
+
+def estimate(tr: Traces, h: float, methods: tuple[MethodConfig, ...]) -> Traces:
+    for m in methods:
+        tr.estimates[m.name] = estimators.differentiate(tr.y, h, m.method, **m.params)
+    return tr
+
+
+def metric_rows(spec: RunSpec, tr: Traces) -> list[dict]:
+    """One row per method, quantity and reference: MSE and STD over ``[start, end]``."""
+    sel = tr.t >= spec.start - 1e-9 * spec.h
+    rows = []
+    for name, est in tr.estimates.items():
+        for q in QUANTITIES:
+            e_val = getattr(est, q)
+            for ref, target in (("analytic", tr.reference), ("truth", tr.truth)):
+                mse, std = mse_std((e_val - target["v" if q == "velocity" else "a"])[sel])
+                rows.append({"h": spec.h, "f_eq": spec.f, "method": name, "quantity": q,
+                             "reference": ref, "mse": mse, "std": std})  # fmt: skip
+    return rows
+
+
+def run_one(spec: RunSpec, keep_traces: bool = False) -> tuple[RunSpec, list[dict], Traces | None]:
+    tr = estimate(simulate(spec), spec.h, spec.methods)
+    return spec, metric_rows(spec, tr), tr if keep_traces else None
+
+
+def run_grid(
+    specs: list[RunSpec],
+    keep: Callable[[RunSpec], bool] = lambda s: False,
+    workers: int | None = None,
+    progress: Callable[[str], None] = lambda m: print(m, file=sys.stderr),
+) -> tuple[list[dict], list[tuple[RunSpec, Traces]]]:
+    """Run every spec (in ``workers`` processes, default one per core)."""
+    workers = workers or min(len(specs), os.cpu_count() or 1)
+    rows: list[dict] = []
+    traces: list[tuple[RunSpec, Traces]] = []
+    t0 = time.perf_counter()
+    if workers <= 1:
+        results = (run_one(s, keep(s)) for s in specs)
+        done = results
+    else:
+        pool = ProcessPoolExecutor(max_workers=workers)
+        futures = [pool.submit(run_one, s, keep(s)) for s in specs]
+        done = (f.result() for f in as_completed(futures))
+    try:
+        for k, (spec, r, tr) in enumerate(done, 1):
+            rows += r
+            if tr is not None:
+                traces.append((spec, tr))
+            progress(f"[{k}/{len(specs)}] h = {spec.h * 1e3:g} ms, f = {spec.f:g} Hz "
+                     f"({time.perf_counter() - t0:.1f} s)")  # fmt: skip
+    finally:
+        if workers > 1:
+            pool.shutdown()
+    order = {(s.h, s.f): i for i, s in enumerate(specs)}
+    rows.sort(key=lambda r: order[(r["h"], r["f_eq"])])
+    traces.sort(key=lambda st: order[(st[0].h, st[0].f)])
+    return rows, traces
+
+
+def sensitivity(rows: list[dict], h_lo: float = 1e-3, h_hi: float = 5e-3) -> list[dict]:
+    """Per method, f_eq, quantity, reference: ``(metric_5ms - metric_1ms) / metric_1ms`` in %."""
+    idx = {(r["h"], r["f_eq"], r["method"], r["quantity"], r["reference"]): r for r in rows}
+    out = []
+    for (h, f, m, q, ref), lo in idx.items():
+        if h != h_lo or (h_hi, f, m, q, ref) not in idx:
+            continue
+        hi = idx[(h_hi, f, m, q, ref)]
+        row = {"method": m, "f_eq": f, "quantity": q, "reference": ref}
+        for k in ("mse", "std"):
+            row[f"{k}_1ms"], row[f"{k}_5ms"] = lo[k], hi[k]
+            row[f"{k}_change_pct"] = (hi[k] - lo[k]) / lo[k] * 100.0 if lo[k] else float("nan")
+        out.append(row)
+    return out
+
+
+def write_csv(path: Path, rows: list[dict], columns: tuple[str, ...]) -> Path:
+    with path.open("w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(columns))
+        w.writeheader()
+        for r in rows:
+            w.writerow({k: (repr(r[k]) if isinstance(r[k], float) else r[k]) for k in columns})
+    return path

@@ -1,0 +1,160 @@
+"""What `derivscope study` writes: CSVs, PNG figures, a Rerun recording, summary.md."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+
+from viewer import style
+
+from .config import ServiceConfig
+from .pipeline import RigPipeline
+from .recorder import Recorder, open_recording
+from .study import QUANTITIES, REFERENCES, RunSpec, Traces
+from .wire import PositionBatch as Batch
+from .wire import Signals
+
+UNITS = {"velocity": "m/s", "acceleration": "m/s²"}
+
+
+def _rgb(c: tuple[int, int, int]) -> tuple[float, float, float]:
+    return tuple(x / 255 for x in c)
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def plot_metrics_vs_f(rows: list[dict], h: float, methods: list[str], path: Path) -> Path:
+    """MSE and STD against f_eq (log scale), velocity and acceleration; solid = truth,
+    dashed = analytic reference."""
+    plt = _plt()
+    fig, axes = plt.subplots(2, 2, figsize=(11, 7.5), sharex=True)
+    for j, q in enumerate(QUANTITIES):
+        for i, stat in enumerate(("mse", "std")):
+            ax = axes[i, j]
+            for k, m in enumerate(methods):
+                for ref, ls in (("truth", "-"), ("analytic", "--")):
+                    sel = sorted(
+                        (r["f_eq"], r[stat]) for r in rows
+                        if r["h"] == h and r["method"] == m and r["quantity"] == q
+                        and r["reference"] == ref
+                    )  # fmt: skip
+                    if sel:
+                        f, v = zip(*sel, strict=True)
+                        ax.plot(f, v, ls, marker="o", ms=3, color=_rgb(style.method_color(k)),
+                                label=f"{m} vs {ref}")  # fmt: skip
+            unit = UNITS[q] if stat == "std" else f"({UNITS[q]})²"
+            ax.set_yscale("log")
+            ax.set_title(f"{stat.upper()} of the {q} error ({unit})")
+            ax.grid(True, which="both", alpha=0.3)
+            if i == 1:
+                ax.set_xlabel("f_eq (Hz)")
+    axes[0, 0].legend(fontsize=7, ncol=2)
+    fig.suptitle(f"h = {h * 1e3:g} ms, steady state; solid: vs truth, dashed: vs analytic")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def plot_traces(tr: Traces, spec: RunSpec, methods: list[str], path: Path,
+                window: tuple[float, float] = (10.0, 12.0)) -> Path:  # fmt: skip
+    """Velocity and acceleration of each method beside the truth and the reference."""
+    plt = _plt()
+    sel = (tr.t >= window[0]) & (tr.t <= window[1])
+    fig, axes = plt.subplots(2, 1, figsize=(11, 7), sharex=True)
+    for ax, q, key in ((axes[0], "velocity", "v"), (axes[1], "acceleration", "a")):
+        ax.plot(tr.t[sel], tr.reference[key][sel], color=_rgb(style.REFERENCE), lw=3,
+                label="reference")  # fmt: skip
+        ax.plot(tr.t[sel], tr.truth[key][sel], color=_rgb(style.TRUTH), lw=2.5, label="truth")
+        for k, m in enumerate(methods):
+            ax.plot(tr.t[sel], getattr(tr.estimates[m], q)[sel], lw=1,
+                    color=_rgb(style.method_color(k)), label=m)  # fmt: skip
+        ax.set_ylabel(f"{q} ({UNITS[q]})")
+        ax.grid(True, alpha=0.3)
+    axes[0].legend(fontsize=8, ncol=3)
+    axes[1].set_xlabel("t (s)")
+    fig.suptitle(f"f_eq = {spec.f:g} Hz, h = {spec.h * 1e3:g} ms ({spec.source})")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def record_traces(traces: list[tuple[RunSpec, Traces]], config: ServiceConfig, path: Path) -> Path:
+    """A Rerun recording of the kept runs (one 'rig' per run) with the dashboard."""
+    from viewer.blueprint import attach_blueprint
+
+    rec, _ = open_recording(rrd=path, say=lambda m: None)
+    recorder = Recorder(rec, [m.name for m in config.methods], config.log_interval)
+    attach_blueprint(recorder)
+    for spec, tr in traces:
+        rig = f"h{spec.h * 1e3:g}ms_f{spec.f:g}"
+        pipe = RigPipeline(rig, config)
+        n = max(1, round(0.05 / spec.h))  # 50 ms batches, as a live stream would send
+        last_metrics = -math.inf
+        for i in range(0, len(tr.t), n):
+            s = slice(i, i + n)
+            b = Batch(rig, i, spec.h, tr.t[s], tr.y[s],
+                      Signals(*(tr.reference[k][s] for k in "yva")),
+                      Signals(*(tr.truth[k][s] for k in "yva")))  # fmt: skip
+            res, _, _ = pipe.accept(b)
+            recorder.add(res)
+            if pipe.last_t - last_metrics >= 1.0 / config.metrics_rate:
+                last_metrics = pipe.last_t
+                recorder.add_metrics(rig, pipe.last_t, pipe.metrics(), res.primary)
+            recorder.maybe_flush(rig, pipe.last_t)
+    recorder.close()
+    return path
+
+
+def _fmt(x: float) -> str:
+    return "-" if not np.isfinite(x) else f"{x:.3g}"
+
+
+def summary_markdown(rows: list[dict], sens: list[dict], methods: list[str], hs: list[float],
+                     fs: list[float], start: float, duration: float) -> str:  # fmt: skip
+    """The tables of summary.md."""
+    idx = {(r["h"], r["f_eq"], r["method"], r["quantity"], r["reference"]): r for r in rows}
+    out = [f"# derivscope study\n\nSteady state [{start:g}, {duration:g}] s; MSE in "
+           "(m/s)² or (m/s²)², STD in m/s or m/s². Best of each row in bold.\n"]  # fmt: skip
+    for h in hs:
+        for q in QUANTITIES:
+            for ref in REFERENCES:
+                out.append(f"\n## {q} error vs {ref}, h = {h * 1e3:g} ms: MSE (STD)\n")
+                out.append("| f_eq (Hz) | " + " | ".join(methods) + " |")
+                out.append("|---" * (len(methods) + 1) + "|")
+                for f in fs:
+                    cells = [idx.get((h, f, m, q, ref)) for m in methods]
+                    vals = [c["mse"] if c else math.nan for c in cells]
+                    best = np.nanmin(vals) if np.isfinite(vals).any() else None
+                    txt = []
+                    for c, v in zip(cells, vals, strict=True):
+                        t = f"{_fmt(v)} ({_fmt(c['std'])})" if c else "-"
+                        txt.append(f"**{t}**" if best is not None and v == best else t)
+                    out.append(f"| {f:g} | " + " | ".join(txt) + " |")
+    if sens:
+        out.append("\n## Sensitivity to h: change from 1 ms to 5 ms, % (MSE / STD)\n")
+        for q in QUANTITIES:
+            for ref in REFERENCES:
+                out.append(f"\n### {q} vs {ref}\n")
+                out.append("| f_eq (Hz) | " + " | ".join(methods) + " |")
+                out.append("|---" * (len(methods) + 1) + "|")
+                by = {(s["method"], s["f_eq"]): s for s in sens
+                      if s["quantity"] == q and s["reference"] == ref}  # fmt: skip
+                for f in fs:
+                    cells = []
+                    for m in methods:
+                        s = by.get((m, f))
+                        cells.append(f"{s['mse_change_pct']:+.0f} / {s['std_change_pct']:+.0f}"
+                                     if s else "-")  # fmt: skip
+                    out.append(f"| {f:g} | " + " | ".join(cells) + " |")
+    return "\n".join(out) + "\n"

@@ -1,0 +1,167 @@
+"""`derivscope study` and `derivscope tune`."""
+
+from __future__ import annotations
+
+import csv
+import subprocess
+
+import numpy as np
+import pytest
+
+import estimators
+from service import study, tune
+from service.config import load
+
+from . import rrd
+from .procs import derivscope_cmd
+
+
+@pytest.fixture(scope="module")
+def short_study(tmp_path_factory):
+    out = tmp_path_factory.mktemp("study")
+    proc = subprocess.run(
+        derivscope_cmd("study", "--f", "0.3", "0.5", "--duration", "6", "--start", "2",
+                       "--out", str(out)),
+        capture_output=True, text=True, timeout=600,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    assert "[4/4]" in proc.stderr  # progress
+    return out
+
+
+def _rows(path):
+    with path.open() as fh:
+        reader = csv.DictReader(fh)
+        return reader.fieldnames, list(reader)
+
+
+def test_metrics_csv_has_the_exact_columns_and_one_row_per_combination(short_study):
+    cols, rows = _rows(short_study / "metrics.csv")
+    assert cols == ["h", "f_eq", "method", "quantity", "reference", "mse", "std"]
+    keys = {(r["h"], r["f_eq"], r["method"], r["quantity"], r["reference"]) for r in rows}
+    assert len(rows) == len(keys) == 2 * 2 * len(estimators.METHODS) * 2 * 2
+    assert {r["quantity"] for r in rows} == {"velocity", "acceleration"}
+    assert {r["reference"] for r in rows} == {"analytic", "truth"}
+    assert {float(r["h"]) for r in rows} == {1e-3, 5e-3}
+    assert all(np.isfinite(float(r["mse"])) and float(r["std"]) >= 0 for r in rows)
+
+
+def test_a_csv_row_equals_mse_and_std_recomputed_from_the_traces(short_study):
+    _, rows = _rows(short_study / "metrics.csv")
+    row = next(r for r in rows if float(r["h"]) == 5e-3 and float(r["f_eq"]) == 0.5
+               and r["method"] == "three_point" and r["quantity"] == "acceleration"
+               and r["reference"] == "truth")  # fmt: skip
+    spec = study.RunSpec(h=5e-3, f=0.5, duration=6.0, start=2.0)
+    tr = study.simulate(spec)
+    a = estimators.differentiate(tr.y, 5e-3, "three_point").acceleration
+    e = (a - tr.truth["a"])[tr.t >= 2.0]
+    assert np.isfinite(e).all() and e.size == 800
+    assert float(row["mse"]) == pytest.approx(np.mean(e**2), rel=1e-12)
+    assert float(row["std"]) == pytest.approx(np.std(e), rel=1e-12)
+
+
+def test_sensitivity_is_the_relative_change(short_study):
+    _, rows = _rows(short_study / "metrics.csv")
+    _, sens = _rows(short_study / "sensitivity.csv")
+    assert len(sens) == 2 * len(estimators.METHODS) * 2 * 2
+    idx = {(float(r["h"]), r["f_eq"], r["method"], r["quantity"], r["reference"]): r
+           for r in rows}  # fmt: skip
+    for s in sens:
+        k = (s["f_eq"], s["method"], s["quantity"], s["reference"])
+        lo, hi = float(idx[(1e-3, *k)]["mse"]), float(idx[(5e-3, *k)]["mse"])
+        assert float(s["mse_change_pct"]) == pytest.approx((hi - lo) / lo * 100, rel=1e-12)
+
+
+def test_figures_recording_and_summary(short_study):
+    pngs = sorted(short_study.glob("*.png"))
+    assert [p.name for p in pngs] == ["metrics_vs_f_h1ms.png", "metrics_vs_f_h5ms.png",
+                                      "traces_f0.5_h1ms.png", "traces_f0.5_h5ms.png"]  # fmt: skip
+    from PIL import Image
+
+    for p in pngs:
+        assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+        with Image.open(p) as im:
+            im.verify()
+        with Image.open(p) as im:
+            assert (
+                im.size[0] > 800 and len(np.unique(np.asarray(im.convert("L")))) > 20
+            )  # not blank
+    assert rrd.verify(short_study / "study.rrd").returncode == 0
+    data = rrd.scalars(short_study / "study.rrd")
+    assert "/rig/h5ms_f0.5/velocity/algebraic" in data
+    md = (short_study / "summary.md").read_text()
+    assert "## velocity error vs truth, h = 1 ms" in md and "| 0.5 |" in md and "**" in md
+
+
+def test_tuner_finds_the_analytic_backward_optimum():
+    # y = A sin(wt) + white noise: J(H) = A^2 |(1 - e^{-jwH})/H - jw|^2 / 2 + 2 sigma^2 / H^2
+    A, f, h, sigma, n = 0.04, 0.5, 1e-3, 1e-4, 100_000
+    w = 2 * np.pi * f
+    H = np.arange(1, 500) * h
+    J = A**2 * np.abs((1 - np.exp(-1j * w * H)) / H - 1j * w) ** 2 / 2 + 2 * sigma**2 / H**2
+    h_star = int(np.argmin(J)) + 1  # 32 samples
+    t = np.arange(n) * h
+    y = A * np.sin(w * t) + sigma * np.random.default_rng(7).standard_normal(n)
+    obj = tune.Objective(y, h, A * w * np.cos(w * t), "velocity", t >= 5, "backward")
+    res = tune.tune_method(obj, tune.search_bounds("backward", h, n, 5000))
+    assert abs(res.params["H_samples"] - h_star) <= 2, (res.params, h_star)
+    assert res.mse < res.default_mse
+
+
+@pytest.mark.parametrize("method", estimators.METHODS)
+def test_tuner_stays_within_its_bounds(method):
+    h, n = 5e-3, 1600  # short and coarse: the bounds bite
+    t = np.arange(n) * h
+    y = 0.04 * np.sin(2 * np.pi * 0.5 * t) + 1e-4 * np.random.default_rng(1).standard_normal(n)
+    target = 0.04 * (2 * np.pi * 0.5) ** 2 * -np.sin(2 * np.pi * 0.5 * t)
+    bounds = tune.search_bounds(method, h, n, 400)
+    res = tune.tune_method(tune.Objective(y, h, target, "acceleration", t >= 2, method), bounds)
+    for b in bounds:
+        assert b.contains(res.params[b.name]), (b, res.params)
+    assert np.isfinite(res.mse)
+    estimators.create(method, h, **res.params)  # a valid setting
+
+
+def test_smoother_reference_is_exact_on_a_cubic():
+    h = 1e-3
+    t = np.arange(3000) * h
+    y = 0.1 + 0.2 * t - 0.3 * t**2 + 0.05 * t**3
+    v = tune.smoother_target(y, h, "velocity", 0.05)
+    a = tune.smoother_target(y, h, "acceleration", 0.05)
+    np.testing.assert_allclose(v, 0.2 - 0.6 * t + 0.15 * t**2, atol=1e-9)
+    np.testing.assert_allclose(a, -0.6 + 0.3 * t, atol=1e-6)
+
+
+def test_tune_command_writes_a_config_serve_accepts(tmp_path):
+    out = tmp_path / "tuned.toml"
+    proc = subprocess.run(
+        derivscope_cmd("tune", "--duration", "6", "--start", "2", "--quantity", "acceleration",
+                       "--reference", "analytic", "--out", str(out)),
+        capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    cfg = load(out)
+    assert [m.name for m in cfg.methods] == list(estimators.METHODS)
+    for m in estimators.METHODS:
+        assert m in proc.stdout
+
+
+def test_tune_on_a_recording_without_reference_uses_the_smoother(tmp_path):
+    import pandas as pd
+
+    h = 1e-3
+    t = np.arange(8000) * h
+    y = 0.04 * np.sin(np.pi * t) + 5e-6 * np.random.default_rng(2).standard_normal(t.size)
+    rec = tmp_path / "bench.csv"
+    pd.DataFrame({"t": t, "y": y}).to_csv(rec, index=False)
+    out = tmp_path / "t.toml"
+    proc = subprocess.run(
+        derivscope_cmd("tune", "--file", str(rec), "--methods", "backward", "--start", "2",
+                       "--out", str(out)),
+        capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    assert "vs smoother" in proc.stdout and load(out).methods[0].name == "backward"
+    proc = subprocess.run(derivscope_cmd("tune", "--file", str(rec), "--reference", "truth"),
+                          capture_output=True, text=True, timeout=300)  # fmt: skip
+    assert proc.returncode == 2 and "has no truth" in proc.stderr

@@ -12,9 +12,12 @@ import numpy as np
 
 from .algebraic import Algebraic
 from .base import Estimate, Estimator
+from .filtering_differentiator import FilteringDifferentiator
 from .finite_difference import Backward, ThreePoint
+from .observers import HighGainObserver, Kalman
 from .params import Param
 from .sliding_mode import SlidingMode
+from .tracking_differentiator import TrackingDifferentiator
 
 REGISTRY: dict[str, type[Estimator]] = {}
 METHODS: list[str] = []  # registry keys, in registration order (kept in sync by register)
@@ -37,7 +40,16 @@ def unregister(name: str) -> None:
         METHODS.remove(name)
 
 
-for _cls in (Backward, ThreePoint, Algebraic, SlidingMode):
+for _cls in (
+    Backward,
+    ThreePoint,
+    Algebraic,
+    SlidingMode,
+    Kalman,
+    TrackingDifferentiator,
+    HighGainObserver,
+    FilteringDifferentiator,
+):
     register(_cls)
 
 

@@ -48,29 +48,36 @@ class ColourCount:
     spread: float  # fraction of the image width between the leftmost and rightmost pixel
 
 
-def count_colour(png: bytes, rgb: tuple[int, int, int], tol: int = 12) -> ColourCount:
-    """Pixels within ``tol`` of ``rgb`` in every channel, and their horizontal spread."""
+Colours = tuple[int, int, int] | list[tuple[int, int, int]]
+
+
+def count_colour(png: bytes, rgb: Colours, tol: int = 12) -> ColourCount:
+    """Pixels within ``tol`` of (any of) ``rgb`` in every channel, and their horizontal
+    spread."""
     import io
 
     from PIL import Image
 
     img = np.asarray(Image.open(io.BytesIO(png)).convert("RGB")).astype(int)
-    hit = np.all(np.abs(img - np.array(rgb)) <= tol, axis=2)
+    colours = [rgb] if isinstance(rgb, tuple) else list(rgb)
+    hit = np.zeros(img.shape[:2], dtype=bool)
+    for c in colours:
+        hit |= np.all(np.abs(img - np.array(c)) <= tol, axis=2)
     cols = np.flatnonzero(hit.any(axis=0))
     spread = (cols[-1] - cols[0]) / img.shape[1] if cols.size else 0.0
     return ColourCount(int(hit.sum()), float(spread))
 
 
-def plots_drawn(png: bytes, rgb: tuple[int, int, int]) -> bool:
-    """Lines of colour ``rgb`` were drawn: far more pixels than the legend swatches
-    (about 50 px each), spread over most of the width (plots stand side by side)."""
+def plots_drawn(png: bytes, rgb: Colours) -> bool:
+    """Lines of the colour(s) ``rgb`` were drawn: far more pixels than the legend
+    swatches (about 50 px each), spread over most of the width (plots side by side)."""
     c = count_colour(png, rgb)
-    return c.pixels >= 1500 and c.spread >= 0.5
+    return c.pixels >= 3000 and c.spread >= 0.5
 
 
 def screenshot_when(
     url: str,
-    rgb: tuple[int, int, int],
+    rgb: Colours,
     timeout: float = 150.0,
     out: Path | None = None,
     settle: float = 0.0,

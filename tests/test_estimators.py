@@ -25,8 +25,17 @@ ALL_VARIANTS = [
     ("sliding_mode", {}),
     ("sliding_mode", {"discretization": "taylor"}),
     ("sliding_mode", {"discretization": "implicit"}),
+    ("kalman", {}),
+    ("kalman", {"form": "alpha_beta_gamma"}),
+    ("high_gain_observer", {}),
+    ("tracking_differentiator", {}),
+    ("filtering_differentiator", {}),
+    ("filtering_differentiator", {"n_f": 2, "discretization": "taylor"}),
 ]
-BIT_EXACT = {"backward", "three_point", "sliding_mode"}
+BIT_EXACT = {
+    "backward", "three_point", "sliding_mode", "kalman", "high_gain_observer",
+    "tracking_differentiator", "filtering_differentiator",
+}  # fmt: skip
 
 
 def _signal(n: int, channels: int | None = None, seed: int = 0) -> np.ndarray:
@@ -45,6 +54,9 @@ def _outputs(est, y):
 
 def test_registry_lists_study_methods():
     assert estimators.METHODS[:4] == STUDY
+    assert set(estimators.METHODS) >= {
+        "kalman", "tracking_differentiator", "high_gain_observer", "filtering_differentiator"
+    }  # fmt: skip
 
 
 @pytest.mark.parametrize(("method", "params"), ALL_VARIANTS)
@@ -259,3 +271,81 @@ def test_nonfinite_samples_do_not_poison_state(method, params):
     assert np.isnan(out[:, 1000:1010]).all()
     span = 4 * params.get("H_samples", 0) + params.get("T_samples", 0) + 1
     assert np.isfinite(out[:, 1010 + span :]).all()
+
+
+# -- the methods beyond the study ---------------------------------------------------
+@pytest.mark.parametrize(
+    ("method", "params"),
+    [("kalman", {"q": 1e3, "r": 1e-10}), ("kalman", {"form": "alpha_beta_gamma", "q": 1e3}),
+     ("high_gain_observer", {"omega0": 200.0})],
+)  # fmt: skip
+def test_observers_are_exact_on_the_quadratic_their_model_assumes(method, params):
+    t, y = _quadratic(n=4000)
+    out = estimators.differentiate(y, H_S, method, **params)
+    s = slice(3000, None)  # after convergence
+    np.testing.assert_allclose(out.position[s], y[s], atol=1e-10)
+    np.testing.assert_allclose(out.velocity[s], B + 2 * C * t[s], atol=1e-8)
+    np.testing.assert_allclose(out.acceleration[s], 2 * C, atol=1e-6)
+
+
+def test_alpha_beta_gamma_is_the_kalman_steady_state():
+    y = _signal(6000)
+    kf = estimators.differentiate(y, H_S, "kalman")
+    abg = estimators.differentiate(y, H_S, "kalman", form="alpha_beta_gamma")
+    np.testing.assert_allclose(kf.velocity[4000:], abg.velocity[4000:], rtol=1e-6, atol=1e-9)
+
+
+def test_high_gain_observer_poles_are_binomial():
+    from estimators.observers import pole_placement_gain, transition
+
+    h, w0 = 1e-3, 80.0
+    K = pole_placement_gain(h, np.exp(-w0 * h))
+    A = (np.eye(3) - np.outer(K, [1.0, 0, 0])) @ transition(h)
+    np.testing.assert_allclose(np.poly(A), np.poly([np.exp(-w0 * h)] * 3), atol=1e-12)
+
+
+def test_filtering_differentiator_of_order_zero_is_levants():
+    y = _signal(5000)
+    fd = estimators.differentiate(y, H_S, "filtering_differentiator", n_f=0)
+    sm = estimators.differentiate(y, H_S, "sliding_mode")
+    for q in ("position", "velocity", "acceleration"):
+        a, b = getattr(fd, q), getattr(sm, q)
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-12 * np.abs(b).max())
+
+
+@pytest.mark.parametrize(
+    ("method", "params", "v_tol", "a_tol"),
+    [("filtering_differentiator", {"n_f": 1}, 1e-3, 0.05),
+     ("filtering_differentiator", {"n_f": 2, "discretization": "taylor"}, 1e-3, 0.05),
+     ("tracking_differentiator", {}, 2e-2, 0.1)],
+)  # fmt: skip
+def test_nonlinear_differentiators_converge_on_a_sine(method, params, v_tol, a_tol):
+    A, w = 0.04, 2 * np.pi * 0.5
+    t = np.arange(20000) * H_S
+    out = estimators.differentiate(A * np.sin(w * t), H_S, method, **params)
+    s = t >= 5
+    assert np.max(np.abs(out.velocity[s] - A * w * np.cos(w * t[s]))) < v_tol
+    assert np.max(np.abs(out.acceleration[s] + A * w * w * np.sin(w * t[s]))) < a_tol
+
+
+def test_fhan_reaches_a_constant_and_stays():
+    y = np.full(3000, 0.02)
+    y[:10] = 0.0
+    out = estimators.differentiate(y, H_S, "tracking_differentiator")
+    np.testing.assert_allclose(out.position[-500:], 0.02, atol=1e-9)
+    np.testing.assert_allclose(out.velocity[-500:], 0.0, atol=1e-7)
+
+
+@pytest.mark.parametrize(
+    ("method", "params", "match"),
+    [("kalman", {"q": 0.0}, "q out of range"), ("kalman", {"r": -1.0}, "r out of range"),
+     ("kalman", {"form": "ukf"}, "form"), ("high_gain_observer", {"omega0": 0.0}, "omega0"),
+     ("high_gain_observer", {"omega0": 1e5}, "omega0"),
+     ("tracking_differentiator", {"r": 0.0}, "r out of range"),
+     ("tracking_differentiator", {"h0_samples": 0}, "h0_samples"),
+     ("filtering_differentiator", {"n_f": 4}, "n_f out of range"),
+     ("filtering_differentiator", {"discretization": "implicit"}, "discretization")],
+)  # fmt: skip
+def test_new_methods_validate_parameters(method, params, match):
+    with pytest.raises(ValueError, match=match):
+        estimators.create(method, H_S, **params)

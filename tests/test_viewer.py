@@ -110,7 +110,8 @@ def test_web_viewer_draws_the_dashboard_in_headless_chromium(tmp_path, two_rig_r
     artefacts = Path(os.environ.get("DERIVSCOPE_ARTIFACTS", tmp_path))
     artefacts.mkdir(parents=True, exist_ok=True)
     shot = artefacts / "dashboard.png"
-    colour = style.method_color(0)  # backward's orange, in every estimate view
+    # every method's colour: lines drawn over each other still count
+    colour = [style.method_color(i) for i in range(len(ServiceConfig().methods))]
     with view.serve_web(recording=two_rig_recording) as web:
         assert web.url.startswith("http://127.0.0.1:")
         png, drawn, note = browser.screenshot_when(web.url, colour, out=shot, settle=5.0)

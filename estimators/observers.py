@@ -1,0 +1,216 @@
+"""Linear observers of a constant-acceleration model: Kalman filter and high-gain observer.
+
+Model (sampled exactly at ``h``)::
+
+    x = [p, v, a],  x[k+1] = F x[k] + w[k],  y[k] = p[k] + n[k]
+    F = [[1, h, h^2/2], [0, 1, h], [0, 0, 1]]
+
+Both run in filter form, the estimate at sample ``k`` using ``y[k]``::
+
+    x^- = F x[k-1];  x[k] = x^- + K (y[k] - x^-_0)
+
+with the Kalman gain (time-varying, or its steady state: the alpha-beta-gamma filter) or
+the gain that puts every error pole at ``exp(-omega0 h)`` (the discrete image of the
+binomial high-gain observer ``(s + omega0)^3``). Exact on quadratics once converged.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+
+from .base import Estimator
+from .params import Param
+
+
+def transition(h: float) -> np.ndarray:
+    """``F`` of the constant-acceleration model over one period ``h`` (s)."""
+    return np.array([[1.0, h, 0.5 * h * h], [0.0, 1.0, h], [0.0, 0.0, 1.0]])
+
+
+def white_jerk_q(h: float, q: float) -> np.ndarray:
+    """Process noise over ``h`` of a white jerk of spectral density ``q`` (m^2/s^5)."""
+    return q * np.array(
+        [
+            [h**5 / 20, h**4 / 8, h**3 / 6],
+            [h**4 / 8, h**3 / 3, h**2 / 2],
+            [h**3 / 6, h**2 / 2, h],
+        ]
+    )
+
+
+def steady_state_gain(h: float, q: float, r: float, iterations: int = 200_000) -> np.ndarray:
+    """The Kalman gain the Riccati recursion converges to (the alpha-beta-gamma gains
+    ``[alpha, beta/h, gamma/(2 h^2)]``)."""
+    F, Q = transition(h), white_jerk_q(h, q)
+    P = np.diag([r, 1.0, 1.0])
+    K = np.zeros(3)
+    for _ in range(iterations):
+        Pm = F @ P @ F.T + Q
+        K_new = Pm[:, 0] / (Pm[0, 0] + r)
+        P = Pm - np.outer(K_new, Pm[0])
+        if np.allclose(K_new, K, rtol=1e-13, atol=0):
+            return K_new
+        K = K_new
+    return K
+
+
+def pole_placement_gain(h: float, pole: float) -> np.ndarray:
+    """Gain ``K`` giving ``(I - K C) F`` the triple eigenvalue ``pole`` (Ackermann on
+    the pair ``(F, C F)``), ``C = [1, 0, 0]``."""
+    F = transition(h)
+    C = np.array([1.0, 0.0, 0.0])
+    # error e[k] = (I - K C) F e[k-1] = (F - K C F) e[k-1]: an observer for (F, C F)
+    Cp = C @ F
+    O = np.vstack([Cp, Cp @ F, Cp @ F @ F])
+    I3 = np.eye(3)
+    phi = (F - pole * I3) @ (F - pole * I3) @ (F - pole * I3)
+    return phi @ np.linalg.solve(O, np.array([0.0, 0.0, 1.0]))
+
+
+@numba.njit(cache=True, nogil=True)
+def _constant_gain(y, x, fresh, h, k0, k1, k2, out):  # pragma: no cover - compiled
+    n, c = y.shape
+    hh = 0.5 * h * h
+    for ch in range(c):
+        p, v, a = x[ch, 0], x[ch, 1], x[ch, 2]
+        f = fresh[ch]
+        for t in range(n):
+            yt = y[t, ch]
+            if not math.isfinite(yt):
+                out[0, t, ch] = np.nan
+                out[1, t, ch] = np.nan
+                out[2, t, ch] = np.nan
+                f = True
+                continue
+            if f:
+                p, v, a = yt, 0.0, 0.0
+                f = False
+            else:
+                pm = p + h * v + hh * a
+                vm = v + h * a
+                e = yt - pm
+                p = pm + k0 * e
+                v = vm + k1 * e
+                a = a + k2 * e
+            out[0, t, ch] = p
+            out[1, t, ch] = v
+            out[2, t, ch] = a
+        x[ch, 0], x[ch, 1], x[ch, 2] = p, v, a
+        fresh[ch] = f
+
+
+@numba.njit(cache=True, nogil=True)
+def _kalman(y, x, P, fresh, F, Q, r, p0, out):  # pragma: no cover - compiled
+    n, c = y.shape
+    Pm = np.empty((3, 3))
+    tmp = np.empty((3, 3))
+    xm = np.empty(3)
+    for ch in range(c):
+        for t in range(n):
+            yt = y[t, ch]
+            if not math.isfinite(yt):
+                out[0, t, ch] = np.nan
+                out[1, t, ch] = np.nan
+                out[2, t, ch] = np.nan
+                fresh[ch] = True
+                continue
+            if fresh[ch]:
+                x[ch, 0], x[ch, 1], x[ch, 2] = yt, 0.0, 0.0
+                for i in range(3):
+                    for j in range(3):
+                        P[ch, i, j] = p0[i, j]
+                fresh[ch] = False
+            else:
+                for i in range(3):
+                    xm[i] = F[i, 0] * x[ch, 0] + F[i, 1] * x[ch, 1] + F[i, 2] * x[ch, 2]
+                for i in range(3):
+                    for j in range(3):
+                        tmp[i, j] = F[i, 0] * P[ch, 0, j] + F[i, 1] * P[ch, 1, j] \
+                            + F[i, 2] * P[ch, 2, j]  # fmt: skip
+                for i in range(3):
+                    for j in range(3):
+                        Pm[i, j] = tmp[i, 0] * F[j, 0] + tmp[i, 1] * F[j, 1] \
+                            + tmp[i, 2] * F[j, 2] + Q[i, j]  # fmt: skip
+                s = Pm[0, 0] + r
+                e = yt - xm[0]
+                for i in range(3):
+                    x[ch, i] = xm[i] + Pm[i, 0] / s * e
+                for i in range(3):
+                    for j in range(3):
+                        P[ch, i, j] = Pm[i, j] - Pm[i, 0] * Pm[0, j] / s
+            out[0, t, ch] = x[ch, 0]
+            out[1, t, ch] = x[ch, 1]
+            out[2, t, ch] = x[ch, 2]
+
+
+class _ConstantGainCA(Estimator):
+    """Filter-form constant-gain observer of the constant-acceleration model."""
+
+    def _gain(self) -> np.ndarray:
+        raise NotImplementedError
+
+    def _setup(self) -> None:
+        self.gain = self._gain()
+
+    def _init_state(self, channels: int) -> None:
+        self._x = np.zeros((channels, 3))
+        self._fresh = np.ones(channels, dtype=np.bool_)
+
+    def _step(self, y: np.ndarray):
+        out = np.empty((3,) + y.shape)
+        k0, k1, k2 = self.gain
+        _constant_gain(y, self._x, self._fresh, self.h, k0, k1, k2, out)
+        return out[0], out[1], out[2]
+
+
+class Kalman(_ConstantGainCA):
+    """Constant-acceleration Kalman filter: white jerk of density ``q`` (m^2/s^5),
+    measurement variance ``r`` (m^2). ``form="kalman"`` propagates the covariance
+    (from ``P0 = diag(r, 1, 100)``); ``form="alpha_beta_gamma"`` uses its steady-state
+    gain. Defaults: ``r`` of the rig's sensor (5 um noise and 7.6 um quantisation:
+    ``(5e-6)^2 + (7.63e-6)^2/12``), ``q = 1``. Finite from the first sample."""
+
+    name = "kalman"
+    PARAMS = (
+        Param("q", "float", 1.0, 1e-12, 1e12, unit="m^2/s^5", doc="white-jerk density"),
+        Param("r", "float", 2.985e-11, 1e-20, 1.0, unit="m^2", doc="measurement variance"),
+        Param("form", "choice", "kalman", choices=("kalman", "alpha_beta_gamma"), doc="gains"),
+    )
+
+    def _gain(self) -> np.ndarray:
+        return steady_state_gain(self.h, self.params["q"], self.params["r"])
+
+    def _init_state(self, channels: int) -> None:
+        super()._init_state(channels)
+        self._P = np.zeros((channels, 3, 3))
+
+    def _step(self, y: np.ndarray):
+        if self.params["form"] == "alpha_beta_gamma":
+            return super()._step(y)
+        out = np.empty((3,) + y.shape)
+        p0 = np.diag([self.params["r"], 1.0, 100.0])
+        _kalman(y, self._x, self._P, self._fresh, transition(self.h),
+                white_jerk_q(self.h, self.params["q"]), self.params["r"], p0, out)  # fmt: skip
+        return out[0], out[1], out[2]
+
+
+class HighGainObserver(_ConstantGainCA):
+    """Linear high-gain observer with binomial gains: continuous poles ``(s + omega0)^3``
+    (gains ``3 omega0, 3 omega0^2, omega0^3``), realised exactly at ``h`` as the
+    discrete observer with the triple pole ``exp(-omega0 h)``. Finite from the first
+    sample; converges in a few ``1/omega0``."""
+
+    name = "high_gain_observer"
+    PARAMS = (Param("omega0", "float", 50.0, 1e-3, 1e5, unit="rad/s", doc="observer bandwidth"),)
+
+    def _setup(self) -> None:
+        w = self.params["omega0"]
+        if w * self.h > 20:
+            raise ValueError(f"omega0 out of range: omega0 h = {w * self.h:g} must be <= 20")
+        super()._setup()
+
+    def _gain(self) -> np.ndarray:
+        return pole_placement_gain(self.h, math.exp(-self.params["omega0"] * self.h))

@@ -1,0 +1,87 @@
+"""Han's discrete tracking differentiator (Han 2009, "From PID to active disturbance
+rejection control"), with the time-optimal synthesis function ``fhan``::
+
+    x1[k+1] = x1[k] + h x2[k]
+    x2[k+1] = x2[k] + h u[k],   u[k] = fhan(x1[k] - y[k], x2[k], r, h0)
+
+``x1`` tracks ``y``, ``x2`` its derivative; ``u`` (the commanded second derivative) is
+the acceleration estimate. ``r`` (m/s^2) bounds the tracked acceleration: the speed
+factor; ``h0 >= h`` (s) is the filter factor (``h0 = h`` is Han's plain choice, larger
+filters noise at the cost of lag). Outputs at sample ``k`` are the prediction from
+samples before ``k`` (finite from the first sample, which initialises ``x1``).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+
+from .base import Estimator
+from .params import Param
+
+
+@numba.njit(cache=True, inline="always")
+def _sign(x):
+    return 1.0 if x > 0 else (-1.0 if x < 0 else 0.0)
+
+
+@numba.njit(cache=True)
+def fhan(x1, x2, r, h0):
+    """Han's time-optimal control for the double integrator, discrete form."""
+    d = r * h0 * h0
+    a0 = h0 * x2
+    y = x1 + a0
+    a1 = math.sqrt(d * (d + 8.0 * abs(y)))
+    a2 = a0 + _sign(y) * (a1 - d) / 2.0
+    sy = (_sign(y + d) - _sign(y - d)) / 2.0
+    a = (a0 + y - a2) * sy + a2
+    sa = (_sign(a + d) - _sign(a - d)) / 2.0
+    return -r * (a / d - _sign(a)) * sa - r * _sign(a)
+
+
+@numba.njit(cache=True, nogil=True)
+def _run(y, x, fresh, h, r, h0, out):  # pragma: no cover - compiled
+    n, c = y.shape
+    for ch in range(c):
+        x1, x2 = x[ch, 0], x[ch, 1]
+        f = fresh[ch]
+        for t in range(n):
+            yt = y[t, ch]
+            if not math.isfinite(yt):
+                out[0, t, ch] = np.nan
+                out[1, t, ch] = np.nan
+                out[2, t, ch] = np.nan
+                f = True
+                continue
+            if f:
+                x1, x2 = yt, 0.0
+                f = False
+            u = fhan(x1 - yt, x2, r, h0)
+            out[0, t, ch] = x1
+            out[1, t, ch] = x2
+            out[2, t, ch] = u
+            x1 = x1 + h * x2
+            x2 = x2 + h * u
+        x[ch, 0], x[ch, 1] = x1, x2
+        fresh[ch] = f
+
+
+class TrackingDifferentiator(Estimator):
+    """Han's tracking differentiator (``fhan``), speed factor ``r``, filter factor ``h0``."""
+
+    name = "tracking_differentiator"
+    PARAMS = (
+        Param("r", "float", 50.0, 1e-6, 1e9, unit="m/s^2", doc="speed factor"),
+        Param("h0", "window", 10, 1, 10**5, unit="s", doc="filter factor (>= h; 10 h)"),
+    )
+
+    def _init_state(self, channels: int) -> None:
+        self._x = np.zeros((channels, 2))
+        self._fresh = np.ones(channels, dtype=np.bool_)
+
+    def _step(self, y: np.ndarray):
+        out = np.empty((3,) + y.shape)
+        _run(y, self._x, self._fresh, self.h, self.params["r"], self.params["h0"], out)
+        return out[0], out[1], out[2]

@@ -45,11 +45,15 @@ def run(
     speed: float = 0.0,
     timeout: float = 300.0,
     log=lambda m: print(m, file=sys.stderr),
+    port: int | None = None,
+    before_publish=None,
 ) -> DemoResult:
-    """Publish ``source`` to an embedded service and wait until it has handled it all."""
+    """Publish ``source`` to an embedded service (listening on 127.0.0.1:``port``, a free
+    one by default) and wait until it has handled it all. ``before_publish(session)``
+    runs once the service is up, before the first sample (e.g. to wait for a tool)."""
     from viewer.blueprint import attach_blueprint
 
-    port = free_port()
+    port = port or free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     rec, path = open_recording(rrd=rrd, say=log)
     recorder = Recorder(rec, [m.name for m in config.methods], config.log_interval)
@@ -58,6 +62,8 @@ def run(
     rig_session = None
     try:
         service = Service(config, svc_session, recorder, log=lambda m: None).start()
+        if before_publish is not None:
+            before_publish(svc_session)
         rig_session = zenoh_session.open_session(zenoh_session.make_config(None, [endpoint]))
         stats = publish(source, rig_session, batch=batch, speed=speed, wait=10.0, log=log)
         expected = stats.messages

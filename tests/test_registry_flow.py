@@ -1,0 +1,100 @@
+"""A method registered in estimators/ alone reaches the service, Zenoh, Rerun, the
+dashboard, the study and the tuner with no change anywhere else."""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+
+import numpy as np
+import pytest
+import zenoh
+
+import estimators
+from estimators import Estimator, Param
+from plant.sources import SimulatedRig
+from service import demo, study, tune
+from service.config import ServiceConfig
+from service.zenoh_session import make_config
+from viewer import blueprint
+
+from . import rrd
+
+
+class ToyGain(Estimator):
+    """A toy 'differentiator': velocity = g * y, acceleration = 0 (for the plumbing)."""
+
+    name = "toy_gain"
+    PARAMS = (Param("g", "float", 2.0, 0.1, 10.0, doc="gain"),)
+
+    def _init_state(self, channels: int) -> None:
+        pass
+
+    def _step(self, y):
+        return y.copy(), self.params["g"] * y, np.zeros_like(y)
+
+
+@pytest.fixture
+def toy():
+    estimators.register(ToyGain)
+    try:
+        yield ToyGain.name
+    finally:
+        estimators.unregister(ToyGain.name)
+    assert ToyGain.name not in estimators.METHODS
+
+
+def _wait_for_client(method: str):
+    """Before the rig starts: wait until the test's subscriber is known to the service."""
+
+    def wait(session: zenoh.Session) -> None:
+        pub = session.declare_publisher(f"derivscope/rig/rig0/estimate/{method}")
+        try:
+            deadline = time.monotonic() + 30
+            while not pub.matching_status.matching and time.monotonic() < deadline:
+                time.sleep(0.02)
+            assert pub.matching_status.matching
+        finally:
+            pub.undeclare()
+
+    return wait
+
+
+def test_a_registered_method_is_published_recorded_studied_and_tuned(toy, tmp_path, port):
+    cfg = ServiceConfig()
+    assert toy in [m.name for m in cfg.methods]
+    got: list[dict] = []
+    lock = threading.Lock()
+
+    def on_est(sample: zenoh.Sample) -> None:
+        with lock:
+            got.append(json.loads(sample.payload.to_bytes()))
+
+    client = zenoh.open(make_config(None, [f"tcp/127.0.0.1:{port}"]))
+    sub = client.declare_subscriber(f"derivscope/rig/*/estimate/{toy}", on_est)
+    try:
+        out = tmp_path / "toy.rrd"
+        res = demo.run(SimulatedRig(duration=1.0, seed=4), cfg, rrd=out, port=port,
+                       log=lambda m: None, before_publish=_wait_for_client(toy))  # fmt: skip
+        assert res.complete
+    finally:
+        sub.undeclare()
+        client.close()
+    # over Zenoh: every batch, velocity = g * y
+    assert [m["seq"] for m in got] == list(range(0, 1000, 10))
+    y = np.concatenate([b.y for bs in SimulatedRig(duration=1.0, seed=4).batches(10) for b in bs])
+    np.testing.assert_array_equal(np.concatenate([m["velocity"] for m in got]), 2.0 * y)
+    # in Rerun, under the dashboard's velocity view, with steady-state metrics
+    data = rrd.scalars(out)
+    np.testing.assert_array_equal(data[f"/rig/rig0/velocity/{toy}"][1], 2.0 * y)
+    assert f"/rig/rig0/error/acceleration/{toy}" in data
+    origins = blueprint.view_origins(blueprint.build(["rig0"]))
+    assert any(f"rig/rig0/velocity/{toy}".startswith(o + "/") for o in origins)
+    assert toy in res.metrics["rig0"]
+    # the study and the tuner
+    spec = study.RunSpec(h=1e-3, f=0.5, duration=2.0, start=1.0, methods=cfg.methods)
+    rows, _ = study.run_grid([spec], workers=1, progress=lambda m: None)
+    assert {r["method"] for r in rows} >= {toy}
+    bounds = tune.search_bounds(toy, 1e-3, 2000, 1000)
+    assert [b.name for b in bounds] == ["g"] and bounds[0].low == 0.1 and bounds[0].high == 10.0

@@ -87,6 +87,8 @@ class Algebraic(Estimator):
     ``T/h - 1`` samples (and while a non-finite sample is in the window).
     """
 
+    linear = True
+
     name = "algebraic"
     PARAMS = (
         Param("T", "window", 200, 3, 10**6, unit="s", doc="window length (study: 200 h)"),

@@ -149,6 +149,8 @@ def _kalman(y, x, P, fresh, F, Q, r, p0, out):  # pragma: no cover - compiled
 class _ConstantGainCA(Estimator):
     """Filter-form constant-gain observer of the constant-acceleration model."""
 
+    linear = True
+
     def _gain(self) -> np.ndarray:
         raise NotImplementedError
 

@@ -262,6 +262,62 @@ def _tune(args: argparse.Namespace) -> int:
     return 0
 
 
+def _analyze(args: argparse.Namespace) -> int:
+    import csv
+    from pathlib import Path
+
+    import numpy as np
+
+    from . import analyze, study
+
+    cfg = _service_config(args)
+    for m in cfg.methods:
+        estimators_check(m, args.h)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    nyq = 0.5 / args.h
+    freqs = np.geomspace(args.fmin, min(args.fmax, 0.9 * nyq), 60)
+    resp = [analyze.response(m, args.h, freqs, args.f) for m in cfg.methods]
+    spec = study.RunSpec(h=args.h, f=args.f, duration=args.duration, start=args.start,
+                         seed=args.seed, methods=cfg.methods)  # fmt: skip
+    _, rig_rows, _ = study.run_one(spec)
+    mse = {(r["method"], r["quantity"], r["reference"]): r["mse"] for r in rig_rows}
+    rows = []
+    for r in resp:
+        name = r["velocity"].method
+        row = {"method": name, "linear": not r["velocity"].measured}
+        for q in analyze.QUANTITIES:
+            row[f"{q}_cutoff_hz"] = r[q].cutoff()
+            row[f"{q}_group_delay_s"] = r[q].group_delay(args.f)
+            row[f"{q}_noise_gain"] = r[q].noise_gain
+            for ref in ("truth", "analytic"):
+                row[f"{q}_mse_{ref}"] = mse[(name, q, ref)]
+        rows.append(row)
+    rows.sort(key=lambda x: x[f"{args.rank_by}_mse_truth"])
+    with (out / "analysis.csv").open("w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    analyze.plot(resp, out / "response.png", [m.name for m in cfg.methods])
+    print(f"operating point: f = {args.f:g} Hz, h = {args.h:g} s; ranked by {args.rank_by} "
+          "MSE vs truth on the rig; delay = group delay at f relative to the ideal "
+          "differentiator; noise = output STD per unit input noise STD")  # fmt: skip
+    head = f"{'#':>2} {'method':26}" + "".join(
+        f" {q[:3] + '. ' + k:>14}" for q in analyze.QUANTITIES
+        for k in ("fc (Hz)", "delay (ms)", "noise", "MSE truth"))  # fmt: skip
+    print(head)
+    for i, r in enumerate(rows, 1):
+        cells = ""
+        for q in analyze.QUANTITIES:
+            cells += (f" {r[q + '_cutoff_hz']:14.3g} {r[q + '_group_delay_s'] * 1e3:14.3g}"
+                      f" {r[q + '_noise_gain']:14.3g} {r[q + '_mse_truth']:14.3e}")  # fmt: skip
+        tag = "" if r["linear"] else " *"
+        print(f"{i:>2} {r['method'] + tag:26}{cells}")
+    print("* nonlinear: measured on 0.04 m sines and 5 um noise (amplitude-dependent)")
+    print(f"wrote {out / 'analysis.csv'} and {out / 'response.png'}")
+    return 0
+
+
 def estimators_check(m, h: float) -> None:
     import estimators
 
@@ -401,6 +457,19 @@ def build_parser() -> argparse.ArgumentParser:
     tu.add_argument("--methods", nargs="+", default=None)
     tu.add_argument("--out", default="tuned.toml", help="config file to write (tuned.toml)")
     tu.set_defaults(func=_tune)
+
+    an = sub.add_parser("analyze", help="frequency response, delay, noise gain, ranking")
+    add_service_arguments(an)
+    an.add_argument("--h", type=float, default=1e-3, help="sampling period, s (1e-3)")
+    an.add_argument("--f", type=float, default=0.5, help="operating frequency, Hz (0.5)")
+    an.add_argument("--fmin", type=float, default=0.05, help="Hz (0.05)")
+    an.add_argument("--fmax", type=float, default=200.0, help="Hz (200, capped below Nyquist)")
+    an.add_argument("--duration", type=float, default=20.0, help="rig run, s (20)")
+    an.add_argument("--start", type=float, default=5.0, help="steady state from, s (5)")
+    an.add_argument("--seed", type=int, default=0)
+    an.add_argument("--rank-by", choices=["velocity", "acceleration"], default="velocity")
+    an.add_argument("--out", default="analysis", help="output folder (analysis/)")
+    an.set_defaults(func=_analyze)
     return p
 
 

@@ -8,10 +8,13 @@ Solving that triangular system pointwise gives FIR kernels over the last ``T/h``
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from math import comb, factorial
 
 import numpy as np
+from numpy.polynomial import Legendre, Polynomial
 
+from . import jacobi
 from .base import Estimator
 from .fir import fir_filter
 from .history import History
@@ -52,34 +55,59 @@ def continuous_kernels(N: int, T: float, tau: np.ndarray) -> np.ndarray:
     return np.linalg.solve(p_tilde(N, T), q_vector(N, T, tau))
 
 
-def midpoint_kernels(N: int, n_taps: int, h: float) -> np.ndarray:
-    """The study's discretisation: tap ``i`` = ``h K((i + 1/2) h)`` (midpoint rule)."""
+@dataclass(frozen=True)
+class JacobiPoint:
+    """A member of the Jacobi family: weight exponents, truncation order, delay parameter."""
+
+    alpha: float = 0.0
+    beta: float = 0.0
+    N: int = 2
+    theta: float = 1.0
+
+
+STUDY = JacobiPoint()  # the Mboup-Join-Fliess N = 2 estimator of the study
+
+
+def midpoint_kernels(N: int, n_taps: int, h: float, point: JacobiPoint | None = None) -> np.ndarray:
+    """The study's discretisation: tap ``i`` = ``h K((i + 1/2) h)`` (midpoint rule), for
+    position, velocity, acceleration; ``point`` defaults to ``(0, 0, N, 1)``."""
+    p = point or JacobiPoint(N=N)
     tau = (np.arange(n_taps) + 0.5) * h
-    return h * continuous_kernels(N, n_taps * h, tau)
-
-
-def moment_exact_kernels(N: int, n_taps: int, h: float) -> np.ndarray:
-    """Midpoint taps with the least (2-norm) change that makes them exact on polynomials.
-
-    Tap ``i`` sees the sample ``i h`` back, so kernel ``j`` must satisfy
-    ``sum_i w_j[i] (-i h)^m / m! = delta_jm`` for ``m = 0..N``: zero output on a
-    constant for every derivative, and exact on polynomials of degree ``N``.
-    """
-    w0 = midpoint_kernels(N, n_taps, h)
     T = n_taps * h
-    u = np.arange(n_taps) / n_taps  # lag in units of T, keeps the system well scaled
-    A = np.vstack([(-u) ** m for m in range(N + 1)])  # (N+1, n)
-    pinv = np.linalg.pinv(A)
+    return np.stack([h * jacobi.continuous_kernel(n, p.alpha, p.beta, p.N, p.theta, T, tau)
+                     for n in range(3)])  # fmt: skip
+
+
+def moment_exact_kernels(N: int, n_taps: int, h: float, point: JacobiPoint | None = None
+                         ) -> np.ndarray:  # fmt: skip
+    """Midpoint taps with the least (2-norm) change that makes their discrete moments
+    those of the continuous kernel.
+
+    Tap ``i`` sees the sample ``i h`` back, so kernel ``n`` must satisfy
+    ``sum_i w_n[i] (-i h)^m / m! = mu_m`` for ``m = 0..N``, ``mu_m`` the continuous
+    kernel's moments: ``delta_nm`` when delay-free (zero output on a constant for every
+    derivative, exact on polynomials of degree ``N``). For ``alpha = beta = 0`` these
+    are the discrete least-squares (Savitzky-Golay) taps.
+    """
+    p = point or JacobiPoint(N=N)
+    w0 = midpoint_kernels(N, n_taps, h, p)
+    T = n_taps * h
+    # the moment conditions in the shifted Legendre basis of the lag u = tau / T: the
+    # same span as the monomials (-tau)^m / m!, and well conditioned
+    basis = [Legendre.basis(m, domain=[0.0, 1.0]).convert(kind=Polynomial) for m in range(p.N + 1)]
+    u = np.arange(n_taps) / n_taps
+    A = np.vstack([P(u) for P in basis])  # (N+1, n)
     out = np.empty_like(w0)
-    for j in range(N + 1):
-        b = np.zeros(N + 1)
-        b[j] = factorial(j) / T**j
-        out[j] = w0[j] + pinv @ (b - A @ w0[j])
+    for n in range(3):
+        b = jacobi.moments(n, p.alpha, p.beta, p.N, p.theta, T, basis)
+        out[n] = w0[n] + np.linalg.lstsq(A, b - A @ w0[n], rcond=None)[0]
     return out
 
 
 class Algebraic(Estimator):
-    """Algebraic (Mboup-Join-Fliess) differentiator, delay-free, order ``N``, window ``T``.
+    """Algebraic differentiator of the Jacobi family: weights ``alpha, beta``, truncation
+    order ``N``, window ``T``, delay parameter ``theta`` (1 = delay-free). The defaults
+    are the study's Mboup-Join-Fliess estimator (``0, 0, 2, 1``).
 
     ``kernel="midpoint"`` is the study's (midpoint rule, not exactly moment-preserving:
     a constant leaks into the acceleration); ``kernel="exact"`` corrects the taps to
@@ -94,11 +122,19 @@ class Algebraic(Estimator):
         Param("T", "window", 200, 3, 10**6, unit="s", doc="window length (study: 200 h)"),
         Param("N", "int", 2, 2, 6, doc="Taylor truncation order (study: 2)"),
         Param("kernel", "choice", "midpoint", choices=("midpoint", "exact"), doc="tap rule"),
+        Param("alpha", "float", 0.0, -0.99, 50.0, doc="Jacobi weight exponent at the newest end"),
+        Param("beta", "float", 0.0, -0.99, 50.0, doc="Jacobi weight exponent at the oldest end"),
+        Param("theta", "float", 1.0, -1.0, 1.0, doc="delay parameter: 1 = delay-free"),
     )
 
     def _setup(self) -> None:
-        build = midpoint_kernels if self.params["kernel"] == "midpoint" else moment_exact_kernels
-        self.kernels = build(self.params["N"], self.params["T_samples"], self.h)[:3].copy()
+        p = self.params
+        self.point = JacobiPoint(p["alpha"], p["beta"], p["N"], p["theta"])
+        build = midpoint_kernels if p["kernel"] == "midpoint" else moment_exact_kernels
+        self.kernels = build(p["N"], p["T_samples"], self.h, self.point)
+        if not np.isfinite(self.kernels).all():
+            raise ValueError(f"alpha, beta = {p['alpha']}, {p['beta']}: kernel not finite")
+        self.delay = jacobi.delay(p["theta"], p["T"])  # s, of the continuous estimator
 
     def _init_state(self, channels: int) -> None:
         self._hist = History(self.params["T_samples"] - 1, channels, fill=0.0)

@@ -1,0 +1,90 @@
+"""Kernels of the Jacobi family of algebraic differentiators (Mboup, Join & Fliess 2009;
+the parametrisation of Kiltz & Rudolph 2013 and Othmane et al. 2022).
+
+The estimate of the n-th derivative is the weighted least-squares projection of
+``y^(n)`` on the window onto polynomials of degree ``N - n``, weight
+``w(x) = (1 - x)^(alpha + n) (1 + x)^(beta + n)`` on ``x = 1 - 2 tau / T`` in [-1, 1]
+(``x = 1`` is the newest sample), evaluated at ``x = theta``::
+
+    y^(n)^(t) = int_0^T G_n(tau) y^(n)(t - tau) dtau
+    G_n = (2/T) sum_{i=0}^{N-n} P_i(theta) / h_i  w(x) P_i(x),   P_i = P_i^(alpha+n, beta+n)
+
+and, integrating by parts n times, ``y^(n)^(t) = int_0^T K_n(tau) y(t - tau) dtau`` with
+``K_n = d^n G_n / dtau^n = (1 - x)^alpha (1 + x)^beta Q_n(x)``, ``Q_n`` a polynomial of
+degree ``N``. ``theta = 1`` is delay-free and exact on polynomials of degree ``N``; the
+delay is ``(1 - theta) T / 2`` otherwise. The study's estimator is the point
+``alpha = beta = 0, N = 2, theta = 1``.
+"""
+
+from __future__ import annotations
+
+from math import factorial
+
+import numpy as np
+from numpy.polynomial import Polynomial
+from scipy import special
+
+
+def _falling(a: float, i: int) -> float:
+    out = 1.0
+    for k in range(i):
+        out *= a - k
+    return out
+
+
+def jacobi_norm(i: int, a: float, b: float) -> float:
+    """``h_i = int_{-1}^{1} (1-x)^a (1+x)^b P_i^(a,b)(x)^2 dx``."""
+    return float(
+        np.exp(
+            (a + b + 1) * np.log(2)
+            + special.gammaln(i + a + 1)
+            + special.gammaln(i + b + 1)
+            - special.gammaln(i + a + b + 1)
+            - special.gammaln(i + 1)
+        )
+        / (2 * i + a + b + 1)
+    )
+
+
+def kernel_polynomial(n: int, alpha: float, beta: float, N: int, theta: float) -> Polynomial:
+    """``Q_n`` with ``K_n(x) = (2/T)(-2/T)^n (1-x)^alpha (1+x)^beta Q_n(x)`` (T factored out)."""
+    a, b, M = alpha + n, beta + n, N - n
+    p = Polynomial([0.0])
+    for i in range(M + 1):
+        Pi = Polynomial(special.jacobi(i, a, b).coeffs[::-1])
+        p = p + Pi * (special.eval_jacobi(i, a, b, theta) / jacobi_norm(i, a, b))
+    one_minus = Polynomial([1.0, -1.0])
+    one_plus = Polynomial([1.0, 1.0])
+    Q = Polynomial([0.0])
+    for i in range(n + 1):  # Leibniz on (1-x)^a (1+x)^b p(x), a - i >= alpha, b - j >= beta
+        for j in range(n + 1 - i):
+            k = n - i - j
+            coef = factorial(n) / (factorial(i) * factorial(j) * factorial(k))
+            term = (-1) ** i * _falling(a, i) * one_minus ** (n - i)
+            term = term * (_falling(b, j) * one_plus ** (n - j)) * p.deriv(k)
+            Q = Q + coef * term
+    return Q
+
+
+def continuous_kernel(n: int, alpha: float, beta: float, N: int, theta: float, T: float,
+                      tau: np.ndarray) -> np.ndarray:  # fmt: skip
+    """``K_n(tau)`` (units 1/s^(n+1)) on lags ``tau`` in (0, T)."""
+    x = 1.0 - 2.0 * np.asarray(tau, dtype=np.float64) / T
+    Q = kernel_polynomial(n, alpha, beta, N, theta)
+    return (2.0 / T) * (-2.0 / T) ** n * (1 - x) ** alpha * (1 + x) ** beta * Q(x)
+
+
+def moments(n: int, alpha: float, beta: float, N: int, theta: float, T: float,
+            basis: list[Polynomial]) -> np.ndarray:  # fmt: skip
+    """``int_0^T K_n(tau) P(tau / T) dtau`` for each polynomial ``P`` of ``basis`` (of
+    degree <= N): Gauss-Jacobi quadrature, exact."""
+    x, wq = special.roots_jacobi(N + 2, alpha, beta)
+    Q = kernel_polynomial(n, alpha, beta, N, theta)
+    base = (2.0 / T) * (-2.0 / T) ** n * Q(x) * (T / 2)
+    u = (1 - x) / 2
+    return np.array([np.sum(wq * base * P(u)) for P in basis])
+
+
+def delay(theta: float, T: float) -> float:
+    """The continuous estimator's delay ``(1 - theta) T / 2`` (s)."""
+    return (1.0 - theta) * T / 2.0

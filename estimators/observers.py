@@ -103,47 +103,57 @@ def _constant_gain(y, x, fresh, h, k0, k1, k2, out):  # pragma: no cover - compi
 
 
 @numba.njit(cache=True, nogil=True)
-def _kalman(y, x, P, fresh, F, Q, r, p0, out):  # pragma: no cover - compiled
+def _kalman(y, x, P, fresh, h, Q, r, p0, out):  # pragma: no cover - compiled
+    """Kalman recursion with ``F`` written out and the symmetric covariance in six
+    scalars (``P`` holds ``p00, p01, p02, p11, p12, p22`` per channel)."""
     n, c = y.shape
-    Pm = np.empty((3, 3))
-    tmp = np.empty((3, 3))
-    xm = np.empty(3)
+    hc = 0.5 * h * h
+    q00, q01, q02, q11, q12, q22 = Q[0, 0], Q[0, 1], Q[0, 2], Q[1, 1], Q[1, 2], Q[2, 2]
     for ch in range(c):
+        x0, x1, x2 = x[ch, 0], x[ch, 1], x[ch, 2]
+        p00, p01, p02, p11, p12, p22 = P[ch, 0], P[ch, 1], P[ch, 2], P[ch, 3], P[ch, 4], P[ch, 5]
+        f = fresh[ch]
         for t in range(n):
             yt = y[t, ch]
             if not math.isfinite(yt):
                 out[0, t, ch] = np.nan
                 out[1, t, ch] = np.nan
                 out[2, t, ch] = np.nan
-                fresh[ch] = True
+                f = True
                 continue
-            if fresh[ch]:
-                x[ch, 0], x[ch, 1], x[ch, 2] = yt, 0.0, 0.0
-                for i in range(3):
-                    for j in range(3):
-                        P[ch, i, j] = p0[i, j]
-                fresh[ch] = False
+            if f:
+                x0, x1, x2 = yt, 0.0, 0.0
+                p00, p01, p02 = p0[0, 0], p0[0, 1], p0[0, 2]
+                p11, p12, p22 = p0[1, 1], p0[1, 2], p0[2, 2]
+                f = False
             else:
-                for i in range(3):
-                    xm[i] = F[i, 0] * x[ch, 0] + F[i, 1] * x[ch, 1] + F[i, 2] * x[ch, 2]
-                for i in range(3):
-                    for j in range(3):
-                        tmp[i, j] = F[i, 0] * P[ch, 0, j] + F[i, 1] * P[ch, 1, j] \
-                            + F[i, 2] * P[ch, 2, j]  # fmt: skip
-                for i in range(3):
-                    for j in range(3):
-                        Pm[i, j] = tmp[i, 0] * F[j, 0] + tmp[i, 1] * F[j, 1] \
-                            + tmp[i, 2] * F[j, 2] + Q[i, j]  # fmt: skip
-                s = Pm[0, 0] + r
-                e = yt - xm[0]
-                for i in range(3):
-                    x[ch, i] = xm[i] + Pm[i, 0] / s * e
-                for i in range(3):
-                    for j in range(3):
-                        P[ch, i, j] = Pm[i, j] - Pm[i, 0] * Pm[0, j] / s
-            out[0, t, ch] = x[ch, 0]
-            out[1, t, ch] = x[ch, 1]
-            out[2, t, ch] = x[ch, 2]
+                # prediction: x^- = F x, P^- = F P F^T + Q
+                m0 = x0 + h * x1 + hc * x2
+                m1 = x1 + h * x2
+                a0 = p00 + h * p01 + hc * p02
+                a1 = p01 + h * p11 + hc * p12
+                a2 = p02 + h * p12 + hc * p22
+                b1 = p11 + h * p12
+                b2 = p12 + h * p22
+                m00 = a0 + h * a1 + hc * a2 + q00
+                m01 = a1 + h * a2 + q01
+                m02 = a2 + q02
+                m11 = b1 + h * b2 + q11
+                m12 = b2 + q12
+                m22 = p22 + q22
+                # update with y: K = P^- C^T / (C P^- C^T + r)
+                s = m00 + r
+                k0, k1, k2 = m00 / s, m01 / s, m02 / s
+                e = yt - m0
+                x0, x1, x2 = m0 + k0 * e, m1 + k1 * e, x2 + k2 * e
+                p00, p01, p02 = m00 - k0 * m00, m01 - k0 * m01, m02 - k0 * m02
+                p11, p12, p22 = m11 - k1 * m01, m12 - k1 * m02, m22 - k2 * m02
+            out[0, t, ch] = x0
+            out[1, t, ch] = x1
+            out[2, t, ch] = x2
+        x[ch, 0], x[ch, 1], x[ch, 2] = x0, x1, x2
+        P[ch, 0], P[ch, 1], P[ch, 2], P[ch, 3], P[ch, 4], P[ch, 5] = p00, p01, p02, p11, p12, p22
+        fresh[ch] = f
 
 
 class _ConstantGainCA(Estimator):
@@ -187,14 +197,14 @@ class Kalman(_ConstantGainCA):
 
     def _init_state(self, channels: int) -> None:
         super()._init_state(channels)
-        self._P = np.zeros((channels, 3, 3))
+        self._P = np.zeros((channels, 6))  # p00, p01, p02, p11, p12, p22
 
     def _step(self, y: np.ndarray):
         if self.params["form"] == "alpha_beta_gamma":
             return super()._step(y)
         out = np.empty((3,) + y.shape)
         p0 = np.diag([self.params["r"], 1.0, 100.0])
-        _kalman(y, self._x, self._P, self._fresh, transition(self.h),
+        _kalman(y, self._x, self._P, self._fresh, self.h,
                 white_jerk_q(self.h, self.params["q"]), self.params["r"], p0, out)  # fmt: skip
         return out[0], out[1], out[2]
 

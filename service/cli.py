@@ -14,6 +14,11 @@ def _bench(args: argparse.Namespace) -> int:
 
         rows = bench_estimators.run(args.methods, samples=args.samples, repeat=args.repeat)
         print(bench_estimators.report(rows, args.json))
+    elif args.what == "service":
+        from . import bench_service
+
+        rows = bench_service.run(seconds=args.seconds)
+        print(bench_service.report(rows, args.json))
     else:
         from plant import bench
 
@@ -251,9 +256,9 @@ def _tune(args: argparse.Namespace) -> int:
     unit = "(m/s)^2" if args.quantity == "velocity" else "(m/s^2)^2"
     print(f"{args.quantity} MSE vs {ref} over [{start:g}, {t[-1] + h:g}] s, {what}, "
           f"h = {h:g} s ({unit})")  # fmt: skip
-    print(f"{'method':14} {'study MSE':>11} {'best MSE':>11}  best settings (study settings)")
+    print(f"{'method':26} {'study MSE':>11} {'best MSE':>11}  best settings (study settings)")
     for r in results:
-        print(f"{r.method:14} {r.default_mse:11.4e} {r.mse:11.4e}  {tune.param_text(r.params)} "
+        print(f"{r.method:26} {r.default_mse:11.4e} {r.mse:11.4e}  {tune.param_text(r.params)} "
               f"({tune.param_text(r.default_params)}; {r.evaluations} runs)")  # fmt: skip
     header = (f"derivscope tune: {args.quantity} MSE vs {ref}, {what}, h = {h:g} s\n"
               "load with: derivscope serve --config THIS_FILE")  # fmt: skip
@@ -332,13 +337,13 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True)
 
     b = sub.add_parser("bench", help="measure throughput (prints figures)")
-    b.add_argument("what", choices=["estimators", "rig"])
+    b.add_argument("what", choices=["estimators", "rig", "service"])
     b.add_argument("--json", action="store_true", help="one JSON object per line")
     b.add_argument("--methods", nargs="+", default=None, help="estimators: methods to run")
     b.add_argument("--samples", type=int, default=1_000_000, help="estimators: batch length")
     b.add_argument("--repeat", type=int, default=5, help="estimators: best of N")
     b.add_argument("--rigs", type=int, nargs="+", default=[1, 20], help="rig: rig counts")
-    b.add_argument("--seconds", type=float, default=5.0, help="rig: simulated seconds")
+    b.add_argument("--seconds", type=float, default=5.0, help="rig, service: seconds")
     b.set_defaults(func=_bench)
 
     from .zenoh_session import SERVICE_ENDPOINT, add_arguments

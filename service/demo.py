@@ -91,7 +91,7 @@ def table(metrics: dict, start: float, end: float) -> str:
             lines.append(
                 f"\n{rig}: {q} error over [{start:g}, {end:g}] s (STD in {unit}, MSE in {sq})"
             )
-            head = f"{'method':16}" + "".join(
+            head = f"{'method':26}" + "".join(
                 f" {r + ' MSE':>13} {r + ' STD':>13}" for r in REFERENCES
             )
             lines.append(head)
@@ -100,5 +100,5 @@ def table(metrics: dict, start: float, end: float) -> str:
                 for r in REFERENCES:
                     st = per_q[q][r]["steady"]
                     cells += [_fmt(st["mse"]).rjust(13), _fmt(st["std"]).rjust(13)]
-                lines.append(f"{m:16} " + " ".join(cells))
+                lines.append(f"{m:26} " + " ".join(cells))
     return "\n".join(lines)

@@ -2,7 +2,8 @@
 
 The search space comes from each method's registry parameters, so a new method is
 tuned with no change here: window parameters by a narrowing log-spaced integer search,
-positive floats by a narrowing log-spaced search, integers and choices by enumeration,
+positive scales by a narrowing log-spaced search, other floats (shape parameters) by a
+narrowing linear one, integers and choices by enumeration,
 coordinate by coordinate (two sweeps). Tuples (gains) are kept at their defaults. A
 setting whose estimate is not finite over the whole scored interval is never chosen.
 """
@@ -47,9 +48,12 @@ def search_bounds(method: str, h: float, n: int, start_index: int) -> list[Bound
         if p.kind == "window":
             hi = min(p.high, MAX_WINDOW, max(p.low, start_index // 4), max(p.low, n // 4))
             out.append(Bounds(p.name + "_samples", "window", p.low, hi))
-        elif p.kind == "float":
+        elif p.kind == "float" and p.default > 0 and p.low > 0:  # a scale: search in log
             lo, hi = max(p.low, p.default / 1e3), min(p.high, p.default * 1e3)
             out.append(Bounds(p.name, "float", lo, hi))
+        elif p.kind == "float":  # a shape parameter (may be <= 0): search linearly
+            lo, hi = p.low, min(p.high, p.low + 10.0)
+            out.append(Bounds(p.name, "linear", lo, hi))
         elif p.kind == "int":
             out.append(Bounds(p.name, "int", p.low, min(p.high, p.low + 3)))
         elif p.kind == "choice":
@@ -109,11 +113,13 @@ def _int_search(f: Callable[[int], float], lo: int, hi: int) -> int:
         lo, hi = pts[max(i - 1, 0)], pts[min(i + 1, len(pts) - 1)]
 
 
-def _log_search(f: Callable[[float], float], lo: float, hi: float, rounds: int = 4) -> float:
-    """Argmin of ``f`` on ``[lo, hi]`` by log-spaced grids narrowed around the best."""
+def _log_search(f: Callable[[float], float], lo: float, hi: float, rounds: int = 4,
+                spacing=np.geomspace) -> float:  # fmt: skip
+    """Argmin of ``f`` on ``[lo, hi]`` by grids (log-spaced by default) narrowed around
+    the best."""
     best = lo
     for _ in range(rounds):
-        pts = np.geomspace(lo, hi, 13)
+        pts = spacing(lo, hi, 13)
         vals = [f(float(p)) for p in pts]
         i = int(np.argmin(vals))
         best = float(pts[i])
@@ -136,7 +142,7 @@ def tune_method(obj: Objective, bounds: list[Bounds], sweeps: int = 2) -> TuneRe
     start = defaults(obj.method)
     params = dict(start)
     for b in bounds:  # a default outside the box starts at the nearest edge
-        if b.kind in ("window", "int", "float") and not b.contains(params[b.name]):
+        if b.kind in ("window", "int", "float", "linear") and not b.contains(params[b.name]):
             params[b.name] = min(max(params[b.name], b.low), b.high)
             if b.kind != "float":
                 params[b.name] = int(params[b.name])
@@ -150,6 +156,8 @@ def tune_method(obj: Objective, bounds: list[Bounds], sweeps: int = 2) -> TuneRe
                 params[b.name] = _int_search(at, b.low, b.high)
             elif b.kind == "float":
                 params[b.name] = _log_search(at, b.low, b.high)
+            elif b.kind == "linear":
+                params[b.name] = _log_search(at, b.low, b.high, spacing=np.linspace)
             else:
                 params[b.name] = min(b.choices, key=at)
     return TuneResult(obj.method, params, obj(params), start, obj(start), len(obj.cache))

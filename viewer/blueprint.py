@@ -61,7 +61,7 @@ def rig_view(rig: str, live_window: float | None = None) -> rrb.Container:
         rrb.Horizontal(*errors),
         rrb.Horizontal(*stats),
         rrb.Horizontal(*now, column_shares=[2, 1, 1, 1]),
-        row_shares=[3, 2, 2, 3],
+        row_shares=[3, 2, 2, 4],
         name=rig,
     )
 

@@ -12,9 +12,11 @@ from .registry import (
     REGISTRY,
     create,
     differentiate,
+    expand,
     method_class,
     param_specs,
     register,
+    study_methods,
     unregister,
 )
 
@@ -26,8 +28,10 @@ __all__ = [
     "Param",
     "create",
     "differentiate",
+    "expand",
     "method_class",
     "param_specs",
     "register",
+    "study_methods",
     "unregister",
 ]

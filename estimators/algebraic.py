@@ -115,6 +115,7 @@ class Algebraic(Estimator):
     ``T/h - 1`` samples (and while a non-finite sample is in the window).
     """
 
+    study = True
     linear = True
 
     name = "algebraic"

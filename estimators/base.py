@@ -36,6 +36,7 @@ class Estimator:
     name: ClassVar[str] = ""
     PARAMS: ClassVar[tuple[Param, ...]] = ()
     linear: ClassVar[bool] = False  # linear in y (and time-invariant once warmed up)
+    study: ClassVar[bool] = False  # one of the source study's four methods
 
     def __init__(self, h: float, **params: Any) -> None:
         self.params: dict[str, Any] = resolve(self.name, self.PARAMS, h, params)

@@ -34,6 +34,7 @@ def three_point_difference(ext: np.ndarray, n: int, H: float) -> np.ndarray:
 class _SeriesDifference(Estimator):
     """Velocity = D(y), acceleration = D(velocity), D a finite difference of span ``lags*H``."""
 
+    study = True
     linear = True
 
     PARAMS = (_H,)

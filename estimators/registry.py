@@ -53,6 +53,21 @@ for _cls in (
     register(_cls)
 
 
+def study_methods() -> list[str]:
+    """The source study's four methods, in registry order (the service's default)."""
+    return [m for m in METHODS if REGISTRY[m].study]
+
+
+def expand(names: list[str] | None) -> list[str]:
+    """Method names with ``all`` (every registered method) and ``study`` expanded."""
+    out: list[str] = []
+    for n in names or []:
+        for m in METHODS if n == "all" else study_methods() if n == "study" else [n]:
+            if m not in out:
+                out.append(m)
+    return out
+
+
 def method_class(method: str) -> type[Estimator]:
     """The class registered under ``method``; ValueError naming the known ones otherwise."""
     try:

@@ -111,6 +111,8 @@ class SlidingMode(Estimator):
     ``taylor``, ``implicit``.
     """
 
+    study = True
+
     name = "sliding_mode"
     PARAMS = (
         Param("L", "float", 10.0, 1e-9, 1e12, unit="m/s^3", doc="bound on |y'''| (study: 10)"),

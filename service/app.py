@@ -69,6 +69,7 @@ class Service:
         self._lock = threading.Lock()
         self._pubs: dict[str, zenoh.Publisher] = {}
         self._last_metrics: dict[str, float] = {}
+        self._alive: dict[str, bool] = {}  # rig -> liveliness token present
         self._started = time.monotonic()
         self._worker: threading.Thread | None = None
         self._entities: list = []
@@ -184,6 +185,11 @@ class Service:
 
     def _handle_alive(self, item: _Item) -> None:
         rig = wire.rig_from_key(item.key)
+        # liveliness travels apart from data and may overtake it: remember it even for a
+        # rig whose first samples have not been processed yet
+        self._alive[rig] = item.alive
+        if not item.alive:
+            self.log(f"[{rig}] offline (liveliness token gone)")
         pipe = self.rigs.get(rig)
         if pipe is None:
             return
@@ -191,8 +197,6 @@ class Service:
             pipe.restart()
             self.log(f"[{rig}] back online: a new run, its stream starts afresh")
         pipe.state = "online" if item.alive else "offline"
-        if not item.alive:
-            self.log(f"[{rig}] offline (liveliness token gone)")
 
     def _pipeline(self, rig: str) -> RigPipeline | None:
         pipe = self.rigs.get(rig)
@@ -200,6 +204,7 @@ class Service:
             if len(self.rigs) >= self.config.max_rigs:
                 return None
             pipe = RigPipeline(rig, self.config)
+            pipe.state = "online" if self._alive.get(rig, True) else "offline"
             with self._lock:
                 self.rigs[rig] = pipe
             self.log(f"[{rig}] new rig")
@@ -218,6 +223,12 @@ class Service:
         if pipe is None:
             self._reject(batch.rig, "too_many_rigs", f"already serving {self.config.max_rigs} rigs")
             return
+        if pipe.state == "offline" and pipe.next_seq is not None and batch.seq < pipe.next_seq:
+            # its token went away and its seq went back: a new run of the rig whose data
+            # overtook its new liveliness token
+            pipe.restart()
+            pipe.state = "online"
+            self.log(f"[{batch.rig}] a new run (seq {batch.seq}): its stream starts afresh")
         before = Counter(pipe.rejected)
         result, warnings, rejection = pipe.accept(batch)
         new_kinds = [k for k in pipe.rejected if pipe.rejected[k] > before[k]]

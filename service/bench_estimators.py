@@ -58,7 +58,7 @@ def run(
             }
         )
     copy_rate = {r["channels"]: r["samples_per_s"] for r in rows}
-    for label, method, params in _cases(methods or list(estimators.METHODS)):
+    for label, method, params in _cases(estimators.expand(methods or ["all"])):
         estimators.differentiate(y1[:5000], H, method, **params)  # compile / warm up
         for arr, ch in ((y1, 1), (yc, channels)):
             dt = _best(

@@ -101,7 +101,12 @@ def _service_config(args: argparse.Namespace):
 def add_service_arguments(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("estimators and metrics")
     g.add_argument("--config", default=None, metavar="FILE", help="TOML service config")
-    g.add_argument("--methods", nargs="+", default=None, help="methods to run (default: all)")
+    g.add_argument(
+        "--methods",
+        nargs="+",
+        default=None,
+        help="methods to run: names, 'study' (the default) or 'all'",
+    )
     g.add_argument(
         "--param", action="append", default=[], metavar="METHOD.PARAM=VALUE",
         help="a method parameter, e.g. sliding_mode.L=20 (repeatable)",
@@ -247,7 +252,7 @@ def _tune(args: argparse.Namespace) -> int:
         target = getattr(signals[ref], key)
     start = min(args.start, t[-1] / 2)
     sel = t >= start
-    methods = args.methods or list(estimators.METHODS)
+    methods = estimators.expand(args.methods or ["all"])
     results = []
     for m in methods:
         obj = tune.Objective(b.y, h, target, args.quantity, sel, m)
@@ -275,6 +280,8 @@ def _analyze(args: argparse.Namespace) -> int:
 
     from . import analyze, study
 
+    if not args.methods and not args.config:
+        args.methods = ["all"]  # the analysis ranks every registered method by default
     cfg = _service_config(args)
     for m in cfg.methods:
         estimators_check(m, args.h)
@@ -459,7 +466,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="s, the non-causal Savitzky-Golay reference's window (0.1)",
     )
     tu.add_argument("--start", type=float, default=5.0, help="score from, s (5)")
-    tu.add_argument("--methods", nargs="+", default=None)
+    tu.add_argument("--methods", nargs="+", default=None, help="names, study, all (default)")
     tu.add_argument("--out", default="tuned.toml", help="config file to write (tuned.toml)")
     tu.set_defaults(func=_tune)
 

@@ -12,6 +12,7 @@ TOML layout::
     max_payload = 1048576      # bytes
     max_rigs = 64
 
+    (no [methods] table: the study's four at the study's settings)
     [methods.backward]         # a method with its parameters ...
     H_samples = 100
     [methods.sm_implicit]      # ... or a named variant of one
@@ -57,7 +58,7 @@ class ServiceConfig:
     def __post_init__(self) -> None:
         if not self.methods:
             object.__setattr__(
-                self, "methods", tuple(MethodConfig(m, m) for m in estimators.METHODS)
+                self, "methods", tuple(MethodConfig(m, m) for m in estimators.study_methods())
             )
         validate(self)
 
@@ -146,7 +147,12 @@ def load(path: str | Path | None = None, methods: list[str] | None = None,
         mconf.append(MethodConfig(name, table.pop("method", name), table))
     if methods:
         by_name = {m.name: m for m in mconf}
-        mconf = [by_name.get(n, MethodConfig(n, n)) for n in methods]
+        names = []
+        for n in methods:  # "all" / "study" expand to registry methods, names stay
+            for k in [n] if n in by_name else estimators.expand([n]):
+                if k not in names:
+                    names.append(k)
+        mconf = [by_name.get(n, MethodConfig(n, n)) for n in names]
     svc.update({k: v for k, v in overrides.items() if v is not None})
     cfg = ServiceConfig(methods=tuple(mconf), **svc)
     return with_params(cfg, params or []) if params else cfg

@@ -31,7 +31,7 @@ def test_demo_records_exactly_what_offline_computation_gives(tmp_path):
     tm, ym = data["/rig/rig0/position/measured"]
     np.testing.assert_array_equal(ym, y)
     np.testing.assert_allclose(tm, t, atol=1e-9)
-    for m in estimators.METHODS:
+    for m in estimators.study_methods():
         est = estimators.differentiate(y, 1e-3, m)
         tt, vv = data[f"/rig/rig0/velocity/{m}"]
         ok = np.isfinite(est.velocity)  # NaN warm-up samples are not logged
@@ -61,6 +61,6 @@ def test_demo_command_prints_the_table(tmp_path):
     assert proc.returncode == 0, proc.stderr
     text = proc.stdout
     assert "velocity error over [5, 6] s" in text and "acceleration error over [5, 6] s" in text
-    for m in estimators.METHODS:
+    for m in estimators.study_methods():
         assert text.count(f"\n{m} ") == 2
     assert f"derivscope view {out}" in text and out.stat().st_size > 10_000

@@ -53,7 +53,9 @@ def _outputs(est, y):
 
 
 def test_registry_lists_study_methods():
-    assert estimators.METHODS[:4] == STUDY
+    assert estimators.METHODS[:4] == STUDY == estimators.study_methods()
+    assert estimators.expand(["study", "kalman", "backward"]) == STUDY + ["kalman"]
+    assert estimators.expand(["all"]) == estimators.METHODS
     assert set(estimators.METHODS) >= {
         "kalman", "tracking_differentiator", "high_gain_observer", "filtering_differentiator"
     }  # fmt: skip

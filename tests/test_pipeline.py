@@ -21,7 +21,7 @@ def test_estimates_equal_offline_batch():
     bs = _batches(SimulatedRig(duration=2.0, seed=1))
     outs = [pipe.accept(b)[0] for b in bs]
     y = np.concatenate([b.y for b in bs])
-    for m in estimators.METHODS:
+    for m in estimators.study_methods():
         got = np.concatenate([o.estimates[m].velocity for o in outs])
         want = estimators.differentiate(y, 1e-3, m).velocity
         np.testing.assert_allclose(got, want, rtol=0, atol=1e-12 * np.nanmax(np.abs(want)))

@@ -15,7 +15,7 @@ import estimators
 from estimators import Estimator, Param
 from plant.sources import SimulatedRig
 from service import demo, study, tune
-from service.config import ServiceConfig
+from service.config import ServiceConfig, load
 from service.zenoh_session import make_config
 from viewer import blueprint
 
@@ -62,7 +62,8 @@ def _wait_for_client(method: str):
 
 
 def test_a_registered_method_is_published_recorded_studied_and_tuned(toy, tmp_path, port):
-    cfg = ServiceConfig()
+    assert toy not in [m.name for m in ServiceConfig().methods]  # default: the study's four
+    cfg = load(methods=["all"])
     assert toy in [m.name for m in cfg.methods]
     got: list[dict] = []
     lock = threading.Lock()

@@ -39,7 +39,7 @@ def test_metrics_csv_has_the_exact_columns_and_one_row_per_combination(short_stu
     cols, rows = _rows(short_study / "metrics.csv")
     assert cols == ["h", "f_eq", "method", "quantity", "reference", "mse", "std"]
     keys = {(r["h"], r["f_eq"], r["method"], r["quantity"], r["reference"]) for r in rows}
-    assert len(rows) == len(keys) == 2 * 2 * len(estimators.METHODS) * 2 * 2
+    assert len(rows) == len(keys) == 2 * 2 * len(estimators.study_methods()) * 2 * 2
     assert {r["quantity"] for r in rows} == {"velocity", "acceleration"}
     assert {r["reference"] for r in rows} == {"analytic", "truth"}
     assert {float(r["h"]) for r in rows} == {1e-3, 5e-3}
@@ -63,7 +63,7 @@ def test_a_csv_row_equals_mse_and_std_recomputed_from_the_traces(short_study):
 def test_sensitivity_is_the_relative_change(short_study):
     _, rows = _rows(short_study / "metrics.csv")
     _, sens = _rows(short_study / "sensitivity.csv")
-    assert len(sens) == 2 * len(estimators.METHODS) * 2 * 2
+    assert len(sens) == 2 * len(estimators.study_methods()) * 2 * 2
     idx = {(float(r["h"]), r["f_eq"], r["method"], r["quantity"], r["reference"]): r
            for r in rows}  # fmt: skip
     for s in sens:
@@ -141,7 +141,7 @@ def test_tune_command_writes_a_config_serve_accepts(tmp_path):
     )  # fmt: skip
     assert proc.returncode == 0, proc.stderr
     cfg = load(out)
-    assert [m.name for m in cfg.methods] == list(estimators.METHODS)
+    assert [m.name for m in cfg.methods] == list(estimators.METHODS)  # tune: all, by default
     for m in estimators.METHODS:
         assert m in proc.stdout
 

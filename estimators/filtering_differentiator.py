@@ -22,6 +22,7 @@ import numba
 import numpy as np
 
 from .base import Estimator
+from .compiled import write3, write_nan
 from .params import Param
 
 RECURSIVE_GAINS = (1.1, 1.5, 2.0, 3.0, 5.0, 8.0)
@@ -49,9 +50,7 @@ def _run(y, s, fresh, h, nf, gain, expo, taylor, out):  # pragma: no cover - com
         for t in range(n):
             f = y[t, ch]
             if not math.isfinite(f):
-                out[0, t, ch] = np.nan
-                out[1, t, ch] = np.nan
-                out[2, t, ch] = np.nan
+                write_nan(out, t, ch)
                 fresh[ch] = True
                 continue
             if fresh[ch]:
@@ -59,9 +58,7 @@ def _run(y, s, fresh, h, nf, gain, expo, taylor, out):  # pragma: no cover - com
                     s[ch, j] = 0.0
                 s[ch, nf] = f
                 fresh[ch] = False
-            out[0, t, ch] = s[ch, nf]
-            out[1, t, ch] = s[ch, nf + 1]
-            out[2, t, ch] = s[ch, nf + 2]
+            write3(out, t, ch, s[ch, nf], s[ch, nf + 1], s[ch, nf + 2])
             sigma = s[ch, 0] - f if nf == 0 else s[ch, 0]
             a = abs(sigma)
             sg = 1.0 if sigma > 0 else (-1.0 if sigma < 0 else 0.0)

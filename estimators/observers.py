@@ -22,6 +22,7 @@ import numba
 import numpy as np
 
 from .base import Estimator
+from .compiled import write3, write_nan
 from .params import Param
 
 
@@ -80,9 +81,7 @@ def _constant_gain(y, x, fresh, h, k0, k1, k2, out):  # pragma: no cover - compi
         for t in range(n):
             yt = y[t, ch]
             if not math.isfinite(yt):
-                out[0, t, ch] = np.nan
-                out[1, t, ch] = np.nan
-                out[2, t, ch] = np.nan
+                write_nan(out, t, ch)
                 f = True
                 continue
             if f:
@@ -95,9 +94,7 @@ def _constant_gain(y, x, fresh, h, k0, k1, k2, out):  # pragma: no cover - compi
                 p = pm + k0 * e
                 v = vm + k1 * e
                 a = a + k2 * e
-            out[0, t, ch] = p
-            out[1, t, ch] = v
-            out[2, t, ch] = a
+            write3(out, t, ch, p, v, a)
         x[ch, 0], x[ch, 1], x[ch, 2] = p, v, a
         fresh[ch] = f
 
@@ -116,9 +113,7 @@ def _kalman(y, x, P, fresh, h, Q, r, p0, out):  # pragma: no cover - compiled
         for t in range(n):
             yt = y[t, ch]
             if not math.isfinite(yt):
-                out[0, t, ch] = np.nan
-                out[1, t, ch] = np.nan
-                out[2, t, ch] = np.nan
+                write_nan(out, t, ch)
                 f = True
                 continue
             if f:
@@ -148,9 +143,7 @@ def _kalman(y, x, P, fresh, h, Q, r, p0, out):  # pragma: no cover - compiled
                 x0, x1, x2 = m0 + k0 * e, m1 + k1 * e, x2 + k2 * e
                 p00, p01, p02 = m00 - k0 * m00, m01 - k0 * m01, m02 - k0 * m02
                 p11, p12, p22 = m11 - k1 * m01, m12 - k1 * m02, m22 - k2 * m02
-            out[0, t, ch] = x0
-            out[1, t, ch] = x1
-            out[2, t, ch] = x2
+            write3(out, t, ch, x0, x1, x2)
         x[ch, 0], x[ch, 1], x[ch, 2] = x0, x1, x2
         P[ch, 0], P[ch, 1], P[ch, 2], P[ch, 3], P[ch, 4], P[ch, 5] = p00, p01, p02, p11, p12, p22
         fresh[ch] = f

@@ -31,6 +31,7 @@ import numba
 import numpy as np
 
 from .base import Estimator
+from .compiled import write3, write_nan
 from .params import Param
 
 DISCRETIZATIONS = ("explicit_euler", "taylor", "implicit")
@@ -46,23 +47,17 @@ def _run(y, z, need_init, h, a0, a1, a2, mode, out):  # pragma: no cover - compi
         for t in range(n):
             f = y[t, ch]
             if not math.isfinite(f):
-                out[0, t, ch] = np.nan
-                out[1, t, ch] = np.nan
-                out[2, t, ch] = np.nan
+                write_nan(out, t, ch)
                 fresh = True
                 continue
             if fresh:
                 z0, z1, z2 = f, 0.0, 0.0
                 fresh = False
-                out[0, t, ch] = z0
-                out[1, t, ch] = z1
-                out[2, t, ch] = z2
+                write3(out, t, ch, z0, z1, z2)
                 if mode == 2:
                     continue
             elif mode != 2:  # explicit schemes: the prior estimate of time t
-                out[0, t, ch] = z0
-                out[1, t, ch] = z1
-                out[2, t, ch] = z2
+                write3(out, t, ch, z0, z1, z2)
             if mode == 2:
                 # implicit Euler: e' = w - s (h a2 |e'|^(2/3) + h^2 a1 |e'|^(1/3) + h^3 a0)
                 w = z0 + h * z1 + h2 * z2 - f
@@ -84,9 +79,7 @@ def _run(y, z, need_init, h, a0, a1, a2, mode, out):  # pragma: no cover - compi
                 z2 = z2 - h * a0 * s
                 z1 = z1 - h * a1 * x * s + h * z2
                 z0 = z0 - h * a2 * x * x * s + h * z1
-                out[0, t, ch] = z0
-                out[1, t, ch] = z1
-                out[2, t, ch] = z2
+                write3(out, t, ch, z0, z1, z2)
             else:
                 e = z0 - f
                 phi = abs(e) ** (1.0 / 3.0)

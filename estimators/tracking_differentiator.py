@@ -19,6 +19,7 @@ import numba
 import numpy as np
 
 from .base import Estimator
+from .compiled import write3, write_nan
 from .params import Param
 
 
@@ -50,18 +51,14 @@ def _run(y, x, fresh, h, r, h0, out):  # pragma: no cover - compiled
         for t in range(n):
             yt = y[t, ch]
             if not math.isfinite(yt):
-                out[0, t, ch] = np.nan
-                out[1, t, ch] = np.nan
-                out[2, t, ch] = np.nan
+                write_nan(out, t, ch)
                 f = True
                 continue
             if f:
                 x1, x2 = yt, 0.0
                 f = False
             u = fhan(x1 - yt, x2, r, h0)
-            out[0, t, ch] = x1
-            out[1, t, ch] = x2
-            out[2, t, ch] = u
+            write3(out, t, ch, x1, x2, u)
             x1 = x1 + h * x2
             x2 = x2 + h * u
         x[ch, 0], x[ch, 1] = x1, x2

@@ -42,6 +42,13 @@ def rig_names(count: int) -> list[str]:
     return [f"rig{i}" for i in range(count)]
 
 
+def _sample_many(src) -> None:
+    """Sensors (rig ``i`` seeded ``seed + i``), rig ids and length of a multi-rig source."""
+    src.sensors = [Sensor(src.sensor, src.seed + i) for i in range(src.rigs)]
+    src.rig_ids = rig_names(src.rigs)
+    src.total = None if src.duration is None else round(src.duration / src.h)
+
+
 def _remaining(total: int | None, index: int, n: int) -> int:
     return n if total is None else max(0, min(n, total - index))
 
@@ -62,9 +69,7 @@ class SimulatedRig(Source):
 
     def __post_init__(self) -> None:
         self.sim = PlantSimulation(self.h, self.f, self.A, self.rigs, self.rig, self.controller)
-        self.sensors = [Sensor(self.sensor, self.seed + i) for i in range(self.rigs)]
-        self.rig_ids = rig_names(self.rigs)
-        self.total = None if self.duration is None else round(self.duration / self.h)
+        _sample_many(self)
 
     def read(self, n: int) -> list[PositionBatch]:
         first = self.sim.index
@@ -101,9 +106,7 @@ class ReferenceSource(Source):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
-        self.sensors = [Sensor(self.sensor, self.seed + i) for i in range(self.rigs)]
-        self.rig_ids = rig_names(self.rigs)
-        self.total = None if self.duration is None else round(self.duration / self.h)
+        _sample_many(self)
         self.index = 0
 
     def read(self, n: int) -> list[PositionBatch]:

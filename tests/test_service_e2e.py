@@ -154,3 +154,47 @@ def _status_ok(client: Client) -> bool:
         return client.status(timeout=1.0)["schema"] == wire.STATUS_SCHEMA
     except AssertionError:
         return False
+
+
+def _listening_addresses(port: int) -> list[str]:
+    """IPv4/IPv6 addresses with a TCP socket listening on ``port`` (from /proc/net)."""
+    out = []
+    for path, v6 in (("/proc/net/tcp", False), ("/proc/net/tcp6", True)):
+        try:
+            lines = open(path).read().splitlines()[1:]
+        except OSError:
+            continue
+        for ln in lines:
+            local, state = ln.split()[1], ln.split()[3]
+            addr, p = local.split(":")
+            if state != "0A" or int(p, 16) != port:
+                continue
+            if v6:
+                out.append("::" if set(addr) == {"0"} else addr)
+            else:
+                out.append(".".join(str(int(addr[i : i + 2], 16)) for i in (6, 4, 2, 0)))
+    return out
+
+
+def test_serve_hosts_a_grpc_server_on_loopback_only(tmp_path, port):
+    import socket
+
+    from .conftest import free_port
+
+    grpc = free_port()
+    cmd = derivscope_cmd("serve", "--serve", str(grpc), "--listen", f"tcp/127.0.0.1:{port}",
+                         "--status-interval", "0")  # fmt: skip
+    with running(cmd) as svc:
+        deadline = time.monotonic() + 30
+        ok = False
+        while time.monotonic() < deadline and not ok:
+            with socket.socket() as s:
+                ok = s.connect_ex(("127.0.0.1", grpc)) == 0
+            time.sleep(0.1)
+        assert ok, "the gRPC server did not come up"
+        listening = _listening_addresses(grpc)
+        assert listening and all(a == "127.0.0.1" for a in listening), listening
+        svc.send_signal(signal.SIGTERM)
+        _, err = svc.communicate(timeout=30)
+        assert svc.returncode == 0, err
+        assert f"127.0.0.1:{grpc}" in err

@@ -123,3 +123,25 @@ def test_web_viewer_draws_the_dashboard_in_headless_chromium(tmp_path, two_rig_r
     assert browser.plots_drawn(shot.read_bytes(), colour)
     if os.environ.get("DERIVSCOPE_README_SHOT"):
         shutil.copy(shot, os.environ["DERIVSCOPE_README_SHOT"])
+
+
+def test_view_web_command_serves_on_loopback_and_stops_its_group(two_rig_recording):
+    import signal
+    import urllib.request
+
+    from .procs import running
+
+    with running(derivscope_cmd("view", "--web", str(two_rig_recording))) as proc:
+        line = proc.stdout.readline()
+        assert line.startswith("web viewer: open http://127.0.0.1:"), line
+        url = line.split("open ", 1)[1].split(" in a browser")[0]
+        with urllib.request.urlopen(url.split("?")[0], timeout=30) as resp:
+            assert resp.status == 200 and b"<html" in resp.read(2000).lower()
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(timeout=30)
+        assert proc.returncode == 0
+    port = int(url.split(":")[2].split("/")[0])
+    import socket
+
+    with socket.socket() as s:  # the viewer's whole process group is gone: port free
+        s.bind(("127.0.0.1", port))

@@ -8,11 +8,13 @@ Solving that triangular system pointwise gives FIR kernels over the last ``T/h``
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from math import comb, factorial
 
 import numpy as np
 from numpy.polynomial import Legendre, Polynomial
+from scipy import special
 
 from . import jacobi
 from .base import Estimator
@@ -104,6 +106,30 @@ def moment_exact_kernels(N: int, n_taps: int, h: float, point: JacobiPoint | Non
     return out
 
 
+def unit_cutoff(point: JacobiPoint, n: int = 1) -> float:
+    """Cutoff (Hz) of the continuous derivative-``n`` estimator with ``T = 1 s``: the
+    lowest frequency where ``|G(f) / (j 2 pi f)^n|`` falls below -3 dB. Kernels scale as
+    ``K_T(tau) = K_1(tau / T) / T^(n+1)``, so the cutoff for a window ``T`` is this / T."""
+    x, wq = special.roots_jacobi(400, point.alpha, point.beta)
+    Q = jacobi.kernel_polynomial(n, point.alpha, point.beta, point.N, point.theta)
+    tau = (1 - x) / 2
+    base = wq * 2.0 * (-2.0) ** n * Q(x) / 2.0  # (2/T)(-2/T)^n Q(x) dtau, T = 1
+
+    def gain(f: float) -> float:
+        w = 2 * np.pi * f
+        return abs(np.sum(base * np.exp(-1j * w * tau))) / w**n
+
+    lo, hi = 1e-3, 1e-3
+    while gain(hi) >= 2**-0.5:
+        lo, hi = hi, hi * 1.25
+        if hi > 1e4:
+            return math.nan
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if gain(mid) >= 2**-0.5 else (lo, mid)
+    return 0.5 * (lo + hi)
+
+
 class Algebraic(Estimator):
     """Algebraic differentiator of the Jacobi family: weights ``alpha, beta``, truncation
     order ``N``, window ``T``, delay parameter ``theta`` (1 = delay-free). The defaults
@@ -126,7 +152,37 @@ class Algebraic(Estimator):
         Param("alpha", "float", 0.0, -0.99, 50.0, doc="Jacobi weight exponent at the newest end"),
         Param("beta", "float", 0.0, -0.99, 50.0, doc="Jacobi weight exponent at the oldest end"),
         Param("theta", "float", 1.0, -1.0, 1.0, doc="delay parameter: 1 = delay-free"),
+        Param(
+            "cutoff",
+            "float",
+            0.0,
+            0.0,
+            1e6,
+            unit="Hz",
+            tunable=False,
+            doc="instead of T: the velocity's -3 dB frequency (0: use T)",
+        ),  # fmt: skip
     )
+
+    def __init__(self, h: float, **params) -> None:
+        fc = params.get("cutoff") or 0.0
+        if fc:
+            if "T" in params or "T_samples" in params:
+                raise ValueError("give the window T (or T_samples) or cutoff, not both")
+            try:
+                fc = float(fc)
+            except (TypeError, ValueError):
+                raise ValueError(f"cutoff must be a number of Hz > 0, got {fc!r}") from None
+            if not (np.isfinite(fc) and fc > 0):
+                raise ValueError(f"cutoff must be a finite number of Hz > 0, got {fc!r}")
+            d = {p.name: p.default for p in self.PARAMS}
+            point = JacobiPoint(float(params.get("alpha", d["alpha"])),
+                                float(params.get("beta", d["beta"])),
+                                int(params.get("N", d["N"])),
+                                float(params.get("theta", d["theta"])))  # fmt: skip
+            T = unit_cutoff(point) / fc
+            params = {**params, "T_samples": max(3, round(T / float(h)))}
+        super().__init__(h, **params)
 
     def _setup(self) -> None:
         p = self.params

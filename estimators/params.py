@@ -31,6 +31,7 @@ class Param:
     unit: str = ""
     doc: str = ""
     length: int | None = None  # for "floats"
+    tunable: bool = True  # False: an alternative spelling of another parameter (not searched)
 
     def range_text(self, h: float | None = None) -> str:
         if self.kind == "window":

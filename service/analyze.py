@@ -8,7 +8,7 @@ fundamental (least squares on sin/cos) of the steady-state response to
 response to ``A sin + white noise`` minus the noise-free response.
 
 Figures are relative to the ideal differentiator: ``G / (jw)^n`` for derivative ``n``;
-cutoff = the lowest frequency where ``|G / (jw)^n|`` leaves [-3 dB, +3 dB]; group delay
+cutoff = the lowest frequency where ``|G / (jw)^n|`` falls below -3 dB; group delay
 = ``-d arg(G / (jw)^n) / dw`` (s); noise gain = output STD per unit STD of white input
 noise (1/s for velocity, 1/s^2 for acceleration).
 """
@@ -40,10 +40,21 @@ class Response:
     measured: bool  # True: by simulation (nonlinear method)
 
     def cutoff(self) -> float:
-        """Lowest frequency (Hz) where the relative gain leaves [-3, +3] dB (nan if none)."""
+        """Lowest frequency (Hz) where the relative gain falls below -3 dB (nan if none),
+        interpolated in log frequency."""
         db = 20 * np.log10(np.maximum(np.abs(self.G), 1e-300))
-        out = np.flatnonzero(np.abs(db) > 3.0)
-        return float(self.freqs[out[0]]) if out.size else math.nan
+        out = np.flatnonzero(db < -3.0)
+        if not out.size:
+            return math.nan
+        i = out[0]
+        if i == 0:
+            return float(self.freqs[0])
+        lf = np.log(self.freqs[i - 1 : i + 1])
+        return float(np.exp(np.interp(-3.0, [db[i], db[i - 1]], [lf[1], lf[0]])))
+
+    def peak_db(self) -> float:
+        """Largest relative gain (dB): the overshoot above the ideal differentiator."""
+        return float(20 * np.log10(np.abs(self.G).max()))
 
     def group_delay(self, f: float) -> float:
         """``-d arg(G_rel)/dw`` at ``f`` Hz (s), from the unwrapped phase."""

@@ -300,6 +300,7 @@ def _analyze(args: argparse.Namespace) -> int:
         row = {"method": name, "linear": not r["velocity"].measured}
         for q in analyze.QUANTITIES:
             row[f"{q}_cutoff_hz"] = r[q].cutoff()
+            row[f"{q}_peak_db"] = r[q].peak_db()
             row[f"{q}_group_delay_s"] = r[q].group_delay(args.f)
             row[f"{q}_noise_gain"] = r[q].noise_gain
             for ref in ("truth", "analytic"):

@@ -45,6 +45,8 @@ def search_bounds(method: str, h: float, n: int, start_index: int) -> list[Bound
     three-point acceleration) has filled before scoring starts."""
     out = []
     for p in estimators.param_specs(method):
+        if not p.tunable:
+            continue
         if p.kind == "window":
             hi = min(p.high, MAX_WINDOW, max(p.low, start_index // 4), max(p.low, n // 4))
             out.append(Bounds(p.name + "_samples", "window", p.low, hi))
@@ -65,6 +67,8 @@ def defaults(method: str) -> dict[str, Any]:
     """The method's own (study) settings, as the tuner spells them."""
     out = {}
     for p in estimators.param_specs(method):
+        if not p.tunable:
+            continue
         if p.kind == "window":
             out[p.name + "_samples"] = int(p.default)
         elif p.kind != "floats":

@@ -28,8 +28,8 @@ def test_backward_difference_response_is_the_closed_form():
     assert r["acceleration"].noise_gain == pytest.approx(np.sqrt(6) / H**2, rel=1e-12)
     assert r["velocity"].group_delay(0.5) == pytest.approx(H / 2, rel=1e-4)
     assert r["acceleration"].group_delay(0.5) == pytest.approx(H, rel=1e-4)
-    # the first -3 dB point of sinc(w H / 2): w H / 2 = 1.39156
-    assert r["velocity"].cutoff() == pytest.approx(2 * 1.39156 / H / (2 * np.pi), rel=0.15)
+    # the -3 dB point of |sinc(w H / 2)|: w H / 2 = 1.39156
+    assert r["velocity"].cutoff() == pytest.approx(2 * 1.39156 / H / (2 * np.pi), rel=0.02)
 
 
 def test_noise_gain_of_linear_methods_matches_a_noise_run():

@@ -100,3 +100,20 @@ def test_jacobi_parameters_are_validated():
     for bad, match in [({"alpha": -1.0}, "alpha"), ({"theta": 1.5}, "theta"), ({"N": 1}, "N")]:
         with pytest.raises(ValueError, match=match):
             estimators.create("algebraic", H_S, **bad)
+
+
+def test_window_from_a_cutoff_frequency():
+    from service import analyze, tune
+    from service.config import MethodConfig
+
+    est = estimators.create("algebraic", H_S, cutoff=2.0, alpha=1.0, beta=1.0)
+    assert est.params["cutoff"] == 2.0 and est.params["T_samples"] > 100
+    f = np.geomspace(0.2, 20, 300)
+    r = analyze.response(MethodConfig("a", "algebraic", {"cutoff": 2.0, "alpha": 1.0,
+                                                        "beta": 1.0}), H_S, f)  # fmt: skip
+    assert r["velocity"].cutoff() == pytest.approx(2.0, rel=0.02)
+    with pytest.raises(ValueError, match="not both"):
+        estimators.create("algebraic", H_S, cutoff=2.0, T=0.2)
+    with pytest.raises(ValueError, match="cutoff"):
+        estimators.create("algebraic", H_S, cutoff=-1.0)
+    assert "cutoff" not in [b.name for b in tune.search_bounds("algebraic", H_S, 10**5, 5000)]

@@ -11,7 +11,9 @@ signal, written on the error states so the integral is never formed::
 recursive ``l = (1.1, 1.5, 2, 3, 5, 8)`` turned non-recursive by the substitution of the
 method notes, ``lambda_m = l_m``, ``lambda_j = l_j lambda_(j+1)^(j/(j+1))`` (for ``m = 2``:
 ``1.1, 2.12, 2``, the study's). ``discretization`` as for ``sliding_mode``:
-``explicit_euler`` or ``taylor`` (Livne-Levant Taylor terms on the whole chain).
+``explicit_euler``, ``taylor`` (Livne-Levant Taylor terms on the whole chain) or
+``implicit`` (implicit Euler with the set-valued sign, no discretisation chattering; it
+outputs the state after consuming each sample, the explicit ones the prediction).
 """
 
 from __future__ import annotations
@@ -78,6 +80,65 @@ def _run(y, s, fresh, h, nf, gain, expo, taylor, out):  # pragma: no cover - com
                 s[ch, j] += inc
 
 
+@numba.njit(cache=True, nogil=True)
+def _run_implicit(y, s, fresh, h, nf, gain, out):  # pragma: no cover - compiled
+    """Implicit Euler with the set-valued sign: ``s[k+1] = s[k] + h F(s[k+1], f[k+1])``.
+
+    Back-substitution down the chain gives ``sigma' = w - S sum_j h^(j+1) g_j x^(m-j)``
+    with ``w = sum_j h^j s_j - h^n_f f``, ``x = |sigma'|^(1/(m+1))``, ``S = sign(sigma')``:
+    one scalar polynomial in ``x`` per step (Newton, monotone from above)."""
+    n, c = y.shape
+    m = s.shape[1] - 1
+    hp = np.ones(m + 2)
+    for j in range(1, m + 2):
+        hp[j] = hp[j - 1] * h
+    for ch in range(c):
+        for t in range(n):
+            f = y[t, ch]
+            if not math.isfinite(f):
+                write_nan(out, t, ch)
+                fresh[ch] = True
+                continue
+            if fresh[ch]:
+                for j in range(m + 1):
+                    s[ch, j] = 0.0
+                s[ch, nf] = f
+                fresh[ch] = False
+                write3(out, t, ch, s[ch, nf], s[ch, nf + 1], s[ch, nf + 2])
+                continue
+            w = -hp[nf] * f
+            for j in range(m + 1):
+                w += hp[j] * s[ch, j]
+            cm = hp[m + 1] * gain[m]
+            if abs(w) <= cm:
+                x = 0.0
+                sg = w / cm
+            else:
+                r = abs(w) / hp[m + 1]  # xi^(m+1) + sum_j g_j xi^(m-j) = r, x = h xi
+                xi = r ** (1.0 / (m + 1))
+                for _ in range(100):
+                    p = xi ** (m + 1) - r
+                    dp = (m + 1) * xi**m
+                    for j in range(m + 1):
+                        p += gain[j] * xi ** (m - j)
+                        if j < m:
+                            dp += gain[j] * (m - j) * xi ** (m - j - 1)
+                    step = p / dp
+                    xi -= step
+                    if step <= 1e-15 * xi:
+                        break
+                x = h * xi
+                sg = 1.0 if w > 0 else -1.0
+            nxt = 0.0
+            for j in range(m, -1, -1):
+                v = s[ch, j] + h * (-gain[j] * x ** (m - j) * sg + nxt)
+                if j == nf - 1:
+                    v -= h * f
+                s[ch, j] = v
+                nxt = v
+            write3(out, t, ch, s[ch, nf], s[ch, nf + 1], s[ch, nf + 2])
+
+
 class FilteringDifferentiator(Estimator):
     """Levant-Livne filtering differentiator, differentiation order 2, filtering order
     ``n_f`` (0 = Levant's differentiator), Lipschitz constant ``L`` (m/s^3)."""
@@ -90,7 +151,7 @@ class FilteringDifferentiator(Estimator):
             "discretization",
             "choice",
             "explicit_euler",
-            choices=("explicit_euler", "taylor"),
+            choices=("explicit_euler", "taylor", "implicit"),
             doc="discrete-time realisation",
         ),  # fmt: skip
     )
@@ -112,6 +173,10 @@ class FilteringDifferentiator(Estimator):
 
     def _step(self, y: np.ndarray):
         out = np.empty((3,) + y.shape)
-        taylor = self.params["discretization"] == "taylor"
-        _run(y, self._s, self._fresh, self.h, self._nf, self._gain, self._expo, taylor, out)
+        d = self.params["discretization"]
+        if d == "implicit":
+            _run_implicit(y, self._s, self._fresh, self.h, self._nf, self._gain, out)
+        else:
+            _run(y, self._s, self._fresh, self.h, self._nf, self._gain, self._expo,
+                 d == "taylor", out)  # fmt: skip
         return out[0], out[1], out[2]

@@ -31,6 +31,7 @@ ALL_VARIANTS = [
     ("tracking_differentiator", {}),
     ("filtering_differentiator", {}),
     ("filtering_differentiator", {"n_f": 2, "discretization": "taylor"}),
+    ("filtering_differentiator", {"n_f": 1, "discretization": "implicit"}),
 ]
 BIT_EXACT = {
     "backward", "three_point", "sliding_mode", "kalman", "high_gain_observer",
@@ -306,13 +307,33 @@ def test_high_gain_observer_poles_are_binomial():
     np.testing.assert_allclose(np.poly(A), np.poly([np.exp(-w0 * h)] * 3), atol=1e-12)
 
 
-def test_filtering_differentiator_of_order_zero_is_levants():
+@pytest.mark.parametrize("d", ["explicit_euler", "taylor", "implicit"])
+def test_filtering_differentiator_of_order_zero_is_levants(d):
     y = _signal(5000)
-    fd = estimators.differentiate(y, H_S, "filtering_differentiator", n_f=0)
-    sm = estimators.differentiate(y, H_S, "sliding_mode")
+    fd = estimators.differentiate(y, H_S, "filtering_differentiator", n_f=0, discretization=d)
+    sm = estimators.differentiate(y, H_S, "sliding_mode", discretization=d)
+    # the implicit schemes solve their scalar equation differently (Horner cubic vs the
+    # general polynomial): equal to rounding, which the sliding phase scales by 1/(L h^3)
+    tol = 1e-10 if d == "implicit" else 1e-12
     for q in ("position", "velocity", "acceleration"):
         a, b = getattr(fd, q), getattr(sm, q)
-        np.testing.assert_allclose(a, b, rtol=0, atol=1e-12 * np.abs(b).max())
+        np.testing.assert_allclose(a, b, rtol=0, atol=tol * np.abs(b).max())
+
+
+def test_implicit_filtering_differentiator_does_not_chatter():
+    A, w = 0.04, 2 * np.pi * 0.5
+    t = np.arange(20000) * H_S
+    y = A * np.sin(w * t)
+    s = t >= 5
+    acc = -A * w * w * np.sin(w * t[s])
+    tv = {}
+    for d in ("explicit_euler", "implicit"):
+        out = estimators.differentiate(y, H_S, "filtering_differentiator", n_f=1,
+                                       discretization=d)  # fmt: skip
+        e = out.acceleration[s] - acc
+        assert np.max(np.abs(e)) < 0.05
+        tv[d] = np.sum(np.abs(np.diff(e)))
+    assert tv["implicit"] < 0.01 * tv["explicit_euler"]
 
 
 @pytest.mark.parametrize(
@@ -346,7 +367,7 @@ def test_fhan_reaches_a_constant_and_stays():
      ("tracking_differentiator", {"r": 0.0}, "r out of range"),
      ("tracking_differentiator", {"h0_samples": 0}, "h0_samples"),
      ("filtering_differentiator", {"n_f": 4}, "n_f out of range"),
-     ("filtering_differentiator", {"discretization": "implicit"}, "discretization")],
+     ("filtering_differentiator", {"discretization": "rk4"}, "discretization")],
 )  # fmt: skip
 def test_new_methods_validate_parameters(method, params, match):
     with pytest.raises(ValueError, match=match):

@@ -127,7 +127,9 @@ def _serve(args: argparse.Namespace) -> int:
     rec, _ = open_recording(args.rrd, args.viewer, args.serve is not None,
                             serve_port=args.serve or 9876, bind=args.bind)  # fmt: skip
     recorder = Recorder(rec, [m.name for m in cfg.methods], cfg.log_interval)
-    attach_blueprint(recorder)
+    live = args.viewer is not None or args.serve is not None
+    # live viewers scroll over the last --live-window s; a file alone opens on its range
+    attach_blueprint(recorder, live_window=args.live_window if live else None)
     session = zenoh_session.open_session(zenoh_session.config_from_args(args))
     interval = args.status_interval
     if interval is None:
@@ -387,6 +389,9 @@ def build_parser() -> argparse.ArgumentParser:
         help="host a gRPC server viewers can join late (default port 9876)",
     )
     g.add_argument("--bind", default="127.0.0.1", help="address --serve binds (127.0.0.1)")
+    g.add_argument(
+        "--live-window", type=float, default=10.0, help="s of sample time a live viewer shows (10)"
+    )
     s.add_argument("--name", default=None, help="service name in the status key")
     s.add_argument("--max-rigs", type=int, default=None, help="cap on rigs served (64)")
     s.add_argument("--max-payload", type=int, default=None, help="cap on a message, bytes")

@@ -145,3 +145,27 @@ def test_view_web_command_serves_on_loopback_and_stops_its_group(two_rig_recordi
 
     with socket.socket() as s:  # the viewer's whole process group is gone: port free
         s.bind(("127.0.0.1", port))
+
+
+def _blueprint_components(path: Path) -> set[str]:
+    r = rc.RrdReader(str(path))
+    names: set[str] = set()
+    for bp in r.blueprints():
+        for ch in r.store(store=bp).stream().to_chunks():
+            names |= set(ch.to_record_batch().schema.names)
+    return names
+
+
+@pytest.mark.parametrize("live", [True, False])
+def test_the_service_sends_a_scrolling_blueprint_only_to_live_sinks(tmp_path, live):
+    from service.recorder import Recorder, open_recording
+
+    path = tmp_path / "bp.rrd"
+    rec, _ = open_recording(rrd=path, say=lambda m: None)
+    recorder = Recorder(rec, ["backward"])
+    blueprint.attach_blueprint(recorder, live_window=10.0 if live else None)
+    recorder.add_rig("rig7")  # a new rig: the blueprint is sent again, with its tab
+    recorder.close()
+    names = _blueprint_components(path)
+    assert "ViewBlueprint:space_origin" in names
+    assert any("VisibleTimeRange" in n for n in names) == live

@@ -7,6 +7,7 @@ Rerun and the per-rig state see one writer.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import queue
 import sys
@@ -18,6 +19,8 @@ from dataclasses import dataclass
 
 import numpy as np
 import zenoh
+
+import estimators
 
 from . import wire
 from .config import ServiceConfig
@@ -106,6 +109,7 @@ class Service:
             self.log(f"status query failed: {exc}")
 
     def start(self) -> Service:
+        self._warm_up()
         s = self.session
         self._entities = [
             s.declare_subscriber(wire.POSITION_KEYS, self._on_sample),
@@ -115,6 +119,13 @@ class Service:
         self._worker = threading.Thread(target=self._run, name="derivscope-worker", daemon=True)
         self._worker.start()
         return self
+
+    def _warm_up(self) -> None:
+        """Run every estimator once on dummy data, so compiled code is loaded before the
+        first sample arrives (else the first messages wait for it: ~0.1 s)."""
+        for m in self.config.methods:
+            with contextlib.suppress(ValueError):
+                estimators.create(m.method, 1e-3, **m.params).update(np.zeros(16))
 
     def stop(self, timeout: float = 30.0) -> None:
         """Stop taking input, process what is queued, close the recording."""

@@ -97,6 +97,7 @@ class Recorder:
         self._buf: dict[str, list[tuple[np.ndarray, np.ndarray]]] = defaultdict(list)
         self._last_flush: dict[str, float] = {}
         self._rigs: list[str] = []
+        self._announced: set[str] = set()
         self.on_new_rig: Callable[[list[str]], None] | None = None
 
     # -- styles -----------------------------------------------------------
@@ -122,8 +123,6 @@ class Recorder:
                 for s in ent.STATS:
                     self._series(ent.metric(rig, s, q, m), c, m, style.EST_WIDTH)
         self._last_flush[rig] = -np.inf
-        self.rec.reset_time()
-        self.rec.log(ent.log(rig), rr.TextLog(f"rig {rig} online", level="INFO"))
         if self.on_new_rig is not None:
             self.on_new_rig(list(self._rigs))
 
@@ -140,6 +139,11 @@ class Recorder:
         b = res.batch
         rig, t = b.rig, b.t
         self.add_rig(rig)
+        if rig not in self._announced:  # on the sample timeline, so the log view shows it
+            self._announced.add(rig)
+            self.rec.set_time(ent.TIMELINE, duration=float(t[0]))
+            self.rec.log(ent.log(rig), rr.TextLog(
+                f"rig {rig}: first sample seq {b.seq}, h = {b.h:g} s", level="INFO"))  # fmt: skip
         self._push(ent.position(rig, "measured"), t, b.y)
         for which, sig in (("reference", b.reference), ("truth", b.truth)):
             if sig is not None:

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import atexit
 import os
+import shutil
 import socket
 import subprocess
 import sys
@@ -14,6 +16,7 @@ import pytest
 # Keep Rerun's analytics off and its config out of the real HOME for every test process.
 _HOME = tempfile.mkdtemp(prefix="derivscope-test-home-")
 os.environ["HOME"] = _HOME
+atexit.register(shutil.rmtree, _HOME, ignore_errors=True)
 os.environ.setdefault("RERUN_ANALYTICS", "false")
 
 

@@ -136,8 +136,8 @@ def _serve(args: argparse.Namespace) -> int:
         interval = 5.0 if sys.stderr.isatty() else 30.0
     service = Service(cfg, session, recorder, status_interval=interval).start()
     print(
-        f"derivscope serve: {', '.join(service.method_names)} on "
-        f"{' '.join(args.listen or [])} {' '.join(args.connect or [])}; status on "
+        f"derivscope serve: {', '.join(service.method_names)}; Zenoh "
+        f"{zenoh_session.endpoints_text(args)}; status on "
         f"derivscope/service/{cfg.name}/status. Ctrl-C to stop.",
         file=sys.stderr,
     )

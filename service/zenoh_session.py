@@ -45,21 +45,37 @@ def make_config(
 
 
 def add_arguments(p: argparse.ArgumentParser, listen: list[str], connect: list[str]) -> None:
-    """The Zenoh options every command shares, with this command's defaults."""
+    """The Zenoh options every command shares, with this command's defaults (which a
+    ``--zenoh-config`` file replaces; explicit ``--listen``/``--connect`` override it)."""
     g = p.add_argument_group("zenoh")
     g.add_argument(
-        "--listen", nargs="*", default=listen, metavar="ENDPOINT",
+        "--listen", nargs="*", default=None, metavar="ENDPOINT",
         help=f"endpoints to listen on (default: {' '.join(listen) or 'tcp/127.0.0.1:0'})",
     )  # fmt: skip
     g.add_argument(
-        "--connect", nargs="*", default=connect, metavar="ENDPOINT",
+        "--connect", nargs="*", default=None, metavar="ENDPOINT",
         help=f"endpoints to connect to (default: {' '.join(connect) or 'none'})",
     )  # fmt: skip
     g.add_argument("--zenoh-config", default=None, metavar="FILE", help="a Zenoh JSON5 config")
+    p.set_defaults(zenoh_listen_default=listen, zenoh_connect_default=connect)
 
 
 def config_from_args(args: argparse.Namespace) -> zenoh.Config:
-    return make_config(args.listen, args.connect, args.zenoh_config)
+    """The session config of a command: its file if given, else its loopback defaults."""
+    if args.zenoh_config:
+        return make_config(args.listen, args.connect, args.zenoh_config)
+    listen = args.listen if args.listen is not None else args.zenoh_listen_default
+    connect = args.connect if args.connect is not None else args.zenoh_connect_default
+    return make_config(listen, connect, None)
+
+
+def endpoints_text(args: argparse.Namespace) -> str:
+    """What a command listens on and connects to, for its start-up line."""
+    if args.zenoh_config:
+        return f"the endpoints of {args.zenoh_config}"
+    listen = args.listen if args.listen is not None else args.zenoh_listen_default
+    connect = args.connect if args.connect is not None else args.zenoh_connect_default
+    return f"listen {' '.join(listen) or 'tcp/127.0.0.1:0'}, connect {' '.join(connect) or '-'}"
 
 
 def open_session(conf: zenoh.Config) -> zenoh.Session:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import signal
+import subprocess
 import threading
 import time
 
@@ -116,3 +117,26 @@ def test_sigterm_stops_the_publisher_cleanly(port):
             assert "published" in err
     finally:
         col.close()
+
+
+def test_a_zenoh_config_file_replaces_the_defaults(tmp_path, port):
+    conf = tmp_path / "z.json5"
+    conf.write_text(
+        "{ mode: 'peer', scouting: { multicast: { enabled: false } },\n"
+        f"  connect: {{ endpoints: ['tcp/127.0.0.1:{port}'] }},\n"
+        "  listen: { endpoints: ['tcp/127.0.0.1:0'] } }\n"
+    )
+    col = Collector(port)
+    try:
+        cmd = derivscope_cmd("rig", "--duration", "0.2", "--speed", "0", "--zenoh-config",
+                             str(conf))  # fmt: skip
+        with running(cmd) as proc:
+            _, err = proc.communicate(timeout=60)
+            assert proc.returncode == 0, err
+        time.sleep(0.3)
+    finally:
+        col.close()
+    assert [m["seq"] for _, m in col.messages] == list(range(0, 200, 10))
+    bad = subprocess.run(derivscope_cmd("rig", "--zenoh-config", str(tmp_path / "nope.json5")),
+                         capture_output=True, text=True, timeout=60)  # fmt: skip
+    assert bad.returncode == 2 and "no such file" in bad.stderr

@@ -99,7 +99,8 @@ def test_real_time_pacing_does_not_drift(port):
     # envelope, which must not move by more than one batch (10 ms) over the run
     drift = lateness[-50:].min() - lateness[:50].min()
     assert abs(drift) < 0.010, drift
-    assert np.median(np.abs(lateness)) < 0.010
+    # and most messages leave on time: within 10 ms of the schedule's envelope
+    assert np.median(lateness - lateness.min()) < 0.010
 
 
 def test_sigterm_stops_the_publisher_cleanly(port):

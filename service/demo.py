@@ -86,6 +86,12 @@ def table(metrics: dict, start: float, end: float) -> str:
     """Per-method steady-state MSE and STD, velocity and acceleration, both references."""
     lines = []
     for rig, per_method in metrics.items():
+        counts = [e["steady"]["n"] for pm in per_method.values() for pq in pm.values()
+                  for e in pq.values()]  # fmt: skip
+        if not any(counts):
+            lines.append(f"\n{rig}: the stream carries neither a reference nor the truth "
+                         "(or ended before the steady state): no error figures")  # fmt: skip
+            continue
         for q in QUANTITIES:
             unit, sq = ("m/s", "(m/s)^2") if q == "velocity" else ("m/s^2", "(m/s^2)^2")
             lines.append(

@@ -95,6 +95,7 @@ def _service_config(args: argparse.Namespace):
         args.config, methods=args.methods, params=args.param, name=getattr(args, "name", None),
         max_rigs=getattr(args, "max_rigs", None), max_payload=getattr(args, "max_payload", None),
         metrics_window=args.window, steady_start=args.steady_start,
+        metrics_rate=args.metrics_rate, log_interval=args.log_interval,
     )  # fmt: skip
 
 
@@ -112,7 +113,26 @@ def add_service_arguments(p: argparse.ArgumentParser) -> None:
         help="a method parameter, e.g. sliding_mode.L=20 (repeatable)",
     )  # fmt: skip
     g.add_argument("--window", type=float, default=None, help="rolling metrics window, s (5)")
-    g.add_argument("--steady-start", type=float, default=None, help="steady state from, s (5)")
+    g.add_argument(
+        "--steady-start",
+        "--start",
+        dest="steady_start",
+        type=float,
+        default=None,
+        help="steady state (metrics) from this sample time, s (5)",
+    )
+    g.add_argument(
+        "--metrics-rate",
+        type=float,
+        default=None,
+        help="metrics messages per s of sample time (10)",
+    )
+    g.add_argument(
+        "--log-interval",
+        type=float,
+        default=None,
+        help="s of sample time between Rerun batches (0.1)",
+    )
 
 
 def _serve(args: argparse.Namespace) -> int:
@@ -188,7 +208,7 @@ def _study(args: argparse.Namespace) -> int:
         for m in cfg.methods:  # every method must run at every h of the grid
             estimators_check(m, h)
     specs = [
-        study.RunSpec(h=h, f=f, duration=args.duration, start=args.start, seed=args.seed,
+        study.RunSpec(h=h, f=f, duration=args.duration, start=cfg.steady_start, seed=args.seed,
                       source=args.source, methods=cfg.methods)
         for h in args.h for f in args.f
     ]  # fmt: skip
@@ -212,7 +232,8 @@ def _study(args: argparse.Namespace) -> int:
             )
         )
     files.append(study_report.record_traces(traces, cfg, out / "study.rrd"))
-    md = study_report.summary_markdown(rows, sens, names, args.h, args.f, args.start, args.duration)
+    md = study_report.summary_markdown(rows, sens, names, args.h, args.f, cfg.steady_start,
+                                       args.duration)  # fmt: skip
     (out / "summary.md").write_text(md)
     files.append(out / "summary.md")
     print(f"{len(specs)} runs in {t_grid:.1f} s ({args.workers or 'all'} workers); wrote:")
@@ -292,7 +313,7 @@ def _analyze(args: argparse.Namespace) -> int:
     nyq = 0.5 / args.h
     freqs = np.geomspace(args.fmin, min(args.fmax, 0.9 * nyq), 60)
     resp = [analyze.response(m, args.h, freqs, args.f) for m in cfg.methods]
-    spec = study.RunSpec(h=args.h, f=args.f, duration=args.duration, start=args.start,
+    spec = study.RunSpec(h=args.h, f=args.f, duration=args.duration, start=cfg.steady_start,
                          seed=args.seed, methods=cfg.methods)  # fmt: skip
     _, rig_rows, _ = study.run_one(spec)
     mse = {(r["method"], r["quantity"], r["reference"]): r["mse"] for r in rig_rows}
@@ -445,7 +466,6 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--f", type=float, nargs="+", default=[round(0.1 * k, 1) for k in
                     range(1, 11)], help="Hz (0.1 .. 1.0)")  # fmt: skip
     st.add_argument("--duration", type=float, default=20.0, help="s per run (20)")
-    st.add_argument("--start", type=float, default=5.0, help="steady state from, s (5)")
     st.add_argument("--seed", type=int, default=0)
     st.add_argument(
         "--source",
@@ -483,7 +503,6 @@ def build_parser() -> argparse.ArgumentParser:
     an.add_argument("--fmin", type=float, default=0.05, help="Hz (0.05)")
     an.add_argument("--fmax", type=float, default=200.0, help="Hz (200, capped below Nyquist)")
     an.add_argument("--duration", type=float, default=20.0, help="rig run, s (20)")
-    an.add_argument("--start", type=float, default=5.0, help="steady state from, s (5)")
     an.add_argument("--seed", type=int, default=0)
     an.add_argument("--rank-by", choices=["velocity", "acceleration"], default="velocity")
     an.add_argument("--out", default="analysis", help="output folder (analysis/)")

@@ -42,20 +42,14 @@ def rig_names(count: int) -> list[str]:
     return [f"rig{i}" for i in range(count)]
 
 
-def _sample_many(src) -> None:
-    """Sensors (rig ``i`` seeded ``seed + i``), rig ids and length of a multi-rig source."""
-    src.sensors = [Sensor(src.sensor, src.seed + i) for i in range(src.rigs)]
-    src.rig_ids = rig_names(src.rigs)
-    src.total = None if src.duration is None else round(src.duration / src.h)
-
-
 def _remaining(total: int | None, index: int, n: int) -> int:
     return n if total is None else max(0, min(n, total - index))
 
 
 @dataclass
-class SimulatedRig(Source):
-    """``rigs`` simulated benches; rig ``i`` uses sensor seed ``seed + i``."""
+class _SineRigs(Source):
+    """``rigs`` rigs tracking ``A sin(2 pi f t)``, sampled every ``h`` through the sensor;
+    rig ``i`` uses sensor seed ``seed + i``."""
 
     h: float = 1e-3
     f: float = 0.5
@@ -63,13 +57,29 @@ class SimulatedRig(Source):
     duration: float | None = 20.0
     seed: int = 0
     rigs: int = 1
-    rig: RigParams = field(default_factory=RigParams)
-    controller: ControllerParams = field(default_factory=ControllerParams)
     sensor: SensorParams = field(default_factory=SensorParams)
 
     def __post_init__(self) -> None:
+        for name in ("h", "f", "A"):
+            v = getattr(self, name)
+            if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
+        self.sensors = [Sensor(self.sensor, self.seed + i) for i in range(self.rigs)]
+        self.rig_ids = rig_names(self.rigs)
+        self.total = None if self.duration is None else round(self.duration / self.h)
+
+
+@dataclass
+class SimulatedRig(_SineRigs):
+    """The simulated bench (``plant.simulation``) through the sensor, with its reference
+    and truth."""
+
+    rig: RigParams = field(default_factory=RigParams)
+    controller: ControllerParams = field(default_factory=ControllerParams)
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
         self.sim = PlantSimulation(self.h, self.f, self.A, self.rigs, self.rig, self.controller)
-        _sample_many(self)
 
     def read(self, n: int) -> list[PositionBatch]:
         first = self.sim.index
@@ -89,24 +99,12 @@ class SimulatedRig(Source):
 
 
 @dataclass
-class ReferenceSource(Source):
+class ReferenceSource(_SineRigs):
     """The analytic reference ``A sin(2 pi f t)`` through the sensor, no dynamics
     (its truth is the reference itself)."""
 
-    h: float = 1e-3
-    f: float = 0.5
-    A: float = 0.04
-    duration: float | None = 20.0
-    seed: int = 0
-    rigs: int = 1
-    sensor: SensorParams = field(default_factory=SensorParams)
-
     def __post_init__(self) -> None:
-        for name in ("h", "f", "A"):
-            v = getattr(self, name)
-            if not (math.isfinite(v) and v > 0):
-                raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
-        _sample_many(self)
+        super().__post_init__()
         self.index = 0
 
     def read(self, n: int) -> list[PositionBatch]:

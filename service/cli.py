@@ -180,10 +180,11 @@ def _demo(args: argparse.Namespace) -> int:
     print(demo.table(result.metrics, cfg.steady_start, end))
     s = result.status
     lat = s["latency_ms"] or {"p50": float("nan"), "p99": float("nan")}
+    note = " (mostly queueing: --speed 0 publishes flat out)" if args.speed == 0 else ""
     print(
         f"\n{s['samples_in']} samples in {s['messages_in']} messages, {s['estimates_out']} "
         f"estimate messages out, rejected {sum(s['rejected'].values())}, latency p50 "
-        f"{lat['p50']:.2f} ms p99 {lat['p99']:.2f} ms"
+        f"{lat['p50']:.2f} ms p99 {lat['p99']:.2f} ms{note}"
     )
     print(f"recording: {result.path}\nopen it with: derivscope view {result.path}")
     return 0 if result.complete else 1

@@ -208,6 +208,8 @@ class Service:
             pipe.restart()
             self.log(f"[{rig}] back online: a new run, its stream starts afresh")
         pipe.state = "online" if item.alive else "offline"
+        if self.recorder is not None:
+            self.recorder.warn(rig, pipe.last_t, f"rig {pipe.state} (liveliness)")
 
     def _pipeline(self, rig: str) -> RigPipeline | None:
         pipe = self.rigs.get(rig)

@@ -54,7 +54,10 @@ class RigPipeline:
 
     def __post_init__(self) -> None:
         self.methods: tuple[MethodConfig, ...] = self.config.methods
-        self._channels = len(self.methods) * len(QUANTITIES) * len(REFERENCES)
+        # one metrics channel per (method, quantity, reference), in this order
+        self.channel_keys = [(m.name, q, r) for m in self.methods for q in QUANTITIES
+                             for r in REFERENCES]  # fmt: skip
+        self._channels = len(self.channel_keys)
         self.rolling: RollingMoments | None = None
         self.steady = SteadyMoments(self.config.steady_start, self._channels)
         self.last_t = float("nan")
@@ -139,22 +142,17 @@ class RigPipeline:
         return BatchResult(b, estimates, flat_err, primary), warnings, None
 
     def _errors(self, b: PositionBatch, est: dict[str, estimators.Estimate]):
-        n = len(b)
+        """Errors per channel ``(method, quantity, reference)``; updates both metrics."""
         refs = {"analytic": b.reference, "truth": b.truth}
-        e = np.full((n, self._channels), np.nan)
-        out: dict[str, dict[str, dict[str, np.ndarray]]] = {}
-        k = 0
-        for m in self.methods:
-            out[m.name] = {}
-            for q in QUANTITIES:
-                out[m.name][q] = {}
-                for r in REFERENCES:
-                    sig = refs[r]
-                    if m.name in est and sig is not None:
-                        val = getattr(est[m.name], q)
-                        e[:, k] = val - (sig.v if q == "velocity" else sig.a)
-                        out[m.name][q][r] = e[:, k]
-                    k += 1
+        e = np.full((len(b), self._channels), np.nan)
+        out: dict[str, dict[str, dict[str, np.ndarray]]] = {
+            m.name: {q: {} for q in QUANTITIES} for m in self.methods
+        }
+        for k, (name, q, r) in enumerate(self.channel_keys):
+            sig = refs[r]
+            if name in est and sig is not None:
+                e[:, k] = getattr(est[name], q) - (sig.v if q == "velocity" else sig.a)
+                out[name][q][r] = e[:, k]
         self.rolling.update(e)
         self.steady.update(b.t, e)
         return out
@@ -164,16 +162,10 @@ class RigPipeline:
         """Rolling and steady-state MSE/STD per method, quantity and reference."""
         rm, rs, rn = self.rolling.mse_std() if self.rolling else (None, None, None)
         sm, ss, sn = self.steady.mse_std()
-        out: dict = {}
-        k = 0
-        for m in self.methods:
-            out[m.name] = {}
-            for q in QUANTITIES:
-                out[m.name][q] = {}
-                for r in REFERENCES:
-                    entry = {"steady": {"mse": sm[k], "std": ss[k], "n": int(sn[k])}}
-                    if rm is not None:
-                        entry["rolling"] = {"mse": rm[k], "std": rs[k], "n": int(rn[k])}
-                    out[m.name][q][r] = entry
-                    k += 1
+        out: dict = {m.name: {q: {} for q in QUANTITIES} for m in self.methods}
+        for k, (name, q, r) in enumerate(self.channel_keys):
+            entry = {"steady": {"mse": sm[k], "std": ss[k], "n": int(sn[k])}}
+            if rm is not None:
+                entry["rolling"] = {"mse": rm[k], "std": rs[k], "n": int(rn[k])}
+            out[name][q][r] = entry
         return out

@@ -38,6 +38,14 @@ def wait_for_subscribers(
     return False
 
 
+def check_pacing(batch: int, speed: float) -> None:
+    """ValueError for a batch size or speed the publisher cannot use."""
+    if not (isinstance(batch, int) and 1 <= batch <= 100_000):
+        raise ValueError(f"--batch must be an integer in [1, 100000], got {batch!r}")
+    if not (math.isfinite(speed) and speed >= 0):
+        raise ValueError(f"--speed must be >= 0 (0 = as fast as possible), got {speed!r}")
+
+
 def publish(
     source: Source,
     session: zenoh.Session,
@@ -53,10 +61,7 @@ def publish(
     ``batch`` samples leaves when its last sample exists: at ``start + t_last / speed``,
     so pacing never drifts. Holds a liveliness token per rig while it runs.
     """
-    if not (isinstance(batch, int) and 1 <= batch <= 100_000):
-        raise ValueError(f"--batch must be an integer in [1, 100000], got {batch!r}")
-    if not (math.isfinite(speed) and speed >= 0):
-        raise ValueError(f"--speed must be >= 0 (0 = as fast as possible), got {speed!r}")
+    check_pacing(batch, speed)
     stop = stop or threading.Event()
     pubs = {
         rig: session.declare_publisher(

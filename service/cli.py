@@ -50,8 +50,12 @@ def make_source(args: argparse.Namespace):
         return sources.ReplaySource(path=args.file, rig_id=args.rig_id)
     if not 1 <= args.rigs <= 1000:
         raise ValueError(f"--rigs must be in [1, 1000], got {args.rigs}")
+    from plant.params import SensorParams
+
+    sensor = SensorParams(bits=args.bits, noise_std=args.noise, bias=args.bias)
     cls = sources.SimulatedRig if args.source == "rig" else sources.ReferenceSource
-    return cls(h=args.h, f=args.f, duration=duration, seed=args.seed, rigs=args.rigs)
+    return cls(h=args.h, f=args.f, A=args.amplitude, duration=duration, seed=args.seed,
+               rigs=args.rigs, sensor=sensor)  # fmt: skip
 
 
 def add_source_arguments(p: argparse.ArgumentParser) -> None:
@@ -64,14 +68,19 @@ def add_source_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--duration", type=float, default=20.0, help="s; 0 = endless (default 20)")
     g.add_argument("--seed", type=int, default=0, help="sensor noise seed (rig i: seed + i)")
     g.add_argument("--rigs", type=int, default=1, help="number of rigs rig0..rig{N-1}")
+    g.add_argument("--amplitude", type=float, default=0.04, help="reference amplitude, m (0.04)")
+    g.add_argument("--noise", type=float, default=5e-6, help="sensor noise STD, m (5e-6)")
+    g.add_argument("--bias", type=float, default=0.0, help="sensor bias, m (0)")
+    g.add_argument("--bits", type=int, default=16, help="sensor ADC bits over the stroke (16)")
 
 
 def _rig(args: argparse.Namespace) -> int:
-    from plant.publisher import publish
+    from plant.publisher import check_pacing, publish
 
     from . import zenoh_session
 
     source = make_source(args)
+    check_pacing(args.batch, args.speed)  # before any session or signal handler
     stop = _stop_on_signals()
     session = zenoh_session.open_session(zenoh_session.config_from_args(args))
     try:

@@ -1,0 +1,50 @@
+"""The command line: options reach the objects they describe, bad ones are named."""
+
+from __future__ import annotations
+
+import subprocess
+
+import numpy as np
+import pytest
+
+from service.cli import build_parser, main, make_source
+
+from .procs import derivscope_cmd
+
+
+def test_source_options_reach_the_source():
+    args = build_parser().parse_args(
+        ["demo", "--noise", "1e-4", "--amplitude", "0.02", "--bits", "12", "--bias", "1e-3",
+         "--h", "0.005", "--f", "0.3", "--rigs", "2", "--duration", "3", "--seed", "9"]
+    )  # fmt: skip
+    src = make_source(args)
+    assert (src.h, src.f, src.A, src.rigs, src.seed, src.total) == (0.005, 0.3, 0.02, 2, 9, 600)
+    assert (src.sensor.noise_std, src.sensor.bits, src.sensor.bias) == (1e-4, 12, 1e-3)
+    b = src.read(600)[0]
+    err = b.y - b.truth.y
+    assert np.mean(err) == pytest.approx(1e-3, abs=2e-5)  # the bias shows in the samples
+    assert np.std(err) == pytest.approx(np.hypot(1e-4, 0.5 / 2**12 / np.sqrt(12)), rel=0.1)
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["demo", "--noise", "-1"], "noise_std must be >= 0"),
+        (["demo", "--rigs", "0"], "--rigs must be in"),
+        (["demo", "--h", "0"], "h must"),
+        (["demo", "--methods", "nope"], "unknown method 'nope'"),
+        (["demo", "--param", "backward.H=-1"], "method 'backward'"),
+        (["rig", "--source", "replay"], "needs --file"),
+        (["rig", "--batch", "0", "--wait", "0", "--duration", "0.01"], "--batch must"),
+        (["serve", "--config", "/nonexistent.toml"], "no such file"),
+    ],
+)
+def test_bad_options_exit_2_with_a_named_error(argv, message, capsys):
+    assert main(argv) == 2
+    assert message in capsys.readouterr().err
+
+
+def test_help_lists_every_command():
+    out = subprocess.run(derivscope_cmd("--help"), capture_output=True, text=True, timeout=60)
+    for cmd in ("bench", "rig", "serve", "demo", "view", "study", "tune", "analyze"):
+        assert cmd in out.stdout

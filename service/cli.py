@@ -209,17 +209,21 @@ def _study(args: argparse.Namespace) -> int:
     import time
     from pathlib import Path
 
+    from plant.params import SensorParams
+
     from . import study, study_report
 
     cfg = _service_config(args)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
     for h in args.h:
         for m in cfg.methods:  # every method must run at every h of the grid
             estimators_check(m, h)
+    sensor = SensorParams(bits=args.bits, noise_std=args.noise)
+    sensor.validate()
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
     specs = [
         study.RunSpec(h=h, f=f, duration=args.duration, start=cfg.steady_start, seed=args.seed,
-                      source=args.source, methods=cfg.methods)
+                      source=args.source, methods=cfg.methods, sensor=sensor)
         for h in args.h for f in args.f
     ]  # fmt: skip
     trace_f = min(args.f, key=lambda f: abs(f - 0.5))
@@ -484,6 +488,8 @@ def build_parser() -> argparse.ArgumentParser:
         help="reference: no dynamics, separates estimation from tracking error",
     )
     st.add_argument("--workers", type=int, default=None, help="processes (one per core)")
+    st.add_argument("--noise", type=float, default=5e-6, help="sensor noise STD, m (5e-6)")
+    st.add_argument("--bits", type=int, default=16, help="sensor ADC bits over the stroke (16)")
     st.set_defaults(func=_study)
 
     tu = sub.add_parser("tune", help="search each method's parameters for the least MSE")

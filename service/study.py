@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 import estimators
+from plant.params import SensorParams
 from plant.sources import ReferenceSource, SimulatedRig
 
 from .config import MethodConfig
@@ -45,6 +46,7 @@ class RunSpec:
     seed: int = 0
     source: str = "rig"  # or "reference": the analytic reference through the sensor
     methods: tuple[MethodConfig, ...] = ()
+    sensor: SensorParams = field(default_factory=SensorParams)
 
 
 @dataclass
@@ -61,7 +63,7 @@ class Traces:
 def simulate(spec: RunSpec) -> Traces:
     """The run's samples, from the simulated rig or the reference through the sensor."""
     cls = SimulatedRig if spec.source == "rig" else ReferenceSource
-    src = cls(h=spec.h, f=spec.f, duration=spec.duration, seed=spec.seed)
+    src = cls(h=spec.h, f=spec.f, duration=spec.duration, seed=spec.seed, sensor=spec.sensor)
     batch = src.read(src.total)[0]
     sig = lambda s: {"y": s.y, "v": s.v, "a": s.a}  # noqa: E731
     return Traces(batch.t, batch.y, sig(batch.reference), sig(batch.truth))

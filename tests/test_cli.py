@@ -37,14 +37,31 @@ def test_source_options_reach_the_source():
         (["rig", "--source", "replay"], "needs --file"),
         (["rig", "--batch", "0", "--wait", "0", "--duration", "0.01"], "--batch must"),
         (["serve", "--config", "/nonexistent.toml"], "no such file"),
+        (["study", "--noise", "-1", "--out", "/tmp/derivscope-never"], "noise_std must be >= 0"),
     ],
 )
 def test_bad_options_exit_2_with_a_named_error(argv, message, capsys):
     assert main(argv) == 2
     assert message in capsys.readouterr().err
+    if "--out" in argv:  # nothing written for a command that cannot run
+        from pathlib import Path
+
+        assert not Path(argv[argv.index("--out") + 1]).exists()
 
 
 def test_help_lists_every_command():
     out = subprocess.run(derivscope_cmd("--help"), capture_output=True, text=True, timeout=60)
     for cmd in ("bench", "rig", "serve", "demo", "view", "study", "tune", "analyze"):
         assert cmd in out.stdout
+
+
+def test_study_sensor_noise_changes_the_samples():
+    from plant.params import SensorParams
+    from service import study
+
+    quiet = study.simulate(study.RunSpec(h=1e-3, f=0.5, duration=1.0))
+    noisy = study.simulate(study.RunSpec(h=1e-3, f=0.5, duration=1.0,
+                                         sensor=SensorParams(noise_std=1e-4)))  # fmt: skip
+    np.testing.assert_array_equal(quiet.truth["y"], noisy.truth["y"])  # same physics
+    assert np.std(noisy.y - noisy.truth["y"]) == pytest.approx(1e-4, rel=0.1)
+    assert np.std(quiet.y - quiet.truth["y"]) < 1e-5

@@ -236,18 +236,12 @@ class Service:
         if pipe is None:
             self._reject(batch.rig, "too_many_rigs", f"already serving {self.config.max_rigs} rigs")
             return
-        if pipe.state == "offline" and pipe.next_seq is not None and batch.seq < pipe.next_seq:
-            # its token went away and its seq went back: a new run of the rig whose data
-            # overtook its new liveliness token
-            pipe.restart()
-            pipe.state = "online"
-            self.log(f"[{batch.rig}] a new run (seq {batch.seq}): its stream starts afresh")
-        before = Counter(pipe.rejected)
         result, warnings, rejection = pipe.accept(batch)
-        new_kinds = [k for k in pipe.rejected if pipe.rejected[k] > before[k]]
+        kinds = [k for k, _ in warnings if k in wire.REJECT_KINDS]
+        if rejection is not None:
+            kinds.append(rejection.kind)
         with self._lock:
-            for k in new_kinds:
-                self.rejected[k] += pipe.rejected[k] - before[k]
+            self.rejected.update(kinds)
             self.counts["messages_in"] += 1
         if rejection is not None:
             self._warn(batch.rig, rejection.kind, rejection.message)
@@ -257,14 +251,9 @@ class Service:
         with self._lock:
             self.counts["samples_in"] += len(batch)
         for name, est in result.estimates.items():
-            key = wire.estimate_key(batch.rig, name)
-            pub = self._pubs.get(key)
-            if pub is None:
-                pub = self._pubs[key] = self.session.declare_publisher(
-                    key, encoding=zenoh.Encoding.APPLICATION_JSON
-                )
-            pub.put(wire.encode_estimate(batch.rig, name, batch.seq, batch.t, est.position,
-                                         est.velocity, est.acceleration))  # fmt: skip
+            payload = wire.encode_estimate(batch.rig, name, batch.seq, batch.t, est.position,
+                                           est.velocity, est.acceleration)  # fmt: skip
+            self._publisher(wire.estimate_key(batch.rig, name)).put(payload)
         with self._lock:
             self.counts["estimates_out"] += len(result.estimates)
             self.latency.append(time.monotonic() - item.arrival)
@@ -273,6 +262,15 @@ class Service:
         self._publish_metrics(batch.rig, pipe, primary=result.primary)
         if self.recorder is not None:
             self.recorder.maybe_flush(batch.rig, pipe.last_t)
+
+    def _publisher(self, key: str) -> zenoh.Publisher:
+        """The (lazily declared) JSON publisher of ``key``."""
+        pub = self._pubs.get(key)
+        if pub is None:
+            pub = self._pubs[key] = self.session.declare_publisher(
+                key, encoding=zenoh.Encoding.APPLICATION_JSON
+            )
+        return pub
 
     def _publish_metrics(self, rig: str, pipe: RigPipeline, force: bool = False,
                          primary: str | None = None) -> None:  # fmt: skip
@@ -288,13 +286,7 @@ class Service:
             "window": self.config.metrics_window, "steady_start": self.config.steady_start,
             "methods": metrics,
         }  # fmt: skip
-        key = wire.metrics_key(rig)
-        pub = self._pubs.get(key)
-        if pub is None:
-            pub = self._pubs[key] = self.session.declare_publisher(
-                key, encoding=zenoh.Encoding.APPLICATION_JSON
-            )
-        pub.put(wire.encode_json(msg))
+        self._publisher(wire.metrics_key(rig)).put(wire.encode_json(msg))
         with self._lock:
             self.counts["metrics_out"] += 1
         if self.recorder is not None and not force:

@@ -8,7 +8,6 @@ prints the steady-state table.
 from __future__ import annotations
 
 import math
-import socket
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -21,12 +20,6 @@ from .app import Service
 from .config import ServiceConfig
 from .pipeline import QUANTITIES, REFERENCES
 from .recorder import Recorder, open_recording
-
-
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @dataclass
@@ -53,7 +46,7 @@ def run(
     runs once the service is up, before the first sample (e.g. to wait for a tool)."""
     from viewer.blueprint import attach_blueprint
 
-    port = port or free_port()
+    port = port or zenoh_session.free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     rec, path = open_recording(rrd=rrd, say=log)
     recorder = Recorder(rec, [m.name for m in config.methods], config.log_interval)

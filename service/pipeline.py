@@ -99,10 +99,17 @@ class RigPipeline:
     ) -> tuple[BatchResult | None, list[tuple[str, str]], Rejection | None]:
         """Check ``b`` against the stream so far, then run every estimator on it.
 
-        Returns ``(result, warnings, rejection)``: warnings are ``(kind, text)`` (the
-        kind is also counted in ``rejected``); a rejected batch changes nothing.
+        Returns ``(result, warnings, rejection)``: warnings are ``(kind, text)``, counted
+        in ``rejected`` when the kind is a rejection kind (``wire.REJECT_KINDS``); a
+        rejected batch changes nothing.
         """
         warnings: list[tuple[str, str]] = []
+        if self.state == "offline" and self.next_seq is not None and b.seq < self.next_seq:
+            # its token went away and its seq went back: a new run of the rig whose data
+            # overtook its new liveliness token (not a duplicate)
+            self.restart()
+            self.state = "online"
+            warnings.append(("new_run", f"a new run (seq {b.seq}): the stream starts afresh"))
         if self.h is None:
             warnings += self._start(b.h)
         elif b.h != self.h:

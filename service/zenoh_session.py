@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import socket
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -16,6 +17,14 @@ import zenoh
 
 DEFAULT_PORT = 7447
 SERVICE_ENDPOINT = f"tcp/127.0.0.1:{DEFAULT_PORT}"
+
+
+def free_port(host: str = "127.0.0.1") -> int:
+    """A TCP port on ``host`` that nothing listens on right now (for embedded peers and
+    viewers started on loopback)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind((host, 0))
+        return s.getsockname()[1]
 
 
 def make_config(

@@ -5,13 +5,14 @@ from __future__ import annotations
 import atexit
 import os
 import shutil
-import socket
 import subprocess
 import sys
 import tempfile
 from pathlib import Path
 
 import pytest
+
+from service.zenoh_session import free_port
 
 # Keep Rerun's analytics off and its config out of the real HOME for every test process.
 _HOME = tempfile.mkdtemp(prefix="derivscope-test-home-")
@@ -28,13 +29,6 @@ def _disable_rerun_analytics() -> None:
 
 
 _disable_rerun_analytics()
-
-
-def free_port() -> int:
-    """A TCP port on 127.0.0.1 that nothing listens on right now."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @pytest.fixture

@@ -49,10 +49,14 @@ def test_bad_options_exit_2_with_a_named_error(argv, message, capsys):
         assert not Path(argv[argv.index("--out") + 1]).exists()
 
 
-def test_help_lists_every_command():
+def test_every_command_is_wired():
+    import argparse
+
+    sub = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
+    assert set(sub.choices) == {"bench", "rig", "serve", "demo", "view", "study", "tune",
+                                "analyze"}  # fmt: skip
     out = subprocess.run(derivscope_cmd("--help"), capture_output=True, text=True, timeout=60)
-    for cmd in ("bench", "rig", "serve", "demo", "view", "study", "tune", "analyze"):
-        assert cmd in out.stdout
+    assert out.returncode == 0 and "{bench,rig,serve,demo,view,study,tune,analyze}" in out.stdout
 
 
 def test_study_sensor_noise_changes_the_samples():

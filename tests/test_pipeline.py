@@ -107,3 +107,16 @@ def test_config_validation_names_the_problem(tmp_path):
     p.write_text("[methods.backward]\nH_samples = 0\n")
     with pytest.raises(ValueError, match="H_samples"):
         load(p)
+
+
+def test_an_offline_rig_whose_seq_goes_back_starts_a_new_run():
+    pipe = RigPipeline("r", ServiceConfig())
+    bs = _batches(ReferenceSource(duration=0.1))
+    for b in bs:
+        pipe.accept(b)
+    res, warn, rej = pipe.accept(bs[0])  # online: an old seq is a duplicate
+    assert rej is not None and rej.kind == "duplicate"
+    pipe.state = "offline"  # its liveliness token went away
+    res, warn, rej = pipe.accept(bs[0])
+    assert rej is None and [k for k, _ in warn] == ["new_run"] and pipe.state == "online"
+    assert pipe.next_seq == len(bs[0]) and pipe.rejected["duplicate"] == 1

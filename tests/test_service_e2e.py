@@ -179,7 +179,7 @@ def _listening_addresses(port: int) -> list[str]:
 def test_serve_hosts_a_grpc_server_on_loopback_only(tmp_path, port):
     import socket
 
-    from .conftest import free_port
+    from service.zenoh_session import free_port
 
     grpc = free_port()
     cmd = derivscope_cmd("serve", "--serve", str(grpc), "--listen", f"tcp/127.0.0.1:{port}",

@@ -28,6 +28,8 @@ from pathlib import Path
 import rerun as rr
 import rerun.chunk as rc
 
+from service.zenoh_session import free_port
+
 from . import blueprint
 
 
@@ -63,12 +65,6 @@ def has_display() -> bool:
     return sys.platform != "linux" or bool(
         os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")
     )
-
-
-def free_port(host: str = "127.0.0.1") -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind((host, 0))
-        return s.getsockname()[1]
 
 
 def _wait_port(host: str, port: int, timeout: float, proc: subprocess.Popen) -> None:

@@ -76,12 +76,14 @@ def midpoint_kernels(N: int, n_taps: int, h: float, point: JacobiPoint | None = 
     p = point or JacobiPoint(N=N)
     tau = (np.arange(n_taps) + 0.5) * h
     T = n_taps * h
-    return np.stack([h * jacobi.continuous_kernel(n, p.alpha, p.beta, p.N, p.theta, T, tau)
-                     for n in range(3)])  # fmt: skip
+    return np.stack(
+        [h * jacobi.continuous_kernel(n, p.alpha, p.beta, p.N, p.theta, T, tau) for n in range(3)]
+    )
 
 
-def moment_exact_kernels(N: int, n_taps: int, h: float, point: JacobiPoint | None = None
-                         ) -> np.ndarray:  # fmt: skip
+def moment_exact_kernels(
+    N: int, n_taps: int, h: float, point: JacobiPoint | None = None
+) -> np.ndarray:
     """Midpoint taps with the least (2-norm) change that makes their discrete moments
     those of the continuous kernel.
 
@@ -161,7 +163,7 @@ class Algebraic(Estimator):
             unit="Hz",
             tunable=False,
             doc="instead of T: the velocity's -3 dB frequency (0: use T)",
-        ),  # fmt: skip
+        ),
     )
 
     def __init__(self, h: float, **params) -> None:
@@ -176,10 +178,12 @@ class Algebraic(Estimator):
             if not (np.isfinite(fc) and fc > 0):
                 raise ValueError(f"cutoff must be a finite number of Hz > 0, got {fc!r}")
             d = {p.name: p.default for p in self.PARAMS}
-            point = JacobiPoint(float(params.get("alpha", d["alpha"])),
-                                float(params.get("beta", d["beta"])),
-                                int(params.get("N", d["N"])),
-                                float(params.get("theta", d["theta"])))  # fmt: skip
+            point = JacobiPoint(
+                float(params.get("alpha", d["alpha"])),
+                float(params.get("beta", d["beta"])),
+                int(params.get("N", d["N"])),
+                float(params.get("theta", d["theta"])),
+            )
             T = unit_cutoff(point) / fc
             params = {**params, "T_samples": max(3, round(T / float(h)))}
         super().__init__(h, **params)

@@ -153,7 +153,7 @@ class FilteringDifferentiator(Estimator):
             "explicit_euler",
             choices=("explicit_euler", "taylor", "implicit"),
             doc="discrete-time realisation",
-        ),  # fmt: skip
+        ),
     )
 
     def _setup(self) -> None:
@@ -177,6 +177,15 @@ class FilteringDifferentiator(Estimator):
         if d == "implicit":
             _run_implicit(y, self._s, self._fresh, self.h, self._nf, self._gain, out)
         else:
-            _run(y, self._s, self._fresh, self.h, self._nf, self._gain, self._expo,
-                 d == "taylor", out)  # fmt: skip
+            _run(
+                y,
+                self._s,
+                self._fresh,
+                self.h,
+                self._nf,
+                self._gain,
+                self._expo,
+                d == "taylor",
+                out,
+            )
         return out[0], out[1], out[2]

@@ -66,16 +66,18 @@ def kernel_polynomial(n: int, alpha: float, beta: float, N: int, theta: float) -
     return Q
 
 
-def continuous_kernel(n: int, alpha: float, beta: float, N: int, theta: float, T: float,
-                      tau: np.ndarray) -> np.ndarray:  # fmt: skip
+def continuous_kernel(
+    n: int, alpha: float, beta: float, N: int, theta: float, T: float, tau: np.ndarray
+) -> np.ndarray:
     """``K_n(tau)`` (units 1/s^(n+1)) on lags ``tau`` in (0, T)."""
     x = 1.0 - 2.0 * np.asarray(tau, dtype=np.float64) / T
     Q = kernel_polynomial(n, alpha, beta, N, theta)
     return (2.0 / T) * (-2.0 / T) ** n * (1 - x) ** alpha * (1 + x) ** beta * Q(x)
 
 
-def moments(n: int, alpha: float, beta: float, N: int, theta: float, T: float,
-            basis: list[Polynomial]) -> np.ndarray:  # fmt: skip
+def moments(
+    n: int, alpha: float, beta: float, N: int, theta: float, T: float, basis: list[Polynomial]
+) -> np.ndarray:
     """``int_0^T K_n(tau) P(tau / T) dtau`` for each polynomial ``P`` of ``basis`` (of
     degree <= N): Gauss-Jacobi quadrature, exact."""
     x, wq = special.roots_jacobi(N + 2, alpha, beta)

@@ -197,8 +197,17 @@ class Kalman(_ConstantGainCA):
             return super()._step(y)
         out = np.empty((3,) + y.shape)
         p0 = np.diag([self.params["r"], 1.0, 100.0])
-        _kalman(y, self._x, self._P, self._fresh, self.h,
-                white_jerk_q(self.h, self.params["q"]), self.params["r"], p0, out)  # fmt: skip
+        _kalman(
+            y,
+            self._x,
+            self._P,
+            self._fresh,
+            self.h,
+            white_jerk_q(self.h, self.params["q"]),
+            self.params["r"],
+            p0,
+            out,
+        )
         return out[0], out[1], out[2]
 
 

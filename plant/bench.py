@@ -21,9 +21,15 @@ def run(rig_counts: list[int], seconds: float = 5.0, h: float = 1e-3) -> list[di
                 pass
             best = min(best, time.perf_counter() - t0)
         rows.append(
-            {"rigs": rigs, "h": h, "substep": src.sim.substep, "simulated_s": seconds,
-             "wall_s": best, "x_realtime": seconds / best}
-        )  # fmt: skip
+            {
+                "rigs": rigs,
+                "h": h,
+                "substep": src.sim.substep,
+                "simulated_s": seconds,
+                "wall_s": best,
+                "x_realtime": seconds / best,
+            }
+        )
     return rows
 
 

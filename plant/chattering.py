@@ -29,21 +29,33 @@ def _above(x: np.ndarray, h: float, cutoff: float) -> tuple[np.ndarray, np.ndarr
     return np.fft.irfft(spec, len(x)), np.abs(spec)
 
 
-def measure(h: float = 1e-3, f: float = 0.5, duration: float = 20.0, start: float = 5.0,
-            cutoff: float = 5.0, sim: PlantSimulation | None = None) -> Chattering:  # fmt: skip
+def measure(
+    h: float = 1e-3,
+    f: float = 0.5,
+    duration: float = 20.0,
+    start: float = 5.0,
+    cutoff: float = 5.0,
+    sim: PlantSimulation | None = None,
+) -> Chattering:
     """Simulate ``duration`` s and measure over ``[start, duration]``; the chattering is
     the part of each tracking error above ``cutoff`` Hz (the reference is at most 1 Hz)."""
     sim = sim or PlantSimulation(h=h, f=f)
     truth, ref, _ = sim.advance(round(duration / h))
     s = slice(round(start / h), None)
-    ey, ev, ea = (np.asarray(tr[s, 0] - rf[s, 0]) for tr, rf in
-                  ((truth.y, ref.y), (truth.v, ref.v), (truth.a, ref.a)))  # fmt: skip
+    ey, ev, ea = (
+        np.asarray(tr[s, 0] - rf[s, 0])
+        for tr, rf in ((truth.y, ref.y), (truth.v, ref.v), (truth.a, ref.a))
+    )
     hy, _ = _above(ey, h, cutoff)
     hv, _ = _above(ev, h, cutoff)
     ha, mag = _above(ea, h, cutoff)
     freq = np.fft.rfftfreq(len(ea), h)
     return Chattering(
-        h, f, float(np.sqrt(np.mean(ey**2))), float(np.sqrt(np.mean(hy**2))),
-        float(np.sqrt(np.mean(hv**2))), float(np.sqrt(np.mean(ha**2))),
+        h,
+        f,
+        float(np.sqrt(np.mean(ey**2))),
+        float(np.sqrt(np.mean(hy**2))),
+        float(np.sqrt(np.mean(hv**2))),
+        float(np.sqrt(np.mean(ha**2))),
         float(freq[np.argmax(mag)]),
-    )  # fmt: skip
+    )

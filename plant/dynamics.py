@@ -26,9 +26,27 @@ from .params import RHO_ANR, ControllerParams, RigParams
 
 # indices into the packed parameter vector (numba takes arrays, not dataclasses)
 (
-    I_M, I_S, I_L, I_BV, I_FC, I_VC, I_V0, I_KST, I_CST, I_PS, I_PE, I_RT, I_K,
-    I_UMAX, I_C, I_B, I_LEAK, I_TAU, I_FLA, I_FLW,
-) = range(20)  # fmt: skip
+    I_M,
+    I_S,
+    I_L,
+    I_BV,
+    I_FC,
+    I_VC,
+    I_V0,
+    I_KST,
+    I_CST,
+    I_PS,
+    I_PE,
+    I_RT,
+    I_K,
+    I_UMAX,
+    I_C,
+    I_B,
+    I_LEAK,
+    I_TAU,
+    I_FLA,
+    I_FLW,
+) = range(20)
 
 (C_LAM, C_R1, C_R2, C_ADAPT, C_KAPPA, C_EPS, C_KMIN, C_KMAX) = range(8)
 
@@ -39,13 +57,28 @@ def pack_rig(p: RigParams) -> np.ndarray:
     """The rig parameters as the float64 vector the compiled code reads."""
     return np.array(
         [
-            p.M, p.S, p.stroke, p.b_v, p.F_coulomb, p.v_coulomb, p.V_dead, p.k_stop,
-            p.c_stop, p.p_supply, p.p_exhaust, p.r_air * p.T_air, p.k_poly, p.u_max,
-            p.sonic_conductance * RHO_ANR * math.sqrt(293.15 / p.T_air), p.b_critical,
-            p.leak_fraction, p.tau_valve, p.F_load_amplitude,
+            p.M,
+            p.S,
+            p.stroke,
+            p.b_v,
+            p.F_coulomb,
+            p.v_coulomb,
+            p.V_dead,
+            p.k_stop,
+            p.c_stop,
+            p.p_supply,
+            p.p_exhaust,
+            p.r_air * p.T_air,
+            p.k_poly,
+            p.u_max,
+            p.sonic_conductance * RHO_ANR * math.sqrt(293.15 / p.T_air),
+            p.b_critical,
+            p.leak_fraction,
+            p.tau_valve,
+            p.F_load_amplitude,
             2 * math.pi * p.F_load_frequency,
         ]
-    )  # fmt: skip
+    )
 
 
 def pack_controller(c: ControllerParams) -> np.ndarray:

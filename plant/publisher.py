@@ -11,8 +11,7 @@ from dataclasses import dataclass
 
 import zenoh
 
-from service import wire
-
+from . import wire
 from .sources import Source
 
 

@@ -89,8 +89,19 @@ class PlantSimulation:
         ref = np.empty((3, n, self.rigs))
         u = np.empty((n, self.rigs))
         dynamics.simulate(
-            self.state, self.gain, self.index, n, self.h, self.substeps,
-            self._P, self._G, self._amp, self._omega, truth, ref, u,
-        )  # fmt: skip
+            self.state,
+            self.gain,
+            self.index,
+            n,
+            self.h,
+            self.substeps,
+            self._P,
+            self._G,
+            self._amp,
+            self._omega,
+            truth,
+            ref,
+            u,
+        )
         self.index += n
         return Truth(*truth), Truth(*ref), u

@@ -11,11 +11,10 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from service.wire import RIG_ID, PositionBatch, Signals
-
 from .params import ControllerParams, RigParams, SensorParams
 from .sensor import Sensor
 from .simulation import PlantSimulation
+from .wire import RIG_ID, PositionBatch, Signals
 
 REPLAY_TIME_TOLERANCE = 1e-3  # relative: every step must be within 0.1 % of the median h
 
@@ -38,8 +37,8 @@ class Source:
             yield out
 
 
-def rig_names(count: int) -> list[str]:
-    return [f"rig{i}" for i in range(count)]
+def rig_names(count: int, first: int = 0) -> list[str]:
+    return [f"rig{i}" for i in range(first, first + count)]
 
 
 def _remaining(total: int | None, index: int, n: int) -> int:
@@ -49,7 +48,7 @@ def _remaining(total: int | None, index: int, n: int) -> int:
 @dataclass
 class _SineRigs(Source):
     """``rigs`` rigs tracking ``A sin(2 pi f t)``, sampled every ``h`` through the sensor;
-    rig ``i`` uses sensor seed ``seed + i``."""
+    rig ``i`` (named ``rig{first_rig + i}``) uses sensor seed ``seed + first_rig + i``."""
 
     h: float = 1e-3
     f: float = 0.5
@@ -58,14 +57,18 @@ class _SineRigs(Source):
     seed: int = 0
     rigs: int = 1
     sensor: SensorParams = field(default_factory=SensorParams)
+    first_rig: int = 0
 
     def __post_init__(self) -> None:
+        if not (isinstance(self.first_rig, int) and 0 <= self.first_rig <= 1_000_000):
+            raise ValueError(f"first rig number must be in [0, 1000000], got {self.first_rig!r}")
         for name in ("h", "f", "A"):
             v = getattr(self, name)
             if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
-        self.sensors = [Sensor(self.sensor, self.seed + i) for i in range(self.rigs)]
-        self.rig_ids = rig_names(self.rigs)
+        first = self.first_rig
+        self.sensors = [Sensor(self.sensor, self.seed + first + i) for i in range(self.rigs)]
+        self.rig_ids = rig_names(self.rigs, first)
         self.total = None if self.duration is None else round(self.duration / self.h)
 
 
@@ -90,12 +93,16 @@ class SimulatedRig(_SineRigs):
         t = (first + np.arange(n)) * self.h
         return [
             PositionBatch(
-                rig, first, self.h, t, self.sensors[i].measure(truth.y[:, i]),
+                rig,
+                first,
+                self.h,
+                t,
+                self.sensors[i].measure(truth.y[:, i]),
                 Signals(ref.y[:, i], ref.v[:, i], ref.a[:, i]),
                 Signals(truth.y[:, i], truth.v[:, i], truth.a[:, i]),
             )
             for i, rig in enumerate(self.rig_ids)
-        ]  # fmt: skip
+        ]
 
 
 @dataclass
@@ -125,14 +132,14 @@ class ReferenceSource(_SineRigs):
 
 REPLAY_COLUMNS = ("t", "y")
 OPTIONAL_GROUPS = {
-    "reference": ("reference_y", "reference_v", "reference_a"),
+    "analytic": ("analytic_y", "analytic_v", "analytic_a"),
     "truth": ("truth_y", "truth_v", "truth_a"),
 }
 
 
 def load_recording(path: str | Path) -> pd.DataFrame:
     """Read and check a recording (.csv or .parquet): columns ``t`` (s), ``y`` (m) and
-    optionally ``reference_{y,v,a}`` and ``truth_{y,v,a}`` (SI units). Rows are
+    optionally ``analytic_{y,v,a}`` and ``truth_{y,v,a}`` (SI units). Rows are
     numbered from 0 (the first data row). Raises ValueError naming problem and row."""
     path = Path(path)
     if not path.is_file():
@@ -213,7 +220,12 @@ class ReplaySource(Source):
         t = (first + np.arange(n)) * self.h
         return [
             PositionBatch(
-                self.rig_ids[0], first, self.h, t, self._cols["y"][sl],
-                groups["reference"], groups["truth"],
+                self.rig_ids[0],
+                first,
+                self.h,
+                t,
+                self._cols["y"][sl],
+                groups["analytic"],
+                groups["truth"],
             )
-        ]  # fmt: skip
+        ]

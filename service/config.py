@@ -11,6 +11,9 @@ TOML layout::
     log_interval = 0.1         # s of sample time between Rerun batches
     max_payload = 1048576      # bytes
     max_rigs = 64
+    queue_messages = 8192      # bound of the intake queue, messages ...
+    queue_bytes = 67108864     # ... and bytes: past either, messages are shed (overload)
+    record_rate = 0            # Hz of sample time recorded to Rerun (0: every sample)
 
     (no [methods] table: the study's four at the study's settings)
     [methods.backward]         # a method with its parameters ...
@@ -54,6 +57,9 @@ class ServiceConfig:
     log_interval: float = 0.1
     max_payload: int = 1 << 20
     max_rigs: int = 64
+    queue_messages: int = 8192
+    queue_bytes: int = 64 << 20
+    record_rate: float = 0.0
 
     def __post_init__(self) -> None:
         if not self.methods:
@@ -80,6 +86,9 @@ def validate(cfg: ServiceConfig) -> None:
     _positive("log_interval", cfg.log_interval, 1e-3, 10)
     _positive("max_payload", cfg.max_payload, 256, 1 << 30)
     _positive("max_rigs", cfg.max_rigs, 1, 100_000)
+    _positive("queue_messages", cfg.queue_messages, 1, 10_000_000)
+    _positive("queue_bytes", cfg.queue_bytes, 1024, 1 << 34)
+    _positive("record_rate", cfg.record_rate, 0, 1e6)
     seen = set()
     for m in cfg.methods:
         if not _NAME.match(m.name):
@@ -117,8 +126,12 @@ def with_params(cfg: ServiceConfig, assignments: list[str]) -> ServiceConfig:
     return replace(cfg, methods=tuple(methods.values()))
 
 
-def load(path: str | Path | None = None, methods: list[str] | None = None,
-         params: list[str] | None = None, **overrides: Any) -> ServiceConfig:  # fmt: skip
+def load(
+    path: str | Path | None = None,
+    methods: list[str] | None = None,
+    params: list[str] | None = None,
+    **overrides: Any,
+) -> ServiceConfig:
     """Config from a TOML file (optional), ``--methods`` selection, then ``--param``s."""
     data: dict[str, Any] = {}
     if path is not None:

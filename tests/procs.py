@@ -18,9 +18,13 @@ def derivscope_cmd(*args: str) -> list[str]:
 def running(cmd: list[str], **kw) -> Iterator[subprocess.Popen]:
     """Run ``cmd`` in its own process group; on exit, TERM then KILL the group."""
     proc = subprocess.Popen(
-        cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-        start_new_session=True, **kw,
-    )  # fmt: skip
+        cmd,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+        **kw,
+    )
     try:
         yield proc
     finally:

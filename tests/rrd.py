@@ -17,23 +17,45 @@ def _chunks(path: str | Path):
 
 
 def scalars(path: str | Path) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-    """entity path -> (sample time in s, values), sorted by time, static chunks left out."""
+    """Series path -> (sample time in s, finite values), sorted by time.
+
+    An entity whose scalars are 2-D (one column per series, named by its static
+    ``SeriesLines:names``) gives one entry per series, ``<entity>/<name>``; NaN (a
+    sample a series does not have) is left out, as the viewer leaves a gap.
+    """
+    chunks = list(_chunks(path))
+    names: dict[str, list[str]] = {}
+    for ch in chunks:
+        rb = ch.to_record_batch()
+        if ch.is_static and "SeriesLines:names" in rb.schema.names:
+            names[ch.entity_path] = rb.column("SeriesLines:names").to_pylist()[-1]
     parts: dict[str, list] = defaultdict(list)
-    for ch in _chunks(path):
+    for ch in chunks:
         if ch.is_static:
             continue
         rb = ch.to_record_batch()
         if "Scalars:scalars" not in rb.schema.names or "time" not in rb.schema.names:
             continue
         t = rb.column("time").cast("int64").to_numpy() * 1e-9
-        v = np.array([x[0] for x in rb.column("Scalars:scalars").to_pylist()], dtype=float)
-        parts[ch.entity_path].append((t, v))
+        rows = [x if x is not None else [] for x in rb.column("Scalars:scalars").to_pylist()]
+        width = max(len(r) for r in rows)
+        v = np.array([r + [np.nan] * (width - len(r)) for r in rows], dtype=float)
+        series = names.get(ch.entity_path) or [None] * width
+        for k in range(width):
+            key = (
+                ch.entity_path
+                if series[k] is None or width == 1 and not names.get(ch.entity_path)
+                else f"{ch.entity_path}/{series[k]}"
+            )
+            parts[key].append((t, v[:, k]))
     out = {}
     for path_, ps in parts.items():
         t = np.concatenate([p[0] for p in ps])
         v = np.concatenate([p[1] for p in ps])
         order = np.argsort(t, kind="stable")
-        out[path_] = (t[order], v[order])
+        t, v = t[order], v[order]
+        ok = np.isfinite(v)
+        out[path_] = (t[ok], v[ok])
     return out
 
 
@@ -56,5 +78,8 @@ def verify(path: str | Path) -> subprocess.CompletedProcess:
     """``rerun rrd verify FILE`` (the venv's rerun, analytics off via the test HOME)."""
     return subprocess.run(
         [rerun_cli(), "rrd", "verify", str(path)],
-        capture_output=True, text=True, timeout=120, env=dict(os.environ),
-    )  # fmt: skip
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env=dict(os.environ),
+    )

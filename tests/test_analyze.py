@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 import estimators
-from service import analyze
 from service.config import MethodConfig
+from service.lab import analyze
 
 from .procs import derivscope_cmd
 
@@ -52,9 +52,12 @@ def test_nonlinear_methods_are_measured_and_near_unity_in_band():
 
 
 def test_analyze_command_ranks_every_method(tmp_path):
-    proc = subprocess.run(derivscope_cmd("analyze", "--duration", "8", "--start", "3",
-                                         "--out", str(tmp_path)),
-                          capture_output=True, text=True, timeout=300)  # fmt: skip
+    proc = subprocess.run(
+        derivscope_cmd("analyze", "--duration", "8", "--start", "3", "--out", str(tmp_path)),
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert proc.returncode == 0, proc.stderr
     with (tmp_path / "analysis.csv").open() as fh:
         rows = list(csv.DictReader(fh))

@@ -14,9 +14,28 @@ from .procs import derivscope_cmd
 
 def test_source_options_reach_the_source():
     args = build_parser().parse_args(
-        ["demo", "--noise", "1e-4", "--amplitude", "0.02", "--bits", "12", "--bias", "1e-3",
-         "--h", "0.005", "--f", "0.3", "--rigs", "2", "--duration", "3", "--seed", "9"]
-    )  # fmt: skip
+        [
+            "demo",
+            "--noise",
+            "1e-4",
+            "--amplitude",
+            "0.02",
+            "--bits",
+            "12",
+            "--bias",
+            "1e-3",
+            "--h",
+            "0.005",
+            "--f",
+            "0.3",
+            "--rigs",
+            "2",
+            "--duration",
+            "3",
+            "--seed",
+            "9",
+        ]
+    )
     src = make_source(args)
     assert (src.h, src.f, src.A, src.rigs, src.seed, src.total) == (0.005, 0.3, 0.02, 2, 9, 600)
     assert (src.sensor.noise_std, src.sensor.bits, src.sensor.bias) == (1e-4, 12, 1e-3)
@@ -53,19 +72,19 @@ def test_every_command_is_wired():
     import argparse
 
     sub = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
-    assert set(sub.choices) == {"bench", "rig", "serve", "demo", "view", "study", "tune",
-                                "analyze"}  # fmt: skip
+    assert set(sub.choices) == {"bench", "rig", "serve", "demo", "view", "study", "tune", "analyze"}
     out = subprocess.run(derivscope_cmd("--help"), capture_output=True, text=True, timeout=60)
     assert out.returncode == 0 and "{bench,rig,serve,demo,view,study,tune,analyze}" in out.stdout
 
 
 def test_study_sensor_noise_changes_the_samples():
     from plant.params import SensorParams
-    from service import study
+    from service.lab import study
 
     quiet = study.simulate(study.RunSpec(h=1e-3, f=0.5, duration=1.0))
-    noisy = study.simulate(study.RunSpec(h=1e-3, f=0.5, duration=1.0,
-                                         sensor=SensorParams(noise_std=1e-4)))  # fmt: skip
+    noisy = study.simulate(
+        study.RunSpec(h=1e-3, f=0.5, duration=1.0, sensor=SensorParams(noise_std=1e-4))
+    )
     np.testing.assert_array_equal(quiet.truth["y"], noisy.truth["y"])  # same physics
     assert np.std(noisy.y - noisy.truth["y"]) == pytest.approx(1e-4, rel=0.1)
     assert np.std(quiet.y - quiet.truth["y"]) < 1e-5

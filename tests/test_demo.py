@@ -9,8 +9,8 @@ import pytest
 
 import estimators
 from plant.sources import SimulatedRig
-from service import demo
 from service.config import ServiceConfig
+from service.live import demo
 
 from . import rrd
 from .procs import derivscope_cmd
@@ -25,7 +25,7 @@ def test_demo_records_exactly_what_offline_computation_gives(tmp_path):
     offline = [b for bs in SimulatedRig(duration=4.0, seed=11).batches(10) for b in bs]
     y = np.concatenate([b.y for b in offline])
     tv = np.concatenate([b.truth.v for b in offline])
-    rv = np.concatenate([b.reference.v for b in offline])
+    rv = np.concatenate([b.analytic.v for b in offline])
     t = np.arange(4000) * 1e-3
     data = rrd.scalars(out)
     tm, ym = data["/rig/rig0/position/measured"]
@@ -35,8 +35,9 @@ def test_demo_records_exactly_what_offline_computation_gives(tmp_path):
         est = estimators.differentiate(y, 1e-3, m)
         tt, vv = data[f"/rig/rig0/velocity/{m}"]
         ok = np.isfinite(est.velocity)  # NaN warm-up samples are not logged
-        np.testing.assert_allclose(vv, est.velocity[ok], rtol=0,
-                                   atol=1e-12 * np.nanmax(np.abs(est.velocity)))  # fmt: skip
+        np.testing.assert_allclose(
+            vv, est.velocity[ok], rtol=0, atol=1e-12 * np.nanmax(np.abs(est.velocity))
+        )
         np.testing.assert_allclose(tt, t[ok], atol=1e-9)
         te, ee = data[f"/rig/rig0/error/velocity/{m}"]
         np.testing.assert_allclose(ee, (est.velocity - tv)[ok], atol=1e-12)
@@ -56,8 +57,10 @@ def test_demo_command_prints_the_table(tmp_path):
     out = tmp_path / "demo.rrd"
     proc = subprocess.run(
         derivscope_cmd("demo", "--duration", "6", "--rrd", str(out)),
-        capture_output=True, text=True, timeout=300,
-    )  # fmt: skip
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert proc.returncode == 0, proc.stderr
     text = proc.stdout
     assert "velocity error over [5, 6] s" in text and "acceleration error over [5, 6] s" in text

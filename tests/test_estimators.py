@@ -34,9 +34,14 @@ ALL_VARIANTS = [
     ("filtering_differentiator", {"n_f": 1, "discretization": "implicit"}),
 ]
 BIT_EXACT = {
-    "backward", "three_point", "sliding_mode", "kalman", "high_gain_observer",
-    "tracking_differentiator", "filtering_differentiator",
-}  # fmt: skip
+    "backward",
+    "three_point",
+    "sliding_mode",
+    "kalman",
+    "high_gain_observer",
+    "tracking_differentiator",
+    "filtering_differentiator",
+}
 
 
 def _signal(n: int, channels: int | None = None, seed: int = 0) -> np.ndarray:
@@ -58,8 +63,11 @@ def test_registry_lists_study_methods():
     assert estimators.expand(["study", "kalman", "backward"]) == STUDY + ["kalman"]
     assert estimators.expand(["all"]) == estimators.METHODS
     assert set(estimators.METHODS) >= {
-        "kalman", "tracking_differentiator", "high_gain_observer", "filtering_differentiator"
-    }  # fmt: skip
+        "kalman",
+        "tracking_differentiator",
+        "high_gain_observer",
+        "filtering_differentiator",
+    }
 
 
 @pytest.mark.parametrize(("method", "params"), ALL_VARIANTS)
@@ -279,9 +287,12 @@ def test_nonfinite_samples_do_not_poison_state(method, params):
 # -- the methods beyond the study ---------------------------------------------------
 @pytest.mark.parametrize(
     ("method", "params"),
-    [("kalman", {"q": 1e3, "r": 1e-10}), ("kalman", {"form": "alpha_beta_gamma", "q": 1e3}),
-     ("high_gain_observer", {"omega0": 200.0})],
-)  # fmt: skip
+    [
+        ("kalman", {"q": 1e3, "r": 1e-10}),
+        ("kalman", {"form": "alpha_beta_gamma", "q": 1e3}),
+        ("high_gain_observer", {"omega0": 200.0}),
+    ],
+)
 def test_observers_are_exact_on_the_quadratic_their_model_assumes(method, params):
     t, y = _quadratic(n=4000)
     out = estimators.differentiate(y, H_S, method, **params)
@@ -328,8 +339,7 @@ def test_implicit_filtering_differentiator_does_not_chatter():
     acc = -A * w * w * np.sin(w * t[s])
     tv = {}
     for d in ("explicit_euler", "implicit"):
-        out = estimators.differentiate(y, H_S, "filtering_differentiator", n_f=1,
-                                       discretization=d)  # fmt: skip
+        out = estimators.differentiate(y, H_S, "filtering_differentiator", n_f=1, discretization=d)
         e = out.acceleration[s] - acc
         assert np.max(np.abs(e)) < 0.05
         tv[d] = np.sum(np.abs(np.diff(e)))
@@ -338,10 +348,12 @@ def test_implicit_filtering_differentiator_does_not_chatter():
 
 @pytest.mark.parametrize(
     ("method", "params", "v_tol", "a_tol"),
-    [("filtering_differentiator", {"n_f": 1}, 1e-3, 0.05),
-     ("filtering_differentiator", {"n_f": 2, "discretization": "taylor"}, 1e-3, 0.05),
-     ("tracking_differentiator", {}, 2e-2, 0.1)],
-)  # fmt: skip
+    [
+        ("filtering_differentiator", {"n_f": 1}, 1e-3, 0.05),
+        ("filtering_differentiator", {"n_f": 2, "discretization": "taylor"}, 1e-3, 0.05),
+        ("tracking_differentiator", {}, 2e-2, 0.1),
+    ],
+)
 def test_nonlinear_differentiators_converge_on_a_sine(method, params, v_tol, a_tol):
     A, w = 0.04, 2 * np.pi * 0.5
     t = np.arange(20000) * H_S
@@ -361,14 +373,18 @@ def test_fhan_reaches_a_constant_and_stays():
 
 @pytest.mark.parametrize(
     ("method", "params", "match"),
-    [("kalman", {"q": 0.0}, "q out of range"), ("kalman", {"r": -1.0}, "r out of range"),
-     ("kalman", {"form": "ukf"}, "form"), ("high_gain_observer", {"omega0": 0.0}, "omega0"),
-     ("high_gain_observer", {"omega0": 1e5}, "omega0"),
-     ("tracking_differentiator", {"r": 0.0}, "r out of range"),
-     ("tracking_differentiator", {"h0_samples": 0}, "h0_samples"),
-     ("filtering_differentiator", {"n_f": 4}, "n_f out of range"),
-     ("filtering_differentiator", {"discretization": "rk4"}, "discretization")],
-)  # fmt: skip
+    [
+        ("kalman", {"q": 0.0}, "q out of range"),
+        ("kalman", {"r": -1.0}, "r out of range"),
+        ("kalman", {"form": "ukf"}, "form"),
+        ("high_gain_observer", {"omega0": 0.0}, "omega0"),
+        ("high_gain_observer", {"omega0": 1e5}, "omega0"),
+        ("tracking_differentiator", {"r": 0.0}, "r out of range"),
+        ("tracking_differentiator", {"h0_samples": 0}, "h0_samples"),
+        ("filtering_differentiator", {"n_f": 4}, "n_f out of range"),
+        ("filtering_differentiator", {"discretization": "rk4"}, "discretization"),
+    ],
+)
 def test_new_methods_validate_parameters(method, params, match):
     with pytest.raises(ValueError, match=match):
         estimators.create(method, H_S, **params)

@@ -19,8 +19,13 @@ from estimators.algebraic import (
 )
 
 H_S = 1e-3
-POINTS = [(0.0, 0.0, 2, 1.0), (1.0, 2.0, 3, 1.0), (0.5, 0.5, 4, 0.5), (2.0, 1.0, 2, 0.0),
-          (3.0, 3.0, 5, 0.8)]  # fmt: skip
+POINTS = [
+    (0.0, 0.0, 2, 1.0),
+    (1.0, 2.0, 3, 1.0),
+    (0.5, 0.5, 4, 0.5),
+    (2.0, 1.0, 2, 0.0),
+    (3.0, 3.0, 5, 0.8),
+]
 
 
 def _algdiff(alpha, beta, N, theta, n, T):
@@ -28,8 +33,9 @@ def _algdiff(alpha, beta, N, theta, n, T):
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        ad = AlgebraicDifferentiator(ts=H_S, alpha=alpha + n, beta=beta + n, N=N - n, T=T,
-                                     display=False, corr=False)  # fmt: skip
+        ad = AlgebraicDifferentiator(
+            ts=H_S, alpha=alpha + n, beta=beta + n, N=N - n, T=T, display=False, corr=False
+        )
         if N - n >= 1:
             ad.set_theta(theta, False)
     return ad
@@ -87,8 +93,9 @@ def test_delayed_estimate_is_exact_at_its_delay(theta):
     d = jacobi.delay(theta, T)
     t = np.arange(600) * H_S
     y = 0.3 - 0.7 * t + 1.9 * t**2
-    out = estimators.differentiate(y, H_S, "algebraic", T_samples=n_taps, theta=theta,
-                                   alpha=1.0, beta=1.0, kernel="exact")  # fmt: skip
+    out = estimators.differentiate(
+        y, H_S, "algebraic", T_samples=n_taps, theta=theta, alpha=1.0, beta=1.0, kernel="exact"
+    )
     s = slice(n_taps, None)
     td = t[s] - d
     np.testing.assert_allclose(out.position[s], 0.3 - 0.7 * td + 1.9 * td**2, atol=1e-9)
@@ -103,14 +110,15 @@ def test_jacobi_parameters_are_validated():
 
 
 def test_window_from_a_cutoff_frequency():
-    from service import analyze, tune
     from service.config import MethodConfig
+    from service.lab import analyze, tune
 
     est = estimators.create("algebraic", H_S, cutoff=2.0, alpha=1.0, beta=1.0)
     assert est.params["cutoff"] == 2.0 and est.params["T_samples"] > 100
     f = np.geomspace(0.2, 20, 300)
-    r = analyze.response(MethodConfig("a", "algebraic", {"cutoff": 2.0, "alpha": 1.0,
-                                                        "beta": 1.0}), H_S, f)  # fmt: skip
+    r = analyze.response(
+        MethodConfig("a", "algebraic", {"cutoff": 2.0, "alpha": 1.0, "beta": 1.0}), H_S, f
+    )
     assert r["velocity"].cutoff() == pytest.approx(2.0, rel=0.02)
     with pytest.raises(ValueError, match="not both"):
         estimators.create("algebraic", H_S, cutoff=2.0, T=0.2)

@@ -8,9 +8,9 @@ import zenoh
 
 from plant.publisher import publish
 from plant.sources import ReferenceSource
-from service.app import Service
 from service.config import load
-from service.zenoh_session import make_config
+from service.live.service import Service
+from service.live.zenoh_session import make_config
 
 
 def _wait(pred, timeout=20.0) -> bool:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from service.metrics import RollingMoments, SteadyMoments
+from service.live.metrics import RollingMoments, SteadyMoments
 
 
 def _brute(e):

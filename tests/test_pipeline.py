@@ -8,7 +8,7 @@ import pytest
 import estimators
 from plant.sources import ReferenceSource, SimulatedRig
 from service.config import ServiceConfig, load
-from service.pipeline import RigPipeline
+from service.live.pipeline import RigPipeline
 
 
 def _batches(src, n=10):
@@ -81,8 +81,10 @@ def test_steady_metrics_against_both_references():
     m = pipe.metrics()["three_point"]["velocity"]
     v_est = estimators.differentiate(np.concatenate([b.y for b in bs]), 1e-3, "three_point")
     t = np.concatenate([b.t for b in bs])
-    for ref, arr in (("truth", np.concatenate([b.truth.v for b in bs])),
-                     ("analytic", np.concatenate([b.reference.v for b in bs]))):  # fmt: skip
+    for ref, arr in (
+        ("truth", np.concatenate([b.truth.v for b in bs])),
+        ("analytic", np.concatenate([b.analytic.v for b in bs])),
+    ):
         e = (v_est.velocity - arr)[t >= 0.5]
         assert m[ref]["steady"]["mse"] == pytest.approx(np.mean(e**2), rel=1e-10)
         assert m[ref]["steady"]["std"] == pytest.approx(np.std(e), rel=1e-9)
@@ -97,8 +99,10 @@ def test_config_validation_names_the_problem(tmp_path):
     with pytest.raises(ValueError, match="metrics_window"):
         load(metrics_window=0.0)
     p = tmp_path / "c.toml"
-    p.write_text('[service]\nmax_rigs = 3\n[methods.sm_implicit]\nmethod = "sliding_mode"\n'
-                 'discretization = "implicit"\n[methods.backward]\nH_samples = 50\n')  # fmt: skip
+    p.write_text(
+        '[service]\nmax_rigs = 3\n[methods.sm_implicit]\nmethod = "sliding_mode"\n'
+        'discretization = "implicit"\n[methods.backward]\nH_samples = 50\n'
+    )
     cfg = load(p)
     assert cfg.max_rigs == 3 and [m.name for m in cfg.methods] == ["sm_implicit", "backward"]
     p.write_text("[service]\nbogus = 1\n")

@@ -14,9 +14,10 @@ import zenoh
 import estimators
 from estimators import Estimator, Param
 from plant.sources import SimulatedRig
-from service import demo, study, tune
 from service.config import ServiceConfig, load
-from service.zenoh_session import make_config
+from service.lab import study, tune
+from service.live import demo
+from service.live.zenoh_session import make_config
 from viewer import blueprint
 
 from . import rrd
@@ -76,14 +77,23 @@ def test_a_registered_method_is_published_recorded_studied_and_tuned(toy, tmp_pa
     sub = client.declare_subscriber(f"derivscope/rig/*/estimate/{toy}", on_est)
     try:
         out = tmp_path / "toy.rrd"
-        res = demo.run(SimulatedRig(duration=1.0, seed=4), cfg, rrd=out, port=port,
-                       log=lambda m: None, before_publish=_wait_for_client(toy))  # fmt: skip
+        res = demo.run(
+            SimulatedRig(duration=1.0, seed=4),
+            cfg,
+            rrd=out,
+            port=port,
+            log=lambda m: None,
+            before_publish=_wait_for_client(toy),
+        )
         assert res.complete
     finally:
         sub.undeclare()
         client.close()
-    # over Zenoh: every batch, velocity = g * y
-    assert [m["seq"] for m in got] == list(range(0, 1000, 10))
+    # over Zenoh: every sample once, in order (a message may cover several batches when
+    # the service catches up), velocity = g * y
+    seqs = [m["seq"] for m in got]
+    ends = [m["seq"] + len(m["t"]) for m in got]
+    assert seqs[0] == 0 and seqs[1:] == ends[:-1] and ends[-1] == 1000
     y = np.concatenate([b.y for bs in SimulatedRig(duration=1.0, seed=4).batches(10) for b in bs])
     np.testing.assert_array_equal(np.concatenate([m["velocity"] for m in got]), 2.0 * y)
     # in Rerun, under the dashboard's velocity view, with steady-state metrics
@@ -91,7 +101,7 @@ def test_a_registered_method_is_published_recorded_studied_and_tuned(toy, tmp_pa
     np.testing.assert_array_equal(data[f"/rig/rig0/velocity/{toy}"][1], 2.0 * y)
     assert f"/rig/rig0/error/acceleration/{toy}" in data
     origins = blueprint.view_origins(blueprint.build(["rig0"]))
-    assert any(f"rig/rig0/velocity/{toy}".startswith(o + "/") for o in origins)
+    assert "rig/rig0/velocity" in origins  # the entity whose series include the toy
     assert toy in res.metrics["rig0"]
     # the study and the tuner
     spec = study.RunSpec(h=1e-3, f=0.5, duration=2.0, start=1.0, methods=cfg.methods)

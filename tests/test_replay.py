@@ -24,7 +24,7 @@ def test_replay_streams_the_file(tmp_path, ext):
     got = [b for bs in src.batches(7) for b in bs]
     np.testing.assert_array_equal(np.concatenate([b.y for b in got]), df["y"].to_numpy())
     assert [b.seq for b in got] == list(range(0, 50, 7))
-    assert got[0].reference is None and got[0].truth is not None
+    assert got[0].analytic is None and got[0].truth is not None
     np.testing.assert_allclose(got[1].t, (7 + np.arange(7)) * src.h)
 
 

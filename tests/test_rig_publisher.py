@@ -11,9 +11,9 @@ import time
 import numpy as np
 import zenoh
 
+from plant import wire
 from plant.sources import SimulatedRig
-from service import wire
-from service.zenoh_session import make_config
+from service.live.zenoh_session import make_config
 
 from .procs import derivscope_cmd, running
 
@@ -52,9 +52,20 @@ def test_subscriber_gets_exactly_the_offline_simulation(port):
     col = Collector(port)
     try:
         cmd = derivscope_cmd(
-            "rig", "--duration", "1", "--speed", "0", "--rigs", "2", "--seed", "5",
-            "--batch", "10", "--connect", f"tcp/127.0.0.1:{port}",
-        )  # fmt: skip
+            "rig",
+            "--duration",
+            "1",
+            "--speed",
+            "0",
+            "--rigs",
+            "2",
+            "--seed",
+            "5",
+            "--batch",
+            "10",
+            "--connect",
+            f"tcp/127.0.0.1:{port}",
+        )
         with running(cmd) as proc:
             _, err = proc.communicate(timeout=120)
             assert proc.returncode == 0, err
@@ -71,7 +82,7 @@ def test_subscriber_gets_exactly_the_offline_simulation(port):
             decoded = wire.decode_position(json.dumps(m).encode(), rig)
             np.testing.assert_array_equal(decoded.y, b.y)
             np.testing.assert_array_equal(decoded.truth.v, b.truth.v)
-            np.testing.assert_array_equal(decoded.reference.a, b.reference.a)
+            np.testing.assert_array_equal(decoded.analytic.a, b.analytic.a)
             assert m["schema"] == wire.POSITION_SCHEMA and m["h"] == 1e-3
     keys = {k for k, _ in col.alive}
     assert keys == {wire.alive_key("rig0"), wire.alive_key("rig1")}
@@ -82,9 +93,16 @@ def test_real_time_pacing_does_not_drift(port):
     col = Collector(port)
     try:
         cmd = derivscope_cmd(
-            "rig", "--duration", "4", "--speed", "1", "--batch", "10",
-            "--connect", f"tcp/127.0.0.1:{port}",
-        )  # fmt: skip
+            "rig",
+            "--duration",
+            "4",
+            "--speed",
+            "1",
+            "--batch",
+            "10",
+            "--connect",
+            f"tcp/127.0.0.1:{port}",
+        )
         with running(cmd) as proc:
             _, err = proc.communicate(timeout=60)
             assert proc.returncode == 0, err
@@ -129,8 +147,9 @@ def test_a_zenoh_config_file_replaces_the_defaults(tmp_path, port):
     )
     col = Collector(port)
     try:
-        cmd = derivscope_cmd("rig", "--duration", "0.2", "--speed", "0", "--zenoh-config",
-                             str(conf))  # fmt: skip
+        cmd = derivscope_cmd(
+            "rig", "--duration", "0.2", "--speed", "0", "--zenoh-config", str(conf)
+        )
         with running(cmd) as proc:
             _, err = proc.communicate(timeout=60)
             assert proc.returncode == 0, err
@@ -138,6 +157,10 @@ def test_a_zenoh_config_file_replaces_the_defaults(tmp_path, port):
     finally:
         col.close()
     assert [m["seq"] for _, m in col.messages] == list(range(0, 200, 10))
-    bad = subprocess.run(derivscope_cmd("rig", "--zenoh-config", str(tmp_path / "nope.json5")),
-                         capture_output=True, text=True, timeout=60)  # fmt: skip
+    bad = subprocess.run(
+        derivscope_cmd("rig", "--zenoh-config", str(tmp_path / "nope.json5")),
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert bad.returncode == 2 and "no such file" in bad.stderr

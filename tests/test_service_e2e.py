@@ -11,8 +11,9 @@ import time
 import numpy as np
 import zenoh
 
-from service import wire
-from service.zenoh_session import make_config
+from plant import wire
+from service.live import messages
+from service.live.zenoh_session import make_config
 
 from . import rrd
 from .procs import derivscope_cmd, running
@@ -44,7 +45,7 @@ class Client:
         self.session.put(wire.position_key(rig), payload)
 
     def status(self, name: str = "derivscope", timeout: float = 5.0) -> dict:
-        for reply in self.session.get(wire.status_key(name), timeout=timeout):
+        for reply in self.session.get(messages.status_key(name), timeout=timeout):
             if reply.ok is not None:
                 return json.loads(reply.ok.payload.to_bytes())
         raise AssertionError("no status reply")
@@ -57,8 +58,7 @@ class Client:
 
 def _msg(rig: str, seq: int, n: int = 10, h: float = 1e-3, **changes) -> dict:
     t = ((seq + np.arange(n)) * h).tolist()
-    msg = {"schema": wire.POSITION_SCHEMA, "rig": rig, "seq": seq, "h": h, "t": t,
-           "y": [0.01] * n}  # fmt: skip
+    msg = {"schema": wire.POSITION_SCHEMA, "rig": rig, "seq": seq, "h": h, "t": t, "y": [0.01] * n}
     msg.update(changes)
     return msg
 
@@ -79,9 +79,18 @@ def _wait(pred, timeout=30.0):
 def test_service_survives_every_bad_input_and_keeps_serving(tmp_path, port):
     out = tmp_path / "svc.rrd"
     svc_cmd = derivscope_cmd(
-        "serve", "--rrd", str(out), "--listen", f"tcp/127.0.0.1:{port}", "--max-rigs", "3",
-        "--max-payload", "4096", "--status-interval", "0",
-    )  # fmt: skip
+        "serve",
+        "--rrd",
+        str(out),
+        "--listen",
+        f"tcp/127.0.0.1:{port}",
+        "--max-rigs",
+        "3",
+        "--max-payload",
+        "4096",
+        "--status-interval",
+        "0",
+    )
     rig_cmd = derivscope_cmd(
         "rig", "--duration", "0", "--speed", "1", "--connect", f"tcp/127.0.0.1:{port}"
     )
@@ -112,8 +121,19 @@ def test_service_survives_every_bad_input_and_keeps_serving(tmp_path, port):
                 client.put("bad", _b(_msg("bad", 60, h=2e-3)))
                 for extra in ("x1", "x2"):  # rig0 and bad fill the cap of 3 with x1
                     client.put(extra, _b(_msg(extra, 0)))
-                kinds = ("not_json", "schema", "fields", "length", "nonfinite", "time",
-                         "oversize", "duplicate", "gap", "h_change", "too_many_rigs")  # fmt: skip
+                kinds = (
+                    "not_json",
+                    "schema",
+                    "fields",
+                    "length",
+                    "nonfinite",
+                    "time",
+                    "oversize",
+                    "duplicate",
+                    "gap",
+                    "h_change",
+                    "too_many_rigs",
+                )
                 assert _wait(lambda: all(client.status()["rejected"][k] for k in kinds))
                 st = client.status()
                 n_before = len(client.estimates[("rig0", "backward")])
@@ -135,9 +155,10 @@ def test_service_survives_every_bad_input_and_keeps_serving(tmp_path, port):
     for name in ("[bad] not_json", "[bad] gap", "[bad] duplicate", "[x2] too_many_rigs"):
         assert name in err
     # rig0's estimates are contiguous: nothing was lost while the bad rig misbehaved
-    seqs = [m["seq"] for m in client.estimates[("rig0", "sliding_mode")]]
-    assert seqs == list(range(seqs[0], seqs[0] + 10 * len(seqs), 10))
-    assert client.metrics and client.metrics[-1]["schema"] == wire.METRICS_SCHEMA
+    est = client.estimates[("rig0", "sliding_mode")]
+    seqs, ends = [m["seq"] for m in est], [m["seq"] + len(m["t"]) for m in est]
+    assert seqs[1:] == ends[:-1] and ends[-1] - seqs[0] >= 10 * len(est)
+    assert client.metrics and client.metrics[-1]["schema"] == messages.METRICS_SCHEMA
     # the recording, cut by SIGTERM in mid-stream, verifies and reads back
     v = rrd.verify(out)
     assert v.returncode == 0, v.stderr
@@ -151,7 +172,7 @@ def test_service_survives_every_bad_input_and_keeps_serving(tmp_path, port):
 
 def _status_ok(client: Client) -> bool:
     try:
-        return client.status(timeout=1.0)["schema"] == wire.STATUS_SCHEMA
+        return client.status(timeout=1.0)["schema"] == messages.STATUS_SCHEMA
     except AssertionError:
         return False
 
@@ -179,11 +200,12 @@ def _listening_addresses(port: int) -> list[str]:
 def test_serve_hosts_a_grpc_server_on_loopback_only(tmp_path, port):
     import socket
 
-    from service.zenoh_session import free_port
+    from service.live.zenoh_session import free_port
 
     grpc = free_port()
-    cmd = derivscope_cmd("serve", "--serve", str(grpc), "--listen", f"tcp/127.0.0.1:{port}",
-                         "--status-interval", "0")  # fmt: skip
+    cmd = derivscope_cmd(
+        "serve", "--serve", str(grpc), "--listen", f"tcp/127.0.0.1:{port}", "--status-interval", "0"
+    )
     with running(cmd) as svc:
         deadline = time.monotonic() + 30
         ok = False

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 import estimators
-from service import study, tune
 from service.config import load
+from service.lab import study, tune
 
 from . import rrd
 from .procs import derivscope_cmd
@@ -20,10 +20,13 @@ from .procs import derivscope_cmd
 def short_study(tmp_path_factory):
     out = tmp_path_factory.mktemp("study")
     proc = subprocess.run(
-        derivscope_cmd("study", "--f", "0.3", "0.5", "--duration", "6", "--start", "2",
-                       "--out", str(out)),
-        capture_output=True, text=True, timeout=600,
-    )  # fmt: skip
+        derivscope_cmd(
+            "study", "--f", "0.3", "0.5", "--duration", "6", "--start", "2", "--out", str(out)
+        ),
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert proc.returncode == 0, proc.stderr
     assert "[4/4]" in proc.stderr  # progress
     return out
@@ -48,9 +51,15 @@ def test_metrics_csv_has_the_exact_columns_and_one_row_per_combination(short_stu
 
 def test_a_csv_row_equals_mse_and_std_recomputed_from_the_traces(short_study):
     _, rows = _rows(short_study / "metrics.csv")
-    row = next(r for r in rows if float(r["h"]) == 5e-3 and float(r["f_eq"]) == 0.5
-               and r["method"] == "three_point" and r["quantity"] == "acceleration"
-               and r["reference"] == "truth")  # fmt: skip
+    row = next(
+        r
+        for r in rows
+        if float(r["h"]) == 5e-3
+        and float(r["f_eq"]) == 0.5
+        and r["method"] == "three_point"
+        and r["quantity"] == "acceleration"
+        and r["reference"] == "truth"
+    )
     spec = study.RunSpec(h=5e-3, f=0.5, duration=6.0, start=2.0)
     tr = study.simulate(spec)
     a = estimators.differentiate(tr.y, 5e-3, "three_point").acceleration
@@ -64,8 +73,7 @@ def test_sensitivity_is_the_relative_change(short_study):
     _, rows = _rows(short_study / "metrics.csv")
     _, sens = _rows(short_study / "sensitivity.csv")
     assert len(sens) == 2 * len(estimators.study_methods()) * 2 * 2
-    idx = {(float(r["h"]), r["f_eq"], r["method"], r["quantity"], r["reference"]): r
-           for r in rows}  # fmt: skip
+    idx = {(float(r["h"]), r["f_eq"], r["method"], r["quantity"], r["reference"]): r for r in rows}
     for s in sens:
         k = (s["f_eq"], s["method"], s["quantity"], s["reference"])
         lo, hi = float(idx[(1e-3, *k)]["mse"]), float(idx[(5e-3, *k)]["mse"])
@@ -74,8 +82,12 @@ def test_sensitivity_is_the_relative_change(short_study):
 
 def test_figures_recording_and_summary(short_study):
     pngs = sorted(short_study.glob("*.png"))
-    assert [p.name for p in pngs] == ["metrics_vs_f_h1ms.png", "metrics_vs_f_h5ms.png",
-                                      "traces_f0.5_h1ms.png", "traces_f0.5_h5ms.png"]  # fmt: skip
+    assert [p.name for p in pngs] == [
+        "metrics_vs_f_h1ms.png",
+        "metrics_vs_f_h5ms.png",
+        "traces_f0.5_h1ms.png",
+        "traces_f0.5_h5ms.png",
+    ]
     from PIL import Image
 
     for p in pngs:
@@ -135,10 +147,23 @@ def test_smoother_reference_is_exact_on_a_cubic():
 def test_tune_command_writes_a_config_serve_accepts(tmp_path):
     out = tmp_path / "tuned.toml"
     proc = subprocess.run(
-        derivscope_cmd("tune", "--duration", "6", "--start", "2", "--quantity", "acceleration",
-                       "--reference", "analytic", "--out", str(out)),
-        capture_output=True, text=True, timeout=300,
-    )  # fmt: skip
+        derivscope_cmd(
+            "tune",
+            "--duration",
+            "6",
+            "--start",
+            "2",
+            "--quantity",
+            "acceleration",
+            "--reference",
+            "analytic",
+            "--out",
+            str(out),
+        ),
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert proc.returncode == 0, proc.stderr
     cfg = load(out)
     assert [m.name for m in cfg.methods] == list(estimators.METHODS)  # tune: all, by default
@@ -156,12 +181,19 @@ def test_tune_on_a_recording_without_reference_uses_the_smoother(tmp_path):
     pd.DataFrame({"t": t, "y": y}).to_csv(rec, index=False)
     out = tmp_path / "t.toml"
     proc = subprocess.run(
-        derivscope_cmd("tune", "--file", str(rec), "--methods", "backward", "--start", "2",
-                       "--out", str(out)),
-        capture_output=True, text=True, timeout=300,
-    )  # fmt: skip
+        derivscope_cmd(
+            "tune", "--file", str(rec), "--methods", "backward", "--start", "2", "--out", str(out)
+        ),
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert proc.returncode == 0, proc.stderr
     assert "vs smoother" in proc.stdout and load(out).methods[0].name == "backward"
-    proc = subprocess.run(derivscope_cmd("tune", "--file", str(rec), "--reference", "truth"),
-                          capture_output=True, text=True, timeout=300)  # fmt: skip
+    proc = subprocess.run(
+        derivscope_cmd("tune", "--file", str(rec), "--reference", "truth"),
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert proc.returncode == 2 and "has no truth" in proc.stderr

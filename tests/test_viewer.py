@@ -12,11 +12,11 @@ import pytest
 import rerun.chunk as rc
 
 from plant.sources import SimulatedRig
-from service import demo
 from service.config import ServiceConfig
+from service.live import demo
 from viewer import blueprint, style, view
 
-from . import browser
+from . import browser, rrd
 from .procs import derivscope_cmd
 
 VIEWS_PER_RIG = 13  # 3 signals, 2 errors, 4 metrics, table, 2 bar charts, log
@@ -25,8 +25,7 @@ VIEWS_PER_RIG = 13  # 3 signals, 2 errors, 4 metrics, table, 2 bar charts, log
 @pytest.fixture(scope="module")
 def two_rig_recording(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("rec") / "two.rrd"
-    res = demo.run(SimulatedRig(duration=2.0, rigs=2), ServiceConfig(), rrd=out,
-                   log=lambda m: None)  # fmt: skip
+    res = demo.run(SimulatedRig(duration=2.0, rigs=2), ServiceConfig(), rrd=out, log=lambda m: None)
     assert res.complete
     return out
 
@@ -52,9 +51,10 @@ def test_every_view_points_at_what_the_service_logs(two_rig_recording):
     logged = _entity_paths(two_rig_recording)
     for origin in blueprint.view_origins(blueprint.build(rigs)):
         assert any(p == origin or p.startswith(origin + "/") for p in logged), origin
-    # every method's estimate is in the velocity view's subtree
+    # every method's estimate is a series of the velocity view's entity
+    series = rrd.scalars(two_rig_recording)
     for m in ServiceConfig().methods:
-        assert f"rig/rig1/velocity/{m.name}" in logged
+        assert len(series[f"/rig/rig1/velocity/{m.name}"][0]) > 1000
 
 
 def test_recording_carries_the_blueprint(two_rig_recording):
@@ -76,8 +76,10 @@ def test_rbl_round_trips(tmp_path, two_rig_recording):
     path = tmp_path / "dash.rbl"
     proc = subprocess.run(
         derivscope_cmd("view", str(two_rig_recording), "--save-blueprint", str(path)),
-        capture_output=True, text=True, timeout=120,
-    )  # fmt: skip
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert proc.returncode == 0, proc.stderr
     assert _rbl_origins(path) == set(blueprint.view_origins(blueprint.build(["rig0", "rig1"])))
 
@@ -93,12 +95,18 @@ def test_live_blueprint_scrolls():
 
 def test_view_without_display_points_to_web(tmp_path, two_rig_recording):
     env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
-    proc = subprocess.run(derivscope_cmd("view", str(two_rig_recording)), env=env,
-                          capture_output=True, text=True, timeout=120)  # fmt: skip
+    proc = subprocess.run(
+        derivscope_cmd("view", str(two_rig_recording)),
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert proc.returncode == 2 and "no display" in proc.stderr and "--web" in proc.stderr
     bad = tmp_path / "nope.rrd"
-    proc = subprocess.run(derivscope_cmd("view", str(bad), "--web"), capture_output=True,
-                          text=True, timeout=120)  # fmt: skip
+    proc = subprocess.run(
+        derivscope_cmd("view", str(bad), "--web"), capture_output=True, text=True, timeout=120
+    )
     assert proc.returncode == 2 and "no such recording" in proc.stderr
 
 
@@ -158,7 +166,7 @@ def _blueprint_components(path: Path) -> set[str]:
 
 @pytest.mark.parametrize("live", [True, False])
 def test_the_service_sends_a_scrolling_blueprint_only_to_live_sinks(tmp_path, live):
-    from service.recorder import Recorder, open_recording
+    from service.live.recorder import Recorder, open_recording
 
     path = tmp_path / "bp.rrd"
     rec, _ = open_recording(rrd=path, say=lambda m: None)

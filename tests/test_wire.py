@@ -7,15 +7,20 @@ import json
 import numpy as np
 import pytest
 
+from plant import wire
 from plant.sources import SimulatedRig
-from service import wire
+from service.live import messages
 
 
 def _good(**changes) -> dict:
     msg = {
-        "schema": wire.POSITION_SCHEMA, "rig": "r1", "seq": 20, "h": 1e-3,
-        "t": [0.020, 0.021, 0.022], "y": [0.1, 0.2, 0.3],
-    }  # fmt: skip
+        "schema": wire.POSITION_SCHEMA,
+        "rig": "r1",
+        "seq": 20,
+        "h": 1e-3,
+        "t": [0.020, 0.021, 0.022],
+        "y": [0.1, 0.2, 0.3],
+    }
     msg.update(changes)
     return msg
 
@@ -30,7 +35,7 @@ def test_round_trip_is_exact():
     np.testing.assert_array_equal(back.y, b.y)
     np.testing.assert_array_equal(back.t, b.t)
     np.testing.assert_array_equal(back.truth.a, b.truth.a)
-    np.testing.assert_array_equal(back.reference.v, b.reference.v)
+    np.testing.assert_array_equal(back.analytic.v, b.analytic.v)
     assert (back.rig, back.seq, back.h) == ("rig0", 0, 1e-3)
 
 
@@ -46,6 +51,11 @@ def test_round_trip_is_exact():
         (_bytes(_good(rig="other")), "fields", "differs from the key"),
         (_bytes(_good(seq=-1)), "fields", "seq must"),
         (_bytes(_good(h=0)), "fields", "h must"),
+        (_bytes(_good(h=0.5)).replace(b"0.5", b"1e400"), "fields", "out of range"),
+        (_bytes(_good(seq=2**63)), "fields", "seq must"),
+        (b"[" * 400 + b"]" * 400, "not_json", "not"),
+        (_bytes(_good(t=[[[[[1.0]]]]])), "fields", "numbers only"),
+        (_bytes(_good(schema="derivscope.position/1")), "schema", "analytic"),
         (_bytes(_good(y=[0.1, 0.2])), "length", "t has 3 values, y has 2"),
         (_bytes(_good(y=[0.1, float("nan"), 0.3])), "nonfinite", "y[1] is nan"),
         (_bytes(_good(t=[0.020, float("inf"), 0.022])), "nonfinite", "t[1] is inf"),
@@ -62,7 +72,7 @@ def test_each_bad_message_is_named(payload, kind, text):
         wire.decode_position(payload, "r1", max_bytes=1000)
     assert info.value.kind == kind
     assert text in str(info.value)
-    assert kind in wire.REJECT_KINDS
+    assert kind in wire.DECODE_KINDS and kind in messages.REJECT_KINDS
 
 
 def test_rig_is_read_from_the_key():
@@ -71,7 +81,8 @@ def test_rig_is_read_from_the_key():
 
 
 def test_estimate_nan_is_null():
-    raw = wire.encode_estimate("r", "m", 0, np.zeros(2), np.zeros(2), np.array([np.nan, 1.0]),
-                               np.zeros(2))  # fmt: skip
+    raw = messages.encode_estimate(
+        "r", "m", 0, np.zeros(2), np.zeros(2), np.array([np.nan, 1.0]), np.zeros(2)
+    )
     msg = json.loads(raw)
-    assert msg["velocity"] == [None, 1.0] and msg["schema"] == wire.ESTIMATE_SCHEMA
+    assert msg["velocity"] == [None, 1.0] and msg["schema"] == messages.ESTIMATE_SCHEMA

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import rerun.blueprint as rrb
 
-from service import entities as ent
+from . import entities as ent
 
 LIVE_WINDOW = 10.0  # s of sample time shown by a live view
 
@@ -51,7 +51,7 @@ def rig_view(rig: str, live_window: float | None = None) -> rrb.Container:
                 origin=ent.bars(rig, q),
                 name=f"rolling MSE, {q}",
                 plot_legend=rrb.PlotLegend(visible=False),  # bars in table order and colour
-            )  # fmt: skip
+            )
             for q in ent.QUANTITIES
         ],
         rrb.TextLogView(origin=ent.log(rig), name="log"),

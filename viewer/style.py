@@ -17,7 +17,7 @@ PALETTE = [
 ]
 # visible on the viewer's dark and light themes alike, and unlike any method colour
 MEASURED = (31, 119, 180)  # blue
-REFERENCE = (140, 140, 140)  # mid grey, wide
+ANALYTIC = (140, 140, 140)  # mid grey, wide: the analytic reference
 TRUTH = (240, 200, 0)  # gold, wide
 REF_WIDTH = 3.0
 EST_WIDTH = 1.5

@@ -28,9 +28,14 @@ from pathlib import Path
 import rerun as rr
 import rerun.chunk as rc
 
-from service.zenoh_session import free_port
-
 from . import blueprint
+
+
+def free_port(host: str = "127.0.0.1") -> int:
+    """A TCP port on ``host`` that nothing listens on right now (for the web viewer)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind((host, 0))
+        return s.getsockname()[1]
 
 
 def rerun_executable() -> str:
@@ -125,15 +130,35 @@ def serve_web(
     web_port = web_port or free_port(host)
     if url is None:
         grpc_port = grpc_port or free_port(host)
-        cmd = [rerun_executable(), "--serve-web", "--bind", bind, "--port", str(grpc_port),
-               "--web-viewer-port", str(web_port)]  # fmt: skip
+        cmd = [
+            rerun_executable(),
+            "--serve-web",
+            "--bind",
+            bind,
+            "--port",
+            str(grpc_port),
+            "--web-viewer-port",
+            str(web_port),
+        ]
         source = f"rerun+http://{host}:{grpc_port}/proxy"
     else:
-        cmd = [rerun_executable(), "--serve-web", "--bind", bind, "--web-viewer-port",
-               str(web_port), url]  # fmt: skip
+        cmd = [
+            rerun_executable(),
+            "--serve-web",
+            "--bind",
+            bind,
+            "--web-viewer-port",
+            str(web_port),
+            url,
+        ]
         source = url
-    proc = subprocess.Popen(cmd, start_new_session=True, stdin=subprocess.DEVNULL,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)  # fmt: skip
+    proc = subprocess.Popen(
+        cmd,
+        start_new_session=True,
+        stdin=subprocess.DEVNULL,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+    )
     try:
         _wait_port(host, web_port, timeout, proc)
         if recording is not None:
@@ -163,8 +188,7 @@ def _run_until_stopped(proc: subprocess.Popen) -> int:
     return 0
 
 
-def open_native(recording: str | Path | None, url: str | None,
-                live_window: float | None) -> int:  # fmt: skip
+def open_native(recording: str | Path | None, url: str | None, live_window: float | None) -> int:
     """The native viewer on a recording (with the dashboard) or a serving service."""
     if not has_display():
         raise ValueError(
@@ -185,8 +209,11 @@ def open_native(recording: str | Path | None, url: str | None,
 def main(args) -> int:
     """Entry of `derivscope view` (arguments parsed in service.cli)."""
     if args.save_blueprint:
-        rigs = rigs_in(args.target) if args.target and Path(args.target).is_file() else (
-            args.rigs or ["rig0"])  # fmt: skip
+        rigs = (
+            rigs_in(args.target)
+            if args.target and Path(args.target).is_file()
+            else (args.rigs or ["rig0"])
+        )
         path = blueprint.save(args.save_blueprint, rigs, args.live_window)
         print(f"blueprint for {', '.join(rigs)} written to {path}")
         return 0
@@ -195,9 +222,11 @@ def main(args) -> int:
     if args.web:
         with serve_web(
             recording=None if is_url or not target else target,
-            url=target if is_url else None, bind=args.bind, web_port=args.web_port,
+            url=target if is_url else None,
+            bind=args.bind,
+            web_port=args.web_port,
             live_window=args.live_window,
-        ) as web:  # fmt: skip
+        ) as web:
             print(f"web viewer: open {web.url} in a browser (Ctrl-C to stop)", flush=True)
             if args.bind not in ("127.0.0.1", "localhost", "::1"):
                 print(f"note: bound to {args.bind}: reachable from the network", flush=True)

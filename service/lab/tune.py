@@ -117,8 +117,9 @@ def _int_search(f: Callable[[int], float], lo: int, hi: int) -> int:
         lo, hi = pts[max(i - 1, 0)], pts[min(i + 1, len(pts) - 1)]
 
 
-def _log_search(f: Callable[[float], float], lo: float, hi: float, rounds: int = 4,
-                spacing=np.geomspace) -> float:  # fmt: skip
+def _log_search(
+    f: Callable[[float], float], lo: float, hi: float, rounds: int = 4, spacing=np.geomspace
+) -> float:
     """Argmin of ``f`` on ``[lo, hi]`` by grids (log-spaced by default) narrowed around
     the best."""
     best = lo

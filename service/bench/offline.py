@@ -11,12 +11,13 @@ import tempfile
 import time
 from pathlib import Path
 
+from plant import wire
 from plant.sources import SimulatedRig
 
-from . import wire
-from .config import ServiceConfig
-from .pipeline import RigPipeline
-from .recorder import Recorder, open_recording
+from ..config import ServiceConfig
+from ..live import messages
+from ..live.pipeline import RigPipeline
+from ..live.recorder import Recorder, open_recording
 
 
 def run(seconds: float = 5.0, batch: int = 10, h: float = 1e-3) -> list[dict]:
@@ -37,18 +38,24 @@ def run(seconds: float = 5.0, batch: int = 10, h: float = 1e-3) -> list[dict]:
                 b = wire.decode_position(p, "rig0")
                 res, _, _ = pipe.accept(b)
                 for name, est in res.estimates.items():
-                    wire.encode_estimate(b.rig, name, b.seq, b.t, est.position, est.velocity,
-                                         est.acceleration)  # fmt: skip
+                    messages.encode_estimate(
+                        b.rig, name, b.seq, b.t, est.position, est.velocity, est.acceleration
+                    )
                 if recorder is not None:
                     recorder.add(res)
                     recorder.maybe_flush("rig0", pipe.last_t)
             dt = time.perf_counter() - t0
             if recorder is not None:
                 recorder.close()
-            rows.append({"mode": "estimate+record" if record else "estimate",
-                         "methods": len(cfg.methods), "batch": batch,
-                         "us_per_message": dt / len(payloads) * 1e6,
-                         "x_realtime": seconds / dt})  # fmt: skip
+            rows.append(
+                {
+                    "mode": "estimate+record" if record else "estimate",
+                    "methods": len(cfg.methods),
+                    "batch": batch,
+                    "us_per_message": dt / len(payloads) * 1e6,
+                    "x_realtime": seconds / dt,
+                }
+            )
     return rows
 
 
@@ -57,6 +64,8 @@ def report(rows: list[dict], as_json: bool) -> str:
         return "\n".join(json.dumps(r) for r in rows)
     lines = [f"{'mode':18} {'methods':>7} {'batch':>5} {'us/message':>11} {'x real time':>12}"]
     for r in rows:
-        lines.append(f"{r['mode']:18} {r['methods']:>7} {r['batch']:>5} "
-                     f"{r['us_per_message']:11.0f} {r['x_realtime']:12.1f}")  # fmt: skip
+        lines.append(
+            f"{r['mode']:18} {r['methods']:>7} {r['batch']:>5} "
+            f"{r['us_per_message']:11.0f} {r['x_realtime']:12.1f}"
+        )
     return "\n".join(lines)

@@ -58,13 +58,19 @@ def add_arguments(p: argparse.ArgumentParser, listen: list[str], connect: list[s
     ``--zenoh-config`` file replaces; explicit ``--listen``/``--connect`` override it)."""
     g = p.add_argument_group("zenoh")
     g.add_argument(
-        "--listen", nargs="*", default=None, metavar="ENDPOINT",
+        "--listen",
+        nargs="*",
+        default=None,
+        metavar="ENDPOINT",
         help=f"endpoints to listen on (default: {' '.join(listen) or 'tcp/127.0.0.1:0'})",
-    )  # fmt: skip
+    )
     g.add_argument(
-        "--connect", nargs="*", default=None, metavar="ENDPOINT",
+        "--connect",
+        nargs="*",
+        default=None,
+        metavar="ENDPOINT",
         help=f"endpoints to connect to (default: {' '.join(connect) or 'none'})",
-    )  # fmt: skip
+    )
     g.add_argument("--zenoh-config", default=None, metavar="FILE", help="a Zenoh JSON5 config")
     p.set_defaults(zenoh_listen_default=listen, zenoh_connect_default=connect)
 

@@ -23,14 +23,22 @@ import estimators
 from plant.params import SensorParams
 from plant.sources import ReferenceSource, SimulatedRig
 
-from .config import MethodConfig
-from .metrics import mse_std
+from ..config import MethodConfig
+from ..live.metrics import mse_std
 
 METRIC_COLUMNS = ("h", "f_eq", "method", "quantity", "reference", "mse", "std")
 SENSITIVITY_COLUMNS = (
-    "method", "f_eq", "quantity", "reference", "mse_1ms", "mse_5ms", "mse_change_pct",
-    "std_1ms", "std_5ms", "std_change_pct",
-)  # fmt: skip
+    "method",
+    "f_eq",
+    "quantity",
+    "reference",
+    "mse_1ms",
+    "mse_5ms",
+    "mse_change_pct",
+    "std_1ms",
+    "std_5ms",
+    "std_change_pct",
+)
 QUANTITIES = ("velocity", "acceleration")
 REFERENCES = ("analytic", "truth")
 DEFAULT_F = tuple(round(0.1 * k, 1) for k in range(1, 11))
@@ -55,7 +63,7 @@ class Traces:
 
     t: np.ndarray
     y: np.ndarray
-    reference: dict[str, np.ndarray]  # y, v, a
+    analytic: dict[str, np.ndarray]  # y, v, a of the reference trajectory
     truth: dict[str, np.ndarray]
     estimates: dict[str, estimators.Estimate] = field(default_factory=dict)
 
@@ -66,7 +74,7 @@ def simulate(spec: RunSpec) -> Traces:
     src = cls(h=spec.h, f=spec.f, duration=spec.duration, seed=spec.seed, sensor=spec.sensor)
     batch = src.read(src.total)[0]
     sig = lambda s: {"y": s.y, "v": s.v, "a": s.a}  # noqa: E731
-    return Traces(batch.t, batch.y, sig(batch.reference), sig(batch.truth))
+    return Traces(batch.t, batch.y, sig(batch.analytic), sig(batch.truth))
 
 
 def estimate(tr: Traces, h: float, methods: tuple[MethodConfig, ...]) -> Traces:
@@ -82,10 +90,19 @@ def metric_rows(spec: RunSpec, tr: Traces) -> list[dict]:
     for name, est in tr.estimates.items():
         for q in QUANTITIES:
             e_val = getattr(est, q)
-            for ref, target in (("analytic", tr.reference), ("truth", tr.truth)):
+            for ref, target in (("analytic", tr.analytic), ("truth", tr.truth)):
                 mse, std = mse_std((e_val - target["v" if q == "velocity" else "a"])[sel])
-                rows.append({"h": spec.h, "f_eq": spec.f, "method": name, "quantity": q,
-                             "reference": ref, "mse": mse, "std": std})  # fmt: skip
+                rows.append(
+                    {
+                        "h": spec.h,
+                        "f_eq": spec.f,
+                        "method": name,
+                        "quantity": q,
+                        "reference": ref,
+                        "mse": mse,
+                        "std": std,
+                    }
+                )
     return rows
 
 
@@ -117,8 +134,10 @@ def run_grid(
             rows += r
             if tr is not None:
                 traces.append((spec, tr))
-            progress(f"[{k}/{len(specs)}] h = {spec.h * 1e3:g} ms, f = {spec.f:g} Hz "
-                     f"({time.perf_counter() - t0:.1f} s)")  # fmt: skip
+            progress(
+                f"[{k}/{len(specs)}] h = {spec.h * 1e3:g} ms, f = {spec.f:g} Hz "
+                f"({time.perf_counter() - t0:.1f} s)"
+            )
     finally:
         if workers > 1:
             pool.shutdown()

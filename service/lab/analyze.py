@@ -22,7 +22,7 @@ import numpy as np
 
 import estimators
 
-from .config import MethodConfig
+from ..config import MethodConfig
 
 QUANTITIES = ("velocity", "acceleration")
 ORDER = {"velocity": 1, "acceleration": 2}
@@ -68,8 +68,9 @@ def _warmup(h: float) -> int:
     return max(int(5.0 / h), 1)
 
 
-def linear_response(m: MethodConfig, h: float, freqs: np.ndarray,
-                    length: int = 1 << 15) -> dict[str, Response]:  # fmt: skip
+def linear_response(
+    m: MethodConfig, h: float, freqs: np.ndarray, length: int = 1 << 15
+) -> dict[str, Response]:
     """Exact response of a linear method from its impulse response after warm-up."""
     warm = _warmup(h)
     y = np.zeros(warm + length)
@@ -88,9 +89,15 @@ def linear_response(m: MethodConfig, h: float, freqs: np.ndarray,
     return out
 
 
-def measured_response(m: MethodConfig, h: float, freqs: np.ndarray, f_noise: float = 0.5,
-                      amplitude: float = 0.04, noise: float = 5e-6,
-                      seconds: float = 10.0) -> dict[str, Response]:  # fmt: skip
+def measured_response(
+    m: MethodConfig,
+    h: float,
+    freqs: np.ndarray,
+    f_noise: float = 0.5,
+    amplitude: float = 0.04,
+    noise: float = 5e-6,
+    seconds: float = 10.0,
+) -> dict[str, Response]:
     """Describing-function response of a nonlinear method to ``amplitude sin`` (m), and
     its noise gain for white noise of ``noise`` (m) on a sine at ``f_noise`` Hz."""
     warm = _warmup(h)
@@ -120,8 +127,9 @@ def measured_response(m: MethodConfig, h: float, freqs: np.ndarray, f_noise: flo
     return out
 
 
-def response(m: MethodConfig, h: float, freqs: np.ndarray,
-             f_op: float = 0.5) -> dict[str, Response]:  # fmt: skip
+def response(
+    m: MethodConfig, h: float, freqs: np.ndarray, f_op: float = 0.5
+) -> dict[str, Response]:
     """Exact (linear method) or measured (nonlinear) response of ``m`` at period ``h``."""
     if estimators.method_class(m.method).linear:
         return linear_response(m, h, freqs)

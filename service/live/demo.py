@@ -9,17 +9,17 @@ from __future__ import annotations
 
 import math
 import sys
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 from plant.publisher import publish
 from plant.sources import Source
 
+from ..config import ServiceConfig
 from . import zenoh_session
-from .app import Service
-from .config import ServiceConfig
 from .pipeline import QUANTITIES, REFERENCES
-from .recorder import Recorder, open_recording
+from .recorder import BackgroundRecorder, Recorder, open_recording
+from .service import Service
 
 
 @dataclass
@@ -49,8 +49,16 @@ def run(
     port = port or zenoh_session.free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     rec, path = open_recording(rrd=rrd, say=log)
-    recorder = Recorder(rec, [m.name for m in config.methods], config.log_interval)
-    attach_blueprint(recorder)
+    inner = Recorder(rec, [m.name for m in config.methods], config.log_interval, config.record_rate)
+    attach_blueprint(inner)
+    recorder = BackgroundRecorder(inner)
+    if source.total is not None:  # a finite demo never sheds: its queue holds all of it
+        messages = math.ceil(source.total / batch) * len(source.rig_ids) + 16
+        config = replace(
+            config,
+            queue_messages=max(config.queue_messages, messages),
+            queue_bytes=max(config.queue_bytes, 1 << 30),
+        )
     svc_session = zenoh_session.open_session(zenoh_session.make_config([endpoint]))
     rig_session = None
     try:
@@ -79,11 +87,17 @@ def table(metrics: dict, start: float, end: float) -> str:
     """Per-method steady-state MSE and STD, velocity and acceleration, both references."""
     lines = []
     for rig, per_method in metrics.items():
-        counts = [e["steady"]["n"] for pm in per_method.values() for pq in pm.values()
-                  for e in pq.values()]  # fmt: skip
+        counts = [
+            e["steady"]["n"]
+            for pm in per_method.values()
+            for pq in pm.values()
+            for e in pq.values()
+        ]
         if not any(counts):
-            lines.append(f"\n{rig}: the stream carries neither a reference nor the truth "
-                         "(or ended before the steady state): no error figures")  # fmt: skip
+            lines.append(
+                f"\n{rig}: the stream carries neither a reference nor the truth "
+                "(or ended before the steady state): no error figures"
+            )
             continue
         for q in QUANTITIES:
             unit, sq = ("m/s", "(m/s)^2") if q == "velocity" else ("m/s^2", "(m/s^2)^2")

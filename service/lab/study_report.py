@@ -7,14 +7,14 @@ from pathlib import Path
 
 import numpy as np
 
+from plant.wire import PositionBatch as Batch
+from plant.wire import Signals
 from viewer import style
 
-from .config import ServiceConfig
-from .pipeline import RigPipeline
-from .recorder import Recorder, open_recording
+from ..config import ServiceConfig
+from ..live.pipeline import RigPipeline
+from ..live.recorder import Recorder, open_recording
 from .study import QUANTITIES, REFERENCES, RunSpec, Traces
-from .wire import PositionBatch as Batch
-from .wire import Signals
 
 UNITS = {"velocity": "m/s", "acceleration": "m/s²"}
 
@@ -43,14 +43,24 @@ def plot_metrics_vs_f(rows: list[dict], h: float, methods: list[str], path: Path
             for k, m in enumerate(methods):
                 for ref, ls in (("truth", "-"), ("analytic", "--")):
                     sel = sorted(
-                        (r["f_eq"], r[stat]) for r in rows
-                        if r["h"] == h and r["method"] == m and r["quantity"] == q
+                        (r["f_eq"], r[stat])
+                        for r in rows
+                        if r["h"] == h
+                        and r["method"] == m
+                        and r["quantity"] == q
                         and r["reference"] == ref
-                    )  # fmt: skip
+                    )
                     if sel:
                         f, v = zip(*sel, strict=True)
-                        ax.plot(f, v, ls, marker="o", ms=3, color=_rgb(style.method_color(k)),
-                                label=f"{m} vs {ref}")  # fmt: skip
+                        ax.plot(
+                            f,
+                            v,
+                            ls,
+                            marker="o",
+                            ms=3,
+                            color=_rgb(style.method_color(k)),
+                            label=f"{m} vs {ref}",
+                        )
             unit = UNITS[q] if stat == "std" else f"({UNITS[q]})²"
             ax.set_yscale("log")
             ax.set_title(f"{stat.upper()} of the {q} error ({unit})")
@@ -65,19 +75,30 @@ def plot_metrics_vs_f(rows: list[dict], h: float, methods: list[str], path: Path
     return path
 
 
-def plot_traces(tr: Traces, spec: RunSpec, methods: list[str], path: Path,
-                window: tuple[float, float] = (10.0, 12.0)) -> Path:  # fmt: skip
+def plot_traces(
+    tr: Traces,
+    spec: RunSpec,
+    methods: list[str],
+    path: Path,
+    window: tuple[float, float] = (10.0, 12.0),
+) -> Path:
     """Velocity and acceleration of each method beside the truth and the reference."""
     plt = _plt()
     sel = (tr.t >= window[0]) & (tr.t <= window[1])
     fig, axes = plt.subplots(2, 1, figsize=(11, 7), sharex=True)
     for ax, q, key in ((axes[0], "velocity", "v"), (axes[1], "acceleration", "a")):
-        ax.plot(tr.t[sel], tr.reference[key][sel], color=_rgb(style.REFERENCE), lw=3,
-                label="reference")  # fmt: skip
+        ax.plot(
+            tr.t[sel], tr.analytic[key][sel], color=_rgb(style.ANALYTIC), lw=3, label="analytic"
+        )
         ax.plot(tr.t[sel], tr.truth[key][sel], color=_rgb(style.TRUTH), lw=2.5, label="truth")
         for k, m in enumerate(methods):
-            ax.plot(tr.t[sel], getattr(tr.estimates[m], q)[sel], lw=1,
-                    color=_rgb(style.method_color(k)), label=m)  # fmt: skip
+            ax.plot(
+                tr.t[sel],
+                getattr(tr.estimates[m], q)[sel],
+                lw=1,
+                color=_rgb(style.method_color(k)),
+                label=m,
+            )
         ax.set_ylabel(f"{q} ({UNITS[q]})")
         ax.grid(True, alpha=0.3)
     axes[0].legend(fontsize=8, ncol=3)
@@ -103,14 +124,21 @@ def record_traces(traces: list[tuple[RunSpec, Traces]], config: ServiceConfig, p
         last_metrics = -math.inf
         for i in range(0, len(tr.t), n):
             s = slice(i, i + n)
-            b = Batch(rig, i, spec.h, tr.t[s], tr.y[s],
-                      Signals(*(tr.reference[k][s] for k in "yva")),
-                      Signals(*(tr.truth[k][s] for k in "yva")))  # fmt: skip
+            b = Batch(
+                rig,
+                i,
+                spec.h,
+                tr.t[s],
+                tr.y[s],
+                Signals(*(tr.analytic[k][s] for k in "yva")),
+                Signals(*(tr.truth[k][s] for k in "yva")),
+            )
             res, _, _ = pipe.accept(b)
             recorder.add(res)
             if pipe.last_t - last_metrics >= 1.0 / config.metrics_rate:
                 last_metrics = pipe.last_t
-                recorder.add_metrics(rig, pipe.last_t, pipe.metrics(), res.primary)
+                table = pipe.rolling_table(res.primary)
+                recorder.add_metrics(rig, pipe.last_t, table, res.primary)
             recorder.maybe_flush(rig, pipe.last_t)
     recorder.close()
     return path
@@ -120,12 +148,21 @@ def _fmt(x: float) -> str:
     return "-" if not np.isfinite(x) else f"{x:.3g}"
 
 
-def summary_markdown(rows: list[dict], sens: list[dict], methods: list[str], hs: list[float],
-                     fs: list[float], start: float, duration: float) -> str:  # fmt: skip
+def summary_markdown(
+    rows: list[dict],
+    sens: list[dict],
+    methods: list[str],
+    hs: list[float],
+    fs: list[float],
+    start: float,
+    duration: float,
+) -> str:
     """The tables of summary.md."""
     idx = {(r["h"], r["f_eq"], r["method"], r["quantity"], r["reference"]): r for r in rows}
-    out = [f"# derivscope study\n\nSteady state [{start:g}, {duration:g}] s; MSE in "
-           "(m/s)² or (m/s²)², STD in m/s or m/s². Best of each row in bold.\n"]  # fmt: skip
+    out = [
+        f"# derivscope study\n\nSteady state [{start:g}, {duration:g}] s; MSE in "
+        "(m/s)² or (m/s²)², STD in m/s or m/s². Best of each row in bold.\n"
+    ]
     for h in hs:
         for q in QUANTITIES:
             for ref in REFERENCES:
@@ -148,13 +185,17 @@ def summary_markdown(rows: list[dict], sens: list[dict], methods: list[str], hs:
                 out.append(f"\n### {q} vs {ref}\n")
                 out.append("| f_eq (Hz) | " + " | ".join(methods) + " |")
                 out.append("|---" * (len(methods) + 1) + "|")
-                by = {(s["method"], s["f_eq"]): s for s in sens
-                      if s["quantity"] == q and s["reference"] == ref}  # fmt: skip
+                by = {
+                    (s["method"], s["f_eq"]): s
+                    for s in sens
+                    if s["quantity"] == q and s["reference"] == ref
+                }
                 for f in fs:
                     cells = []
                     for m in methods:
                         s = by.get((m, f))
-                        cells.append(f"{s['mse_change_pct']:+.0f} / {s['std_change_pct']:+.0f}"
-                                     if s else "-")  # fmt: skip
+                        cells.append(
+                            f"{s['mse_change_pct']:+.0f} / {s['std_change_pct']:+.0f}" if s else "-"
+                        )
                     out.append(f"| {f:g} | " + " | ".join(cells) + " |")
     return "\n".join(out) + "\n"

@@ -1,0 +1,283 @@
+"""The position message a rig publishes: Zenoh keys, schema, encoding and validation.
+
+The rig publishes it and the service imports it, so they cannot drift apart. Decoding
+is a typed ``msgspec`` parse (no per-element Python checks); anything it refuses is a
+:class:`WireError` whose ``kind`` is the counter the service files it under.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+from dataclasses import dataclass
+from typing import Annotated, Any
+
+import msgspec
+import numpy as np
+import orjson
+
+ENCODING = "application/json"
+POSITION_SCHEMA = "derivscope.position/2"
+LEGACY_SCHEMAS = {"derivscope.position/1": "field 'reference' is called 'analytic' in /2"}
+
+PREFIX = "derivscope"
+POSITION_KEYS = f"{PREFIX}/rig/*/position"
+ALIVE_KEYS = f"{PREFIX}/rig/*/alive"
+RIG_ID = re.compile(r"^[A-Za-z0-9_.\-]{1,64}$")
+TIME_TOLERANCE = 1e-6  # relative to h: t must equal (seq + i) h to this tolerance
+SEQ_LIMIT = 2**63  # seq is a signed 64-bit sample counter
+H_RANGE = (1e-6, 1.0)  # s
+
+#: the kinds a decode error is filed under (the service adds its own stream kinds)
+DECODE_KINDS = ("not_json", "schema", "fields", "length", "nonfinite", "time", "oversize")
+
+
+def position_key(rig: str) -> str:
+    return f"{PREFIX}/rig/{rig}/position"
+
+
+def alive_key(rig: str) -> str:
+    return f"{PREFIX}/rig/{rig}/alive"
+
+
+def rig_from_key(key: str) -> str | None:
+    """The ``<rig>`` of ``derivscope/rig/<rig>/...``, or None."""
+    parts = str(key).split("/")
+    return parts[2] if len(parts) >= 4 and parts[0] == PREFIX and parts[1] == "rig" else None
+
+
+class WireError(ValueError):
+    """A message that cannot be accepted; ``kind`` is one of :data:`DECODE_KINDS`."""
+
+    def __init__(self, kind: str, message: str, rig: str | None = None) -> None:
+        super().__init__(message)
+        self.kind = kind
+        self.rig = rig
+
+
+@dataclass(frozen=True)
+class Signals:
+    """Position (m), velocity (m/s) and acceleration (m/s^2) per sample."""
+
+    y: np.ndarray
+    v: np.ndarray
+    a: np.ndarray
+
+
+@dataclass(frozen=True)
+class PositionBatch:
+    """One position message: samples ``seq .. seq + n - 1`` of a rig, ``t = seq_i h``.
+
+    ``analytic`` is the reference trajectory with its analytic derivatives (when the
+    source knows it); ``truth`` the plant's true state (simulation only).
+    """
+
+    rig: str
+    seq: int
+    h: float
+    t: np.ndarray
+    y: np.ndarray
+    analytic: Signals | None = None
+    truth: Signals | None = None
+
+    def __len__(self) -> int:
+        return len(self.t)
+
+
+_OPTS = orjson.OPT_SERIALIZE_NUMPY
+
+
+def json_default(obj: Any) -> Any:
+    """orjson writes C-contiguous float arrays itself; other numpy values go via a copy."""
+    if isinstance(obj, np.ndarray):
+        return np.ascontiguousarray(obj).tolist()
+    if isinstance(obj, np.generic):
+        return obj.item()
+    raise TypeError(f"cannot encode {type(obj).__name__}")
+
+
+def _signals_json(s: Signals) -> dict:
+    return {"y": s.y, "v": s.v, "a": s.a}
+
+
+def encode_position(b: PositionBatch) -> bytes:
+    """JSON bytes of a position batch (floats round-trip exactly)."""
+    msg: dict[str, Any] = {
+        "schema": POSITION_SCHEMA,
+        "rig": b.rig,
+        "seq": int(b.seq),
+        "h": float(b.h),
+        "t": np.ascontiguousarray(b.t, dtype=np.float64),
+        "y": np.ascontiguousarray(b.y, dtype=np.float64),
+    }
+    if b.analytic is not None:
+        msg["analytic"] = _signals_json(b.analytic)
+    if b.truth is not None:
+        msg["truth"] = _signals_json(b.truth)
+    return orjson.dumps(msg, default=json_default, option=_OPTS)
+
+
+# -- decoding -----------------------------------------------------------------------
+_Numbers = Annotated[list[float], msgspec.Meta(min_length=1)]
+
+
+class _SignalsMsg(msgspec.Struct, forbid_unknown_fields=True):
+    y: _Numbers
+    v: _Numbers
+    a: _Numbers
+
+
+class _PositionMsg(msgspec.Struct, forbid_unknown_fields=True):
+    schema: str
+    rig: str
+    seq: Annotated[int, msgspec.Meta(ge=0, le=SEQ_LIMIT - 1)]
+    h: float
+    t: _Numbers
+    y: _Numbers
+    analytic: _SignalsMsg | None = None
+    truth: _SignalsMsg | None = None
+
+
+class _Head(msgspec.Struct):
+    schema: Any = None
+
+
+_DECODER = msgspec.json.Decoder(_PositionMsg)
+_HEAD = msgspec.json.Decoder(_Head)
+
+
+def _first_nonfinite(obj: Any, path: str = "") -> str | None:
+    """Path of the first non-finite number in a parsed JSON value (NaN, Infinity)."""
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return f"{path} is {obj!r}"
+    if isinstance(obj, dict):
+        items = obj.items()
+    elif isinstance(obj, list):
+        items = enumerate(obj)
+    else:
+        return None
+    for k, v in items:
+        sub = f"{path}.{k}" if isinstance(k, str) else f"{path}[{k}]"
+        found = _first_nonfinite(v, sub.lstrip("."))
+        if found:
+            return found
+    return None
+
+
+def _malformed(payload: bytes, exc: Exception, rig: str | None) -> WireError:
+    """Not JSON for msgspec: JSON with NaN/Infinity (which Python writes) is nonfinite."""
+    try:
+        found = _first_nonfinite(json.loads(payload))
+    except (ValueError, RecursionError, UnicodeDecodeError):
+        found = None
+    if found:
+        return WireError("nonfinite", found, rig)
+    return WireError("not_json", f"payload is not JSON ({exc})", rig)
+
+
+def _describe(msg: Any, rig: str | None) -> WireError | None:
+    """The first problem of a parsed message, named as a user would look for it."""
+    if not isinstance(msg, dict):
+        return WireError("not_json", "payload is not a JSON object", rig)
+    schema = msg.get("schema")
+    if isinstance(schema, str) and schema in LEGACY_SCHEMAS:
+        why = LEGACY_SCHEMAS[schema]
+        return WireError("schema", f"schema is {schema!r}, want {POSITION_SCHEMA} ({why})", rig)
+    if schema != POSITION_SCHEMA:
+        return WireError("schema", f"schema is {schema!r}, want {POSITION_SCHEMA}", rig)
+    missing = sorted(_REQUIRED - set(msg))
+    extra = sorted(set(msg) - _REQUIRED - _OPTIONAL)
+    if missing or extra:
+        return WireError("fields", f"missing fields {missing}, unexpected fields {extra}", rig)
+    seq, h = msg["seq"], msg["h"]
+    if not isinstance(seq, int) or isinstance(seq, bool) or not 0 <= seq < SEQ_LIMIT:
+        return WireError("fields", f"seq must be an integer in [0, 2**63), got {seq!r}", rig)
+    if not isinstance(h, int | float) or isinstance(h, bool):
+        return WireError("fields", f"h must be a number of seconds, got {h!r}", rig)
+    for name in ("t", "y"):
+        if not isinstance(msg[name], list) or not msg[name]:
+            return WireError("fields", f"{name} must be a non-empty list of numbers", rig)
+        if not all(isinstance(x, int | float) and not isinstance(x, bool) for x in msg[name]):
+            return WireError("fields", f"{name} must hold numbers only", rig)
+    for name in _OPTIONAL:
+        sig = msg.get(name)
+        if sig is not None and (not isinstance(sig, dict) or set(sig) != {"y", "v", "a"}):
+            return WireError("fields", f"{name} must be an object with exactly y, v, a", rig)
+    return None
+
+
+_REQUIRED = {"schema", "rig", "seq", "h", "t", "y"}
+_OPTIONAL = {"analytic", "truth"}
+
+
+def _invalid(payload: bytes, exc: msgspec.ValidationError, rig: str | None) -> WireError:
+    """Name a typed-parse refusal (the slow path: refused messages only)."""
+    try:
+        parsed = msgspec.json.decode(payload)
+    except RecursionError:
+        return WireError("not_json", "payload nests too deep", rig)
+    except msgspec.ValidationError:  # a number out of range: msgspec's message says where
+        return WireError("fields", str(exc), rig)
+    except msgspec.DecodeError as err:  # (ValidationError is a DecodeError: test it first)
+        return WireError("not_json", f"payload is not JSON ({err})", rig)
+    return _describe(parsed, rig) or WireError("fields", str(exc), rig)
+
+
+def decode_position(
+    payload: bytes, key_rig: str | None = None, max_bytes: int = 1 << 20
+) -> PositionBatch:
+    """Parse and validate one position message; raises :class:`WireError`.
+
+    Checks, in order: size, JSON, schema, field names and types (numbers only, no
+    overflow, ``0 <= seq < 2**63``), rig id (and that it matches the key's), ``h`` in
+    [1 us, 1 s], equal lengths, and ``t_i = (seq + i) h`` within ``1e-6 h``.
+    """
+    rig = key_rig
+    if len(payload) > max_bytes:
+        raise WireError("oversize", f"payload of {len(payload)} bytes > cap {max_bytes}", rig)
+    try:
+        msg = _DECODER.decode(payload)
+    except msgspec.ValidationError as exc:
+        raise _invalid(payload, exc, rig) from None
+    except msgspec.DecodeError as exc:
+        raise _malformed(payload, exc, rig) from None
+    except RecursionError:
+        raise WireError("not_json", "payload nests too deep", rig) from None
+    if msg.schema != POSITION_SCHEMA:
+        raise _invalid(payload, msgspec.ValidationError("schema"), rig)
+    r = msg.rig
+    if not RIG_ID.match(r):
+        raise WireError("fields", f"rig must match {RIG_ID.pattern}, got {r!r}", rig)
+    if key_rig is not None and r != key_rig:
+        raise WireError("fields", f"payload rig {r!r} differs from the key's {key_rig!r}", rig)
+    rig = r
+    h = msg.h
+    if not H_RANGE[0] <= h <= H_RANGE[1]:
+        raise WireError("fields", f"h must be in [1e-6, 1] s, got {h!r}", rig)
+    n = len(msg.t)
+    if len(msg.y) != n:
+        raise WireError("length", f"t has {n} values, y has {len(msg.y)}", rig)
+    t = np.array(msg.t)
+    expected = (msg.seq + np.arange(n)) * h
+    bad = np.abs(t - expected) > TIME_TOLERANCE * h + 1e-12 * np.abs(expected)
+    if bad.any():
+        i = int(np.flatnonzero(bad)[0])
+        raise WireError(
+            "time",
+            f"t[{i}] = {t[i]!r} s but sample {msg.seq + i} at h = {h} s is {expected[i]!r}",
+            rig,
+        )
+    analytic = _signals("analytic", msg.analytic, n, rig)
+    truth = _signals("truth", msg.truth, n, rig)
+    return PositionBatch(rig, msg.seq, float(h), t, np.array(msg.y), analytic, truth)
+
+
+def _signals(name: str, s: _SignalsMsg | None, n: int, rig: str) -> Signals | None:
+    if s is None:
+        return None
+    for k in ("y", "v", "a"):
+        m = len(getattr(s, k))
+        if m != n:
+            raise WireError("length", f"{name}.{k} has {m} values, t has {n}", rig)
+    return Signals(np.array(s.y), np.array(s.v), np.array(s.a))

@@ -1,0 +1,28 @@
+"""`derivscope bench estimators|rig|service` (parsed in service/cli.py)."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def bench(args: argparse.Namespace) -> int:
+    if args.what == "estimators":
+        from . import estimators as bench_estimators
+
+        rows = bench_estimators.run(args.methods, samples=args.samples, repeat=args.repeat)
+        print(bench_estimators.report(rows, args.json))
+    elif args.what == "service" and args.offline:
+        from . import offline
+
+        rows = offline.run(seconds=args.seconds)
+        print(offline.report(rows, args.json))
+    elif args.what == "service":
+        from . import live
+
+        return live.main(args)
+    else:
+        from plant import bench as plant_bench
+
+        rows = plant_bench.run(rig_counts=args.rigs or [1, 20], seconds=args.seconds)
+        print(plant_bench.report(rows, args.json))
+    return 0

@@ -1,0 +1,202 @@
+"""The lab commands: `derivscope study`, `tune` and `analyze` (parsed in service/cli.py)."""
+
+from __future__ import annotations
+
+import argparse
+
+from ..options import estimators_check, make_source, service_config
+
+
+def study(args: argparse.Namespace) -> int:
+    import time
+    from pathlib import Path
+
+    from plant.params import SensorParams
+
+    from . import study as study_mod
+    from . import study_report
+
+    cfg = service_config(args)
+    for h in args.h:
+        for m in cfg.methods:  # every method must run at every h of the grid
+            estimators_check(m, h)
+    sensor = SensorParams(bits=args.bits, noise_std=args.noise)
+    sensor.validate()
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    specs = [
+        study_mod.RunSpec(
+            h=h,
+            f=f,
+            duration=args.duration,
+            start=cfg.steady_start,
+            seed=args.seed,
+            source=args.source,
+            methods=cfg.methods,
+            sensor=sensor,
+        )
+        for h in args.h
+        for f in args.f
+    ]
+    trace_f = min(args.f, key=lambda f: abs(f - 0.5))
+    t0 = time.perf_counter()
+    rows, traces = study_mod.run_grid(specs, keep=lambda s: s.f == trace_f, workers=args.workers)
+    t_grid = time.perf_counter() - t0
+    names = [m.name for m in cfg.methods]
+    files = [study_mod.write_csv(out / "metrics.csv", rows, study_mod.METRIC_COLUMNS)]
+    sens = study_mod.sensitivity(rows, min(args.h), max(args.h)) if len(args.h) > 1 else []
+    if sens:
+        files.append(
+            study_mod.write_csv(out / "sensitivity.csv", sens, study_mod.SENSITIVITY_COLUMNS)
+        )
+    for h in args.h:
+        files.append(
+            study_report.plot_metrics_vs_f(rows, h, names, out / f"metrics_vs_f_h{h * 1e3:g}ms.png")
+        )
+    for spec, tr in traces:
+        files.append(
+            study_report.plot_traces(
+                tr, spec, names, out / f"traces_f{spec.f:g}_h{spec.h * 1e3:g}ms.png"
+            )
+        )
+    files.append(study_report.record_traces(traces, cfg, out / "study.rrd"))
+    md = study_report.summary_markdown(
+        rows, sens, names, args.h, args.f, cfg.steady_start, args.duration
+    )
+    (out / "summary.md").write_text(md)
+    files.append(out / "summary.md")
+    print(f"{len(specs)} runs in {t_grid:.1f} s ({args.workers or 'all'} workers); wrote:")
+    for f in files:
+        print(f"  {f}")
+    return 0
+
+
+def tune(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    import numpy as np
+
+    import estimators
+
+    from . import tune as tune_mod
+
+    if args.file:
+        from plant.sources import ReplaySource
+
+        src = ReplaySource(path=args.file)
+        what = f"recording {args.file}"
+    else:
+        args.rigs, args.rig_id = 1, None
+        src = make_source(args)
+        what = f"{args.source} at f = {args.f:g} Hz"
+    b = src.read(src.total)[0]
+    h, t = b.h, b.t
+    key = "v" if args.quantity == "velocity" else "a"
+    signals = {"truth": b.truth, "analytic": b.analytic}
+    ref = args.reference
+    if ref == "auto":
+        ref = "truth" if b.truth is not None else "analytic" if b.analytic else "smoother"
+    if ref == "smoother":
+        target = tune_mod.smoother_target(b.y, h, args.quantity, args.smoother_window)
+    elif signals[ref] is None:
+        raise ValueError(f"--reference {ref}: the {what} has no {ref} signal (use smoother)")
+    else:
+        target = getattr(signals[ref], key)
+    start = min(args.start, t[-1] / 2)
+    sel = t >= start
+    methods = estimators.expand(args.methods or ["all"])
+    results = []
+    for m in methods:
+        obj = tune_mod.Objective(b.y, h, target, args.quantity, sel, m)
+        bounds = tune_mod.search_bounds(m, h, len(t), int(np.argmax(sel)))
+        results.append(tune_mod.tune_method(obj, bounds))
+    unit = "(m/s)^2" if args.quantity == "velocity" else "(m/s^2)^2"
+    print(
+        f"{args.quantity} MSE vs {ref} over [{start:g}, {t[-1] + h:g}] s, {what}, "
+        f"h = {h:g} s ({unit})"
+    )
+    print(f"{'method':26} {'study MSE':>11} {'best MSE':>11}  best settings (study settings)")
+    for r in results:
+        print(
+            f"{r.method:26} {r.default_mse:11.4e} {r.mse:11.4e}  {tune_mod.param_text(r.params)} "
+            f"({tune_mod.param_text(r.default_params)}; {r.evaluations} runs)"
+        )
+    header = (
+        f"derivscope tune: {args.quantity} MSE vs {ref}, {what}, h = {h:g} s\n"
+        "load with: derivscope serve --config THIS_FILE"
+    )
+    Path(args.out).write_text(tune_mod.config_toml(results, header))
+    print(f"wrote {args.out} (derivscope serve --config {args.out})")
+    return 0
+
+
+def analyze(args: argparse.Namespace) -> int:
+    import csv
+    from pathlib import Path
+
+    import numpy as np
+
+    from . import analyze as analyze_mod
+    from . import study as study_mod
+
+    if not args.methods and not args.config:
+        args.methods = ["all"]  # the analysis ranks every registered method by default
+    cfg = service_config(args)
+    for m in cfg.methods:
+        estimators_check(m, args.h)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    nyq = 0.5 / args.h
+    freqs = np.geomspace(args.fmin, min(args.fmax, 0.9 * nyq), 60)
+    resp = [analyze_mod.response(m, args.h, freqs, args.f) for m in cfg.methods]
+    spec = study_mod.RunSpec(
+        h=args.h,
+        f=args.f,
+        duration=args.duration,
+        start=cfg.steady_start,
+        seed=args.seed,
+        methods=cfg.methods,
+    )
+    _, rig_rows, _ = study_mod.run_one(spec)
+    mse = {(r["method"], r["quantity"], r["reference"]): r["mse"] for r in rig_rows}
+    rows = []
+    for r in resp:
+        name = r["velocity"].method
+        row = {"method": name, "linear": not r["velocity"].measured}
+        for q in analyze_mod.QUANTITIES:
+            row[f"{q}_cutoff_hz"] = r[q].cutoff()
+            row[f"{q}_peak_db"] = r[q].peak_db()
+            row[f"{q}_group_delay_s"] = r[q].group_delay(args.f)
+            row[f"{q}_noise_gain"] = r[q].noise_gain
+            for ref in ("truth", "analytic"):
+                row[f"{q}_mse_{ref}"] = mse[(name, q, ref)]
+        rows.append(row)
+    rows.sort(key=lambda x: x[f"{args.rank_by}_mse_truth"])
+    with (out / "analysis.csv").open("w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    analyze_mod.plot(resp, out / "response.png", [m.name for m in cfg.methods])
+    print(
+        f"operating point: f = {args.f:g} Hz, h = {args.h:g} s; ranked by {args.rank_by} "
+        "MSE vs truth on the rig; delay = group delay at f relative to the ideal "
+        "differentiator; noise = output STD per unit input noise STD"
+    )
+    head = f"{'#':>2} {'method':26}" + "".join(
+        f" {q[:3] + '. ' + k:>14}"
+        for q in analyze_mod.QUANTITIES
+        for k in ("fc (Hz)", "delay (ms)", "noise", "MSE truth")
+    )
+    print(head)
+    for i, r in enumerate(rows, 1):
+        cells = ""
+        for q in analyze_mod.QUANTITIES:
+            cells += (
+                f" {r[q + '_cutoff_hz']:14.3g} {r[q + '_group_delay_s'] * 1e3:14.3g}"
+                f" {r[q + '_noise_gain']:14.3g} {r[q + '_mse_truth']:14.3e}"
+            )
+        tag = "" if r["linear"] else " *"
+        print(f"{i:>2} {r['method'] + tag:26}{cells}")
+    print("* nonlinear: measured on 0.04 m sines and 5 um noise (amplitude-dependent)")
+    print(f"wrote {out / 'analysis.csv'} and {out / 'response.png'}")
+    return 0

@@ -1,0 +1,91 @@
+"""The live commands: `derivscope rig`, `serve` and `demo` (parsed in service/cli.py)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from ..options import StopSignal, make_source, service_config
+
+
+def rig(args: argparse.Namespace) -> int:
+    from plant.publisher import check_pacing, publish
+
+    from . import zenoh_session
+
+    source = make_source(args)
+    check_pacing(args.batch, args.speed)  # before any session or signal handler
+    stop = StopSignal().install()
+    session = zenoh_session.open_session(zenoh_session.config_from_args(args))
+    try:
+        wait = float("inf") if args.wait is None else args.wait
+        stats = publish(source, session, batch=args.batch, speed=args.speed, stop=stop, wait=wait)
+    finally:
+        session.close()
+    print(
+        f"published {stats.samples} samples x {len(source.rig_ids)} rig(s) in "
+        f"{stats.messages} messages over {stats.elapsed:.2f} s "
+        f"(worst lag {stats.max_lag * 1e3:.1f} ms)",
+        file=sys.stderr,
+    )
+    return 0
+
+
+def serve(args: argparse.Namespace) -> int:
+    from viewer.blueprint import attach_blueprint
+
+    from . import zenoh_session
+    from .recorder import BackgroundRecorder, Recorder, open_recording
+    from .service import Service
+
+    cfg = service_config(args)
+    stop = StopSignal().install()
+    rec, _ = open_recording(
+        args.rrd, args.viewer, args.serve is not None, serve_port=args.serve or 9876, bind=args.bind
+    )
+    say = lambda m: print(f"derivscope serve: {m}", file=sys.stderr)  # noqa: E731
+    inner = Recorder(rec, [m.name for m in cfg.methods], cfg.log_interval, cfg.record_rate, say)
+    live = args.viewer is not None or args.serve is not None
+    # live viewers scroll over the last --live-window s; a file alone opens on its range
+    attach_blueprint(inner, live_window=args.live_window if live else None)
+    recorder = BackgroundRecorder(inner)
+    session = zenoh_session.open_session(zenoh_session.config_from_args(args))
+    interval = args.status_interval
+    if interval is None:
+        interval = 5.0 if sys.stderr.isatty() else 30.0
+    service = Service(cfg, session, recorder, status_interval=interval).start()
+    rate = f"{cfg.record_rate:g} Hz" if cfg.record_rate else "every sample"
+    print(
+        f"derivscope serve: {', '.join(service.method_names)}; Zenoh "
+        f"{zenoh_session.endpoints_text(args)}; status on "
+        f"derivscope/service/{cfg.name}/status; queue {cfg.queue_messages} messages / "
+        f"{cfg.queue_bytes} bytes; recording {rate}. Ctrl-C to stop.",
+        file=sys.stderr,
+    )
+    try:
+        stop.wait()
+    finally:
+        service.stop(drain_timeout=args.drain_timeout)
+        session.close()
+        print(service.status_line(), file=sys.stderr)
+    return 0
+
+
+def demo(args: argparse.Namespace) -> int:
+    from . import demo as demo_run
+
+    cfg = service_config(args)
+    source = make_source(args)
+    result = demo_run.run(source, cfg, rrd=args.rrd, batch=args.batch, speed=args.speed)
+    end = (source.total or 0) * source.h
+    print(demo_run.table(result.metrics, cfg.steady_start, end))
+    s = result.status
+    lat = s["latency_ms"] or {"p50": float("nan"), "p99": float("nan")}
+    note = " (mostly queueing: --speed 0 publishes flat out)" if args.speed == 0 else ""
+    print(
+        f"\n{s['samples_in']} samples in {s['messages_in']} messages, {s['estimates_out']} "
+        f"estimate messages out, rejected {sum(s['rejected'].values())}, latency p50 "
+        f"{lat['p50']:.2f} ms p99 {lat['p99']:.2f} ms{note}"
+    )
+    print(f"recording: {result.path}\nopen it with: derivscope view {result.path}")
+    return 0 if result.complete else 1

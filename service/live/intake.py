@@ -1,0 +1,117 @@
+"""The bounded hand-off between Zenoh's callback threads and the service's worker.
+
+Bounded in messages and in bytes: when either bound would be exceeded the incoming
+message is shed (tail drop) and counted against the rig its key names, so the
+backlog, and with it latency and memory, is bounded by the queue's size, never by the
+length of the run. The worker takes everything queued in one call.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import Counter, deque
+from dataclasses import dataclass
+
+from plant.wire import RIG_ID, rig_from_key
+
+SAMPLE = "sample"
+ALIVE = "alive"
+
+
+@dataclass(slots=True)
+class Item:
+    kind: str  # SAMPLE or ALIVE
+    key: str
+    payload: bytes = b""
+    arrival: float = 0.0  # time.monotonic() when the callback ran
+    alive: bool = True
+
+
+class Intake:
+    """A FIFO of :class:`Item` with a bound on messages and on payload bytes."""
+
+    def __init__(self, max_messages: int = 8192, max_bytes: int = 64 << 20) -> None:
+        if max_messages < 1 or max_bytes < 1:
+            raise ValueError("the queue bounds must be >= 1")
+        self.max_messages = max_messages
+        self.max_bytes = max_bytes
+        self._items: deque[Item] = deque()
+        self._bytes = 0
+        self._cond = threading.Condition()
+        self._waiting = False
+        self._closed = False
+        self._shed: Counter = Counter()  # rig (or "?") -> messages shed since last take
+        self.shed_total = 0
+        self.peak_messages = 0
+
+    def put(self, item: Item) -> bool:
+        """Queue ``item``; False (and counted) when it had to be shed or we are closed."""
+        n = len(item.payload)
+        with self._cond:
+            if self._closed and item.kind == ALIVE:
+                return False
+            # liveliness changes are tiny and must not be lost: they may use a second bound
+            limit = self.max_messages if item.kind == SAMPLE else 2 * self.max_messages
+            if self._closed or len(self._items) >= limit or self._bytes + n > self.max_bytes:
+                rig = rig_from_key(item.key)
+                self._shed[rig if rig and RIG_ID.match(rig) else "?"] += 1
+                self.shed_total += 1
+                return False
+            self._items.append(item)
+            self._bytes += n
+            if len(self._items) > self.peak_messages:
+                self.peak_messages = len(self._items)
+            if self._waiting:
+                self._cond.notify()
+        return True
+
+    def take(self, timeout: float) -> list[Item] | None:
+        """Everything queued (waiting up to ``timeout`` s for something); None once
+        closed and empty."""
+        with self._cond:
+            if not self._items and not self._closed:
+                self._waiting = True
+                self._cond.wait(timeout)
+                self._waiting = False
+            if not self._items:
+                return None if self._closed else []
+            items = list(self._items)
+            self._items.clear()
+            self._bytes = 0
+            return items
+
+    def take_shed(self) -> Counter:
+        """Messages shed per rig since the last call."""
+        with self._cond:
+            shed, self._shed = self._shed, Counter()
+            return shed
+
+    def close(self) -> None:
+        """Refuse further items (they are counted as shed); wake the worker."""
+        with self._cond:
+            self._closed = True
+            self._cond.notify_all()
+
+    def drop_all(self) -> Counter:
+        """Shed everything still queued (at shutdown past its deadline); per rig."""
+        with self._cond:
+            for item in self._items:
+                if item.kind == SAMPLE:
+                    rig = rig_from_key(item.key)
+                    self._shed[rig if rig and RIG_ID.match(rig) else "?"] += 1
+                    self.shed_total += 1
+            self._items.clear()
+            self._bytes = 0
+        return self.take_shed()
+
+    def size(self) -> tuple[int, int]:
+        """Messages and bytes queued now."""
+        return len(self._items), self._bytes
+
+    def oldest_age(self) -> float:
+        """Seconds the oldest queued message has waited (0 when empty)."""
+        try:
+            return max(0.0, time.monotonic() - self._items[0].arrival)
+        except IndexError:
+            return 0.0

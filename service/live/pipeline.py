@@ -1,0 +1,269 @@
+"""The per-rig processing step: stream checks -> estimators -> errors -> metrics.
+
+One step serves the live service, the study's recording and the benches. Pure logic
+(no Zenoh, no Rerun), so it gives the same numbers live, in a replay and offline: time
+is the samples' own ``seq * h``. Consecutive batches of a rig that need no reset between
+them are estimated as one segment (the estimators are chunk-invariant), so a service
+that fell behind pays the per-call overhead once per segment, not once per message.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from dataclasses import dataclass, field
+
+import numpy as np
+
+import estimators
+from plant.wire import PositionBatch, Signals
+
+from ..config import MethodConfig, ServiceConfig
+from .metrics import RollingMoments, SteadyMoments
+
+QUANTITIES = ("velocity", "acceleration")
+REFERENCES = ("analytic", "truth")
+
+
+@dataclass
+class BatchResult:
+    """What one processed segment produced.
+
+    ``errors`` has shape ``(n, methods, 2)``: estimate minus ``primary`` reference for
+    velocity (m/s) and acceleration (m/s^2), NaN for a method that cannot run; None
+    when the stream carries no reference.
+    """
+
+    batch: PositionBatch
+    estimates: dict[str, estimators.Estimate]
+    errors: np.ndarray | None
+    primary: str | None  # "truth", "analytic" or None: what ``errors`` are against
+    messages: int = 1  # position messages merged into this segment
+
+
+@dataclass
+class Rejection:
+    kind: str
+    message: str
+    index: int = 0  # which of the batches given to ``accept_many``
+
+
+def concat(batches: list[PositionBatch]) -> PositionBatch:
+    """Contiguous batches of one rig (same ``h``, same signals) as one batch."""
+    if len(batches) == 1:
+        return batches[0]
+    first = batches[0]
+
+    def signals(name: str) -> Signals | None:
+        if getattr(first, name) is None:
+            return None
+        parts = [getattr(b, name) for b in batches]
+        return Signals(*(np.concatenate([getattr(p, k) for p in parts]) for k in "yva"))
+
+    return PositionBatch(
+        first.rig,
+        first.seq,
+        first.h,
+        np.concatenate([b.t for b in batches]),
+        np.concatenate([b.y for b in batches]),
+        signals("analytic"),
+        signals("truth"),
+    )
+
+
+def _same_signals(a: PositionBatch, b: PositionBatch) -> bool:
+    return (a.analytic is None) == (b.analytic is None) and (a.truth is None) == (b.truth is None)
+
+
+@dataclass
+class RigPipeline:
+    """The state the service keeps for one rig."""
+
+    rig: str
+    config: ServiceConfig
+    state: str = "online"
+    h: float | None = None
+    next_seq: int | None = None
+    samples: int = 0
+    messages: int = 0
+    rejected: Counter = field(default_factory=Counter)
+    bank: dict[str, estimators.Estimator] = field(default_factory=dict)
+    unavailable: dict[str, str] = field(default_factory=dict)  # name -> why
+
+    def __post_init__(self) -> None:
+        self.methods: tuple[MethodConfig, ...] = self.config.methods
+        self.method_names = [m.name for m in self.methods]
+        # metrics channels: (method, quantity, reference), in this (row-major) order
+        self.channel_keys = [
+            (m.name, q, r) for m in self.methods for q in QUANTITIES for r in REFERENCES
+        ]
+        self._channels = len(self.channel_keys)
+        self.rolling: RollingMoments | None = None
+        self.steady = SteadyMoments(self.config.steady_start, self._channels)
+        self.last_t = float("nan")
+
+    # -- lifecycle -----------------------------------------------------------
+    def _start(self, h: float) -> list[tuple[str, str]]:
+        """(Re)create the estimators for sampling period ``h``; returns warnings."""
+        self.h = h
+        self.bank.clear()
+        self.unavailable.clear()
+        warnings = []
+        for m in self.methods:
+            try:
+                self.bank[m.name] = estimators.create(m.method, h, **m.params)
+            except ValueError as exc:
+                self.unavailable[m.name] = str(exc)
+                self.rejected["bad_params"] += 1
+                warnings.append(("bad_params", f"method {m.name} cannot run at h = {h:g} s: {exc}"))
+        window = max(1, round(self.config.metrics_window / h))
+        self.rolling = RollingMoments(window, self._channels)
+        return warnings
+
+    def restart(self) -> None:
+        """A new run of the same rig (it came back online): forget the old stream."""
+        self.h = None
+        self.next_seq = None
+        self.bank.clear()
+        self.steady = SteadyMoments(self.config.steady_start, self._channels)
+
+    def _reset_estimators(self) -> None:
+        for est in self.bank.values():
+            est.reset()
+        if self.rolling is not None:
+            self.rolling.reset()
+
+    # -- the stream rules ------------------------------------------------------
+    def _check(self, b: PositionBatch) -> tuple[str, list[tuple[str, str]], Rejection | None]:
+        """Classify ``b`` against the stream so far: ``next`` (contiguous), ``reset``
+        (estimators must start afresh before it) or ``drop``; with warnings."""
+        warnings: list[tuple[str, str]] = []
+        if self.state == "offline" and self.next_seq is not None and b.seq < self.next_seq:
+            # its token went away and its seq went back: a new run of the rig whose data
+            # overtook its new liveliness token (not a duplicate)
+            self.restart()
+            self.state = "online"
+            warnings.append(("new_run", f"a new run (seq {b.seq}): the stream starts afresh"))
+        if self.h is None:
+            return "start", warnings, None
+        if b.h != self.h:
+            self.rejected["h_change"] += 1
+            warnings.append(
+                ("h_change", f"h changed from {self.h:g} s to {b.h:g} s at seq {b.seq}: reset")
+            )
+            return "h_change", warnings, None
+        if b.seq < self.next_seq:
+            self.rejected["duplicate"] += 1
+            why = f"seq {b.seq} already seen (expected {self.next_seq}): dropped"
+            return "drop", warnings, Rejection("duplicate", why)
+        if b.seq > self.next_seq:
+            self.rejected["gap"] += 1
+            lost = b.seq - self.next_seq
+            warnings.append(
+                (
+                    "gap",
+                    f"expected seq {self.next_seq}, got {b.seq} ({lost} samples lost): "
+                    "estimators and window reset",
+                )
+            )
+            return "gap", warnings, None
+        return "next", warnings, None
+
+    def _apply(self, action: str, b: PositionBatch) -> list[tuple[str, str]]:
+        if action == "start":
+            return self._start(b.h)
+        if action == "h_change":
+            warnings = self._start(b.h)
+            self.steady = SteadyMoments(self.config.steady_start, self._channels)
+            return warnings
+        if action == "gap":
+            self._reset_estimators()
+        return []
+
+    # -- batches ---------------------------------------------------------------
+    def accept_many(
+        self, batches: list[PositionBatch]
+    ) -> tuple[list[BatchResult], list[tuple[str, str]], list[Rejection]]:
+        """Check each batch against the stream, then estimate the accepted ones, merging
+        runs that need no reset into one segment. Returns ``(results, warnings,
+        rejections)``; a rejected batch changes nothing."""
+        results: list[BatchResult] = []
+        warnings: list[tuple[str, str]] = []
+        rejections: list[Rejection] = []
+        segment: list[PositionBatch] = []
+        for index, b in enumerate(batches):
+            action, warn, rejection = self._check(b)
+            warnings += warn
+            if rejection is not None:
+                rejection.index = index
+                rejections.append(rejection)
+                continue
+            if action != "next" or (segment and not _same_signals(segment[0], b)):
+                if segment:
+                    results.append(self._process(segment))
+                    segment = []
+                warnings += self._apply(action, b)
+            segment.append(b)
+            self.next_seq = b.seq + len(b)
+            self.samples += len(b)
+            self.messages += 1
+        if segment:
+            results.append(self._process(segment))
+        return results, warnings, rejections
+
+    def accept(
+        self, b: PositionBatch
+    ) -> tuple[BatchResult | None, list[tuple[str, str]], Rejection | None]:
+        """One batch: ``(result, warnings, rejection)`` (result None when rejected)."""
+        results, warnings, rejections = self.accept_many([b])
+        return (results[0] if results else None), warnings, (rejections or [None])[0]
+
+    def _process(self, segment: list[PositionBatch]) -> BatchResult:
+        b = concat(segment)
+        self.last_t = float(b.t[-1])
+        estimates = {name: est.update(b.y) for name, est in self.bank.items()}
+        primary = "truth" if b.truth is not None else ("analytic" if b.analytic else None)
+        errors = self._errors(b, estimates, primary)
+        return BatchResult(b, estimates, errors, primary, len(segment))
+
+    def _errors(self, b: PositionBatch, est: dict, primary: str | None) -> np.ndarray | None:
+        """Errors ``e[i, method, quantity, reference] = estimate - reference`` for every
+        channel at once (NaN where a method or reference is missing); updates the
+        rolling and steady metrics. Returns the errors against ``primary``."""
+        n, m = len(b), len(self.methods)
+        d = np.full((n, m, 2), np.nan)  # estimates: velocity, acceleration per method
+        for i, name in enumerate(self.method_names):
+            e = est.get(name)
+            if e is not None:
+                d[:, i, 0] = e.velocity
+                d[:, i, 1] = e.acceleration
+        err = np.full((n, m, 2, 2), np.nan)
+        for r, sig in enumerate((b.analytic, b.truth)):
+            if sig is not None:
+                err[:, :, :, r] = d - np.stack((sig.v, sig.a), axis=1)[:, None, :]
+        flat = err.reshape(n, -1)
+        self.rolling.update(flat)
+        self.steady.update(b.t, flat)
+        return None if primary is None else err[:, :, :, REFERENCES.index(primary)]
+
+    # -- reading the metrics --------------------------------------------------
+    def metrics(self) -> dict:
+        """Rolling and steady-state MSE/STD per method, quantity and reference."""
+        rm, rs, rn = self.rolling.mse_std() if self.rolling else (None, None, None)
+        sm, ss, sn = self.steady.mse_std()
+        out: dict = {name: {q: {} for q in QUANTITIES} for name in self.method_names}
+        for k, (name, q, r) in enumerate(self.channel_keys):
+            entry = {"steady": {"mse": float(sm[k]), "std": float(ss[k]), "n": int(sn[k])}}
+            if rm is not None:
+                entry["rolling"] = {"mse": float(rm[k]), "std": float(rs[k]), "n": int(rn[k])}
+            out[name][q][r] = entry
+        return out
+
+    def rolling_table(self, primary: str) -> np.ndarray:
+        """Rolling ``[MSE, STD]`` against ``primary``, shape ``(methods, 2 quantities, 2)``."""
+        m = len(self.methods)
+        if self.rolling is None:
+            return np.full((m, 2, 2), np.nan)
+        mse, std, _ = self.rolling.mse_std()
+        r = REFERENCES.index(primary)
+        shape = (m, 2, 2)
+        return np.stack((mse.reshape(shape)[:, :, r], std.reshape(shape)[:, :, r]), axis=-1)

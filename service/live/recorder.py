@@ -1,0 +1,367 @@
+"""Rerun recording of what the service computes, off the hot path.
+
+:class:`Recorder` buffers each rig's segments as arrays and sends them with one 2-D
+``send_columns`` per dashboard view (entity layout in :mod:`viewer.entities`): about
+nine calls per rig per flush, every ``log_interval`` s of sample time (raised with
+the number of rigs so flushes stay within :data:`FLUSH_BUDGET`). ``record_rate``
+decimates what is recorded (the full-rate estimates stay on Zenoh).
+:class:`BackgroundRecorder` runs a Recorder on its own thread behind a bounded inbox,
+so a flush never delays publication.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import sys
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import rerun as rr
+
+from viewer import entities as ent
+from viewer import style
+
+from .pipeline import BatchResult
+
+APP_ID = "derivscope"
+FLUSH_BUDGET = 50.0  # rig flushes per second of sample time, all rigs together
+NOW_INTERVAL = 1.0  # s of sample time between updates of the table and the bar charts
+BLUEPRINT_DEBOUNCE = 2.0  # wall s: new rigs arriving together get one blueprint
+
+
+def open_recording(
+    rrd: str | Path | None = None,
+    connect: str | None = None,
+    serve: bool = False,
+    serve_port: int = 9876,
+    bind: str = "127.0.0.1",
+    recording_id: str | None = None,
+    say: Callable[[str], None] = lambda m: print(m, file=sys.stderr),
+) -> tuple[rr.RecordingStream, Path | None]:
+    """A recording stream with the requested sinks (a file by default)."""
+    sinks: list = []
+    path = None
+    if not (rrd or connect or serve):
+        rrd = f"derivscope-{_dt.datetime.now():%Y%m%d-%H%M%S}.rrd"
+        say(f"no sink given: recording to {rrd}")
+    live = bool(connect or serve)
+    rec = rr.RecordingStream(
+        APP_ID,
+        recording_id=recording_id,
+        batcher_config=rr.ChunkBatcherConfig.LOW_LATENCY() if live else None,
+    )
+    if rrd:
+        path = Path(rrd)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        sinks.append(rr.FileSink(str(path)))
+    if connect:
+        sinks.append(rr.GrpcSink(connect))
+    if serve:
+        server = rr.GrpcServerSink(bind_ip=bind, port=serve_port)
+        sinks.append(server)
+        say(f"serving the recording on {server.uri} (viewers may join late)")
+    rec.set_sinks(*sinks)
+    return rec, path
+
+
+def summary_markdown(methods: list[str], table: np.ndarray, primary: str, t: float) -> str:
+    """Markdown table of rolling MSE/STD per method (``table[method, quantity, stat]``);
+    the best of each column in bold."""
+    cols = [(qi, si) for qi in range(len(ent.QUANTITIES)) for si in range(len(ent.STATS))]
+    head = " | ".join(f"{ent.QUANTITIES[qi][:3]}. {ent.STATS[si].upper()}" for qi, si in cols)
+    lines = [
+        f"**Rolling error vs {primary}** at t = {t:.1f} s (velocity m/s, acceleration m/s²)",
+        "",
+        f"| method | {head} |",
+        "|---" * (len(cols) + 1) + "|",
+    ]
+    best = {}
+    for c in cols:
+        column = table[:, c[0], c[1]]
+        best[c] = float(np.min(column[np.isfinite(column)])) if np.isfinite(column).any() else None
+    for i, m in enumerate(methods):
+        cells = []
+        for c in cols:
+            v = table[i, c[0], c[1]]
+            txt = f"{v:.3e}" if np.isfinite(v) else "-"
+            cells.append(f"**{txt}**" if best[c] is not None and v == best[c] else txt)
+        lines.append(f"| {m} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+class _RigBuffer:
+    """Segments of one rig waiting to be sent: per view, a list of (t, 2-D values)."""
+
+    def __init__(self) -> None:
+        self.views: dict[str, list[tuple[np.ndarray, np.ndarray]]] = {}
+        self.last_flush = -np.inf
+        self.last_now = -np.inf
+        self.announced = False
+
+    def push(self, path: str, t: np.ndarray, values: np.ndarray) -> None:
+        self.views.setdefault(path, []).append((t, values))
+
+
+class Recorder:
+    """Buffers rigs' results and sends them as a few 2-D ``send_columns`` per rig."""
+
+    def __init__(
+        self,
+        rec: rr.RecordingStream,
+        method_names: list[str],
+        log_interval: float = 0.1,
+        record_rate: float | None = None,
+        say: Callable[[str], None] = lambda m: None,
+    ) -> None:
+        self.rec = rec
+        self.methods = list(method_names)
+        self.colors = [style.method_color(i) for i in range(len(self.methods))]
+        self.log_interval = log_interval
+        self.record_rate = record_rate
+        self.say = say
+        self.effective_interval = log_interval
+        self._bufs: dict[str, _RigBuffer] = {}
+        self._rigs: list[str] = []
+        self.on_new_rig: Callable[[list[str]], None] | None = None
+        self._blueprint_dirty = False
+        self._blueprint_sent = -np.inf
+        self.sends = 0  # send_columns calls, for the benches
+
+    # -- styles -----------------------------------------------------------
+    def _styles(self, path: str, names: list[str], colors: list, widths: list[float]) -> None:
+        self.rec.log(path, rr.SeriesLines(colors=colors, names=names, widths=widths), static=True)
+
+    def add_rig(self, rig: str) -> None:
+        """Log the rig's series styles once; schedule the dashboard's update."""
+        if rig in self._bufs:
+            return
+        self._rigs.append(rig)
+        self._bufs[rig] = _RigBuffer()
+        ref_colors = [style.ANALYTIC, style.TRUTH]
+        ref_widths = [style.REF_WIDTH] * 2
+        est_widths = [style.EST_WIDTH] * len(self.methods)
+        self._styles(
+            ent.position(rig),
+            list(ent.POSITION_SERIES),
+            [style.MEASURED, *ref_colors],
+            [style.EST_WIDTH, *ref_widths],
+        )
+        for q in ent.QUANTITIES:
+            self._styles(
+                ent.derivative(rig, q),
+                ent.derivative_series(self.methods),
+                [*ref_colors, *self.colors],
+                [*ref_widths, *est_widths],
+            )
+            self._styles(ent.error(rig, q), self.methods, self.colors, est_widths)
+            for s in ent.STATS:
+                self._styles(ent.metric(rig, s, q), self.methods, self.colors, est_widths)
+        wanted = max(self.log_interval, len(self._rigs) / FLUSH_BUDGET)
+        if wanted > self.effective_interval:
+            self.effective_interval = wanted
+            self.say(
+                f"Rerun log interval raised to {wanted:.2f} s of sample time for "
+                f"{len(self._rigs)} rigs (at most {FLUSH_BUDGET:g} rig flushes per second)"
+            )
+        self._blueprint_dirty = True
+        self._maybe_send_blueprint()
+
+    def _maybe_send_blueprint(self, force: bool = False) -> None:
+        if not self._blueprint_dirty or self.on_new_rig is None:
+            return
+        now = time.monotonic()
+        if force or now - self._blueprint_sent >= BLUEPRINT_DEBOUNCE:
+            self._blueprint_sent = now
+            self._blueprint_dirty = False
+            self.on_new_rig(list(self._rigs))
+
+    @property
+    def rigs(self) -> list[str]:
+        return list(self._rigs)
+
+    # -- data ---------------------------------------------------------------
+    def _keep(self, seq: int, n: int, h: float) -> slice | np.ndarray:
+        """The samples to record: all of them, or every k-th seq at ``record_rate``."""
+        if not self.record_rate:
+            return slice(None)
+        k = max(1, round(1.0 / (h * self.record_rate)))
+        if k == 1:
+            return slice(None)
+        first = (-seq) % k
+        return slice(first, n, k)
+
+    def add(self, res: BatchResult) -> None:
+        """Buffer the measurements, references, estimates and errors of one segment."""
+        b = res.batch
+        rig = b.rig
+        self.add_rig(rig)
+        buf = self._bufs[rig]
+        if not buf.announced:  # on the sample timeline, so the log view shows it
+            buf.announced = True
+            self.rec.set_time(ent.TIMELINE, duration=float(b.t[0]))
+            text = f"rig {rig}: first sample seq {b.seq}, h = {b.h:g} s"
+            self.rec.log(ent.log(rig), rr.TextLog(text, level="INFO"))
+        keep = self._keep(b.seq, len(b), b.h)
+        t = b.t[keep]
+        if len(t) == 0:
+            return
+        n, m = len(t), len(self.methods)
+        nan = np.full(n, np.nan)
+        sigs = [b.analytic, b.truth]
+        pos = np.column_stack([b.y[keep], *[nan if s is None else s.y[keep] for s in sigs]])
+        buf.push(ent.position(rig), t, pos)
+        for qi, q in enumerate(ent.QUANTITIES):
+            cols = np.full((n, 2 + m), np.nan)
+            for r, s in enumerate(sigs):
+                if s is not None:
+                    cols[:, r] = (s.v if qi == 0 else s.a)[keep]
+            for i, name in enumerate(self.methods):
+                est = res.estimates.get(name)
+                if est is not None:
+                    cols[:, 2 + i] = getattr(est, q)[keep]
+            buf.push(ent.derivative(rig, q), t, cols)
+            if res.errors is not None:
+                buf.push(ent.error(rig, q), t, res.errors[keep, :, qi])
+        self.maybe_flush(rig, float(b.t[-1]))
+
+    def add_metrics(self, rig: str, t: float, table: np.ndarray, primary: str | None) -> None:
+        """One point of rolling MSE and STD per method (``table[method, quantity, stat]``
+        against ``primary``); the table and the bar charts every :data:`NOW_INTERVAL`."""
+        if primary is None:
+            return
+        self.add_rig(rig)
+        buf = self._bufs[rig]
+        tt = np.array([t])
+        for qi, q in enumerate(ent.QUANTITIES):
+            for si, s in enumerate(ent.STATS):
+                buf.push(ent.metric(rig, s, q), tt, table[None, :, qi, si])
+        if t - buf.last_now < NOW_INTERVAL:
+            return
+        buf.last_now = t
+        self.rec.set_time(ent.TIMELINE, duration=t)
+        md = summary_markdown(self.methods, table, primary, t)
+        self.rec.log(ent.summary(rig), rr.TextDocument(md, media_type="text/markdown"))
+        for qi, q in enumerate(ent.QUANTITIES):
+            for i, m in enumerate(self.methods):  # a bar per method at x = its index
+                v = table[i, qi, 0]
+                bar = rr.BarChart(
+                    [v if np.isfinite(v) else 0.0], abscissa=[i], color=self.colors[i]
+                )
+                self.rec.log(ent.bars(rig, q, m), bar)
+
+    def warn(self, rig: str | None, t: float | None, text: str) -> None:
+        """A warning in the rig's (or the service's) text log."""
+        if t is not None and np.isfinite(t):
+            self.rec.set_time(ent.TIMELINE, duration=t)
+        else:
+            self.rec.reset_time()
+        self.rec.log(ent.log(rig), rr.TextLog(text, level="WARN"))
+
+    def maybe_flush(self, rig: str, t: float) -> bool:
+        """Send the rig's buffers if the log interval of sample time has passed."""
+        buf = self._bufs.get(rig)
+        if buf is None or t - buf.last_flush < self.effective_interval:
+            return False
+        buf.last_flush = t
+        self._flush_rig(buf)
+        self._maybe_send_blueprint()
+        return True
+
+    def _flush_rig(self, buf: _RigBuffer) -> None:
+        for path, parts in buf.views.items():
+            if len(parts) == 1:
+                t, v = parts[0]
+            else:
+                t = np.concatenate([p[0] for p in parts])
+                v = np.concatenate([p[1] for p in parts])
+            self.rec.send_columns(
+                path,
+                indexes=[rr.TimeColumn(ent.TIMELINE, duration=t)],
+                columns=rr.Scalars.columns(scalars=v),
+            )
+            self.sends += 1
+        buf.views = {}
+
+    def flush(self) -> None:
+        """Send every buffered column."""
+        for buf in self._bufs.values():
+            self._flush_rig(buf)
+
+    def close(self) -> None:
+        """Send what is left, flush the sinks and end the stream (the .rrd gets its footer)."""
+        self.flush()
+        self._maybe_send_blueprint(force=True)
+        self.rec.flush(timeout_sec=10.0)
+        self.rec.disconnect()
+
+
+class BackgroundRecorder:
+    """A :class:`Recorder` on its own thread behind a bounded inbox.
+
+    The service calls ``add``/``add_metrics``/``warn`` (each only appends to the inbox);
+    the thread does the buffering and the Rerun calls. When the inbox is full, the item
+    is dropped and counted in ``dropped`` (the recording loses it; Zenoh does not).
+    """
+
+    def __init__(self, recorder: Recorder, max_items: int = 20_000) -> None:
+        self.recorder = recorder
+        self.max_items = max_items
+        self.dropped = 0
+        self.errors = 0
+        self._inbox: deque = deque()
+        self._wake = threading.Condition()
+        self._closing = False
+        self._thread = threading.Thread(target=self._run, name="derivscope-recorder", daemon=True)
+        self._thread.start()
+
+    @property
+    def rigs(self) -> list[str]:
+        return self.recorder.rigs
+
+    def _put(self, item: tuple) -> None:
+        with self._wake:
+            if len(self._inbox) >= self.max_items:
+                self.dropped += 1
+                return
+            self._inbox.append(item)
+            if len(self._inbox) == 1:
+                self._wake.notify()
+
+    def add(self, res: BatchResult) -> None:
+        self._put((Recorder.add, res))
+
+    def add_metrics(self, rig: str, t: float, table: np.ndarray, primary: str | None) -> None:
+        self._put((Recorder.add_metrics, rig, t, table, primary))
+
+    def warn(self, rig: str | None, t: float | None, text: str) -> None:
+        self._put((Recorder.warn, rig, t, text))
+
+    def _run(self) -> None:
+        while True:
+            with self._wake:
+                while not self._inbox and not self._closing:
+                    self._wake.wait(0.5)
+                items = list(self._inbox)
+                self._inbox.clear()
+                closing = self._closing
+            for fn, *args in items:
+                try:
+                    fn(self.recorder, *args)
+                except Exception as exc:  # noqa: BLE001 - the recorder must keep going
+                    self.errors += 1
+                    if self.errors <= 5:
+                        print(f"derivscope: recording error: {exc!r}", file=sys.stderr)
+            if closing and not self._inbox:
+                return
+
+    def close(self, timeout: float = 20.0) -> None:
+        """Record what is queued, then close the recording (the .rrd gets its footer)."""
+        with self._wake:
+            self._closing = True
+            self._wake.notify()
+        self._thread.join(timeout)
+        self.recorder.close()

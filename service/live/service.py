@@ -1,0 +1,426 @@
+"""The estimator service: Zenoh in, every estimator on every rig, Zenoh and Rerun out.
+
+Zenoh callbacks only hand messages to the bounded :class:`~.intake.Intake` (and count
+their own failures: Zenoh swallows exceptions raised in callbacks). One worker thread
+takes everything queued at once, decodes it, groups it by rig and runs each rig's
+:class:`~.pipeline.RigPipeline` on its batches (merged into segments where nothing
+resets between them), publishes the estimates and metrics, and only then hands the
+results to the recorder's own thread. When the service cannot keep up, the intake
+sheds whole messages (rejection kind ``overload``): the rig's stream sees a counted gap
+and its estimators restart cleanly.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import sys
+import threading
+import time
+from collections import Counter, deque
+from collections.abc import Callable
+
+import numpy as np
+import zenoh
+
+import estimators
+from plant import wire
+
+from ..config import ServiceConfig
+from . import messages
+from .intake import ALIVE, SAMPLE, Intake, Item
+from .pipeline import BatchResult, RigPipeline
+
+WARN_CAP = 20  # warnings printed per (rig, kind) before they are only counted
+SNAPSHOT_INTERVAL = 0.2  # s between status snapshots taken by the worker
+SWITCH_INTERVAL = 0.0005  # s: the GIL hand-over the service asks for (default 5 ms)
+
+
+class Service:
+    """Subscribe to every rig's positions, estimate, publish, record.
+
+    ``start()`` declares the Zenoh entities and starts the worker; ``stop()`` drains
+    what arrived (for at most ``drain_timeout`` s; the rest is shed and counted),
+    closes the recording and undeclares everything (the session stays the caller's
+    to close). ``recorder`` is a :class:`~.recorder.BackgroundRecorder` (or any object
+    with its ``add``/``add_metrics``/``warn``/``close``).
+    """
+
+    def __init__(
+        self,
+        config: ServiceConfig,
+        session: zenoh.Session,
+        recorder=None,
+        log: Callable[[str], None] = lambda m: print(m, file=sys.stderr),
+        status_interval: float = 0.0,
+        on_metrics: Callable[[str, dict], None] | None = None,
+    ) -> None:
+        self.config = config
+        self.session = session
+        self.recorder = recorder
+        self.log = log
+        self.status_interval = status_interval
+        self.on_metrics = on_metrics
+        self.rigs: dict[str, RigPipeline] = {}
+        self.rejected: Counter = Counter()
+        self.rejected_by_rig: dict[str, Counter] = {}
+        self.counts: Counter = Counter()
+        self.latency: deque[float] = deque(maxlen=20_000)  # s, arrival -> published
+        self.intake = Intake(config.queue_messages, config.queue_bytes)
+        self.max_wait = 0.0  # s, the longest a message waited in the queue
+        self._warned: Counter = Counter()
+        self._callback_errors = 0
+        self._lock = threading.Lock()  # callback counters and the status snapshot
+        self._pubs: dict[str, zenoh.Publisher] = {}
+        self._last_metrics: dict[str, float] = {}
+        self._alive: dict[str, bool] = {}  # rig -> liveliness token present
+        self._started = time.monotonic()
+        self._worker: threading.Thread | None = None
+        self._entities: list = []
+        self._snapshot: dict | None = None
+        self._drain_deadline = float("inf")
+        self.method_names = [m.name for m in config.methods]
+
+    # -- Zenoh side (callbacks: hand on only) ----------------------------------
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        try:
+            payload = sample.payload.to_bytes()
+            self.intake.put(Item(SAMPLE, str(sample.key_expr), payload, time.monotonic()))
+        except Exception:  # noqa: BLE001 - a callback must never raise into Zenoh
+            with self._lock:
+                self._callback_errors += 1
+
+    def _on_alive(self, sample: zenoh.Sample) -> None:
+        try:
+            alive = sample.kind == zenoh.SampleKind.PUT
+            self.intake.put(Item(ALIVE, str(sample.key_expr), b"", time.monotonic(), alive))
+        except Exception:  # noqa: BLE001
+            with self._lock:
+                self._callback_errors += 1
+
+    def _on_query(self, query: zenoh.Query) -> None:
+        try:
+            query.reply(
+                query.key_expr,
+                messages.encode_json(self.status()),
+                encoding=zenoh.Encoding.APPLICATION_JSON,
+            )
+        except Exception as exc:  # noqa: BLE001
+            with self._lock:
+                self._callback_errors += 1
+            self.log(f"status query failed: {exc}")
+
+    def start(self) -> Service:
+        self._warm_up()
+        if sys.getswitchinterval() > SWITCH_INTERVAL:
+            sys.setswitchinterval(SWITCH_INTERVAL)  # the recorder thread yields the GIL fast
+        self._take_snapshot()
+        s = self.session
+        self._worker = threading.Thread(target=self._run, name="derivscope-worker", daemon=True)
+        self._worker.start()
+        self._entities = [
+            s.declare_subscriber(wire.POSITION_KEYS, self._on_sample),
+            s.liveliness().declare_subscriber(wire.ALIVE_KEYS, self._on_alive, history=True),
+            s.declare_queryable(messages.status_key(self.config.name), self._on_query),
+        ]
+        return self
+
+    def _warm_up(self) -> None:
+        """Run every estimator once on dummy data, so compiled code is loaded before the
+        first sample arrives (else the first messages wait for it: ~0.1 s)."""
+        for m in self.config.methods:
+            with contextlib.suppress(ValueError):
+                estimators.create(m.method, 1e-3, **m.params).update(np.zeros(16))
+
+    def stop(self, drain_timeout: float = 5.0) -> None:
+        """Stop taking input, process what is queued (shedding what is left after
+        ``drain_timeout`` s, counted), publish final metrics and close the recording."""
+        for e in self._entities:
+            with contextlib.suppress(Exception):
+                e.undeclare()
+        self._entities = []
+        if self._worker is not None:
+            self._drain_deadline = time.monotonic() + drain_timeout
+            self.intake.close()
+            self._worker.join()
+            self._worker = None
+        for rig, pipe in self.rigs.items():
+            self._publish_metrics(rig, pipe, force=True)
+        for p in self._pubs.values():
+            with contextlib.suppress(Exception):
+                p.undeclare()
+        self._pubs.clear()
+        self._take_snapshot()
+        if self.recorder is not None:
+            self.recorder.close()
+
+    def wait_for(self, messages_in: int, timeout: float) -> bool:
+        """Block until ``messages_in`` position messages were handled (accepted or not)."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if self.counts["messages_in"] >= messages_in and self.intake.size()[0] == 0:
+                return True
+            time.sleep(0.01)
+        return False
+
+    # -- the worker -------------------------------------------------------------
+    def _run(self) -> None:
+        next_status = time.monotonic() + self.status_interval
+        next_snapshot = time.monotonic() + SNAPSHOT_INTERVAL
+        while True:
+            if time.monotonic() > self._drain_deadline:
+                self._file_shed(self.intake.drop_all(), "the service stopped before")
+            items = self.intake.take(timeout=0.2)
+            if items is None:
+                break
+            try:
+                self._handle_items(items)
+            except Exception as exc:  # noqa: BLE001 - never stop serving the other rigs
+                self._reject(None, "callback_error", f"internal error: {exc!r}")
+            self._file_shed(self.intake.take_shed(), "queue full")
+            now = time.monotonic()
+            if now >= next_snapshot:
+                next_snapshot = now + SNAPSHOT_INTERVAL
+                self._take_snapshot()
+            if self.status_interval > 0 and now >= next_status:
+                next_status = now + self.status_interval
+                self.log(self.status_line())
+
+    def _handle_items(self, items: list[Item]) -> None:
+        """Decode in arrival order, group by rig, run each rig once per group. A
+        liveliness change first runs what is pending for its rig (order matters)."""
+        now = time.monotonic()
+        self.max_wait = max(self.max_wait, now - items[0].arrival)
+        pending: dict[str, list[tuple[wire.PositionBatch, float]]] = {}
+        for item in items:
+            if item.kind == ALIVE:
+                rig = wire.rig_from_key(item.key)
+                if rig in pending:
+                    self._run_rig(rig, pending.pop(rig))
+                self._handle_alive(rig, item.alive)
+                continue
+            key_rig = wire.rig_from_key(item.key)
+            try:
+                batch = wire.decode_position(item.payload, key_rig, self.config.max_payload)
+            except wire.WireError as exc:
+                self._reject(exc.rig or key_rig, exc.kind, str(exc))
+                continue
+            except Exception as exc:  # noqa: BLE001 - a decoder bug must not stop the rest
+                self._reject(key_rig, "callback_error", f"decoder error: {exc!r}")
+                continue
+            pending.setdefault(batch.rig, []).append((batch, item.arrival))
+        for rig, entries in pending.items():
+            self._run_rig(rig, entries)
+
+    def _run_rig(self, rig: str, entries: list[tuple[wire.PositionBatch, float]]) -> None:
+        pipe = self._pipeline(rig)
+        if pipe is None:
+            for _ in entries:
+                self._reject(rig, "too_many_rigs", f"already serving {self.config.max_rigs} rigs")
+            return
+        results, warnings, rejections = pipe.accept_many([b for b, _ in entries])
+        self.counts["messages_in"] += len(entries)
+        for kind, text in warnings:
+            if kind in messages.REJECT_KINDS:
+                self.rejected[kind] += 1
+            self._warn(rig, kind, text)
+        for r in rejections:
+            self.rejected[r.kind] += 1
+            self._warn(rig, r.kind, r.message)
+        dropped = {r.index for r in rejections}
+        arrivals = [a for i, (_, a) in enumerate(entries) if i not in dropped]
+        k = 0
+        for res in results:
+            self._publish(res)
+            done = time.monotonic()
+            self.latency.extend(done - a for a in arrivals[k : k + res.messages])
+            k += res.messages
+        self._publish_metrics(rig, pipe, primary=results[-1].primary if results else None)
+        if self.recorder is not None:
+            for res in results:
+                self.recorder.add(res)
+
+    def _publish(self, res: BatchResult) -> None:
+        b = res.batch
+        for name, est in res.estimates.items():
+            payload = messages.encode_estimate(
+                b.rig, name, b.seq, b.t, est.position, est.velocity, est.acceleration
+            )
+            self._publisher(messages.estimate_key(b.rig, name)).put(payload)
+        self.counts["samples_in"] += len(b)
+        self.counts["estimates_out"] += len(res.estimates)
+
+    def _file_shed(self, shed: Counter, why: str) -> None:
+        """File messages the intake shed as ``overload`` rejections of their rigs."""
+        n_queue, _ = self.intake.max_messages, self.intake.max_bytes
+        for rig, n in shed.items():
+            self.rejected["overload"] += n
+            self.counts["messages_in"] += n
+            self.rejected_by_rig.setdefault(rig, Counter())["overload"] += n
+            self._warn(
+                rig if rig != "?" else None,
+                "overload",
+                f"{n} message(s) shed: {why} (bounds {n_queue} messages, "
+                f"{self.intake.max_bytes} bytes); the stream resumes after a gap",
+            )
+
+    def _warn(self, rig: str | None, kind: str, text: str) -> None:
+        self._warned[(rig, kind)] += 1
+        n = self._warned[(rig, kind)]
+        if n <= WARN_CAP:
+            suffix = " (further ones only counted)" if n == WARN_CAP else ""
+            self.log(f"[{rig or '?'}] {kind}: {text}{suffix}")
+            if self.recorder is not None:
+                pipe = self.rigs.get(rig) if rig else None
+                t = pipe.last_t if pipe else None
+                self.recorder.warn(rig if pipe else None, t, f"{kind}: {text}")
+
+    def _reject(self, rig: str | None, kind: str, text: str) -> None:
+        self.rejected[kind] += 1
+        self.rejected_by_rig.setdefault(rig or "?", Counter())[kind] += 1
+        self.counts["messages_in"] += 1
+        self._warn(rig, kind, text)
+
+    def _handle_alive(self, rig: str | None, alive: bool) -> None:
+        # liveliness travels apart from data and may overtake it: remember it even for a
+        # rig whose first samples have not been processed yet
+        self._alive[rig] = alive
+        if not alive:
+            self.log(f"[{rig}] offline (liveliness token gone)")
+        pipe = self.rigs.get(rig)
+        if pipe is None:
+            return
+        if alive and pipe.state == "offline":
+            pipe.restart()
+            self.log(f"[{rig}] back online: a new run, its stream starts afresh")
+        pipe.state = "online" if alive else "offline"
+        if self.recorder is not None:
+            self.recorder.warn(rig, pipe.last_t, f"rig {pipe.state} (liveliness)")
+
+    def _pipeline(self, rig: str) -> RigPipeline | None:
+        pipe = self.rigs.get(rig)
+        if pipe is None:
+            if len(self.rigs) >= self.config.max_rigs:
+                return None
+            pipe = RigPipeline(rig, self.config)
+            pipe.state = "online" if self._alive.get(rig, True) else "offline"
+            self.rigs[rig] = pipe
+            self.log(f"[{rig}] new rig")
+        return pipe
+
+    def _publisher(self, key: str) -> zenoh.Publisher:
+        """The (lazily declared) JSON publisher of ``key``."""
+        pub = self._pubs.get(key)
+        if pub is None:
+            pub = self._pubs[key] = self.session.declare_publisher(
+                key, encoding=zenoh.Encoding.APPLICATION_JSON
+            )
+        return pub
+
+    def _publish_metrics(
+        self, rig: str, pipe: RigPipeline, force: bool = False, primary: str | None = None
+    ) -> None:
+        t = pipe.last_t
+        if not np.isfinite(t):
+            return
+        if not force and t - self._last_metrics.get(rig, -np.inf) < 1.0 / self.config.metrics_rate:
+            return
+        self._last_metrics[rig] = t
+        msg = {
+            "schema": messages.METRICS_SCHEMA,
+            "rig": rig,
+            "t": t,
+            "seq": pipe.next_seq - 1,
+            "window": self.config.metrics_window,
+            "steady_start": self.config.steady_start,
+            "methods": pipe.metrics(),
+        }
+        self._publisher(messages.metrics_key(rig)).put(messages.encode_json(msg))
+        self.counts["metrics_out"] += 1
+        if self.recorder is not None and not force and primary is not None:
+            self.recorder.add_metrics(rig, t, pipe.rolling_table(primary), primary)
+        if self.on_metrics is not None:
+            self.on_metrics(rig, msg)
+
+    # -- status -----------------------------------------------------------------
+    def _take_snapshot(self) -> None:
+        """The status as the worker sees it now (read by queries from other threads)."""
+        lat = np.fromiter(self.latency, float) if self.latency else None
+        rigs = {
+            name: {
+                "state": p.state,
+                "h": p.h,
+                "samples": p.samples,
+                "messages": p.messages,
+                "next_seq": p.next_seq,
+                "t": None if not np.isfinite(p.last_t) else p.last_t,
+                "rejected": dict(self.rejected_by_rig.get(name, Counter()) + p.rejected),
+                "unavailable_methods": dict(p.unavailable),
+            }
+            for name, p in self.rigs.items()
+        }
+        for name, c in self.rejected_by_rig.items():
+            rigs.setdefault(name, {"state": "rejected", "rejected": dict(c)})
+        rejected = Counter(self.rejected)
+        with self._lock:
+            rejected["callback_error"] += self._callback_errors
+        recording = None
+        if self.recorder is not None:
+            inner = getattr(self.recorder, "recorder", self.recorder)
+            recording = {
+                "dropped": getattr(self.recorder, "dropped", 0),
+                "log_interval_s": getattr(inner, "effective_interval", None),
+            }
+        snap = {
+            "schema": messages.STATUS_SCHEMA,
+            "name": self.config.name,
+            "methods": self.method_names,
+            "rigs": rigs,
+            "samples_in": self.counts["samples_in"],
+            "messages_in": self.counts["messages_in"],
+            "estimates_out": self.counts["estimates_out"],
+            "metrics_out": self.counts["metrics_out"],
+            "rejected": {k: rejected.get(k, 0) for k in messages.REJECT_KINDS}
+            | {k: v for k, v in rejected.items() if k not in messages.REJECT_KINDS},
+            "latency_ms": None
+            if lat is None
+            else {
+                "p50": float(np.percentile(lat, 50) * 1e3),
+                "p99": float(np.percentile(lat, 99) * 1e3),
+                "n": int(lat.size),
+            },
+            "recording": recording,
+        }
+        with self._lock:
+            self._snapshot = snap
+
+    def status(self) -> dict:
+        """The service's state as the status queryable answers it (the worker's last
+        snapshot, at most :data:`SNAPSHOT_INTERVAL` old, plus the queue as it is now)."""
+        with self._lock:
+            snap = dict(self._snapshot or {})
+        n, nbytes = self.intake.size()
+        snap["uptime_s"] = time.monotonic() - self._started
+        snap["queue"] = {
+            "messages": n,
+            "bytes": nbytes,
+            "max_messages": self.intake.max_messages,
+            "max_bytes": self.intake.max_bytes,
+            "peak_messages": self.intake.peak_messages,
+            "oldest_s": self.intake.oldest_age(),
+            "max_wait_s": self.max_wait,
+        }
+        return snap
+
+    def status_line(self) -> str:
+        s = self.status()
+        online = sum(1 for r in s["rigs"].values() if r.get("state") == "online")
+        lat = s["latency_ms"]
+        lat_txt = f"p50 {lat['p50']:.1f} ms p99 {lat['p99']:.1f} ms" if lat else "no latency yet"
+        bad = sum(s["rejected"].values())
+        q = s["queue"]
+        return (
+            f"[status] {online}/{len(s['rigs'])} rigs online, {s['samples_in']} samples, "
+            f"{s['estimates_out']} estimates out, {bad} rejected "
+            f"({s['rejected']['overload']} overload), {lat_txt}, queue {q['messages']} "
+            f"(peak {q['peak_messages']}, longest wait {q['max_wait_s'] * 1e3:.0f} ms)"
+        )

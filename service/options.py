@@ -1,0 +1,160 @@
+"""Command-line pieces shared by several commands: option groups, the sample source and
+the service configuration they describe, and a signal-safe stop flag."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import select
+import signal
+
+
+class StopSignal:
+    """Set by SIGINT or SIGTERM, waited on without locks.
+
+    The handler only sets a flag and writes a byte to a pipe (``threading.Event.set()``
+    in a handler can deadlock with a thread waiting on that Event); ``wait`` selects on
+    the pipe. Duck-compatible with the ``is_set``/``wait`` of ``threading.Event``.
+    """
+
+    def __init__(self) -> None:
+        self._r, self._w = os.pipe()
+        os.set_blocking(self._w, False)
+        self._set = False
+
+    def install(self) -> StopSignal:
+        signal.signal(signal.SIGINT, self._handler)
+        signal.signal(signal.SIGTERM, self._handler)
+        return self
+
+    def _handler(self, signum, frame) -> None:  # noqa: ARG002
+        self._set = True
+        try:
+            os.write(self._w, b"x")
+        except OSError:  # the pipe is full: it is set anyway
+            pass
+
+    def set(self) -> None:
+        self._handler(None, None)
+
+    def is_set(self) -> bool:
+        return self._set
+
+    def wait(self, timeout: float | None = None) -> bool:
+        """Block until set (or ``timeout`` s); returns whether it is set."""
+        if not self._set:
+            select.select([self._r], [], [], timeout)
+        return self._set
+
+
+def make_source(args: argparse.Namespace):
+    """The sample source the rig options describe."""
+    from plant import sources
+    from plant.params import SensorParams
+
+    duration = None if args.duration is None or args.duration <= 0 else args.duration
+    if args.source == "replay":
+        if not args.file:
+            raise ValueError("--source replay needs --file FILE (.csv or .parquet)")
+        return sources.ReplaySource(path=args.file, rig_id=args.rig_id)
+    if not 1 <= args.rigs <= 1000:
+        raise ValueError(f"--rigs must be in [1, 1000], got {args.rigs}")
+    sensor = SensorParams(bits=args.bits, noise_std=args.noise, bias=args.bias)
+    cls = sources.SimulatedRig if args.source == "rig" else sources.ReferenceSource
+    return cls(
+        h=args.h,
+        f=args.f,
+        A=args.amplitude,
+        duration=duration,
+        seed=args.seed,
+        rigs=args.rigs,
+        sensor=sensor,
+        first_rig=getattr(args, "first_rig", 0),
+    )
+
+
+def add_source_arguments(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("source")
+    g.add_argument("--source", choices=["rig", "reference", "replay"], default="rig")
+    g.add_argument("--file", default=None, help="replay: a .csv or .parquet recording")
+    g.add_argument("--rig-id", default=None, help="replay: rig id (default: the file's stem)")
+    g.add_argument("--h", type=float, default=1e-3, help="sampling period, s (default 0.001)")
+    g.add_argument("--f", type=float, default=0.5, help="reference frequency, Hz (default 0.5)")
+    g.add_argument("--duration", type=float, default=20.0, help="s; 0 = endless (default 20)")
+    g.add_argument("--seed", type=int, default=0, help="sensor noise seed (rig i: seed + i)")
+    g.add_argument("--rigs", type=int, default=1, help="number of rigs rig0..rig{N-1}")
+    g.add_argument("--first-rig", type=int, default=0, help="number of the first rig (rig{K}..; 0)")
+    g.add_argument("--amplitude", type=float, default=0.04, help="reference amplitude, m (0.04)")
+    g.add_argument("--noise", type=float, default=5e-6, help="sensor noise STD, m (5e-6)")
+    g.add_argument("--bias", type=float, default=0.0, help="sensor bias, m (0)")
+    g.add_argument("--bits", type=int, default=16, help="sensor ADC bits over the stroke (16)")
+
+
+def service_config(args: argparse.Namespace):
+    """The :class:`~service.config.ServiceConfig` the options describe."""
+    from . import config
+
+    return config.load(
+        args.config,
+        methods=args.methods,
+        params=args.param,
+        name=getattr(args, "name", None),
+        max_rigs=getattr(args, "max_rigs", None),
+        max_payload=getattr(args, "max_payload", None),
+        queue_messages=getattr(args, "queue_messages", None),
+        queue_bytes=getattr(args, "queue_bytes", None),
+        record_rate=getattr(args, "record_rate", None),
+        metrics_window=args.window,
+        steady_start=args.steady_start,
+        metrics_rate=args.metrics_rate,
+        log_interval=args.log_interval,
+    )
+
+
+def add_service_arguments(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("estimators and metrics")
+    g.add_argument("--config", default=None, metavar="FILE", help="TOML service config")
+    g.add_argument(
+        "--methods",
+        nargs="+",
+        default=None,
+        help="methods to run: names, 'study' (the default) or 'all'",
+    )
+    g.add_argument(
+        "--param",
+        action="append",
+        default=[],
+        metavar="METHOD.PARAM=VALUE",
+        help="a method parameter, e.g. sliding_mode.L=20 (repeatable)",
+    )
+    g.add_argument("--window", type=float, default=None, help="rolling metrics window, s (5)")
+    g.add_argument(
+        "--steady-start",
+        "--start",
+        dest="steady_start",
+        type=float,
+        default=None,
+        help="steady state (metrics) from this sample time, s (5)",
+    )
+    g.add_argument(
+        "--metrics-rate",
+        type=float,
+        default=None,
+        help="metrics messages per s of sample time (10)",
+    )
+    g.add_argument(
+        "--log-interval",
+        type=float,
+        default=None,
+        help="s of sample time between Rerun batches (0.1; raised with many rigs)",
+    )
+
+
+def estimators_check(m, h: float) -> None:
+    """ValueError naming the method when it cannot run at ``h``."""
+    import estimators
+
+    try:
+        estimators.create(m.method, h, **m.params)
+    except ValueError as exc:
+        raise ValueError(f"method {m.name!r} at h = {h:g} s: {exc}") from None

@@ -1,0 +1,63 @@
+"""Rerun entity layout and timeline: the one place they are spelled.
+
+One entity per dashboard view; each holds its traces as the series of one 2-D scalar
+column (names and colours from :mod:`viewer.style`), so a rig costs a handful of
+``send_columns`` per flush and the views share one time column each:
+
+* ``rig/<rig>/position``: measured, analytic, truth (m)
+* ``rig/<rig>/velocity``, ``rig/<rig>/acceleration``: analytic, truth, then every method
+* ``rig/<rig>/error/<quantity>``: every method (estimate minus the primary reference)
+* ``rig/<rig>/metrics/<mse|std>/<quantity>``: every method (rolling figures)
+* ``rig/<rig>/summary`` (markdown), ``rig/<rig>/bars/<quantity>/<method>``, ``rig/<rig>/log``
+"""
+
+from __future__ import annotations
+
+TIMELINE = "time"  # sample time, a duration in s
+QUANTITIES = ("velocity", "acceleration")
+STATS = ("mse", "std")
+SIGNALS = ("analytic", "truth")  # analytic: the reference trajectory's own derivatives
+POSITION_SERIES = ("measured", *SIGNALS)
+
+
+def rig_root(rig: str) -> str:
+    return f"rig/{rig}"
+
+
+def position(rig: str) -> str:
+    """Series :data:`POSITION_SERIES`."""
+    return f"rig/{rig}/position"
+
+
+def derivative(rig: str, quantity: str) -> str:
+    """Series :data:`SIGNALS` then the methods, in configuration order."""
+    return f"rig/{rig}/{quantity}"
+
+
+def derivative_series(methods: list[str]) -> list[str]:
+    return [*SIGNALS, *methods]
+
+
+def error(rig: str, quantity: str) -> str:
+    """One series per method."""
+    return f"rig/{rig}/error/{quantity}"
+
+
+def metric(rig: str, stat: str, quantity: str) -> str:
+    """One series per method: rolling ``stat`` of the ``quantity`` error."""
+    return f"rig/{rig}/metrics/{stat}/{quantity}"
+
+
+def summary(rig: str) -> str:
+    """Markdown table of the current figures per method."""
+    return f"rig/{rig}/summary"
+
+
+def bars(rig: str, quantity: str, method: str | None = None) -> str:
+    """Bar charts of the current rolling MSE: one bar per method, in method order."""
+    return f"rig/{rig}/bars/{quantity}" + (f"/{method}" if method else "")
+
+
+def log(rig: str | None) -> str:
+    """Text log (rig events and warnings) of a rig, or of the service."""
+    return f"rig/{rig}/log" if rig else "service/log"

@@ -9,7 +9,72 @@
 
 from __future__ import annotations
 
+import numba
 import numpy as np
+
+
+@numba.njit(cache=True)
+def _rolling_push(ring, pos, shift, s1, s2, count, e):  # pragma: no cover - compiled
+    """Push rows ``e`` into the ring at ``pos``: subtract what leaves the window from the
+    shifted sums, add what enters (non-finite values are not counted). Returns the new
+    position."""
+    n, c = e.shape
+    w = ring.shape[0]
+    for k in range(c):  # a channel with nothing in its window may re-choose its shift
+        if count[k] == 0:
+            total, m = 0.0, 0
+            for i in range(n):
+                if np.isfinite(e[i, k]):
+                    total += e[i, k]
+                    m += 1
+            if m > 0:
+                shift[k] = total / m
+    for i in range(n):
+        for k in range(c):
+            old = ring[pos, k]
+            if np.isfinite(old):
+                d = old - shift[k]
+                s1[k] -= d
+                s2[k] -= d * d
+                count[k] -= 1
+            x = e[i, k]
+            ring[pos, k] = x
+            if np.isfinite(x):
+                d = x - shift[k]
+                s1[k] += d
+                s2[k] += d * d
+                count[k] += 1
+        pos += 1
+        if pos == w:
+            pos = 0
+    return pos
+
+
+@numba.njit(cache=True)
+def _steady_merge(t, e, start, n_acc, mean_acc, m2_acc):  # pragma: no cover - compiled
+    """Merge the finite ``e`` rows with ``t >= start`` into per-channel (count, mean, M2)
+    with Chan's pairwise formula: ``M2 = M2_a + M2_b + delta^2 n_a n_b / n``."""
+    n, c = e.shape
+    for k in range(c):
+        nb, total = 0, 0.0
+        for i in range(n):
+            if t[i] >= start and np.isfinite(e[i, k]):
+                nb += 1
+                total += e[i, k]
+        if nb == 0:
+            continue
+        mb = total / nb
+        m2b = 0.0
+        for i in range(n):
+            if t[i] >= start and np.isfinite(e[i, k]):
+                d = e[i, k] - mb
+                m2b += d * d
+        na = n_acc[k]
+        nt = na + nb
+        delta = mb - mean_acc[k]
+        mean_acc[k] += delta * nb / nt
+        m2_acc[k] += m2b + delta * delta * na * nb / nt
+        n_acc[k] = nt
 
 
 class RollingMoments:
@@ -43,21 +108,9 @@ class RollingMoments:
             self.pos = 0
             self._exact()
             return
-        empty = (self.count == 0) & np.isfinite(e).any(axis=0)
-        if empty.any():  # sums are zero there: the shift may change for free
-            with np.errstate(invalid="ignore"):
-                self.shift[empty] = np.nanmean(e[:, empty], axis=0)
-        idx = (self.pos + np.arange(n)) % w
-        old = self.ring[idx] - self.shift
-        self.s1 -= np.nansum(old, axis=0)
-        self.s2 -= np.nansum(old * old, axis=0)
-        self.count -= np.isfinite(old).sum(axis=0)
-        self.ring[idx] = e
-        d = e - self.shift
-        self.s1 += np.nansum(d, axis=0)
-        self.s2 += np.nansum(d * d, axis=0)
-        self.count += np.isfinite(e).sum(axis=0)
-        self.pos = (self.pos + n) % w
+        self.pos = _rolling_push(
+            self.ring, self.pos, self.shift, self.s1, self.s2, self.count, np.ascontiguousarray(e)
+        )
         self.since_exact += n
         if self.since_exact >= w:
             self._exact()
@@ -91,22 +144,17 @@ class SteadyMoments:
         self.m2 = np.zeros(channels)
 
     def update(self, t: np.ndarray, e: np.ndarray) -> None:
-        sel = e[t >= self.start]
-        if sel.shape[0] == 0:
+        """Merge rows ``e`` (shape ``(n, channels)``) taken at sample times ``t`` (s)."""
+        if t[-1] < self.start:
             return
-        ok = np.isfinite(sel)
-        nb = ok.sum(axis=0).astype(float)
-        x = np.where(ok, sel, 0.0)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            mb = np.where(nb > 0, x.sum(axis=0) / np.maximum(nb, 1), 0.0)
-        m2b = np.where(ok, (sel - mb) ** 2, 0.0).sum(axis=0)
-        n = self.n + nb
-        with np.errstate(invalid="ignore", divide="ignore"):
-            delta = mb - self.mean
-            frac = np.where(n > 0, nb / np.maximum(n, 1), 0.0)
-            self.mean = self.mean + delta * frac
-            self.m2 = self.m2 + m2b + delta * delta * self.n * frac
-        self.n = n
+        _steady_merge(
+            np.ascontiguousarray(t, dtype=np.float64),
+            np.ascontiguousarray(e, dtype=np.float64),
+            float(self.start),
+            self.n,
+            self.mean,
+            self.m2,
+        )
 
     def mse_std(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(mse, std, n)`` per channel; NaN where no sample was taken yet."""

@@ -1,0 +1,340 @@
+"""`derivscope bench service`: the live service end to end, on loopback, in real time.
+
+Each step starts `derivscope serve` (default methods, metrics, Zenoh publication and a
+Rerun file sink) and rig publishers (`derivscope rig`, 1 kHz, batch 10, real time) as
+separate processes, runs them for ``--step-seconds`` and prints one JSON line:
+
+``rigs, samples_sent, samples_estimated, dropped, backlog_s, latency_p50_ms,
+latency_p99_ms, service_cpu, rss_mb, rrd_kb_per_rig_s``
+
+then a final line ``{"rigs_sustained", "dropped", "latency_p50_ms", "latency_p99_ms"}``:
+the largest step with nothing dropped and a backlog under 1 s, and the latency of one
+rig at batch 1 from publication in the rig's process to the arrival of the last
+method's estimate in a third process. ``--overload RIGS`` runs only the overload check:
+RIGS rigs for ``--overload-seconds``, RSS sampled every second, the shed messages
+counted, the recording verified.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import os
+import re
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+
+from ..live import messages, zenoh_session
+
+STEPS = (1, 5, 10, 20, 30, 50, 100)
+BATCH = 10
+H = 1e-3
+RIGS_PER_PUBLISHER = 30
+_PUBLISHED = re.compile(r"published (\d+) samples x (\d+) rig")
+
+
+def _cmd(*args: str) -> list[str]:
+    return [sys.executable, "-m", "service.cli", *args]
+
+
+@contextlib.contextmanager
+def _process(cmd: list[str], **kw) -> Iterator[subprocess.Popen]:
+    """A child in its own process group; on exit TERM, then KILL, the whole group."""
+    proc = subprocess.Popen(
+        cmd,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+        **kw,
+    )
+    try:
+        yield proc
+    finally:
+        if proc.poll() is None:
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(proc.pid, signal.SIGTERM)
+            try:
+                proc.communicate(timeout=30)
+            except subprocess.TimeoutExpired:
+                with contextlib.suppress(ProcessLookupError):
+                    os.killpg(proc.pid, signal.SIGKILL)
+                proc.communicate(timeout=10)
+        with contextlib.suppress(ProcessLookupError, PermissionError):
+            os.killpg(proc.pid, signal.SIGKILL)
+
+
+def _cpu_seconds(pid: int) -> float:
+    """User + system CPU time of a process (all its threads), s."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def _rss_mb(pid: int) -> float:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024
+    return float("nan")
+
+
+class _Status:
+    """The bench's own Zenoh session, querying the service's status."""
+
+    def __init__(self, port: int, name: str) -> None:
+        conf = zenoh_session.make_config(None, [f"tcp/127.0.0.1:{port}"])
+        self.session = zenoh_session.open_session(conf)
+        self.key = messages.status_key(name)
+
+    def get(self, timeout: float = 5.0) -> dict | None:
+        for reply in self.session.get(self.key, timeout=timeout):
+            if reply.ok is not None:
+                return json.loads(reply.ok.payload.to_bytes())
+        return None
+
+    def wait_up(self, timeout: float = 60.0) -> dict:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            st = self.get(timeout=1.0)
+            if st is not None:
+                return st
+            time.sleep(0.2)
+        raise RuntimeError("the service did not answer its status")
+
+    def close(self) -> None:
+        self.session.close()
+
+
+def _serve_cmd(port: int, rrd: Path, name: str, extra: tuple[str, ...] = ()) -> list[str]:
+    return _cmd(
+        "serve",
+        "--rrd",
+        str(rrd),
+        "--listen",
+        f"tcp/127.0.0.1:{port}",
+        "--name",
+        name,
+        "--status-interval",
+        "0",
+        *extra,
+    )
+
+
+def _rig_cmds(port: int, rigs: int, seconds: float, batch: int) -> list[list[str]]:
+    out = []
+    for first in range(0, rigs, RIGS_PER_PUBLISHER):
+        n = min(RIGS_PER_PUBLISHER, rigs - first)
+        out.append(
+            _cmd(
+                "rig",
+                "--rigs",
+                str(n),
+                "--first-rig",
+                str(first),
+                "--seed",
+                "0",
+                "--speed",
+                "1",
+                "--duration",
+                f"{seconds:g}",
+                "--batch",
+                str(batch),
+                "--wait",
+                "20",
+                "--connect",
+                f"tcp/127.0.0.1:{port}",
+            )
+        )
+    return out
+
+
+def _verify(rrd: Path) -> bool:
+    """``rerun rrd verify`` (its launcher starts a child: run it as a group)."""
+    rerun = Path(sys.executable).with_name("rerun")
+    exe = str(rerun) if rerun.exists() else shutil.which("rerun") or "rerun"
+    with tempfile.TemporaryDirectory() as home:
+        env = dict(os.environ, HOME=home, RERUN_ANALYTICS="false")
+        with _process([exe, "rrd", "verify", str(rrd)], env=env) as proc:
+            try:
+                proc.communicate(timeout=300)
+            except subprocess.TimeoutExpired:
+                return False
+            return proc.returncode == 0
+
+
+def run_step(rigs: int, seconds: float, out: Path, batch: int = BATCH) -> dict:
+    """One step: ``rigs`` rigs at 1 kHz for ``seconds``; the JSON row."""
+    port = zenoh_session.free_port()
+    name = f"bench{rigs}"
+    rrd = out / f"step_{rigs}.rrd"
+    with _process(_serve_cmd(port, rrd, name)) as svc:
+        status = _Status(port, name)
+        try:
+            status.wait_up()
+            rss, cpu0, t0 = [], None, None
+            pubs = [_process(c) for c in _rig_cmds(port, rigs, seconds, batch)]
+            with contextlib.ExitStack() as stack:
+                procs = [stack.enter_context(p) for p in pubs]
+                while any(p.poll() is None for p in procs):
+                    if cpu0 is None:
+                        st = status.get(timeout=1.0) or {}
+                        if st.get("samples_in", 0) > 0:  # the stream is on: measure from here
+                            cpu0, t0 = _cpu_seconds(svc.pid), time.monotonic()
+                    rss.append(_rss_mb(svc.pid))
+                    time.sleep(0.5)
+                cpu = (_cpu_seconds(svc.pid) - (cpu0 or 0.0)) / (time.monotonic() - (t0 or 1.0))
+                sent = 0
+                for p in procs:
+                    _, err = p.communicate(timeout=30)
+                    m = _PUBLISHED.search(err)
+                    sent += int(m.group(1)) * int(m.group(2)) if m else 0
+            final = _settle(status)
+        finally:
+            status.close()
+        svc.send_signal(signal.SIGTERM)
+        svc.communicate(timeout=60)
+    estimated = int(final.get("samples_in", 0))
+    lat = final.get("latency_ms") or {"p50": float("nan"), "p99": float("nan")}
+    rate = rigs / (batch * H)  # messages per second
+    return {
+        "rigs": rigs,
+        "samples_sent": sent,
+        "samples_estimated": estimated,
+        "dropped": max(0, sent - estimated),
+        "backlog_s": round(final["queue"]["peak_messages"] / rate, 4),
+        "latency_p50_ms": round(lat["p50"], 3),
+        "latency_p99_ms": round(lat["p99"], 3),
+        "service_cpu": round(cpu, 3),
+        "rss_mb": round(max(rss) if rss else float("nan"), 1),
+        "rrd_kb_per_rig_s": round(rrd.stat().st_size / 1024 / (rigs * seconds), 1),
+    }
+
+
+def _settle(status: _Status, timeout: float = 10.0) -> dict:
+    """The status once the service has processed everything (samples stop growing)."""
+    last, deadline = None, time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        st = status.get() or {}
+        if last is not None and st.get("samples_in") == last.get("samples_in"):
+            if st.get("queue", {}).get("messages", 1) == 0:
+                return st
+        last = st
+        time.sleep(0.5)
+    return last or {}
+
+
+def run_latency(seconds: float, out: Path) -> dict:
+    """One rig at batch 1: publication (rig process) -> last method's estimate (third)."""
+    port = zenoh_session.free_port()
+    connect = f"tcp/127.0.0.1:{port}"
+    sent_f, recv_f = out / "latency_sent.json", out / "latency_recv.json"
+    probe = [sys.executable, "-m", "service.bench.probe"]
+    with _process(_serve_cmd(port, out / "latency.rrd", "benchlat")) as svc:
+        status = _Status(port, "benchlat")
+        try:
+            status.wait_up()
+            methods = len(status.get()["methods"])
+            listen = [*probe, "listen", "--connect", connect, "--methods", str(methods)]
+            with _process([*listen, "--out", str(recv_f)]) as lis:
+                lis.stderr.readline()  # "listening"
+                time.sleep(1.0)  # its subscription has propagated
+                pub = [*probe, "publish", "--connect", connect, "--seconds", f"{seconds:g}"]
+                with _process([*pub, "--out", str(sent_f)]) as p:
+                    p.communicate(timeout=seconds + 60)
+                time.sleep(1.0)
+                lis.send_signal(signal.SIGTERM)
+                lis.communicate(timeout=30)
+        finally:
+            status.close()
+        svc.send_signal(signal.SIGTERM)
+        svc.communicate(timeout=60)
+    sent = {int(k): v for k, v in json.loads(sent_f.read_text()).items()}
+    recv = {int(k): v for k, v in json.loads(recv_f.read_text()).items()}
+    warm = 1000  # the first second: sessions and routes settle
+    lat = np.array([recv[s] - sent[s] for s in sent if s >= warm and s in recv]) / 1e6
+    missing = sum(1 for s in sent if s >= warm and s not in recv)
+    return {
+        "latency_p50_ms": round(float(np.percentile(lat, 50)), 3) if lat.size else None,
+        "latency_p99_ms": round(float(np.percentile(lat, 99)), 3) if lat.size else None,
+        "latency_samples": int(lat.size),
+        "latency_missing": missing,
+    }
+
+
+def run_overload(rigs: int, seconds: float, out: Path) -> dict:
+    """``rigs`` rigs for ``seconds``: RSS every second, shed messages, recording verified."""
+    port = zenoh_session.free_port()
+    rrd = out / f"overload_{rigs}.rrd"
+    with _process(_serve_cmd(port, rrd, "benchover")) as svc:
+        status = _Status(port, "benchover")
+        try:
+            status.wait_up()
+            rss: list[float] = []
+            with contextlib.ExitStack() as stack:
+                procs = [
+                    stack.enter_context(_process(c)) for c in _rig_cmds(port, rigs, seconds, BATCH)
+                ]
+                while any(p.poll() is None for p in procs):
+                    rss.append(_rss_mb(svc.pid))
+                    time.sleep(1.0)
+                st = status.get() or {}
+        finally:
+            status.close()
+        t_stop = time.monotonic()
+        svc.send_signal(signal.SIGTERM)
+        svc.communicate(timeout=120)
+        stop_s = time.monotonic() - t_stop
+    ten = rss[min(10, len(rss) - 1)] if rss else float("nan")
+    return {
+        "overload_rigs": rigs,
+        "seconds": seconds,
+        "shed_messages": st.get("rejected", {}).get("overload"),
+        "samples_estimated": st.get("samples_in"),
+        "queue_peak_messages": st.get("queue", {}).get("peak_messages"),
+        "latency_p99_ms": (st.get("latency_ms") or {}).get("p99"),
+        "rss_mb_at_10s": round(ten, 1),
+        "rss_mb_end": round(rss[-1], 1) if rss else None,
+        "rss_mb_max": round(max(rss), 1) if rss else None,
+        "rss_growth_mb_after_10s": round(rss[-1] - ten, 1) if rss else None,
+        "sigterm_to_exit_s": round(stop_s, 2),
+        "rrd_verified": _verify(rrd),
+    }
+
+
+def main(args: argparse.Namespace) -> int:
+    out_arg = getattr(args, "out", None)
+    tmp = None if out_arg else tempfile.TemporaryDirectory(prefix="derivscope-bench-")
+    out = Path(out_arg or tmp.name)
+    out.mkdir(parents=True, exist_ok=True)
+    try:
+        if args.overload:
+            print(json.dumps(run_overload(args.overload, args.overload_seconds, out)), flush=True)
+            return 0
+        sustained = 0
+        for rigs in args.rigs or STEPS:
+            row = run_step(rigs, args.step_seconds, out)
+            print(json.dumps(row), flush=True)
+            if row["dropped"] == 0 and row["backlog_s"] < 1.0:
+                sustained = max(sustained, rigs)
+            (out / f"step_{rigs}.rrd").unlink(missing_ok=True)
+        lat = run_latency(max(10.0, args.step_seconds / 2), out)
+        final = {
+            "rigs_sustained": sustained,
+            "dropped": 0,
+            "latency_p50_ms": lat["latency_p50_ms"],
+            "latency_p99_ms": lat["latency_p99_ms"],
+        }
+        print(json.dumps(final), flush=True)
+        print(json.dumps(lat), file=sys.stderr)
+    finally:
+        if tmp is not None:
+            tmp.cleanup()
+    return 0

@@ -1,0 +1,102 @@
+"""The latency probe of `derivscope bench service`: two roles, each its own process.
+
+``publish``: one simulated rig at batch 1, real time, recording when each sample left
+(``time.monotonic_ns``, one clock for every process of the machine). ``listen``: the
+third process, recording when the last configured method's estimate of each sample
+arrived. Both write ``{seq: ns}`` as JSON on SIGTERM or at the end.
+
+    python -m service.bench.probe publish --connect tcp/127.0.0.1:P --seconds 10 --out a.json
+    python -m service.bench.probe listen --connect tcp/127.0.0.1:P --methods 4 --out b.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+
+import orjson
+import zenoh
+
+from plant import wire
+from plant.publisher import wait_for_subscribers
+from plant.sources import SimulatedRig
+
+from ..live import zenoh_session
+from ..options import StopSignal
+
+RIG = "probe0"
+
+
+def publish(args: argparse.Namespace, stop: StopSignal) -> dict[int, int]:
+    session = zenoh_session.open_session(zenoh_session.make_config(None, args.connect))
+    sent: dict[int, int] = {}
+    try:
+        src = SimulatedRig(h=1e-3, duration=args.seconds)
+        src.rig_ids = [RIG]
+        pub = session.declare_publisher(
+            wire.position_key(RIG),
+            encoding=zenoh.Encoding.APPLICATION_JSON,
+            congestion_control=zenoh.CongestionControl.BLOCK,
+        )
+        token = session.liveliness().declare_token(wire.alive_key(RIG))
+        wait_for_subscribers([pub], 10.0, stop)
+        start = time.monotonic()
+        for (b,) in src.batches(1):
+            if stop.is_set():
+                break
+            due = start + b.seq * src.h
+            delay = due - time.monotonic()
+            if delay > 0 and stop.wait(delay):
+                break
+            payload = wire.encode_position(b)
+            sent[b.seq] = time.monotonic_ns()
+            pub.put(payload)
+        token.undeclare()
+        pub.undeclare()
+    finally:
+        session.close()
+    return sent
+
+
+def listen(args: argparse.Namespace, stop: StopSignal) -> dict[int, int]:
+    session = zenoh_session.open_session(zenoh_session.make_config(None, args.connect))
+    seen: dict[int, int] = {}
+    done: dict[int, int] = {}
+
+    def on_estimate(sample: zenoh.Sample) -> None:
+        now = time.monotonic_ns()
+        msg = orjson.loads(sample.payload.to_bytes())
+        for seq in range(msg["seq"], msg["seq"] + len(msg["t"])):
+            seen[seq] = seen.get(seq, 0) + 1
+            if seen[seq] == args.methods:
+                done[seq] = now
+
+    sub = session.declare_subscriber(f"derivscope/rig/{RIG}/estimate/*", on_estimate)
+    print("listening", file=sys.stderr, flush=True)
+    try:
+        stop.wait()
+    finally:
+        sub.undeclare()
+        session.close()
+    return done
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m service.bench.probe")
+    p.add_argument("role", choices=["publish", "listen"])
+    p.add_argument("--connect", nargs="+", required=True)
+    p.add_argument("--seconds", type=float, default=10.0)
+    p.add_argument("--methods", type=int, default=4)
+    p.add_argument("--out", required=True)
+    args = p.parse_args(argv)
+    stop = StopSignal().install()
+    times = publish(args, stop) if args.role == "publish" else listen(args, stop)
+    with open(args.out, "w") as fh:
+        json.dump({str(k): v for k, v in times.items()}, fh)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

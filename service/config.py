@@ -8,7 +8,8 @@ TOML layout::
     metrics_window = 5.0       # s, rolling MSE/STD window
     steady_start = 5.0         # s, steady-state metrics from this sample time
     metrics_rate = 10.0        # Hz of sample time, derivscope/rig/<rig>/metrics
-    log_interval = 0.1         # s of sample time between Rerun batches
+    log_interval = 0.1         # s of sample time between Rerun batches (default: 0.1 with
+                               # a live viewer, 1 for a file alone: bigger chunks, smaller)
     max_payload = 1048576      # bytes
     max_rigs = 64
     queue_messages = 8192      # bound of the intake queue, messages ...
@@ -54,7 +55,7 @@ class ServiceConfig:
     metrics_window: float = 5.0
     steady_start: float = 5.0
     metrics_rate: float = 10.0
-    log_interval: float = 0.1
+    log_interval: float | None = None  # None: 0.1 s with a live sink, 1 s for a file alone
     max_payload: int = 1 << 20
     max_rigs: int = 64
     queue_messages: int = 8192
@@ -76,6 +77,17 @@ def _positive(name: str, v: Any, lo: float, hi: float) -> None:
         raise ValueError(f"{name} must be in [{lo:g}, {hi:g}], got {v!r}")
 
 
+LIVE_LOG_INTERVAL = 0.1  # s of sample time: a live viewer sees new data this often
+FILE_LOG_INTERVAL = 1.0  # s: a file alone gets bigger chunks (cheaper, ~15 % smaller)
+
+
+def log_interval(cfg: ServiceConfig, live: bool) -> float:
+    """The Rerun batch interval: the configured one, else by the kind of sink."""
+    if cfg.log_interval is not None:
+        return cfg.log_interval
+    return LIVE_LOG_INTERVAL if live else FILE_LOG_INTERVAL
+
+
 def validate(cfg: ServiceConfig) -> None:
     """Raise ValueError for the first setting that cannot work."""
     if not _NAME.match(cfg.name):
@@ -83,7 +95,8 @@ def validate(cfg: ServiceConfig) -> None:
     _positive("metrics_window", cfg.metrics_window, 1e-3, 3600)
     _positive("steady_start", cfg.steady_start, 0, 1e9)
     _positive("metrics_rate", cfg.metrics_rate, 0.01, 1000)
-    _positive("log_interval", cfg.log_interval, 1e-3, 10)
+    if cfg.log_interval is not None:
+        _positive("log_interval", cfg.log_interval, 1e-3, 10)
     _positive("max_payload", cfg.max_payload, 256, 1 << 30)
     _positive("max_rigs", cfg.max_rigs, 1, 100_000)
     _positive("queue_messages", cfg.queue_messages, 1, 10_000_000)

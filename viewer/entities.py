@@ -8,7 +8,8 @@ column (names and colours from :mod:`viewer.style`), so a rig costs a handful of
 * ``rig/<rig>/velocity``, ``rig/<rig>/acceleration``: analytic, truth, then every method
 * ``rig/<rig>/error/<quantity>``: every method (estimate minus the primary reference)
 * ``rig/<rig>/metrics/<mse|std>/<quantity>``: every method (rolling figures)
-* ``rig/<rig>/summary`` (markdown), ``rig/<rig>/bars/<quantity>/<method>``, ``rig/<rig>/log``
+* ``rig/<rig>/summary`` (markdown table), ``rig/<rig>/bars/<quantity>`` (a bar per method,
+  in method order), ``rig/<rig>/log``
 """
 
 from __future__ import annotations

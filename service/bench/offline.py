@@ -14,7 +14,7 @@ from pathlib import Path
 from plant import wire
 from plant.sources import SimulatedRig
 
-from ..config import ServiceConfig
+from ..config import ServiceConfig, log_interval
 from ..live import messages
 from ..live.pipeline import RigPipeline
 from ..live.recorder import Recorder, open_recording
@@ -31,7 +31,7 @@ def run(seconds: float = 5.0, batch: int = 10, h: float = 1e-3) -> list[dict]:
             recorder = None
             if record:
                 rec, _ = open_recording(rrd=Path(tmp) / "b.rrd", say=lambda m: None)
-                recorder = Recorder(rec, [m.name for m in cfg.methods], cfg.log_interval)
+                recorder = Recorder(rec, [m.name for m in cfg.methods], log_interval(cfg, False))
             pipe = RigPipeline("rig0", cfg)
             t0 = time.perf_counter()
             for p in payloads:

@@ -11,7 +11,7 @@ from plant.wire import PositionBatch as Batch
 from plant.wire import Signals
 from viewer import style
 
-from ..config import ServiceConfig
+from ..config import ServiceConfig, log_interval
 from ..live.pipeline import RigPipeline
 from ..live.recorder import Recorder, open_recording
 from .study import QUANTITIES, REFERENCES, RunSpec, Traces
@@ -115,7 +115,7 @@ def record_traces(traces: list[tuple[RunSpec, Traces]], config: ServiceConfig, p
     from viewer.blueprint import attach_blueprint
 
     rec, _ = open_recording(rrd=path, say=lambda m: None)
-    recorder = Recorder(rec, [m.name for m in config.methods], config.log_interval)
+    recorder = Recorder(rec, [m.name for m in config.methods], log_interval(config, False))
     attach_blueprint(recorder)
     for spec, tr in traces:
         rig = f"h{spec.h * 1e3:g}ms_f{spec.f:g}"

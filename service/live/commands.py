@@ -34,6 +34,7 @@ def rig(args: argparse.Namespace) -> int:
 def serve(args: argparse.Namespace) -> int:
     from viewer.blueprint import attach_blueprint
 
+    from ..config import log_interval
     from . import zenoh_session
     from .recorder import BackgroundRecorder, Recorder, open_recording
     from .service import Service
@@ -44,8 +45,9 @@ def serve(args: argparse.Namespace) -> int:
         args.rrd, args.viewer, args.serve is not None, serve_port=args.serve or 9876, bind=args.bind
     )
     say = lambda m: print(f"derivscope serve: {m}", file=sys.stderr)  # noqa: E731
-    inner = Recorder(rec, [m.name for m in cfg.methods], cfg.log_interval, cfg.record_rate, say)
     live = args.viewer is not None or args.serve is not None
+    interval = log_interval(cfg, live)
+    inner = Recorder(rec, [m.name for m in cfg.methods], interval, cfg.record_rate, say)
     # live viewers scroll over the last --live-window s; a file alone opens on its range
     attach_blueprint(inner, live_window=args.live_window if live else None)
     recorder = BackgroundRecorder(inner)

@@ -15,7 +15,7 @@ from pathlib import Path
 from plant.publisher import publish
 from plant.sources import Source
 
-from ..config import ServiceConfig
+from ..config import ServiceConfig, log_interval
 from . import zenoh_session
 from .pipeline import QUANTITIES, REFERENCES
 from .recorder import BackgroundRecorder, Recorder, open_recording
@@ -49,7 +49,8 @@ def run(
     port = port or zenoh_session.free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     rec, path = open_recording(rrd=rrd, say=log)
-    inner = Recorder(rec, [m.name for m in config.methods], config.log_interval, config.record_rate)
+    interval = log_interval(config, live=False)
+    inner = Recorder(rec, [m.name for m in config.methods], interval, config.record_rate)
     attach_blueprint(inner)
     recorder = BackgroundRecorder(inner)
     if source.total is not None:  # a finite demo never sheds: its queue holds all of it

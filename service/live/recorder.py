@@ -28,8 +28,8 @@ from viewer import style
 from .pipeline import BatchResult
 
 APP_ID = "derivscope"
-FLUSH_BUDGET = 50.0  # rig flushes per second of sample time, all rigs together
-NOW_INTERVAL = 1.0  # s of sample time between updates of the table and the bar charts
+FLUSH_BUDGET = 20.0  # rig flushes per second of sample time, all rigs together
+NOW_INTERVAL = 2.0  # s of sample time between updates of the table and the bar charts
 BLUEPRINT_DEBOUNCE = 2.0  # wall s: new rigs arriving together get one blueprint
 
 
@@ -94,16 +94,22 @@ def summary_markdown(methods: list[str], table: np.ndarray, primary: str, t: flo
 
 
 class _RigBuffer:
-    """Segments of one rig waiting to be sent: per view, a list of (t, 2-D values)."""
+    """What one rig has to send: its segments (by reference, with the samples to keep)
+    and its metrics points; the 2-D columns are built once per flush."""
 
     def __init__(self) -> None:
-        self.views: dict[str, list[tuple[np.ndarray, np.ndarray]]] = {}
+        self.segments: list[tuple[BatchResult, slice]] = []
+        self.metrics: list[tuple[float, np.ndarray]] = []
         self.last_flush = -np.inf
         self.last_now = -np.inf
         self.announced = False
 
-    def push(self, path: str, t: np.ndarray, values: np.ndarray) -> None:
-        self.views.setdefault(path, []).append((t, values))
+
+def _column(parts: list[np.ndarray | None], lengths: list[int]) -> np.ndarray:
+    """Concatenated parts, NaN for the parts a segment does not have."""
+    return np.concatenate(
+        [np.full(n, np.nan) if p is None else p for p, n in zip(parts, lengths, strict=True)]
+    )
 
 
 class Recorder:
@@ -195,7 +201,8 @@ class Recorder:
         return slice(first, n, k)
 
     def add(self, res: BatchResult) -> None:
-        """Buffer the measurements, references, estimates and errors of one segment."""
+        """Keep a segment's measurements, references, estimates and errors for the next
+        flush (by reference: the columns are built when it is sent)."""
         b = res.batch
         rig = b.rig
         self.add_rig(rig)
@@ -206,26 +213,8 @@ class Recorder:
             text = f"rig {rig}: first sample seq {b.seq}, h = {b.h:g} s"
             self.rec.log(ent.log(rig), rr.TextLog(text, level="INFO"))
         keep = self._keep(b.seq, len(b), b.h)
-        t = b.t[keep]
-        if len(t) == 0:
-            return
-        n, m = len(t), len(self.methods)
-        nan = np.full(n, np.nan)
-        sigs = [b.analytic, b.truth]
-        pos = np.column_stack([b.y[keep], *[nan if s is None else s.y[keep] for s in sigs]])
-        buf.push(ent.position(rig), t, pos)
-        for qi, q in enumerate(ent.QUANTITIES):
-            cols = np.full((n, 2 + m), np.nan)
-            for r, s in enumerate(sigs):
-                if s is not None:
-                    cols[:, r] = (s.v if qi == 0 else s.a)[keep]
-            for i, name in enumerate(self.methods):
-                est = res.estimates.get(name)
-                if est is not None:
-                    cols[:, 2 + i] = getattr(est, q)[keep]
-            buf.push(ent.derivative(rig, q), t, cols)
-            if res.errors is not None:
-                buf.push(ent.error(rig, q), t, res.errors[keep, :, qi])
+        if len(b.t[keep]):
+            buf.segments.append((res, keep))
         self.maybe_flush(rig, float(b.t[-1]))
 
     def add_metrics(self, rig: str, t: float, table: np.ndarray, primary: str | None) -> None:
@@ -235,23 +224,16 @@ class Recorder:
             return
         self.add_rig(rig)
         buf = self._bufs[rig]
-        tt = np.array([t])
-        for qi, q in enumerate(ent.QUANTITIES):
-            for si, s in enumerate(ent.STATS):
-                buf.push(ent.metric(rig, s, q), tt, table[None, :, qi, si])
+        buf.metrics.append((t, table))
         if t - buf.last_now < NOW_INTERVAL:
             return
         buf.last_now = t
         self.rec.set_time(ent.TIMELINE, duration=t)
         md = summary_markdown(self.methods, table, primary, t)
         self.rec.log(ent.summary(rig), rr.TextDocument(md, media_type="text/markdown"))
-        for qi, q in enumerate(ent.QUANTITIES):
-            for i, m in enumerate(self.methods):  # a bar per method at x = its index
-                v = table[i, qi, 0]
-                bar = rr.BarChart(
-                    [v if np.isfinite(v) else 0.0], abscissa=[i], color=self.colors[i]
-                )
-                self.rec.log(ent.bars(rig, q, m), bar)
+        for qi, q in enumerate(ent.QUANTITIES):  # a bar per method, in method order
+            mse = np.nan_to_num(table[:, qi, 0], nan=0.0)
+            self.rec.log(ent.bars(rig, q), rr.BarChart(mse, color=style.BARS))
 
     def warn(self, rig: str | None, t: float | None, text: str) -> None:
         """A warning in the rig's (or the service's) text log."""
@@ -267,29 +249,65 @@ class Recorder:
         if buf is None or t - buf.last_flush < self.effective_interval:
             return False
         buf.last_flush = t
-        self._flush_rig(buf)
+        self._flush_rig(rig, buf)
         self._maybe_send_blueprint()
         return True
 
-    def _flush_rig(self, buf: _RigBuffer) -> None:
-        for path, parts in buf.views.items():
-            if len(parts) == 1:
-                t, v = parts[0]
-            else:
-                t = np.concatenate([p[0] for p in parts])
-                v = np.concatenate([p[1] for p in parts])
-            self.rec.send_columns(
-                path,
-                indexes=[rr.TimeColumn(ent.TIMELINE, duration=t)],
-                columns=rr.Scalars.columns(scalars=v),
-            )
-            self.sends += 1
-        buf.views = {}
+    def _send(self, path: str, t: np.ndarray, values: np.ndarray) -> None:
+        self.rec.send_columns(
+            path,
+            indexes=[rr.TimeColumn(ent.TIMELINE, duration=t)],
+            columns=rr.Scalars.columns(scalars=values),
+        )
+        self.sends += 1
+
+    def _flush_rig(self, rig: str, buf: _RigBuffer) -> None:
+        segs, buf.segments = buf.segments, []
+        if segs:
+            self._send_segments(rig, segs)
+        points, buf.metrics = buf.metrics, []
+        if points:
+            t = np.array([p[0] for p in points])
+            tables = np.stack([p[1] for p in points])  # (n, method, quantity, stat)
+            for qi, q in enumerate(ent.QUANTITIES):
+                for si, s in enumerate(ent.STATS):
+                    self._send(ent.metric(rig, s, q), t, tables[:, :, qi, si])
+
+    def _send_segments(self, rig: str, segs: list[tuple[BatchResult, slice]]) -> None:
+        batches = [(r.batch, k) for r, k in segs]
+        lengths = [len(b.t[k]) for b, k in batches]
+        t = np.concatenate([b.t[k] for b, k in batches])
+
+        def signal(name: str, field: str) -> np.ndarray:
+            parts = []
+            for b, k in batches:
+                sig = getattr(b, name)
+                parts.append(None if sig is None else getattr(sig, field)[k])
+            return _column(parts, lengths)
+
+        measured = np.concatenate([b.y[k] for b, k in batches])
+        pos = np.column_stack([measured, signal("analytic", "y"), signal("truth", "y")])
+        self._send(ent.position(rig), t, pos)
+        for qi, q in enumerate(ent.QUANTITIES):
+            field = "v" if qi == 0 else "a"
+            cols = [signal("analytic", field), signal("truth", field)]
+            for name in self.methods:
+                parts = []
+                for r, k in segs:
+                    est = r.estimates.get(name)
+                    parts.append(None if est is None else getattr(est, q)[k])
+                cols.append(_column(parts, lengths))
+            self._send(ent.derivative(rig, q), t, np.column_stack(cols))
+            errs = [
+                np.full((n, len(self.methods)), np.nan) if r.errors is None else r.errors[k, :, qi]
+                for (r, k), n in zip(segs, lengths, strict=True)
+            ]
+            self._send(ent.error(rig, q), t, np.concatenate(errs))
 
     def flush(self) -> None:
         """Send every buffered column."""
-        for buf in self._bufs.values():
-            self._flush_rig(buf)
+        for rig, buf in self._bufs.items():
+            self._flush_rig(rig, buf)
 
     def close(self) -> None:
         """Send what is left, flush the sinks and end the stream (the .rrd gets its footer)."""

@@ -172,10 +172,8 @@ class Service:
             items = self.intake.take(timeout=0.2)
             if items is None:
                 break
-            try:
+            if items:
                 self._handle_items(items)
-            except Exception as exc:  # noqa: BLE001 - never stop serving the other rigs
-                self._reject(None, "callback_error", f"internal error: {exc!r}")
             self._file_shed(self.intake.take_shed(), "queue full")
             now = time.monotonic()
             if now >= next_snapshot:
@@ -212,6 +210,14 @@ class Service:
             self._run_rig(rig, entries)
 
     def _run_rig(self, rig: str, entries: list[tuple[wire.PositionBatch, float]]) -> None:
+        try:
+            self._run_rig_checked(rig, entries)
+        except Exception as exc:  # noqa: BLE001 - never stop serving the other rigs
+            self.rejected["callback_error"] += 1
+            self.rejected_by_rig.setdefault(rig, Counter())["callback_error"] += 1
+            self._warn(rig, "callback_error", f"internal error: {exc!r}")
+
+    def _run_rig_checked(self, rig: str, entries: list[tuple[wire.PositionBatch, float]]) -> None:
         pipe = self._pipeline(rig)
         if pipe is None:
             for _ in entries:

@@ -252,6 +252,7 @@ def run_latency(seconds: float, out: Path) -> dict:
                 time.sleep(1.0)
                 lis.send_signal(signal.SIGTERM)
                 lis.communicate(timeout=30)
+            inside = (status.get() or {}).get("latency_ms") or {}
         finally:
             status.close()
         svc.send_signal(signal.SIGTERM)
@@ -265,6 +266,8 @@ def run_latency(seconds: float, out: Path) -> dict:
         "latency_p50_ms": round(float(np.percentile(lat, 50)), 3) if lat.size else None,
         "latency_p99_ms": round(float(np.percentile(lat, 99)), 3) if lat.size else None,
         "latency_samples": int(lat.size),
+        "service_p50_ms": inside.get("p50"),  # arrival -> published, inside the service
+        "service_p99_ms": inside.get("p99"),
         "latency_missing": missing,
     }
 

@@ -10,6 +10,7 @@ that fell behind pays the per-call overhead once per segment, not once per messa
 from __future__ import annotations
 
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -181,15 +182,22 @@ class RigPipeline:
 
     # -- batches ---------------------------------------------------------------
     def accept_many(
-        self, batches: list[PositionBatch]
+        self,
+        batches: list[PositionBatch],
+        on_estimates: Callable[[PositionBatch, dict[str, estimators.Estimate], list[int]], None]
+        | None = None,
     ) -> tuple[list[BatchResult], list[tuple[str, str]], list[Rejection]]:
         """Check each batch against the stream, then estimate the accepted ones, merging
-        runs that need no reset into one segment. Returns ``(results, warnings,
+        runs that need no reset into one segment. ``on_estimates(segment, estimates,
+        indices)`` (``indices``: which of ``batches`` the segment holds) runs as soon as
+        a segment's estimates exist, before its errors and metrics (so a live service
+        publishes first). Returns ``(results, warnings,
         rejections)``; a rejected batch changes nothing."""
         results: list[BatchResult] = []
         warnings: list[tuple[str, str]] = []
         rejections: list[Rejection] = []
         segment: list[PositionBatch] = []
+        indices: list[int] = []
         for index, b in enumerate(batches):
             action, warn, rejection = self._check(b)
             warnings += warn
@@ -199,15 +207,16 @@ class RigPipeline:
                 continue
             if action != "next" or (segment and not _same_signals(segment[0], b)):
                 if segment:
-                    results.append(self._process(segment))
-                    segment = []
+                    results.append(self._process(segment, indices, on_estimates))
+                    segment, indices = [], []
                 warnings += self._apply(action, b)
             segment.append(b)
+            indices.append(index)
             self.next_seq = b.seq + len(b)
             self.samples += len(b)
             self.messages += 1
         if segment:
-            results.append(self._process(segment))
+            results.append(self._process(segment, indices, on_estimates))
         return results, warnings, rejections
 
     def accept(
@@ -217,10 +226,14 @@ class RigPipeline:
         results, warnings, rejections = self.accept_many([b])
         return (results[0] if results else None), warnings, (rejections or [None])[0]
 
-    def _process(self, segment: list[PositionBatch]) -> BatchResult:
+    def _process(
+        self, segment: list[PositionBatch], indices: list[int], on_estimates
+    ) -> BatchResult:
         b = concat(segment)
         self.last_t = float(b.t[-1])
         estimates = {name: est.update(b.y) for name, est in self.bank.items()}
+        if on_estimates is not None:
+            on_estimates(b, estimates, indices)
         primary = "truth" if b.truth is not None else ("analytic" if b.analytic else None)
         errors = self._errors(b, estimates, primary)
         return BatchResult(b, estimates, errors, primary, len(segment))

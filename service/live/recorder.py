@@ -1,6 +1,6 @@
 """Rerun recording of what the service computes, off the hot path.
 
-:class:`Recorder` buffers each rig's segments as arrays and sends them with one 2-D
+:class:`Recorder` writes each rig's segments into growing arrays and sends them with one 2-D
 ``send_columns`` per dashboard view (entity layout in :mod:`viewer.entities`): about
 nine calls per rig per flush, every ``log_interval`` s of sample time (raised with
 the number of rigs so flushes stay within :data:`FLUSH_BUDGET`). ``record_rate``
@@ -31,6 +31,7 @@ APP_ID = "derivscope"
 FLUSH_BUDGET = 20.0  # rig flushes per second of sample time, all rigs together
 NOW_INTERVAL = 2.0  # s of sample time between updates of the table and the bar charts
 BLUEPRINT_DEBOUNCE = 2.0  # wall s: new rigs arriving together get one blueprint
+POLL = 0.05  # wall s between the recording thread's turns
 
 
 def open_recording(
@@ -94,22 +95,53 @@ def summary_markdown(methods: list[str], table: np.ndarray, primary: str, t: flo
 
 
 class _RigBuffer:
-    """What one rig has to send: its segments (by reference, with the samples to keep)
-    and its metrics points; the 2-D columns are built once per flush."""
+    """What one rig has to send, written row by row into arrays that grow as needed and
+    are reused after every flush (so a flush is a few ``send_columns`` of ready columns,
+    whatever the number of segments)."""
 
-    def __init__(self) -> None:
-        self.segments: list[tuple[BatchResult, slice]] = []
+    def __init__(self, methods: int, capacity: int = 1024) -> None:
+        self.m = methods
+        self.n = 0
+        self.t = None
+        self._alloc(capacity)
         self.metrics: list[tuple[float, np.ndarray]] = []
         self.last_flush = -np.inf
         self.last_now = -np.inf
         self.announced = False
 
+    def _alloc(self, capacity: int) -> None:
+        t = np.empty(capacity)
+        pos = np.full((capacity, 3), np.nan)
+        der = [np.full((capacity, 2 + self.m), np.nan) for _ in ent.QUANTITIES]
+        err = [np.full((capacity, self.m), np.nan) for _ in ent.QUANTITIES]
+        if self.t is not None:
+            n = self.n
+            t[:n], pos[:n] = self.t[:n], self.pos[:n]
+            for q in range(len(ent.QUANTITIES)):
+                der[q][:n], err[q][:n] = self.der[q][:n], self.err[q][:n]
+        self.t, self.pos, self.der, self.err = t, pos, der, err
 
-def _column(parts: list[np.ndarray | None], lengths: list[int]) -> np.ndarray:
-    """Concatenated parts, NaN for the parts a segment does not have."""
-    return np.concatenate(
-        [np.full(n, np.nan) if p is None else p for p, n in zip(parts, lengths, strict=True)]
-    )
+    def append(self, res: BatchResult, keep: slice, methods: list[str]) -> None:
+        b = res.batch
+        t = b.t[keep]
+        k = len(t)
+        if self.n + k > len(self.t):
+            self._alloc(max(2 * len(self.t), self.n + k))
+        rows = slice(self.n, self.n + k)
+        self.t[rows] = t
+        self.pos[rows, 0] = b.y[keep]
+        sigs = (b.analytic, b.truth)
+        for r, sig in enumerate(sigs):
+            self.pos[rows, 1 + r] = np.nan if sig is None else sig.y[keep]
+        for qi, q in enumerate(ent.QUANTITIES):
+            der = self.der[qi]
+            for r, sig in enumerate(sigs):
+                der[rows, r] = np.nan if sig is None else (sig.v if qi == 0 else sig.a)[keep]
+            for i, name in enumerate(methods):
+                est = res.estimates.get(name)
+                der[rows, 2 + i] = np.nan if est is None else getattr(est, q)[keep]
+            self.err[qi][rows] = np.nan if res.errors is None else res.errors[keep, :, qi]
+        self.n += k
 
 
 class Recorder:
@@ -146,7 +178,7 @@ class Recorder:
         if rig in self._bufs:
             return
         self._rigs.append(rig)
-        self._bufs[rig] = _RigBuffer()
+        self._bufs[rig] = _RigBuffer(len(self.methods))
         ref_colors = [style.ANALYTIC, style.TRUTH]
         ref_widths = [style.REF_WIDTH] * 2
         est_widths = [style.EST_WIDTH] * len(self.methods)
@@ -212,9 +244,7 @@ class Recorder:
             self.rec.set_time(ent.TIMELINE, duration=float(b.t[0]))
             text = f"rig {rig}: first sample seq {b.seq}, h = {b.h:g} s"
             self.rec.log(ent.log(rig), rr.TextLog(text, level="INFO"))
-        keep = self._keep(b.seq, len(b), b.h)
-        if len(b.t[keep]):
-            buf.segments.append((res, keep))
+        buf.append(res, self._keep(b.seq, len(b), b.h), self.methods)
         self.maybe_flush(rig, float(b.t[-1]))
 
     def add_metrics(self, rig: str, t: float, table: np.ndarray, primary: str | None) -> None:
@@ -262,9 +292,13 @@ class Recorder:
         self.sends += 1
 
     def _flush_rig(self, rig: str, buf: _RigBuffer) -> None:
-        segs, buf.segments = buf.segments, []
-        if segs:
-            self._send_segments(rig, segs)
+        n, buf.n = buf.n, 0  # the arrays are converted by send_columns, then reused
+        if n:
+            t = buf.t[:n]
+            self._send(ent.position(rig), t, buf.pos[:n])
+            for qi, q in enumerate(ent.QUANTITIES):
+                self._send(ent.derivative(rig, q), t, buf.der[qi][:n])
+                self._send(ent.error(rig, q), t, buf.err[qi][:n])
         points, buf.metrics = buf.metrics, []
         if points:
             t = np.array([p[0] for p in points])
@@ -272,37 +306,6 @@ class Recorder:
             for qi, q in enumerate(ent.QUANTITIES):
                 for si, s in enumerate(ent.STATS):
                     self._send(ent.metric(rig, s, q), t, tables[:, :, qi, si])
-
-    def _send_segments(self, rig: str, segs: list[tuple[BatchResult, slice]]) -> None:
-        batches = [(r.batch, k) for r, k in segs]
-        lengths = [len(b.t[k]) for b, k in batches]
-        t = np.concatenate([b.t[k] for b, k in batches])
-
-        def signal(name: str, field: str) -> np.ndarray:
-            parts = []
-            for b, k in batches:
-                sig = getattr(b, name)
-                parts.append(None if sig is None else getattr(sig, field)[k])
-            return _column(parts, lengths)
-
-        measured = np.concatenate([b.y[k] for b, k in batches])
-        pos = np.column_stack([measured, signal("analytic", "y"), signal("truth", "y")])
-        self._send(ent.position(rig), t, pos)
-        for qi, q in enumerate(ent.QUANTITIES):
-            field = "v" if qi == 0 else "a"
-            cols = [signal("analytic", field), signal("truth", field)]
-            for name in self.methods:
-                parts = []
-                for r, k in segs:
-                    est = r.estimates.get(name)
-                    parts.append(None if est is None else getattr(est, q)[k])
-                cols.append(_column(parts, lengths))
-            self._send(ent.derivative(rig, q), t, np.column_stack(cols))
-            errs = [
-                np.full((n, len(self.methods)), np.nan) if r.errors is None else r.errors[k, :, qi]
-                for (r, k), n in zip(segs, lengths, strict=True)
-            ]
-            self._send(ent.error(rig, q), t, np.concatenate(errs))
 
     def flush(self) -> None:
         """Send every buffered column."""
@@ -346,7 +349,7 @@ class BackgroundRecorder:
                 self.dropped += 1
                 return
             self._inbox.append(item)
-            if len(self._inbox) == 1:
+            if len(self._inbox) == self.max_items // 2:  # else it wakes on its own timer
                 self._wake.notify()
 
     def add(self, res: BatchResult) -> None:
@@ -361,8 +364,8 @@ class BackgroundRecorder:
     def _run(self) -> None:
         while True:
             with self._wake:
-                while not self._inbox and not self._closing:
-                    self._wake.wait(0.5)
+                if not self._closing:  # wake every POLL s, not per item: the service's
+                    self._wake.wait(POLL)  # worker is never made to hand over the GIL
                 items = list(self._inbox)
                 self._inbox.clear()
                 closing = self._closing

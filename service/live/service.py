@@ -13,10 +13,11 @@ and its estimators restart cleanly.
 from __future__ import annotations
 
 import contextlib
+import gc
 import sys
 import threading
 import time
-from collections import Counter, deque
+from collections import Counter
 from collections.abc import Callable
 
 import numpy as np
@@ -28,11 +29,32 @@ from plant import wire
 from ..config import ServiceConfig
 from . import messages
 from .intake import ALIVE, SAMPLE, Intake, Item
-from .pipeline import BatchResult, RigPipeline
+from .pipeline import RigPipeline
 
 WARN_CAP = 20  # warnings printed per (rig, kind) before they are only counted
 SNAPSHOT_INTERVAL = 0.2  # s between status snapshots taken by the worker
 SWITCH_INTERVAL = 0.0005  # s: the GIL hand-over the service asks for (default 5 ms)
+
+
+class LatencyRing:
+    """The last ``size`` latencies (s) in a ring; written by the worker only, read (as a
+    copy) by status queries, so the worker never sorts anything."""
+
+    def __init__(self, size: int) -> None:
+        self.values = np.zeros(size)
+        self.count = 0
+
+    def add(self, now: float, arrival: float) -> None:
+        self.values[self.count % len(self.values)] = now - arrival
+        self.count += 1
+
+    def percentiles_ms(self) -> dict | None:
+        n = min(self.count, len(self.values))
+        if n == 0:
+            return None
+        lat = self.values[:n].copy() * 1e3
+        p50, p99 = np.percentile(lat, [50, 99])
+        return {"p50": float(p50), "p99": float(p99), "n": int(n)}
 
 
 class Service:
@@ -64,7 +86,7 @@ class Service:
         self.rejected: Counter = Counter()
         self.rejected_by_rig: dict[str, Counter] = {}
         self.counts: Counter = Counter()
-        self.latency: deque[float] = deque(maxlen=20_000)  # s, arrival -> published
+        self.latency = LatencyRing(20_000)  # s, arrival -> published
         self.intake = Intake(config.queue_messages, config.queue_bytes)
         self.max_wait = 0.0  # s, the longest a message waited in the queue
         self._warned: Counter = Counter()
@@ -111,6 +133,8 @@ class Service:
 
     def start(self) -> Service:
         self._warm_up()
+        gc.collect()
+        gc.freeze()  # what start-up loaded is never scanned again: no long gen-2 pauses
         if sys.getswitchinterval() > SWITCH_INTERVAL:
             sys.setswitchinterval(SWITCH_INTERVAL)  # the recorder thread yields the GIL fast
         self._take_snapshot()
@@ -223,7 +247,15 @@ class Service:
             for _ in entries:
                 self._reject(rig, "too_many_rigs", f"already serving {self.config.max_rigs} rigs")
             return
-        results, warnings, rejections = pipe.accept_many([b for b, _ in entries])
+
+        def publish(b: wire.PositionBatch, estimates: dict, indices: list[int]) -> None:
+            self._publish(b, estimates)
+            done = time.monotonic()
+            for i in indices:  # arrival -> published, per position message
+                self.latency.add(done, entries[i][1])
+
+        batches = [b for b, _ in entries]
+        results, warnings, rejections = pipe.accept_many(batches, publish)
         self.counts["messages_in"] += len(entries)
         for kind, text in warnings:
             if kind in messages.REJECT_KINDS:
@@ -232,28 +264,19 @@ class Service:
         for r in rejections:
             self.rejected[r.kind] += 1
             self._warn(rig, r.kind, r.message)
-        dropped = {r.index for r in rejections}
-        arrivals = [a for i, (_, a) in enumerate(entries) if i not in dropped]
-        k = 0
-        for res in results:
-            self._publish(res)
-            done = time.monotonic()
-            self.latency.extend(done - a for a in arrivals[k : k + res.messages])
-            k += res.messages
         self._publish_metrics(rig, pipe, primary=results[-1].primary if results else None)
         if self.recorder is not None:
             for res in results:
                 self.recorder.add(res)
 
-    def _publish(self, res: BatchResult) -> None:
-        b = res.batch
-        for name, est in res.estimates.items():
+    def _publish(self, b: wire.PositionBatch, estimates: dict) -> None:
+        for name, est in estimates.items():
             payload = messages.encode_estimate(
                 b.rig, name, b.seq, b.t, est.position, est.velocity, est.acceleration
             )
             self._publisher(messages.estimate_key(b.rig, name)).put(payload)
         self.counts["samples_in"] += len(b)
-        self.counts["estimates_out"] += len(res.estimates)
+        self.counts["estimates_out"] += len(estimates)
 
     def _file_shed(self, shed: Counter, why: str) -> None:
         """File messages the intake shed as ``overload`` rejections of their rigs."""
@@ -350,7 +373,6 @@ class Service:
     # -- status -----------------------------------------------------------------
     def _take_snapshot(self) -> None:
         """The status as the worker sees it now (read by queries from other threads)."""
-        lat = np.fromiter(self.latency, float) if self.latency else None
         rigs = {
             name: {
                 "state": p.state,
@@ -387,13 +409,6 @@ class Service:
             "metrics_out": self.counts["metrics_out"],
             "rejected": {k: rejected.get(k, 0) for k in messages.REJECT_KINDS}
             | {k: v for k, v in rejected.items() if k not in messages.REJECT_KINDS},
-            "latency_ms": None
-            if lat is None
-            else {
-                "p50": float(np.percentile(lat, 50) * 1e3),
-                "p99": float(np.percentile(lat, 99) * 1e3),
-                "n": int(lat.size),
-            },
             "recording": recording,
         }
         with self._lock:
@@ -406,6 +421,7 @@ class Service:
             snap = dict(self._snapshot or {})
         n, nbytes = self.intake.size()
         snap["uptime_s"] = time.monotonic() - self._started
+        snap["latency_ms"] = self.latency.percentiles_ms()
         snap["queue"] = {
             "messages": n,
             "bytes": nbytes,

@@ -1,0 +1,162 @@
+"""Overload is bad input too: the intake is bounded, what it sheds is counted per rig as
+`overload`, the stream resumes after a counted gap, the recording stays readable."""
+
+from __future__ import annotations
+
+import signal
+import threading
+import time
+
+import numpy as np
+import orjson
+import pytest
+import zenoh
+
+from plant import wire
+from plant.sources import ReferenceSource
+from service.config import ServiceConfig, load
+from service.live import pipeline
+from service.live.intake import ALIVE, SAMPLE, Intake, Item
+from service.live.recorder import BackgroundRecorder, Recorder, open_recording
+from service.live.service import Service
+from service.live.zenoh_session import make_config
+
+from . import rrd
+from .procs import derivscope_cmd, running
+
+
+def _item(rig: str, n: int = 10) -> Item:
+    return Item(SAMPLE, wire.position_key(rig), b"x" * n, time.monotonic())
+
+
+def test_intake_bounds_messages_and_bytes_and_counts_per_rig():
+    q = Intake(max_messages=3, max_bytes=100)
+    assert all(q.put(_item("a")) for _ in range(3))
+    assert not q.put(_item("a")) and not q.put(_item("b"))  # full: shed, counted
+    assert q.size() == (3, 30) and q.peak_messages == 3
+    assert [i.kind for i in q.take(0.0)] == [SAMPLE] * 3
+    assert q.put(_item("a", 90)) and not q.put(_item("c", 20))  # over the byte bound
+    assert q.take_shed() == {"a": 1, "b": 1, "c": 1} and q.take_shed() == {}
+    bad_key = Item(SAMPLE, "derivscope/rig/\x00evil/position", b"x" * 50, 0.0)
+    assert not q.put(bad_key) and q.take_shed() == {"?": 1}  # not a valid rig name
+    assert q.put(Item(ALIVE, wire.alive_key("a")))  # liveliness still gets through
+    q.close()
+    assert not q.put(_item("a")) and len(q.take(0.0)) == 2 and q.take(0.0) is None
+
+
+@pytest.fixture
+def slow_pipeline(monkeypatch):
+    """Every segment takes 3 ms more: the worker falls behind a flat-out publisher."""
+    slow = threading.Event()
+    slow.set()
+    original = pipeline.RigPipeline._process
+
+    def process(self, *args, **kw):
+        if slow.is_set():
+            time.sleep(0.003)
+        return original(self, *args, **kw)
+
+    monkeypatch.setattr(pipeline.RigPipeline, "_process", process)
+    return slow
+
+
+def test_overload_is_shed_counted_and_the_stream_resumes(tmp_path, port, slow_pipeline):
+    methods = load(methods=["backward", "sliding_mode"]).methods
+    cfg = ServiceConfig(methods=methods, queue_messages=16, queue_bytes=1 << 20)
+    out = tmp_path / "overload.rrd"
+    rec, _ = open_recording(rrd=out, say=lambda m: None)
+    recorder = BackgroundRecorder(Recorder(rec, [m.name for m in methods], 0.1))
+    endpoint = f"tcp/127.0.0.1:{port}"
+    logs: list[str] = []
+    svc_session = zenoh.open(make_config([endpoint]))
+    client = zenoh.open(make_config(None, [endpoint]))
+    got: list[dict] = []
+    try:
+        service = Service(cfg, svc_session, recorder, log=logs.append).start()
+        sub = client.declare_subscriber(
+            "derivscope/rig/rig0/estimate/backward",
+            lambda s: got.append(orjson.loads(s.payload.to_bytes())),
+        )
+        pub = client.declare_publisher(
+            wire.position_key("rig0"), congestion_control=zenoh.CongestionControl.BLOCK
+        )
+        deadline = time.monotonic() + 10
+        while not pub.matching_status.matching and time.monotonic() < deadline:
+            time.sleep(0.01)
+        batches = [bs[0] for bs in ReferenceSource(duration=6.0).batches(10)]
+        flood, tail = batches[:500], batches[500:]
+        for b in flood:  # flat out: far more than a 3 ms-per-segment worker can take
+            pub.put(wire.encode_position(b))
+        assert service.wait_for(len(flood), timeout=60)
+        slow_pipeline.clear()
+        for b in tail:  # then at a pace it can follow: 1 s of data in 0.5 s
+            pub.put(wire.encode_position(b))
+            time.sleep(0.005)
+        assert service.wait_for(len(batches), timeout=60)
+        time.sleep(0.3)  # the last estimates reach the client
+        service.stop()
+        st = service.status()
+        sub.undeclare()
+        pub.undeclare()
+    finally:
+        client.close()
+        svc_session.close()
+    shed = st["rejected"]["overload"]
+    r0 = st["rigs"]["rig0"]
+    assert shed > 0 and r0["rejected"]["overload"] == shed  # counted, against its rig
+    assert st["queue"]["peak_messages"] <= 16  # the bound held
+    assert r0["rejected"]["gap"] >= 1  # the stream saw the shed messages as a gap
+    assert st["samples_in"] + 10 * shed == 10 * len(batches)  # nothing else was lost
+    assert any("[rig0] overload" in line and "shed" in line for line in logs)
+    # the good stream resumed: the paced tail was estimated whole, contiguous, and the
+    # backward difference is finite again once its window refilled after the gap
+    seqs = [m["seq"] for m in got if m["seq"] >= tail[0].seq]
+    ends = [m["seq"] + len(m["t"]) for m in got if m["seq"] >= tail[0].seq]
+    assert seqs[0] == tail[0].seq and seqs[1:] == ends[:-1] and ends[-1] == 6000
+    assert np.isfinite(got[-1]["velocity"][-1])
+    # the recording verifies and tells the story in the rig's log
+    assert rrd.verify(out).returncode == 0
+    logs_rrd = rrd.texts(out, "TextLog:text")["/rig/rig0/log"]
+    assert any("overload" in x for x in logs_rrd) and any("gap" in x for x in logs_rrd)
+
+
+def test_sigterm_under_overload_leaves_a_verified_recording(tmp_path, port):
+    out = tmp_path / "svc.rrd"
+    svc_cmd = derivscope_cmd(
+        "serve",
+        "--rrd",
+        str(out),
+        "--listen",
+        f"tcp/127.0.0.1:{port}",
+        "--status-interval",
+        "0",
+        "--queue-messages",
+        "64",
+        "--drain-timeout",
+        "1",
+    )
+    rig_cmd = derivscope_cmd(
+        "rig",
+        "--rigs",
+        "20",
+        "--speed",
+        "0",
+        "--duration",
+        "0",
+        "--connect",
+        f"tcp/127.0.0.1:{port}",
+    )
+    with running(svc_cmd) as svc, running(rig_cmd):
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and not (out.exists() and out.stat().st_size > 1e6):
+            time.sleep(0.2)  # until the recording has real data
+        t0 = time.monotonic()
+        svc.send_signal(signal.SIGTERM)
+        _, err = svc.communicate(timeout=30)
+        took = time.monotonic() - t0
+    assert svc.returncode == 0, err
+    assert took < 15, f"SIGTERM took {took:.1f} s"
+    assert "overload" in err  # flat out, 20 rigs, a 64-message queue: it shed
+    v = rrd.verify(out)
+    assert v.returncode == 0, v.stderr
+    assert "/rig/rig0/velocity/backward" in rrd.scalars(out)

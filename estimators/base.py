@@ -9,6 +9,9 @@ import numpy as np
 
 from .params import Param, resolve
 
+#: the derivatives every method estimates, in this order (the fields of :class:`Estimate`)
+QUANTITIES = ("velocity", "acceleration")
+
 
 @dataclass(frozen=True)
 class Estimate:

@@ -46,6 +46,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--overload-seconds", type=float, default=60.0, help="service: overload run, s (60)"
     )
     b.add_argument("--out", default=None, help="service: folder for the recordings (a temp dir)")
+    b.add_argument("--plot", default=None, metavar="PNG", help="service: latency and CPU figure")
     b.set_defaults(func="service.bench.commands:bench")
 
     from .live.zenoh_session import SERVICE_ENDPOINT, add_arguments

@@ -14,8 +14,9 @@ column (names and colours from :mod:`viewer.style`), so a rig costs a handful of
 
 from __future__ import annotations
 
+from estimators import QUANTITIES  # noqa: F401 - one view per estimated derivative
+
 TIMELINE = "time"  # sample time, a duration in s
-QUANTITIES = ("velocity", "acceleration")
 STATS = ("mse", "std")
 SIGNALS = ("analytic", "truth")  # analytic: the reference trajectory's own derivatives
 POSITION_SERIES = ("measured", *SIGNALS)

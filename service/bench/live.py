@@ -73,17 +73,39 @@ def _process(cmd: list[str], **kw) -> Iterator[subprocess.Popen]:
             os.killpg(proc.pid, signal.SIGKILL)
 
 
-def _cpu_seconds(pid: int) -> float:
-    """User + system CPU time of a process (all its threads), s."""
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+def _group(pgid: int) -> list[int]:
+    """The processes of a process group (the service and its recording process)."""
+    out = []
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                fields = (d / "stat").read_text().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            if int(fields[2]) == pgid:
+                out.append(int(d.name))
+    return out
 
 
-def _rss_mb(pid: int) -> float:
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith("VmRSS:"):
-            return int(line.split()[1]) / 1024
-    return float("nan")
+def _cpu_seconds(pgid: int) -> float:
+    """User + system CPU time of a process group (all processes and threads), s."""
+    total = 0.0
+    for pid in _group(pgid):
+        with contextlib.suppress(OSError):
+            fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+            total += (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    return total
+
+
+def _rss_mb(pgid: int) -> float:
+    """Resident memory of a process group, MB."""
+    total = 0.0
+    for pid in _group(pgid):
+        with contextlib.suppress(OSError):
+            for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+                if line.startswith("VmRSS:"):
+                    total += int(line.split()[1]) / 1024
+    return total
 
 
 class _Status:
@@ -113,7 +135,9 @@ class _Status:
         self.session.close()
 
 
-def _serve_cmd(port: int, rrd: Path, name: str, extra: tuple[str, ...] = ()) -> list[str]:
+def _serve_cmd(
+    port: int, rrd: Path, name: str, extra: tuple[str, ...] = (), rigs: int = 1
+) -> list[str]:
     return _cmd(
         "serve",
         "--rrd",
@@ -124,6 +148,8 @@ def _serve_cmd(port: int, rrd: Path, name: str, extra: tuple[str, ...] = ()) -> 
         name,
         "--status-interval",
         "0",
+        "--max-rigs",
+        str(max(64, rigs)),
         *extra,
     )
 
@@ -175,7 +201,7 @@ def run_step(rigs: int, seconds: float, out: Path, batch: int = BATCH) -> dict:
     port = zenoh_session.free_port()
     name = f"bench{rigs}"
     rrd = out / f"step_{rigs}.rrd"
-    with _process(_serve_cmd(port, rrd, name)) as svc:
+    with _process(_serve_cmd(port, rrd, name, rigs=rigs)) as svc:
         status = _Status(port, name)
         try:
             status.wait_up()
@@ -276,7 +302,7 @@ def run_overload(rigs: int, seconds: float, out: Path) -> dict:
     """``rigs`` rigs for ``seconds``: RSS every second, shed messages, recording verified."""
     port = zenoh_session.free_port()
     rrd = out / f"overload_{rigs}.rrd"
-    with _process(_serve_cmd(port, rrd, "benchover")) as svc:
+    with _process(_serve_cmd(port, rrd, "benchover", rigs=rigs)) as svc:
         status = _Status(port, "benchover")
         try:
             status.wait_up()
@@ -288,7 +314,12 @@ def run_overload(rigs: int, seconds: float, out: Path) -> dict:
                 while any(p.poll() is None for p in procs):
                     rss.append(_rss_mb(svc.pid))
                     time.sleep(1.0)
-                st = status.get() or {}
+                sent = 0
+                for p in procs:
+                    _, err = p.communicate(timeout=30)
+                    m = _PUBLISHED.search(err)
+                    sent += int(m.group(1)) * int(m.group(2)) if m else 0
+                st = _settle(status)
         finally:
             status.close()
         t_stop = time.monotonic()
@@ -300,6 +331,8 @@ def run_overload(rigs: int, seconds: float, out: Path) -> dict:
         "overload_rigs": rigs,
         "seconds": seconds,
         "shed_messages": st.get("rejected", {}).get("overload"),
+        "rejected": {k: v for k, v in st.get("rejected", {}).items() if v},
+        "samples_sent": sent,
         "samples_estimated": st.get("samples_in"),
         "queue_peak_messages": st.get("queue", {}).get("peak_messages"),
         "latency_p99_ms": (st.get("latency_ms") or {}).get("p99"),
@@ -312,6 +345,36 @@ def run_overload(rigs: int, seconds: float, out: Path) -> dict:
     }
 
 
+def plot(rows: list[dict], final: dict, path: Path) -> Path:
+    """Latency (p50, p99) and service CPU against the number of rigs."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rigs = [r["rigs"] for r in rows]
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(10, 3.8))
+    ax1.plot(rigs, [r["latency_p50_ms"] for r in rows], "o-", label="p50")
+    ax1.plot(rigs, [r["latency_p99_ms"] for r in rows], "s-", label="p99")
+    ax1.set_yscale("log")
+    ax1.set_xlabel("rigs at 1 kHz, batch 10")
+    ax1.set_ylabel("arrival -> estimates published (ms)")
+    ax1.axvline(final["rigs_sustained"], color="grey", ls="--", lw=1, label="sustained")
+    ax1.legend()
+    ax1.grid(True, alpha=0.3)
+    ax2.plot(rigs, [r["service_cpu"] for r in rows], "o-", color="tab:green")
+    ax2.set_xlabel("rigs at 1 kHz, batch 10")
+    ax2.set_ylabel("service CPU (cores, recorder included)")
+    ax2.axvline(final["rigs_sustained"], color="grey", ls="--", lw=1)
+    ax2.grid(True, alpha=0.3)
+    fig.suptitle("derivscope bench service (2 cores, publishers on the same machine)")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def main(args: argparse.Namespace) -> int:
     out_arg = getattr(args, "out", None)
     tmp = None if out_arg else tempfile.TemporaryDirectory(prefix="derivscope-bench-")
@@ -322,8 +385,10 @@ def main(args: argparse.Namespace) -> int:
             print(json.dumps(run_overload(args.overload, args.overload_seconds, out)), flush=True)
             return 0
         sustained = 0
+        rows = []
         for rigs in args.rigs or STEPS:
             row = run_step(rigs, args.step_seconds, out)
+            rows.append(row)
             print(json.dumps(row), flush=True)
             if row["dropped"] == 0 and row["backlog_s"] < 1.0:
                 sustained = max(sustained, rigs)
@@ -337,6 +402,8 @@ def main(args: argparse.Namespace) -> int:
         }
         print(json.dumps(final), flush=True)
         print(json.dumps(lat), file=sys.stderr)
+        if getattr(args, "plot", None):
+            plot(rows, final, Path(args.plot))
     finally:
         if tmp is not None:
             tmp.cleanup()

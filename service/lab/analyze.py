@@ -24,7 +24,7 @@ import estimators
 
 from ..config import MethodConfig
 
-QUANTITIES = ("velocity", "acceleration")
+QUANTITIES = estimators.QUANTITIES
 ORDER = {"velocity": 1, "acceleration": 2}
 
 

@@ -25,6 +25,7 @@ from plant.sources import ReferenceSource, SimulatedRig
 
 from ..config import MethodConfig
 from ..live.metrics import mse_std
+from ..live.pipeline import QUANTITIES
 
 METRIC_COLUMNS = ("h", "f_eq", "method", "quantity", "reference", "mse", "std")
 SENSITIVITY_COLUMNS = (
@@ -39,8 +40,6 @@ SENSITIVITY_COLUMNS = (
     "std_5ms",
     "std_change_pct",
 )
-QUANTITIES = ("velocity", "acceleration")
-REFERENCES = ("analytic", "truth")
 DEFAULT_F = tuple(round(0.1 * k, 1) for k in range(1, 11))
 DEFAULT_H = (1e-3, 5e-3)
 

@@ -12,9 +12,9 @@ from plant.wire import Signals
 from viewer import style
 
 from ..config import ServiceConfig, log_interval
-from ..live.pipeline import RigPipeline
+from ..live.pipeline import QUANTITIES, REFERENCES, RigPipeline
 from ..live.recorder import Recorder, open_recording
-from .study import QUANTITIES, REFERENCES, RunSpec, Traces
+from .study import RunSpec, Traces
 
 UNITS = {"velocity": "m/s", "acceleration": "m/s²"}
 

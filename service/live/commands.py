@@ -32,25 +32,30 @@ def rig(args: argparse.Namespace) -> int:
 
 
 def serve(args: argparse.Namespace) -> int:
-    from viewer.blueprint import attach_blueprint
-
     from ..config import log_interval
     from . import zenoh_session
-    from .recorder import BackgroundRecorder, Recorder, open_recording
+    from .recorder import RecorderProcess
     from .service import Service
 
     cfg = service_config(args)
     stop = StopSignal().install()
-    rec, _ = open_recording(
-        args.rrd, args.viewer, args.serve is not None, serve_port=args.serve or 9876, bind=args.bind
-    )
-    say = lambda m: print(f"derivscope serve: {m}", file=sys.stderr)  # noqa: E731
     live = args.viewer is not None or args.serve is not None
-    interval = log_interval(cfg, live)
-    inner = Recorder(rec, [m.name for m in cfg.methods], interval, cfg.record_rate, say)
-    # live viewers scroll over the last --live-window s; a file alone opens on its range
-    attach_blueprint(inner, live_window=args.live_window if live else None)
-    recorder = BackgroundRecorder(inner)
+    sinks = {
+        "rrd": args.rrd,
+        "connect": args.viewer,
+        "serve": args.serve is not None,
+        "serve_port": args.serve or 9876,
+        "bind": args.bind,
+    }
+    # the recording runs in its own process: Rerun never holds the worker's GIL; live
+    # viewers scroll over the last --live-window s, a file alone opens on its range
+    recorder = RecorderProcess(
+        sinks,
+        [m.name for m in cfg.methods],
+        log_interval(cfg, live),
+        cfg.record_rate,
+        live_window=args.live_window if live else None,
+    )
     session = zenoh_session.open_session(zenoh_session.config_from_args(args))
     interval = args.status_interval
     if interval is None:

@@ -10,7 +10,7 @@ import orjson
 from plant.wire import DECODE_KINDS, PREFIX, json_default
 
 ESTIMATE_SCHEMA = "derivscope.estimate/1"
-METRICS_SCHEMA = "derivscope.metrics/2"
+METRICS_SCHEMA = "derivscope.metrics/1"
 STATUS_SCHEMA = "derivscope.status/2"
 
 #: counters of rejected input, in the order the status lists them

@@ -21,8 +21,8 @@ from plant.wire import PositionBatch, Signals
 from ..config import MethodConfig, ServiceConfig
 from .metrics import RollingMoments, SteadyMoments
 
-QUANTITIES = ("velocity", "acceleration")
-REFERENCES = ("analytic", "truth")
+QUANTITIES = estimators.QUANTITIES
+REFERENCES = ("analytic", "truth")  # what an error is taken against
 
 
 @dataclass

@@ -12,6 +12,7 @@ so a flush never delays publication.
 from __future__ import annotations
 
 import datetime as _dt
+import queue
 import sys
 import threading
 import time
@@ -22,6 +23,8 @@ from pathlib import Path
 import numpy as np
 import rerun as rr
 
+from estimators import Estimate
+from plant.wire import PositionBatch, Signals
 from viewer import entities as ent
 from viewer import style
 
@@ -247,6 +250,10 @@ class Recorder:
         buf.append(res, self._keep(b.seq, len(b), b.h), self.methods)
         self.maybe_flush(rig, float(b.t[-1]))
 
+    def add_packed(self, rig: str, seq: int, h: float, primary, arr: np.ndarray) -> None:
+        """:meth:`add` of a segment :func:`pack` packed (from another process)."""
+        self.add(unpack(rig, seq, h, primary, arr, self.methods))
+
     def add_metrics(self, rig: str, t: float, table: np.ndarray, primary: str | None) -> None:
         """One point of rolling MSE and STD per method (``table[method, quantity, stat]``
         against ``primary``); the table and the bar charts every :data:`NOW_INTERVAL`."""
@@ -386,3 +393,153 @@ class BackgroundRecorder:
             self._wake.notify()
         self._thread.join(timeout)
         self.recorder.close()
+
+
+def pack(res: BatchResult, methods: list[str]) -> tuple:
+    """What the recorder needs of a segment as ``(rig, seq, h, primary, array)``: one
+    float64 array ``(n, 8 + 4 methods)`` (t, y, analytic y v a, truth y v a, then each
+    method's velocity, acceleration, and errors), NaN where absent: one array pickles
+    ~20x faster than the segment's objects."""
+    b = res.batch
+    n, m = len(b), len(methods)
+    out = np.full((n, 8 + 4 * m), np.nan)
+    out[:, 0], out[:, 1] = b.t, b.y
+    for j, sig in ((2, b.analytic), (5, b.truth)):
+        if sig is not None:
+            out[:, j], out[:, j + 1], out[:, j + 2] = sig.y, sig.v, sig.a
+    for i, name in enumerate(methods):
+        est = res.estimates.get(name)
+        if est is not None:
+            out[:, 8 + i], out[:, 8 + m + i] = est.velocity, est.acceleration
+    if res.errors is not None:
+        out[:, 8 + 2 * m :] = res.errors.reshape(n, 2 * m)
+    return b.rig, b.seq, b.h, res.primary, out
+
+
+def unpack(
+    rig: str, seq: int, h: float, primary: str | None, arr: np.ndarray, methods
+) -> BatchResult:
+    """The :class:`BatchResult` :func:`pack` packed (estimates without their position)."""
+    m = len(methods)
+
+    def signals(j: int) -> Signals | None:
+        col = arr[:, j]
+        return None if np.isnan(col).all() else Signals(col, arr[:, j + 1], arr[:, j + 2])
+
+    b = PositionBatch(rig, seq, h, arr[:, 0], arr[:, 1], signals(2), signals(5))
+    estimates = {}
+    for i, name in enumerate(methods):
+        v = arr[:, 8 + i]
+        if not np.isnan(v).all() or not np.isnan(arr[:, 8 + m + i]).all():
+            estimates[name] = Estimate(b.y, v, arr[:, 8 + m + i])
+    errors = None if primary is None else arr[:, 8 + 2 * m :].reshape(len(b), m, 2)
+    return BatchResult(b, estimates, errors, primary)
+
+
+class RecorderProcess:
+    """A :class:`Recorder` in a child process, so Rerun's work never holds the service's
+    GIL. The service's calls only collect items; ``commit()`` (once per worker cycle)
+    hands them over as one pickled message through a bounded queue. A full queue drops
+    the cycle's items and counts them in ``dropped`` (the recording loses them; Zenoh
+    does not). The child ignores SIGINT/SIGTERM (the service closes it), and if the
+    service dies it notices, flushes and closes the recording (footer included).
+    """
+
+    def __init__(
+        self,
+        sinks: dict,
+        method_names: list[str],
+        log_interval: float,
+        record_rate: float | None = None,
+        live_window: float | None = None,
+        max_cycles: int = 4096,
+    ) -> None:
+        import multiprocessing as mp
+
+        ctx = mp.get_context("spawn")
+        self._queue = ctx.Queue(maxsize=max_cycles)
+        self._pending: list[tuple] = []
+        self._methods = list(method_names)
+        self._last_commit = -np.inf
+        self.dropped = 0
+        args = (self._queue, sinks, list(method_names), log_interval, record_rate, live_window)
+        self._proc = ctx.Process(target=_recorder_main, args=args, name="derivscope-recorder")
+        self._proc.start()
+
+    def add(self, res: BatchResult) -> None:
+        self._pending.append(("add_packed", *pack(res, self._methods)))
+
+    def add_metrics(self, rig: str, t: float, table: np.ndarray, primary: str | None) -> None:
+        self._pending.append(("add_metrics", rig, t, table, primary))
+
+    def warn(self, rig: str | None, t: float | None, text: str) -> None:
+        self._pending.append(("warn", rig, t, text))
+
+    def commit(self, force: bool = False) -> None:
+        """Hand the items collected so far to the recording process, at most every
+        :data:`POLL` s (each hand-over wakes the queue's feeder thread: doing it per
+        message would make the worker share the GIL a thousand times a second). Never
+        blocks."""
+        if not self._pending:
+            return
+        now = time.monotonic()
+        if not force and now - self._last_commit < POLL and len(self._pending) < 1024:
+            return
+        self._last_commit = now
+        items, self._pending = self._pending, []
+        try:
+            self._queue.put_nowait(items)
+        except queue.Full:
+            self.dropped += len(items)
+
+    def close(self, timeout: float = 30.0) -> None:
+        """Send what is left, then let the child close the recording (and wait for it)."""
+        self.commit(force=True)
+        self._queue.put(None)
+        self._proc.join(timeout)
+        if self._proc.is_alive():  # pragma: no cover - a wedged recorder
+            self._proc.terminate()
+            self._proc.join(5)
+        self._queue.close()
+
+
+def _recorder_main(
+    inbox,
+    sinks: dict,
+    methods: list[str],
+    log_interval: float,
+    record_rate: float | None,
+    live_window: float | None,
+) -> None:  # pragma: no cover - runs in the child process (tested end to end)
+    import os
+    import signal
+
+    from viewer.blueprint import attach_blueprint
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the service decides when we stop
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    parent = os.getppid()
+    say = lambda m: print(f"derivscope serve: {m}", file=sys.stderr, flush=True)  # noqa: E731
+    rec, _ = open_recording(**sinks, say=say)
+    recorder = Recorder(rec, methods, log_interval, record_rate, say)
+    attach_blueprint(recorder, live_window=live_window)
+    errors = 0
+    while True:
+        try:
+            items = inbox.get(timeout=1.0)
+        except queue.Empty:
+            if os.getppid() != parent:  # the service died: keep what we have
+                break
+            continue
+        except (EOFError, OSError):
+            break
+        if items is None:
+            break
+        for name, *args in items:
+            try:
+                getattr(recorder, name)(*args)
+            except Exception as exc:  # noqa: BLE001 - the recording must keep going
+                errors += 1
+                if errors <= 5:
+                    say(f"recording error: {exc!r}")
+    recorder.close()

@@ -5,7 +5,7 @@ their own failures: Zenoh swallows exceptions raised in callbacks). One worker t
 takes everything queued at once, decodes it, groups it by rig and runs each rig's
 :class:`~.pipeline.RigPipeline` on its batches (merged into segments where nothing
 resets between them), publishes the estimates and metrics, and only then hands the
-results to the recorder's own thread. When the service cannot keep up, the intake
+results to the recorder (its own process in `serve`). When the service cannot keep up, the intake
 sheds whole messages (rejection kind ``overload``): the rig's stream sees a counted gap
 and its estimators restart cleanly.
 """
@@ -63,8 +63,9 @@ class Service:
     ``start()`` declares the Zenoh entities and starts the worker; ``stop()`` drains
     what arrived (for at most ``drain_timeout`` s; the rest is shed and counted),
     closes the recording and undeclares everything (the session stays the caller's
-    to close). ``recorder`` is a :class:`~.recorder.BackgroundRecorder` (or any object
-    with its ``add``/``add_metrics``/``warn``/``close``).
+    to close). ``recorder`` is a :class:`~.recorder.RecorderProcess` or
+    :class:`~.recorder.BackgroundRecorder` (anything with ``add``/``add_metrics``/
+    ``warn``/``close``, and optionally ``commit``, called once per worker cycle).
     """
 
     def __init__(
@@ -136,7 +137,7 @@ class Service:
         gc.collect()
         gc.freeze()  # what start-up loaded is never scanned again: no long gen-2 pauses
         if sys.getswitchinterval() > SWITCH_INTERVAL:
-            sys.setswitchinterval(SWITCH_INTERVAL)  # the recorder thread yields the GIL fast
+            sys.setswitchinterval(SWITCH_INTERVAL)  # Zenoh's threads get the GIL fast
         self._take_snapshot()
         s = self.session
         self._worker = threading.Thread(target=self._run, name="derivscope-worker", daemon=True)
@@ -198,6 +199,8 @@ class Service:
                 break
             if items:
                 self._handle_items(items)
+            if self.recorder is not None and hasattr(self.recorder, "commit"):
+                self.recorder.commit()
             self._file_shed(self.intake.take_shed(), "queue full")
             now = time.monotonic()
             if now >= next_snapshot:
@@ -393,11 +396,7 @@ class Service:
             rejected["callback_error"] += self._callback_errors
         recording = None
         if self.recorder is not None:
-            inner = getattr(self.recorder, "recorder", self.recorder)
-            recording = {
-                "dropped": getattr(self.recorder, "dropped", 0),
-                "log_interval_s": getattr(inner, "effective_interval", None),
-            }
+            recording = {"dropped": getattr(self.recorder, "dropped", 0)}
         snap = {
             "schema": messages.STATUS_SCHEMA,
             "name": self.config.name,

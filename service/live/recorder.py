@@ -11,6 +11,7 @@ so a flush never delays publication.
 
 from __future__ import annotations
 
+import contextlib
 import datetime as _dt
 import queue
 import sys
@@ -35,6 +36,7 @@ FLUSH_BUDGET = 20.0  # rig flushes per second of sample time, all rigs together
 NOW_INTERVAL = 2.0  # s of sample time between updates of the table and the bar charts
 BLUEPRINT_DEBOUNCE = 2.0  # wall s: new rigs arriving together get one blueprint
 POLL = 0.05  # wall s between the recording thread's turns
+NICE = 10  # the recording process's niceness: it yields the CPU to the live path
 
 
 def open_recording(
@@ -124,7 +126,7 @@ class _RigBuffer:
                 der[q][:n], err[q][:n] = self.der[q][:n], self.err[q][:n]
         self.t, self.pos, self.der, self.err = t, pos, der, err
 
-    def append(self, res: BatchResult, keep: slice, methods: list[str]) -> None:
+    def append(self, res: BatchResult, keep: slice | np.ndarray, methods: list[str]) -> None:
         b = res.batch
         t = b.t[keep]
         k = len(t)
@@ -225,15 +227,15 @@ class Recorder:
         return list(self._rigs)
 
     # -- data ---------------------------------------------------------------
-    def _keep(self, seq: int, n: int, h: float) -> slice | np.ndarray:
-        """The samples to record: all of them, or every k-th seq at ``record_rate``."""
+    def _keep(self, t: np.ndarray, h: float) -> slice | np.ndarray:
+        """The samples to record: all of them, or those whose sample number ``t / h`` is
+        a multiple of ``k = 1 / (h record_rate)``."""
         if not self.record_rate:
             return slice(None)
         k = max(1, round(1.0 / (h * self.record_rate)))
         if k == 1:
             return slice(None)
-        first = (-seq) % k
-        return slice(first, n, k)
+        return np.flatnonzero(np.rint(t / h).astype(np.int64) % k == 0)
 
     def add(self, res: BatchResult) -> None:
         """Keep a segment's measurements, references, estimates and errors for the next
@@ -247,7 +249,7 @@ class Recorder:
             self.rec.set_time(ent.TIMELINE, duration=float(b.t[0]))
             text = f"rig {rig}: first sample seq {b.seq}, h = {b.h:g} s"
             self.rec.log(ent.log(rig), rr.TextLog(text, level="INFO"))
-        buf.append(res, self._keep(b.seq, len(b), b.h), self.methods)
+        buf.append(res, self._keep(b.t, b.h), self.methods)
         self.maybe_flush(rig, float(b.t[-1]))
 
     def add_packed(self, rig: str, seq: int, h: float, primary, arr: np.ndarray) -> None:
@@ -416,6 +418,34 @@ def pack(res: BatchResult, methods: list[str]) -> tuple:
     return b.rig, b.seq, b.h, res.primary, out
 
 
+def _merge_segments(items: list[tuple]) -> list[tuple]:
+    """One packed array per run of a rig's segments (same h and primary): fewer objects
+    to pickle. Metrics and warnings keep their place after the segments before them."""
+    out: list[tuple] = []
+    run: dict[tuple, list[tuple]] = {}
+    for item in items:
+        if item[0] != "add_packed":
+            out.append(item)
+            continue
+        _, rig, seq, h, primary, arr = item
+        key = (rig, h, primary)
+        if key in run:
+            run[key].append(arr)
+        else:
+            run[key] = [arr]
+            out.append(("merge", key, seq))
+    merged = []
+    for item in out:
+        if item[0] == "merge":
+            (rig, h, primary), seq = item[1], item[2]
+            arrs = run[(rig, h, primary)]
+            arr = arrs[0] if len(arrs) == 1 else np.concatenate(arrs)
+            merged.append(("add_packed", rig, seq, h, primary, arr))
+        else:
+            merged.append(item)
+    return merged
+
+
 def unpack(
     rig: str, seq: int, h: float, primary: str | None, arr: np.ndarray, methods
 ) -> BatchResult:
@@ -486,7 +516,7 @@ class RecorderProcess:
         if not force and now - self._last_commit < POLL and len(self._pending) < 1024:
             return
         self._last_commit = now
-        items, self._pending = self._pending, []
+        items, self._pending = _merge_segments(self._pending), []
         try:
             self._queue.put_nowait(items)
         except queue.Full:
@@ -518,6 +548,8 @@ def _recorder_main(
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the service decides when we stop
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    with contextlib.suppress(OSError):
+        os.nice(NICE)  # the recording waits; the live path (worker, Zenoh, rigs) does not
     parent = os.getppid()
     say = lambda m: print(f"derivscope serve: {m}", file=sys.stderr, flush=True)  # noqa: E731
     rec, _ = open_recording(**sinks, say=say)

@@ -1,0 +1,103 @@
+"""The Rerun recorder: 2-D entities read back, the recording rate, the interval raised
+with many rigs, and the recording process writing what the in-process one writes."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from plant.sources import SimulatedRig
+from service.config import ServiceConfig
+from service.live.pipeline import RigPipeline
+from service.live.recorder import (
+    FLUSH_BUDGET,
+    Recorder,
+    RecorderProcess,
+    open_recording,
+    pack,
+    unpack,
+)
+
+from . import rrd
+
+
+def _results(duration: float = 1.0, batch: int = 10, rig: str = "rig0"):
+    pipe = RigPipeline(rig, ServiceConfig())
+    src = SimulatedRig(duration=duration, seed=5)
+    src.rig_ids = [rig]
+    return [pipe.accept(bs[0])[0] for bs in src.batches(batch)]
+
+
+def _record(path, results, **kw) -> Recorder:
+    rec, _ = open_recording(rrd=path, say=lambda m: None)
+    r = Recorder(rec, [m.name for m in ServiceConfig().methods], **kw)
+    for res in results:
+        r.add(res)
+    r.close()
+    return r
+
+
+def test_every_series_reads_back_as_sent(tmp_path):
+    results = _results()
+    _record(tmp_path / "a.rrd", results, log_interval=0.1)
+    data = rrd.scalars(tmp_path / "a.rrd")
+    t = np.concatenate([r.batch.t for r in results])
+    y = np.concatenate([r.batch.y for r in results])
+    np.testing.assert_array_equal(data["/rig/rig0/position/measured"][1], y)
+    np.testing.assert_allclose(data["/rig/rig0/position/measured"][0], t, rtol=0, atol=1e-9)  # ns
+    v = np.concatenate([r.estimates["sliding_mode"].velocity for r in results])
+    np.testing.assert_array_equal(data["/rig/rig0/velocity/sliding_mode"][1], v)
+    truth = np.concatenate([r.batch.truth.a for r in results])
+    np.testing.assert_array_equal(data["/rig/rig0/acceleration/truth"][1], truth)
+    err = np.concatenate([r.errors[:, 3, 0] for r in results])  # sliding_mode, velocity
+    np.testing.assert_array_equal(data["/rig/rig0/error/velocity/sliding_mode"][1], err)
+
+
+def test_record_rate_keeps_every_kth_sample(tmp_path):
+    results = _results()
+    _record(tmp_path / "r.rrd", results, log_interval=0.1, record_rate=100.0)
+    t, y = rrd.scalars(tmp_path / "r.rrd")["/rig/rig0/position/measured"]
+    assert len(t) == 100  # 1 s at 100 Hz of a 1 kHz stream
+    np.testing.assert_allclose(np.diff(t), 0.01, atol=1e-9)
+    full = np.concatenate([r.batch.y for r in results])
+    np.testing.assert_array_equal(y, full[::10])
+
+
+def test_the_log_interval_grows_with_the_number_of_rigs(tmp_path):
+    rec, _ = open_recording(rrd=tmp_path / "m.rrd", say=lambda m: None)
+    said: list[str] = []
+    r = Recorder(rec, ["backward"], log_interval=0.1, say=said.append)
+    rigs = int(3 * FLUSH_BUDGET)
+    for i in range(rigs):
+        r.add_rig(f"rig{i}")
+    r.close()
+    assert r.effective_interval == pytest.approx(rigs / FLUSH_BUDGET)
+    assert said and "raised" in said[-1] and str(rigs) in said[-1]
+
+
+def test_pack_round_trips_what_the_recorder_needs():
+    res = _results(duration=0.3)[-1]
+    names = [m.name for m in ServiceConfig().methods]
+    back = unpack(*pack(res, names), names)
+    np.testing.assert_array_equal(back.batch.t, res.batch.t)
+    np.testing.assert_array_equal(back.batch.analytic.v, res.batch.analytic.v)
+    np.testing.assert_array_equal(back.errors, res.errors)
+    for n in names:
+        np.testing.assert_array_equal(back.estimates[n].acceleration, res.estimates[n].acceleration)
+
+
+def test_the_recording_process_writes_what_the_recorder_writes(tmp_path):
+    results = _results(duration=2.0)
+    _record(tmp_path / "thread.rrd", results, log_interval=0.1)
+    names = [m.name for m in ServiceConfig().methods]
+    proc = RecorderProcess({"rrd": str(tmp_path / "proc.rrd")}, names, 0.1)
+    for res in results:
+        proc.add(res)
+        proc.commit()
+    proc.close()
+    assert rrd.verify(tmp_path / "proc.rrd").returncode == 0
+    a, b = rrd.scalars(tmp_path / "thread.rrd"), rrd.scalars(tmp_path / "proc.rrd")
+    assert set(a) == set(b)
+    for key in a:
+        np.testing.assert_array_equal(a[key][0], b[key][0])
+        np.testing.assert_array_equal(a[key][1], b[key][1])

@@ -1,4 +1,5 @@
-"""The folders depend one way: service/ -> plant/, viewer/ -> estimators/ (design.md)."""
+"""The folders depend one way (design.md): service/ -> plant/, viewer/ -> estimators/;
+plant/ imports no other project package."""
 
 from __future__ import annotations
 
@@ -13,7 +14,7 @@ PACKAGES = ("estimators", "plant", "viewer", "service")
 ALLOWED = {
     "estimators": set(),
     "plant": set(),
-    "viewer": set(),
+    "viewer": {"estimators"},
     "service": {"estimators", "plant", "viewer"},
 }
 

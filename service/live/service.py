@@ -34,6 +34,10 @@ from .pipeline import RigPipeline
 WARN_CAP = 20  # warnings printed per (rig, kind) before they are only counted
 SNAPSHOT_INTERVAL = 0.2  # s between status snapshots taken by the worker
 SWITCH_INTERVAL = 0.0005  # s: the GIL hand-over the service asks for (default 5 ms)
+# A busy worker hands the GIL to a waiting Zenoh callback only every SWITCH_INTERVAL, so
+# callbacks (one per message) would be capped near 2000/s under load; the worker yields
+# after each rig and every YIELD_EVERY decoded messages instead.
+YIELD_EVERY = 32
 
 
 class LatencyRing:
@@ -216,7 +220,9 @@ class Service:
         now = time.monotonic()
         self.max_wait = max(self.max_wait, now - items[0].arrival)
         pending: dict[str, list[tuple[wire.PositionBatch, float]]] = {}
-        for item in items:
+        for i, item in enumerate(items):
+            if i % YIELD_EVERY == YIELD_EVERY - 1:
+                time.sleep(0)
             if item.kind == ALIVE:
                 rig = wire.rig_from_key(item.key)
                 if rig in pending:
@@ -235,6 +241,7 @@ class Service:
             pending.setdefault(batch.rig, []).append((batch, item.arrival))
         for rig, entries in pending.items():
             self._run_rig(rig, entries)
+            time.sleep(0)  # let Zenoh's callbacks in (see YIELD_EVERY)
 
     def _run_rig(self, rig: str, entries: list[tuple[wire.PositionBatch, float]]) -> None:
         try:

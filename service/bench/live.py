@@ -47,8 +47,9 @@ def _cmd(*args: str) -> list[str]:
 
 
 @contextlib.contextmanager
-def _process(cmd: list[str], **kw) -> Iterator[subprocess.Popen]:
-    """A child in its own process group; on exit TERM, then KILL, the whole group."""
+def running(cmd: list[str], **kw) -> Iterator[subprocess.Popen]:
+    """A child in its own process group; on exit TERM, then KILL, the whole group (the
+    tests start their processes with this too)."""
     proc = subprocess.Popen(
         cmd,
         stdout=subprocess.PIPE,
@@ -182,13 +183,23 @@ def _rig_cmds(port: int, rigs: int, seconds: float, batch: int) -> list[list[str
     return out
 
 
+def _samples_published(procs: list[subprocess.Popen]) -> int:
+    """Samples the finished `derivscope rig` processes say they published (all rigs)."""
+    sent = 0
+    for p in procs:
+        _, err = p.communicate(timeout=30)
+        m = _PUBLISHED.search(err)
+        sent += int(m.group(1)) * int(m.group(2)) if m else 0
+    return sent
+
+
 def _verify(rrd: Path) -> bool:
     """``rerun rrd verify`` (its launcher starts a child: run it as a group)."""
     rerun = Path(sys.executable).with_name("rerun")
     exe = str(rerun) if rerun.exists() else shutil.which("rerun") or "rerun"
     with tempfile.TemporaryDirectory() as home:
         env = dict(os.environ, HOME=home, RERUN_ANALYTICS="false")
-        with _process([exe, "rrd", "verify", str(rrd)], env=env) as proc:
+        with running([exe, "rrd", "verify", str(rrd)], env=env) as proc:
             try:
                 proc.communicate(timeout=300)
             except subprocess.TimeoutExpired:
@@ -201,12 +212,12 @@ def run_step(rigs: int, seconds: float, out: Path, batch: int = BATCH) -> dict:
     port = zenoh_session.free_port()
     name = f"bench{rigs}"
     rrd = out / f"step_{rigs}.rrd"
-    with _process(_serve_cmd(port, rrd, name, rigs=rigs)) as svc:
+    with running(_serve_cmd(port, rrd, name, rigs=rigs)) as svc:
         status = _Status(port, name)
         try:
             status.wait_up()
             rss, cpu0, t0 = [], None, None
-            pubs = [_process(c) for c in _rig_cmds(port, rigs, seconds, batch)]
+            pubs = [running(c) for c in _rig_cmds(port, rigs, seconds, batch)]
             with contextlib.ExitStack() as stack:
                 procs = [stack.enter_context(p) for p in pubs]
                 while any(p.poll() is None for p in procs):
@@ -217,11 +228,7 @@ def run_step(rigs: int, seconds: float, out: Path, batch: int = BATCH) -> dict:
                     rss.append(_rss_mb(svc.pid))
                     time.sleep(0.5)
                 cpu = (_cpu_seconds(svc.pid) - (cpu0 or 0.0)) / (time.monotonic() - (t0 or 1.0))
-                sent = 0
-                for p in procs:
-                    _, err = p.communicate(timeout=30)
-                    m = _PUBLISHED.search(err)
-                    sent += int(m.group(1)) * int(m.group(2)) if m else 0
+                sent = _samples_published(procs)
             final = _settle(status)
         finally:
             status.close()
@@ -263,17 +270,17 @@ def run_latency(seconds: float, out: Path) -> dict:
     connect = f"tcp/127.0.0.1:{port}"
     sent_f, recv_f = out / "latency_sent.json", out / "latency_recv.json"
     probe = [sys.executable, "-m", "service.bench.probe"]
-    with _process(_serve_cmd(port, out / "latency.rrd", "benchlat")) as svc:
+    with running(_serve_cmd(port, out / "latency.rrd", "benchlat")) as svc:
         status = _Status(port, "benchlat")
         try:
             status.wait_up()
             methods = len(status.get()["methods"])
             listen = [*probe, "listen", "--connect", connect, "--methods", str(methods)]
-            with _process([*listen, "--out", str(recv_f)]) as lis:
+            with running([*listen, "--out", str(recv_f)]) as lis:
                 lis.stderr.readline()  # "listening"
                 time.sleep(1.0)  # its subscription has propagated
                 pub = [*probe, "publish", "--connect", connect, "--seconds", f"{seconds:g}"]
-                with _process([*pub, "--out", str(sent_f)]) as p:
+                with running([*pub, "--out", str(sent_f)]) as p:
                     p.communicate(timeout=seconds + 60)
                 time.sleep(1.0)
                 lis.send_signal(signal.SIGTERM)
@@ -302,23 +309,19 @@ def run_overload(rigs: int, seconds: float, out: Path) -> dict:
     """``rigs`` rigs for ``seconds``: RSS every second, shed messages, recording verified."""
     port = zenoh_session.free_port()
     rrd = out / f"overload_{rigs}.rrd"
-    with _process(_serve_cmd(port, rrd, "benchover", rigs=rigs)) as svc:
+    with running(_serve_cmd(port, rrd, "benchover", rigs=rigs)) as svc:
         status = _Status(port, "benchover")
         try:
             status.wait_up()
             rss: list[float] = []
             with contextlib.ExitStack() as stack:
                 procs = [
-                    stack.enter_context(_process(c)) for c in _rig_cmds(port, rigs, seconds, BATCH)
+                    stack.enter_context(running(c)) for c in _rig_cmds(port, rigs, seconds, BATCH)
                 ]
                 while any(p.poll() is None for p in procs):
                     rss.append(_rss_mb(svc.pid))
                     time.sleep(1.0)
-                sent = 0
-                for p in procs:
-                    _, err = p.communicate(timeout=30)
-                    m = _PUBLISHED.search(err)
-                    sent += int(m.group(1)) * int(m.group(2)) if m else 0
+                sent = _samples_published(procs)
                 st = _settle(status)
         finally:
             status.close()

@@ -35,9 +35,11 @@ WARN_CAP = 20  # warnings printed per (rig, kind) before they are only counted
 SNAPSHOT_INTERVAL = 0.2  # s between status snapshots taken by the worker
 SWITCH_INTERVAL = 0.0005  # s: the GIL hand-over the service asks for (default 5 ms)
 # A busy worker hands the GIL to a waiting Zenoh callback only every SWITCH_INTERVAL, so
-# callbacks (one per message) would be capped near 2000/s under load; the worker yields
-# after each rig and every YIELD_EVERY decoded messages instead.
-YIELD_EVERY = 32
+# under overload callbacks (one per message) would be capped near 2000/s; a worker that
+# is behind (a take of YIELD_BACKLOG messages or more) yields after each rig, and every
+# YIELD_EVERY decoded messages. Below that, yielding costs more than it gives.
+YIELD_EVERY = 256
+YIELD_BACKLOG = 1024
 
 
 class LatencyRing:
@@ -222,7 +224,7 @@ class Service:
         pending: dict[str, list[tuple[wire.PositionBatch, float]]] = {}
         for i, item in enumerate(items):
             if i % YIELD_EVERY == YIELD_EVERY - 1:
-                time.sleep(0)
+                time.sleep(0)  # (only a take of more than YIELD_EVERY messages gets here)
             if item.kind == ALIVE:
                 rig = wire.rig_from_key(item.key)
                 if rig in pending:
@@ -239,9 +241,11 @@ class Service:
                 self._reject(key_rig, "callback_error", f"decoder error: {exc!r}")
                 continue
             pending.setdefault(batch.rig, []).append((batch, item.arrival))
+        behind = len(items) >= YIELD_BACKLOG
         for rig, entries in pending.items():
             self._run_rig(rig, entries)
-            time.sleep(0)  # let Zenoh's callbacks in (see YIELD_EVERY)
+            if behind:
+                time.sleep(0)  # let Zenoh's callbacks in (see YIELD_EVERY)
 
     def _run_rig(self, rig: str, entries: list[tuple[wire.PositionBatch, float]]) -> None:
         try:

@@ -160,3 +160,32 @@ def test_sigterm_under_overload_leaves_a_verified_recording(tmp_path, port):
     v = rrd.verify(out)
     assert v.returncode == 0, v.stderr
     assert "/rig/rig0/velocity/backward" in rrd.scalars(out)
+
+
+def test_kill_9_of_the_service_still_leaves_a_verified_recording(tmp_path, port):
+    """The recording runs in its own process: when the service dies, that process sees
+    it within a second, closes the recording with its footer, and exits."""
+    from service.bench.live import _group
+
+    out = tmp_path / "killed.rrd"
+    svc_cmd = derivscope_cmd(
+        "serve", "--rrd", str(out), "--listen", f"tcp/127.0.0.1:{port}", "--status-interval", "0"
+    )
+    rig_cmd = derivscope_cmd(
+        "rig", "--duration", "0", "--speed", "1", "--connect", f"tcp/127.0.0.1:{port}"
+    )
+    with running(svc_cmd) as svc, running(rig_cmd):
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and not (out.exists() and out.stat().st_size > 2e5):
+            time.sleep(0.2)
+        assert len(_group(svc.pid)) >= 2  # the service, its recording process (and mp helper)
+        svc.kill()  # SIGKILL to the service alone, as a crash would
+        svc.wait(timeout=10)
+        deadline = time.monotonic() + 15
+        while time.monotonic() < deadline and _group(svc.pid):
+            time.sleep(0.1)
+        assert not _group(svc.pid), "the recording process did not finish"
+    v = rrd.verify(out)
+    assert v.returncode == 0, v.stderr
+    t, _ = rrd.scalars(out)["/rig/rig0/velocity/backward"]
+    assert len(t) > 500

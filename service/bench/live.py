@@ -387,6 +387,9 @@ def main(args: argparse.Namespace) -> int:
         if args.overload:
             print(json.dumps(run_overload(args.overload, args.overload_seconds, out)), flush=True)
             return 0
+        # the latency run first, on a quiet machine (after the 100-rig step the disk is
+        # still writing its recording back)
+        lat = run_latency(max(20.0, args.step_seconds), out)
         sustained = 0
         rows = []
         for rigs in args.rigs or STEPS:
@@ -396,7 +399,6 @@ def main(args: argparse.Namespace) -> int:
             if row["dropped"] == 0 and row["backlog_s"] < 1.0:
                 sustained = max(sustained, rigs)
             (out / f"step_{rigs}.rrd").unlink(missing_ok=True)
-        lat = run_latency(max(10.0, args.step_seconds / 2), out)
         final = {
             "rigs_sustained": sustained,
             "dropped": 0,

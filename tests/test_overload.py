@@ -189,3 +189,27 @@ def test_kill_9_of_the_service_still_leaves_a_verified_recording(tmp_path, port)
     assert v.returncode == 0, v.stderr
     t, _ = rrd.scalars(out)["/rig/rig0/velocity/backward"]
     assert len(t) > 500
+
+
+def test_bookkeeping_is_bounded_and_names_are_escaped():
+    """20 000 distinct names do not grow the status, the log or memory without bound, and
+    a name with a NUL or a right-to-left override is printed escaped."""
+    from service.live import service as svc_mod
+
+    lines: list[str] = []
+    svc = Service(ServiceConfig(), session=None, log=lines.append)
+    evil = ["a\x00b", "x\u202egnp.exe", "ok_name"]
+    names = evil + [f"r{i}" for i in range(20_000)]
+    items = [Item(SAMPLE, f"derivscope/rig/{n}/position", b"{not json", 0.0) for n in names]
+    items += [Item(ALIVE, wire.alive_key(n), b"", 0.0, True) for n in names]
+    svc._handle_items(items)
+    svc._take_snapshot()
+    st = svc.status()
+    assert sum(st["rejected"].values()) == len(names)  # every one counted
+    assert len(st["rigs"]) <= svc_mod.MAX_NAMES + 1  # kept apart, then summed
+    assert sum(r["rejected"]["not_json"] for r in st["rigs"].values()) == len(names)
+    assert len(lines) <= svc_mod.WARN_CAP_TOTAL + 1  # the global cap holds
+    assert len(svc._alive) <= 2 * svc.config.max_rigs
+    assert not any("\x00" in line or "\u202e" in line for line in lines)
+    assert any("'a\\x00b'" in line for line in lines)
+    assert len(orjson.dumps(st)) < 100_000

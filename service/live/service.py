@@ -31,7 +31,17 @@ from . import messages
 from .intake import ALIVE, SAMPLE, Intake, Item
 from .pipeline import RigPipeline
 
-WARN_CAP = 20  # warnings printed per (rig, kind) before they are only counted
+WARN_CAP = 20  # warnings printed per (rig, kind) before they are only counted ...
+WARN_CAP_TOTAL = 2000  # ... and in all: new names cannot dodge the cap
+MAX_NAMES = 256  # names not served whose rejections are kept apart; the rest are summed
+
+
+def shown(rig: str | None) -> str:
+    """A rig name as printed: valid names as they are, anything else escaped (no NUL,
+    no right-to-left override reaches a terminal or a log)."""
+    if rig is None:
+        return "?"
+    return rig if wire.RIG_ID.match(rig) else ascii(rig)
 SNAPSHOT_INTERVAL = 0.2  # s between status snapshots taken by the worker
 SWITCH_INTERVAL = 0.0005  # s: the GIL hand-over the service asks for (default 5 ms)
 # A busy worker hands the GIL to a waiting Zenoh callback only every SWITCH_INTERVAL, so
@@ -252,7 +262,7 @@ class Service:
             self._run_rig_checked(rig, entries)
         except Exception as exc:  # noqa: BLE001 - never stop serving the other rigs
             self.rejected["callback_error"] += 1
-            self.rejected_by_rig.setdefault(rig, Counter())["callback_error"] += 1
+            self._by_rig(rig)["callback_error"] += 1
             self._warn(rig, "callback_error", f"internal error: {exc!r}")
 
     def _run_rig_checked(self, rig: str, entries: list[tuple[wire.PositionBatch, float]]) -> None:
@@ -298,7 +308,7 @@ class Service:
         for rig, n in shed.items():
             self.rejected["overload"] += n
             self.counts["messages_in"] += n
-            self.rejected_by_rig.setdefault(rig, Counter())["overload"] += n
+            self._by_rig(rig)["overload"] += n
             self._warn(
                 rig if rig != "?" else None,
                 "overload",
@@ -306,12 +316,28 @@ class Service:
                 f"{self.intake.max_bytes} bytes); the stream resumes after a gap",
             )
 
+    def _by_rig(self, rig: str | None) -> Counter:
+        """The rejection counters of a name: its own for served rigs and the first
+        :data:`MAX_NAMES` others, one shared ``(other names)`` entry beyond."""
+        name = rig if rig is not None and wire.RIG_ID.match(rig) else "?"
+        counters = self.rejected_by_rig.get(name)
+        if counters is None:
+            if name not in self.rigs and len(self.rejected_by_rig) >= MAX_NAMES:
+                name = "(other names)"
+            counters = self.rejected_by_rig.setdefault(name, Counter())
+        return counters
+
     def _warn(self, rig: str | None, kind: str, text: str) -> None:
-        self._warned[(rig, kind)] += 1
-        n = self._warned[(rig, kind)]
+        total = self._warned["(all)"] = self._warned["(all)"] + 1
+        if total > WARN_CAP_TOTAL:
+            if total == WARN_CAP_TOTAL + 1:
+                self.log(f"[service] {WARN_CAP_TOTAL} warnings printed: further ones only counted")
+            return
+        key = (rig if rig in self.rigs else shown(rig)[:80], kind)
+        n = self._warned[key] = self._warned[key] + 1
         if n <= WARN_CAP:
             suffix = " (further ones only counted)" if n == WARN_CAP else ""
-            self.log(f"[{rig or '?'}] {kind}: {text}{suffix}")
+            self.log(f"[{shown(rig)}] {kind}: {text}{suffix}")
             if self.recorder is not None:
                 pipe = self.rigs.get(rig) if rig else None
                 t = pipe.last_t if pipe else None
@@ -319,17 +345,20 @@ class Service:
 
     def _reject(self, rig: str | None, kind: str, text: str) -> None:
         self.rejected[kind] += 1
-        self.rejected_by_rig.setdefault(rig or "?", Counter())[kind] += 1
+        self._by_rig(rig)[kind] += 1
         self.counts["messages_in"] += 1
         self._warn(rig, kind, text)
 
     def _handle_alive(self, rig: str | None, alive: bool) -> None:
         # liveliness travels apart from data and may overtake it: remember it even for a
-        # rig whose first samples have not been processed yet
-        self._alive[rig] = alive
-        if not alive:
-            self.log(f"[{rig}] offline (liveliness token gone)")
+        # rig whose first samples have not been processed yet (valid names, bounded)
+        if rig is None or not wire.RIG_ID.match(rig):
+            return
+        if rig in self._alive or len(self._alive) < 2 * self.config.max_rigs:
+            self._alive[rig] = alive
         pipe = self.rigs.get(rig)
+        if not alive and pipe is not None:
+            self.log(f"[{rig}] offline (liveliness token gone)")
         if pipe is None:
             return
         if alive and pipe.state == "offline":
@@ -347,7 +376,7 @@ class Service:
             pipe = RigPipeline(rig, self.config)
             pipe.state = "online" if self._alive.get(rig, True) else "offline"
             self.rigs[rig] = pipe
-            self.log(f"[{rig}] new rig")
+            self.log(f"[{rig}] new rig")  # (a valid name: the decoder checked it)
         return pipe
 
     def _publisher(self, key: str) -> zenoh.Publisher:

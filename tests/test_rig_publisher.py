@@ -164,3 +164,21 @@ def test_a_zenoh_config_file_replaces_the_defaults(tmp_path, port):
         timeout=60,
     )
     assert bad.returncode == 2 and "no such file" in bad.stderr
+
+
+def test_a_zenoh_config_file_keeps_loopback_and_no_multicast_unless_it_says_so(tmp_path):
+    from service.live.zenoh_session import make_config
+
+    bare = tmp_path / "bare.json5"
+    bare.write_text("{ mode: 'peer' }\n")
+    conf = make_config(None, None, bare, fallback_listen=["tcp/127.0.0.1:7447"])
+    assert json.loads(conf.get_json("listen/endpoints")) == ["tcp/127.0.0.1:7447"]
+    assert conf.get_json("scouting/multicast/enabled") == "false"
+    own = tmp_path / "own.json5"
+    own.write_text(
+        "{ mode: 'peer', listen: { endpoints: ['tcp/127.0.0.1:0'] },\n"
+        "  scouting: { multicast: { enabled: true } } }\n"
+    )
+    conf = make_config(None, None, own)
+    assert json.loads(conf.get_json("listen/endpoints")) == ["tcp/127.0.0.1:0"]
+    assert conf.get_json("scouting/multicast/enabled") == "true"  # the file said so

@@ -42,6 +42,8 @@ def shown(rig: str | None) -> str:
     if rig is None:
         return "?"
     return rig if wire.RIG_ID.match(rig) else ascii(rig)
+
+
 SNAPSHOT_INTERVAL = 0.2  # s between status snapshots taken by the worker
 SWITCH_INTERVAL = 0.0005  # s: the GIL hand-over the service asks for (default 5 ms)
 # A busy worker hands the GIL to a waiting Zenoh callback only every SWITCH_INTERVAL, so

@@ -27,25 +27,41 @@ def free_port(host: str = "127.0.0.1") -> int:
         return s.getsockname()[1]
 
 
+LOOPBACK_ANY = "tcp/127.0.0.1:0"
+
+
 def make_config(
     listen: Sequence[str] | None = None,
     connect: Sequence[str] | None = None,
     config_file: str | Path | None = None,
+    fallback_listen: Sequence[str] | None = None,
 ) -> zenoh.Config:
     """A peer config: ``listen``/``connect`` endpoints (loopback ephemeral if none),
     multicast scouting off. A ``config_file`` (JSON5) is loaded first; explicit
-    endpoints then override it."""
+    endpoints then override it, and what the file leaves unset stays safe: listening on
+    ``fallback_listen`` (loopback) and no multicast scouting, not Zenoh's own defaults
+    (every interface, multicast on)."""
     if config_file is not None:
         path = Path(config_file)
         if not path.is_file():
             raise ValueError(f"--zenoh-config {path}: no such file")
-        conf = zenoh.Config.from_file(str(path))
+        try:
+            conf = zenoh.Config.from_file(str(path))
+        except zenoh.ZError as exc:
+            raise ValueError(f"--zenoh-config {path}: {exc}") from None
+        defaults = zenoh.Config()
+        if not listen and conf.get_json("listen/endpoints") == defaults.get_json(
+            "listen/endpoints"
+        ):
+            listen = list(fallback_listen or [LOOPBACK_ANY])
+        if conf.get_json("scouting/multicast/enabled") == "null":
+            conf.insert_json5("scouting/multicast/enabled", "false")
     else:
         conf = zenoh.Config()
         conf.insert_json5("mode", json.dumps("peer"))
         conf.insert_json5("scouting/multicast/enabled", "false")
         if not listen:
-            listen = ["tcp/127.0.0.1:0"]
+            listen = [LOOPBACK_ANY]
     if listen:
         conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
     if connect:
@@ -78,7 +94,9 @@ def add_arguments(p: argparse.ArgumentParser, listen: list[str], connect: list[s
 def config_from_args(args: argparse.Namespace) -> zenoh.Config:
     """The session config of a command: its file if given, else its loopback defaults."""
     if args.zenoh_config:
-        return make_config(args.listen, args.connect, args.zenoh_config)
+        return make_config(
+            args.listen, args.connect, args.zenoh_config, args.zenoh_listen_default or None
+        )
     listen = args.listen if args.listen is not None else args.zenoh_listen_default
     connect = args.connect if args.connect is not None else args.zenoh_connect_default
     return make_config(listen, connect, None)
@@ -87,7 +105,13 @@ def config_from_args(args: argparse.Namespace) -> zenoh.Config:
 def endpoints_text(args: argparse.Namespace) -> str:
     """What a command listens on and connects to, for its start-up line."""
     if args.zenoh_config:
-        return f"the endpoints of {args.zenoh_config}"
+        conf = config_from_args(args)
+        scouting = conf.get_json("scouting/multicast/enabled")
+        return (
+            f"{args.zenoh_config}: listen {conf.get_json('listen/endpoints')}, connect "
+            f"{conf.get_json('connect/endpoints')}, multicast scouting "
+            f"{'on' if scouting == 'true' else 'off'}"
+        )
     listen = args.listen if args.listen is not None else args.zenoh_listen_default
     connect = args.connect if args.connect is not None else args.zenoh_connect_default
     return f"listen {' '.join(listen) or 'tcp/127.0.0.1:0'}, connect {' '.join(connect) or '-'}"

@@ -83,7 +83,10 @@ def demo(args: argparse.Namespace) -> int:
 
     cfg = service_config(args)
     source = make_source(args)
-    result = demo_run.run(source, cfg, rrd=args.rrd, batch=args.batch, speed=args.speed)
+    stop = StopSignal().install()  # SIGINT/SIGTERM: stop publishing, still sum up
+    result = demo_run.run(
+        source, cfg, rrd=args.rrd, batch=args.batch, speed=args.speed, stop=stop
+    )
     end = (source.total or 0) * source.h
     print(demo_run.table(result.metrics, cfg.steady_start, end))
     s = result.status
@@ -95,4 +98,7 @@ def demo(args: argparse.Namespace) -> int:
         f"{lat['p50']:.2f} ms p99 {lat['p99']:.2f} ms{note}"
     )
     print(f"recording: {result.path}\nopen it with: derivscope view {result.path}")
+    if stop.is_set():
+        print("(stopped by a signal before the end of the source)")
+        return 0
     return 0 if result.complete else 1

@@ -40,10 +40,13 @@ def run(
     log=lambda m: print(m, file=sys.stderr),
     port: int | None = None,
     before_publish=None,
+    stop=None,
 ) -> DemoResult:
     """Publish ``source`` to an embedded service (listening on 127.0.0.1:``port``, a free
     one by default) and wait until it has handled it all. ``before_publish(session)``
-    runs once the service is up, before the first sample (e.g. to wait for a tool)."""
+    runs once the service is up, before the first sample (e.g. to wait for a tool).
+    ``stop`` (an Event-like flag) ends the publication early; what was sent is still
+    estimated, recorded and summed up."""
     from viewer.blueprint import attach_blueprint
 
     port = port or zenoh_session.free_port()
@@ -67,9 +70,12 @@ def run(
         if before_publish is not None:
             before_publish(svc_session)
         rig_session = zenoh_session.open_session(zenoh_session.make_config(None, [endpoint]))
-        stats = publish(source, rig_session, batch=batch, speed=speed, wait=10.0, log=log)
+        stats = publish(
+            source, rig_session, batch=batch, speed=speed, stop=stop, wait=10.0, log=log
+        )
         expected = stats.messages
-        complete = service.wait_for(expected, timeout)
+        stopped = stop is not None and stop.is_set()
+        complete = service.wait_for(expected, 5.0 if stopped else timeout) and not stopped
         service.stop()
         status = service.status()
         metrics = {rig: pipe.metrics() for rig, pipe in service.rigs.items()}

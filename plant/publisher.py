@@ -21,6 +21,7 @@ class PublishStats:
     samples: int = 0  # per rig
     elapsed: float = 0.0  # wall seconds from the first deadline's origin
     max_lag: float = 0.0  # worst lateness of a batch behind its deadline (s)
+    unseen: int = 0  # samples (all rigs) published while no subscriber matched
 
 
 def wait_for_subscribers(
@@ -35,6 +36,46 @@ def wait_for_subscribers(
             return False
         time.sleep(0.01)
     return False
+
+
+class _LossWatch:
+    """Says when nobody receives the samples (Zenoh's matching status, checked at most
+    every 0.1 s) and how many went unseen: "no service for 7.1 s: 7050 samples unseen"."""
+
+    def __init__(self, pub: zenoh.Publisher, log: Callable[[str], None]) -> None:
+        self.pub, self.log = pub, log
+        self.total = 0
+        self.pending = 0  # samples since the last check
+        self.since: float | None = None  # when the current loss began
+        self.lost = 0  # samples of the current loss
+        self.next_check = 0.0
+
+    def batch(self, samples: int) -> None:
+        self.pending += samples
+        now = time.monotonic()
+        if now < self.next_check:
+            return
+        self.next_check = now + 0.1
+        matched = self.pub.matching_status.matching
+        if not matched:
+            if self.since is None:
+                self.since = now
+                self.log("no service receives the samples (no matching subscriber)")
+            self.lost += self.pending
+            self.total += self.pending
+        elif self.since is not None:
+            self._report(now)
+        self.pending = 0
+
+    def _report(self, now: float) -> None:
+        self.log(f"no service for {now - self.since:.1f} s: {self.lost} samples unseen")
+        self.since, self.lost = None, 0
+
+    def end(self) -> None:
+        if self.since is not None:  # the samples since the last check share its fate
+            self.lost += self.pending
+            self.total += self.pending
+            self._report(time.monotonic())
 
 
 def check_pacing(batch: int, speed: float) -> None:
@@ -79,6 +120,7 @@ def publish(
             if not wait_for_subscribers(list(pubs.values()), wait, stop) and not stop.is_set():
                 log(f"no subscriber after {wait:g} s; publishing anyway")
         start = time.monotonic()
+        loss = _LossWatch(pubs[source.rig_ids[0]], log)
         for batches in source.batches(batch):
             if stop.is_set():
                 break
@@ -95,6 +137,9 @@ def publish(
                 pubs[b.rig].put(wire.encode_position(b))
                 stats.messages += 1
             stats.samples += len(batches[0])
+            loss.batch(sum(len(b) for b in batches))
+        loss.end()
+        stats.unseen = loss.total
         stats.elapsed = time.monotonic() - start
     finally:
         for tok in tokens:

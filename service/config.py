@@ -12,6 +12,8 @@ TOML layout::
                                # a live viewer, 1 for a file alone: bigger chunks, smaller)
     max_payload = 1048576      # bytes
     max_rigs = 64
+    stale_after = 3.0          # s of silence before a rig is "stale" ...
+    offline_after = 10.0       # ... and before it is "offline"
     queue_messages = 8192      # bound of the intake queue, messages ...
     queue_bytes = 67108864     # ... and bytes: past either, messages are shed (overload)
     record_rate = 0            # Hz of sample time recorded to Rerun (0: every sample)
@@ -58,6 +60,8 @@ class ServiceConfig:
     log_interval: float | None = None  # None: 0.1 s with a live sink, 1 s for a file alone
     max_payload: int = 1 << 20
     max_rigs: int = 64
+    stale_after: float = 3.0
+    offline_after: float = 10.0
     queue_messages: int = 8192
     queue_bytes: int = 64 << 20
     record_rate: float = 0.0
@@ -99,6 +103,8 @@ def validate(cfg: ServiceConfig) -> None:
         _positive("log_interval", cfg.log_interval, 1e-3, 10)
     _positive("max_payload", cfg.max_payload, 256, 1 << 30)
     _positive("max_rigs", cfg.max_rigs, 1, 100_000)
+    _positive("stale_after", cfg.stale_after, 0.01, 3600)
+    _positive("offline_after", cfg.offline_after, cfg.stale_after, 86400)
     _positive("queue_messages", cfg.queue_messages, 1, 10_000_000)
     _positive("queue_bytes", cfg.queue_bytes, 1024, 1 << 34)
     _positive("record_rate", cfg.record_rate, 0, 1e6)

@@ -44,3 +44,44 @@ def test_offline_then_a_new_run(port):
         svc.stop()
         rig_session.close()
         svc_session.close()
+
+
+def test_a_silent_rig_goes_stale_then_offline_and_resumes_as_a_gap(port):
+    """A hung rig keeps its token for Zenoh's whole lease: silence marks it first."""
+    import time as _time
+
+    from plant import wire
+
+    cfg = load(stale_after=0.3, offline_after=0.8)
+    endpoint = f"tcp/127.0.0.1:{port}"
+    logs: list[str] = []
+    svc_session = zenoh.open(make_config([endpoint]))
+    client = zenoh.open(make_config(None, [endpoint]))
+    try:
+        svc = Service(cfg, svc_session, log=logs.append).start()
+        pub = client.declare_publisher(wire.position_key("rig0"))
+        deadline = _time.monotonic() + 10
+        while not pub.matching_status.matching and _time.monotonic() < deadline:
+            _time.sleep(0.01)
+        batches = [bs[0] for bs in ReferenceSource(duration=1.0).batches(10)]
+        for b in batches[:20]:
+            pub.put(wire.encode_position(b))
+        assert svc.wait_for(20, 10)
+        states = []
+        for _ in range(15):  # 1.5 s of silence
+            _time.sleep(0.1)
+            states.append(svc.status()["rigs"].get("rig0", {}).get("state"))
+        assert "stale" in states and states[-1] == "offline"
+        pub.put(wire.encode_position(batches[30]))  # resumes further on: a gap
+        assert svc.wait_for(21, 10)
+        _time.sleep(0.3)
+        st = svc.status()["rigs"]["rig0"]
+        assert st["state"] == "online" and st["rejected"] == {"gap": 1}
+        assert st["first_seq"] == 0 and st["next_seq"] == batches[30].seq + 10
+        pub.put(wire.encode_position(batches[0]))  # ... and now its seq goes back: a duplicate
+        assert svc.wait_for(22, 10)
+        svc.stop()
+    finally:
+        client.close()
+        svc_session.close()
+    assert any("stale: no data" in m for m in logs) and any("active again" in m for m in logs)

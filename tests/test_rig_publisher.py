@@ -182,3 +182,22 @@ def test_a_zenoh_config_file_keeps_loopback_and_no_multicast_unless_it_says_so(t
     conf = make_config(None, None, own)
     assert json.loads(conf.get_json("listen/endpoints")) == ["tcp/127.0.0.1:0"]
     assert conf.get_json("scouting/multicast/enabled") == "true"  # the file said so
+
+
+def test_the_rig_says_how_many_samples_nobody_received(port):
+    cmd = derivscope_cmd(
+        "rig",
+        "--duration",
+        "0.5",
+        "--speed",
+        "1",
+        "--wait",
+        "0",
+        "--connect",
+        f"tcp/127.0.0.1:{port}",
+    )
+    with running(cmd) as proc:
+        _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 0, err
+    assert "no service receives the samples" in err
+    assert "500 samples unseen" in err and "500 samples published while no service" in err

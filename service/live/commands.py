@@ -25,7 +25,12 @@ def rig(args: argparse.Namespace) -> int:
     print(
         f"published {stats.samples} samples x {len(source.rig_ids)} rig(s) in "
         f"{stats.messages} messages over {stats.elapsed:.2f} s "
-        f"(worst lag {stats.max_lag * 1e3:.1f} ms)",
+        f"(worst lag {stats.max_lag * 1e3:.1f} ms"
+        + (
+            f"; {stats.unseen} samples published while no service received them)"
+            if stats.unseen
+            else ")"
+        ),
         file=sys.stderr,
     )
     return 0
@@ -84,9 +89,7 @@ def demo(args: argparse.Namespace) -> int:
     cfg = service_config(args)
     source = make_source(args)
     stop = StopSignal().install()  # SIGINT/SIGTERM: stop publishing, still sum up
-    result = demo_run.run(
-        source, cfg, rrd=args.rrd, batch=args.batch, speed=args.speed, stop=stop
-    )
+    result = demo_run.run(source, cfg, rrd=args.rrd, batch=args.batch, speed=args.speed, stop=stop)
     end = (source.total or 0) * source.h
     print(demo_run.table(result.metrics, cfg.steady_start, end))
     s = result.status

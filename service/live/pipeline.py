@@ -101,6 +101,7 @@ class RigPipeline:
         self.rolling: RollingMoments | None = None
         self.steady = SteadyMoments(self.config.steady_start, self._channels)
         self.last_t = float("nan")
+        self.first_seq: int | None = None  # of this run: a joiner mid-stream shows
 
     # -- lifecycle -----------------------------------------------------------
     def _start(self, h: float) -> list[tuple[str, str]]:
@@ -124,6 +125,7 @@ class RigPipeline:
         """A new run of the same rig (it came back online): forget the old stream."""
         self.h = None
         self.next_seq = None
+        self.first_seq = None
         self.bank.clear()
         self.steady = SteadyMoments(self.config.steady_start, self._channels)
 
@@ -138,9 +140,10 @@ class RigPipeline:
         """Classify ``b`` against the stream so far: ``next`` (contiguous), ``reset``
         (estimators must start afresh before it) or ``drop``; with warnings."""
         warnings: list[tuple[str, str]] = []
-        if self.state == "offline" and self.next_seq is not None and b.seq < self.next_seq:
-            # its token went away and its seq went back: a new run of the rig whose data
-            # overtook its new liveliness token (not a duplicate)
+        if self.state != "online" and self.next_seq is not None and b.seq < self.next_seq:
+            # it was offline (token gone) or stale (silent) and its seq went back: a new
+            # run of the rig (whose data may have overtaken its new liveliness token),
+            # not a duplicate
             self.restart()
             self.state = "online"
             warnings.append(("new_run", f"a new run (seq {b.seq}): the stream starts afresh"))
@@ -212,6 +215,8 @@ class RigPipeline:
                 warnings += self._apply(action, b)
             segment.append(b)
             indices.append(index)
+            if self.first_seq is None:
+                self.first_seq = b.seq
             self.next_seq = b.seq + len(b)
             self.samples += len(b)
             self.messages += 1

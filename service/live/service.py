@@ -114,6 +114,8 @@ class Service:
         self._pubs: dict[str, zenoh.Publisher] = {}
         self._last_metrics: dict[str, float] = {}
         self._alive: dict[str, bool] = {}  # rig -> liveliness token present
+        self._last_seen: dict[str, float] = {}  # rig -> wall time of its last message
+        self._silent: set[str] = set()  # rigs offline because they went silent
         self._started = time.monotonic()
         self._worker: threading.Thread | None = None
         self._entities: list = []
@@ -223,6 +225,7 @@ class Service:
             now = time.monotonic()
             if now >= next_snapshot:
                 next_snapshot = now + SNAPSHOT_INTERVAL
+                self._check_silence(now)
                 self._take_snapshot()
             if self.status_interval > 0 and now >= next_status:
                 next_status = now + self.status_interval
@@ -281,7 +284,14 @@ class Service:
                 self.latency.add(done, entries[i][1])
 
         batches = [b for b, _ in entries]
+        silent = pipe.state == "stale" or rig in self._silent
+        if silent:  # it speaks again (a gap, or a new run if its seq went back)
+            self.log(f"[{rig}] active again after {self._silence(rig, entries[0][1]):.1f} s")
+        self._last_seen[rig] = entries[-1][1]
         results, warnings, rejections = pipe.accept_many(batches, publish)
+        if silent:
+            pipe.state = "online"
+            self._silent.discard(rig)
         self.counts["messages_in"] += len(entries)
         for kind, text in warnings:
             if kind in messages.REJECT_KINDS:
@@ -363,12 +373,34 @@ class Service:
             self.log(f"[{rig}] offline (liveliness token gone)")
         if pipe is None:
             return
+        self._silent.discard(rig)
         if alive and pipe.state == "offline":
             pipe.restart()
             self.log(f"[{rig}] back online: a new run, its stream starts afresh")
         pipe.state = "online" if alive else "offline"
         if self.recorder is not None:
             self.recorder.warn(rig, pipe.last_t, f"rig {pipe.state} (liveliness)")
+
+    def _silence(self, rig: str, now: float) -> float:
+        return now - self._last_seen.get(rig, now)
+
+    def _check_silence(self, now: float) -> None:
+        """A rig silent for ``stale_after`` s is ``stale`` (a hung process may keep its
+        liveliness token for Zenoh's whole lease); after ``offline_after`` s it is
+        ``offline``. Either way its next data is a gap, or a new run if its seq went back."""
+        for rig, pipe in self.rigs.items():
+            quiet = self._silence(rig, now)
+            if pipe.state == "online" and quiet > self.config.stale_after:
+                pipe.state = "stale"
+                self.log(f"[{rig}] stale: no data for {quiet:.1f} s")
+                if self.recorder is not None:
+                    self.recorder.warn(rig, pipe.last_t, f"rig stale: no data for {quiet:.1f} s")
+            elif pipe.state == "stale" and quiet > self.config.offline_after:
+                pipe.state = "offline"
+                self._silent.add(rig)
+                self.log(f"[{rig}] offline: no data for {quiet:.1f} s")
+                if self.recorder is not None:
+                    self.recorder.warn(rig, pipe.last_t, "rig offline (silent)")
 
     def _pipeline(self, rig: str) -> RigPipeline | None:
         pipe = self.rigs.get(rig)
@@ -424,6 +456,7 @@ class Service:
                 "h": p.h,
                 "samples": p.samples,
                 "messages": p.messages,
+                "first_seq": p.first_seq,
                 "next_seq": p.next_seq,
                 "t": None if not np.isfinite(p.last_t) else p.last_t,
                 "rejected": dict(self.rejected_by_rig.get(name, Counter()) + p.rejected),

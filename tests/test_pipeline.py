@@ -124,3 +124,47 @@ def test_an_offline_rig_whose_seq_goes_back_starts_a_new_run():
     res, warn, rej = pipe.accept(bs[0])
     assert rej is None and [k for k, _ in warn] == ["new_run"] and pipe.state == "online"
     assert pipe.next_seq == len(bs[0]) and pipe.rejected["duplicate"] == 1
+
+
+def _feed(pipe, batch, arrival):
+    results, warnings, rejections = pipe.accept_many([batch], arrivals=[arrival])
+    return results, [k for k, _ in warnings], [r.kind for r in rejections]
+
+
+def test_one_spoofed_seq_far_ahead_cannot_stall_the_stream():
+    pipe = RigPipeline("r", ServiceConfig(methods=load(methods=["backward"]).methods))
+    bs = _batches(ReferenceSource(duration=2.0))
+    for b in bs[:50]:
+        assert _feed(pipe, b, b.seq * 1e-3)[2] == []
+    spoof = type(bs[0])("rig0", 10**9, 1e-3, (10**9 + np.arange(10)) * 1e-3, bs[0].y)
+    assert _feed(pipe, spoof, 0.5)[2] == ["seq_jump"]
+    for b in bs[50:]:  # the real rig is not taken for a duplicate
+        assert _feed(pipe, b, b.seq * 1e-3)[2] == []
+    assert pipe.samples == 2000 and pipe.rejected["duplicate"] == 0
+
+
+def test_a_stream_that_keeps_arriving_replaces_one_that_stopped():
+    pipe = RigPipeline("r", ServiceConfig(methods=load(methods=["backward"]).methods))
+    bs = _batches(ReferenceSource(duration=3.0))
+    for b in bs[:200]:  # 2 s of the old run, still "online" (its token never went)
+        _feed(pipe, b, b.seq * 1e-3)
+    took_over = None
+    for k, b in enumerate(bs[:150]):  # a new run from seq 0, 1 s later
+        res, warn, rej = _feed(pipe, b, 3.0 + b.seq * 1e-3)
+        if "new_run" in warn:
+            took_over = k
+            break
+        assert rej == ["duplicate"]
+    assert took_over is not None and 95 <= took_over <= 105  # about a second
+    assert pipe.first_seq == bs[took_over].seq and pipe.next_seq == bs[took_over].seq + 10
+
+
+def test_a_rival_stream_never_wins_while_the_rig_keeps_streaming():
+    pipe = RigPipeline("r", ServiceConfig(methods=load(methods=["backward"]).methods))
+    bs = _batches(ReferenceSource(duration=4.0))
+    for b in bs[:100]:
+        _feed(pipe, b, b.seq * 1e-3)
+    for k in range(100, 300):  # the rig goes on; a replayer sends its old samples again
+        assert _feed(pipe, bs[k], bs[k].seq * 1e-3)[2] == []
+        assert _feed(pipe, bs[k - 100], bs[k].seq * 1e-3 + 1e-4)[2] == ["duplicate"]
+    assert pipe.next_seq == 3000 and pipe.rejected["duplicate"] == 200

@@ -119,6 +119,8 @@ def test_service_survives_every_bad_input_and_keeps_serving(tmp_path, port):
                     client.put("bad", _b(_msg("bad", seq)))
                     good += 1
                 client.put("bad", _b(_msg("bad", 60, h=2e-3)))
+                # one spoofed message far ahead on the real rig's key: refused, not a gap
+                client.put("rig0", _b(_msg("rig0", 10**9)))
                 for extra in ("x1", "x2"):  # rig0 and bad fill the cap of 3 with x1
                     client.put(extra, _b(_msg(extra, 0)))
                 kinds = (
@@ -150,7 +152,8 @@ def test_service_survives_every_bad_input_and_keeps_serving(tmp_path, port):
     assert rej["duplicate"] == 2 and rej["gap"] == 1 and rej["too_many_rigs"] == 1
     assert st["rigs"]["bad"]["rejected"]["nonfinite"] == 2
     assert st["rigs"]["x2"]["rejected"] == {"too_many_rigs": 1}
-    assert st["rigs"]["rig0"]["state"] == "online" and st["rigs"]["rig0"]["rejected"] == {}
+    r0 = st["rigs"]["rig0"]  # the spoof was refused; the real stream lost nothing
+    assert r0["state"] == "online" and r0["rejected"] == {"seq_jump": 1}
     assert st["latency_ms"]["p99"] > 0 and st["estimates_out"] > 0
     for name in ("[bad] not_json", "[bad] gap", "[bad] duplicate", "[x2] too_many_rigs"):
         assert name in err

@@ -18,6 +18,7 @@ REJECT_KINDS = (
     *DECODE_KINDS,
     "gap",
     "duplicate",
+    "seq_jump",
     "h_change",
     "too_many_rigs",
     "bad_params",

@@ -21,6 +21,12 @@ from plant.wire import PositionBatch, Signals
 from ..config import MethodConfig, ServiceConfig
 from .metrics import RollingMoments, SteadyMoments
 
+# Stream rules a single bad message cannot subvert (live only: they need arrival times)
+SEQ_JUMP_SPEED = 100.0  # a stream may run ahead of the wall clock by this factor ...
+SEQ_JUMP_SLACK = 1.0  # ... plus this many s of sample time; further is a "seq_jump"
+RIVAL_WINDOW = 1.0  # wall s a rival stream must keep arriving, contiguous, to take over ...
+MAIN_SILENT = 0.5  # ... while the current stream has been silent this long (wall s)
+
 QUANTITIES = estimators.QUANTITIES
 REFERENCES = ("analytic", "truth")  # what an error is taken against
 
@@ -76,6 +82,16 @@ def _same_signals(a: PositionBatch, b: PositionBatch) -> bool:
 
 
 @dataclass
+class _Rival:
+    """A stream the rules refused (it went back, or jumped implausibly far) that keeps
+    arriving contiguously: if the current one has stopped, it is the rig's new run."""
+
+    next_seq: int
+    h: float
+    since: float  # wall s of its first message
+
+
+@dataclass
 class RigPipeline:
     """The state the service keeps for one rig."""
 
@@ -102,6 +118,8 @@ class RigPipeline:
         self.steady = SteadyMoments(self.config.steady_start, self._channels)
         self.last_t = float("nan")
         self.first_seq: int | None = None  # of this run: a joiner mid-stream shows
+        self.last_arrival: float | None = None  # wall s of the last accepted message
+        self._rival: _Rival | None = None
 
     # -- lifecycle -----------------------------------------------------------
     def _start(self, h: float) -> list[tuple[str, str]]:
@@ -136,9 +154,37 @@ class RigPipeline:
             self.rolling.reset()
 
     # -- the stream rules ------------------------------------------------------
-    def _check(self, b: PositionBatch) -> tuple[str, list[tuple[str, str]], Rejection | None]:
-        """Classify ``b`` against the stream so far: ``next`` (contiguous), ``reset``
-        (estimators must start afresh before it) or ``drop``; with warnings."""
+    def _rival_wins(self, b: PositionBatch, arrival: float | None) -> bool:
+        """Follow the refused stream ``b`` belongs to; True when it has kept arriving for
+        :data:`RIVAL_WINDOW` s while the current stream was silent :data:`MAIN_SILENT` s."""
+        if arrival is None:
+            return False
+        r = self._rival
+        if r is None or r.h != b.h or r.next_seq != b.seq:
+            self._rival = _Rival(b.seq + len(b), b.h, arrival)
+            return False
+        r.next_seq = b.seq + len(b)
+        quiet = arrival - (self.last_arrival if self.last_arrival is not None else arrival)
+        return arrival - r.since >= RIVAL_WINDOW and quiet >= MAIN_SILENT
+
+    def _take_over(self, b: PositionBatch) -> tuple[str, list[tuple[str, str]], None]:
+        old = self.next_seq
+        self.restart()
+        self._rival = None
+        why = (
+            f"the stream that kept arriving (seq {b.seq}) replaces the one that stopped at "
+            f"seq {old}: a new run"
+        )
+        return "start", [("new_run", why)], None
+
+    def _check(
+        self, b: PositionBatch, arrival: float | None = None
+    ) -> tuple[str, list[tuple[str, str]], Rejection | None]:
+        """Classify ``b`` against the stream so far: ``next`` (contiguous), ``start``,
+        ``h_change`` or ``gap`` (estimators start afresh before it) or ``drop``; with
+        warnings. With ``arrival`` (wall s), a seq jump further ahead than the time
+        elapsed allows is refused (``seq_jump``), and a refused stream that keeps
+        arriving while the current one has stopped takes over (see :class:`_Rival`)."""
         warnings: list[tuple[str, str]] = []
         if self.state != "online" and self.next_seq is not None and b.seq < self.next_seq:
             # it was offline (token gone) or stale (silent) and its seq went back: a new
@@ -156,9 +202,20 @@ class RigPipeline:
             )
             return "h_change", warnings, None
         if b.seq < self.next_seq:
+            if self._rival_wins(b, arrival):
+                return self._take_over(b)
             self.rejected["duplicate"] += 1
             why = f"seq {b.seq} already seen (expected {self.next_seq}): dropped"
             return "drop", warnings, Rejection("duplicate", why)
+        if b.seq > self.next_seq and self._implausible(b, arrival):
+            if self._rival_wins(b, arrival):
+                return self._take_over(b)
+            self.rejected["seq_jump"] += 1
+            why = (
+                f"seq {b.seq} is {(b.seq - self.next_seq) * b.h:.3g} s of samples ahead of "
+                f"{self.next_seq}, more than the time since the last message allows: dropped"
+            )
+            return "drop", warnings, Rejection("seq_jump", why)
         if b.seq > self.next_seq:
             self.rejected["gap"] += 1
             lost = b.seq - self.next_seq
@@ -171,6 +228,12 @@ class RigPipeline:
             )
             return "gap", warnings, None
         return "next", warnings, None
+
+    def _implausible(self, b: PositionBatch, arrival: float | None) -> bool:
+        if arrival is None or self.last_arrival is None:
+            return False
+        ahead = (b.seq - self.next_seq) * b.h  # s of sample time
+        return ahead > SEQ_JUMP_SLACK + SEQ_JUMP_SPEED * max(0.0, arrival - self.last_arrival)
 
     def _apply(self, action: str, b: PositionBatch) -> list[tuple[str, str]]:
         if action == "start":
@@ -189,12 +252,14 @@ class RigPipeline:
         batches: list[PositionBatch],
         on_estimates: Callable[[PositionBatch, dict[str, estimators.Estimate], list[int]], None]
         | None = None,
+        arrivals: list[float] | None = None,
     ) -> tuple[list[BatchResult], list[tuple[str, str]], list[Rejection]]:
         """Check each batch against the stream, then estimate the accepted ones, merging
         runs that need no reset into one segment. ``on_estimates(segment, estimates,
         indices)`` (``indices``: which of ``batches`` the segment holds) runs as soon as
         a segment's estimates exist, before its errors and metrics (so a live service
-        publishes first). Returns ``(results, warnings,
+        publishes first). ``arrivals`` (wall s per batch, live only) enable the rules
+        against implausible jumps and rival streams. Returns ``(results, warnings,
         rejections)``; a rejected batch changes nothing."""
         results: list[BatchResult] = []
         warnings: list[tuple[str, str]] = []
@@ -202,7 +267,8 @@ class RigPipeline:
         segment: list[PositionBatch] = []
         indices: list[int] = []
         for index, b in enumerate(batches):
-            action, warn, rejection = self._check(b)
+            arrival = None if arrivals is None else arrivals[index]
+            action, warn, rejection = self._check(b, arrival)
             warnings += warn
             if rejection is not None:
                 rejection.index = index
@@ -220,6 +286,8 @@ class RigPipeline:
             self.next_seq = b.seq + len(b)
             self.samples += len(b)
             self.messages += 1
+            if arrival is not None:
+                self.last_arrival = arrival
         if segment:
             results.append(self._process(segment, indices, on_estimates))
         return results, warnings, rejections

@@ -288,7 +288,8 @@ class Service:
         if silent:  # it speaks again (a gap, or a new run if its seq went back)
             self.log(f"[{rig}] active again after {self._silence(rig, entries[0][1]):.1f} s")
         self._last_seen[rig] = entries[-1][1]
-        results, warnings, rejections = pipe.accept_many(batches, publish)
+        arrivals = [a for _, a in entries]
+        results, warnings, rejections = pipe.accept_many(batches, publish, arrivals)
         if silent:
             pipe.state = "online"
             self._silent.discard(rig)

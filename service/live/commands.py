@@ -16,7 +16,8 @@ def rig(args: argparse.Namespace) -> int:
     source = make_source(args)
     check_pacing(args.batch, args.speed)  # before any session or signal handler
     stop = StopSignal().install()
-    session = zenoh_session.open_session(zenoh_session.config_from_args(args))
+    say = lambda m: print(f"derivscope rig: {m}", file=sys.stderr, flush=True)  # noqa: E731
+    session = zenoh_session.open_session(zenoh_session.config_from_args(args), say)
     try:
         wait = float("inf") if args.wait is None else args.wait
         stats = publish(source, session, batch=args.batch, speed=args.speed, stop=stop, wait=wait)
@@ -61,7 +62,8 @@ def serve(args: argparse.Namespace) -> int:
         cfg.record_rate,
         live_window=args.live_window if live else None,
     )
-    session = zenoh_session.open_session(zenoh_session.config_from_args(args))
+    say_zenoh = lambda m: print(f"derivscope serve: {m}", file=sys.stderr)  # noqa: E731
+    session = zenoh_session.open_session(zenoh_session.config_from_args(args), say_zenoh)
     interval = args.status_interval
     if interval is None:
         interval = 5.0 if sys.stderr.isatty() else 30.0

@@ -10,7 +10,9 @@ from __future__ import annotations
 import argparse
 import json
 import socket
-from collections.abc import Sequence
+import threading
+import time
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import zenoh
@@ -28,6 +30,13 @@ def free_port(host: str = "127.0.0.1") -> int:
 
 
 LOOPBACK_ANY = "tcp/127.0.0.1:0"
+
+
+def _admin_private(conf: zenoh.Config) -> None:
+    """No admin space for remote peers (``@/**`` queries), whatever Zenoh's default."""
+    if conf.get_json("adminspace/enabled") != "true":
+        conf.insert_json5("adminspace/enabled", "false")
+        conf.insert_json5("adminspace/permissions/read", "false")
 
 
 def make_config(
@@ -56,10 +65,12 @@ def make_config(
             listen = list(fallback_listen or [LOOPBACK_ANY])
         if conf.get_json("scouting/multicast/enabled") == "null":
             conf.insert_json5("scouting/multicast/enabled", "false")
+        _admin_private(conf)
     else:
         conf = zenoh.Config()
         conf.insert_json5("mode", json.dumps("peer"))
         conf.insert_json5("scouting/multicast/enabled", "false")
+        _admin_private(conf)
         if not listen:
             listen = [LOOPBACK_ANY]
     if listen:
@@ -117,9 +128,44 @@ def endpoints_text(args: argparse.Namespace) -> str:
     return f"listen {' '.join(listen) or 'tcp/127.0.0.1:0'}, connect {' '.join(connect) or '-'}"
 
 
-def open_session(conf: zenoh.Config) -> zenoh.Session:
-    """Open a session, turning Zenoh's error into a ValueError the CLI reports."""
+CONNECT_CHECK = 3.0  # s: a session that should connect and reached nobody says so
+
+
+def open_session(conf: zenoh.Config, say: Callable[[str], None] | None = None) -> zenoh.Session:
+    """Open a session, turning Zenoh's error into a ValueError the CLI reports.
+
+    Zenoh refuses a TLS or credential mismatch silently (the peer simply never appears);
+    with ``say``, a session with connect endpoints that has reached no peer after
+    :data:`CONNECT_CHECK` s says so, with the likely causes (checked in the background).
+    """
     try:
-        return zenoh.open(conf)
+        session = zenoh.open(conf)
     except zenoh.ZError as exc:
         raise ValueError(f"cannot open a Zenoh session: {exc}") from None
+    endpoints = json.loads(conf.get_json("connect/endpoints") or "[]")
+    if say is not None and isinstance(endpoints, list) and endpoints:
+        threading.Thread(
+            target=_check_connected, args=(session, endpoints, say), daemon=True
+        ).start()
+    return session
+
+
+def _check_connected(session: zenoh.Session, endpoints: list[str], say) -> None:
+    deadline = time.monotonic() + CONNECT_CHECK
+    while time.monotonic() < deadline:
+        try:
+            if list(session.info.peers_zid()) or list(session.info.routers_zid()):
+                return
+        except Exception:  # noqa: BLE001 - the session was closed meanwhile
+            return
+        time.sleep(0.1)
+    tls = any(e.startswith(("tls/", "quic/")) for e in endpoints)
+    hints = (
+        "is the peer listening there with the same scheme (tls/ vs tcp/)? with TLS: does "
+        "this side trust its CA (root_ca_certificate), and for mutual TLS have a "
+        "certificate of its own? with user/password: are the credentials right?"
+        if tls
+        else "is a service listening there, and does it expect TLS (tls/) or "
+        "credentials (transport/auth/usrpwd)? Zenoh refuses those silently"
+    )
+    say(f"connected to no peer after {CONNECT_CHECK:g} s at {', '.join(endpoints)}: {hints}")

@@ -201,3 +201,18 @@ def test_the_rig_says_how_many_samples_nobody_received(port):
     assert proc.returncode == 0, err
     assert "no service receives the samples" in err
     assert "500 samples unseen" in err and "500 samples published while no service" in err
+
+
+def test_remote_peers_cannot_read_the_admin_space(port):
+    from service.live.zenoh_session import free_port, make_config
+
+    p = free_port()
+    svc = zenoh.open(make_config([f"tcp/127.0.0.1:{p}"]))
+    client = zenoh.open(make_config(None, [f"tcp/127.0.0.1:{p}"]))
+    try:
+        time.sleep(0.5)
+        keys = [str(r.ok.key_expr) for r in client.get("@/**", timeout=2.0) if r.ok]
+        assert not any(k.startswith(f"@/{svc.info.zid()}") for k in keys), keys  # own only
+    finally:
+        client.close()
+        svc.close()

@@ -213,3 +213,39 @@ def test_bookkeeping_is_bounded_and_names_are_escaped():
     assert not any("\x00" in line or "\u202e" in line for line in lines)
     assert any("'a\\x00b'" in line for line in lines)
     assert len(orjson.dumps(st)) < 100_000
+
+
+def test_kill_9_of_the_whole_group_loses_about_a_second_and_view_repairs_it(tmp_path, port):
+    """No process survives to write the footer: `derivscope view` repairs the file
+    (`rerun rrd merge`) and everything older than about a second of the kill is there."""
+    import json
+    import os
+
+    from service.live.messages import status_key
+    from viewer import view
+
+    out = tmp_path / "crash.rrd"
+    endpoint = f"tcp/127.0.0.1:{port}"
+    svc_cmd = derivscope_cmd(
+        "serve", "--rrd", str(out), "--listen", endpoint, "--status-interval", "0"
+    )
+    rig_cmd = derivscope_cmd("rig", "--duration", "0", "--speed", "1", "--connect", endpoint)
+    client = zenoh.open(make_config(None, [endpoint]))
+    try:
+        with running(svc_cmd) as svc, running(rig_cmd):
+            samples, deadline = 0, time.monotonic() + 60
+            while samples < 4000 and time.monotonic() < deadline:
+                time.sleep(0.2)
+                for reply in client.get(status_key("derivscope"), timeout=1.0):
+                    if reply.ok is not None:
+                        samples = json.loads(reply.ok.payload.to_bytes())["samples_in"]
+            os.killpg(svc.pid, signal.SIGKILL)  # the service and its recording process
+            svc.wait(timeout=10)
+    finally:
+        client.close()
+    assert rrd.verify(out).returncode != 0  # no footer
+    fixed = view.readable(out, say=lambda m: None)
+    assert fixed != out and rrd.verify(fixed).returncode == 0
+    assert view.rigs_in(fixed) == ["rig0"]
+    t, _ = rrd.scalars(fixed)["/rig/rig0/position/measured"]
+    assert len(t) >= samples - 2000  # at most ~1 s flush + ~1 s write-back lost

@@ -206,8 +206,49 @@ def open_native(recording: str | Path | None, url: str | None, live_window: floa
         return _run_until_stopped(proc)
 
 
+def _rerun_quiet(*cmd: str, timeout: float = 300) -> subprocess.CompletedProcess:
+    """Run a `rerun` CLI command as its own process group (its launcher starts a child)."""
+    proc = subprocess.Popen(
+        [rerun_executable(), *cmd],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+    )
+    try:
+        out, err = proc.communicate(timeout=timeout)
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(proc.pid, signal.SIGKILL)
+    return subprocess.CompletedProcess(proc.args, proc.returncode, out, err)
+
+
+def readable(path: str | Path, say=lambda m: print(m, file=sys.stderr)) -> Path:
+    """``path`` if it verifies, else a repaired copy beside it.
+
+    A recording whose writer was killed (kill -9 of the whole service) has no footer:
+    `rerun rrd verify` refuses it, but everything it holds up to the last flush (about a
+    second before the kill) can be read and rewritten by `rerun rrd merge`; the copy is
+    ``<name>.repaired.rrd`` and is made once.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"{path}: no such recording")
+    if _rerun_quiet("rrd", "verify", str(path)).returncode == 0:
+        return path
+    fixed = path.with_name(path.stem + ".repaired.rrd")
+    if not fixed.is_file() or fixed.stat().st_mtime < path.stat().st_mtime:
+        done = _rerun_quiet("rrd", "merge", "--continue-on-error", str(path), "-o", str(fixed))
+        if done.returncode != 0 or _rerun_quiet("rrd", "verify", str(fixed)).returncode:
+            raise ValueError(f"{path}: damaged and could not be repaired ({done.stderr[-300:]})")
+    say(f"{path} did not verify (its writer was killed?): opening the repaired copy {fixed}")
+    return fixed
+
+
 def main(args) -> int:
     """Entry of `derivscope view` (arguments parsed in service.cli)."""
+    if args.target and "://" not in args.target:
+        args.target = str(readable(args.target))
     if args.save_blueprint:
         rigs = (
             rigs_in(args.target)

@@ -6,12 +6,17 @@ from __future__ import annotations
 import json
 
 import numpy as np
+import pytest
+import zenoh
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from plant import wire
 from service.config import ServiceConfig, load
+from service.live.intake import SAMPLE, Item
 from service.live.pipeline import RigPipeline
+from service.live.service import Service
+from service.live.zenoh_session import make_config
 
 FAST = settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
@@ -100,3 +105,51 @@ def test_stream_rules_match_a_reference_model(steps, group):
     assert samples == accepted == pipe.samples
     assert {k: pipe.rejected[k] for k in kinds} == kinds
     assert pipe.next_seq == next_model
+
+
+@pytest.fixture(scope="module")
+def session():
+    s = zenoh.open(make_config())  # a real session on loopback: the service publishes
+    yield s
+    s.close()
+
+
+_payloads = st.one_of(
+    st.binary(max_size=64),
+    st.tuples(st.integers(0, 3000), st.integers(1, 5), st.sampled_from([1e-3, 2e-3])),
+)
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=list(HealthCheck))
+@given(st.lists(st.tuples(st.sampled_from(["r1", "r2"]), _payloads), max_size=40))
+def test_the_service_counts_every_message_once_and_accepts_what_the_model_does(session, messages):
+    """Arbitrary mixes of garbage and valid batches for two rigs, all arriving at once:
+    nothing raises out of the service, every message is accepted or counted under exactly
+    one kind, and the accepted samples are those of the model (first, h change, seq
+    ahead by at most 1 s of samples: else duplicate or seq_jump)."""
+    svc = Service(ServiceConfig(methods=load(methods=["backward"]).methods), session, log=None)
+    svc.log = lambda m: None
+    items, model = [], {"r1": [None, None, 0], "r2": [None, None, 0]}  # h, next, samples
+    for rig, p in messages:
+        if isinstance(p, bytes):
+            payload = p
+        else:
+            seq, n, h = p
+            t = (seq + np.arange(n)) * h
+            payload = wire.encode_position(wire.PositionBatch(rig, seq, h, t, np.sin(t)))
+            m = model[rig]
+            if m[0] is not None and h == m[0] and seq < m[1]:
+                pass  # duplicate
+            elif m[0] is not None and h == m[0] and (seq - m[1]) * h > 1.0 + 1e-12:
+                pass  # seq_jump
+            else:
+                m[0], m[1], m[2] = h, seq + n, m[2] + n
+        items.append(Item(SAMPLE, wire.position_key(rig), payload, 0.0))
+    svc._handle_items(items)
+    assert svc.counts["messages_in"] == len(items)
+    accepted = sum(p.messages for p in svc.rigs.values())
+    assert accepted + sum(svc.rejected.values()) - svc.rejected["gap"] - svc.rejected[
+        "h_change"
+    ] == len(items)
+    for rig, (_, _, samples) in model.items():
+        assert (svc.rigs[rig].samples if rig in svc.rigs else 0) == samples

@@ -3,6 +3,7 @@ a flag and write to a self-pipe: no lock is taken in a handler)."""
 
 from __future__ import annotations
 
+import os
 import random
 import signal
 import subprocess
@@ -12,7 +13,7 @@ import pytest
 
 from .procs import derivscope_cmd, running
 
-RUNS = 8
+RUNS = int(os.environ.get("DERIVSCOPE_SIGTERM_RUNS", "8"))  # 50 for the full check
 
 
 def _commands(port: int, tmp_path) -> dict[str, list[str]]:

@@ -234,6 +234,8 @@ class Service:
     def _handle_items(self, items: list[Item]) -> None:
         """Decode in arrival order, group by rig, run each rig once per group. A
         liveliness change first runs what is pending for its rig (order matters)."""
+        if not items:
+            return
         now = time.monotonic()
         self.max_wait = max(self.max_wait, now - items[0].arrival)
         pending: dict[str, list[tuple[wire.PositionBatch, float]]] = {}

@@ -47,6 +47,19 @@ class StopSignal:
         return self._set
 
 
+_INSTALLED: StopSignal | None = None
+
+
+def stop_signal() -> StopSignal:
+    """The process's one :class:`StopSignal`, installed on first use (the CLI installs it
+    before a command imports anything heavy, so a signal during start-up is not lost:
+    the command sees it set and ends at once, cleanly)."""
+    global _INSTALLED
+    if _INSTALLED is None:
+        _INSTALLED = StopSignal().install()
+    return _INSTALLED
+
+
 def make_source(args: argparse.Namespace):
     """The sample source the rig options describe."""
     from plant import sources

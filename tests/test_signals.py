@@ -40,7 +40,6 @@ def _commands(port: int, tmp_path) -> dict[str, list[str]]:
 @pytest.mark.parametrize("command", ["rig", "serve", "demo"])
 def test_sigterm_at_random_moments_always_ends_the_command(command, tmp_path, port):
     rng = random.Random(f"sigterm-{command}")
-    clean = 0
     for _ in range(RUNS):
         cmd = _commands(port, tmp_path)[command]
         with running(cmd) as proc:
@@ -52,8 +51,7 @@ def test_sigterm_at_random_moments_always_ends_the_command(command, tmp_path, po
             except subprocess.TimeoutExpired:
                 pytest.fail(f"{command} hung after SIGTERM")
             took = time.monotonic() - t0
-        # before its handler is installed (still importing) the default action ends it
-        assert proc.returncode in (0, -signal.SIGTERM), proc.returncode
+        # the handler is installed before any heavy import: even a signal during start-up
+        # ends the command cleanly
+        assert proc.returncode == 0, (proc.returncode, proc.stderr)
         assert took < 10, f"{command} took {took:.1f} s to stop"
-        clean += proc.returncode == 0
-    assert clean >= RUNS // 2  # most signals arrive once the handler is installed

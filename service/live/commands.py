@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from ..options import StopSignal, make_source, service_config
+from ..options import make_source, service_config, stop_signal
 
 
 def rig(args: argparse.Namespace) -> int:
@@ -15,7 +15,7 @@ def rig(args: argparse.Namespace) -> int:
 
     source = make_source(args)
     check_pacing(args.batch, args.speed)  # before any session or signal handler
-    stop = StopSignal().install()
+    stop = stop_signal()
     say = lambda m: print(f"derivscope rig: {m}", file=sys.stderr, flush=True)  # noqa: E731
     session = zenoh_session.open_session(zenoh_session.config_from_args(args), say)
     try:
@@ -44,7 +44,7 @@ def serve(args: argparse.Namespace) -> int:
     from .service import Service
 
     cfg = service_config(args)
-    stop = StopSignal().install()
+    stop = stop_signal()
     live = args.viewer is not None or args.serve is not None
     sinks = {
         "rrd": args.rrd,
@@ -90,7 +90,7 @@ def demo(args: argparse.Namespace) -> int:
 
     cfg = service_config(args)
     source = make_source(args)
-    stop = StopSignal().install()  # SIGINT/SIGTERM: stop publishing, still sum up
+    stop = stop_signal()  # SIGINT/SIGTERM: stop publishing, still sum up
     result = demo_run.run(source, cfg, rrd=args.rrd, batch=args.batch, speed=args.speed, stop=stop)
     end = (source.total or 0) * source.h
     print(demo_run.table(result.metrics, cfg.steady_start, end))

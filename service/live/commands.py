@@ -18,6 +18,7 @@ def rig(args: argparse.Namespace) -> int:
     stop = stop_signal()
     say = lambda m: print(f"derivscope rig: {m}", file=sys.stderr, flush=True)  # noqa: E731
     session = zenoh_session.open_session(zenoh_session.config_from_args(args), say)
+    say(f"{len(source.rig_ids)} rig(s); Zenoh {zenoh_session.endpoints_text(args)}")
     try:
         wait = float("inf") if args.wait is None else args.wait
         stats = publish(source, session, batch=args.batch, speed=args.speed, stop=stop, wait=wait)

@@ -106,7 +106,7 @@ def test_overload_is_shed_counted_and_the_stream_resumes(tmp_path, port, slow_pi
     assert shed > 0 and r0["rejected"]["overload"] == shed  # counted, against its rig
     assert st["queue"]["peak_messages"] <= 16  # the bound held
     assert r0["rejected"]["gap"] >= 1  # the stream saw the shed messages as a gap
-    assert st["samples_in"] + 10 * shed == 10 * len(batches)  # nothing else was lost
+    assert st["samples_in"] + 10 * shed == 10 * len(batches), r0["rejected"]  # nothing else lost
     assert any("[rig0] overload" in line and "shed" in line for line in logs)
     # the good stream resumed: the paced tail was estimated whole, contiguous, and the
     # backward difference is finite again once its window refilled after the gap

@@ -120,6 +120,7 @@ class RigPipeline:
         self.first_seq: int | None = None  # of this run: a joiner mid-stream shows
         self.last_arrival: float | None = None  # wall s of the last accepted message
         self._rival: _Rival | None = None
+        self.shed_until = -np.inf  # wall s: the service shed messages of it, gaps expected
 
     # -- lifecycle -----------------------------------------------------------
     def _start(self, h: float) -> list[tuple[str, str]]:
@@ -230,8 +231,8 @@ class RigPipeline:
         return "next", warnings, None
 
     def _implausible(self, b: PositionBatch, arrival: float | None) -> bool:
-        if arrival is None or self.last_arrival is None:
-            return False
+        if arrival is None or self.last_arrival is None or arrival <= self.shed_until:
+            return False  # (a gap of the service's own making, overload, is plausible)
         ahead = (b.seq - self.next_seq) * b.h  # s of sample time
         return ahead > SEQ_JUMP_SLACK + SEQ_JUMP_SPEED * max(0.0, arrival - self.last_arrival)
 

@@ -217,11 +217,13 @@ class Service:
             items = self.intake.take(timeout=0.2)
             if items is None:
                 break
+            # what was shed before this take first: the gaps it leaves in these items are
+            # then known to be ours (not an implausible jump)
+            self._file_shed(self.intake.take_shed(), "queue full")
             if items:
                 self._handle_items(items)
             if self.recorder is not None and hasattr(self.recorder, "commit"):
                 self.recorder.commit()
-            self._file_shed(self.intake.take_shed(), "queue full")
             now = time.monotonic()
             if now >= next_snapshot:
                 next_snapshot = now + SNAPSHOT_INTERVAL
@@ -324,6 +326,8 @@ class Service:
             self.rejected["overload"] += n
             self.counts["messages_in"] += n
             self._by_rig(rig)["overload"] += n
+            if rig in self.rigs:  # gaps of messages arriving within a second are ours
+                self.rigs[rig].shed_until = time.monotonic() + 1.0
             self._warn(
                 rig if rig != "?" else None,
                 "overload",

@@ -417,7 +417,13 @@ class Service:
             pipe = RigPipeline(rig, self.config)
             pipe.state = "online" if self._alive.get(rig, True) else "offline"
             self.rigs[rig] = pipe
-            self.log(f"[{rig}] new rig")  # (a valid name: the decoder checked it)
+            # (a valid name: the decoder checked it)
+            gone = (
+                " (offline: its liveliness token is already gone)"
+                if pipe.state == "offline"
+                else ""
+            )
+            self.log(f"[{rig}] new rig{gone}")
         return pipe
 
     def _publisher(self, key: str) -> zenoh.Publisher:

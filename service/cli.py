@@ -210,11 +210,13 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the `derivscope` console script."""
     raw = sys.argv[1:] if argv is None else argv
-    if raw and raw[0] in ("rig", "serve", "demo"):
+    stop = None
+    if raw and raw[0] in ("rig", "serve", "demo", "view"):
         from .options import stop_signal
 
-        stop_signal()  # before any heavy import: a signal during start-up is not lost
+        stop = stop_signal()  # before any heavy import: a signal during start-up is not lost
     args = build_parser().parse_args(argv)
+    args.stop = stop
     module, _, name = args.func.partition(":")
     func = getattr(importlib.import_module(module), name)
     try:

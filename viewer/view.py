@@ -18,7 +18,6 @@ import socket
 import subprocess
 import sys
 import tempfile
-import threading
 import time
 import urllib.parse
 from collections.abc import Iterator
@@ -176,10 +175,21 @@ def serve_web(
         stop_group(proc)
 
 
+_STOP = None  # the caller's signal-safe stop flag (``is_set``/``wait``), see ``main``
+
+
 def _run_until_stopped(proc: subprocess.Popen) -> int:
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    """Until the viewer exits or SIGINT/SIGTERM: the flag the CLI installed before any
+    heavy import (a handler that only sets a flag: never ``Event.set()`` in a handler)."""
+    stop = _STOP
+    if stop is None:  # used as a library: a flag of our own
+        flag = {"set": False}
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda *_: flag.__setitem__("set", True))
+        while proc.poll() is None and not flag["set"]:
+            time.sleep(0.2)
+        stop_group(proc)
+        return 0
     try:
         while proc.poll() is None and not stop.wait(0.2):
             pass
@@ -246,7 +256,10 @@ def readable(path: str | Path, say=lambda m: print(m, file=sys.stderr)) -> Path:
 
 
 def main(args) -> int:
-    """Entry of `derivscope view` (arguments parsed in service.cli)."""
+    """Entry of `derivscope view` (arguments parsed in service.cli; ``args.stop`` is its
+    signal-safe stop flag)."""
+    global _STOP
+    _STOP = getattr(args, "stop", None)
     if args.target and "://" not in args.target:
         args.target = str(readable(args.target))
     if args.save_blueprint:

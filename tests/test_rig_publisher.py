@@ -207,7 +207,9 @@ def test_remote_peers_cannot_read_the_admin_space(port):
     from service.live.zenoh_session import free_port, make_config
 
     p = free_port()
-    svc = zenoh.open(make_config([f"tcp/127.0.0.1:{p}"]))
+    conf = make_config([f"tcp/127.0.0.1:{p}"])
+    assert conf.get_json("adminspace/permissions/read") == "false"  # set, not just defaulted
+    svc = zenoh.open(conf)
     client = zenoh.open(make_config(None, [f"tcp/127.0.0.1:{p}"]))
     try:
         time.sleep(0.5)

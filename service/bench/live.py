@@ -399,9 +399,10 @@ def main(args: argparse.Namespace) -> int:
             if row["dropped"] == 0 and row["backlog_s"] < 1.0:
                 sustained = max(sustained, rigs)
             (out / f"step_{rigs}.rrd").unlink(missing_ok=True)
+        at = [r for r in rows if r["rigs"] == sustained] or rows[:1]  # else the first step
         final = {
             "rigs_sustained": sustained,
-            "dropped": 0,
+            "dropped": at[0]["dropped"],
             "latency_p50_ms": lat["latency_p50_ms"],
             "latency_p99_ms": lat["latency_p99_ms"],
         }

@@ -333,9 +333,15 @@ class RigPipeline:
         return None if primary is None else err[:, :, :, REFERENCES.index(primary)]
 
     # -- reading the metrics --------------------------------------------------
-    def metrics(self) -> dict:
+    def rolling_moments(self) -> tuple | None:
+        """The rolling window's ``(mse, std, n)`` per channel (None before the first batch):
+        computed once per metrics tick and handed to :meth:`metrics` and
+        :meth:`rolling_table`."""
+        return self.rolling.mse_std() if self.rolling else None
+
+    def metrics(self, rolling: tuple | None = None) -> dict:
         """Rolling and steady-state MSE/STD per method, quantity and reference."""
-        rm, rs, rn = self.rolling.mse_std() if self.rolling else (None, None, None)
+        rm, rs, rn = rolling or self.rolling_moments() or (None, None, None)
         sm, ss, sn = self.steady.mse_std()
         out: dict = {name: {q: {} for q in QUANTITIES} for name in self.method_names}
         for k, (name, q, r) in enumerate(self.channel_keys):
@@ -345,12 +351,13 @@ class RigPipeline:
             out[name][q][r] = entry
         return out
 
-    def rolling_table(self, primary: str) -> np.ndarray:
+    def rolling_table(self, primary: str, rolling: tuple | None = None) -> np.ndarray:
         """Rolling ``[MSE, STD]`` against ``primary``, shape ``(methods, 2 quantities, 2)``."""
         m = len(self.methods)
-        if self.rolling is None:
+        rolling = rolling or self.rolling_moments()
+        if rolling is None:
             return np.full((m, 2, 2), np.nan)
-        mse, std, _ = self.rolling.mse_std()
+        mse, std, _ = rolling
         r = REFERENCES.index(primary)
         shape = (m, 2, 2)
         return np.stack((mse.reshape(shape)[:, :, r], std.reshape(shape)[:, :, r]), axis=-1)

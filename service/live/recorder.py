@@ -172,7 +172,6 @@ class Recorder:
         self.on_new_rig: Callable[[list[str]], None] | None = None
         self._blueprint_dirty = False
         self._blueprint_sent = -np.inf
-        self.sends = 0  # send_columns calls, for the benches
 
     # -- styles -----------------------------------------------------------
     def _styles(self, path: str, names: list[str], colors: list, widths: list[float]) -> None:
@@ -298,7 +297,6 @@ class Recorder:
             indexes=[rr.TimeColumn(ent.TIMELINE, duration=t)],
             columns=rr.Scalars.columns(scalars=values),
         )
-        self.sends += 1
 
     def _flush_rig(self, rig: str, buf: _RigBuffer) -> None:
         n, buf.n = buf.n, 0  # the arrays are converted by send_columns, then reused

@@ -321,7 +321,6 @@ class Service:
 
     def _file_shed(self, shed: Counter, why: str) -> None:
         """File messages the intake shed as ``overload`` rejections of their rigs."""
-        n_queue, _ = self.intake.max_messages, self.intake.max_bytes
         for rig, n in shed.items():
             self.rejected["overload"] += n
             self.counts["messages_in"] += n
@@ -331,7 +330,7 @@ class Service:
             self._warn(
                 rig if rig != "?" else None,
                 "overload",
-                f"{n} message(s) shed: {why} (bounds {n_queue} messages, "
+                f"{n} message(s) shed: {why} (bounds {self.intake.max_messages} messages, "
                 f"{self.intake.max_bytes} bytes); the stream resumes after a gap",
             )
 
@@ -444,6 +443,7 @@ class Service:
         if not force and t - self._last_metrics.get(rig, -np.inf) < 1.0 / self.config.metrics_rate:
             return
         self._last_metrics[rig] = t
+        rolling = pipe.rolling_moments()  # once, for the message and the recording
         msg = {
             "schema": messages.METRICS_SCHEMA,
             "rig": rig,
@@ -451,12 +451,12 @@ class Service:
             "seq": pipe.next_seq - 1,
             "window": self.config.metrics_window,
             "steady_start": self.config.steady_start,
-            "methods": pipe.metrics(),
+            "methods": pipe.metrics(rolling),
         }
         self._publisher(messages.metrics_key(rig)).put(messages.encode_json(msg))
         self.counts["metrics_out"] += 1
         if self.recorder is not None and not force and primary is not None:
-            self.recorder.add_metrics(rig, t, pipe.rolling_table(primary), primary)
+            self.recorder.add_metrics(rig, t, pipe.rolling_table(primary, rolling), primary)
         if self.on_metrics is not None:
             self.on_metrics(rig, msg)
 

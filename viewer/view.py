@@ -28,13 +28,7 @@ import rerun as rr
 import rerun.chunk as rc
 
 from . import blueprint
-
-
-def free_port(host: str = "127.0.0.1") -> int:
-    """A TCP port on ``host`` that nothing listens on right now (for the web viewer)."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind((host, 0))
-        return s.getsockname()[1]
+from .ports import free_port
 
 
 def rerun_executable() -> str:

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import socket
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -17,16 +16,10 @@ from pathlib import Path
 
 import zenoh
 
+from viewer.ports import free_port  # noqa: F401 - one free-port helper for all
+
 DEFAULT_PORT = 7447
 SERVICE_ENDPOINT = f"tcp/127.0.0.1:{DEFAULT_PORT}"
-
-
-def free_port(host: str = "127.0.0.1") -> int:
-    """A TCP port on ``host`` that nothing listens on right now (for embedded peers and
-    viewers started on loopback)."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind((host, 0))
-        return s.getsockname()[1]
 
 
 LOOPBACK_ANY = "tcp/127.0.0.1:0"

@@ -87,7 +87,20 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument(
         "--live-window", type=float, default=10.0, help="s of sample time a live viewer shows (10)"
     )
-    s.add_argument("--name", default=None, help="service name in the status key")
+    s.add_argument("--name", default=None, help="this member's name in its group (derivscope)")
+    g = s.add_argument_group("service group (rigs shared among members, one owner each)")
+    g.add_argument("--group", default=None, help="the group this service joins (derivscope)")
+    g.add_argument(
+        "--workers",
+        nargs="?",
+        type=int,
+        const=0,
+        default=None,
+        metavar="N",
+        help="start N members of the group here, behind one router (N: the number of cores)",
+    )
+    g.add_argument("--recording-id", default=None, help=argparse.SUPPRESS)  # set by --workers
+    g.add_argument("--member-of", type=int, default=None, help=argparse.SUPPRESS)
     s.add_argument("--max-rigs", type=int, default=None, help="cap on rigs served (64)")
     s.add_argument("--max-payload", type=int, default=None, help="cap on a message, bytes")
     g = s.add_argument_group("overload (the intake queue is bounded; past it messages are shed)")
@@ -114,6 +127,17 @@ def build_parser() -> argparse.ArgumentParser:
     )
     add_arguments(s, listen=[SERVICE_ENDPOINT], connect=[])
     s.set_defaults(func="service.live.commands:serve")
+
+    ro = sub.add_parser("router", help="a Zenoh router rigs and services connect to")
+    add_arguments(ro, listen=[SERVICE_ENDPOINT], connect=[])
+    ro.set_defaults(func="service.live.commands:router")
+
+    so = sub.add_parser("status", help="the members of a service group, their rigs and load")
+    so.add_argument("--group", default="derivscope", help="the group to ask (derivscope)")
+    so.add_argument("--json", action="store_true", help="the members' status objects")
+    so.add_argument("--timeout", type=float, default=2.0, help="s to wait for answers (2)")
+    add_arguments(so, listen=[], connect=[SERVICE_ENDPOINT])
+    so.set_defaults(func="service.live.commands:status")
 
     d = sub.add_parser("demo", help="rig + service on loopback, a recording and a summary")
     add_source_arguments(d)
@@ -211,12 +235,13 @@ def main(argv: list[str] | None = None) -> int:
     """Entry point of the `derivscope` console script."""
     raw = sys.argv[1:] if argv is None else argv
     stop = None
-    if raw and raw[0] in ("rig", "serve", "demo", "view"):
+    if raw and raw[0] in ("rig", "serve", "demo", "view", "router"):
         from .options import stop_signal
 
         stop = stop_signal()  # before any heavy import: a signal during start-up is not lost
     args = build_parser().parse_args(argv)
     args.stop = stop
+    args.argv = list(raw)
     module, _, name = args.func.partition(":")
     func = getattr(importlib.import_module(module), name)
     try:

@@ -4,7 +4,8 @@ Given by ``--methods``/``--param`` or a TOML file (``--config``), validated at s
 TOML layout::
 
     [service]
-    name = "derivscope"        # status key derivscope/service/<name>/status
+    name = "derivscope"        # this member's name in its group (unique in the group)
+    group = "derivscope"       # services of one group share the rigs (one owner each)
     metrics_window = 5.0       # s, rolling MSE/STD window
     steady_start = 5.0         # s, steady-state metrics from this sample time
     metrics_rate = 10.0        # Hz of sample time, derivscope/rig/<rig>/metrics
@@ -53,6 +54,7 @@ class MethodConfig:
 @dataclass(frozen=True)
 class ServiceConfig:
     name: str = "derivscope"
+    group: str = "derivscope"
     methods: tuple[MethodConfig, ...] = ()
     metrics_window: float = 5.0
     steady_start: float = 5.0
@@ -96,6 +98,8 @@ def validate(cfg: ServiceConfig) -> None:
     """Raise ValueError for the first setting that cannot work."""
     if not _NAME.match(cfg.name):
         raise ValueError(f"service name must match {_NAME.pattern}, got {cfg.name!r}")
+    if not _NAME.match(cfg.group):
+        raise ValueError(f"group name must match {_NAME.pattern}, got {cfg.group!r}")
     _positive("metrics_window", cfg.metrics_window, 1e-3, 3600)
     _positive("steady_start", cfg.steady_start, 0, 1e9)
     _positive("metrics_rate", cfg.metrics_rate, 0.01, 1000)

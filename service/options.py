@@ -112,6 +112,7 @@ def service_config(args: argparse.Namespace):
         methods=args.methods,
         params=args.param,
         name=getattr(args, "name", None),
+        group=getattr(args, "group", None),
         max_rigs=getattr(args, "max_rigs", None),
         max_payload=getattr(args, "max_payload", None),
         queue_messages=getattr(args, "queue_messages", None),

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 
 from ..options import make_source, service_config, stop_signal
@@ -40,11 +41,15 @@ def rig(args: argparse.Namespace) -> int:
 
 def serve(args: argparse.Namespace) -> int:
     from ..config import log_interval
-    from . import zenoh_session
+    from . import messages, zenoh_session
     from .recorder import RecorderProcess
     from .service import Service
 
-    cfg = service_config(args)
+    cfg = service_config(args)  # (checked here, before any member starts)
+    if args.workers is not None:
+        from . import workers
+
+        return workers.run(args)
     stop = stop_signal()
     live = args.viewer is not None or args.serve is not None
     sinks = {
@@ -53,6 +58,7 @@ def serve(args: argparse.Namespace) -> int:
         "serve": args.serve is not None,
         "serve_port": args.serve or 9876,
         "bind": args.bind,
+        "recording_id": args.recording_id,
     }
     # the recording runs in its own process: Rerun never holds the worker's GIL; live
     # viewers scroll over the last --live-window s, a file alone opens on its range
@@ -68,17 +74,28 @@ def serve(args: argparse.Namespace) -> int:
     interval = args.status_interval
     if interval is None:
         interval = 5.0 if sys.stderr.isatty() else 30.0
-    service = Service(cfg, session, recorder, status_interval=interval).start()
+    service = Service(cfg, session, recorder, status_interval=interval)
+    try:
+        service.start()
+    except ValueError:
+        recorder.close()
+        session.close()
+        raise
     rate = f"{cfg.record_rate:g} Hz" if cfg.record_rate else "every sample"
     print(
-        f"derivscope serve: {', '.join(service.method_names)}; Zenoh "
+        f"derivscope serve: {', '.join(service.method_names)}; member {cfg.name} of group "
+        f"{cfg.group} ({len(service.membership.members)} member(s) now); Zenoh "
         f"{zenoh_session.endpoints_text(args)}; status on "
-        f"derivscope/service/{cfg.name}/status; queue {cfg.queue_messages} messages / "
+        f"{messages.status_key(cfg.name, cfg.group)}; queue {cfg.queue_messages} messages / "
         f"{cfg.queue_bytes} bytes; recording {rate}. Ctrl-C to stop.",
         file=sys.stderr,
     )
     try:
-        stop.wait()
+        if args.member_of:  # a member of `serve --workers`: stop if the supervisor died
+            while not stop.wait(1.0) and os.getppid() == args.member_of:
+                pass
+        else:
+            stop.wait()
     finally:
         service.stop(drain_timeout=args.drain_timeout)
         session.close()
@@ -108,3 +125,15 @@ def demo(args: argparse.Namespace) -> int:
         print("(stopped by a signal before the end of the source)")
         return 0
     return 0 if result.complete else 1
+
+
+def router(args: argparse.Namespace) -> int:
+    from . import router as router_run
+
+    return router_run.run(args)
+
+
+def status(args: argparse.Namespace) -> int:
+    from . import group_status
+
+    return group_status.run(args)

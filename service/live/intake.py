@@ -16,12 +16,13 @@ from dataclasses import dataclass
 from plant.wire import RIG_ID, rig_from_key
 
 SAMPLE = "sample"
-ALIVE = "alive"
+ALIVE = "alive"  # a rig's liveliness token came or went
+MEMBERS = "members"  # the service group's member set changed
 
 
 @dataclass(slots=True)
 class Item:
-    kind: str  # SAMPLE or ALIVE
+    kind: str  # SAMPLE, ALIVE or MEMBERS
     key: str
     payload: bytes = b""
     arrival: float = 0.0  # time.monotonic() when the callback ran
@@ -49,7 +50,7 @@ class Intake:
         """Queue ``item``; False (and counted) when it had to be shed or we are closed."""
         n = len(item.payload)
         with self._cond:
-            if self._closed and item.kind == ALIVE:
+            if self._closed and item.kind != SAMPLE:
                 return False
             # liveliness changes are tiny and must not be lost: they may use a second bound
             limit = self.max_messages if item.kind == SAMPLE else 2 * self.max_messages

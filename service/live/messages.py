@@ -9,6 +9,8 @@ import orjson
 
 from plant.wire import DECODE_KINDS, PREFIX, json_default
 
+from .group import DEFAULT_GROUP, member_key
+
 ESTIMATE_SCHEMA = "derivscope.estimate/1"
 METRICS_SCHEMA = "derivscope.metrics/1"
 STATUS_SCHEMA = "derivscope.status/2"
@@ -37,8 +39,14 @@ def metrics_key(rig: str) -> str:
     return f"{PREFIX}/rig/{rig}/metrics"
 
 
-def status_key(name: str) -> str:
-    return f"{PREFIX}/service/{name}/status"
+def status_key(name: str, group: str = DEFAULT_GROUP) -> str:
+    """The status queryable of member ``name`` of ``group``."""
+    return f"{member_key(group, name)}/status"
+
+
+def group_status_keys(group: str) -> str:
+    """Every member's status in ``group`` (one query)."""
+    return f"{PREFIX}/service/{group}/**"
 
 
 def encode_json(obj: dict) -> bytes:
@@ -47,15 +55,24 @@ def encode_json(obj: dict) -> bytes:
 
 
 def encode_estimate(
-    rig: str, method: str, seq: int, t: np.ndarray, p: np.ndarray, v: np.ndarray, a: np.ndarray
+    rig: str,
+    method: str,
+    seq: int,
+    t: np.ndarray,
+    p: np.ndarray,
+    v: np.ndarray,
+    a: np.ndarray,
+    service: str = "",
 ) -> bytes:
     """A ``derivscope.estimate/1`` message for samples ``seq ..``: position (m), velocity
-    (m/s), acceleration (m/s^2); samples a method cannot estimate yet are null."""
+    (m/s), acceleration (m/s^2); samples a method cannot estimate yet are null.
+    ``service`` names the group member that computed it."""
     return orjson.dumps(
         {
             "schema": ESTIMATE_SCHEMA,
             "rig": rig,
             "method": method,
+            "service": service,
             "seq": int(seq),
             "t": t,
             "position": p,

@@ -28,7 +28,8 @@ from plant import wire
 
 from ..config import ServiceConfig
 from . import messages
-from .intake import ALIVE, SAMPLE, Intake, Item
+from .group import Membership, member_from_key, member_key, members_keys, owner
+from .intake import ALIVE, MEMBERS, SAMPLE, Intake, Item
 from .pipeline import RigPipeline
 
 WARN_CAP = 20  # warnings printed per (rig, kind) before they are only counted ...
@@ -122,12 +123,29 @@ class Service:
         self._snapshot: dict | None = None
         self._drain_deadline = float("inf")
         self.method_names = [m.name for m in config.methods]
+        # the group: who owns which rig (read by callbacks), what the worker last acted on
+        self.membership = Membership(config.group, config.name)
+        self._members_acted: frozenset[str] = self.membership.members
+        self._not_owned = 0  # messages of rigs another member owns (dropped by key)
+        self._others: dict[str, float] = {}  # rig another member owns -> last seen (bounded)
+        self._taken_from: dict[str, str] = {}  # rig -> member it was taken over from
+        self.handovers: Counter = Counter()  # "in" / "out"
+        self._handovers_by_rig: Counter = Counter()
+        self._rate_mark = (time.monotonic(), 0)
+        self._samples_per_s = 0.0
 
     # -- Zenoh side (callbacks: hand on only) ----------------------------------
     def _on_sample(self, sample: zenoh.Sample) -> None:
         try:
+            key = str(sample.key_expr)
+            rig = key.split("/", 3)[2]  # derivscope/rig/<rig>/position: the subscription
+            if not self.membership.owns(rig):  # another member's: dropped by key alone
+                self._not_owned += 1
+                if rig in self._others or len(self._others) < 4 * self.config.max_rigs:
+                    self._others[rig] = time.monotonic()
+                return
             payload = sample.payload.to_bytes()
-            self.intake.put(Item(SAMPLE, str(sample.key_expr), payload, time.monotonic()))
+            self.intake.put(Item(SAMPLE, key, payload, time.monotonic()))
         except Exception:  # noqa: BLE001 - a callback must never raise into Zenoh
             with self._lock:
                 self._callback_errors += 1
@@ -140,10 +158,24 @@ class Service:
             with self._lock:
                 self._callback_errors += 1
 
+    def _on_member(self, sample: zenoh.Sample) -> None:
+        """A member's token came or went: ownership changes now (for the callbacks);
+        the worker then hands over or takes over the rigs that moved, in order."""
+        try:
+            name = member_from_key(self.config.group, sample.key_expr)
+            if name is None or name == self.config.name:
+                return
+            old, new = self.membership.change(name, sample.kind == zenoh.SampleKind.PUT)
+            if old != new:
+                self.intake.put(Item(MEMBERS, str(sample.key_expr), b"", time.monotonic()))
+        except Exception:  # noqa: BLE001
+            with self._lock:
+                self._callback_errors += 1
+
     def _on_query(self, query: zenoh.Query) -> None:
         try:
             query.reply(
-                query.key_expr,
+                messages.status_key(self.config.name, self.config.group),
                 messages.encode_json(self.status()),
                 encoding=zenoh.Encoding.APPLICATION_JSON,
             )
@@ -160,14 +192,41 @@ class Service:
             sys.setswitchinterval(SWITCH_INTERVAL)  # Zenoh's threads get the GIL fast
         self._take_snapshot()
         s = self.session
+        self._join_group()
         self._worker = threading.Thread(target=self._run, name="derivscope-worker", daemon=True)
         self._worker.start()
-        self._entities = [
+        self._entities += [
             s.declare_subscriber(wire.POSITION_KEYS, self._on_sample),
             s.liveliness().declare_subscriber(wire.ALIVE_KEYS, self._on_alive, history=True),
-            s.declare_queryable(messages.status_key(self.config.name), self._on_query),
+            s.declare_queryable(
+                messages.status_key(self.config.name, self.config.group), self._on_query
+            ),
         ]
         return self
+
+    def _join_group(self, timeout: float = 1.0) -> None:
+        """Learn the group's members, refuse a name already taken, declare our token and
+        watch the others' (before any sample is taken: ownership is known from the
+        first one)."""
+        group, name = self.config.group, self.config.name
+        live = self.session.liveliness()
+        present = set()
+        for reply in live.get(members_keys(group), timeout=timeout):
+            if reply.ok is not None:
+                member = member_from_key(group, reply.ok.key_expr)
+                if member is not None:
+                    present.add(member)
+        if name in present:
+            raise ValueError(
+                f"a member named {name!r} is already in group {group!r}: give this one "
+                "another --name"
+            )
+        self.membership.set_members(present)
+        self._members_acted = self.membership.members
+        self._entities = [
+            live.declare_token(member_key(group, name)),
+            live.declare_subscriber(members_keys(group), self._on_member, history=True),
+        ]
 
     def _warm_up(self) -> None:
         """Run every estimator once on dummy data, so compiled code is loaded before the
@@ -244,6 +303,12 @@ class Service:
         for i, item in enumerate(items):
             if i % YIELD_EVERY == YIELD_EVERY - 1:
                 time.sleep(0)  # (only a take of more than YIELD_EVERY messages gets here)
+            if item.kind == MEMBERS:
+                for rig, entries in pending.items():  # what arrived before, first
+                    self._run_rig(rig, entries)
+                pending.clear()
+                self._reconcile_members()
+                continue
             if item.kind == ALIVE:
                 rig = wire.rig_from_key(item.key)
                 if rig in pending:
@@ -311,9 +376,10 @@ class Service:
                 self.recorder.add(res)
 
     def _publish(self, b: wire.PositionBatch, estimates: dict) -> None:
+        me = self.config.name
         for name, est in estimates.items():
             payload = messages.encode_estimate(
-                b.rig, name, b.seq, b.t, est.position, est.velocity, est.acceleration
+                b.rig, name, b.seq, b.t, est.position, est.velocity, est.acceleration, me
             )
             self._publisher(messages.estimate_key(b.rig, name)).put(payload)
         self.counts["samples_in"] += len(b)
@@ -387,6 +453,48 @@ class Service:
         if self.recorder is not None:
             self.recorder.warn(rig, pipe.last_t, f"rig {pipe.state} (liveliness)")
 
+    def _reconcile_members(self) -> None:
+        """The member set changed: hand the rigs we no longer own to their new owner
+        (final metrics, counted, logged) and note the ones we take over (their stream
+        starts afresh when their next sample comes; counted now)."""
+        old, new = self._members_acted, self.membership.members
+        if old == new:
+            return
+        self._members_acted = new
+        me = self.config.name
+        came, went = sorted(new - old), sorted(old - new)
+        why = "; ".join(
+            [f"{', '.join(came)} joined"] * bool(came) + [f"{', '.join(went)} left"] * bool(went)
+        )
+        self.log(f"group {self.config.group}: {why}; {len(new)} member(s)")
+        for rig in list(self.rigs):
+            to = owner(new, rig)
+            if to != me:
+                pipe = self.rigs.pop(rig)
+                self._publish_metrics(rig, pipe, force=True)
+                for d in (self._last_metrics, self._last_seen, self._taken_from):
+                    d.pop(rig, None)
+                self._silent.discard(rig)
+                self.handovers["out"] += 1
+                self._handovers_by_rig[rig] += 1
+                self.log(f"[{rig}] handed over to {to} ({why})")
+                if self.recorder is not None:
+                    self.recorder.warn(rig, pipe.last_t, f"handed over to {to} ({why})")
+                self._others[rig] = time.monotonic()
+        now = time.monotonic()
+        live = {r for r, a in self._alive.items() if a}
+        live |= {r for r, t in self._others.items() if now - t < self.config.stale_after}
+        for rig in sorted(live):
+            if rig in self.rigs or owner(new, rig) != me or not wire.RIG_ID.match(rig):
+                continue
+            before = owner(old, rig)
+            if before != me:
+                self._taken_from[rig] = before
+                self._others.pop(rig, None)
+                self.handovers["in"] += 1
+                self._handovers_by_rig[rig] += 1
+                self.log(f"[{rig}] taken over from {before} ({why})")
+
     def _silence(self, rig: str, now: float) -> float:
         return now - self._last_seen.get(rig, now)
 
@@ -416,6 +524,13 @@ class Service:
             pipe = RigPipeline(rig, self.config)
             pipe.state = "online" if self._alive.get(rig, True) else "offline"
             self.rigs[rig] = pipe
+            before = self._taken_from.get(rig)
+            if before is not None:
+                self.log(f"[{rig}] taken over from {before}: its stream starts afresh")
+                if self.recorder is not None:
+                    text = f"taken over from {before}: the stream starts afresh"
+                    self.recorder.warn(rig, None, text)
+                return pipe
             # (a valid name: the decoder checked it)
             gone = (
                 " (offline: its liveliness token is already gone)"
@@ -474,6 +589,8 @@ class Service:
                 "t": None if not np.isfinite(p.last_t) else p.last_t,
                 "rejected": dict(self.rejected_by_rig.get(name, Counter()) + p.rejected),
                 "unavailable_methods": dict(p.unavailable),
+                "handovers": self._handovers_by_rig.get(name, 0),
+                "taken_over_from": self._taken_from.get(name),
             }
             for name, p in self.rigs.items()
         }
@@ -485,9 +602,19 @@ class Service:
         recording = None
         if self.recorder is not None:
             recording = {"dropped": getattr(self.recorder, "dropped", 0)}
+        now = time.monotonic()
+        mark_t, mark_n = self._rate_mark
+        if now - mark_t >= 1.0:
+            self._samples_per_s = (self.counts["samples_in"] - mark_n) / (now - mark_t)
+            self._rate_mark = (now, self.counts["samples_in"])
         snap = {
             "schema": messages.STATUS_SCHEMA,
             "name": self.config.name,
+            "group": self.config.group,
+            "members": sorted(self.membership.members),
+            "handovers": {"in": self.handovers["in"], "out": self.handovers["out"]},
+            "not_owned_messages": self._not_owned,
+            "samples_per_s": self._samples_per_s,
             "methods": self.method_names,
             "rigs": rigs,
             "samples_in": self.counts["samples_in"],

@@ -1,0 +1,98 @@
+"""`derivscope status`: every member of a service group, from one Zenoh query of
+``derivscope/service/<group>/**``, as a table or as the members' status objects."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+
+import zenoh
+
+from . import messages, zenoh_session
+
+SETTLE = 0.3  # s after connecting: the members' queryables are known here by then
+
+
+def query(session: zenoh.Session, group: str, timeout: float = 2.0) -> list[dict]:
+    """The status object of every member that answered within ``timeout`` s, by name."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:  # connected first (else the query goes nowhere)
+        if list(session.info.routers_zid()) or list(session.info.peers_zid()):
+            break
+        time.sleep(0.02)
+    time.sleep(min(SETTLE, max(0.0, deadline - time.monotonic())))
+    found: dict[str, dict] = {}
+    replies = session.get(
+        messages.group_status_keys(group),
+        target=zenoh.QueryTarget.ALL,
+        consolidation=zenoh.ConsolidationMode.NONE,
+        timeout=timeout,
+    )
+    for reply in replies:
+        if reply.ok is None:
+            continue
+        try:
+            st = json.loads(reply.ok.payload.to_bytes())
+        except ValueError as exc:
+            print(
+                f"derivscope status: unreadable reply from {reply.ok.key_expr}: {exc}",
+                file=sys.stderr,
+            )
+            continue
+        if isinstance(st, dict) and st.get("schema") == messages.STATUS_SCHEMA:
+            found[str(st.get("name"))] = st
+    return [found[k] for k in sorted(found)]
+
+
+def _ms(v) -> str:
+    return "-" if v is None else f"{v:.1f}"
+
+
+def table(group: str, members: list[dict]) -> str:
+    """One line per member, then the group's totals."""
+    head = (
+        f"{'member':24} {'rigs':>5} {'online':>6} {'samples/s':>10} {'rejected':>8} "
+        f"{'p50 ms':>7} {'p99 ms':>7} {'handovers in/out':>16} {'queue':>6}"
+    )
+    lines = [f"group {group}: {len(members)} member(s)", head]
+    total_rigs = total_rate = total_bad = 0
+    for st in members:
+        rigs = {k: r for k, r in st.get("rigs", {}).items() if r.get("state") != "rejected"}
+        online = sum(1 for r in rigs.values() if r.get("state") == "online")
+        lat = st.get("latency_ms") or {}
+        ho = st.get("handovers") or {}
+        bad = sum((st.get("rejected") or {}).values())
+        rate = float(st.get("samples_per_s") or 0.0)
+        total_rigs += len(rigs)
+        total_rate += rate
+        total_bad += bad
+        queued = (st.get("queue") or {}).get("messages", 0)
+        lines.append(
+            f"{str(st.get('name')):24} {len(rigs):>5} {online:>6} {rate:>10.0f} {bad:>8} "
+            f"{_ms(lat.get('p50')):>7} {_ms(lat.get('p99')):>7} "
+            f"{ho.get('in', 0):>8}/{ho.get('out', 0):<7} {queued:>6}"
+        )
+    lines.append(f"{'total':24} {total_rigs:>5} {'':>6} {total_rate:>10.0f} {total_bad:>8}")
+    return "\n".join(lines)
+
+
+def run(args: argparse.Namespace) -> int:
+    session = zenoh_session.open_session(zenoh_session.config_from_args(args))
+    try:
+        members = query(session, args.group, args.timeout)
+    finally:
+        session.close()
+    if args.json:
+        print(json.dumps({"group": args.group, "members": members}))
+    else:
+        print(table(args.group, members))
+    if not members:
+        print(
+            f"derivscope status: no member of group {args.group!r} answered within "
+            f"{args.timeout:g} s (is a service running, and is this connected to it?)",
+            file=sys.stderr,
+        )
+        return 1
+    return 0

@@ -45,6 +45,13 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument(
         "--overload-seconds", type=float, default=60.0, help="service: overload run, s (60)"
     )
+    b.add_argument(
+        "--workers",
+        type=int,
+        default=None,
+        metavar="N",
+        help="service: serve --workers N (a router and N members), plus a kill -9 handover run",
+    )
     b.add_argument("--out", default=None, help="service: folder for the recordings (a temp dir)")
     b.add_argument("--plot", default=None, metavar="PNG", help="service: latency and CPU figure")
     b.set_defaults(func="service.bench.commands:bench")
@@ -148,7 +155,12 @@ def build_parser() -> argparse.ArgumentParser:
     d.set_defaults(func="service.live.commands:demo")
 
     v = sub.add_parser("view", help="open a recording or a live stream with the dashboard")
-    v.add_argument("target", nargs="?", default=None, help="FILE.rrd or a rerun+http URL")
+    v.add_argument(
+        "target",
+        nargs="*",
+        default=None,
+        help="FILE.rrd ... (a group's run.rrd: its member files) or a rerun+http URL",
+    )
     v.add_argument(
         "--connect",
         default=None,

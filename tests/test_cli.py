@@ -56,6 +56,8 @@ def test_source_options_reach_the_source():
         (["rig", "--source", "replay"], "needs --file"),
         (["rig", "--batch", "0", "--wait", "0", "--duration", "0.01"], "--batch must"),
         (["serve", "--config", "/nonexistent.toml"], "no such file"),
+        (["serve", "--group", "bad/group"], "group name must match"),
+        (["serve", "--workers", "2", "--serve"], "--serve hosts one gRPC server"),
         (["study", "--noise", "-1", "--out", "/tmp/derivscope-never"], "noise_std must be >= 0"),
     ],
 )
@@ -72,9 +74,10 @@ def test_every_command_is_wired():
     import argparse
 
     sub = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
-    assert set(sub.choices) == {"bench", "rig", "serve", "demo", "view", "study", "tune", "analyze"}
+    names = "bench rig serve router status demo view study tune analyze".split()
+    assert set(sub.choices) == set(names)
     out = subprocess.run(derivscope_cmd("--help"), capture_output=True, text=True, timeout=60)
-    assert out.returncode == 0 and "{bench,rig,serve,demo,view,study,tune,analyze}" in out.stdout
+    assert out.returncode == 0 and "{" + ",".join(names) + "}" in out.stdout
 
 
 def test_study_sensor_noise_changes_the_samples():

@@ -27,7 +27,7 @@ from pathlib import Path
 import rerun as rr
 import rerun.chunk as rc
 
-from . import blueprint
+from . import blueprint, recording_files
 from .ports import free_port
 
 
@@ -40,6 +40,14 @@ def rerun_executable() -> str:
     if not found:
         raise ValueError("the rerun viewer is not installed (pip install rerun-sdk)")
     return found
+
+
+def rigs_in_all(paths: list[Path]) -> list[str]:
+    """The rig ids of several recordings (a service group's member files), in order."""
+    rigs: list[str] = []
+    for p in paths:
+        rigs += [r for r in rigs_in(p) if r not in rigs]
+    return rigs
 
 
 def rigs_in(path: str | Path) -> list[str]:
@@ -110,7 +118,7 @@ def web_url(host: str, web_port: int, source_url: str, renderer: str = "webgl") 
 
 @contextlib.contextmanager
 def serve_web(
-    recording: str | Path | None = None,
+    recording: str | Path | list[Path] | None = None,
     url: str | None = None,
     bind: str = "127.0.0.1",
     grpc_port: int | None = None,
@@ -118,7 +126,8 @@ def serve_web(
     live_window: float | None = None,
     timeout: float = 60.0,
 ) -> Iterator[WebViewer]:
-    """Host the web viewer; with ``recording``, push it (and the dashboard) into it."""
+    """Host the web viewer; with ``recording`` (one file, or a group's member files: one
+    recording id), push it and the dashboard into it."""
     host = "127.0.0.1" if bind in ("0.0.0.0", "::") else bind
     web_port = web_port or free_port(host)
     if url is None:
@@ -156,12 +165,14 @@ def serve_web(
         _wait_port(host, web_port, timeout, proc)
         if recording is not None:
             _wait_port(host, grpc_port, timeout, proc)
-            rigs = rigs_in(recording)
-            stores = rc.RrdReader(str(recording)).recordings()
+            files = recording if isinstance(recording, list) else [Path(recording)]
+            rigs = rigs_in_all(files)
+            stores = rc.RrdReader(str(files[0])).recordings()
             rid = stores[0].recording_id if stores else None  # join the file's own recording
             rec = rr.RecordingStream("derivscope", recording_id=rid, send_properties=False)
             rec.connect_grpc(source, default_blueprint=blueprint.build(rigs, live_window))
-            rec.log_file_from_path(recording)
+            for f in files:
+                rec.log_file_from_path(f)
             rec.flush(timeout_sec=timeout)
             rec.disconnect()
         yield WebViewer(proc, web_url(host, web_port, source), source)
@@ -192,18 +203,19 @@ def _run_until_stopped(proc: subprocess.Popen) -> int:
     return 0
 
 
-def open_native(recording: str | Path | None, url: str | None, live_window: float | None) -> int:
-    """The native viewer on a recording (with the dashboard) or a serving service."""
+def open_native(recording: list[Path] | None, url: str | None, live_window: float | None) -> int:
+    """The native viewer on recordings (with the dashboard) or a serving service."""
     if not has_display():
         raise ValueError(
             "no display available for the native viewer; use `derivscope view --web "
-            f"{recording or url or ''}` and open the printed address in a browser"
+            f"{' '.join(map(str, recording or [])) or url or ''}` and open the printed "
+            "address in a browser"
         )
     args = [rerun_executable()]
     with tempfile.TemporaryDirectory() as tmp:
         if recording is not None:
-            rbl = blueprint.save(Path(tmp) / "derivscope.rbl", rigs_in(recording), live_window)
-            args += [str(recording), str(rbl)]
+            rbl = blueprint.save(Path(tmp) / "derivscope.rbl", rigs_in_all(recording), live_window)
+            args += [*map(str, recording), str(rbl)]
         else:
             args += ["--connect", url]
         proc = subprocess.Popen(args, start_new_session=True)
@@ -254,22 +266,25 @@ def main(args) -> int:
     signal-safe stop flag)."""
     global _STOP
     _STOP = getattr(args, "stop", None)
-    if args.target and "://" not in args.target:
-        args.target = str(readable(args.target))
+    targets = list(args.target or [])
+    urls = [t for t in targets if "://" in t]
+    if urls and (len(targets) > 1 or args.connect):
+        raise ValueError("give either recordings (FILE.rrd ...) or one URL")
+    files = None
+    if targets and not urls:  # a group recording run.rrd opens its member files
+        files = [readable(f) for f in recording_files.resolve(targets)]
+        if len(files) > 1:
+            print(f"opening {len(files)} files as one recording: {' '.join(map(str, files))}")
     if args.save_blueprint:
-        rigs = (
-            rigs_in(args.target)
-            if args.target and Path(args.target).is_file()
-            else (args.rigs or ["rig0"])
-        )
+        rigs = rigs_in_all(files) if files else (args.rigs or ["rig0"])
         path = blueprint.save(args.save_blueprint, rigs, args.live_window)
         print(f"blueprint for {', '.join(rigs)} written to {path}")
         return 0
-    target = args.target or args.connect
-    is_url = bool(target) and "://" in target
+    target = urls[0] if urls else args.connect
+    is_url = bool(target)
     if args.web:
         with serve_web(
-            recording=None if is_url or not target else target,
+            recording=files,
             url=target if is_url else None,
             bind=args.bind,
             web_port=args.web_port,
@@ -279,8 +294,8 @@ def main(args) -> int:
             if args.bind not in ("127.0.0.1", "localhost", "::1"):
                 print(f"note: bound to {args.bind}: reachable from the network", flush=True)
             return _run_until_stopped(web.proc)
-    if not target:
+    if not target and not files:
         raise ValueError("give a recording (FILE.rrd), --connect URL, or --web")
     if is_url:
         return open_native(None, target, args.live_window or blueprint.LIVE_WINDOW)
-    return open_native(target, None, args.live_window)
+    return open_native(files, None, args.live_window)

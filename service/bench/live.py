@@ -33,7 +33,9 @@ from pathlib import Path
 
 import numpy as np
 
-from ..live import messages, zenoh_session
+from viewer.recording_files import member_files
+
+from ..live import group, group_status, messages, zenoh_session
 
 STEPS = (1, 5, 10, 20, 30, 50, 100)
 BATCH = 10
@@ -110,14 +112,19 @@ def _rss_mb(pgid: int) -> float:
 
 
 class _Status:
-    """The bench's own Zenoh session, querying the service's status."""
+    """The bench's own Zenoh session, querying the service's status (one member's, or
+    with ``group`` every member's, merged by :func:`merge`)."""
 
-    def __init__(self, port: int, name: str) -> None:
+    def __init__(self, port: int, name: str, group: str | None = None, workers: int = 1) -> None:
         conf = zenoh_session.make_config(None, [f"tcp/127.0.0.1:{port}"])
         self.session = zenoh_session.open_session(conf)
         self.key = messages.status_key(name)
+        self.group, self.workers = group, workers
 
     def get(self, timeout: float = 5.0) -> dict | None:
+        if self.group is not None:
+            members = group_status.query(self.session, self.group, min(timeout, 2.0))
+            return merge(members) if len(members) >= self.workers else None
         for reply in self.session.get(self.key, timeout=timeout):
             if reply.ok is not None:
                 return json.loads(reply.ok.payload.to_bytes())
@@ -136,8 +143,34 @@ class _Status:
         self.session.close()
 
 
+def merge(members: list[dict]) -> dict:
+    """One status for a group: counts summed, the queue's peak as the worst member's
+    backlog in seconds (``backlog_s``), latency percentiles the worst member's."""
+    out = {
+        "members": len(members),
+        "methods": members[0]["methods"] if members else [],
+        "samples_in": sum(m.get("samples_in", 0) for m in members),
+        "rejected": {},
+        "rigs": {},
+        "queue": {"messages": sum(m["queue"]["messages"] for m in members)},
+    }
+    backlog, p50, p99 = 0.0, [], []
+    for m in members:
+        for k, v in m.get("rejected", {}).items():
+            out["rejected"][k] = out["rejected"].get(k, 0) + v
+        out["rigs"].update(m.get("rigs", {}))
+        served = max(1, len(m.get("rigs", {})))
+        backlog = max(backlog, m["queue"]["peak_messages"] / (served / (BATCH * H)))
+        if m.get("latency_ms"):
+            p50.append(m["latency_ms"]["p50"])
+            p99.append(m["latency_ms"]["p99"])
+    out["backlog_s"] = backlog
+    out["latency_ms"] = {"p50": max(p50), "p99": max(p99)} if p50 else None
+    return out
+
+
 def _serve_cmd(
-    port: int, rrd: Path, name: str, extra: tuple[str, ...] = (), rigs: int = 1
+    port: int, rrd: Path, name: str, extra: tuple[str, ...] = (), rigs: int = 1, workers: int = 0
 ) -> list[str]:
     return _cmd(
         "serve",
@@ -152,6 +185,7 @@ def _serve_cmd(
         "--max-rigs",
         str(max(64, rigs)),
         *extra,
+        *(["--workers", str(workers)] if workers else []),
     )
 
 
@@ -207,13 +241,14 @@ def _verify(rrd: Path) -> bool:
             return proc.returncode == 0
 
 
-def run_step(rigs: int, seconds: float, out: Path, batch: int = BATCH) -> dict:
-    """One step: ``rigs`` rigs at 1 kHz for ``seconds``; the JSON row."""
+def run_step(rigs: int, seconds: float, out: Path, batch: int = BATCH, workers: int = 0) -> dict:
+    """One step: ``rigs`` rigs at 1 kHz for ``seconds``; the JSON row. With ``workers``,
+    `serve --workers` (a router and that many members; CPU and RSS are the group's)."""
     port = zenoh_session.free_port()
     name = f"bench{rigs}"
     rrd = out / f"step_{rigs}.rrd"
-    with running(_serve_cmd(port, rrd, name, rigs=rigs)) as svc:
-        status = _Status(port, name)
+    with running(_serve_cmd(port, rrd, name, rigs=rigs, workers=workers)) as svc:
+        status = _Status(port, name, "derivscope" if workers else None, max(1, workers))
         try:
             status.wait_up()
             rss, cpu0, t0 = [], None, None
@@ -237,17 +272,27 @@ def run_step(rigs: int, seconds: float, out: Path, batch: int = BATCH) -> dict:
     estimated = int(final.get("samples_in", 0))
     lat = final.get("latency_ms") or {"p50": float("nan"), "p99": float("nan")}
     rate = rigs / (batch * H)  # messages per second
-    return {
+    if workers:
+        files = member_files(rrd)
+        size = sum(f.stat().st_size for f in files)
+        backlog = final["backlog_s"]
+        for f in files:
+            f.unlink(missing_ok=True)
+    else:
+        size = rrd.stat().st_size
+        backlog = final["queue"]["peak_messages"] / rate
+    row = {"workers": workers} if workers else {}
+    return row | {
         "rigs": rigs,
         "samples_sent": sent,
         "samples_estimated": estimated,
         "dropped": max(0, sent - estimated),
-        "backlog_s": round(final["queue"]["peak_messages"] / rate, 4),
+        "backlog_s": round(backlog, 4),
         "latency_p50_ms": round(lat["p50"], 3),
         "latency_p99_ms": round(lat["p99"], 3),
         "service_cpu": round(cpu, 3),
         "rss_mb": round(max(rss) if rss else float("nan"), 1),
-        "rrd_kb_per_rig_s": round(rrd.stat().st_size / 1024 / (rigs * seconds), 1),
+        "rrd_kb_per_rig_s": round(size / 1024 / (rigs * seconds), 1),
     }
 
 
@@ -302,6 +347,92 @@ def run_latency(seconds: float, out: Path) -> dict:
         "service_p50_ms": inside.get("p50"),  # arrival -> published, inside the service
         "service_p99_ms": inside.get("p99"),
         "latency_missing": missing,
+    }
+
+
+HANDOVER_RIGS = 20
+
+
+def run_handover(rigs: int, out: Path, before: float = 6.0, after: float = 6.0) -> dict:
+    """Two members of a group behind a router, ``rigs`` rigs; kill -9 one member after
+    ``before`` s. Per rig it owned: time from the kill to the survivor's first estimate,
+    and the samples between the last estimate of the dead member and the survivor's
+    first (lost). Then: rigs estimated by more than one member after the handover."""
+    port = zenoh_session.free_port()
+    grp, a, b = "benchho", "member-a", "member-b"
+    router_cmd = _cmd("router", "--listen", f"tcp/127.0.0.1:{port}")
+    connect = ["--connect", f"tcp/127.0.0.1:{port}", "--listen", "tcp/127.0.0.1:0"]
+
+    def member(name: str) -> list[str]:
+        return _cmd(
+            "serve",
+            "--group",
+            grp,
+            "--name",
+            name,
+            "--status-interval",
+            "0",
+            "--rrd",
+            str(out / f"handover_{name}.rrd"),
+            *connect,
+        )
+
+    seen: dict[str, list[tuple[float, str, int, int]]] = {}
+    with contextlib.ExitStack() as stack:
+        stack.enter_context(running(router_cmd))
+        procs = {n: stack.enter_context(running(member(n))) for n in (a, b)}
+        conf = zenoh_session.make_config(None, [f"tcp/127.0.0.1:{port}"])
+        session = stack.enter_context(contextlib.closing(zenoh_session.open_session(conf)))
+        group_status.wait_connected(session, 10.0)
+        deadline = time.monotonic() + 60
+        while len(group_status.query(session, grp, 1.0)) < 2:
+            if time.monotonic() > deadline:
+                raise RuntimeError("the two members did not come up")
+            time.sleep(0.3)
+
+        def on_estimate(sample) -> None:
+            m = json.loads(sample.payload.to_bytes())
+            seen.setdefault(m["rig"], []).append(
+                (time.monotonic(), m["service"], m["seq"], len(m["t"]))
+            )
+
+        method = group_status.query(session, grp, 1.0)[0]["methods"][0]
+        sub = session.declare_subscriber(f"derivscope/rig/*/estimate/{method}", on_estimate)
+        stack.callback(sub.undeclare)
+        seconds = before + after + 2.0
+        pubs = [stack.enter_context(running(c)) for c in _rig_cmds(port, rigs, seconds, BATCH)]
+        t_start = time.monotonic()
+        while not seen and time.monotonic() - t_start < 30:
+            time.sleep(0.05)
+        time.sleep(before)
+        t_kill = time.monotonic()
+        os.killpg(procs[a].pid, signal.SIGKILL)
+        for p in pubs:
+            p.communicate(timeout=seconds + 60)
+        time.sleep(1.0)
+    moved = [r for r in seen if group.owner({a, b}, r) == a]
+    times, lost, twice = [], [], 0
+    for r in sorted(seen):
+        rows = seen[r]
+        if r in moved:
+            old = [x for x in rows if x[1] == a and x[0] <= t_kill + 1.0]
+            new = [x for x in rows if x[1] == b]
+            if not new:
+                times.append(float("inf"))
+                continue
+            last_end = max(x[2] + x[3] for x in old) if old else new[0][2]
+            times.append(new[0][0] - t_kill)
+            lost.append(max(0, new[0][2] - last_end))
+        later = {x[1] for x in rows if x[0] > t_kill + 2.0}
+        twice += len(later) > 1
+    return {
+        "handover_rigs": rigs,
+        "rigs_moved": len(moved),
+        "time_to_estimate_s_max": round(max(times), 3) if times else None,
+        "time_to_estimate_s_mean": round(float(np.mean(times)), 3) if times else None,
+        "samples_lost_total": int(sum(lost)),
+        "samples_lost_max_per_rig": int(max(lost)) if lost else 0,
+        "rigs_estimated_twice_after": twice,
     }
 
 
@@ -392,15 +523,18 @@ def main(args: argparse.Namespace) -> int:
         lat = run_latency(max(20.0, args.step_seconds), out)
         sustained = 0
         rows = []
+        workers = args.workers or 0
+        if workers:
+            print(json.dumps(run_handover(HANDOVER_RIGS, out)), file=sys.stderr, flush=True)
         for rigs in args.rigs or STEPS:
-            row = run_step(rigs, args.step_seconds, out)
+            row = run_step(rigs, args.step_seconds, out, workers=workers)
             rows.append(row)
             print(json.dumps(row), flush=True)
             if row["dropped"] == 0 and row["backlog_s"] < 1.0:
                 sustained = max(sustained, rigs)
             (out / f"step_{rigs}.rrd").unlink(missing_ok=True)
         at = [r for r in rows if r["rigs"] == sustained] or rows[:1]  # else the first step
-        final = {
+        final = ({"workers": workers} if workers else {}) | {
             "rigs_sustained": sustained,
             "dropped": at[0]["dropped"],
             "latency_p50_ms": lat["latency_p50_ms"],

@@ -53,6 +53,16 @@ SWITCH_INTERVAL = 0.0005  # s: the GIL hand-over the service asks for (default 5
 # YIELD_EVERY decoded messages. Below that, yielding costs more than it gives.
 YIELD_EVERY = 256
 YIELD_BACKLOG = 1024
+# A busy worker gathers input: a pass over a rig costs about the same for one message as
+# for five (measured: 26 us per sample at one 10-sample message per pass, 8 us at five),
+# so a worker busy more than BUSY_HIGH of the time starts its passes at most every
+# ``gather`` s (each rig's messages merge into one segment): GATHER_MIN at first, doubled
+# while still that busy (up to GATHER_MAX), halved when busy falls below BUSY_LOW, off
+# below GATHER_MIN. Latency under that load grows by about gather / 2; a single rig
+# never gathers.
+GATHER_MIN, GATHER_MAX = 0.02, 0.16  # s
+BUSY_HIGH, BUSY_LOW = 0.6, 0.15
+BUSY_PERIOD = 0.5  # s over which the busy fraction is measured
 
 
 class LatencyRing:
@@ -122,6 +132,8 @@ class Service:
         self._entities: list = []
         self._snapshot: dict | None = None
         self._drain_deadline = float("inf")
+        self.gather = 0.0  # s: passes start at most this often (0: as input comes)
+        self.busy = 0.0  # fraction of the last BUSY_PERIOD the worker spent working
         self.method_names = [m.name for m in config.methods]
         # the group: who owns which rig (read by callbacks), what the worker last acted on
         self.membership = Membership(config.group, config.name)
@@ -270,12 +282,14 @@ class Service:
     def _run(self) -> None:
         next_status = time.monotonic() + self.status_interval
         next_snapshot = time.monotonic() + SNAPSHOT_INTERVAL
+        period_start, worked = time.monotonic(), 0.0
         while True:
             if time.monotonic() > self._drain_deadline:
                 self._file_shed(self.intake.drop_all(), "the service stopped before")
             items = self.intake.take(timeout=0.2)
             if items is None:
                 break
+            began = time.monotonic()
             # what was shed before this take first: the gaps it leaves in these items are
             # then known to be ours (not an implausible jump)
             self._file_shed(self.intake.take_shed(), "queue full")
@@ -284,6 +298,14 @@ class Service:
             if self.recorder is not None and hasattr(self.recorder, "commit"):
                 self.recorder.commit()
             now = time.monotonic()
+            worked += now - began
+            if now - period_start >= BUSY_PERIOD:
+                self._set_gathering(worked / (now - period_start))
+                period_start, worked = now, 0.0
+            if self.gather and now < self._drain_deadline:
+                rest = began + self.gather - now
+                if rest > 0:
+                    time.sleep(rest)
             if now >= next_snapshot:
                 next_snapshot = now + SNAPSHOT_INTERVAL
                 self._check_silence(now)
@@ -291,6 +313,25 @@ class Service:
             if self.status_interval > 0 and now >= next_status:
                 next_status = now + self.status_interval
                 self.log(self.status_line())
+
+    def _set_gathering(self, busy: float) -> None:
+        """Adapt the gathering interval to the busy fraction (see :data:`GATHER_MIN`)."""
+        self.busy = busy
+        was = self.gather
+        if len(self.rigs) <= 1:
+            self.gather = 0.0
+        elif busy > BUSY_HIGH:
+            self.gather = min(GATHER_MAX, max(GATHER_MIN, 2 * self.gather))
+        elif busy < BUSY_LOW and self.gather:
+            self.gather = self.gather / 2 if self.gather / 2 >= GATHER_MIN else 0.0
+        if self.gather and not was:
+            self.log(
+                f"worker busy {busy:.0%}: gathering input, a pass at most every "
+                f"{self.gather * 1e3:.0f} ms (up to {GATHER_MAX * 1e3:.0f} ms while this "
+                "busy; latency grows by about half of it)"
+            )
+        elif was and not self.gather:
+            self.log(f"worker busy {busy:.0%}: passes as input comes again")
 
     def _handle_items(self, items: list[Item]) -> None:
         """Decode in arrival order, group by rig, run each rig once per group. A
@@ -615,6 +656,7 @@ class Service:
             "handovers": {"in": self.handovers["in"], "out": self.handovers["out"]},
             "not_owned_messages": self._not_owned,
             "samples_per_s": self._samples_per_s,
+            "worker": {"busy": round(self.busy, 3), "gather_s": self.gather},
             "methods": self.method_names,
             "rigs": rigs,
             "samples_in": self.counts["samples_in"],

@@ -23,25 +23,14 @@ import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from viewer.recording_files import member_rrd
+
 from . import router, zenoh_session
 
 # options of the member command line that the supervisor sets itself
 _OWN = {"--workers", "--listen", "--connect", "--name", "--rrd", "--recording-id", "--member-of"}
 RESTART_DELAY = 1.0  # s before a member that died is started again
 STOP_GRACE = 30.0  # s a member gets after SIGTERM (beyond --drain-timeout) before SIGKILL
-
-
-def member_rrd(rrd: str | Path, member: str) -> Path:
-    """The file member ``member`` records to, for a ``serve --workers --rrd rrd``."""
-    p = Path(rrd)
-    return p.with_name(f"{p.stem}.{member}{p.suffix or '.rrd'}")
-
-
-def member_files(rrd: str | Path) -> list[Path]:
-    """The member files of ``rrd`` that exist (``run.rrd`` -> ``run.*.rrd``), sorted."""
-    p = Path(rrd)
-    found = sorted(p.parent.glob(f"{p.stem}.*{p.suffix or '.rrd'}"))
-    return [f for f in found if not f.name.endswith(".repaired.rrd")]
 
 
 def _without(argv: list[str], options: set[str]) -> list[str]:

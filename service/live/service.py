@@ -235,6 +235,15 @@ class Service:
             )
         self.membership.set_members(present)
         self._members_acted = self.membership.members
+        if present:  # joining a running group: the live rigs we own were someone's
+            for reply in live.get(wire.ALIVE_KEYS, timeout=timeout):
+                rig = wire.rig_from_key(reply.ok.key_expr) if reply.ok is not None else None
+                if rig and wire.RIG_ID.match(rig) and self.membership.owns(rig):
+                    before = owner(present, rig)
+                    self._taken_from[rig] = before
+                    self.handovers["in"] += 1
+                    self._handovers_by_rig[rig] += 1
+                    self.log(f"[{rig}] taken over from {before} (joined group {group})")
         self._entities = [
             live.declare_token(member_key(group, name)),
             live.declare_subscriber(members_keys(group), self._on_member, history=True),

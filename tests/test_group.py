@@ -1,0 +1,335 @@
+"""A service group on real processes over loopback: a router, members in a group, rigs
+in their own processes, the test's own session watching positions and estimates."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import signal
+import subprocess
+import threading
+import time
+
+import numpy as np
+import zenoh
+
+import estimators
+from service.live import group, group_status
+from service.live.zenoh_session import free_port, make_config
+
+from . import rrd
+from .procs import derivscope_cmd, running
+
+GROUP = "testlab"
+METHODS = ("backward", "sliding_mode")  # the test watches these two (its CPU is shared)
+BATCH = 50  # samples per message: 30 rigs at 1 kHz in few messages
+
+
+class Watch:
+    """Positions and estimates as they arrive (test's clock), per rig."""
+
+    def __init__(self, port: int) -> None:
+        self.session = zenoh.open(make_config(None, [f"tcp/127.0.0.1:{port}"]))
+        self.lock = threading.Lock()
+        self.y: dict[str, dict[int, np.ndarray]] = {}  # rig -> seq -> samples
+        self.est: dict[tuple[str, str], list[tuple[float, str, int, list]]] = {}
+        keys = [f"derivscope/rig/*/estimate/{m}" for m in METHODS]
+        self.subs = [self.session.declare_subscriber(k, self._on_est) for k in keys]
+        self.subs.append(self.session.declare_subscriber("derivscope/rig/*/position", self._on_y))
+        group_status.wait_connected(self.session, 10.0)
+
+    def _on_y(self, s: zenoh.Sample) -> None:
+        m = json.loads(s.payload.to_bytes())
+        with self.lock:
+            self.y.setdefault(m["rig"], {})[m["seq"]] = np.array(m["y"])
+
+    def _on_est(self, s: zenoh.Sample) -> None:
+        now = time.monotonic()
+        m = json.loads(s.payload.to_bytes())
+        with self.lock:
+            self.est.setdefault((m["rig"], m["method"]), []).append(
+                (now, m["service"], m["seq"], m["velocity"])
+            )
+
+    def estimates(self, rig: str, method: str = METHODS[0]) -> list[tuple[float, str, int, list]]:
+        with self.lock:
+            return list(self.est.get((rig, method), []))
+
+    def services(self, rig: str, since: float, until: float = float("inf")) -> set[str]:
+        return {x[1] for x in self.estimates(rig) if since <= x[0] <= until}
+
+    def members(self, timeout: float = 2.0) -> list[dict]:
+        return group_status.query(self.session, GROUP, timeout)
+
+    def close(self) -> None:
+        for s in self.subs:
+            s.undeclare()
+        self.session.close()
+
+
+def _wait(pred, timeout: float) -> bool:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if pred():
+            return True
+        time.sleep(0.05)
+    return False
+
+
+def _member_cmd(name: str, router: int, tmp, *extra: str) -> list[str]:
+    return derivscope_cmd(
+        "serve",
+        "--group",
+        GROUP,
+        "--name",
+        name,
+        "--connect",
+        f"tcp/127.0.0.1:{router}",
+        "--listen",
+        "tcp/127.0.0.1:0",
+        "--status-interval",
+        "0",
+        "--rrd",
+        str(tmp / f"{name}.rrd"),
+        *extra,
+    )
+
+
+def _rig_cmd(router: int, rigs: int, first: int, seconds: float) -> list[str]:
+    return derivscope_cmd(
+        "rig",
+        "--rigs",
+        str(rigs),
+        "--first-rig",
+        str(first),
+        "--batch",
+        str(BATCH),
+        "--duration",
+        f"{seconds:g}",
+        "--connect",
+        f"tcp/127.0.0.1:{router}",
+    )
+
+
+def _check_offline(watch: Watch, rig: str, service: str) -> int:
+    """The estimates ``service`` published for ``rig`` (from its first) equal offline
+    computation over the samples from there; the number of samples compared."""
+    compared = 0
+    for method in METHODS:
+        rows = sorted((x for x in watch.est[(rig, method)] if x[1] == service), key=lambda x: x[2])
+        first, ends = rows[0][2], [x[2] + len(x[3]) for x in rows]
+        assert [x[2] for x in rows[1:]] == ends[:-1], (rig, method)  # contiguous
+        with watch.lock:  # every sample the member estimated, as the test saw them
+            ys = dict(watch.y[rig])
+        while any(s not in ys for s in range(rows[-1][2], ends[-1], BATCH)):
+            rows, ends = rows[:-1], ends[:-1]  # its positions are still on their way here
+        y = np.concatenate([ys[s] for s in range(first, ends[-1], BATCH)])
+        v = np.array([np.nan if e is None else e for x in rows for e in x[3]])
+        off = estimators.differentiate(y, 1e-3, method).velocity
+        np.testing.assert_allclose(v, off, rtol=0, atol=1e-9 * np.nanmax(np.abs(off)))
+        compared += len(v)
+    return compared
+
+
+def test_a_group_shares_rigs_hands_them_over_and_takes_a_new_member(tmp_path):
+    router = free_port()
+    names = ["m0", "m1", "m2"]
+    with contextlib.ExitStack() as stack:
+        stack.enter_context(
+            running(derivscope_cmd("router", "--listen", f"tcp/127.0.0.1:{router}"))
+        )
+        procs = {n: stack.enter_context(running(_member_cmd(n, router, tmp_path))) for n in names}
+        watch = Watch(router)
+        stack.callback(watch.close)
+        assert _wait(lambda: len(watch.members(1.0)) == 3, 60), "members did not come up"
+        rigs = [f"rig{i}" for i in range(30)]
+        for first in (0, 10, 20):
+            stack.enter_context(running(_rig_cmd(router, 10, first, 40)))
+        assert _wait(lambda: all(watch.estimates(r) for r in rigs), 30), "not every rig served"
+        time.sleep(2.0)
+
+        # every rig estimated by exactly one member: the estimates' publishers, the
+        # members' status (asked by the CLI) and rendezvous hashing agree
+        out = subprocess.run(
+            derivscope_cmd(
+                "status", "--group", GROUP, "--json", "--connect", f"tcp/127.0.0.1:{router}"
+            ),
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
+        assert out.returncode == 0, out.stderr
+        members = json.loads(out.stdout)["members"]
+        assert sorted(m["name"] for m in members) == names
+        served = {r: m["name"] for m in members for r in m["rigs"]}
+        assert sum(len(m["rigs"]) for m in members) == 30 and sorted(served) == sorted(rigs)
+        for r in rigs:
+            assert watch.services(r, 0.0) == {served[r]} == {group.owner(set(names), r)}, r
+        table = subprocess.run(
+            derivscope_cmd("status", "--group", GROUP, "--connect", f"tcp/127.0.0.1:{router}"),
+            capture_output=True,
+            text=True,
+            timeout=60,
+        ).stdout
+        assert "3 member(s)" in table and all(n in table for n in names)
+        assert table.splitlines()[-1].split()[:2] == ["total", "30"]
+        # each member's estimates are what offline computation gives over what it received
+        assert sum(_check_offline(watch, r, served[r]) for r in rigs) > 30 * 2 * 1000
+
+        # kill -9 of one member: its rigs move to the survivors within 2 s, counted
+        dead = [r for r in rigs if served[r] == "m2"]
+        assert dead
+        t_kill = time.monotonic()
+        os.killpg(procs["m2"].pid, signal.SIGKILL)
+        assert _wait(lambda: all(watch.services(r, t_kill) - {"m2"} for r in dead), 10)
+        for r in dead:
+            first = min(x[0] for x in watch.estimates(r) if x[1] != "m2" and x[0] > t_kill)
+            assert first - t_kill < 2.0, (r, first - t_kill)
+        time.sleep(2.5)
+        survivors = {m["name"]: m for m in watch.members()}
+        assert sorted(survivors) == ["m0", "m1"]
+        assert sum(m["handovers"]["in"] for m in survivors.values()) == len(dead)
+        t0 = time.monotonic()
+        time.sleep(1.5)
+        for r in rigs:  # nobody twice, nobody never
+            assert watch.services(r, t0) == {group.owner({"m0", "m1"}, r)}, r
+
+        # a new member joins: it takes its share, counted, losing no more than the
+        # restart (the messages in flight while the members saw it join)
+        t_join = time.monotonic()
+        stack.enter_context(running(_member_cmd("m3", router, tmp_path)))
+        now_names = {"m0", "m1", "m3"}
+        moved = [r for r in rigs if group.owner(now_names, r) == "m3"]
+        assert moved
+        assert _wait(lambda: all("m3" in watch.services(r, t_join) for r in moved), 60)
+        time.sleep(2.0)
+        after = {m["name"]: m for m in watch.members()}
+        assert after["m3"]["handovers"]["in"] == len(moved)
+        assert after["m0"]["handovers"]["out"] + after["m1"]["handovers"]["out"] == len(moved)
+        t1 = time.monotonic()
+        time.sleep(1.0)
+        for r in rigs:
+            assert watch.services(r, t1) == {group.owner(now_names, r)}, r
+        for r in moved:
+            rows = watch.estimates(r)
+            old_end = max(x[2] + len(x[3]) for x in rows if x[1] != "m3")
+            new_first = min(x[2] for x in rows if x[1] == "m3")
+            assert new_first - old_end <= 4 * BATCH, (r, new_first - old_end)
+            _check_offline(watch, r, "m3")  # a fresh stream from its first sample
+        for n in ("m0", "m1"):
+            procs[n].send_signal(signal.SIGTERM)
+            procs[n].communicate(timeout=60)
+            assert procs[n].returncode == 0
+    # the handover is in the new owner's Rerun log of that rig
+    logs = {}
+    for n in ("m0", "m1"):
+        assert rrd.verify(tmp_path / f"{n}.rrd").returncode == 0
+        for path, texts in rrd.texts(tmp_path / f"{n}.rrd", "TextLog:text").items():
+            logs.setdefault(path, []).extend(texts)
+    for r in dead:
+        assert any("taken over from m2" in t for t in logs[f"/rig/{r}/log"]), r
+
+
+def test_a_stopped_member_keeps_its_rigs_until_its_lease_expires(tmp_path):
+    router = free_port()
+    lease = tmp_path / "lease.json5"
+    lease.write_text("{ transport: { link: { tx: { lease: 2000, keep_alive: 4 } } } }")
+    cfg = ("--zenoh-config", str(lease))
+    with contextlib.ExitStack() as stack:
+        stack.enter_context(
+            running(derivscope_cmd("router", "--listen", f"tcp/127.0.0.1:{router}", *cfg))
+        )
+        procs = {
+            n: stack.enter_context(running(_member_cmd(n, router, tmp_path, *cfg)))
+            for n in ("a", "b")
+        }
+        watch = Watch(router)
+        stack.callback(watch.close)
+        assert _wait(lambda: len(watch.members(1.0)) == 2, 60)
+        rigs = [f"rig{i}" for i in range(8)]
+        stack.enter_context(running(_rig_cmd(router, 8, 0, 40)))
+        assert _wait(lambda: all(watch.estimates(r) for r in rigs), 30)
+        of_b = [r for r in rigs if group.owner({"a", "b"}, r) == "b"]
+        assert of_b
+
+        # slow, not gone: stopped for less than the lease, b keeps its rigs
+        os.killpg(procs["b"].pid, signal.SIGSTOP)
+        time.sleep(0.8)
+        os.killpg(procs["b"].pid, signal.SIGCONT)
+        t_back = time.monotonic()
+        assert _wait(lambda: all("b" in watch.services(r, t_back) for r in of_b), 10)
+        st = {m["name"]: m for m in watch.members()}
+        assert st["a"]["handovers"]["in"] == 0 and st["b"]["handovers"]["out"] == 0
+        assert all(watch.services(r, t_back) == {"b"} for r in of_b)
+
+        # stopped past its lease: its token expires and a takes its rigs over
+        t_stop = time.monotonic()
+        os.killpg(procs["b"].pid, signal.SIGSTOP)
+        try:
+            assert _wait(lambda: all("a" in watch.services(r, t_stop) for r in of_b), 15)
+            moved_after = max(
+                min(x[0] for x in watch.estimates(r) if x[1] == "a" and x[0] > t_stop) for r in of_b
+            )
+            assert moved_after - t_stop < 2.0 + 2.0 + 1.0  # lease, then at most 2 s
+            st = {m["name"]: m for m in watch.members()}
+            assert st["a"]["handovers"]["in"] == len(of_b)
+        finally:
+            os.killpg(procs["b"].pid, signal.SIGCONT)
+
+
+def test_serve_workers_starts_a_group_and_one_recording(tmp_path):
+    port = free_port()
+    run = tmp_path / "run.rrd"
+    sup = derivscope_cmd(
+        "serve",
+        "--workers",
+        "2",
+        "--listen",
+        f"tcp/127.0.0.1:{port}",
+        "--rrd",
+        str(run),
+        "--status-interval",
+        "0",
+    )
+    with running(sup) as svc:
+        session = zenoh.open(make_config(None, [f"tcp/127.0.0.1:{port}"]))
+        try:
+            group_status.wait_connected(session, 10)
+
+            def members():
+                return group_status.query(session, "derivscope", 1.0)
+
+            assert _wait(lambda: len(members()) == 2, 60)
+            rigs = derivscope_cmd(
+                "rig", "--rigs", "6", "--duration", "3", "--connect", f"tcp/127.0.0.1:{port}"
+            )
+            with running(rigs) as rig:
+                rig.communicate(timeout=60)
+            assert _wait(lambda: sum(len(m["rigs"]) for m in members()) == 6, 20)
+            got = members()
+            assert sorted(m["name"] for m in got) == ["derivscope-0", "derivscope-1"]
+            assert sum(m["samples_in"] for m in got) == 6 * 3000
+        finally:
+            session.close()
+        svc.send_signal(signal.SIGTERM)
+        _, err = svc.communicate(timeout=90)
+        assert svc.returncode == 0, err
+    files = sorted(tmp_path.glob("run.*.rrd"))
+    assert [f.name for f in files] == ["run.derivscope-0.rrd", "run.derivscope-1.rrd"]
+    ids = set()
+    for f in files:
+        assert rrd.verify(f).returncode == 0
+        import rerun.chunk as rc
+
+        ids |= {r.recording_id for r in rc.RrdReader(str(f)).recordings()}
+    assert len(ids) == 1  # one recording, two files
+    out = subprocess.run(
+        derivscope_cmd("view", str(run), "--save-blueprint", str(tmp_path / "d.rbl")),
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert out.returncode == 0, out.stderr
+    assert "opening 2 files as one recording" in out.stdout
+    assert all(f"rig{i}" in out.stdout for i in range(6))

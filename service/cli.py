@@ -126,6 +126,13 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="HZ",
         help="samples per s of sample time recorded to Rerun (0: all; Zenoh gets all)",
     )
+    g.add_argument(
+        "--max-gather",
+        type=float,
+        default=None,
+        metavar="S",
+        help="longest pass interval of a busy worker, s (0.16; 0: never gather)",
+    )
     s.add_argument(
         "--status-interval",
         type=float,

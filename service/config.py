@@ -18,6 +18,7 @@ TOML layout::
     queue_messages = 8192      # bound of the intake queue, messages ...
     queue_bytes = 67108864     # ... and bytes: past either, messages are shed (overload)
     record_rate = 0            # Hz of sample time recorded to Rerun (0: every sample)
+    max_gather = 0.16          # s: a busy worker's longest pass interval (0: never gather)
 
     (no [methods] table: the study's four at the study's settings)
     [methods.backward]         # a method with its parameters ...
@@ -67,6 +68,7 @@ class ServiceConfig:
     queue_messages: int = 8192
     queue_bytes: int = 64 << 20
     record_rate: float = 0.0
+    max_gather: float = 0.16
 
     def __post_init__(self) -> None:
         if not self.methods:
@@ -112,6 +114,7 @@ def validate(cfg: ServiceConfig) -> None:
     _positive("queue_messages", cfg.queue_messages, 1, 10_000_000)
     _positive("queue_bytes", cfg.queue_bytes, 1024, 1 << 34)
     _positive("record_rate", cfg.record_rate, 0, 1e6)
+    _positive("max_gather", cfg.max_gather, 0, 10)
     seen = set()
     for m in cfg.methods:
         if not _NAME.match(m.name):

@@ -118,6 +118,7 @@ def service_config(args: argparse.Namespace):
         queue_messages=getattr(args, "queue_messages", None),
         queue_bytes=getattr(args, "queue_bytes", None),
         record_rate=getattr(args, "record_rate", None),
+        max_gather=getattr(args, "max_gather", None),
         metrics_window=args.window,
         steady_start=args.steady_start,
         metrics_rate=args.metrics_rate,

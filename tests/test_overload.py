@@ -249,3 +249,26 @@ def test_kill_9_of_the_whole_group_loses_about_a_second_and_view_repairs_it(tmp_
     assert view.rigs_in(fixed) == ["rig0"]
     t, _ = rrd.scalars(fixed)["/rig/rig0/position/measured"]
     assert len(t) >= samples - 2000  # at most ~1 s flush + ~1 s write-back lost
+
+
+def test_a_busy_worker_gathers_input_and_stops_when_the_load_goes():
+    from service.config import ServiceConfig
+    from service.live.service import GATHER_MIN, Service
+
+    said: list[str] = []
+    svc = Service(ServiceConfig(max_gather=0.16), session=None, log=said.append)
+    svc.rigs = {"a": None, "b": None}
+    steps = []
+    for busy in (0.5, 0.9, 0.9, 0.9, 0.9, 0.9, 0.4, 0.2, 0.1, 0.1, 0.1, 0.1):
+        svc._set_gathering(busy)
+        steps.append(svc.gather)
+    # off until busy, then doubling to the cap, held in the band, halved to off
+    assert steps == [0.0, GATHER_MIN, 0.04, 0.08, 0.16, 0.16, 0.16, 0.16, 0.08, 0.04, 0.02, 0.0]
+    assert "gathering input" in said[0] and "as input comes again" in said[-1]
+    svc.rigs = {"a": None}  # one rig alone never waits for more input
+    svc._set_gathering(0.99)
+    assert svc.gather == 0.0
+    never = Service(ServiceConfig(max_gather=0.0), session=None, log=said.append)
+    never.rigs = {"a": None, "b": None}
+    never._set_gathering(0.99)
+    assert never.gather == 0.0

@@ -309,8 +309,16 @@ def _settle(status: _Status, timeout: float = 10.0) -> dict:
     return last or {}
 
 
+def steal_ticks() -> tuple[int, int]:
+    """(stolen, all) CPU ticks of this machine so far (/proc/stat): on a virtual machine
+    the host's other guests take ``stolen``, and latency tails follow it."""
+    fields = [int(x) for x in Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:]]
+    return fields[7] if len(fields) > 7 else 0, sum(fields)
+
+
 def run_latency(seconds: float, out: Path) -> dict:
     """One rig at batch 1: publication (rig process) -> last method's estimate (third)."""
+    steal0, all0 = steal_ticks()
     port = zenoh_session.free_port()
     connect = f"tcp/127.0.0.1:{port}"
     sent_f, recv_f = out / "latency_sent.json", out / "latency_recv.json"
@@ -347,6 +355,9 @@ def run_latency(seconds: float, out: Path) -> dict:
         "service_p50_ms": inside.get("p50"),  # arrival -> published, inside the service
         "service_p99_ms": inside.get("p99"),
         "latency_missing": missing,
+        "cpu_stolen_by_host": round(
+            (steal_ticks()[0] - steal0) / max(1, steal_ticks()[1] - all0), 3
+        ),
     }
 
 

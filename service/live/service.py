@@ -56,11 +56,11 @@ YIELD_BACKLOG = 1024
 # A busy worker gathers input: a pass over a rig costs about the same for one message as
 # for five (measured: 26 us per sample at one 10-sample message per pass, 8 us at five),
 # so a worker busy more than BUSY_HIGH of the time starts its passes at most every
-# ``gather`` s (each rig's messages merge into one segment): GATHER_MIN at first, doubled
-# while still that busy (up to GATHER_MAX), halved when busy falls below BUSY_LOW, off
-# below GATHER_MIN. Latency under that load grows by about gather / 2; a single rig
-# never gathers.
-GATHER_MIN, GATHER_MAX = 0.02, 0.16  # s
+# ``gather`` s (each rig's messages merge into one segment): GATHER_MIN at first,
+# doubled while still that busy (up to the config's ``max_gather``), halved when busy
+# falls below BUSY_LOW, off below GATHER_MIN. Latency under that load grows by about
+# gather / 2; a single rig never gathers.
+GATHER_MIN = 0.02  # s
 BUSY_HIGH, BUSY_LOW = 0.6, 0.15
 BUSY_PERIOD = 0.5  # s over which the busy fraction is measured
 
@@ -327,16 +327,17 @@ class Service:
         """Adapt the gathering interval to the busy fraction (see :data:`GATHER_MIN`)."""
         self.busy = busy
         was = self.gather
-        if len(self.rigs) <= 1:
+        top = self.config.max_gather
+        if len(self.rigs) <= 1 or top < GATHER_MIN:
             self.gather = 0.0
         elif busy > BUSY_HIGH:
-            self.gather = min(GATHER_MAX, max(GATHER_MIN, 2 * self.gather))
+            self.gather = min(top, max(GATHER_MIN, 2 * self.gather))
         elif busy < BUSY_LOW and self.gather:
             self.gather = self.gather / 2 if self.gather / 2 >= GATHER_MIN else 0.0
         if self.gather and not was:
             self.log(
                 f"worker busy {busy:.0%}: gathering input, a pass at most every "
-                f"{self.gather * 1e3:.0f} ms (up to {GATHER_MAX * 1e3:.0f} ms while this "
+                f"{self.gather * 1e3:.0f} ms (up to {top * 1e3:.0f} ms while this "
                 "busy; latency grows by about half of it)"
             )
         elif was and not self.gather:

@@ -26,7 +26,7 @@ def build_parser() -> argparse.ArgumentParser:
         type=int,
         nargs="+",
         default=None,
-        help="rig: rig counts (1 20); service: the steps (1 5 10 20 30 50 100)",
+        help="rig: rig counts (1 20); service: the steps (1 5 10 20 30 50 60 80 100)",
     )
     b.add_argument("--seconds", type=float, default=5.0, help="rig, service --offline: seconds")
     b.add_argument(

@@ -37,7 +37,7 @@ from viewer.recording_files import member_files
 
 from ..live import group, group_status, messages, zenoh_session
 
-STEPS = (1, 5, 10, 20, 30, 50, 100)
+STEPS = (1, 5, 10, 20, 30, 50, 60, 80, 100)
 BATCH = 10
 H = 1e-3
 RIGS_PER_PUBLISHER = 30

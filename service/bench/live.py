@@ -281,6 +281,20 @@ def run_step(rigs: int, seconds: float, out: Path, batch: int = BATCH, workers: 
     else:
         size = rrd.stat().st_size
         backlog = final["queue"]["peak_messages"] / rate
+    if sent > estimated:  # say where the samples went (stderr: the rows keep their keys)
+        short = {
+            r: (x.get("first_seq"), x.get("samples"), x.get("rejected"))
+            for r, x in final.get("rigs", {}).items()
+            if x.get("samples") != sent // rigs or x.get("rejected")
+        }
+        why = {k: v for k, v in final.get("rejected", {}).items() if v}
+        print(
+            json.dumps(
+                {"rigs": rigs, "rejected": why, "short_rigs": dict(list(short.items())[:10])}
+            ),
+            file=sys.stderr,
+            flush=True,
+        )
     row = {"workers": workers} if workers else {}
     return row | {
         "rigs": rigs,

@@ -13,7 +13,7 @@ from .group import DEFAULT_GROUP, member_key
 
 ESTIMATE_SCHEMA = "derivscope.estimate/1"
 METRICS_SCHEMA = "derivscope.metrics/1"
-STATUS_SCHEMA = "derivscope.status/2"
+STATUS_SCHEMA = "derivscope.status/3"
 
 #: counters of rejected input, in the order the status lists them
 REJECT_KINDS = (

@@ -52,14 +52,8 @@ def _cmd(*args: str) -> list[str]:
 def running(cmd: list[str], **kw) -> Iterator[subprocess.Popen]:
     """A child in its own process group; on exit TERM, then KILL, the whole group (the
     tests start their processes with this too)."""
-    proc = subprocess.Popen(
-        cmd,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-        start_new_session=True,
-        **kw,
-    )
+    opts = {"stdout": subprocess.PIPE, "stderr": subprocess.PIPE, **kw}
+    proc = subprocess.Popen(cmd, text=True, start_new_session=True, **opts)
     try:
         yield proc
     finally:
@@ -169,6 +163,12 @@ def merge(members: list[dict]) -> dict:
     return out
 
 
+def _log(out: Path, name: str) -> dict:
+    """A service's stderr to ``out/<name>.log`` (a pipe the bench does not read while the
+    step runs would fill)."""
+    return {"stderr": (out / f"{name}.log").open("w")}
+
+
 def _serve_cmd(
     port: int, rrd: Path, name: str, extra: tuple[str, ...] = (), rigs: int = 1, workers: int = 0
 ) -> list[str]:
@@ -247,7 +247,7 @@ def run_step(rigs: int, seconds: float, out: Path, batch: int = BATCH, workers: 
     port = zenoh_session.free_port()
     name = f"bench{rigs}"
     rrd = out / f"step_{rigs}.rrd"
-    with running(_serve_cmd(port, rrd, name, rigs=rigs, workers=workers)) as svc:
+    with running(_serve_cmd(port, rrd, name, rigs=rigs, workers=workers), **_log(out, name)) as svc:
         status = _Status(port, name, "derivscope" if workers else None, max(1, workers))
         try:
             status.wait_up()
@@ -337,7 +337,7 @@ def run_latency(seconds: float, out: Path) -> dict:
     connect = f"tcp/127.0.0.1:{port}"
     sent_f, recv_f = out / "latency_sent.json", out / "latency_recv.json"
     probe = [sys.executable, "-m", "service.bench.probe"]
-    with running(_serve_cmd(port, out / "latency.rrd", "benchlat")) as svc:
+    with running(_serve_cmd(port, out / "latency.rrd", "benchlat"), **_log(out, "benchlat")) as svc:
         status = _Status(port, "benchlat")
         try:
             status.wait_up()
@@ -404,8 +404,8 @@ def run_handover(rigs: int, out: Path, before: float = 6.0, after: float = 6.0) 
 
     seen: dict[str, list[tuple[float, str, int, int]]] = {}
     with contextlib.ExitStack() as stack:
-        stack.enter_context(running(router_cmd))
-        procs = {n: stack.enter_context(running(member(n))) for n in (a, b)}
+        stack.enter_context(running(router_cmd, **_log(out, "handover_router")))
+        procs = {n: stack.enter_context(running(member(n), **_log(out, n))) for n in (a, b)}
         conf = zenoh_session.make_config(None, [f"tcp/127.0.0.1:{port}"])
         session = stack.enter_context(contextlib.closing(zenoh_session.open_session(conf)))
         group_status.wait_connected(session, 10.0)
@@ -465,7 +465,7 @@ def run_overload(rigs: int, seconds: float, out: Path) -> dict:
     """``rigs`` rigs for ``seconds``: RSS every second, shed messages, recording verified."""
     port = zenoh_session.free_port()
     rrd = out / f"overload_{rigs}.rrd"
-    with running(_serve_cmd(port, rrd, "benchover", rigs=rigs)) as svc:
+    with running(_serve_cmd(port, rrd, "benchover", rigs=rigs), **_log(out, "benchover")) as svc:
         status = _Status(port, "benchover")
         try:
             status.wait_up()

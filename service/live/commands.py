@@ -42,6 +42,7 @@ def rig(args: argparse.Namespace) -> int:
 def serve(args: argparse.Namespace) -> int:
     from ..config import log_interval
     from . import messages, zenoh_session
+    from .line_log import LineLog
     from .recorder import RecorderProcess
     from .service import Service
 
@@ -69,26 +70,27 @@ def serve(args: argparse.Namespace) -> int:
         cfg.record_rate,
         live_window=args.live_window if live else None,
     )
-    say_zenoh = lambda m: print(f"derivscope serve: {m}", file=sys.stderr)  # noqa: E731
+    log = LineLog()  # stderr from its own thread: a pipe nobody reads never stops the worker
+    say_zenoh = lambda m: log(f"derivscope serve: {m}")  # noqa: E731
     session = zenoh_session.open_session(zenoh_session.config_from_args(args), say_zenoh)
     interval = args.status_interval
     if interval is None:
         interval = 5.0 if sys.stderr.isatty() else 30.0
-    service = Service(cfg, session, recorder, status_interval=interval)
+    service = Service(cfg, session, recorder, log=log, status_interval=interval)
     try:
         service.start()
     except ValueError:
         recorder.close()
         session.close()
+        log.close()
         raise
     rate = f"{cfg.record_rate:g} Hz" if cfg.record_rate else "every sample"
-    print(
+    log(
         f"derivscope serve: {', '.join(service.method_names)}; member {cfg.name} of group "
         f"{cfg.group} ({len(service.membership.members)} member(s) now); Zenoh "
         f"{zenoh_session.endpoints_text(args)}; status on "
         f"{messages.status_key(cfg.name, cfg.group)}; queue {cfg.queue_messages} messages / "
-        f"{cfg.queue_bytes} bytes; recording {rate}. Ctrl-C to stop.",
-        file=sys.stderr,
+        f"{cfg.queue_bytes} bytes; recording {rate}. Ctrl-C to stop."
     )
     try:
         if args.member_of:  # a member of `serve --workers`: stop if the supervisor died
@@ -99,7 +101,8 @@ def serve(args: argparse.Namespace) -> int:
     finally:
         service.stop(drain_timeout=args.drain_timeout)
         session.close()
-        print(service.status_line(), file=sys.stderr)
+        log(service.status_line())
+        log.close()
     return 0
 
 

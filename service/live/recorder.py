@@ -36,6 +36,7 @@ FLUSH_BUDGET = 20.0  # rig flushes per second of sample time, all rigs together
 NOW_INTERVAL = 2.0  # s of sample time between updates of the table and the bar charts
 BLUEPRINT_DEBOUNCE = 2.0  # wall s: new rigs arriving together get one blueprint
 POLL = 0.05  # wall s between the recording thread's turns
+MAX_IN_FLIGHT = 64 << 20  # bytes handed to the recording process and not yet recorded
 NICE = 10  # the recording process's niceness: it yields the CPU to the live path
 
 
@@ -486,11 +487,23 @@ class RecorderProcess:
 
         ctx = mp.get_context("spawn")
         self._queue = ctx.Queue(maxsize=max_cycles)
+        # bytes handed over and bytes the child has recorded: what is in flight (pickled
+        # in the queue, its pipe and its feeder thread) stays under MAX_IN_FLIGHT
+        self._consumed = ctx.Value("q", 0, lock=False)
+        self._sent = 0
         self._pending: list[tuple] = []
         self._methods = list(method_names)
         self._last_commit = -np.inf
         self.dropped = 0
-        args = (self._queue, sinks, list(method_names), log_interval, record_rate, live_window)
+        args = (
+            self._queue,
+            self._consumed,
+            sinks,
+            list(method_names),
+            log_interval,
+            record_rate,
+            live_window,
+        )
         self._proc = ctx.Process(target=_recorder_main, args=args, name="derivscope-recorder")
         self._proc.start()
 
@@ -515,15 +528,20 @@ class RecorderProcess:
             return
         self._last_commit = now
         items, self._pending = _merge_segments(self._pending), []
+        size = _nbytes(items)
+        if self._sent - self._consumed.value + size > MAX_IN_FLIGHT:
+            self.dropped += len(items)  # the recording is behind: its memory stays bounded
+            return
         try:
-            self._queue.put_nowait(items)
+            self._queue.put_nowait((size, items))
+            self._sent += size
         except queue.Full:
             self.dropped += len(items)
 
     def close(self, timeout: float = 30.0) -> None:
         """Send what is left, then let the child close the recording (and wait for it)."""
         self.commit(force=True)
-        self._queue.put(None)
+        self._queue.put((0, None))
         self._proc.join(timeout)
         if self._proc.is_alive():  # pragma: no cover - a wedged recorder
             self._proc.terminate()
@@ -531,8 +549,14 @@ class RecorderProcess:
         self._queue.close()
 
 
+def _nbytes(items: list[tuple]) -> int:
+    """The payload of a hand-over: its arrays' bytes (plus a little per item)."""
+    return sum(64 + sum(a.nbytes for a in it if isinstance(a, np.ndarray)) for it in items)
+
+
 def _recorder_main(
     inbox,
+    consumed,
     sinks: dict,
     methods: list[str],
     log_interval: float,
@@ -544,19 +568,22 @@ def _recorder_main(
 
     from viewer.blueprint import attach_blueprint
 
+    from .line_log import LineLog
+
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the service decides when we stop
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
     with contextlib.suppress(OSError):
         os.nice(NICE)  # the recording waits; the live path (worker, Zenoh, rigs) does not
     parent = os.getppid()
-    say = lambda m: print(f"derivscope serve: {m}", file=sys.stderr, flush=True)  # noqa: E731
+    log = LineLog()  # a pipe nobody reads must not stop the recording
+    say = lambda m: log(f"derivscope serve: {m}")  # noqa: E731
     rec, _ = open_recording(**sinks, say=say)
     recorder = Recorder(rec, methods, log_interval, record_rate, say)
     attach_blueprint(recorder, live_window=live_window)
     errors = 0
     while True:
         try:
-            items = inbox.get(timeout=1.0)
+            size, items = inbox.get(timeout=1.0)
         except queue.Empty:
             if os.getppid() != parent:  # the service died: keep what we have
                 break
@@ -572,4 +599,6 @@ def _recorder_main(
                 errors += 1
                 if errors <= 5:
                     say(f"recording error: {exc!r}")
+        consumed.value += size
     recorder.close()
+    log.close()

@@ -145,6 +145,7 @@ class Service:
         self._handovers_by_rig: Counter = Counter()
         self._rate_mark = (time.monotonic(), 0)
         self._samples_per_s = 0.0
+        self._rec_dropped_said, self._rec_said_at = 0, -np.inf
 
     # -- Zenoh side (callbacks: hand on only) ----------------------------------
     def _on_sample(self, sample: zenoh.Sample) -> None:
@@ -629,6 +630,7 @@ class Service:
     # -- status -----------------------------------------------------------------
     def _take_snapshot(self) -> None:
         """The status as the worker sees it now (read by queries from other threads)."""
+        now = time.monotonic()
         rigs = {
             name: {
                 "state": p.state,
@@ -653,7 +655,12 @@ class Service:
         recording = None
         if self.recorder is not None:
             recording = {"dropped": getattr(self.recorder, "dropped", 0)}
-        now = time.monotonic()
+            if recording["dropped"] > self._rec_dropped_said and now >= self._rec_said_at + 10:
+                self._rec_dropped_said, self._rec_said_at = recording["dropped"], now
+                self.log(
+                    f"the recording is behind: {recording['dropped']} items not recorded so "
+                    "far (its process cannot keep up; every estimate is still on Zenoh)"
+                )
         mark_t, mark_n = self._rate_mark
         if now - mark_t >= 1.0:
             self._samples_per_s = (self.counts["samples_in"] - mark_n) / (now - mark_t)

@@ -11,6 +11,7 @@ from service.config import ServiceConfig
 from service.live.pipeline import RigPipeline
 from service.live.recorder import (
     FLUSH_BUDGET,
+    MAX_LOG_INTERVAL,
     Recorder,
     RecorderProcess,
     open_recording,
@@ -67,12 +68,15 @@ def test_the_log_interval_grows_with_the_number_of_rigs(tmp_path):
     rec, _ = open_recording(rrd=tmp_path / "m.rrd", say=lambda m: None)
     said: list[str] = []
     r = Recorder(rec, ["backward"], log_interval=0.1, say=said.append)
-    rigs = int(3 * FLUSH_BUDGET)
+    rigs = int(1.5 * FLUSH_BUDGET)
     for i in range(rigs):
         r.add_rig(f"rig{i}")
-    r.close()
     assert r.effective_interval == pytest.approx(rigs / FLUSH_BUDGET)
     assert said and "raised" in said[-1] and str(rigs) in said[-1]
+    for i in range(rigs, 10 * rigs):  # capped: a rig's buffers hold at most that long
+        r.add_rig(f"rig{i}")
+    r.close()
+    assert r.effective_interval == MAX_LOG_INTERVAL
 
 
 def test_pack_round_trips_what_the_recorder_needs():

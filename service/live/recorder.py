@@ -33,10 +33,13 @@ from .pipeline import BatchResult
 
 APP_ID = "derivscope"
 FLUSH_BUDGET = 20.0  # rig flushes per second of sample time, all rigs together
+MAX_LOG_INTERVAL = 2.0  # s of sample time: the most a rig's buffers hold (bounded memory)
 NOW_INTERVAL = 2.0  # s of sample time between updates of the table and the bar charts
 BLUEPRINT_DEBOUNCE = 2.0  # wall s: new rigs arriving together get one blueprint
 POLL = 0.05  # wall s between the recording thread's turns
 MAX_IN_FLIGHT = 64 << 20  # bytes handed to the recording process and not yet recorded
+SYNC_INTERVAL = 0.5  # s between waits for Rerun's writer to catch up (recording process)
+SYNC_TIMEOUT = 10.0  # s, the longest such wait
 NICE = 10  # the recording process's niceness: it yields the CPU to the live path
 
 
@@ -168,6 +171,7 @@ class Recorder:
         self.record_rate = record_rate
         self.say = say
         self.effective_interval = log_interval
+        self._said_interval = log_interval
         self._bufs: dict[str, _RigBuffer] = {}
         self._rigs: list[str] = []
         self.on_new_rig: Callable[[list[str]], None] | None = None
@@ -203,13 +207,16 @@ class Recorder:
             self._styles(ent.error(rig, q), self.methods, self.colors, est_widths)
             for s in ent.STATS:
                 self._styles(ent.metric(rig, s, q), self.methods, self.colors, est_widths)
-        wanted = max(self.log_interval, len(self._rigs) / FLUSH_BUDGET)
+        wanted = max(self.log_interval, min(MAX_LOG_INTERVAL, len(self._rigs) / FLUSH_BUDGET))
         if wanted > self.effective_interval:
             self.effective_interval = wanted
-            self.say(
-                f"Rerun log interval raised to {wanted:.2f} s of sample time for "
-                f"{len(self._rigs)} rigs (at most {FLUSH_BUDGET:g} rig flushes per second)"
-            )
+            if wanted >= 1.25 * self._said_interval or wanted == MAX_LOG_INTERVAL:
+                self._said_interval = wanted
+                self.say(
+                    f"Rerun log interval raised to {wanted:.2f} s of sample time for "
+                    f"{len(self._rigs)} rigs (at most {FLUSH_BUDGET:g} rig flushes per "
+                    f"second, at most {MAX_LOG_INTERVAL:g} s: a rig buffers no more)"
+                )
         self._blueprint_dirty = True
         self._maybe_send_blueprint()
 
@@ -581,6 +588,7 @@ def _recorder_main(
     recorder = Recorder(rec, methods, log_interval, record_rate, say)
     attach_blueprint(recorder, live_window=live_window)
     errors = 0
+    next_sync = time.monotonic() + SYNC_INTERVAL
     while True:
         try:
             size, items = inbox.get(timeout=1.0)
@@ -599,6 +607,11 @@ def _recorder_main(
                 errors += 1
                 if errors <= 5:
                     say(f"recording error: {exc!r}")
+        now = time.monotonic()
+        if now >= next_sync:  # wait for Rerun's writer: a writer behind the batcher would
+            next_sync = now + SYNC_INTERVAL  # queue chunks without bound in this process
+            with contextlib.suppress(Exception):
+                rec.flush(timeout_sec=SYNC_TIMEOUT)
         consumed.value += size
     recorder.close()
     log.close()

@@ -16,7 +16,7 @@ import zenoh
 
 import estimators
 from service.live import group, group_status
-from service.live.zenoh_session import free_port, make_config
+from service.live.zenoh_session import free_port, make_config, wait_connected
 
 from . import rrd
 from .procs import derivscope_cmd, running
@@ -37,7 +37,7 @@ class Watch:
         keys = [f"derivscope/rig/*/estimate/{m}" for m in METHODS]
         self.subs = [self.session.declare_subscriber(k, self._on_est) for k in keys]
         self.subs.append(self.session.declare_subscriber("derivscope/rig/*/position", self._on_y))
-        group_status.wait_connected(self.session, 10.0)
+        wait_connected(self.session, 10.0)
 
     def _on_y(self, s: zenoh.Sample) -> None:
         m = json.loads(s.payload.to_bytes())
@@ -189,7 +189,7 @@ def test_a_group_shares_rigs_hands_them_over_and_takes_a_new_member(tmp_path):
         time.sleep(2.5)
         survivors = {m["name"]: m for m in watch.members()}
         assert sorted(survivors) == ["m0", "m1"]
-        assert sum(m["handovers"]["in"] for m in survivors.values()) == len(dead)
+        assert sum(m["handovers"]["in"] for m in survivors.values()) == len(dead), survivors
         t0 = time.monotonic()
         time.sleep(1.5)
         for r in rigs:  # nobody twice, nobody never
@@ -272,8 +272,12 @@ def test_a_stopped_member_keeps_its_rigs_until_its_lease_expires(tmp_path):
                 min(x[0] for x in watch.estimates(r) if x[1] == "a" and x[0] > t_stop) for r in of_b
             )
             assert moved_after - t_stop < 2.0 + 2.0 + 1.0  # lease, then at most 2 s
-            st = {m["name"]: m for m in watch.members()}
-            assert st["a"]["handovers"]["in"] == len(of_b)
+
+            def taken() -> int:  # (the status is a snapshot at most 0.2 s old)
+                st = {m["name"]: m for m in watch.members()}
+                return st["a"]["handovers"]["in"] if "a" in st else -1
+
+            assert _wait(lambda: taken() == len(of_b), 5), taken()
         finally:
             os.killpg(procs["b"].pid, signal.SIGCONT)
 
@@ -295,7 +299,7 @@ def test_serve_workers_starts_a_group_and_one_recording(tmp_path):
     with running(sup) as svc:
         session = zenoh.open(make_config(None, [f"tcp/127.0.0.1:{port}"]))
         try:
-            group_status.wait_connected(session, 10)
+            wait_connected(session, 10)
 
             def members():
                 return group_status.query(session, "derivscope", 1.0)

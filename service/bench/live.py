@@ -408,7 +408,7 @@ def run_handover(rigs: int, out: Path, before: float = 6.0, after: float = 6.0) 
         procs = {n: stack.enter_context(running(member(n), **_log(out, n))) for n in (a, b)}
         conf = zenoh_session.make_config(None, [f"tcp/127.0.0.1:{port}"])
         session = stack.enter_context(contextlib.closing(zenoh_session.open_session(conf)))
-        group_status.wait_connected(session, 10.0)
+        zenoh_session.wait_connected(session, 10.0)
         deadline = time.monotonic() + 60
         while len(group_status.query(session, grp, 1.0)) < 2:
             if time.monotonic() > deadline:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import sys
 
@@ -76,7 +77,9 @@ def serve(args: argparse.Namespace) -> int:
     interval = args.status_interval
     if interval is None:
         interval = 5.0 if sys.stderr.isatty() else 30.0
-    service = Service(cfg, session, recorder, log=log, status_interval=interval)
+    conf = zenoh_session.config_from_args(args)
+    connects = bool(json.loads(conf.get_json("connect/endpoints") or "[]"))
+    service = Service(cfg, session, recorder, log=log, status_interval=interval, connects=connects)
     try:
         service.start()
     except ValueError:

@@ -6,24 +6,10 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import time
 
 import zenoh
 
 from . import messages, zenoh_session
-
-SETTLE = 0.3  # s after connecting: the members' queryables are known here by then
-
-
-def wait_connected(session: zenoh.Session, timeout: float) -> None:
-    """Until the new session reaches a peer or router, and a moment more: a query sent
-    before the members' queryables are known here goes nowhere."""
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if list(session.info.routers_zid()) or list(session.info.peers_zid()):
-            break
-        time.sleep(0.02)
-    time.sleep(min(SETTLE, max(0.0, deadline - time.monotonic())))
 
 
 def query(session: zenoh.Session, group: str, timeout: float = 2.0) -> list[dict]:
@@ -86,7 +72,7 @@ def table(group: str, members: list[dict]) -> str:
 def run(args: argparse.Namespace) -> int:
     session = zenoh_session.open_session(zenoh_session.config_from_args(args))
     try:
-        wait_connected(session, args.timeout)
+        zenoh_session.wait_connected(session, args.timeout)
         members = query(session, args.group, args.timeout)
     finally:
         session.close()

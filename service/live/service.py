@@ -27,7 +27,7 @@ import estimators
 from plant import wire
 
 from ..config import ServiceConfig
-from . import messages
+from . import messages, zenoh_session
 from .group import Membership, member_from_key, member_key, members_keys, owner
 from .intake import ALIVE, MEMBERS, SAMPLE, Intake, Item
 from .pipeline import RigPipeline
@@ -45,6 +45,8 @@ def shown(rig: str | None) -> str:
     return rig if wire.RIG_ID.match(rig) else ascii(rig)
 
 
+JOIN_WAIT = 2.0  # s a member that connects out waits for its first peer before joining
+JOIN_GRACE = 3.0  # s after start in which the first members seen were there before us
 SNAPSHOT_INTERVAL = 0.2  # s between status snapshots taken by the worker
 SWITCH_INTERVAL = 0.0005  # s: the GIL hand-over the service asks for (default 5 ms)
 # A busy worker hands the GIL to a waiting Zenoh callback only every SWITCH_INTERVAL, so
@@ -105,6 +107,7 @@ class Service:
         log: Callable[[str], None] = lambda m: print(m, file=sys.stderr),
         status_interval: float = 0.0,
         on_metrics: Callable[[str, dict], None] | None = None,
+        connects: bool = False,
     ) -> None:
         self.config = config
         self.session = session
@@ -112,6 +115,9 @@ class Service:
         self.log = log
         self.status_interval = status_interval
         self.on_metrics = on_metrics
+        self.connects = connects  # the session connects out (to a router or peers)
+        self._started_alone = True  # no other member was known at start
+        self._joined_members: frozenset[str] = frozenset()
         self.rigs: dict[str, RigPipeline] = {}
         self.rejected: Counter = Counter()
         self.rejected_by_rig: dict[str, Counter] = {}
@@ -222,6 +228,8 @@ class Service:
         watch the others' (before any sample is taken: ownership is known from the
         first one)."""
         group, name = self.config.group, self.config.name
+        if self.connects:  # the group is reached through a peer or router: know it first
+            zenoh_session.wait_connected(self.session, JOIN_WAIT)
         live = self.session.liveliness()
         present = set()
         for reply in live.get(members_keys(group), timeout=timeout):
@@ -236,6 +244,8 @@ class Service:
             )
         self.membership.set_members(present)
         self._members_acted = self.membership.members
+        self._started_alone = not present
+        self._joined_members = frozenset(present)  # the others, when we joined
         if present:  # joining a running group: the live rigs we own were someone's
             for reply in live.get(wire.ALIVE_KEYS, timeout=timeout):
                 rig = wire.rig_from_key(reply.ok.key_expr) if reply.ok is not None else None
@@ -392,7 +402,7 @@ class Service:
             self._warn(rig, "callback_error", f"internal error: {exc!r}")
 
     def _run_rig_checked(self, rig: str, entries: list[tuple[wire.PositionBatch, float]]) -> None:
-        pipe = self._pipeline(rig)
+        pipe = self._pipeline(rig, entries[0][0].seq)
         if pipe is None:
             for _ in entries:
                 self._reject(rig, "too_many_rigs", f"already serving {self.config.max_rigs} rigs")
@@ -514,6 +524,11 @@ class Service:
             return
         self._members_acted = new
         me = self.config.name
+        if self._started_alone and old == {me} and time.monotonic() - self._started < JOIN_GRACE:
+            # we came up before we saw the group (its tokens were still on their way):
+            # what we own now was the others' before we joined
+            old = new - {me}
+        self._started_alone = False
         came, went = sorted(new - old), sorted(old - new)
         why = "; ".join(
             [f"{', '.join(came)} joined"] * bool(came) + [f"{', '.join(went)} left"] * bool(went)
@@ -540,7 +555,7 @@ class Service:
             if rig in self.rigs or owner(new, rig) != me or not wire.RIG_ID.match(rig):
                 continue
             before = owner(old, rig)
-            if before != me:
+            if before is not None and before != me:
                 self._taken_from[rig] = before
                 self._others.pop(rig, None)
                 self.handovers["in"] += 1
@@ -568,8 +583,12 @@ class Service:
                 if self.recorder is not None:
                     self.recorder.warn(rig, pipe.last_t, "rig offline (silent)")
 
-    def _pipeline(self, rig: str) -> RigPipeline | None:
+    def _pipeline(self, rig: str, seq: int = 0) -> RigPipeline | None:
         pipe = self.rigs.get(rig)
+        if pipe is None and self.membership.members != self._members_acted:
+            # a sample that overtook its group change (the callbacks switch ownership
+            # before the change is queued): act on the change first, so it counts
+            self._reconcile_members()
         if pipe is None:
             if len(self.rigs) >= self.config.max_rigs:
                 return None
@@ -577,6 +596,17 @@ class Service:
             pipe.state = "online" if self._alive.get(rig, True) else "offline"
             self.rigs[rig] = pipe
             before = self._taken_from.get(rig)
+            joined = self._joined_members
+            if (
+                before is None
+                and joined
+                and seq > 0
+                and time.monotonic() - self._started < JOIN_GRACE
+                and rig not in self._handovers_by_rig
+            ):  # mid-stream, just after we joined a running group: it was someone's
+                before = self._taken_from[rig] = owner(joined, rig)
+                self.handovers["in"] += 1
+                self._handovers_by_rig[rig] += 1
             if before is not None:
                 self.log(f"[{rig}] taken over from {before}: its stream starts afresh")
                 if self.recorder is not None:

@@ -162,3 +162,19 @@ def _check_connected(session: zenoh.Session, endpoints: list[str], say) -> None:
         "credentials (transport/auth/usrpwd)? Zenoh refuses those silently"
     )
     say(f"connected to no peer after {CONNECT_CHECK:g} s at {', '.join(endpoints)}: {hints}")
+
+
+SETTLE = 0.3  # s after connecting: the peers' declarations are known here by then
+
+
+def wait_connected(session: zenoh.Session, timeout: float) -> bool:
+    """Until a new session reaches a peer or router (at most ``timeout`` s), and a moment
+    more: a query or liveliness query sent before the others' declarations arrived here
+    goes nowhere. True when connected."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if list(session.info.routers_zid()) or list(session.info.peers_zid()):
+            time.sleep(min(SETTLE, max(0.0, deadline - time.monotonic())))
+            return True
+        time.sleep(0.02)
+    return False

@@ -45,8 +45,8 @@ def shown(rig: str | None) -> str:
     return rig if wire.RIG_ID.match(rig) else ascii(rig)
 
 
-JOIN_WAIT = 2.0  # s a member that connects out waits for its first peer before joining
-JOIN_GRACE = 3.0  # s after start in which the first members seen were there before us
+JOIN_WAIT = 5.0  # s a member that connects out waits for its first peer before joining
+JOIN_GRACE = 5.0  # s after start in which the first members seen were there before us
 SNAPSHOT_INTERVAL = 0.2  # s between status snapshots taken by the worker
 SWITCH_INTERVAL = 0.0005  # s: the GIL hand-over the service asks for (default 5 ms)
 # A busy worker hands the GIL to a waiting Zenoh callback only every SWITCH_INTERVAL, so
@@ -118,6 +118,7 @@ class Service:
         self.connects = connects  # the session connects out (to a router or peers)
         self._started_alone = True  # no other member was known at start
         self._joined_members: frozenset[str] = frozenset()
+        self._joined_at = time.monotonic()
         self.rigs: dict[str, RigPipeline] = {}
         self.rejected: Counter = Counter()
         self.rejected_by_rig: dict[str, Counter] = {}
@@ -246,6 +247,7 @@ class Service:
         self._members_acted = self.membership.members
         self._started_alone = not present
         self._joined_members = frozenset(present)  # the others, when we joined
+        self._joined_at = time.monotonic()
         if present:  # joining a running group: the live rigs we own were someone's
             for reply in live.get(wire.ALIVE_KEYS, timeout=timeout):
                 rig = wire.rig_from_key(reply.ok.key_expr) if reply.ok is not None else None
@@ -524,10 +526,21 @@ class Service:
             return
         self._members_acted = new
         me = self.config.name
-        if self._started_alone and old == {me} and time.monotonic() - self._started < JOIN_GRACE:
+        late_join = (
+            self._started_alone and old == {me} and time.monotonic() - self._joined_at < JOIN_GRACE
+        )
+        if late_join:
             # we came up before we saw the group (its tokens were still on their way):
-            # what we own now was the others' before we joined
+            # what we own now was the others' before we joined, including the rigs we
+            # started on our own meanwhile (briefly estimated twice: counted as taken)
             old = new - {me}
+            self._joined_members = frozenset(old)
+            for rig in self.rigs:
+                before = owner(old, rig)
+                if owner(new, rig) == me and before is not None and rig not in self._taken_from:
+                    self._taken_from[rig] = before
+                    self.handovers["in"] += 1
+                    self._handovers_by_rig[rig] += 1
         self._started_alone = False
         came, went = sorted(new - old), sorted(old - new)
         why = "; ".join(
@@ -601,7 +614,7 @@ class Service:
                 before is None
                 and joined
                 and seq > 0
-                and time.monotonic() - self._started < JOIN_GRACE
+                and time.monotonic() - self._joined_at < JOIN_GRACE
                 and rig not in self._handovers_by_rig
             ):  # mid-stream, just after we joined a running group: it was someone's
                 before = self._taken_from[rig] = owner(joined, rig)

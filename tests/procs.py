@@ -3,11 +3,22 @@
 from __future__ import annotations
 
 import sys
+import time
 
 from service.bench.live import running  # TERM, then KILL, the child's whole group
 
-__all__ = ["derivscope_cmd", "running"]
+__all__ = ["derivscope_cmd", "running", "wait_until"]
 
 
 def derivscope_cmd(*args: str) -> list[str]:
     return [sys.executable, "-m", "service.cli", *args]
+
+
+def wait_until(pred, timeout: float) -> bool:
+    """Poll ``pred`` every 20 ms until it is true (True) or ``timeout`` s pass (False)."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if pred():
+            return True
+        time.sleep(0.02)
+    return False

@@ -20,6 +20,7 @@ from service.live.zenoh_session import free_port, make_config, wait_connected
 
 from . import rrd
 from .procs import derivscope_cmd, running
+from .procs import wait_until as _wait
 
 GROUP = "testlab"
 METHODS = ("backward", "sliding_mode")  # the test watches these two (its CPU is shared)
@@ -66,15 +67,6 @@ class Watch:
         for s in self.subs:
             s.undeclare()
         self.session.close()
-
-
-def _wait(pred, timeout: float) -> bool:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if pred():
-            return True
-        time.sleep(0.05)
-    return False
 
 
 def _member_cmd(name: str, router: int, tmp, *extra: str) -> list[str]:

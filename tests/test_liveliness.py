@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import time
-
 import zenoh
 
 from plant.publisher import publish
@@ -12,14 +10,11 @@ from service.config import load
 from service.live.service import Service
 from service.live.zenoh_session import make_config
 
+from .procs import wait_until
+
 
 def _wait(pred, timeout=20.0) -> bool:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if pred():
-            return True
-        time.sleep(0.02)
-    return False
+    return wait_until(pred, timeout)
 
 
 def test_offline_then_a_new_run(port):

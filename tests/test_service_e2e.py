@@ -16,7 +16,7 @@ from service.live import messages
 from service.live.zenoh_session import make_config
 
 from . import rrd
-from .procs import derivscope_cmd, running
+from .procs import derivscope_cmd, running, wait_until
 
 
 class Client:
@@ -67,13 +67,8 @@ def _b(msg: dict) -> bytes:
     return json.dumps(msg).encode()
 
 
-def _wait(pred, timeout=30.0):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if pred():
-            return True
-        time.sleep(0.05)
-    return False
+def _wait(pred, timeout=30.0) -> bool:
+    return wait_until(pred, timeout)
 
 
 def test_service_survives_every_bad_input_and_keeps_serving(tmp_path, port):

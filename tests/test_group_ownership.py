@@ -53,10 +53,10 @@ def test_membership_changes_replace_the_view_whole():
     m = group.Membership("g", "a")
     assert m.owns("rig0") and m.members == {"a"}  # alone, it owns everything
     old, new = m.change("b", True)
-    assert old == {"a"} and new == {"a", "b"} and m.epoch == 1
+    assert old == {"a"} and new == {"a", "b"}
     owned = {r for r in RIGS if m.owns(r)}
     assert owned == {r for r in RIGS if group.owner({"a", "b"}, r) == "a"}
-    assert m.change("b", True) == (new, new) and m.epoch == 1  # no change, no new epoch
+    assert m.change("b", True) == (new, new)  # no change: the same view
     m.change("a", False)  # its own token is never removed from its view
     assert "a" in m.members
     m.change("b", False)

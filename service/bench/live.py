@@ -359,6 +359,7 @@ def run_latency(seconds: float, out: Path) -> dict:
         svc.communicate(timeout=60)
     sent = {int(k): v for k, v in json.loads(sent_f.read_text()).items()}
     recv = {int(k): v for k, v in json.loads(recv_f.read_text()).items()}
+    steal1, all1 = steal_ticks()
     warm = 1000  # the first second: sessions and routes settle
     lat = np.array([recv[s] - sent[s] for s in sent if s >= warm and s in recv]) / 1e6
     missing = sum(1 for s in sent if s >= warm and s not in recv)
@@ -369,9 +370,7 @@ def run_latency(seconds: float, out: Path) -> dict:
         "service_p50_ms": inside.get("p50"),  # arrival -> published, inside the service
         "service_p99_ms": inside.get("p99"),
         "latency_missing": missing,
-        "cpu_stolen_by_host": round(
-            (steal_ticks()[0] - steal0) / max(1, steal_ticks()[1] - all0), 3
-        ),
+        "cpu_stolen_by_host": round((steal1 - steal0) / max(1, all1 - all0), 3),
     }
 
 

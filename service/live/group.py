@@ -61,7 +61,6 @@ class Membership:
         self.group = group
         self.name = name
         self.members: frozenset[str] = frozenset({name})
-        self.epoch = 0  # bumped at every change of the member set
         self._owned: dict[str, bool] = {}
         self._lock = threading.Lock()
 
@@ -74,9 +73,6 @@ class Membership:
             if len(owned) < 65536:  # a flood of made-up rig names cannot grow it
                 owned[rig] = mine
         return mine
-
-    def owner(self, rig: str) -> str | None:
-        return owner(self.members, rig)
 
     def set_members(self, members: set[str] | frozenset[str]) -> tuple[frozenset, frozenset]:
         """Replace the member set (this member is always in it); the old and new sets."""
@@ -94,5 +90,4 @@ class Membership:
         if new != old:
             self.members = new
             self._owned = {}
-            self.epoch += 1
         return old, new

@@ -252,11 +252,7 @@ class Service:
             for reply in live.get(wire.ALIVE_KEYS, timeout=timeout):
                 rig = wire.rig_from_key(reply.ok.key_expr) if reply.ok is not None else None
                 if rig and wire.RIG_ID.match(rig) and self.membership.owns(rig):
-                    before = owner(present, rig)
-                    self._taken_from[rig] = before
-                    self.handovers["in"] += 1
-                    self._handovers_by_rig[rig] += 1
-                    self.log(f"[{rig}] taken over from {before} (joined group {group})")
+                    self._note_taken(rig, owner(present, rig), f"joined group {group}")
         self._entities = [
             live.declare_token(member_key(group, name)),
             live.declare_subscriber(members_keys(group), self._on_member, history=True),
@@ -538,14 +534,14 @@ class Service:
             for rig in self.rigs:
                 before = owner(old, rig)
                 if owner(new, rig) == me and before is not None and rig not in self._taken_from:
-                    self._taken_from[rig] = before
-                    self.handovers["in"] += 1
-                    self._handovers_by_rig[rig] += 1
+                    self._note_taken(rig, before, "we saw the group after starting")
         self._started_alone = False
-        came, went = sorted(new - old), sorted(old - new)
-        why = "; ".join(
-            [f"{', '.join(came)} joined"] * bool(came) + [f"{', '.join(went)} left"] * bool(went)
-        )
+        changes = []
+        if came := sorted(new - old):
+            changes.append(f"{', '.join(came)} joined")
+        if went := sorted(old - new):
+            changes.append(f"{', '.join(went)} left")
+        why = "; ".join(changes)
         self.log(f"group {self.config.group}: {why}; {len(new)} member(s)")
         for rig in list(self.rigs):
             to = owner(new, rig)
@@ -569,11 +565,16 @@ class Service:
                 continue
             before = owner(old, rig)
             if before is not None and before != me:
-                self._taken_from[rig] = before
                 self._others.pop(rig, None)
-                self.handovers["in"] += 1
-                self._handovers_by_rig[rig] += 1
-                self.log(f"[{rig}] taken over from {before} ({why})")
+                self._note_taken(rig, before, why)
+
+    def _note_taken(self, rig: str, before: str, why: str) -> None:
+        """Count a handover in: ``rig`` was ``before``'s and is ours now (its pipeline,
+        when its next sample comes, starts afresh and says from whom)."""
+        self._taken_from[rig] = before
+        self.handovers["in"] += 1
+        self._handovers_by_rig[rig] += 1
+        self.log(f"[{rig}] taken over from {before} ({why})")
 
     def _silence(self, rig: str, now: float) -> float:
         return now - self._last_seen.get(rig, now)
@@ -617,9 +618,8 @@ class Service:
                 and time.monotonic() - self._joined_at < JOIN_GRACE
                 and rig not in self._handovers_by_rig
             ):  # mid-stream, just after we joined a running group: it was someone's
-                before = self._taken_from[rig] = owner(joined, rig)
-                self.handovers["in"] += 1
-                self._handovers_by_rig[rig] += 1
+                before = owner(joined, rig)
+                self._note_taken(rig, before, "seen mid-stream just after joining")
             if before is not None:
                 self.log(f"[{rig}] taken over from {before}: its stream starts afresh")
                 if self.recorder is not None:

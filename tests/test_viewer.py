@@ -177,3 +177,34 @@ def test_the_service_sends_a_scrolling_blueprint_only_to_live_sinks(tmp_path, li
     names = _blueprint_components(path)
     assert "ViewBlueprint:space_origin" in names
     assert any("VisibleTimeRange" in n for n in names) == live
+
+
+def test_a_new_rig_adds_its_tab_without_resending_the_others(tmp_path):
+    from service.live.recorder import Recorder, open_recording
+
+    path = tmp_path / "bp.rrd"
+    rec, _ = open_recording(rrd=path, say=lambda m: None)
+    recorder = Recorder(rec, ["backward"])
+    blueprint.attach_blueprint(recorder)
+    for rig in ["a", "b", "c"]:
+        recorder.add_rig(rig)
+        recorder._maybe_send_blueprint(force=True)  # past the debounce: one send per rig
+    recorder.close()
+    r = rc.RrdReader(str(path))
+    assert len(r.blueprints()) == 1  # one store, updated
+    views, tabs = 0, []
+    for ch in r.store(store=r.blueprints()[0]).stream().to_chunks():
+        rb = ch.to_record_batch()
+        if "ViewBlueprint:space_origin" in rb.schema.names:
+            views += rb.num_rows
+        if "ContainerBlueprint:container_kind" in rb.schema.names:
+            for kind, contents in zip(
+                rb.column("ContainerBlueprint:container_kind").to_pylist(),
+                rb.column("ContainerBlueprint:contents").to_pylist(),
+                strict=True,
+            ):
+                if kind == [1]:  # ContainerKind.Tabs: the root
+                    tabs.append(len(contents))
+    assert views == 3 * VIEWS_PER_RIG  # each rig's views logged once
+    assert sorted(tabs) == [1, 2, 3]  # the list of tabs grows a rig at a time
+    assert _rbl_origins(path) == set(blueprint.view_origins(blueprint.build(["a", "b", "c"])))

@@ -6,9 +6,13 @@ Entity paths come from :mod:`service.entities`, never re-spelled here.
 
 from __future__ import annotations
 
+import uuid
 from pathlib import Path
 
+import rerun as rr
 import rerun.blueprint as rrb
+from rerun import bindings
+from rerun.blueprint.archetypes import ContainerBlueprint, ViewportBlueprint
 
 from . import entities as ent
 
@@ -101,11 +105,59 @@ def save(path: str | Path, rigs: list[str], live_window: float | None = None) ->
     return path
 
 
+class BlueprintStream:
+    """The dashboard sent with a recording one rig at a time, into one blueprint store.
+
+    :func:`build` makes the whole blueprint; resending it for every new rig costs
+    O(rigs) each time (at 160 rigs ~1 s of CPU and ~10 MB of file per send, and the SDK
+    keeps ~20 MB per send). Here each rig's tab is logged once, then only the root
+    ``Tabs`` container's list of tabs is logged again, at the next step of the
+    ``blueprint`` timeline; the viewer shows the latest. ~6 ms and ~66 kB per new rig.
+
+    Uses rerun-sdk's own building blocks of ``send_blueprint`` (a blueprint stream with
+    a memory sink, ``Container._log_to_stream``), kept in this one class.
+    """
+
+    def __init__(self, rec: rr.RecordingStream, live_window: float | None = None) -> None:
+        self.rec = rec
+        self.live_window = live_window
+        self._stream = rr.RecordingStream._from_native(
+            bindings.new_blueprint(
+                application_id=rec.get_application_id() or "derivscope",
+                make_default=False,
+                make_thread_default=False,
+                default_enabled=True,
+            )
+        )
+        self._storage = self._stream.memory_recording().storage
+        self._root = uuid.uuid4()
+        self._tabs: list[str] = []
+        self._rigs: set[str] = set()
+        self._step = 0
+
+    def add(self, rigs: list[str]) -> None:
+        """Send the tabs of the rigs not sent yet (in order) and the new list of tabs."""
+        new = [r for r in rigs if r not in self._rigs]
+        if not new:
+            return
+        self._stream.set_time("blueprint", sequence=self._step)
+        for rig in new:
+            tab = rig_view(rig, self.live_window)
+            tab._log_to_stream(self._stream)
+            self._tabs.append(tab.blueprint_path())
+            self._rigs.add(rig)
+        self._stream.log(
+            f"container/{self._root}",
+            ContainerBlueprint(container_kind="tabs", contents=self._tabs),
+        )
+        if self._step == 0:
+            self._stream.log("viewport", ViewportBlueprint(root_container=self._root.bytes))
+            rrb.TimePanel(timeline=ent.TIMELINE)._log_to_stream(self._stream)
+            rrb.SelectionPanel(expanded=False)._log_to_stream(self._stream)
+        self._step += 1
+        bindings.send_blueprint(self._storage, True, True, recording=self.rec.to_native())
+
+
 def attach_blueprint(recorder, live_window: float | None = None) -> None:
-    """Send the dashboard with the recording, again whenever a new rig appears."""
-
-    def send(rigs: list[str]) -> None:
-        recorder.rec.send_blueprint(build(rigs, live_window), make_active=True, make_default=True)
-
-    recorder.on_new_rig = send
-    send(recorder.rigs)
+    """Send the dashboard with the recording, a tab more whenever a new rig appears."""
+    recorder.on_new_rig = BlueprintStream(recorder.rec, live_window).add

@@ -54,6 +54,14 @@ def test_every_series_reads_back_as_sent(tmp_path):
     np.testing.assert_array_equal(data["/rig/rig0/error/velocity/sliding_mode"][1], err)
 
 
+def test_a_long_log_interval_sends_early_instead_of_growing_the_buffers(tmp_path):
+    results = _results(duration=5.0, batch=300)
+    r = _record(tmp_path / "l.rrd", results, log_interval=2.0)
+    assert r._bufs["rig0"].capacity == 2048  # 2 s at 1 kHz; 2100 rows would need 4096
+    t, y = rrd.scalars(tmp_path / "l.rrd")["/rig/rig0/position/measured"]
+    np.testing.assert_array_equal(y, np.concatenate([res.batch.y for res in results]))
+
+
 def test_record_rate_keeps_every_kth_sample(tmp_path):
     results = _results()
     _record(tmp_path / "r.rrd", results, log_interval=0.1, record_rate=100.0)

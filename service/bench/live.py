@@ -460,8 +460,25 @@ def run_handover(rigs: int, out: Path, before: float = 6.0, after: float = 6.0) 
     }
 
 
+def _rss_by_process(pgid: int) -> dict[str, float]:
+    """Resident memory of the service (the group leader) and of its other processes, MB."""
+    out = {"service": 0.0, "others": 0.0}
+    for pid in _group(pgid):
+        with contextlib.suppress(OSError):
+            for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+                if line.startswith("VmRSS:"):
+                    out["service" if pid == pgid else "others"] += int(line.split()[1]) / 1024
+    return out
+
+
 def run_overload(rigs: int, seconds: float, out: Path) -> dict:
-    """``rigs`` rigs for ``seconds``: RSS every second, shed messages, recording verified."""
+    """``rigs`` rigs for ``seconds``: RSS every second, shed messages, recording verified.
+
+    The RSS growth is taken from the moment every rig is estimated and recorded (the
+    status's ``rigs`` and ``recording.rigs``: the per-rig state and the dashboard are
+    built) to the end of the run; the RSS at 10 s and the peak are printed too. Every
+    10 s a line on stderr gives the service's and its recording process's RSS apart.
+    """
     port = zenoh_session.free_port()
     rrd = out / f"overload_{rigs}.rrd"
     with running(_serve_cmd(port, rrd, "benchover", rigs=rigs), **_log(out, "benchover")) as svc:
@@ -473,8 +490,20 @@ def run_overload(rigs: int, seconds: float, out: Path) -> dict:
                 procs = [
                     stack.enter_context(running(c)) for c in _rig_cmds(port, rigs, seconds, BATCH)
                 ]
+                t0 = time.monotonic()
+                warm = None  # index in ``rss`` when every rig is estimated and recorded
                 while any(p.poll() is None for p in procs):
-                    rss.append(_rss_mb(svc.pid))
+                    parts = _rss_by_process(svc.pid)
+                    rss.append(parts["service"] + parts["others"])
+                    if warm is None and len(rss) % 2 == 0:
+                        st = status.get(timeout=2.0) or {}
+                        recorded = (st.get("recording") or {}).get("rigs") or 0
+                        if len(st.get("rigs", {})) >= rigs and recorded >= rigs:
+                            warm = len(rss) - 1
+                    if len(rss) % 10 == 1:
+                        trace = {k: round(v, 1) for k, v in parts.items()}
+                        trace["t_s"] = round(time.monotonic() - t0)
+                        print(json.dumps({"overload_rss_mb": trace}), file=sys.stderr, flush=True)
                     time.sleep(1.0)
                 sent = _samples_published(procs)
                 st = _settle(status)
@@ -485,6 +514,7 @@ def run_overload(rigs: int, seconds: float, out: Path) -> dict:
         svc.communicate(timeout=120)
         stop_s = time.monotonic() - t_stop
     ten = rss[min(10, len(rss) - 1)] if rss else float("nan")
+    at_warm = rss[warm] if warm is not None else float("nan")
     return {
         "overload_rigs": rigs,
         "seconds": seconds,
@@ -495,9 +525,13 @@ def run_overload(rigs: int, seconds: float, out: Path) -> dict:
         "queue_peak_messages": st.get("queue", {}).get("peak_messages"),
         "latency_p99_ms": (st.get("latency_ms") or {}).get("p99"),
         "rss_mb_at_10s": round(ten, 1),
+        "all_rigs_recorded_at_s": warm,
+        "rss_mb_all_rigs_recorded": round(at_warm, 1),
         "rss_mb_end": round(rss[-1], 1) if rss else None,
         "rss_mb_max": round(max(rss), 1) if rss else None,
-        "rss_growth_mb_after_10s": round(rss[-1] - ten, 1) if rss else None,
+        "rss_growth_mb_since_all_rigs_recorded": round(rss[-1] - at_warm, 1),
+        "rss_window_s": len(rss) - 1 - warm if warm is not None else 0,
+        "rss_growth_mb_last_60s": round(rss[-1] - rss[-61], 1) if len(rss) > 60 else None,
         "sigterm_to_exit_s": round(stop_s, 2),
         "rrd_verified": _verify(rrd),
     }

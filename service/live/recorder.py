@@ -130,6 +130,10 @@ class _RigBuffer:
                 der[q][:n], err[q][:n] = self.der[q][:n], self.err[q][:n]
         self.t, self.pos, self.der, self.err = t, pos, der, err
 
+    @property
+    def capacity(self) -> int:
+        return len(self.t)
+
     def append(self, res: BatchResult, keep: slice | np.ndarray, methods: list[str]) -> None:
         b = res.batch
         t = b.t[keep]
@@ -256,7 +260,11 @@ class Recorder:
             self.rec.set_time(ent.TIMELINE, duration=float(b.t[0]))
             text = f"rig {rig}: first sample seq {b.seq}, h = {b.h:g} s"
             self.rec.log(ent.log(rig), rr.TextLog(text, level="INFO"))
-        buf.append(res, self._keep(b.t, b.h), self.methods)
+        keep = self._keep(b.t, b.h)
+        rows = buf.n + len(b.t[keep])
+        if buf.n and rows > buf.capacity and rows > self.effective_interval / b.h:
+            self._flush_rig(rig, buf)  # past one log interval's rows: send early rather
+        buf.append(res, keep, self.methods)  # than grow (memory per rig stays bounded)
         self.maybe_flush(rig, float(b.t[-1]))
 
     def add_packed(self, rig: str, seq: int, h: float, primary, arr: np.ndarray) -> None:
@@ -357,6 +365,10 @@ class BackgroundRecorder:
     @property
     def rigs(self) -> list[str]:
         return self.recorder.rigs
+
+    @property
+    def rigs_recorded(self) -> int:
+        return len(self.recorder.rigs)
 
     def _put(self, item: tuple) -> None:
         with self._wake:
@@ -497,6 +509,7 @@ class RecorderProcess:
         # bytes handed over and bytes the child has recorded: what is in flight (pickled
         # in the queue, its pipe and its feeder thread) stays under MAX_IN_FLIGHT
         self._consumed = ctx.Value("q", 0, lock=False)
+        self._rigs_recorded = ctx.Value("i", 0, lock=False)  # rigs the recording has started
         self._sent = 0
         self._pending: list[tuple] = []
         self._methods = list(method_names)
@@ -505,6 +518,7 @@ class RecorderProcess:
         args = (
             self._queue,
             self._consumed,
+            self._rigs_recorded,
             sinks,
             list(method_names),
             log_interval,
@@ -513,6 +527,11 @@ class RecorderProcess:
         )
         self._proc = ctx.Process(target=_recorder_main, args=args, name="derivscope-recorder")
         self._proc.start()
+
+    @property
+    def rigs_recorded(self) -> int:
+        """How many rigs the recording process has started so far."""
+        return self._rigs_recorded.value
 
     def add(self, res: BatchResult) -> None:
         self._pending.append(("add_packed", *pack(res, self._methods)))
@@ -564,6 +583,7 @@ def _nbytes(items: list[tuple]) -> int:
 def _recorder_main(
     inbox,
     consumed,
+    rigs_recorded,
     sinks: dict,
     methods: list[str],
     log_interval: float,
@@ -613,5 +633,6 @@ def _recorder_main(
             with contextlib.suppress(Exception):
                 rec.flush(timeout_sec=SYNC_TIMEOUT)
         consumed.value += size
+        rigs_recorded.value = len(recorder.rigs)
     recorder.close()
     log.close()

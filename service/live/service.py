@@ -697,7 +697,10 @@ class Service:
             rejected["callback_error"] += self._callback_errors
         recording = None
         if self.recorder is not None:
-            recording = {"dropped": getattr(self.recorder, "dropped", 0)}
+            recording = {
+                "dropped": getattr(self.recorder, "dropped", 0),
+                "rigs": getattr(self.recorder, "rigs_recorded", None),
+            }
             if recording["dropped"] > self._rec_dropped_said and now >= self._rec_said_at + 10:
                 self._rec_dropped_said, self._rec_said_at = recording["dropped"], now
                 self.log(

@@ -43,7 +43,10 @@ def build_parser() -> argparse.ArgumentParser:
         help="service: only the overload run, RIGS rigs for --overload-seconds",
     )
     b.add_argument(
-        "--overload-seconds", type=float, default=60.0, help="service: overload run, s (60)"
+        "--overload-seconds",
+        type=float,
+        default=120.0,
+        help="service: overload run, s (120: RSS growth is also given over the last 60 s)",
     )
     b.add_argument(
         "--workers",

@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .simulation import PlantSimulation
+from .simulation import CONTROL_H, PlantSimulation
 
 
 @dataclass(frozen=True)
@@ -36,10 +36,11 @@ def measure(
     start: float = 5.0,
     cutoff: float = 5.0,
     sim: PlantSimulation | None = None,
+    control_h: float | None = CONTROL_H,
 ) -> Chattering:
     """Simulate ``duration`` s and measure over ``[start, duration]``; the chattering is
     the part of each tracking error above ``cutoff`` Hz (the reference is at most 1 Hz)."""
-    sim = sim or PlantSimulation(h=h, f=f)
+    sim = sim or PlantSimulation(h=h, f=f, control_h=control_h)
     truth, ref, _ = sim.advance(round(duration / h))
     s = slice(round(start / h), None)
     ey, ev, ea = (

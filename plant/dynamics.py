@@ -46,9 +46,12 @@ from .params import RHO_ANR, ControllerParams, RigParams
     I_TAU,
     I_FLA,
     I_FLW,
-) = range(20)
+    I_FLS,
+    I_TLS,
+) = range(22)
 
-(C_LAM, C_R1, C_R2, C_ADAPT, C_KAPPA, C_EPS, C_KMIN, C_KMAX) = range(8)
+(C_LAM, C_RATIO, C_LAW, C_RATE, C_MU, C_KAPPA, C_KMIN, C_KMAX, C_TAU) = range(9)
+LAW_CODES = {"twisting": 0, "adaptive_twisting": 1, "plestan2010": 2}
 
 _LIN = 1e-3  # relative pressure difference below which the orifice law is linearised
 
@@ -77,6 +80,8 @@ def pack_rig(p: RigParams) -> np.ndarray:
             p.tau_valve,
             p.F_load_amplitude,
             2 * math.pi * p.F_load_frequency,
+            p.F_load_step,
+            p.t_load_step,
         ]
     )
 
@@ -84,7 +89,8 @@ def pack_rig(p: RigParams) -> np.ndarray:
 def pack_controller(c: ControllerParams) -> np.ndarray:
     """The controller gains as a float64 vector."""
     return np.array(
-        [c.lam, c.r1, c.r2, 1.0 if c.adaptive else 0.0, c.kappa, c.eps, c.K_min, c.K_max]
+        [c.lam, c.ratio, LAW_CODES[c.law], c.rate, c.mu, c.kappa, c.K_min, c.K_max, c.tau_adapt],
+        dtype=float,
     )
 
 
@@ -120,8 +126,10 @@ def chamber_flow(p, x, P):
 
 @numba.njit(cache=True)
 def load_force(t, P):
-    """Perturbation actuator force (N) at time ``t`` (s)."""
-    return P[I_FLA] * math.sin(P[I_FLW] * t)
+    """Perturbation actuator force (N) at time ``t`` (s): the sinusoid, plus the load
+    step from ``t_load_step`` on."""
+    step = P[I_FLS] if t >= P[I_TLS] else 0.0
+    return P[I_FLA] * math.sin(P[I_FLW] * t) + step
 
 
 @numba.njit(cache=True)
@@ -177,49 +185,67 @@ def _sign(x):
 
 
 @numba.njit(cache=True)
-def twisting(e, de, dde, gain, h, G):
-    """Twisting control (V) on ``sigma = de + lam e``; returns ``(u, new_gain)``.
+def twisting(e, de, dde, ctrl, h, G):
+    """Twisting control (V) on ``sigma = de + lam e``; updates ``ctrl = [K, sigma_f]``.
 
-    ``u = -K sign(sigma) - K r2/r1 sign(dsigma)``; with adaptation (Plestan et al. 2010)
-    ``dK/dt = kappa |sigma| sign(|sigma| - eps)`` by one Euler step of ``h``.
+    ``u = -K (sign(sigma) + ratio sign(dsigma))``. The gain by one Euler step of ``h``
+    of its law (``ControllerParams``): fixed, ``dK/dt = rate sign(|sigma_f| - mu)``
+    (adaptive twisting) or ``dK/dt = kappa |sigma_f| sign(|sigma_f| - mu)`` (Plestan
+    2010), kept in ``[K_min, K_max]``; ``sigma_f`` is ``sigma`` through a first-order
+    low-pass of time constant ``tau_adapt`` (``d sigma_f/dt = (sigma - sigma_f) /
+    tau_adapt``; ``sigma`` itself when ``tau_adapt = 0``).
     """
     sigma = de + G[C_LAM] * e
     dsigma = dde + G[C_LAM] * de
-    k = gain
-    if G[C_ADAPT] > 0:
-        k = gain + h * G[C_KAPPA] * abs(sigma) * _sign(abs(sigma) - G[C_EPS])
-        k = min(max(k, G[C_KMIN]), G[C_KMAX])
-    return -k * _sign(sigma) - k * G[C_R2] / G[C_R1] * _sign(dsigma), k
+    k = ctrl[0]
+    law = G[C_LAW]
+    if law > 0:
+        tau = G[C_TAU]
+        sf = sigma if tau <= 0 else ctrl[1] + min(1.0, h / tau) * (sigma - ctrl[1])
+        ctrl[1] = sf
+        toward = _sign(abs(sf) - G[C_MU])
+        rate = G[C_RATE] if law == 1 else G[C_KAPPA] * abs(sf)
+        k = min(max(k + h * rate * toward, G[C_KMIN]), G[C_KMAX])
+        ctrl[0] = k
+    return -k * (_sign(sigma) + G[C_RATIO] * _sign(dsigma))
 
 
 @numba.njit(cache=True)
-def simulate(state, gain, first, n, h, substeps, P, G, amp, omega, truth, ref, u_log):
-    """Advance every rig over samples ``first .. first + n - 1`` (time ``index * h``).
+def simulate(state, ctrl, first, n, hc, k, substeps, P, G, amp, omega, truth, ref, u_log):
+    """Advance every rig over samples ``first .. first + n - 1`` (``h = k hc``).
 
-    ``state`` (R, 5) and ``gain`` (R,) are updated in place. For each sample the true
-    ``[y, v, a]`` at the sampling instant go to ``truth`` (3, n, R), the reference to
-    ``ref`` (3, n, R) and the held command to ``u_log`` (n, R); the controller sees the
-    true states at the instant and its output is held over the period (zero-order hold).
+    The controller runs ``k`` times per sampling period, at the control period ``hc``:
+    control step ``c`` is at ``t = c hc``, sample ``i`` at control step ``i k`` (so a
+    stream sampled every ``k`` control steps is exactly every k-th sample of the
+    stream sampled at every one). ``state`` (R, 5) and the controller's ``ctrl`` (R, 2)
+    are updated in place. For each sample the true ``[y, v, a]`` at the sampling
+    instant go to ``truth`` (3, n, R), the reference to ``ref`` (3, n, R)
+    and the command computed at that instant to ``u_log`` (n, R); the controller sees the
+    true states at each control instant and its output is held over the control period
+    (zero-order hold), integrated by ``substeps`` RK4 steps.
     """
     R = state.shape[0]
-    dt = h / substeps
+    dt = hc / substeps
     d = np.empty(5)
     k1, k2, k3, k4, tmp = np.empty(5), np.empty(5), np.empty(5), np.empty(5), np.empty(5)
     for r in range(R):
         s = state[r]
         for j in range(n):
-            t = (first + j) * h
-            yr = amp[r] * math.sin(omega[r] * t)
-            vr = amp[r] * omega[r] * math.cos(omega[r] * t)
-            ar = -omega[r] * omega[r] * yr
-            derivative(s, 0.0, t, P, d)  # acceleration does not depend on u directly
-            truth[0, j, r] = s[0]
-            truth[1, j, r] = s[1]
-            truth[2, j, r] = d[1]
-            ref[0, j, r] = yr
-            ref[1, j, r] = vr
-            ref[2, j, r] = ar
-            u, gain[r] = twisting(s[0] - yr, s[1] - vr, d[1] - ar, gain[r], h, G)
-            u_log[j, r] = u
-            for i in range(substeps):
-                rk4_step(s, u, t + i * dt, dt, P, k1, k2, k3, k4, tmp)
+            for c in range(k):
+                t = ((first + j) * k + c) * hc
+                yr = amp[r] * math.sin(omega[r] * t)
+                vr = amp[r] * omega[r] * math.cos(omega[r] * t)
+                ar = -omega[r] * omega[r] * yr
+                derivative(s, 0.0, t, P, d)  # acceleration does not depend on u directly
+                if c == 0:
+                    truth[0, j, r] = s[0]
+                    truth[1, j, r] = s[1]
+                    truth[2, j, r] = d[1]
+                    ref[0, j, r] = yr
+                    ref[1, j, r] = vr
+                    ref[2, j, r] = ar
+                u = twisting(s[0] - yr, s[1] - vr, d[1] - ar, ctrl[r], hc, G)
+                if c == 0:
+                    u_log[j, r] = u
+                for i in range(substeps):
+                    rk4_step(s, u, t + i * dt, dt, P, k1, k2, k3, k4, tmp)

@@ -42,6 +42,9 @@ class RigParams:
     # perturbation actuator (notes)
     F_load_amplitude: float = 500.0  # N
     F_load_frequency: float = 0.17  # Hz
+    # a load step on top (e.g. a payload put on the carriage); none by default
+    F_load_step: float = 0.0  # N
+    t_load_step: float = 0.0  # s
 
     @property
     def sonic_conductance(self) -> float:
@@ -57,7 +60,10 @@ class RigParams:
             v = getattr(self, f.name)
             if not math.isfinite(v):
                 raise ValueError(f"rig parameter {f.name} must be finite, got {v!r}")
-            if v < 0 or (v == 0 and f.name not in {"F_coulomb", "F_load_amplitude", "b_v"}):
+            zero_ok = {"F_coulomb", "F_load_amplitude", "b_v", "F_load_step", "t_load_step"}
+            if f.name == "F_load_step":
+                continue  # a step either way
+            if v < 0 or (v == 0 and f.name not in zero_ok):
                 raise ValueError(f"rig parameter {f.name} must be > 0, got {v!r}")
         if not self.p_exhaust < self.p_supply:
             raise ValueError("p_exhaust must be below p_supply")
@@ -68,35 +74,58 @@ class RigParams:
         return asdict(self)
 
 
+CONTROL_LAWS = ("adaptive_twisting", "twisting", "plestan2010")
+
+
 @dataclass(frozen=True)
 class ControllerParams:
-    """Position controller: twisting sliding mode on ``sigma = de/dt + lambda e``.
+    """Position controller: twisting sliding mode on ``sigma = de/dt + lam e``.
 
-    ``u = -r1 sign(sigma) - r2 sign(dsigma/dt)`` (V), ``r1 > r2 > 0``, computed from the
-    true states at each sample and held over the sampling period. With ``adaptive``
-    the gain scale ``K`` (``r1 = K``, ``r2 = ratio K``) follows Plestan et al. (2010):
-    ``dK/dt = kappa |sigma| sign(|sigma| - eps)``, kept in ``[K_min, K_max]``.
+    ``u = -K (sign(sigma) + ratio sign(dsigma/dt))`` (V), ``0 < ratio < 1`` (the
+    twisting condition ``r1 = K > r2 = ratio K``), computed from the true states at each
+    control instant and held over the control period. The gain ``K``:
+
+    - ``adaptive_twisting`` (default, the study's controller class; Taleb, Levant and
+      Plestan 2013): ``dK/dt = rate sign(|sigma| - mu)``, kept in ``[K_min, K_max]``:
+      the gain climbs at a constant rate while the sliding variable is outside the
+      vicinity ``mu`` and decreases inside it, so it follows the disturbance instead of
+      staying at its worst case (the non-overestimating adaptation of Shtessel, Taleb
+      and Plestan 2012, applied to twisting);
+    - ``twisting``: ``K = K0`` fixed;
+    - ``plestan2010``: ``dK/dt = kappa |sigma| sign(|sigma| - mu)`` (Plestan et al. 2010).
+
+    The adaptive laws start from ``K0``.
     """
 
+    law: str = "adaptive_twisting"
     lam: float = 30.0  # 1/s
-    r1: float = 3.0  # V
-    r2: float = 1.5  # V
-    adaptive: bool = False
-    kappa: float = 2000.0  # V/(m/s) per s
-    eps: float = 2e-3  # m/s
-    K_min: float = 0.5  # V
-    K_max: float = 10.0  # V
+    K0: float = 3.0  # V: the fixed gain r1 (and the adaptive laws' initial gain)
+    ratio: float = 0.5  # r2 / r1
+    rate: float = 5.0  # V/s: adaptive_twisting's rate of gain change
+    mu: float = 0.015  # m/s: the vicinity of sigma = 0 the adaptive laws aim for
+    kappa: float = 2000.0  # V/(m/s) per s: plestan2010's adaptation gain
+    K_min: float = 1.5  # V
+    K_max: float = 6.6  # V: K (1 + ratio) stays within the valve's +-10 V
+    tau_adapt: float = 0.05  # s: low-pass of sigma seen by the adaptation (0: sigma itself)
 
     def validate(self) -> None:
-        """ValueError naming the first gain that cannot work."""
-        for name in ("lam", "r1", "r2", "kappa", "eps", "K_min", "K_max"):
+        """ValueError naming the first setting that cannot work."""
+        if self.law not in CONTROL_LAWS:
+            raise ValueError(
+                f"controller law must be one of {', '.join(CONTROL_LAWS)}, got {self.law!r}"
+            )
+        if not (math.isfinite(self.tau_adapt) and self.tau_adapt >= 0):
+            raise ValueError(f"controller parameter tau_adapt must be >= 0 s, got {self.tau_adapt}")
+        for name in ("lam", "K0", "rate", "mu", "kappa", "K_min", "K_max"):
             v = getattr(self, name)
-            if not math.isfinite(v) or v <= 0:
+            if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
                 raise ValueError(f"controller parameter {name} must be finite and > 0, got {v!r}")
-        if not self.r1 > self.r2:
-            raise ValueError(f"twisting needs r1 > r2 > 0, got r1={self.r1}, r2={self.r2}")
+        if not 0 < self.ratio < 1:
+            raise ValueError(f"twisting needs 0 < ratio < 1 (r1 > r2 > 0), got {self.ratio!r}")
         if not self.K_min <= self.K_max:
-            raise ValueError("K_min must not exceed K_max")
+            raise ValueError(f"K_min ({self.K_min}) must not exceed K_max ({self.K_max})")
+        if self.law != "twisting" and not self.K_min <= self.K0 <= self.K_max:
+            raise ValueError(f"K0 ({self.K0}) must be in [K_min, K_max] for an adaptive law")
 
 
 @dataclass(frozen=True)

@@ -21,8 +21,12 @@ class Sensor:
         self.seed = seed
         self.rng = np.random.default_rng(seed)
 
-    def measure(self, y: np.ndarray) -> np.ndarray:
+    def measure(self, y: np.ndarray, stride: int = 1) -> np.ndarray:
+        """The samples of ``y`` (m). ``stride`` k: ``y`` is every k-th instant of a faster
+        stream; the noise drawn is that stream's (k draws per sample, every k-th used),
+        so a decimated stream is exactly every k-th sample of the full-rate one."""
         p = self.params
         q = p.step
-        noisy = y + p.bias + (p.noise_std * self.rng.standard_normal(y.shape))
+        draws = self.rng.standard_normal((y.shape[0] * stride, *y.shape[1:]))[::stride]
+        noisy = y + p.bias + (p.noise_std * draws)
         return np.clip(np.round(noisy / q) * q, -p.span / 2, p.span / 2 - q)

@@ -11,6 +11,21 @@ from . import dynamics
 from .params import ControllerParams, RigParams
 
 MAX_SUBSTEP = 1e-4  # s: RK4 sub-step ceiling (the issue's 0.1 ms)
+CONTROL_H = 1e-3  # s: the position loop's period, the usual rate of such benches
+
+
+def control_steps(h: float, control_h: float) -> int:
+    """``k = h / control_h``, the control steps per sampling period; ValueError unless
+    ``h`` is an integer multiple of ``control_h`` (to 1e-9 relative)."""
+    if not (isinstance(control_h, int | float) and math.isfinite(control_h) and control_h > 0):
+        raise ValueError(f"control_h must be a finite number > 0 s, got {control_h!r}")
+    k = round(h / control_h)
+    if k < 1 or abs(k * control_h - h) > 1e-9 * h:
+        raise ValueError(
+            f"the sampling period h = {h:g} s must be an integer multiple of the control "
+            f"period control_h = {control_h:g} s (or use control_h = h: --control-h same)"
+        )
+    return k
 
 
 def rest_pressure(p: RigParams) -> float:
@@ -39,8 +54,10 @@ class Truth:
 class PlantSimulation:
     """``rigs`` independent copies of the bench tracking ``A sin(2 pi f t)``.
 
-    Each call to :meth:`advance` integrates the next ``n`` sampling periods of ``h`` (s)
-    with RK4 sub-steps of at most 0.1 ms and returns the truth and the reference at the
+    The plant and its controller run at ``control_h`` (s; ``None``: ``h``, the coupled
+    experiment), the stream is sampled every ``h = k control_h``. Each call to
+    :meth:`advance` integrates the next ``n`` sampling periods (``n k`` control periods,
+    RK4 sub-steps of at most 0.1 ms) and returns the truth and the reference at the
     sampling instants. Time is ``sample_index * h``.
     """
 
@@ -50,6 +67,7 @@ class PlantSimulation:
     rigs: int = 1
     rig: RigParams = field(default_factory=RigParams)
     controller: ControllerParams = field(default_factory=ControllerParams)
+    control_h: float | None = CONTROL_H  # s; None: h (the coupled experiment)
 
     def __post_init__(self) -> None:
         for name in ("h", "f", "A"):
@@ -66,7 +84,10 @@ class PlantSimulation:
         self.controller.validate()
         self._P = dynamics.pack_rig(self.rig)
         self._G = dynamics.pack_controller(self.controller)
-        self.substeps = max(1, math.ceil(self.h / MAX_SUBSTEP - 1e-9))
+        if self.control_h is None:
+            self.control_h = self.h
+        self.k = control_steps(self.h, self.control_h)
+        self.substeps = max(1, math.ceil(self.control_h / MAX_SUBSTEP - 1e-9))
         self._amp = np.full(self.rigs, float(self.A))
         self._omega = np.full(self.rigs, 2 * math.pi * self.f)
         self.reset()
@@ -75,13 +96,18 @@ class PlantSimulation:
         """Carriage at rest at mid-stroke, chambers at the leak-balance pressure."""
         p0 = rest_pressure(self.rig)
         self.state = np.tile(np.array([0.0, 0.0, p0, p0, 0.0]), (self.rigs, 1))
-        self.gain = np.full(self.rigs, self.controller.r1)
+        self.ctrl = np.tile(np.array([self.controller.K0, 0.0]), (self.rigs, 1))  # [K, sigma_f]
         self.index = 0
+
+    @property
+    def gain(self) -> np.ndarray:
+        """The controller's gain ``K`` now (V), per rig."""
+        return self.ctrl[:, 0]
 
     @property
     def substep(self) -> float:
         """The RK4 step actually used (s)."""
-        return self.h / self.substeps
+        return self.control_h / self.substeps
 
     def advance(self, n: int) -> tuple[Truth, Truth, np.ndarray]:
         """Simulate ``n`` samples; returns ``(truth, reference, u)``, each ``(n, rigs)``."""
@@ -90,10 +116,11 @@ class PlantSimulation:
         u = np.empty((n, self.rigs))
         dynamics.simulate(
             self.state,
-            self.gain,
+            self.ctrl,
             self.index,
             n,
-            self.h,
+            self.control_h,
+            self.k,
             self.substeps,
             self._P,
             self._G,

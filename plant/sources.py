@@ -13,7 +13,7 @@ import pandas as pd
 
 from .params import ControllerParams, RigParams, SensorParams
 from .sensor import Sensor
-from .simulation import PlantSimulation
+from .simulation import CONTROL_H, PlantSimulation
 from .wire import RIG_ID, PositionBatch, Signals
 
 REPLAY_TIME_TOLERANCE = 1e-3  # relative: every step must be within 0.1 % of the median h
@@ -79,10 +79,13 @@ class SimulatedRig(_SineRigs):
 
     rig: RigParams = field(default_factory=RigParams)
     controller: ControllerParams = field(default_factory=ControllerParams)
+    control_h: float | None = CONTROL_H  # s; None: the controller runs at h (coupled)
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        self.sim = PlantSimulation(self.h, self.f, self.A, self.rigs, self.rig, self.controller)
+        self.sim = PlantSimulation(
+            self.h, self.f, self.A, self.rigs, self.rig, self.controller, self.control_h
+        )
 
     def read(self, n: int) -> list[PositionBatch]:
         first = self.sim.index
@@ -97,7 +100,7 @@ class SimulatedRig(_SineRigs):
                 first,
                 self.h,
                 t,
-                self.sensors[i].measure(truth.y[:, i]),
+                self.sensors[i].measure(truth.y[:, i], self.sim.k),
                 Signals(ref.y[:, i], ref.v[:, i], ref.a[:, i]),
                 Signals(truth.y[:, i], truth.v[:, i], truth.a[:, i]),
             )

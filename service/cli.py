@@ -7,7 +7,7 @@ import argparse
 import importlib
 import sys
 
-from .options import add_service_arguments, add_source_arguments
+from .options import add_control_h_argument, add_service_arguments, add_source_arguments
 from .options import make_source as make_source  # re-exported for tests and tools
 
 
@@ -206,6 +206,7 @@ def build_parser() -> argparse.ArgumentParser:
         default=[round(0.1 * k, 1) for k in range(1, 11)],
         help="Hz (0.1 .. 1.0)",
     )
+    add_control_h_argument(st)
     st.add_argument("--duration", type=float, default=20.0, help="s per run (20)")
     st.add_argument("--seed", type=int, default=0)
     st.add_argument(
@@ -243,6 +244,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_service_arguments(an)
     an.add_argument("--h", type=float, default=1e-3, help="sampling period, s (1e-3)")
     an.add_argument("--f", type=float, default=0.5, help="operating frequency, Hz (0.5)")
+    add_control_h_argument(an)
     an.add_argument("--fmin", type=float, default=0.05, help="Hz (0.05)")
     an.add_argument("--fmax", type=float, default=200.0, help="Hz (200, capped below Nyquist)")
     an.add_argument("--duration", type=float, default=20.0, help="rig run, s (20)")

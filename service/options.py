@@ -60,10 +60,46 @@ def stop_signal() -> StopSignal:
     return _INSTALLED
 
 
+def control_h_arg(text: str) -> float | None:
+    """``--control-h``: the control period in s, or ``same`` (``None``: the controller
+    runs at the sampling period ``h``, the coupled experiment)."""
+    if text.strip().lower() == "same":
+        return None
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected seconds or 'same', got {text!r}") from None
+    if not (value > 0 and value < float("inf")):
+        raise argparse.ArgumentTypeError(f"control period must be > 0 s, got {text!r}")
+    return value
+
+
+def add_control_h_argument(g) -> None:
+    """``--control-h`` and ``--control-law``: the simulated plant's position loop."""
+    from plant.params import CONTROL_LAWS
+    from plant.simulation import CONTROL_H
+
+    g.add_argument(
+        "--control-law",
+        choices=CONTROL_LAWS,
+        default=CONTROL_LAWS[0],
+        help="the plant's position controller (adaptive_twisting, the study's; twisting: "
+        "fixed gains; plestan2010)",
+    )
+    g.add_argument(
+        "--control-h",
+        type=control_h_arg,
+        default=CONTROL_H,
+        metavar="S|same",
+        help=f"the plant's control period, s ({CONTROL_H:g}); h must be a multiple of it; "
+        "'same': the controller runs at h",
+    )
+
+
 def make_source(args: argparse.Namespace):
     """The sample source the rig options describe."""
     from plant import sources
-    from plant.params import SensorParams
+    from plant.params import CONTROL_LAWS, ControllerParams, SensorParams
 
     duration = None if args.duration is None or args.duration <= 0 else args.duration
     if args.source == "replay":
@@ -73,8 +109,13 @@ def make_source(args: argparse.Namespace):
     if not 1 <= args.rigs <= 1000:
         raise ValueError(f"--rigs must be in [1, 1000], got {args.rigs}")
     sensor = SensorParams(bits=args.bits, noise_std=args.noise, bias=args.bias)
+    extra = {}
+    if args.source == "rig":
+        extra["control_h"] = getattr(args, "control_h", sources.CONTROL_H)
+        extra["controller"] = ControllerParams(law=getattr(args, "control_law", CONTROL_LAWS[0]))
     cls = sources.SimulatedRig if args.source == "rig" else sources.ReferenceSource
     return cls(
+        **extra,
         h=args.h,
         f=args.f,
         A=args.amplitude,
@@ -93,6 +134,7 @@ def add_source_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--rig-id", default=None, help="replay: rig id (default: the file's stem)")
     g.add_argument("--h", type=float, default=1e-3, help="sampling period, s (default 0.001)")
     g.add_argument("--f", type=float, default=0.5, help="reference frequency, Hz (default 0.5)")
+    add_control_h_argument(g)
     g.add_argument("--duration", type=float, default=20.0, help="s; 0 = endless (default 20)")
     g.add_argument("--seed", type=int, default=0, help="sensor noise seed (rig i: seed + i)")
     g.add_argument("--rigs", type=int, default=1, help="number of rigs rig0..rig{N-1}")

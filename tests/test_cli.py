@@ -43,6 +43,9 @@ def test_source_options_reach_the_source():
     err = b.y - b.truth.y
     assert np.mean(err) == pytest.approx(1e-3, abs=2e-5)  # the bias shows in the samples
     assert np.std(err) == pytest.approx(np.hypot(1e-4, 0.5 / 2**12 / np.sqrt(12)), rel=0.1)
+    assert (src.sim.control_h, src.sim.k) == (1e-3, 5)  # the plant's loop at its own 1 ms
+    same = make_source(build_parser().parse_args(["demo", "--h", "0.005", "--control-h", "same"]))
+    assert (same.sim.control_h, same.sim.k) == (0.005, 1)
 
 
 @pytest.mark.parametrize(
@@ -51,6 +54,7 @@ def test_source_options_reach_the_source():
         (["demo", "--noise", "-1"], "noise_std must be >= 0"),
         (["demo", "--rigs", "0"], "--rigs must be in"),
         (["demo", "--h", "0"], "h must"),
+        (["demo", "--h", "0.0025"], "must be an integer multiple of the control period"),
         (["demo", "--methods", "nope"], "unknown method 'nope'"),
         (["demo", "--param", "backward.H=-1"], "method 'backward'"),
         (["rig", "--source", "replay"], "needs --file"),
@@ -68,6 +72,13 @@ def test_bad_options_exit_2_with_a_named_error(argv, message, capsys):
         from pathlib import Path
 
         assert not Path(argv[argv.index("--out") + 1]).exists()
+
+
+def test_a_control_period_that_is_not_seconds_is_a_usage_error(capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["rig", "--control-h", "fast"])
+    assert exc.value.code == 2
+    assert "expected seconds or 'same', got 'fast'" in capsys.readouterr().err
 
 
 def test_every_command_is_wired():

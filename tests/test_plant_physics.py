@@ -9,7 +9,7 @@ import pytest
 
 from plant import dynamics
 from plant.chattering import measure
-from plant.params import RigParams, SensorParams
+from plant.params import ControllerParams, RigParams, SensorParams
 from plant.sensor import Sensor
 from plant.simulation import PlantSimulation, rest_pressure
 from plant.sources import ReferenceSource, SimulatedRig
@@ -84,6 +84,44 @@ def test_valve_flow_is_choked_below_the_critical_ratio():
     assert dynamics.orifice_flow(3e5, 5e5, cg, p.b_critical) < 0
 
 
+def _gain_trace(sim: PlantSimulation, seconds: float, every: int = 10):
+    out = []
+    for _ in range(round(seconds / sim.h) // every):
+        sim.advance(every)
+        out.append(sim.gain.copy())
+    return np.arange(1, len(out) + 1) * every * sim.h, np.array(out)[:, 0]
+
+
+def test_the_adaptive_gain_stays_in_bounds_rises_under_a_load_step_and_falls_back():
+    rig = dataclasses.replace(RigParams(), F_load_step=400.0, t_load_step=10.0)
+    sim = PlantSimulation(h=1e-3, f=0.1, rig=rig)
+    t, K = _gain_trace(sim, 20.0)
+    c = sim.controller
+    assert c.law == "adaptive_twisting"  # the default, as in the study
+    assert np.all((K >= c.K_min) & (K <= c.K_max))
+    before = K[(t > 6) & (t <= 10)].max()
+    after = K[(t > 10) & (t <= 11)].max()
+    late = K[(t > 14) & (t <= 18)].mean()
+    assert after > before + 1.0  # the payload needs more gain: it climbs
+    assert late < before + 0.2  # and it comes back once the chambers have taken the load
+
+
+@pytest.mark.parametrize("f", [round(0.1 * k, 1) for k in range(1, 11)])
+def test_the_adaptive_controller_tracks_within_2_mm_over_the_protocol(f):
+    assert measure(h=1e-3, f=f).rms_tracking_error < 2e-3
+
+
+def test_the_fixed_gain_law_stays_available():
+    fixed = ControllerParams(law="twisting")
+    sim = PlantSimulation(h=1e-3, f=0.5, controller=fixed)
+    sim.advance(2000)
+    assert np.all(sim.gain == fixed.K0)
+    with pytest.raises(ValueError, match="controller law must be one of"):
+        ControllerParams(law="pid").validate()
+    with pytest.raises(ValueError, match="ratio"):
+        ControllerParams(ratio=1.5).validate()
+
+
 def test_tracking_at_half_a_hertz_and_the_controller_chatters():
     c1 = measure(h=1e-3, f=0.5)
     assert c1.rms_tracking_error < 2e-3
@@ -91,10 +129,36 @@ def test_tracking_at_half_a_hertz_and_the_controller_chatters():
     # well above the reference frequency shows in the true velocity and acceleration
     assert c1.frequency > 5.0
     assert c1.velocity_amplitude > 1e-3 and c1.acceleration_amplitude > 0.1
-    c5 = measure(h=5e-3, f=0.5)
-    assert c5.frequency > 5.0
-    # a slower digital controller holds its switching longer: larger chattering
-    assert c5.velocity_amplitude > c1.velocity_amplitude
+    fixed = ControllerParams(law="twisting")
+    f1 = measure(sim=PlantSimulation(h=1e-3, f=0.5, controller=fixed), h=1e-3)
+    f5 = measure(sim=PlantSimulation(h=5e-3, f=0.5, controller=fixed, control_h=None), h=5e-3)
+    assert f5.frequency > 5.0
+    # a slower digital controller (the coupled experiment: control at h = 5 ms) holds its
+    # switching longer: larger chattering
+    assert f5.velocity_amplitude > f1.velocity_amplitude
+
+
+def test_a_5_ms_stream_is_every_5th_sample_of_the_1_ms_run():
+    one = _read_all(SimulatedRig(h=1e-3, duration=2.0, seed=3), 100)[0:]
+    five = _read_all(SimulatedRig(h=5e-3, duration=2.0, seed=3), 20)
+    cat = lambda bs, f: np.concatenate([f(b) for b in bs])  # noqa: E731
+    for f in (lambda b: b.y, lambda b: b.truth.v, lambda b: b.truth.a, lambda b: b.analytic.y):
+        np.testing.assert_array_equal(cat(five, f), cat(one, f)[::5])
+    np.testing.assert_allclose(cat(five, lambda b: b.t), cat(one, lambda b: b.t)[::5], atol=1e-15)
+    # the coupled experiment is another motion
+    coupled = _read_all(SimulatedRig(h=5e-3, duration=2.0, seed=3, control_h=None), 20)
+    assert not np.array_equal(cat(coupled, lambda b: b.truth.y), cat(five, lambda b: b.truth.y))
+
+
+def test_the_sampling_period_must_be_a_multiple_of_the_control_period():
+    assert PlantSimulation(h=5e-3, control_h=1e-3).k == 5
+    assert PlantSimulation(h=2e-3, control_h=5e-4).substeps == 5  # 0.1 ms RK4 steps
+    with pytest.raises(ValueError, match=r"h = 0\.0025 s must be an integer multiple .* 0\.001"):
+        PlantSimulation(h=2.5e-3)
+    with pytest.raises(ValueError, match="h = 0.001 s must be an integer multiple"):
+        PlantSimulation(h=1e-3, control_h=2e-3)
+    with pytest.raises(ValueError, match="control_h must be"):
+        PlantSimulation(h=1e-3, control_h=-1.0)
 
 
 def test_sensor_quantises_and_is_deterministic():

@@ -11,7 +11,7 @@ def study(args: argparse.Namespace) -> int:
     import time
     from pathlib import Path
 
-    from plant.params import SensorParams
+    from plant.params import ControllerParams, SensorParams
 
     from . import study as study_mod
     from . import study_report
@@ -34,6 +34,8 @@ def study(args: argparse.Namespace) -> int:
             source=args.source,
             methods=cfg.methods,
             sensor=sensor,
+            control_h=args.control_h,
+            controller=ControllerParams(law=args.control_law),
         )
         for h in args.h
         for f in args.f
@@ -136,6 +138,8 @@ def analyze(args: argparse.Namespace) -> int:
 
     import numpy as np
 
+    from plant.params import ControllerParams
+
     from . import analyze as analyze_mod
     from . import study as study_mod
 
@@ -156,6 +160,8 @@ def analyze(args: argparse.Namespace) -> int:
         start=cfg.steady_start,
         seed=args.seed,
         methods=cfg.methods,
+        control_h=args.control_h,
+        controller=ControllerParams(law=args.control_law),
     )
     _, rig_rows, _ = study_mod.run_one(spec)
     mse = {(r["method"], r["quantity"], r["reference"]): r["mse"] for r in rig_rows}

@@ -20,7 +20,8 @@ from pathlib import Path
 import numpy as np
 
 import estimators
-from plant.params import SensorParams
+from plant.params import ControllerParams, SensorParams
+from plant.simulation import CONTROL_H
 from plant.sources import ReferenceSource, SimulatedRig
 
 from ..config import MethodConfig
@@ -54,6 +55,8 @@ class RunSpec:
     source: str = "rig"  # or "reference": the analytic reference through the sensor
     methods: tuple[MethodConfig, ...] = ()
     sensor: SensorParams = field(default_factory=SensorParams)
+    control_h: float | None = CONTROL_H  # s; None: the controller runs at h (coupled)
+    controller: ControllerParams = field(default_factory=ControllerParams)
 
 
 @dataclass
@@ -69,8 +72,11 @@ class Traces:
 
 def simulate(spec: RunSpec) -> Traces:
     """The run's samples, from the simulated rig or the reference through the sensor."""
-    cls = SimulatedRig if spec.source == "rig" else ReferenceSource
-    src = cls(h=spec.h, f=spec.f, duration=spec.duration, seed=spec.seed, sensor=spec.sensor)
+    kw = dict(h=spec.h, f=spec.f, duration=spec.duration, seed=spec.seed, sensor=spec.sensor)
+    if spec.source == "rig":
+        src = SimulatedRig(**kw, control_h=spec.control_h, controller=spec.controller)
+    else:
+        src = ReferenceSource(**kw)
     batch = src.read(src.total)[0]
     sig = lambda s: {"y": s.y, "v": s.v, "a": s.a}  # noqa: E731
     return Traces(batch.t, batch.y, sig(batch.analytic), sig(batch.truth))

@@ -3,6 +3,7 @@ through the sensor, and the replay of a recording. Each yields ``PositionBatch``
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -80,12 +81,29 @@ class SimulatedRig(_SineRigs):
     rig: RigParams = field(default_factory=RigParams)
     controller: ControllerParams = field(default_factory=ControllerParams)
     control_h: float | None = CONTROL_H  # s; None: the controller runs at h (coupled)
+    description: str | None = None  # the rig description file it came from, if any
 
     def __post_init__(self) -> None:
         super().__post_init__()
         self.sim = PlantSimulation(
             self.h, self.f, self.A, self.rigs, self.rig, self.controller, self.control_h
         )
+
+    def info(self, rig: str) -> dict:
+        """What the bench is (``derivscope/rig/<rig>/info``, the rig's Rerun log): the
+        plant, controller and sensor parameters (SI units), the periods (s)."""
+        return {
+            "rig": rig,
+            "kind": "simulated",
+            "h": self.h,
+            "control_h": self.sim.control_h,
+            "f_eq": self.f,
+            "amplitude": self.A,
+            "plant": dataclasses.asdict(self.rig),
+            "controller": dataclasses.asdict(self.controller),
+            "sensor": dataclasses.asdict(self.sensor),
+            "description": self.description,
+        }
 
     def read(self, n: int) -> list[PositionBatch]:
         first = self.sim.index
@@ -106,6 +124,33 @@ class SimulatedRig(_SineRigs):
             )
             for i, rig in enumerate(self.rig_ids)
         ]
+
+
+class Lab(Source):
+    """Several sources side by side as one (a heterogeneous lab: a rig per description
+    file); they share the sampling period and the duration."""
+
+    def __init__(self, parts: list[Source]) -> None:
+        if not parts:
+            raise ValueError("a lab needs at least one rig")
+        hs = {p.h for p in parts}
+        if len(hs) > 1:
+            raise ValueError(f"every rig of a lab streams at one h, got {sorted(hs)}")
+        self.parts = parts
+        self.h = parts[0].h
+        self.rig_ids = [r for p in parts for r in p.rig_ids]
+        if len(set(self.rig_ids)) != len(self.rig_ids):
+            raise ValueError(f"rig names must differ, got {self.rig_ids}")
+        self.total = parts[0].total
+
+    def read(self, n: int) -> list[PositionBatch]:
+        return [b for p in self.parts for b in p.read(n)]
+
+    def info(self, rig: str) -> dict | None:
+        for p in self.parts:
+            if rig in p.rig_ids and hasattr(p, "info"):
+                return p.info(rig)
+        return None
 
 
 @dataclass

@@ -7,7 +7,7 @@ import argparse
 import importlib
 import sys
 
-from .options import add_control_h_argument, add_service_arguments, add_source_arguments
+from .options import add_plant_arguments, add_service_arguments, add_source_arguments
 from .options import make_source as make_source  # re-exported for tests and tools
 
 
@@ -62,6 +62,11 @@ def build_parser() -> argparse.ArgumentParser:
     from .live.zenoh_session import SERVICE_ENDPOINT, add_arguments
 
     r = sub.add_parser("rig", help="stream a (simulated or replayed) rig over Zenoh")
+    r.add_argument(
+        "--print-config",
+        action="store_true",
+        help="write the full default rig description (TOML, a comment per key) and exit",
+    )
     add_source_arguments(r)
     r.add_argument("--batch", type=int, default=10, help="samples per message (default 10)")
     r.add_argument("--speed", type=float, default=1.0, help="x real time; 0 = flat out")
@@ -206,7 +211,6 @@ def build_parser() -> argparse.ArgumentParser:
         default=[round(0.1 * k, 1) for k in range(1, 11)],
         help="Hz (0.1 .. 1.0)",
     )
-    add_control_h_argument(st)
     st.add_argument("--duration", type=float, default=20.0, help="s per run (20)")
     st.add_argument("--seed", type=int, default=0)
     st.add_argument(
@@ -216,8 +220,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="reference: no dynamics, separates estimation from tracking error",
     )
     st.add_argument("--workers", type=int, default=None, help="processes (one per core)")
-    st.add_argument("--noise", type=float, default=5e-6, help="sensor noise STD, m (5e-6)")
-    st.add_argument("--bits", type=int, default=16, help="sensor ADC bits over the stroke (16)")
+    add_plant_arguments(st.add_argument_group("the simulated bench"))
     st.set_defaults(func="service.lab.commands:study")
 
     tu = sub.add_parser("tune", help="search each method's parameters for the least MSE")
@@ -244,7 +247,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_service_arguments(an)
     an.add_argument("--h", type=float, default=1e-3, help="sampling period, s (1e-3)")
     an.add_argument("--f", type=float, default=0.5, help="operating frequency, Hz (0.5)")
-    add_control_h_argument(an)
+    add_plant_arguments(an.add_argument_group("the simulated bench"))
     an.add_argument("--fmin", type=float, default=0.05, help="Hz (0.05)")
     an.add_argument("--fmax", type=float, default=200.0, help="Hz (200, capped below Nyquist)")
     an.add_argument("--duration", type=float, default=20.0, help="rig run, s (20)")

@@ -60,11 +60,11 @@ def stop_signal() -> StopSignal:
     return _INSTALLED
 
 
-def control_h_arg(text: str) -> float | None:
-    """``--control-h``: the control period in s, or ``same`` (``None``: the controller
-    runs at the sampling period ``h``, the coupled experiment)."""
+def control_h_arg(text: str) -> float | str:
+    """``--control-h``: the control period in s, or ``same`` (the controller runs at the
+    sampling period ``h``: the coupled experiment)."""
     if text.strip().lower() == "same":
-        return None
+        return "same"
     try:
         value = float(text)
     except ValueError:
@@ -74,56 +74,116 @@ def control_h_arg(text: str) -> float | None:
     return value
 
 
-def add_control_h_argument(g) -> None:
-    """``--control-h`` and ``--control-law``: the simulated plant's position loop."""
+def add_plant_arguments(g) -> None:
+    """The simulated bench: ``--rig-config``, ``--control-law``, ``--control-h`` and the
+    sensor; a flag given overrides the rig file's value."""
     from plant.params import CONTROL_LAWS
     from plant.simulation import CONTROL_H
 
     g.add_argument(
+        "--rig-config",
+        default=None,
+        metavar="FILE",
+        help="a rig description (TOML; `derivscope rig --print-config` writes the default)",
+    )
+    g.add_argument(
         "--control-law",
         choices=CONTROL_LAWS,
-        default=CONTROL_LAWS[0],
-        help="the plant's position controller (adaptive_twisting, the study's; twisting: "
-        "fixed gains; plestan2010)",
+        default=None,
+        help="the plant's position controller (adaptive_twisting, the study's, default; "
+        "twisting: fixed gains; plestan2010)",
     )
     g.add_argument(
         "--control-h",
         type=control_h_arg,
-        default=CONTROL_H,
+        default=None,
         metavar="S|same",
         help=f"the plant's control period, s ({CONTROL_H:g}); h must be a multiple of it; "
         "'same': the controller runs at h",
     )
+    g.add_argument("--noise", type=float, default=None, help="sensor noise STD, m (5e-6)")
+    g.add_argument("--bias", type=float, default=None, help="sensor bias, m (0)")
+    g.add_argument("--bits", type=int, default=None, help="sensor ADC bits over the stroke (16)")
+
+
+def rig_description(args: argparse.Namespace, path: str | None = None):
+    """The bench ``path`` (or ``--rig-config``, or the default) describes, with the
+    command line's flags applied over it."""
+    import dataclasses
+
+    from plant import rig_file
+
+    path = path or getattr(args, "rig_config", None)
+    d = rig_file.load(path) if path else rig_file.RigDescription()
+    sensor = {
+        k: v
+        for k, v in (
+            ("noise_std", getattr(args, "noise", None)),
+            ("bias", getattr(args, "bias", None)),
+            ("bits", getattr(args, "bits", None)),
+        )
+        if v is not None
+    }
+    if sensor:
+        d = dataclasses.replace(d, sensor=dataclasses.replace(d.sensor, **sensor))
+    law = getattr(args, "control_law", None)
+    if law is not None:
+        d = dataclasses.replace(d, controller=dataclasses.replace(d.controller, law=law))
+    ch = getattr(args, "control_h", None)
+    if ch is not None:
+        d = dataclasses.replace(d, control_h=None if ch == "same" else ch)
+    d.sensor.validate()
+    d.controller.validate()
+    return d
+
+
+def rig_count_and_files(args: argparse.Namespace) -> tuple[int, list[str]]:
+    """``--rigs N`` or ``--rigs FILE ...`` (one rig per description file)."""
+    items = [str(x) for x in (args.rigs if isinstance(args.rigs, list) else [args.rigs])]
+    if len(items) == 1 and items[0].lstrip("-").isdigit():
+        n = int(items[0])
+        if not 1 <= n <= 1000:
+            raise ValueError(f"--rigs must be in [1, 1000], got {n}")
+        return n, []
+    if any(x.lstrip("-").isdigit() for x in items):
+        raise ValueError("--rigs takes a number of rigs or rig description files, not both")
+    if len(items) > 1000:
+        raise ValueError(f"--rigs: at most 1000 rig files, got {len(items)}")
+    return len(items), items
 
 
 def make_source(args: argparse.Namespace):
     """The sample source the rig options describe."""
     from plant import sources
-    from plant.params import CONTROL_LAWS, ControllerParams, SensorParams
 
     duration = None if args.duration is None or args.duration <= 0 else args.duration
     if args.source == "replay":
         if not args.file:
             raise ValueError("--source replay needs --file FILE (.csv or .parquet)")
         return sources.ReplaySource(path=args.file, rig_id=args.rig_id)
-    if not 1 <= args.rigs <= 1000:
-        raise ValueError(f"--rigs must be in [1, 1000], got {args.rigs}")
-    sensor = SensorParams(bits=args.bits, noise_std=args.noise, bias=args.bias)
-    extra = {}
-    if args.source == "rig":
-        extra["control_h"] = getattr(args, "control_h", sources.CONTROL_H)
-        extra["controller"] = ControllerParams(law=getattr(args, "control_law", CONTROL_LAWS[0]))
-    cls = sources.SimulatedRig if args.source == "rig" else sources.ReferenceSource
-    return cls(
-        **extra,
-        h=args.h,
-        f=args.f,
-        A=args.amplitude,
-        duration=duration,
-        seed=args.seed,
-        rigs=args.rigs,
-        sensor=sensor,
-        first_rig=getattr(args, "first_rig", 0),
+    count, files = rig_count_and_files(args)
+    first = getattr(args, "first_rig", 0)
+    common = dict(h=args.h, f=args.f, A=args.amplitude, duration=duration, seed=args.seed)
+    if args.source == "reference":
+        sensor = rig_description(args).sensor
+        return sources.ReferenceSource(**common, rigs=count, sensor=sensor, first_rig=first)
+
+    def simulated(d, rigs: int, first_rig: int):
+        return sources.SimulatedRig(
+            **common,
+            rigs=rigs,
+            first_rig=first_rig,
+            sensor=d.sensor,
+            rig=d.rig,
+            controller=d.controller,
+            control_h=d.control_h,
+            description=d.source,
+        )
+
+    if not files:
+        return simulated(rig_description(args), count, first)
+    return sources.Lab(
+        [simulated(rig_description(args, f), 1, first + i) for i, f in enumerate(files)]
     )
 
 
@@ -134,15 +194,18 @@ def add_source_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--rig-id", default=None, help="replay: rig id (default: the file's stem)")
     g.add_argument("--h", type=float, default=1e-3, help="sampling period, s (default 0.001)")
     g.add_argument("--f", type=float, default=0.5, help="reference frequency, Hz (default 0.5)")
-    add_control_h_argument(g)
     g.add_argument("--duration", type=float, default=20.0, help="s; 0 = endless (default 20)")
     g.add_argument("--seed", type=int, default=0, help="sensor noise seed (rig i: seed + i)")
-    g.add_argument("--rigs", type=int, default=1, help="number of rigs rig0..rig{N-1}")
+    g.add_argument(
+        "--rigs",
+        nargs="+",
+        default=["1"],
+        metavar="N|FILE",
+        help="number of rigs rig0..rig{N-1}, or rig description files (one rig each)",
+    )
     g.add_argument("--first-rig", type=int, default=0, help="number of the first rig (rig{K}..; 0)")
     g.add_argument("--amplitude", type=float, default=0.04, help="reference amplitude, m (0.04)")
-    g.add_argument("--noise", type=float, default=5e-6, help="sensor noise STD, m (5e-6)")
-    g.add_argument("--bias", type=float, default=0.0, help="sensor bias, m (0)")
-    g.add_argument("--bits", type=int, default=16, help="sensor ADC bits over the stroke (16)")
+    add_plant_arguments(g)
 
 
 def service_config(args: argparse.Namespace):

@@ -4,14 +4,12 @@ from __future__ import annotations
 
 import argparse
 
-from ..options import estimators_check, make_source, service_config
+from ..options import estimators_check, make_source, rig_description, service_config
 
 
 def study(args: argparse.Namespace) -> int:
     import time
     from pathlib import Path
-
-    from plant.params import ControllerParams, SensorParams
 
     from . import study as study_mod
     from . import study_report
@@ -20,8 +18,7 @@ def study(args: argparse.Namespace) -> int:
     for h in args.h:
         for m in cfg.methods:  # every method must run at every h of the grid
             estimators_check(m, h)
-    sensor = SensorParams(bits=args.bits, noise_std=args.noise)
-    sensor.validate()
+    bench = rig_description(args)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     specs = [
@@ -33,9 +30,10 @@ def study(args: argparse.Namespace) -> int:
             seed=args.seed,
             source=args.source,
             methods=cfg.methods,
-            sensor=sensor,
-            control_h=args.control_h,
-            controller=ControllerParams(law=args.control_law),
+            sensor=bench.sensor,
+            control_h=bench.control_h,
+            controller=bench.controller,
+            rig=bench.rig,
         )
         for h in args.h
         for f in args.f
@@ -138,8 +136,6 @@ def analyze(args: argparse.Namespace) -> int:
 
     import numpy as np
 
-    from plant.params import ControllerParams
-
     from . import analyze as analyze_mod
     from . import study as study_mod
 
@@ -160,8 +156,10 @@ def analyze(args: argparse.Namespace) -> int:
         start=cfg.steady_start,
         seed=args.seed,
         methods=cfg.methods,
-        control_h=args.control_h,
-        controller=ControllerParams(law=args.control_law),
+        sensor=(bench := rig_description(args)).sensor,
+        control_h=bench.control_h,
+        controller=bench.controller,
+        rig=bench.rig,
     )
     _, rig_rows, _ = study_mod.run_one(spec)
     mse = {(r["method"], r["quantity"], r["reference"]): r["mse"] for r in rig_rows}

@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 import estimators
-from plant.params import ControllerParams, SensorParams
+from plant.params import ControllerParams, RigParams, SensorParams
 from plant.simulation import CONTROL_H
 from plant.sources import ReferenceSource, SimulatedRig
 
@@ -57,6 +57,7 @@ class RunSpec:
     sensor: SensorParams = field(default_factory=SensorParams)
     control_h: float | None = CONTROL_H  # s; None: the controller runs at h (coupled)
     controller: ControllerParams = field(default_factory=ControllerParams)
+    rig: RigParams = field(default_factory=RigParams)
 
 
 @dataclass
@@ -74,7 +75,7 @@ def simulate(spec: RunSpec) -> Traces:
     """The run's samples, from the simulated rig or the reference through the sensor."""
     kw = dict(h=spec.h, f=spec.f, duration=spec.duration, seed=spec.seed, sensor=spec.sensor)
     if spec.source == "rig":
-        src = SimulatedRig(**kw, control_h=spec.control_h, controller=spec.controller)
+        src = SimulatedRig(**kw, control_h=spec.control_h, controller=spec.controller, rig=spec.rig)
     else:
         src = ReferenceSource(**kw)
     batch = src.read(src.total)[0]

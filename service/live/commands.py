@@ -15,6 +15,11 @@ def rig(args: argparse.Namespace) -> int:
 
     from . import zenoh_session
 
+    if args.print_config:
+        from plant.rig_file import default_text
+
+        sys.stdout.write(default_text())
+        return 0
     source = make_source(args)
     check_pacing(args.batch, args.speed)  # before any session or signal handler
     stop = stop_signal()

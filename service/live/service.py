@@ -13,6 +13,7 @@ and its estimators restart cleanly.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import gc
 import sys
 import threading
@@ -23,7 +24,6 @@ from collections.abc import Callable
 import numpy as np
 import zenoh
 
-import estimators
 from plant import wire
 
 from ..config import ServiceConfig
@@ -259,11 +259,23 @@ class Service:
         ]
 
     def _warm_up(self) -> None:
-        """Run every estimator once on dummy data, so compiled code is loaded before the
-        first sample arrives (else the first messages wait for it: ~0.1 s)."""
-        for m in self.config.methods:
-            with contextlib.suppress(ValueError):
-                estimators.create(m.method, 1e-3, **m.params).update(np.zeros(16))
+        """Run the whole per-rig step (estimators, errors, metrics) on a short synthetic
+        stream, in messages of 1 and of 10 samples, so compiled code is loaded (and on a
+        fresh checkout compiled and cached) before the first sample arrives; else the
+        first messages wait for it (0.1 s with numba's cache, ~0.4 s without)."""
+        from plant.sources import ReferenceSource
+
+        for n in (1, 10):
+            try:
+                pipe = RigPipeline("warm-up", self.config)
+                for batches in ReferenceSource(h=1e-3, duration=0.03).batches(n):
+                    pipe.accept_many([dataclasses.replace(b, truth=b.analytic) for b in batches])
+                rolling = pipe.rolling_moments()
+                pipe.metrics(rolling)
+                pipe.rolling_table("analytic", rolling)
+            except Exception as exc:  # noqa: BLE001 - a warm-up never stops the service
+                self.log(f"warm-up skipped: {exc!r}")
+                return
 
     def stop(self, drain_timeout: float = 5.0) -> None:
         """Stop taking input, process what is queued (shedding what is left after

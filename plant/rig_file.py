@@ -1,0 +1,206 @@
+"""Rig description files: a bench's plant, controller, sensor and control period in TOML.
+
+Every key has a unit and an allowed range; :func:`load` refuses unknown keys, wrong
+types and values out of range with an error naming the key (and the file), and
+:func:`default_text` writes the full default file with a comment per key::
+
+    control_h = 0.001        # s
+    [plant]
+    M = 17.0                 # kg, moving mass (carriage and piston)
+    [controller]
+    law = "adaptive_twisting"
+    [sensor]
+    bits = 16
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+
+from .params import CONTROL_LAWS, ControllerParams, RigParams, SensorParams
+from .simulation import CONTROL_H
+
+# key: (unit, what it is, lowest, highest). The ranges are what a bench of this class
+# (method notes, section 4) can physically have, wide enough for other benches.
+PLANT_KEYS: dict[str, tuple[str, str, float, float]] = {
+    "M": ("kg", "moving mass (carriage, piston, load)", 0.1, 1000.0),
+    "S": ("m^2", "piston area", 1e-5, 0.1),
+    "stroke": ("m", "stroke (positions from mid-stroke)", 0.01, 5.0),
+    "b_v": ("N s/m", "viscous friction", 0.0, 1e5),
+    "F_coulomb": ("N", "Coulomb (seal) friction", 0.0, 1e4),
+    "v_coulomb": ("m/s", "tanh regularisation speed of the Coulomb term", 1e-6, 1.0),
+    "V_dead": ("m^3", "dead volume per chamber (ports, hoses)", 1e-7, 1e-2),
+    "k_stop": ("N/m", "end-stop stiffness", 1e3, 1e10),
+    "c_stop": ("N s/m", "end-stop damping", 0.0, 1e7),
+    "p_supply": ("Pa abs", "supply pressure", 1.5e5, 2e6),
+    "p_exhaust": ("Pa abs", "exhaust pressure", 5e4, 2e5),
+    "T_air": ("K", "air temperature", 200.0, 400.0),
+    "r_air": ("J/(kg K)", "gas constant of air", 250.0, 320.0),
+    "k_poly": ("1", "polytropic exponent (1: isothermal, 1.4: adiabatic)", 1.0, 1.4),
+    "u_max": ("V", "valve command range +-u_max", 0.1, 100.0),
+    "q_nominal_lpm": ("L/min (ANR)", "valve flow rating at 7 -> 6 bar abs", 1.0, 1e5),
+    "b_critical": ("1", "valve critical pressure ratio (ISO 6358)", 0.01, 0.99),
+    "leak_fraction": ("1", "null-spool leak, fraction of full conductance", 0.0, 0.2),
+    "tau_valve": ("s", "valve spool lag (first order)", 1e-4, 0.1),
+    "F_load_amplitude": ("N", "perturbation actuator: sinusoid amplitude", 0.0, 1e5),
+    "F_load_frequency": ("Hz", "perturbation actuator: sinusoid frequency", 1e-3, 100.0),
+    "F_load_step": ("N", "a load step on top (e.g. a payload)", -1e5, 1e5),
+    "t_load_step": ("s", "when the load step comes", 0.0, 1e6),
+}
+CONTROLLER_KEYS: dict[str, tuple[str, str, float, float]] = {
+    "lam": ("1/s", "sliding variable sigma = de/dt + lam e", 0.1, 1e4),
+    "K0": ("V", "fixed gain r1 (initial gain of the adaptive laws)", 1e-3, 100.0),
+    "ratio": ("1", "r2 / r1 (twisting needs 0 < ratio < 1)", 1e-3, 0.999),
+    "rate": ("V/s", "adaptive_twisting: rate of gain change", 1e-3, 1e5),
+    "mu": ("m/s", "adaptive laws: the vicinity of sigma = 0 aimed for", 1e-6, 10.0),
+    "kappa": ("V/(m/s) per s", "plestan2010: adaptation gain", 1e-3, 1e7),
+    "K_min": ("V", "adaptive laws: lowest gain", 1e-3, 100.0),
+    "K_max": ("V", "adaptive laws: highest gain", 1e-3, 100.0),
+    "tau_adapt": ("s", "low-pass of sigma seen by the adaptation (0: none)", 0.0, 10.0),
+}
+SENSOR_KEYS: dict[str, tuple[str, str, float, float]] = {
+    "bits": ("bit", "ADC resolution over the span", 1, 32),
+    "span": ("m", "ADC full scale", 1e-3, 10.0),
+    "noise_std": ("m", "white noise standard deviation", 0.0, 1e-2),
+    "bias": ("m", "constant bias", -1.0, 1.0),
+}
+CONTROL_H_RANGE = (1e-5, 0.1)  # s
+
+
+@dataclass(frozen=True)
+class RigDescription:
+    """One bench: its plant, position controller, sensor and control period (s)."""
+
+    rig: RigParams = field(default_factory=RigParams)
+    controller: ControllerParams = field(default_factory=ControllerParams)
+    sensor: SensorParams = field(default_factory=SensorParams)
+    control_h: float = CONTROL_H
+    source: str | None = None  # the file it came from
+
+    def as_dict(self) -> dict:
+        """The description as plain values (the rig's ``info``, its Rerun log)."""
+        return {
+            "control_h": self.control_h,
+            "plant": dataclasses.asdict(self.rig),
+            "controller": dataclasses.asdict(self.controller),
+            "sensor": dataclasses.asdict(self.sensor),
+            "source": self.source,
+        }
+
+
+def _value(where: str, key: str, v, spec: tuple, integer: bool = False):
+    unit, _, lo, hi = spec
+    kind = "an integer" if integer else "a number"
+    ok_type = isinstance(v, int) if integer else isinstance(v, int | float)
+    if isinstance(v, bool) or not ok_type:
+        raise ValueError(f"{where}{key} must be {kind} ({unit}), got {v!r}")
+    if not (math.isfinite(v) and lo <= v <= hi):
+        raise ValueError(f"{where}{key} = {v!r} is out of range: allowed {lo:g} .. {hi:g} {unit}")
+    return v if integer else float(v)
+
+
+def _section(where: str, name: str, table, keys: dict, cls, integers=()) -> object:
+    if not isinstance(table, dict):
+        raise ValueError(f"{where}[{name}] must be a table, got {table!r}")
+    values = {}
+    allowed = set(keys) | ({"law"} if cls is ControllerParams else set())
+    for key, v in table.items():
+        if key not in allowed:
+            raise ValueError(
+                f"{where}unknown key {name}.{key} (allowed: {', '.join(sorted(allowed))})"
+            )
+        if key == "law":
+            if v not in CONTROL_LAWS:
+                raise ValueError(
+                    f"{where}controller.law must be one of {', '.join(CONTROL_LAWS)}, got {v!r}"
+                )
+            values[key] = v
+            continue
+        values[key] = _value(f"{where}{name}.", key, v, keys[key], key in integers)
+    obj = cls(**values)
+    try:
+        obj.validate()
+    except ValueError as exc:
+        raise ValueError(f"{where}[{name}]: {exc}") from None
+    return obj
+
+
+def parse(data: dict, source: str | None = None) -> RigDescription:
+    """A description from parsed TOML (``source`` names it in errors)."""
+    where = f"{source}: " if source else ""
+    sections = {"plant", "controller", "sensor", "control_h"}
+    for key in data:
+        if key not in sections:
+            raise ValueError(f"{where}unknown key {key} (allowed: {', '.join(sorted(sections))})")
+    control_h = CONTROL_H
+    if "control_h" in data:
+        control_h = _value(where, "control_h", data["control_h"], ("s", "", *CONTROL_H_RANGE))
+    return RigDescription(
+        rig=_section(where, "plant", data.get("plant", {}), PLANT_KEYS, RigParams),
+        controller=_section(
+            where, "controller", data.get("controller", {}), CONTROLLER_KEYS, ControllerParams
+        ),
+        sensor=_section(
+            where, "sensor", data.get("sensor", {}), SENSOR_KEYS, SensorParams, ("bits",)
+        ),
+        control_h=control_h,
+        source=source,
+    )
+
+
+def load(path: str | Path) -> RigDescription:
+    """Read and check a rig description file."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except FileNotFoundError:
+        raise ValueError(f"no such rig description file: {path}") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ValueError(f"{path}: not valid TOML: {exc}") from None
+    return parse(data, str(path))
+
+
+def _line(key: str, value, spec: tuple) -> str:
+    unit, what, lo, hi = spec
+    text = f'"{value}"' if isinstance(value, str) else repr(value)
+    return f"{f'{key} = {text}':<34}# {unit}: {what} ({lo:g} .. {hi:g})"
+
+
+def default_text() -> str:
+    """The full default description, a comment per key (``derivscope rig --print-config``)."""
+    d = RigDescription()
+    out = [
+        "# derivscope rig description: the simulated bench (plant, position controller,",
+        "# sensor, control period). SI units; every key optional (defaults below).",
+        "# Use: derivscope rig --rig-config THIS.toml (also demo, study, tune).",
+        "",
+        _line("control_h", d.control_h, ("s", "period of the position loop", *CONTROL_H_RANGE)),
+        "",
+        "[plant]",
+    ]
+    out += [_line(k, getattr(d.rig, k), spec) for k, spec in PLANT_KEYS.items()]
+    out += ["", "[controller]"]
+    law = 'law = "' + d.controller.law + '"'
+    out.append(f"{law:<34}# one of {', '.join(CONTROL_LAWS)}")
+    out += [_line(k, getattr(d.controller, k), spec) for k, spec in CONTROLLER_KEYS.items()]
+    out += ["", "[sensor]"]
+    out += [_line(k, getattr(d.sensor, k), spec) for k, spec in SENSOR_KEYS.items()]
+    return "\n".join(out) + "\n"
+
+
+def _check_tables_cover_the_parameters() -> None:
+    """Every parameter of the dataclasses has a key here (run by the tests)."""
+    for cls, keys, extra in (
+        (RigParams, PLANT_KEYS, set()),
+        (ControllerParams, CONTROLLER_KEYS, {"law"}),
+        (SensorParams, SENSOR_KEYS, set()),
+    ):
+        missing = {f.name for f in fields(cls)} - set(keys) - extra
+        if missing:
+            raise AssertionError(f"{cls.__name__}: no rig-file key for {sorted(missing)}")

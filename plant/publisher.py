@@ -22,6 +22,7 @@ class PublishStats:
     elapsed: float = 0.0  # wall seconds from the first deadline's origin
     max_lag: float = 0.0  # worst lateness of a batch behind its deadline (s)
     unseen: int = 0  # samples (all rigs) published while no subscriber matched
+    info_errors: int = 0  # info queries that could not be answered
 
 
 def wait_for_subscribers(
@@ -78,6 +79,18 @@ class _LossWatch:
             self._report(time.monotonic())
 
 
+def _info_replier(key: str, info: dict, stats: PublishStats) -> Callable[[zenoh.Query], None]:
+    payload = wire.encode_info(info)
+
+    def reply(query: zenoh.Query) -> None:
+        try:
+            query.reply(key, payload, encoding=zenoh.Encoding.APPLICATION_JSON)
+        except Exception:  # noqa: BLE001 - a callback must never raise into Zenoh
+            stats.info_errors += 1  # the asker times out and shows no info
+
+    return reply
+
+
 def check_pacing(batch: int, speed: float) -> None:
     """ValueError for a batch size or speed the publisher cannot use."""
     if not (isinstance(batch, int) and 1 <= batch <= 100_000):
@@ -99,7 +112,9 @@ def publish(
 
     ``speed`` is the multiple of real time (0: as fast as possible). Batch ``k`` of
     ``batch`` samples leaves when its last sample exists: at ``start + t_last / speed``,
-    so pacing never drifts. Holds a liveliness token per rig while it runs.
+    so pacing never drifts. Holds a liveliness token per rig while it runs, and, for a
+    source that knows what its benches are (``source.info(rig)``), answers queries on
+    ``derivscope/rig/<rig>/info`` with it (:func:`wire.encode_info`).
     """
     check_pacing(batch, speed)
     stop = stop or threading.Event()
@@ -114,6 +129,11 @@ def publish(
     }
     tokens = [session.liveliness().declare_token(wire.alive_key(r)) for r in source.rig_ids]
     stats = PublishStats()
+    infos = [
+        session.declare_queryable(wire.info_key(r), _info_replier(wire.info_key(r), info, stats))
+        for r in source.rig_ids
+        if (info := getattr(source, "info", lambda _: None)(r)) is not None
+    ]
     try:
         if wait > 0:
             log(f"waiting for a subscriber on {wire.POSITION_KEYS} ...")
@@ -142,8 +162,8 @@ def publish(
         stats.unseen = loss.total
         stats.elapsed = time.monotonic() - start
     finally:
-        for tok in tokens:
-            tok.undeclare()
+        for entity in (*tokens, *infos):
+            entity.undeclare()
         for p in pubs.values():
             p.undeclare()
     return stats

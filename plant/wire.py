@@ -24,6 +24,8 @@ LEGACY_SCHEMAS = {"derivscope.position/1": "field 'reference' is called 'analyti
 PREFIX = "derivscope"
 POSITION_KEYS = f"{PREFIX}/rig/*/position"
 ALIVE_KEYS = f"{PREFIX}/rig/*/alive"
+INFO_SCHEMA = "derivscope.rig_info/1"
+INFO_MAX_BYTES = 64 << 10
 RIG_ID = re.compile(r"^[A-Za-z0-9_.\-]{1,64}$")
 TIME_TOLERANCE = 1e-6  # relative to h: t must equal (seq + i) h to this tolerance
 SEQ_LIMIT = 2**63  # seq is a signed 64-bit sample counter
@@ -39,6 +41,32 @@ def position_key(rig: str) -> str:
 
 def alive_key(rig: str) -> str:
     return f"{PREFIX}/rig/{rig}/alive"
+
+
+def info_key(rig: str) -> str:
+    """Where a rig answers what it is (a queryable: plant, controller, sensor, periods)."""
+    return f"{PREFIX}/rig/{rig}/info"
+
+
+def encode_info(info: dict) -> bytes:
+    """A rig's description as the ``derivscope.rig_info/1`` JSON object."""
+    return orjson.dumps({"schema": INFO_SCHEMA, **info})
+
+
+def decode_info(payload: bytes, rig: str, max_bytes: int = INFO_MAX_BYTES) -> dict:
+    """Parse a rig's description; :class:`WireError` unless it is a JSON object of at
+    most ``max_bytes`` with this schema and this rig's name."""
+    if len(payload) > max_bytes:
+        raise WireError("oversize", f"rig info of {len(payload)} bytes > cap {max_bytes}", rig)
+    try:
+        info = orjson.loads(payload)
+    except (orjson.JSONDecodeError, RecursionError):
+        raise WireError("not_json", "rig info is not JSON", rig) from None
+    if not isinstance(info, dict) or info.get("schema") != INFO_SCHEMA:
+        raise WireError("schema", f"rig info must be a {INFO_SCHEMA} object", rig)
+    if info.get("rig") != rig:
+        raise WireError("fields", f"rig info names {info.get('rig')!r}, not {rig!r}", rig)
+    return info
 
 
 def rig_from_key(key: str) -> str | None:

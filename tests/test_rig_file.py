@@ -101,3 +101,83 @@ def test_several_files_make_a_heterogeneous_lab(tmp_path):
     np.testing.assert_array_equal(got["rig1"], alone.read(500)[0].y)
     with pytest.raises(ValueError, match="not both"):
         _source("--rigs", "2", str(a))
+
+
+def test_each_rig_says_what_it_is_to_the_service_status_and_recording(tmp_path, port):
+    import json
+    import signal
+
+    from . import rrd
+    from .procs import running
+
+    a, b = tmp_path / "a.toml", tmp_path / "b.toml"
+    a.write_text("[plant]\nM = 10.0\n")
+    b.write_text('[plant]\nM = 40.0\n[controller]\nlaw = "twisting"\n')
+    out = tmp_path / "run.rrd"
+    listen = f"tcp/127.0.0.1:{port}"
+    serve = derivscope_cmd("serve", "--rrd", str(out), "--listen", listen, "--name", "infos")
+    rig = derivscope_cmd(
+        "rig", "--rigs", str(a), str(b), "--duration", "1", "--speed", "1", "--connect", listen
+    )
+    with running(serve) as svc:
+        with running(rig) as pub:
+            _, err = pub.communicate(timeout=120)
+            assert pub.returncode == 0, err
+        proc = subprocess.run(
+            derivscope_cmd("status", "--json", "--connect", listen),
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
+        assert proc.returncode == 0, proc.stderr
+        rigs = json.loads(proc.stdout)["members"][0]["rigs"]
+        for name, mass, law in (("rig0", 10.0, "adaptive_twisting"), ("rig1", 40.0, "twisting")):
+            info = rigs[name]["info"]
+            assert info["schema"] == "derivscope.rig_info/1" and info["rig"] == name
+            assert (info["plant"]["M"], info["controller"]["law"]) == (mass, law)
+            assert info["control_h"] == 1e-3 and info["h"] == 1e-3
+            assert info["description"].endswith(("a.toml", "b.toml"))
+        svc.send_signal(signal.SIGTERM)
+        svc.communicate(timeout=60)
+    logs = rrd.texts(out, "TextLog:text")
+    said = [t for t in logs["/rig/rig1/log"] if t.startswith("rig parameters")]
+    assert len(said) == 1 and '"M":40.0' in said[0]
+
+
+@pytest.mark.parametrize(
+    ("answer", "error"),
+    [
+        (b'{"schema": "derivscope.rig_info/1", "rig": "other"}', "names 'other', not 'rig0'"),
+        (b"[1, 2", "not JSON"),
+        (b'{"rig": "rig0"}', "must be a derivscope.rig_info/1 object"),
+    ],
+)
+def test_a_bad_info_answer_is_refused_and_the_stream_served(port, answer, error):
+    import zenoh
+
+    from plant import wire
+    from plant.publisher import publish
+    from plant.sources import ReferenceSource
+    from service.config import load
+    from service.live.service import Service
+    from service.live.zenoh_session import make_config
+
+    from .procs import wait_until
+
+    logs: list[str] = []
+    svc_session = zenoh.open(make_config([f"tcp/127.0.0.1:{port}"]))
+    rig_session = zenoh.open(make_config(None, [f"tcp/127.0.0.1:{port}"]))
+    key = wire.info_key("rig0")
+    bad = rig_session.declare_queryable(key, lambda q: q.reply(key, answer))
+    svc = Service(load(methods=["backward"]), svc_session, None, log=logs.append).start()
+    try:
+        publish(ReferenceSource(duration=0.2), rig_session, speed=0, wait=10, log=logs.append)
+        rig = lambda: svc.status()["rigs"].get("rig0", {})  # noqa: E731
+        assert wait_until(lambda: rig().get("info_error") and rig().get("samples") == 200, 20)
+        assert error in rig()["info_error"] and rig()["info"] is None
+        assert any("[rig0] rig info refused" in m for m in logs)
+    finally:
+        svc.stop()
+        bad.undeclare()
+        rig_session.close()
+        svc_session.close()

@@ -18,11 +18,12 @@ from plant.wire import RIG_ID, rig_from_key
 SAMPLE = "sample"
 ALIVE = "alive"  # a rig's liveliness token came or went
 MEMBERS = "members"  # the service group's member set changed
+INFO = "info"  # a rig's answer to what it is (derivscope/rig/<rig>/info)
 
 
 @dataclass(slots=True)
 class Item:
-    kind: str  # SAMPLE, ALIVE or MEMBERS
+    kind: str  # SAMPLE, ALIVE, MEMBERS or INFO
     key: str
     payload: bytes = b""
     arrival: float = 0.0  # time.monotonic() when the callback ran

@@ -105,6 +105,8 @@ class RigPipeline:
     rejected: Counter = field(default_factory=Counter)
     bank: dict[str, estimators.Estimator] = field(default_factory=dict)
     unavailable: dict[str, str] = field(default_factory=dict)  # name -> why
+    info: dict | None = None  # what the rig says it is (derivscope/rig/<rig>/info)
+    info_error: str | None = None  # why its answer was refused
 
     def __post_init__(self) -> None:
         self.methods: tuple[MethodConfig, ...] = self.config.methods

@@ -289,13 +289,13 @@ class Recorder:
             mse = np.nan_to_num(table[:, qi, 0], nan=0.0)
             self.rec.log(ent.bars(rig, q), rr.BarChart(mse, color=style.BARS))
 
-    def warn(self, rig: str | None, t: float | None, text: str) -> None:
-        """A warning in the rig's (or the service's) text log."""
+    def warn(self, rig: str | None, t: float | None, text: str, level: str = "WARN") -> None:
+        """A line in the rig's (or the service's) text log (a warning unless ``level``)."""
         if t is not None and np.isfinite(t):
             self.rec.set_time(ent.TIMELINE, duration=t)
         else:
             self.rec.reset_time()
-        self.rec.log(ent.log(rig), rr.TextLog(text, level="WARN"))
+        self.rec.log(ent.log(rig), rr.TextLog(text, level=level))
 
     def maybe_flush(self, rig: str, t: float) -> bool:
         """Send the rig's buffers if the log interval of sample time has passed."""
@@ -385,8 +385,8 @@ class BackgroundRecorder:
     def add_metrics(self, rig: str, t: float, table: np.ndarray, primary: str | None) -> None:
         self._put((Recorder.add_metrics, rig, t, table, primary))
 
-    def warn(self, rig: str | None, t: float | None, text: str) -> None:
-        self._put((Recorder.warn, rig, t, text))
+    def warn(self, rig: str | None, t: float | None, text: str, level: str = "WARN") -> None:
+        self._put((Recorder.warn, rig, t, text, level))
 
     def _run(self) -> None:
         while True:
@@ -539,8 +539,8 @@ class RecorderProcess:
     def add_metrics(self, rig: str, t: float, table: np.ndarray, primary: str | None) -> None:
         self._pending.append(("add_metrics", rig, t, table, primary))
 
-    def warn(self, rig: str | None, t: float | None, text: str) -> None:
-        self._pending.append(("warn", rig, t, text))
+    def warn(self, rig: str | None, t: float | None, text: str, level: str = "WARN") -> None:
+        self._pending.append(("warn", rig, t, text, level))
 
     def commit(self, force: bool = False) -> None:
         """Hand the items collected so far to the recording process, at most every

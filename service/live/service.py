@@ -29,7 +29,7 @@ from plant import wire
 from ..config import ServiceConfig
 from . import messages, zenoh_session
 from .group import Membership, member_from_key, member_key, members_keys, owner
-from .intake import ALIVE, MEMBERS, SAMPLE, Intake, Item
+from .intake import ALIVE, INFO, MEMBERS, SAMPLE, Intake, Item
 from .pipeline import RigPipeline
 
 WARN_CAP = 20  # warnings printed per (rig, kind) before they are only counted ...
@@ -47,6 +47,7 @@ def shown(rig: str | None) -> str:
 
 JOIN_WAIT = 5.0  # s a member that connects out waits for its first peer before joining
 JOIN_GRACE = 5.0  # s after start in which the first members seen were there before us
+INFO_TIMEOUT = 2.0  # s a new rig has to answer what it is
 SNAPSHOT_INTERVAL = 0.2  # s between status snapshots taken by the worker
 SWITCH_INTERVAL = 0.0005  # s: the GIL hand-over the service asks for (default 5 ms)
 # A busy worker hands the GIL to a waiting Zenoh callback only every SWITCH_INTERVAL, so
@@ -177,6 +178,43 @@ class Service:
         except Exception:  # noqa: BLE001
             with self._lock:
                 self._callback_errors += 1
+
+    def _ask_info(self, rig: str) -> None:
+        """Ask a new rig what it is; the answer comes back through the intake."""
+        try:
+            self.session.get(wire.info_key(rig), self._on_info, timeout=INFO_TIMEOUT)
+        except Exception as exc:  # noqa: BLE001 - no info is not an error of the stream
+            self.log(f"[{rig}] could not ask what the rig is: {exc}")
+
+    def _on_info(self, reply: zenoh.Reply) -> None:
+        try:
+            if reply.ok is not None:
+                key = str(reply.ok.key_expr)
+                self.intake.put(Item(INFO, key, reply.ok.payload.to_bytes(), time.monotonic()))
+        except Exception:  # noqa: BLE001
+            with self._lock:
+                self._callback_errors += 1
+
+    def _handle_info(self, rig: str | None, payload: bytes) -> None:
+        """Keep a rig's description (status) and write it in its Rerun log."""
+        pipe = self.rigs.get(rig) if rig else None
+        if pipe is None:
+            return
+        try:
+            pipe.info = wire.decode_info(payload, rig, min(self.config.max_payload, 1 << 20))
+            pipe.info_error = None
+        except wire.WireError as exc:
+            pipe.info_error = str(exc)
+            self.log(f"[{rig}] rig info refused ({exc.kind}): {exc}")
+            return
+        if self.recorder is not None:
+            text = (
+                "rig parameters (SI units): "
+                + messages.encode_json(
+                    {k: v for k, v in pipe.info.items() if k != "schema"}
+                ).decode()
+            )
+            self.recorder.warn(rig, pipe.last_t, text, level="INFO")
 
     def _on_member(self, sample: zenoh.Sample) -> None:
         """A member's token came or went: ownership changes now (for the callbacks);
@@ -380,6 +418,9 @@ class Service:
                     self._run_rig(rig, entries)
                 pending.clear()
                 self._reconcile_members()
+                continue
+            if item.kind == INFO:
+                self._handle_info(wire.rig_from_key(item.key), item.payload)
                 continue
             if item.kind == ALIVE:
                 rig = wire.rig_from_key(item.key)
@@ -621,6 +662,7 @@ class Service:
             pipe = RigPipeline(rig, self.config)
             pipe.state = "online" if self._alive.get(rig, True) else "offline"
             self.rigs[rig] = pipe
+            self._ask_info(rig)
             before = self._taken_from.get(rig)
             joined = self._joined_members
             if (
@@ -697,6 +739,8 @@ class Service:
                 "t": None if not np.isfinite(p.last_t) else p.last_t,
                 "rejected": dict(self.rejected_by_rig.get(name, Counter()) + p.rejected),
                 "unavailable_methods": dict(p.unavailable),
+                "info": p.info,
+                "info_error": p.info_error,
                 "handovers": self._handovers_by_rig.get(name, 0),
                 "taken_over_from": self._taken_from.get(name),
             }

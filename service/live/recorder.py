@@ -264,7 +264,8 @@ class Recorder:
         rows = buf.n + len(b.t[keep])
         if buf.n and rows > buf.capacity and rows > self.effective_interval / b.h:
             self._flush_rig(rig, buf)  # past one log interval's rows: send early rather
-        buf.append(res, keep, self.methods)  # than grow (memory per rig stays bounded)
+            buf.last_flush = float(b.t[0])  # than grow (memory per rig stays bounded);
+        buf.append(res, keep, self.methods)  # the next flush one interval after this one
         self.maybe_flush(rig, float(b.t[-1]))
 
     def add_packed(self, rig: str, seq: int, h: float, primary, arr: np.ndarray) -> None:

@@ -126,6 +126,19 @@ class SimulatedRig(_SineRigs):
         ]
 
 
+def simulated_rig(bench, **kw) -> SimulatedRig:
+    """The simulated rig(s) a :class:`~plant.rig_file.RigDescription` describes (``kw``:
+    the stream: ``h``, ``f``, ``A``, ``duration``, ``seed``, ``rigs``, ``first_rig``)."""
+    return SimulatedRig(
+        **kw,
+        sensor=bench.sensor,
+        rig=bench.rig,
+        controller=bench.controller,
+        control_h=bench.control_h,
+        description=bench.source,
+    )
+
+
 class Lab(Source):
     """Several sources side by side as one (a heterogeneous lab: a rig per description
     file); they share the sampling period and the duration."""

@@ -168,22 +168,13 @@ def make_source(args: argparse.Namespace):
         sensor = rig_description(args).sensor
         return sources.ReferenceSource(**common, rigs=count, sensor=sensor, first_rig=first)
 
-    def simulated(d, rigs: int, first_rig: int):
-        return sources.SimulatedRig(
-            **common,
-            rigs=rigs,
-            first_rig=first_rig,
-            sensor=d.sensor,
-            rig=d.rig,
-            controller=d.controller,
-            control_h=d.control_h,
-            description=d.source,
-        )
-
     if not files:
-        return simulated(rig_description(args), count, first)
+        return sources.simulated_rig(rig_description(args), **common, rigs=count, first_rig=first)
     return sources.Lab(
-        [simulated(rig_description(args, f), 1, first + i) for i, f in enumerate(files)]
+        [
+            sources.simulated_rig(rig_description(args, f), **common, rigs=1, first_rig=first + i)
+            for i, f in enumerate(files)
+        ]
     )
 
 

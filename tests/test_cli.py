@@ -93,11 +93,14 @@ def test_every_command_is_wired():
 
 def test_study_sensor_noise_changes_the_samples():
     from plant.params import SensorParams
+    from plant.rig_file import RigDescription
     from service.lab import study
 
     quiet = study.simulate(study.RunSpec(h=1e-3, f=0.5, duration=1.0))
     noisy = study.simulate(
-        study.RunSpec(h=1e-3, f=0.5, duration=1.0, sensor=SensorParams(noise_std=1e-4))
+        study.RunSpec(
+            h=1e-3, f=0.5, duration=1.0, bench=RigDescription(sensor=SensorParams(noise_std=1e-4))
+        )
     )
     np.testing.assert_array_equal(quiet.truth["y"], noisy.truth["y"])  # same physics
     assert np.std(noisy.y - noisy.truth["y"]) == pytest.approx(1e-4, rel=0.1)

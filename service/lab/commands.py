@@ -30,10 +30,7 @@ def study(args: argparse.Namespace) -> int:
             seed=args.seed,
             source=args.source,
             methods=cfg.methods,
-            sensor=bench.sensor,
-            control_h=bench.control_h,
-            controller=bench.controller,
-            rig=bench.rig,
+            bench=bench,
         )
         for h in args.h
         for f in args.f
@@ -156,10 +153,7 @@ def analyze(args: argparse.Namespace) -> int:
         start=cfg.steady_start,
         seed=args.seed,
         methods=cfg.methods,
-        sensor=(bench := rig_description(args)).sensor,
-        control_h=bench.control_h,
-        controller=bench.controller,
-        rig=bench.rig,
+        bench=rig_description(args),
     )
     _, rig_rows, _ = study_mod.run_one(spec)
     mse = {(r["method"], r["quantity"], r["reference"]): r["mse"] for r in rig_rows}

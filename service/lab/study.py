@@ -20,9 +20,8 @@ from pathlib import Path
 import numpy as np
 
 import estimators
-from plant.params import ControllerParams, RigParams, SensorParams
-from plant.simulation import CONTROL_H
-from plant.sources import ReferenceSource, SimulatedRig
+from plant.rig_file import RigDescription
+from plant.sources import ReferenceSource, simulated_rig
 
 from ..config import MethodConfig
 from ..live.metrics import mse_std
@@ -54,10 +53,7 @@ class RunSpec:
     seed: int = 0
     source: str = "rig"  # or "reference": the analytic reference through the sensor
     methods: tuple[MethodConfig, ...] = ()
-    sensor: SensorParams = field(default_factory=SensorParams)
-    control_h: float | None = CONTROL_H  # s; None: the controller runs at h (coupled)
-    controller: ControllerParams = field(default_factory=ControllerParams)
-    rig: RigParams = field(default_factory=RigParams)
+    bench: RigDescription = field(default_factory=RigDescription)  # plant, loop, sensor
 
 
 @dataclass
@@ -73,11 +69,11 @@ class Traces:
 
 def simulate(spec: RunSpec) -> Traces:
     """The run's samples, from the simulated rig or the reference through the sensor."""
-    kw = dict(h=spec.h, f=spec.f, duration=spec.duration, seed=spec.seed, sensor=spec.sensor)
+    kw = dict(h=spec.h, f=spec.f, duration=spec.duration, seed=spec.seed)
     if spec.source == "rig":
-        src = SimulatedRig(**kw, control_h=spec.control_h, controller=spec.controller, rig=spec.rig)
+        src = simulated_rig(spec.bench, **kw)
     else:
-        src = ReferenceSource(**kw)
+        src = ReferenceSource(**kw, sensor=spec.bench.sensor)
     batch = src.read(src.total)[0]
     sig = lambda s: {"y": s.y, "v": s.v, "a": s.a}  # noqa: E731
     return Traces(batch.t, batch.y, sig(batch.analytic), sig(batch.truth))

@@ -181,3 +181,37 @@ def test_a_bad_info_answer_is_refused_and_the_stream_served(port, answer, error)
         bad.undeclare()
         rig_session.close()
         svc_session.close()
+
+
+def test_study_and_analyze_run_the_bench_a_file_describes(tmp_path):
+    import csv
+
+    path = tmp_path / "slow_valve.toml"
+    path.write_text("[plant]\ntau_valve = 0.006\n")
+    rows = {}
+    for name, extra in (("default", []), ("file", ["--rig-config", str(path)])):
+        out = tmp_path / name
+        argv = ["study", "--out", str(out), "--h", "0.001", "--f", "0.5", "--duration", "6"]
+        proc = subprocess.run(
+            derivscope_cmd(*argv, "--start", "2", *extra),
+            capture_output=True,
+            text=True,
+            timeout=300,
+        )
+        assert proc.returncode == 0, proc.stderr
+        with open(out / "metrics.csv") as fh:
+            rows[name] = {
+                (r["method"], r["quantity"], r["reference"]): float(r["mse"])
+                for r in csv.DictReader(fh)
+            }
+    key = ("backward", "acceleration", "truth")
+    assert rows["file"][key] != rows["default"][key]  # a slower valve: another motion
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[plant]\ntau_valve = 1.0\n")
+    proc = subprocess.run(
+        derivscope_cmd("analyze", "--rig-config", str(bad), "--out", str(tmp_path / "a")),
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert proc.returncode == 2 and "plant.tau_valve = 1.0 is out of range" in proc.stderr

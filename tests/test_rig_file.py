@@ -215,3 +215,35 @@ def test_study_and_analyze_run_the_bench_a_file_describes(tmp_path):
         timeout=120,
     )
     assert proc.returncode == 2 and "plant.tau_valve = 1.0 is out of range" in proc.stderr
+
+
+def test_a_new_run_under_the_same_name_is_asked_again(port):
+    import dataclasses
+
+    import zenoh
+
+    from plant.params import RigParams
+    from plant.publisher import publish
+    from service.config import load
+    from service.live.service import Service
+    from service.live.zenoh_session import make_config
+
+    from .procs import wait_until
+
+    logs: list[str] = []
+    svc_session = zenoh.open(make_config([f"tcp/127.0.0.1:{port}"]))
+    rig_session = zenoh.open(make_config(None, [f"tcp/127.0.0.1:{port}"]))
+    svc = Service(load(methods=["backward"]), svc_session, None, log=logs.append).start()
+    rig = lambda: svc.status()["rigs"].get("rig0", {})  # noqa: E731
+    mass = lambda: (rig().get("info") or {}).get("plant", {}).get("M")  # noqa: E731
+    try:
+        for m in (10.0, 40.0):
+            bench = dataclasses.replace(RigParams(), M=m)
+            src = SimulatedRig(duration=0.5, rig=bench)  # in real time: there to answer
+            publish(src, rig_session, speed=1, wait=10, log=logs.append)
+            assert wait_until(lambda m=m: mass() == m, 20), (m, rig())
+            assert wait_until(lambda: rig().get("state") == "offline", 20)
+    finally:
+        svc.stop()
+        rig_session.close()
+        svc_session.close()

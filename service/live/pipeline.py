@@ -149,6 +149,7 @@ class RigPipeline:
         self.first_seq = None
         self.bank.clear()
         self.steady = SteadyMoments(self.config.steady_start, self._channels)
+        self.info = self.info_error = None  # asked again: the run may be another bench
 
     def _reset_estimators(self) -> None:
         for est in self.bank.values():

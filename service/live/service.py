@@ -562,6 +562,7 @@ class Service:
         if alive and pipe.state == "offline":
             pipe.restart()
             self.log(f"[{rig}] back online: a new run, its stream starts afresh")
+            self._ask_info(rig)  # a new run may be another bench under the same name
         pipe.state = "online" if alive else "offline"
         if self.recorder is not None:
             self.recorder.warn(rig, pipe.last_t, f"rig {pipe.state} (liveliness)")

@@ -57,8 +57,13 @@ def study(args: argparse.Namespace) -> int:
             )
         )
     files.append(study_report.record_traces(traces, cfg, out / "study.rrd"))
+    loop = "at h (coupled)" if bench.control_h is None else f"at {bench.control_h * 1e3:g} ms"
+    about = (
+        f"Bench: {bench.source or 'the default rig'}; controller {bench.controller.law}, "
+        f"control loop {loop}; source {args.source}."
+    )
     md = study_report.summary_markdown(
-        rows, sens, names, args.h, args.f, cfg.steady_start, args.duration
+        rows, sens, names, args.h, args.f, cfg.steady_start, args.duration, about
     )
     (out / "summary.md").write_text(md)
     files.append(out / "summary.md")

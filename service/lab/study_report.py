@@ -156,12 +156,14 @@ def summary_markdown(
     fs: list[float],
     start: float,
     duration: float,
+    bench: str = "",
 ) -> str:
-    """The tables of summary.md."""
+    """The tables of summary.md (``bench``: a line saying which bench and loop ran)."""
     idx = {(r["h"], r["f_eq"], r["method"], r["quantity"], r["reference"]): r for r in rows}
     out = [
         f"# derivscope study\n\nSteady state [{start:g}, {duration:g}] s; MSE in "
         "(m/s)² or (m/s²)², STD in m/s or m/s². Best of each row in bold.\n"
+        + (f"\n{bench}\n" if bench else "")
     ]
     for h in hs:
         for q in QUANTITIES:

@@ -127,13 +127,13 @@ def publish(
         )
         for rig in source.rig_ids
     }
-    tokens = [session.liveliness().declare_token(wire.alive_key(r)) for r in source.rig_ids]
     stats = PublishStats()
-    infos = [
+    infos = [  # before the tokens: whoever sees a rig alive can ask what it is
         session.declare_queryable(wire.info_key(r), _info_replier(wire.info_key(r), info, stats))
         for r in source.rig_ids
         if (info := getattr(source, "info", lambda _: None)(r)) is not None
     ]
+    tokens = [session.liveliness().declare_token(wire.alive_key(r)) for r in source.rig_ids]
     try:
         if wait > 0:
             log(f"waiting for a subscriber on {wire.POSITION_KEYS} ...")

@@ -67,8 +67,14 @@ class RigParams:
                 raise ValueError(f"rig parameter {f.name} must be > 0, got {v!r}")
         if not self.p_exhaust < self.p_supply:
             raise ValueError("p_exhaust must be below p_supply")
-        if not 0 < self.b_critical < 1:
-            raise ValueError(f"b_critical must be in (0, 1), got {self.b_critical}")
+        if not 0 < self.b_critical < 6 / 7:  # the rating point (7 -> 6 bar) is subsonic
+            raise ValueError(f"b_critical must be in (0, 6/7), got {self.b_critical}")
+        omega = math.sqrt(self.k_stop / self.M)  # an end stop's natural frequency, rad/s
+        if omega * 1e-4 > 1.0:  # the 0.1 ms RK4 step must resolve it
+            raise ValueError(
+                f"k_stop / M = {self.k_stop / self.M:.3g} 1/s^2 is too stiff for the 0.1 ms "
+                "integration step (at most 1e8: soften k_stop or add mass)"
+            )
 
     def as_dict(self) -> dict:
         return asdict(self)

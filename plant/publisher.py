@@ -118,23 +118,25 @@ def publish(
     """
     check_pacing(batch, speed)
     stop = stop or threading.Event()
-    pubs = {
-        rig: session.declare_publisher(
-            wire.position_key(rig),
-            encoding=zenoh.Encoding.APPLICATION_JSON,
-            congestion_control=zenoh.CongestionControl.BLOCK,
-            reliability=zenoh.Reliability.RELIABLE,
-        )
-        for rig in source.rig_ids
-    }
     stats = PublishStats()
-    infos = [  # before the tokens: whoever sees a rig alive can ask what it is
-        session.declare_queryable(wire.info_key(r), _info_replier(wire.info_key(r), info, stats))
-        for r in source.rig_ids
-        if (info := getattr(source, "info", lambda _: None)(r)) is not None
-    ]
-    tokens = [session.liveliness().declare_token(wire.alive_key(r)) for r in source.rig_ids]
-    try:
+    pubs: dict[str, zenoh.Publisher] = {}
+    infos: list = []
+    tokens: list = []
+    try:  # every entity declared so far is undeclared, whatever fails
+        for rig in source.rig_ids:
+            pubs[rig] = session.declare_publisher(
+                wire.position_key(rig),
+                encoding=zenoh.Encoding.APPLICATION_JSON,
+                congestion_control=zenoh.CongestionControl.BLOCK,
+                reliability=zenoh.Reliability.RELIABLE,
+            )
+        for rig in source.rig_ids:  # before the tokens: who sees a rig alive can ask
+            info = getattr(source, "info", lambda _: None)(rig)
+            if info is not None:
+                key = wire.info_key(rig)
+                infos.append(session.declare_queryable(key, _info_replier(key, info, stats)))
+        for rig in source.rig_ids:
+            tokens.append(session.liveliness().declare_token(wire.alive_key(rig)))
         if wait > 0:
             log(f"waiting for a subscriber on {wire.POSITION_KEYS} ...")
             if not wait_for_subscribers(list(pubs.values()), wait, stop) and not stop.is_set():
@@ -162,8 +164,6 @@ def publish(
         stats.unseen = loss.total
         stats.elapsed = time.monotonic() - start
     finally:
-        for entity in (*tokens, *infos):
+        for entity in (*tokens, *infos, *pubs.values()):
             entity.undeclare()
-        for p in pubs.values():
-            p.undeclare()
     return stats

@@ -66,6 +66,10 @@ def decode_info(payload: bytes, rig: str, max_bytes: int = INFO_MAX_BYTES) -> di
         raise WireError("schema", f"rig info must be a {INFO_SCHEMA} object", rig)
     if info.get("rig") != rig:
         raise WireError("fields", f"rig info names {info.get('rig')!r}, not {rig!r}", rig)
+    try:  # what the service keeps it writes again (status, Rerun): it must encode
+        orjson.dumps(info)
+    except (TypeError, orjson.JSONEncodeError):
+        raise WireError("not_json", "rig info nests too deep", rig) from None
     return info
 
 

@@ -131,10 +131,27 @@ def rig_description(args: argparse.Namespace, path: str | None = None):
         d = dataclasses.replace(d, controller=dataclasses.replace(d.controller, law=law))
     ch = getattr(args, "control_h", None)
     if ch is not None:
+        lo, hi = rig_file.CONTROL_H_RANGE
+        if ch != "same" and not lo <= ch <= hi:
+            raise ValueError(f"--control-h must be in [{lo:g}, {hi:g}] s, got {ch:g}")
         d = dataclasses.replace(d, control_h=None if ch == "same" else ch)
     d.sensor.validate()
     d.controller.validate()
     return d
+
+
+def check_periods(h: float, bench):
+    """``bench`` if a stream at ``h`` fits its control period; else the error names the
+    rig file (if any)."""
+    from plant.simulation import control_steps
+
+    if not (isinstance(h, int | float) and 0 < h < float("inf")):
+        return bench  # the source names a bad h itself
+    try:
+        control_steps(h, bench.control_h if bench.control_h is not None else h)
+    except ValueError as exc:
+        raise ValueError(f"{bench.source}: {exc}" if bench.source else str(exc)) from None
+    return bench
 
 
 def rig_count_and_files(args: argparse.Namespace) -> tuple[int, list[str]]:
@@ -162,18 +179,23 @@ def make_source(args: argparse.Namespace):
             raise ValueError("--source replay needs --file FILE (.csv or .parquet)")
         return sources.ReplaySource(path=args.file, rig_id=args.rig_id)
     count, files = rig_count_and_files(args)
+    if files and getattr(args, "rig_config", None):
+        raise ValueError("--rig-config describes every rig: give it or --rigs FILE ..., not both")
+    if files and args.source != "rig":
+        raise ValueError(f"--rigs FILE ... describes simulated benches, not --source {args.source}")
     first = getattr(args, "first_rig", 0)
     common = dict(h=args.h, f=args.f, A=args.amplitude, duration=duration, seed=args.seed)
     if args.source == "reference":
         sensor = rig_description(args).sensor
         return sources.ReferenceSource(**common, rigs=count, sensor=sensor, first_rig=first)
 
+    benches = [check_periods(args.h, rig_description(args, f)) for f in files or [None]]
     if not files:
-        return sources.simulated_rig(rig_description(args), **common, rigs=count, first_rig=first)
+        return sources.simulated_rig(benches[0], **common, rigs=count, first_rig=first)
     return sources.Lab(
         [
-            sources.simulated_rig(rig_description(args, f), **common, rigs=1, first_rig=first + i)
-            for i, f in enumerate(files)
+            sources.simulated_rig(b, **common, rigs=1, first_rig=first + i)
+            for i, b in enumerate(benches)
         ]
     )
 

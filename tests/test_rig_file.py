@@ -48,6 +48,9 @@ def test_print_config_writes_the_default_file():
         ("plant = 3\n", "[plant] must be a table"),
         ("[plant\n", "not valid TOML"),
         ("[plant]\np_supply = 1.6e5\np_exhaust = 1.8e5\n", "p_exhaust must be below p_supply"),
+        ("[plant]\nb_critical = 0.9\n", "plant.b_critical = 0.9 is out of range"),
+        ("[plant]\nleak_fraction = 0.0\n", "plant.leak_fraction = 0.0 is out of range"),
+        ("[plant]\nk_stop = 1e10\nM = 1.0\n", "too stiff for the 0.1 ms integration step"),
     ],
 )
 def test_a_bad_file_is_an_error_naming_the_key(tmp_path, text, message):
@@ -150,6 +153,13 @@ def test_each_rig_says_what_it_is_to_the_service_status_and_recording(tmp_path, 
         (b'{"schema": "derivscope.rig_info/1", "rig": "other"}', "names 'other', not 'rig0'"),
         (b"[1, 2", "not JSON"),
         (b'{"rig": "rig0"}', "must be a derivscope.rig_info/1 object"),
+        (
+            b'{"schema": "derivscope.rig_info/1", "rig": "rig0", "x": '
+            + b"[" * 300
+            + b"]" * 300
+            + b"}",
+            "nests too deep",
+        ),
     ],
 )
 def test_a_bad_info_answer_is_refused_and_the_stream_served(port, answer, error):
@@ -247,3 +257,38 @@ def test_a_new_run_under_the_same_name_is_asked_again(port):
         svc.stop()
         rig_session.close()
         svc_session.close()
+
+
+def test_a_new_run_found_in_the_data_forgets_the_description_and_asks_again():
+    from plant.sources import ReferenceSource
+    from service.config import ServiceConfig
+    from service.live.pipeline import RigPipeline
+
+    pipe = RigPipeline("rig0", ServiceConfig())
+    assert pipe.info_wanted  # a new rig is asked
+    run = [b for bs in ReferenceSource(duration=0.2).batches(10) for b in bs]
+    pipe.accept_many(run)
+    pipe.info, pipe.info_wanted = {"rig": "rig0"}, False
+    pipe.state = "offline"  # its token went; the new run's data overtakes its new token
+    _, warnings, _ = pipe.accept_many(run[:1])  # seq 0 again
+    assert any(kind == "new_run" for kind, _ in warnings)
+    assert pipe.info is None and pipe.info_wanted
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["demo", "--control-h", "1e-8"], "--control-h must be in [1e-05, 0.1] s"),
+        (["demo", "--rigs", "a.toml", "--rig-config", "b.toml"], "not both"),
+        (["demo", "--rigs", "a.toml", "--source", "reference"], "not --source reference"),
+        (["study", "--h", "0.0005", "--out", "/tmp/derivscope-never"], "integer multiple"),
+    ],
+)
+def test_bad_bench_options_exit_2_before_anything_runs(argv, message, capsys):
+    from pathlib import Path
+
+    from service.cli import main
+
+    assert main(argv) == 2
+    assert message in capsys.readouterr().err
+    assert not Path("/tmp/derivscope-never").exists()

@@ -4,7 +4,13 @@ from __future__ import annotations
 
 import argparse
 
-from ..options import estimators_check, make_source, rig_description, service_config
+from ..options import (
+    check_periods,
+    estimators_check,
+    make_source,
+    rig_description,
+    service_config,
+)
 
 
 def study(args: argparse.Namespace) -> int:
@@ -19,6 +25,9 @@ def study(args: argparse.Namespace) -> int:
         for m in cfg.methods:  # every method must run at every h of the grid
             estimators_check(m, h)
     bench = rig_description(args)
+    if args.source == "rig":
+        for h in args.h:  # every h of the grid must fit the control period, before any run
+            check_periods(h, bench)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     specs = [
@@ -158,7 +167,7 @@ def analyze(args: argparse.Namespace) -> int:
         start=cfg.steady_start,
         seed=args.seed,
         methods=cfg.methods,
-        bench=rig_description(args),
+        bench=check_periods(args.h, rig_description(args)),
     )
     _, rig_rows, _ = study_mod.run_one(spec)
     mse = {(r["method"], r["quantity"], r["reference"]): r["mse"] for r in rig_rows}

@@ -107,6 +107,7 @@ class RigPipeline:
     unavailable: dict[str, str] = field(default_factory=dict)  # name -> why
     info: dict | None = None  # what the rig says it is (derivscope/rig/<rig>/info)
     info_error: str | None = None  # why its answer was refused
+    info_wanted: bool = True  # ask it (a new rig, or a new run: another bench, maybe)
 
     def __post_init__(self) -> None:
         self.methods: tuple[MethodConfig, ...] = self.config.methods
@@ -150,6 +151,7 @@ class RigPipeline:
         self.bank.clear()
         self.steady = SteadyMoments(self.config.steady_start, self._channels)
         self.info = self.info_error = None  # asked again: the run may be another bench
+        self.info_wanted = True
 
     def _reset_estimators(self) -> None:
         for est in self.bank.values():

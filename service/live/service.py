@@ -179,8 +179,14 @@ class Service:
             with self._lock:
                 self._callback_errors += 1
 
+    def _ask_info_if_wanted(self, rig: str, pipe: RigPipeline) -> None:
+        """A new rig, or a new run of one (its description was forgotten), is asked."""
+        if pipe.info_wanted:
+            pipe.info_wanted = False
+            self._ask_info(rig)
+
     def _ask_info(self, rig: str) -> None:
-        """Ask a new rig what it is; the answer comes back through the intake."""
+        """Ask a rig what it is; the answer comes back through the intake."""
         try:
             self.session.get(wire.info_key(rig), self._on_info, timeout=INFO_TIMEOUT)
         except Exception as exc:  # noqa: BLE001 - no info is not an error of the stream
@@ -201,7 +207,7 @@ class Service:
         if pipe is None:
             return
         try:
-            pipe.info = wire.decode_info(payload, rig, min(self.config.max_payload, 1 << 20))
+            pipe.info = wire.decode_info(payload, rig, wire.INFO_MAX_BYTES)
             pipe.info_error = None
         except wire.WireError as exc:
             pipe.info_error = str(exc)
@@ -420,7 +426,10 @@ class Service:
                 self._reconcile_members()
                 continue
             if item.kind == INFO:
-                self._handle_info(wire.rig_from_key(item.key), item.payload)
+                try:
+                    self._handle_info(wire.rig_from_key(item.key), item.payload)
+                except Exception as exc:  # noqa: BLE001 - an answer never stops the worker
+                    self.log(f"rig info not kept: {exc!r}")
                 continue
             if item.kind == ALIVE:
                 rig = wire.rig_from_key(item.key)
@@ -472,6 +481,7 @@ class Service:
         self._last_seen[rig] = entries[-1][1]
         arrivals = [a for _, a in entries]
         results, warnings, rejections = pipe.accept_many(batches, publish, arrivals)
+        self._ask_info_if_wanted(rig, pipe)  # a new rig or a new run: what is it?
         if silent:
             pipe.state = "online"
             self._silent.discard(rig)
@@ -562,7 +572,7 @@ class Service:
         if alive and pipe.state == "offline":
             pipe.restart()
             self.log(f"[{rig}] back online: a new run, its stream starts afresh")
-            self._ask_info(rig)  # a new run may be another bench under the same name
+            self._ask_info_if_wanted(rig, pipe)  # it may be another bench under the name
         pipe.state = "online" if alive else "offline"
         if self.recorder is not None:
             self.recorder.warn(rig, pipe.last_t, f"rig {pipe.state} (liveliness)")
@@ -663,7 +673,6 @@ class Service:
             pipe = RigPipeline(rig, self.config)
             pipe.state = "online" if self._alive.get(rig, True) else "offline"
             self.rigs[rig] = pipe
-            self._ask_info(rig)
             before = self._taken_from.get(rig)
             joined = self._joined_members
             if (

@@ -62,6 +62,13 @@ def test_a_long_log_interval_sends_early_instead_of_growing_the_buffers(tmp_path
     np.testing.assert_array_equal(y, np.concatenate([res.batch.y for res in results]))
 
 
+def test_a_new_run_at_a_record_rate_keeps_one_interval_buffered(tmp_path):
+    first = _results(duration=25.0, batch=100)
+    again = _results(duration=20.0, batch=100)  # time back at 0: no regular flush for 25 s
+    r = _record(tmp_path / "n.rrd", first + again, log_interval=2.0, record_rate=100.0)
+    assert r._bufs["rig0"].capacity == 1024  # 200 rows an interval; never grown
+
+
 def test_record_rate_keeps_every_kth_sample(tmp_path):
     results = _results()
     _record(tmp_path / "r.rrd", results, log_interval=0.1, record_rate=100.0)

@@ -238,12 +238,14 @@ class Recorder:
         return list(self._rigs)
 
     # -- data ---------------------------------------------------------------
+    def _every(self, h: float) -> int:
+        """``k``: one sample in ``k`` is recorded (``k = 1 / (h record_rate)``, or 1)."""
+        return max(1, round(1.0 / (h * self.record_rate))) if self.record_rate else 1
+
     def _keep(self, t: np.ndarray, h: float) -> slice | np.ndarray:
         """The samples to record: all of them, or those whose sample number ``t / h`` is
-        a multiple of ``k = 1 / (h record_rate)``."""
-        if not self.record_rate:
-            return slice(None)
-        k = max(1, round(1.0 / (h * self.record_rate)))
+        a multiple of :meth:`_every`."""
+        k = self._every(h)
         if k == 1:
             return slice(None)
         return np.flatnonzero(np.rint(t / h).astype(np.int64) % k == 0)
@@ -262,7 +264,8 @@ class Recorder:
             self.rec.log(ent.log(rig), rr.TextLog(text, level="INFO"))
         keep = self._keep(b.t, b.h)
         rows = buf.n + len(b.t[keep])
-        if buf.n and rows > buf.capacity and rows > self.effective_interval / b.h:
+        per_interval = self.effective_interval / (b.h * self._every(b.h))  # rows recorded
+        if buf.n and rows > buf.capacity and rows > per_interval:
             self._flush_rig(rig, buf)  # past one log interval's rows: send early rather
             buf.last_flush = float(b.t[0])  # than grow (memory per rig stays bounded);
         buf.append(res, keep, self.methods)  # the next flush one interval after this one

@@ -15,7 +15,6 @@ types and values out of range with an error naming the key (and the file), and
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import tomllib
 from dataclasses import dataclass, field, fields
@@ -69,6 +68,7 @@ SENSOR_KEYS: dict[str, tuple[str, str, float, float]] = {
     "bias": ("m", "constant bias", -1.0, 1.0),
 }
 CONTROL_H_RANGE = (1e-5, 0.1)  # s
+INTEGER_KEYS = {"bits"}
 
 
 @dataclass(frozen=True)
@@ -80,16 +80,6 @@ class RigDescription:
     sensor: SensorParams = field(default_factory=SensorParams)
     control_h: float = CONTROL_H
     source: str | None = None  # the file it came from
-
-    def as_dict(self) -> dict:
-        """The description as plain values (the rig's ``info``, its Rerun log)."""
-        return {
-            "control_h": self.control_h,
-            "plant": dataclasses.asdict(self.rig),
-            "controller": dataclasses.asdict(self.controller),
-            "sensor": dataclasses.asdict(self.sensor),
-            "source": self.source,
-        }
 
 
 def _value(where: str, key: str, v, spec: tuple, integer: bool = False):
@@ -103,7 +93,16 @@ def _value(where: str, key: str, v, spec: tuple, integer: bool = False):
     return v if integer else float(v)
 
 
-def _section(where: str, name: str, table, keys: dict, cls, integers=()) -> object:
+def checked(name: str | None, key: str, v, where: str = ""):
+    """``v`` for ``[name] key`` (``name`` None: a top-level key) checked against the key's
+    unit and range, as in a file (the command line's overrides use it too)."""
+    if name is None:
+        return _value(where, key, v, ("s", "", *CONTROL_H_RANGE))
+    keys = {"plant": PLANT_KEYS, "controller": CONTROLLER_KEYS, "sensor": SENSOR_KEYS}[name]
+    return _value(f"{where}{name}.", key, v, keys[key], key in INTEGER_KEYS)
+
+
+def _section(where: str, name: str, table, keys: dict, cls) -> object:
     if not isinstance(table, dict):
         raise ValueError(f"{where}[{name}] must be a table, got {table!r}")
     values = {}
@@ -120,7 +119,7 @@ def _section(where: str, name: str, table, keys: dict, cls, integers=()) -> obje
                 )
             values[key] = v
             continue
-        values[key] = _value(f"{where}{name}.", key, v, keys[key], key in integers)
+        values[key] = checked(name, key, v, where)
     obj = cls(**values)
     try:
         obj.validate()
@@ -138,15 +137,13 @@ def parse(data: dict, source: str | None = None) -> RigDescription:
             raise ValueError(f"{where}unknown key {key} (allowed: {', '.join(sorted(sections))})")
     control_h = CONTROL_H
     if "control_h" in data:
-        control_h = _value(where, "control_h", data["control_h"], ("s", "", *CONTROL_H_RANGE))
+        control_h = checked(None, "control_h", data["control_h"], where)
     return RigDescription(
         rig=_section(where, "plant", data.get("plant", {}), PLANT_KEYS, RigParams),
         controller=_section(
             where, "controller", data.get("controller", {}), CONTROLLER_KEYS, ControllerParams
         ),
-        sensor=_section(
-            where, "sensor", data.get("sensor", {}), SENSOR_KEYS, SensorParams, ("bits",)
-        ),
+        sensor=_section(where, "sensor", data.get("sensor", {}), SENSOR_KEYS, SensorParams),
         control_h=control_h,
         source=source,
     )

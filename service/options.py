@@ -115,14 +115,10 @@ def rig_description(args: argparse.Namespace, path: str | None = None):
 
     path = path or getattr(args, "rig_config", None)
     d = rig_file.load(path) if path else rig_file.RigDescription()
-    sensor = {
-        k: v
-        for k, v in (
-            ("noise_std", getattr(args, "noise", None)),
-            ("bias", getattr(args, "bias", None)),
-            ("bits", getattr(args, "bits", None)),
-        )
-        if v is not None
+    sensor = {  # a flag is checked as the file's key is: same unit, same range
+        key: rig_file.checked("sensor", key, v, f"{flag}: ")
+        for flag, key in (("--noise", "noise_std"), ("--bias", "bias"), ("--bits", "bits"))
+        if (v := getattr(args, flag[2:], None)) is not None
     }
     if sensor:
         d = dataclasses.replace(d, sensor=dataclasses.replace(d.sensor, **sensor))
@@ -131,9 +127,8 @@ def rig_description(args: argparse.Namespace, path: str | None = None):
         d = dataclasses.replace(d, controller=dataclasses.replace(d.controller, law=law))
     ch = getattr(args, "control_h", None)
     if ch is not None:
-        lo, hi = rig_file.CONTROL_H_RANGE
-        if ch != "same" and not lo <= ch <= hi:
-            raise ValueError(f"--control-h must be in [{lo:g}, {hi:g}] s, got {ch:g}")
+        if ch != "same":
+            ch = rig_file.checked(None, "control_h", ch, "--control-h: ")
         d = dataclasses.replace(d, control_h=None if ch == "same" else ch)
     d.sensor.validate()
     d.controller.validate()

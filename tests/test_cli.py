@@ -48,10 +48,16 @@ def test_source_options_reach_the_source():
     assert (same.sim.control_h, same.sim.k) == (0.005, 1)
 
 
+NOISE_RANGE = "--noise: sensor.noise_std = -1.0 is out of range: allowed 0 .. 0.01 m"
+
+
 @pytest.mark.parametrize(
     ("argv", "message"),
     [
-        (["demo", "--noise", "-1"], "noise_std must be >= 0"),
+        (
+            ["demo", "--noise", "-1"],
+            NOISE_RANGE,
+        ),
         (["demo", "--rigs", "0"], "--rigs must be in"),
         (["demo", "--h", "0"], "h must"),
         (["demo", "--h", "0.0025"], "must be an integer multiple of the control period"),
@@ -62,7 +68,10 @@ def test_source_options_reach_the_source():
         (["serve", "--config", "/nonexistent.toml"], "no such file"),
         (["serve", "--group", "bad/group"], "group name must match"),
         (["serve", "--workers", "2", "--serve"], "--serve hosts one gRPC server"),
-        (["study", "--noise", "-1", "--out", "/tmp/derivscope-never"], "noise_std must be >= 0"),
+        (
+            ["study", "--noise", "-1", "--out", "/tmp/derivscope-never"],
+            NOISE_RANGE,
+        ),
     ],
 )
 def test_bad_options_exit_2_with_a_named_error(argv, message, capsys):

@@ -278,7 +278,9 @@ def test_a_new_run_found_in_the_data_forgets_the_description_and_asks_again():
 @pytest.mark.parametrize(
     ("argv", "message"),
     [
-        (["demo", "--control-h", "1e-8"], "--control-h must be in [1e-05, 0.1] s"),
+        (["demo", "--control-h", "1e-8"], "--control-h: control_h = 1e-08 is out of range"),
+        (["demo", "--noise", "1.0"], "--noise: sensor.noise_std = 1.0 is out of range"),
+        (["demo", "--bits", "40"], "--bits: sensor.bits = 40 is out of range: allowed 1 .. 32"),
         (["demo", "--rigs", "a.toml", "--rig-config", "b.toml"], "not both"),
         (["demo", "--rigs", "a.toml", "--source", "reference"], "not --source reference"),
         (["study", "--h", "0.0005", "--out", "/tmp/derivscope-never"], "integer multiple"),

@@ -496,9 +496,9 @@ def run_overload(rigs: int, seconds: float, out: Path) -> dict:
                     parts = _rss_by_process(svc.pid)
                     rss.append(parts["service"] + parts["others"])
                     if warm is None and len(rss) % 2 == 0:
-                        st = status.get(timeout=2.0) or {}
-                        recorded = (st.get("recording") or {}).get("rigs") or 0
-                        if len(st.get("rigs", {})) >= rigs and recorded >= rigs:
+                        now = status.get(timeout=2.0) or {}
+                        recorded = (now.get("recording") or {}).get("rigs") or 0
+                        if len(now.get("rigs", {})) >= rigs and recorded >= rigs:
                             warm = len(rss) - 1
                     if len(rss) % 10 == 1:
                         trace = {k: round(v, 1) for k, v in parts.items()}

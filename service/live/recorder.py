@@ -263,7 +263,7 @@ class Recorder:
             text = f"rig {rig}: first sample seq {b.seq}, h = {b.h:g} s"
             self.rec.log(ent.log(rig), rr.TextLog(text, level="INFO"))
         keep = self._keep(b.t, b.h)
-        rows = buf.n + len(b.t[keep])
+        rows = buf.n + (len(b.t) if isinstance(keep, slice) else len(keep))
         per_interval = self.effective_interval / (b.h * self._every(b.h))  # rows recorded
         if buf.n and rows > buf.capacity and rows > per_interval:
             self._flush_rig(rig, buf)  # past one log interval's rows: send early rather

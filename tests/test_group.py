@@ -15,7 +15,7 @@ import numpy as np
 import zenoh
 
 import estimators
-from service.live import group, group_status
+from service.live import group, group_status, messages
 from service.live.zenoh_session import free_port, make_config, wait_connected
 
 from . import rrd
@@ -35,8 +35,7 @@ class Watch:
         self.lock = threading.Lock()
         self.y: dict[str, dict[int, np.ndarray]] = {}  # rig -> seq -> samples
         self.est: dict[tuple[str, str], list[tuple[float, str, int, list]]] = {}
-        keys = [f"derivscope/rig/*/estimate/{m}" for m in METHODS]
-        self.subs = [self.session.declare_subscriber(k, self._on_est) for k in keys]
+        self.subs = [self.session.declare_subscriber(messages.estimates_key("*"), self._on_est)]
         self.subs.append(self.session.declare_subscriber("derivscope/rig/*/position", self._on_y))
         wait_connected(self.session, 10.0)
 
@@ -49,9 +48,10 @@ class Watch:
         now = time.monotonic()
         m = json.loads(s.payload.to_bytes())
         with self.lock:
-            self.est.setdefault((m["rig"], m["method"]), []).append(
-                (now, m["service"], m["seq"], m["velocity"])
-            )
+            for name, est in m["methods"].items():
+                self.est.setdefault((m["rig"], name), []).append(
+                    (now, m["service"], m["seq"], est["velocity"])
+                )
 
     def estimates(self, rig: str, method: str = METHODS[0]) -> list[tuple[float, str, int, list]]:
         with self.lock:

@@ -15,7 +15,7 @@ import zenoh
 from plant import wire
 from plant.sources import ReferenceSource
 from service.config import ServiceConfig, load
-from service.live import pipeline
+from service.live import messages, pipeline
 from service.live.intake import ALIVE, SAMPLE, Intake, Item
 from service.live.recorder import BackgroundRecorder, Recorder, open_recording
 from service.live.service import Service
@@ -74,7 +74,7 @@ def test_overload_is_shed_counted_and_the_stream_resumes(tmp_path, port, slow_pi
     try:
         service = Service(cfg, svc_session, recorder, log=logs.append).start()
         sub = client.declare_subscriber(
-            "derivscope/rig/rig0/estimate/backward",
+            messages.estimates_key("rig0"),
             lambda s: got.append(orjson.loads(s.payload.to_bytes())),
         )
         pub = client.declare_publisher(
@@ -113,7 +113,7 @@ def test_overload_is_shed_counted_and_the_stream_resumes(tmp_path, port, slow_pi
     seqs = [m["seq"] for m in got if m["seq"] >= tail[0].seq]
     ends = [m["seq"] + len(m["t"]) for m in got if m["seq"] >= tail[0].seq]
     assert seqs[0] == tail[0].seq and seqs[1:] == ends[:-1] and ends[-1] == 6000
-    assert np.isfinite(got[-1]["velocity"][-1])
+    assert np.isfinite(got[-1]["methods"]["backward"]["velocity"][-1])
     # the recording verifies and tells the story in the rig's log
     assert rrd.verify(out).returncode == 0
     logs_rrd = rrd.texts(out, "TextLog:text")["/rig/rig0/log"]

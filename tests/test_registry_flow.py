@@ -16,7 +16,7 @@ from estimators import Estimator, Param
 from plant.sources import SimulatedRig
 from service.config import ServiceConfig, load
 from service.lab import study, tune
-from service.live import demo
+from service.live import demo, messages
 from service.live.zenoh_session import make_config
 from viewer import blueprint
 
@@ -50,7 +50,7 @@ def _wait_for_client(method: str):
     """Before the rig starts: wait until the test's subscriber is known to the service."""
 
     def wait(session: zenoh.Session) -> None:
-        pub = session.declare_publisher(f"derivscope/rig/rig0/estimate/{method}")
+        pub = session.declare_publisher(messages.estimates_key("rig0"))
         try:
             deadline = time.monotonic() + 30
             while not pub.matching_status.matching and time.monotonic() < deadline:
@@ -74,7 +74,7 @@ def test_a_registered_method_is_published_recorded_studied_and_tuned(toy, tmp_pa
             got.append(json.loads(sample.payload.to_bytes()))
 
     client = zenoh.open(make_config(None, [f"tcp/127.0.0.1:{port}"]))
-    sub = client.declare_subscriber(f"derivscope/rig/*/estimate/{toy}", on_est)
+    sub = client.declare_subscriber(messages.estimates_key("*"), on_est)
     try:
         out = tmp_path / "toy.rrd"
         res = demo.run(
@@ -95,7 +95,8 @@ def test_a_registered_method_is_published_recorded_studied_and_tuned(toy, tmp_pa
     ends = [m["seq"] + len(m["t"]) for m in got]
     assert seqs[0] == 0 and seqs[1:] == ends[:-1] and ends[-1] == 1000
     y = np.concatenate([b.y for bs in SimulatedRig(duration=1.0, seed=4).batches(10) for b in bs])
-    np.testing.assert_array_equal(np.concatenate([m["velocity"] for m in got]), 2.0 * y)
+    velocity = [m["methods"][toy]["velocity"] for m in got]
+    np.testing.assert_array_equal(np.concatenate(velocity), 2.0 * y)
     # in Rerun, under the dashboard's velocity view, with steady-state metrics
     data = rrd.scalars(out)
     np.testing.assert_array_equal(data[f"/rig/rig0/velocity/{toy}"][1], 2.0 * y)

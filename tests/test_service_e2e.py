@@ -28,14 +28,17 @@ class Client:
         self.estimates: dict[tuple[str, str], list[dict]] = {}
         self.metrics: list[dict] = []
         self.subs = [
-            self.session.declare_subscriber("derivscope/rig/*/estimate/*", self._on_est),
+            self.session.declare_subscriber(messages.estimates_key("*"), self._on_est),
             self.session.declare_subscriber("derivscope/rig/*/metrics", self._on_metrics),
         ]
 
     def _on_est(self, s: zenoh.Sample) -> None:
         m = json.loads(s.payload.to_bytes())
-        with self.lock:
-            self.estimates.setdefault((m["rig"], m["method"]), []).append(m)
+        assert m["schema"] == messages.ESTIMATES_SCHEMA
+        with self.lock:  # one message for every method: kept per (rig, method)
+            for name, est in m["methods"].items():
+                one = {k: m[k] for k in ("rig", "service", "seq", "t")}
+                self.estimates.setdefault((m["rig"], name), []).append({**one, **est})
 
     def _on_metrics(self, s: zenoh.Sample) -> None:
         with self.lock:

@@ -7,6 +7,7 @@ import json
 import numpy as np
 import pytest
 
+import estimators
 from plant import wire
 from plant.sources import SimulatedRig
 from service.live import messages
@@ -80,9 +81,15 @@ def test_rig_is_read_from_the_key():
     assert wire.rig_from_key("other/rig/abc/position") is None
 
 
-def test_estimate_nan_is_null():
-    raw = messages.encode_estimate(
-        "r", "m", 0, np.zeros(2), np.zeros(2), np.array([np.nan, 1.0]), np.zeros(2)
-    )
+def test_estimates_hold_every_method_and_nan_is_null():
+    est = estimators.Estimate(np.zeros(2), np.array([np.nan, 1.0]), np.ones(2))
+    raw = messages.encode_estimates("r", 7, np.array([0.007, 0.008]), {"a": est, "b": est}, "s")
     msg = json.loads(raw)
-    assert msg["velocity"] == [None, 1.0] and msg["schema"] == messages.ESTIMATE_SCHEMA
+    assert msg["schema"] == messages.ESTIMATES_SCHEMA
+    assert (msg["rig"], msg["service"], msg["seq"], msg["t"]) == ("r", "s", 7, [0.007, 0.008])
+    assert set(msg["methods"]) == {"a", "b"}
+    assert msg["methods"]["b"] == {
+        "position": [0.0, 0.0],
+        "velocity": [None, 1.0],
+        "acceleration": [1.0, 1.0],
+    }

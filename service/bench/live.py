@@ -420,8 +420,7 @@ def run_handover(rigs: int, out: Path, before: float = 6.0, after: float = 6.0) 
                 (time.monotonic(), m["service"], m["seq"], len(m["t"]))
             )
 
-        method = group_status.query(session, grp, 1.0)[0]["methods"][0]
-        sub = session.declare_subscriber(f"derivscope/rig/*/estimate/{method}", on_estimate)
+        sub = session.declare_subscriber(messages.estimates_key("*"), on_estimate)
         stack.callback(sub.undeclare)
         seconds = before + after + 2.0
         pubs = [stack.enter_context(running(c)) for c in _rig_cmds(port, rigs, seconds, BATCH)]

@@ -37,10 +37,7 @@ def run(seconds: float = 5.0, batch: int = 10, h: float = 1e-3) -> list[dict]:
             for p in payloads:
                 b = wire.decode_position(p, "rig0")
                 res, _, _ = pipe.accept(b)
-                for name, est in res.estimates.items():
-                    messages.encode_estimate(
-                        b.rig, name, b.seq, b.t, est.position, est.velocity, est.acceleration
-                    )
+                messages.encode_estimates(b.rig, b.seq, b.t, res.estimates)
                 if recorder is not None:
                     recorder.add(res)
                     recorder.maybe_flush("rig0", pipe.last_t)

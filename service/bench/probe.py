@@ -2,11 +2,13 @@
 
 ``publish``: one simulated rig at batch 1, real time, recording when each sample left
 (``time.monotonic_ns``, one clock for every process of the machine). ``listen``: the
-third process, recording when the last configured method's estimate of each sample
-arrived. Both write ``{seq: ns}`` as JSON on SIGTERM or at the end.
+third process, recording when each sample's estimates (one message, every configured
+method) arrived. Both write ``{seq: ns}`` as JSON on SIGTERM or at the end.
 
     python -m service.bench.probe publish --connect tcp/127.0.0.1:P --seconds 10 --out a.json
     python -m service.bench.probe listen --connect tcp/127.0.0.1:P --methods 4 --out b.json
+
+A sample counts as estimated when messages carrying all ``--methods`` of it have come.
 """
 
 from __future__ import annotations
@@ -23,7 +25,7 @@ from plant import wire
 from plant.publisher import wait_for_subscribers
 from plant.sources import SimulatedRig
 
-from ..live import zenoh_session
+from ..live import messages, zenoh_session
 from ..options import StopSignal
 
 RIG = "probe0"
@@ -68,12 +70,13 @@ def listen(args: argparse.Namespace, stop: StopSignal) -> dict[int, int]:
     def on_estimate(sample: zenoh.Sample) -> None:
         now = time.monotonic_ns()
         msg = orjson.loads(sample.payload.to_bytes())
+        methods = len(msg["methods"])
         for seq in range(msg["seq"], msg["seq"] + len(msg["t"])):
-            seen[seq] = seen.get(seq, 0) + 1
+            seen[seq] = seen.get(seq, 0) + methods
             if seen[seq] == args.methods:
                 done[seq] = now
 
-    sub = session.declare_subscriber(f"derivscope/rig/{RIG}/estimate/*", on_estimate)
+    sub = session.declare_subscriber(messages.estimates_key(RIG), on_estimate)
     print("listening", file=sys.stderr, flush=True)
     try:
         stop.wait()

@@ -11,7 +11,7 @@ from plant.wire import DECODE_KINDS, PREFIX, json_default
 
 from .group import DEFAULT_GROUP, member_key
 
-ESTIMATE_SCHEMA = "derivscope.estimate/1"
+ESTIMATES_SCHEMA = "derivscope.estimates/1"
 METRICS_SCHEMA = "derivscope.metrics/1"
 STATUS_SCHEMA = "derivscope.status/3"
 
@@ -31,8 +31,9 @@ REJECT_KINDS = (
 _OPTS = orjson.OPT_SERIALIZE_NUMPY
 
 
-def estimate_key(rig: str, method: str) -> str:
-    return f"{PREFIX}/rig/{rig}/estimate/{method}"
+def estimates_key(rig: str) -> str:
+    """Every method's estimates of one rig, one message per processed segment."""
+    return f"{PREFIX}/rig/{rig}/estimates"
 
 
 def metrics_key(rig: str) -> str:
@@ -54,30 +55,29 @@ def encode_json(obj: dict) -> bytes:
     return orjson.dumps(obj, default=json_default, option=_OPTS)
 
 
-def encode_estimate(
-    rig: str,
-    method: str,
-    seq: int,
-    t: np.ndarray,
-    p: np.ndarray,
-    v: np.ndarray,
-    a: np.ndarray,
-    service: str = "",
+def encode_estimates(
+    rig: str, seq: int, t: np.ndarray, estimates: dict, service: str = ""
 ) -> bytes:
-    """A ``derivscope.estimate/1`` message for samples ``seq ..``: position (m), velocity
-    (m/s), acceleration (m/s^2); samples a method cannot estimate yet are null.
-    ``service`` names the group member that computed it."""
+    """A ``derivscope.estimates/1`` message for samples ``seq ..`` at times ``t`` (s):
+    for each method that runs, its position (m), velocity (m/s) and acceleration
+    (m/s^2); samples a method cannot estimate yet are null. ``estimates`` maps a method's
+    name to anything with those three arrays; ``service`` names the group member that
+    computed it. One message for all methods: one encode and one put per segment."""
     return orjson.dumps(
         {
-            "schema": ESTIMATE_SCHEMA,
+            "schema": ESTIMATES_SCHEMA,
             "rig": rig,
-            "method": method,
             "service": service,
             "seq": int(seq),
             "t": t,
-            "position": p,
-            "velocity": v,
-            "acceleration": a,
+            "methods": {
+                name: {
+                    "position": e.position,
+                    "velocity": e.velocity,
+                    "acceleration": e.acceleration,
+                }
+                for name, e in estimates.items()
+            },
         },
         default=json_default,
         option=_OPTS,

@@ -499,12 +499,8 @@ class Service:
                 self.recorder.add(res)
 
     def _publish(self, b: wire.PositionBatch, estimates: dict) -> None:
-        me = self.config.name
-        for name, est in estimates.items():
-            payload = messages.encode_estimate(
-                b.rig, name, b.seq, b.t, est.position, est.velocity, est.acceleration, me
-            )
-            self._publisher(messages.estimate_key(b.rig, name)).put(payload)
+        payload = messages.encode_estimates(b.rig, b.seq, b.t, estimates, self.config.name)
+        self._publisher(messages.estimates_key(b.rig)).put(payload)
         self.counts["samples_in"] += len(b)
         self.counts["estimates_out"] += len(estimates)
 

@@ -291,18 +291,36 @@ def decode_position(
     if len(msg.y) != n:
         raise WireError("length", f"t has {n} values, y has {len(msg.y)}", rig)
     t = np.array(msg.t)
-    expected = (msg.seq + np.arange(n)) * h
-    bad = np.abs(t - expected) > TIME_TOLERANCE * h + 1e-12 * np.abs(expected)
-    if bad.any():
-        i = int(np.flatnonzero(bad)[0])
+    i = _first_off_time(msg.t, t, msg.seq, h)
+    if i is not None:
+        expected = float(msg.seq + i) * h
         raise WireError(
             "time",
-            f"t[{i}] = {t[i]!r} s but sample {msg.seq + i} at h = {h} s is {expected[i]!r}",
+            f"t[{i}] = {t[i]!r} s but sample {msg.seq + i} at h = {h} s is {expected!r}",
             rig,
         )
     analytic = _signals("analytic", msg.analytic, n, rig)
     truth = _signals("truth", msg.truth, n, rig)
     return PositionBatch(rig, msg.seq, float(h), t, np.array(msg.y), analytic, truth)
+
+
+SHORT = 8  # samples up to which the time check runs on Python floats (no array set-up)
+
+
+def _first_off_time(ts: list, t: np.ndarray, seq: int, h: float) -> int | None:
+    """Index of the first ``t_i`` off ``(seq + i) h`` by more than ``TIME_TOLERANCE h``
+    (plus 1e-12 relative), or None. The same IEEE operations either way: a message of
+    a few samples is checked without building arrays."""
+    if len(ts) <= SHORT:
+        tol = TIME_TOLERANCE * h
+        for i, ti in enumerate(ts):
+            expected = float(seq + i) * h
+            if abs(ti - expected) > tol + 1e-12 * abs(expected):
+                return i
+        return None
+    expected = (seq + np.arange(len(ts))) * h
+    bad = np.abs(t - expected) > TIME_TOLERANCE * h + 1e-12 * np.abs(expected)
+    return int(np.flatnonzero(bad)[0]) if bad.any() else None
 
 
 def _signals(name: str, s: _SignalsMsg | None, n: int, rig: str) -> Signals | None:

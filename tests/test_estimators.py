@@ -7,6 +7,7 @@ import pytest
 
 import estimators
 from estimators.algebraic import continuous_kernels
+from estimators.history import History
 
 H_S = 1e-3
 STUDY = ["backward", "three_point", "algebraic", "sliding_mode"]
@@ -388,3 +389,18 @@ def test_fhan_reaches_a_constant_and_stays():
 def test_new_methods_validate_parameters(method, params, match):
     with pytest.raises(ValueError, match=match):
         estimators.create(method, H_S, **params)
+
+
+def test_history_returns_the_tail_and_block_through_every_move():
+    """``extend`` equals ``concat(tail, block)`` for blocks of 1 sample (the buffer's
+    room used up and moved back many times) and for blocks larger than its room."""
+    rng = np.random.default_rng(3)
+    hist = History(100, 2, fill=np.nan)
+    kept = np.full((100, 2), np.nan)
+    for n in [1] * 300 + [7, 250, 1, 1, 64, 65, 1000] + [1] * 200:
+        block = rng.normal(size=(n, 2))
+        want = np.concatenate((kept, block))
+        np.testing.assert_array_equal(hist.extend(block), want)
+        kept = want[-100:]
+        np.testing.assert_array_equal(hist.tail, kept)
+    assert hist.filled == 100

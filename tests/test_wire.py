@@ -93,3 +93,18 @@ def test_estimates_hold_every_method_and_nan_is_null():
         "velocity": [None, 1.0],
         "acceleration": [1.0, 1.0],
     }
+
+
+@pytest.mark.parametrize("n", [1, 3, wire.SHORT, wire.SHORT + 1, 50])
+def test_the_time_check_is_the_same_for_short_and_long_messages(n):
+    """Short messages are checked on Python floats, long ones with arrays: the same
+    sample is named either way, and the tolerance is the same."""
+    h, seq = 1e-3, 123_456
+    good = [(seq + i) * h for i in range(n)]
+    assert wire._first_off_time(good, np.array(good), seq, h) is None
+    for i in {0, n // 2, n - 1}:
+        off = list(good)
+        off[i] += 2e-6 * h  # twice the tolerance
+        assert wire._first_off_time(off, np.array(off), seq, h) == i
+        off[i] = good[i] + 0.5e-6 * h  # within it
+        assert wire._first_off_time(off, np.array(off), seq, h) is None

@@ -43,17 +43,18 @@ def publish(args: argparse.Namespace, stop: StopSignal) -> dict[int, int]:
             congestion_control=zenoh.CongestionControl.BLOCK,
         )
         token = session.liveliness().declare_token(wire.alive_key(RIG))
+        # simulated and encoded before the clock starts: the probe measures the path
+        # through the service, so its own process only sleeps and puts (as a DAQ would)
+        payloads = [(b.seq, wire.encode_position(b)) for (b,) in src.batches(1)]
         wait_for_subscribers([pub], 10.0, stop)
         start = time.monotonic()
-        for (b,) in src.batches(1):
+        for seq, payload in payloads:
             if stop.is_set():
                 break
-            due = start + b.seq * src.h
-            delay = due - time.monotonic()
+            delay = start + seq * src.h - time.monotonic()
             if delay > 0 and stop.wait(delay):
                 break
-            payload = wire.encode_position(b)
-            sent[b.seq] = time.monotonic_ns()
+            sent[seq] = time.monotonic_ns()
             pub.put(payload)
         token.undeclare()
         pub.undeclare()

@@ -322,16 +322,22 @@ class RigPipeline:
         channel at once (NaN where a method or reference is missing); updates the
         rolling and steady metrics. Returns the errors against ``primary``."""
         n, m = len(b), len(self.methods)
-        d = np.full((n, m, 2), np.nan)  # estimates: velocity, acceleration per method
+        d = np.empty((n, m, 2, 1))  # estimates: velocity, acceleration per method
         for i, name in enumerate(self.method_names):
             e = est.get(name)
-            if e is not None:
-                d[:, i, 0] = e.velocity
-                d[:, i, 1] = e.acceleration
-        err = np.full((n, m, 2, 2), np.nan)
+            if e is None:
+                d[:, i] = np.nan
+            else:
+                d[:, i, 0, 0] = e.velocity
+                d[:, i, 1, 0] = e.acceleration
+        ref = np.empty((n, 1, 2, 2))  # references: quantity x (analytic, truth)
         for r, sig in enumerate((b.analytic, b.truth)):
-            if sig is not None:
-                err[:, :, :, r] = d - np.stack((sig.v, sig.a), axis=1)[:, None, :]
+            if sig is None:
+                ref[:, 0, :, r] = np.nan
+            else:
+                ref[:, 0, 0, r] = sig.v
+                ref[:, 0, 1, r] = sig.a
+        err = d - ref  # (n, m, 2, 2), by broadcasting
         flat = err.reshape(n, -1)
         self.rolling.update(flat)
         self.steady.update(b.t, flat)

@@ -249,3 +249,42 @@ def simulate(state, ctrl, first, n, hc, k, substeps, P, G, amp, omega, truth, re
                     u_log[j, r] = u
                 for i in range(substeps):
                     rk4_step(s, u, t + i * dt, dt, P, k1, k2, k3, k4, tmp)
+
+
+@numba.njit(cache=True)
+def observe(state, t, P, amp, omega, truth, ref):
+    """The true ``[y, v, a]`` of every rig at time ``t`` into ``truth`` (3, R), and the
+    reference ``A sin(w t)`` with its derivatives into ``ref`` (3, R): what
+    :func:`simulate` computes at a control instant, for a loop closed outside."""
+    d = np.empty(5)
+    for r in range(state.shape[0]):
+        yr = amp[r] * math.sin(omega[r] * t)
+        ref[0, r] = yr
+        ref[1, r] = amp[r] * omega[r] * math.cos(omega[r] * t)
+        ref[2, r] = -omega[r] * omega[r] * yr
+        derivative(state[r], 0.0, t, P, d)
+        truth[0, r] = state[r, 0]
+        truth[1, r] = state[r, 1]
+        truth[2, r] = d[1]
+
+
+@numba.njit(cache=True)
+def act(state, ctrl, t, hc, substeps, P, G, e, de, dde, u, sigma):
+    """One control period from ``t`` for every rig, the controller fed from outside:
+    tracking error ``e`` (m) and its derivatives ``de`` (m/s), ``dde`` (m/s^2) as the
+    loop measured and estimated them. Writes the command ``u`` (V, held over the
+    period) and the sliding variable ``sigma = de + lam e`` (m/s). A rig whose
+    feedback is not finite (its differentiator has no estimate yet) gets ``u = 0``
+    (valve centred) and its gain is left as it is."""
+    dt = hc / substeps
+    k1, k2, k3, k4, tmp = np.empty(5), np.empty(5), np.empty(5), np.empty(5), np.empty(5)
+    for r in range(state.shape[0]):
+        s = state[r]
+        if math.isfinite(e[r]) and math.isfinite(de[r]) and math.isfinite(dde[r]):
+            ur = twisting(e[r], de[r], dde[r], ctrl[r], hc, G)
+        else:
+            ur = 0.0
+        u[r] = ur
+        sigma[r] = de[r] + G[C_LAM] * e[r]
+        for i in range(substeps):
+            rk4_step(s, ur, t + i * dt, dt, P, k1, k2, k3, k4, tmp)

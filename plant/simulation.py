@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -48,6 +49,18 @@ class Truth:
     y: np.ndarray
     v: np.ndarray
     a: np.ndarray
+
+
+@dataclass(frozen=True)
+class Loop:
+    """What the position loop did at each sampling instant, each ``(n, R)``: the valve
+    command ``u`` (V), the sliding variable ``sigma = de + lam e`` (m/s) and the
+    tracking error ``e`` (m) as the controller saw them (NaN while its differentiator
+    had no estimate yet)."""
+
+    u: np.ndarray
+    sigma: np.ndarray
+    e: np.ndarray
 
 
 @dataclass
@@ -98,6 +111,8 @@ class PlantSimulation:
         self.state = np.tile(np.array([0.0, 0.0, p0, p0, 0.0]), (self.rigs, 1))
         self.ctrl = np.tile(np.array([self.controller.K0, 0.0]), (self.rigs, 1))  # [K, sigma_f]
         self.index = 0
+        self.unstable: list[str | None] = [None] * self.rigs  # why a loop failed, per rig
+        self.last_truth = np.zeros((3, self.rigs))  # y, v, a at the last control instant
 
     @property
     def gain(self) -> np.ndarray:
@@ -132,3 +147,94 @@ class PlantSimulation:
         )
         self.index += n
         return Truth(*truth), Truth(*ref), u
+
+    def loop_of(self, truth: Truth, ref: Truth, u: np.ndarray) -> Loop:
+        """The loop of a true-state run (:meth:`advance`): the controller saw the truth."""
+        e = truth.y - ref.y
+        return Loop(u, (truth.v - ref.v) + self.controller.lam * e, e)
+
+    def advance_closed(
+        self,
+        n: int,
+        measure: Callable[[np.ndarray], np.ndarray],
+        feedback,
+        trace: dict | None = None,
+    ) -> tuple[Truth, Truth, np.ndarray, Loop]:
+        """Simulate ``n`` samples with the loop closed as on a real bench.
+
+        At each control instant (every ``control_h`` s) the position is measured,
+        ``y_m = measure(y)`` (``(R,) -> (R,)``, the sensor), the differentiator
+        ``feedback`` (anything with the estimators' ``update(y (1, R)) -> estimate``,
+        one channel per rig) estimates velocity and acceleration from those samples,
+        and the controller acts on ``e = y_m - y_ref``, ``de = v_hat - v_ref``, ``dde =
+        a_hat - a_ref``. Returns ``(truth, reference, y, loop)`` at the sampling instants,
+        ``y`` being the measured samples (the stream). ``trace`` (a dict) receives the
+        control-rate ``y``, ``v``, ``a`` the loop used, ``(n k, R)`` each. A loop that
+        hits an end stop or loses the reference (``|y - y_ref| > A``) is marked in
+        :attr:`unstable` with the condition and time; the run goes on.
+        """
+        R, k, hc = self.rigs, self.k, self.control_h
+        truth = np.empty((3, n, R))
+        ref = np.empty((3, n, R))
+        y_out = np.empty((n, R))
+        u_out, sigma_out, e_out = np.empty((n, R)), np.empty((n, R)), np.empty((n, R))
+        now, ref_now = self.last_truth, np.empty((3, R))
+        u, sigma = np.empty(R), np.empty(R)
+        steps = []
+        for j in range(n):
+            for c in range(k):
+                t = ((self.index + j) * k + c) * hc
+                dynamics.observe(self.state, t, self._P, self._amp, self._omega, now, ref_now)
+                y_m = measure(now[0])
+                est = feedback.update(y_m[None, :])
+                v_hat, a_hat = est.velocity[0], est.acceleration[0]
+                e = y_m - ref_now[0]
+                dynamics.act(
+                    self.state,
+                    self.ctrl,
+                    t,
+                    hc,
+                    self.substeps,
+                    self._P,
+                    self._G,
+                    e,
+                    v_hat - ref_now[1],
+                    a_hat - ref_now[2],
+                    u,
+                    sigma,
+                )
+                if c == 0:
+                    truth[:, j], ref[:, j], y_out[j] = now, ref_now, y_m
+                    u_out[j], sigma_out[j], e_out[j] = u, sigma, e
+                if trace is not None:
+                    steps.append((y_m, v_hat.copy(), a_hat.copy()))
+            self._check_stable(truth[:, j], ref[:, j], (self.index + j) * self.h)
+        if trace is not None:
+            for name, col in zip("yva", zip(*steps, strict=True), strict=True):
+                trace.setdefault(name, []).append(np.array(col))
+        self.index += n
+        return Truth(*truth), Truth(*ref), y_out, Loop(u_out, sigma_out, e_out)
+
+    def _check_stable(self, truth: np.ndarray, ref: np.ndarray, t: float) -> None:
+        """Mark the rigs whose loop failed at sample time ``t`` (s): an end stop reached,
+        the reference lost (tracking error larger than the amplitude), a state that is
+        no longer finite. The first condition is kept."""
+        half = self.rig.stroke / 2
+        for r in np.flatnonzero(
+            ~np.isfinite(truth[0])
+            | (np.abs(truth[0]) >= half)
+            | (np.abs(truth[0] - ref[0]) > self._amp)
+        ):
+            if self.unstable[r] is not None:
+                continue
+            y = float(truth[0, r])
+            if not np.isfinite(y):
+                why = "the state is no longer finite"
+            elif abs(y) >= half:
+                why = f"end stop hit (y = {y * 1e3:+.1f} mm, stroke +-{half * 1e3:.0f} mm)"
+            else:
+                why = (
+                    f"reference lost (|y - y_ref| = {abs(y - ref[0, r]) * 1e3:.1f} mm > "
+                    f"A = {self._amp[r] * 1e3:.0f} mm)"
+                )
+            self.unstable[r] = f"unstable at t = {t:.3f} s: {why}"

@@ -8,6 +8,7 @@ import math
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -15,7 +16,7 @@ import pandas as pd
 from .params import ControllerParams, RigParams, SensorParams
 from .sensor import Sensor
 from .simulation import CONTROL_H, PlantSimulation
-from .wire import RIG_ID, PositionBatch, Signals
+from .wire import RIG_ID, LoopSignals, PositionBatch, Signals
 
 REPLAY_TIME_TOLERANCE = 1e-3  # relative: every step must be within 0.1 % of the median h
 
@@ -82,12 +83,25 @@ class SimulatedRig(_SineRigs):
     controller: ControllerParams = field(default_factory=ControllerParams)
     control_h: float | None = CONTROL_H  # s; None: the controller runs at h (coupled)
     description: str | None = None  # the rig description file it came from, if any
+    # the loop: None, the true-state controller and no loop published (the idealised
+    # case); "truth", the same with its loop published; else the differentiator the
+    # controller runs on (its spec, e.g. "sliding_mode L=20"), ``feedback`` the
+    # estimator itself at ``control_h``, one channel per rig (made by the caller:
+    # plant/ knows no estimators, only their ``update``)
+    feedback_name: str | None = None
+    feedback: Any = None
 
     def __post_init__(self) -> None:
         super().__post_init__()
         self.sim = PlantSimulation(
             self.h, self.f, self.A, self.rigs, self.rig, self.controller, self.control_h
         )
+        if (self.feedback is None) != (self.feedback_name in (None, "truth")):
+            raise ValueError("a feedback method needs its estimator (and only it does)")
+
+    def _measure(self, y: np.ndarray) -> np.ndarray:
+        """One sample of every rig's sensor (the loop's, at the control period)."""
+        return np.array([s.measure(y[i : i + 1])[0] for i, s in enumerate(self.sensors)])
 
     def info(self, rig: str) -> dict:
         """What the bench is (``derivscope/rig/<rig>/info``, the rig's Rerun log): the
@@ -103,6 +117,7 @@ class SimulatedRig(_SineRigs):
             "controller": dataclasses.asdict(self.controller),
             "sensor": dataclasses.asdict(self.sensor),
             "description": self.description,
+            "feedback": self.feedback_name or "truth (not published)",
         }
 
     def read(self, n: int) -> list[PositionBatch]:
@@ -110,7 +125,16 @@ class SimulatedRig(_SineRigs):
         n = _remaining(self.total, first, n)
         if n == 0:
             return []
-        truth, ref, _ = self.sim.advance(n)
+        loop = None
+        if self.feedback is not None:
+            truth, ref, y, loop = self.sim.advance_closed(n, self._measure, self.feedback)
+        else:
+            truth, ref, u = self.sim.advance(n)
+            # (n, R) as the transpose of (R, n): each rig's column is contiguous
+            k = self.sim.k
+            y = np.array([s.measure(truth.y[:, i], k) for i, s in enumerate(self.sensors)]).T
+            if self.feedback_name is not None:
+                loop = self.sim.loop_of(truth, ref, u)
         t = (first + np.arange(n)) * self.h
         return [
             PositionBatch(
@@ -118,9 +142,18 @@ class SimulatedRig(_SineRigs):
                 first,
                 self.h,
                 t,
-                self.sensors[i].measure(truth.y[:, i], self.sim.k),
+                y[:, i],
                 Signals(ref.y[:, i], ref.v[:, i], ref.a[:, i]),
                 Signals(truth.y[:, i], truth.v[:, i], truth.a[:, i]),
+                None
+                if loop is None
+                else LoopSignals(
+                    loop.u[:, i],
+                    loop.sigma[:, i],
+                    loop.e[:, i],
+                    self.feedback_name,
+                    self.sim.unstable[i],
+                ),
             )
             for i, rig in enumerate(self.rig_ids)
         ]

@@ -18,7 +18,9 @@ import numpy as np
 import orjson
 
 ENCODING = "application/json"
-POSITION_SCHEMA = "derivscope.position/2"
+POSITION_SCHEMA = "derivscope.position/3"
+#: schemas read as well: /2 is /3 without the optional ``loop``
+ACCEPTED_SCHEMAS = (POSITION_SCHEMA, "derivscope.position/2")
 LEGACY_SCHEMAS = {"derivscope.position/1": "field 'reference' is called 'analytic' in /2"}
 
 PREFIX = "derivscope"
@@ -98,11 +100,28 @@ class Signals:
 
 
 @dataclass(frozen=True)
+class LoopSignals:
+    """What the rig's position loop did at each sample: the valve command ``u`` (V), the
+    controller's sliding variable ``sigma`` (m/s) and tracking error ``e`` (m, measured
+    position minus reference); NaN while the loop's differentiator had no estimate.
+    ``feedback`` names what the controller ran on (``truth``: the true state, the
+    idealised case; else a method and its parameters); ``unstable`` says why the loop
+    failed (None while it holds)."""
+
+    u: np.ndarray
+    sigma: np.ndarray
+    e: np.ndarray
+    feedback: str
+    unstable: str | None = None
+
+
+@dataclass(frozen=True)
 class PositionBatch:
     """One position message: samples ``seq .. seq + n - 1`` of a rig, ``t = seq_i h``.
 
     ``analytic`` is the reference trajectory with its analytic derivatives (when the
-    source knows it); ``truth`` the plant's true state (simulation only).
+    source knows it); ``truth`` the plant's true state (simulation only); ``loop``
+    what the rig's controller did (rigs that publish it).
     """
 
     rig: str
@@ -112,6 +131,7 @@ class PositionBatch:
     y: np.ndarray
     analytic: Signals | None = None
     truth: Signals | None = None
+    loop: LoopSignals | None = None
 
     def __len__(self) -> int:
         return len(self.t)
@@ -147,6 +167,11 @@ def encode_position(b: PositionBatch) -> bytes:
         msg["analytic"] = _signals_json(b.analytic)
     if b.truth is not None:
         msg["truth"] = _signals_json(b.truth)
+    if b.loop is not None:
+        lp = b.loop
+        msg["loop"] = {"u": lp.u, "sigma": lp.sigma, "e": lp.e, "feedback": lp.feedback}
+        if lp.unstable is not None:
+            msg["loop"]["unstable"] = lp.unstable
     return orjson.dumps(msg, default=json_default, option=_OPTS)
 
 
@@ -160,6 +185,18 @@ class _SignalsMsg(msgspec.Struct, forbid_unknown_fields=True):
     a: _Numbers
 
 
+_Text = Annotated[str, msgspec.Meta(max_length=500)]
+_Gappy = Annotated[list[float | None], msgspec.Meta(min_length=1)]  # null: no value yet
+
+
+class _LoopMsg(msgspec.Struct, forbid_unknown_fields=True):
+    u: _Numbers
+    sigma: _Gappy
+    e: _Gappy
+    feedback: _Text
+    unstable: _Text | None = None
+
+
 class _PositionMsg(msgspec.Struct, forbid_unknown_fields=True):
     schema: str
     rig: str
@@ -169,6 +206,7 @@ class _PositionMsg(msgspec.Struct, forbid_unknown_fields=True):
     y: _Numbers
     analytic: _SignalsMsg | None = None
     truth: _SignalsMsg | None = None
+    loop: _LoopMsg | None = None
 
 
 class _Head(msgspec.Struct):
@@ -216,7 +254,7 @@ def _describe(msg: Any, rig: str | None) -> WireError | None:
     if isinstance(schema, str) and schema in LEGACY_SCHEMAS:
         why = LEGACY_SCHEMAS[schema]
         return WireError("schema", f"schema is {schema!r}, want {POSITION_SCHEMA} ({why})", rig)
-    if schema != POSITION_SCHEMA:
+    if schema not in ACCEPTED_SCHEMAS:
         return WireError("schema", f"schema is {schema!r}, want {POSITION_SCHEMA}", rig)
     missing = sorted(_REQUIRED - set(msg))
     extra = sorted(set(msg) - _REQUIRED - _OPTIONAL)
@@ -232,7 +270,7 @@ def _describe(msg: Any, rig: str | None) -> WireError | None:
             return WireError("fields", f"{name} must be a non-empty list of numbers", rig)
         if not all(isinstance(x, int | float) and not isinstance(x, bool) for x in msg[name]):
             return WireError("fields", f"{name} must hold numbers only", rig)
-    for name in _OPTIONAL:
+    for name in ("analytic", "truth"):
         sig = msg.get(name)
         if sig is not None and (not isinstance(sig, dict) or set(sig) != {"y", "v", "a"}):
             return WireError("fields", f"{name} must be an object with exactly y, v, a", rig)
@@ -240,7 +278,7 @@ def _describe(msg: Any, rig: str | None) -> WireError | None:
 
 
 _REQUIRED = {"schema", "rig", "seq", "h", "t", "y"}
-_OPTIONAL = {"analytic", "truth"}
+_OPTIONAL = {"analytic", "truth", "loop"}
 
 
 def _invalid(payload: bytes, exc: msgspec.ValidationError, rig: str | None) -> WireError:
@@ -276,7 +314,7 @@ def decode_position(
         raise _malformed(payload, exc, rig) from None
     except RecursionError:
         raise WireError("not_json", "payload nests too deep", rig) from None
-    if msg.schema != POSITION_SCHEMA:
+    if msg.schema not in ACCEPTED_SCHEMAS:
         raise _invalid(payload, msgspec.ValidationError("schema"), rig)
     r = msg.rig
     if not RIG_ID.match(r):
@@ -301,7 +339,22 @@ def decode_position(
         )
     analytic = _signals("analytic", msg.analytic, n, rig)
     truth = _signals("truth", msg.truth, n, rig)
-    return PositionBatch(rig, msg.seq, float(h), t, np.array(msg.y), analytic, truth)
+    loop = None if msg.loop is None else _loop(msg.loop, n, rig)
+    return PositionBatch(rig, msg.seq, float(h), t, np.array(msg.y), analytic, truth, loop)
+
+
+def _loop(lp: _LoopMsg, n: int, rig: str) -> LoopSignals:
+    for k in ("u", "sigma", "e"):
+        m = len(getattr(lp, k))
+        if m != n:
+            raise WireError("length", f"loop.{k} has {m} values, t has {n}", rig)
+    return LoopSignals(
+        np.array(lp.u),
+        np.array(lp.sigma, dtype=float),  # null -> NaN
+        np.array(lp.e, dtype=float),
+        lp.feedback,
+        lp.unstable,
+    )
 
 
 SHORT = 8  # samples up to which the time check runs on Python floats (no array set-up)

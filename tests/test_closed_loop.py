@@ -1,0 +1,122 @@
+"""The loop closed through the sensor and a differentiator (issue: closed loop)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import estimators
+from estimators import Estimator
+from plant.sensor import Sensor
+from plant.simulation import PlantSimulation
+from plant.sources import SimulatedRig
+
+
+class Oracle(Estimator):
+    """Test-only: returns the plant's true state at the control instant being computed
+    (read from the simulation it is given), whatever the samples."""
+
+    name = "oracle_truth"
+    sim: PlantSimulation | None = None
+
+    def _init_state(self, channels: int) -> None:
+        pass
+
+    def _step(self, y):
+        now = self.sim.last_truth
+        return now[0][None, :].copy(), now[1][None, :].copy(), now[2][None, :].copy()
+
+
+@pytest.fixture
+def oracle():
+    estimators.register(Oracle)
+    try:
+        yield Oracle.name
+    finally:
+        estimators.unregister(Oracle.name)
+
+
+@pytest.mark.parametrize(("h", "control_h"), [(1e-3, 1e-3), (5e-3, 1e-3), (5e-3, None)])
+def test_a_perfect_sensor_and_an_oracle_give_the_true_state_run_bit_for_bit(oracle, h, control_h):
+    n = round(3.0 / h)
+    open_loop = PlantSimulation(h=h, f=0.5, rigs=2, control_h=control_h)
+    truth, ref, u = open_loop.advance(n)
+    closed = PlantSimulation(h=h, f=0.5, rigs=2, control_h=control_h)
+    est = estimators.create(oracle, closed.control_h)
+    est.sim = closed
+    ctruth, cref, y, loop = closed.advance_closed(n, lambda y_true: y_true.copy(), est)
+    for a, b in ((truth, ctruth), (ref, cref)):
+        for q in "yva":
+            np.testing.assert_array_equal(getattr(a, q), getattr(b, q))
+    np.testing.assert_array_equal(loop.u, u)
+    np.testing.assert_array_equal(y, truth.y)
+    np.testing.assert_array_equal(closed.state, open_loop.state)
+    np.testing.assert_array_equal(closed.ctrl, open_loop.ctrl)
+    assert closed.unstable == [None, None]
+
+
+@pytest.mark.parametrize(
+    ("method", "params", "exact"),
+    [
+        ("backward", {"H": 0.005}, True),
+        ("kalman", {}, True),
+        ("algebraic", {"T": 0.02}, False),
+    ],
+)
+def test_the_loop_uses_the_methods_estimate_of_the_sensors_samples(method, params, exact):
+    """Inside the loop the controller gets what ``estimators.differentiate`` computes
+    over the same sensor samples at the control period (FIR methods to 1e-12 of the
+    signal's scale: a whole array is filtered by FFT)."""
+    sim = PlantSimulation(h=5e-3, f=0.5, control_h=1e-3)
+    sensor = Sensor(seed=3)
+    trace: dict = {}
+    est = estimators.create(method, 1e-3, **params)
+    for _ in range(4):  # in blocks, as a rig publishes
+        sim.advance_closed(100, sensor.measure, est, trace)
+    y, v, a = (np.concatenate(trace[q])[:, 0] for q in "yva")
+    assert y.shape == (2000,)
+    offline = estimators.differentiate(y, 1e-3, method, **params)
+    for got, want in ((v, offline.velocity), (a, offline.acceleration)):
+        assert np.array_equal(np.isnan(got), np.isnan(want))
+        if exact:
+            np.testing.assert_array_equal(got, want)
+        else:
+            ok = np.isfinite(want)
+            scale = np.abs(want[ok]).max()
+            np.testing.assert_allclose(got[ok], want[ok], rtol=0, atol=1e-12 * scale)
+
+
+def test_the_published_stream_is_what_the_loop_measured_and_the_noise_is_the_open_loops():
+    """The rig's samples are the loop's own measurements at the sampling instants; the
+    sensor's noise is drawn as in the open loop (one draw per control period)."""
+    est = estimators.create("backward", 1e-3, H=0.005)
+    rig = SimulatedRig(h=5e-3, duration=1.0, seed=2, feedback_name="backward H=0.005", feedback=est)
+    batches = [b for (b,) in rig.batches(20)]
+    y = np.concatenate([b.y for b in batches])
+    truth = np.concatenate([b.truth.y for b in batches])
+    again = Sensor(seed=2)  # the same seed: the same draws, one per control period
+    draws = again.rng.standard_normal(len(y) * 5)[::5]
+    p = again.params
+    want = np.clip(np.round((truth + p.bias + p.noise_std * draws) / p.step) * p.step, -0.25, 0.25)
+    np.testing.assert_array_equal(y, want)
+    assert all(b.loop.feedback == "backward H=0.005" for b in batches)
+    e = np.concatenate([b.loop.e for b in batches])
+    ref = np.concatenate([b.analytic.y for b in batches])
+    np.testing.assert_array_equal(e, y - ref)
+
+
+def test_a_loop_too_slow_for_the_controller_is_reported_unstable_with_its_condition():
+    # the study's backward difference (H = 100 ms) lags the 15-20 Hz loop: it fails
+    est = estimators.create("backward", 1e-3)
+    rig = SimulatedRig(h=1e-3, duration=3.0, feedback_name="backward", feedback=est)
+    batches = [b for (b,) in rig.batches(100)]
+    why = batches[-1].loop.unstable
+    assert why is not None and why.startswith("unstable at t = ")
+    assert "reference lost" in why or "end stop" in why
+    assert all(np.isfinite(b.y).all() and np.isfinite(b.loop.u).all() for b in batches)
+    first = next(i for i, b in enumerate(batches) if b.loop.unstable)
+    assert all(b.loop.unstable == why for b in batches[first:])  # kept, not overwritten
+    # a short window holds the same loop
+    est = estimators.create("backward", 1e-3, H=0.005)
+    rig = SimulatedRig(h=1e-3, duration=3.0, feedback_name="backward H=0.005", feedback=est)
+    assert [b for (b,) in rig.batches(100)][-1].loop.unstable is None

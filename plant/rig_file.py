@@ -80,6 +80,9 @@ class RigDescription:
     sensor: SensorParams = field(default_factory=SensorParams)
     control_h: float = CONTROL_H
     source: str | None = None  # the file it came from
+    # what the position controller runs on: None, the true state (idealised); else a
+    # differentiator as ``"METHOD P=V ..."`` (checked against the registry by service/)
+    feedback: str | None = None
 
 
 def _value(where: str, key: str, v, spec: tuple, integer: bool = False):
@@ -131,14 +134,21 @@ def _section(where: str, name: str, table, keys: dict, cls) -> object:
 def parse(data: dict, source: str | None = None) -> RigDescription:
     """A description from parsed TOML (``source`` names it in errors)."""
     where = f"{source}: " if source else ""
-    sections = {"plant", "controller", "sensor", "control_h"}
+    sections = {"plant", "controller", "sensor", "control_h", "feedback"}
     for key in data:
         if key not in sections:
             raise ValueError(f"{where}unknown key {key} (allowed: {', '.join(sorted(sections))})")
     control_h = CONTROL_H
     if "control_h" in data:
         control_h = checked(None, "control_h", data["control_h"], where)
+    feedback = data.get("feedback")
+    if feedback is not None and not (isinstance(feedback, str) and 0 < len(feedback) <= 200):
+        raise ValueError(
+            f'{where}feedback must be a text like "sliding_mode L=20" (at most 200 '
+            f"characters), got {feedback!r}"
+        )
     return RigDescription(
+        feedback=feedback,
         rig=_section(where, "plant", data.get("plant", {}), PLANT_KEYS, RigParams),
         controller=_section(
             where, "controller", data.get("controller", {}), CONTROLLER_KEYS, ControllerParams
@@ -178,6 +188,8 @@ def default_text() -> str:
         "# Use: derivscope rig --rig-config THIS.toml (also demo, study, tune).",
         "",
         _line("control_h", d.control_h, ("s", "period of the position loop", *CONTROL_H_RANGE)),
+        '# feedback = "sliding_mode L=20"  # the controller runs on this differentiator',
+        "#   (METHOD P=V ...: a method of `derivscope methods`); absent: the true state",
         "",
         "[plant]",
     ]

@@ -161,7 +161,8 @@ class SimulatedRig(_SineRigs):
 
 def simulated_rig(bench, **kw) -> SimulatedRig:
     """The simulated rig(s) a :class:`~plant.rig_file.RigDescription` describes (``kw``:
-    the stream: ``h``, ``f``, ``A``, ``duration``, ``seed``, ``rigs``, ``first_rig``)."""
+    the stream: ``h``, ``f``, ``A``, ``duration``, ``seed``, ``rigs``, ``first_rig``;
+    the loop: ``feedback_name``, ``feedback``)."""
     return SimulatedRig(
         **kw,
         sensor=bench.sensor,

@@ -135,6 +135,42 @@ def rig_description(args: argparse.Namespace, path: str | None = None):
     return d
 
 
+FEEDBACK_TRUTH = "truth"  # the true-state controller, its loop published
+
+
+def parse_feedback(spec: str, control_h: float, where: str = "--feedback: "):
+    """``"METHOD P=V ..."`` (or ``truth``) -> ``(spec, estimator at control_h or None)``.
+
+    The method must be registered and its parameters valid at the control period
+    ``control_h`` (s): the same checks and messages as ``serve --param``."""
+    import estimators
+
+    from .config import parse_value
+
+    tokens = spec.split()
+    if not tokens:
+        raise ValueError(f"{where}name a method (or {FEEDBACK_TRUTH})")
+    method, assignments = tokens[0], tokens[1:]
+    if method == FEEDBACK_TRUTH:
+        if assignments:
+            raise ValueError(f"{where}{FEEDBACK_TRUTH} takes no parameters")
+        return FEEDBACK_TRUTH, None
+    if method not in estimators.METHODS:
+        known = ", ".join(sorted(estimators.METHODS))
+        raise ValueError(f"{where}unknown method {method!r}; known: {known}, {FEEDBACK_TRUTH}")
+    params = {}
+    for a in assignments:
+        key, sep, value = a.partition("=")
+        if not sep or not key:
+            raise ValueError(f"{where}expected PARAM=VALUE after the method, got {a!r}")
+        params[key] = parse_value(value)
+    try:
+        est = estimators.create(method, control_h, **params)
+    except ValueError as exc:
+        raise ValueError(f"{where}{method} at control_h = {control_h:g} s: {exc}") from None
+    return " ".join(tokens), est
+
+
 def check_periods(h: float, bench):
     """``bench`` if a stream at ``h`` fits its control period; else the error names the
     rig file (if any)."""
@@ -185,14 +221,22 @@ def make_source(args: argparse.Namespace):
         return sources.ReferenceSource(**common, rigs=count, sensor=sensor, first_rig=first)
 
     benches = [check_periods(args.h, rig_description(args, f)) for f in files or [None]]
+    flag = getattr(args, "feedback", None)
+
+    def rigs(bench, n: int, first_rig: int):
+        spec, where = bench.feedback, f"{bench.source}: feedback: "
+        if flag:  # the command line's over the file's
+            spec, where = " ".join(flag), "--feedback: "
+        loop = {}
+        if spec:
+            control_h = bench.control_h if bench.control_h is not None else args.h
+            name, est = parse_feedback(spec, control_h, where)
+            loop = dict(feedback_name=name, feedback=est)
+        return sources.simulated_rig(bench, **common, rigs=n, first_rig=first_rig, **loop)
+
     if not files:
-        return sources.simulated_rig(benches[0], **common, rigs=count, first_rig=first)
-    return sources.Lab(
-        [
-            sources.simulated_rig(b, **common, rigs=1, first_rig=first + i)
-            for i, b in enumerate(benches)
-        ]
-    )
+        return rigs(benches[0], count, first)
+    return sources.Lab([rigs(b, 1, first + i) for i, b in enumerate(benches)])
 
 
 def add_source_arguments(p: argparse.ArgumentParser) -> None:
@@ -213,6 +257,16 @@ def add_source_arguments(p: argparse.ArgumentParser) -> None:
     )
     g.add_argument("--first-rig", type=int, default=0, help="number of the first rig (rig{K}..; 0)")
     g.add_argument("--amplitude", type=float, default=0.04, help="reference amplitude, m (0.04)")
+    g.add_argument(
+        "--feedback",
+        nargs="+",
+        default=None,
+        metavar="METHOD [P=V]",
+        help="close the rig's position loop through the sensor and this differentiator "
+        "(e.g. sliding_mode L=20) at the control period, and publish what the loop did; "
+        f"'{FEEDBACK_TRUTH}': the true-state controller (the idealised case, the default) "
+        "with its loop published",
+    )
     add_plant_arguments(g)
 
 

@@ -70,6 +70,25 @@ def rig_view(rig: str, live_window: float | None = None) -> rrb.Container:
     )
 
 
+def loop_view(rig: str, live_window: float | None = None) -> rrb.Container:
+    """The tab of a rig's position loop: command, sliding variable, tracking error, the
+    loop's current figures and the rig's log."""
+    views = [
+        _series(ent.loop(rig, name), f"{what} ({unit})", live_window)
+        for name, (what, unit) in ent.LOOP_SIGNALS.items()
+    ]
+    return rrb.Vertical(
+        rrb.Horizontal(*views[:2]),
+        rrb.Horizontal(
+            views[2],
+            rrb.TextDocumentView(origin=ent.loop(rig, "summary"), name="loop figures"),
+            rrb.TextLogView(origin=ent.log(rig), name="log"),
+            column_shares=[2, 1, 1],
+        ),
+        name=f"{rig} loop",
+    )
+
+
 def build(rigs: list[str], live_window: float | None = None) -> rrb.Blueprint:
     """A tab per rig (``live_window`` s scrolling window when live; whole range if None)."""
     tabs = [rig_view(r, live_window) for r in rigs] or [
@@ -133,6 +152,8 @@ class BlueprintStream:
         self._root = uuid.uuid4()
         self._tabs: list[str] = []
         self._rigs: set[str] = set()
+        self._loops: set[str] = set()
+        self._tab_of: dict[str, str] = {}
         self._step = 0
 
     def add(self, rigs: list[str]) -> None:
@@ -145,7 +166,22 @@ class BlueprintStream:
             tab = rig_view(rig, self.live_window)
             tab._log_to_stream(self._stream)
             self._tabs.append(tab.blueprint_path())
+            self._tab_of[rig] = tab.blueprint_path()
             self._rigs.add(rig)
+        self._send_tabs()
+
+    def add_loop(self, rig: str) -> None:
+        """A tab for the rig's position loop, right after the rig's own tab."""
+        if rig in self._loops or rig not in self._rigs:
+            return
+        self._loops.add(rig)
+        self._stream.set_time("blueprint", sequence=self._step)
+        tab = loop_view(rig, self.live_window)
+        tab._log_to_stream(self._stream)
+        self._tabs.insert(self._tabs.index(self._tab_of[rig]) + 1, tab.blueprint_path())
+        self._send_tabs()
+
+    def _send_tabs(self) -> None:
         self._stream.log(
             f"container/{self._root}",
             ContainerBlueprint(container_kind="tabs", contents=self._tabs),
@@ -160,4 +196,6 @@ class BlueprintStream:
 
 def attach_blueprint(recorder, live_window: float | None = None) -> None:
     """Send the dashboard with the recording, a tab more whenever a new rig appears."""
-    recorder.on_new_rig = BlueprintStream(recorder.rec, live_window).add
+    stream = BlueprintStream(recorder.rec, live_window)
+    recorder.on_new_rig = stream.add
+    recorder.on_new_loop = stream.add_loop

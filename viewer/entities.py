@@ -8,6 +8,8 @@ column (names and colours from :mod:`viewer.style`), so a rig costs a handful of
 * ``rig/<rig>/velocity``, ``rig/<rig>/acceleration``: analytic, truth, then every method
 * ``rig/<rig>/error/<quantity>``: every method (estimate minus the primary reference)
 * ``rig/<rig>/metrics/<mse|std>/<quantity>``: every method (rolling figures)
+* ``rig/<rig>/loop/<command|sliding|tracking>`` and ``rig/<rig>/loop/summary``: what
+  the rig's position loop did (rigs that publish it: ``rig --feedback``)
 * ``rig/<rig>/summary`` (markdown table), ``rig/<rig>/bars/<quantity>`` (a bar per method,
   in method order), ``rig/<rig>/log``
 """
@@ -48,6 +50,19 @@ def error(rig: str, quantity: str) -> str:
 def metric(rig: str, stat: str, quantity: str) -> str:
     """One series per method: rolling ``stat`` of the ``quantity`` error."""
     return f"rig/{rig}/metrics/{stat}/{quantity}"
+
+
+#: the loop's signals: entity name -> (what it is, unit)
+LOOP_SIGNALS = {
+    "command": ("valve command u", "V"),
+    "sliding": ("sliding variable sigma", "m/s"),
+    "tracking": ("tracking error e", "m"),
+}
+
+
+def loop(rig: str, signal: str) -> str:
+    """One of :data:`LOOP_SIGNALS` (one series), or ``summary`` (markdown)."""
+    return f"rig/{rig}/loop/{signal}"
 
 
 def summary(rig: str) -> str:

@@ -123,6 +123,8 @@ def demo(args: argparse.Namespace) -> int:
     result = demo_run.run(source, cfg, rrd=args.rrd, batch=args.batch, speed=args.speed, stop=stop)
     end = (source.total or 0) * source.h
     print(demo_run.table(result.metrics, cfg.steady_start, end))
+    if result.loops:
+        print(demo_run.loop_table(result.loops))
     s = result.status
     lat = s["latency_ms"] or {"p50": float("nan"), "p99": float("nan")}
     note = " (mostly queueing: --speed 0 publishes flat out)" if args.speed == 0 else ""

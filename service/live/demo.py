@@ -17,6 +17,7 @@ from plant.sources import Source
 
 from ..config import ServiceConfig, log_interval
 from . import zenoh_session
+from .metrics import LOOP_FIGURES
 from .pipeline import QUANTITIES, REFERENCES
 from .recorder import BackgroundRecorder, Recorder, open_recording
 from .service import Service
@@ -28,6 +29,7 @@ class DemoResult:
     status: dict
     metrics: dict[str, dict]  # rig -> pipeline.metrics()
     complete: bool
+    loops: dict[str, dict] | None = None  # rig -> pipeline.loop_status(), rigs with a loop
 
 
 def run(
@@ -79,11 +81,30 @@ def run(
         service.stop()
         status = service.status()
         metrics = {rig: pipe.metrics() for rig, pipe in service.rigs.items()}
+        loops = {rig: p.loop_status() for rig, p in service.rigs.items() if p.loop is not None}
     finally:
         if rig_session is not None:
             rig_session.close()
         svc_session.close()
-    return DemoResult(path, status, metrics, complete)
+    return DemoResult(path, status, metrics, complete, loops)
+
+
+def loop_table(loops: dict[str, dict]) -> str:
+    """Each rig's position loop over the steady state: what it ran on, whether it held,
+    RMS tracking error and chattering (mm), valve activity (V/s)."""
+    lines = []
+    for rig, lp in loops.items():
+        fig = {k: (lp.get(k) or {}).get("steady") for k in LOOP_FIGURES}
+
+        def mm(v):
+            return "-" if v is None else f"{v * 1e3:.3g} mm"
+
+        tv = "-" if fig["valve_tv"] is None else f"{fig['valve_tv']:.3g} V/s"
+        lines.append(
+            f"\n{rig}: loop on {lp['feedback']}: {lp.get('unstable') or 'holds'}; RMS tracking "
+            f"{mm(fig['rms_tracking'])}, chattering {mm(fig['rms_chattering'])}, valve {tv}"
+        )
+    return "\n".join(lines)
 
 
 def _fmt(x: float) -> str:

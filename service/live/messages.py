@@ -12,7 +12,7 @@ from plant.wire import DECODE_KINDS, PREFIX, json_default
 from .group import DEFAULT_GROUP, member_key
 
 ESTIMATES_SCHEMA = "derivscope.estimates/1"
-METRICS_SCHEMA = "derivscope.metrics/1"
+METRICS_SCHEMA = "derivscope.metrics/2"
 STATUS_SCHEMA = "derivscope.status/3"
 
 #: counters of rejected input, in the order the status lists them

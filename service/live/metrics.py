@@ -171,3 +171,57 @@ def mse_std(e: np.ndarray) -> tuple[float, float]:
     if x.size == 0:
         return float("nan"), float("nan")
     return float(np.mean(x * x)), float(np.std(x))
+
+
+CHATTER_CUTOFF = 5.0  # Hz: the loop's chattering is what the tracking error has above this
+LOOP_FIGURES = ("rms_tracking", "rms_chattering", "valve_tv")
+
+
+class LoopMetrics:
+    """Rolling and steady-state figures of a rig's position loop, from what it publishes.
+
+    * ``rms_tracking`` (m): ``sqrt(mean e^2)``, ``e`` the tracking error;
+    * ``rms_chattering`` (m): the same of ``e`` through a causal 2nd-order Butterworth
+      high-pass at :data:`CHATTER_CUTOFF` (the reference is at most 1 Hz, the twisting
+      loop's limit cycle 15-20 Hz);
+    * ``valve_tv`` (V/s): total variation of the command per second, ``sum |u_i - u_i-1|
+      / (n h)``: how hard the valve works.
+
+    Streaming: the same numbers whatever the blocks (the filter keeps its state; the
+    sums are those of :class:`RollingMoments` and :class:`SteadyMoments`, fed ``e``,
+    the filtered ``e`` and ``sqrt|du|``, whose mean square is the mean of ``|du|``).
+    """
+
+    def __init__(self, h: float, window: int, steady_start: float) -> None:
+        from scipy import signal
+
+        self.h = h
+        self._b, self._a = signal.butter(2, CHATTER_CUTOFF, "highpass", fs=1.0 / h)
+        self._lfilter = signal.lfilter
+        self.rolling = RollingMoments(window, 3)
+        self.steady = SteadyMoments(steady_start, 3)
+        self._zi = np.zeros(2)
+        self._u_last = float("nan")
+
+    def update(self, t: np.ndarray, u: np.ndarray, e: np.ndarray) -> None:
+        """Samples at times ``t`` (s): command ``u`` (V), tracking error ``e`` (m)."""
+        finite = np.isfinite(e)
+        hp, self._zi = self._lfilter(self._b, self._a, np.where(finite, e, 0.0), zi=self._zi)
+        hp[~finite] = np.nan
+        du = np.abs(np.diff(u, prepend=self._u_last))
+        self._u_last = float(u[-1])
+        rows = np.stack((e, hp, np.sqrt(du)), axis=1)
+        self.rolling.update(rows)
+        self.steady.update(t, rows)
+
+    def figures(self) -> dict:
+        """``{figure: {"rolling": x, "steady": x}}`` (SI units; None where not known yet)."""
+        out = {}
+        for src, (mse, _, n) in (
+            ("rolling", self.rolling.mse_std()),
+            ("steady", self.steady.mse_std()),
+        ):
+            vals = (np.sqrt(mse[0]), np.sqrt(mse[1]), mse[2] / self.h)
+            for name, v, count in zip(LOOP_FIGURES, vals, n, strict=True):
+                out.setdefault(name, {})[src] = float(v) if count > 0 and np.isfinite(v) else None
+        return out

@@ -16,10 +16,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 import estimators
-from plant.wire import PositionBatch, Signals
+from plant.wire import LoopSignals, PositionBatch, Signals
 
 from ..config import MethodConfig, ServiceConfig
-from .metrics import RollingMoments, SteadyMoments
+from .metrics import LoopMetrics, RollingMoments, SteadyMoments
 
 # Stream rules a single bad message cannot subvert (live only: they need arrival times)
 SEQ_JUMP_SPEED = 100.0  # a stream may run ahead of the wall clock by this factor ...
@@ -66,6 +66,14 @@ def concat(batches: list[PositionBatch]) -> PositionBatch:
         parts = [getattr(b, name) for b in batches]
         return Signals(*(np.concatenate([getattr(p, k) for p in parts]) for k in "yva"))
 
+    loop = None
+    if first.loop is not None:
+        last = batches[-1].loop
+        loop = LoopSignals(
+            *(np.concatenate([getattr(b.loop, k) for b in batches]) for k in ("u", "sigma", "e")),
+            last.feedback,
+            last.unstable,
+        )
     return PositionBatch(
         first.rig,
         first.seq,
@@ -74,11 +82,16 @@ def concat(batches: list[PositionBatch]) -> PositionBatch:
         np.concatenate([b.y for b in batches]),
         signals("analytic"),
         signals("truth"),
+        loop,
     )
 
 
 def _same_signals(a: PositionBatch, b: PositionBatch) -> bool:
-    return (a.analytic is None) == (b.analytic is None) and (a.truth is None) == (b.truth is None)
+    return (
+        (a.analytic is None) == (b.analytic is None)
+        and (a.truth is None) == (b.truth is None)
+        and (a.loop is None) == (b.loop is None)
+    )
 
 
 @dataclass
@@ -119,6 +132,9 @@ class RigPipeline:
         self._channels = len(self.channel_keys)
         self.rolling: RollingMoments | None = None
         self.steady = SteadyMoments(self.config.steady_start, self._channels)
+        self.loop: LoopMetrics | None = None  # the rig's position loop, once it publishes it
+        self.feedback: str | None = None  # what its controller runs on
+        self.unstable: str | None = None  # why its loop failed, as the rig said
         self.last_t = float("nan")
         self.first_seq: int | None = None  # of this run: a joiner mid-stream shows
         self.last_arrival: float | None = None  # wall s of the last accepted message
@@ -141,6 +157,7 @@ class RigPipeline:
                 warnings.append(("bad_params", f"method {m.name} cannot run at h = {h:g} s: {exc}"))
         window = max(1, round(self.config.metrics_window / h))
         self.rolling = RollingMoments(window, self._channels)
+        self.loop = None  # made again at this h when the loop comes
         return warnings
 
     def restart(self) -> None:
@@ -150,6 +167,7 @@ class RigPipeline:
         self.first_seq = None
         self.bank.clear()
         self.steady = SteadyMoments(self.config.steady_start, self._channels)
+        self.loop = self.feedback = self.unstable = None
         self.info = self.info_error = None  # asked again: the run may be another bench
         self.info_wanted = True
 
@@ -158,6 +176,8 @@ class RigPipeline:
             est.reset()
         if self.rolling is not None:
             self.rolling.reset()
+        if self.loop is not None:  # its filter and last command: the gap breaks them
+            self.loop = LoopMetrics(self.h, self.loop.rolling.window, self.config.steady_start)
 
     # -- the stream rules ------------------------------------------------------
     def _rival_wins(self, b: PositionBatch, arrival: float | None) -> bool:
@@ -315,6 +335,8 @@ class RigPipeline:
             on_estimates(b, estimates, indices)
         primary = "truth" if b.truth is not None else ("analytic" if b.analytic else None)
         errors = self._errors(b, estimates, primary)
+        if b.loop is not None:
+            self._loop(b)
         return BatchResult(b, estimates, errors, primary, len(segment))
 
     def _errors(self, b: PositionBatch, est: dict, primary: str | None) -> np.ndarray | None:
@@ -342,6 +364,21 @@ class RigPipeline:
         self.rolling.update(flat)
         self.steady.update(b.t, flat)
         return None if primary is None else err[:, :, :, REFERENCES.index(primary)]
+
+    def _loop(self, b: PositionBatch) -> None:
+        """The loop's figures; what it runs on and whether it failed, as the rig says."""
+        if self.loop is None:
+            window = max(1, round(self.config.metrics_window / b.h))
+            self.loop = LoopMetrics(b.h, window, self.config.steady_start)
+        self.loop.update(b.t, b.loop.u, b.loop.e)
+        self.feedback = b.loop.feedback
+        self.unstable = b.loop.unstable
+
+    def loop_status(self) -> dict | None:
+        """The loop as the status and the metrics message give it (None: no loop)."""
+        if self.loop is None:
+            return None
+        return {"feedback": self.feedback, "unstable": self.unstable, **self.loop.figures()}
 
     # -- reading the metrics --------------------------------------------------
     def rolling_moments(self) -> tuple | None:

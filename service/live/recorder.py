@@ -25,7 +25,7 @@ import numpy as np
 import rerun as rr
 
 from estimators import Estimate
-from plant.wire import PositionBatch, Signals
+from plant.wire import LoopSignals, PositionBatch, Signals
 from viewer import entities as ent
 from viewer import style
 
@@ -103,6 +103,32 @@ def summary_markdown(methods: list[str], table: np.ndarray, primary: str, t: flo
     return "\n".join(lines)
 
 
+def loop_markdown(loop: dict, t: float) -> str:
+    """The loop's figures as a markdown table (mm, mm, V/s)."""
+
+    def cell(v, scale):
+        return "-" if v is None else f"{v * scale:.3g}"
+
+    rows = [
+        ("RMS tracking error (mm)", "rms_tracking", 1e3),
+        ("RMS chattering (mm)", "rms_chattering", 1e3),
+        ("valve activity (V/s)", "valve_tv", 1.0),
+    ]
+    state = loop.get("unstable") or "holds"
+    lines = [
+        f"**Loop on {loop.get('feedback')}** at t = {t:.1f} s: {state}",
+        "",
+        "| figure | rolling | steady |",
+        "|---|---|---|",
+    ]
+    for label, key, scale in rows:
+        fig = loop.get(key) or {}
+        lines.append(
+            f"| {label} | {cell(fig.get('rolling'), scale)} | {cell(fig.get('steady'), scale)} |"
+        )
+    return "\n".join(lines)
+
+
 class _RigBuffer:
     """What one rig has to send, written row by row into arrays that grow as needed and
     are reused after every flush (so a flush is a few ``send_columns`` of ready columns,
@@ -116,19 +142,23 @@ class _RigBuffer:
         self.metrics: list[tuple[float, np.ndarray]] = []
         self.last_flush = -np.inf
         self.last_now = -np.inf
+        self.last_loop_now = -np.inf
         self.announced = False
+        self.has_loop = False  # the rig publishes its position loop
+        self.loop_styled = False
 
     def _alloc(self, capacity: int) -> None:
         t = np.empty(capacity)
         pos = np.full((capacity, 3), np.nan)
         der = [np.full((capacity, 2 + self.m), np.nan) for _ in ent.QUANTITIES]
         err = [np.full((capacity, self.m), np.nan) for _ in ent.QUANTITIES]
+        loop = np.full((capacity, len(ent.LOOP_SIGNALS)), np.nan)
         if self.t is not None:
             n = self.n
-            t[:n], pos[:n] = self.t[:n], self.pos[:n]
+            t[:n], pos[:n], loop[:n] = self.t[:n], self.pos[:n], self.loop[:n]
             for q in range(len(ent.QUANTITIES)):
                 der[q][:n], err[q][:n] = self.der[q][:n], self.err[q][:n]
-        self.t, self.pos, self.der, self.err = t, pos, der, err
+        self.t, self.pos, self.der, self.err, self.loop = t, pos, der, err, loop
 
     @property
     def capacity(self) -> int:
@@ -154,6 +184,13 @@ class _RigBuffer:
                 est = res.estimates.get(name)
                 der[rows, 2 + i] = np.nan if est is None else getattr(est, q)[keep]
             self.err[qi][rows] = np.nan if res.errors is None else res.errors[keep, :, qi]
+        lp = b.loop
+        if lp is None:
+            self.loop[rows] = np.nan
+        else:
+            self.has_loop = True
+            for j, col in enumerate((lp.u, lp.sigma, lp.e)):
+                self.loop[rows, j] = col[keep]
         self.n += k
 
 
@@ -179,6 +216,7 @@ class Recorder:
         self._bufs: dict[str, _RigBuffer] = {}
         self._rigs: list[str] = []
         self.on_new_rig: Callable[[list[str]], None] | None = None
+        self.on_new_loop: Callable[[str], None] | None = None
         self._blueprint_dirty = False
         self._blueprint_sent = -np.inf
 
@@ -326,6 +364,8 @@ class Recorder:
             for qi, q in enumerate(ent.QUANTITIES):
                 self._send(ent.derivative(rig, q), t, buf.der[qi][:n])
                 self._send(ent.error(rig, q), t, buf.err[qi][:n])
+            if buf.has_loop:
+                self._send_loop(rig, buf, t, n)
         points, buf.metrics = buf.metrics, []
         if points:
             t = np.array([p[0] for p in points])
@@ -333,6 +373,28 @@ class Recorder:
             for qi, q in enumerate(ent.QUANTITIES):
                 for si, s in enumerate(ent.STATS):
                     self._send(ent.metric(rig, s, q), t, tables[:, :, qi, si])
+
+    def _send_loop(self, rig: str, buf: _RigBuffer, t: np.ndarray, n: int) -> None:
+        """The loop's signals, a view each (their units differ); its tab the first time."""
+        if not buf.loop_styled:
+            buf.loop_styled = True
+            for name, (what, unit) in ent.LOOP_SIGNALS.items():
+                self._styles(ent.loop(rig, name), [f"{what} ({unit})"], [style.MEASURED], [1.0])
+            if self.on_new_loop is not None:
+                self.on_new_loop(rig)
+        for j, name in enumerate(ent.LOOP_SIGNALS):
+            self._send(ent.loop(rig, name), t, np.ascontiguousarray(buf.loop[:n, j : j + 1]))
+
+    def add_loop_figures(self, rig: str, t: float, loop: dict) -> None:
+        """The loop's current figures (``LoopMetrics.figures`` and what it runs on), as
+        a small table every :data:`NOW_INTERVAL` of sample time."""
+        buf = self._bufs.get(rig)
+        if buf is None or t - buf.last_loop_now < NOW_INTERVAL:
+            return
+        buf.last_loop_now = t
+        self.rec.set_time(ent.TIMELINE, duration=t)
+        md = loop_markdown(loop, t)
+        self.rec.log(ent.loop(rig, "summary"), rr.TextDocument(md, media_type="text/markdown"))
 
     def flush(self) -> None:
         """Send every buffered column."""
@@ -389,6 +451,9 @@ class BackgroundRecorder:
     def add_metrics(self, rig: str, t: float, table: np.ndarray, primary: str | None) -> None:
         self._put((Recorder.add_metrics, rig, t, table, primary))
 
+    def add_loop_figures(self, rig: str, t: float, loop: dict) -> None:
+        self._put((Recorder.add_loop_figures, rig, t, loop))
+
     def warn(self, rig: str | None, t: float | None, text: str, level: str = "WARN") -> None:
         self._put((Recorder.warn, rig, t, text, level))
 
@@ -423,10 +488,10 @@ def pack(res: BatchResult, methods: list[str]) -> tuple:
     """What the recorder needs of a segment as ``(rig, seq, h, primary, array)``: one
     float64 array ``(n, 8 + 4 methods)`` (t, y, analytic y v a, truth y v a, then each
     method's velocity, acceleration, and errors), NaN where absent: one array pickles
-    ~20x faster than the segment's objects."""
+    ~20x faster than the segment's objects. Then the loop's u, sigma, e (NaN: none)."""
     b = res.batch
     n, m = len(b), len(methods)
-    out = np.full((n, 8 + 4 * m), np.nan)
+    out = np.full((n, 8 + 4 * m + 3), np.nan)
     out[:, 0], out[:, 1] = b.t, b.y
     for j, sig in ((2, b.analytic), (5, b.truth)):
         if sig is not None:
@@ -436,7 +501,9 @@ def pack(res: BatchResult, methods: list[str]) -> tuple:
         if est is not None:
             out[:, 8 + i], out[:, 8 + m + i] = est.velocity, est.acceleration
     if res.errors is not None:
-        out[:, 8 + 2 * m :] = res.errors.reshape(n, 2 * m)
+        out[:, 8 + 2 * m : 8 + 4 * m] = res.errors.reshape(n, 2 * m)
+    if b.loop is not None:
+        out[:, -3], out[:, -2], out[:, -1] = b.loop.u, b.loop.sigma, b.loop.e
     return b.rig, b.seq, b.h, res.primary, out
 
 
@@ -478,13 +545,16 @@ def unpack(
         col = arr[:, j]
         return None if np.isnan(col).all() else Signals(col, arr[:, j + 1], arr[:, j + 2])
 
-    b = PositionBatch(rig, seq, h, arr[:, 0], arr[:, 1], signals(2), signals(5))
+    loop = None
+    if not np.isnan(arr[:, -3]).all():  # (what it ran on stays with the service)
+        loop = LoopSignals(arr[:, -3], arr[:, -2], arr[:, -1], "")
+    b = PositionBatch(rig, seq, h, arr[:, 0], arr[:, 1], signals(2), signals(5), loop)
     estimates = {}
     for i, name in enumerate(methods):
         v = arr[:, 8 + i]
         if not np.isnan(v).all() or not np.isnan(arr[:, 8 + m + i]).all():
             estimates[name] = Estimate(b.y, v, arr[:, 8 + m + i])
-    errors = None if primary is None else arr[:, 8 + 2 * m :].reshape(len(b), m, 2)
+    errors = None if primary is None else arr[:, 8 + 2 * m : 8 + 4 * m].reshape(len(b), m, 2)
     return BatchResult(b, estimates, errors, primary)
 
 
@@ -542,6 +612,9 @@ class RecorderProcess:
 
     def add_metrics(self, rig: str, t: float, table: np.ndarray, primary: str | None) -> None:
         self._pending.append(("add_metrics", rig, t, table, primary))
+
+    def add_loop_figures(self, rig: str, t: float, loop: dict) -> None:
+        self._pending.append(("add_loop_figures", rig, t, loop))
 
     def warn(self, rig: str | None, t: float | None, text: str, level: str = "WARN") -> None:
         self._pending.append(("warn", rig, t, text, level))

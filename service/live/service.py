@@ -306,12 +306,15 @@ class Service:
         """Run the whole per-rig step (estimators, errors, metrics) on a short synthetic
         stream, in messages of 1 and of 10 samples, so compiled code is loaded (and on a
         fresh checkout compiled and cached) before the first sample arrives; else the
-        first messages wait for it (0.1 s with numba's cache, ~0.4 s without)."""
+        first messages wait for it (0.1 s with numba's cache, ~0.4 s without). The steady
+        state starts at once here: its merge is compiled code too (else the first
+        message past ``steady_start`` waited ~0.3 s on a fresh checkout)."""
         from plant.sources import ReferenceSource
 
+        cfg = dataclasses.replace(self.config, steady_start=0.0)  # steady metrics too
         for n in (1, 10):
             try:
-                pipe = RigPipeline("warm-up", self.config)
+                pipe = RigPipeline("warm-up", cfg)
                 for batches in ReferenceSource(h=1e-3, duration=0.03).batches(n):
                     pipe.accept_many([dataclasses.replace(b, truth=b.analytic) for b in batches])
                 rolling = pipe.rolling_moments()
@@ -480,8 +483,14 @@ class Service:
             self.log(f"[{rig}] active again after {self._silence(rig, entries[0][1]):.1f} s")
         self._last_seen[rig] = entries[-1][1]
         arrivals = [a for _, a in entries]
+        unstable_before = pipe.unstable
         results, warnings, rejections = pipe.accept_many(batches, publish, arrivals)
         self._ask_info_if_wanted(rig, pipe)  # a new rig or a new run: what is it?
+        if pipe.unstable and pipe.unstable != unstable_before:  # said once per run
+            text = f"loop on {pipe.feedback}: {pipe.unstable}"
+            self.log(f"[{rig}] {text}")
+            if self.recorder is not None:
+                self.recorder.warn(rig, pipe.last_t, text)
         if silent:
             pipe.state = "online"
             self._silent.discard(rig)
@@ -723,6 +732,11 @@ class Service:
             "steady_start": self.config.steady_start,
             "methods": pipe.metrics(rolling),
         }
+        loop = pipe.loop_status()
+        if loop is not None:
+            msg["loop"] = loop
+            if self.recorder is not None and not force:
+                self.recorder.add_loop_figures(rig, t, loop)
         self._publisher(messages.metrics_key(rig)).put(messages.encode_json(msg))
         self.counts["metrics_out"] += 1
         if self.recorder is not None and not force and primary is not None:
@@ -749,6 +763,7 @@ class Service:
                 "info_error": p.info_error,
                 "handovers": self._handovers_by_rig.get(name, 0),
                 "taken_over_from": self._taken_from.get(name),
+                "loop": p.loop_status(),
             }
             for name, p in self.rigs.items()
         }

@@ -22,7 +22,9 @@ class Chattering:
     frequency: float  # Hz, the acceleration error's dominant frequency above the cutoff
 
 
-def _above(x: np.ndarray, h: float, cutoff: float) -> tuple[np.ndarray, np.ndarray]:
+def above(x: np.ndarray, h: float, cutoff: float) -> tuple[np.ndarray, np.ndarray]:
+    """``x`` (mean removed) with its spectrum below ``cutoff`` Hz set to zero (the
+    chattering part of a tracking error), and the magnitude of that spectrum."""
     spec = np.fft.rfft(x - x.mean())
     freq = np.fft.rfftfreq(len(x), h)
     spec[freq < cutoff] = 0
@@ -47,9 +49,9 @@ def measure(
         np.asarray(tr[s, 0] - rf[s, 0])
         for tr, rf in ((truth.y, ref.y), (truth.v, ref.v), (truth.a, ref.a))
     )
-    hy, _ = _above(ey, h, cutoff)
-    hv, _ = _above(ev, h, cutoff)
-    ha, mag = _above(ea, h, cutoff)
+    hy, _ = above(ey, h, cutoff)
+    hv, _ = above(ev, h, cutoff)
+    ha, mag = above(ea, h, cutoff)
     freq = np.fft.rfftfreq(len(ea), h)
     return Chattering(
         h,

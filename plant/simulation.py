@@ -13,6 +13,7 @@ from .params import ControllerParams, RigParams
 
 MAX_SUBSTEP = 1e-4  # s: RK4 sub-step ceiling (the issue's 0.1 ms)
 CONTROL_H = 1e-3  # s: the position loop's period, the usual rate of such benches
+LOST = 2.0  # a loop whose tracking error exceeds LOST x the amplitude has lost the reference
 
 
 def control_steps(h: float, control_h: float) -> int:
@@ -170,7 +171,7 @@ class PlantSimulation:
         a_hat - a_ref``. Returns ``(truth, reference, y, loop)`` at the sampling instants,
         ``y`` being the measured samples (the stream). ``trace`` (a dict) receives the
         control-rate ``y``, ``v``, ``a`` the loop used, ``(n k, R)`` each. A loop that
-        hits an end stop or loses the reference (``|y - y_ref| > A``) is marked in
+        hits an end stop or loses the reference (``|y - y_ref| > LOST A``) is marked in
         :attr:`unstable` with the condition and time; the run goes on.
         """
         R, k, hc = self.rigs, self.k, self.control_h
@@ -218,12 +219,14 @@ class PlantSimulation:
     def _check_stable(self, truth: np.ndarray, ref: np.ndarray, t: float) -> None:
         """Mark the rigs whose loop failed at sample time ``t`` (s): an end stop reached,
         the reference lost (tracking error larger than the amplitude), a state that is
-        no longer finite. The first condition is kept."""
+        no longer finite. The first condition is kept. (A carriage that stands still,
+        e.g. while the loop's differentiator fills its window, is at most ``A`` off the
+        reference: only a loop that drives it away gets past ``LOST A``.)"""
         half = self.rig.stroke / 2
         for r in np.flatnonzero(
             ~np.isfinite(truth[0])
             | (np.abs(truth[0]) >= half)
-            | (np.abs(truth[0] - ref[0]) > self._amp)
+            | (np.abs(truth[0] - ref[0]) > LOST * self._amp)
         ):
             if self.unstable[r] is not None:
                 continue
@@ -235,6 +238,6 @@ class PlantSimulation:
             else:
                 why = (
                     f"reference lost (|y - y_ref| = {abs(y - ref[0, r]) * 1e3:.1f} mm > "
-                    f"A = {self._amp[r] * 1e3:.0f} mm)"
+                    f"{LOST:g} A = {LOST * self._amp[r] * 1e3:.0f} mm)"
                 )
             self.unstable[r] = f"unstable at t = {t:.3f} s: {why}"

@@ -220,6 +220,15 @@ def build_parser() -> argparse.ArgumentParser:
         help="reference: no dynamics, separates estimation from tracking error",
     )
     st.add_argument("--workers", type=int, default=None, help="processes (one per core)")
+    st.add_argument(
+        "--feedback",
+        nargs="+",
+        default=None,
+        metavar="all|SPEC",
+        help="the closed-loop study instead: the grid with each feedback in the loop "
+        "('all': the true state and every --methods method at its settings; or specs "
+        "such as truth 'backward H=0.005'); writes loop.csv, loop_h*.png, loop.md",
+    )
     add_plant_arguments(st.add_argument_group("the simulated bench"))
     st.set_defaults(func="service.lab.commands:study")
 

@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
 import estimators
 from estimators import Estimator
+from plant import wire
 from plant.sensor import Sensor
 from plant.simulation import PlantSimulation
 from plant.sources import SimulatedRig
@@ -120,3 +123,83 @@ def test_a_loop_too_slow_for_the_controller_is_reported_unstable_with_its_condit
     est = estimators.create("backward", 1e-3, H=0.005)
     rig = SimulatedRig(h=1e-3, duration=3.0, feedback_name="backward H=0.005", feedback=est)
     assert [b for (b,) in rig.batches(100)][-1].loop.unstable is None
+
+
+def test_the_loop_travels_on_the_wire_and_a_short_loop_is_refused():
+    est = estimators.create("backward", 1e-3, H=0.005)
+    rig = SimulatedRig(duration=0.1, feedback_name="backward H=0.005", feedback=est)
+    (b,) = rig.read(10)
+    # no velocity before the method's window (5 samples) is full: no sigma; no control
+    # before it has an acceleration too (10): the valve stays centred
+    assert np.isnan(b.loop.sigma[:5]).all() and np.isfinite(b.loop.sigma[5:]).all()
+    assert (b.loop.u == 0).all()
+    got = wire.decode_position(wire.encode_position(b), "rig0")
+    for k in ("u", "sigma", "e"):
+        np.testing.assert_array_equal(getattr(got.loop, k), getattr(b.loop, k))
+    assert got.loop.feedback == "backward H=0.005" and got.loop.unstable is None
+    msg = json.loads(wire.encode_position(b))
+    assert msg["schema"] == "derivscope.position/3"
+    msg["loop"]["e"] = msg["loop"]["e"][:3]
+    with pytest.raises(wire.WireError, match=r"loop.e has 3 values") as exc:
+        wire.decode_position(json.dumps(msg).encode(), "rig0")
+    assert exc.value.kind == "length"
+    del msg["loop"]
+    msg["schema"] = "derivscope.position/2"  # a rig of before: read as it was
+    assert wire.decode_position(json.dumps(msg).encode(), "rig0").loop is None
+
+
+def test_the_closed_loop_study_names_failed_loops_and_runs_each_loop_once():
+    from plant.rig_file import RigDescription
+    from service.lab import loop_study
+
+    feedbacks = ["truth", "backward H=0.005", "backward"]
+    rows = loop_study.run_loop_grid(
+        [1e-3, 5e-3], [0.5], feedbacks, RigDescription(), 4.0, 2.0, workers=1, progress=print
+    )
+    assert [(r["h"], r["feedback"]) for r in rows] == [
+        (h, fb) for h in (1e-3, 5e-3) for fb in feedbacks
+    ]
+    by = {(r["h"], r["feedback"]): r for r in rows}
+    for fb in feedbacks:  # the loop runs at control_h = 1 ms whatever h: the same run
+        assert {k: v for k, v in by[(1e-3, fb)].items() if k != "h"} == {
+            k: v for k, v in by[(5e-3, fb)].items() if k != "h"
+        }
+    assert by[(1e-3, "truth")]["stable"] and by[(1e-3, "backward H=0.005")]["stable"]
+    bad = by[(1e-3, "backward")]
+    assert not bad["stable"] and bad["condition"].startswith("unstable at t = ")
+    assert all(np.isfinite(r[k]) for r in rows for k in ("rms_tracking", "valve_tv"))
+    assert by[(1e-3, "truth")]["rms_tracking"] < 2e-3 < bad["rms_tracking"]
+    with pytest.raises(ValueError, match="unknown method 'nosuch'"):
+        loop_study.run_loop_grid([1e-3], [0.5], ["nosuch"], RigDescription(), 1.0, 0.5)
+
+
+def test_the_service_scores_records_and_reports_the_loop(tmp_path):
+    """Over real Zenoh sessions (the embedded demo): the loop's figures in the status,
+    the failure said once in the log and the status, u/sigma/e in the recording."""
+    from service.config import ServiceConfig
+    from service.live import demo
+
+    from . import rrd
+
+    cfg = ServiceConfig(steady_start=1.0)
+    runs = {}
+    for name, spec in (("good", "backward H=0.005"), ("bad", "backward")):
+        params = {"H": 0.005} if name == "good" else {}
+        est = estimators.create("backward", 1e-3, **params)
+        src = SimulatedRig(duration=3.0, feedback_name=spec, feedback=est)
+        runs[name] = demo.run(src, cfg, rrd=tmp_path / f"{name}.rrd", log=lambda m: None)
+    good = runs["good"].status["rigs"]["rig0"]["loop"]
+    assert good["feedback"] == "backward H=0.005" and good["unstable"] is None
+    assert 0 < good["rms_tracking"]["steady"] < 3e-3
+    assert 0 < good["rms_chattering"]["steady"] < good["rms_tracking"]["steady"]
+    assert good["valve_tv"]["steady"] > 10.0
+    bad = runs["bad"].status["rigs"]["rig0"]["loop"]
+    assert bad["unstable"].startswith("unstable at t = ")
+    assert bad["rms_tracking"]["steady"] > 10 * good["rms_tracking"]["steady"]
+    data = rrd.scalars(tmp_path / "good.rrd")
+    u = [k for k in data if k.startswith("/rig/rig0/loop/command")]
+    assert len(u) == 1 and len(data[u[0]][0]) == 3000
+    logs = rrd.texts(tmp_path / "bad.rrd", "TextLog:text")["/rig/rig0/log"]
+    assert sum("loop on backward: unstable at t = " in t for t in logs) == 1
+    figures = rrd.texts(tmp_path / "good.rrd", "TextDocument:text")["/rig/rig0/loop/summary"]
+    assert figures and "RMS tracking error (mm)" in figures[-1]

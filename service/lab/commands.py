@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 
 from ..options import (
     check_periods,
@@ -30,6 +31,8 @@ def study(args: argparse.Namespace) -> int:
             check_periods(h, bench)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    if args.feedback:
+        return _loop_study(args, cfg, bench, out)
     specs = [
         study_mod.RunSpec(
             h=h,
@@ -77,6 +80,49 @@ def study(args: argparse.Namespace) -> int:
     (out / "summary.md").write_text(md)
     files.append(out / "summary.md")
     print(f"{len(specs)} runs in {t_grid:.1f} s ({args.workers or 'all'} workers); wrote:")
+    for f in files:
+        print(f"  {f}")
+    return 0
+
+
+def _loop_study(args: argparse.Namespace, cfg, bench, out) -> int:
+    """``study --feedback``: the grid with the loop closed (see ``lab.loop_study``)."""
+    import time
+
+    from . import loop_study, study
+
+    if args.source != "rig":
+        raise ValueError("--feedback closes the simulated rig's loop: --source rig only")
+    specs = [" ".join([m.method, *(f"{k}={v}" for k, v in m.params.items())]) for m in cfg.methods]
+    feedbacks = loop_study.feedback_list(args.feedback, specs)
+    t0 = time.perf_counter()
+    rows = loop_study.run_loop_grid(
+        args.h, args.f, feedbacks, bench, args.duration, cfg.steady_start, args.seed, args.workers
+    )
+    took = time.perf_counter() - t0
+    files = [study.write_csv(out / "loop.csv", rows, loop_study.LOOP_COLUMNS)]
+    md = [
+        f"# Closed loop: RMS tracking error (mm) over [{cfg.steady_start:g}, {args.duration:g}] s",
+        "",
+        f"Bench: {bench.source or 'the default rig'}; controller {bench.controller.law}.",
+    ]
+    for h in args.h:
+        files.append(loop_study.plot_loop(rows, h, out / f"loop_h{h * 1e3:g}ms.png"))
+        ch = bench.control_h or h
+        md += ["", f"h = {h * 1e3:g} ms, control_h = {ch * 1e3:g} ms:", ""]
+        md.append(loop_study.loop_markdown(rows, h))
+    failed = [r for r in rows if not r["stable"]]
+    for r in failed:
+        print(
+            f"loop on {r['feedback']} at f = {r['f_eq']:g} Hz, h = {r['h'] * 1e3:g} ms: "
+            f"{r['condition']}",
+            file=sys.stderr,
+        )
+    (out / "loop.md").write_text("\n".join(md) + "\n")
+    files.append(out / "loop.md")
+    print("\n".join(md))
+    n_runs = len({(r["control_h"], r["f_eq"], r["feedback"]) for r in rows})
+    print(f"\n{n_runs} closed-loop runs in {took:.1f} s, {len(failed)} row(s) unstable; wrote:")
     for f in files:
         print(f"  {f}")
     return 0

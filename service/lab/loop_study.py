@@ -1,0 +1,199 @@
+"""`derivscope study --feedback`: the protocol's grid with the loop closed.
+
+For every reference frequency ``f_eq`` and every feedback (the true state, the
+idealised case, or a differentiator fed the sensor's samples at the control period), a
+seeded closed-loop run; over the steady state ``[start, duration]``:
+
+* ``rms_tracking`` (m): ``sqrt(mean (y - y_ref)^2)``, true position against the reference;
+* ``rms_chattering`` (m): the same of the part of ``y - y_ref`` above 5 Hz (FFT);
+* ``valve_tv`` (V/s): ``sum |u_i - u_(i-1)| / T``, the command's total variation per s;
+* ``stable`` and ``condition``: whether the loop held (an end stop hit, or the
+  reference lost, is named with its time).
+
+The loop runs at the control period, so it does not depend on the stream's ``h`` unless
+the controller runs at ``h`` (``--control-h same``): each distinct run is simulated once
+and its row given for every ``h`` it stands for.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from plant.chattering import above
+from plant.rig_file import RigDescription
+from plant.sensor import Sensor
+from plant.simulation import PlantSimulation
+
+from ..live.metrics import CHATTER_CUTOFF
+from ..options import FEEDBACK_TRUTH, parse_feedback
+
+LOOP_COLUMNS = (
+    "h",
+    "control_h",
+    "f_eq",
+    "feedback",
+    "rms_tracking",
+    "rms_chattering",
+    "valve_tv",
+    "stable",
+    "condition",
+)
+
+
+@dataclass(frozen=True)
+class LoopSpec:
+    control_h: float  # s: the loop's period (the stream is sampled at it here)
+    f: float  # Hz
+    feedback: str  # "truth" or "METHOD P=V ..."
+    duration: float = 20.0
+    start: float = 5.0
+    seed: int = 0
+    bench: RigDescription = field(default_factory=RigDescription)
+
+
+def run_loop(spec: LoopSpec) -> dict:
+    """One closed-loop run and its figures (see the module's docstring)."""
+    b, ch = spec.bench, spec.control_h
+    sim = PlantSimulation(h=ch, f=spec.f, rig=b.rig, controller=b.controller, control_h=ch)
+    n = round(spec.duration / ch)
+    if spec.feedback == FEEDBACK_TRUTH:
+        truth, ref, u = sim.advance(n)
+    else:
+        _, est = parse_feedback(spec.feedback, ch)
+        sensor = Sensor(b.sensor, spec.seed)
+        truth, ref, _, loop = sim.advance_closed(n, sensor.measure, est)
+        u = loop.u
+    s = slice(round(spec.start / ch), None)
+    e = truth.y[s, 0] - ref.y[s, 0]
+    chatter, _ = above(e, ch, CHATTER_CUTOFF)
+    us = u[s, 0]
+    why = sim.unstable[0]
+    return {
+        "control_h": ch,
+        "f_eq": spec.f,
+        "feedback": spec.feedback,
+        "rms_tracking": float(np.sqrt(np.mean(e**2))),
+        "rms_chattering": float(np.sqrt(np.mean(chatter**2))),
+        "valve_tv": float(np.abs(np.diff(us)).sum() / (len(us) * ch)),
+        "stable": why is None,
+        "condition": why or "",
+    }
+
+
+def run_loop_grid(
+    hs: list[float],
+    fs: list[float],
+    feedbacks: list[str],
+    bench: RigDescription,
+    duration: float,
+    start: float,
+    seed: int = 0,
+    workers: int | None = None,
+    progress=lambda m: print(m, file=sys.stderr),
+) -> list[dict]:
+    """Rows of :data:`LOOP_COLUMNS`, ``h`` x ``f`` x feedback (each distinct loop once)."""
+    for fb in feedbacks:  # every spec is checked before the first run
+        for h in hs:
+            parse_feedback(fb, bench.control_h or h, f"--feedback {fb!r}: ")
+    loop_h = {h: bench.control_h or h for h in hs}
+    specs = list(
+        dict.fromkeys(
+            LoopSpec(loop_h[h], f, fb, duration, start, seed, bench)
+            for h in hs
+            for f in fs
+            for fb in feedbacks
+        )
+    )
+    workers = workers or min(len(specs), os.cpu_count() or 1)
+    results: dict[LoopSpec, dict] = {}
+    if workers <= 1:
+        done = ((s, run_loop(s)) for s in specs)
+    else:
+        pool = ProcessPoolExecutor(max_workers=workers)
+        done = zip(specs, pool.map(run_loop, specs), strict=True)
+    try:
+        for k, (spec, row) in enumerate(done, 1):
+            results[spec] = row
+            state = "holds" if row["stable"] else row["condition"]
+            progress(
+                f"[{k}/{len(specs)}] loop on {spec.feedback} at f = {spec.f:g} Hz, "
+                f"control_h = {spec.control_h * 1e3:g} ms: {state}"
+            )
+    finally:
+        if workers > 1:
+            pool.shutdown()
+    rows = []
+    for h in hs:
+        for f in fs:
+            for fb in feedbacks:
+                row = results[LoopSpec(loop_h[h], f, fb, duration, start, seed, bench)]
+                rows.append({"h": h, **row})
+    return rows
+
+
+def feedback_list(choice: list[str], study_specs: list[str]) -> list[str]:
+    """``all`` (or ``study``): the true state and every configured method at its
+    settings; else the given specs, each ``"METHOD P=V ..."`` or ``truth``."""
+    if len(choice) == 1 and choice[0] in ("all", "study"):
+        return [FEEDBACK_TRUTH, *study_specs]
+    return list(dict.fromkeys(" ".join(c.split()) for c in choice))
+
+
+def loop_markdown(rows: list[dict], h: float) -> str:
+    """RMS tracking error (mm) per feedback (rows) and f_eq (columns) at ``h``; a failed
+    loop shows as ``unstable``."""
+    sel = [r for r in rows if r["h"] == h]
+    fs = sorted({r["f_eq"] for r in sel})
+    fbs = list(dict.fromkeys(r["feedback"] for r in sel))
+    cell = {(r["feedback"], r["f_eq"]): r for r in sel}
+    lines = [
+        "| feedback | " + " | ".join(f"{f:g} Hz" for f in fs) + " |",
+        "|---" * (len(fs) + 1) + "|",
+    ]
+    for fb in fbs:
+        vals = []
+        for f in fs:
+            r = cell[(fb, f)]
+            vals.append(f"{r['rms_tracking'] * 1e3:.2f}" if r["stable"] else "unstable")
+        lines.append(f"| {fb} | " + " | ".join(vals) + " |")
+    return "\n".join(lines)
+
+
+def plot_loop(rows: list[dict], h: float, path) -> object:
+    """RMS tracking error and valve activity against f_eq, a line per feedback; failed
+    loops drawn as crosses."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    sel = [r for r in rows if r["h"] == h]
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4.2))
+    keys = (
+        ("rms_tracking", 1e3, "RMS tracking error (mm)"),
+        ("rms_chattering", 1e3, "RMS chattering above 5 Hz (mm)"),
+        ("valve_tv", 1.0, "valve activity (V/s)"),
+    )
+    for fb in dict.fromkeys(r["feedback"] for r in sel):
+        rs = sorted((r for r in sel if r["feedback"] == fb), key=lambda r: r["f_eq"])
+        for ax, (key, scale, label) in zip(axes, keys, strict=True):
+            f = np.array([r["f_eq"] for r in rs])
+            v = np.array([r[key] * scale for r in rs])
+            ok = np.array([r["stable"] for r in rs])
+            (line,) = ax.plot(f, np.where(ok, v, np.nan), "o-", label=fb)
+            ax.plot(f[~ok], v[~ok], "x", color=line.get_color(), ms=9)
+            ax.set_xlabel("f_eq (Hz)")
+            ax.set_ylabel(label)
+            ax.set_yscale("log")
+    control = sel[0]["control_h"] * 1e3 if sel else 0
+    fig.suptitle(f"Closed loop at control_h = {control:g} ms (x: the loop failed)")
+    axes[0].legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

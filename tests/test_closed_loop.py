@@ -6,6 +6,7 @@ import json
 
 import numpy as np
 import pytest
+import rerun.chunk as rc
 
 import estimators
 from estimators import Estimator
@@ -203,3 +204,40 @@ def test_the_service_scores_records_and_reports_the_loop(tmp_path):
     assert sum("loop on backward: unstable at t = " in t for t in logs) == 1
     figures = rrd.texts(tmp_path / "good.rrd", "TextDocument:text")["/rig/rig0/loop/summary"]
     assert figures and "RMS tracking error (mm)" in figures[-1]
+    # the dashboard: a loop tab whose views show what was logged
+    reader = rc.RrdReader(str(tmp_path / "good.rrd"))
+    origins = set()
+    for ch in reader.store(store=reader.blueprints()[0]).stream().to_chunks():
+        rb = ch.to_record_batch()
+        if "ViewBlueprint:space_origin" in rb.schema.names:
+            for v in rb.column("ViewBlueprint:space_origin").to_pylist():
+                origins.add((v[0] if isinstance(v, list) else v).strip("/"))
+    loop_views = {o for o in origins if o.startswith("rig/rig0/loop/")}
+    assert loop_views == {
+        f"rig/rig0/loop/{k}" for k in ("command", "sliding", "tracking", "summary")
+    }
+    logged = {str(p).strip("/") for p in reader.store().schema().entity_paths()}
+    assert loop_views <= logged
+
+
+def test_a_rig_file_names_the_feedback_and_the_command_line_overrides_it(tmp_path):
+    from service.cli import build_parser
+    from service.options import make_source
+
+    good = tmp_path / "bench.toml"
+    good.write_text('feedback = "backward H=0.005"\n')
+    parser = build_parser()
+    (b,) = make_source(parser.parse_args(["rig", "--rig-config", str(good)])).read(10)
+    assert b.loop.feedback == "backward H=0.005"
+    args = parser.parse_args(["rig", "--rig-config", str(good), "--feedback", "truth"])
+    (b,) = make_source(args).read(10)
+    assert b.loop.feedback == "truth"
+    (b,) = make_source(parser.parse_args(["rig"])).read(10)
+    assert b.loop is None  # the idealised controller, its loop not published
+    bad = tmp_path / "bad.toml"
+    bad.write_text('feedback = "backward H=-1"\n')
+    with pytest.raises(ValueError, match=r"bad.toml: feedback: backward at control_h = 0.001 s"):
+        make_source(parser.parse_args(["rig", "--rig-config", str(bad)]))
+    bad.write_text("feedback = 3\n")
+    with pytest.raises(ValueError, match=r"bad.toml: feedback must be a text"):
+        make_source(parser.parse_args(["rig", "--rig-config", str(bad)]))

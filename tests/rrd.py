@@ -83,3 +83,15 @@ def verify(path: str | Path) -> subprocess.CompletedProcess:
         timeout=120,
         env=dict(os.environ),
     )
+
+
+def blueprint_origins(path: str | Path) -> set[str]:
+    """The ``space_origin`` of every view in the file's (first) blueprint store."""
+    reader = rc.RrdReader(str(path))
+    out = set()
+    for ch in reader.store(store=reader.blueprints()[0]).stream().to_chunks():
+        rb = ch.to_record_batch()
+        if "ViewBlueprint:space_origin" in rb.schema.names:
+            for v in rb.column("ViewBlueprint:space_origin").to_pylist():
+                out.add((v[0] if isinstance(v, list) else v).strip("/"))
+    return out

@@ -205,17 +205,12 @@ def test_the_service_scores_records_and_reports_the_loop(tmp_path):
     figures = rrd.texts(tmp_path / "good.rrd", "TextDocument:text")["/rig/rig0/loop/summary"]
     assert figures and "RMS tracking error (mm)" in figures[-1]
     # the dashboard: a loop tab whose views show what was logged
-    reader = rc.RrdReader(str(tmp_path / "good.rrd"))
-    origins = set()
-    for ch in reader.store(store=reader.blueprints()[0]).stream().to_chunks():
-        rb = ch.to_record_batch()
-        if "ViewBlueprint:space_origin" in rb.schema.names:
-            for v in rb.column("ViewBlueprint:space_origin").to_pylist():
-                origins.add((v[0] if isinstance(v, list) else v).strip("/"))
+    origins = rrd.blueprint_origins(tmp_path / "good.rrd")
     loop_views = {o for o in origins if o.startswith("rig/rig0/loop/")}
     assert loop_views == {
         f"rig/rig0/loop/{k}" for k in ("command", "sliding", "tracking", "summary")
     }
+    reader = rc.RrdReader(str(tmp_path / "good.rrd"))
     logged = {str(p).strip("/") for p in reader.store().schema().entity_paths()}
     assert loop_views <= logged
 

@@ -61,17 +61,6 @@ def test_recording_carries_the_blueprint(two_rig_recording):
     assert rc.RrdReader(str(two_rig_recording)).blueprints()
 
 
-def _rbl_origins(path: Path) -> set[str]:
-    r = rc.RrdReader(str(path))
-    out = set()
-    for ch in r.store(store=r.blueprints()[0]).stream().to_chunks():
-        rb = ch.to_record_batch()
-        if "ViewBlueprint:space_origin" in rb.schema.names:
-            for v in rb.column("ViewBlueprint:space_origin").to_pylist():
-                out.add((v[0] if isinstance(v, list) else v).strip("/"))
-    return out
-
-
 def test_rbl_round_trips(tmp_path, two_rig_recording):
     path = tmp_path / "dash.rbl"
     proc = subprocess.run(
@@ -81,7 +70,9 @@ def test_rbl_round_trips(tmp_path, two_rig_recording):
         timeout=120,
     )
     assert proc.returncode == 0, proc.stderr
-    assert _rbl_origins(path) == set(blueprint.view_origins(blueprint.build(["rig0", "rig1"])))
+    assert rrd.blueprint_origins(path) == set(
+        blueprint.view_origins(blueprint.build(["rig0", "rig1"]))
+    )
 
 
 def test_live_blueprint_scrolls():
@@ -207,4 +198,6 @@ def test_a_new_rig_adds_its_tab_without_resending_the_others(tmp_path):
                     tabs.append(len(contents))
     assert views == 3 * VIEWS_PER_RIG  # each rig's views logged once
     assert sorted(tabs) == [1, 2, 3]  # the list of tabs grows a rig at a time
-    assert _rbl_origins(path) == set(blueprint.view_origins(blueprint.build(["a", "b", "c"])))
+    assert rrd.blueprint_origins(path) == set(
+        blueprint.view_origins(blueprint.build(["a", "b", "c"]))
+    )

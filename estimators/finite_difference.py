@@ -6,10 +6,13 @@ estimate (the study's "double backward" and "double three-point").
 
 from __future__ import annotations
 
+import math
+
+import numba
 import numpy as np
 
 from .base import Estimator
-from .history import History
+from .compiled import write3
 from .params import Param
 
 _H = Param("H", "window", 100, 1, 10**6, unit="s", doc="point spacing H = n h (study: 100 h)")
@@ -31,6 +34,34 @@ def three_point_difference(ext: np.ndarray, n: int, H: float) -> np.ndarray:
     return (3.0 * ext[2 * n :] - 4.0 * ext[n:-n] + ext[: -2 * n]) / (2.0 * H)
 
 
+@numba.njit(cache=True, nogil=True)
+def _series_run(y, ybuf, vbuf, pos, n, H, lags, out):  # pragma: no cover - compiled
+    """The series finite difference sample by sample, tails in rings of ``lags n`` rows
+    (oldest at ``pos``): ``D(x)(t) = (x(t) - x(t-n)) / H`` for ``lags = 1``, ``(3 x(t) -
+    4 x(t-n) + x(t-2n)) / (2H)`` for 2; velocity ``D(y)``, acceleration ``D(v)``. The
+    same IEEE operations, in the same order, as :func:`backward_difference` and
+    :func:`three_point_difference` on arrays. Returns the next ``pos``."""
+    span = lags * n
+    two_h = 2.0 * H
+    for t in range(y.shape[0]):
+        older = (pos + n) % span  # x(t - n) when lags = 2 (x(t - 2n) is at pos)
+        for ch in range(y.shape[1]):
+            yt = y[t, ch]
+            if not math.isfinite(yt):
+                yt = np.nan
+            if lags == 1:
+                vt = (yt - ybuf[pos, ch]) / H
+                at = (vt - vbuf[pos, ch]) / H
+            else:
+                vt = (3.0 * yt - 4.0 * ybuf[older, ch] + ybuf[pos, ch]) / two_h
+                at = (3.0 * vt - 4.0 * vbuf[older, ch] + vbuf[pos, ch]) / two_h
+            ybuf[pos, ch] = yt
+            vbuf[pos, ch] = vt
+            write3(out, t, ch, yt, vt, at)
+        pos = (pos + 1) % span
+    return pos
+
+
 class _SeriesDifference(Estimator):
     """Velocity = D(y), acceleration = D(velocity), D a finite difference of span ``lags*H``."""
 
@@ -40,21 +71,25 @@ class _SeriesDifference(Estimator):
     PARAMS = (_H,)
     _lags = 1
 
-    @staticmethod
-    def _diff(ext: np.ndarray, n: int, H: float) -> np.ndarray:
-        raise NotImplementedError
-
     def _init_state(self, channels: int) -> None:
         span = self._lags * self.params["H_samples"]
-        self._y_hist = History(span, channels)
-        self._v_hist = History(span, channels)
+        self._y_ring = np.full((span, channels), np.nan)  # the samples before: NaN
+        self._v_ring = np.full((span, channels), np.nan)
+        self._pos = 0
 
     def _step(self, y: np.ndarray):
-        n, H = self.params["H_samples"], self.params["H"]
-        y = np.where(np.isfinite(y), y, np.nan)  # +-inf would survive as inf, not NaN
-        v = self._diff(self._y_hist.extend(y), n, H)
-        a = self._diff(self._v_hist.extend(v), n, H)
-        return y, v, a
+        out = np.empty((3, *y.shape))
+        self._pos = _series_run(
+            y,
+            self._y_ring,
+            self._v_ring,
+            self._pos,
+            self.params["H_samples"],
+            float(self.params["H"]),
+            self._lags,
+            out,
+        )
+        return out[0], out[1], out[2]
 
 
 class Backward(_SeriesDifference):
@@ -63,7 +98,6 @@ class Backward(_SeriesDifference):
 
     name = "backward"
     _lags = 1
-    _diff = staticmethod(backward_difference)
 
 
 class ThreePoint(_SeriesDifference):
@@ -72,4 +106,3 @@ class ThreePoint(_SeriesDifference):
 
     name = "three_point"
     _lags = 2
-    _diff = staticmethod(three_point_difference)

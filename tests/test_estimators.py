@@ -404,3 +404,26 @@ def test_history_returns_the_tail_and_block_through_every_move():
         kept = want[-100:]
         np.testing.assert_array_equal(hist.tail, kept)
     assert hist.filled == 100
+
+
+@pytest.mark.parametrize("name", ["backward", "three_point"])
+def test_finite_differences_are_the_array_formulas_bit_for_bit(name):
+    """The compiled sample-by-sample differences equal the array formulas of the method
+    notes exactly, in any chunking, non-finite samples included."""
+    from estimators.finite_difference import backward_difference, three_point_difference
+
+    diff, lags = {"backward": (backward_difference, 1), "three_point": (three_point_difference, 2)}[
+        name
+    ]
+    rng = np.random.default_rng(1)
+    y = np.cumsum(rng.normal(size=(3000, 3)), 0) * 1e-3
+    y[500, 1], y[900, 2], y[1200, 0] = np.nan, np.inf, -np.inf
+    n, h = 7, 1e-3
+    H, span = n * h, lags * n
+    before = np.full((span, 3), np.nan)
+    v = diff(np.concatenate((before, np.where(np.isfinite(y), y, np.nan))), n, H)
+    a = diff(np.concatenate((before, v)), n, H)
+    est = estimators.create(name, h, H_samples=n)
+    parts = [est.update(y[i:j]) for i, j in ((0, 1), (1, 11), (11, 3000))]
+    np.testing.assert_array_equal(np.concatenate([p.velocity for p in parts]), v)
+    np.testing.assert_array_equal(np.concatenate([p.acceleration for p in parts]), a)

@@ -77,7 +77,11 @@ def listen(args: argparse.Namespace, stop: StopSignal) -> dict[int, int]:
             if seen[seq] == args.methods:
                 done[seq] = now
 
-    sub = session.declare_subscriber(messages.estimates_key(RIG), on_estimate)
+    # run in Zenoh's receiving thread (no hand-over to a Python thread): the probe
+    # times the arrival, not a thread switch of its own
+    sub = session.declare_subscriber(
+        messages.estimates_key(RIG), zenoh.handlers.Callback(on_estimate, indirect=False)
+    )
     print("listening", file=sys.stderr, flush=True)
     try:
         stop.wait()

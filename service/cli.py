@@ -100,6 +100,14 @@ def build_parser() -> argparse.ArgumentParser:
     )
     g.add_argument("--bind", default="127.0.0.1", help="address --serve binds (127.0.0.1)")
     g.add_argument(
+        "--prometheus",
+        nargs="?",
+        const="9464",
+        default=None,
+        metavar="[HOST:]PORT",
+        help="serve the status as Prometheus metrics on http://HOST:PORT/metrics (127.0.0.1:9464)",
+    )
+    g.add_argument(
         "--live-window", type=float, default=10.0, help="s of sample time a live viewer shows (10)"
     )
     s.add_argument("--name", default=None, help="this member's name in its group (derivscope)")

@@ -7,6 +7,7 @@ import argparse
 import os
 import select
 import signal
+import sys
 
 
 class StopSignal:
@@ -209,6 +210,11 @@ def make_source(args: argparse.Namespace):
         if not args.file:
             raise ValueError("--source replay needs --file FILE (.csv or .parquet)")
         return sources.ReplaySource(path=args.file, rig_id=args.rig_id)
+    if args.source == "stdin":
+        from plant.pipe_source import PipeSource
+
+        say = lambda m: print(f"derivscope rig: {m}", file=sys.stderr, flush=True)  # noqa: E731
+        return PipeSource(args.h, getattr(args, "format", "csv"), args.rig_id, log=say)
     count, files = rig_count_and_files(args)
     if files and getattr(args, "rig_config", None):
         raise ValueError("--rig-config describes every rig: give it or --rigs FILE ..., not both")
@@ -241,9 +247,15 @@ def make_source(args: argparse.Namespace):
 
 def add_source_arguments(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("source")
-    g.add_argument("--source", choices=["rig", "reference", "replay"], default="rig")
+    g.add_argument("--source", choices=["rig", "reference", "replay", "stdin"], default="rig")
+    g.add_argument(
+        "--format",
+        choices=["csv", "jsonl"],
+        default="csv",
+        help="stdin: csv with a header (t,y[,analytic_y,...]) or one JSON object a line",
+    )
     g.add_argument("--file", default=None, help="replay: a .csv or .parquet recording")
-    g.add_argument("--rig-id", default=None, help="replay: rig id (default: the file's stem)")
+    g.add_argument("--rig-id", default=None, help="replay, stdin: rig id (the file's stem; stdin)")
     g.add_argument("--h", type=float, default=1e-3, help="sampling period, s (default 0.001)")
     g.add_argument("--f", type=float, default=0.5, help="reference frequency, Hz (default 0.5)")
     g.add_argument("--duration", type=float, default=20.0, help="s; 0 = endless (default 20)")

@@ -236,3 +236,51 @@ def test_a_rig_file_names_the_feedback_and_the_command_line_overrides_it(tmp_pat
     bad.write_text("feedback = 3\n")
     with pytest.raises(ValueError, match=r"bad.toml: feedback must be a text"):
         make_source(parser.parse_args(["rig", "--rig-config", str(bad)]))
+
+
+def test_a_closed_loop_rig_and_the_service_in_their_own_processes(tmp_path, port):
+    """`derivscope rig --feedback` and `derivscope serve` as processes: the loop's
+    figures and what it runs on reach the status; the rig's info says it too."""
+    import signal
+    import subprocess
+
+    from . import rrd
+    from .procs import derivscope_cmd, running
+
+    listen = f"tcp/127.0.0.1:{port}"
+    out = tmp_path / "loop.rrd"
+    serve = derivscope_cmd(
+        "serve", "--rrd", str(out), "--listen", listen, "--name", "loops", "--steady-start", "1"
+    )
+    rig = derivscope_cmd(
+        "rig",
+        "--rigs",
+        "2",
+        "--feedback",
+        "backward",
+        "H=0.005",
+        "--duration",
+        "3",
+        "--connect",
+        listen,
+    )
+    with running(serve) as svc:
+        with running(rig) as pub:
+            _, err = pub.communicate(timeout=120)
+            assert pub.returncode == 0, err
+        proc = subprocess.run(
+            derivscope_cmd("status", "--json", "--connect", listen),
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
+        assert proc.returncode == 0, proc.stderr
+        rigs = json.loads(proc.stdout)["members"][0]["rigs"]
+        for name in ("rig0", "rig1"):
+            loop = rigs[name]["loop"]
+            assert loop["feedback"] == "backward H=0.005" and loop["unstable"] is None
+            assert 0 < loop["rms_tracking"]["steady"] < 3e-3
+            assert rigs[name]["info"]["feedback"] == "backward H=0.005"
+        svc.send_signal(signal.SIGTERM)
+        svc.communicate(timeout=60)
+    assert rrd.verify(out).returncode == 0

@@ -23,6 +23,10 @@ def rig(args: argparse.Namespace) -> int:
     source = make_source(args)
     check_pacing(args.batch, args.speed)  # before any session or signal handler
     stop = stop_signal()
+    piped = args.source == "stdin"
+    if piped:  # samples leave as they arrive: the input paces the stream
+        source.stop = stop
+        args.speed = 0.0
     say = lambda m: print(f"derivscope rig: {m}", file=sys.stderr, flush=True)  # noqa: E731
     session = zenoh_session.open_session(zenoh_session.config_from_args(args), say)
     say(f"{len(source.rig_ids)} rig(s); Zenoh {zenoh_session.endpoints_text(args)}")
@@ -42,6 +46,8 @@ def rig(args: argparse.Namespace) -> int:
         ),
         file=sys.stderr,
     )
+    if piped:
+        print(f"input: {source.summary()}", file=sys.stderr)
     return 0
 
 
@@ -53,6 +59,12 @@ def serve(args: argparse.Namespace) -> int:
     from .service import Service
 
     cfg = service_config(args)  # (checked here, before any member starts)
+    if args.prometheus is not None:
+        from .prometheus import parse_address
+
+        parse_address(args.prometheus)  # a bad address is an error before anything starts
+        if args.workers is not None:
+            raise ValueError("--prometheus serves one member: start members with their own")
     if args.workers is not None:
         from . import workers
 
@@ -92,6 +104,19 @@ def serve(args: argparse.Namespace) -> int:
         session.close()
         log.close()
         raise
+    metrics_server = None
+    if args.prometheus is not None:
+        from .prometheus import serve_metrics
+
+        try:
+            metrics_server = serve_metrics(service, args.prometheus)
+        except OSError as exc:
+            service.stop()
+            session.close()
+            log.close()
+            raise ValueError(f"--prometheus {args.prometheus}: {exc}") from None
+        host, port = metrics_server.server_address[:2]
+        log(f"derivscope serve: Prometheus metrics on http://{host}:{port}/metrics")
     rate = f"{cfg.record_rate:g} Hz" if cfg.record_rate else "every sample"
     log(
         f"derivscope serve: {', '.join(service.method_names)}; member {cfg.name} of group "
@@ -107,6 +132,9 @@ def serve(args: argparse.Namespace) -> int:
         else:
             stop.wait()
     finally:
+        if metrics_server is not None:
+            metrics_server.shutdown()
+            metrics_server.server_close()
         service.stop(drain_timeout=args.drain_timeout)
         session.close()
         log(service.status_line())
@@ -130,7 +158,7 @@ def demo(args: argparse.Namespace) -> int:
     note = " (mostly queueing: --speed 0 publishes flat out)" if args.speed == 0 else ""
     print(
         f"\n{s['samples_in']} samples in {s['messages_in']} messages, {s['estimates_out']} "
-        f"estimate messages out, rejected {sum(s['rejected'].values())}, latency p50 "
+        f"method estimates out, rejected {sum(s['rejected'].values())}, latency p50 "
         f"{lat['p50']:.2f} ms p99 {lat['p99']:.2f} ms{note}"
     )
     print(f"recording: {result.path}\nopen it with: derivscope view {result.path}")

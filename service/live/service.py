@@ -31,6 +31,7 @@ from . import messages, zenoh_session
 from .group import Membership, member_from_key, member_key, members_keys, owner
 from .intake import ALIVE, INFO, MEMBERS, SAMPLE, Intake, Item
 from .pipeline import RigPipeline
+from .prometheus import LatencyHistogram
 
 WARN_CAP = 20  # warnings printed per (rig, kind) before they are only counted ...
 WARN_CAP_TOTAL = 2000  # ... and in all: new names cannot dodge the cap
@@ -125,6 +126,7 @@ class Service:
         self.rejected_by_rig: dict[str, Counter] = {}
         self.counts: Counter = Counter()
         self.latency = LatencyRing(20_000)  # s, arrival -> published
+        self.latency_hist = LatencyHistogram()  # the same, all of them (serve --prometheus)
         self.intake = Intake(config.queue_messages, config.queue_bytes)
         self.max_wait = 0.0  # s, the longest a message waited in the queue
         self._warned: Counter = Counter()
@@ -476,6 +478,7 @@ class Service:
             done = time.monotonic()
             for i in indices:  # arrival -> published, per position message
                 self.latency.add(done, entries[i][1])
+                self.latency_hist.add(done - entries[i][1])
 
         batches = [b for b, _ in entries]
         silent = pipe.state == "stale" or rig in self._silent

@@ -1,0 +1,134 @@
+"""`serve --prometheus [[HOST:]PORT]`: the status as Prometheus metrics.
+
+Served by ``prometheus-client``'s HTTP server on 127.0.0.1 by default. Nothing is
+counted twice: every scrape reads the service's status snapshot (the same figures the
+status queryable answers) and the arrival-to-publication latency histogram the worker
+keeps, so a scrape costs the worker nothing.
+"""
+
+from __future__ import annotations
+
+import bisect
+
+from prometheus_client import CollectorRegistry, start_http_server
+from prometheus_client.core import (
+    CounterMetricFamily,
+    GaugeMetricFamily,
+    HistogramMetricFamily,
+)
+
+from .messages import REJECT_KINDS
+
+DEFAULT_PORT = 9464
+#: latency buckets, s: batch-1 latencies are ~1 ms, a service that gathers 20-300 ms
+LATENCY_BUCKETS = (0.0005, 0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0)
+RIG_STATES = ("online", "offline", "stale")
+
+
+class LatencyHistogram:
+    """Counts of latencies (s) per bucket of :data:`LATENCY_BUCKETS`, their sum and
+    count; written by the worker only (one bisect per message)."""
+
+    def __init__(self) -> None:
+        self.counts = [0] * (len(LATENCY_BUCKETS) + 1)  # the last: above every bound
+        self.total = 0.0
+        self.n = 0
+
+    def add(self, seconds: float) -> None:
+        self.counts[bisect.bisect_left(LATENCY_BUCKETS, seconds)] += 1
+        self.total += seconds
+        self.n += 1
+
+    def cumulative(self) -> list[tuple[str, int]]:
+        """``[(le, count <= le), ..., ("+Inf", n)]``, as Prometheus wants them."""
+        out, running = [], 0
+        for bound, c in zip(LATENCY_BUCKETS, self.counts, strict=False):
+            running += c
+            out.append((repr(bound), running))
+        out.append(("+Inf", running + self.counts[-1]))
+        return out
+
+
+class StatusCollector:
+    """A ``prometheus-client`` collector over a :class:`~.service.Service`."""
+
+    def __init__(self, service) -> None:
+        self.service = service
+
+    def collect(self):
+        s = self.service.status()
+        member = s.get("name", "")
+
+        def counter(name: str, doc: str, value: float) -> CounterMetricFamily:
+            return CounterMetricFamily(f"derivscope_{name}", doc, value=value)
+
+        yield counter("samples_in", "position samples estimated", s["samples_in"])
+        yield counter("messages_in", "position messages handled", s["messages_in"])
+        yield counter("estimates_out", "method estimates published", s["estimates_out"])
+        yield counter("metrics_out", "metrics messages published", s["metrics_out"])
+        rejected = CounterMetricFamily(
+            "derivscope_rejected", "position messages rejected, by kind", labels=["kind"]
+        )
+        for kind in REJECT_KINDS:
+            rejected.add_metric([kind], s["rejected"].get(kind, 0))
+        yield rejected
+        rigs = s.get("rigs", {})
+        per_rig = CounterMetricFamily(
+            "derivscope_rig_samples", "samples estimated per rig", labels=["rig"]
+        )
+        per_rig_bad = CounterMetricFamily(
+            "derivscope_rig_rejected", "messages rejected per rig and kind", labels=["rig", "kind"]
+        )
+        states = {state: 0 for state in RIG_STATES}
+        for rig, r in rigs.items():
+            per_rig.add_metric([rig], r.get("samples", 0))
+            for kind, n in (r.get("rejected") or {}).items():
+                per_rig_bad.add_metric([rig, kind], n)
+            states[r.get("state", "online")] = states.get(r.get("state", "online"), 0) + 1
+        yield per_rig
+        yield per_rig_bad
+        by_state = GaugeMetricFamily("derivscope_rigs", "rigs by state", labels=["state"])
+        for state, n in states.items():
+            by_state.add_metric([state], n)
+        yield by_state
+        q = s["queue"]
+        yield GaugeMetricFamily("derivscope_queue_messages", "messages queued", value=q["messages"])
+        yield GaugeMetricFamily("derivscope_queue_bytes", "payload bytes queued", value=q["bytes"])
+        yield GaugeMetricFamily(
+            "derivscope_queue_oldest_seconds", "age of the oldest queued message", q["oldest_s"]
+        )
+        yield GaugeMetricFamily(
+            "derivscope_worker_busy_ratio", "fraction of time the worker works", s["worker"]["busy"]
+        )
+        yield GaugeMetricFamily(
+            "derivscope_samples_per_second", "samples estimated per second", s["samples_per_s"]
+        )
+        yield GaugeMetricFamily("derivscope_uptime_seconds", "since the start", s["uptime_s"])
+        hist = self.service.latency_hist
+        yield HistogramMetricFamily(
+            "derivscope_latency_seconds",
+            f"arrival to estimates published, per position message (member {member})",
+            buckets=hist.cumulative(),
+            sum_value=hist.total,
+        )
+
+
+def parse_address(text: str) -> tuple[str, int]:
+    """``PORT`` or ``HOST:PORT`` (host 127.0.0.1 unless given)."""
+    host, _, port = text.rpartition(":")
+    try:
+        number = int(port)
+    except ValueError:
+        raise ValueError(f"--prometheus: expected [HOST:]PORT, got {text!r}") from None
+    if not 0 <= number <= 65535:
+        raise ValueError(f"--prometheus: port must be in [0, 65535], got {number}")
+    return host or "127.0.0.1", number
+
+
+def serve_metrics(service, address: str):
+    """Start the HTTP endpoint (``/metrics``); returns its server (``shutdown()``)."""
+    host, port = parse_address(address)
+    registry = CollectorRegistry(auto_describe=False)
+    registry.register(StatusCollector(service))
+    server, _ = start_http_server(port, addr=host, registry=registry)
+    return server

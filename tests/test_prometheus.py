@@ -1,0 +1,123 @@
+"""`serve --prometheus`: the status as Prometheus metrics, scraped over HTTP."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import urllib.request
+
+import pytest
+from prometheus_client.parser import text_string_to_metric_families
+
+from plant import wire
+from service.live.prometheus import LATENCY_BUCKETS, LatencyHistogram, parse_address
+from service.live.zenoh_session import free_port
+
+from .procs import derivscope_cmd, running, wait_until
+
+
+def _scrape(port: int) -> dict:
+    """``{(name, labels): value}`` of every sample on /metrics."""
+    with urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=10) as r:
+        text = r.read().decode()
+    out = {}
+    for family in text_string_to_metric_families(text):
+        for s in family.samples:
+            out[(s.name, tuple(sorted(s.labels.items())))] = s.value
+    return out
+
+
+def test_the_histogram_counts_into_its_buckets():
+    hist = LatencyHistogram()
+    for v in (0.0004, 0.0005, 0.0015, 0.3, 99.0):
+        hist.add(v)
+    cum = dict(hist.cumulative())
+    assert cum[repr(LATENCY_BUCKETS[0])] == 2  # le 0.5 ms: 0.4 and 0.5 ms
+    assert cum["0.002"] == 3 and cum["0.5"] == 4 and cum["+Inf"] == 5
+    assert hist.n == 5 and hist.total == pytest.approx(99.3024)
+
+
+def test_bad_addresses_are_refused():
+    assert parse_address("9464") == ("127.0.0.1", 9464)
+    assert parse_address("0.0.0.0:80") == ("0.0.0.0", 80)
+    for bad in ("x", "70000", "a:b"):
+        with pytest.raises(ValueError, match="--prometheus"):
+            parse_address(bad)
+
+
+def test_the_scrape_agrees_with_the_status(port):
+    prom = free_port()
+    listen = f"tcp/127.0.0.1:{port}"
+    serve = derivscope_cmd(
+        "serve",
+        "--listen",
+        listen,
+        "--name",
+        "prom",
+        "--prometheus",
+        str(prom),
+        "--methods",
+        "backward",
+    )
+    rig = derivscope_cmd(
+        "rig", "--rigs", "2", "--duration", "1", "--speed", "0", "--connect", listen
+    )
+    with running(serve) as svc:
+        assert wait_until(lambda: _alive(prom), 60), "no /metrics"
+        with running(rig) as pub:
+            _, err = pub.communicate(timeout=120)
+            assert pub.returncode == 0, err
+        import zenoh
+
+        from service.live.zenoh_session import make_config
+
+        with zenoh.open(make_config(None, [listen])) as s:  # two bad messages of rig0
+            s.put(wire.position_key("rig0"), b"not json")
+            s.put(wire.position_key("rig0"), b'{"schema": "x"}')
+
+        def settled() -> bool:
+            m = _scrape(prom)
+            return m.get(("derivscope_rejected_total", (("kind", "schema"),))) == 1
+
+        assert wait_until(settled, 20)
+        got = _scrape(prom)
+        proc = subprocess.run(
+            derivscope_cmd("status", "--json", "--connect", listen),
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
+        st = json.loads(proc.stdout)["members"][0]
+        assert got[("derivscope_samples_in_total", ())] == st["samples_in"] == 2000
+        assert got[("derivscope_messages_in_total", ())] == st["messages_in"] == 202
+        assert got[("derivscope_estimates_out_total", ())] == st["estimates_out"]
+        for kind, n in st["rejected"].items():
+            assert got[("derivscope_rejected_total", (("kind", kind),))] == n
+        assert got[("derivscope_rejected_total", (("kind", "not_json"),))] == 1
+        assert got[("derivscope_rig_samples_total", (("rig", "rig1"),))] == 1000
+        assert got[("derivscope_rig_rejected_total", (("kind", "schema"), ("rig", "rig0")))] == 1
+        assert (
+            got[("derivscope_rigs", (("state", "online"),))]
+            + got[("derivscope_rigs", (("state", "offline"),))]
+            == 2
+        )
+        assert got[("derivscope_queue_messages", ())] == 0
+        # every estimated message is in the histogram, each bucket cumulative
+        count = got[("derivscope_latency_seconds_count", ())]
+        assert count == 200 == got[("derivscope_latency_seconds_bucket", (("le", "+Inf"),))]
+        les = [
+            got[("derivscope_latency_seconds_bucket", (("le", repr(b)),))] for b in LATENCY_BUCKETS
+        ]
+        assert les == sorted(les) and les[-1] <= count
+        svc.send_signal(signal.SIGTERM)
+        _, err = svc.communicate(timeout=60)
+    assert f"Prometheus metrics on http://127.0.0.1:{prom}/metrics" in err
+
+
+def _alive(port: int) -> bool:
+    try:
+        _scrape(port)
+        return True
+    except OSError:
+        return False

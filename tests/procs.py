@@ -7,7 +7,7 @@ import time
 
 from service.bench.live import running  # TERM, then KILL, the child's whole group
 
-__all__ = ["derivscope_cmd", "running", "wait_until"]
+__all__ = ["derivscope_cmd", "running", "status_json", "wait_until"]
 
 
 def derivscope_cmd(*args: str) -> list[str]:
@@ -22,3 +22,18 @@ def wait_until(pred, timeout: float) -> bool:
             return True
         time.sleep(0.02)
     return False
+
+
+def status_json(connect: str) -> dict:
+    """`derivscope status --json` of the group reached at ``connect``."""
+    import json
+    import subprocess
+
+    proc = subprocess.run(
+        derivscope_cmd("status", "--json", "--connect", connect),
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert proc.returncode == 0, proc.stderr
+    return json.loads(proc.stdout)

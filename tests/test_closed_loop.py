@@ -242,10 +242,9 @@ def test_a_closed_loop_rig_and_the_service_in_their_own_processes(tmp_path, port
     """`derivscope rig --feedback` and `derivscope serve` as processes: the loop's
     figures and what it runs on reach the status; the rig's info says it too."""
     import signal
-    import subprocess
 
     from . import rrd
-    from .procs import derivscope_cmd, running
+    from .procs import derivscope_cmd, running, status_json
 
     listen = f"tcp/127.0.0.1:{port}"
     out = tmp_path / "loop.rrd"
@@ -268,14 +267,8 @@ def test_a_closed_loop_rig_and_the_service_in_their_own_processes(tmp_path, port
         with running(rig) as pub:
             _, err = pub.communicate(timeout=120)
             assert pub.returncode == 0, err
-        proc = subprocess.run(
-            derivscope_cmd("status", "--json", "--connect", listen),
-            capture_output=True,
-            text=True,
-            timeout=60,
-        )
-        assert proc.returncode == 0, proc.stderr
-        rigs = json.loads(proc.stdout)["members"][0]["rigs"]
+        status = status_json(listen)
+        rigs = status["members"][0]["rigs"]
         for name in ("rig0", "rig1"):
             loop = rigs[name]["loop"]
             assert loop["feedback"] == "backward H=0.005" and loop["unstable"] is None

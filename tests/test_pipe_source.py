@@ -15,7 +15,7 @@ import pytest
 
 from plant.pipe_source import PipeSource
 
-from .procs import derivscope_cmd, running
+from .procs import derivscope_cmd, running, status_json
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -75,14 +75,7 @@ def test_bad_options_are_refused():
 
 
 def _status(listen: str) -> dict:
-    proc = subprocess.run(
-        derivscope_cmd("status", "--json", "--connect", listen),
-        capture_output=True,
-        text=True,
-        timeout=60,
-    )
-    assert proc.returncode == 0, proc.stderr
-    return json.loads(proc.stdout)["members"][0]["rigs"]
+    return status_json(listen)["members"][0]["rigs"]
 
 
 def test_a_program_piped_into_rig_and_a_plain_zenoh_publisher_are_served(tmp_path, port):

@@ -2,9 +2,7 @@
 
 from __future__ import annotations
 
-import json
 import signal
-import subprocess
 import urllib.request
 
 import pytest
@@ -14,7 +12,7 @@ from plant import wire
 from service.live.prometheus import LATENCY_BUCKETS, LatencyHistogram, parse_address
 from service.live.zenoh_session import free_port
 
-from .procs import derivscope_cmd, running, wait_until
+from .procs import derivscope_cmd, running, status_json, wait_until
 
 
 def _scrape(port: int) -> dict:
@@ -82,13 +80,8 @@ def test_the_scrape_agrees_with_the_status(port):
 
         assert wait_until(settled, 20)
         got = _scrape(prom)
-        proc = subprocess.run(
-            derivscope_cmd("status", "--json", "--connect", listen),
-            capture_output=True,
-            text=True,
-            timeout=60,
-        )
-        st = json.loads(proc.stdout)["members"][0]
+        status = status_json(listen)
+        st = status["members"][0]
         assert got[("derivscope_samples_in_total", ())] == st["samples_in"] == 2000
         assert got[("derivscope_messages_in_total", ())] == st["messages_in"] == 202
         assert got[("derivscope_estimates_out_total", ())] == st["estimates_out"]

@@ -107,11 +107,10 @@ def test_several_files_make_a_heterogeneous_lab(tmp_path):
 
 
 def test_each_rig_says_what_it_is_to_the_service_status_and_recording(tmp_path, port):
-    import json
     import signal
 
     from . import rrd
-    from .procs import running
+    from .procs import running, status_json
 
     a, b = tmp_path / "a.toml", tmp_path / "b.toml"
     a.write_text("[plant]\nM = 10.0\n")
@@ -126,14 +125,8 @@ def test_each_rig_says_what_it_is_to_the_service_status_and_recording(tmp_path, 
         with running(rig) as pub:
             _, err = pub.communicate(timeout=120)
             assert pub.returncode == 0, err
-        proc = subprocess.run(
-            derivscope_cmd("status", "--json", "--connect", listen),
-            capture_output=True,
-            text=True,
-            timeout=60,
-        )
-        assert proc.returncode == 0, proc.stderr
-        rigs = json.loads(proc.stdout)["members"][0]["rigs"]
+        status = status_json(listen)
+        rigs = status["members"][0]["rigs"]
         for name, mass, law in (("rig0", 10.0, "adaptive_twisting"), ("rig1", 40.0, "twisting")):
             info = rigs[name]["info"]
             assert info["schema"] == "derivscope.rig_info/1" and info["rig"] == name

@@ -19,6 +19,7 @@ TOML layout::
     queue_bytes = 67108864     # ... and bytes: past either, messages are shed (overload)
     record_rate = 0            # Hz of sample time recorded to Rerun (0: every sample)
     max_gather = 0.16          # s: a busy worker's longest pass interval (0: never gather)
+    smoothed_window = 0.1      # s: the zero-phase fit of the smoothed reference (delay W/2)
 
     (no [methods] table: the study's four at the study's settings)
     [methods.backward]         # a method with its parameters ...
@@ -69,6 +70,7 @@ class ServiceConfig:
     queue_bytes: int = 64 << 20
     record_rate: float = 0.0
     max_gather: float = 0.16
+    smoothed_window: float = 0.1  # s (service.live.smoothed)
 
     def __post_init__(self) -> None:
         if not self.methods:
@@ -104,6 +106,7 @@ def validate(cfg: ServiceConfig) -> None:
         raise ValueError(f"group name must match {_NAME.pattern}, got {cfg.group!r}")
     _positive("metrics_window", cfg.metrics_window, 1e-3, 3600)
     _positive("steady_start", cfg.steady_start, 0, 1e9)
+    _positive("smoothed_window", cfg.smoothed_window, 1e-4, 10)
     _positive("metrics_rate", cfg.metrics_rate, 0.01, 1000)
     if cfg.log_interval is not None:
         _positive("log_interval", cfg.log_interval, 1e-3, 10)

@@ -298,6 +298,7 @@ def service_config(args: argparse.Namespace):
         queue_bytes=getattr(args, "queue_bytes", None),
         record_rate=getattr(args, "record_rate", None),
         max_gather=getattr(args, "max_gather", None),
+        smoothed_window=getattr(args, "smoothed_window", None),
         metrics_window=args.window,
         steady_start=args.steady_start,
         metrics_rate=args.metrics_rate,
@@ -322,6 +323,13 @@ def add_service_arguments(p: argparse.ArgumentParser) -> None:
         help="a method parameter, e.g. sliding_mode.L=20 (repeatable)",
     )
     g.add_argument("--window", type=float, default=None, help="rolling metrics window, s (5)")
+    g.add_argument(
+        "--smoothed-window",
+        type=float,
+        default=None,
+        metavar="S",
+        help="the smoothed reference's zero-phase fit window, s (0.1; its delay is half)",
+    )
     g.add_argument(
         "--steady-start",
         "--start",

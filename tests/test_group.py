@@ -306,6 +306,9 @@ def test_serve_workers_starts_a_group_and_one_recording(tmp_path):
             with running(rigs) as rig:
                 rig.communicate(timeout=60)
             assert _wait(lambda: sum(len(m["rigs"]) for m in members()) == 6, 20)
+            # the status is a snapshot (at most 0.2 s old) and the last messages may still
+            # be on their way when the rig exits: every sample, once, within seconds
+            assert _wait(lambda: sum(m["samples_in"] for m in members()) == 6 * 3000, 20)
             got = members()
             assert sorted(m["name"] for m in got) == ["derivscope-0", "derivscope-1"]
             assert sum(m["samples_in"] for m in got) == 6 * 3000

@@ -42,9 +42,9 @@ def test_metrics_csv_has_the_exact_columns_and_one_row_per_combination(short_stu
     cols, rows = _rows(short_study / "metrics.csv")
     assert cols == ["h", "f_eq", "method", "quantity", "reference", "mse", "std"]
     keys = {(r["h"], r["f_eq"], r["method"], r["quantity"], r["reference"]) for r in rows}
-    assert len(rows) == len(keys) == 2 * 2 * len(estimators.study_methods()) * 2 * 2
+    assert len(rows) == len(keys) == 2 * 2 * len(estimators.study_methods()) * 2 * 3
     assert {r["quantity"] for r in rows} == {"velocity", "acceleration"}
-    assert {r["reference"] for r in rows} == {"analytic", "truth"}
+    assert {r["reference"] for r in rows} == {"analytic", "truth", "smoothed"}
     assert {float(r["h"]) for r in rows} == {1e-3, 5e-3}
     assert all(np.isfinite(float(r["mse"])) and float(r["std"]) >= 0 for r in rows)
 
@@ -69,10 +69,38 @@ def test_a_csv_row_equals_mse_and_std_recomputed_from_the_traces(short_study):
     assert float(row["std"]) == pytest.approx(np.std(e), rel=1e-12)
 
 
+def test_the_smoothed_rows_and_their_agreement_with_the_truth(short_study):
+    """The smoothed reference's row is the method against the fit of the same samples
+    (offline, as the live service scores it); agreement.csv compares the rankings."""
+    from service.live import smoothed
+
+    _, rows = _rows(short_study / "metrics.csv")
+    row = next(
+        r
+        for r in rows
+        if float(r["h"]) == 1e-3
+        and float(r["f_eq"]) == 0.5
+        and r["method"] == "backward"
+        and r["quantity"] == "velocity"
+        and r["reference"] == "smoothed"
+    )
+    spec = study.RunSpec(h=1e-3, f=0.5, duration=6.0, start=2.0)
+    tr = study.simulate(spec)
+    v_s, _, d = smoothed.offline(tr.y, 1e-3)
+    e = (estimators.differentiate(tr.y, 1e-3, "backward").velocity - v_s)[tr.t >= 2.0]
+    assert np.isnan(e[-d:]).all() and np.isfinite(e[:-d]).all()  # up to end - D
+    assert float(row["mse"]) == pytest.approx(np.mean(e[:-d] ** 2), rel=1e-12)
+    cols, agree = _rows(short_study / "agreement.csv")
+    assert cols == ["h", "f_eq", "quantity", "methods", "spearman", "same_best", "mse_ratio"]
+    assert len(agree) == 2 * 2 * 2  # h x f x quantity
+    assert all(-1.0 <= float(r["spearman"]) <= 1.0 and float(r["mse_ratio"]) > 0 for r in agree)
+    assert "The smoothed reference against the truth" in (short_study / "summary.md").read_text()
+
+
 def test_sensitivity_is_the_relative_change(short_study):
     _, rows = _rows(short_study / "metrics.csv")
     _, sens = _rows(short_study / "sensitivity.csv")
-    assert len(sens) == 2 * len(estimators.study_methods()) * 2 * 2
+    assert len(sens) == 2 * len(estimators.study_methods()) * 2 * 3  # f x method x q x ref
     idx = {(float(r["h"]), r["f_eq"], r["method"], r["quantity"], r["reference"]): r for r in rows}
     for s in sens:
         k = (s["f_eq"], s["method"], s["quantity"], s["reference"])

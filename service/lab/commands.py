@@ -43,6 +43,7 @@ def study(args: argparse.Namespace) -> int:
             source=args.source,
             methods=cfg.methods,
             bench=bench,
+            smoothed_window=cfg.smoothed_window,
         )
         for h in args.h
         for f in args.f
@@ -57,6 +58,11 @@ def study(args: argparse.Namespace) -> int:
     if sens:
         files.append(
             study_mod.write_csv(out / "sensitivity.csv", sens, study_mod.SENSITIVITY_COLUMNS)
+        )
+    agree = study_report.agreement(rows)
+    if agree:
+        files.append(
+            study_mod.write_csv(out / "agreement.csv", agree, study_report.AGREEMENT_COLUMNS)
         )
     for h in args.h:
         files.append(
@@ -77,6 +83,13 @@ def study(args: argparse.Namespace) -> int:
     md = study_report.summary_markdown(
         rows, sens, names, args.h, args.f, cfg.steady_start, args.duration, about
     )
+    if agree:
+        md += (
+            f"\n## The smoothed reference against the truth (W = {cfg.smoothed_window:g} s)\n\n"
+            "Spearman's rank correlation of the methods' MSE against the smoothed reference "
+            "and against the truth, velocity / acceleration (median MSE ratio smoothed / "
+            "truth):\n\n" + study_report.agreement_markdown(agree) + "\n"
+        )
     (out / "summary.md").write_text(md)
     files.append(out / "summary.md")
     print(f"{len(specs)} runs in {t_grid:.1f} s ({args.workers or 'all'} workers); wrote:")

@@ -24,6 +24,7 @@ from plant.rig_file import RigDescription
 from plant.sources import ReferenceSource, simulated_rig
 
 from ..config import MethodConfig
+from ..live import smoothed
 from ..live.metrics import mse_std
 from ..live.pipeline import QUANTITIES
 
@@ -54,6 +55,7 @@ class RunSpec:
     source: str = "rig"  # or "reference": the analytic reference through the sensor
     methods: tuple[MethodConfig, ...] = ()
     bench: RigDescription = field(default_factory=RigDescription)  # plant, loop, sensor
+    smoothed_window: float = smoothed.WINDOW  # s: the smoothed reference's fit
 
 
 @dataclass
@@ -86,13 +88,16 @@ def estimate(tr: Traces, h: float, methods: tuple[MethodConfig, ...]) -> Traces:
 
 
 def metric_rows(spec: RunSpec, tr: Traces) -> list[dict]:
-    """One row per method, quantity and reference: MSE and STD over ``[start, end]``."""
+    """One row per method, quantity and reference: MSE and STD over ``[start, end]``
+    (against the smoothed reference up to ``end - D``: its fit needs ``D`` samples after)."""
     sel = tr.t >= spec.start - 1e-9 * spec.h
+    v_s, a_s, _ = smoothed.offline(tr.y, spec.h, spec.smoothed_window)
+    fit = {"y": tr.y, "v": v_s, "a": a_s}
     rows = []
     for name, est in tr.estimates.items():
         for q in QUANTITIES:
             e_val = getattr(est, q)
-            for ref, target in (("analytic", tr.analytic), ("truth", tr.truth)):
+            for ref, target in (("analytic", tr.analytic), ("truth", tr.truth), ("smoothed", fit)):
                 mse, std = mse_std((e_val - target["v" if q == "velocity" else "a"])[sel])
                 rows.append(
                     {

@@ -12,7 +12,7 @@ from plant.wire import Signals
 from viewer import style
 
 from ..config import ServiceConfig, log_interval
-from ..live.pipeline import QUANTITIES, REFERENCES, RigPipeline
+from ..live.pipeline import ALL_REFERENCES, QUANTITIES, RigPipeline
 from ..live.recorder import Recorder, open_recording
 from .study import RunSpec, Traces
 
@@ -167,7 +167,7 @@ def summary_markdown(
     ]
     for h in hs:
         for q in QUANTITIES:
-            for ref in REFERENCES:
+            for ref in ALL_REFERENCES:
                 out.append(f"\n## {q} error vs {ref}, h = {h * 1e3:g} ms: MSE (STD)\n")
                 out.append("| f_eq (Hz) | " + " | ".join(methods) + " |")
                 out.append("|---" * (len(methods) + 1) + "|")
@@ -183,7 +183,7 @@ def summary_markdown(
     if sens:
         out.append("\n## Sensitivity to h: change from 1 ms to 5 ms, % (MSE / STD)\n")
         for q in QUANTITIES:
-            for ref in REFERENCES:
+            for ref in ALL_REFERENCES:
                 out.append(f"\n### {q} vs {ref}\n")
                 out.append("| f_eq (Hz) | " + " | ".join(methods) + " |")
                 out.append("|---" * (len(methods) + 1) + "|")
@@ -201,3 +201,64 @@ def summary_markdown(
                         )
                     out.append(f"| {f:g} | " + " | ".join(cells) + " |")
     return "\n".join(out) + "\n"
+
+
+AGREEMENT_COLUMNS = ("h", "f_eq", "quantity", "methods", "spearman", "same_best", "mse_ratio")
+
+
+def agreement(rows: list[dict]) -> list[dict]:
+    """How well the smoothed reference stands in for the truth, per condition and
+    quantity: Spearman's rank correlation of the methods' MSE against each, whether
+    both name the same best method, and the median ratio of their MSE figures."""
+    from scipy.stats import spearmanr
+
+    idx = {(r["h"], r["f_eq"], r["method"], r["quantity"], r["reference"]): r["mse"] for r in rows}
+    out = []
+    for h, f, q in sorted({(r["h"], r["f_eq"], r["quantity"]) for r in rows}):
+        ms = sorted({r["method"] for r in rows if (r["h"], r["f_eq"], r["quantity"]) == (h, f, q)})
+        truth = np.array([idx.get((h, f, m, q, "truth"), np.nan) for m in ms])
+        fit = np.array([idx.get((h, f, m, q, "smoothed"), np.nan) for m in ms])
+        ok = np.isfinite(truth) & np.isfinite(fit)
+        if ok.sum() < 3:
+            continue
+        rho = float(spearmanr(truth[ok], fit[ok]).statistic)
+        best = np.argmin(np.where(ok, truth, np.inf)) == np.argmin(np.where(ok, fit, np.inf))
+        ratio = float(np.median(fit[ok] / truth[ok]))
+        out.append(
+            {
+                "h": h,
+                "f_eq": f,
+                "quantity": q,
+                "methods": int(ok.sum()),
+                "spearman": rho,
+                "same_best": bool(best),
+                "mse_ratio": ratio,
+            }
+        )
+    return out
+
+
+def agreement_markdown(rows: list[dict]) -> str:
+    """Spearman's rho (velocity / acceleration) per h and f_eq, with the MSE ratio."""
+    by = {(r["h"], r["f_eq"], r["quantity"]): r for r in rows}
+    hs = sorted({r["h"] for r in rows})
+    fs = sorted({r["f_eq"] for r in rows})
+    lines = [
+        "| f_eq (Hz) | "
+        + " | ".join(f"h = {h * 1e3:g} ms: rho v / a (MSE ratio v / a)" for h in hs)
+        + " |",
+        "|---" * (len(hs) + 1) + "|",
+    ]
+    for f in fs:
+        cells = []
+        for h in hs:
+            v, a = by.get((h, f, "velocity")), by.get((h, f, "acceleration"))
+            if not (v and a):
+                cells.append("-")
+                continue
+            cells.append(
+                f"{v['spearman']:.2f} / {a['spearman']:.2f} "
+                f"({v['mse_ratio']:.2f} / {a['mse_ratio']:.2f})"
+            )
+        lines.append(f"| {f:g} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)

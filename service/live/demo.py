@@ -18,7 +18,7 @@ from plant.sources import Source
 from ..config import ServiceConfig, log_interval
 from . import zenoh_session
 from .metrics import LOOP_FIGURES
-from .pipeline import QUANTITIES, REFERENCES
+from .pipeline import ALL_REFERENCES, QUANTITIES
 from .recorder import BackgroundRecorder, Recorder, open_recording
 from .service import Service
 
@@ -122,10 +122,7 @@ def table(metrics: dict, start: float, end: float) -> str:
             for e in pq.values()
         ]
         if not any(counts):
-            lines.append(
-                f"\n{rig}: the stream carries neither a reference nor the truth "
-                "(or ended before the steady state): no error figures"
-            )
+            lines.append(f"\n{rig}: the stream ended before the steady state: no error figures")
             continue
         for q in QUANTITIES:
             unit, sq = ("m/s", "(m/s)^2") if q == "velocity" else ("m/s^2", "(m/s^2)^2")
@@ -133,12 +130,12 @@ def table(metrics: dict, start: float, end: float) -> str:
                 f"\n{rig}: {q} error over [{start:g}, {end:g}] s (STD in {unit}, MSE in {sq})"
             )
             head = f"{'method':26}" + "".join(
-                f" {r + ' MSE':>13} {r + ' STD':>13}" for r in REFERENCES
+                f" {r + ' MSE':>13} {r + ' STD':>13}" for r in ALL_REFERENCES
             )
             lines.append(head)
             for m, per_q in per_method.items():
                 cells = []
-                for r in REFERENCES:
+                for r in ALL_REFERENCES:
                     st = per_q[q][r]["steady"]
                     cells += [_fmt(st["mse"]).rjust(13), _fmt(st["std"]).rjust(13)]
                 lines.append(f"{m:26} " + " ".join(cells))

@@ -20,6 +20,7 @@ from plant.wire import LoopSignals, PositionBatch, Signals
 
 from ..config import MethodConfig, ServiceConfig
 from .metrics import LoopMetrics, RollingMoments, SteadyMoments
+from .smoothed import DelayLine, SmoothedReference
 
 # Stream rules a single bad message cannot subvert (live only: they need arrival times)
 SEQ_JUMP_SPEED = 100.0  # a stream may run ahead of the wall clock by this factor ...
@@ -28,7 +29,9 @@ RIVAL_WINDOW = 1.0  # wall s a rival stream must keep arriving, contiguous, to t
 MAIN_SILENT = 0.5  # ... while the current stream has been silent this long (wall s)
 
 QUANTITIES = estimators.QUANTITIES
-REFERENCES = ("analytic", "truth")  # what an error is taken against
+REFERENCES = ("analytic", "truth")  # what an error is taken against, sample by sample
+SMOOTHED = "smoothed"  # ... and, a fit's delay later, the position's own smoothed derivatives
+ALL_REFERENCES = (*REFERENCES, SMOOTHED)
 
 
 @dataclass
@@ -132,6 +135,12 @@ class RigPipeline:
         self._channels = len(self.channel_keys)
         self.rolling: RollingMoments | None = None
         self.steady = SteadyMoments(self.config.steady_start, self._channels)
+        # the smoothed reference: per (method, quantity), scored D samples late
+        self._s_channels = 2 * len(self.methods)
+        self.smoother: SmoothedReference | None = None
+        self.delayed: DelayLine | None = None
+        self.rolling_s: RollingMoments | None = None
+        self.steady_s = SteadyMoments(self.config.steady_start, self._s_channels)
         self.loop: LoopMetrics | None = None  # the rig's position loop, once it publishes it
         self.feedback: str | None = None  # what its controller runs on
         self.unstable: str | None = None  # why its loop failed, as the rig said
@@ -157,8 +166,15 @@ class RigPipeline:
                 warnings.append(("bad_params", f"method {m.name} cannot run at h = {h:g} s: {exc}"))
         window = max(1, round(self.config.metrics_window / h))
         self.rolling = RollingMoments(window, self._channels)
+        self._start_smoothed(h)
+        self.rolling_s = RollingMoments(window, self._s_channels)
         self.loop = None  # made again at this h when the loop comes
         return warnings
+
+    def _start_smoothed(self, h: float) -> None:
+        """The smoothed reference and the methods' delay line afresh (nothing before)."""
+        self.smoother = SmoothedReference(h, self.config.smoothed_window)
+        self.delayed = DelayLine(self.smoother.delay, self._s_channels)
 
     def restart(self) -> None:
         """A new run of the same rig (it came back online): forget the old stream."""
@@ -167,6 +183,7 @@ class RigPipeline:
         self.first_seq = None
         self.bank.clear()
         self.steady = SteadyMoments(self.config.steady_start, self._channels)
+        self.steady_s = SteadyMoments(self.config.steady_start, self._s_channels)
         self.loop = self.feedback = self.unstable = None
         self.info = self.info_error = None  # asked again: the run may be another bench
         self.info_wanted = True
@@ -176,6 +193,9 @@ class RigPipeline:
             est.reset()
         if self.rolling is not None:
             self.rolling.reset()
+        if self.rolling_s is not None:  # the fit must not reach over the gap
+            self.rolling_s.reset()
+            self._start_smoothed(self.h)
         if self.loop is not None:  # its filter and last command: the gap breaks them
             self.loop = LoopMetrics(self.h, self.loop.rolling.window, self.config.steady_start)
 
@@ -267,6 +287,7 @@ class RigPipeline:
         if action == "h_change":
             warnings = self._start(b.h)
             self.steady = SteadyMoments(self.config.steady_start, self._channels)
+            self.steady_s = SteadyMoments(self.config.steady_start, self._s_channels)
             return warnings
         if action == "gap":
             self._reset_estimators()
@@ -363,6 +384,13 @@ class RigPipeline:
         flat = err.reshape(n, -1)
         self.rolling.update(flat)
         self.steady.update(b.t, flat)
+        # the smoothed reference of the samples D before these, against the estimates
+        # of those samples (the delay line's output): the same pairs as offline
+        v_s, a_s = self.smoother.update(b.y)
+        late = self.delayed.push(d.reshape(n, m * 2)).reshape(n, m, 2)
+        e_s = (late - np.stack((v_s, a_s), axis=1)[:, None, :]).reshape(n, m * 2)
+        self.rolling_s.update(e_s)
+        self.steady_s.update(b.t - self.smoother.delay * b.h, e_s)
         return None if primary is None else err[:, :, :, REFERENCES.index(primary)]
 
     def _loop(self, b: PositionBatch) -> None:
@@ -388,7 +416,8 @@ class RigPipeline:
         return self.rolling.mse_std() if self.rolling else None
 
     def metrics(self, rolling: tuple | None = None) -> dict:
-        """Rolling and steady-state MSE/STD per method, quantity and reference."""
+        """Rolling and steady-state MSE/STD per method, quantity and reference (the
+        smoothed one a fit's delay late)."""
         rm, rs, rn = rolling or self.rolling_moments() or (None, None, None)
         sm, ss, sn = self.steady.mse_std()
         out: dict = {name: {q: {} for q in QUANTITIES} for name in self.method_names}
@@ -397,15 +426,38 @@ class RigPipeline:
             if rm is not None:
                 entry["rolling"] = {"mse": float(rm[k]), "std": float(rs[k]), "n": int(rn[k])}
             out[name][q][r] = entry
+        srm = self.rolling_s.mse_std() if self.rolling_s is not None else None
+        ssm, sss, ssn = self.steady_s.mse_std()
+        for i, name in enumerate(self.method_names):
+            for qi, q in enumerate(QUANTITIES):
+                k = 2 * i + qi
+                entry = {"steady": {"mse": float(ssm[k]), "std": float(sss[k]), "n": int(ssn[k])}}
+                if srm is not None:
+                    entry["rolling"] = {
+                        "mse": float(srm[0][k]),
+                        "std": float(srm[1][k]),
+                        "n": int(srm[2][k]),
+                    }
+                out[name][q][SMOOTHED] = entry
         return out
 
+    def smoothed_delay(self) -> float | None:
+        """How late (s) the smoothed reference scores a sample (None before a stream)."""
+        return None if self.smoother is None else self.smoother.delay * self.smoother.h
+
     def rolling_table(self, primary: str, rolling: tuple | None = None) -> np.ndarray:
-        """Rolling ``[MSE, STD]`` against ``primary``, shape ``(methods, 2 quantities, 2)``."""
+        """Rolling ``[MSE, STD]`` against ``primary`` (a reference of
+        :data:`ALL_REFERENCES`), shape ``(methods, 2 quantities, 2)``."""
         m = len(self.methods)
+        shape = (m, 2, 2)
+        if primary == SMOOTHED:
+            if self.rolling_s is None:
+                return np.full(shape, np.nan)
+            mse, std, _ = self.rolling_s.mse_std()
+            return np.stack((mse.reshape(m, 2), std.reshape(m, 2)), axis=-1)
         rolling = rolling or self.rolling_moments()
         if rolling is None:
-            return np.full((m, 2, 2), np.nan)
+            return np.full(shape, np.nan)
         mse, std, _ = rolling
         r = REFERENCES.index(primary)
-        shape = (m, 2, 2)
         return np.stack((mse.reshape(shape)[:, :, r], std.reshape(shape)[:, :, r]), axis=-1)

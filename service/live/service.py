@@ -30,7 +30,7 @@ from ..config import ServiceConfig
 from . import messages, zenoh_session
 from .group import Membership, member_from_key, member_key, members_keys, owner
 from .intake import ALIVE, INFO, MEMBERS, SAMPLE, Intake, Item
-from .pipeline import RigPipeline
+from .pipeline import SMOOTHED, RigPipeline
 from .prometheus import LatencyHistogram
 
 WARN_CAP = 20  # warnings printed per (rig, kind) before they are only counted ...
@@ -733,6 +733,7 @@ class Service:
             "seq": pipe.next_seq - 1,
             "window": self.config.metrics_window,
             "steady_start": self.config.steady_start,
+            "smoothed": {"window_s": self.config.smoothed_window, "delay_s": pipe.smoothed_delay()},
             "methods": pipe.metrics(rolling),
         }
         loop = pipe.loop_status()
@@ -742,7 +743,10 @@ class Service:
                 self.recorder.add_loop_figures(rig, t, loop)
         self._publisher(messages.metrics_key(rig)).put(messages.encode_json(msg))
         self.counts["metrics_out"] += 1
-        if self.recorder is not None and not force and primary is not None:
+        if self.recorder is not None and not force:
+            # without an analytic reference or the truth (a real bench), the dashboard's
+            # figures are against the smoothed reference
+            primary = primary or SMOOTHED
             self.recorder.add_metrics(rig, t, pipe.rolling_table(primary, rolling), primary)
         if self.on_metrics is not None:
             self.on_metrics(rig, msg)

@@ -1,0 +1,83 @@
+"""The smoothed reference: a zero-phase fit of the position, a delay later."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+import estimators
+from plant.sources import SimulatedRig
+from service.config import ServiceConfig
+from service.live import smoothed
+from service.live.metrics import mse_std
+from service.live.pipeline import RigPipeline
+
+
+def test_the_fit_is_exact_on_a_cubic_and_streams_as_it_computes_offline():
+    h, window = 1e-3, 0.051
+    t = np.arange(3000) * h
+    y = 0.2 + 0.3 * t - 0.5 * t**2 + 0.7 * t**3
+    v_true, a_true = 0.3 - t + 2.1 * t**2, -1.0 + 4.2 * t
+    v, a, d = smoothed.offline(y, h, window)
+    assert d == 25 and np.isnan(v[:d]).all() and np.isnan(v[-d:]).all()
+    assert np.isfinite(v[d:-d]).all()  # a fit needs D samples on each side
+    ok = np.isfinite(v)
+    np.testing.assert_allclose(v[ok], v_true[ok], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(a[ok], a_true[ok], rtol=0, atol=1e-6)
+    ref = smoothed.SmoothedReference(h, window)
+    parts = [ref.update(y[i:j]) for i, j in ((0, 1), (1, 8), (8, 1000), (1000, 3000))]
+    v_live = np.concatenate([p[0] for p in parts])  # sample k's fit comes out at k + d
+    a_live = np.concatenate([p[1] for p in parts])
+    assert np.isnan(v_live[: 2 * d]).all()  # sample k's fit is out at k + D, from k = D on
+    np.testing.assert_allclose(v_live[2 * d :], v[d:-d], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(a_live[2 * d :], a[d:-d], rtol=0, atol=1e-9)
+
+
+def test_the_live_scores_against_it_equal_the_offline_ones():
+    """Rolling and steady MSE/STD against the smoothed reference, streamed in messages
+    of 10, equal brute force over the same pairs (estimate of sample k, fit at k)."""
+    cfg = ServiceConfig(steady_start=1.0, metrics_window=1.0)
+    src = SimulatedRig(duration=4.0, seed=5)
+    batches = [b for (b,) in src.batches(10)]
+    pipe = RigPipeline("rig0", cfg)
+    for b in batches:
+        pipe.accept(dataclasses.replace(b, analytic=None, truth=None))  # a real bench
+    y = np.concatenate([b.y for b in batches])
+    t = np.concatenate([b.t for b in batches])
+    v_s, a_s, d = smoothed.offline(y, 1e-3, cfg.smoothed_window)
+    got = pipe.metrics()
+    assert pipe.smoothed_delay() == pytest.approx(d * 1e-3)
+    for m in cfg.methods:
+        est = estimators.differentiate(y, 1e-3, m.method, **m.params)
+        for q, fit in (("velocity", v_s), ("acceleration", a_s)):
+            e = getattr(est, q) - fit
+            steady = got[m.name][q]["smoothed"]["steady"]
+            mse, std = mse_std(e[t >= 1.0])
+            assert steady["mse"] == pytest.approx(mse, rel=1e-9)
+            assert steady["std"] == pytest.approx(std, rel=1e-9)
+            assert steady["n"] == np.isfinite(e[t >= 1.0]).sum()
+            rolling = got[m.name][q]["smoothed"]["rolling"]
+            last = e[np.isfinite(fit)][-1000:]  # the window: the last 1000 scored samples
+            assert rolling["mse"] == pytest.approx(mse_std(last)[0], rel=1e-9)
+    assert "analytic" in got["backward"]["velocity"]  # (NaN: the stream has none)
+    assert np.isnan(got["backward"]["velocity"]["truth"]["steady"]["mse"])
+
+
+def test_on_the_simulated_rig_the_smoothed_reference_ranks_the_methods_as_the_truth():
+    """At the study's 0.5 Hz point, the methods' velocity MSE against the smoothed
+    reference orders them as against the truth (the README table covers the grid)."""
+    cfg = ServiceConfig(steady_start=5.0)
+    src = SimulatedRig(duration=15.0, seed=0)
+    (b,) = src.read(src.total)
+    v_s, _, _ = smoothed.offline(b.y, 1e-3, cfg.smoothed_window)
+    sel = b.t >= 5.0
+    vs_truth, vs_fit = [], []
+    for m in cfg.methods:
+        v = estimators.differentiate(b.y, 1e-3, m.method, **m.params).velocity
+        vs_truth.append(mse_std((v - b.truth.v)[sel])[0])
+        vs_fit.append(mse_std((v - v_s)[sel])[0])
+    assert np.argsort(vs_truth).tolist() == np.argsort(vs_fit).tolist()
+    fit_err = mse_std((v_s - b.truth.v)[sel])[0]
+    assert fit_err < 0.2 * min(vs_truth)  # the reference itself is far better than any method

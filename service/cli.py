@@ -245,15 +245,15 @@ def build_parser() -> argparse.ArgumentParser:
     tu.add_argument("--quantity", choices=["velocity", "acceleration"], default="velocity")
     tu.add_argument(
         "--reference",
-        choices=["auto", "truth", "analytic", "smoother"],
+        choices=["auto", "truth", "analytic", "smoothed"],
         default="auto",
-        help="auto: truth, else analytic, else smoother",
+        help="auto: truth, else analytic, else smoothed (the position's own zero-phase fit)",
     )
     tu.add_argument(
-        "--smoother-window",
+        "--smoothed-window",
         type=float,
         default=0.1,
-        help="s, the non-causal Savitzky-Golay reference's window (0.1)",
+        help="s, the smoothed reference's Savitzky-Golay window (0.1, as serve's)",
     )
     tu.add_argument("--start", type=float, default=5.0, help="score from, s (5)")
     tu.add_argument("--methods", nargs="+", default=None, help="names, study, all (default)")

@@ -162,16 +162,6 @@ def test_tuner_stays_within_its_bounds(method):
     estimators.create(method, h, **res.params)  # a valid setting
 
 
-def test_smoother_reference_is_exact_on_a_cubic():
-    h = 1e-3
-    t = np.arange(3000) * h
-    y = 0.1 + 0.2 * t - 0.3 * t**2 + 0.05 * t**3
-    v = tune.smoother_target(y, h, "velocity", 0.05)
-    a = tune.smoother_target(y, h, "acceleration", 0.05)
-    np.testing.assert_allclose(v, 0.2 - 0.6 * t + 0.15 * t**2, atol=1e-9)
-    np.testing.assert_allclose(a, -0.6 + 0.3 * t, atol=1e-6)
-
-
 def test_tune_command_writes_a_config_serve_accepts(tmp_path):
     out = tmp_path / "tuned.toml"
     proc = subprocess.run(
@@ -199,7 +189,7 @@ def test_tune_command_writes_a_config_serve_accepts(tmp_path):
         assert m in proc.stdout
 
 
-def test_tune_on_a_recording_without_reference_uses_the_smoother(tmp_path):
+def test_tune_on_a_recording_without_reference_uses_the_smoothed_reference(tmp_path):
     import pandas as pd
 
     h = 1e-3
@@ -217,7 +207,7 @@ def test_tune_on_a_recording_without_reference_uses_the_smoother(tmp_path):
         timeout=300,
     )
     assert proc.returncode == 0, proc.stderr
-    assert "vs smoother" in proc.stdout and load(out).methods[0].name == "backward"
+    assert "vs smoothed" in proc.stdout and load(out).methods[0].name == "backward"
     proc = subprocess.run(
         derivscope_cmd("tune", "--file", str(rec), "--reference", "truth"),
         capture_output=True,

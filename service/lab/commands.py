@@ -165,15 +165,18 @@ def tune(args: argparse.Namespace) -> int:
     signals = {"truth": b.truth, "analytic": b.analytic}
     ref = args.reference
     if ref == "auto":
-        ref = "truth" if b.truth is not None else "analytic" if b.analytic else "smoother"
-    if ref == "smoother":
-        target = tune_mod.smoother_target(b.y, h, args.quantity, args.smoother_window)
+        ref = "truth" if b.truth is not None else "analytic" if b.analytic else "smoothed"
+    if ref == "smoothed":
+        from ..live import smoothed
+
+        v_s, a_s, _ = smoothed.offline(b.y, h, args.smoothed_window)  # the service's own
+        target = v_s if args.quantity == "velocity" else a_s
     elif signals[ref] is None:
-        raise ValueError(f"--reference {ref}: the {what} has no {ref} signal (use smoother)")
+        raise ValueError(f"--reference {ref}: the {what} has no {ref} signal (use smoothed)")
     else:
         target = getattr(signals[ref], key)
     start = min(args.start, t[-1] / 2)
-    sel = t >= start
+    sel = (t >= start) & np.isfinite(target)  # (the smoothed fit stops D before the end)
     methods = estimators.expand(args.methods or ["all"])
     results = []
     for m in methods:

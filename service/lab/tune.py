@@ -16,7 +16,6 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from scipy.signal import savgol_filter
 
 import estimators
 
@@ -166,13 +165,6 @@ def tune_method(obj: Objective, bounds: list[Bounds], sweeps: int = 2) -> TuneRe
             else:
                 params[b.name] = min(b.choices, key=at)
     return TuneResult(obj.method, params, obj(params), start, obj(start), len(obj.cache))
-
-
-def smoother_target(y: np.ndarray, h: float, quantity: str, window: float) -> np.ndarray:
-    """A non-causal reference for recordings without one: the derivative of a zero-phase
-    local cubic fit (Savitzky-Golay) over ``window`` s centred on each sample."""
-    n = max(5, int(round(window / h)) | 1)
-    return savgol_filter(y, n, 3, deriv=1 if quantity == "velocity" else 2, delta=h)
 
 
 def config_toml(results: list[TuneResult], header: str) -> str:

@@ -252,8 +252,8 @@ def build_parser() -> argparse.ArgumentParser:
     tu.add_argument(
         "--smoothed-window",
         type=float,
-        default=0.1,
-        help="s, the smoothed reference's Savitzky-Golay window (0.1, as serve's)",
+        default=0.02,
+        help="s, the smoothed reference's Savitzky-Golay window (0.02, as serve's)",
     )
     tu.add_argument("--start", type=float, default=5.0, help="score from, s (5)")
     tu.add_argument("--methods", nargs="+", default=None, help="names, study, all (default)")

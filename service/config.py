@@ -19,7 +19,7 @@ TOML layout::
     queue_bytes = 67108864     # ... and bytes: past either, messages are shed (overload)
     record_rate = 0            # Hz of sample time recorded to Rerun (0: every sample)
     max_gather = 0.16          # s: a busy worker's longest pass interval (0: never gather)
-    smoothed_window = 0.1      # s: the zero-phase fit of the smoothed reference (delay W/2)
+    smoothed_window = 0.02     # s: the zero-phase fit of the smoothed reference (delay W/2)
 
     (no [methods] table: the study's four at the study's settings)
     [methods.backward]         # a method with its parameters ...
@@ -70,7 +70,7 @@ class ServiceConfig:
     queue_bytes: int = 64 << 20
     record_rate: float = 0.0
     max_gather: float = 0.16
-    smoothed_window: float = 0.1  # s (service.live.smoothed)
+    smoothed_window: float = 0.02  # s (service.live.smoothed)
 
     def __post_init__(self) -> None:
         if not self.methods:

@@ -328,7 +328,7 @@ def add_service_arguments(p: argparse.ArgumentParser) -> None:
         type=float,
         default=None,
         metavar="S",
-        help="the smoothed reference's zero-phase fit window, s (0.1; its delay is half)",
+        help="the smoothed reference's zero-phase fit window, s (0.02; its delay is half)",
     )
     g.add_argument(
         "--steady-start",

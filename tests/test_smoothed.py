@@ -81,3 +81,27 @@ def test_on_the_simulated_rig_the_smoothed_reference_ranks_the_methods_as_the_tr
     assert np.argsort(vs_truth).tolist() == np.argsort(vs_fit).tolist()
     fit_err = mse_std((v_s - b.truth.v)[sel])[0]
     assert fit_err < 0.2 * min(vs_truth)  # the reference itself is far better than any method
+
+
+def test_a_bench_with_only_its_position_is_scored_and_its_dashboard_shows_it(tmp_path):
+    """A recording of t and y alone, replayed through the embedded service (real Zenoh
+    sessions): every method has smoothed figures, and the dashboard's table says so."""
+    import pandas as pd
+
+    from plant.sources import ReplaySource
+    from service.live import demo
+
+    from . import rrd
+
+    (b,) = SimulatedRig(duration=4.0, seed=1).read(4000)
+    path = tmp_path / "bench.csv"
+    pd.DataFrame({"t": b.t, "y": b.y}).to_csv(path, index=False)
+    cfg = ServiceConfig(steady_start=1.0)
+    res = demo.run(ReplaySource(path=path), cfg, rrd=tmp_path / "b.rrd", log=lambda m: None)
+    assert res.complete
+    for m in cfg.methods:
+        steady = res.metrics["bench"][m.name]["velocity"]["smoothed"]["steady"]
+        assert steady["n"] > 2500 and 0 < steady["mse"] < 1e-2
+        assert res.metrics["bench"][m.name]["velocity"]["truth"]["steady"]["n"] == 0
+    tables = rrd.texts(tmp_path / "b.rrd", "TextDocument:text")["/rig/bench/summary"]
+    assert tables and "Rolling error vs smoothed" in tables[-1]

@@ -21,7 +21,7 @@ from scipy.signal import savgol_coeffs
 from estimators.fir import fir_filter
 from estimators.history import History
 
-WINDOW = 0.1  # s: the default fit window W (chosen from measurements: README)
+WINDOW = 0.02  # s: the default fit window W (chosen from measurements: README)
 ORDER = 3  # the local polynomial's order (cubic: exact on a parabola, unbiased velocity)
 
 

@@ -22,6 +22,7 @@ class History:
 
     def __init__(self, length: int, channels: int, fill: float = np.nan) -> None:
         self.length = length
+        self.fill = fill
         self._buf = np.full((length + _SPARE, channels), fill)
         self._end = length  # the tail is rows [end - length, end)
         self.filled = 0
@@ -30,6 +31,12 @@ class History:
     def tail(self) -> np.ndarray:
         """The last ``length`` rows (a copy)."""
         return self._buf[self._end - self.length : self._end].copy()
+
+    def reshape_channels(self, keep: np.ndarray, add: int) -> None:
+        """Keep the channels ``keep`` (old indices, in this order) and append ``add``
+        new ones whose past is ``fill``."""
+        rows = self._buf.shape[0]
+        self._buf = np.concatenate((self._buf[:, keep], np.full((rows, add), self.fill)), axis=1)
 
     def extend(self, block: np.ndarray) -> np.ndarray:
         """Return ``concat(tail, block)`` and keep its last ``length`` rows. The result

@@ -169,6 +169,16 @@ def build_parser() -> argparse.ArgumentParser:
     add_arguments(so, listen=[], connect=[SERVICE_ENDPOINT])
     so.set_defaults(func="service.live.commands:status")
 
+    va = sub.add_parser("variant", help="add, remove or list method variants while serving")
+    va.add_argument("op", choices=["add", "remove", "list"])
+    va.add_argument(
+        "spec", nargs="*", metavar="ARG", help="add: NAME METHOD [PARAM=VALUE ...]; remove: NAME"
+    )
+    va.add_argument("--group", default="derivscope", help="the group to ask (derivscope)")
+    va.add_argument("--timeout", type=float, default=5.0, help="s to wait for answers (5)")
+    add_arguments(va, listen=[], connect=[SERVICE_ENDPOINT])
+    va.set_defaults(func="service.live.variants:run")
+
     d = sub.add_parser("demo", help="rig + service on loopback, a recording and a summary")
     add_source_arguments(d)
     add_service_arguments(d)

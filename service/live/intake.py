@@ -19,6 +19,7 @@ SAMPLE = "sample"
 ALIVE = "alive"  # a rig's liveliness token came or went
 MEMBERS = "members"  # the service group's member set changed
 INFO = "info"  # a rig's answer to what it is (derivscope/rig/<rig>/info)
+VARIANT = "variant"  # a request to add or remove a method variant (a query to answer)
 
 
 @dataclass(slots=True)
@@ -28,6 +29,7 @@ class Item:
     payload: bytes = b""
     arrival: float = 0.0  # time.monotonic() when the callback ran
     alive: bool = True
+    request: object = None  # VARIANT: the Zenoh query the worker answers
 
 
 class Intake:

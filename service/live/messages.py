@@ -45,6 +45,16 @@ def status_key(name: str, group: str = DEFAULT_GROUP) -> str:
     return f"{member_key(group, name)}/status"
 
 
+def variants_key(name: str, group: str = DEFAULT_GROUP) -> str:
+    """The queryable that adds, removes and lists method variants of member ``name``."""
+    return f"{member_key(group, name)}/variants"
+
+
+def group_variants_keys(group: str) -> str:
+    """Every member's variants queryable in ``group`` (one query reaches them all)."""
+    return f"{PREFIX}/service/{group}/member/*/variants"
+
+
 def group_status_keys(group: str) -> str:
     """Every member's status in ``group`` (one query)."""
     return f"{PREFIX}/service/{group}/**"

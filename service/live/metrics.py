@@ -100,6 +100,13 @@ class RollingMoments:
         self.count = np.zeros(self.ring.shape[1])
         self.shift = np.zeros(self.ring.shape[1])
 
+    def reshape_channels(self, keep: np.ndarray, add: int) -> None:
+        """Keep the channels ``keep`` (old indices, in order) and append ``add`` empty ones."""
+        w = self.window
+        self.ring = np.concatenate((self.ring[:, keep], np.full((w, add), np.nan)), axis=1)
+        for name in ("s1", "s2", "count", "shift"):
+            setattr(self, name, np.concatenate((getattr(self, name)[keep], np.zeros(add))))
+
     def update(self, e: np.ndarray) -> None:
         """Push rows ``e`` of shape ``(n, channels)``."""
         n, w = e.shape[0], self.window
@@ -142,6 +149,11 @@ class SteadyMoments:
         self.n = np.zeros(channels)
         self.mean = np.zeros(channels)
         self.m2 = np.zeros(channels)
+
+    def reshape_channels(self, keep: np.ndarray, add: int) -> None:
+        """Keep the channels ``keep`` (old indices, in order) and append ``add`` empty ones."""
+        for name in ("n", "mean", "m2"):
+            setattr(self, name, np.concatenate((getattr(self, name)[keep], np.zeros(add))))
 
     def update(self, t: np.ndarray, e: np.ndarray) -> None:
         """Merge rows ``e`` (shape ``(n, channels)``) taken at sample times ``t`` (s)."""

@@ -48,6 +48,7 @@ class BatchResult:
     errors: np.ndarray | None
     primary: str | None  # "truth", "analytic" or None: what ``errors`` are against
     messages: int = 1  # position messages merged into this segment
+    methods: tuple[str, ...] = ()  # the methods of ``errors``' second axis, in order
 
 
 @dataclass
@@ -169,6 +170,48 @@ class RigPipeline:
         self._start_smoothed(h)
         self.rolling_s = RollingMoments(window, self._s_channels)
         self.loop = None  # made again at this h when the loop comes
+        return warnings
+
+    def set_methods(self, methods: tuple[MethodConfig, ...]) -> list[tuple[str, str]]:
+        """Run ``methods`` from the next batch on: the ones kept go on untouched (their
+        estimators, windows and metrics), the ones gone are dropped, the new ones (last)
+        start afresh at this rig's ``h`` with empty metrics. Returns warnings."""
+        old = self.method_names
+        names = [m.name for m in methods]
+        kept = [n for n in old if n in names]
+        added = [m for m in methods if m.name not in old]
+        if [n for n in names if n in old] != kept or names[len(kept) :] != [m.name for m in added]:
+            raise ValueError("kept methods keep their order; new ones come last")
+        keep = [old.index(n) for n in kept]
+        per = len(QUANTITIES) * len(REFERENCES)
+        main = np.array([i * per + k for i in keep for k in range(per)], dtype=int)
+        two = np.array([i * 2 + k for i in keep for k in range(2)], dtype=int)
+        if self.rolling is not None:
+            self.rolling.reshape_channels(main, per * len(added))
+        self.steady.reshape_channels(main, per * len(added))
+        if self.rolling_s is not None:
+            self.rolling_s.reshape_channels(two, 2 * len(added))
+        self.steady_s.reshape_channels(two, 2 * len(added))
+        if self.delayed is not None:
+            self.delayed.reshape_channels(two, 2 * len(added))
+        for name in set(old) - set(names):
+            self.bank.pop(name, None)
+            self.unavailable.pop(name, None)
+        self.methods = tuple(methods)
+        self.method_names = names
+        self.channel_keys = [
+            (m.name, q, r) for m in self.methods for q in QUANTITIES for r in REFERENCES
+        ]
+        self._channels = len(self.channel_keys)
+        self._s_channels = 2 * len(self.methods)
+        warnings = []
+        if self.h is not None:
+            for m in added:
+                try:
+                    self.bank[m.name] = estimators.create(m.method, self.h, **m.params)
+                except ValueError as exc:
+                    self.unavailable[m.name] = str(exc)
+                    warnings.append(("bad_params", f"method {m.name} cannot run: {exc}"))
         return warnings
 
     def _start_smoothed(self, h: float) -> None:
@@ -358,7 +401,7 @@ class RigPipeline:
         errors = self._errors(b, estimates, primary)
         if b.loop is not None:
             self._loop(b)
-        return BatchResult(b, estimates, errors, primary, len(segment))
+        return BatchResult(b, estimates, errors, primary, len(segment), tuple(self.method_names))
 
     def _errors(self, b: PositionBatch, est: dict, primary: str | None) -> np.ndarray | None:
         """Errors ``e[i, method, quantity, reference] = estimate - reference`` for every

@@ -183,7 +183,9 @@ class _RigBuffer:
             for i, name in enumerate(methods):
                 est = res.estimates.get(name)
                 der[rows, 2 + i] = np.nan if est is None else getattr(est, q)[keep]
-            self.err[qi][rows] = np.nan if res.errors is None else res.errors[keep, :, qi]
+            self.err[qi][rows] = np.nan
+            if res.errors is not None:  # by name: a recording's methods only ever grow
+                self.err[qi][rows, _columns(res, methods)] = res.errors[keep, :, qi]
         lp = b.loop
         if lp is None:
             self.loop[rows] = np.nan
@@ -207,7 +209,8 @@ class Recorder:
     ) -> None:
         self.rec = rec
         self.methods = list(method_names)
-        self.colors = [style.method_color(i) for i in range(len(self.methods))]
+        self._color_of = {m: style.method_color(i) for i, m in enumerate(self.methods)}
+        self.colors = [self._color_of[m] for m in self.methods]
         self.log_interval = log_interval
         self.record_rate = record_rate
         self.say = say
@@ -224,12 +227,39 @@ class Recorder:
     def _styles(self, path: str, names: list[str], colors: list, widths: list[float]) -> None:
         self.rec.log(path, rr.SeriesLines(colors=colors, names=names, widths=widths), static=True)
 
+    def set_methods(self, names: list[str]) -> None:
+        """Methods added or removed while recording (a variant). A recording's series
+        only ever grow: a new method is a new last series (the next colour), a removed
+        one keeps its series, empty from then on, so older chunks keep their labels and
+        every method its colour. What is buffered leaves first, in the old layout."""
+        new = [n for n in names if n not in self.methods]
+        if not new:
+            return
+        self.flush()
+        for name in new:
+            self._color_of[name] = style.method_color(len(self._color_of))
+        self.methods = self.methods + new
+        self.colors = [self._color_of[m] for m in self.methods]
+        for rig, old in self._bufs.items():
+            buf = _RigBuffer(len(self.methods))
+            for k in ("last_flush", "last_now", "last_loop_now", "announced", "has_loop"):
+                setattr(buf, k, getattr(old, k))
+            buf.loop_styled = old.loop_styled
+            self._bufs[rig] = buf
+            self._log_styles(rig)
+
     def add_rig(self, rig: str) -> None:
         """Log the rig's series styles once; schedule the dashboard's update."""
         if rig in self._bufs:
             return
         self._rigs.append(rig)
         self._bufs[rig] = _RigBuffer(len(self.methods))
+        self._log_styles(rig)
+        self._raise_interval()
+        self._blueprint_dirty = True
+        self._maybe_send_blueprint()
+
+    def _log_styles(self, rig: str) -> None:
         ref_colors = [style.ANALYTIC, style.TRUTH]
         ref_widths = [style.REF_WIDTH] * 2
         est_widths = [style.EST_WIDTH] * len(self.methods)
@@ -249,6 +279,8 @@ class Recorder:
             self._styles(ent.error(rig, q), self.methods, self.colors, est_widths)
             for s in ent.STATS:
                 self._styles(ent.metric(rig, s, q), self.methods, self.colors, est_widths)
+
+    def _raise_interval(self) -> None:
         wanted = max(self.log_interval, min(MAX_LOG_INTERVAL, len(self._rigs) / FLUSH_BUDGET))
         if wanted > self.effective_interval:
             self.effective_interval = wanted
@@ -259,8 +291,6 @@ class Recorder:
                     f"{len(self._rigs)} rigs (at most {FLUSH_BUDGET:g} rig flushes per "
                     f"second, at most {MAX_LOG_INTERVAL:g} s: a rig buffers no more)"
                 )
-        self._blueprint_dirty = True
-        self._maybe_send_blueprint()
 
     def _maybe_send_blueprint(self, force: bool = False) -> None:
         if not self._blueprint_dirty or self.on_new_rig is None:
@@ -313,11 +343,23 @@ class Recorder:
         """:meth:`add` of a segment :func:`pack` packed (from another process)."""
         self.add(unpack(rig, seq, h, primary, arr, self.methods))
 
-    def add_metrics(self, rig: str, t: float, table: np.ndarray, primary: str | None) -> None:
+    def add_metrics(
+        self,
+        rig: str,
+        t: float,
+        table: np.ndarray,
+        primary: str | None,
+        methods: list[str] | None = None,
+    ) -> None:
         """One point of rolling MSE and STD per method (``table[method, quantity, stat]``
-        against ``primary``); the table and the bar charts every :data:`NOW_INTERVAL`."""
+        against ``primary``; its rows are ``methods``, by default the recording's); the
+        table and the bar charts every :data:`NOW_INTERVAL`."""
         if primary is None:
             return
+        if methods is not None and list(methods) != self.methods:
+            full = np.full((len(self.methods), *table.shape[1:]), np.nan)
+            full[[self.methods.index(m) for m in methods]] = table
+            table = full
         self.add_rig(rig)
         buf = self._bufs[rig]
         buf.metrics.append((t, table))
@@ -448,11 +490,16 @@ class BackgroundRecorder:
     def add(self, res: BatchResult) -> None:
         self._put((Recorder.add, res))
 
-    def add_metrics(self, rig: str, t: float, table: np.ndarray, primary: str | None) -> None:
-        self._put((Recorder.add_metrics, rig, t, table, primary))
+    def add_metrics(
+        self, rig: str, t: float, table: np.ndarray, primary: str | None, methods=None
+    ) -> None:
+        self._put((Recorder.add_metrics, rig, t, table, primary, methods))
 
     def add_loop_figures(self, rig: str, t: float, loop: dict) -> None:
         self._put((Recorder.add_loop_figures, rig, t, loop))
+
+    def set_methods(self, names: list[str]) -> None:
+        self._put((Recorder.set_methods, list(names)))
 
     def warn(self, rig: str | None, t: float | None, text: str, level: str = "WARN") -> None:
         self._put((Recorder.warn, rig, t, text, level))
@@ -484,6 +531,12 @@ class BackgroundRecorder:
         self.recorder.close()
 
 
+def _columns(res: BatchResult, methods: list[str]) -> np.ndarray:
+    """Where each of ``res.errors``' methods is among the recording's ``methods``."""
+    names = res.methods or tuple(methods[: res.errors.shape[1]])
+    return np.array([methods.index(n) for n in names], dtype=int)
+
+
 def pack(res: BatchResult, methods: list[str]) -> tuple:
     """What the recorder needs of a segment as ``(rig, seq, h, primary, array)``: one
     float64 array ``(n, 8 + 4 methods)`` (t, y, analytic y v a, truth y v a, then each
@@ -501,7 +554,9 @@ def pack(res: BatchResult, methods: list[str]) -> tuple:
         if est is not None:
             out[:, 8 + i], out[:, 8 + m + i] = est.velocity, est.acceleration
     if res.errors is not None:
-        out[:, 8 + 2 * m : 8 + 4 * m] = res.errors.reshape(n, 2 * m)
+        cols = _columns(res, methods)
+        for qi in range(2):
+            out[:, 8 + 2 * m + qi * m + cols] = res.errors[:, :, qi]
     if b.loop is not None:
         out[:, -3], out[:, -2], out[:, -1] = b.loop.u, b.loop.sigma, b.loop.e
     return b.rig, b.seq, b.h, res.primary, out
@@ -554,7 +609,9 @@ def unpack(
         v = arr[:, 8 + i]
         if not np.isnan(v).all() or not np.isnan(arr[:, 8 + m + i]).all():
             estimates[name] = Estimate(b.y, v, arr[:, 8 + m + i])
-    errors = None if primary is None else arr[:, 8 + 2 * m : 8 + 4 * m].reshape(len(b), m, 2)
+    errors = None
+    if primary is not None:
+        errors = np.stack((arr[:, 8 + 2 * m : 8 + 3 * m], arr[:, 8 + 3 * m : 8 + 4 * m]), axis=2)
     return BatchResult(b, estimates, errors, primary)
 
 
@@ -610,11 +667,23 @@ class RecorderProcess:
     def add(self, res: BatchResult) -> None:
         self._pending.append(("add_packed", *pack(res, self._methods)))
 
-    def add_metrics(self, rig: str, t: float, table: np.ndarray, primary: str | None) -> None:
-        self._pending.append(("add_metrics", rig, t, table, primary))
+    def add_metrics(
+        self, rig: str, t: float, table: np.ndarray, primary: str | None, methods=None
+    ) -> None:
+        self._pending.append(("add_metrics", rig, t, table, primary, methods))
 
     def add_loop_figures(self, rig: str, t: float, loop: dict) -> None:
         self._pending.append(("add_loop_figures", rig, t, loop))
+
+    def set_methods(self, names: list[str]) -> None:
+        """The methods from now on: what was packed before leaves first (never merged
+        with what comes after, whose layout differs)."""
+        new = [n for n in names if n not in self._methods]
+        if not new:
+            return
+        self.commit(force=True)
+        self._methods = self._methods + new
+        self._pending.append(("set_methods", list(names)))
 
     def warn(self, rig: str | None, t: float | None, text: str, level: str = "WARN") -> None:
         self._pending.append(("warn", rig, t, text, level))

@@ -15,6 +15,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import gc
+import json
 import sys
 import threading
 import time
@@ -24,12 +25,13 @@ from collections.abc import Callable
 import numpy as np
 import zenoh
 
+import estimators
 from plant import wire
 
-from ..config import ServiceConfig
+from ..config import MethodConfig, ServiceConfig
 from . import messages, zenoh_session
 from .group import Membership, member_from_key, member_key, members_keys, owner
-from .intake import ALIVE, INFO, MEMBERS, SAMPLE, Intake, Item
+from .intake import ALIVE, INFO, MEMBERS, SAMPLE, VARIANT, Intake, Item
 from .pipeline import SMOOTHED, RigPipeline
 from .prometheus import LatencyHistogram
 
@@ -49,6 +51,7 @@ def shown(rig: str | None) -> str:
 JOIN_WAIT = 5.0  # s a member that connects out waits for its first peer before joining
 JOIN_GRACE = 5.0  # s after start in which the first members seen were there before us
 INFO_TIMEOUT = 2.0  # s a new rig has to answer what it is
+MAX_VARIANTS = 16  # methods added while running, at most (beyond the configured ones)
 SNAPSHOT_INTERVAL = 0.2  # s between status snapshots taken by the worker
 SWITCH_INTERVAL = 0.0005  # s: the GIL hand-over the service asks for (default 5 ms)
 # A busy worker hands the GIL to a waiting Zenoh callback only every SWITCH_INTERVAL, so
@@ -156,6 +159,7 @@ class Service:
         self._rate_mark = (time.monotonic(), 0)
         self._samples_per_s = 0.0
         self._rec_dropped_said, self._rec_said_at = 0, -np.inf
+        self.configured = frozenset(m.name for m in config.methods)  # not variants
 
     # -- Zenoh side (callbacks: hand on only) ----------------------------------
     def _on_sample(self, sample: zenoh.Sample) -> None:
@@ -238,6 +242,92 @@ class Service:
             with self._lock:
                 self._callback_errors += 1
 
+    def _on_variants(self, query: zenoh.Query) -> None:
+        """A variants request: the worker validates, applies and answers it (in order
+        with the samples: a variant runs from the next batch on)."""
+        try:
+            payload = query.payload.to_bytes() if query.payload is not None else b"{}"
+            item = Item(VARIANT, str(query.key_expr), payload, time.monotonic(), request=query)
+            if not self.intake.put(item):
+                self._answer(query, False, "the service is overloaded or stopping: try again")
+        except Exception:  # noqa: BLE001
+            with self._lock:
+                self._callback_errors += 1
+
+    def _answer(self, query, ok: bool, error: str | None = None) -> None:
+        reply = {
+            "ok": ok,
+            "error": error,
+            "member": self.config.name,
+            "methods": [
+                {
+                    "name": m.name,
+                    "method": m.method,
+                    "params": m.params,
+                    "variant": m.name not in self.configured,
+                }
+                for m in self.config.methods
+            ],
+        }
+        try:
+            query.reply(
+                messages.variants_key(self.config.name, self.config.group),
+                messages.encode_json(reply),
+                encoding=zenoh.Encoding.APPLICATION_JSON,
+            )
+        except Exception as exc:  # noqa: BLE001 - the asker times out
+            self.log(f"variants reply failed: {exc}")
+
+    def _handle_variant(self, item: Item) -> None:
+        """``{"op": "add", "name", "method", "params"}``, ``{"op": "remove", "name"}`` or
+        ``{"op": "list"}``: refused with the messages of ``serve --param`` (and of the
+        limits), else applied to every rig from its next batch."""
+        try:
+            req = json.loads(item.payload or b"{}")
+            if not isinstance(req, dict):
+                raise ValueError("a request is a JSON object with an op")
+            op = req.get("op", "list")
+            methods = list(self.config.methods)
+            if op == "list":
+                return self._answer(item.request, True)
+            name = req.get("name")
+            if op == "add":
+                if len(methods) - len(self.configured) >= MAX_VARIANTS:
+                    raise ValueError(f"too many variants: at most {MAX_VARIANTS} run at once")
+                params = req.get("params") or {}
+                if not isinstance(params, dict):
+                    raise ValueError("params must be an object of PARAM: VALUE")
+                new = MethodConfig(str(name), str(req.get("method")), params)
+                if new.method not in estimators.METHODS:
+                    known = ", ".join(sorted(estimators.METHODS))
+                    raise ValueError(f"unknown method {new.method!r}; known: {known}")
+                methods.append(new)
+            elif op == "remove":
+                if name in self.configured:
+                    raise ValueError(f"{name!r} is a configured method, not a variant")
+                if name not in {m.name for m in methods}:
+                    raise ValueError(f"no variant named {name!r}")
+                methods = [m for m in methods if m.name != name]
+            else:
+                raise ValueError(f"unknown op {op!r}: add, remove or list")
+            cfg = dataclasses.replace(self.config, methods=tuple(methods))  # validates
+        except ValueError as exc:
+            return self._answer(item.request, False, str(exc))
+        warnings = []
+        for pipe in self.rigs.values():
+            warnings += pipe.set_methods(cfg.methods)
+        self.config = cfg
+        self.method_names = [m.name for m in cfg.methods]
+        if self.recorder is not None and hasattr(self.recorder, "set_methods"):
+            self.recorder.set_methods(self.method_names)
+        what = f"{op} {name}" + (
+            f" ({req.get('method')} {req.get('params') or {}})" if op == "add" else ""
+        )
+        self.log(f"[service] variant {what}: on {len(self.rigs)} rig(s) from their next batch")
+        for kind, text in warnings:
+            self.log(f"[service] {kind}: {text}")
+        self._answer(item.request, True)
+
     def _on_query(self, query: zenoh.Query) -> None:
         try:
             query.reply(
@@ -266,6 +356,9 @@ class Service:
             s.liveliness().declare_subscriber(wire.ALIVE_KEYS, self._on_alive, history=True),
             s.declare_queryable(
                 messages.status_key(self.config.name, self.config.group), self._on_query
+            ),
+            s.declare_queryable(
+                messages.variants_key(self.config.name, self.config.group), self._on_variants
             ),
         ]
         return self
@@ -429,6 +522,15 @@ class Service:
                     self._run_rig(rig, entries)
                 pending.clear()
                 self._reconcile_members()
+                continue
+            if item.kind == VARIANT:
+                for rig, entries in pending.items():  # what arrived before, first
+                    self._run_rig(rig, entries)
+                pending.clear()
+                try:
+                    self._handle_variant(item)
+                except Exception as exc:  # noqa: BLE001 - a request never stops the worker
+                    self.log(f"variant request failed: {exc!r}")
                 continue
             if item.kind == INFO:
                 try:
@@ -747,7 +849,8 @@ class Service:
             # without an analytic reference or the truth (a real bench), the dashboard's
             # figures are against the smoothed reference
             primary = primary or SMOOTHED
-            self.recorder.add_metrics(rig, t, pipe.rolling_table(primary, rolling), primary)
+            table = pipe.rolling_table(primary, rolling)
+            self.recorder.add_metrics(rig, t, table, primary, pipe.method_names)
         if self.on_metrics is not None:
             self.on_metrics(rig, msg)
 

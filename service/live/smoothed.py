@@ -65,6 +65,9 @@ class DelayLine:
         self.delay = delay
         self._hist = History(delay, channels)
 
+    def reshape_channels(self, keep: np.ndarray, add: int) -> None:
+        self._hist.reshape_channels(keep, add)
+
     def push(self, rows: np.ndarray) -> np.ndarray:
         return self._hist.extend(rows)[: rows.shape[0]].copy()
 

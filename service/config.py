@@ -140,6 +140,18 @@ def parse_value(text: str) -> Any:
         return text
 
 
+def parse_params(assignments: list[str], where: str = "") -> dict[str, Any]:
+    """``["PARAM=VALUE", ...]`` after a method name -> ``{PARAM: value}`` (values as
+    ``--param``'s); ValueError naming the first that is not one."""
+    params = {}
+    for a in assignments:
+        key, sep, value = a.partition("=")
+        if not sep or not key:
+            raise ValueError(f"{where}expected PARAM=VALUE after the method, got {a!r}")
+        params[key] = parse_value(value)
+    return params
+
+
 def with_params(cfg: ServiceConfig, assignments: list[str]) -> ServiceConfig:
     """Apply ``METHOD.PARAM=VALUE`` assignments on top of ``cfg``."""
     methods = {m.name: m for m in cfg.methods}

@@ -146,7 +146,7 @@ def parse_feedback(spec: str, control_h: float, where: str = "--feedback: "):
     ``control_h`` (s): the same checks and messages as ``serve --param``."""
     import estimators
 
-    from .config import parse_value
+    from .config import parse_params
 
     tokens = spec.split()
     if not tokens:
@@ -159,12 +159,7 @@ def parse_feedback(spec: str, control_h: float, where: str = "--feedback: "):
     if method not in estimators.METHODS:
         known = ", ".join(sorted(estimators.METHODS))
         raise ValueError(f"{where}unknown method {method!r}; known: {known}, {FEEDBACK_TRUTH}")
-    params = {}
-    for a in assignments:
-        key, sep, value = a.partition("=")
-        if not sep or not key:
-            raise ValueError(f"{where}expected PARAM=VALUE after the method, got {a!r}")
-        params[key] = parse_value(value)
+    params = parse_params(assignments, where)
     try:
         est = estimators.create(method, control_h, **params)
     except ValueError as exc:

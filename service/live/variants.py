@@ -17,7 +17,7 @@ from . import messages, zenoh_session
 
 def request(args: argparse.Namespace) -> dict:
     """The JSON request the command line describes (ValueError for a bad one)."""
-    from ..config import parse_value
+    from ..config import parse_params
 
     if args.op == "list":
         if args.spec:
@@ -30,13 +30,7 @@ def request(args: argparse.Namespace) -> dict:
     if len(args.spec) < 2:
         raise ValueError("variant add NAME METHOD [PARAM=VALUE ...]")
     name, method, *assignments = args.spec
-    params = {}
-    for a in assignments:
-        key, sep, value = a.partition("=")
-        if not sep or not key:
-            raise ValueError(f"expected PARAM=VALUE, got {a!r}")
-        params[key] = parse_value(value)
-    return {"op": "add", "name": name, "method": method, "params": params}
+    return {"op": "add", "name": name, "method": method, "params": parse_params(assignments)}
 
 
 def ask(session, group: str, req: dict, timeout: float) -> list[dict]:

@@ -874,6 +874,7 @@ class Service:
                 "handovers": self._handovers_by_rig.get(name, 0),
                 "taken_over_from": self._taken_from.get(name),
                 "loop": p.loop_status(),
+                "smoothed_delay_s": p.smoothed_delay(),
             }
             for name, p in self.rigs.items()
         }

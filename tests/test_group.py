@@ -175,6 +175,10 @@ def test_a_group_shares_rigs_hands_them_over_and_takes_a_new_member(tmp_path):
         # kill -9 of one member: its rigs move to the survivors within 2 s, counted
         dead = [r for r in rigs if served[r] == "m2"]
         assert dead
+        # (members that came up apart on a loaded host counted the rigs they took from
+        # each other at the start: only what this kill causes is compared below)
+        before = {m["name"]: m["handovers"]["in"] for m in watch.members()}
+        assert sorted(before) == names, before
         t_kill = time.monotonic()
         os.killpg(procs["m2"].pid, signal.SIGKILL)
         assert _wait(lambda: all(watch.services(r, t_kill) - {"m2"} for r in dead), 10)
@@ -184,7 +188,8 @@ def test_a_group_shares_rigs_hands_them_over_and_takes_a_new_member(tmp_path):
         time.sleep(2.5)
         survivors = {m["name"]: m for m in watch.members()}
         assert sorted(survivors) == ["m0", "m1"]
-        assert sum(m["handovers"]["in"] for m in survivors.values()) == len(dead), survivors
+        taken = sum(m["handovers"]["in"] - before[n] for n, m in survivors.items())
+        assert taken == len(dead), (before, survivors)
         t0 = time.monotonic()
         time.sleep(1.5)
         for r in rigs:  # nobody twice, nobody never

@@ -10,6 +10,7 @@ from .params import Param
 from .registry import (
     METHODS,
     REGISTRY,
+    causal_methods,
     create,
     differentiate,
     expand,
@@ -25,6 +26,7 @@ __all__ = [
     "QUANTITIES",
     "REGISTRY",
     "Estimate",
+    "causal_methods",
     "Estimator",
     "Param",
     "create",

@@ -40,6 +40,8 @@ class Estimator:
     PARAMS: ClassVar[tuple[Param, ...]] = ()
     linear: ClassVar[bool] = False  # linear in y (and time-invariant once warmed up)
     study: ClassVar[bool] = False  # one of the source study's four methods
+    delayed: ClassVar[bool] = False  # a smoother: its estimate belongs to ``delay`` s back
+    delay: float = 0.0  # s: the estimate at sample k is of the time k h - delay
 
     def __init__(self, h: float, **params: Any) -> None:
         self.params: dict[str, Any] = resolve(self.name, self.PARAMS, h, params)

@@ -20,6 +20,7 @@ import math
 
 import numba
 import numpy as np
+from scipy.linalg import solve_discrete_are
 
 from .base import Estimator
 from .compiled import write3, write_nan
@@ -42,20 +43,35 @@ def white_jerk_q(h: float, q: float) -> np.ndarray:
     )
 
 
-def steady_state_gain(h: float, q: float, r: float, iterations: int = 200_000) -> np.ndarray:
-    """The Kalman gain the Riccati recursion converges to (the alpha-beta-gamma gains
-    ``[alpha, beta/h, gamma/(2 h^2)]``)."""
+def steady_state(h: float, q: float, r: float, iterations: int = 200_000):
+    """``(K, P^-)``: the gain and predicted covariance the Riccati recursion converges
+    to, iterated from the discrete algebraic Riccati equation's solution (a few steps
+    then, instead of up to ``iterations`` from ``diag(r, 1, 1)`` when ``q h^5 << r``)."""
     F, Q = transition(h), white_jerk_q(h, q)
-    P = np.diag([r, 1.0, 1.0])
-    K = np.zeros(3)
+    C = np.array([[1.0, 0.0, 0.0]])
+    try:
+        Pm = solve_discrete_are(F.T, C.T, Q, np.array([[r]]))
+        P = Pm - np.outer(Pm[:, 0], Pm[0]) / (Pm[0, 0] + r)
+        if not np.isfinite(P).all():
+            raise ValueError
+        iterations = min(iterations, 100)  # a refinement: the recursion contracts slowly
+    except (ValueError, np.linalg.LinAlgError):
+        P = np.diag([r, 1.0, 1.0])
+    K = np.full(3, np.nan)
     for _ in range(iterations):
         Pm = F @ P @ F.T + Q
         K_new = Pm[:, 0] / (Pm[0, 0] + r)
         P = Pm - np.outer(K_new, Pm[0])
         if np.allclose(K_new, K, rtol=1e-13, atol=0):
-            return K_new
+            return K_new, Pm
         K = K_new
-    return K
+    return K, Pm
+
+
+def steady_state_gain(h: float, q: float, r: float) -> np.ndarray:
+    """The steady-state Kalman gain (the alpha-beta-gamma gains
+    ``[alpha, beta/h, gamma/(2 h^2)]``)."""
+    return steady_state(h, q, r)[0]
 
 
 def pole_placement_gain(h: float, pole: float) -> np.ndarray:
@@ -184,6 +200,9 @@ class Kalman(_ConstantGainCA):
         Param("r", "float", 2.985e-11, 1e-20, 1.0, unit="m^2", doc="measurement variance"),
         Param("form", "choice", "kalman", choices=("kalman", "alpha_beta_gamma"), doc="gains"),
     )
+
+    def _setup(self) -> None:  # the steady-state gain only where it is used
+        self.gain = self._gain() if self.params["form"] == "alpha_beta_gamma" else None
 
     def _gain(self) -> np.ndarray:
         return steady_state_gain(self.h, self.params["q"], self.params["r"])

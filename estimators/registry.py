@@ -14,6 +14,7 @@ from .algebraic import Algebraic
 from .base import Estimate, Estimator
 from .filtering_differentiator import FilteringDifferentiator
 from .finite_difference import Backward, ThreePoint
+from .fixed_lag import KalmanSmoother
 from .observers import HighGainObserver, Kalman
 from .params import Param
 from .sliding_mode import SlidingMode
@@ -49,6 +50,7 @@ for _cls in (
     TrackingDifferentiator,
     HighGainObserver,
     FilteringDifferentiator,
+    KalmanSmoother,
 ):
     register(_cls)
 
@@ -58,11 +60,22 @@ def study_methods() -> list[str]:
     return [m for m in METHODS if REGISTRY[m].study]
 
 
+def causal_methods() -> list[str]:
+    """Every registered method that is not a (delayed) smoother, in registry order."""
+    return [m for m in METHODS if not REGISTRY[m].delayed]
+
+
 def expand(names: list[str] | None) -> list[str]:
-    """Method names with ``all`` (every registered method) and ``study`` expanded."""
+    """Method names with ``all`` (every causal method: smoothers are named, or
+    ``delayed``), ``delayed`` (the smoothers) and ``study`` expanded."""
+    groups = {
+        "all": causal_methods,
+        "study": study_methods,
+        "delayed": lambda: [m for m in METHODS if REGISTRY[m].delayed],
+    }
     out: list[str] = []
     for n in names or []:
-        for m in METHODS if n == "all" else study_methods() if n == "study" else [n]:
+        for m in groups[n]() if n in groups else [n]:
             if m not in out:
                 out.append(m)
     return out

@@ -16,7 +16,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True)
 
     b = sub.add_parser("bench", help="measure throughput (prints figures)")
-    b.add_argument("what", choices=["estimators", "rig", "service"])
+    b.add_argument("what", choices=["estimators", "rig", "service", "tune"])
     b.add_argument("--json", action="store_true", help="one JSON object per line")
     b.add_argument("--methods", nargs="+", default=None, help="estimators: methods to run")
     b.add_argument("--samples", type=int, default=1_000_000, help="estimators: batch length")
@@ -57,6 +57,24 @@ def build_parser() -> argparse.ArgumentParser:
     )
     b.add_argument("--out", default=None, help="service: folder for the recordings (a temp dir)")
     b.add_argument("--plot", default=None, metavar="PNG", help="service: latency and CPU figure")
+    b.add_argument(
+        "--problems",
+        nargs="+",
+        choices=["sine", "triangle", "pop_dyn"],
+        default=None,
+        help="tune: PyNumDiff's problems to run (all three, each at noise 0.01 and 0.1)",
+    )
+    b.add_argument(
+        "--noise",
+        type=float,
+        nargs="+",
+        choices=[0.01, 0.1],
+        default=None,
+        help="tune: the noise levels to run (0.01 0.1)",
+    )
+    b.add_argument(
+        "--no-pynumdiff", action="store_true", help="tune: skip PyNumDiff's own optimiser"
+    )
     b.set_defaults(func="service.bench.commands:bench")
 
     from .live.zenoh_session import SERVICE_ENDPOINT, add_arguments
@@ -261,9 +279,26 @@ def build_parser() -> argparse.ArgumentParser:
     )
     tu.add_argument(
         "--smoothed-window",
+        type=_window_or_auto,
+        default="auto",
+        help="s, the smoothed reference's Savitzky-Golay window, or auto (the default: "
+        "chosen from the data by its noise and bias, see the README)",
+    )
+    tu.add_argument(
+        "--max-delay",
         type=float,
-        default=0.02,
-        help="s, the smoothed reference's Savitzky-Golay window (0.02, as serve's)",
+        default=0.0,
+        metavar="S",
+        help="s: estimates may be this late (the delayed Jacobi family and the fixed-lag "
+        "kalman_smoother take part, scored against the target that much earlier; 0)",
+    )
+    tu.add_argument(
+        "--bounds",
+        action="append",
+        default=None,
+        metavar="[METHOD.]PARAM=LOW:HIGH",
+        help="widen or narrow a searched interval (the tuner's names, e.g. "
+        "algebraic.T_samples=50:2000 or beta=-0.5:20); repeatable",
     )
     tu.add_argument("--start", type=float, default=5.0, help="score from, s (5)")
     tu.add_argument("--methods", nargs="+", default=None, help="names, study, all (default)")
@@ -283,6 +318,10 @@ def build_parser() -> argparse.ArgumentParser:
     an.add_argument("--out", default="analysis", help="output folder (analysis/)")
     an.set_defaults(func="service.lab.commands:analyze")
     return p
+
+
+def _window_or_auto(text: str):
+    return text if text == "auto" else float(text)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -61,7 +61,7 @@ def test_analyze_command_ranks_every_method(tmp_path):
     assert proc.returncode == 0, proc.stderr
     with (tmp_path / "analysis.csv").open() as fh:
         rows = list(csv.DictReader(fh))
-    assert {r["method"] for r in rows} == set(estimators.METHODS)
+    assert {r["method"] for r in rows} == set(estimators.causal_methods())
     mse = [float(r["velocity_mse_truth"]) for r in rows]
     assert mse == sorted(mse)
     assert (tmp_path / "response.png").read_bytes()[:4] == b"\x89PNG"

@@ -33,6 +33,8 @@ ALL_VARIANTS = [
     ("filtering_differentiator", {}),
     ("filtering_differentiator", {"n_f": 2, "discretization": "taylor"}),
     ("filtering_differentiator", {"n_f": 1, "discretization": "implicit"}),
+    ("kalman_smoother", {"lag_samples": 5}),
+    ("kalman_smoother", {"lag_samples": 0, "q": 1e4, "r": 1e-6}),
 ]
 BIT_EXACT = {
     "backward",
@@ -42,6 +44,7 @@ BIT_EXACT = {
     "high_gain_observer",
     "tracking_differentiator",
     "filtering_differentiator",
+    "kalman_smoother",
 }
 
 
@@ -62,7 +65,8 @@ def _outputs(est, y):
 def test_registry_lists_study_methods():
     assert estimators.METHODS[:4] == STUDY == estimators.study_methods()
     assert estimators.expand(["study", "kalman", "backward"]) == STUDY + ["kalman"]
-    assert estimators.expand(["all"]) == estimators.METHODS
+    assert estimators.expand(["all"]) == estimators.causal_methods()
+    assert estimators.expand(["all", "delayed"]) == estimators.METHODS  # + the smoothers
     assert set(estimators.METHODS) >= {
         "kalman",
         "tracking_differentiator",
@@ -282,6 +286,7 @@ def test_nonfinite_samples_do_not_poison_state(method, params):
     out = _outputs(estimators.create(method, H_S, **params), y)
     assert np.isnan(out[:, 1000:1010]).all()
     span = 4 * params.get("H_samples", 0) + params.get("T_samples", 0) + 1
+    span += params.get("lag_samples", 0)  # a smoother restarts that many samples late
     assert np.isfinite(out[:, 1010 + span :]).all()
 
 

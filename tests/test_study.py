@@ -184,8 +184,8 @@ def test_tune_command_writes_a_config_serve_accepts(tmp_path):
     )
     assert proc.returncode == 0, proc.stderr
     cfg = load(out)
-    assert [m.name for m in cfg.methods] == list(estimators.METHODS)  # tune: all, by default
-    for m in estimators.METHODS:
+    assert [m.name for m in cfg.methods] == estimators.causal_methods()  # tune: all, by default
+    for m in estimators.causal_methods():
         assert m in proc.stdout
 
 

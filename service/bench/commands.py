@@ -1,4 +1,4 @@
-"""`derivscope bench estimators|rig|service` (parsed in service/cli.py)."""
+"""`derivscope bench estimators|rig|service|tune` (parsed in service/cli.py)."""
 
 from __future__ import annotations
 
@@ -20,6 +20,10 @@ def bench(args: argparse.Namespace) -> int:
         from . import live
 
         return live.main(args)
+    elif args.what == "tune":
+        from . import tune
+
+        return tune.main(args)
     else:
         from plant import bench as plant_bench
 

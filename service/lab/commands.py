@@ -148,6 +148,7 @@ def tune(args: argparse.Namespace) -> int:
 
     import estimators
 
+    from . import reference_window
     from . import tune as tune_mod
 
     if args.file:
@@ -166,10 +167,18 @@ def tune(args: argparse.Namespace) -> int:
     ref = args.reference
     if ref == "auto":
         ref = "truth" if b.truth is not None else "analytic" if b.analytic else "smoothed"
+    ref_text = ref
     if ref == "smoothed":
         from ..live import smoothed
 
-        v_s, a_s, _ = smoothed.offline(b.y, h, args.smoothed_window)  # the service's own
+        window = args.smoothed_window
+        if window == "auto":
+            deriv = 1 if args.quantity == "velocity" else 2
+            window, _ = reference_window.choose_window(b.y, h, deriv)
+            ref_text = f"smoothed (W = {window:.3g} s, chosen from the data)"
+        else:
+            ref_text = f"smoothed (W = {float(window):.3g} s)"
+        v_s, a_s, _ = smoothed.offline(b.y, h, float(window))  # the service's own
         target = v_s if args.quantity == "velocity" else a_s
     elif signals[ref] is None:
         raise ValueError(f"--reference {ref}: the {what} has no {ref} signal (use smoothed)")
@@ -177,25 +186,50 @@ def tune(args: argparse.Namespace) -> int:
         target = getattr(signals[ref], key)
     start = min(args.start, t[-1] / 2)
     sel = (t >= start) & np.isfinite(target)  # (the smoothed fit stops D before the end)
-    methods = estimators.expand(args.methods or ["all"])
-    results = []
+    names = args.methods or (["all", "delayed"] if args.max_delay > 0 else ["all"])
+    methods = estimators.expand(names)
+    if args.max_delay < 0:
+        raise ValueError(f"--max-delay must be >= 0 s, got {args.max_delay:g}")
+    max_lag = int(round(args.max_delay / h))
+    first = int(np.argmax(sel))
+    names = {
+        m: {b.name for b in tune_mod.search_bounds(m, h, len(t), first, args.max_delay)}
+        for m in methods
+    }
+    overrides = tune_mod.parse_bounds(args.bounds, names)
+    results, dead = [], 0
     for m in methods:
-        obj = tune_mod.Objective(b.y, h, target, args.quantity, sel, m)
-        bounds = tune_mod.search_bounds(m, h, len(t), int(np.argmax(sel)))
+        obj = tune_mod.Objective(b.y, h, target, args.quantity, sel, m, max_lag=max_lag)
+        bounds = tune_mod.search_bounds(m, h, len(t), first, args.max_delay, overrides[m])
         results.append(tune_mod.tune_method(obj, bounds))
+        dead += obj.dead
     unit = "(m/s)^2" if args.quantity == "velocity" else "(m/s^2)^2"
+    delay = f", estimates up to {args.max_delay:g} s late" if max_lag else ""
     print(
-        f"{args.quantity} MSE vs {ref} over [{start:g}, {t[-1] + h:g}] s, {what}, "
-        f"h = {h:g} s ({unit})"
+        f"{args.quantity} MSE vs {ref_text} over [{start:g}, {t[-1] + h:g}] s, {what}, "
+        f"h = {h:g} s{delay} ({unit})"
     )
     print(f"{'method':26} {'study MSE':>11} {'best MSE':>11}  best settings (study settings)")
     for r in results:
+        late = f", {r.delay_s * 1e3:g} ms late" if r.delay_s else ""
+        best = f"{r.mse:11.4e}" if r.found else f"{'none':>11}"
         print(
-            f"{r.method:26} {r.default_mse:11.4e} {r.mse:11.4e}  {tune_mod.param_text(r.params)} "
-            f"({tune_mod.param_text(r.default_params)}; {r.evaluations} runs)"
+            f"{r.method:26} {r.default_mse:11.4e} {best}  {tune_mod.param_text(r.settings)}"
+            f"{late} ({tune_mod.param_text(r.default_params)}; {r.evaluations} runs, "
+            f"{r.wall_s:.1f} s)"
         )
+        if not r.found:
+            print("    no setting in the box explains the target: left out of the config")
+        for note in r.edges:
+            print(f"    {note}")
+    runs = sum(r.evaluations for r in results)
+    wall = sum(r.wall_s for r in results)
+    print(
+        f"{runs} runs in {wall:.1f} s; {dead} dead candidate(s) rejected (R^2 < "
+        f"{tune_mod.DEAD_R2:.0%} or an output that barely moves)"
+    )
     header = (
-        f"derivscope tune: {args.quantity} MSE vs {ref}, {what}, h = {h:g} s\n"
+        f"derivscope tune: {args.quantity} MSE vs {ref_text}, {what}, h = {h:g} s{delay}\n"
         "load with: derivscope serve --config THIS_FILE"
     )
     Path(args.out).write_text(tune_mod.config_toml(results, header))

@@ -1,0 +1,227 @@
+"""`derivscope bench tune`: the tuner on PyNumDiff's own test problems, against
+PyNumDiff's own optimiser.
+
+Problems: ``pynumdiff.utils.simulate``'s ``sine``, ``triangle`` and ``pop_dyn`` at
+``dt = 1 ms`` for 4 s (simulated at 0.1 ms, seed 1) with white noise of std 0.01 and
+0.1; every figure is the velocity MSE against the problem's true derivative over
+``[1, 4]`` s. Per problem:
+
+- every causal method tuned against the truth (``mse_truth``) and truth-free, against
+  the smoothed reference with its window chosen from the data (``mse_truth_free``: the
+  true MSE of that pick), and their ratio;
+- ``truth_free_ratio``: the method and setting that score best truth-free, its true MSE
+  over the best truth-tuned MSE of any method (the target: <= 1.5);
+- ``delayed_mse``: the best with ``--max-delay 0.05`` (the delayed Jacobi family and the
+  fixed-lag Kalman smoother, scored against the truth 0..50 ms back);
+- PyNumDiff's optimiser (``pynumdiff.optimize``, truth given, its own defaults and search
+  spaces, ``padding`` 1 s at each end) on a forward Kalman filter of its constant-
+  derivative models (causal) and on its RTS smoother and Savitzky-Golay method
+  (non-causal); each best setting scored over ``[1, 4]`` s like ours (the target:
+  ``delayed_mse`` within 3x of the non-causal best on the smooth problems).
+
+``pynumdiff`` is a test-only dependency (the ``test`` extra).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import statistics
+import time
+import warnings
+
+import numpy as np
+
+import estimators
+
+from ..lab import reference_window, tune
+from ..live import smoothed
+
+DT, DURATION, START = 1e-3, 4.0, 1.0
+PROBLEMS = [(p, s) for p in ("sine", "triangle", "pop_dyn") for s in (0.01, 0.1)]
+SMOOTH = ("sine", "pop_dyn")
+MAX_DELAY = 0.05  # s
+DELAYED = ("algebraic", "kalman_smoother")
+
+
+def problem(name: str, noise: float) -> tuple[np.ndarray, np.ndarray]:
+    """``(y, v)``: PyNumDiff's noisy signal and true derivative."""
+    from pynumdiff.utils import simulate
+
+    y, _, v = getattr(simulate, name)(
+        duration=DURATION, noise_parameters=(0, noise), dt=DT, simdt=DT / 10, random_seed=1
+    )
+    return np.asarray(y, float), np.asarray(v, float)
+
+
+def _tune_all(y, target, sel, methods, max_delay=0.0) -> list[tune.TuneResult]:
+    out = []
+    for m in methods:
+        obj = tune.Objective(y, DT, target, "velocity", sel, m, max_lag=round(max_delay / DT))
+        bounds = tune.search_bounds(m, DT, len(y), int(np.argmax(sel)), max_delay)
+        out.append(tune.tune_method(obj, bounds))
+    return out
+
+
+def derivscope_figures(y: np.ndarray, v: np.ndarray) -> dict:
+    t = np.arange(len(y)) * DT
+    sel = t >= START
+    methods = estimators.causal_methods()
+    t0 = time.perf_counter()
+    by_truth = _tune_all(y, v, sel, methods)
+    wall_truth = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    window, _ = reference_window.choose_window(y, DT)
+    v_s, _, _ = smoothed.offline(y, DT, window)
+    free = _tune_all(y, v_s, sel & np.isfinite(v_s), methods)
+    wall_free = time.perf_counter() - t0
+    rows = {}
+    for rt, rf in zip(by_truth, free, strict=True):
+        true_of_pick = math.inf
+        if rf.found:
+            true_of_pick = tune.Objective(y, DT, v, "velocity", sel, rf.method)(rf.params)
+        rows[rt.method] = {
+            "mse_truth": rt.mse,
+            "mse_truth_free": true_of_pick,
+            "ratio": true_of_pick / rt.mse,
+            "dead": rt.dead + rf.dead,
+            "edges": rt.edges,
+        }
+    best = min(rows.values(), key=lambda r: r["mse_truth"])["mse_truth"]
+    pick = min(free, key=lambda r: r.mse)
+    t0 = time.perf_counter()
+    delayed = _tune_all(y, v, sel, DELAYED, MAX_DELAY)
+    wall_delayed = time.perf_counter() - t0
+    d_best = min(delayed, key=lambda r: r.mse)
+    return {
+        "methods": rows,
+        "smoothed_window_s": window,
+        "best_causal_mse": best,
+        "truth_free_pick": pick.method,
+        "truth_free_ratio": rows[pick.method]["mse_truth_free"] / best,
+        "delayed_mse": d_best.mse,
+        "delayed_pick": f"{d_best.method} {tune.param_text(d_best.settings)}",
+        "delayed_delay_s": d_best.delay_s,
+        "wall_s_truth": wall_truth,
+        "wall_s_truth_free": wall_free,
+        "wall_s_delayed": wall_delayed,
+        "evaluations": sum(r.evaluations for r in by_truth + free + delayed),
+    }
+
+
+def forward_kalman(x, dt, order, log_qr_ratio):
+    """PyNumDiff's constant-derivative model (as in its ``rtsdiff``) run as a forward
+    filter only: the causal estimate it offers, ``(x_hat, dxdt_hat)``."""
+    from pynumdiff import kalman_filter
+    from scipy.linalg import expm
+
+    q = 10 ** int(log_qr_ratio / 2)
+    r = q / 10**log_qr_ratio
+    A_c = np.diag(np.ones(order), 1)
+    Q_c = np.zeros(A_c.shape)
+    Q_c[-1, -1] = q
+    M = np.block([[A_c, Q_c], [np.zeros(A_c.shape), -A_c.T]])
+    eM = expm(M * dt)
+    A_d = eM[: order + 1, : order + 1]
+    Q_d = eM[: order + 1, order + 1 :] @ A_d.T
+    C = np.zeros((1, order + 1))
+    C[0, 0] = 1
+    x0 = np.zeros(order + 1)
+    x0[0] = x[0]
+    _, post, _, _ = kalman_filter(x, x0, 100 * np.eye(order + 1), A_d, Q_d, C, np.array([[r]]))
+    return post[:, 0], post[:, 1]
+
+
+def pynumdiff_figures(y: np.ndarray, v: np.ndarray) -> dict:
+    import pynumdiff
+    from pynumdiff import optimize as pnd_opt
+
+    space, bounds = pnd_opt.method_params_and_bounds[pynumdiff.rtsdiff]
+    causal_space = {k: s for k, s in space.items() if k != "forwardbackward"}
+    pnd_opt.method_params_and_bounds[forward_kalman] = (causal_space, bounds)
+    t = np.arange(len(y)) * DT
+    sel = t >= START
+    pad = int(round(START / DT))
+    out = {}
+    t0 = time.perf_counter()
+    for label, func in (
+        ("forward_kalman", forward_kalman),
+        ("rtsdiff", pynumdiff.rtsdiff),
+        ("savgoldiff", pynumdiff.savgoldiff),
+    ):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            params, _ = pnd_opt.optimize(func, y, DT, dxdt_truth=v, padding=pad)
+            _, d = func(y, DT, **params)
+        out[label] = {"mse": float(np.mean((d[sel] - v[sel]) ** 2)), "params": params}
+    out["wall_s"] = time.perf_counter() - t0
+    return out
+
+
+def run(problems=PROBLEMS, with_pynumdiff: bool = True):
+    """Yield one row per problem, then the summary."""
+    rows = []
+    for name, noise in problems:
+        y, v = problem(name, noise)
+        row = {"problem": name, "noise": noise, **derivscope_figures(y, v)}
+        if with_pynumdiff:
+            p = pynumdiff_figures(y, v)
+            row["pynumdiff_causal_mse"] = p["forward_kalman"]["mse"]
+            row["pynumdiff_noncausal_mse"] = min(p["rtsdiff"]["mse"], p["savgoldiff"]["mse"])
+            row["pynumdiff"] = {k: p[k] for k in ("forward_kalman", "rtsdiff", "savgoldiff")}
+            row["pynumdiff_wall_s"] = p["wall_s"]
+            row["delayed_vs_noncausal"] = row["delayed_mse"] / row["pynumdiff_noncausal_mse"]
+            row["causal_vs_pynumdiff_causal"] = row["best_causal_mse"] / row["pynumdiff_causal_mse"]
+        rows.append(row)
+        yield row
+    ratios = [r["truth_free_ratio"] for r in rows]
+    per_method = [m["ratio"] for r in rows for m in r["methods"].values()]
+    summary = {
+        "truth_free_ratio_median": statistics.median(ratios),
+        "truth_free_ratio_worst": max(ratios),
+        "per_method_ratio_median": statistics.median(per_method),
+        "per_method_ratio_worst": max(per_method),
+        "truth_free_target_met": max(ratios) <= 1.5,
+    }
+    if with_pynumdiff:
+        smooth = [r["delayed_vs_noncausal"] for r in rows if r["problem"] in SMOOTH]
+        summary["delayed_vs_noncausal_smooth_worst"] = max(smooth)
+        summary["delayed_target_met"] = max(smooth) <= 3.0
+    yield summary
+
+
+def _text(row: dict) -> str:
+    if "problem" not in row:
+        return "summary: " + ", ".join(
+            f"{k} {v:.3g}" if isinstance(v, float) else f"{k} {v}" for k, v in row.items()
+        )
+    lines = [
+        f"{row['problem']} noise {row['noise']:g}: smoothed window "
+        f"{row['smoothed_window_s']:.3f} s, truth-free pick {row['truth_free_pick']} "
+        f"(x{row['truth_free_ratio']:.2f} of the best {row['best_causal_mse']:.4g}), "
+        f"delayed <= {MAX_DELAY * 1e3:g} ms {row['delayed_mse']:.4g} ({row['delayed_pick']})"
+    ]
+    if "pynumdiff" in row:
+        lines.append(
+            f"  PyNumDiff: forward Kalman {row['pynumdiff_causal_mse']:.4g}, non-causal best "
+            f"{row['pynumdiff_noncausal_mse']:.4g} (rtsdiff "
+            f"{row['pynumdiff']['rtsdiff']['mse']:.4g}, savgoldiff "
+            f"{row['pynumdiff']['savgoldiff']['mse']:.4g}); {row['pynumdiff_wall_s']:.1f} s"
+        )
+    for m, r in row["methods"].items():
+        lines.append(
+            f"  {m:26} truth {r['mse_truth']:10.4g}  truth-free {r['mse_truth_free']:10.4g}  "
+            f"x{r['ratio']:.2f}"
+        )
+    return "\n".join(lines)
+
+
+def main(args) -> int:
+    problems = PROBLEMS
+    if args.problems:
+        problems = [(p, s) for p, s in problems if p in args.problems]
+    if args.noise:
+        problems = [(p, s) for p, s in problems if s in args.noise]
+    for row in run(problems, with_pynumdiff=not args.no_pynumdiff):
+        print(json.dumps(row, default=float) if args.json else _text(row), flush=True)
+    return 0

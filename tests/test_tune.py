@@ -1,0 +1,316 @@
+"""The tuner: its search finds the optimum in its box, never picks a dead estimate, says
+when a value sits on an edge; the truth-free window; delayed estimators; the fixed-lag
+Kalman smoother."""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+
+import numpy as np
+import pytest
+
+import estimators
+from estimators import Estimator, Param, observers
+from service.config import load
+from service.lab import reference_window, tune
+from service.live import smoothed
+
+from .procs import derivscope_cmd
+
+H = 1e-3
+
+
+def _sine(n=4000, sigma=0.01, seed=1, f=1.0, amp=0.5):
+    t = np.arange(n) * H
+    w = 2 * np.pi * f
+    y = amp * np.sin(w * t) + sigma * np.random.default_rng(seed).standard_normal(n)
+    return t, y, amp * w * np.cos(w * t)
+
+
+# --- the fixed-lag Kalman smoother ----------------------------------------------------
+
+
+def test_smoother_at_lag_zero_is_the_steady_state_kalman_filter_exactly():
+    t, y, _ = _sine()
+    f = estimators.differentiate(y, H, "kalman", q=1e3, r=1e-4, form="alpha_beta_gamma")
+    s = estimators.differentiate(y, H, "kalman_smoother", q=1e3, r=1e-4, lag_samples=0)
+    for q in estimators.QUANTITIES:
+        np.testing.assert_array_equal(getattr(s, q), getattr(f, q))
+
+
+@pytest.mark.parametrize("lag", [1, 7, 40])
+def test_smoother_equals_rts_smoothing_of_the_filter_over_the_lag(lag):
+    # x(k-L|k) by Rauch-Tung-Striebel backwards over [k-L, k] from the forward filter:
+    # x(j|k) = x(j|j) + J (x(j+1|k) - F x(j|j)), J = P F^T (P^-)^-1 (steady state)
+    t, y, _ = _sine(n=1500, sigma=1e-3)
+    q, r = 1e3, 1e-6
+    f = estimators.differentiate(y, H, "kalman", q=q, r=r, form="alpha_beta_gamma")
+    s = estimators.differentiate(y, H, "kalman_smoother", q=q, r=r, lag_samples=lag)
+    K, Pm = observers.steady_state(H, q, r)
+    F = observers.transition(H)
+    J = (Pm - np.outer(K, Pm[0])) @ F.T @ np.linalg.inv(Pm)
+    X = np.stack([f.position, f.velocity, f.acceleration], 1)
+    for k in (lag, lag + 3, 700, 1499):
+        x = X[k].copy()
+        for j in range(k - 1, k - lag - 1, -1):
+            x = X[j] + J @ (x - F @ X[j])
+        got = np.array([s.position[k], s.velocity[k], s.acceleration[k]])
+        np.testing.assert_allclose(got, x, rtol=1e-9, atol=1e-12)
+    assert np.isnan(s.velocity[:lag]).all() and np.isfinite(s.velocity[lag:]).all()
+
+
+def test_smoother_streams_like_batch_and_restarts_after_a_gap():
+    t, y, _ = _sine(n=900)
+    y[400] = np.nan
+    batch = estimators.differentiate(y, H, "kalman_smoother", lag_samples=25, q=1e4, r=1e-4)
+    est = estimators.create("kalman_smoother", H, lag_samples=25, q=1e4, r=1e-4)
+    assert est.delay == pytest.approx(25 * H)
+    rng = np.random.default_rng(3)
+    cuts = np.sort(rng.choice(np.arange(1, 900), 40, replace=False))
+    v = np.concatenate([est.update(part).velocity for part in np.split(y, cuts)])
+    np.testing.assert_array_equal(v, batch.velocity)
+    assert np.isnan(batch.velocity[400:426]).all() and np.isfinite(batch.velocity[426:]).all()
+
+
+def test_smoothers_are_named_not_part_of_all():
+    assert "kalman_smoother" in estimators.METHODS
+    assert "kalman_smoother" not in estimators.expand(["all"])
+    assert estimators.expand(["delayed"]) == ["kalman_smoother"]
+
+
+# --- the search -----------------------------------------------------------------------
+
+A_STAR, B_STAR = 3.3, 6.7
+
+
+class TwoBasins(Estimator):
+    """velocity = y (1 + r(a, b)): a wide decoy basin around the defaults (r = 0.1 at
+    its bottom) and the optimum (r = 0) at the end of a narrow valley at 30 degrees to the
+    axes: what a coordinate search from the defaults does not solve."""
+
+    name = "toy_two_basins"
+    PARAMS = (
+        Param("a", "float", 0.0, -0.99, 9.01, doc="shape"),
+        Param("b", "float", 0.0, -0.99, 9.01, doc="shape"),
+    )
+
+    def _init_state(self, channels: int) -> None:
+        pass
+
+    def _step(self, y):
+        a, b = self.params["a"], self.params["b"]
+        decoy = 0.1 + 0.05 * ((a - 0.5) ** 2 + (b - 0.5) ** 2)
+        c, s = math.cos(math.pi / 6), math.sin(math.pi / 6)
+        u, w = c * (a - A_STAR) + s * (b - B_STAR), -s * (a - A_STAR) + c * (b - B_STAR)
+        valley = 0.02 * u * u + 5.0 * w * w
+        return y.copy(), y * (1 + min(decoy, valley)), np.zeros_like(y)
+
+
+@pytest.fixture
+def two_basins():
+    estimators.register(TwoBasins)
+    try:
+        yield TwoBasins.name
+    finally:
+        estimators.unregister(TwoBasins.name)
+
+
+def test_the_search_finds_the_optimum_past_a_decoy_basin_and_along_a_valley(two_basins):
+    t = np.arange(2000) * H
+    y = 1.0 + np.sin(2 * np.pi * t)
+    obj = tune.Objective(y, H, y, "velocity", t >= 0, two_basins)
+    res = tune.tune_method(obj, tune.search_bounds(two_basins, H, len(y), 0))
+    assert abs(res.params["a"] - A_STAR) < 0.02 and abs(res.params["b"] - B_STAR) < 0.02, res
+    assert res.evaluations == obj.evaluations > 32 and res.wall_s > 0
+    assert res.edges == []
+
+
+def test_a_single_window_is_searched_whole_and_finds_the_exact_optimum():
+    t, y, v = _sine(sigma=0.05)
+    obj = tune.Objective(y, H, v, "velocity", t >= 1, "three_point")
+    res = tune.tune_method(obj, tune.search_bounds("three_point", H, len(y), 1000))
+    brute = min(range(1, 1001), key=lambda n: obj({"H_samples": n}))
+    assert res.params["H_samples"] == brute
+
+
+def test_a_value_on_the_edge_of_the_box_is_reported_with_how_to_widen_it():
+    t, y, v = _sine(sigma=0.001)  # the optimum is H ~ 12 samples
+    bounds = tune.search_bounds("backward", H, len(y), 1000, overrides={"H_samples": (1, 5)})
+    assert bounds[0].low == 1 and bounds[0].high == 5
+    res = tune.tune_method(tune.Objective(y, H, v, "velocity", t >= 1, "backward"), bounds)
+    assert res.params["H_samples"] == 5
+    assert res.edges == [
+        "at the upper bound of H_samples (5): widen the box with --bounds "
+        "backward.H_samples=LOW:HIGH (the estimator allows [1, 1e+06])"
+    ]
+    with pytest.raises(ValueError, match=r"within the estimator's range \[1, 1e\+06\]"):
+        tune.search_bounds("backward", H, len(y), 1000, overrides={"H_samples": (0, 5)})
+    with pytest.raises(ValueError, match="has no nope"):
+        tune.search_bounds("backward", H, len(y), 1000, overrides={"nope": (1, 2)})
+
+
+def test_a_dead_estimate_is_never_chosen():
+    # noise so large that an estimate of ~0 (a tiny observer bandwidth) has the least MSE
+    t, y, v = _sine(sigma=0.5, f=3.0, amp=0.01)
+    obj = tune.Objective(y, H, v, "velocity", t >= 1, "high_gain_observer")
+
+    def raw_mse(w):
+        e = obj.error({"omega0": w})
+        return float(np.mean(e * e))
+
+    assert raw_mse(0.05) < min(raw_mse(w) for w in (1.0, 10.0, 100.0, 1000.0))
+    assert obj({"omega0": 0.05}) == math.inf and obj.dead == 1
+    res = tune.tune_method(obj, tune.search_bounds("high_gain_observer", H, len(y), 1000))
+    assert obj.dead > 0
+    if res.found:  # what it chose explains at least 5 % of the target's variance
+        assert res.mse < (1 - tune.DEAD_R2) * np.var(v[t >= 1])
+    else:
+        assert "no setting" in tune.config_toml([res], "x")
+
+
+# --- the truth-free reference's window --------------------------------------------------
+
+
+@pytest.mark.parametrize("sigma", [0.001, 0.01, 0.1])
+def test_the_window_chosen_from_the_data_is_near_the_best(sigma):
+    t, y, v = _sine(sigma=sigma, f=1.0)
+    assert reference_window.noise_std(y) == pytest.approx(sigma, rel=0.06)
+    chosen, grid = reference_window.choose_window(y, H)
+    sel = t >= 1
+
+    def true_mse(w):
+        vs, _, _ = smoothed.offline(y, H, w)
+        m = sel & np.isfinite(vs)
+        return float(np.mean((vs[m] - v[m]) ** 2))
+
+    best = min(true_mse(g[0]) for g in grid)
+    assert true_mse(chosen) <= 1.25 * best, (chosen, sigma)
+
+
+def test_the_window_grows_with_the_noise():
+    windows = [reference_window.choose_window(_sine(sigma=s)[1], H)[0] for s in (1e-3, 1e-2, 1e-1)]
+    assert windows == sorted(windows) and windows[0] < windows[-1]
+
+
+# --- delayed estimators -----------------------------------------------------------------
+
+
+def test_the_delay_coordinate_gives_the_jacobi_estimator_exactly_that_delay():
+    for T, D in ((100, 0), (100, 25), (101, 50), (60, 60)):
+        p = tune.estimator_params({"T_samples": T, "N": 2, tune.DELAY: D})
+        est = estimators.create("algebraic", H, **p)
+        assert est.delay == pytest.approx(D * H, abs=1e-15)
+        assert tune.delay_samples("algebraic", H, {"T_samples": T, tune.DELAY: D}) == D
+
+
+def test_a_delayed_estimate_is_scored_against_the_target_that_much_earlier():
+    # on a parabola the N = 2 exact-moment Jacobi estimate is exact at its delayed point
+    t = np.arange(3000) * H
+    y = 0.3 * t**2 - 0.2 * t
+    v = 0.6 * t - 0.2
+    obj = tune.Objective(y, H, v, "velocity", t >= 1, "algebraic", max_lag=50)
+    p = {"T_samples": 200, "N": 2, "kernel": "exact", "alpha": 0.0, "beta": 0.0, tune.DELAY: 40}
+    assert np.max(np.abs(obj.error(p))) < 1e-9
+    late = estimators.differentiate(y, H, "algebraic", **tune.estimator_params(p)).velocity
+    assert np.max(np.abs(late[1000:] - v[1000:])) > 0.02  # unshifted, it is 40 ms late
+
+
+def test_max_delay_buys_a_lower_error_within_the_budget():
+    t, y, v = _sine(sigma=0.05)
+    sel = t >= 1
+    causal = tune.tune_method(
+        tune.Objective(y, H, v, "velocity", sel, "algebraic"),
+        tune.search_bounds("algebraic", H, len(y), 1000),
+    )
+    for method in ("algebraic", "kalman_smoother"):
+        obj = tune.Objective(y, H, v, "velocity", sel, method, max_lag=50)
+        res = tune.tune_method(obj, tune.search_bounds(method, H, len(y), 1000, 0.05))
+        assert 0 < res.delay_s <= 0.05 + 1e-12
+        assert res.mse < 0.5 * causal.mse, (method, res.mse, causal.mse)
+        estimators.create(method, H, **res.settings)  # a setting the estimator accepts
+
+
+# --- the command ------------------------------------------------------------------------
+
+
+def test_tune_command_with_a_delay_budget_and_bounds(tmp_path):
+    out = tmp_path / "tuned.toml"
+    proc = subprocess.run(
+        derivscope_cmd(
+            "tune",
+            "--duration",
+            "6",
+            "--start",
+            "2",
+            "--methods",
+            "backward",
+            "algebraic",
+            "kalman_smoother",
+            "--max-delay",
+            "0.02",
+            "--bounds",
+            "backward.H_samples=1:3",
+            "--out",
+            str(out),
+        ),
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert "estimates up to 0.02 s late" in proc.stdout
+    assert "at the upper bound of H_samples (3): widen the box with --bounds" in proc.stdout
+    assert "ms late" in proc.stdout and "runs in" in proc.stdout
+    cfg = load(out)
+    by_name = {m.name: m.params for m in cfg.methods}
+    assert by_name["backward"]["H_samples"] == 3
+    assert 0 <= by_name["kalman_smoother"]["lag_samples"] <= 20
+    assert -1.0 <= by_name["algebraic"]["theta"] <= 1.0
+
+
+def test_tune_command_refuses_bad_bounds(tmp_path):
+    for spec, msg in (
+        ("backward.H_samples=5", "expected [METHOD.]PARAM=LOW:HIGH"),
+        ("nobody.H_samples=1:5", "nobody is not a tuned method"),
+        ("zeta=1:5", "no tuned method has zeta"),
+    ):
+        proc = subprocess.run(
+            derivscope_cmd(
+                "tune",
+                "--duration",
+                "4",
+                "--start",
+                "1",
+                "--methods",
+                "backward",
+                "--bounds",
+                spec,
+                "--out",
+                str(tmp_path / "t.toml"),
+            ),
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
+        assert proc.returncode != 0 and msg in proc.stderr, (spec, proc.stderr)
+
+
+def test_bench_tune_prints_a_row_and_the_summary():
+    pytest.importorskip("pynumdiff")
+    proc = subprocess.run(
+        derivscope_cmd(
+            "bench", "tune", "--json", "--problems", "sine", "--noise", "0.01", "--no-pynumdiff"
+        ),
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert proc.returncode == 0, proc.stderr
+    row, summary = (json.loads(line) for line in proc.stdout.splitlines())
+    assert row["problem"] == "sine" and row["noise"] == 0.01
+    assert set(row["methods"]) == set(estimators.causal_methods())
+    assert row["delayed_mse"] < row["best_causal_mse"]
+    assert 0 < row["truth_free_ratio"] <= 1.5
+    assert summary["truth_free_ratio_worst"] == row["truth_free_ratio"]

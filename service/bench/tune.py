@@ -17,7 +17,9 @@ Problems: ``pynumdiff.utils.simulate``'s ``sine``, ``triangle`` and ``pop_dyn`` 
   spaces, ``padding`` 1 s at each end) on a forward Kalman filter of its constant-
   derivative models (causal) and on its RTS smoother and Savitzky-Golay method
   (non-causal); each best setting scored over ``[1, 4]`` s like ours (the target:
-  ``delayed_mse`` within 3x of the non-causal best on the smooth problems).
+  ``delayed_mse`` within 3x of the non-causal best on the smooth problems), and its tuned
+  RTS smoother held to the same 50 ms of future data (``pynumdiff_rts_at_max_delay_mse``:
+  what a model-based smoother can do with that delay).
 
 ``pynumdiff`` is a test-only dependency (the ``test`` extra).
 """
@@ -56,9 +58,11 @@ def problem(name: str, noise: float) -> tuple[np.ndarray, np.ndarray]:
 
 def _tune_all(y, target, sel, methods, max_delay=0.0) -> list[tune.TuneResult]:
     out = []
+    noise_var = reference_window.noise_std(y) ** 2
     for m in methods:
         obj = tune.Objective(y, DT, target, "velocity", sel, m, max_lag=round(max_delay / DT))
-        bounds = tune.search_bounds(m, DT, len(y), int(np.argmax(sel)), max_delay)
+        first = int(np.argmax(sel))
+        bounds = tune.search_bounds(m, DT, len(y), first, max_delay, noise_var=noise_var)
         out.append(tune.tune_method(obj, bounds))
     return out
 
@@ -83,7 +87,7 @@ def derivscope_figures(y: np.ndarray, v: np.ndarray) -> dict:
         rows[rt.method] = {
             "mse_truth": rt.mse,
             "mse_truth_free": true_of_pick,
-            "ratio": true_of_pick / rt.mse,
+            "ratio": true_of_pick / rt.mse if rt.found else math.nan,
             "dead": rt.dead + rf.dead,
             "edges": rt.edges,
         }
@@ -154,8 +158,28 @@ def pynumdiff_figures(y: np.ndarray, v: np.ndarray) -> dict:
             params, _ = pnd_opt.optimize(func, y, DT, dxdt_truth=v, padding=pad)
             _, d = func(y, DT, **params)
         out[label] = {"mse": float(np.mean((d[sel] - v[sel]) ** 2)), "params": params}
+    out["rtsdiff_at_max_delay"] = {"mse": fixed_lag_rts(y, v, out["rtsdiff"]["params"])}
     out["wall_s"] = time.perf_counter() - t0
     return out
+
+
+def fixed_lag_rts(y: np.ndarray, v: np.ndarray, params: dict, points: int = 60) -> float:
+    """PyNumDiff's RTS smoother held to the delay budget: the estimate of sample ``k``
+    from the data up to ``k + MAX_DELAY / dt`` only (``rtsdiff`` on the truncated record,
+    forward-backward off: it needs the record's end), at ``points`` samples spread over
+    the scored interval; its model order as tuned, its ``log_qr_ratio`` the best of the
+    tuned value +-6 in steps of 2 (a shorter lag wants another ratio). What a model-based
+    smoother can do with that much of the future."""
+    import pynumdiff
+
+    lag = int(round(MAX_DELAY / DT))
+    ks = np.linspace(int(round(START / DT)), len(y) - 1 - lag, points).astype(int)
+    best = math.inf
+    for step in range(-6, 7, 2):
+        p = {"order": params["order"], "log_qr_ratio": params["log_qr_ratio"] + step}
+        err = [pynumdiff.rtsdiff(y[: k + lag + 1], DT, **p)[1][k] - v[k] for k in ks]
+        best = min(best, float(np.mean(np.square(err))))
+    return best
 
 
 def run(problems=PROBLEMS, with_pynumdiff: bool = True):
@@ -168,14 +192,19 @@ def run(problems=PROBLEMS, with_pynumdiff: bool = True):
             p = pynumdiff_figures(y, v)
             row["pynumdiff_causal_mse"] = p["forward_kalman"]["mse"]
             row["pynumdiff_noncausal_mse"] = min(p["rtsdiff"]["mse"], p["savgoldiff"]["mse"])
-            row["pynumdiff"] = {k: p[k] for k in ("forward_kalman", "rtsdiff", "savgoldiff")}
+            row["pynumdiff"] = {
+                k: p[k] for k in ("forward_kalman", "rtsdiff", "savgoldiff", "rtsdiff_at_max_delay")
+            }
+            row["pynumdiff_rts_at_max_delay_mse"] = p["rtsdiff_at_max_delay"]["mse"]
             row["pynumdiff_wall_s"] = p["wall_s"]
             row["delayed_vs_noncausal"] = row["delayed_mse"] / row["pynumdiff_noncausal_mse"]
             row["causal_vs_pynumdiff_causal"] = row["best_causal_mse"] / row["pynumdiff_causal_mse"]
         rows.append(row)
         yield row
     ratios = [r["truth_free_ratio"] for r in rows]
-    per_method = [m["ratio"] for r in rows for m in r["methods"].values()]
+    per_method = [
+        m["ratio"] for r in rows for m in r["methods"].values() if math.isfinite(m["ratio"])
+    ]
     summary = {
         "truth_free_ratio_median": statistics.median(ratios),
         "truth_free_ratio_worst": max(ratios),
@@ -206,7 +235,9 @@ def _text(row: dict) -> str:
             f"  PyNumDiff: forward Kalman {row['pynumdiff_causal_mse']:.4g}, non-causal best "
             f"{row['pynumdiff_noncausal_mse']:.4g} (rtsdiff "
             f"{row['pynumdiff']['rtsdiff']['mse']:.4g}, savgoldiff "
-            f"{row['pynumdiff']['savgoldiff']['mse']:.4g}); {row['pynumdiff_wall_s']:.1f} s"
+            f"{row['pynumdiff']['savgoldiff']['mse']:.4g}); its RTS held to "
+            f"{MAX_DELAY * 1e3:g} ms {row['pynumdiff_rts_at_max_delay_mse']:.4g}; "
+            f"{row['pynumdiff_wall_s']:.1f} s"
         )
     for m, r in row["methods"].items():
         lines.append(
@@ -216,6 +247,17 @@ def _text(row: dict) -> str:
     return "\n".join(lines)
 
 
+def _finite(x):
+    """``x`` for JSON: a method with no live setting (an infinite MSE) becomes null."""
+    if isinstance(x, dict):
+        return {k: _finite(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [_finite(v) for v in x]
+    if isinstance(x, float | np.floating):
+        return float(x) if math.isfinite(x) else None
+    return x
+
+
 def main(args) -> int:
     problems = PROBLEMS
     if args.problems:
@@ -223,5 +265,5 @@ def main(args) -> int:
     if args.noise:
         problems = [(p, s) for p, s in problems if s in args.noise]
     for row in run(problems, with_pynumdiff=not args.no_pynumdiff):
-        print(json.dumps(row, default=float) if args.json else _text(row), flush=True)
+        print(json.dumps(_finite(row)) if args.json else _text(row), flush=True)
     return 0

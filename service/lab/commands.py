@@ -192,15 +192,19 @@ def tune(args: argparse.Namespace) -> int:
         raise ValueError(f"--max-delay must be >= 0 s, got {args.max_delay:g}")
     max_lag = int(round(args.max_delay / h))
     first = int(np.argmax(sel))
-    names = {
-        m: {b.name for b in tune_mod.search_bounds(m, h, len(t), first, args.max_delay)}
-        for m in methods
-    }
+    noise_var = reference_window.noise_std(b.y) ** 2  # m^2: where r is searched
+
+    def box(m: str, overrides=None):
+        return tune_mod.search_bounds(
+            m, h, len(t), first, args.max_delay, overrides, noise_var=noise_var
+        )
+
+    names = {m: {x.name for x in box(m)} for m in methods}
     overrides = tune_mod.parse_bounds(args.bounds, names)
     results, dead = [], 0
     for m in methods:
         obj = tune_mod.Objective(b.y, h, target, args.quantity, sel, m, max_lag=max_lag)
-        bounds = tune_mod.search_bounds(m, h, len(t), first, args.max_delay, overrides[m])
+        bounds = box(m, overrides[m])
         results.append(tune_mod.tune_method(obj, bounds))
         dead += obj.dead
     unit = "(m/s)^2" if args.quantity == "velocity" else "(m/s^2)^2"

@@ -8,14 +8,15 @@ A box of whole numbers and choices alone with at most 2048 points (a single wind
 searched whole. Otherwise the search has two stages in the unit cube of the box (each
 coordinate ``u in [0, 1]`` maps to a parameter, log-spaced where the box is):
 
-1. **global**: a scrambled Sobol sample (``16 d`` points at least, rounded up to a power
+1. **global**: a scrambled Sobol sample (``32 d`` points at least, rounded up to a power
    of two, ``d`` dimensions) plus the method's own settings;
-2. **local**: a compass search from the two best distinct points (three up to three
-   dimensions): each coordinate moved
-   by ``+-s`` (every value of an enumerated one), the best move kept if it lowers the MSE
-   by 0.01 % or more, ``s`` halved when none does, down to ``s = 2^-7`` (``2^-9`` up to
-   three dimensions); then every window within 5 % (3 samples at least) of the best is
-   tried, since the MSE is rugged in a whole number of samples.
+2. **local**: from the three best points at least 0.25 apart in some coordinate (three
+   basins, not one basin three times): a compass search (each coordinate moved by
+   ``+-s``, every value of an enumerated one, the best move kept if it lowers the MSE by
+   0.01 % or more, ``s`` halved when none does, down to ``2^-7``; ``2^-9`` up to three
+   dimensions), then Nelder-Mead over the continuous coordinates (it follows a valley
+   across the axes, where a compass search stalls), the compass again, and every window
+   within 5 % (3 samples at least) of the best (the MSE is rugged in whole samples).
 
 A candidate is never chosen when its estimate is not finite over the scored interval, or
 when it is **dead**: it explains next to none of the target (``MSE >= 0.95 var(target)``:
@@ -49,7 +50,9 @@ DEAD_SPREAD = 0.01  # ... and so is one whose output variance is below this shar
 DELAY = "delay_samples"  # the tuner's own coordinate for the Jacobi family's theta
 FINEST_STEP = 2.0**-7
 EXHAUSTIVE = 2048  # a discrete box with at most this many points is searched whole
-STARTS = 2  # local searches, from the best distinct global points
+STARTS = 3  # local searches, from the best global points of distinct basins
+APART = 0.25  # ... at least this far apart in some coordinate of the unit cube
+GLOBAL_PER_DIM = 32  # Sobol points per dimension (rounded up to a power of two)
 GAIN = 1e-4  # a move must lower the MSE by this fraction to count
 
 
@@ -129,11 +132,13 @@ def search_bounds(
     start_index: int,
     max_delay: float = 0.0,
     overrides: dict[str, tuple[float, float]] | None = None,
+    noise_var: float | None = None,
 ) -> list[Bounds]:
     """The box the tuner searches for ``method`` on ``n`` samples scored from
     ``start_index``: windows up to the samples before scoring starts (a setting whose
     estimate has not filled by then scores as not finite); ``overrides`` (by the
-    tuner's parameter name) replace an interval, within the estimator's limits."""
+    tuner's parameter name) replace an interval, within the estimator's limits; a
+    measurement variance (unit m^2) is searched around ``noise_var`` (m^2) if given."""
     overrides = dict(overrides or {})
     max_lag = int(round(max_delay / h))
     delayed = bool(getattr(estimators.method_class(method), "delayed", False))
@@ -154,7 +159,10 @@ def search_bounds(
             else:
                 out.append(Bounds(p.name, "linear", p.low, p.high, limit_low=p.low, limit_high=1))
         elif p.kind == "float" and p.default > 0 and p.low > 0:  # a scale: search in log
-            lo, hi = max(p.low, p.default / 1e3), min(p.high, p.default * 1e3)
+            centre = p.default
+            if p.unit == "m^2" and noise_var:  # a measurement variance: around the data's
+                centre = min(max(noise_var, p.low), p.high)
+            lo, hi = max(p.low, centre / 1e3), min(p.high, centre * 1e3)
             out.append(Bounds(p.name, "float", lo, hi, limit_low=p.low, limit_high=p.high))
         elif p.kind == "float":  # a shape parameter (may be <= 0): search linearly
             lo, hi = p.low, min(p.high, p.low + 10.0)
@@ -294,7 +302,7 @@ class TuneResult:
 
 
 def _sobol(d: int, seed: int = 0) -> np.ndarray:
-    m = max(5, math.ceil(math.log2(16 * max(d, 1))))
+    m = max(5, math.ceil(math.log2(GLOBAL_PER_DIM * max(d, 1))))
     return qmc.Sobol(d, scramble=True, seed=seed).random_base2(m)
 
 
@@ -322,13 +330,12 @@ def tune_method(obj: Objective, bounds: list[Bounds], seed: int = 0) -> TuneResu
         u0 = np.array([b.unit(start[b.name]) for b in bounds])
         cloud = [u0, *_sobol(len(bounds), seed)]
         scored = sorted(((score(u), i) for i, u in enumerate(cloud)), key=lambda s: s[0])
-        starts, seen = [], set()
-        for f, i in scored:
-            key = tuple(sorted(point(cloud[i]).items()))
-            if key not in seen and math.isfinite(f):
+        starts: list[np.ndarray] = []
+        for f, i in scored:  # the best points of distinct basins (far apart in the cube)
+            far = all(np.max(np.abs(cloud[i] - u)) >= APART for u in starts)
+            if far and math.isfinite(f):
                 starts.append(cloud[i])
-                seen.add(key)
-            if len(starts) == (STARTS if len(bounds) > 3 else STARTS + 1):
+            if len(starts) == STARTS:
                 break
         best_u, best_f = (cloud[scored[0][1]], scored[0][0])
         for u in starts:

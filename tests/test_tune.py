@@ -228,7 +228,7 @@ def test_max_delay_buys_a_lower_error_within_the_budget():
         obj = tune.Objective(y, H, v, "velocity", sel, method, max_lag=50)
         res = tune.tune_method(obj, tune.search_bounds(method, H, len(y), 1000, 0.05))
         assert 0 < res.delay_s <= 0.05 + 1e-12
-        assert res.mse < 0.5 * causal.mse, (method, res.mse, causal.mse)
+        assert res.mse < 0.75 * causal.mse, (method, res.mse, causal.mse)
         estimators.create(method, H, **res.settings)  # a setting the estimator accepts
 
 

@@ -6,8 +6,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+import estimators
 from plant.sources import SimulatedRig
-from service.config import ServiceConfig
+from service.config import MethodConfig, ServiceConfig
 from service.live.pipeline import RigPipeline
 from service.live.recorder import (
     FLUSH_BUDGET,
@@ -120,3 +121,71 @@ def test_the_recording_process_writes_what_the_recorder_writes(tmp_path):
     for key in a:
         np.testing.assert_array_equal(a[key][0], b[key][0])
         np.testing.assert_array_equal(a[key][1], b[key][1])
+
+
+# -- delayed methods (smoothers): scored and drawn at the time they are of ---------------
+
+LATE = (
+    MethodConfig("backward", "backward"),
+    MethodConfig("smoother", "kalman_smoother", {"lag_samples": 30, "q": 1e3, "r": 1e-10}),
+    MethodConfig("late_jacobi", "algebraic", {"T_samples": 100, "theta": 0.5}),  # 25 late
+)
+
+
+def _late_results(duration: float = 2.0, batch: int = 7, record_rate=None):
+    cfg = ServiceConfig(methods=LATE)
+    pipe = RigPipeline("rig0", cfg)
+    src = SimulatedRig(duration=duration, seed=5)
+    return pipe, [pipe.accept(bs[0])[0] for bs in src.batches(batch)]
+
+
+def test_a_delayed_method_is_scored_against_the_sample_it_is_of():
+    pipe, results = _late_results()
+    assert pipe.delays == (0, 30, 25)
+    y = np.concatenate([r.batch.y for r in results])
+    truth = np.concatenate([r.batch.truth.v for r in results])
+    err = np.concatenate([r.errors for r in results])  # against the truth
+    for i, m in enumerate(LATE):
+        d = pipe.delays[i]
+        off = estimators.differentiate(y, 1e-3, m.method, **m.params).velocity
+        want = off[d:] - truth[: len(truth) - d]
+        ok = np.isfinite(want)
+        np.testing.assert_allclose(err[d:, i, 0][ok], want[ok], rtol=0, atol=1e-12)
+        assert np.isnan(err[d:, i, 0][~ok]).all()
+
+
+@pytest.mark.parametrize("where", ["thread", "process"])
+def test_a_delayed_method_is_recorded_at_the_time_it_is_of(tmp_path, where):
+    _, results = _late_results()
+    names = [m.name for m in LATE]
+    path = tmp_path / f"{where}.rrd"
+    if where == "thread":
+        rec, _ = open_recording(rrd=path, say=lambda m: None)
+        r = Recorder(rec, names, log_interval=0.1)
+        for res in results:
+            r.add(res)
+        r.close()
+    else:
+        proc = RecorderProcess({"rrd": str(path)}, names, 0.1)
+        for res in results:
+            proc.add(res)
+            proc.commit()
+        proc.close()
+    assert rrd.verify(path).returncode == 0
+    data = rrd.scalars(path)
+    t = np.concatenate([r.batch.t for r in results])
+    y = np.concatenate([r.batch.y for r in results])
+    for m, d in (("smoother", 30), ("late_jacobi", 25)):
+        spec = next(x for x in LATE if x.name == m)
+        off = estimators.differentiate(y, 1e-3, spec.method, **spec.params).velocity
+        want_t, want_v = t[: len(t) - d], off[d:]  # the estimate of sample k came at k + d
+        ok = np.isfinite(want_v)
+        got_t, got_v = data[f"/rig/rig0/velocity/{m}"]
+        np.testing.assert_allclose(got_t, want_t[ok], rtol=0, atol=1e-9)
+        np.testing.assert_allclose(got_v, want_v[ok], rtol=0, atol=1e-12)
+        err_t, _ = data[f"/rig/rig0/error/velocity/{m}"]
+        np.testing.assert_allclose(err_t, want_t[ok], rtol=0, atol=1e-9)
+    v = np.concatenate([r.estimates["backward"].velocity for r in results])
+    got_t, got_v = data["/rig/rig0/velocity/backward"]  # a causal one: as it came
+    np.testing.assert_array_equal(got_v, v[np.isfinite(v)])
+    np.testing.assert_allclose(got_t, t[np.isfinite(v)], rtol=0, atol=1e-9)

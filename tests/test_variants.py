@@ -9,6 +9,7 @@ import threading
 import time
 
 import numpy as np
+import pytest
 import zenoh
 
 import estimators
@@ -118,3 +119,45 @@ def test_a_variant_added_and_removed_while_a_rig_streams(tmp_path, port):
     assert rrd.verify(out).returncode == 0
     data = rrd.scalars(out)
     assert any(k.startswith("/rig/rig0/velocity") and k.endswith("bw5") for k in data), sorted(data)
+
+
+def test_a_delayed_variant_is_published_with_its_delay_and_recorded_at_its_time(tmp_path, port):
+    listen = f"tcp/127.0.0.1:{port}"
+    out = tmp_path / "late.rrd"
+    serve = derivscope_cmd("serve", "--listen", listen, "--rrd", str(out), "--methods", "backward")
+    rig = derivscope_cmd("rig", "--duration", "6", "--connect", listen)
+    with running(serve) as svc:
+        tap = Tap(listen)
+        try:
+            with running(rig) as pub:
+                assert wait_until(lambda: len(tap.est) > 50, 30)
+                add = _variant(listen, "add", "ks", "kalman_smoother", "lag=0.02", "q=1e3")
+                assert add.returncode == 0, add.stderr
+                _, err = pub.communicate(timeout=60)
+                assert pub.returncode == 0, err
+            time.sleep(1.0)
+        finally:
+            tap.close()
+        svc.send_signal(signal.SIGTERM)
+        svc.communicate(timeout=60)
+    src = make_source(build_parser().parse_args(["rig", "--duration", "6"]))
+    b = src.read(src.total)[0]
+    with tap.lock:
+        late = [m for m in tap.est if "ks" in m["methods"]]
+    assert late and all(m["methods"]["ks"]["delay"] == 0.02 for m in late)
+    assert all("delay" not in m["methods"]["backward"] for m in tap.est)
+    first = min(m["seq"] for m in late)
+    last = max(m["seq"] + len(m["t"]) for m in late)
+    got = np.full(last - first, np.nan)
+    for m in late:
+        got[m["seq"] - first : m["seq"] - first + len(m["t"])] = np.array(
+            m["methods"]["ks"]["velocity"], float
+        )
+    want = estimators.differentiate(b.y[first:last], 1e-3, "kalman_smoother", lag=0.02, q=1e3)
+    np.testing.assert_allclose(got, want.velocity, rtol=0, atol=1e-12)
+    # recorded at the time each estimate is of: 20 samples before it was made
+    assert rrd.verify(out).returncode == 0
+    t, v = rrd.scalars(out)["/rig/rig0/velocity/ks"]
+    assert t[0] == pytest.approx(b.t[first], abs=1e-9)  # (its first 20 are warm-up)
+    k = np.rint(t / 1e-3).astype(int)
+    np.testing.assert_allclose(v, want.velocity[k - first + 20], rtol=0, atol=1e-12)

@@ -66,13 +66,26 @@ def encode_json(obj: dict) -> bytes:
 
 
 def encode_estimates(
-    rig: str, seq: int, t: np.ndarray, estimates: dict, service: str = ""
+    rig: str,
+    seq: int,
+    t: np.ndarray,
+    estimates: dict,
+    service: str = "",
+    delays: dict[str, float] | None = None,
 ) -> bytes:
     """A ``derivscope.estimates/1`` message for samples ``seq ..`` at times ``t`` (s):
     for each method that runs, its position (m), velocity (m/s) and acceleration
     (m/s^2); samples a method cannot estimate yet are null. ``estimates`` maps a method's
     name to anything with those three arrays; ``service`` names the group member that
-    computed it. One message for all methods: one encode and one put per segment."""
+    computed it. A delayed method (a smoother) also has ``delay`` (s, from ``delays``):
+    its values at ``t`` are of the time ``t - delay``. One message for all methods: one
+    encode and one put per segment."""
+    delays = delays or {}
+    out = {}
+    for name, e in estimates.items():
+        out[name] = {"position": e.position, "velocity": e.velocity, "acceleration": e.acceleration}
+        if delays.get(name):
+            out[name]["delay"] = delays[name]
     return orjson.dumps(
         {
             "schema": ESTIMATES_SCHEMA,
@@ -80,14 +93,7 @@ def encode_estimates(
             "service": service,
             "seq": int(seq),
             "t": t,
-            "methods": {
-                name: {
-                    "position": e.position,
-                    "velocity": e.velocity,
-                    "acceleration": e.acceleration,
-                }
-                for name, e in estimates.items()
-            },
+            "methods": out,
         },
         default=json_default,
         option=_OPTS,

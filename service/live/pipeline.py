@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 import estimators
+from estimators.history import History
 from plant.wire import LoopSignals, PositionBatch, Signals
 
 from ..config import MethodConfig, ServiceConfig
@@ -40,7 +41,8 @@ class BatchResult:
 
     ``errors`` has shape ``(n, methods, 2)``: estimate minus ``primary`` reference for
     velocity (m/s) and acceleration (m/s^2), NaN for a method that cannot run; None
-    when the stream carries no reference.
+    when the stream carries no reference. A delayed method's (``delays``) estimate at
+    row ``k`` is of sample ``k - D``, and its error is taken against that sample.
     """
 
     batch: PositionBatch
@@ -49,6 +51,7 @@ class BatchResult:
     primary: str | None  # "truth", "analytic" or None: what ``errors`` are against
     messages: int = 1  # position messages merged into this segment
     methods: tuple[str, ...] = ()  # the methods of ``errors``' second axis, in order
+    delays: tuple[int, ...] = ()  # samples each of ``methods`` is late (a smoother); () none
 
 
 @dataclass
@@ -142,6 +145,9 @@ class RigPipeline:
         self.delayed: DelayLine | None = None
         self.rolling_s: RollingMoments | None = None
         self.steady_s = SteadyMoments(self.config.steady_start, self._s_channels)
+        self.delays: tuple[int, ...] = ()  # per method, samples late (all 0: ())
+        self._past_refs: History | None = None  # analytic v a, truth v a (delayed methods)
+        self._past_fits: History | None = None  # the smoothed fit's v a (delayed methods)
         self.loop: LoopMetrics | None = None  # the rig's position loop, once it publishes it
         self.feedback: str | None = None  # what its controller runs on
         self.unstable: str | None = None  # why its loop failed, as the rig said
@@ -168,6 +174,7 @@ class RigPipeline:
         window = max(1, round(self.config.metrics_window / h))
         self.rolling = RollingMoments(window, self._channels)
         self._start_smoothed(h)
+        self._set_delays()
         self.rolling_s = RollingMoments(window, self._s_channels)
         self.loop = None  # made again at this h when the loop comes
         return warnings
@@ -212,12 +219,33 @@ class RigPipeline:
                 except ValueError as exc:
                     self.unavailable[m.name] = str(exc)
                     warnings.append(("bad_params", f"method {m.name} cannot run: {exc}"))
+            self._set_delays()
         return warnings
+
+    def _set_delays(self) -> None:
+        """Each method's delay in whole samples (its estimator's ``delay``, rounded) and,
+        if any is late, the references' and the fit's recent past to score it against
+        (afresh when the longest delay changed: a delayed method's first samples after
+        that go unscored)."""
+        h = self.h
+        delays = tuple(
+            int(round(getattr(self.bank.get(n), "delay", 0.0) / h)) for n in self.method_names
+        )
+        longest = max(delays, default=0)
+        self.delays = delays if longest else ()
+        if not longest:
+            self._past_refs = self._past_fits = None
+        elif self._past_refs is None or self._past_refs.length != longest:
+            self._past_refs = History(longest, 4)
+            self._past_fits = History(max(1, longest - self.smoother.delay), 2)
 
     def _start_smoothed(self, h: float) -> None:
         """The smoothed reference and the methods' delay line afresh (nothing before)."""
         self.smoother = SmoothedReference(h, self.config.smoothed_window)
         self.delayed = DelayLine(self.smoother.delay, self._s_channels)
+        if self.delays:
+            self._past_refs = self._past_fits = None
+            self._set_delays()
 
     def restart(self) -> None:
         """A new run of the same rig (it came back online): forget the old stream."""
@@ -401,7 +429,9 @@ class RigPipeline:
         errors = self._errors(b, estimates, primary)
         if b.loop is not None:
             self._loop(b)
-        return BatchResult(b, estimates, errors, primary, len(segment), tuple(self.method_names))
+        return BatchResult(
+            b, estimates, errors, primary, len(segment), tuple(self.method_names), self.delays
+        )
 
     def _errors(self, b: PositionBatch, est: dict, primary: str | None) -> np.ndarray | None:
         """Errors ``e[i, method, quantity, reference] = estimate - reference`` for every
@@ -423,6 +453,10 @@ class RigPipeline:
             else:
                 ref[:, 0, 0, r] = sig.v
                 ref[:, 0, 1, r] = sig.a
+        if self.delays:  # a late method against the references of the sample it is of
+            past = self._past_refs.extend(ref.reshape(n, 4))
+            ref = np.stack([past[len(past) - n - k : len(past) - k] for k in self.delays], 1)
+            ref = ref.reshape(n, m, 2, 2)
         err = d - ref  # (n, m, 2, 2), by broadcasting
         flat = err.reshape(n, -1)
         self.rolling.update(flat)
@@ -430,11 +464,37 @@ class RigPipeline:
         # the smoothed reference of the samples D before these, against the estimates
         # of those samples (the delay line's output): the same pairs as offline
         v_s, a_s = self.smoother.update(b.y)
-        late = self.delayed.push(d.reshape(n, m * 2)).reshape(n, m, 2)
-        e_s = (late - np.stack((v_s, a_s), axis=1)[:, None, :]).reshape(n, m * 2)
+        fit = np.stack((v_s, a_s), axis=1)
+        if self.delays:
+            late, fit = self._late_pairs(d.reshape(n, m, 2), fit)
+        else:
+            late = self.delayed.push(d.reshape(n, m * 2)).reshape(n, m, 2)
+            fit = fit[:, None, :]
+        e_s = (late - fit).reshape(n, m * 2)
         self.rolling_s.update(e_s)
         self.steady_s.update(b.t - self.smoother.delay * b.h, e_s)
         return None if primary is None else err[:, :, :, REFERENCES.index(primary)]
+
+    def _late_pairs(self, d: np.ndarray, fit: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(estimates, fits)``, each ``(n, methods, 2)``, of the same samples: a method
+        ``k`` samples late against the fit ``D`` late (the fit's ``D``): its estimate made
+        ``D - k`` samples ago if ``k <= D``, else today's against the fit made ``k - D``
+        ago."""
+        n, m, _ = d.shape
+        D = self.smoother.delay
+        ext = self.delayed.push_ext(d.reshape(n, m * 2)).reshape(-1, m, 2)  # D + n rows
+        fits = self._past_fits.extend(fit)
+        est = np.empty((n, m, 2))
+        out = np.empty((n, m, 2))
+        for i, k in enumerate(self.delays):
+            if k <= D:
+                est[:, i] = ext[k : k + n, i]
+                out[:, i] = fit
+            else:
+                est[:, i] = d[:, i]
+                back = k - D
+                out[:, i] = fits[len(fits) - n - back : len(fits) - back]
+        return est, out
 
     def _loop(self, b: PositionBatch) -> None:
         """The loop's figures; what it runs on and whether it failed, as the rig says."""
@@ -483,6 +543,12 @@ class RigPipeline:
                     }
                 out[name][q][SMOOTHED] = entry
         return out
+
+    def delays_s(self) -> dict[str, float]:
+        """The delayed methods' delays (s): their estimate at ``t`` is of ``t - delay``."""
+        if not self.delays:
+            return {}
+        return {n: d * self.h for n, d in zip(self.method_names, self.delays, strict=True) if d}
 
     def smoothed_delay(self) -> float | None:
         """How late (s) the smoothed reference scores a sample (None before a stream)."""

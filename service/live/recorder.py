@@ -138,6 +138,8 @@ class _RigBuffer:
         self.m = methods
         self.n = 0
         self.t = None
+        self.hold = 0  # samples: a delayed method fills its rows this much later
+        self.complete_before = 0  # rows of samples before this seq are complete
         self._alloc(capacity)
         self.metrics: list[tuple[float, np.ndarray]] = []
         self.last_flush = -np.inf
@@ -149,16 +151,32 @@ class _RigBuffer:
 
     def _alloc(self, capacity: int) -> None:
         t = np.empty(capacity)
+        seq = np.zeros(capacity, dtype=np.int64)
         pos = np.full((capacity, 3), np.nan)
         der = [np.full((capacity, 2 + self.m), np.nan) for _ in ent.QUANTITIES]
         err = [np.full((capacity, self.m), np.nan) for _ in ent.QUANTITIES]
         loop = np.full((capacity, len(ent.LOOP_SIGNALS)), np.nan)
         if self.t is not None:
             n = self.n
-            t[:n], pos[:n], loop[:n] = self.t[:n], self.pos[:n], self.loop[:n]
+            t[:n], seq[:n] = self.t[:n], self.seq[:n]
+            pos[:n], loop[:n] = self.pos[:n], self.loop[:n]
             for q in range(len(ent.QUANTITIES)):
                 der[q][:n], err[q][:n] = self.der[q][:n], self.err[q][:n]
-        self.t, self.pos, self.der, self.err, self.loop = t, pos, der, err, loop
+        self.t, self.seq, self.pos, self.der, self.err, self.loop = t, seq, pos, der, err, loop
+
+    def ready(self, final: bool = False) -> int:
+        """How many of the first rows are complete (a delayed method's rows wait for it)."""
+        if final or not self.hold:
+            return self.n
+        return int(np.searchsorted(self.seq[: self.n], self.complete_before))
+
+    def sent(self, k: int) -> None:
+        """The first ``k`` rows went out: the rest move to the front."""
+        rest = self.n - k
+        if rest and k:
+            for a in (self.t, self.seq, self.pos, self.loop, *self.der, *self.err):
+                a[:rest] = a[k : self.n]
+        self.n = rest
 
     @property
     def capacity(self) -> int:
@@ -172,6 +190,7 @@ class _RigBuffer:
             self._alloc(max(2 * len(self.t), self.n + k))
         rows = slice(self.n, self.n + k)
         self.t[rows] = t
+        self.seq[rows] = np.rint(t / b.h)  # (t = seq h: exact; a merged run may have gaps)
         self.pos[rows, 0] = b.y[keep]
         sigs = (b.analytic, b.truth)
         for r, sig in enumerate(sigs):
@@ -194,6 +213,35 @@ class _RigBuffer:
             for j, col in enumerate((lp.u, lp.sigma, lp.e)):
                 self.loop[rows, j] = col[keep]
         self.n += k
+        if res.delays:
+            self._place_late(res, methods)
+
+    def _place_late(self, res: BatchResult, methods: list[str]) -> None:
+        """A delayed method's estimates (and errors) in the rows of the samples they are
+        of: the value a method ``D`` late gave with sample ``s`` belongs to sample
+        ``s - D``, whose row may have been buffered before (held back for it)."""
+        b = res.batch
+        arrived = np.rint(b.t / b.h).astype(np.int64)  # the segment's sample numbers
+        self.hold = max(self.hold, max(res.delays))
+        self.complete_before = int(arrived[-1]) + 1 - self.hold
+        seqs = self.seq[: self.n]
+        new = int(np.searchsorted(seqs, arrived[0]))  # this segment's own rows start here
+        for j, (name, d) in enumerate(zip(res.methods, res.delays, strict=True)):
+            if not d or name not in methods:
+                continue
+            i = methods.index(name)
+            lo = int(np.searchsorted(seqs, arrived[0] - d))
+            at = np.minimum(np.searchsorted(arrived, seqs[lo:] + d), len(arrived) - 1)
+            hit = arrived[at] == seqs[lo:] + d  # rows whose value came with this segment
+            rows, at = np.arange(lo, self.n)[hit], at[hit]
+            est = res.estimates.get(name)
+            for qi, q in enumerate(ent.QUANTITIES):
+                self.der[qi][new : self.n, 2 + i] = np.nan  # (filled as their values come)
+                self.err[qi][new : self.n, i] = np.nan
+                if est is not None:
+                    self.der[qi][rows, 2 + i] = getattr(est, q)[at]
+                if res.errors is not None:
+                    self.err[qi][rows, i] = res.errors[at, j, qi]
 
 
 class Recorder:
@@ -339,9 +387,10 @@ class Recorder:
         buf.append(res, keep, self.methods)  # the next flush one interval after this one
         self.maybe_flush(rig, float(b.t[-1]))
 
-    def add_packed(self, rig: str, seq: int, h: float, primary, arr: np.ndarray) -> None:
-        """:meth:`add` of a segment :func:`pack` packed (from another process)."""
-        self.add(unpack(rig, seq, h, primary, arr, self.methods))
+    def add_packed(self, rig: str, seq: int, h: float, how, arr: np.ndarray) -> None:
+        """:meth:`add` of a segment :func:`pack` packed (from another process); ``how`` is
+        ``(primary, methods, delays)``."""
+        self.add(unpack(rig, seq, h, how, arr, self.methods))
 
     def add_metrics(
         self,
@@ -398,8 +447,8 @@ class Recorder:
             columns=rr.Scalars.columns(scalars=values),
         )
 
-    def _flush_rig(self, rig: str, buf: _RigBuffer) -> None:
-        n, buf.n = buf.n, 0  # the arrays are converted by send_columns, then reused
+    def _flush_rig(self, rig: str, buf: _RigBuffer, final: bool = False) -> None:
+        n = buf.ready(final)  # (rows a delayed method has still to fill wait)
         if n:
             t = buf.t[:n]
             self._send(ent.position(rig), t, buf.pos[:n])
@@ -408,6 +457,7 @@ class Recorder:
                 self._send(ent.error(rig, q), t, buf.err[qi][:n])
             if buf.has_loop:
                 self._send_loop(rig, buf, t, n)
+        buf.sent(n)  # the arrays were converted by send_columns: reused from here on
         points, buf.metrics = buf.metrics, []
         if points:
             t = np.array([p[0] for p in points])
@@ -439,9 +489,9 @@ class Recorder:
         self.rec.log(ent.loop(rig, "summary"), rr.TextDocument(md, media_type="text/markdown"))
 
     def flush(self) -> None:
-        """Send every buffered column."""
+        """Send every buffered column (rows held for a delayed method too)."""
         for rig, buf in self._bufs.items():
-            self._flush_rig(rig, buf)
+            self._flush_rig(rig, buf, final=True)
 
     def close(self) -> None:
         """Send what is left, flush the sinks and end the stream (the .rrd gets its footer)."""
@@ -559,7 +609,7 @@ def pack(res: BatchResult, methods: list[str]) -> tuple:
             out[:, 8 + 2 * m + qi * m + cols] = res.errors[:, :, qi]
     if b.loop is not None:
         out[:, -3], out[:, -2], out[:, -1] = b.loop.u, b.loop.sigma, b.loop.e
-    return b.rig, b.seq, b.h, res.primary, out
+    return b.rig, b.seq, b.h, (res.primary, res.methods, res.delays), out
 
 
 def _merge_segments(items: list[tuple]) -> list[tuple]:
@@ -590,10 +640,10 @@ def _merge_segments(items: list[tuple]) -> list[tuple]:
     return merged
 
 
-def unpack(
-    rig: str, seq: int, h: float, primary: str | None, arr: np.ndarray, methods
-) -> BatchResult:
-    """The :class:`BatchResult` :func:`pack` packed (estimates without their position)."""
+def unpack(rig: str, seq: int, h: float, how: tuple, arr: np.ndarray, methods) -> BatchResult:
+    """The :class:`BatchResult` :func:`pack` packed (estimates without their position);
+    ``how`` is ``(primary, the segment's methods, their delays)``."""
+    primary, seg_methods, delays = how
     m = len(methods)
 
     def signals(j: int) -> Signals | None:
@@ -612,7 +662,10 @@ def unpack(
     errors = None
     if primary is not None:
         errors = np.stack((arr[:, 8 + 2 * m : 8 + 3 * m], arr[:, 8 + 3 * m : 8 + 4 * m]), axis=2)
-    return BatchResult(b, estimates, errors, primary)
+    if delays:  # the recording's columns, each with its method's delay
+        late = dict(zip(seg_methods, delays, strict=True))
+        delays = tuple(late.get(name, 0) for name in methods)
+    return BatchResult(b, estimates, errors, primary, methods=tuple(methods), delays=delays)
 
 
 class RecorderProcess:

@@ -576,7 +576,7 @@ class Service:
             return
 
         def publish(b: wire.PositionBatch, estimates: dict, indices: list[int]) -> None:
-            self._publish(b, estimates)
+            self._publish(b, estimates, pipe.delays_s())
             done = time.monotonic()
             for i in indices:  # arrival -> published, per position message
                 self.latency.add(done, entries[i][1])
@@ -612,8 +612,8 @@ class Service:
             for res in results:
                 self.recorder.add(res)
 
-    def _publish(self, b: wire.PositionBatch, estimates: dict) -> None:
-        payload = messages.encode_estimates(b.rig, b.seq, b.t, estimates, self.config.name)
+    def _publish(self, b: wire.PositionBatch, estimates: dict, delays: dict) -> None:
+        payload = messages.encode_estimates(b.rig, b.seq, b.t, estimates, self.config.name, delays)
         self._publisher(messages.estimates_key(b.rig)).put(payload)
         self.counts["samples_in"] += len(b)
         self.counts["estimates_out"] += len(estimates)
@@ -875,6 +875,7 @@ class Service:
                 "taken_over_from": self._taken_from.get(name),
                 "loop": p.loop_status(),
                 "smoothed_delay_s": p.smoothed_delay(),
+                "method_delays_s": p.delays_s() if p.h else {},
             }
             for name, p in self.rigs.items()
         }

@@ -71,6 +71,10 @@ class DelayLine:
     def push(self, rows: np.ndarray) -> np.ndarray:
         return self._hist.extend(rows)[: rows.shape[0]].copy()
 
+    def push_ext(self, rows: np.ndarray) -> np.ndarray:
+        """The ``delay`` rows before ``rows``, then ``rows`` (a copy)."""
+        return self._hist.extend(rows).copy()
+
 
 def offline(y: np.ndarray, h: float, window: float = WINDOW) -> tuple[np.ndarray, np.ndarray, int]:
     """``(v_s, a_s, D)`` of a whole record, aligned with ``y`` (``v_s[k]`` is the fit at

@@ -80,3 +80,28 @@ def test_a_silent_rig_goes_stale_then_offline_and_resumes_as_a_gap(port):
         client.close()
         svc_session.close()
     assert any("stale: no data" in m for m in logs) and any("active again" in m for m in logs)
+
+
+def test_an_error_in_the_workers_housekeeping_is_counted_and_serving_goes_on(port, monkeypatch):
+    """A bug in the status snapshot once killed the worker (the service then hung)."""
+
+    def broken(self, now):
+        raise RuntimeError("housekeeping bug")
+
+    monkeypatch.setattr(Service, "_check_silence", broken)
+    logs: list[str] = []
+    svc_session = zenoh.open(make_config([f"tcp/127.0.0.1:{port}"]))
+    rig_session = zenoh.open(make_config(None, [f"tcp/127.0.0.1:{port}"]))
+    svc = Service(load(methods=["backward"]), svc_session, None, log=logs.append).start()
+    try:
+        publish(ReferenceSource(duration=0.5), rig_session, speed=0, wait=10, log=logs.append)
+        assert _wait(lambda: svc.counts["samples_in"] == 500), logs
+        assert _wait(lambda: svc.counts["internal_errors"] > 1)
+        said = [m for m in logs if "internal error in the silence check" in m]
+        assert len(said) == 1 and "housekeeping bug" in said[0]  # once, however often
+        assert svc.status()["internal_errors"] == svc.counts["internal_errors"] > 1
+        assert svc._worker.is_alive()
+    finally:
+        svc.stop()
+        rig_session.close()
+        svc_session.close()

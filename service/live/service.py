@@ -155,6 +155,7 @@ class Service:
         self._others: dict[str, float] = {}  # rig another member owns -> last seen (bounded)
         self._taken_from: dict[str, str] = {}  # rig -> member it was taken over from
         self.handovers: Counter = Counter()  # "in" / "out"
+        self._failed_steps: set[str] = set()  # housekeeping steps that raised (logged once)
         self._handovers_by_rig: Counter = Counter()
         self._rate_mark = (time.monotonic(), 0)
         self._samples_per_s = 0.0
@@ -468,7 +469,7 @@ class Service:
             if items:
                 self._handle_items(items)
             if self.recorder is not None and hasattr(self.recorder, "commit"):
-                self.recorder.commit()
+                self._guarded("recording hand-over", self.recorder.commit)
             now = time.monotonic()
             worked += now - began
             if now - period_start >= BUSY_PERIOD:
@@ -480,11 +481,23 @@ class Service:
                     time.sleep(rest)
             if now >= next_snapshot:
                 next_snapshot = now + SNAPSHOT_INTERVAL
-                self._check_silence(now)
-                self._take_snapshot()
+                self._guarded("silence check", self._check_silence, now)
+                self._guarded("status snapshot", self._take_snapshot)
             if self.status_interval > 0 and now >= next_status:
                 next_status = now + self.status_interval
-                self.log(self.status_line())
+                self._guarded("status line", lambda: self.log(self.status_line()))
+
+    def _guarded(self, what: str, fn, *args) -> None:
+        """Run a housekeeping step of the worker; an error in it is counted
+        (``internal_errors``) and logged the first time for each step, and the worker
+        goes on serving (the samples never wait for the status)."""
+        try:
+            fn(*args)
+        except Exception as exc:  # noqa: BLE001 - housekeeping never stops the worker
+            self.counts["internal_errors"] += 1
+            if what not in self._failed_steps:
+                self._failed_steps.add(what)
+                self.log(f"internal error in the {what} (counted, the worker goes on): {exc!r}")
 
     def _set_gathering(self, busy: float) -> None:
         """Adapt the gathering interval to the busy fraction (see :data:`GATHER_MIN`)."""
@@ -915,6 +928,7 @@ class Service:
             "messages_in": self.counts["messages_in"],
             "estimates_out": self.counts["estimates_out"],
             "metrics_out": self.counts["metrics_out"],
+            "internal_errors": self.counts["internal_errors"],
             "rejected": {k: rejected.get(k, 0) for k in messages.REJECT_KINDS}
             | {k: v for k, v in rejected.items() if k not in messages.REJECT_KINDS},
             "recording": recording,

@@ -90,8 +90,12 @@ def test_a_variant_added_and_removed_while_a_rig_streams(tmp_path, port):
     # the rig's samples, offline: the same source the command line built
     src = make_source(build_parser().parse_args(["rig", "--duration", "12"]))
     y = src.read(src.total)[0].y
-    seqs = sorted(m["seq"] for m in est)  # (a new publisher's first messages may not reach
-    assert seqs == list(range(seqs[0], 12000, 10))  # the tap: from its first on, all, once)
+    # (while the routes to a new publisher settle, its first messages may not all reach the
+    # tap (one of the first ten went missing twice on a loaded host): from the 50th on, before
+    # the variant comes, every message once)
+    seqs = sorted(m["seq"] for m in est)
+    start = seqs[50]
+    assert [s for s in seqs if s >= start] == list(range(start, 12000, 10))
     # the configured methods' streams are untouched: the offline computation throughout
     for name in ("backward", "three_point"):
         v = np.full(len(y), np.nan)
@@ -99,7 +103,7 @@ def test_a_variant_added_and_removed_while_a_rig_streams(tmp_path, port):
             v[m["seq"] : m["seq"] + len(m["t"])] = np.array(m["methods"][name]["velocity"], float)
         want = estimators.differentiate(y, 1e-3, name).velocity
         np.testing.assert_allclose(
-            v[seqs[0] :], want[seqs[0] :], rtol=0, atol=1e-12 * np.nanmax(np.abs(want))
+            v[start:], want[start:], rtol=0, atol=1e-12 * np.nanmax(np.abs(want))
         )
     # the variant from its first sample on: a fresh estimator, the offline computation
     with_v = [m for m in est if "bw5" in m["methods"]]

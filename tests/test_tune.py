@@ -202,7 +202,7 @@ def test_the_delay_coordinate_gives_the_jacobi_estimator_exactly_that_delay():
         p = tune.estimator_params({"T_samples": T, "N": 2, tune.DELAY: D})
         est = estimators.create("algebraic", H, **p)
         assert est.delay == pytest.approx(D * H, abs=1e-15)
-        assert tune.delay_samples("algebraic", H, {"T_samples": T, tune.DELAY: D}) == D
+        assert tune.delay_samples("algebraic", {"T_samples": T, tune.DELAY: D}) == D
 
 
 def test_a_delayed_estimate_is_scored_against_the_target_that_much_earlier():

@@ -57,14 +57,7 @@ def problem(name: str, noise: float) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _tune_all(y, target, sel, methods, max_delay=0.0) -> list[tune.TuneResult]:
-    out = []
-    noise_var = reference_window.noise_std(y) ** 2
-    for m in methods:
-        obj = tune.Objective(y, DT, target, "velocity", sel, m, max_lag=round(max_delay / DT))
-        first = int(np.argmax(sel))
-        bounds = tune.search_bounds(m, DT, len(y), first, max_delay, noise_var=noise_var)
-        out.append(tune.tune_method(obj, bounds))
-    return out
+    return tune.tune_all(y, DT, target, "velocity", sel, list(methods), max_delay)
 
 
 def derivscope_figures(y: np.ndarray, v: np.ndarray) -> dict:

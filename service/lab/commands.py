@@ -188,27 +188,12 @@ def tune(args: argparse.Namespace) -> int:
     sel = (t >= start) & np.isfinite(target)  # (the smoothed fit stops D before the end)
     names = args.methods or (["all", "delayed"] if args.max_delay > 0 else ["all"])
     methods = estimators.expand(names)
-    if args.max_delay < 0:
-        raise ValueError(f"--max-delay must be >= 0 s, got {args.max_delay:g}")
-    max_lag = int(round(args.max_delay / h))
-    first = int(np.argmax(sel))
-    noise_var = reference_window.noise_std(b.y) ** 2  # m^2: where r is searched
-
-    def box(m: str, overrides=None):
-        return tune_mod.search_bounds(
-            m, h, len(t), first, args.max_delay, overrides, noise_var=noise_var
-        )
-
-    names = {m: {x.name for x in box(m)} for m in methods}
-    overrides = tune_mod.parse_bounds(args.bounds, names)
-    results, dead = [], 0
-    for m in methods:
-        obj = tune_mod.Objective(b.y, h, target, args.quantity, sel, m, max_lag=max_lag)
-        bounds = box(m, overrides[m])
-        results.append(tune_mod.tune_method(obj, bounds))
-        dead += obj.dead
+    results = tune_mod.tune_all(
+        b.y, h, target, args.quantity, sel, methods, args.max_delay, args.bounds
+    )
+    dead = sum(r.dead for r in results)
     unit = "(m/s)^2" if args.quantity == "velocity" else "(m/s^2)^2"
-    delay = f", estimates up to {args.max_delay:g} s late" if max_lag else ""
+    delay = f", estimates up to {args.max_delay:g} s late" if args.max_delay else ""
     print(
         f"{args.quantity} MSE vs {ref_text} over [{start:g}, {t[-1] + h:g}] s, {what}, "
         f"h = {h:g} s{delay} ({unit})"

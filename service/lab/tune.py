@@ -44,6 +44,8 @@ from scipy.stats import qmc
 
 import estimators
 
+from .reference_window import noise_std
+
 MAX_WINDOW = 2000  # samples: the search never looks further back than this
 DEAD_R2 = 0.05  # a candidate explaining less of the target's variance than this is dead
 DEAD_SPREAD = 0.01  # ... and so is one whose output variance is below this share of it
@@ -211,7 +213,7 @@ def estimator_params(params: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
-def delay_samples(method: str, h: float, params: dict[str, Any]) -> int:
+def delay_samples(method: str, params: dict[str, Any]) -> int:
     """The estimate's delay in whole samples (0 for a causal setting)."""
     if DELAY in params:
         return min(int(params[DELAY]), int(params["T_samples"]))
@@ -251,7 +253,7 @@ class Objective:
     def error(self, params: dict[str, Any]) -> np.ndarray:
         """The estimate minus the target at the scored samples (ValueError if invalid)."""
         est = estimators.differentiate(self.y, self.h, self.method, **estimator_params(params))
-        d = delay_samples(self.method, self.h, params)
+        d = delay_samples(self.method, params)
         return getattr(est, self.quantity)[self._idx + d] - self.target[self._idx]
 
     def __call__(self, params: dict[str, Any]) -> float:
@@ -307,7 +309,8 @@ def _sobol(d: int, seed: int = 0) -> np.ndarray:
 
 
 def tune_method(obj: Objective, bounds: list[Bounds], seed: int = 0) -> TuneResult:
-    """Global (Sobol) then local (compass) search within ``bounds``."""
+    """The search of the module's docstring within ``bounds``: every point of a small
+    discrete box, else a Sobol global stage and local searches from distinct basins."""
     t0 = time.perf_counter()
     start = defaults(obj.method)
     if DELAY in {b.name for b in bounds}:
@@ -355,12 +358,44 @@ def tune_method(obj: Objective, bounds: list[Bounds], seed: int = 0) -> TuneResu
         obj.evaluations,
         dead=obj.dead,
         not_finite=obj.not_finite,
-        delay_s=delay_samples(obj.method, obj.h, params) * obj.h,
+        delay_s=delay_samples(obj.method, params) * obj.h,
     )
     if res.found:
         res.edges = edge_notes(obj.method, bounds, params)
     res.wall_s = time.perf_counter() - t0
     return res
+
+
+def tune_all(
+    y: np.ndarray,
+    h: float,
+    target: np.ndarray,
+    quantity: str,
+    sel: np.ndarray,
+    methods: list[str],
+    max_delay: float = 0.0,
+    bounds: list[str] | None = None,
+) -> list[TuneResult]:
+    """Each of ``methods`` tuned for the least MSE of its ``quantity`` estimate of ``y``
+    (m, period ``h`` s) against ``target`` over ``sel``, estimates up to ``max_delay`` s
+    late, each box as :func:`search_bounds` makes it (a measurement variance around the
+    data's own noise) with the ``--bounds`` specs ``bounds`` applied."""
+    if max_delay < 0:
+        raise ValueError(f"--max-delay must be >= 0 s, got {max_delay:g}")
+    first = int(np.argmax(sel))
+    noise_var = noise_std(y) ** 2  # m^2
+
+    def box(m: str, overrides=None) -> list[Bounds]:
+        return search_bounds(m, h, len(y), first, max_delay, overrides, noise_var=noise_var)
+
+    overrides = parse_bounds(bounds, {m: {b.name for b in box(m)} for m in methods})
+    max_lag = int(round(max_delay / h))
+    return [
+        tune_method(
+            Objective(y, h, target, quantity, sel, m, max_lag=max_lag), box(m, overrides[m])
+        )
+        for m in methods
+    ]
 
 
 def _exhaustive(bounds: list[Bounds]) -> list[np.ndarray] | None:

@@ -163,11 +163,12 @@ def test_a_dead_estimate_is_never_chosen():
     assert raw_mse(0.05) < min(raw_mse(w) for w in (1.0, 10.0, 100.0, 1000.0))
     assert obj({"omega0": 0.05}) == math.inf and obj.dead == 1
     res = tune.tune_method(obj, tune.search_bounds("high_gain_observer", H, len(y), 1000))
-    assert obj.dead > 0
-    if res.found:  # what it chose explains at least 5 % of the target's variance
-        assert res.mse < (1 - tune.DEAD_R2) * np.var(v[t >= 1])
-    else:
-        assert "no setting" in tune.config_toml([res], "x")
+    # no setting of this box explains 5 % of the target: none is chosen, every candidate
+    # is accounted for, and the config leaves the method out
+    assert not res.found and res.dead == obj.dead > 1
+    assert obj.dead + obj.not_finite + obj.invalid == obj.evaluations
+    text = tune.config_toml([res], "x")
+    assert "high_gain_observer: no setting explains" in text and "[methods." not in text
 
 
 # --- the truth-free reference's window --------------------------------------------------

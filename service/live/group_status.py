@@ -15,24 +15,8 @@ from . import messages, zenoh_session
 def query(session: zenoh.Session, group: str, timeout: float = 2.0) -> list[dict]:
     """The status object of every member that answered within ``timeout`` s, by name."""
     found: dict[str, dict] = {}
-    replies = session.get(
-        messages.group_status_keys(group),
-        target=zenoh.QueryTarget.ALL,
-        consolidation=zenoh.ConsolidationMode.NONE,
-        timeout=timeout,
-    )
-    for reply in replies:
-        if reply.ok is None:
-            continue
-        try:
-            st = json.loads(reply.ok.payload.to_bytes())
-        except ValueError as exc:
-            print(
-                f"derivscope status: unreadable reply from {reply.ok.key_expr}: {exc}",
-                file=sys.stderr,
-            )
-            continue
-        if isinstance(st, dict) and st.get("schema") == messages.STATUS_SCHEMA:
+    for st in zenoh_session.ask_every_member(session, messages.group_status_keys(group), timeout):
+        if st.get("schema") == messages.STATUS_SCHEMA:
             found[str(st.get("name"))] = st
     return [found[k] for k in sorted(found)]
 

@@ -34,13 +34,10 @@ def request(args: argparse.Namespace) -> dict:
 
 
 def ask(session, group: str, req: dict, timeout: float) -> list[dict]:
-    """Every member's answer to ``req``."""
-    out = []
-    payload = json.dumps(req).encode()
-    for reply in session.get(messages.group_variants_keys(group), payload=payload, timeout=timeout):
-        if reply.ok is not None:
-            out.append(json.loads(reply.ok.payload.to_bytes()))
-    return sorted(out, key=lambda r: r.get("member", ""))
+    """Every member's answer to ``req`` (each answers for itself), by member name."""
+    key, payload = messages.group_variants_keys(group), json.dumps(req).encode()
+    out = zenoh_session.ask_every_member(session, key, timeout, payload)
+    return sorted(out, key=lambda r: str(r.get("member", "")))
 
 
 def run(args: argparse.Namespace) -> int:

@@ -178,3 +178,33 @@ def wait_connected(session: zenoh.Session, timeout: float) -> bool:
             return True
         time.sleep(0.02)
     return False
+
+
+def ask_every_member(
+    session: zenoh.Session, key: str, timeout: float, payload: bytes | None = None
+) -> list[dict]:
+    """The JSON object each queryable on ``key`` answered within ``timeout`` s: every
+    one of them (``QueryTarget.ALL``, no consolidation, so each member of a group
+    answers for itself); an unreadable reply is named on stderr and skipped."""
+    import sys
+
+    kwargs = {"payload": payload} if payload is not None else {}
+    replies = session.get(
+        key,
+        target=zenoh.QueryTarget.ALL,
+        consolidation=zenoh.ConsolidationMode.NONE,
+        timeout=timeout,
+        **kwargs,
+    )
+    out = []
+    for reply in replies:
+        if reply.ok is None:
+            continue
+        try:
+            answer = json.loads(reply.ok.payload.to_bytes())
+        except ValueError as exc:
+            print(f"derivscope: unreadable reply from {reply.ok.key_expr}: {exc}", file=sys.stderr)
+            continue
+        if isinstance(answer, dict):
+            out.append(answer)
+    return out

@@ -80,10 +80,9 @@ def offline(y: np.ndarray, h: float, window: float = WINDOW) -> tuple[np.ndarray
     """``(v_s, a_s, D)`` of a whole record, aligned with ``y`` (``v_s[k]`` is the fit at
     sample ``k``; NaN for the first and last ``D`` samples): what the live reference
     gives ``D`` samples late."""
-    k = kernels(h, window)
-    d = (k.shape[1] - 1) // 2
-    ext = np.concatenate((np.full((k.shape[1] - 1, 1), np.nan), np.asarray(y, float)[:, None]))
-    out = fir_filter(ext, k)[:, :, 0]
+    ref = SmoothedReference(h, window)  # the live reference over the whole record
+    d = ref.delay
+    late_v, late_a = ref.update(y)  # output k is the fit at sample k - d
     v, a = np.full(len(y), np.nan), np.full(len(y), np.nan)
-    v[: len(y) - d], a[: len(y) - d] = out[0, d:], out[1, d:]
+    v[: len(y) - d], a[: len(y) - d] = late_v[d:], late_a[d:]
     return v, a, d

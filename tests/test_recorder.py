@@ -189,3 +189,28 @@ def test_a_delayed_method_is_recorded_at_the_time_it_is_of(tmp_path, where):
     got_t, got_v = data["/rig/rig0/velocity/backward"]  # a causal one: as it came
     np.testing.assert_array_equal(got_v, v[np.isfinite(v)])
     np.testing.assert_allclose(got_t, t[np.isfinite(v)], rtol=0, atol=1e-9)
+
+
+def test_rows_held_for_a_delayed_method_go_out_when_it_is_removed_and_on_a_new_run(tmp_path):
+    cfg = ServiceConfig(methods=LATE)
+    pipe = RigPipeline("rig0", cfg)
+    batches = [bs[0] for bs in SimulatedRig(duration=3.0, seed=5).batches(10)]
+    results = [pipe.accept(b)[0] for b in batches[:100]]  # 1 s with the smoothers
+    pipe.set_methods(LATE[:1])  # the smoothers removed: nothing is held any more
+    results += [pipe.accept(b)[0] for b in batches[100:]]
+    again = RigPipeline("rig0", cfg)  # a new run of the rig: seq from 0 again
+    rerun = [again.accept(bs[0])[0] for bs in SimulatedRig(duration=0.5, seed=6).batches(10)]
+    names = [m.name for m in LATE]
+    rec, _ = open_recording(rrd=tmp_path / "r.rrd", say=lambda m: None)
+    r = Recorder(rec, names, log_interval=0.1)
+    for res in results:
+        r.add(res)
+    assert r._bufs["rig0"].n < 200 and r._bufs["rig0"].capacity <= 1024  # sent as it went
+    for res in rerun:
+        r.add(res)
+    r.close()
+    assert rrd.verify(tmp_path / "r.rrd").returncode == 0
+    t, v = rrd.scalars(tmp_path / "r.rrd")["/rig/rig0/velocity/backward"]
+    want = np.concatenate([x.estimates["backward"].velocity for x in results + rerun])
+    assert len(v) == np.isfinite(want).sum()  # every sample of both runs, none held back
+    np.testing.assert_array_equal(np.sort(v), np.sort(want[np.isfinite(want)]))

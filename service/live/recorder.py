@@ -138,8 +138,7 @@ class _RigBuffer:
         self.m = methods
         self.n = 0
         self.t = None
-        self.hold = 0  # samples: a delayed method fills its rows this much later
-        self.complete_before = 0  # rows of samples before this seq are complete
+        self.hold = 0  # samples: the latest segment's delayed methods fill rows this late
         self._alloc(capacity)
         self.metrics: list[tuple[float, np.ndarray]] = []
         self.last_flush = -np.inf
@@ -166,9 +165,9 @@ class _RigBuffer:
 
     def ready(self, final: bool = False) -> int:
         """How many of the first rows are complete (a delayed method's rows wait for it)."""
-        if final or not self.hold:
+        if final or not self.hold or not self.n:
             return self.n
-        return int(np.searchsorted(self.seq[: self.n], self.complete_before))
+        return int(np.searchsorted(self.seq[: self.n], self.seq[self.n - 1] + 1 - self.hold))
 
     def sent(self, k: int) -> None:
         """The first ``k`` rows went out: the rest move to the front."""
@@ -184,6 +183,7 @@ class _RigBuffer:
 
     def append(self, res: BatchResult, keep: slice | np.ndarray, methods: list[str]) -> None:
         b = res.batch
+        self.hold = max(res.delays, default=0)  # (0 again once the last one is removed)
         t = b.t[keep]
         k = len(t)
         if self.n + k > len(self.t):
@@ -222,8 +222,6 @@ class _RigBuffer:
         ``s - D``, whose row may have been buffered before (held back for it)."""
         b = res.batch
         arrived = np.rint(b.t / b.h).astype(np.int64)  # the segment's sample numbers
-        self.hold = max(self.hold, max(res.delays))
-        self.complete_before = int(arrived[-1]) + 1 - self.hold
         seqs = self.seq[: self.n]
         new = int(np.searchsorted(seqs, arrived[0]))  # this segment's own rows start here
         for j, (name, d) in enumerate(zip(res.methods, res.delays, strict=True)):
@@ -378,6 +376,8 @@ class Recorder:
             self.rec.set_time(ent.TIMELINE, duration=float(b.t[0]))
             text = f"rig {rig}: first sample seq {b.seq}, h = {b.h:g} s"
             self.rec.log(ent.log(rig), rr.TextLog(text, level="INFO"))
+        if buf.n and round(b.t[0] / b.h) <= buf.seq[buf.n - 1]:
+            self._flush_rig(rig, buf, final=True)  # a new run: its rows after the old ones
         keep = self._keep(b.t, b.h)
         rows = buf.n + (len(b.t) if isinstance(keep, slice) else len(keep))
         per_interval = self.effective_interval / (b.h * self._every(b.h))  # rows recorded

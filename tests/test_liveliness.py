@@ -97,9 +97,12 @@ def test_an_error_in_the_workers_housekeeping_is_counted_and_serving_goes_on(por
         publish(ReferenceSource(duration=0.5), rig_session, speed=0, wait=10, log=logs.append)
         assert _wait(lambda: svc.counts["samples_in"] == 500), logs
         assert _wait(lambda: svc.counts["internal_errors"] > 1)
+        # after the errors began, the worker still serves: a new run, estimated
+        publish(ReferenceSource(duration=0.5), rig_session, speed=0, wait=10, log=logs.append)
+        assert _wait(lambda: svc.counts["samples_in"] == 1000), logs
         said = [m for m in logs if "internal error in the silence check" in m]
         assert len(said) == 1 and "housekeeping bug" in said[0]  # once, however often
-        assert svc.status()["internal_errors"] == svc.counts["internal_errors"] > 1
+        assert _wait(lambda: svc.status()["internal_errors"] > 1)  # in the status too
         assert svc._worker.is_alive()
     finally:
         svc.stop()

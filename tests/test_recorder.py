@@ -9,6 +9,7 @@ import pytest
 import estimators
 from plant.sources import SimulatedRig
 from service.config import MethodConfig, ServiceConfig
+from service.live import smoothed
 from service.live.pipeline import RigPipeline
 from service.live.recorder import (
     FLUSH_BUDGET,
@@ -214,3 +215,33 @@ def test_rows_held_for_a_delayed_method_go_out_when_it_is_removed_and_on_a_new_r
     want = np.concatenate([x.estimates["backward"].velocity for x in results + rerun])
     assert len(v) == np.isfinite(want).sum()  # every sample of both runs, none held back
     np.testing.assert_array_equal(np.sort(v), np.sort(want[np.isfinite(want)]))
+
+
+def test_a_delayed_method_is_scored_against_the_smoothed_fit_of_its_sample():
+    # delays on both sides of the fit's own (D = 10 samples at W = 20 ms): an estimate
+    # 5 late waits 5 samples for the fit, one 30 late meets a fit made 20 samples before
+    methods = (
+        MethodConfig("backward", "backward"),
+        MethodConfig("early", "kalman_smoother", {"lag_samples": 5, "q": 1e3, "r": 1e-10}),
+        MethodConfig("late", "kalman_smoother", {"lag_samples": 30, "q": 1e3, "r": 1e-10}),
+    )
+    cfg = ServiceConfig(methods=methods)
+    pipe = RigPipeline("rig0", cfg)
+    results = [pipe.accept(bs[0])[0] for bs in SimulatedRig(duration=7.0, seed=5).batches(7)]
+    y = np.concatenate([r.batch.y for r in results])
+    t = np.concatenate([r.batch.t for r in results])
+    fit_v, _, D = smoothed.offline(y, 1e-3, cfg.smoothed_window)
+    assert D == 10 and pipe.delays == (0, 5, 30)
+    got = pipe.metrics()
+    for m in methods:
+        d = dict(zip(pipe.method_names, pipe.delays, strict=True))[m.name]
+        est = estimators.differentiate(y, 1e-3, m.method, **m.params).velocity
+        # the pair scored at arrival k: the fit of sample k - max(d, D), the estimate of
+        # it (made at k - max(d, D) + d), stamped at t_k - D h
+        k = np.arange(max(d, D), len(y))
+        j = k - max(d, D)
+        e = est[j + d] - fit_v[j]
+        use = (t[k] - D * 1e-3 >= cfg.steady_start) & np.isfinite(e)
+        steady = got[m.name]["velocity"]["smoothed"]["steady"]
+        assert steady["n"] == use.sum()
+        assert steady["mse"] == pytest.approx(np.mean(e[use] ** 2), rel=1e-9)

@@ -252,6 +252,8 @@ class RigPipeline:
         self.h = None
         self.next_seq = None
         self.first_seq = None
+        self.delays = ()  # (worked out again when the new run's h is known)
+        self._past_refs = self._past_fits = None
         self.bank.clear()
         self.steady = SteadyMoments(self.config.steady_start, self._channels)
         self.steady_s = SteadyMoments(self.config.steady_start, self._s_channels)

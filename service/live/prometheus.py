@@ -32,12 +32,10 @@ class LatencyHistogram:
     def __init__(self) -> None:
         self.counts = [0] * (len(LATENCY_BUCKETS) + 1)  # the last: above every bound
         self.total = 0.0
-        self.n = 0
 
     def add(self, seconds: float) -> None:
         self.counts[bisect.bisect_left(LATENCY_BUCKETS, seconds)] += 1
         self.total += seconds
-        self.n += 1
 
     def cumulative(self) -> list[tuple[str, int]]:
         """``[(le, count <= le), ..., ("+Inf", n)]``, as Prometheus wants them."""

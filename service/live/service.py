@@ -888,7 +888,7 @@ class Service:
                 "taken_over_from": self._taken_from.get(name),
                 "loop": p.loop_status(),
                 "smoothed_delay_s": p.smoothed_delay(),
-                "method_delays_s": p.delays_s() if p.h else {},
+                "method_delays_s": p.delays_s(),
             }
             for name, p in self.rigs.items()
         }

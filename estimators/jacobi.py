@@ -18,6 +18,7 @@ delay is ``(1 - theta) T / 2`` otherwise. The study's estimator is the point
 
 from __future__ import annotations
 
+import functools
 from math import factorial
 
 import numpy as np
@@ -47,21 +48,6 @@ def jacobi_norm(i: int, a: float, b: float) -> float:
     )
 
 
-def _add(p: np.ndarray, q: np.ndarray) -> np.ndarray:
-    """The sum of two coefficient arrays (lowest power first)."""
-    out = np.zeros(max(len(p), len(q)))
-    out[: len(p)] += p
-    out[: len(q)] += q
-    return out
-
-
-def _power(p: np.ndarray, k: int) -> np.ndarray:
-    out = np.ones(1)
-    for _ in range(k):
-        out = np.convolve(out, p)
-    return out
-
-
 def jacobi_coefficients(i: int, a: float, b: float) -> np.ndarray:
     """``P_i^(a,b)(x) = sum_s C(i+a, i-s) C(i+b, s) ((x-1)/2)^s ((x+1)/2)^(i-s)``, as
     coefficients (lowest power first; the explicit sum, no roots or weights computed)."""
@@ -69,17 +55,18 @@ def jacobi_coefficients(i: int, a: float, b: float) -> np.ndarray:
     out = np.zeros(i + 1)
     for s in range(i + 1):
         c = special.binom(i + a, i - s) * special.binom(i + b, s)
-        out = _add(out, c * np.convolve(_power(down, s), _power(up, i - s)))
+        out = P.polyadd(out, c * P.polymul(P.polypow(down, s), P.polypow(up, i - s)))
     return out
 
 
+@functools.lru_cache(maxsize=256)  # an Algebraic asks for each of its three twice
 def kernel_polynomial(n: int, alpha: float, beta: float, N: int, theta: float) -> Polynomial:
     """``Q_n`` with ``K_n(x) = (2/T)(-2/T)^n (1-x)^alpha (1+x)^beta Q_n(x)`` (T factored out)."""
     a, b, M = alpha + n, beta + n, N - n
     p = np.zeros(1)
     for i in range(M + 1):
         w = special.eval_jacobi(i, a, b, theta) / jacobi_norm(i, a, b)
-        p = _add(p, w * jacobi_coefficients(i, a, b))
+        p = P.polyadd(p, w * jacobi_coefficients(i, a, b))
     one_minus, one_plus = np.array([1.0, -1.0]), np.array([1.0, 1.0])
     Q = np.zeros(1)
     for i in range(n + 1):  # Leibniz on (1-x)^a (1+x)^b p(x), a - i >= alpha, b - j >= beta
@@ -87,9 +74,8 @@ def kernel_polynomial(n: int, alpha: float, beta: float, N: int, theta: float) -
             k = n - i - j
             coef = factorial(n) / (factorial(i) * factorial(j) * factorial(k))
             scale = coef * (-1) ** i * _falling(a, i) * _falling(b, j)
-            term = np.convolve(_power(one_minus, n - i), _power(one_plus, n - j))
-            term = np.convolve(term, P.polyder(p, k) if k <= len(p) - 1 else np.zeros(1))
-            Q = _add(Q, scale * term)
+            term = P.polymul(P.polypow(one_minus, n - i), P.polypow(one_plus, n - j))
+            Q = P.polyadd(Q, scale * P.polymul(term, P.polyder(p, k)))
     return Polynomial(Q)
 
 

@@ -52,10 +52,11 @@ def steady_state(h: float, q: float, r: float, iterations: int = 200_000):
     try:
         Pm = solve_discrete_are(F.T, C.T, Q, np.array([[r]]), balanced=False)  # (25x faster)
         P = Pm - np.outer(Pm[:, 0], Pm[0]) / (Pm[0, 0] + r)
-        if not np.isfinite(P).all():
-            raise ValueError
-        iterations = min(iterations, 30)  # a refinement: the recursion contracts slowly
     except (ValueError, np.linalg.LinAlgError):
+        P = np.full((3, 3), np.nan)
+    if np.isfinite(P).all():
+        iterations = min(iterations, 30)  # from the solution: a refinement of 2-3 steps
+    else:  # no usable solution: the recursion from the start, as far as it takes
         P = np.diag([r, 1.0, 1.0])
     K = np.full(3, np.nan)
     for _ in range(iterations):

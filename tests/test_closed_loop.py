@@ -154,9 +154,11 @@ def test_the_closed_loop_study_names_failed_loops_and_runs_each_loop_once():
     from service.lab import loop_study
 
     feedbacks = ["truth", "backward H=0.005", "backward"]
+    said: list[str] = []
     rows = loop_study.run_loop_grid(
-        [1e-3, 5e-3], [0.5], feedbacks, RigDescription(), 4.0, 2.0, workers=1, progress=print
+        [1e-3, 5e-3], [0.5], feedbacks, RigDescription(), 4.0, 2.0, workers=1, progress=said.append
     )
+    assert len(said) == 3 and said[-1].startswith("[3/3] loop on backward")  # 3 loops, not 6
     assert [(r["h"], r["feedback"]) for r in rows] == [
         (h, fb) for h in (1e-3, 5e-3) for fb in feedbacks
     ]

@@ -61,7 +61,7 @@ def test_the_live_scores_against_it_equal_the_offline_ones():
             rolling = got[m.name][q]["smoothed"]["rolling"]
             last = e[np.isfinite(fit)][-1000:]  # the window: the last 1000 scored samples
             assert rolling["mse"] == pytest.approx(mse_std(last)[0], rel=1e-9)
-    assert "analytic" in got["backward"]["velocity"]  # (NaN: the stream has none)
+    assert np.isnan(got["backward"]["velocity"]["analytic"]["steady"]["mse"])  # (it has none)
     assert np.isnan(got["backward"]["velocity"]["truth"]["steady"]["mse"])
 
 

@@ -60,3 +60,26 @@ def test_steady_state_before_start_is_nan():
     s.update(np.arange(10) * 1e-3, np.ones((10, 1)))
     mse, std, n = s.mse_std()
     assert np.isnan(mse[0]) and n[0] == 0
+
+
+def test_a_gap_in_the_loop_keeps_its_steady_figures_and_restarts_its_filter():
+    from service.live.metrics import LoopMetrics
+
+    h = 1e-3
+    t = np.arange(4000) * h
+    e = 1e-3 * np.sin(2 * np.pi * 20 * t)
+    u = np.cos(2 * np.pi * 3 * t)
+    parts = LoopMetrics(h, 500, 1.0)
+    parts.update(t[:2000], u[:2000], e[:2000])
+    parts.reset()  # a gap: the second half as a fresh stream of the same loop
+    parts.update(t[2000:], u[2000:], e[2000:])
+    fresh = LoopMetrics(h, 500, 1.0)
+    fresh.update(t[2000:], u[2000:], e[2000:])
+    # the rolling figures (and the filter) are the fresh stream's; the steady ones cover
+    # both halves from steady_start on
+    got, new = parts.figures(), fresh.figures()
+    assert got["rms_chattering"]["rolling"] == new["rms_chattering"]["rolling"]
+    assert got["valve_tv"]["rolling"] == new["valve_tv"]["rolling"]
+    assert parts.steady.mse_std()[2][0] == 3000 == 1000 + fresh.steady.mse_std()[2][0]
+    want = np.sqrt(np.mean(e[t >= 1.0] ** 2))
+    assert got["rms_tracking"]["steady"] == pytest.approx(want, rel=1e-9)

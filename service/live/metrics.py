@@ -215,6 +215,13 @@ class LoopMetrics:
         self._zi = np.zeros(2)
         self._u_last = float("nan")
 
+    def reset(self) -> None:
+        """A gap: the filter and the last command start afresh, and so does the rolling
+        window (as the estimators' errors); the steady-state sums go on."""
+        self._zi = np.zeros(2)
+        self._u_last = float("nan")
+        self.rolling.reset()
+
     def update(self, t: np.ndarray, u: np.ndarray, e: np.ndarray) -> None:
         """Samples at times ``t`` (s): command ``u`` (V), tracking error ``e`` (m)."""
         finite = np.isfinite(e)

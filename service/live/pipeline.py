@@ -270,7 +270,7 @@ class RigPipeline:
             self.rolling_s.reset()
             self._start_smoothed(self.h)
         if self.loop is not None:  # its filter and last command: the gap breaks them
-            self.loop = LoopMetrics(self.h, self.loop.rolling.window, self.config.steady_start)
+            self.loop.reset()
 
     # -- the stream rules ------------------------------------------------------
     def _rival_wins(self, b: PositionBatch, arrival: float | None) -> bool:

@@ -44,6 +44,40 @@ def test_intake_bounds_messages_and_bytes_and_counts_per_rig():
     assert not q.put(_item("a")) and len(q.take(0.0)) == 2 and q.take(0.0) is None
 
 
+def test_a_shed_before_the_rigs_first_message_is_handled_is_a_gap_not_a_seq_jump(port):
+    """A flood that fills the queue before the worker has seen the rig at all: the shed
+    is filed before the rig's pipeline exists, and the gap it leaves is still ours (CI
+    once saw 10 messages refused as ``seq_jump`` here)."""
+    methods = load(methods=["backward"]).methods
+    session = zenoh.open(make_config([f"tcp/127.0.0.1:{port}"]))
+    try:
+        svc = Service(ServiceConfig(methods=methods, queue_messages=2), session, log=lambda m: None)
+        batches = [bs[0] for bs in ReferenceSource(duration=3.0).batches(10)]
+
+        payloads = [wire.encode_position(b) for b in batches]
+        t0 = time.monotonic()
+
+        def put(i):  # flat out: 10 us apart
+            item = Item(SAMPLE, wire.position_key("rig0"), payloads[i], t0 + 1e-5 * i)
+            return svc.intake.put(item)
+
+        def worker_pass():  # what the worker does once per take, in its order
+            items = svc.intake.take(0.0)
+            svc._file_shed(svc.intake.take_shed(), "queue full")
+            svc._handle_items(items)
+
+        flood = [put(i) for i in range(200)]  # 2 queued, 198 shed, 2 s of samples
+        worker_pass()
+        assert put(200) and put(201)
+        worker_pass()
+        st = svc.rigs["rig0"].rejected
+    finally:
+        session.close()
+    assert flood.count(False) == 198 and svc.rejected["overload"] == 198
+    assert st["seq_jump"] == 0 and st["gap"] == 1, st
+    assert svc.counts["samples_in"] == 4 * 10  # the four queued messages were estimated
+
+
 @pytest.fixture
 def slow_pipeline(monkeypatch):
     """Every segment takes 3 ms more: the worker falls behind a flat-out publisher."""

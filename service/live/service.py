@@ -38,6 +38,7 @@ from .prometheus import LatencyHistogram
 WARN_CAP = 20  # warnings printed per (rig, kind) before they are only counted ...
 WARN_CAP_TOTAL = 2000  # ... and in all: new names cannot dodge the cap
 MAX_NAMES = 256  # names not served whose rejections are kept apart; the rest are summed
+SHED_GRACE = 1.0  # s after a shed in which a gap in that rig's stream is ours (overload)
 
 
 def shown(rig: str | None) -> str:
@@ -157,6 +158,8 @@ class Service:
         self.handovers: Counter = Counter()  # "in" / "out"
         self._failed_steps: set[str] = set()  # housekeeping steps that raised (logged once)
         self._handovers_by_rig: Counter = Counter()
+        # rig -> wall s until which its gaps are ours: shed before its pipeline existed
+        self._shed_until: dict[str, float] = {}
         self._rate_mark = (time.monotonic(), 0)
         self._samples_per_s = 0.0
         self._rec_dropped_said, self._rec_said_at = 0, -np.inf
@@ -637,14 +640,27 @@ class Service:
             self.rejected["overload"] += n
             self.counts["messages_in"] += n
             self._by_rig(rig)["overload"] += n
-            if rig in self.rigs:  # gaps of messages arriving within a second are ours
-                self.rigs[rig].shed_until = time.monotonic() + 1.0
+            self._note_shed(rig)
             self._warn(
                 rig if rig != "?" else None,
                 "overload",
                 f"{n} message(s) shed: {why} (bounds {self.intake.max_messages} messages, "
                 f"{self.intake.max_bytes} bytes); the stream resumes after a gap",
             )
+
+    def _note_shed(self, rig: str) -> None:
+        """Gaps in ``rig``'s messages arriving within a second are ours (overload), not
+        an implausible jump: also for a rig whose first messages are still queued (its
+        pipeline is made when they are handled; a shed before that was a seq_jump)."""
+        until = time.monotonic() + SHED_GRACE
+        if rig in self.rigs:
+            self.rigs[rig].shed_until = until
+            return
+        now = time.monotonic()
+        for name in [n for n, t in self._shed_until.items() if t < now]:
+            del self._shed_until[name]  # (expired: the dict stays small)
+        if rig in self._shed_until or len(self._shed_until) < MAX_NAMES:
+            self._shed_until[rig] = until
 
     def _by_rig(self, rig: str | None) -> Counter:
         """The rejection counters of a name: its own for served rigs and the first
@@ -794,6 +810,7 @@ class Service:
             if len(self.rigs) >= self.config.max_rigs:
                 return None
             pipe = RigPipeline(rig, self.config)
+            pipe.shed_until = self._shed_until.pop(rig, -np.inf)
             pipe.state = "online" if self._alive.get(rig, True) else "offline"
             self.rigs[rig] = pipe
             before = self._taken_from.get(rig)

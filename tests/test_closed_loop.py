@@ -279,3 +279,27 @@ def test_a_closed_loop_rig_and_the_service_in_their_own_processes(tmp_path, port
         svc.send_signal(signal.SIGTERM)
         svc.communicate(timeout=60)
     assert rrd.verify(out).returncode == 0
+
+
+def test_the_studys_loop_figures_are_the_live_ones_of_the_true_tracking_error():
+    """run_loop's figures, brute force from the same (deterministic) run: the tracking
+    error through the live service's causal 5 Hz Butterworth high-pass from t = 0,
+    RMS over [start, T]; the valve's total variation per s over the same samples."""
+    from scipy import signal
+
+    from plant.rig_file import RigDescription
+    from service.lab import loop_study
+
+    spec = loop_study.LoopSpec(control_h=1e-3, f=0.5, feedback="truth", duration=3.0, start=1.0)
+    row = loop_study.run_loop(spec)
+    b = RigDescription()
+    sim = PlantSimulation(h=1e-3, f=0.5, rig=b.rig, controller=b.controller, control_h=1e-3)
+    truth, ref, u = sim.advance(3000)
+    e = truth.y[:, 0] - ref.y[:, 0]
+    hp = signal.lfilter(*signal.butter(2, 5.0, "highpass", fs=1e3), e)
+    steady = slice(1000, None)
+    du = np.abs(np.diff(u[:, 0]))[999:]  # |u_i - u_(i-1)| for i >= 1000
+    assert row["rms_tracking"] == pytest.approx(np.sqrt(np.mean(e[steady] ** 2)), rel=1e-12)
+    assert row["rms_chattering"] == pytest.approx(np.sqrt(np.mean(hp[steady] ** 2)), rel=1e-9)
+    assert row["valve_tv"] == pytest.approx(du.mean() / 1e-3, rel=1e-12)
+    assert 0 < row["rms_chattering"] < row["rms_tracking"]

@@ -313,5 +313,27 @@ def test_bench_tune_prints_a_row_and_the_summary():
     assert row["problem"] == "sine" and row["noise"] == 0.01
     assert set(row["methods"]) == set(estimators.causal_methods())
     assert row["delayed_mse"] < row["best_causal_mse"]
+    lp = row["local_polynomial_at_max_delay"]
+    assert lp["mse"] < row["best_causal_mse"] and lp["degree"] in range(1, 9)
     assert 0 < row["truth_free_ratio"] <= 1.5
     assert summary["truth_free_ratio_worst"] == row["truth_free_ratio"]
+
+
+@pytest.mark.parametrize(("past", "future", "degree"), [(30, 10, 2), (100, 50, 5), (7, 7, 3)])
+def test_the_delay_budget_bound_is_the_least_squares_slope(past, future, degree):
+    """The bench's local-polynomial bound: the slope at j = 0 of the least-squares
+    polynomial through y[k - past .. k + future] (scipy's Savgol coefficients at that
+    position), exact on polynomials of its degree."""
+    from scipy.signal import savgol_coeffs
+
+    from service.bench.tune import local_polynomial_weights
+
+    dt = 1e-3
+    w = local_polynomial_weights(past, future, degree, dt)
+    ref = savgol_coeffs(past + future + 1, degree, deriv=1, delta=dt, pos=past, use="dot")
+    # (scipy's unscaled fit is the less exact one: its weights sum to 2e-5 1/s, not 0)
+    np.testing.assert_allclose(w, ref, rtol=0, atol=1e-5 * np.abs(ref).max())
+    t = np.arange(-past, future + 1) * dt
+    for k in range(degree + 1):  # exact on every monomial t^k of its degree: k 0^(k-1)
+        scale = np.abs(w) @ np.abs(t) ** k  # the sum's own size
+        assert w @ t**k == pytest.approx(1.0 if k == 1 else 0.0, abs=1e-12 * scale)

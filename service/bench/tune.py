@@ -19,7 +19,9 @@ Problems: ``pynumdiff.utils.simulate``'s ``sine``, ``triangle`` and ``pop_dyn`` 
   (non-causal); each best setting scored over ``[1, 4]`` s like ours (the target:
   ``delayed_mse`` within 3x of the non-causal best on the smooth problems), and its tuned
   RTS smoother held to the same 50 ms of future data (``pynumdiff_rts_at_max_delay_mse``:
-  what a model-based smoother can do with that delay).
+  what a model-based smoother can do with that delay), and the best least-squares
+  polynomial fit through the past and the same 50 ms of the future
+  (``local_polynomial_at_max_delay_mse``: what any window method can do with it).
 
 ``pynumdiff`` is a test-only dependency (the ``test`` extra).
 """
@@ -175,12 +177,52 @@ def fixed_lag_rts(y: np.ndarray, v: np.ndarray, params: dict, points: int = 60) 
     return best
 
 
+LP_DEGREES = range(1, 9)
+LP_PAST = (25, 50, 75, 100, 150, 200, 300, 400, 500, 700, 1000)  # samples
+
+
+def local_polynomial_weights(past: int, future: int, degree: int, dt: float) -> np.ndarray:
+    """FIR weights ``w[j]``, ``j = -past..future``, of the least-squares polynomial of
+    ``degree`` through the samples ``y[k + j]``, differentiated at ``j = 0``:
+    ``v_hat(k) = sum_j w[j] y[k + j]`` (1/s). Offsets are scaled to about [-1, 1]
+    before the fit (the Vandermonde matrix stays well conditioned to degree 8)."""
+    j = np.arange(-past, future + 1, dtype=float)
+    scale = (past + future) / 2
+    basis = np.vander(j / scale, degree + 1, increasing=True)
+    return np.linalg.pinv(basis)[1] / (scale * dt)
+
+
+def local_polynomial_at_max_delay(y: np.ndarray, v: np.ndarray) -> dict:
+    """The best one-sided-ish local polynomial fit held to the delay budget: the slope at
+    sample ``k`` of the least-squares polynomial through ``y[k - past .. k + lag]``
+    (``lag = MAX_DELAY / dt``), the best over ``LP_DEGREES`` x ``LP_PAST`` with the truth
+    given, scored at every sample of ``[START, end - lag]``. The optimal unbiased linear
+    estimator for a locally polynomial signal with that much of the future: a bound on
+    what any window method (Savitzky-Golay, the Jacobi family) can reach with the budget."""
+    lag = int(round(MAX_DELAY / DT))
+    ks = np.arange(int(round(START / DT)), len(y) - lag)
+    best = {"mse": math.inf}
+    for degree in LP_DEGREES:
+        for past in LP_PAST:
+            w = local_polynomial_weights(past, lag, degree, DT)
+            # c[i] = sum_m w[m] y[i + m], the estimate of sample k = i + past
+            c = np.convolve(y, w[::-1], mode="valid")
+            ok = ks[ks >= past]
+            mse = float(np.mean((c[ok - past] - v[ok]) ** 2)) if ok.size == ks.size else math.inf
+            if mse < best["mse"]:
+                best = {"mse": mse, "degree": degree, "past_s": past * DT}
+    return best
+
+
 def run(problems=PROBLEMS, with_pynumdiff: bool = True):
     """Yield one row per problem, then the summary."""
     rows = []
     for name, noise in problems:
         y, v = problem(name, noise)
         row = {"problem": name, "noise": noise, **derivscope_figures(y, v)}
+        lp = local_polynomial_at_max_delay(y, v)
+        row["local_polynomial_at_max_delay_mse"] = lp["mse"]
+        row["local_polynomial_at_max_delay"] = lp
         if with_pynumdiff:
             p = pynumdiff_figures(y, v)
             row["pynumdiff_causal_mse"] = p["forward_kalman"]["mse"]
@@ -191,6 +233,7 @@ def run(problems=PROBLEMS, with_pynumdiff: bool = True):
             row["pynumdiff_rts_at_max_delay_mse"] = p["rtsdiff_at_max_delay"]["mse"]
             row["pynumdiff_wall_s"] = p["wall_s"]
             row["delayed_vs_noncausal"] = row["delayed_mse"] / row["pynumdiff_noncausal_mse"]
+            row["local_polynomial_vs_noncausal"] = lp["mse"] / row["pynumdiff_noncausal_mse"]
             row["causal_vs_pynumdiff_causal"] = row["best_causal_mse"] / row["pynumdiff_causal_mse"]
         rows.append(row)
         yield row
@@ -209,6 +252,8 @@ def run(problems=PROBLEMS, with_pynumdiff: bool = True):
         smooth = [r["delayed_vs_noncausal"] for r in rows if r["problem"] in SMOOTH]
         summary["delayed_vs_noncausal_smooth_worst"] = max(smooth)
         summary["delayed_target_met"] = max(smooth) <= 3.0
+        bound = [r["local_polynomial_vs_noncausal"] for r in rows if r["problem"] in SMOOTH]
+        summary["local_polynomial_vs_noncausal_smooth_worst"] = max(bound)
     yield summary
 
 
@@ -221,7 +266,8 @@ def _text(row: dict) -> str:
         f"{row['problem']} noise {row['noise']:g}: smoothed window "
         f"{row['smoothed_window_s']:.3f} s, truth-free pick {row['truth_free_pick']} "
         f"(x{row['truth_free_ratio']:.2f} of the best {row['best_causal_mse']:.4g}), "
-        f"delayed <= {MAX_DELAY * 1e3:g} ms {row['delayed_mse']:.4g} ({row['delayed_pick']})"
+        f"delayed <= {MAX_DELAY * 1e3:g} ms {row['delayed_mse']:.4g} ({row['delayed_pick']}); "
+        f"best local polynomial with that delay {row['local_polynomial_at_max_delay_mse']:.4g}"
     ]
     if "pynumdiff" in row:
         lines.append(

@@ -5,8 +5,13 @@ idealised case, or a differentiator fed the sensor's samples at the control peri
 seeded closed-loop run; over the steady state ``[start, duration]``:
 
 * ``rms_tracking`` (m): ``sqrt(mean (y - y_ref)^2)``, true position against the reference;
-* ``rms_chattering`` (m): the same of the part of ``y - y_ref`` above 5 Hz (FFT);
+* ``rms_chattering`` (m): the same of ``y - y_ref`` through a causal 2nd-order
+  Butterworth high-pass at 5 Hz, run from the start of the run;
 * ``valve_tv`` (V/s): ``sum |u_i - u_(i-1)| / T``, the command's total variation per s;
+
+computed by the live service's own :class:`~service.live.metrics.LoopMetrics` (its
+steady figures), so a study row and a rig's live status mean the same; the live ``e``
+is the measured position's (sensor noise in it), the study's the true position's.
 * ``stable`` and ``condition``: whether the loop held (an end stop hit, or the
   reference lost, is named with its time).
 
@@ -24,12 +29,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from plant.chattering import above
 from plant.rig_file import RigDescription
 from plant.sensor import Sensor
 from plant.simulation import PlantSimulation
 
-from ..live.metrics import CHATTER_CUTOFF
+from ..live.metrics import LoopMetrics
 from ..options import FEEDBACK_TRUTH, parse_feedback
 
 LOOP_COLUMNS = (
@@ -68,18 +72,15 @@ def run_loop(spec: LoopSpec) -> dict:
         sensor = Sensor(b.sensor, spec.seed)
         truth, ref, _, loop = sim.advance_closed(n, sensor.measure, est)
         u = loop.u
-    s = slice(round(spec.start / ch), None)
-    e = truth.y[s, 0] - ref.y[s, 0]
-    chatter, _ = above(e, ch, CHATTER_CUTOFF)
-    us = u[s, 0]
+    figures = LoopMetrics(ch, window=1, steady_start=spec.start)
+    figures.update(np.arange(n) * ch, u[:, 0], truth.y[:, 0] - ref.y[:, 0])
+    steady = {name: f["steady"] for name, f in figures.figures().items()}
     why = sim.unstable[0]
     return {
         "control_h": ch,
         "f_eq": spec.f,
         "feedback": spec.feedback,
-        "rms_tracking": float(np.sqrt(np.mean(e**2))),
-        "rms_chattering": float(np.sqrt(np.mean(chatter**2))),
-        "valve_tv": float(np.abs(np.diff(us)).sum() / (len(us) * ch)),
+        **{name: float("nan") if x is None else x for name, x in steady.items()},
         "stable": why is None,
         "condition": why or "",
     }

@@ -181,6 +181,22 @@ class _RigBuffer:
     def capacity(self) -> int:
         return len(self.t)
 
+    def widened(self, methods: int) -> _RigBuffer:
+        """A buffer of ``methods`` method columns holding this one's rows and state (the
+        new methods' columns NaN in the rows already held)."""
+        buf = _RigBuffer(methods, max(1024, self.n))
+        n, m = self.n, self.m
+        buf.n, buf.hold = n, self.hold
+        for name in ("t", "seq", "pos", "loop"):
+            getattr(buf, name)[:n] = getattr(self, name)[:n]
+        for q in range(len(ent.QUANTITIES)):
+            buf.der[q][:n, : 2 + m] = self.der[q][:n]
+            buf.err[q][:n, :m] = self.err[q][:n]
+        for k in ("last_flush", "last_now", "last_loop_now", "announced", "has_loop"):
+            setattr(buf, k, getattr(self, k))
+        buf.loop_styled = self.loop_styled
+        return buf
+
     def append(self, res: BatchResult, keep: slice | np.ndarray, methods: list[str]) -> None:
         b = res.batch
         self.hold = max(res.delays, default=0)  # (0 again once the last one is removed)
@@ -277,21 +293,20 @@ class Recorder:
         """Methods added or removed while recording (a variant). A recording's series
         only ever grow: a new method is a new last series (the next colour), a removed
         one keeps its series, empty from then on, so older chunks keep their labels and
-        every method its colour. What is buffered leaves first, in the old layout."""
+        every method its colour. What is complete leaves first, in the old layout; rows
+        still held for a delayed method stay, widened, and are filled as its values
+        come (sending them now would leave that method a gap of its delay)."""
         new = [n for n in names if n not in self.methods]
         if not new:
             return
-        self.flush()
+        for rig, buf in self._bufs.items():
+            self._flush_rig(rig, buf)
         for name in new:
             self._color_of[name] = style.method_color(len(self._color_of))
         self.methods = self.methods + new
         self.colors = [self._color_of[m] for m in self.methods]
         for rig, old in self._bufs.items():
-            buf = _RigBuffer(len(self.methods))
-            for k in ("last_flush", "last_now", "last_loop_now", "announced", "has_loop"):
-                setattr(buf, k, getattr(old, k))
-            buf.loop_styled = old.loop_styled
-            self._bufs[rig] = buf
+            self._bufs[rig] = old.widened(len(self.methods))
             self._log_styles(rig)
 
     def add_rig(self, rig: str) -> None:

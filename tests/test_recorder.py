@@ -155,15 +155,21 @@ def test_a_delayed_method_is_scored_against_the_sample_it_is_of():
         assert np.isnan(err[d:, i, 0][~ok]).all()
 
 
-@pytest.mark.parametrize("where", ["thread", "process"])
+@pytest.mark.parametrize("where", ["thread", "process", "thread, a method added midway"])
 def test_a_delayed_method_is_recorded_at_the_time_it_is_of(tmp_path, where):
+    """Every sample of a delayed method in the row of the sample it is of; also when a
+    variant is added while rows are held for it (they are widened and filled, not sent
+    early: that left a gap of its delay)."""
     _, results = _late_results()
     names = [m.name for m in LATE]
-    path = tmp_path / f"{where}.rrd"
-    if where == "thread":
+    path = tmp_path / "r.rrd"
+    if where.startswith("thread"):
         rec, _ = open_recording(rrd=path, say=lambda m: None)
         r = Recorder(rec, names, log_interval=0.1)
-        for res in results:
+        for k, res in enumerate(results):
+            if where.endswith("midway") and k == len(results) // 2:
+                assert r._bufs["rig0"].n > 0  # rows are held for the delayed methods
+                r.set_methods([*names, "added_later"])
             r.add(res)
         r.close()
     else:
@@ -245,33 +251,3 @@ def test_a_delayed_method_is_scored_against_the_smoothed_fit_of_its_sample():
         steady = got[m.name]["velocity"]["smoothed"]["steady"]
         assert steady["n"] == use.sum()
         assert steady["mse"] == pytest.approx(np.mean(e[use] ** 2), rel=1e-9)
-
-
-def test_a_method_added_while_rows_are_held_leaves_the_delayed_ones_no_gap(tmp_path):
-    """A variant added mid-run: the rows held for a delayed method are not sent early
-    (a gap of its delay in its series), they are widened and filled as its values come."""
-    _, results = _late_results()
-    names = [m.name for m in LATE]
-    path = tmp_path / "added.rrd"
-    rec, _ = open_recording(rrd=path, say=lambda m: None)
-    r = Recorder(rec, names, log_interval=0.1)
-    for k, res in enumerate(results):
-        if k == len(results) // 2:
-            assert r._bufs["rig0"].n > 0  # rows are held for the delayed methods
-            r.set_methods([*names, "added_later"])
-        r.add(res)
-    r.close()
-    assert rrd.verify(path).returncode == 0
-    data = rrd.scalars(path)
-    t = np.concatenate([x.batch.t for x in results])
-    y = np.concatenate([x.batch.y for x in results])
-    for m, d in (("smoother", 30), ("late_jacobi", 25)):
-        spec = next(x for x in LATE if x.name == m)
-        off = estimators.differentiate(y, 1e-3, spec.method, **spec.params).velocity
-        want_t, want_v = t[: len(t) - d], off[d:]
-        ok = np.isfinite(want_v)
-        got_t, got_v = data[f"/rig/rig0/velocity/{m}"]
-        np.testing.assert_allclose(got_t, want_t[ok], rtol=0, atol=1e-9)  # every sample
-        np.testing.assert_allclose(got_v, want_v[ok], rtol=0, atol=1e-12)
-    v = np.concatenate([x.estimates["backward"].velocity for x in results])
-    assert len(data["/rig/rig0/velocity/backward"][1]) == np.isfinite(v).sum()

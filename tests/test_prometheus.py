@@ -44,11 +44,13 @@ def test_bad_addresses_are_refused():
             parse_address(bad)
 
 
-def test_the_scrape_agrees_with_the_status(port):
+def test_the_scrape_agrees_with_the_status(port, tmp_path):
     prom = free_port()
     listen = f"tcp/127.0.0.1:{port}"
     serve = derivscope_cmd(
         "serve",
+        "--rrd",
+        str(tmp_path / "prom.rrd"),
         "--listen",
         listen,
         "--name",
@@ -85,6 +87,8 @@ def test_the_scrape_agrees_with_the_status(port):
         assert got[("derivscope_samples_in_total", ())] == st["samples_in"] == 2000
         assert got[("derivscope_messages_in_total", ())] == st["messages_in"] == 202
         assert got[("derivscope_estimates_out_total", ())] == st["estimates_out"]
+        assert got[("derivscope_internal_errors_total", ())] == st["internal_errors"]
+        assert got[("derivscope_recording_dropped_total", ())] == st["recording"]["dropped"]
         for kind, n in st["rejected"].items():
             assert got[("derivscope_rejected_total", (("kind", kind),))] == n
         assert got[("derivscope_rejected_total", (("kind", "not_json"),))] == 1

@@ -64,6 +64,17 @@ class StatusCollector:
         yield counter("messages_in", "position messages handled", s["messages_in"])
         yield counter("estimates_out", "method estimates published", s["estimates_out"])
         yield counter("metrics_out", "metrics messages published", s["metrics_out"])
+        yield counter(
+            "internal_errors",
+            "errors in the worker's housekeeping, status or recording hand-over (served on)",
+            s.get("internal_errors", 0),
+        )
+        if s.get("recording") is not None:
+            yield counter(
+                "recording_dropped",
+                "items the recording fell too far behind to take (the stream was served)",
+                s["recording"].get("dropped", 0),
+            )
         rejected = CounterMetricFamily(
             "derivscope_rejected", "position messages rejected, by kind", labels=["kind"]
         )

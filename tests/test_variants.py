@@ -165,3 +165,62 @@ def test_a_delayed_variant_is_published_with_its_delay_and_recorded_at_its_time(
     assert t[0] == pytest.approx(b.t[first], abs=1e-9)  # (its first 20 are warm-up)
     k = np.rint(t / 1e-3).astype(int)
     np.testing.assert_allclose(v, want.velocity[k - first + 20], rtol=0, atol=1e-12)
+
+
+def test_a_variant_reaches_every_member_of_a_group_and_every_rig(port):
+    """`serve --workers 2`: the request goes to both members (each answers for itself,
+    none consolidated away), and every rig's estimates carry the variant, whichever
+    member serves it (rig0 and rig2 are derivscope-0's, rig1 and rig3 derivscope-1's);
+    removed the same way."""
+    from service.live.group import owner
+
+    members = frozenset({"derivscope-0", "derivscope-1"})
+    assert {owner(members, f"rig{i}") for i in range(4)} == members  # both serve some
+    listen = f"tcp/127.0.0.1:{port}"
+    serve = derivscope_cmd(
+        "serve",
+        "--workers",
+        "2",
+        "--listen",
+        listen,
+        "--methods",
+        "backward",
+        "--status-interval",
+        "0",
+    )
+    rigs = derivscope_cmd("rig", "--rigs", "4", "--duration", "15", "--connect", listen)
+    with running(serve) as svc:
+        session = zenoh.open(make_config(None, [listen]))
+        lock, seen = threading.Lock(), {}
+
+        def on_est(s) -> None:
+            msg = json.loads(s.payload.to_bytes())
+            with lock:
+                seen.setdefault(msg["rig"], []).append((msg["seq"], set(msg["methods"])))
+
+        sub = session.declare_subscriber("derivscope/rig/*/estimates", on_est)
+        try:
+            with running(rigs) as pub:
+                assert wait_until(lambda: len(seen) == 4, 60), sorted(seen)
+                add = _variant(listen, "add", "bw5", "backward", "H=0.005")
+                assert add.returncode == 0, add.stderr
+                lines = sorted(add.stdout.splitlines())
+                assert [line.split(":")[0] for line in lines] == ["derivscope-0", "derivscope-1"]
+                assert all("bw5 = backward {'H': 0.005}" in line for line in lines), lines
+
+                def every_rig_has(name: str, present: bool) -> bool:
+                    with lock:
+                        return all((name in ms[-1][1]) == present for ms in seen.values() if ms)
+
+                assert wait_until(lambda: every_rig_has("bw5", True), 20)
+                gone = _variant(listen, "remove", "bw5")
+                assert gone.returncode == 0 and len(gone.stdout.splitlines()) == 2, gone
+                assert wait_until(lambda: every_rig_has("bw5", False), 20)
+                pub.send_signal(signal.SIGTERM)
+                pub.communicate(timeout=60)
+        finally:
+            sub.undeclare()
+            session.close()
+        svc.send_signal(signal.SIGTERM)
+        _, err = svc.communicate(timeout=90)
+        assert svc.returncode == 0, err

@@ -4,18 +4,32 @@ from __future__ import annotations
 
 import json
 import time
+from collections.abc import Callable
+from typing import Any
 
 from .sources import SimulatedRig
 
 
-def run(rig_counts: list[int], seconds: float = 5.0, h: float = 1e-3) -> list[dict]:
-    """Simulate ``seconds`` of each rig count (sensor included); best of 3 runs."""
-    SimulatedRig(h=h, duration=0.01).read(10)  # compile
+def run(
+    rig_counts: list[int],
+    seconds: float = 5.0,
+    h: float = 1e-3,
+    feedback: Callable[[], tuple[str, Any]] | None = None,
+) -> list[dict]:
+    """Simulate ``seconds`` of each rig count (sensor included); best of 3 runs.
+    ``feedback`` makes ``(spec, estimator)`` for a closed loop (one each run: the loop
+    then steps at the control period through the sensor and the estimator)."""
+
+    def source(duration: float, rigs: int) -> SimulatedRig:
+        spec, est = feedback() if feedback is not None else (None, None)
+        return SimulatedRig(h=h, duration=duration, rigs=rigs, feedback_name=spec, feedback=est)
+
+    source(0.01, 1).read(10)  # compile
     rows = []
     for rigs in rig_counts:
         best = float("inf")
         for _ in range(3):
-            src = SimulatedRig(h=h, duration=seconds, rigs=rigs)
+            src = source(seconds, rigs)
             t0 = time.perf_counter()
             for _ in src.batches(1000):
                 pass
@@ -23,6 +37,7 @@ def run(rig_counts: list[int], seconds: float = 5.0, h: float = 1e-3) -> list[di
         rows.append(
             {
                 "rigs": rigs,
+                "feedback": src.feedback_name,
                 "h": h,
                 "substep": src.sim.substep,
                 "simulated_s": seconds,
@@ -36,9 +51,10 @@ def run(rig_counts: list[int], seconds: float = 5.0, h: float = 1e-3) -> list[di
 def report(rows: list[dict], as_json: bool) -> str:
     if as_json:
         return "\n".join(json.dumps(r) for r in rows)
-    lines = [f"{'rigs':>5} {'h (ms)':>7} {'substep (ms)':>13} {'x real time':>12}"]
+    lines = [f"{'rigs':>5} {'h (ms)':>7} {'substep (ms)':>13} {'x real time':>12}  loop on"]
     for r in rows:
         lines.append(
-            f"{r['rigs']:>5} {r['h'] * 1e3:7.3f} {r['substep'] * 1e3:13.3f} {r['x_realtime']:12.1f}"
+            f"{r['rigs']:>5} {r['h'] * 1e3:7.3f} {r['substep'] * 1e3:13.3f} "
+            f"{r['x_realtime']:12.1f}  {r['feedback'] or 'the true state (open)'}"
         )
     return "\n".join(lines)

@@ -209,35 +209,40 @@ class PlantSimulation:
                     u_out[j], sigma_out[j], e_out[j] = u, sigma, e
                 if trace is not None:
                     steps.append((y_m, v_hat.copy(), a_hat.copy()))
-            self._check_stable(truth[:, j], ref[:, j], (self.index + j) * self.h)
+        self._check_stable(truth, ref)
         if trace is not None:
             for name, col in zip("yva", zip(*steps, strict=True), strict=True):
                 trace.setdefault(name, []).append(np.array(col))
         self.index += n
         return Truth(*truth), Truth(*ref), y_out, Loop(u_out, sigma_out, e_out)
 
-    def _check_stable(self, truth: np.ndarray, ref: np.ndarray, t: float) -> None:
-        """Mark the rigs whose loop failed at sample time ``t`` (s): an end stop reached,
-        the reference lost (tracking error larger than the amplitude), a state that is
-        no longer finite. The first condition is kept. (A carriage that stands still,
-        e.g. while the loop's differentiator fills its window, is at most ``A`` off the
-        reference: only a loop that drives it away gets past ``LOST A``.)"""
+    def _check_stable(self, truth: np.ndarray, ref: np.ndarray) -> None:
+        """Mark the rigs whose loop failed in the block just simulated (``truth``,
+        ``ref``: ``(3, n, R)``, samples ``index .. index + n - 1``), at the first sample
+        that shows it: an end stop reached, the reference lost (tracking error larger
+        than the amplitude), a state that is no longer finite. The first condition is
+        kept. (A carriage that stands still, e.g. while the loop's differentiator fills
+        its window, is at most ``A`` off the reference: only a loop that drives it away
+        gets past ``LOST A``.)"""
         half = self.rig.stroke / 2
-        for r in np.flatnonzero(
+        failed = (
             ~np.isfinite(truth[0])
             | (np.abs(truth[0]) >= half)
             | (np.abs(truth[0] - ref[0]) > LOST * self._amp)
-        ):
+        )  # (n, R)
+        for r in np.flatnonzero(failed.any(axis=0)):
             if self.unstable[r] is not None:
                 continue
-            y = float(truth[0, r])
+            j = int(np.argmax(failed[:, r]))
+            t = (self.index + j) * self.h
+            y = float(truth[0, j, r])
             if not np.isfinite(y):
                 why = "the state is no longer finite"
             elif abs(y) >= half:
                 why = f"end stop hit (y = {y * 1e3:+.1f} mm, stroke +-{half * 1e3:.0f} mm)"
             else:
                 why = (
-                    f"reference lost (|y - y_ref| = {abs(y - ref[0, r]) * 1e3:.1f} mm > "
+                    f"reference lost (|y - y_ref| = {abs(y - ref[0, j, r]) * 1e3:.1f} mm > "
                     f"{LOST:g} A = {LOST * self._amp[r] * 1e3:.0f} mm)"
                 )
             self.unstable[r] = f"unstable at t = {t:.3f} s: {why}"

@@ -14,7 +14,7 @@ import numpy as np
 import pandas as pd
 
 from .params import ControllerParams, RigParams, SensorParams
-from .sensor import Sensor
+from .sensor import Sensor, SensorArray
 from .simulation import CONTROL_H, PlantSimulation
 from .wire import RIG_ID, LoopSignals, PositionBatch, Signals
 
@@ -98,10 +98,13 @@ class SimulatedRig(_SineRigs):
         )
         if (self.feedback is None) != (self.feedback_name in (None, "truth")):
             raise ValueError("a feedback method needs its estimator (and only it does)")
+        self._sensor_array: SensorArray | None = None  # the loop's (made at its first step)
 
     def _measure(self, y: np.ndarray) -> np.ndarray:
         """One sample of every rig's sensor (the loop's, at the control period)."""
-        return np.array([s.measure(y[i : i + 1])[0] for i, s in enumerate(self.sensors)])
+        if self._sensor_array is None:
+            self._sensor_array = SensorArray(self.sensors)
+        return self._sensor_array.measure(y)
 
     def info(self, rig: str) -> dict:
         """What the bench is (``derivscope/rig/<rig>/info``, the rig's Rerun log): the

@@ -30,6 +30,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     b.add_argument("--seconds", type=float, default=5.0, help="rig, service --offline: seconds")
     b.add_argument(
+        "--feedback",
+        metavar="SPEC",
+        help="rig: the loop closed through the sensor and this differentiator "
+        "(e.g. 'backward H=0.005')",
+    )
+    b.add_argument(
         "--offline", action="store_true", help="service: the worker alone, without Zenoh"
     )
     b.add_argument(

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import subprocess
 
 import numpy as np
@@ -114,3 +115,26 @@ def test_study_sensor_noise_changes_the_samples():
     np.testing.assert_array_equal(quiet.truth["y"], noisy.truth["y"])  # same physics
     assert np.std(noisy.y - noisy.truth["y"]) == pytest.approx(1e-4, rel=0.1)
     assert np.std(quiet.y - quiet.truth["y"]) < 1e-5
+
+
+def test_bench_rig_closes_the_loop_when_asked(capsys):
+    assert (
+        main(
+            [
+                "bench",
+                "rig",
+                "--rigs",
+                "2",
+                "--seconds",
+                "0.2",
+                "--json",
+                "--feedback",
+                "backward H=0.005",
+            ]
+        )
+        == 0
+    )
+    (row,) = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+    assert row["rigs"] == 2 and row["feedback"] == "backward H=0.005" and row["x_realtime"] > 0
+    assert main(["bench", "rig", "--feedback", "nosuch"]) == 2
+    assert "--feedback: unknown method 'nosuch'" in capsys.readouterr().err

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import itertools
 
 import numpy as np
 import pytest
@@ -170,6 +171,31 @@ def test_sensor_quantises_and_is_deterministic():
     np.testing.assert_allclose(a / sp.step, np.round(a / sp.step), atol=1e-6)
     assert np.std(a - y) == pytest.approx(np.sqrt(sp.noise_std**2 + sp.step**2 / 12), rel=0.1)
     assert not np.array_equal(a, Sensor(sp, seed=4).measure(y))
+
+
+def test_a_sensors_noise_does_not_depend_on_how_it_is_asked_for():
+    """Drawn ahead in blocks or not, in calls of any size, strided or one rig at a time
+    in a SensorArray: the same samples bit for bit as one call over the whole record."""
+    from plant.sensor import DRAW_BLOCK, SensorArray
+
+    sp = SensorParams()
+    y = np.linspace(-0.05, 0.05, 3 * DRAW_BLOCK + 17)  # crosses several blocks
+    whole = Sensor(sp, seed=3).measure(y)
+    pieces = Sensor(sp, seed=3)
+    cuts = [0, 1, 2, 700, DRAW_BLOCK + 5, DRAW_BLOCK + 6, 2500, len(y)]
+    got = np.concatenate([pieces.measure(y[a:b]) for a, b in itertools.pairwise(cuts)])
+    np.testing.assert_array_equal(got, whole)
+    strided = Sensor(sp, seed=3).measure(y[::4], stride=4)  # every 4th of the full stream
+    np.testing.assert_array_equal(strided, whole[::4])
+    rigs = np.stack([y, -y, 0.5 * y], axis=1)  # (n, 3): three rigs, seeds 3, 4, 5
+    array = SensorArray([Sensor(sp, seed=s) for s in (3, 4, 5)])
+    one_at_a_time = np.array([array.measure(row) for row in rigs])
+    for i, seed in enumerate((3, 4, 5)):
+        np.testing.assert_array_equal(
+            one_at_a_time[:, i], Sensor(sp, seed=seed).measure(rigs[:, i])
+        )
+    with pytest.raises(ValueError, match="share their parameters"):
+        SensorArray([Sensor(sp), Sensor(SensorParams(bits=12))])
 
 
 def _read_all(src, n):

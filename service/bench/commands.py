@@ -26,7 +26,17 @@ def bench(args: argparse.Namespace) -> int:
         return tune.main(args)
     else:
         from plant import bench as plant_bench
+        from plant.simulation import CONTROL_H
 
-        rows = plant_bench.run(rig_counts=args.rigs or [1, 20], seconds=args.seconds)
+        from ..options import parse_feedback
+
+        feedback = None
+        if args.feedback:
+            parse_feedback(args.feedback, CONTROL_H)  # a bad spec: said before the runs
+
+            def feedback():
+                return parse_feedback(args.feedback, CONTROL_H)
+
+        rows = plant_bench.run(args.rigs or [1, 20], args.seconds, feedback=feedback)
         print(plant_bench.report(rows, args.json))
     return 0

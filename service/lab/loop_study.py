@@ -30,7 +30,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from plant.rig_file import RigDescription
-from plant.sensor import Sensor
+from plant.sensor import Sensor, SensorArray
 from plant.simulation import PlantSimulation
 
 from ..live.metrics import LoopMetrics
@@ -69,7 +69,7 @@ def run_loop(spec: LoopSpec) -> dict:
         truth, ref, u = sim.advance(n)
     else:
         _, est = parse_feedback(spec.feedback, ch)
-        sensor = Sensor(b.sensor, spec.seed)
+        sensor = SensorArray([Sensor(b.sensor, spec.seed)])
         truth, ref, _, loop = sim.advance_closed(n, sensor.measure, est)
         u = loop.u
     figures = LoopMetrics(ch, window=1, steady_start=spec.start)

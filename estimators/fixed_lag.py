@@ -90,6 +90,7 @@ class KalmanSmoother(Estimator):
     name = "kalman_smoother"
     linear = True
     delayed = True
+    ratio_only = ("q", "r")  # (steady-state gains: exactly)
     PARAMS = (
         Param("lag", "window", 20, 0, 100_000, unit="s", doc="smoothing lag L (its delay)"),
         Param("q", "float", 1.0, 1e-12, 1e12, unit="m^2/s^5", doc="white-jerk density"),

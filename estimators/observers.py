@@ -196,6 +196,10 @@ class Kalman(_ConstantGainCA):
     ``(5e-6)^2 + (7.63e-6)^2/12``), ``q = 1``. Finite from the first sample."""
 
     name = "kalman"
+    ratio_only = (
+        "q",
+        "r",
+    )  # (alpha_beta_gamma exactly; kalman once P0 = diag(r, 1, 100) is forgotten)
     PARAMS = (
         Param("q", "float", 1.0, 1e-12, 1e12, unit="m^2/s^5", doc="white-jerk density"),
         Param("r", "float", 2.985e-11, 1e-20, 1.0, unit="m^2", doc="measurement variance"),

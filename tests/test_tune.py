@@ -337,3 +337,46 @@ def test_the_delay_budget_bound_is_the_least_squares_slope(past, future, degree)
     for k in range(degree + 1):  # exact on every monomial t^k of its degree: k 0^(k-1)
         scale = np.abs(w) @ np.abs(t) ** k  # the sum's own size
         assert w @ t**k == pytest.approx(1.0 if k == 1 else 0.0, abs=1e-12 * scale)
+
+
+@pytest.mark.parametrize(
+    ("method", "extra", "after"),
+    [
+        ("kalman", {"form": "alpha_beta_gamma"}, 0),
+        ("kalman_smoother", {"lag_samples": 25}, 25),  # (after its warm-up)
+        ("kalman", {"form": "kalman"}, 1000),  # once P0 = diag(r, 1, 100) is forgotten
+    ],
+)
+def test_a_ratio_only_method_depends_on_the_ratio_alone(method, extra, after):
+    """What lets the tuner fix ``r``: scaling ``q`` and ``r`` together (x1e4) leaves the
+    estimate as it was (exactly up to rounding for the steady-state gains)."""
+    assert estimators.method_class(method).ratio_only == ("q", "r")
+    _, y, _ = _sine(n=3000, sigma=1e-3)
+    a = estimators.differentiate(y, H, method, q=1e3, r=1e-6, **extra)
+    b = estimators.differentiate(y, H, method, q=1e7, r=1e-2, **extra)
+    for q in estimators.QUANTITIES:
+        x, z = getattr(a, q)[after:], getattr(b, q)[after:]
+        np.testing.assert_allclose(z, x, rtol=0, atol=1e-8 * np.abs(x).max())
+
+
+def test_the_tuner_fixes_r_at_the_datas_noise_and_searches_q_over_the_whole_ratio():
+    t, y, v = _sine(sigma=0.01)
+    noise_var = reference_window.noise_std(y) ** 2
+    (res,) = tune.tune_all(y, H, v, "velocity", t >= 1.0, ["kalman"])
+    assert res.params["r"] == noise_var and res.found
+    assert not any("r " in note or "of r" in note for note in res.edges), res.edges
+    box = {b.name: b for b in tune.search_bounds("kalman", H, len(y), 1000, noise_var=noise_var)}
+    assert set(box) == {"q", "form"}
+    q_box = box["q"]
+    assert (q_box.name, q_box.low, q_box.high) == ("q", 1e-6, 1e6)  # q/r's former 12 decades
+    # the tuned q is the best of a fine sweep of q at that r (the 1-D search finds it)
+    sweep = [
+        tune.Objective(y, H, v, "velocity", t >= 1.0, "kalman")({**res.params, "q": q})
+        for q in res.params["q"] * np.logspace(-1, 1, 9)
+    ]
+    assert res.mse <= min(sweep) * (1 + 1e-9)
+    # asked for by --bounds, r is searched again (within the user's interval)
+    (both,) = tune.tune_all(
+        y, H, v, "velocity", t >= 1.0, ["kalman"], bounds=["kalman.r=1e-6:1e-2"]
+    )
+    assert 1e-6 <= both.params["r"] <= 1e-2 and both.params["r"] != noise_var

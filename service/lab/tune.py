@@ -49,6 +49,7 @@ from .reference_window import noise_std
 MAX_WINDOW = 2000  # samples: the search never looks further back than this
 DEAD_R2 = 0.05  # a candidate explaining less of the target's variance than this is dead
 DEAD_SPREAD = 0.01  # ... and so is one whose output variance is below this share of it
+RATIO_SPAN = 1e6  # a ratio_only numerator searched over default / this .. default x this
 DELAY = "delay_samples"  # the tuner's own coordinate for the Jacobi family's theta
 FINEST_STEP = 2.0**-7
 EXHAUSTIVE = 2048  # a discrete box with at most this many points is searched whole
@@ -143,10 +144,18 @@ def search_bounds(
     measurement variance (unit m^2) is searched around ``noise_var`` (m^2) if given."""
     overrides = dict(overrides or {})
     max_lag = int(round(max_delay / h))
-    delayed = bool(getattr(estimators.method_class(method), "delayed", False))
+    cls = estimators.method_class(method)
+    delayed = bool(getattr(cls, "delayed", False))
+    ratio = getattr(cls, "ratio_only", None) if noise_var else None
+    if ratio and ratio[1] in overrides:  # the user asked for the denominator searched too
+        ratio = None
     out = []
     for p in estimators.param_specs(method):
-        if not p.tunable:
+        if not p.tunable or (ratio and p.name == ratio[1]):  # (fixed: fixed_params)
+            continue
+        if ratio and p.name == ratio[0]:  # the ratio's whole former range, by itself
+            lo, hi = max(p.low, p.default / RATIO_SPAN), min(p.high, p.default * RATIO_SPAN)
+            out.append(Bounds(p.name, "float", lo, hi, limit_low=p.low, limit_high=p.high))
             continue
         if p.kind == "window":
             name = p.name + "_samples"
@@ -187,6 +196,20 @@ def search_bounds(
         names = ", ".join(b.name for b in out if not b.enumerated)
         raise ValueError(f"--bounds: {method} has no {', '.join(overrides)} (it has: {names})")
     return out
+
+
+def fixed_params(method: str, noise_var: float | None) -> dict[str, Any]:
+    """What the tuner holds rather than searches: for a method whose estimate depends on
+    two parameters only through their ratio (``Estimator.ratio_only``, a Kalman model's
+    ``q / r``), the denominator, a measurement variance, at the data's own ``noise_var``
+    (m^2; the other is searched over the ratio's whole range). Searching both was
+    redundant: the pair drifted along the ratio to an edge of ``r``'s box, and the
+    tuner said to widen a box that did not matter."""
+    ratio = getattr(estimators.method_class(method), "ratio_only", None)
+    if not ratio or not noise_var:
+        return {}
+    spec = next(p for p in estimators.param_specs(method) if p.name == ratio[1])
+    return {ratio[1]: min(max(noise_var, spec.low), spec.high)}
 
 
 def defaults(method: str) -> dict[str, Any]:
@@ -308,11 +331,15 @@ def _sobol(d: int, seed: int = 0) -> np.ndarray:
     return qmc.Sobol(d, scramble=True, seed=seed).random_base2(m)
 
 
-def tune_method(obj: Objective, bounds: list[Bounds], seed: int = 0) -> TuneResult:
+def tune_method(
+    obj: Objective, bounds: list[Bounds], seed: int = 0, fixed: dict[str, Any] | None = None
+) -> TuneResult:
     """The search of the module's docstring within ``bounds``: every point of a small
-    discrete box, else a Sobol global stage and local searches from distinct basins."""
+    discrete box, else a Sobol global stage and local searches from distinct basins.
+    ``fixed`` (see :func:`fixed_params`) replaces defaults that are not searched."""
     t0 = time.perf_counter()
-    start = defaults(obj.method)
+    own = defaults(obj.method)
+    start = {**own, **(fixed or {})}
     if DELAY in {b.name for b in bounds}:
         start.pop("theta", None)
         start[DELAY] = 0
@@ -353,8 +380,8 @@ def tune_method(obj: Objective, bounds: list[Bounds], seed: int = 0) -> TuneResu
         obj.method,
         params,
         mse,
-        start,
-        obj(start),
+        own,
+        obj(own),
         obj.evaluations,
         dead=obj.dead,
         not_finite=obj.not_finite,
@@ -388,11 +415,15 @@ def tune_all(
     def box(m: str, overrides=None) -> list[Bounds]:
         return search_bounds(m, h, len(y), first, max_delay, overrides, noise_var=noise_var)
 
-    overrides = parse_bounds(bounds, {m: {b.name for b in box(m)} for m in methods})
+    fixed = {m: fixed_params(m, noise_var) for m in methods}
+    names = {m: {b.name for b in box(m)} | set(fixed[m]) for m in methods}
+    overrides = parse_bounds(bounds, names)
     max_lag = int(round(max_delay / h))
     return [
         tune_method(
-            Objective(y, h, target, quantity, sel, m, max_lag=max_lag), box(m, overrides[m])
+            Objective(y, h, target, quantity, sel, m, max_lag=max_lag),
+            box(m, overrides[m]),
+            fixed={k: v for k, v in fixed[m].items() if k not in overrides[m]},
         )
         for m in methods
     ]

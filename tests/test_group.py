@@ -204,7 +204,14 @@ def test_a_group_shares_rigs_hands_them_over_and_takes_a_new_member(tmp_path):
         assert moved
         assert _wait(lambda: all("m3" in watch.services(r, t_join) for r in moved), 60)
         time.sleep(2.0)
-        after = {m["name"]: m for m in watch.members()}
+        after: dict[str, dict] = {}
+
+        def every_member_answers() -> bool:  # (a new member on a loaded host may be slow)
+            after.clear()
+            after.update({m["name"]: m for m in watch.members()})
+            return set(after) == now_names
+
+        assert _wait(every_member_answers, 20), sorted(after)
         assert after["m3"]["handovers"]["in"] == len(moved)
         assert after["m0"]["handovers"]["out"] + after["m1"]["handovers"]["out"] == len(moved)
         t1 = time.monotonic()

@@ -485,7 +485,8 @@ class RigPipeline:
         n, m, _ = d.shape
         D = self.smoother.delay
         ext = self.delayed.push_ext(d.reshape(n, m * 2)).reshape(-1, m, 2)  # D + n rows
-        fits = self._past_fits.extend(fit)
+        # (the fits made before: only a method later than the fit meets one)
+        fits = self._past_fits.extend(fit) if max(self.delays) > D else fit
         est = np.empty((n, m, 2))
         out = np.empty((n, m, 2))
         for i, k in enumerate(self.delays):

@@ -22,9 +22,7 @@ and its row given for every ``h`` it stands for.
 
 from __future__ import annotations
 
-import os
 import sys
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -35,6 +33,7 @@ from plant.simulation import PlantSimulation
 
 from ..live.metrics import LoopMetrics
 from ..options import FEEDBACK_TRUTH, parse_feedback
+from .parallel import run_each
 
 LOOP_COLUMNS = (
     "h",
@@ -110,24 +109,14 @@ def run_loop_grid(
             for fb in feedbacks
         )
     )
-    workers = workers or min(len(specs), os.cpu_count() or 1)
     results: dict[LoopSpec, dict] = {}
-    if workers <= 1:
-        done = ((s, run_loop(s)) for s in specs)
-    else:
-        pool = ProcessPoolExecutor(max_workers=workers)
-        done = zip(specs, pool.map(run_loop, specs), strict=True)
-    try:
-        for k, (spec, row) in enumerate(done, 1):
-            results[spec] = row
-            state = "holds" if row["stable"] else row["condition"]
-            progress(
-                f"[{k}/{len(specs)}] loop on {spec.feedback} at f = {spec.f:g} Hz, "
-                f"control_h = {spec.control_h * 1e3:g} ms: {state}"
-            )
-    finally:
-        if workers > 1:
-            pool.shutdown()
+    for k, (spec, row) in enumerate(run_each(run_loop, specs, workers), 1):
+        results[spec] = row
+        state = "holds" if row["stable"] else row["condition"]
+        progress(
+            f"[{k}/{len(specs)}] loop on {spec.feedback} at f = {spec.f:g} Hz, "
+            f"control_h = {spec.control_h * 1e3:g} ms: {state}"
+        )
     rows = []
     for h in hs:
         for f in fs:

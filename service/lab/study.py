@@ -9,11 +9,9 @@ truth. Runs go to a pool of processes (one per core).
 from __future__ import annotations
 
 import csv
-import os
 import sys
 import time
 from collections.abc import Callable
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -27,6 +25,7 @@ from ..config import MethodConfig
 from ..live import smoothed
 from ..live.metrics import mse_std
 from ..live.pipeline import QUANTITIES
+from .parallel import run_each
 
 METRIC_COLUMNS = ("h", "f_eq", "method", "quantity", "reference", "mse", "std")
 SENSITIVITY_COLUMNS = (
@@ -118,6 +117,11 @@ def run_one(spec: RunSpec, keep_traces: bool = False) -> tuple[RunSpec, list[dic
     return spec, metric_rows(spec, tr), tr if keep_traces else None
 
 
+def _run_kept(run: tuple[RunSpec, bool]):
+    """``run_one(spec, keep)`` of one pair (a module-level function: it pickles)."""
+    return run_one(*run)
+
+
 def run_grid(
     specs: list[RunSpec],
     keep: Callable[[RunSpec], bool] = lambda s: False,
@@ -125,29 +129,18 @@ def run_grid(
     progress: Callable[[str], None] = lambda m: print(m, file=sys.stderr),
 ) -> tuple[list[dict], list[tuple[RunSpec, Traces]]]:
     """Run every spec (in ``workers`` processes, default one per core)."""
-    workers = workers or min(len(specs), os.cpu_count() or 1)
     rows: list[dict] = []
     traces: list[tuple[RunSpec, Traces]] = []
     t0 = time.perf_counter()
-    if workers <= 1:
-        results = (run_one(s, keep(s)) for s in specs)
-        done = results
-    else:
-        pool = ProcessPoolExecutor(max_workers=workers)
-        futures = [pool.submit(run_one, s, keep(s)) for s in specs]
-        done = (f.result() for f in as_completed(futures))
-    try:
-        for k, (spec, r, tr) in enumerate(done, 1):
-            rows += r
-            if tr is not None:
-                traces.append((spec, tr))
-            progress(
-                f"[{k}/{len(specs)}] h = {spec.h * 1e3:g} ms, f = {spec.f:g} Hz "
-                f"({time.perf_counter() - t0:.1f} s)"
-            )
-    finally:
-        if workers > 1:
-            pool.shutdown()
+    runs = [(s, keep(s)) for s in specs]
+    for k, (_, (spec, r, tr)) in enumerate(run_each(_run_kept, runs, workers), 1):
+        rows += r
+        if tr is not None:
+            traces.append((spec, tr))
+        progress(
+            f"[{k}/{len(specs)}] h = {spec.h * 1e3:g} ms, f = {spec.f:g} Hz "
+            f"({time.perf_counter() - t0:.1f} s)"
+        )
     order = {(s.h, s.f): i for i, s in enumerate(specs)}
     rows.sort(key=lambda r: order[(r["h"], r["f_eq"])])
     traces.sort(key=lambda st: order[(st[0].h, st[0].f)])

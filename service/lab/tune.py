@@ -376,12 +376,13 @@ def tune_method(
     else:
         params = dict(start)
     mse = obj(params)
+    default = {**start, **{k: own[k] for k in fixed or {}}}  # (in the box, unfixed)
     res = TuneResult(
         obj.method,
         params,
         mse,
-        own,
-        obj(own),
+        default,
+        obj(default),
         obj.evaluations,
         dead=obj.dead,
         not_finite=obj.not_finite,

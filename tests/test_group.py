@@ -139,7 +139,9 @@ def test_a_group_shares_rigs_hands_them_over_and_takes_a_new_member(tmp_path):
         assert _wait(lambda: len(watch.members(1.0)) == 3, 60), "members did not come up"
         rigs = [f"rig{i}" for i in range(30)]
         for first in (0, 10, 20):
-            stack.enter_context(running(_rig_cmd(router, 10, first, 40)))
+            # (long enough for a slow host: the rigs must still stream at the last check;
+            # the stack stops them)
+            stack.enter_context(running(_rig_cmd(router, 10, first, 120)))
         assert _wait(lambda: all(watch.estimates(r) for r in rigs), 30), "not every rig served"
         time.sleep(2.0)
 

@@ -92,10 +92,12 @@ def test_a_variant_added_and_removed_while_a_rig_streams(tmp_path, port):
     y = src.read(src.total)[0].y
     # (while the routes to a new publisher settle, its first messages may not all reach the
     # tap (one of the first ten went missing twice on a loaded host): from the 50th on, before
-    # the variant comes, every message once)
-    seqs = sorted(m["seq"] for m in est)
-    start = seqs[50]
-    assert [s for s in seqs if s >= start] == list(range(start, 12000, 10))
+    # the variant comes, every sample once; a busy worker merges a rig's messages of one
+    # pass into one segment, so messages may cover more than the rig's 10 samples)
+    spans = sorted((m["seq"], m["seq"] + len(m["t"])) for m in est)
+    start = spans[50][0]
+    covered = [k for a, b in spans if a >= start for k in range(a, b)]
+    assert covered == list(range(start, 12000))
     # the configured methods' streams are untouched: the offline computation throughout
     for name in ("backward", "three_point"):
         v = np.full(len(y), np.nan)

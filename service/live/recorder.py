@@ -159,8 +159,9 @@ class _RigBuffer:
             n = self.n
             t[:n], seq[:n] = self.t[:n], self.seq[:n]
             pos[:n], loop[:n] = self.pos[:n], self.loop[:n]
-            for q in range(len(ent.QUANTITIES)):
-                der[q][:n], err[q][:n] = self.der[q][:n], self.err[q][:n]
+            for q in range(len(ent.QUANTITIES)):  # (a widened buffer: the old columns)
+                der[q][:n, : self.der[q].shape[1]] = self.der[q][:n]
+                err[q][:n, : self.err[q].shape[1]] = self.err[q][:n]
         self.t, self.seq, self.pos, self.der, self.err, self.loop = t, seq, pos, der, err, loop
 
     def ready(self, final: bool = False) -> int:
@@ -181,21 +182,11 @@ class _RigBuffer:
     def capacity(self) -> int:
         return len(self.t)
 
-    def widened(self, methods: int) -> _RigBuffer:
-        """A buffer of ``methods`` method columns holding this one's rows and state (the
-        new methods' columns NaN in the rows already held)."""
-        buf = _RigBuffer(methods, max(1024, self.n))
-        n, m = self.n, self.m
-        buf.n, buf.hold = n, self.hold
-        for name in ("t", "seq", "pos", "loop"):
-            getattr(buf, name)[:n] = getattr(self, name)[:n]
-        for q in range(len(ent.QUANTITIES)):
-            buf.der[q][:n, : 2 + m] = self.der[q][:n]
-            buf.err[q][:n, :m] = self.err[q][:n]
-        for k in ("last_flush", "last_now", "last_loop_now", "announced", "has_loop"):
-            setattr(buf, k, getattr(self, k))
-        buf.loop_styled = self.loop_styled
-        return buf
+    def widen(self, methods: int) -> None:
+        """``methods`` method columns from now on; the rows held keep theirs (the new
+        methods' columns NaN in them)."""
+        self.m = methods
+        self._alloc(self.capacity)
 
     def append(self, res: BatchResult, keep: slice | np.ndarray, methods: list[str]) -> None:
         b = res.batch
@@ -305,8 +296,8 @@ class Recorder:
             self._color_of[name] = style.method_color(len(self._color_of))
         self.methods = self.methods + new
         self.colors = [self._color_of[m] for m in self.methods]
-        for rig, old in self._bufs.items():
-            self._bufs[rig] = old.widened(len(self.methods))
+        for rig, buf in self._bufs.items():
+            buf.widen(len(self.methods))
             self._log_styles(rig)
 
     def add_rig(self, rig: str) -> None:

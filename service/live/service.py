@@ -652,11 +652,11 @@ class Service:
         """Gaps in ``rig``'s messages arriving within a second are ours (overload), not
         an implausible jump: also for a rig whose first messages are still queued (its
         pipeline is made when they are handled; a shed before that was a seq_jump)."""
-        until = time.monotonic() + SHED_GRACE
+        now = time.monotonic()
+        until = now + SHED_GRACE
         if rig in self.rigs:
             self.rigs[rig].shed_until = until
             return
-        now = time.monotonic()
         for name in [n for n, t in self._shed_until.items() if t < now]:
             del self._shed_until[name]  # (expired: the dict stays small)
         if rig in self._shed_until or len(self._shed_until) < MAX_NAMES:

@@ -174,22 +174,37 @@ def test_a_group_shares_rigs_hands_them_over_and_takes_a_new_member(tmp_path):
         compared = [_check_offline(watch, r, served[r]) for r in rigs]
         assert sum(n > 2 * 1000 for n in compared) >= 25, compared  # (the rest: see above)
 
-        # kill -9 of one member: its rigs move to the survivors within 2 s, counted
+        # kill -9 of one member: its rigs move to the survivors, counted. The closed link
+        # ends its token, not Zenoh's 10 s lease: the bound is below the lease (the time
+        # itself, ~0.1 s, is measured by `bench service --workers 2`; a loaded host
+        # has taken 2.3 s here)
         dead = [r for r in rigs if served[r] == "m2"]
         assert dead
         # (members that came up apart on a loaded host counted the rigs they took from
         # each other at the start: only what this kill causes is compared below)
-        before = {m["name"]: m["handovers"]["in"] for m in watch.members()}
-        assert sorted(before) == names, before
+        before: dict[str, int] = {}
+
+        def all_answer() -> bool:  # (a member on a loaded host may miss one query)
+            before.clear()
+            before.update({m["name"]: m["handovers"]["in"] for m in watch.members()})
+            return sorted(before) == names
+
+        assert _wait(all_answer, 20), before
         t_kill = time.monotonic()
         os.killpg(procs["m2"].pid, signal.SIGKILL)
         assert _wait(lambda: all(watch.services(r, t_kill) - {"m2"} for r in dead), 10)
         for r in dead:
             first = min(x[0] for x in watch.estimates(r) if x[1] != "m2" and x[0] > t_kill)
-            assert first - t_kill < 2.0, (r, first - t_kill)
+            assert first - t_kill < 8.0, (r, first - t_kill)
         time.sleep(2.5)
-        survivors = {m["name"]: m for m in watch.members()}
-        assert sorted(survivors) == ["m0", "m1"]
+        survivors: dict[str, dict] = {}
+
+        def survivors_answer() -> bool:
+            survivors.clear()
+            survivors.update({m["name"]: m for m in watch.members()})
+            return sorted(survivors) == ["m0", "m1"]
+
+        assert _wait(survivors_answer, 20), sorted(survivors)
         taken = sum(m["handovers"]["in"] - before[n] for n, m in survivors.items())
         assert taken == len(dead), (before, survivors)
         t0 = time.monotonic()
@@ -280,7 +295,7 @@ def test_a_stopped_member_keeps_its_rigs_until_its_lease_expires(tmp_path):
             moved_after = max(
                 min(x[0] for x in watch.estimates(r) if x[1] == "a" and x[0] > t_stop) for r in of_b
             )
-            assert moved_after - t_stop < 2.0 + 2.0 + 1.0  # lease, then at most 2 s
+            assert moved_after - t_stop < 2.0 + 6.0  # the lease, then the handover
 
             def taken() -> int:  # (the status is a snapshot at most 0.2 s old)
                 st = {m["name"]: m for m in watch.members()}

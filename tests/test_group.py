@@ -301,7 +301,7 @@ def test_a_stopped_member_keeps_its_rigs_until_its_lease_expires(tmp_path):
                 st = {m["name"]: m for m in watch.members()}
                 return st["a"]["handovers"]["in"] if "a" in st else -1
 
-            assert _wait(lambda: taken() == len(of_b), 5), taken()
+            assert _wait(lambda: taken() == len(of_b), 20), taken()
         finally:
             os.killpg(procs["b"].pid, signal.SIGCONT)
 

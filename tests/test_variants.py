@@ -167,3 +167,133 @@ def test_a_delayed_variant_is_published_with_its_delay_and_recorded_at_its_time(
     assert t[0] == pytest.approx(b.t[first], abs=1e-9)  # (its first 20 are warm-up)
     k = np.rint(t / 1e-3).astype(int)
     np.testing.assert_allclose(v, want.velocity[k - first + 20], rtol=0, atol=1e-12)
+
+
+def test_a_request_asked_again_is_applied_once_and_answered_the_same(port):
+    """The command asks a member that did not answer again with the same request id (its
+    answer may have been lost): the member applies it once and repeats its answer; a
+    new id is a new request (refused: the name is taken)."""
+    from service.config import load
+    from service.live.service import Service
+    from service.live.variants import ask
+
+    svc_session = zenoh.open(make_config([f"tcp/127.0.0.1:{port}"]))
+    client = zenoh.open(make_config(None, [f"tcp/127.0.0.1:{port}"]))
+    svc = Service(load(methods=["backward"]), svc_session, None, log=lambda m: None).start()
+    try:
+        add = {"op": "add", "name": "bw5", "method": "backward", "params": {"H": 0.005}}
+        first = ask(client, messages.DEFAULT_GROUP, {**add, "id": "r1"}, 5.0)
+        again = ask(client, messages.DEFAULT_GROUP, {**add, "id": "r1"}, 5.0)
+        assert [a["ok"] for a in first] == [True] and [a["ok"] for a in again] == [True]
+        assert [m["name"] for m in again[0]["methods"]] == ["backward", "bw5"]
+        other = ask(client, messages.DEFAULT_GROUP, {**add, "id": "r2"}, 5.0)
+        assert [a["ok"] for a in other] == [False]
+        assert "configured twice" in other[0]["error"]
+        bad = {"op": "remove", "name": "nosuch", "id": "r3"}
+        refusals = [ask(client, messages.DEFAULT_GROUP, bad, 5.0)[0] for _ in range(2)]
+        assert [a["error"] for a in refusals] == ["no variant named 'nosuch'"] * 2
+    finally:
+        svc.stop()
+        client.close()
+        svc_session.close()
+
+
+def test_a_variant_reaches_every_member_of_a_group_and_every_rig(port):
+    """`serve --workers 2`: the request goes to both members (each answers for itself,
+    none consolidated away; one the first query missed is asked again on its own key),
+    and every rig's estimates carry the variant, whichever member serves it (rig0 and
+    rig2 are derivscope-0's, rig1 and rig3 derivscope-1's); removed the same way."""
+    from service.live.group import owner
+
+    members = frozenset({"derivscope-0", "derivscope-1"})
+    assert {owner(members, f"rig{i}") for i in range(4)} == members  # both serve some
+    listen = f"tcp/127.0.0.1:{port}"
+    serve = derivscope_cmd(
+        "serve",
+        "--workers",
+        "2",
+        "--listen",
+        listen,
+        "--methods",
+        "backward",
+        "--status-interval",
+        "0",
+    )
+    rigs = derivscope_cmd("rig", "--rigs", "4", "--duration", "30", "--connect", listen)
+    with running(serve) as svc:
+        session = zenoh.open(make_config(None, [listen]))
+        lock, seen = threading.Lock(), {}
+
+        def on_est(s) -> None:
+            msg = json.loads(s.payload.to_bytes())
+            with lock:
+                seen.setdefault(msg["rig"], []).append((msg["seq"], set(msg["methods"])))
+
+        sub = session.declare_subscriber("derivscope/rig/*/estimates", on_est)
+        try:
+            with running(rigs) as pub:
+                assert wait_until(lambda: len(seen) == 4, 60), sorted(seen)
+                add = _variant(listen, "add", "bw5", "backward", "H=0.005")
+                assert add.returncode == 0, add.stderr
+                lines = sorted(add.stdout.splitlines())
+                assert [line.split(":")[0] for line in lines] == sorted(members), lines
+                assert all("bw5 = backward {'H': 0.005}" in line for line in lines), lines
+
+                def every_rig_has(name: str, present: bool) -> bool:
+                    with lock:
+                        return all((name in ms[-1][1]) == present for ms in seen.values() if ms)
+
+                assert wait_until(lambda: every_rig_has("bw5", True), 20)
+                gone = _variant(listen, "remove", "bw5")
+                assert gone.returncode == 0 and len(gone.stdout.splitlines()) == 2, gone
+                assert wait_until(lambda: every_rig_has("bw5", False), 20)
+                pub.send_signal(signal.SIGTERM)
+                pub.communicate(timeout=60)
+        finally:
+            sub.undeclare()
+            session.close()
+        svc.send_signal(signal.SIGTERM)
+        _, err = svc.communicate(timeout=90)
+        assert svc.returncode == 0, err
+
+
+def test_a_member_the_first_query_missed_is_asked_again_on_its_own_key(port):
+    """Two members present by their tokens; one ignores the group-wide query (as one
+    whose route a fresh session did not know yet), the other answers it: the asker
+    asks the silent one again on its own key and has both answers."""
+    from service.live.group import member_key
+    from service.live.zenoh_session import ask_members
+
+    group = "g"
+    members = zenoh.open(make_config([f"tcp/127.0.0.1:{port}"]))
+    client = zenoh.open(make_config(None, [f"tcp/127.0.0.1:{port}"]))
+    asked: dict[str, list[str]] = {"a": [], "b": []}
+
+    def queryable(name: str):
+        def on_query(q) -> None:
+            asked[name].append(str(q.key_expr))
+            if name == "b" and len(asked["b"]) == 1:
+                return  # the first query goes unanswered
+            q.reply(messages.variants_key(name, group), json.dumps({"member": name}).encode())
+
+        return on_query
+
+    held = []
+    try:
+        for name in ("a", "b"):
+            held.append(members.liveliness().declare_token(member_key(group, name)))
+            held.append(
+                members.declare_queryable(messages.variants_key(name, group), queryable(name))
+            )
+        time.sleep(0.5)
+        every = messages.group_variants_keys(group)
+        got = ask_members(
+            client, group, every, lambda n: messages.variants_key(n, group), "member", 3.0
+        )
+        assert [a["member"] for a in got] == ["a", "b"]
+        assert asked["a"] == [every] and asked["b"] == [every, messages.variants_key("b", group)]
+    finally:
+        for h in held:
+            h.undeclare()
+        client.close()
+        members.close()

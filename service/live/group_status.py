@@ -14,11 +14,15 @@ from . import messages, zenoh_session
 
 def query(session: zenoh.Session, group: str, timeout: float = 2.0) -> list[dict]:
     """The status object of every member that answered within ``timeout`` s, by name."""
-    found: dict[str, dict] = {}
-    for st in zenoh_session.ask_every_member(session, messages.group_status_keys(group), timeout):
-        if st.get("schema") == messages.STATUS_SCHEMA:
-            found[str(st.get("name"))] = st
-    return [found[k] for k in sorted(found)]
+    answers = zenoh_session.ask_members(
+        session,
+        group,
+        messages.group_status_keys(group),
+        lambda name: messages.status_key(name, group),
+        "name",
+        timeout,
+    )
+    return [st for st in answers if st.get("schema") == messages.STATUS_SCHEMA]
 
 
 def _ms(v) -> str:

@@ -56,8 +56,8 @@ def group_variants_keys(group: str) -> str:
 
 
 def group_status_keys(group: str) -> str:
-    """Every member's status in ``group`` (one query)."""
-    return f"{PREFIX}/service/{group}/**"
+    """Every member's status queryable in ``group`` (one query; not their variants)."""
+    return f"{PREFIX}/service/{group}/member/*/status"
 
 
 def encode_json(obj: dict) -> bytes:

@@ -19,7 +19,7 @@ import json
 import sys
 import threading
 import time
-from collections import Counter
+from collections import Counter, OrderedDict
 from collections.abc import Callable
 
 import numpy as np
@@ -53,6 +53,7 @@ JOIN_WAIT = 5.0  # s a member that connects out waits for its first peer before 
 JOIN_GRACE = 5.0  # s after start in which the first members seen were there before us
 INFO_TIMEOUT = 2.0  # s a new rig has to answer what it is
 MAX_VARIANTS = 16  # methods added while running, at most (beyond the configured ones)
+VARIANT_ANSWERS_KEPT = 64  # answers of the last requests, by id (a request asked again)
 SNAPSHOT_INTERVAL = 0.2  # s between status snapshots taken by the worker
 SWITCH_INTERVAL = 0.0005  # s: the GIL hand-over the service asks for (default 5 ms)
 # A busy worker hands the GIL to a waiting Zenoh callback only every SWITCH_INTERVAL, so
@@ -158,6 +159,7 @@ class Service:
         self.handovers: Counter = Counter()  # "in" / "out"
         self._failed_steps: set[str] = set()  # housekeeping steps that raised (logged once)
         self._handovers_by_rig: Counter = Counter()
+        self._variant_answers: OrderedDict[str, tuple[bool, str | None]] = OrderedDict()
         # rig -> wall s until which its gaps are ours: shed before its pipeline existed
         self._shed_until: dict[str, float] = {}
         self._rate_mark = (time.monotonic(), 0)
@@ -258,7 +260,11 @@ class Service:
             with self._lock:
                 self._callback_errors += 1
 
-    def _answer(self, query, ok: bool, error: str | None = None) -> None:
+    def _answer(self, query, ok: bool, error: str | None = None, req_id=None) -> None:
+        if req_id is not None:  # asked again (its answer was lost): the same answer
+            self._variant_answers[req_id] = (ok, error)
+            while len(self._variant_answers) > VARIANT_ANSWERS_KEPT:
+                self._variant_answers.popitem(last=False)
         reply = {
             "ok": ok,
             "error": error,
@@ -285,7 +291,9 @@ class Service:
     def _handle_variant(self, item: Item) -> None:
         """``{"op": "add", "name", "method", "params"}``, ``{"op": "remove", "name"}`` or
         ``{"op": "list"}``: refused with the messages of ``serve --param`` (and of the
-        limits), else applied to every rig from its next batch."""
+        limits), else applied to every rig from its next batch. A request with an ``id``
+        seen before (the asker did not get the answer) gets that answer again."""
+        req_id = None
         try:
             req = json.loads(item.payload or b"{}")
             if not isinstance(req, dict):
@@ -294,6 +302,11 @@ class Service:
             methods = list(self.config.methods)
             if op == "list":
                 return self._answer(item.request, True)
+            req_id = req.get("id")
+            if not isinstance(req_id, str) or len(req_id) > 64:
+                req_id = None
+            if req_id in self._variant_answers:  # applied already: answered the same
+                return self._answer(item.request, *self._variant_answers[req_id])
             name = req.get("name")
             if op == "add":
                 if len(methods) - len(self.configured) >= MAX_VARIANTS:
@@ -316,7 +329,7 @@ class Service:
                 raise ValueError(f"unknown op {op!r}: add, remove or list")
             cfg = dataclasses.replace(self.config, methods=tuple(methods))  # validates
         except ValueError as exc:
-            return self._answer(item.request, False, str(exc))
+            return self._answer(item.request, False, str(exc), req_id)
         warnings = []
         for pipe in self.rigs.values():
             warnings += pipe.set_methods(cfg.methods)
@@ -330,7 +343,7 @@ class Service:
         self.log(f"[service] variant {what}: on {len(self.rigs)} rig(s) from their next batch")
         for kind, text in warnings:
             self.log(f"[service] {kind}: {text}")
-        self._answer(item.request, True)
+        self._answer(item.request, True, None, req_id)
 
     def _on_query(self, query: zenoh.Query) -> None:
         try:

@@ -3,7 +3,9 @@
 A variant is one more estimator every member runs on every rig from its next batch on,
 published, scored and recorded like a configured method (and removed the same way).
 The request goes to every member's ``derivscope/service/<group>/member/<name>/variants``
-queryable; each member checks it as ``serve --param`` would and answers for itself.
+queryable; each member checks it as ``serve --param`` would and answers for itself. A
+member present (by its token) that did not answer is asked again with the same request
+``id``: a member that applied it already gives its first answer again.
 """
 
 from __future__ import annotations
@@ -11,6 +13,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import uuid
 
 from . import messages, zenoh_session
 
@@ -35,9 +38,16 @@ def request(args: argparse.Namespace) -> dict:
 
 def ask(session, group: str, req: dict, timeout: float) -> list[dict]:
     """Every member's answer to ``req`` (each answers for itself), by member name."""
-    key, payload = messages.group_variants_keys(group), json.dumps(req).encode()
-    out = zenoh_session.ask_every_member(session, key, timeout, payload)
-    return sorted(out, key=lambda r: str(r.get("member", "")))
+    req = {**req, "id": req.get("id") or uuid.uuid4().hex}  # a member asked twice applies once
+    return zenoh_session.ask_members(
+        session,
+        group,
+        messages.group_variants_keys(group),
+        lambda name: messages.variants_key(name, group),
+        "member",
+        timeout,
+        json.dumps(req).encode(),
+    )
 
 
 def run(args: argparse.Namespace) -> int:

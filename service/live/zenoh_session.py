@@ -180,6 +180,57 @@ def wait_connected(session: zenoh.Session, timeout: float) -> bool:
     return False
 
 
+def present_members(session: zenoh.Session, group: str, timeout: float = 1.0) -> set[str]:
+    """The names of ``group``'s members whose liveliness tokens are present now (one
+    liveliness query: the routers hold every token, so it does not race declarations)."""
+    from .group import member_from_key, members_keys
+
+    names = set()
+    for reply in session.liveliness().get(members_keys(group), timeout=timeout):
+        if reply.ok is not None:
+            name = member_from_key(group, reply.ok.key_expr)
+            if name is not None:
+                names.add(name)
+    return names
+
+
+def ask_members(
+    session: zenoh.Session,
+    group: str,
+    every_key: str,
+    member_key: Callable[[str], str],
+    who: str,
+    timeout: float,
+    payload: bytes | None = None,
+) -> list[dict]:
+    """Every member's answer on ``every_key`` (a pattern that matches each member's
+    queryable), then each member present by its token that did not answer asked again on
+    ``member_key(name)``, until ``timeout`` s in all. ``who``: the answer's field that
+    names the member. A fresh session's first query may reach only the queryables whose
+    routes it knows already; the retries make "every member" mean every member present."""
+    deadline = time.monotonic() + timeout
+    expected = present_members(session, group, min(1.0, timeout / 4))
+    answers: dict[str, dict] = {}
+    first = True
+    while True:
+        left = deadline - time.monotonic()
+        missing = sorted(expected - set(answers))
+        if left <= 0 or not (first or missing):
+            break
+        if first:  # most of the time to the one query (it ends when all routed answer)
+            got = ask_every_member(session, every_key, max(0.1, 0.6 * left), payload)
+        else:
+            got = []
+            for name in missing:
+                got += ask_every_member(session, member_key(name), max(0.1, left), payload)
+            if not got:
+                time.sleep(min(0.1, max(0.0, deadline - time.monotonic())))
+        first = False
+        for answer in got:
+            answers[str(answer.get(who))] = answer
+    return [answers[k] for k in sorted(answers)]
+
+
 def ask_every_member(
     session: zenoh.Session, key: str, timeout: float, payload: bytes | None = None
 ) -> list[dict]:

@@ -8,6 +8,7 @@ Solving that triangular system pointwise gives FIR kernels over the last ``T/h``
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from math import comb, factorial
@@ -81,6 +82,21 @@ def midpoint_kernels(N: int, n_taps: int, h: float, point: JacobiPoint | None = 
     )
 
 
+@functools.lru_cache(maxsize=16)
+def _lag_basis(N: int) -> list[Polynomial]:
+    """The shifted Legendre polynomials of degree 0..N on the lag ``u = tau / T`` in [0, 1]."""
+    return [Legendre.basis(m, domain=[0.0, 1.0]).convert(kind=Polynomial) for m in range(N + 1)]
+
+
+@functools.lru_cache(maxsize=64)
+def _lag_basis_at_taps(N: int, n_taps: int) -> np.ndarray:
+    """``_lag_basis(N)`` at the taps' lags ``u = i / n_taps`` (read-only, ``(N+1, n_taps)``)."""
+    u = np.arange(n_taps) / n_taps
+    A = np.vstack([P(u) for P in _lag_basis(N)])
+    A.flags.writeable = False
+    return A
+
+
 def moment_exact_kernels(
     N: int, n_taps: int, h: float, point: JacobiPoint | None = None
 ) -> np.ndarray:
@@ -98,9 +114,8 @@ def moment_exact_kernels(
     T = n_taps * h
     # the moment conditions in the shifted Legendre basis of the lag u = tau / T: the
     # same span as the monomials (-tau)^m / m!, and well conditioned
-    basis = [Legendre.basis(m, domain=[0.0, 1.0]).convert(kind=Polynomial) for m in range(p.N + 1)]
-    u = np.arange(n_taps) / n_taps
-    A = np.vstack([P(u) for P in basis])  # (N+1, n)
+    basis = _lag_basis(p.N)
+    A = _lag_basis_at_taps(p.N, n_taps)  # (N+1, n)
     out = np.empty_like(w0)
     for n in range(3):
         b = jacobi.moments(n, p.alpha, p.beta, p.N, p.theta, T, basis)

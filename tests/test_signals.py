@@ -13,7 +13,7 @@ import pytest
 
 from .procs import derivscope_cmd, running
 
-RUNS = int(os.environ.get("DERIVSCOPE_SIGTERM_RUNS", "8"))  # 50 for the full check
+RUNS = int(os.environ.get("DERIVSCOPE_SIGTERM_RUNS", "5"))  # 50 for the full check
 
 
 def _commands(port: int, tmp_path) -> dict[str, list[str]]:

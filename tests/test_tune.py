@@ -271,31 +271,19 @@ def test_tune_command_with_a_delay_budget_and_bounds(tmp_path):
     assert -1.0 <= by_name["algebraic"]["theta"] <= 1.0
 
 
-def test_tune_command_refuses_bad_bounds(tmp_path):
+def test_tune_command_refuses_bad_bounds(tmp_path, capsys):
+    from service.cli import main
+
     for spec, msg in (
         ("backward.H_samples=5", "expected [METHOD.]PARAM=LOW:HIGH"),
         ("nobody.H_samples=1:5", "nobody is not a tuned method"),
         ("zeta=1:5", "no tuned method has zeta"),
     ):
-        proc = subprocess.run(
-            derivscope_cmd(
-                "tune",
-                "--duration",
-                "4",
-                "--start",
-                "1",
-                "--methods",
-                "backward",
-                "--bounds",
-                spec,
-                "--out",
-                str(tmp_path / "t.toml"),
-            ),
-            capture_output=True,
-            text=True,
-            timeout=120,
-        )
-        assert proc.returncode != 0 and msg in proc.stderr, (spec, proc.stderr)
+        argv = ["tune", "--duration", "4", "--start", "1", "--methods", "backward"]
+        code = main([*argv, "--bounds", spec, "--out", str(tmp_path / "t.toml")])
+        err = capsys.readouterr().err
+        assert code == 2 and "derivscope: error: " in err and msg in err, (spec, err)
+        assert not (tmp_path / "t.toml").exists()
 
 
 def test_bench_tune_prints_a_row_and_the_summary():

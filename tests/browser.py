@@ -89,9 +89,11 @@ def screenshot_when(
     timeout: float = 150.0,
     out: Path | None = None,
     settle: float = 0.0,
+    running_for: float = float("inf"),
 ) -> tuple[bytes, bool, str]:
     """Open ``url``, wait for the Rerun app, screenshot until ``plots_drawn`` or timeout
-    (then ``settle`` s more, for the rest of a recording to stream in).
+    (then ``settle`` s more, for the rest of a recording to stream in), or until the app
+    has been running ``running_for`` s without drawing them.
 
     Returns ``(last png, drawn?, note)``; fails fast if the viewer panicked.
     """
@@ -101,6 +103,7 @@ def screenshot_when(
             drv.get(url)
             deadline = time.monotonic() + timeout
             png, note = b"", "timeout"
+            running_since = None
             while time.monotonic() < deadline:
                 state = drv.execute_script(
                     "const h = window._handle;"
@@ -114,11 +117,16 @@ def screenshot_when(
                     note = "the web viewer panicked"
                     break
                 png = drv.get_screenshot_as_png()
+                if state == "running" and running_since is None:
+                    running_since = time.monotonic()
                 if state == "running" and plots_drawn(png, rgb):
                     note = "drawn"
                     if settle > 0:
                         time.sleep(settle)
                         png = drv.get_screenshot_as_png()
+                    break
+                if running_since is not None and time.monotonic() - running_since > running_for:
+                    note = f"running {running_for:g} s, not drawn"
                     break
                 time.sleep(0.5)
             if out is not None and png:

@@ -60,7 +60,7 @@ class Watch:
     def services(self, rig: str, since: float, until: float = float("inf")) -> set[str]:
         return {x[1] for x in self.estimates(rig) if since <= x[0] <= until}
 
-    def members(self, timeout: float = 2.0) -> list[dict]:
+    def members(self, timeout: float = 5.0) -> list[dict]:  # (a loaded member is slow)
         return group_status.query(self.session, GROUP, timeout)
 
     def close(self) -> None:

@@ -217,8 +217,9 @@ def ask_members(
         missing = sorted(expected - set(answers))
         if left <= 0 or not (first or missing):
             break
-        if first:  # most of the time to the one query (it ends when all routed answer)
-            got = ask_every_member(session, every_key, max(0.1, 0.6 * left), payload)
+        if first:  # all the time to the one query: it ends when every member it has a
+            # route to answered (a slow one is waited for; a missed one is asked next)
+            got = ask_every_member(session, every_key, left, payload)
         else:
             got = []
             for name in missing:

@@ -83,9 +83,11 @@ def midpoint_kernels(N: int, n_taps: int, h: float, point: JacobiPoint | None = 
 
 
 @functools.lru_cache(maxsize=16)
-def _lag_basis(N: int) -> list[Polynomial]:
+def _lag_basis(N: int) -> tuple[Polynomial, ...]:
     """The shifted Legendre polynomials of degree 0..N on the lag ``u = tau / T`` in [0, 1]."""
-    return [Legendre.basis(m, domain=[0.0, 1.0]).convert(kind=Polynomial) for m in range(N + 1)]
+    return tuple(
+        Legendre.basis(m, domain=[0.0, 1.0]).convert(kind=Polynomial) for m in range(N + 1)
+    )
 
 
 @functools.lru_cache(maxsize=64)

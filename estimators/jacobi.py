@@ -19,6 +19,7 @@ delay is ``(1 - theta) T / 2`` otherwise. The study's estimator is the point
 from __future__ import annotations
 
 import functools
+from collections.abc import Sequence
 from math import factorial
 
 import numpy as np
@@ -133,7 +134,7 @@ def continuous_kernel(
 
 
 def moments(
-    n: int, alpha: float, beta: float, N: int, theta: float, T: float, basis: list[Polynomial]
+    n: int, alpha: float, beta: float, N: int, theta: float, T: float, basis: Sequence[Polynomial]
 ) -> np.ndarray:
     """``int_0^T K_n(tau) P(tau / T) dtau`` for each polynomial ``P`` of ``basis`` (of
     degree <= N): Gauss-Jacobi quadrature, exact."""

@@ -63,6 +63,19 @@ class Watch:
     def members(self, timeout: float = 5.0) -> list[dict]:  # (a loaded member is slow)
         return group_status.query(self.session, GROUP, timeout)
 
+    def statuses_of(self, names: set[str], timeout: float = 20.0) -> dict[str, dict]:
+        """Every member's status by name once exactly ``names`` answer (asked again for
+        up to ``timeout`` s: a member on a loaded host may miss a query)."""
+        got: dict[str, dict] = {}
+
+        def answered() -> bool:
+            got.clear()
+            got.update({m["name"]: m for m in self.members()})
+            return set(got) == names
+
+        assert _wait(answered, timeout), (sorted(got), sorted(names))
+        return got
+
     def close(self) -> None:
         for s in self.subs:
             s.undeclare()
@@ -175,36 +188,28 @@ def test_a_group_shares_rigs_hands_them_over_and_takes_a_new_member(tmp_path):
         assert sum(n > 2 * 1000 for n in compared) >= 25, compared  # (the rest: see above)
 
         # kill -9 of one member: its rigs move to the survivors, counted. The closed link
-        # ends its token, not Zenoh's 10 s lease: the bound is below the lease (the time
-        # itself, ~0.1 s, is measured by `bench service --workers 2`; a loaded host
-        # has taken 2.3 s here)
+        # ends its token, not Zenoh's 10 s lease (the time itself, ~0.1 s, is measured
+        # by `bench service --workers 2`; a loaded host took 2.3 s to deliver the first
+        # estimate here, hence the samples, not the test's clock, for the 2 s)
         dead = [r for r in rigs if served[r] == "m2"]
         assert dead
         # (members that came up apart on a loaded host counted the rigs they took from
         # each other at the start: only what this kill causes is compared below)
-        before: dict[str, int] = {}
-
-        def all_answer() -> bool:  # (a member on a loaded host may miss one query)
-            before.clear()
-            before.update({m["name"]: m["handovers"]["in"] for m in watch.members()})
-            return sorted(before) == names
-
-        assert _wait(all_answer, 20), before
+        before = {n: m["handovers"]["in"] for n, m in watch.statuses_of(set(names)).items()}
         t_kill = time.monotonic()
         os.killpg(procs["m2"].pid, signal.SIGKILL)
         assert _wait(lambda: all(watch.services(r, t_kill) - {"m2"} for r in dead), 10)
         for r in dead:
-            first = min(x[0] for x in watch.estimates(r) if x[1] != "m2" and x[0] > t_kill)
-            assert first - t_kill < 8.0, (r, first - t_kill)
+            rows = watch.estimates(r)
+            first = min((x for x in rows if x[1] != "m2" and x[0] > t_kill), key=lambda x: x[2])
+            # within 2 s of the change a survivor owns it and estimates it: in the rig's own
+            # time (samples at 1 kHz, whatever the survivor's backlog or the test's), from
+            # the end of what m2 estimated (m2 may have lagged: an upper bound)
+            m2_end = max(x[2] + len(x[3]) for x in rows if x[1] == "m2")
+            assert first[2] - m2_end < 2000, (r, first[2] - m2_end)
+            assert first[0] - t_kill < 8.0, (r, first[0] - t_kill)  # (and it arrives here)
         time.sleep(2.5)
-        survivors: dict[str, dict] = {}
-
-        def survivors_answer() -> bool:
-            survivors.clear()
-            survivors.update({m["name"]: m for m in watch.members()})
-            return sorted(survivors) == ["m0", "m1"]
-
-        assert _wait(survivors_answer, 20), sorted(survivors)
+        survivors = watch.statuses_of({"m0", "m1"})
         taken = sum(m["handovers"]["in"] - before[n] for n, m in survivors.items())
         assert taken == len(dead), (before, survivors)
         t0 = time.monotonic()
@@ -221,14 +226,7 @@ def test_a_group_shares_rigs_hands_them_over_and_takes_a_new_member(tmp_path):
         assert moved
         assert _wait(lambda: all("m3" in watch.services(r, t_join) for r in moved), 60)
         time.sleep(2.0)
-        after: dict[str, dict] = {}
-
-        def every_member_answers() -> bool:  # (a new member on a loaded host may be slow)
-            after.clear()
-            after.update({m["name"]: m for m in watch.members()})
-            return set(after) == now_names
-
-        assert _wait(every_member_answers, 20), sorted(after)
+        after = watch.statuses_of(now_names)
         assert after["m3"]["handovers"]["in"] == len(moved)
         assert after["m0"]["handovers"]["out"] + after["m1"]["handovers"]["out"] == len(moved)
         t1 = time.monotonic()

@@ -388,12 +388,7 @@ class Service:
         if self.connects:  # the group is reached through a peer or router: know it first
             zenoh_session.wait_connected(self.session, JOIN_WAIT)
         live = self.session.liveliness()
-        present = set()
-        for reply in live.get(members_keys(group), timeout=timeout):
-            if reply.ok is not None:
-                member = member_from_key(group, reply.ok.key_expr)
-                if member is not None:
-                    present.add(member)
+        present = zenoh_session.present_members(self.session, group, timeout)
         if name in present:
             raise ValueError(
                 f"a member named {name!r} is already in group {group!r}: give this one "

@@ -211,24 +211,22 @@ def ask_members(
     deadline = time.monotonic() + timeout
     expected = present_members(session, group, min(1.0, timeout / 4))
     answers: dict[str, dict] = {}
-    first = True
-    while True:
-        left = deadline - time.monotonic()
-        missing = sorted(expected - set(answers))
-        if left <= 0 or not (first or missing):
-            break
-        if first:  # all the time to the one query: it ends when every member it has a
-            # route to answered (a slow one is waited for; a missed one is asked next)
-            got = ask_every_member(session, every_key, left, payload)
-        else:
-            got = []
-            for name in missing:
-                got += ask_every_member(session, member_key(name), max(0.1, left), payload)
-            if not got:
-                time.sleep(min(0.1, max(0.0, deadline - time.monotonic())))
-        first = False
+
+    def take(got: list[dict]) -> None:
         for answer in got:
             answers[str(answer.get(who))] = answer
+
+    # all the time to the one query: it ends when every member it has a route to has
+    # answered (a slow one is waited for; one it missed is asked below)
+    take(ask_every_member(session, every_key, deadline - time.monotonic(), payload))
+    while (missing := sorted(expected - set(answers))) and time.monotonic() < deadline:
+        got = []
+        for name in missing:
+            left = max(0.1, deadline - time.monotonic())
+            got += ask_every_member(session, member_key(name), left, payload)
+        take(got)
+        if not got:  # (no route to it yet either: a moment, then again)
+            time.sleep(min(0.1, max(0.0, deadline - time.monotonic())))
     return [answers[k] for k in sorted(answers)]
 
 

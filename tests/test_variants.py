@@ -222,17 +222,21 @@ def test_a_variant_reaches_every_member_of_a_group_and_every_rig(port):
     rigs = derivscope_cmd("rig", "--rigs", "4", "--duration", "30", "--connect", listen)
     with running(serve) as svc:
         session = zenoh.open(make_config(None, [listen]))
-        lock, seen = threading.Lock(), {}
+        lock, seen, served = threading.Lock(), {}, {}
 
         def on_est(s) -> None:
             msg = json.loads(s.payload.to_bytes())
             with lock:
                 seen.setdefault(msg["rig"], []).append((msg["seq"], set(msg["methods"])))
+                served[msg["rig"]] = msg["service"]
 
         sub = session.declare_subscriber("derivscope/rig/*/estimates", on_est)
         try:
             with running(rigs) as pub:
-                assert wait_until(lambda: len(seen) == 4, 60), sorted(seen)
+                # both members up and serving their own rigs (one that started first
+                # serves all four until the other joins: then it alone would answer)
+                owners = {f"rig{i}": owner(members, f"rig{i}") for i in range(4)}
+                assert wait_until(lambda: served == owners, 60), (served, owners)
                 add = _variant(listen, "add", "bw5", "backward", "H=0.005")
                 assert add.returncode == 0, add.stderr
                 lines = sorted(add.stdout.splitlines())

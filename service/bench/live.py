@@ -310,16 +310,25 @@ def run_step(rigs: int, seconds: float, out: Path, batch: int = BATCH, workers: 
     }
 
 
-def _settle(status: _Status, timeout: float = 10.0) -> dict:
-    """The status once the service has processed everything (samples stop growing)."""
-    last, deadline = None, time.monotonic() + timeout
+def _settle(status: _Status, timeout: float = 15.0, quiet: float = 2.0) -> dict:
+    """The status once the service has processed everything: its queue empty and its
+    counts (samples estimated, messages rejected) unchanged for ``quiet`` s. (The queue
+    is empty as soon as the worker has taken a pass's messages, and a pass under
+    overload can take most of a second: one unchanged reading is not enough.)"""
+
+    def counts(st: dict) -> tuple:
+        return st.get("samples_in"), sum((st.get("rejected") or {}).values())
+
+    last, since, deadline = None, time.monotonic(), time.monotonic() + timeout
     while time.monotonic() < deadline:
         st = status.get() or {}
-        if last is not None and st.get("samples_in") == last.get("samples_in"):
-            if st.get("queue", {}).get("messages", 1) == 0:
-                return st
+        now = time.monotonic()
+        if last is None or counts(st) != counts(last):
+            since = now
+        elif now - since >= quiet and st.get("queue", {}).get("messages", 1) == 0:
+            return st
         last = st
-        time.sleep(0.5)
+        time.sleep(0.25)
     return last or {}
 
 

@@ -146,12 +146,11 @@ def search_bounds(
     max_lag = int(round(max_delay / h))
     cls = estimators.method_class(method)
     delayed = bool(getattr(cls, "delayed", False))
-    ratio = getattr(cls, "ratio_only", None) if noise_var else None
-    if ratio and ratio[1] in overrides:  # the user asked for the denominator searched too
-        ratio = None
+    held = fixed_params(method, noise_var, overrides)
+    ratio = getattr(cls, "ratio_only", None) if held else None
     out = []
     for p in estimators.param_specs(method):
-        if not p.tunable or (ratio and p.name == ratio[1]):  # (fixed: fixed_params)
+        if not p.tunable or p.name in held:
             continue
         if ratio and p.name == ratio[0]:  # the ratio's whole former range, by itself
             lo, hi = max(p.low, p.default / RATIO_SPAN), min(p.high, p.default * RATIO_SPAN)
@@ -198,15 +197,18 @@ def search_bounds(
     return out
 
 
-def fixed_params(method: str, noise_var: float | None) -> dict[str, Any]:
+def fixed_params(
+    method: str, noise_var: float | None, overrides: dict | None = None
+) -> dict[str, Any]:
     """What the tuner holds rather than searches: for a method whose estimate depends on
     two parameters only through their ratio (``Estimator.ratio_only``, a Kalman model's
     ``q / r``), the denominator, a measurement variance, at the data's own ``noise_var``
-    (m^2; the other is searched over the ratio's whole range). Searching both was
-    redundant: the pair drifted along the ratio to an edge of ``r``'s box, and the
-    tuner said to widen a box that did not matter."""
+    (m^2; the other is searched over the ratio's whole range), unless ``overrides`` (the
+    ``--bounds`` by parameter name) asks for it searched. Searching both was redundant:
+    the pair drifted along the ratio to an edge of ``r``'s box, and the tuner said to
+    widen a box that did not matter."""
     ratio = getattr(estimators.method_class(method), "ratio_only", None)
-    if not ratio or not noise_var:
+    if not ratio or not noise_var or ratio[1] in (overrides or {}):
         return {}
     spec = next(p for p in estimators.param_specs(method) if p.name == ratio[1])
     return {ratio[1]: min(max(noise_var, spec.low), spec.high)}
@@ -416,15 +418,14 @@ def tune_all(
     def box(m: str, overrides=None) -> list[Bounds]:
         return search_bounds(m, h, len(y), first, max_delay, overrides, noise_var=noise_var)
 
-    fixed = {m: fixed_params(m, noise_var) for m in methods}
-    names = {m: {b.name for b in box(m)} | set(fixed[m]) for m in methods}
+    names = {m: {b.name for b in box(m)} | set(fixed_params(m, noise_var)) for m in methods}
     overrides = parse_bounds(bounds, names)
     max_lag = int(round(max_delay / h))
     return [
         tune_method(
             Objective(y, h, target, quantity, sel, m, max_lag=max_lag),
             box(m, overrides[m]),
-            fixed={k: v for k, v in fixed[m].items() if k not in overrides[m]},
+            fixed=fixed_params(m, noise_var, overrides[m]),
         )
         for m in methods
     ]

@@ -34,15 +34,26 @@ class Watch:
         self.session = zenoh.open(make_config(None, [f"tcp/127.0.0.1:{port}"]))
         self.lock = threading.Lock()
         self.y: dict[str, dict[int, np.ndarray]] = {}  # rig -> seq -> samples
+        self.start: dict[str, tuple[float, float]] = {}  # rig -> (clock at sample 0, h) s
         self.est: dict[tuple[str, str], list[tuple[float, str, int, list]]] = {}
         self.subs = [self.session.declare_subscriber(messages.estimates_key("*"), self._on_est)]
         self.subs.append(self.session.declare_subscriber("derivscope/rig/*/position", self._on_y))
         wait_connected(self.session, 10.0)
 
     def _on_y(self, s: zenoh.Sample) -> None:
+        now = time.monotonic()
         m = json.loads(s.payload.to_bytes())
         with self.lock:
             self.y.setdefault(m["rig"], {})[m["seq"]] = np.array(m["y"])
+            # the rig publishes in real time: its least-delayed message dates sample 0
+            start = (now - m["seq"] * m["h"], m["h"])
+            self.start[m["rig"]] = min(start, self.start.get(m["rig"], start))
+
+    def seq_at(self, rig: str, t: float) -> float:
+        """The sample ``rig`` was publishing at ``t`` (test's clock)."""
+        with self.lock:
+            t0, h = self.start[rig]
+        return (t - t0) / h
 
     def _on_est(self, s: zenoh.Sample) -> None:
         now = time.monotonic()
@@ -190,7 +201,7 @@ def test_a_group_shares_rigs_hands_them_over_and_takes_a_new_member(tmp_path):
         # kill -9 of one member: its rigs move to the survivors, counted. The closed link
         # ends its token, not Zenoh's 10 s lease (the time itself, ~0.1 s, is measured
         # by `bench service --workers 2`; a loaded host took 2.3 s to deliver the first
-        # estimate here, hence the samples, not the test's clock, for the 2 s)
+        # estimate here, hence the rig's samples, not the estimates' arrival, for the 2 s)
         dead = [r for r in rigs if served[r] == "m2"]
         assert dead
         # (members that came up apart on a loaded host counted the rigs they took from
@@ -202,11 +213,11 @@ def test_a_group_shares_rigs_hands_them_over_and_takes_a_new_member(tmp_path):
         for r in dead:
             rows = watch.estimates(r)
             first = min((x for x in rows if x[1] != "m2" and x[0] > t_kill), key=lambda x: x[2])
-            # within 2 s of the change a survivor owns it and estimates it: in the rig's own
-            # time (samples at 1 kHz, whatever the survivor's backlog or the test's), from
-            # the end of what m2 estimated (m2 may have lagged: an upper bound)
-            m2_end = max(x[2] + len(x[3]) for x in rows if x[1] == "m2")
-            assert first[2] - m2_end < 2000, (r, first[2] - m2_end)
+            # within 2 s of the kill a survivor owns it and estimates it: its first sample
+            # was published at most 2 s after the kill, in the rig's own time (samples at
+            # 1 kHz, whatever the survivor's backlog, m2's or the test's receive lag)
+            late = first[2] - watch.seq_at(r, t_kill)
+            assert late < 2000, (r, late)
             assert first[0] - t_kill < 8.0, (r, first[0] - t_kill)  # (and it arrives here)
         time.sleep(2.5)
         survivors = watch.statuses_of({"m0", "m1"})

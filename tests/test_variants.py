@@ -236,7 +236,12 @@ def test_a_variant_reaches_every_member_of_a_group_and_every_rig(port):
                 # both members up and serving their own rigs (one that started first
                 # serves all four until the other joins: then it alone would answer)
                 owners = {f"rig{i}": owner(members, f"rig{i}") for i in range(4)}
-                assert wait_until(lambda: served == owners, 60), (served, owners)
+
+                def each_rig_by_its_owner() -> bool:
+                    with lock:
+                        return served == owners
+
+                assert wait_until(each_rig_by_its_owner, 60), (served, owners)
                 add = _variant(listen, "add", "bw5", "backward", "H=0.005")
                 assert add.returncode == 0, add.stderr
                 lines = sorted(add.stdout.splitlines())

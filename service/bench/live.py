@@ -319,7 +319,7 @@ def _settle(status: _Status, timeout: float = 15.0, quiet: float = 2.0) -> dict:
     def counts(st: dict) -> tuple:
         return st.get("samples_in"), sum((st.get("rejected") or {}).values())
 
-    last, since, deadline = None, time.monotonic(), time.monotonic() + timeout
+    last, since, deadline = None, 0.0, time.monotonic() + timeout
     while time.monotonic() < deadline:
         st = status.get() or {}
         now = time.monotonic()

@@ -222,7 +222,9 @@ def ask_members(
     while (missing := sorted(expected - set(answers))) and time.monotonic() < deadline:
         got = []
         for name in missing:
-            left = max(0.1, deadline - time.monotonic())
+            left = deadline - time.monotonic()
+            if left <= 0:  # (the timeout is for the whole: one that was slow used it)
+                break
             got += ask_every_member(session, member_key(name), left, payload)
         take(got)
         if not got:  # (no route to it yet either: a moment, then again)

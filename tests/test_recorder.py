@@ -3,6 +3,9 @@ with many rigs, and the recording process writing what the in-process one writes
 
 from __future__ import annotations
 
+import os
+import time
+
 import numpy as np
 import pytest
 
@@ -122,6 +125,27 @@ def test_the_recording_process_writes_what_the_recorder_writes(tmp_path):
     for key in a:
         np.testing.assert_array_equal(a[key][0], b[key][0])
         np.testing.assert_array_equal(a[key][1], b[key][1])
+
+
+@pytest.mark.skipif(not hasattr(os, "SCHED_IDLE"), reason="Linux's scheduling policies")
+def test_the_recording_process_and_its_threads_run_below_the_live_path(tmp_path):
+    names = [m.name for m in ServiceConfig().methods]
+    proc = RecorderProcess({"rrd": str(tmp_path / "idle.rrd")}, names, 0.1)
+    try:
+        for res in _results(duration=0.5):  # Rerun's threads are up once it has written
+            proc.add(res)
+        proc.commit(force=True)
+        deadline = time.monotonic() + 30
+        while proc.rigs_recorded < 1 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert proc.rigs_recorded == 1
+        tasks = [int(t) for t in os.listdir(f"/proc/{proc.pid}/task")]
+        assert len(tasks) > 1  # the recording's own threads, not only its main thread
+        assert {os.sched_getscheduler(t) for t in tasks} == {os.SCHED_IDLE}
+        assert os.sched_getscheduler(0) != os.SCHED_IDLE  # (the caller's is its own)
+    finally:
+        proc.close()
+    assert rrd.verify(tmp_path / "idle.rrd").returncode == 0
 
 
 # -- delayed methods (smoothers): scored and drawn at the time they are of ---------------

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import contextlib
 import datetime as _dt
+import os
 import queue
 import sys
 import threading
@@ -40,7 +41,7 @@ POLL = 0.05  # wall s between the recording thread's turns
 MAX_IN_FLIGHT = 64 << 20  # bytes handed to the recording process and not yet recorded
 SYNC_INTERVAL = 0.5  # s between waits for Rerun's writer to catch up (recording process)
 SYNC_TIMEOUT = 10.0  # s, the longest such wait
-NICE = 10  # the recording process's niceness: it yields the CPU to the live path
+NICE = 10  # the recording process's niceness where SCHED_IDLE is not to be had
 
 
 def open_recording(
@@ -719,6 +720,11 @@ class RecorderProcess:
         self._proc.start()
 
     @property
+    def pid(self) -> int | None:
+        """The recording process's pid."""
+        return self._proc.pid
+
+    @property
     def rigs_recorded(self) -> int:
         """How many rigs the recording process has started so far."""
         return self._rigs_recorded.value
@@ -785,6 +791,28 @@ def _nbytes(items: list[tuple]) -> int:
     return sum(64 + sum(a.nbytes for a in it if isinstance(a, np.ndarray)) for it in items)
 
 
+def _yield_cpu() -> str:
+    """Put this process below every other on the CPU: ``SCHED_IDLE`` for each of its
+    threads (those the imports started too: Rerun's runtime; the threads started later
+    inherit it) where the OS has it, else nice :data:`NICE`. Returns which.
+
+    Nice alone is not enough on Linux's EEVDF scheduler (6.6 and later): a running
+    nice-10 task keeps its core for up to its time slice (1.4 ms on 2 cores) before a
+    woken live-path thread gets it, and every hand-over starts such a burst of Rerun
+    work; an idle-policy task is preempted at once. The cost: with no CPU to spare the
+    recording gets almost none, falls behind and the hand-overs past
+    :data:`MAX_IN_FLIGHT` are dropped and counted (``recording.dropped``)."""
+    try:
+        for tid in os.listdir("/proc/self/task"):
+            with contextlib.suppress(ProcessLookupError):  # (a thread that just ended)
+                os.sched_setscheduler(int(tid), os.SCHED_IDLE, os.sched_param(0))
+        return "SCHED_IDLE"
+    except (AttributeError, OSError):  # not Linux, or not allowed
+        with contextlib.suppress(OSError):
+            os.nice(NICE)
+        return f"nice {NICE}"
+
+
 def _recorder_main(
     inbox,
     consumed,
@@ -795,7 +823,6 @@ def _recorder_main(
     record_rate: float | None,
     live_window: float | None,
 ) -> None:  # pragma: no cover - runs in the child process (tested end to end)
-    import os
     import signal
 
     from viewer.blueprint import attach_blueprint
@@ -804,8 +831,7 @@ def _recorder_main(
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the service decides when we stop
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
-    with contextlib.suppress(OSError):
-        os.nice(NICE)  # the recording waits; the live path (worker, Zenoh, rigs) does not
+    _yield_cpu()  # the recording waits; the live path (worker, Zenoh, rigs) does not
     parent = os.getppid()
     log = LineLog()  # a pipe nobody reads must not stop the recording
     say = lambda m: log(f"derivscope serve: {m}")  # noqa: E731

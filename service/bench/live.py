@@ -295,6 +295,9 @@ def run_step(rigs: int, seconds: float, out: Path, batch: int = BATCH, workers: 
             file=sys.stderr,
             flush=True,
         )
+    lost = (final.get("recording") or {}).get("dropped")
+    if lost:  # the recording yields the CPU to the live path (stderr: the rows keep their keys)
+        print(json.dumps({"rigs": rigs, "recording_dropped": lost}), file=sys.stderr, flush=True)
     row = {"workers": workers} if workers else {}
     return row | {
         "rigs": rigs,
@@ -541,6 +544,7 @@ def run_overload(rigs: int, seconds: float, out: Path) -> dict:
         "rss_window_s": len(rss) - 1 - warm if warm is not None else 0,
         "rss_growth_mb_last_60s": round(rss[-1] - rss[-61], 1) if len(rss) > 60 else None,
         "sigterm_to_exit_s": round(stop_s, 2),
+        "recording_dropped": (st.get("recording") or {}).get("dropped"),  # hand-over items
         "rrd_verified": _verify(rrd),
     }
 

@@ -167,6 +167,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="samples per s of sample time recorded to Rerun (0: all; Zenoh gets all)",
     )
     g.add_argument(
+        "--recording-cpu",
+        choices=["idle", "fair"],
+        default="idle",
+        help="the recording process's CPU share: idle (SCHED_IDLE: only what the live "
+        "path leaves; Linux) or fair (nice 10: a share even on a busy machine) (idle)",
+    )
+    g.add_argument(
         "--max-gather",
         type=float,
         default=None,

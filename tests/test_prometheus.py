@@ -59,6 +59,8 @@ def test_the_scrape_agrees_with_the_status(port, tmp_path):
         str(prom),
         "--methods",
         "backward",
+        "--recording-cpu",
+        "fair",
     )
     rig = derivscope_cmd(
         "rig", "--rigs", "2", "--duration", "1", "--speed", "0", "--connect", listen
@@ -89,6 +91,7 @@ def test_the_scrape_agrees_with_the_status(port, tmp_path):
         assert got[("derivscope_estimates_out_total", ())] == st["estimates_out"]
         assert got[("derivscope_internal_errors_total", ())] == st["internal_errors"]
         assert got[("derivscope_recording_dropped_total", ())] == st["recording"]["dropped"]
+        assert st["recording"]["cpu"] == "nice 10"  # --recording-cpu fair (idle: SCHED_IDLE)
         for kind, n in st["rejected"].items():
             assert got[("derivscope_rejected_total", (("kind", kind),))] == n
         assert got[("derivscope_rejected_total", (("kind", "not_json"),))] == 1

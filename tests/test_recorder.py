@@ -17,6 +17,7 @@ from service.live.pipeline import RigPipeline
 from service.live.recorder import (
     FLUSH_BUDGET,
     MAX_LOG_INTERVAL,
+    NICE,
     Recorder,
     RecorderProcess,
     open_recording,
@@ -143,9 +144,30 @@ def test_the_recording_process_and_its_threads_run_below_the_live_path(tmp_path)
         assert len(tasks) > 1  # the recording's own threads, not only its main thread
         assert {os.sched_getscheduler(t) for t in tasks} == {os.SCHED_IDLE}
         assert os.sched_getscheduler(0) != os.SCHED_IDLE  # (the caller's is its own)
+        assert proc.cpu == "SCHED_IDLE"
     finally:
         proc.close()
     assert rrd.verify(tmp_path / "idle.rrd").returncode == 0
+
+
+@pytest.mark.skipif(not os.path.isdir("/proc/self/task"), reason="Linux's per-thread nice")
+def test_a_fair_recording_process_is_nice_on_every_thread(tmp_path):
+    names = [m.name for m in ServiceConfig().methods]
+    proc = RecorderProcess({"rrd": str(tmp_path / "fair.rrd")}, names, 0.1, cpu="fair")
+    try:
+        for res in _results(duration=0.5):
+            proc.add(res)
+        proc.commit(force=True)
+        deadline = time.monotonic() + 30
+        while proc.rigs_recorded < 1 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        tasks = [int(t) for t in os.listdir(f"/proc/{proc.pid}/task")]
+        assert {os.sched_getscheduler(t) for t in tasks} == {os.SCHED_OTHER}
+        assert {os.getpriority(os.PRIO_PROCESS, t) for t in tasks} == {NICE}
+        assert proc.cpu == f"nice {NICE}"
+    finally:
+        proc.close()
+    assert rrd.verify(tmp_path / "fair.rrd").returncode == 0
 
 
 # -- delayed methods (smoothers): scored and drawn at the time they are of ---------------

@@ -87,6 +87,7 @@ def serve(args: argparse.Namespace) -> int:
         log_interval(cfg, live),
         cfg.record_rate,
         live_window=args.live_window if live else None,
+        cpu=args.recording_cpu,
     )
     log = LineLog()  # stderr from its own thread: a pipe nobody reads never stops the worker
     say_zenoh = lambda m: log(f"derivscope serve: {m}")  # noqa: E731

@@ -692,6 +692,7 @@ class RecorderProcess:
         record_rate: float | None = None,
         live_window: float | None = None,
         max_cycles: int = 4096,
+        cpu: str = "idle",
     ) -> None:
         import multiprocessing as mp
 
@@ -701,6 +702,7 @@ class RecorderProcess:
         # in the queue, its pipe and its feeder thread) stays under MAX_IN_FLIGHT
         self._consumed = ctx.Value("q", 0, lock=False)
         self._rigs_recorded = ctx.Value("i", 0, lock=False)  # rigs the recording has started
+        self._cpu = ctx.Array("c", 32, lock=False)  # what the child got of the CPU
         self._sent = 0
         self._pending: list[tuple] = []
         self._methods = list(method_names)
@@ -715,6 +717,8 @@ class RecorderProcess:
             log_interval,
             record_rate,
             live_window,
+            cpu,
+            self._cpu,
         )
         self._proc = ctx.Process(target=_recorder_main, args=args, name="derivscope-recorder")
         self._proc.start()
@@ -723,6 +727,12 @@ class RecorderProcess:
     def pid(self) -> int | None:
         """The recording process's pid."""
         return self._proc.pid
+
+    @property
+    def cpu(self) -> str | None:
+        """The recording process's CPU share as it got it (``SCHED_IDLE``, ``nice 10``;
+        None until it has started)."""
+        return self._cpu.value.decode() or None
 
     @property
     def rigs_recorded(self) -> int:
@@ -791,10 +801,12 @@ def _nbytes(items: list[tuple]) -> int:
     return sum(64 + sum(a.nbytes for a in it if isinstance(a, np.ndarray)) for it in items)
 
 
-def _yield_cpu() -> str:
-    """Put this process below every other on the CPU: ``SCHED_IDLE`` for each of its
-    threads (those the imports started too: Rerun's runtime; the threads started later
-    inherit it) where the OS has it, else nice :data:`NICE`. Returns which.
+def _yield_cpu(share: str = "idle") -> str:
+    """Put this process below the live path on the CPU; returns what it got.
+
+    ``idle``: ``SCHED_IDLE`` for each of its threads (those the imports started too:
+    Rerun's runtime; the threads started later inherit it) where the OS has it, else
+    nice :data:`NICE`. ``fair``: nice :data:`NICE` alone.
 
     Nice alone is not enough on Linux's EEVDF scheduler (6.6 and later): a running
     nice-10 task keeps its core for up to its time slice (1.4 ms on 2 cores) before a
@@ -802,15 +814,21 @@ def _yield_cpu() -> str:
     work; an idle-policy task is preempted at once. The cost: with no CPU to spare the
     recording gets almost none, falls behind and the hand-overs past
     :data:`MAX_IN_FLIGHT` are dropped and counted (``recording.dropped``)."""
-    try:
-        for tid in os.listdir("/proc/self/task"):
-            with contextlib.suppress(ProcessLookupError):  # (a thread that just ended)
-                os.sched_setscheduler(int(tid), os.SCHED_IDLE, os.sched_param(0))
-        return "SCHED_IDLE"
-    except (AttributeError, OSError):  # not Linux, or not allowed
-        with contextlib.suppress(OSError):
+    if share == "idle":
+        try:
+            for tid in os.listdir("/proc/self/task"):
+                with contextlib.suppress(ProcessLookupError):  # (a thread that just ended)
+                    os.sched_setscheduler(int(tid), os.SCHED_IDLE, os.sched_param(0))
+            return "SCHED_IDLE"
+        except (AttributeError, OSError):  # not Linux, or not allowed
+            pass
+    with contextlib.suppress(OSError):
+        if os.path.isdir("/proc/self/task"):  # Linux: nice is per thread
+            for tid in os.listdir("/proc/self/task"):
+                os.setpriority(os.PRIO_PROCESS, int(tid), NICE)
+        else:
             os.nice(NICE)
-        return f"nice {NICE}"
+    return f"nice {NICE}"
 
 
 def _recorder_main(
@@ -822,6 +840,8 @@ def _recorder_main(
     log_interval: float,
     record_rate: float | None,
     live_window: float | None,
+    cpu: str = "idle",
+    got_cpu=None,
 ) -> None:  # pragma: no cover - runs in the child process (tested end to end)
     import signal
 
@@ -831,7 +851,9 @@ def _recorder_main(
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the service decides when we stop
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
-    _yield_cpu()  # the recording waits; the live path (worker, Zenoh, rigs) does not
+    share = _yield_cpu(cpu)  # the recording waits; the live path (worker, Zenoh, rigs) not
+    if got_cpu is not None:
+        got_cpu.value = share.encode()
     parent = os.getppid()
     log = LineLog()  # a pipe nobody reads must not stop the recording
     say = lambda m: log(f"derivscope serve: {m}")  # noqa: E731

@@ -927,12 +927,14 @@ class Service:
             recording = {
                 "dropped": getattr(self.recorder, "dropped", 0),
                 "rigs": getattr(self.recorder, "rigs_recorded", None),
+                "cpu": getattr(self.recorder, "cpu", None),  # SCHED_IDLE or nice 10
             }
             if recording["dropped"] > self._rec_dropped_said and now >= self._rec_said_at + 10:
                 self._rec_dropped_said, self._rec_said_at = recording["dropped"], now
                 self.log(
                     f"the recording is behind: {recording['dropped']} items not recorded so "
-                    "far (its process cannot keep up; every estimate is still on Zenoh)"
+                    "far (its process cannot keep up; every estimate is still on Zenoh; "
+                    "--recording-cpu fair gives it a share of a busy machine)"
                 )
         mark_t, mark_n = self._rate_mark
         if now - mark_t >= 1.0:

@@ -128,20 +128,26 @@ def test_the_recording_process_writes_what_the_recorder_writes(tmp_path):
         np.testing.assert_array_equal(a[key][1], b[key][1])
 
 
+def _threads_once_recording(proc: RecorderProcess) -> list[int]:
+    """The recording process's threads once it has recorded a rig (Rerun's are up)."""
+    for res in _results(duration=0.5):
+        proc.add(res)
+    proc.commit(force=True)
+    deadline = time.monotonic() + 30
+    while proc.rigs_recorded < 1 and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert proc.rigs_recorded == 1
+    tasks = [int(t) for t in os.listdir(f"/proc/{proc.pid}/task")]
+    assert len(tasks) > 1  # the recording's own threads, not only its main thread
+    return tasks
+
+
 @pytest.mark.skipif(not hasattr(os, "SCHED_IDLE"), reason="Linux's scheduling policies")
 def test_the_recording_process_and_its_threads_run_below_the_live_path(tmp_path):
     names = [m.name for m in ServiceConfig().methods]
     proc = RecorderProcess({"rrd": str(tmp_path / "idle.rrd")}, names, 0.1)
     try:
-        for res in _results(duration=0.5):  # Rerun's threads are up once it has written
-            proc.add(res)
-        proc.commit(force=True)
-        deadline = time.monotonic() + 30
-        while proc.rigs_recorded < 1 and time.monotonic() < deadline:
-            time.sleep(0.05)
-        assert proc.rigs_recorded == 1
-        tasks = [int(t) for t in os.listdir(f"/proc/{proc.pid}/task")]
-        assert len(tasks) > 1  # the recording's own threads, not only its main thread
+        tasks = _threads_once_recording(proc)
         assert {os.sched_getscheduler(t) for t in tasks} == {os.SCHED_IDLE}
         assert os.sched_getscheduler(0) != os.SCHED_IDLE  # (the caller's is its own)
         assert proc.cpu == "SCHED_IDLE"
@@ -155,13 +161,7 @@ def test_a_fair_recording_process_is_nice_on_every_thread(tmp_path):
     names = [m.name for m in ServiceConfig().methods]
     proc = RecorderProcess({"rrd": str(tmp_path / "fair.rrd")}, names, 0.1, cpu="fair")
     try:
-        for res in _results(duration=0.5):
-            proc.add(res)
-        proc.commit(force=True)
-        deadline = time.monotonic() + 30
-        while proc.rigs_recorded < 1 and time.monotonic() < deadline:
-            time.sleep(0.05)
-        tasks = [int(t) for t in os.listdir(f"/proc/{proc.pid}/task")]
+        tasks = _threads_once_recording(proc)
         assert {os.sched_getscheduler(t) for t in tasks} == {os.SCHED_OTHER}
         assert {os.getpriority(os.PRIO_PROCESS, t) for t in tasks} == {NICE}
         assert proc.cpu == f"nice {NICE}"

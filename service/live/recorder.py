@@ -41,7 +41,7 @@ POLL = 0.05  # wall s between the recording thread's turns
 MAX_IN_FLIGHT = 64 << 20  # bytes handed to the recording process and not yet recorded
 SYNC_INTERVAL = 0.5  # s between waits for Rerun's writer to catch up (recording process)
 SYNC_TIMEOUT = 10.0  # s, the longest such wait
-NICE = 10  # the recording process's niceness where SCHED_IDLE is not to be had
+NICE = 10  # the recording process's niceness: --recording-cpu fair, or no SCHED_IDLE
 
 
 def open_recording(
@@ -804,9 +804,9 @@ def _nbytes(items: list[tuple]) -> int:
 def _yield_cpu(share: str = "idle") -> str:
     """Put this process below the live path on the CPU; returns what it got.
 
-    ``idle``: ``SCHED_IDLE`` for each of its threads (those the imports started too:
-    Rerun's runtime; the threads started later inherit it) where the OS has it, else
-    nice :data:`NICE`. ``fair``: nice :data:`NICE` alone.
+    Each of its threads is set, those the imports started too (Rerun's runtime; threads
+    started later inherit it): ``idle``, ``SCHED_IDLE`` where the OS has it, else nice
+    :data:`NICE`; ``fair``, nice :data:`NICE`.
 
     Nice alone is not enough on Linux's EEVDF scheduler (6.6 and later): a running
     nice-10 task keeps its core for up to its time slice (1.4 ms on 2 cores) before a
@@ -814,19 +814,23 @@ def _yield_cpu(share: str = "idle") -> str:
     work; an idle-policy task is preempted at once. The cost: with no CPU to spare the
     recording gets almost none, falls behind and the hand-overs past
     :data:`MAX_IN_FLIGHT` are dropped and counted (``recording.dropped``)."""
-    if share == "idle":
+    try:
+        threads = [int(t) for t in os.listdir("/proc/self/task")]
+    except OSError:  # not Linux: the process as a whole
+        threads = []
+    if share == "idle" and threads and hasattr(os, "SCHED_IDLE"):
         try:
-            for tid in os.listdir("/proc/self/task"):
+            for tid in threads:
                 with contextlib.suppress(ProcessLookupError):  # (a thread that just ended)
-                    os.sched_setscheduler(int(tid), os.SCHED_IDLE, os.sched_param(0))
+                    os.sched_setscheduler(tid, os.SCHED_IDLE, os.sched_param(0))
             return "SCHED_IDLE"
-        except (AttributeError, OSError):  # not Linux, or not allowed
+        except OSError:  # not allowed: nice, below
             pass
-    with contextlib.suppress(OSError):
-        if os.path.isdir("/proc/self/task"):  # Linux: nice is per thread
-            for tid in os.listdir("/proc/self/task"):
-                os.setpriority(os.PRIO_PROCESS, int(tid), NICE)
-        else:
+    for tid in threads:  # (Linux: nice is per thread)
+        with contextlib.suppress(OSError):
+            os.setpriority(os.PRIO_PROCESS, tid, NICE)
+    if not threads:
+        with contextlib.suppress(OSError):
             os.nice(NICE)
     return f"nice {NICE}"
 

@@ -12,14 +12,17 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
+MAX_COEFFICIENTS = 100_000  # the longest "coefficients" parameter (FIR taps)
+
 
 @dataclass(frozen=True)
 class Param:
     """One tunable parameter of a method.
 
     ``kind`` is ``"window"`` (a duration held as a whole number of samples, default
-    and bounds in samples), ``"float"``, ``"int"``, ``"choice"`` or ``"floats"``
-    (a tuple of positive floats, e.g. gains).
+    and bounds in samples), ``"float"``, ``"int"``, ``"choice"``, ``"floats"``
+    (a tuple of ``length`` positive floats, e.g. gains) or ``"coefficients"`` (a tuple
+    of 1 to ``MAX_COEFFICIENTS`` finite floats of any sign, e.g. fitted FIR taps).
     """
 
     name: str
@@ -42,6 +45,8 @@ class Param:
             return f"one of {', '.join(self.choices)}"
         if self.kind == "floats":
             return f"{self.length} finite values > 0"
+        if self.kind == "coefficients":
+            return f"1 to {MAX_COEFFICIENTS} finite values"
         return f"[{self.low:g}, {self.high:g}]" + (f" {self.unit}" if self.unit else "")
 
 
@@ -128,6 +133,17 @@ def resolve(
                 raise ValueError(f"{p.name} must be {allowed}, got {v!r}") from None
             if len(vals) != p.length or not all(math.isfinite(x) and x > 0 for x in vals):
                 raise ValueError(f"{p.name} must be {allowed}, got {v!r}")
+            out[p.name] = vals
+        elif p.kind == "coefficients":
+            v = given.get(p.name, p.default)
+            if isinstance(v, (str, bytes)):
+                raise ValueError(f"{p.name} must be {allowed}, got a string")
+            try:
+                vals = tuple(float(x) for x in v)
+            except (TypeError, ValueError):
+                raise ValueError(f"{p.name} must be {allowed}, got {v!r:.80}") from None
+            if not 1 <= len(vals) <= MAX_COEFFICIENTS or not all(map(math.isfinite, vals)):
+                raise ValueError(f"{p.name} must be {allowed}, got {len(vals)} value(s)")
             out[p.name] = vals
         else:
             v = _finite_number(p.name, given.get(p.name, p.default), allowed)

@@ -19,6 +19,7 @@ from .observers import HighGainObserver, Kalman
 from .params import Param
 from .sliding_mode import SlidingMode
 from .tracking_differentiator import TrackingDifferentiator
+from .wiener import WienerFIR
 
 REGISTRY: dict[str, type[Estimator]] = {}
 METHODS: list[str] = []  # registry keys, in registration order (kept in sync by register)
@@ -51,6 +52,7 @@ for _cls in (
     HighGainObserver,
     FilteringDifferentiator,
     KalmanSmoother,
+    WienerFIR,
 ):
     register(_cls)
 

@@ -35,6 +35,10 @@ ALL_VARIANTS = [
     ("filtering_differentiator", {"n_f": 1, "discretization": "implicit"}),
     ("kalman_smoother", {"lag_samples": 5}),
     ("kalman_smoother", {"lag_samples": 0, "q": 1e4, "r": 1e-6}),
+    ("wiener_fir", {}),
+    ("wiener_fir", {"lag_samples": 7, "weights": tuple(np.sin(np.arange(40.0)) / 40)}),
+    ("wiener_fir", {"lag_samples": 0, "quantity": "acceleration", "weights": (1.0, -2.0, 1.0)}),
+    ("wiener_fir", {"lag_samples": 50, "weights": tuple(np.cos(np.arange(700.0)) / 700)}),
 ]
 BIT_EXACT = {
     "backward",
@@ -283,11 +287,17 @@ def test_nonfinite_samples_do_not_poison_state(method, params):
     y = _signal(4000)
     y[1000:1010] = np.nan
     y[1005] = np.inf
-    out = _outputs(estimators.create(method, H_S, **params), y)
+    est = estimators.create(method, H_S, **params)
+    out = _outputs(est, y)
     assert np.isnan(out[:, 1000:1010]).all()
     span = 4 * params.get("H_samples", 0) + params.get("T_samples", 0) + 1
     span += params.get("lag_samples", 0)  # a smoother restarts that many samples late
-    assert np.isfinite(out[:, 1010 + span :]).all()
+    span += len(est.params.get("weights", ()))  # a fitted FIR's window
+    rows = [0, 1, 2]
+    if method == "wiener_fir":  # the derivative its taps were not fitted for is NaN
+        rows.remove(3 - estimators.wiener.ORDER[est.params["quantity"]])
+    assert np.isfinite(out[rows, 1010 + span :]).all()
+    assert np.isnan(out[[r for r in (1, 2) if r not in rows]]).all()
 
 
 # -- the methods beyond the study ---------------------------------------------------

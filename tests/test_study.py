@@ -10,7 +10,7 @@ import pytest
 
 import estimators
 from service.config import load
-from service.lab import study, tune
+from service.lab import fitted, study, tune
 
 from . import rrd
 from .procs import derivscope_cmd
@@ -155,7 +155,11 @@ def test_tuner_stays_within_its_bounds(method):
     y = 0.04 * np.sin(2 * np.pi * 0.5 * t) + 1e-4 * np.random.default_rng(1).standard_normal(n)
     target = 0.04 * (2 * np.pi * 0.5) ** 2 * -np.sin(2 * np.pi * 0.5 * t)
     bounds = tune.search_bounds(method, h, n, 400)
-    res = tune.tune_method(tune.Objective(y, h, target, "acceleration", t >= 2, method), bounds)
+    obj = tune.Objective(y, h, target, "acceleration", t >= 2, method)
+    if estimators.method_class(method).fitted:  # fitted, not searched
+        res = fitted.tune_fitted(obj, 0)
+    else:
+        res = tune.tune_method(obj, bounds)
     for b in bounds:
         assert b.contains(res.params[b.name]), (b, res.params)
     assert np.isfinite(res.mse)

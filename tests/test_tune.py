@@ -77,7 +77,7 @@ def test_smoother_streams_like_batch_and_restarts_after_a_gap():
 def test_smoothers_are_named_not_part_of_all():
     assert "kalman_smoother" in estimators.METHODS
     assert "kalman_smoother" not in estimators.expand(["all"])
-    assert estimators.expand(["delayed"]) == ["kalman_smoother"]
+    assert estimators.expand(["delayed"]) == ["kalman_smoother", "wiener_fir"]
 
 
 # --- the search -----------------------------------------------------------------------

@@ -27,7 +27,8 @@ estimator's own limit or only the search box (``--bounds`` widens that).
 With ``max_delay > 0`` delayed estimators take part: the Jacobi family's delay parameter
 is searched as a whole number of samples ``D <= max_delay / h`` (``theta = 1 - 2 D / T``:
 delay ``(1 - theta) T / 2 = D h`` exactly), a smoother's ``lag`` likewise, and each
-estimate at sample ``k`` is scored against the target at ``k - D``.
+estimate at sample ``k`` is scored against the target at ``k - D``. A fitted method
+(``Estimator.fitted``: the Wiener FIR) is not searched but fitted (``fitted.py``).
 """
 
 from __future__ import annotations
@@ -222,7 +223,7 @@ def defaults(method: str) -> dict[str, Any]:
             continue
         if p.kind == "window":
             out[p.name + "_samples"] = int(p.default)
-        elif p.kind != "floats":
+        elif p.kind not in ("floats", "coefficients"):
             out[p.name] = p.default
     return out
 
@@ -277,8 +278,10 @@ class Objective:
 
     def error(self, params: dict[str, Any]) -> np.ndarray:
         """The estimate minus the target at the scored samples (ValueError if invalid)."""
-        est = estimators.differentiate(self.y, self.h, self.method, **estimator_params(params))
         d = delay_samples(self.method, params)
+        if d > self.max_lag:
+            raise ValueError(f"a delay of {d} samples is beyond the budget of {self.max_lag}")
+        est = estimators.differentiate(self.y, self.h, self.method, **estimator_params(params))
         return getattr(est, self.quantity)[self._idx + d] - self.target[self._idx]
 
     def __call__(self, params: dict[str, Any]) -> float:
@@ -421,14 +424,18 @@ def tune_all(
     names = {m: {b.name for b in box(m)} | set(fixed_params(m, noise_var)) for m in methods}
     overrides = parse_bounds(bounds, names)
     max_lag = int(round(max_delay / h))
-    return [
-        tune_method(
-            Objective(y, h, target, quantity, sel, m, max_lag=max_lag),
-            box(m, overrides[m]),
-            fixed=fixed_params(m, noise_var, overrides[m]),
+    out = []
+    for m in methods:
+        obj = Objective(y, h, target, quantity, sel, m, max_lag=max_lag)
+        if estimators.method_class(m).fitted:  # its taps by least squares, not a search
+            from .fitted import tune_fitted
+
+            out.append(tune_fitted(obj, max_lag))
+            continue
+        out.append(
+            tune_method(obj, box(m, overrides[m]), fixed=fixed_params(m, noise_var, overrides[m]))
         )
-        for m in methods
-    ]
+    return out
 
 
 def _exhaustive(bounds: list[Bounds]) -> list[np.ndarray] | None:
@@ -587,10 +594,22 @@ def config_toml(results: list[TuneResult], header: str) -> str:
             continue
         lines.append(f"[methods.{r.method}]")
         for k, v in r.settings.items():
-            lines.append(f"{k} = {v!r}" if not isinstance(v, str) else f'{k} = "{v}"')
+            if isinstance(v, str):
+                lines.append(f'{k} = "{v}"')
+            elif isinstance(v, (tuple, list)):  # a TOML array (fitted taps: one line)
+                lines.append(f"{k} = [{', '.join(repr(float(x)) for x in v)}]")
+            else:
+                lines.append(f"{k} = {v!r}")
         lines.append("")
     return "\n".join(lines)
 
 
 def param_text(p: dict[str, Any]) -> str:
-    return ", ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in p.items())
+    def one(k: str, v: Any) -> str:
+        if isinstance(v, float):
+            return f"{k}={v:.4g}"
+        if isinstance(v, (tuple, list)) and len(v) > 4:
+            return f"{k}=({len(v)} values)"
+        return f"{k}={v}"
+
+    return ", ".join(one(k, v) for k, v in p.items())

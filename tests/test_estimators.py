@@ -272,6 +272,12 @@ def test_implicit_sliding_mode_has_no_discretisation_chattering():
         ("sliding_mode", {"gains": (1, 2)}, "gains"),
         ("sliding_mode", {"discretization": "rk4"}, "discretization"),
         ("backward", {"Q": 1}, "unknown parameter 'Q'"),
+        ("wiener_fir", {"weights": ()}, r"weights must be 1 to 100000 finite values"),
+        ("wiener_fir", {"weights": (1.0, float("nan"))}, "weights must be"),
+        ("wiener_fir", {"weights": "0.5, -0.5"}, "weights must be .* got a string"),
+        ("wiener_fir", {"weights": (1.0, "x")}, "weights must be"),
+        ("wiener_fir", {"weights": (0.5, -0.5), "lag_samples": 2}, "lag_samples must be < the 2"),
+        ("wiener_fir", {"quantity": "jerk"}, "quantity"),
         ("nope", {}, "unknown method 'nope'"),
     ],
 )

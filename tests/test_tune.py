@@ -249,6 +249,7 @@ def test_tune_command_with_a_delay_budget_and_bounds(tmp_path):
             "backward",
             "algebraic",
             "kalman_smoother",
+            "wiener_fir",
             "--max-delay",
             "0.02",
             "--bounds",
@@ -269,6 +270,10 @@ def test_tune_command_with_a_delay_budget_and_bounds(tmp_path):
     assert by_name["backward"]["H_samples"] == 3
     assert 0 <= by_name["kalman_smoother"]["lag_samples"] <= 20
     assert -1.0 <= by_name["algebraic"]["theta"] <= 1.0
+    fir = by_name["wiener_fir"]  # fitted taps: a TOML array the estimator takes back
+    assert fir["lag_samples"] == 20 and len(fir["weights"]) > 20
+    assert "cross-validated over 5 blocks of time" in proc.stdout
+    estimators.create("wiener_fir", 1e-3, **fir)
 
 
 def test_tune_command_refuses_bad_bounds(tmp_path, capsys):
@@ -301,6 +306,9 @@ def test_bench_tune_prints_a_row_and_the_summary():
     assert row["problem"] == "sine" and row["noise"] == 0.01
     assert set(row["methods"]) == set(estimators.causal_methods())
     assert row["delayed_mse"] < row["best_causal_mse"]
+    assert row["delayed_mse"] == min(row["delayed_methods"].values())
+    assert set(row["delayed_methods"]) == {"algebraic", "kalman_smoother", "wiener_fir"}
+    assert 0 < row["wiener_fir_next_run_mse"] < 2 * row["delayed_methods"]["wiener_fir"]
     lp = row["local_polynomial_at_max_delay"]
     assert lp["mse"] < row["best_causal_mse"] and lp["degree"] in range(1, 9)
     assert 0 < row["truth_free_ratio"] <= 1.5

@@ -11,8 +11,11 @@ Problems: ``pynumdiff.utils.simulate``'s ``sine``, ``triangle`` and ``pop_dyn`` 
   true MSE of that pick), and their ratio;
 - ``truth_free_ratio``: the method and setting that score best truth-free, its true MSE
   over the best truth-tuned MSE of any method (the target: <= 1.5);
-- ``delayed_mse``: the best with ``--max-delay 0.05`` (the delayed Jacobi family and the
-  fixed-lag Kalman smoother, scored against the truth 0..50 ms back);
+- ``delayed_mse``: the best with ``--max-delay 0.05`` (the delayed Jacobi family, the
+  fixed-lag Kalman smoother and the fitted Wiener FIR, scored against the truth 0..50 ms
+  back; the FIR's MSE cross-validated over blocks of time, each method's in
+  ``delayed_methods``), and ``wiener_fir_next_run_mse``: the FIR's taps on the same
+  motion with fresh noise (seed 2), data they were not fitted to;
 - PyNumDiff's optimiser (``pynumdiff.optimize``, truth given, its own defaults and search
   spaces, ``padding`` 1 s at each end) on a forward Kalman filter of its constant-
   derivative models (causal) and on its RTS smoother and Savitzky-Golay method
@@ -45,15 +48,16 @@ DT, DURATION, START = 1e-3, 4.0, 1.0
 PROBLEMS = [(p, s) for p in ("sine", "triangle", "pop_dyn") for s in (0.01, 0.1)]
 SMOOTH = ("sine", "pop_dyn")
 MAX_DELAY = 0.05  # s
-DELAYED = ("algebraic", "kalman_smoother")
+DELAYED = ("algebraic", "kalman_smoother", "wiener_fir")
+SEED, NEXT_RUN_SEED = 1, 2  # the problem's noise; a second run of the same motion
 
 
-def problem(name: str, noise: float) -> tuple[np.ndarray, np.ndarray]:
+def problem(name: str, noise: float, seed: int = SEED) -> tuple[np.ndarray, np.ndarray]:
     """``(y, v)``: PyNumDiff's noisy signal and true derivative."""
     from pynumdiff.utils import simulate
 
     y, _, v = getattr(simulate, name)(
-        duration=DURATION, noise_parameters=(0, noise), dt=DT, simdt=DT / 10, random_seed=1
+        duration=DURATION, noise_parameters=(0, noise), dt=DT, simdt=DT / 10, random_seed=seed
     )
     return np.asarray(y, float), np.asarray(v, float)
 
@@ -62,7 +66,10 @@ def _tune_all(y, target, sel, methods, max_delay=0.0) -> list[tune.TuneResult]:
     return tune.tune_all(y, DT, target, "velocity", sel, list(methods), max_delay)
 
 
-def derivscope_figures(y: np.ndarray, v: np.ndarray) -> dict:
+def derivscope_figures(y: np.ndarray, v: np.ndarray, next_run: np.ndarray | None = None) -> dict:
+    """Every tuning of the module's docstring on ``y`` (m) against ``v`` (m/s);
+    ``next_run``: the same motion with fresh noise, to score the fitted FIR's taps on
+    data they were not fitted to."""
     t = np.arange(len(y)) * DT
     sel = t >= START
     methods = estimators.causal_methods()
@@ -92,6 +99,12 @@ def derivscope_figures(y: np.ndarray, v: np.ndarray) -> dict:
     delayed = _tune_all(y, v, sel, DELAYED, MAX_DELAY)
     wall_delayed = time.perf_counter() - t0
     d_best = min(delayed, key=lambda r: r.mse)
+    fitted = next(r for r in delayed if r.method == "wiener_fir")
+    next_run_mse = math.nan
+    if next_run is not None and fitted.found:
+        next_run_mse = tune.Objective(
+            next_run, DT, v, "velocity", sel, fitted.method, max_lag=round(MAX_DELAY / DT)
+        )(fitted.params)
     return {
         "methods": rows,
         "smoothed_window_s": window,
@@ -101,6 +114,8 @@ def derivscope_figures(y: np.ndarray, v: np.ndarray) -> dict:
         "delayed_mse": d_best.mse,
         "delayed_pick": f"{d_best.method} {tune.param_text(d_best.settings)}",
         "delayed_delay_s": d_best.delay_s,
+        "delayed_methods": {r.method: r.mse for r in delayed},
+        "wiener_fir_next_run_mse": next_run_mse,
         "wall_s_truth": wall_truth,
         "wall_s_truth_free": wall_free,
         "wall_s_delayed": wall_delayed,
@@ -219,7 +234,8 @@ def run(problems=PROBLEMS, with_pynumdiff: bool = True):
     rows = []
     for name, noise in problems:
         y, v = problem(name, noise)
-        row = {"problem": name, "noise": noise, **derivscope_figures(y, v)}
+        next_run, _ = problem(name, noise, NEXT_RUN_SEED)
+        row = {"problem": name, "noise": noise, **derivscope_figures(y, v, next_run)}
         lp = local_polynomial_at_max_delay(y, v)
         row["local_polynomial_at_max_delay_mse"] = lp["mse"]
         row["local_polynomial_at_max_delay"] = lp

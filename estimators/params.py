@@ -12,7 +12,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
-MAX_COEFFICIENTS = 100_000  # the longest "coefficients" parameter (FIR taps)
+MAX_COEFFICIENTS = 20_000  # the longest "coefficients" parameter (FIR taps)
 
 
 @dataclass(frozen=True)
@@ -48,6 +48,21 @@ class Param:
         if self.kind == "coefficients":
             return f"1 to {MAX_COEFFICIENTS} finite values"
         return f"[{self.low:g}, {self.high:g}]" + (f" {self.unit}" if self.unit else "")
+
+
+def shortened(params: Mapping[str, Any]) -> dict[str, Any]:
+    """``params`` for a log line: a long sequence (fitted taps) as ``"<N values>"``."""
+    return {
+        k: f"<{len(v)} values>" if isinstance(v, (tuple, list)) and len(v) > 4 else v
+        for k, v in params.items()
+    }
+
+
+def short_text(params: Mapping[str, Any]) -> str:
+    """``k=v, ...`` for a log line (floats to 4 figures, long sequences shortened)."""
+    return ", ".join(
+        f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in shortened(params).items()
+    )
 
 
 def check_h(h: float) -> float:

@@ -18,31 +18,36 @@ holds a non-finite sample.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
+from scipy.linalg import LinAlgError, cho_factor, cho_solve
 
 from .base import Estimator
 from .fir import fir_filter
 from .history import History
-from .params import Param
+from .params import MAX_COEFFICIENTS, Param
 
 ORDER = {"velocity": 1, "acceleration": 2}
 
 
 class WienerFIR(Estimator):
     """FIR differentiator with fitted taps ``weights`` (``w_i`` multiplies ``y[k - i]``),
-    delayed by ``lag`` (``D`` samples, s); ``quantity`` is the derivative the taps give.
-    The default is the central difference ``(y[k] - y[k - 2]) / (2 h)``, delayed one
-    sample."""
+    delayed by ``lag`` (``D`` samples, s); ``quantity`` is the derivative the taps give;
+    ``fit_h`` the period they were fitted at (s; 0: any, for taps that hold at every
+    ``h``). The default is the central difference ``(y[k] - y[k - 2]) / (2 h)``, delayed
+    one sample."""
 
     name = "wiener_fir"
     linear = True
     delayed = True
-    fitted = True  # the taps come from :func:`fit`, not from the tuner's search
+    fitted = True  # the taps come from a fit (service/lab/fitted.py), not from a search
     PARAMS = (
-        Param("lag", "window", 1, 0, 100_000, unit="s", doc="delay D"),
+        Param("lag", "window", 1, 0, MAX_COEFFICIENTS, unit="s", doc="delay D"),
         Param("quantity", "choice", "velocity", choices=tuple(ORDER), doc="what w gives"),
-        Param("weights", "coefficients", (0.5, 0.0, -0.5), unit="1", doc="taps w_i (h^n / m)"),
+        Param("weights", "coefficients", (0.5, 0.0, -0.5), unit="1", doc="taps w_i"),
+        Param("fit_h", "float", 0.0, 0.0, 3600.0, unit="s", doc="h of the fit (0: any)"),
     )
 
     def _setup(self) -> None:
@@ -51,11 +56,15 @@ class WienerFIR(Estimator):
         lag = p["lag_samples"]
         if lag >= len(w):
             raise ValueError(f"lag_samples must be < the {len(w)} weights, got {lag}")
-        kernels = np.full((3, len(w)), np.nan)
-        kernels[0] = 0.0
+        if p["fit_h"] and abs(p["fit_h"] - self.h) > 1e-9 * self.h:
+            raise ValueError(
+                f"fit_h = {p['fit_h']:g} s: these taps were fitted at that period, not at "
+                f"h = {self.h:g} s (refit them: derivscope tune at this h)"
+            )
+        self._row = ORDER[p["quantity"]]
+        kernels = np.zeros((2, len(w)))  # the position D back, the fitted derivative
         kernels[0, lag] = 1.0
-        row = ORDER[p["quantity"]]
-        kernels[row] = w / self.h**row
+        kernels[1] = w / self.h**self._row
         self.kernels = kernels
         self.delay = lag * self.h  # s
 
@@ -65,14 +74,48 @@ class WienerFIR(Estimator):
     def _step(self, y: np.ndarray):
         warmup = self._hist.length - self._hist.filled
         out = fir_filter(self._hist.extend(y), self.kernels, warmup=warmup)
-        return out[0], out[1], out[2]
+        none = np.full_like(out[0], np.nan)  # the derivative the taps do not give
+        return (out[0], out[1], none) if self._row == 1 else (out[0], none, out[1])
 
 
 def design(y: np.ndarray, taps: int, rows: np.ndarray) -> np.ndarray:
     """``(len(rows), taps)``: row ``j`` is ``y[k], y[k-1], .., y[k-taps+1]`` for ``k =
-    rows[j]`` (every ``k >= taps - 1``), a view of ``y``."""
+    rows[j]`` (every ``k >= taps - 1``; a copy of those rows only)."""
     win = sliding_window_view(np.asarray(y, dtype=float), taps)[:, ::-1]
-    return win[rows - (taps - 1)]
+    return win[np.asarray(rows) - (taps - 1)]
+
+
+def moments(taps: int, quantity: str) -> tuple[np.ndarray, np.ndarray]:
+    """``(A, c)``: ``A w = c`` makes the taps exact on polynomials of degree up to ``n``
+    (the derivative's order) at any delay: ``sum_i w_i (-i)^j = n!`` for ``j = n`` and 0
+    for ``j < n`` (a constant gives 0, a ramp its slope: an offset in position never
+    biases the estimate). Rows scaled to unit size (``i`` in units of ``taps``)."""
+    n = ORDER[quantity]
+    u = -np.arange(taps) / taps
+    A = np.vander(u, n + 1, increasing=True).T  # row j: (-i / taps)^j
+    c = np.zeros(n + 1)
+    c[n] = math.factorial(n) / float(taps) ** n
+    return A, c
+
+
+def solve_ridge(
+    gram: np.ndarray, xtb: np.ndarray, ridge: float, A: np.ndarray | None = None, c=None
+) -> np.ndarray:
+    """``argmin ||X w - b||^2 + lambda ||w||^2`` (``G = X^T X``, ``lambda = ridge *
+    mean(diag(G))``), subject to ``A w = c`` if given: ``w = w0 - M A^T (A M A^T)^-1 (A
+    w0 - c)``, ``M = (G + lambda I)^-1``, ``w0 = M X^T b``."""
+    lam = ridge * float(np.mean(np.diag(gram)))
+    a = gram + lam * np.eye(gram.shape[0])
+    rhs = xtb[:, None] if A is None else np.column_stack((xtb, A.T))
+    try:
+        sol = cho_solve(cho_factor(a, check_finite=False), rhs, check_finite=False)
+    except LinAlgError:  # (not positive definite to rounding: the general solver)
+        sol = np.linalg.solve(a, rhs)
+    w0 = sol[:, 0]
+    if A is None:
+        return w0
+    MAt = sol[:, 1:]
+    return w0 - MAt @ np.linalg.solve(A @ MAt, A @ w0 - c)
 
 
 def fit(
@@ -84,20 +127,17 @@ def fit(
     rows: np.ndarray,
     ridge: float,
     quantity: str = "velocity",
+    exact: bool = True,
 ) -> np.ndarray:
     """Taps minimising ``sum_k (h^n target[k - D] - sum_i w_i y[k - i])^2 + lambda
-    ||w||^2`` over the samples ``k`` in ``rows`` (each ``>= taps - 1``), ``lambda =
-    ridge * mean(diag(X^T X))`` (relative, so it does not depend on the signal's scale).
+    ||w||^2`` over the samples ``k`` in ``rows`` (each ``>= taps - 1``; ``lambda`` as
+    :func:`solve_ridge`), exact on polynomials of degree ``n`` if ``exact``
+    (:func:`moments`).
 
     ``target`` is the derivative (m/s or m/s^2) to fit: the truth of a simulated or
-    instrumented run, or a non-causal reference. With ``taps`` comparable to the number
-    of rows the taps learn the motion itself: fit on one run, use on the next."""
+    instrumented run. With ``taps`` comparable to the number of rows the taps learn the
+    motion itself: fit on one run, use on the next."""
     X = design(y, taps, rows)
-    b = np.asarray(target, dtype=float)[rows - lag] * h ** ORDER[quantity]
-    return solve_ridge(X.T @ X, X.T @ b, ridge)
-
-
-def solve_ridge(gram: np.ndarray, xtb: np.ndarray, ridge: float) -> np.ndarray:
-    """``(G + lambda I)^-1 X^T b`` with ``lambda = ridge * mean(diag(G))``."""
-    lam = ridge * float(np.mean(np.diag(gram)))
-    return np.linalg.solve(gram + lam * np.eye(gram.shape[0]), xtb)
+    b = np.asarray(target, dtype=float)[np.asarray(rows) - lag] * h ** ORDER[quantity]
+    A, c = moments(taps, quantity) if exact else (None, None)
+    return solve_ridge(X.T @ X, X.T @ b, ridge, A, c)

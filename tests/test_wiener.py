@@ -45,17 +45,40 @@ def test_the_estimate_is_its_equation_of_the_input_that_many_samples_back(quanti
     assert est.delay == lag * H
 
 
-def test_the_fit_recovers_taps_that_explain_the_target_exactly():
-    rng = np.random.default_rng(5)
-    w_true = rng.standard_normal(30)
-    y = rng.standard_normal(3000)
+def _explained(w_true, lag, n=3000, seed=5):
+    """Random input and the target ``w_true`` gives exactly (m/s, at ``k - lag``)."""
+    y = np.random.default_rng(seed).standard_normal(n)
+    taps = len(w_true)
+    v = np.full(n, np.nan)
+    for k in range(taps - 1, n):
+        v[k - lag] = w_true @ y[k - taps + 1 : k + 1][::-1] / H
+    return y, v
+
+
+@pytest.mark.parametrize("exact", [False, True])
+def test_the_fit_recovers_taps_that_explain_the_target_exactly(exact):
+    w_true = np.random.default_rng(6).standard_normal(30)
+    if exact:  # taps exact on constants and ramps: the constraint is then no cost
+        A, c = wiener.moments(30, "velocity")
+        w_true -= A.T @ np.linalg.solve(A @ A.T, A @ w_true - c)
     lag = 4
-    v = np.full(3000, np.nan)  # the target at k - lag, given the window ending at k
-    for k in range(29, 3000):
-        v[k - lag] = w_true @ y[k : k - 30 : -1] / H if k >= 30 else w_true @ y[k::-1] / H
-    rows = np.arange(40, 3000)
-    w = wiener.fit(y, v, H, 30, lag, rows, ridge=1e-14)
+    y, v = _explained(w_true, lag)
+    w = wiener.fit(y, v, H, 30, lag, np.arange(40, 3000), ridge=1e-14, exact=exact)
     np.testing.assert_allclose(w, w_true, rtol=0, atol=1e-9)
+
+
+@pytest.mark.parametrize("quantity", ["velocity", "acceleration"])
+def test_exact_taps_give_zero_on_a_constant_and_the_derivative_of_a_polynomial(quantity):
+    w = np.random.default_rng(7).standard_normal(25)
+    A, c = wiener.moments(25, quantity)
+    w -= A.T @ np.linalg.solve(A @ A.T, A @ w - c)
+    t = np.arange(300) * H
+    est = estimators.create("wiener_fir", H, weights=tuple(w), lag_samples=5, quantity=quantity)
+    n = wiener.ORDER[quantity]
+    # y = 0.3 + 0.2 t (+ 0.7 t^2 for acceleration): the derivative at t - 5 h, exactly
+    y = 0.3 + 0.2 * t + (0.7 * t**2 if n == 2 else 0.0)
+    want = np.full(300, 0.2 if n == 1 else 1.4)
+    np.testing.assert_allclose(getattr(est.update(y), quantity)[24:], want[24:], atol=1e-6)
 
 
 def test_on_a_repeating_motion_the_fit_beats_the_smoothers_and_holds_on_the_next_run():
@@ -94,16 +117,62 @@ def test_the_windows_tried_are_log_spaced_up_to_the_history():
 
 
 def test_cross_validation_holds_out_blocks_of_time():
-    """The held-out prediction of each block uses the fit on the other four, exactly."""
+    """The held-out prediction of each block is the constrained fit on the other four,
+    solved here independently (the KKT system)."""
     rng = np.random.default_rng(2)
-    X = rng.standard_normal((500, 6))
-    b = X @ rng.standard_normal(6) + 0.1 * rng.standard_normal(500)
-    sse, ridge, pred = fitted.cross_validated(X, b)
-    folds = np.array_split(np.arange(500), fitted.FOLDS)
-    for f in folds:
-        keep = np.setdiff1d(np.arange(500), f)
+    y = rng.standard_normal(700)
+    taps = 6
+    rows = np.arange(taps - 1, 700)
+    X = wiener.design(y, taps, rows)
+    b = X @ rng.standard_normal(taps) + 0.1 * rng.standard_normal(len(rows))
+    sse, ridge, pred, gram, xtb = fitted.cross_validated(y, taps, rows, b, "velocity")
+    np.testing.assert_allclose(gram, X.T @ X, rtol=1e-12)
+    A, c = wiener.moments(taps, "velocity")
+    for f in np.array_split(np.arange(len(rows)), fitted.FOLDS):
+        keep = np.setdiff1d(np.arange(len(rows)), f)
         g = X[keep].T @ X[keep]
-        w = np.linalg.solve(g + ridge * np.mean(np.diag(g)) * np.eye(6), X[keep].T @ b[keep])
-        np.testing.assert_allclose(pred[f], X[f] @ w, rtol=1e-9)
+        kkt = np.block(
+            [[g + ridge * np.mean(np.diag(g)) * np.eye(taps), A.T], [A, np.zeros((2, 2))]]
+        )
+        w = np.linalg.solve(kkt, np.concatenate((X[keep].T @ b[keep], c)))[:taps]
+        np.testing.assert_allclose(pred[f], X[f] @ w, rtol=1e-8, atol=1e-12)
     assert sse == pytest.approx(float(np.sum((pred - b) ** 2)))
     assert math.isfinite(sse)
+
+
+def test_tune_leaves_the_fitted_fir_out_against_the_smoothed_reference(tmp_path, capsys):
+    from service.cli import main
+
+    argv = ["tune", "--duration", "4", "--start", "1", "--reference", "smoothed"]
+    argv += ["--max-delay", "0.02", "--smoothed-window", "0.02", "--out", str(tmp_path / "t.toml")]
+    assert main([*argv, "--methods", "backward", "delayed"]) == 0
+    out = capsys.readouterr().out
+    assert "(wiener_fir left out: fitted, it needs a truth or analytic reference)" in out
+    assert "kalman_smoother" in out and "\nwiener_fir " not in out
+    (tmp_path / "t.toml").unlink()
+    assert main([*argv, "--methods", "wiener_fir"]) == 2  # named: refused, with why
+    err = capsys.readouterr().err
+    assert "against the smoothed reference it would learn that filter itself" in err
+    assert not (tmp_path / "t.toml").exists()
+
+
+def test_taps_fitted_at_one_period_are_refused_at_another():
+    t, y, v = _two_tones(n=3000)
+    r = tune.tune_all(y, H, v, "velocity", t >= 1.0, ["wiener_fir"], 0.01)[0]
+    assert r.settings["fit_h"] == H
+    estimators.create("wiener_fir", H, **r.settings)
+    with pytest.raises(ValueError, match="fit_h = 0.001 s: these taps were fitted at that"):
+        estimators.create("wiener_fir", 2e-3, **r.settings)
+
+
+def test_bounds_do_not_apply_to_the_fitted_fir():
+    t, y, v = _two_tones(n=2000)
+    with pytest.raises(ValueError, match="wiener_fir is fitted, not searched"):
+        tune.tune_all(
+            y, H, v, "velocity", t >= 1.0, ["wiener_fir"], 0.01, ["wiener_fir.lag_samples=0:5"]
+        )
+    # an unqualified bound is for the searched methods that have it
+    res = tune.tune_all(
+        y, H, v, "velocity", t >= 1.0, ["kalman_smoother", "wiener_fir"], 0.01, ["lag_samples=0:5"]
+    )
+    assert res[0].params["lag_samples"] <= 5 and res[1].settings["lag_samples"] == 10

@@ -81,8 +81,12 @@ def linear_response(
     k = np.arange(length)
     for q in QUANTITIES:
         g = (getattr(imp, q) - getattr(base, q))[warm:]
-        g = np.nan_to_num(g)
         w = 2 * np.pi * freqs
+        if np.isnan(g).all():  # a quantity the method does not estimate
+            nan = np.full(len(freqs), np.nan, dtype=complex)
+            out[q] = Response(m.name, q, freqs, nan, math.nan, False)
+            continue
+        g = np.nan_to_num(g)
         G = np.exp(-1j * np.outer(w, k) * h) @ g
         ideal = (1j * w) ** ORDER[q]
         out[q] = Response(m.name, q, freqs, G / ideal, float(np.sqrt(np.sum(g * g))), False)

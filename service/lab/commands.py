@@ -188,6 +188,16 @@ def tune(args: argparse.Namespace) -> int:
     sel = (t >= start) & np.isfinite(target)  # (the smoothed fit stops D before the end)
     names = args.methods or (["all", "delayed"] if args.max_delay > 0 else ["all"])
     methods = estimators.expand(names)
+    fitted = [m for m in methods if estimators.method_class(m).fitted]
+    if ref == "smoothed" and fitted:  # its taps would learn the reference, noise and all
+        if set(fitted) & set(args.methods or []):
+            raise ValueError(
+                f"{', '.join(fitted)} is fitted to its target: against the smoothed "
+                "reference it would learn that filter itself; fit it against --reference "
+                "truth or analytic (a simulated or instrumented run)"
+            )
+        methods = [m for m in methods if m not in fitted]
+        print(f"({', '.join(fitted)} left out: fitted, it needs a truth or analytic reference)")
     results = tune_mod.tune_all(
         b.y, h, target, args.quantity, sel, methods, args.max_delay, args.bounds
     )

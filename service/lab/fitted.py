@@ -21,7 +21,6 @@ import time
 from typing import Any
 
 import numpy as np
-from scipy.linalg import LinAlgError, cho_factor, cho_solve
 
 from estimators import wiener
 
@@ -31,15 +30,7 @@ FOLDS = 5
 PASTS = 10  # windows tried, log-spaced from MIN_PAST
 MIN_PAST = 8  # samples
 RIDGES = tuple(10.0**e for e in range(-9, 0))  # lambda / mean(diag(X^T X))
-
-
-def _solve(gram: np.ndarray, xtb: np.ndarray, ridge: float) -> np.ndarray:
-    lam = ridge * float(np.mean(np.diag(gram)))
-    a = gram + lam * np.eye(gram.shape[0])
-    try:
-        return cho_solve(cho_factor(a, check_finite=False), xtb, check_finite=False)
-    except LinAlgError:  # (not positive definite to rounding: the general solver)
-        return np.linalg.solve(a, xtb)
+CHUNK = 4096  # rows of the design matrix built at once (its memory: CHUNK x taps)
 
 
 def pasts(longest: int) -> list[int]:
@@ -50,22 +41,47 @@ def pasts(longest: int) -> list[int]:
     return sorted({int(round(x)) for x in np.geomspace(MIN_PAST, longest, PASTS)})
 
 
-def cross_validated(X: np.ndarray, b: np.ndarray) -> tuple[float, float, np.ndarray]:
-    """``(cv_sse, ridge, prediction)``: the least held-out sum of squares over
-    ``RIDGES`` (blocks as the module says), that ridge, and its held-out prediction."""
+def _grams(y, taps, rows, b, folds):
+    """Per fold: ``(X_f^T X_f, X_f^T b_f)``, the design built ``CHUNK`` rows at a time."""
+    out = []
+    for f in folds:
+        g, x = np.zeros((taps, taps)), np.zeros(taps)
+        for lo in range(0, len(f), CHUNK):
+            part = f[lo : lo + CHUNK]
+            X = wiener.design(y, taps, rows[part])
+            g += X.T @ X
+            x += X.T @ b[part]
+        out.append((g, x))
+    return out
+
+
+def _predict(y, taps, rows, w):
+    return np.concatenate(
+        [wiener.design(y, taps, rows[lo : lo + CHUNK]) @ w for lo in range(0, len(rows), CHUNK)]
+    )
+
+
+def cross_validated(y, taps, rows, b, quantity, exact=True):
+    """``(cv_sse, ridge, prediction, gram, xtb)``: for the design of ``y`` with ``taps``
+    at the samples ``rows`` against ``b``, the least held-out sum of squares over
+    ``RIDGES`` (blocks as the module says, the taps exact on polynomials of the
+    derivative's order if ``exact``), that ridge, its held-out prediction, and the whole
+    design's ``X^T X``, ``X^T b`` (for the refit)."""
     folds = np.array_split(np.arange(len(b)), FOLDS)
-    parts = [(X[f].T @ X[f], X[f].T @ b[f]) for f in folds]
+    parts = _grams(y, taps, rows, b, folds)
     gram = sum(p[0] for p in parts)
     xtb = sum(p[1] for p in parts)
+    A, c = wiener.moments(taps, quantity) if exact else (None, None)
     best = (math.inf, math.nan, np.full(len(b), np.nan))
     for ridge in RIDGES:
         pred = np.empty(len(b))
         for f, (g, x) in zip(folds, parts, strict=True):
-            pred[f] = X[f] @ _solve(gram - g, xtb - x, ridge)
+            w = wiener.solve_ridge(gram - g, xtb - x, ridge, A, c)
+            pred[f] = _predict(y, taps, rows[f], w)
         sse = float(np.sum((pred - b) ** 2))
         if sse < best[0]:
             best = (sse, ridge, pred)
-    return best
+    return (*best, gram, xtb)
 
 
 def tune_fitted(obj: Objective, max_lag: int) -> TuneResult:
@@ -78,13 +94,15 @@ def tune_fitted(obj: Objective, max_lag: int) -> TuneResult:
     b = obj.target[idx] * scale
     var = float(np.var(obj.target[idx]))
     best: dict[str, Any] = {"cv": math.inf}
-    evaluations = dead = 0
-    for past in pasts(min(int(idx.min()), MAX_WINDOW)):
+    evaluations = dead = not_finite = 0
+    longest = min(int(idx.min()), MAX_WINDOW) if idx.size else 0
+    for past in pasts(longest) if idx.size else []:
         taps = past + max_lag + 1
-        X = wiener.design(obj.y, taps, idx + max_lag)
-        if not np.isfinite(X).all():
+        lo = int(idx.min()) + max_lag - (taps - 1)
+        if not np.isfinite(obj.y[lo : int(idx.max()) + max_lag + 1]).all():
+            not_finite += 1  # (a gap in the record: its windows have no estimate)
             continue
-        sse, ridge, pred = cross_validated(X, b)
+        sse, ridge, pred, gram, xtb = cross_validated(obj.y, taps, idx + max_lag, b, obj.quantity)
         evaluations += len(RIDGES)
         cv = sse / len(b) / scale**2
         est = pred / scale
@@ -92,37 +110,44 @@ def tune_fitted(obj: Objective, max_lag: int) -> TuneResult:
             dead += 1
             continue
         if cv < best["cv"]:
-            best = {"cv": cv, "past": past, "ridge": ridge, "X": X}
-    own = defaults(obj.method)
-    default_mse = obj(own)
-    if not math.isfinite(best["cv"]):
-        return TuneResult(obj.method, own, math.inf, own, default_mse, evaluations, dead=dead)
-    w = _solve(best["X"].T @ best["X"], best["X"].T @ b, best["ridge"])
-    params = {
-        "lag_samples": max_lag,
-        "quantity": obj.quantity,
-        "weights": tuple(float(x) for x in w),
-    }
-    fit_mse = obj(params)  # the class itself, streamed: the taps as the service runs them
+            best = {"cv": cv, "past": past, "ridge": ridge, "taps": taps, "gram": gram, "xtb": xtb}
+    own = {**defaults(obj.method), "quantity": obj.quantity}
+    found = math.isfinite(best["cv"])
+    params, fit_mse = own, math.inf
+    if found:
+        A, c = wiener.moments(best["taps"], obj.quantity)
+        w = wiener.solve_ridge(best["gram"], best["xtb"], best["ridge"], A, c)
+        params = {
+            "lag_samples": max_lag,
+            "quantity": obj.quantity,
+            "weights": tuple(float(x) for x in w),
+            "fit_h": obj.h,
+        }
+        fit_mse = obj(params)  # the class itself, streamed: the taps as the service runs them
+        found = math.isfinite(fit_mse)
+    counts = {"dead": dead + obj.dead, "not_finite": not_finite + obj.not_finite}
+    # the default (the central difference, 1 sample late) where the budget allows it
+    default_mse = obj(own) if own["lag_samples"] <= max_lag and order == 1 else math.inf
     res = TuneResult(
         obj.method,
-        params,
-        best["cv"],
+        params if found else own,
+        best["cv"] if found else math.inf,
         own,
         default_mse,
-        evaluations + obj.evaluations,
-        dead=dead + obj.dead,
-        not_finite=obj.not_finite,
-        delay_s=max_lag * obj.h,
+        evaluations + len(obj.cache),
+        delay_s=max_lag * obj.h if found else 0.0,
+        **counts,
     )
-    res.edges = [
-        f"{len(w)} taps ({best['past']} past, {max_lag} ahead), ridge {best['ridge']:.0e}: "
-        f"MSE cross-validated over {FOLDS} blocks of time ({fit_mse:.4e} on its own data)"
-    ]
-    if best["past"] == max(pasts(min(int(idx.min()), MAX_WINDOW))):
-        res.edges.append(
-            f"at the longest window ({best['past']} samples): the record's samples before "
-            "scoring starts (--start) bound it"
-        )
+    if found:
+        res.edges = [
+            f"{best['taps']} taps ({best['past']} past, {max_lag} ahead), exact on degree "
+            f"{order}, ridge {best['ridge']:.0e}: MSE cross-validated over {FOLDS} blocks of "
+            f"time ({fit_mse:.4e} on its own data)"
+        ]
+        if best["past"] == max(pasts(longest)):
+            res.edges.append(
+                f"at the longest window ({best['past']} samples): the record's samples before "
+                "scoring starts (--start) bound it"
+            )
     res.wall_s = time.perf_counter() - t0
     return res

@@ -44,6 +44,7 @@ from scipy.optimize import minimize
 from scipy.stats import qmc
 
 import estimators
+from estimators.params import short_text
 
 from .reference_window import noise_std
 
@@ -421,7 +422,12 @@ def tune_all(
     def box(m: str, overrides=None) -> list[Bounds]:
         return search_bounds(m, h, len(y), first, max_delay, overrides, noise_var=noise_var)
 
-    names = {m: {b.name for b in box(m)} | set(fixed_params(m, noise_var)) for m in methods}
+    def searched(m: str) -> set[str]:
+        if estimators.method_class(m).fitted:
+            return set()
+        return {b.name for b in box(m)} | set(fixed_params(m, noise_var))
+
+    names = {m: searched(m) for m in methods}
     overrides = parse_bounds(bounds, names)
     max_lag = int(round(max_delay / h))
     out = []
@@ -429,6 +435,12 @@ def tune_all(
         obj = Objective(y, h, target, quantity, sel, m, max_lag=max_lag)
         if estimators.method_class(m).fitted:  # its taps by least squares, not a search
             from .fitted import tune_fitted
+
+            if overrides[m]:
+                raise ValueError(
+                    f"--bounds {m}.{next(iter(overrides[m]))}: {m} is fitted, not searched "
+                    "(its delay is --max-delay; its window and ridge are cross-validated)"
+                )
 
             out.append(tune_fitted(obj, max_lag))
             continue
@@ -605,11 +617,4 @@ def config_toml(results: list[TuneResult], header: str) -> str:
 
 
 def param_text(p: dict[str, Any]) -> str:
-    def one(k: str, v: Any) -> str:
-        if isinstance(v, float):
-            return f"{k}={v:.4g}"
-        if isinstance(v, (tuple, list)) and len(v) > 4:
-            return f"{k}=({len(v)} values)"
-        return f"{k}={v}"
-
-    return ", ".join(one(k, v) for k, v in p.items())
+    return short_text(p)

@@ -26,6 +26,7 @@ import numpy as np
 import zenoh
 
 import estimators
+from estimators.params import shortened
 from plant import wire
 
 from ..config import MethodConfig, ServiceConfig
@@ -338,7 +339,7 @@ class Service:
         if self.recorder is not None and hasattr(self.recorder, "set_methods"):
             self.recorder.set_methods(self.method_names)
         what = f"{op} {name}" + (
-            f" ({req.get('method')} {req.get('params') or {}})" if op == "add" else ""
+            f" ({req.get('method')} {shortened(req.get('params') or {})})" if op == "add" else ""
         )
         self.log(f"[service] variant {what}: on {len(self.rigs)} rig(s) from their next batch")
         for kind, text in warnings:

@@ -15,6 +15,8 @@ import json
 import sys
 import uuid
 
+from estimators.params import shortened
+
 from . import messages, zenoh_session
 
 
@@ -72,7 +74,7 @@ def run(args: argparse.Namespace) -> int:
             print(f"{a['member']}: refused: {a['error']}", file=sys.stderr)
             continue
         running = [
-            f"{m['name']}" + (f" = {m['method']} {m['params']}" if m["variant"] else "")
+            f"{m['name']}" + (f" = {m['method']} {shortened(m['params'])}" if m["variant"] else "")
             for m in a["methods"]
         ]
         print(f"{a['member']}: {', '.join(running)}")

@@ -21,6 +21,15 @@ from . import rrd
 from .procs import derivscope_cmd, running, wait_until
 
 
+def _smoothed_difference(taps: int = 40) -> tuple[float, ...]:
+    """Taps of a Hann-weighted difference, exact on ramps (``sum w = 0``, ``sum i w = -1``)."""
+    w = np.diff(np.hanning(taps + 1))
+    return tuple(float(x) for x in w / -np.sum(np.arange(taps) * w))
+
+
+FIR_TAPS = _smoothed_difference()
+
+
 class Tap:
     """The estimates messages of rig0, as they arrive."""
 
@@ -139,6 +148,10 @@ def test_a_delayed_variant_is_published_with_its_delay_and_recorded_at_its_time(
                 assert wait_until(lambda: len(tap.est) > 50, 30)
                 add = _variant(listen, "add", "ks", "kalman_smoother", "lag=0.02", "q=1e3")
                 assert add.returncode == 0, add.stderr
+                taps = f"weights=[{', '.join(repr(x) for x in FIR_TAPS)}]"  # fitted-like
+                add = _variant(listen, "add", "wf", "wiener_fir", "lag=0.01", taps, "fit_h=1e-3")
+                assert add.returncode == 0, add.stderr
+                assert "wf = wiener_fir {'lag': 0.01, 'weights': '<40 values>'" in add.stdout
                 _, err = pub.communicate(timeout=60)
                 assert pub.returncode == 0, err
             time.sleep(1.0)
@@ -167,6 +180,18 @@ def test_a_delayed_variant_is_published_with_its_delay_and_recorded_at_its_time(
     assert t[0] == pytest.approx(b.t[first], abs=1e-9)  # (its first 20 are warm-up)
     k = np.rint(t / 1e-3).astype(int)
     np.testing.assert_allclose(v, want.velocity[k - first + 20], rtol=0, atol=1e-12)
+    # the fitted FIR: its taps over the wire, 10 samples late, its other derivative none
+    with tap.lock:
+        fir = [m for m in tap.est if "wf" in m["methods"]]
+    assert fir and all(m["methods"]["wf"]["delay"] == 0.01 for m in fir)
+    first = min(m["seq"] for m in fir)
+    got = np.concatenate([np.array(m["methods"]["wf"]["velocity"], float) for m in fir])
+    acc = np.concatenate([np.array(m["methods"]["wf"]["acceleration"], float) for m in fir])
+    seqs = np.concatenate([m["seq"] + np.arange(len(m["t"])) for m in fir])
+    want = estimators.differentiate(b.y[first:], 1e-3, "wiener_fir", lag=0.01, weights=FIR_TAPS)
+    ok = seqs - first >= 39  # after its window filled
+    np.testing.assert_allclose(got[ok], want.velocity[seqs[ok] - first], rtol=0, atol=1e-9)
+    assert np.isnan(acc).all()
 
 
 def test_a_request_asked_again_is_applied_once_and_answered_the_same(port):

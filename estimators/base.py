@@ -41,7 +41,7 @@ class Estimator:
     linear: ClassVar[bool] = False  # linear in y (and time-invariant once warmed up)
     study: ClassVar[bool] = False  # one of the source study's four methods
     delayed: ClassVar[bool] = False  # a smoother: its estimate belongs to ``delay`` s back
-    fitted: ClassVar[bool] = False  # its coefficients are fitted to data (``fit``), not searched
+    fitted: ClassVar[bool] = False  # its coefficients are fitted to data by the tuner, not searched
     # (numerator, denominator): once started, the estimate depends on these two only
     # through their ratio (a Kalman model's q / r: the steady-state gain's one degree of
     # freedom); the tuner then fixes the denominator at the data's value

@@ -157,7 +157,7 @@ def test_tuner_stays_within_its_bounds(method):
     bounds = tune.search_bounds(method, h, n, 400)
     obj = tune.Objective(y, h, target, "acceleration", t >= 2, method)
     if estimators.method_class(method).fitted:  # fitted, not searched
-        res = fitted.tune_fitted(obj, 0)
+        res = fitted.tune_fitted(obj)
     else:
         res = tune.tune_method(obj, bounds)
     for b in bounds:

@@ -55,9 +55,10 @@ def _grams(y, taps, rows, b, folds):
     return out
 
 
-def _predict(y, taps, rows, w):
+def _predict(y, taps, rows, W):
+    """``X W`` for the design of ``y`` at ``rows``, built ``CHUNK`` rows at a time."""
     return np.concatenate(
-        [wiener.design(y, taps, rows[lo : lo + CHUNK]) @ w for lo in range(0, len(rows), CHUNK)]
+        [wiener.design(y, taps, rows[lo : lo + CHUNK]) @ W for lo in range(0, len(rows), CHUNK)]
     )
 
 
@@ -66,30 +67,30 @@ def cross_validated(y, taps, rows, b, quantity, exact=True):
     at the samples ``rows`` against ``b``, the least held-out sum of squares over
     ``RIDGES`` (blocks as the module says, the taps exact on polynomials of the
     derivative's order if ``exact``), that ridge, its held-out prediction, and the whole
-    design's ``X^T X``, ``X^T b`` (for the refit)."""
+    design's ``X^T X``, ``X^T b`` (for the refit). Each block's design is built once
+    for every ridge (its taps for all ridges, then one product)."""
     folds = np.array_split(np.arange(len(b)), FOLDS)
     parts = _grams(y, taps, rows, b, folds)
     gram = sum(p[0] for p in parts)
     xtb = sum(p[1] for p in parts)
     A, c = wiener.moments(taps, quantity) if exact else (None, None)
-    best = (math.inf, math.nan, np.full(len(b), np.nan))
-    for ridge in RIDGES:
-        pred = np.empty(len(b))
-        for f, (g, x) in zip(folds, parts, strict=True):
-            w = wiener.solve_ridge(gram - g, xtb - x, ridge, A, c)
-            pred[f] = _predict(y, taps, rows[f], w)
-        sse = float(np.sum((pred - b) ** 2))
-        if sse < best[0]:
-            best = (sse, ridge, pred)
-    return (*best, gram, xtb)
+    pred = np.empty((len(b), len(RIDGES)))  # column j: held-out prediction at RIDGES[j]
+    for f, (g, x) in zip(folds, parts, strict=True):
+        W = np.column_stack([wiener.solve_ridge(gram - g, xtb - x, r, A, c) for r in RIDGES])
+        pred[f] = _predict(y, taps, rows[f], W)
+    sse = np.sum((pred - b[:, None]) ** 2, axis=0)
+    j = int(np.argmin(sse))
+    return float(sse[j]), RIDGES[j], pred[:, j], gram, xtb
 
 
-def tune_fitted(obj: Objective, max_lag: int) -> TuneResult:
+def tune_fitted(obj: Objective) -> TuneResult:
     """The fitted method ``obj.method`` tuned as the module says, against ``obj``'s
-    target over its scored samples (``obj._idx``, the same for every method)."""
+    target over its scored samples (``obj.scored``, the same for every method), delayed
+    by its whole budget ``obj.max_lag``."""
     t0 = time.perf_counter()
     order = wiener.ORDER[obj.quantity]
-    idx = obj._idx  # target samples t; the estimate of t is made at k = t + D
+    max_lag = obj.max_lag
+    idx = obj.scored  # target samples t; the estimate of t is made at k = t + D
     scale = obj.h**order
     b = obj.target[idx] * scale
     var = float(np.var(obj.target[idx]))

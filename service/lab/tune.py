@@ -274,6 +274,11 @@ class Objective:
         self._var = float(np.var(t))
 
     @property
+    def scored(self) -> np.ndarray:
+        """The target samples every candidate is scored at (indices into ``y``)."""
+        return self._idx
+
+    @property
     def evaluations(self) -> int:
         return len(self.cache)
 
@@ -430,19 +435,19 @@ def tune_all(
     names = {m: searched(m) for m in methods}
     overrides = parse_bounds(bounds, names)
     max_lag = int(round(max_delay / h))
+    from .fitted import tune_fitted  # (it builds on this module)
+
     out = []
     for m in methods:
         obj = Objective(y, h, target, quantity, sel, m, max_lag=max_lag)
         if estimators.method_class(m).fitted:  # its taps by least squares, not a search
-            from .fitted import tune_fitted
-
             if overrides[m]:
                 raise ValueError(
                     f"--bounds {m}.{next(iter(overrides[m]))}: {m} is fitted, not searched "
                     "(its delay is --max-delay; its window and ridge are cross-validated)"
                 )
 
-            out.append(tune_fitted(obj, max_lag))
+            out.append(tune_fitted(obj))
             continue
         out.append(
             tune_method(obj, box(m, overrides[m]), fixed=fixed_params(m, noise_var, overrides[m]))
@@ -616,5 +621,4 @@ def config_toml(results: list[TuneResult], header: str) -> str:
     return "\n".join(lines)
 
 
-def param_text(p: dict[str, Any]) -> str:
-    return short_text(p)
+param_text = short_text  # the settings on one line (long taps shortened)

@@ -5,7 +5,7 @@
 >>> out = est.update(np.zeros(10))                        # .position .velocity .acceleration
 """
 
-from .base import QUANTITIES, Estimate, Estimator
+from .base import DERIVATIVE_ORDER, QUANTITIES, Estimate, Estimator
 from .params import Param
 from .registry import (
     METHODS,
@@ -22,6 +22,7 @@ from .registry import (
 )
 
 __all__ = [
+    "DERIVATIVE_ORDER",
     "METHODS",
     "QUANTITIES",
     "REGISTRY",

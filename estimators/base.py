@@ -11,6 +11,8 @@ from .params import Param, resolve
 
 #: the derivatives every method estimates, in this order (the fields of :class:`Estimate`)
 QUANTITIES = ("velocity", "acceleration")
+#: each quantity's order as a derivative of the position
+DERIVATIVE_ORDER = {"velocity": 1, "acceleration": 2}
 
 
 @dataclass(frozen=True)

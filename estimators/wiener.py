@@ -24,12 +24,10 @@ import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
 from scipy.linalg import LinAlgError, cho_factor, cho_solve
 
-from .base import Estimator
+from .base import DERIVATIVE_ORDER, Estimator
 from .fir import fir_filter
 from .history import History
 from .params import MAX_COEFFICIENTS, Param
-
-ORDER = {"velocity": 1, "acceleration": 2}
 
 
 class WienerFIR(Estimator):
@@ -45,7 +43,9 @@ class WienerFIR(Estimator):
     fitted = True  # the taps come from a fit (service/lab/fitted.py), not from a search
     PARAMS = (
         Param("lag", "window", 1, 0, MAX_COEFFICIENTS, unit="s", doc="delay D"),
-        Param("quantity", "choice", "velocity", choices=tuple(ORDER), doc="what w gives"),
+        Param(
+            "quantity", "choice", "velocity", choices=tuple(DERIVATIVE_ORDER), doc="what w gives"
+        ),
         Param("weights", "coefficients", (0.5, 0.0, -0.5), unit="1", doc="taps w_i"),
         Param("fit_h", "float", 0.0, 0.0, 3600.0, unit="s", doc="h of the fit (0: any)"),
     )
@@ -61,7 +61,7 @@ class WienerFIR(Estimator):
                 f"fit_h = {p['fit_h']:g} s: these taps were fitted at that period, not at "
                 f"h = {self.h:g} s (refit them: derivscope tune at this h)"
             )
-        self._row = ORDER[p["quantity"]]
+        self._row = DERIVATIVE_ORDER[p["quantity"]]
         kernels = np.zeros((2, len(w)))  # the position D back, the fitted derivative
         kernels[0, lag] = 1.0
         kernels[1] = w / self.h**self._row
@@ -90,7 +90,7 @@ def moments(taps: int, quantity: str) -> tuple[np.ndarray, np.ndarray]:
     (the derivative's order) at any delay: ``sum_i w_i (-i)^j = n!`` for ``j = n`` and 0
     for ``j < n`` (a constant gives 0, a ramp its slope: an offset in position never
     biases the estimate). Rows scaled to unit size (``i`` in units of ``taps``)."""
-    n = ORDER[quantity]
+    n = DERIVATIVE_ORDER[quantity]
     u = -np.arange(taps) / taps
     A = np.vander(u, n + 1, increasing=True).T  # row j: (-i / taps)^j
     c = np.zeros(n + 1)
@@ -138,6 +138,6 @@ def fit(
     instrumented run. With ``taps`` comparable to the number of rows the taps learn the
     motion itself: fit on one run, use on the next."""
     X = design(y, taps, rows)
-    b = np.asarray(target, dtype=float)[np.asarray(rows) - lag] * h ** ORDER[quantity]
+    b = np.asarray(target, dtype=float)[np.asarray(rows) - lag] * h ** DERIVATIVE_ORDER[quantity]
     A, c = moments(taps, quantity) if exact else (None, None)
     return solve_ridge(X.T @ X, X.T @ b, ridge, A, c)

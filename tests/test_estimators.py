@@ -302,7 +302,7 @@ def test_nonfinite_samples_do_not_poison_state(method, params):
     span += len(est.params.get("weights", ()))  # a fitted FIR's window
     rows = [0, 1, 2]
     if method == "wiener_fir":  # the derivative its taps were not fitted for is NaN
-        rows.remove(3 - estimators.wiener.ORDER[est.params["quantity"]])
+        rows.remove(3 - estimators.DERIVATIVE_ORDER[est.params["quantity"]])
     assert np.isfinite(out[rows, 1010 + span :]).all()
     assert np.isnan(out[[r for r in (1, 2) if r not in rows]]).all()
 

@@ -34,7 +34,7 @@ def test_the_estimate_is_its_equation_of_the_input_that_many_samples_back(quanti
     y = rng.standard_normal(200)
     est = estimators.create("wiener_fir", H, weights=tuple(w), lag_samples=lag, quantity=quantity)
     out = est.update(y)
-    n = wiener.ORDER[quantity]
+    n = estimators.DERIVATIVE_ORDER[quantity]
     want = np.full(200, np.nan)
     for k in range(8, 200):
         want[k] = sum(w[i] * y[k - i] for i in range(9)) / H**n
@@ -74,7 +74,7 @@ def test_exact_taps_give_zero_on_a_constant_and_the_derivative_of_a_polynomial(q
     w -= A.T @ np.linalg.solve(A @ A.T, A @ w - c)
     t = np.arange(300) * H
     est = estimators.create("wiener_fir", H, weights=tuple(w), lag_samples=5, quantity=quantity)
-    n = wiener.ORDER[quantity]
+    n = estimators.DERIVATIVE_ORDER[quantity]
     # y = 0.3 + 0.2 t (+ 0.7 t^2 for acceleration): the derivative at t - 5 h, exactly
     y = 0.3 + 0.2 * t + (0.7 * t**2 if n == 2 else 0.0)
     want = np.full(300, 0.2 if n == 1 else 1.4)

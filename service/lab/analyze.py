@@ -25,7 +25,7 @@ import estimators
 from ..config import MethodConfig
 
 QUANTITIES = estimators.QUANTITIES
-ORDER = {"velocity": 1, "acceleration": 2}
+DERIVATIVE_ORDER = estimators.DERIVATIVE_ORDER
 
 
 @dataclass
@@ -88,7 +88,7 @@ def linear_response(
             continue
         g = np.nan_to_num(g)
         G = np.exp(-1j * np.outer(w, k) * h) @ g
-        ideal = (1j * w) ** ORDER[q]
+        ideal = (1j * w) ** DERIVATIVE_ORDER[q]
         out[q] = Response(m.name, q, freqs, G / ideal, float(np.sqrt(np.sum(g * g))), False)
     return out
 
@@ -116,7 +116,7 @@ def measured_response(
         for q in QUANTITIES:
             coef, *_ = np.linalg.lstsq(basis, getattr(out, q)[warm:], rcond=None)
             # A sin -> a sin + b cos = A Im(G e^{jwt}) with G = (a + j b) / A
-            G[q][i] = (coef[0] + 1j * coef[1]) / amplitude / (1j * w) ** ORDER[q]
+            G[q][i] = (coef[0] + 1j * coef[1]) / amplitude / (1j * w) ** DERIVATIVE_ORDER[q]
     f0 = f_noise
     n = warm + int(seconds / h)
     t = np.arange(n) * h
@@ -157,8 +157,8 @@ def plot(responses: list[dict[str, Response]], path, names: list[str]) -> None:
             ls = "--" if r.measured else "-"
             axes[0, j].semilogx(r.freqs, 20 * np.log10(np.abs(r.G)), ls, color=c, label=r.method)
             axes[1, j].semilogx(r.freqs, np.degrees(np.unwrap(np.angle(r.G))), ls, color=c)
-            axes[0, j].set_title(f"{q}: |G / (jw)^{ORDER[q]}| (dB)")
-            axes[1, j].set_title(f"{q}: phase of G / (jw)^{ORDER[q]} (deg)")
+            axes[0, j].set_title(f"{q}: |G / (jw)^{DERIVATIVE_ORDER[q]}| (dB)")
+            axes[1, j].set_title(f"{q}: phase of G / (jw)^{DERIVATIVE_ORDER[q]} (deg)")
     for ax in axes.flat:
         ax.grid(True, which="both", alpha=0.3)
     axes[0, 0].set_ylim(-60, 20)

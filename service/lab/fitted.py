@@ -22,9 +22,10 @@ from typing import Any
 
 import numpy as np
 
+import estimators
 from estimators import wiener
 
-from .tune import DEAD_R2, DEAD_SPREAD, MAX_WINDOW, Objective, TuneResult, defaults
+from .tune import MAX_WINDOW, Objective, TuneResult, defaults, is_dead
 
 FOLDS = 5
 PASTS = 10  # windows tried, log-spaced from MIN_PAST
@@ -88,7 +89,7 @@ def tune_fitted(obj: Objective) -> TuneResult:
     target over its scored samples (``obj.scored``, the same for every method), delayed
     by its whole budget ``obj.max_lag``."""
     t0 = time.perf_counter()
-    order = wiener.ORDER[obj.quantity]
+    order = estimators.DERIVATIVE_ORDER[obj.quantity]
     max_lag = obj.max_lag
     idx = obj.scored  # target samples t; the estimate of t is made at k = t + D
     scale = obj.h**order
@@ -96,18 +97,16 @@ def tune_fitted(obj: Objective) -> TuneResult:
     var = float(np.var(obj.target[idx]))
     best: dict[str, Any] = {"cv": math.inf}
     evaluations = dead = not_finite = 0
-    longest = min(int(idx.min()), MAX_WINDOW) if idx.size else 0
-    for past in pasts(longest) if idx.size else []:
+    windows = pasts(min(int(idx.min()), MAX_WINDOW)) if idx.size else []
+    for past in windows:
         taps = past + max_lag + 1
-        lo = int(idx.min()) + max_lag - (taps - 1)
-        if not np.isfinite(obj.y[lo : int(idx.max()) + max_lag + 1]).all():
+        if not np.isfinite(obj.y[idx.min() - past : idx.max() + max_lag + 1]).all():
             not_finite += 1  # (a gap in the record: its windows have no estimate)
             continue
         sse, ridge, pred, gram, xtb = cross_validated(obj.y, taps, idx + max_lag, b, obj.quantity)
         evaluations += len(RIDGES)
         cv = sse / len(b) / scale**2
-        est = pred / scale
-        if cv >= (1.0 - DEAD_R2) * var or np.var(est) < DEAD_SPREAD * var:
+        if is_dead(cv, pred / scale, var):
             dead += 1
             continue
         if cv < best["cv"]:
@@ -145,7 +144,7 @@ def tune_fitted(obj: Objective) -> TuneResult:
             f"{order}, ridge {best['ridge']:.0e}: MSE cross-validated over {FOLDS} blocks of "
             f"time ({fit_mse:.4e} on its own data)"
         ]
-        if best["past"] == max(pasts(longest)):
+        if best["past"] == windows[-1]:
             res.edges.append(
                 f"at the longest window ({best['past']} samples): the record's samples before "
                 "scoring starts (--start) bound it"

@@ -249,6 +249,12 @@ def delay_samples(method: str, params: dict[str, Any]) -> int:
     return 0
 
 
+def is_dead(mse: float, estimate: np.ndarray, target_var: float) -> bool:
+    """A candidate that explains next to none of the target (``MSE >= 0.95 var``: R^2
+    below ``DEAD_R2``) or whose output barely moves (``var < DEAD_SPREAD var``)."""
+    return mse >= (1.0 - DEAD_R2) * target_var or np.var(estimate) < DEAD_SPREAD * target_var
+
+
 @dataclass
 class Objective:
     """MSE over ``sel`` of the ``quantity`` estimate against ``target`` (memoised); an
@@ -307,7 +313,7 @@ class Objective:
             return math.inf
         mse = float(np.mean(e * e))
         est = e + self.target[self._idx]
-        if mse >= (1.0 - DEAD_R2) * self._var or np.var(est) < DEAD_SPREAD * self._var:
+        if is_dead(mse, est, self._var):
             self.dead += 1
             return math.inf
         return mse

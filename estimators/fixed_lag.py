@@ -23,22 +23,32 @@ import numpy as np
 
 from .base import Estimator
 from .compiled import write3
-from .observers import steady_state, transition
+from .observers import riccati_steady_state, transition, white_jerk_q
 from .params import Param
 
 
 def lag_gains(h: float, q: float, r: float, lag: int) -> np.ndarray:
     """``(lag + 1, 3)``: row ``i`` is ``P_i C^T / S``, the gain of the estimate ``i``
     samples back on the newest innovation (row 0: the filter gain ``K``)."""
-    K, Pm = steady_state(h, q, r)
-    A = transition(h) @ (np.eye(3) - np.outer(K, [1.0, 0.0, 0.0]))
+    return model_lag_gains(transition(h), white_jerk_q(h, q), r, lag)[0]
+
+
+def model_lag_gains(F: np.ndarray, Q: np.ndarray, r: float, lag: int):
+    """``(G, S)`` of the steady-state fixed-lag smoother of the model ``(F, Q, r)``
+    (``C = [1, 0, ..]``): ``G[i] = P_i C^T / S`` (``(lag + 1, dim)``) and the innovation
+    variance ``S = P^-_00 + r`` (m^2)."""
+    K, Pm = riccati_steady_state(F, Q, r)
+    dim = F.shape[0]
+    C = np.zeros(dim)
+    C[0] = 1.0
+    A = F @ (np.eye(dim) - np.outer(K, C))
     s = Pm[0, 0] + r
-    out = np.empty((lag + 1, 3))
+    out = np.empty((lag + 1, dim))
     Pi = Pm.copy()
     for i in range(lag + 1):
         out[i] = Pi[:, 0] / s
         Pi = Pi @ A.T
-    return out
+    return out, s
 
 
 @numba.njit(cache=True, nogil=True)

@@ -44,26 +44,38 @@ def white_jerk_q(h: float, q: float) -> np.ndarray:
 
 
 def steady_state(h: float, q: float, r: float, iterations: int = 200_000):
-    """``(K, P^-)``: the gain and predicted covariance the Riccati recursion converges
+    """``(K, P^-)`` of the constant-acceleration model: :func:`riccati_steady_state` of
+    ``transition(h)`` and ``white_jerk_q(h, q)``."""
+    return riccati_steady_state(transition(h), white_jerk_q(h, q), r, iterations)
+
+
+def riccati_steady_state(F: np.ndarray, Q: np.ndarray, r: float, iterations: int = 200_000):
+    """``(K, P^-)``: the gain and predicted covariance the Riccati recursion of the model
+    ``x[k+1] = F x[k] + w`` (``cov w = Q``), ``y = x_0 + n`` (``var n = r``) converges
     to, iterated from the discrete algebraic Riccati equation's solution (a few steps
-    then, instead of up to ``iterations`` from ``diag(r, 1, 1)`` when ``q h^5 << r``)."""
-    F, Q = transition(h), white_jerk_q(h, q)
-    C = np.array([[1.0, 0.0, 0.0]])
-    try:
-        Pm = solve_discrete_are(F.T, C.T, Q, np.array([[r]]), balanced=False)  # (25x faster)
-        P = Pm - np.outer(Pm[:, 0], Pm[0]) / (Pm[0, 0] + r)
-    except (ValueError, np.linalg.LinAlgError):
-        P = np.full((3, 3), np.nan)
+    then, instead of up to ``iterations`` from ``diag(r, 1, ..)`` when ``Q << r``)."""
+    dim = F.shape[0]
+    C = np.zeros((1, dim))
+    C[0, 0] = 1.0
+    P = np.full((dim, dim), np.nan)
+    for balanced in (False, True):  # unbalanced is 25x faster; balanced solves ill-scaled ones
+        try:
+            Pm = solve_discrete_are(F.T, C.T, Q, np.array([[r]]), balanced=balanced)
+            P = Pm - np.outer(Pm[:, 0], Pm[0]) / (Pm[0, 0] + r)
+        except (ValueError, np.linalg.LinAlgError):
+            continue
+        if np.isfinite(P).all():
+            break
     if np.isfinite(P).all():
         iterations = min(iterations, 30)  # from the solution: a refinement of 2-3 steps
     else:  # no usable solution: the recursion from the start, as far as it takes
-        P = np.diag([r, 1.0, 1.0])
-    K = np.full(3, np.nan)
+        P = np.diag([r] + [1.0] * (dim - 1))
+    K = np.full(dim, np.nan)
     for _ in range(iterations):
         Pm = F @ P @ F.T + Q
         K_new = Pm[:, 0] / (Pm[0, 0] + r)
         P = Pm - np.outer(K_new, Pm[0])
-        if np.allclose(K_new, K, rtol=1e-13, atol=0):
+        if (np.abs(K_new - K) <= 1e-13 * np.abs(K)).all():  # (np.allclose with atol 0)
             return K_new, Pm
         K = K_new
     return K, Pm

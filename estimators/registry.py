@@ -15,6 +15,7 @@ from .base import Estimate, Estimator
 from .filtering_differentiator import FilteringDifferentiator
 from .finite_difference import Backward, ThreePoint
 from .fixed_lag import KalmanSmoother
+from .matern import MaternSmoother
 from .observers import HighGainObserver, Kalman
 from .params import Param
 from .sliding_mode import SlidingMode
@@ -52,6 +53,7 @@ for _cls in (
     HighGainObserver,
     FilteringDifferentiator,
     KalmanSmoother,
+    MaternSmoother,
     WienerFIR,
 ):
     register(_cls)

@@ -35,6 +35,12 @@ ALL_VARIANTS = [
     ("filtering_differentiator", {"n_f": 1, "discretization": "implicit"}),
     ("kalman_smoother", {"lag_samples": 5}),
     ("kalman_smoother", {"lag_samples": 0, "q": 1e4, "r": 1e-6}),
+    ("matern_smoother", {}),
+    ("matern_smoother", {"lag_samples": 0, "order": 1, "levels": 1}),
+    (
+        "matern_smoother",
+        {"lag_samples": 40, "order": 4, "sigma": 0.05, "r": 1e-8, "window_samples": 7},
+    ),
     ("wiener_fir", {}),
     ("wiener_fir", {"lag_samples": 7, "weights": tuple(np.sin(np.arange(40.0)) / 40)}),
     ("wiener_fir", {"lag_samples": 0, "quantity": "acceleration", "weights": (1.0, -2.0, 1.0)}),
@@ -49,6 +55,7 @@ BIT_EXACT = {
     "tracking_differentiator",
     "filtering_differentiator",
     "kalman_smoother",
+    "matern_smoother",
 }
 
 
@@ -298,7 +305,7 @@ def test_nonfinite_samples_do_not_poison_state(method, params):
     out = _outputs(est, y)
     assert np.isnan(out[:, 1000:1010]).all()
     span = 4 * params.get("H_samples", 0) + params.get("T_samples", 0) + 1
-    span += params.get("lag_samples", 0)  # a smoother restarts that many samples late
+    span += est.params.get("lag_samples", 0)  # a smoother restarts that many samples late
     span += len(est.params.get("weights", ()))  # a fitted FIR's window
     rows = [0, 1, 2]
     if method == "wiener_fir":  # the derivative its taps were not fitted for is NaN

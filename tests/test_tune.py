@@ -77,7 +77,7 @@ def test_smoother_streams_like_batch_and_restarts_after_a_gap():
 def test_smoothers_are_named_not_part_of_all():
     assert "kalman_smoother" in estimators.METHODS
     assert "kalman_smoother" not in estimators.expand(["all"])
-    assert estimators.expand(["delayed"]) == ["kalman_smoother", "wiener_fir"]
+    assert estimators.expand(["delayed"]) == ["kalman_smoother", "matern_smoother", "wiener_fir"]
 
 
 # --- the search -----------------------------------------------------------------------
@@ -307,7 +307,12 @@ def test_bench_tune_prints_a_row_and_the_summary():
     assert set(row["methods"]) == set(estimators.causal_methods())
     assert row["delayed_mse"] < row["best_causal_mse"]
     assert row["delayed_mse"] == min(row["delayed_methods"].values())
-    assert set(row["delayed_methods"]) == {"algebraic", "kalman_smoother", "wiener_fir"}
+    assert set(row["delayed_methods"]) == {
+        "algebraic",
+        "kalman_smoother",
+        "matern_smoother",
+        "wiener_fir",
+    }
     assert 0 < row["wiener_fir_next_run_mse"] < 2 * row["delayed_methods"]["wiener_fir"]
     lp = row["local_polynomial_at_max_delay"]
     assert lp["mse"] < row["best_causal_mse"] and lp["degree"] in range(1, 9)

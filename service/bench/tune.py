@@ -12,7 +12,8 @@ Problems: ``pynumdiff.utils.simulate``'s ``sine``, ``triangle`` and ``pop_dyn`` 
 - ``truth_free_ratio``: the method and setting that score best truth-free, its true MSE
   over the best truth-tuned MSE of any method (the target: <= 1.5);
 - ``delayed_mse``: the best with ``--max-delay 0.05`` (the delayed Jacobi family, the
-  fixed-lag Kalman smoother and the fitted Wiener FIR, scored against the truth 0..50 ms
+  fixed-lag Kalman smoother, the Matérn smoother bank and the fitted Wiener FIR, scored
+  against the truth 0..50 ms
   back; the FIR's MSE cross-validated over blocks of time, each method's in
   ``delayed_methods``), and ``wiener_fir_next_run_mse``: the FIR's taps on the same
   motion with fresh noise (seed 2), data they were not fitted to;
@@ -48,7 +49,7 @@ DT, DURATION, START = 1e-3, 4.0, 1.0
 PROBLEMS = [(p, s) for p in ("sine", "triangle", "pop_dyn") for s in (0.01, 0.1)]
 SMOOTH = ("sine", "pop_dyn")
 MAX_DELAY = 0.05  # s
-DELAYED = ("algebraic", "kalman_smoother", "wiener_fir")
+DELAYED = ("algebraic", "kalman_smoother", "matern_smoother", "wiener_fir")
 SEED, NEXT_RUN_SEED = 1, 2  # the problem's noise; a second run of the same motion
 
 

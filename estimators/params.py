@@ -34,7 +34,7 @@ class Param:
     unit: str = ""
     doc: str = ""
     length: int | None = None  # for "floats"
-    tunable: bool = True  # False: an alternative spelling of another parameter (not searched)
+    tunable: bool = True  # False: not searched (another's alternative spelling, a bank's size)
 
     def range_text(self, h: float | None = None) -> str:
         if self.kind == "window":

@@ -302,8 +302,8 @@ def build_parser() -> argparse.ArgumentParser:
         type=float,
         default=0.0,
         metavar="S",
-        help="s: estimates may be this late (the delayed Jacobi family and the fixed-lag "
-        "kalman_smoother take part, scored against the target that much earlier; 0)",
+        help="s: estimates may be this late (the delayed Jacobi family and the smoothers, "
+        "--methods delayed, take part, scored against the target that much earlier; 0)",
     )
     tu.add_argument(
         "--bounds",

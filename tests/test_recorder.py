@@ -179,20 +179,23 @@ LATE = (
 )
 
 
-def _late_results(duration: float = 2.0, batch: int = 7, record_rate=None):
-    cfg = ServiceConfig(methods=LATE)
+BANK = MethodConfig("bank", "matern_smoother", {"lag_samples": 40, "order": 3, "r": 1e-10})
+
+
+def _late_results(duration: float = 2.0, batch: int = 7, record_rate=None, methods=LATE):
+    cfg = ServiceConfig(methods=methods)
     pipe = RigPipeline("rig0", cfg)
     src = SimulatedRig(duration=duration, seed=5)
     return pipe, [pipe.accept(bs[0])[0] for bs in src.batches(batch)]
 
 
 def test_a_delayed_method_is_scored_against_the_sample_it_is_of():
-    pipe, results = _late_results()
-    assert pipe.delays == (0, 30, 25)
+    pipe, results = _late_results(methods=(*LATE, BANK))
+    assert pipe.delays == (0, 30, 25, 40)
     y = np.concatenate([r.batch.y for r in results])
     truth = np.concatenate([r.batch.truth.v for r in results])
     err = np.concatenate([r.errors for r in results])  # against the truth
-    for i, m in enumerate(LATE):
+    for i, m in enumerate((*LATE, BANK)):
         d = pipe.delays[i]
         off = estimators.differentiate(y, 1e-3, m.method, **m.params).velocity
         want = off[d:] - truth[: len(truth) - d]

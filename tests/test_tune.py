@@ -151,6 +151,18 @@ def test_a_value_on_the_edge_of_the_box_is_reported_with_how_to_widen_it():
         tune.search_bounds("backward", H, len(y), 1000, overrides={"nope": (1, 2)})
 
 
+def test_an_edge_is_judged_relative_to_the_box_not_in_absolute_units():
+    """A measurement variance in a box of 1e-14 .. 1e-8 m^2: 2e-11 is inside it, not on
+    its lower edge (an absolute tolerance of 1e-9 said it was)."""
+    r = tune.Bounds("r", "float", 1e-14, 1e-8, limit_low=1e-20, limit_high=1.0)
+    assert r.edge(2e-11) is None
+    assert r.edge(1e-14) == "lower" and r.edge(1e-8) == "upper"
+    shape = tune.Bounds("beta", "linear", -1.0, 9.0)
+    assert shape.edge(-1.0) == "lower" and shape.edge(-0.999) is None
+    window = tune.Bounds("T_samples", "window", 10, 400)
+    assert window.edge(10) == "lower" and window.edge(11) is None and window.edge(400) == "upper"
+
+
 def test_a_dead_estimate_is_never_chosen():
     # noise so large that an estimate of ~0 (a tiny observer bandwidth) has the least MSE
     t, y, v = _sine(sigma=0.5, f=3.0, amp=0.01)

@@ -120,14 +120,12 @@ class Bounds:
         """``"lower"``/``"upper"`` when ``v`` sits on that edge of a continuous box."""
         if self.enumerated or self.high <= self.low:
             return None
-        tol = 1e-9 * max(1.0, abs(self.high - self.low))
-        if self.kind in ("window", "delay"):
-            tol = 0.5
-        if v <= self.low + tol:
-            return "lower"
-        if v >= self.high - tol:
-            return "upper"
-        return None
+        if self.kind in ("window", "delay"):  # whole samples: within half of one
+            lower, upper = v <= self.low + 0.5, v >= self.high - 0.5
+        else:  # in the unit coordinate: relative to the box (a box of 1e-14 .. 1e-8 too)
+            u = self.unit(v)
+            lower, upper = u <= 1e-9, u >= 1.0 - 1e-9
+        return "lower" if lower else "upper" if upper else None
 
 
 def search_bounds(

@@ -33,11 +33,12 @@ def lag_gains(h: float, q: float, r: float, lag: int) -> np.ndarray:
     return model_lag_gains(transition(h), white_jerk_q(h, q), r, lag)[0]
 
 
-def model_lag_gains(F: np.ndarray, Q: np.ndarray, r: float, lag: int):
+def model_lag_gains(F: np.ndarray, Q: np.ndarray, r: float, lag: int, **riccati):
     """``(G, S)`` of the steady-state fixed-lag smoother of the model ``(F, Q, r)``
     (``C = [1, 0, ..]``): ``G[i] = P_i C^T / S`` (``(lag + 1, dim)``) and the innovation
-    variance ``S = P^-_00 + r`` (m^2)."""
-    K, Pm = riccati_steady_state(F, Q, r)
+    variance ``S = P^-_00 + r`` (m^2); ``riccati``: options of
+    :func:`~estimators.observers.riccati_steady_state`."""
+    K, Pm = riccati_steady_state(F, Q, r, **riccati)
     dim = F.shape[0]
     C = np.zeros(dim)
     C[0] = 1.0

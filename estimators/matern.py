@@ -10,8 +10,8 @@ pole ``-alpha`` (a Matérn process of smoothness ``nu = k - 1/2``; Hartikainen &
 
 so that ``sigma`` (m/s) is the velocity's stationary standard deviation, and ``alpha``
 (1/s) the rate at which it returns to zero (the cylinder stops between moves; its
-correlation time is of order ``1 / alpha``). ``alpha -> 0`` tends to the integrated random
-walk of order ``k + 1`` (``k = 2``: the constant-acceleration model of ``kalman_smoother``).
+correlation time is of order ``1 / alpha``). ``alpha -> 0`` at a fixed ``q`` tends to the
+integrated random walk of order ``k + 1`` (``k = 2``: the constant-acceleration model of ``kalman_smoother``).
 The model is sampled exactly at ``h`` (Van Loan: ``F = e^(A h)``, ``Q = int_0^h e^(A s) g
 q g^T e^(A^T s) ds``).
 
@@ -46,6 +46,7 @@ from .fixed_lag import model_lag_gains
 from .params import Param
 
 LEVEL_STEP = 10.0  # the ratio of one level's velocity variance to the next one's
+RICCATI_STEPS = 5000  # the most Riccati steps a level's steady state may take
 MAX_SQUARED_INNOVATION = 1e4  # nu^2 / S beyond this (100 standard deviations) counts as this
 
 
@@ -224,7 +225,10 @@ class MaternSmoother(Estimator):
         for j in range(p["levels"]):
             sigma = p["sigma"] * LEVEL_STEP ** (-j / 2)
             F, Q = sampled_model(self.h, alpha, k, white_noise_density(sigma, alpha, k))
-            G, s = model_lag_gains(F, Q, p["r"], lag)
+            try:  # (a bounded number of steps: a model the solver cannot settle is refused)
+                G, s = model_lag_gains(F, Q, p["r"], lag, iterations=RICCATI_STEPS, require=True)
+            except ValueError:
+                G, s = np.full((1, 1), np.nan), math.nan
             if not (np.isfinite(G).all() and np.isfinite(F).all() and math.isfinite(s) and s > 0):
                 raise ValueError(
                     f"matern_smoother: no steady-state smoother for order={k}, alpha={alpha:g}, "

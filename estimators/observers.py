@@ -49,25 +49,31 @@ def steady_state(h: float, q: float, r: float, iterations: int = 200_000):
     return riccati_steady_state(transition(h), white_jerk_q(h, q), r, iterations)
 
 
-def riccati_steady_state(F: np.ndarray, Q: np.ndarray, r: float, iterations: int = 200_000):
+def riccati_steady_state(
+    F: np.ndarray, Q: np.ndarray, r: float, iterations: int = 200_000, require: bool = False
+):
     """``(K, P^-)``: the gain and predicted covariance the Riccati recursion of the model
     ``x[k+1] = F x[k] + w`` (``cov w = Q``), ``y = x_0 + n`` (``var n = r``) converges
-    to, iterated from the discrete algebraic Riccati equation's solution (a few steps
-    then, instead of up to ``iterations`` from ``diag(r, 1, ..)`` when ``Q << r``)."""
+    to. Started from the discrete algebraic Riccati equation's solution when it is the
+    stabilising one (``F (I - K C)`` with spectral radius < 1, ``P^-`` positive
+    semi-definite, the equation's residual small): refined by up to 30 steps then,
+    instead of up to ``iterations`` from ``diag(r, 1, ..)``. ``require``: ValueError
+    when there was no such solution and the recursion did not converge either."""
     dim = F.shape[0]
     C = np.zeros((1, dim))
     C[0, 0] = 1.0
-    P = np.full((dim, dim), np.nan)
+    P = None
     for balanced in (False, True):  # unbalanced is 25x faster; balanced solves ill-scaled ones
         try:
             Pm = solve_discrete_are(F.T, C.T, Q, np.array([[r]]), balanced=balanced)
-            P = Pm - np.outer(Pm[:, 0], Pm[0]) / (Pm[0, 0] + r)
         except (ValueError, np.linalg.LinAlgError):
             continue
-        if np.isfinite(P).all():
+        if _stabilising(F, Q, r, Pm):
+            P = Pm - np.outer(Pm[:, 0], Pm[0]) / (Pm[0, 0] + r)
             break
-    if np.isfinite(P).all():
-        iterations = min(iterations, 30)  # from the solution: a refinement of 2-3 steps
+    solved = P is not None
+    if solved:  # a refinement of 2-3 steps (rounding may keep it from settling at 1e-13)
+        iterations = min(iterations, 30)
     else:  # no usable solution: the recursion from the start, as far as it takes
         P = np.diag([r] + [1.0] * (dim - 1))
     K = np.full(dim, np.nan)
@@ -78,7 +84,25 @@ def riccati_steady_state(F: np.ndarray, Q: np.ndarray, r: float, iterations: int
         if (np.abs(K_new - K) <= 1e-13 * np.abs(K)).all():  # (np.allclose with atol 0)
             return K_new, Pm
         K = K_new
+    if require and not solved:
+        raise ValueError(f"the Kalman gain did not converge in {iterations} Riccati steps")
     return K, Pm
+
+
+def _stabilising(F: np.ndarray, Q: np.ndarray, r: float, Pm: np.ndarray) -> bool:
+    """Whether ``P^-`` solves the filter's Riccati equation as its stabilising solution
+    (a finite solver output can be another, or none: a gain of ~0 that ignores the data)."""
+    if not np.isfinite(Pm).all():
+        return False
+    K = Pm[:, 0] / (Pm[0, 0] + r)
+    nxt = F @ (Pm - np.outer(K, Pm[0])) @ F.T + Q
+    scale = np.abs(Pm).max() + np.abs(Q).max()
+    if not np.abs(nxt - Pm).max() <= 1e-8 * scale:
+        return False
+    if np.linalg.eigvalsh(0.5 * (Pm + Pm.T)).min() < -1e-9 * np.abs(Pm).max():
+        return False
+    A = F - np.outer(F @ K, [1.0] + [0.0] * (F.shape[0] - 1))
+    return bool(np.abs(np.linalg.eigvals(A)).max() < 1.0)
 
 
 def steady_state_gain(h: float, q: float, r: float) -> np.ndarray:

@@ -105,18 +105,29 @@ def _reference(y, h, order, alpha, sigma, r, lag, levels, window):
     return out
 
 
-@pytest.mark.parametrize(("order", "lag", "levels", "window"), [(1, 0, 3, 40), (3, 12, 4, 25)])
-def test_the_bank_equals_the_docstring_computed_independently(order, lag, levels, window):
+@pytest.mark.parametrize(
+    ("order", "alpha", "sigma", "r", "lag", "levels", "window", "rtol"),
+    [
+        (1, 6.0, 0.2, 1e-4, 0, 3, 40, 1e-7),
+        (3, 6.0, 0.2, 1e-4, 12, 4, 25, 1e-7),
+        # where the unbalanced DARE gave a wrong solution (gains ~1e-17); the reference's
+        # RTS gain inverts an ill-conditioned P^- there (1e-4: not a gain of ~0)
+        (2, 0.05, 1e-3, 1e-6, 5, 6, 50, 1e-4),
+    ],
+)
+def test_the_bank_equals_the_docstring_computed_independently(
+    order, alpha, sigma, r, lag, levels, window, rtol
+):
     y = _signal(n=600)
     y[300] += 50.0  # an outlier: its weight in the evidence is capped (100 sd)
-    kw = dict(order=order, alpha=6.0, sigma=0.2, r=1e-4, lag_samples=lag)
+    kw = dict(order=order, alpha=alpha, sigma=sigma, r=r, lag_samples=lag)
     got = estimators.differentiate(
         y, H, "matern_smoother", **kw, levels=levels, window_samples=window
     )
-    want = _reference(y, H, order, 6.0, 0.2, 1e-4, lag, levels, window)
+    want = _reference(y, H, order, alpha, sigma, r, lag, levels, window)
     np.testing.assert_array_equal(np.isnan(got.velocity), np.isnan(want))
     ok = np.isfinite(want)
-    np.testing.assert_allclose(got.velocity[ok], want[ok], rtol=1e-7, atol=1e-9)
+    np.testing.assert_allclose(got.velocity[ok], want[ok], rtol=rtol, atol=1e-9)
 
 
 def test_levels_adapt_to_a_move_then_a_rest():
@@ -156,6 +167,19 @@ def test_streams_like_batch_restarts_after_a_gap_and_states_its_delay():
     assert np.isnan(v[700:731]).all() and np.isfinite(v[731:]).all()
     fresh = estimators.differentiate(y[701:], H, "matern_smoother", **kw).velocity
     np.testing.assert_array_equal(v[701:], fresh)  # after the gap: as from a fresh start
+
+
+def test_every_level_has_the_stabilising_steady_state_gain():
+    """Each level's gain makes ``F (I - K C)`` stable and is the balanced DARE's (a
+    finite solver output is not always the solution: a gain of ~1e-17 ignored the data)."""
+    e = estimators.create("matern_smoother", H, order=2, alpha=0.05, sigma=1e-3, r=1e-6)
+    for j, (F, K) in enumerate(zip(e.transitions, e.filter_gains, strict=True)):
+        s_j = 1e-3 * 10 ** (-j / 2)
+        Q = matern.sampled_model(H, 0.05, 2, matern.white_noise_density(s_j, 0.05, 2))[1]
+        C = np.array([[1.0, 0.0, 0.0]])
+        Pm = solve_discrete_are(F.T, C.T, Q, np.array([[1e-6]]), balanced=True)
+        np.testing.assert_allclose(K, Pm[:, 0] / (Pm[0, 0] + 1e-6), rtol=1e-6)
+        assert np.abs(np.linalg.eigvals(F - np.outer(F @ K, C[0]))).max() < 1.0
 
 
 def test_order_one_acceleration_is_the_prior_mean():

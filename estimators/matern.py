@@ -11,7 +11,8 @@ pole ``-alpha`` (a Matérn process of smoothness ``nu = k - 1/2``; Hartikainen &
 so that ``sigma`` (m/s) is the velocity's stationary standard deviation, and ``alpha``
 (1/s) the rate at which it returns to zero (the cylinder stops between moves; its
 correlation time is of order ``1 / alpha``). ``alpha -> 0`` at a fixed ``q`` tends to the
-integrated random walk of order ``k + 1`` (``k = 2``: the constant-acceleration model of ``kalman_smoother``).
+integrated random walk of order ``k + 1`` (``k = 2``: the constant-acceleration model of
+``kalman_smoother``).
 The model is sampled exactly at ``h`` (Van Loan: ``F = e^(A h)``, ``Q = int_0^h e^(A s) g
 q g^T e^(A^T s) ds``).
 

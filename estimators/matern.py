@@ -95,7 +95,8 @@ def sampled_model(h: float, alpha: float, order: int, q: float) -> tuple[np.ndar
 
 @numba.njit(cache=True, nogil=True)
 def _bank(y, F, K, Gout, M3, S, x, hist, nu, idx, ll, evidence, out):  # pragma: no cover
-    """Each level ``j`` runs its steady-state filter ``x_j`` (gain ``K[j]``) and gives
+    """Each level ``j`` runs its steady-state filter ``x_j`` (transition ``F``, shared;
+    gain ``K[j]``) and gives
     ``x(k - L | k) = x(k - L | k - L) + sum_{i=1..L} G_i nu[k - L + i]`` as the output rows
     ``M3`` (p, v, a) of the state: ``hist[ch, j]`` is a ring of the filter's last ``L + 1``
     outputs, ``nu[ch, j]`` of its last ``L`` innovations held twice over (``nu[i]`` and
@@ -137,7 +138,7 @@ def _bank(y, F, K, Gout, M3, S, x, hist, nu, idx, ll, evidence, out):  # pragma:
                     for a in range(dim):
                         s = 0.0
                         for b in range(dim):
-                            s += F[j, a, b] * x[ch, j, b]
+                            s += F[a, b] * x[ch, j, b]
                         xp[a] = s
                     e = yt - xp[0]
                     for a in range(dim):
@@ -171,8 +172,9 @@ def _bank(y, F, K, Gout, M3, S, x, hist, nu, idx, ll, evidence, out):  # pragma:
             for j in range(levels):
                 top = max(top, evidence[ch, j])
             total = 0.0
+            finite = math.isfinite(top)
             for j in range(levels):
-                lam[j] = math.exp(evidence[ch, j] - top) if math.isfinite(top) else 1.0
+                lam[j] = math.exp(evidence[ch, j] - top) if finite else 1.0
                 total += lam[j]
             old = hd + 1 if hd + 1 < m else 0  # the slot of sample k - L
             p = v = a = 0.0
@@ -222,22 +224,26 @@ class MaternSmoother(Estimator):
     def _setup(self) -> None:
         p = self.params
         k, alpha, lag = p["order"], p["alpha"], p["lag_samples"]
-        gains, variances, transitions = [], [], []
+        # one sampling for every level: F does not depend on q, and Q is linear in it
+        F, unit_Q = sampled_model(self.h, alpha, k, 1.0)
+        gains, variances = [], []
         for j in range(p["levels"]):
             sigma = p["sigma"] * LEVEL_STEP ** (-j / 2)
-            F, Q = sampled_model(self.h, alpha, k, white_noise_density(sigma, alpha, k))
+            Q = white_noise_density(sigma, alpha, k) * unit_Q
             try:  # (a bounded number of steps: a model the solver cannot settle is refused)
                 G, s = model_lag_gains(F, Q, p["r"], lag, iterations=RICCATI_STEPS, require=True)
+                usable = (
+                    np.isfinite(G).all() and np.isfinite(F).all() and math.isfinite(s) and s > 0
+                )
             except ValueError:
-                G, s = np.full((1, 1), np.nan), math.nan
-            if not (np.isfinite(G).all() and np.isfinite(F).all() and math.isfinite(s) and s > 0):
+                usable = False
+            if not usable:
                 raise ValueError(
                     f"matern_smoother: no steady-state smoother for order={k}, alpha={alpha:g}, "
                     f"sigma={sigma:g}, r={p['r']:g} at h={self.h:g} (a badly scaled model)"
                 )
             gains.append(G)
             variances.append(s)
-            transitions.append(F)
         G = np.array(gains)  # (levels, L + 1, k + 1)
         # the outputs (p, v, a) of the state: a = v' (k >= 2) or the prior's mean -alpha v
         self.output_rows = np.zeros((3, k + 1))
@@ -249,7 +255,7 @@ class MaternSmoother(Estimator):
         self.filter_gains = np.ascontiguousarray(G[:, 0])
         self.lag_gains = np.ascontiguousarray(G[:, 1:] @ self.output_rows.T)  # (levels, L, 3)
         self.innovation_variance = np.array(variances)  # m^2, per level
-        self.transitions = np.array(transitions)
+        self.transition = F  # (k + 1, k + 1), every level's
         self.delay = lag * self.h  # s
 
     def _init_state(self, channels: int) -> None:
@@ -266,7 +272,7 @@ class MaternSmoother(Estimator):
         out = np.empty((3,) + y.shape)
         _bank(
             y,
-            self.transitions,
+            self.transition,
             self.filter_gains,
             self.lag_gains,
             self.output_rows,

@@ -12,6 +12,7 @@ from scipy.linalg import solve_discrete_are, solve_discrete_lyapunov
 
 import estimators
 from estimators import matern
+from service.lab import tune
 
 H = 1e-3
 
@@ -173,7 +174,8 @@ def test_every_level_has_the_stabilising_steady_state_gain():
     """Each level's gain makes ``F (I - K C)`` stable and is the balanced DARE's (a
     finite solver output is not always the solution: a gain of ~1e-17 ignored the data)."""
     e = estimators.create("matern_smoother", H, order=2, alpha=0.05, sigma=1e-3, r=1e-6)
-    for j, (F, K) in enumerate(zip(e.transitions, e.filter_gains, strict=True)):
+    F = e.transition
+    for j, K in enumerate(e.filter_gains):
         s_j = 1e-3 * 10 ** (-j / 2)
         Q = matern.sampled_model(H, 0.05, 2, matern.white_noise_density(s_j, 0.05, 2))[1]
         C = np.array([[1.0, 0.0, 0.0]])
@@ -205,10 +207,5 @@ def test_bad_settings_are_refused_by_name(params, message):
 
 
 def test_the_bank_size_is_not_searched_but_the_prior_is():
-    names = {
-        b.name
-        for b in __import__("service.lab.tune", fromlist=["x"]).search_bounds(
-            "matern_smoother", H, 4000, 1000, 0.05
-        )
-    }
+    names = {b.name for b in tune.search_bounds("matern_smoother", H, 4000, 1000, 0.05)}
     assert names == {"lag_samples", "order", "alpha", "sigma", "r", "window_samples"}

@@ -83,7 +83,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     b.set_defaults(func="service.bench.commands:bench")
 
-    from .live.zenoh_session import SERVICE_ENDPOINT, add_arguments
+    from .core.zenoh_session import SERVICE_ENDPOINT, add_arguments
 
     r = sub.add_parser("rig", help="stream a (simulated or replayed) rig over Zenoh")
     r.add_argument(

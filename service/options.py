@@ -146,7 +146,7 @@ def parse_feedback(spec: str, control_h: float, where: str = "--feedback: "):
     ``control_h`` (s): the same checks and messages as ``serve --param``."""
     import estimators
 
-    from .config import parse_params
+    from .core.config import parse_params
 
     tokens = spec.split()
     if not tokens:
@@ -278,7 +278,7 @@ def add_source_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def service_config(args: argparse.Namespace):
-    """The :class:`~service.config.ServiceConfig` the options describe."""
+    """The :class:`~service.core.config.ServiceConfig` the options describe."""
     from . import config
 
     return config.load(

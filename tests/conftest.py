@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from service.live.zenoh_session import free_port
+from service.core.zenoh_session import free_port
 
 # Keep Rerun's analytics off and its config out of the real HOME for every test process.
 _HOME = tempfile.mkdtemp(prefix="derivscope-test-home-")

@@ -5,7 +5,7 @@ from __future__ import annotations
 import sys
 import time
 
-from service.bench.live import running  # TERM, then KILL, the child's whole group
+from service.core.processes import running  # TERM, then KILL, the child's whole group
 
 __all__ = ["derivscope_cmd", "running", "status_json", "wait_until"]
 

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import estimators
-from service.config import MethodConfig
+from service.core.config import MethodConfig
 from service.lab import analyze
 
 from .procs import derivscope_cmd

@@ -179,7 +179,7 @@ def test_the_closed_loop_study_names_failed_loops_and_runs_each_loop_once():
 def test_the_service_scores_records_and_reports_the_loop(tmp_path):
     """Over real Zenoh sessions (the embedded demo): the loop's figures in the status,
     the failure said once in the log and the status, u/sigma/e in the recording."""
-    from service.config import ServiceConfig
+    from service.core.config import ServiceConfig
     from service.live import demo
 
     from . import rrd

@@ -9,7 +9,7 @@ import pytest
 
 import estimators
 from plant.sources import SimulatedRig
-from service.config import ServiceConfig
+from service.core.config import ServiceConfig
 from service.live import demo
 
 from . import rrd

@@ -12,11 +12,11 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from plant import wire
-from service.config import ServiceConfig, load
+from service.core.config import ServiceConfig, load
+from service.core.pipeline import RigPipeline
+from service.core.zenoh_session import make_config
 from service.live.intake import SAMPLE, Item
-from service.live.pipeline import RigPipeline
 from service.live.service import Service
-from service.live.zenoh_session import make_config
 
 FAST = settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 

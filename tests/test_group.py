@@ -15,8 +15,8 @@ import numpy as np
 import zenoh
 
 import estimators
-from service.live import group, group_status, messages
-from service.live.zenoh_session import free_port, make_config, wait_connected
+from service.core import messages, ownership, status_client
+from service.core.zenoh_session import free_port, make_config, wait_connected
 
 from . import rrd
 from .procs import derivscope_cmd, running
@@ -72,7 +72,7 @@ class Watch:
         return {x[1] for x in self.estimates(rig) if since <= x[0] <= until}
 
     def members(self, timeout: float = 5.0) -> list[dict]:  # (a loaded member is slow)
-        return group_status.query(self.session, GROUP, timeout)
+        return status_client.query(self.session, GROUP, timeout)
 
     def statuses_of(self, names: set[str], timeout: float = 20.0) -> dict[str, dict]:
         """Every member's status by name once exactly ``names`` answer (asked again for
@@ -185,7 +185,7 @@ def test_a_group_shares_rigs_hands_them_over_and_takes_a_new_member(tmp_path):
         served = {r: m["name"] for m in members for r in m["rigs"]}
         assert sum(len(m["rigs"]) for m in members) == 30 and sorted(served) == sorted(rigs)
         for r in rigs:
-            assert watch.services(r, 0.0) == {served[r]} == {group.owner(set(names), r)}, r
+            assert watch.services(r, 0.0) == {served[r]} == {ownership.owner(set(names), r)}, r
         table = subprocess.run(
             derivscope_cmd("status", "--group", GROUP, "--connect", f"tcp/127.0.0.1:{router}"),
             capture_output=True,
@@ -226,14 +226,14 @@ def test_a_group_shares_rigs_hands_them_over_and_takes_a_new_member(tmp_path):
         t0 = time.monotonic()
         time.sleep(1.5)
         for r in rigs:  # nobody twice, nobody never
-            assert watch.services(r, t0) == {group.owner({"m0", "m1"}, r)}, r
+            assert watch.services(r, t0) == {ownership.owner({"m0", "m1"}, r)}, r
 
         # a new member joins: it takes its share, counted, losing no more than the
         # restart (the messages in flight while the members saw it join)
         t_join = time.monotonic()
         stack.enter_context(running(_member_cmd("m3", router, tmp_path)))
         now_names = {"m0", "m1", "m3"}
-        moved = [r for r in rigs if group.owner(now_names, r) == "m3"]
+        moved = [r for r in rigs if ownership.owner(now_names, r) == "m3"]
         assert moved
         assert _wait(lambda: all("m3" in watch.services(r, t_join) for r in moved), 60)
         time.sleep(2.0)
@@ -243,7 +243,7 @@ def test_a_group_shares_rigs_hands_them_over_and_takes_a_new_member(tmp_path):
         t1 = time.monotonic()
         time.sleep(1.0)
         for r in rigs:
-            assert watch.services(r, t1) == {group.owner(now_names, r)}, r
+            assert watch.services(r, t1) == {ownership.owner(now_names, r)}, r
         for r in moved:
             rows = watch.estimates(r)
             old_end = max(x[2] + len(x[3]) for x in rows if x[1] != "m3")
@@ -283,7 +283,7 @@ def test_a_stopped_member_keeps_its_rigs_until_its_lease_expires(tmp_path):
         rigs = [f"rig{i}" for i in range(8)]
         stack.enter_context(running(_rig_cmd(router, 8, 0, 40)))
         assert _wait(lambda: all(watch.estimates(r) for r in rigs), 30)
-        of_b = [r for r in rigs if group.owner({"a", "b"}, r) == "b"]
+        of_b = [r for r in rigs if ownership.owner({"a", "b"}, r) == "b"]
         assert of_b
 
         # slow, not gone: stopped for less than the lease, b keeps its rigs
@@ -335,7 +335,7 @@ def test_serve_workers_starts_a_group_and_one_recording(tmp_path):
             wait_connected(session, 10)
 
             def members():
-                return group_status.query(session, "derivscope", 1.0)
+                return status_client.query(session, "derivscope", 1.0)
 
             assert _wait(lambda: len(members()) == 2, 60)
             rigs = derivscope_cmd(

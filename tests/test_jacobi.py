@@ -110,7 +110,7 @@ def test_jacobi_parameters_are_validated():
 
 
 def test_window_from_a_cutoff_frequency():
-    from service.config import MethodConfig
+    from service.core.config import MethodConfig
     from service.lab import analyze, tune
 
     est = estimators.create("algebraic", H_S, cutoff=2.0, alpha=1.0, beta=1.0)

@@ -6,9 +6,9 @@ import zenoh
 
 from plant.publisher import publish
 from plant.sources import ReferenceSource
-from service.config import load
+from service.core.config import load
+from service.core.zenoh_session import make_config
 from service.live.service import Service
-from service.live.zenoh_session import make_config
 
 from .procs import wait_until
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from service.live.metrics import RollingMoments, SteadyMoments
+from service.core.metrics import RollingMoments, SteadyMoments
 
 
 def _brute(e):
@@ -63,7 +63,7 @@ def test_steady_state_before_start_is_nan():
 
 
 def test_a_gap_in_the_loop_keeps_its_steady_figures_and_restarts_its_filter():
-    from service.live.metrics import LoopMetrics
+    from service.core.metrics import LoopMetrics
 
     h = 1e-3
     t = np.arange(4000) * h

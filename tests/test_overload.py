@@ -14,12 +14,12 @@ import zenoh
 
 from plant import wire
 from plant.sources import ReferenceSource
-from service.config import ServiceConfig, load
-from service.live import messages, pipeline
+from service.core import messages, pipeline
+from service.core.config import ServiceConfig, load
+from service.core.recorder import BackgroundRecorder, Recorder, open_recording
+from service.core.zenoh_session import make_config
 from service.live.intake import ALIVE, SAMPLE, Intake, Item
-from service.live.recorder import BackgroundRecorder, Recorder, open_recording
 from service.live.service import Service
-from service.live.zenoh_session import make_config
 
 from . import rrd
 from .procs import derivscope_cmd, running
@@ -199,7 +199,7 @@ def test_sigterm_under_overload_leaves_a_verified_recording(tmp_path, port):
 def test_kill_9_of_the_service_still_leaves_a_verified_recording(tmp_path, port):
     """The recording runs in its own process: when the service dies, that process sees
     it within a second, closes the recording with its footer, and exits."""
-    from service.bench.live import _group
+    from service.core.processes import process_group as _group
 
     out = tmp_path / "killed.rrd"
     svc_cmd = derivscope_cmd(
@@ -255,7 +255,7 @@ def test_kill_9_of_the_whole_group_loses_about_a_second_and_view_repairs_it(tmp_
     import json
     import os
 
-    from service.live.messages import status_key
+    from service.core.messages import status_key
     from viewer import view
 
     out = tmp_path / "crash.rrd"
@@ -286,7 +286,7 @@ def test_kill_9_of_the_whole_group_loses_about_a_second_and_view_repairs_it(tmp_
 
 
 def test_a_busy_worker_gathers_input_and_stops_when_the_load_goes():
-    from service.config import ServiceConfig
+    from service.core.config import ServiceConfig
     from service.live.service import GATHER_MIN, Service
 
     said: list[str] = []

@@ -7,8 +7,8 @@ import pytest
 
 import estimators
 from plant.sources import ReferenceSource, SimulatedRig
-from service.config import ServiceConfig, load
-from service.live.pipeline import RigPipeline
+from service.core.config import ServiceConfig, load
+from service.core.pipeline import RigPipeline
 
 
 def _batches(src, n=10):

@@ -9,8 +9,8 @@ import pytest
 from prometheus_client.parser import text_string_to_metric_families
 
 from plant import wire
+from service.core.zenoh_session import free_port
 from service.live.prometheus import LATENCY_BUCKETS, LatencyHistogram, parse_address
-from service.live.zenoh_session import free_port
 
 from .procs import derivscope_cmd, running, status_json, wait_until
 
@@ -72,7 +72,7 @@ def test_the_scrape_agrees_with_the_status(port, tmp_path):
             assert pub.returncode == 0, err
         import zenoh
 
-        from service.live.zenoh_session import make_config
+        from service.core.zenoh_session import make_config
 
         with zenoh.open(make_config(None, [listen])) as s:  # two bad messages of rig0
             s.put(wire.position_key("rig0"), b"not json")

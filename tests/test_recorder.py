@@ -11,10 +11,10 @@ import pytest
 
 import estimators
 from plant.sources import SimulatedRig
-from service.config import MethodConfig, ServiceConfig
-from service.live import smoothed
-from service.live.pipeline import RigPipeline
-from service.live.recorder import (
+from service.core import smoothed
+from service.core.config import MethodConfig, ServiceConfig
+from service.core.pipeline import RigPipeline
+from service.core.recorder import (
     FLUSH_BUDGET,
     MAX_LOG_INTERVAL,
     NICE,

@@ -14,10 +14,11 @@ import zenoh
 import estimators
 from estimators import Estimator, Param
 from plant.sources import SimulatedRig
-from service.config import ServiceConfig, load
+from service.core import messages
+from service.core.config import ServiceConfig, load
+from service.core.zenoh_session import make_config
 from service.lab import study, tune
-from service.live import demo, messages
-from service.live.zenoh_session import make_config
+from service.live import demo
 from viewer import blueprint
 
 from . import rrd

@@ -161,9 +161,9 @@ def test_a_bad_info_answer_is_refused_and_the_stream_served(port, answer, error)
     from plant import wire
     from plant.publisher import publish
     from plant.sources import ReferenceSource
-    from service.config import load
+    from service.core.config import load
+    from service.core.zenoh_session import make_config
     from service.live.service import Service
-    from service.live.zenoh_session import make_config
 
     from .procs import wait_until
 
@@ -227,9 +227,9 @@ def test_a_new_run_under_the_same_name_is_asked_again(port):
 
     from plant.params import RigParams
     from plant.publisher import publish
-    from service.config import load
+    from service.core.config import load
+    from service.core.zenoh_session import make_config
     from service.live.service import Service
-    from service.live.zenoh_session import make_config
 
     from .procs import wait_until
 
@@ -254,8 +254,8 @@ def test_a_new_run_under_the_same_name_is_asked_again(port):
 
 def test_a_new_run_found_in_the_data_forgets_the_description_and_asks_again():
     from plant.sources import ReferenceSource
-    from service.config import ServiceConfig
-    from service.live.pipeline import RigPipeline
+    from service.core.config import ServiceConfig
+    from service.core.pipeline import RigPipeline
 
     pipe = RigPipeline("rig0", ServiceConfig())
     assert pipe.info_wanted  # a new rig is asked

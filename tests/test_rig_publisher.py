@@ -13,7 +13,7 @@ import zenoh
 
 from plant import wire
 from plant.sources import SimulatedRig
-from service.live.zenoh_session import make_config
+from service.core.zenoh_session import make_config
 
 from .procs import derivscope_cmd, running
 
@@ -167,7 +167,7 @@ def test_a_zenoh_config_file_replaces_the_defaults(tmp_path, port):
 
 
 def test_a_zenoh_config_file_keeps_loopback_and_no_multicast_unless_it_says_so(tmp_path):
-    from service.live.zenoh_session import make_config
+    from service.core.zenoh_session import make_config
 
     bare = tmp_path / "bare.json5"
     bare.write_text("{ mode: 'peer' }\n")
@@ -204,7 +204,7 @@ def test_the_rig_says_how_many_samples_nobody_received(port):
 
 
 def test_remote_peers_cannot_read_the_admin_space(port):
-    from service.live.zenoh_session import free_port, make_config
+    from service.core.zenoh_session import free_port, make_config
 
     p = free_port()
     conf = make_config([f"tcp/127.0.0.1:{p}"])

@@ -12,8 +12,8 @@ import numpy as np
 import zenoh
 
 from plant import wire
-from service.live import messages
-from service.live.zenoh_session import make_config
+from service.core import messages
+from service.core.zenoh_session import make_config
 
 from . import rrd
 from .procs import derivscope_cmd, running, wait_until
@@ -201,7 +201,7 @@ def _listening_addresses(port: int) -> list[str]:
 def test_serve_hosts_a_grpc_server_on_loopback_only(tmp_path, port):
     import socket
 
-    from service.live.zenoh_session import free_port
+    from service.core.zenoh_session import free_port
 
     grpc = free_port()
     cmd = derivscope_cmd(

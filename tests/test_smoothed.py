@@ -9,10 +9,10 @@ import pytest
 
 import estimators
 from plant.sources import SimulatedRig
-from service.config import ServiceConfig
-from service.live import smoothed
-from service.live.metrics import mse_std
-from service.live.pipeline import RigPipeline
+from service.core import smoothed
+from service.core.config import ServiceConfig
+from service.core.metrics import mse_std
+from service.core.pipeline import RigPipeline
 
 
 def test_the_fit_is_exact_on_a_cubic_and_streams_as_it_computes_offline():

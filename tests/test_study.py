@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import estimators
-from service.config import load
+from service.core.config import load
 from service.lab import fitted, study, tune
 
 from . import rrd
@@ -72,7 +72,7 @@ def test_a_csv_row_equals_mse_and_std_recomputed_from_the_traces(short_study):
 def test_the_smoothed_rows_and_their_agreement_with_the_truth(short_study):
     """The smoothed reference's row is the method against the fit of the same samples
     (offline, as the live service scores it); agreement.csv compares the rankings."""
-    from service.live import smoothed
+    from service.core import smoothed
 
     _, rows = _rows(short_study / "metrics.csv")
     row = next(

@@ -13,9 +13,9 @@ import pytest
 
 import estimators
 from estimators import Estimator, Param, observers
-from service.config import load
+from service.core import smoothed
+from service.core.config import load
 from service.lab import reference_window, tune
-from service.live import smoothed
 
 from .procs import derivscope_cmd
 

@@ -14,8 +14,8 @@ import zenoh
 
 import estimators
 from service.cli import build_parser, make_source
-from service.live import messages
-from service.live.zenoh_session import make_config
+from service.core import messages
+from service.core.zenoh_session import make_config
 
 from . import rrd
 from .procs import derivscope_cmd, running, wait_until
@@ -198,7 +198,7 @@ def test_a_request_asked_again_is_applied_once_and_answered_the_same(port):
     """The command asks a member that did not answer again with the same request id (its
     answer may have been lost): the member applies it once and repeats its answer; a
     new id is a new request (refused: the name is taken)."""
-    from service.config import load
+    from service.core.config import load
     from service.live.service import Service
     from service.live.variants import ask
 
@@ -228,7 +228,7 @@ def test_a_variant_reaches_every_member_of_a_group_and_every_rig(port):
     none consolidated away; one the first query missed is asked again on its own key),
     and every rig's estimates carry the variant, whichever member serves it (rig0 and
     rig2 are derivscope-0's, rig1 and rig3 derivscope-1's); removed the same way."""
-    from service.live.group import owner
+    from service.core.ownership import owner
 
     members = frozenset({"derivscope-0", "derivscope-1"})
     assert {owner(members, f"rig{i}") for i in range(4)} == members  # both serve some
@@ -295,8 +295,8 @@ def test_a_member_the_first_query_missed_is_asked_again_on_its_own_key(port):
     """Two members present by their tokens; one ignores the group-wide query (as one
     whose route a fresh session did not know yet), the other answers it: the asker
     asks the silent one again on its own key and has both answers."""
-    from service.live.group import member_key
-    from service.live.zenoh_session import ask_members
+    from service.core.ownership import member_key
+    from service.core.zenoh_session import ask_members
 
     group = "g"
     members = zenoh.open(make_config([f"tcp/127.0.0.1:{port}"]))

@@ -10,7 +10,7 @@ import pytest
 import estimators
 from plant import wire
 from plant.sources import SimulatedRig
-from service.live import messages
+from service.core import messages
 
 
 def _good(**changes) -> dict:

@@ -28,14 +28,14 @@ import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 
 from viewer.recording_files import member_files
 
-from ..live import group, group_status, messages, zenoh_session
+from ..core import messages, ownership, status_client, zenoh_session
+from ..core.processes import cpu_seconds, process_group, rss_mb, running
 
 STEPS = (1, 5, 10, 20, 30, 50, 60, 80, 100)
 BATCH = 10
@@ -46,63 +46,6 @@ _PUBLISHED = re.compile(r"published (\d+) samples x (\d+) rig")
 
 def _cmd(*args: str) -> list[str]:
     return [sys.executable, "-m", "service.cli", *args]
-
-
-@contextlib.contextmanager
-def running(cmd: list[str], **kw) -> Iterator[subprocess.Popen]:
-    """A child in its own process group; on exit TERM, then KILL, the whole group (the
-    tests start their processes with this too)."""
-    opts = {"stdout": subprocess.PIPE, "stderr": subprocess.PIPE, **kw}
-    proc = subprocess.Popen(cmd, text=True, start_new_session=True, **opts)
-    try:
-        yield proc
-    finally:
-        if proc.poll() is None:
-            with contextlib.suppress(ProcessLookupError):
-                os.killpg(proc.pid, signal.SIGTERM)
-            try:
-                proc.communicate(timeout=30)
-            except subprocess.TimeoutExpired:
-                with contextlib.suppress(ProcessLookupError):
-                    os.killpg(proc.pid, signal.SIGKILL)
-                proc.communicate(timeout=10)
-        with contextlib.suppress(ProcessLookupError, PermissionError):
-            os.killpg(proc.pid, signal.SIGKILL)
-
-
-def _group(pgid: int) -> list[int]:
-    """The processes of a process group (the service and its recording process)."""
-    out = []
-    for d in Path("/proc").iterdir():
-        if d.name.isdigit():
-            try:
-                fields = (d / "stat").read_text().rsplit(")", 1)[1].split()
-            except OSError:
-                continue
-            if int(fields[2]) == pgid:
-                out.append(int(d.name))
-    return out
-
-
-def _cpu_seconds(pgid: int) -> float:
-    """User + system CPU time of a process group (all processes and threads), s."""
-    total = 0.0
-    for pid in _group(pgid):
-        with contextlib.suppress(OSError):
-            fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-            total += (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-    return total
-
-
-def _rss_mb(pgid: int) -> float:
-    """Resident memory of a process group, MB."""
-    total = 0.0
-    for pid in _group(pgid):
-        with contextlib.suppress(OSError):
-            for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-                if line.startswith("VmRSS:"):
-                    total += int(line.split()[1]) / 1024
-    return total
 
 
 class _Status:
@@ -117,7 +60,7 @@ class _Status:
 
     def get(self, timeout: float = 5.0) -> dict | None:
         if self.group is not None:
-            members = group_status.query(self.session, self.group, min(timeout, 2.0))
+            members = status_client.query(self.session, self.group, min(timeout, 2.0))
             return merge(members) if len(members) >= self.workers else None
         for reply in self.session.get(self.key, timeout=timeout):
             if reply.ok is not None:
@@ -259,10 +202,10 @@ def run_step(rigs: int, seconds: float, out: Path, batch: int = BATCH, workers: 
                     if cpu0 is None:
                         st = status.get(timeout=1.0) or {}
                         if st.get("samples_in", 0) > 0:  # the stream is on: measure from here
-                            cpu0, t0 = _cpu_seconds(svc.pid), time.monotonic()
-                    rss.append(_rss_mb(svc.pid))
+                            cpu0, t0 = cpu_seconds(svc.pid), time.monotonic()
+                    rss.append(rss_mb(svc.pid))
                     time.sleep(0.5)
-                cpu = (_cpu_seconds(svc.pid) - (cpu0 or 0.0)) / (time.monotonic() - (t0 or 1.0))
+                cpu = (cpu_seconds(svc.pid) - (cpu0 or 0.0)) / (time.monotonic() - (t0 or 1.0))
                 sent = _samples_published(procs)
             final = _settle(status)
         finally:
@@ -421,7 +364,7 @@ def run_handover(rigs: int, out: Path, before: float = 6.0, after: float = 6.0) 
         session = stack.enter_context(contextlib.closing(zenoh_session.open_session(conf)))
         zenoh_session.wait_connected(session, 10.0)
         deadline = time.monotonic() + 60
-        while len(group_status.query(session, grp, 1.0)) < 2:
+        while len(status_client.query(session, grp, 1.0)) < 2:
             if time.monotonic() > deadline:
                 raise RuntimeError("the two members did not come up")
             time.sleep(0.3)
@@ -445,7 +388,7 @@ def run_handover(rigs: int, out: Path, before: float = 6.0, after: float = 6.0) 
         for p in pubs:
             p.communicate(timeout=seconds + 60)
         time.sleep(1.0)
-    moved = [r for r in seen if group.owner({a, b}, r) == a]
+    moved = [r for r in seen if ownership.owner({a, b}, r) == a]
     times, lost, twice = [], [], 0
     for r in sorted(seen):
         rows = seen[r]
@@ -474,7 +417,7 @@ def run_handover(rigs: int, out: Path, before: float = 6.0, after: float = 6.0) 
 def _rss_by_process(pgid: int) -> dict[str, float]:
     """Resident memory of the service (the group leader) and of its other processes, MB."""
     out = {"service": 0.0, "others": 0.0}
-    for pid in _group(pgid):
+    for pid in process_group(pgid):
         with contextlib.suppress(OSError):
             for line in Path(f"/proc/{pid}/status").read_text().splitlines():
                 if line.startswith("VmRSS:"):

@@ -14,10 +14,10 @@ from pathlib import Path
 from plant import wire
 from plant.sources import SimulatedRig
 
-from ..config import ServiceConfig, log_interval
-from ..live import messages
-from ..live.pipeline import RigPipeline
-from ..live.recorder import Recorder, open_recording
+from ..core import messages
+from ..core.config import ServiceConfig, log_interval
+from ..core.pipeline import RigPipeline
+from ..core.recorder import Recorder, open_recording
 
 
 def run(seconds: float = 5.0, batch: int = 10, h: float = 1e-3) -> list[dict]:

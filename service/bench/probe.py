@@ -25,7 +25,7 @@ from plant import wire
 from plant.publisher import wait_for_subscribers
 from plant.sources import SimulatedRig
 
-from ..live import messages, zenoh_session
+from ..core import messages, zenoh_session
 from ..options import StopSignal
 
 RIG = "probe0"

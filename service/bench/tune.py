@@ -42,8 +42,8 @@ import numpy as np
 
 import estimators
 
+from ..core import smoothed
 from ..lab import reference_window, tune
-from ..live import smoothed
 
 DT, DURATION, START = 1e-3, 4.0, 1.0
 PROBLEMS = [(p, s) for p in ("sine", "triangle", "pop_dyn") for s in (0.01, 0.1)]

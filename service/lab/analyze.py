@@ -22,7 +22,7 @@ import numpy as np
 
 import estimators
 
-from ..config import MethodConfig
+from ..core.config import MethodConfig
 
 QUANTITIES = estimators.QUANTITIES
 DERIVATIVE_ORDER = estimators.DERIVATIVE_ORDER

@@ -169,7 +169,7 @@ def tune(args: argparse.Namespace) -> int:
         ref = "truth" if b.truth is not None else "analytic" if b.analytic else "smoothed"
     ref_text = ref
     if ref == "smoothed":
-        from ..live import smoothed
+        from ..core import smoothed
 
         window = args.smoothed_window
         if window == "auto":

@@ -9,7 +9,7 @@ seeded closed-loop run; over the steady state ``[start, duration]``:
   Butterworth high-pass at 5 Hz, run from the start of the run;
 * ``valve_tv`` (V/s): ``sum |u_i - u_(i-1)| / T``, the command's total variation per s;
 
-computed by the live service's own :class:`~service.live.metrics.LoopMetrics` (its
+computed by the live service's own :class:`~service.core.metrics.LoopMetrics` (its
 steady figures), so a study row and a rig's live status mean the same; the live ``e``
 is the measured position's (sensor noise in it), the study's the true position's.
 * ``stable`` and ``condition``: whether the loop held (an end stop hit, or the
@@ -31,7 +31,7 @@ from plant.rig_file import RigDescription
 from plant.sensor import Sensor, SensorArray
 from plant.simulation import PlantSimulation
 
-from ..live.metrics import LoopMetrics
+from ..core.metrics import LoopMetrics
 from ..options import FEEDBACK_TRUTH, parse_feedback
 from .parallel import run_each
 

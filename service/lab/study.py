@@ -21,10 +21,10 @@ import estimators
 from plant.rig_file import RigDescription
 from plant.sources import ReferenceSource, simulated_rig
 
-from ..config import MethodConfig
-from ..live import smoothed
-from ..live.metrics import mse_std
-from ..live.pipeline import QUANTITIES
+from ..core import smoothed
+from ..core.config import MethodConfig
+from ..core.metrics import mse_std
+from ..core.pipeline import QUANTITIES
 from .parallel import run_each
 
 METRIC_COLUMNS = ("h", "f_eq", "method", "quantity", "reference", "mse", "std")

@@ -11,9 +11,9 @@ from plant.wire import PositionBatch as Batch
 from plant.wire import Signals
 from viewer import style
 
-from ..config import ServiceConfig, log_interval
-from ..live.pipeline import ALL_REFERENCES, QUANTITIES, RigPipeline
-from ..live.recorder import Recorder, open_recording
+from ..core.config import ServiceConfig, log_interval
+from ..core.pipeline import ALL_REFERENCES, QUANTITIES, RigPipeline
+from ..core.recorder import Recorder, open_recording
 from .study import RunSpec, Traces
 
 UNITS = {"velocity": "m/s", "acceleration": "m/s²"}

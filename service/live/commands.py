@@ -13,7 +13,7 @@ from ..options import make_source, service_config, stop_signal
 def rig(args: argparse.Namespace) -> int:
     from plant.publisher import check_pacing, publish
 
-    from . import zenoh_session
+    from ..core import zenoh_session
 
     if args.print_config:
         from plant.rig_file import default_text
@@ -52,10 +52,10 @@ def rig(args: argparse.Namespace) -> int:
 
 
 def serve(args: argparse.Namespace) -> int:
-    from ..config import log_interval
-    from . import messages, zenoh_session
-    from .line_log import LineLog
-    from .recorder import RecorderProcess
+    from ..core import messages, zenoh_session
+    from ..core.config import log_interval
+    from ..core.line_log import LineLog
+    from ..core.recorder import RecorderProcess
     from .service import Service
 
     cfg = service_config(args)  # (checked here, before any member starts)
@@ -176,6 +176,6 @@ def router(args: argparse.Namespace) -> int:
 
 
 def status(args: argparse.Namespace) -> int:
-    from . import group_status
+    from ..core import status_client
 
-    return group_status.run(args)
+    return status_client.run(args)

@@ -15,11 +15,11 @@ from pathlib import Path
 from plant.publisher import publish
 from plant.sources import Source
 
-from ..config import ServiceConfig, log_interval
-from . import zenoh_session
-from .metrics import LOOP_FIGURES
-from .pipeline import ALL_REFERENCES, QUANTITIES
-from .recorder import BackgroundRecorder, Recorder, open_recording
+from ..core import zenoh_session
+from ..core.config import ServiceConfig, log_interval
+from ..core.metrics import LOOP_FIGURES
+from ..core.pipeline import ALL_REFERENCES, QUANTITIES
+from ..core.recorder import BackgroundRecorder, Recorder, open_recording
 from .service import Service
 
 

@@ -17,7 +17,7 @@ from prometheus_client.core import (
     HistogramMetricFamily,
 )
 
-from .messages import REJECT_KINDS
+from ..core.messages import REJECT_KINDS
 
 DEFAULT_PORT = 9464
 #: latency buckets, s: batch-1 latencies are ~1 ms, a service that gathers 20-300 ms

@@ -13,7 +13,7 @@ import sys
 
 import zenoh
 
-from . import zenoh_session
+from ..core import zenoh_session
 
 ROUTER_ENDPOINT = zenoh_session.SERVICE_ENDPOINT  # tcp/127.0.0.1:7447
 

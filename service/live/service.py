@@ -29,11 +29,11 @@ import estimators
 from estimators.params import shortened
 from plant import wire
 
-from ..config import MethodConfig, ServiceConfig
-from . import messages, zenoh_session
-from .group import Membership, member_from_key, member_key, members_keys, owner
+from ..core import messages, zenoh_session
+from ..core.config import MethodConfig, ServiceConfig
+from ..core.ownership import Membership, member_from_key, member_key, members_keys, owner
+from ..core.pipeline import SMOOTHED, RigPipeline
 from .intake import ALIVE, INFO, MEMBERS, SAMPLE, VARIANT, Intake, Item
-from .pipeline import SMOOTHED, RigPipeline
 from .prometheus import LatencyHistogram
 
 WARN_CAP = 20  # warnings printed per (rig, kind) before they are only counted ...

@@ -17,12 +17,12 @@ import uuid
 
 from estimators.params import shortened
 
-from . import messages, zenoh_session
+from ..core import messages, zenoh_session
 
 
 def request(args: argparse.Namespace) -> dict:
     """The JSON request the command line describes (ValueError for a bad one)."""
-    from ..config import parse_params
+    from ..core.config import parse_params
 
     if args.op == "list":
         if args.spec:

@@ -25,7 +25,8 @@ from pathlib import Path
 
 from viewer.recording_files import member_rrd
 
-from . import router, zenoh_session
+from ..core import zenoh_session
+from . import router
 
 # options of the member command line that the supervisor sets itself
 _OWN = {"--workers", "--listen", "--connect", "--name", "--rrd", "--recording-id", "--member-of"}

@@ -9,7 +9,7 @@ import orjson
 
 from plant.wire import DECODE_KINDS, PREFIX, json_default
 
-from .group import DEFAULT_GROUP, member_key
+from .ownership import DEFAULT_GROUP, member_key
 
 ESTIMATES_SCHEMA = "derivscope.estimates/1"
 METRICS_SCHEMA = "derivscope.metrics/2"

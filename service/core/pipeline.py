@@ -19,7 +19,7 @@ import estimators
 from estimators.history import History
 from plant.wire import LoopSignals, PositionBatch, Signals
 
-from ..config import MethodConfig, ServiceConfig
+from .config import MethodConfig, ServiceConfig
 from .metrics import LoopMetrics, RollingMoments, SteadyMoments
 from .smoothed import DelayLine, SmoothedReference
 

@@ -70,7 +70,7 @@ class ServiceConfig:
     queue_bytes: int = 64 << 20
     record_rate: float = 0.0
     max_gather: float = 0.16
-    smoothed_window: float = 0.02  # s (service.live.smoothed)
+    smoothed_window: float = 0.02  # s (service.core.smoothed)
 
     def __post_init__(self) -> None:
         if not self.methods:

@@ -183,7 +183,7 @@ def wait_connected(session: zenoh.Session, timeout: float) -> bool:
 def present_members(session: zenoh.Session, group: str, timeout: float = 1.0) -> set[str]:
     """The names of ``group``'s members whose liveliness tokens are present now (one
     liveliness query: the routers hold every token, so it does not race declarations)."""
-    from .group import member_from_key, members_keys
+    from .ownership import member_from_key, members_keys
 
     names = set()
     for reply in session.liveliness().get(members_keys(group), timeout=timeout):

@@ -342,7 +342,7 @@ def main(argv: list[str] | None = None) -> int:
     raw = sys.argv[1:] if argv is None else argv
     stop = None
     if raw and raw[0] in ("rig", "serve", "demo", "view", "router"):
-        from .options import stop_signal
+        from .core.stop_signal import stop_signal
 
         stop = stop_signal()  # before any heavy import: a signal during start-up is not lost
     args = build_parser().parse_args(argv)

@@ -4,61 +4,9 @@ the service configuration they describe, and a signal-safe stop flag."""
 from __future__ import annotations
 
 import argparse
-import os
-import select
-import signal
 import sys
 
-
-class StopSignal:
-    """Set by SIGINT or SIGTERM, waited on without locks.
-
-    The handler only sets a flag and writes a byte to a pipe (``threading.Event.set()``
-    in a handler can deadlock with a thread waiting on that Event); ``wait`` selects on
-    the pipe. Duck-compatible with the ``is_set``/``wait`` of ``threading.Event``.
-    """
-
-    def __init__(self) -> None:
-        self._r, self._w = os.pipe()
-        os.set_blocking(self._w, False)
-        self._set = False
-
-    def install(self) -> StopSignal:
-        signal.signal(signal.SIGINT, self._handler)
-        signal.signal(signal.SIGTERM, self._handler)
-        return self
-
-    def _handler(self, signum, frame) -> None:  # noqa: ARG002
-        self._set = True
-        try:
-            os.write(self._w, b"x")
-        except OSError:  # the pipe is full: it is set anyway
-            pass
-
-    def set(self) -> None:
-        self._handler(None, None)
-
-    def is_set(self) -> bool:
-        return self._set
-
-    def wait(self, timeout: float | None = None) -> bool:
-        """Block until set (or ``timeout`` s); returns whether it is set."""
-        if not self._set:
-            select.select([self._r], [], [], timeout)
-        return self._set
-
-
-_INSTALLED: StopSignal | None = None
-
-
-def stop_signal() -> StopSignal:
-    """The process's one :class:`StopSignal`, installed on first use (the CLI installs it
-    before a command imports anything heavy, so a signal during start-up is not lost:
-    the command sees it set and ends at once, cleanly)."""
-    global _INSTALLED
-    if _INSTALLED is None:
-        _INSTALLED = StopSignal().install()
-    return _INSTALLED
+from .core.feedback import FEEDBACK_TRUTH, parse_feedback
 
 
 def control_h_arg(text: str) -> float | str:
@@ -134,37 +82,6 @@ def rig_description(args: argparse.Namespace, path: str | None = None):
     d.sensor.validate()
     d.controller.validate()
     return d
-
-
-FEEDBACK_TRUTH = "truth"  # the true-state controller, its loop published
-
-
-def parse_feedback(spec: str, control_h: float, where: str = "--feedback: "):
-    """``"METHOD P=V ..."`` (or ``truth``) -> ``(spec, estimator at control_h or None)``.
-
-    The method must be registered and its parameters valid at the control period
-    ``control_h`` (s): the same checks and messages as ``serve --param``."""
-    import estimators
-
-    from .core.config import parse_params
-
-    tokens = spec.split()
-    if not tokens:
-        raise ValueError(f"{where}name a method (or {FEEDBACK_TRUTH})")
-    method, assignments = tokens[0], tokens[1:]
-    if method == FEEDBACK_TRUTH:
-        if assignments:
-            raise ValueError(f"{where}{FEEDBACK_TRUTH} takes no parameters")
-        return FEEDBACK_TRUTH, None
-    if method not in estimators.METHODS:
-        known = ", ".join(sorted(estimators.METHODS))
-        raise ValueError(f"{where}unknown method {method!r}; known: {known}, {FEEDBACK_TRUTH}")
-    params = parse_params(assignments, where)
-    try:
-        est = estimators.create(method, control_h, **params)
-    except ValueError as exc:
-        raise ValueError(f"{where}{method} at control_h = {control_h:g} s: {exc}") from None
-    return " ".join(tokens), est
 
 
 def check_periods(h: float, bench):

@@ -16,7 +16,7 @@ from plant import wire
 from plant.sources import ReferenceSource
 from service.core import messages, pipeline
 from service.core.config import ServiceConfig, load
-from service.core.recorder import BackgroundRecorder, Recorder, open_recording
+from service.core.recording.recorder import BackgroundRecorder, Recorder, open_recording
 from service.core.zenoh_session import make_config
 from service.live.intake import ALIVE, SAMPLE, Intake, Item
 from service.live.service import Service

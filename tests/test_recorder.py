@@ -14,7 +14,7 @@ from plant.sources import SimulatedRig
 from service.core import smoothed
 from service.core.config import MethodConfig, ServiceConfig
 from service.core.pipeline import RigPipeline
-from service.core.recorder import (
+from service.core.recording.recorder import (
     FLUSH_BUDGET,
     MAX_LOG_INTERVAL,
     NICE,

@@ -159,7 +159,7 @@ def _blueprint_components(path: Path) -> set[str]:
 
 @pytest.mark.parametrize("live", [True, False])
 def test_the_service_sends_a_scrolling_blueprint_only_to_live_sinks(tmp_path, live):
-    from service.core.recorder import Recorder, open_recording
+    from service.core.recording.recorder import Recorder, open_recording
 
     path = tmp_path / "bp.rrd"
     rec, _ = open_recording(rrd=path, say=lambda m: None)
@@ -173,7 +173,7 @@ def test_the_service_sends_a_scrolling_blueprint_only_to_live_sinks(tmp_path, li
 
 
 def test_a_new_rig_adds_its_tab_without_resending_the_others(tmp_path):
-    from service.core.recorder import Recorder, open_recording
+    from service.core.recording.recorder import Recorder, open_recording
 
     path = tmp_path / "bp.rrd"
     rec, _ = open_recording(rrd=path, say=lambda m: None)

@@ -28,7 +28,7 @@ def bench(args: argparse.Namespace) -> int:
         from plant import bench as plant_bench
         from plant.simulation import CONTROL_H
 
-        from ..options import parse_feedback
+        from ..core.feedback import parse_feedback
 
         feedback = None
         if args.feedback:

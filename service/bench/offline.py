@@ -17,7 +17,7 @@ from plant.sources import SimulatedRig
 from ..core import messages
 from ..core.config import ServiceConfig, log_interval
 from ..core.pipeline import RigPipeline
-from ..core.recorder import Recorder, open_recording
+from ..core.recording.recorder import Recorder, open_recording
 
 
 def run(seconds: float = 5.0, batch: int = 10, h: float = 1e-3) -> list[dict]:

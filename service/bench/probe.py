@@ -26,7 +26,7 @@ from plant.publisher import wait_for_subscribers
 from plant.sources import SimulatedRig
 
 from ..core import messages, zenoh_session
-from ..options import StopSignal
+from ..core.stop_signal import StopSignal
 
 RIG = "probe0"
 

@@ -31,8 +31,8 @@ from plant.rig_file import RigDescription
 from plant.sensor import Sensor, SensorArray
 from plant.simulation import PlantSimulation
 
+from ..core.feedback import FEEDBACK_TRUTH, parse_feedback
 from ..core.metrics import LoopMetrics
-from ..options import FEEDBACK_TRUTH, parse_feedback
 from .parallel import run_each
 
 LOOP_COLUMNS = (

@@ -13,7 +13,7 @@ from viewer import style
 
 from ..core.config import ServiceConfig, log_interval
 from ..core.pipeline import ALL_REFERENCES, QUANTITIES, RigPipeline
-from ..core.recorder import Recorder, open_recording
+from ..core.recording.recorder import Recorder, open_recording
 from .study import RunSpec, Traces
 
 UNITS = {"velocity": "m/s", "acceleration": "m/s²"}

@@ -7,7 +7,8 @@ import json
 import os
 import sys
 
-from ..options import make_source, service_config, stop_signal
+from ..core.stop_signal import stop_signal
+from ..options import make_source, service_config
 
 
 def rig(args: argparse.Namespace) -> int:
@@ -55,7 +56,7 @@ def serve(args: argparse.Namespace) -> int:
     from ..core import messages, zenoh_session
     from ..core.config import log_interval
     from ..core.line_log import LineLog
-    from ..core.recorder import RecorderProcess
+    from ..core.recording.recorder import RecorderProcess
     from .service import Service
 
     cfg = service_config(args)  # (checked here, before any member starts)

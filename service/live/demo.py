@@ -19,7 +19,7 @@ from ..core import zenoh_session
 from ..core.config import ServiceConfig, log_interval
 from ..core.metrics import LOOP_FIGURES
 from ..core.pipeline import ALL_REFERENCES, QUANTITIES
-from ..core.recorder import BackgroundRecorder, Recorder, open_recording
+from ..core.recording.recorder import BackgroundRecorder, Recorder, open_recording
 from .service import Service
 
 

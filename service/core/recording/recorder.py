@@ -30,7 +30,7 @@ from plant.wire import LoopSignals, PositionBatch, Signals
 from viewer import entities as ent
 from viewer import style
 
-from .pipeline import BatchResult
+from ..segment import BatchResult
 
 APP_ID = "derivscope"
 FLUSH_BUDGET = 20.0  # rig flushes per second of sample time, all rigs together
@@ -851,7 +851,7 @@ def _recorder_main(
 
     from viewer.blueprint import attach_blueprint
 
-    from .line_log import LineLog
+    from ..line_log import LineLog
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the service decides when we stop
     signal.signal(signal.SIGTERM, signal.SIG_IGN)

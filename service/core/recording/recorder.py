@@ -31,6 +31,7 @@ from viewer import entities as ent
 from viewer import style
 
 from ..segment import BatchResult
+from .interface import RecordingContext, RecordingStats
 
 APP_ID = "derivscope"
 FLUSH_BUDGET = 20.0  # rig flushes per second of sample time, all rigs together
@@ -250,7 +251,7 @@ class _RigBuffer:
                     self.err[qi][rows, i] = res.errors[at, j, qi]
 
 
-class Recorder:
+class Recorder(RecordingContext):
     """Buffers rigs' results and sends them as a few 2-D ``send_columns`` per rig."""
 
     def __init__(
@@ -508,7 +509,7 @@ class Recorder:
         self.rec.disconnect()
 
 
-class BackgroundRecorder:
+class BackgroundRecorder(RecordingContext):
     """A :class:`Recorder` on its own thread behind a bounded inbox.
 
     The service calls ``add``/``add_metrics``/``warn`` (each only appends to the inbox);
@@ -534,6 +535,9 @@ class BackgroundRecorder:
     @property
     def rigs_recorded(self) -> int:
         return len(self.recorder.rigs)
+
+    def stats(self) -> RecordingStats:
+        return RecordingStats(self.dropped, self.rigs_recorded)
 
     def _put(self, item: tuple) -> None:
         with self._wake:
@@ -675,7 +679,7 @@ def unpack(rig: str, seq: int, h: float, how: tuple, arr: np.ndarray, methods) -
     return BatchResult(b, estimates, errors, primary, methods=tuple(methods), delays=delays)
 
 
-class RecorderProcess:
+class RecorderProcess(RecordingContext):
     """A :class:`Recorder` in a child process, so Rerun's work never holds the service's
     GIL. The service's calls only collect items; ``commit()`` (once per worker cycle)
     hands them over as one pickled message through a bounded queue. A full queue drops
@@ -738,6 +742,9 @@ class RecorderProcess:
     def rigs_recorded(self) -> int:
         """How many rigs the recording process has started so far."""
         return self._rigs_recorded.value
+
+    def stats(self) -> RecordingStats:
+        return RecordingStats(self.dropped, self.rigs_recorded, self.cpu)
 
     def add(self, res: BatchResult) -> None:
         self._pending.append(("add_packed", *pack(res, self._methods)))

@@ -196,7 +196,7 @@ def add_source_arguments(p: argparse.ArgumentParser) -> None:
 
 def service_config(args: argparse.Namespace):
     """The :class:`~service.core.config.ServiceConfig` the options describe."""
-    from . import config
+    from .core import config
 
     return config.load(
         args.config,

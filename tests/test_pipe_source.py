@@ -80,7 +80,7 @@ def _status(listen: str) -> dict:
 
 def test_a_program_piped_into_rig_and_a_plain_zenoh_publisher_are_served(tmp_path, port):
     """Real processes: a generator piped into `derivscope rig --source stdin`, and the
-    README's minimal publisher (zenoh and json only), each estimated by `serve`."""
+    minimal publisher of plant/README.md (zenoh and json only), each estimated by `serve`."""
     listen = f"tcp/127.0.0.1:{port}"
     gen = (
         "import math, sys\n"
@@ -90,9 +90,9 @@ def test_a_program_piped_into_rig_and_a_plain_zenoh_publisher_are_served(tmp_pat
         "    if i == 700: print('oops,0.1')\n"
     )
     (tmp_path / "gen.py").write_text(gen)
-    readme = (ROOT / "README.md").read_text()
+    readme = (ROOT / "plant" / "README.md").read_text()
     block = re.search(r"```python\n(# minimal publisher.*?)```", readme, re.S)
-    assert block, "the README's minimal publisher"
+    assert block, "plant/README.md's minimal publisher"
     (tmp_path / "minimal.py").write_text(block.group(1).replace("127.0.0.1:7447", listen[4:]))
     serve = derivscope_cmd("serve", "--listen", listen, "--name", "pipes", "--methods", "backward")
     with running(serve) as svc:

@@ -1,7 +1,7 @@
 """The dashboard: one tab per rig with position, velocity, acceleration, errors,
 rolling MSE/STD, a table of the current figures and bar charts of the rolling MSE.
 
-Entity paths come from :mod:`service.entities`, never re-spelled here.
+Entity paths come from :mod:`viewer.entities`, never re-spelled here.
 """
 
 from __future__ import annotations

@@ -1,0 +1,595 @@
+"""The service's numbers for a fixed input, compared bit for bit with a stored golden file.
+
+A fixed input goes through the real command line (``derivscope serve`` in one process,
+two ``derivscope rig`` in others, Zenoh on loopback): ``bench``, a replayed recording
+with its analytic reference and its truth, in real time; ``daq``, a rig piped in with
+no reference and :data:`GAP_ROWS` missing (a gap: the estimators restart). The service
+runs its default methods, a delayed one and one more, each of these two with a
+parameter. The test collects every estimates and metrics message, reads the recording
+back and compares with ``tests/data/golden_service.npz``:
+
+* estimates, per rig and sample (``seq``): ``t`` and every field of every method
+  (position, velocity, acceleration, a delayed method's ``delay``), exactly, NaN (a
+  ``null`` on the wire) equal to NaN; what every message holds (fields, schema, member,
+  methods in order);
+* the recording: its entities and their series names; every per-sample entity
+  (position, velocity and acceleration with their references, errors), time and values;
+* the metrics messages and the recording's rolling-metrics entities at every ``seq``
+  both runs took a metric at: exactly, but for the MSE and STD figures, which depend on
+  timing in their last bits (:data:`FIGURES_RTOL`).
+
+Left out, as timing decides them: how samples are grouped into messages (the worker
+merges what is queued into one segment; hence the comparison per sample) and at which
+samples the metrics are taken; the text logs, the markdown summary and the bar charts
+(liveliness events, metric ticks); the blueprint.
+
+The golden file holds the input and what the code before a change made of it. Write it
+again only when a change of the numbers is intended (and say so in the commit)::
+
+    PYTHONPATH=<checkout> python tests/test_golden.py --write [PATH]
+
+It builds the input (:func:`make_inputs`), serves it as the test does and stores input
+and output; identical series (a method's velocity on the wire and in the recording) are
+stored once.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import itertools
+import json
+import math
+import signal
+import subprocess
+import tempfile
+import threading
+import time
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tests.procs import derivscope_cmd, running, wait_until
+
+GOLDEN = Path(__file__).with_name("data") / "golden_service.npz"
+FORMAT = 1  # of the golden file's layout (not of the service's messages)
+
+H = 1e-3  # s, both rigs' sampling period
+ROWS = 1000  # rows of each rig's input file
+GAP_ROWS = (600, 630)  # the daq rig's rows [a, b) never sent: a gap of 30 samples
+RIGS = ("bench", "daq")
+# the service's default methods, a delayed method and one more
+METHODS = ["study", "kalman_smoother", "tracking_differentiator"]
+PARAMS = ["kalman_smoother.lag=0.015", "tracking_differentiator.r=80"]
+STEADY_START = 0.5  # s: steady-state metrics inside the 1 s stream
+ESTIMATES_KEY = "derivscope/rig/*/estimates"
+METRICS_KEY = "derivscope/rig/*/metrics"
+STATUS_KEY = "derivscope/service/derivscope/member/derivscope/status"
+METRICS_ENTITY = "/metrics/"  # in an entity path: rolling figures, one row per tick
+# The rolling and steady figures are sums over segments (running sums re-based at each
+# exact recompute; Chan's merge of per-segment moments), and the worker merges what is
+# queued into one segment: how many messages a segment holds is timing. The same samples
+# split otherwise give figures a few ulp apart (measured: relative 1e-15 to 1e-13), so
+# figures are compared to this; counts, times and everything else exactly.
+FIGURES_RTOL = 1e-9
+TIMEOUT = 60.0  # s, for each wait of a run
+
+
+# -- the input ----------------------------------------------------------------------------
+def make_inputs() -> dict[str, str]:
+    """The two rigs' CSV files (SI units). ``bench``: ``y = truth_y + noise``, the analytic
+    reference ``A sin(w t)`` and a truth that lags it by 4 ms and carries a third
+    harmonic; ``daq``: ``y`` only, on a clock that starts at 3 s, rows :data:`GAP_ROWS`
+    left out. Written with 12 significant digits: the text is the input."""
+    rng = np.random.default_rng(20260)
+    t = np.arange(ROWS) * H
+    A, w, lag, b = 0.04, 2 * math.pi * 1.5, 0.004, 0.002
+    s, c = np.sin(w * (t - lag)), np.cos(w * (t - lag))
+    s3, c3 = np.sin(3 * w * t), np.cos(3 * w * t)
+    truth = {
+        "truth_y": A * s + b * s3,
+        "truth_v": A * w * c + 3 * w * b * c3,
+        "truth_a": -A * w * w * s - 9 * w * w * b * s3,
+    }
+    analytic = {
+        "analytic_y": A * np.sin(w * t),
+        "analytic_v": A * w * np.cos(w * t),
+        "analytic_a": -A * w * w * np.sin(w * t),
+    }
+    y = truth["truth_y"] + rng.normal(0.0, 5e-6, ROWS)
+    keep = np.r_[0 : GAP_ROWS[0], GAP_ROWS[1] : ROWS]
+    y_daq = 0.02 * np.sin(2 * math.pi * 0.8 * t) ** 3 + rng.normal(0.0, 2e-5, ROWS)
+    return {
+        "bench": _csv({"t": t, "y": y, **analytic, **truth}),
+        "daq": _csv({"t": t[keep] + 3.0, "y": y_daq[keep]}),
+    }
+
+
+def _csv(cols: dict[str, np.ndarray]) -> str:
+    rows = zip(*cols.values(), strict=True)
+    return "\n".join([",".join(cols), *(",".join(f"{v:.12g}" for v in r) for r in rows)]) + "\n"
+
+
+def expected_samples() -> dict[str, int]:
+    return {"bench": ROWS, "daq": ROWS - (GAP_ROWS[1] - GAP_ROWS[0])}
+
+
+# -- one run of the service ---------------------------------------------------------------
+def _session(port: int):
+    """The test's own Zenoh peer: connects to the service on loopback, multicast off."""
+    import zenoh
+
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"peer"')
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("listen/endpoints", '["tcp/127.0.0.1:0"]')
+    conf.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
+    return zenoh.open(conf)
+
+
+class _Collector:
+    """Every estimates and metrics message, decoded, in arrival order; samples per rig."""
+
+    def __init__(self, session) -> None:
+        self.lock = threading.Lock()
+        self.estimates: list[dict] = []
+        self.metrics: list[dict] = []
+        self.counts = dict.fromkeys(RIGS, 0)
+        self.subs = [
+            session.declare_subscriber(ESTIMATES_KEY, self._on_estimates),
+            session.declare_subscriber(METRICS_KEY, self._on_metrics),
+        ]
+
+    def _on_estimates(self, sample) -> None:
+        m = json.loads(sample.payload.to_bytes())
+        with self.lock:
+            self.estimates.append(m)
+            self.counts[m["rig"]] = self.counts.get(m["rig"], 0) + len(m["t"])
+
+    def _on_metrics(self, sample) -> None:
+        m = json.loads(sample.payload.to_bytes())
+        with self.lock:
+            self.metrics.append(m)
+
+    def samples(self) -> dict[str, int]:
+        with self.lock:
+            return dict(self.counts)
+
+    def close(self) -> None:
+        for s in self.subs:
+            s.undeclare()
+
+
+def _status_ok(session) -> bool:
+    return any(r.ok is not None for r in session.get(STATUS_KEY, timeout=1.0))
+
+
+@dataclass
+class Run:
+    """What one run of the service gave: decoded messages in arrival order, the recording."""
+
+    estimates: list[dict]
+    metrics: list[dict]
+    rrd: Path
+    seconds: float
+
+
+def run_service(workdir: Path, port: int, inputs: dict[str, str]) -> Run:
+    """Serve ``inputs`` once (files and logs under ``workdir``) and collect what came out."""
+    began = time.monotonic()
+    for rig, text in inputs.items():
+        (workdir / f"{rig}.csv").write_text(text)
+    endpoint = f"tcp/127.0.0.1:{port}"
+    rrd = workdir / "golden.rrd"
+    serve = derivscope_cmd(
+        *("serve", "--listen", endpoint, "--rrd", str(rrd), "--methods", *METHODS),
+        *(a for p in PARAMS for a in ("--param", p)),
+        *("--steady-start", str(STEADY_START), "--status-interval", "0"),
+    )
+    bench = derivscope_cmd(
+        "rig", "--source", "replay", "--file", str(workdir / "bench.csv"), "--connect", endpoint
+    )
+    daq = derivscope_cmd(
+        "rig", "--source", "stdin", "--h", str(H), "--rig-id", "daq", "--connect", endpoint
+    )
+    logs = {name: open(workdir / f"{name}.log", "w+") for name in ("serve", "bench", "daq")}
+    session = _session(port)
+    collector = _Collector(session)
+    try:
+        with running(serve, stdout=logs["serve"], stderr=subprocess.STDOUT) as svc:
+            # a publisher's samples before its first match are lost: the rigs start once
+            # the service answers its status (its subscriber is declared by then)
+            up = wait_until(lambda: svc.poll() is not None or _status_ok(session), TIMEOUT)
+            assert up and svc.poll() is None, _tail(logs["serve"])
+            with (
+                open(workdir / "daq.csv") as daq_in,
+                running(bench, stdout=logs["bench"], stderr=subprocess.STDOUT) as p_bench,
+                running(daq, stdin=daq_in, stdout=logs["daq"], stderr=subprocess.STDOUT) as p_daq,
+            ):
+                want = expected_samples()
+                done = wait_until(lambda: collector.samples() == want, TIMEOUT)
+                assert done, f"samples {collector.samples()}, want {want}: {_tail(logs['serve'])}"
+                for p, name in ((p_bench, "bench"), (p_daq, "daq")):
+                    assert p.wait(timeout=TIMEOUT) == 0, _tail(logs[name])
+            svc.send_signal(signal.SIGTERM)
+            assert svc.wait(timeout=TIMEOUT) == 0, _tail(logs["serve"])
+        time.sleep(0.2)  # (the last metrics, sent as the service stops, come in)
+    finally:
+        collector.close()
+        session.close()
+        for f in logs.values():
+            f.close()
+    with collector.lock:
+        return Run(collector.estimates, collector.metrics, rrd, time.monotonic() - began)
+
+
+def _tail(f, n: int = 3000) -> str:
+    f.flush()
+    f.seek(0)
+    return f.read()[-n:]
+
+
+# -- what a run gave, as named series -----------------------------------------------------
+def _floats(values) -> np.ndarray:
+    return np.array([np.nan if v is None else v for v in values], dtype=np.float64)
+
+
+def estimates_series(estimates: list[dict]) -> dict[str, np.ndarray]:
+    """Per rig, one row per sample sorted by ``seq``: ``est/<rig>/seq``, ``.../t`` and
+    ``.../<method>/<field>`` (a scalar field such as the delay repeated per sample)."""
+    by_rig: dict[str, list[dict]] = {}
+    for m in estimates:
+        by_rig.setdefault(m["rig"], []).append(m)
+    out: dict[str, np.ndarray] = {}
+    for rig, msgs in sorted(by_rig.items()):
+        cols: dict[str, list] = {"t": []}
+        seq: list[int] = []
+        for m in msgs:
+            n = len(m["t"])
+            seq += range(m["seq"], m["seq"] + n)
+            cols["t"] += m["t"]
+            for name, est in m["methods"].items():
+                for key, v in est.items():
+                    values = v if isinstance(v, list) else [v] * n
+                    cols.setdefault(f"{name}/{key}", []).extend(values)
+        seqs = np.array(seq, dtype=np.int64)
+        assert len(np.unique(seqs)) == len(seqs), f"{rig}: a sample came twice"
+        order = np.argsort(seqs, kind="stable")
+        out[f"est/{rig}/seq"] = seqs[order]
+        for key, values in cols.items():
+            assert len(values) == len(seqs), f"{rig}: {key} is not in every message"
+            out[f"est/{rig}/{key}"] = _floats(values)[order]
+    return out
+
+
+def message_shapes(estimates: list[dict]) -> list[str]:
+    """What the estimates messages hold besides numbers: fields, schema, member, the
+    methods in order and each method's fields (each distinct shape once)."""
+    shapes = {
+        json.dumps(
+            {
+                "fields": sorted(m),
+                "schema": m["schema"],
+                "service": m["service"],
+                "methods": [[name, sorted(est)] for name, est in m["methods"].items()],
+            }
+        )
+        for m in estimates
+    }
+    return sorted(shapes)
+
+
+def recording_series(path: Path) -> tuple[dict[str, np.ndarray], dict[str, list[str]]]:
+    """Every ``Scalars`` entity of a recording, rows sorted by time: ``rrd<entity>:time``
+    (ns of the ``time`` timeline) and ``rrd<entity>:<series>`` for each of its series
+    (NaN kept); and each entity's series names (its static ``SeriesLines:names``)."""
+    import rerun.chunk as rc
+
+    names: dict[str, list[str]] = {}
+    parts: dict[str, list[tuple[np.ndarray, np.ndarray]]] = {}
+    for ch in rc.RrdReader(str(path)).store().stream().to_chunks():
+        rb = ch.to_record_batch()
+        if ch.is_static:
+            if "SeriesLines:names" in rb.schema.names:
+                names[ch.entity_path] = rb.column("SeriesLines:names").to_pylist()[-1]
+            continue
+        if "Scalars:scalars" not in rb.schema.names:
+            continue
+        col = rb.column("Scalars:scalars")
+        widths = set(col.value_lengths().to_pylist())
+        assert col.null_count == 0 and len(widths) == 1, f"{ch.entity_path}: ragged rows"
+        flat = col.flatten()
+        assert flat.null_count == 0, f"{ch.entity_path}: a null scalar"
+        values = flat.to_numpy(zero_copy_only=False).astype(np.float64).reshape(len(col), -1)
+        parts.setdefault(ch.entity_path, []).append(
+            (rb.column("time").cast("int64").to_numpy(), values)
+        )
+    out: dict[str, np.ndarray] = {}
+    for entity, ps in sorted(parts.items()):
+        t = np.concatenate([p[0] for p in ps])
+        v = np.concatenate([p[1] for p in ps])
+        order = np.argsort(t, kind="stable")
+        out[f"rrd{entity}:time"] = t[order]
+        series = names.get(entity) or [str(j) for j in range(v.shape[1])]
+        assert len(series) == v.shape[1], f"{entity}: {len(series)} names, {v.shape[1]} columns"
+        for j, name in enumerate(series):
+            out[f"rrd{entity}:{name}"] = v[order, j]
+    return out, {e: names.get(e) for e in sorted(parts)}
+
+
+# -- the golden file ------------------------------------------------------------------------
+def _text(s: str) -> np.ndarray:
+    return np.frombuffer(s.encode(), dtype=np.uint8)
+
+
+def _untext(a: np.ndarray) -> str:
+    return a.tobytes().decode()
+
+
+def _blob_key(a: np.ndarray) -> str:
+    h = hashlib.sha256(f"{a.dtype.str}{a.shape}".encode() + _bits(a).tobytes())
+    return "blob/" + h.hexdigest()[:20]
+
+
+@dataclass
+class Golden:
+    """A run as the golden file keeps it: named series (``est/...``, ``rrd...``), the
+    estimates messages' shapes, the recording's series names, the metrics messages, and
+    the input it was made of."""
+
+    series: dict[str, np.ndarray]
+    shapes: list[str]
+    names: dict[str, list[str]]
+    metrics: list[dict]
+    inputs: dict[str, str]
+
+    @classmethod
+    def of(cls, run: Run, inputs: dict[str, str]) -> Golden:
+        rec, names = recording_series(run.rrd)
+        return cls(
+            estimates_series(run.estimates) | rec,
+            message_shapes(run.estimates),
+            names,
+            run.metrics,
+            inputs,
+        )
+
+    def save(self, path: Path) -> None:
+        """A compressed .npz; a series equal bit for bit to another is stored once."""
+        arrays: dict[str, np.ndarray] = {}
+        manifest = {}
+        for name, a in self.series.items():
+            manifest[name] = key = _blob_key(a)
+            arrays[key] = a
+        meta = {
+            "format": FORMAT,
+            "methods": METHODS,
+            "params": PARAMS,
+            "steady_start": STEADY_START,
+            "samples": expected_samples(),
+            "shapes": self.shapes,
+            "rrd_names": self.names,
+            "series": manifest,
+        }
+        arrays["meta"] = _text(json.dumps(meta, indent=1))
+        arrays["metrics"] = _text("\n".join(json.dumps(m) for m in self.metrics))
+        for rig, text in self.inputs.items():
+            arrays[f"input/{rig}"] = _text(text)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        np.savez_compressed(path, **arrays)
+
+    @classmethod
+    def load(cls, path: Path) -> tuple[Golden, dict]:
+        with np.load(path) as z:
+            meta = json.loads(_untext(z["meta"]))
+            return cls(
+                {name: z[key] for name, key in meta["series"].items()},
+                meta["shapes"],
+                meta["rrd_names"],
+                [json.loads(line) for line in _untext(z["metrics"]).splitlines()],
+                {rig: _untext(z[f"input/{rig}"]) for rig in RIGS},
+            ), meta
+
+
+# -- comparing ----------------------------------------------------------------------------
+def _bits(a: np.ndarray) -> np.ndarray:
+    """Floats as the integers of their bits, every NaN one value: NaN equals NaN, -0
+    differs from 0."""
+    a = np.asarray(a)
+    if a.dtype.kind != "f":
+        return a
+    return np.where(np.isnan(a), np.nan, a).astype(np.float64).view(np.int64)
+
+
+def difference(got: np.ndarray, want: np.ndarray) -> str | None:
+    """None when equal bit for bit; else how many values differ and the first one."""
+    if got.shape != want.shape:
+        return f"shape {got.shape}, golden {want.shape}"
+    bad = np.argwhere(_bits(got) != _bits(want))
+    if not len(bad):
+        return None
+    i = tuple(int(k) for k in bad[0])
+    return f"{len(bad)} of {got.size} differ, first at {i}: {got[i]!r}, golden {want[i]!r}"
+
+
+def compare(got: dict[str, np.ndarray], want: dict[str, np.ndarray]) -> dict[str, str]:
+    """Series missing, extra or different, each with what is wrong."""
+    out = {k: "missing" for k in want.keys() - got.keys()}
+    out |= {k: "not in the golden file" for k in got.keys() - want.keys()}
+    for k in sorted(want.keys() & got.keys()):
+        if (d := difference(got[k], want[k])) is not None:
+            out[k] = d
+    return out
+
+
+def _leaves(obj, path: str = ""):
+    """``(path, value)`` of every leaf of a decoded JSON message."""
+    if isinstance(obj, dict):
+        for k, v in obj.items():
+            yield from _leaves(v, f"{path}/{k}")
+    elif isinstance(obj, list):
+        for i, v in enumerate(obj):
+            yield from _leaves(v, f"{path}[{i}]")
+    else:
+        yield path, obj
+
+
+def _figures_close(got: np.ndarray, want: np.ndarray) -> bool:
+    """Equal where NaN or exact, else within :data:`FIGURES_RTOL`."""
+    got, want = np.asarray(got, dtype=float), np.asarray(want, dtype=float)
+    return got.shape == want.shape and bool(
+        np.all((_bits(got) == _bits(want)) | np.isclose(got, want, rtol=FIGURES_RTOL, atol=0))
+    )
+
+
+def metrics_difference(got: dict, want: dict) -> str | None:
+    """None when two metrics messages agree: the same leaves, each equal exactly (a float
+    bit for bit), an MSE or STD figure to :data:`FIGURES_RTOL`; else the first that is not."""
+    g, w = dict(_leaves(got)), dict(_leaves(want))
+    if g.keys() != w.keys():
+        return f"fields differ: {sorted(g.keys() ^ w.keys())[:5]}"
+    for path, wv in w.items():
+        gv = g[path]
+        figure = path.rsplit("/", 1)[-1] in ("mse", "std")
+        if isinstance(wv, float) and isinstance(gv, float):
+            ok = _figures_close(gv, wv) if figure else _bits(gv) == _bits(wv)
+        else:
+            ok = type(gv) is type(wv) and gv == wv
+        if not ok:
+            return f"{path}: {gv!r}, golden {wv!r}"
+    return None
+
+
+def _by_seq(metrics: list[dict], rig: str) -> dict[int, set[str]]:
+    """A rig's metrics messages by the last ``seq`` they include (the message a service
+    sends as it stops repeats its last tick's)."""
+    out: dict[int, set[str]] = {}
+    for m in metrics:
+        if m["rig"] == rig:
+            out.setdefault(m["seq"], set()).add(json.dumps(m, sort_keys=True))
+    return out
+
+
+def _seq_of(t_ns: np.ndarray, series: dict[str, np.ndarray], rig: str) -> np.ndarray:
+    """The sample number of each recorded time (the estimates give ``t`` of each ``seq``;
+    -1 for a time no sample has)."""
+    ns = np.rint(series[f"est/{rig}/t"] * 1e9).astype(np.int64)
+    order = np.argsort(ns)
+    ns, seq = ns[order], series[f"est/{rig}/seq"][order]
+    at = np.minimum(np.searchsorted(ns, t_ns), len(ns) - 1)
+    return np.where(ns[at] == t_ns, seq[at], -1)
+
+
+# -- the tests -------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def golden() -> tuple[Golden, dict]:
+    return Golden.load(GOLDEN)
+
+
+@pytest.fixture(scope="module")
+def served(tmp_path_factory, golden) -> Golden:
+    """The golden file's input served by the code under test, as the golden file keeps it."""
+    from viewer.ports import free_port
+
+    inputs = golden[0].inputs
+    run = run_service(tmp_path_factory.mktemp("golden"), free_port(), inputs)
+    return Golden.of(run, inputs)
+
+
+def test_the_golden_file_is_small_and_of_this_layout(golden):
+    _, meta = golden
+    assert GOLDEN.stat().st_size < 600 << 10
+    assert meta["format"] == FORMAT and meta["samples"] == expected_samples()
+    assert (meta["methods"], meta["params"], meta["steady_start"]) == (
+        METHODS,
+        PARAMS,
+        STEADY_START,
+    )
+
+
+def test_every_sample_arrives_and_the_messages_keep_their_shape(served, golden):
+    want = golden[0]
+    for rig, n in expected_samples().items():
+        assert len(served.series[f"est/{rig}/seq"]) == n, rig
+    assert served.shapes == want.shapes
+
+
+def test_estimates_sample_by_sample(served, golden):
+    want = {k: v for k, v in golden[0].series.items() if k.startswith("est/")}
+    got = {k: v for k, v in served.series.items() if k.startswith("est/")}
+    bad = compare(got, want)
+    assert not bad, bad
+
+
+def test_the_recordings_per_sample_columns(served, golden):
+    want = golden[0]
+    assert served.names == want.names  # the same entities, each with the same series
+    got, golden_ = (
+        {k: v for k, v in g.series.items() if k.startswith("rrd") and METRICS_ENTITY not in k}
+        for g in (served, want)
+    )
+    assert golden_
+    bad = compare(got, golden_)
+    assert not bad, bad
+
+
+def test_metrics_messages_at_the_ticks_both_runs_took(served, golden):
+    """Every metrics message at a ``seq`` both runs took a metric at (the last sample's,
+    sent as the service stops, at least): everything exactly but the MSE and STD
+    figures, which agree to :data:`FIGURES_RTOL` (see there)."""
+    bad: dict[str, str] = {}
+    for rig in RIGS:
+        got, want = _by_seq(served.metrics, rig), _by_seq(golden[0].metrics, rig)
+        common = sorted(got.keys() & want.keys())
+        assert common and common[-1] == ROWS - 1, (rig, sorted(got), sorted(want))
+        for s in common:
+            for g, w in itertools.product(got[s], want[s]):
+                if (d := metrics_difference(json.loads(g), json.loads(w))) is not None:
+                    bad[f"{rig} seq {s}"] = d
+    assert not bad, bad
+
+
+def test_the_recordings_rolling_figures_at_the_ticks_both_runs_took(served, golden):
+    """The recording's rolling MSE and STD at every ``seq`` both runs recorded a metric
+    at, to :data:`FIGURES_RTOL`. The recording has no final tick: when timing moved every
+    tick of a run (a first pass that merged messages), nothing is compared (a warning)."""
+    want = golden[0]
+    bad: dict[str, str] = {}
+    compared = 0
+    for rig in RIGS:
+        prefix = f"rrd/rig/{rig}{METRICS_ENTITY}"
+        for key in [k for k in want.series if k.startswith(prefix) and not k.endswith(":time")]:
+            entity = key.rsplit(":", 1)[0]
+            rows = []
+            for g in (served, want):
+                seq = _seq_of(g.series[f"{entity}:time"], g.series, rig)
+                assert (seq >= 0).all(), f"{entity}: a metric at a time no sample has"
+                rows.append(dict(zip(seq.tolist(), g.series[key], strict=True)))
+            at = sorted(rows[0].keys() & rows[1].keys())
+            compared += len(at)
+            got_v, want_v = (np.array([r[s] for s in at]) for r in rows)
+            if not _figures_close(got_v, want_v):
+                bad[key] = f"at seq {at}: {got_v}, golden {want_v}"
+    assert not bad, bad
+    if not compared:
+        warnings.warn("no recorded metric tick in common with the golden run", stacklevel=1)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--write", nargs="?", const=str(GOLDEN), required=True, metavar="PATH")
+    path = Path(ap.parse_args().write)
+    from viewer.ports import free_port
+
+    inputs = make_inputs()
+    with tempfile.TemporaryDirectory(prefix="derivscope-golden-") as tmp:
+        run = run_service(Path(tmp), free_port(), inputs)
+        Golden.of(run, inputs).save(path)
+    print(f"wrote {path} ({path.stat().st_size / 1024:.0f} KiB; the run took {run.seconds:.1f} s)")
+
+
+if __name__ == "__main__":
+    main()

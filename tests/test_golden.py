@@ -65,6 +65,10 @@ RIGS = ("bench", "daq")
 METHODS = ["study", "kalman_smoother", "tracking_differentiator"]
 PARAMS = ["kalman_smoother.lag=0.015", "tracking_differentiator.r=80"]
 STEADY_START = 0.5  # s: steady-state metrics inside the 1 s stream
+BATCH = 20  # samples per message of the bench rig (one every 20 ms)
+# metrics per s of sample time: above 1 / (BATCH H), a metric after every worker pass, so
+# that two runs share most of their ticks whatever the worker merged
+METRICS_RATE = 1000.0
 ESTIMATES_KEY = "derivscope/rig/*/estimates"
 METRICS_KEY = "derivscope/rig/*/metrics"
 STATUS_KEY = "derivscope/service/derivscope/member/derivscope/status"
@@ -75,6 +79,14 @@ METRICS_ENTITY = "/metrics/"  # in an entity path: rolling figures, one row per 
 # split otherwise give figures a few ulp apart (measured: relative 1e-15 to 1e-13), so
 # figures are compared to this; counts, times and everything else exactly.
 FIGURES_RTOL = 1e-9
+# Methods whose outputs depend in their last bits on how the samples were split into
+# blocks: FIR filtering (estimators/fir.py) sums in compiled loops for blocks of up to 32
+# samples, by a matrix product for medium ones and by FFT overlap-save for long ones;
+# tests/test_estimators.py holds them chunk-invariant to 1e-12 of the output's scale
+# (the other methods bit for bit). A sample of theirs that came in a segment the golden
+# run had too is compared exactly, any other to BLOCK_ATOL of the series' largest value.
+BLOCK_ROUNDED = ("algebraic",)
+BLOCK_ATOL = 1e-12
 TIMEOUT = 60.0  # s, for each wait of a run
 
 
@@ -83,7 +95,7 @@ def make_inputs() -> dict[str, str]:
     """The two rigs' CSV files (SI units). ``bench``: ``y = truth_y + noise``, the analytic
     reference ``A sin(w t)`` and a truth that lags it by 4 ms and carries a third
     harmonic; ``daq``: ``y`` only, on a clock that starts at 3 s, rows :data:`GAP_ROWS`
-    left out. Written with 12 significant digits: the text is the input."""
+    left out. Written with 10 significant digits: the text is the input."""
     rng = np.random.default_rng(20260)
     t = np.arange(ROWS) * H
     A, w, lag, b = 0.04, 2 * math.pi * 1.5, 0.004, 0.002
@@ -110,7 +122,7 @@ def make_inputs() -> dict[str, str]:
 
 def _csv(cols: dict[str, np.ndarray]) -> str:
     rows = zip(*cols.values(), strict=True)
-    return "\n".join([",".join(cols), *(",".join(f"{v:.12g}" for v in r) for r in rows)]) + "\n"
+    return "\n".join([",".join(cols), *(",".join(f"{v:.10g}" for v in r) for r in rows)]) + "\n"
 
 
 def expected_samples() -> dict[str, int]:
@@ -187,10 +199,12 @@ def run_service(workdir: Path, port: int, inputs: dict[str, str]) -> Run:
     serve = derivscope_cmd(
         *("serve", "--listen", endpoint, "--rrd", str(rrd), "--methods", *METHODS),
         *(a for p in PARAMS for a in ("--param", p)),
-        *("--steady-start", str(STEADY_START), "--status-interval", "0"),
+        *("--steady-start", str(STEADY_START), "--metrics-rate", str(METRICS_RATE)),
+        *("--status-interval", "0"),
     )
     bench = derivscope_cmd(
-        "rig", "--source", "replay", "--file", str(workdir / "bench.csv"), "--connect", endpoint
+        *("rig", "--source", "replay", "--file", str(workdir / "bench.csv")),
+        *("--batch", str(BATCH), "--connect", endpoint),
     )
     daq = derivscope_cmd(
         "rig", "--source", "stdin", "--h", str(H), "--rig-id", "daq", "--connect", endpoint
@@ -265,6 +279,14 @@ def estimates_series(estimates: list[dict]) -> dict[str, np.ndarray]:
     return out
 
 
+def segments(estimates: list[dict]) -> dict[str, np.ndarray]:
+    """Per rig, ``(seq, samples)`` of every estimates message (one segment each)."""
+    out: dict[str, list[tuple[int, int]]] = {}
+    for m in estimates:
+        out.setdefault(m["rig"], []).append((m["seq"], len(m["t"])))
+    return {rig: np.array(sorted(s), dtype=np.int64).reshape(-1, 2) for rig, s in out.items()}
+
+
 def message_shapes(estimates: list[dict]) -> list[str]:
     """What the estimates messages hold besides numbers: fields, schema, member, the
     methods in order and each method's fields (each distinct shape once)."""
@@ -337,10 +359,11 @@ def _blob_key(a: np.ndarray) -> str:
 @dataclass
 class Golden:
     """A run as the golden file keeps it: named series (``est/...``, ``rrd...``), the
-    estimates messages' shapes, the recording's series names, the metrics messages, and
-    the input it was made of."""
+    estimates messages' segments and shapes, the recording's series names, the metrics
+    messages, and the input it was made of."""
 
     series: dict[str, np.ndarray]
+    segments: dict[str, np.ndarray]
     shapes: list[str]
     names: dict[str, list[str]]
     metrics: list[dict]
@@ -351,6 +374,7 @@ class Golden:
         rec, names = recording_series(run.rrd)
         return cls(
             estimates_series(run.estimates) | rec,
+            segments(run.estimates),
             message_shapes(run.estimates),
             names,
             run.metrics,
@@ -369,6 +393,8 @@ class Golden:
             "methods": METHODS,
             "params": PARAMS,
             "steady_start": STEADY_START,
+            "metrics_rate": METRICS_RATE,
+            "batch": BATCH,
             "samples": expected_samples(),
             "shapes": self.shapes,
             "rrd_names": self.names,
@@ -376,8 +402,9 @@ class Golden:
         }
         arrays["meta"] = _text(json.dumps(meta, indent=1))
         arrays["metrics"] = _text("\n".join(json.dumps(m) for m in self.metrics))
-        for rig, text in self.inputs.items():
-            arrays[f"input/{rig}"] = _text(text)
+        for rig in RIGS:
+            arrays[f"input/{rig}"] = _text(self.inputs[rig])
+            arrays[f"segments/{rig}"] = self.segments[rig]
         path.parent.mkdir(parents=True, exist_ok=True)
         np.savez_compressed(path, **arrays)
 
@@ -387,6 +414,7 @@ class Golden:
             meta = json.loads(_untext(z["meta"]))
             return cls(
                 {name: z[key] for name, key in meta["series"].items()},
+                {rig: z[f"segments/{rig}"] for rig in RIGS},
                 meta["shapes"],
                 meta["rrd_names"],
                 [json.loads(line) for line in _untext(z["metrics"]).splitlines()],
@@ -404,23 +432,54 @@ def _bits(a: np.ndarray) -> np.ndarray:
     return np.where(np.isnan(a), np.nan, a).astype(np.float64).view(np.int64)
 
 
-def difference(got: np.ndarray, want: np.ndarray) -> str | None:
-    """None when equal bit for bit; else how many values differ and the first one."""
+def difference(got: np.ndarray, want: np.ndarray, loose: np.ndarray | None = None) -> str | None:
+    """None when equal bit for bit, where ``loose`` (a mask) to :data:`BLOCK_ATOL` of the
+    largest golden value; else how many values differ and the first one."""
     if got.shape != want.shape:
         return f"shape {got.shape}, golden {want.shape}"
-    bad = np.argwhere(_bits(got) != _bits(want))
-    if not len(bad):
+    bad = _bits(got) != _bits(want)
+    if loose is not None and bad.any():
+        finite = np.isfinite(want)
+        scale = np.max(np.abs(want[finite])) if finite.any() else 0.0
+        bad &= ~(loose & (np.abs(got - want) <= BLOCK_ATOL * scale))
+    where = np.argwhere(bad)
+    if not len(where):
         return None
-    i = tuple(int(k) for k in bad[0])
-    return f"{len(bad)} of {got.size} differ, first at {i}: {got[i]!r}, golden {want[i]!r}"
+    i = tuple(int(k) for k in where[0])
+    return f"{len(where)} of {got.size} differ, first at {i}: {got[i]!r}, golden {want[i]!r}"
 
 
-def compare(got: dict[str, np.ndarray], want: dict[str, np.ndarray]) -> dict[str, str]:
-    """Series missing, extra or different, each with what is wrong."""
-    out = {k: "missing" for k in want.keys() - got.keys()}
-    out |= {k: "not in the golden file" for k in got.keys() - want.keys()}
-    for k in sorted(want.keys() & got.keys()):
-        if (d := difference(got[k], want[k])) is not None:
+def same_segment(got: np.ndarray, want: np.ndarray, seq: np.ndarray) -> np.ndarray:
+    """For each ``seq``: did it come in a segment (``seq``, samples) both runs had?"""
+    out = np.zeros(len(seq), dtype=bool)
+    for start, n in {tuple(x) for x in got.tolist()} & {tuple(x) for x in want.tolist()}:
+        out[(seq >= start) & (seq < start + n)] = True
+    return out
+
+
+def _method_and_rig(key: str) -> tuple[str, str]:
+    """``est/<rig>/<method>/<field>`` or ``rrd/rig/<rig>/...:<series>`` -> (the method or
+    series, the rig)."""
+    if key.startswith("est/"):
+        parts = key.split("/")
+        return (parts[2] if len(parts) > 3 else ""), parts[1]
+    return key.rsplit(":", 1)[1], key.split("/")[2]
+
+
+def per_sample_differences(got: Golden, want: Golden, keys: list[str]) -> dict[str, str]:
+    """The series ``keys`` (one row per sample each) missing or different; a series of
+    a :data:`BLOCK_ROUNDED` method loosely outside the segments both runs had."""
+    out = {k: "missing" for k in keys if k not in got.series}
+    for k in [k for k in keys if k in got.series]:
+        method, rig = _method_and_rig(k)
+        loose = None
+        if method in BLOCK_ROUNDED:
+            if k.startswith("est/"):
+                seq = want.series[f"est/{rig}/seq"]
+            else:
+                seq = _seq_of(want.series[k.rsplit(":", 1)[0] + ":time"], want.series, rig)
+            loose = ~same_segment(got.segments[rig], want.segments[rig], seq)
+        if (d := difference(got.series[k], want.series[k], loose)) is not None:
             out[k] = d
     return out
 
@@ -518,21 +577,20 @@ def test_every_sample_arrives_and_the_messages_keep_their_shape(served, golden):
 
 
 def test_estimates_sample_by_sample(served, golden):
-    want = {k: v for k, v in golden[0].series.items() if k.startswith("est/")}
-    got = {k: v for k, v in served.series.items() if k.startswith("est/")}
-    bad = compare(got, want)
+    want = golden[0]
+    keys = [k for k in want.series if k.startswith("est/")]
+    extra = [k for k in served.series if k.startswith("est/") and k not in want.series]
+    assert keys and not extra, extra
+    bad = per_sample_differences(served, want, keys)
     assert not bad, bad
 
 
 def test_the_recordings_per_sample_columns(served, golden):
     want = golden[0]
     assert served.names == want.names  # the same entities, each with the same series
-    got, golden_ = (
-        {k: v for k, v in g.series.items() if k.startswith("rrd") and METRICS_ENTITY not in k}
-        for g in (served, want)
-    )
-    assert golden_
-    bad = compare(got, golden_)
+    keys = [k for k in want.series if k.startswith("rrd") and METRICS_ENTITY not in k]
+    assert keys  # (entities and series are the same: the names are)
+    bad = per_sample_differences(served, want, keys)
     assert not bad, bad
 
 

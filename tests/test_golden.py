@@ -13,7 +13,10 @@ back and compares with ``tests/data/golden_service.npz``:
   ``null`` on the wire) equal to NaN; what every message holds (fields, schema, member,
   methods in order);
 * the recording: its entities and their series names; every per-sample entity
-  (position, velocity and acceleration with their references, errors), time and values;
+  (position, velocity and acceleration with their references, errors), time and values,
+  exactly;
+* but a FIR-filtered method (:data:`BLOCK_ROUNDED`) exactly only in the segments both
+  runs had: its last bits follow the block size, and timing decides the blocks;
 * the metrics messages and the recording's rolling-metrics entities at every ``seq``
   both runs took a metric at: exactly, but for the MSE and STD figures, which depend on
   timing in their last bits (:data:`FIGURES_RTOL`).
@@ -562,11 +565,14 @@ def test_the_golden_file_is_small_and_of_this_layout(golden):
     _, meta = golden
     assert GOLDEN.stat().st_size < 600 << 10
     assert meta["format"] == FORMAT and meta["samples"] == expected_samples()
-    assert (meta["methods"], meta["params"], meta["steady_start"]) == (
-        METHODS,
-        PARAMS,
-        STEADY_START,
-    )
+    ran = {k: meta[k] for k in ("methods", "params", "steady_start", "metrics_rate", "batch")}
+    assert ran == {
+        "methods": METHODS,
+        "params": PARAMS,
+        "steady_start": STEADY_START,
+        "metrics_rate": METRICS_RATE,
+        "batch": BATCH,
+    }
 
 
 def test_every_sample_arrives_and_the_messages_keep_their_shape(served, golden):
@@ -612,8 +618,8 @@ def test_metrics_messages_at_the_ticks_both_runs_took(served, golden):
 
 def test_the_recordings_rolling_figures_at_the_ticks_both_runs_took(served, golden):
     """The recording's rolling MSE and STD at every ``seq`` both runs recorded a metric
-    at, to :data:`FIGURES_RTOL`. The recording has no final tick: when timing moved every
-    tick of a run (a first pass that merged messages), nothing is compared (a warning)."""
+    at, to :data:`FIGURES_RTOL`. The recording has no tick of the stop: a run whose every
+    pass ended elsewhere than the golden run's compares nothing (a warning)."""
     want = golden[0]
     bad: dict[str, str] = {}
     compared = 0

@@ -9,6 +9,7 @@ from __future__ import annotations
 import math
 from dataclasses import asdict, dataclass, fields
 
+CONTROL_H = 1e-3  # s: the position loop's period, the usual rate of such benches
 RHO_ANR = 1.185  # kg/m^3, air density at ISO 8778 reference conditions (20 C, 1 atm)
 
 

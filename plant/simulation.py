@@ -9,10 +9,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from . import dynamics
-from .params import ControllerParams, RigParams
+from .params import CONTROL_H, ControllerParams, RigParams
 
 MAX_SUBSTEP = 1e-4  # s: RK4 sub-step ceiling (the 0.1 ms)
-CONTROL_H = 1e-3  # s: the position loop's period, the usual rate of such benches
 LOST = 2.0  # a loop whose tracking error exceeds LOST x the amplitude has lost the reference
 
 

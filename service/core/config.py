@@ -38,7 +38,6 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
-import estimators
 
 VALIDATION_H = 1e-3  # s: parameters are checked at start against this sampling period
 _NAME = re.compile(r"^[A-Za-z0-9_\-]{1,64}$")
@@ -74,6 +73,8 @@ class ServiceConfig:
 
     def __post_init__(self) -> None:
         if not self.methods:
+            import estimators  # here, not at the top: the CLI reads defaults without it
+
             object.__setattr__(
                 self, "methods", tuple(MethodConfig(m, m) for m in estimators.study_methods())
             )
@@ -118,6 +119,8 @@ def validate(cfg: ServiceConfig) -> None:
     _positive("queue_bytes", cfg.queue_bytes, 1024, 1 << 34)
     _positive("record_rate", cfg.record_rate, 0, 1e6)
     _positive("max_gather", cfg.max_gather, 0, 10)
+    import estimators
+
     seen = set()
     for m in cfg.methods:
         if not _NAME.match(m.name):
@@ -200,6 +203,8 @@ def load(
         table = dict(table)
         mconf.append(MethodConfig(name, table.pop("method", name), table))
     if methods:
+        import estimators
+
         by_name = {m.name: m for m in mconf}
         names = []
         for n in methods:  # "all" / "study" expand to registry methods, names stay

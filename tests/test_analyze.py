@@ -53,7 +53,7 @@ def test_nonlinear_methods_are_measured_and_near_unity_in_band():
 
 def test_analyze_command_ranks_every_method(tmp_path):
     proc = subprocess.run(
-        derivscope_cmd("analyze", "--duration", "8", "--start", "3", "--out", str(tmp_path)),
+        derivscope_cmd("analyze", "--duration", "8", "--steady-start", "3", "--out", str(tmp_path)),
         capture_output=True,
         text=True,
         timeout=300,

@@ -8,7 +8,8 @@ import subprocess
 import numpy as np
 import pytest
 
-from service.cli import build_parser, main, make_source
+from service.cli import build_parser, main
+from service.commands.options import make_source
 
 from .procs import derivscope_cmd
 

@@ -11,7 +11,8 @@ import pytest
 
 from plant import rig_file
 from plant.sources import Lab, SimulatedRig
-from service.cli import build_parser, make_source
+from service.cli import build_parser
+from service.commands.options import make_source
 
 from .procs import derivscope_cmd
 
@@ -196,7 +197,7 @@ def test_study_and_analyze_run_the_bench_a_file_describes(tmp_path):
         out = tmp_path / name
         argv = ["study", "--out", str(out), "--h", "0.001", "--f", "0.5", "--duration", "6"]
         proc = subprocess.run(
-            derivscope_cmd(*argv, "--start", "2", *extra),
+            derivscope_cmd(*argv, "--steady-start", "2", *extra),
             capture_output=True,
             text=True,
             timeout=300,

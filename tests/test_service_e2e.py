@@ -205,7 +205,13 @@ def test_serve_hosts_a_grpc_server_on_loopback_only(tmp_path, port):
 
     grpc = free_port()
     cmd = derivscope_cmd(
-        "serve", "--serve", str(grpc), "--listen", f"tcp/127.0.0.1:{port}", "--status-interval", "0"
+        "serve",
+        "--rerun-server",
+        str(grpc),
+        "--listen",
+        f"tcp/127.0.0.1:{port}",
+        "--status-interval",
+        "0",
     )
     with running(cmd) as svc:
         deadline = time.monotonic() + 30

@@ -21,7 +21,16 @@ def short_study(tmp_path_factory):
     out = tmp_path_factory.mktemp("study")
     proc = subprocess.run(
         derivscope_cmd(
-            "study", "--f", "0.3", "0.5", "--duration", "6", "--start", "2", "--out", str(out)
+            "study",
+            "--f",
+            "0.3",
+            "0.5",
+            "--duration",
+            "6",
+            "--steady-start",
+            "2",
+            "--out",
+            str(out),
         ),
         capture_output=True,
         text=True,
@@ -173,7 +182,7 @@ def test_tune_command_writes_a_config_serve_accepts(tmp_path):
             "tune",
             "--duration",
             "6",
-            "--start",
+            "--steady-start",
             "2",
             "--quantity",
             "acceleration",
@@ -204,7 +213,15 @@ def test_tune_on_a_recording_without_reference_uses_the_smoothed_reference(tmp_p
     out = tmp_path / "t.toml"
     proc = subprocess.run(
         derivscope_cmd(
-            "tune", "--file", str(rec), "--methods", "backward", "--start", "2", "--out", str(out)
+            "tune",
+            "--file",
+            str(rec),
+            "--methods",
+            "backward",
+            "--steady-start",
+            "2",
+            "--out",
+            str(out),
         ),
         capture_output=True,
         text=True,

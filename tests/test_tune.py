@@ -255,7 +255,7 @@ def test_tune_command_with_a_delay_budget_and_bounds(tmp_path):
             "tune",
             "--duration",
             "6",
-            "--start",
+            "--steady-start",
             "2",
             "--methods",
             "backward",
@@ -296,7 +296,7 @@ def test_tune_command_refuses_bad_bounds(tmp_path, capsys):
         ("nobody.H_samples=1:5", "nobody is not a tuned method"),
         ("zeta=1:5", "no tuned method has zeta"),
     ):
-        argv = ["tune", "--duration", "4", "--start", "1", "--methods", "backward"]
+        argv = ["tune", "--duration", "4", "--steady-start", "1", "--methods", "backward"]
         code = main([*argv, "--bounds", spec, "--out", str(tmp_path / "t.toml")])
         err = capsys.readouterr().err
         assert code == 2 and "derivscope: error: " in err and msg in err, (spec, err)

@@ -13,7 +13,8 @@ import pytest
 import zenoh
 
 import estimators
-from service.cli import build_parser, make_source
+from service.cli import build_parser
+from service.commands.options import make_source
 from service.core import messages
 from service.core.zenoh_session import make_config
 

@@ -262,13 +262,13 @@ def readable(path: str | Path, say=lambda m: print(m, file=sys.stderr)) -> Path:
 
 
 def main(args) -> int:
-    """Entry of `derivscope view` (arguments parsed in service.cli; ``args.stop`` is its
-    signal-safe stop flag)."""
+    """Entry of `derivscope view` (arguments parsed in service/commands/view.py;
+    ``args.stop`` is its signal-safe stop flag)."""
     global _STOP
     _STOP = getattr(args, "stop", None)
     targets = list(args.target or [])
     urls = [t for t in targets if "://" in t]
-    if urls and (len(targets) > 1 or args.connect):
+    if urls and len(targets) > 1:
         raise ValueError("give either recordings (FILE.rrd ...) or one URL")
     files = None
     if targets and not urls:  # a group recording run.rrd opens its member files
@@ -280,12 +280,11 @@ def main(args) -> int:
         path = blueprint.save(args.save_blueprint, rigs, args.live_window)
         print(f"blueprint for {', '.join(rigs)} written to {path}")
         return 0
-    target = urls[0] if urls else args.connect
-    is_url = bool(target)
+    target = urls[0] if urls else None
     if args.web:
         with serve_web(
             recording=files,
-            url=target if is_url else None,
+            url=target,
             bind=args.bind,
             web_port=args.web_port,
             live_window=args.live_window,
@@ -295,7 +294,7 @@ def main(args) -> int:
                 print(f"note: bound to {args.bind}: reachable from the network", flush=True)
             return _run_until_stopped(web.proc)
     if not target and not files:
-        raise ValueError("give a recording (FILE.rrd), --connect URL, or --web")
-    if is_url:
+        raise ValueError("give a recording (FILE.rrd), a rerun+http URL, or --web")
+    if target:
         return open_native(None, target, args.live_window or blueprint.LIVE_WINDOW)
     return open_native(files, None, args.live_window)

@@ -38,7 +38,6 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
-
 VALIDATION_H = 1e-3  # s: parameters are checked at start against this sampling period
 _NAME = re.compile(r"^[A-Za-z0-9_\-]{1,64}$")
 

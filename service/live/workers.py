@@ -62,11 +62,6 @@ class Member:
 def run(args: argparse.Namespace) -> int:
     """Router, members, then wait for SIGINT/SIGTERM; stop the members, then the router."""
     n = args.workers if args.workers > 0 else (os.cpu_count() or 1)
-    if args.serve is not None:
-        raise ValueError(
-            "--serve hosts one gRPC server: with --workers give each member's viewer with "
-            "--viewer URL (one recording id), or open the member files with derivscope view"
-        )
     stop = args.stop
     say = lambda m: print(f"derivscope serve: {m}", file=sys.stderr, flush=True)  # noqa: E731
     private = zenoh_session.free_port()

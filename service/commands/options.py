@@ -1,0 +1,446 @@
+"""Option groups several commands share, and the objects they describe: the sample
+source (:func:`make_source`), the simulated bench (:func:`rig_description`) and the
+service configuration (:func:`service_config`).
+
+Defaults shown in help come from the dataclasses that own them
+(:class:`~service.core.config.ServiceConfig`, :mod:`plant.params`) or from argparse's
+own default (``%(default)s``); ranges are checked at parse time (:mod:`.arg_types`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+from collections.abc import Callable
+
+from plant.params import CONTROL_H, CONTROL_LAWS, ControllerParams, SensorParams
+
+from ..core.config import ServiceConfig
+from ..core.feedback import FEEDBACK_TRUTH
+from .arg_types import (
+    MAX_RIGS,
+    at_least,
+    between,
+    control_period,
+    positive,
+    retire,
+    rig_count_or_file,
+    rig_setting,
+    service_setting,
+)
+
+LIVE_WINDOW = 10.0  # s of sample time a live view scrolls over (serve, view)
+MAX_BATCH = 100_000  # samples per message a publisher takes
+
+
+class UsageError(ValueError):
+    """Options that cannot work together: the command's usage and the message, exit 2."""
+
+
+def default(cls: type, name: str):
+    """The default of the dataclass field ``cls.name`` (what help shows)."""
+    return next(f.default for f in dataclasses.fields(cls) if f.name == name)
+
+
+def add_command(
+    subparsers, name: str, run: Callable[[argparse.Namespace], int], help: str, **kwargs
+) -> argparse.ArgumentParser:
+    """The sub-parser of command ``name``, dispatched to ``run(args)``; a
+    :class:`UsageError` that ``run`` raises is reported with this command's usage."""
+    kwargs.setdefault("description", help[0].upper() + help[1:] + ".")
+    p = subparsers.add_parser(name, help=help, **kwargs)
+    p.set_defaults(run=run, usage_error=p.error)
+    return p
+
+
+def add_plant_arguments(g) -> None:
+    """The simulated bench: ``--rig-config``, ``--control-law``, ``--control-h`` and the
+    sensor; a flag given overrides the rig file's value, checked as the file's is."""
+    law = default(ControllerParams, "law")
+    g.add_argument(
+        "--rig-config",
+        default=None,
+        metavar="FILE",
+        help="a rig description (TOML; `derivscope rig --print-config` writes the default)",
+    )
+    g.add_argument(
+        "--control-law",
+        choices=CONTROL_LAWS,
+        default=None,
+        help=f"the plant's position controller (default {law}, the study's; twisting: "
+        "fixed gains; plestan2010)",
+    )
+    g.add_argument(
+        "--control-h",
+        type=control_period,
+        default=None,
+        metavar="S|same",
+        help=f"the plant's control period, s ({CONTROL_H:g}); h must be a multiple of it; "
+        "'same': the controller runs at h",
+    )
+    sensor = {k: default(SensorParams, k) for k in ("noise_std", "bias", "bits")}
+    g.add_argument(
+        "--noise",
+        type=rig_setting("sensor", "noise_std"),
+        default=None,
+        metavar="M",
+        help=f"sensor noise STD, m ({sensor['noise_std']:g})",
+    )
+    g.add_argument(
+        "--bias",
+        type=rig_setting("sensor", "bias"),
+        default=None,
+        metavar="M",
+        help=f"sensor bias, m ({sensor['bias']:g})",
+    )
+    g.add_argument(
+        "--bits",
+        type=rig_setting("sensor", "bits"),
+        default=None,
+        metavar="N",
+        help=f"sensor ADC bits over the stroke ({sensor['bits']})",
+    )
+
+
+def add_source_arguments(p: argparse.ArgumentParser, endless: bool) -> None:
+    """Where samples come from (``rig``, ``demo``, ``tune``). ``endless``: the command
+    takes ``--duration 0`` as "until stopped"."""
+    g = p.add_argument_group("source")
+    g.add_argument(
+        "--source",
+        choices=["rig", "reference", "replay", "stdin"],
+        default="rig",
+        help="rig: the simulated bench (%(default)s); reference: the reference trajectory "
+        "through the sensor, no dynamics; replay: a recording (--file); stdin: samples "
+        "piped in (--format)",
+    )
+    g.add_argument(
+        "--format",
+        choices=["csv", "jsonl"],
+        default="csv",
+        help="stdin: csv with a header (t,y[,analytic_y,...]) or one JSON object a line "
+        "(%(default)s)",
+    )
+    g.add_argument("--file", default=None, help="replay: a .csv or .parquet recording")
+    g.add_argument("--rig-id", default=None, help="replay, stdin: rig id (the file's stem; stdin)")
+    g.add_argument(
+        "--h",
+        type=positive(float),
+        default=1e-3,
+        metavar="S",
+        help="sampling period, s (%(default)g)",
+    )
+    g.add_argument(
+        "--f",
+        type=positive(float),
+        default=0.5,
+        metavar="HZ",
+        help="reference frequency, Hz (%(default)g)",
+    )
+    if endless:
+        g.add_argument(
+            "--duration",
+            type=at_least(0),
+            default=20.0,
+            metavar="S",
+            help="s of sample time; 0 = endless (%(default)g)",
+        )
+    else:
+        g.add_argument(
+            "--duration",
+            type=positive(float),
+            default=20.0,
+            metavar="S",
+            help="s of sample time (%(default)g)",
+        )
+    g.add_argument(
+        "--seed",
+        type=at_least(0, int),
+        default=0,
+        metavar="N",
+        help="sensor noise seed, rig i gets seed + i (%(default)s)",
+    )
+    g.add_argument(
+        "--rigs",
+        nargs="+",
+        type=rig_count_or_file,
+        default=["1"],
+        metavar="N|FILE",
+        help="number of rigs rig0..rig{N-1} (1), or rig description files (one rig each)",
+    )
+    g.add_argument(
+        "--first-rig",
+        type=at_least(0, int),
+        default=0,
+        metavar="K",
+        help="number of the first rig, rig{K}.. (%(default)s)",
+    )
+    g.add_argument(
+        "--amplitude",
+        type=positive(float),
+        default=0.04,
+        metavar="M",
+        help="reference amplitude, m (%(default)g)",
+    )
+    g.add_argument(
+        "--feedback",
+        nargs="+",
+        default=None,
+        metavar=("METHOD", "P=V"),
+        help="close the rig's position loop through the sensor and this differentiator "
+        "(e.g. sliding_mode L=20) at the control period, and publish what the loop did; "
+        f"'{FEEDBACK_TRUTH}': the true-state controller (the idealised case, the default) "
+        "with its loop published",
+    )
+    add_plant_arguments(g)
+
+
+def add_service_arguments(p: argparse.ArgumentParser, methods: str = "study") -> None:
+    """The estimators and their metrics (``serve``, ``demo``, ``study``, ``analyze``);
+    ``methods``: the command's default selection."""
+    g = p.add_argument_group("estimators and metrics")
+    g.add_argument("--config", default=None, metavar="FILE", help="TOML service config")
+    g.add_argument(
+        "--methods",
+        nargs="+",
+        default=None,
+        metavar="NAME",
+        help="methods to run: registry names (e.g. backward sliding_mode) and the words "
+        "study (the study's four), all (every causal method), delayed (the smoothers and "
+        f"the delayed Jacobi family: their estimates are late); default {methods}",
+    )
+    g.add_argument(
+        "--param",
+        action="append",
+        default=[],
+        metavar="METHOD.PARAM=VALUE",
+        help="a method parameter, e.g. sliding_mode.L=20 (repeatable)",
+    )
+    setting(g, "--window", "metrics_window", "rolling metrics window, s", metavar="S")
+    setting(
+        g,
+        "--smoothed-window",
+        "smoothed_window",
+        "the smoothed reference's zero-phase fit window, s (its delay is half)",
+        metavar="S",
+    )
+    setting(
+        g,
+        "--steady-start",
+        "steady_start",
+        "steady state (metrics) from this sample time, s",
+        metavar="S",
+    )
+    retire(p, "--start", "renamed, use --steady-start")
+    setting(
+        g, "--metrics-rate", "metrics_rate", "metrics messages per s of sample time", metavar="HZ"
+    )
+    g.add_argument(
+        "--log-interval",
+        type=service_setting("log_interval"),
+        default=None,
+        metavar="S",
+        help="s of sample time between Rerun batches (0.1 with a live viewer, 1 for a file "
+        "alone; raised with many rigs)",
+    )
+
+
+def setting(g, option: str, name: str, text: str, kind: Callable = float, **kwargs) -> None:
+    """``option`` for the :class:`ServiceConfig` field ``name``: checked as the config
+    checks it; unset, the config file's value or the field's default (shown)."""
+    g.add_argument(
+        option,
+        type=service_setting(name, kind),
+        default=None,
+        help=_with_default(text, _shown(default(ServiceConfig, name))),
+        **kwargs,
+    )
+
+
+def _with_default(text: str, value: str) -> str:
+    """``text (value)``, or inside ``text``'s closing parenthesis: ``text (...; default v)``."""
+    if text.endswith(")"):
+        return f"{text[:-1]}; default {value})"
+    return f"{text} ({value})"
+
+
+def _shown(value) -> str:
+    if isinstance(value, int) and value >= 1 << 20 and value % (1 << 20) == 0:
+        return f"{value >> 20} MiB"
+    return f"{value:g}" if isinstance(value, float) else str(value)
+
+
+def add_pacing_arguments(p: argparse.ArgumentParser, speed: float) -> None:
+    """``--batch`` and ``--speed`` of a publisher (``rig``: real time, ``demo``: flat out)."""
+    p.add_argument(
+        "--batch",
+        type=between(1, MAX_BATCH, int),
+        default=10,
+        metavar="N",
+        help="samples per message (%(default)s)",
+    )
+    p.add_argument(
+        "--speed",
+        type=at_least(0),
+        default=speed,
+        metavar="X",
+        help="x real time; 0 = flat out (%(default)g)",
+    )
+
+
+def add_zenoh_arguments(p: argparse.ArgumentParser, listen: bool) -> None:
+    """``--listen``/``--connect``/``--zenoh-config``: a service listens on the default
+    endpoint (``listen``), the other tools connect to it."""
+    from ..core.zenoh_session import SERVICE_ENDPOINT, add_arguments
+
+    if listen:
+        add_arguments(p, listen=[SERVICE_ENDPOINT], connect=[])
+    else:
+        add_arguments(p, listen=[], connect=[SERVICE_ENDPOINT])
+
+
+def check_steady_state(duration: float, steady_start: float, what: str = "scored") -> None:
+    """UsageError when a run of ``duration`` s ends before its steady state starts."""
+    if steady_start >= duration:
+        raise UsageError(
+            f"--duration {duration:g} s ends before --steady-start {steady_start:g} s: "
+            f"nothing would be {what}; give a longer --duration or an earlier --steady-start"
+        )
+
+
+def rig_description(args: argparse.Namespace, path: str | None = None):
+    """The bench ``path`` (or ``--rig-config``, or the default) describes, with the
+    command line's flags (checked at parse time) applied over it."""
+    from plant import rig_file
+
+    path = path or getattr(args, "rig_config", None)
+    d = rig_file.load(path) if path else rig_file.RigDescription()
+    sensor = {
+        key: v
+        for flag, key in (("noise", "noise_std"), ("bias", "bias"), ("bits", "bits"))
+        if (v := getattr(args, flag, None)) is not None
+    }
+    if sensor:
+        d = dataclasses.replace(d, sensor=dataclasses.replace(d.sensor, **sensor))
+    law = getattr(args, "control_law", None)
+    if law is not None:
+        d = dataclasses.replace(d, controller=dataclasses.replace(d.controller, law=law))
+    ch = getattr(args, "control_h", None)
+    if ch is not None:
+        d = dataclasses.replace(d, control_h=None if ch == "same" else ch)
+    d.sensor.validate()
+    d.controller.validate()
+    return d
+
+
+def check_periods(h: float, bench):
+    """``bench`` if a stream at ``h`` fits its control period; else the error names the
+    rig file (if any)."""
+    from plant.simulation import control_steps
+
+    if not (isinstance(h, int | float) and 0 < h < float("inf")):
+        return bench  # the source names a bad h itself
+    try:
+        control_steps(h, bench.control_h if bench.control_h is not None else h)
+    except ValueError as exc:
+        raise ValueError(f"{bench.source}: {exc}" if bench.source else str(exc)) from None
+    return bench
+
+
+def rig_count_and_files(args: argparse.Namespace) -> tuple[int, list[str]]:
+    """``--rigs N`` or ``--rigs FILE ...`` (one rig per description file)."""
+    items = [str(x) for x in (args.rigs if isinstance(args.rigs, list) else [args.rigs])]
+    if len(items) == 1 and items[0].lstrip("-").isdigit():
+        return int(items[0]), []
+    if any(x.lstrip("-").isdigit() for x in items):
+        raise UsageError("--rigs takes a number of rigs or rig description files, not both")
+    if len(items) > MAX_RIGS:
+        raise UsageError(f"--rigs: at most {MAX_RIGS} rig files, got {len(items)}")
+    return len(items), items
+
+
+def make_source(args: argparse.Namespace):
+    """The sample source the rig options describe."""
+    from plant import sources
+
+    duration = None if args.duration is None or args.duration <= 0 else args.duration
+    if args.source == "replay":
+        if not args.file:
+            raise UsageError("--source replay needs --file FILE (.csv or .parquet)")
+        return sources.ReplaySource(path=args.file, rig_id=args.rig_id)
+    if args.source == "stdin":
+        from plant.pipe_source import PipeSource
+
+        say = lambda m: print(f"derivscope rig: {m}", file=sys.stderr, flush=True)  # noqa: E731
+        return PipeSource(args.h, getattr(args, "format", "csv"), args.rig_id, log=say)
+    count, files = rig_count_and_files(args)
+    if files and getattr(args, "rig_config", None):
+        raise UsageError("--rig-config describes every rig: give it or --rigs FILE ..., not both")
+    if files and args.source != "rig":
+        raise UsageError(f"--rigs FILE ... describes simulated benches, not --source {args.source}")
+    first = getattr(args, "first_rig", 0)
+    common = dict(h=args.h, f=args.f, A=args.amplitude, duration=duration, seed=args.seed)
+    if args.source == "reference":
+        sensor = rig_description(args).sensor
+        return sources.ReferenceSource(**common, rigs=count, sensor=sensor, first_rig=first)
+    benches = [check_periods(args.h, rig_description(args, f)) for f in files or [None]]
+    flag = getattr(args, "feedback", None)
+    loops = [_loop(args.h, b, flag) for b in benches]
+    if not files:
+        return sources.simulated_rig(benches[0], **common, rigs=count, first_rig=first, **loops[0])
+    return sources.Lab(
+        [
+            sources.simulated_rig(b, **common, rigs=1, first_rig=first + i, **loop)
+            for i, (b, loop) in enumerate(zip(benches, loops, strict=True))
+        ]
+    )
+
+
+def _loop(h: float, bench, flag: list[str] | None) -> dict:
+    """The closed loop of a simulated ``bench``: the command line's ``--feedback`` words
+    over the rig file's ``feedback``; ``{}`` for the idealised controller."""
+    from ..core.feedback import parse_feedback
+
+    spec, where = bench.feedback, f"{bench.source}: feedback: "
+    if flag:
+        spec, where = " ".join(flag), "--feedback: "
+    if not spec:
+        return {}
+    control_h = bench.control_h if bench.control_h is not None else h
+    name, est = parse_feedback(spec, control_h, where)
+    return dict(feedback_name=name, feedback=est)
+
+
+def service_config(args: argparse.Namespace) -> ServiceConfig:
+    """The :class:`~service.core.config.ServiceConfig` the options describe."""
+    from ..core import config
+
+    return config.load(
+        args.config,
+        methods=args.methods,
+        params=args.param,
+        name=getattr(args, "name", None),
+        group=getattr(args, "group", None),
+        max_rigs=getattr(args, "max_rigs", None),
+        max_payload=getattr(args, "max_payload", None),
+        queue_messages=getattr(args, "queue_messages", None),
+        queue_bytes=getattr(args, "queue_bytes", None),
+        record_rate=getattr(args, "record_rate", None),
+        max_gather=getattr(args, "max_gather", None),
+        smoothed_window=getattr(args, "smoothed_window", None),
+        metrics_window=args.window,
+        steady_start=args.steady_start,
+        metrics_rate=args.metrics_rate,
+        log_interval=args.log_interval,
+    )
+
+
+def estimators_check(m, h: float) -> None:
+    """ValueError naming the method when it cannot run at ``h``."""
+    import estimators
+
+    try:
+        estimators.create(m.method, h, **m.params)
+    except ValueError as exc:
+        raise ValueError(f"method {m.name!r} at h = {h:g} s: {exc}") from None

@@ -1,0 +1,92 @@
+"""`derivscope rig`: stream a simulated, replayed or piped rig over Zenoh."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+from .arg_types import at_least
+from .options import add_command, add_pacing_arguments, add_source_arguments, add_zenoh_arguments
+
+SUMMARY_SCHEMA = "derivscope.rig_summary/1"  # the one line `rig --json` prints at exit
+
+
+def add_parser(subparsers) -> None:
+    p = add_command(subparsers, "rig", run, "stream a (simulated or replayed) rig over Zenoh")
+    p.add_argument(
+        "--print-config",
+        action="store_true",
+        help="write the full default rig description (TOML, a comment per key) and exit",
+    )
+    add_source_arguments(p, endless=True)
+    add_pacing_arguments(p, speed=1.0)
+    p.add_argument(
+        "--wait",
+        type=at_least(0),
+        default=None,
+        metavar="S",
+        help="seconds to wait for a subscriber before the first sample (default: until one)",
+    )
+    p.add_argument(
+        "--json",
+        action="store_true",
+        help=f"at exit, one JSON line on stdout: what was published ({SUMMARY_SCHEMA})",
+    )
+    add_zenoh_arguments(p, listen=False)
+
+
+def summary(stats, rig_ids: list[str]) -> dict:
+    """What ``rig --json`` prints: the figures of the stderr line ``published ...``."""
+    return {
+        "schema": SUMMARY_SCHEMA,
+        "rigs": list(rig_ids),
+        "samples_per_rig": stats.samples,
+        "samples": stats.samples * len(rig_ids),
+        "messages": stats.messages,
+        "seconds": stats.elapsed,
+    }
+
+
+def run(args: argparse.Namespace) -> int:
+    import contextlib
+
+    from plant.publisher import publish
+
+    from ..core import zenoh_session
+    from ..core.stop_signal import stop_signal
+    from .options import make_source
+
+    if args.print_config:
+        from plant.rig_file import default_text
+
+        sys.stdout.write(default_text())
+        return 0
+    source = make_source(args)
+    stop = stop_signal()
+    piped = args.source == "stdin"
+    if piped:  # samples leave as they arrive: the input paces the stream
+        source.stop = stop
+        args.speed = 0.0
+    say = lambda m: print(f"derivscope rig: {m}", file=sys.stderr, flush=True)  # noqa: E731
+    conf = zenoh_session.config_from_args(args)
+    with contextlib.closing(zenoh_session.open_session(conf, say)) as session:
+        say(f"{len(source.rig_ids)} rig(s); Zenoh {zenoh_session.endpoints_text(args)}")
+        wait = float("inf") if args.wait is None else args.wait
+        stats = publish(source, session, batch=args.batch, speed=args.speed, stop=stop, wait=wait)
+    print(_published_line(stats, len(source.rig_ids)), file=sys.stderr)
+    if piped:
+        print(f"input: {source.summary()}", file=sys.stderr)
+    if args.json:
+        print(json.dumps(summary(stats, source.rig_ids)), flush=True)
+    return 0
+
+
+def _published_line(stats, rigs: int) -> str:
+    unseen = (
+        f"; {stats.unseen} samples published while no service received them" if stats.unseen else ""
+    )
+    return (
+        f"published {stats.samples} samples x {rigs} rig(s) in {stats.messages} messages "
+        f"over {stats.elapsed:.2f} s (worst lag {stats.max_lag * 1e3:.1f} ms{unseen})"
+    )

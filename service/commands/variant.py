@@ -12,7 +12,9 @@ from .options import UsageError, add_command, add_zenoh_arguments, default
 
 def add_parser(subparsers) -> None:
     p = add_command(subparsers, "variant", run, "add, remove or list method variants while serving")
-    p.add_argument("op", choices=["add", "remove", "list"])
+    p.add_argument(
+        "op", choices=["add", "remove", "list"], help="add or remove a variant, or list them"
+    )
     p.add_argument(
         "spec", nargs="*", metavar="ARG", help="add: NAME METHOD [PARAM=VALUE ...]; remove: NAME"
     )

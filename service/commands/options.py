@@ -32,6 +32,7 @@ from .arg_types import (
 
 LIVE_WINDOW = 10.0  # s of sample time a live view scrolls over (serve, view)
 MAX_BATCH = 100_000  # samples per message a publisher takes
+DEFAULT_RIGS = 1  # rigs a simulated source runs when --rigs is not given
 
 
 class UsageError(ValueError):
@@ -124,6 +125,13 @@ def add_source_arguments(p: argparse.ArgumentParser, endless: bool) -> None:
     )
     g.add_argument("--file", default=None, help="replay: a .csv or .parquet recording")
     g.add_argument("--rig-id", default=None, help="replay, stdin: rig id (the file's stem; stdin)")
+    _add_trajectory_arguments(g, endless)
+    _add_rigs_arguments(g)
+    add_plant_arguments(g)
+
+
+def _add_trajectory_arguments(g, endless: bool) -> None:
+    """The sampled reference: ``--h``, ``--f``, ``--amplitude``, ``--duration``."""
     g.add_argument(
         "--h",
         type=positive(float),
@@ -155,6 +163,17 @@ def add_source_arguments(p: argparse.ArgumentParser, endless: bool) -> None:
             help="s of sample time (%(default)g)",
         )
     g.add_argument(
+        "--amplitude",
+        type=positive(float),
+        default=0.04,
+        metavar="M",
+        help="reference amplitude, m (%(default)g)",
+    )
+
+
+def _add_rigs_arguments(g) -> None:
+    """Which simulated rigs: ``--rigs``, ``--first-rig``, ``--seed``, ``--feedback``."""
+    g.add_argument(
         "--seed",
         type=at_least(0, int),
         default=0,
@@ -165,9 +184,10 @@ def add_source_arguments(p: argparse.ArgumentParser, endless: bool) -> None:
         "--rigs",
         nargs="+",
         type=rig_count_or_file,
-        default=["1"],
+        default=[str(DEFAULT_RIGS)],
         metavar="N|FILE",
-        help="number of rigs rig0..rig{N-1} (1), or rig description files (one rig each)",
+        help=f"number of rigs rig0..rig{{N-1}} ({DEFAULT_RIGS}), or rig description files "
+        "(one rig each)",
     )
     g.add_argument(
         "--first-rig",
@@ -175,13 +195,6 @@ def add_source_arguments(p: argparse.ArgumentParser, endless: bool) -> None:
         default=0,
         metavar="K",
         help="number of the first rig, rig{K}.. (%(default)s)",
-    )
-    g.add_argument(
-        "--amplitude",
-        type=positive(float),
-        default=0.04,
-        metavar="M",
-        help="reference amplitude, m (%(default)g)",
     )
     g.add_argument(
         "--feedback",
@@ -193,7 +206,6 @@ def add_source_arguments(p: argparse.ArgumentParser, endless: bool) -> None:
         f"'{FEEDBACK_TRUTH}': the true-state controller (the idealised case, the default) "
         "with its loop published",
     )
-    add_plant_arguments(g)
 
 
 def add_service_arguments(p: argparse.ArgumentParser, methods: str = "study") -> None:

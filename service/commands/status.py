@@ -16,8 +16,8 @@ def add_parser(subparsers) -> None:
     p.add_argument(
         "--group",
         type=service_setting("group", str),
-        default=default(ServiceConfig, "group"),
-        help="the group to ask (%(default)s)",
+        default=None,
+        help=f"the group to ask ({default(ServiceConfig, 'group')})",
     )
     p.add_argument("--json", action="store_true", help="the members' status objects")
     p.add_argument(
@@ -33,4 +33,5 @@ def add_parser(subparsers) -> None:
 def run(args: argparse.Namespace) -> int:
     from ..core import status_client
 
+    args.group = args.group or default(ServiceConfig, "group")
     return status_client.run(args)

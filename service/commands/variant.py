@@ -21,8 +21,8 @@ def add_parser(subparsers) -> None:
     p.add_argument(
         "--group",
         type=service_setting("group", str),
-        default=default(ServiceConfig, "group"),
-        help="the group to ask (%(default)s)",
+        default=None,
+        help=f"the group to ask ({default(ServiceConfig, 'group')})",
     )
     p.add_argument(
         "--timeout",
@@ -61,6 +61,7 @@ def run(args: argparse.Namespace) -> int:
     from ..live.variants import ask
 
     req = request(args.op, args.spec)
+    args.group = args.group or default(ServiceConfig, "group")
     conf = zenoh_session.config_from_args(args)
     with contextlib.closing(zenoh_session.open_session(conf)) as session:
         zenoh_session.wait_connected(session, args.timeout)

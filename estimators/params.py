@@ -10,23 +10,36 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass
+from enum import StrEnum
 from typing import Any
 
 MAX_COEFFICIENTS = 20_000  # the longest "coefficients" parameter (FIR taps)
+
+
+class ParamKind(StrEnum):
+    """What a parameter's value is (a string too: ``ParamKind.WINDOW == "window"``)."""
+
+    WINDOW = "window"  # a duration held as a whole number of samples
+    FLOAT = "float"
+    INT = "int"
+    CHOICE = "choice"
+    FLOATS = "floats"  # a tuple of ``length`` positive floats (gains)
+    COEFFICIENTS = "coefficients"  # 1 to MAX_COEFFICIENTS finite floats (FIR taps)
 
 
 @dataclass(frozen=True)
 class Param:
     """One tunable parameter of a method.
 
-    ``kind`` is ``"window"`` (a duration held as a whole number of samples, default
-    and bounds in samples), ``"float"``, ``"int"``, ``"choice"``, ``"floats"``
-    (a tuple of ``length`` positive floats, e.g. gains) or ``"coefficients"`` (a tuple
-    of 1 to ``MAX_COEFFICIENTS`` finite floats of any sign, e.g. fitted FIR taps).
+    ``kind`` (a :class:`ParamKind`, or its string) is ``window`` (a duration held as a
+    whole number of samples, default and bounds in samples), ``float``, ``int``,
+    ``choice``, ``floats`` (a tuple of ``length`` positive floats, e.g. gains) or
+    ``coefficients`` (a tuple of 1 to ``MAX_COEFFICIENTS`` finite floats of any sign,
+    e.g. fitted FIR taps).
     """
 
     name: str
-    kind: str
+    kind: ParamKind
     default: Any
     low: float | None = None
     high: float | None = None
@@ -36,16 +49,19 @@ class Param:
     length: int | None = None  # for "floats"
     tunable: bool = True  # False: not searched (another's alternative spelling, a bank's size)
 
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "kind", ParamKind(self.kind))  # ValueError if unknown
+
     def range_text(self, h: float | None = None) -> str:
-        if self.kind == "window":
+        if self.kind == ParamKind.WINDOW:
             return f"{self.name}_samples in [{int(self.low)}, {int(self.high)}]" + (
                 f" (i.e. {self.name} in [{self.low * h:g}, {self.high * h:g}] s)" if h else ""
             )
-        if self.kind == "choice":
+        if self.kind == ParamKind.CHOICE:
             return f"one of {', '.join(self.choices)}"
-        if self.kind == "floats":
+        if self.kind == ParamKind.FLOATS:
             return f"{self.length} finite values > 0"
-        if self.kind == "coefficients":
+        if self.kind == ParamKind.COEFFICIENTS:
             return f"1 to {MAX_COEFFICIENTS} finite values"
         return f"[{self.low:g}, {self.high:g}]" + (f" {self.unit}" if self.unit else "")
 
@@ -100,7 +116,7 @@ def resolve(
     known = {}
     for p in specs:
         known[p.name] = p
-        if p.kind == "window":
+        if p.kind == ParamKind.WINDOW:
             known[p.name + "_samples"] = p
     unknown = sorted(set(given) - set(known))
     if unknown:
@@ -111,7 +127,7 @@ def resolve(
     out: dict[str, Any] = {"h": h}
     for p in specs:
         allowed = p.range_text(h)
-        if p.kind == "window":
+        if p.kind == ParamKind.WINDOW:
             secs, samp = given.get(p.name), given.get(p.name + "_samples")
             if secs is not None and samp is not None:
                 raise ValueError(f"give {p.name} (s) or {p.name}_samples, not both")
@@ -135,12 +151,12 @@ def resolve(
                 raise ValueError(f"{label} out of range: must satisfy {allowed}, got {n} samples")
             out[p.name] = n * h
             out[p.name + "_samples"] = n
-        elif p.kind == "choice":
+        elif p.kind == ParamKind.CHOICE:
             v = given.get(p.name, p.default)
             if v not in p.choices:
                 raise ValueError(f"{p.name} must be {allowed}, got {v!r}")
             out[p.name] = v
-        elif p.kind == "floats":
+        elif p.kind == ParamKind.FLOATS:
             v = given.get(p.name, p.default)
             try:
                 vals = tuple(float(x) for x in v)
@@ -149,7 +165,7 @@ def resolve(
             if len(vals) != p.length or not all(math.isfinite(x) and x > 0 for x in vals):
                 raise ValueError(f"{p.name} must be {allowed}, got {v!r}")
             out[p.name] = vals
-        elif p.kind == "coefficients":
+        elif p.kind == ParamKind.COEFFICIENTS:
             v = given.get(p.name, p.default)
             if isinstance(v, (str, bytes)):
                 raise ValueError(f"{p.name} must be {allowed}, got a string")
@@ -162,7 +178,7 @@ def resolve(
             out[p.name] = vals
         else:
             v = _finite_number(p.name, given.get(p.name, p.default), allowed)
-            if p.kind == "int":
+            if p.kind == ParamKind.INT:
                 if v != round(v):
                     raise ValueError(f"{p.name} must be a whole number in {allowed}, got {v!r}")
                 v = int(v)

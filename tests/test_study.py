@@ -97,6 +97,25 @@ def test_the_smoothed_rows_and_their_agreement_with_the_truth(short_study):
     assert "The smoothed reference against the truth" in (short_study / "summary.md").read_text()
 
 
+@pytest.mark.parametrize("duration", [3.0, 5.0])
+def test_a_run_that_ends_before_the_steady_start_is_refused_naming_both(duration):
+    """No silent NaNs: a run no longer than its steady start has nothing to score."""
+    from plant.rig_file import RigDescription
+    from service.lab import loop_study
+
+    spec = study.RunSpec(h=5e-3, f=0.5, duration=duration, start=5.0)
+    said = rf"duration \({duration:g} s\) must be longer than the steady start \(5 s\)"
+    with pytest.raises(ValueError, match=said):
+        study.run_one(spec)
+    with pytest.raises(ValueError, match=said):
+        study.run_grid([study.RunSpec(h=5e-3, f=0.5, duration=6.0, start=2.0), spec])
+    with pytest.raises(ValueError, match=said):
+        loop_study.run_loop_grid([1e-3], [0.5], ["truth"], RigDescription(), duration, 5.0)
+    just = study.RunSpec(h=5e-3, f=0.5, duration=5.5, start=5.0, methods=load().methods)
+    _, rows, _ = study.run_one(just)
+    assert rows and all(np.isfinite(r["mse"]) for r in rows)
+
+
 def test_sensitivity_is_the_relative_change(short_study):
     _, rows = _rows(short_study / "metrics.csv")
     _, sens = _rows(short_study / "sensitivity.csv")

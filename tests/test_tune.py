@@ -153,7 +153,7 @@ def test_a_value_on_the_edge_of_the_box_is_reported_with_how_to_widen_it():
 
 def test_an_edge_is_judged_relative_to_the_box_not_in_absolute_units():
     """A measurement variance in a box of 1e-14 .. 1e-8 m^2: 2e-11 is inside it, not on
-    its lower edge (an absolute tolerance of 1e-9 said it was)."""
+    its lower edge (an absolute tolerance of 1e-9 would put it there)."""
     r = tune.Bounds("r", "float", 1e-14, 1e-8, limit_low=1e-20, limit_high=1.0)
     assert r.edge(2e-11) is None
     assert r.edge(1e-14) == "lower" and r.edge(1e-8) == "upper"
@@ -215,7 +215,7 @@ def test_the_delay_coordinate_gives_the_jacobi_estimator_exactly_that_delay():
         p = tune.estimator_params({"T_samples": T, "N": 2, tune.DELAY: D})
         est = estimators.create("algebraic", H, **p)
         assert est.delay == pytest.approx(D * H, abs=1e-15)
-        assert tune.delay_samples("algebraic", {"T_samples": T, tune.DELAY: D}) == D
+        assert tune.delay_samples("algebraic", H, {"T_samples": T, "N": 2, tune.DELAY: D}) == D
 
 
 def test_a_delayed_estimate_is_scored_against_the_target_that_much_earlier():
@@ -243,6 +243,36 @@ def test_max_delay_buys_a_lower_error_within_the_budget():
         assert 0 < res.delay_s <= 0.05 + 1e-12
         assert res.mse < 0.75 * causal.mse, (method, res.mse, causal.mse)
         estimators.create(method, H, **res.settings)  # a setting the estimator accepts
+
+
+def _late(r, h=H) -> int:
+    """The picked setting's delay as the service counts it: whole samples, rounded."""
+    return round(estimators.create(r.method, h, **r.settings).delay / h)
+
+
+def test_no_delay_budget_means_every_pick_runs_on_time(tmp_path):
+    """`tune` without --max-delay (a budget of 0): every picked estimator's delay,
+    rounded to samples as the service rounds it, is 0 at h (the algebraic's theta < 1
+    is such a delay; the config the tuner writes then loads into on-time estimators).
+    With a budget of 50 ms a delayed pick is allowed, within it."""
+    t, y, v = _sine(n=2500, sigma=0.01)
+    sel = t >= 0.5
+    on_time = tune.tune_all(y, H, v, "velocity", sel, estimators.expand(["all"]))
+    assert {r.method for r in on_time} >= {"algebraic"} and all(r.found for r in on_time)
+    assert [(r.method, _late(r)) for r in on_time] == [(r.method, 0) for r in on_time]
+    assert all(r.delay_s == 0 for r in on_time)
+    (tmp_path / "tuned.toml").write_text(tune.config_toml(on_time, "x"))
+    cfg = load(tmp_path / "tuned.toml")
+    for m in cfg.methods:
+        assert round(estimators.create(m.method, H, **m.params).delay / H) == 0, m
+    # the check itself: a late setting is refused without a budget, scored with one
+    theta = {"T_samples": 100, "theta": 0.5}  # 25 samples late
+    refused = tune.Objective(y, H, v, "velocity", sel, "algebraic")
+    assert refused(theta) == math.inf and refused.invalid == 1
+    assert math.isfinite(tune.Objective(y, H, v, "velocity", sel, "algebraic", max_lag=50)(theta))
+    late = tune.tune_all(y, H, v, "velocity", sel, ["algebraic", "kalman_smoother"], 0.05)
+    assert max(_late(r) for r in late) > 0
+    assert all(0 <= _late(r) <= 50 and r.delay_s == _late(r) * H for r in late)
 
 
 # --- the command ------------------------------------------------------------------------
@@ -362,7 +392,7 @@ def test_the_delay_budget_bound_is_the_least_squares_slope(past, future, degree)
 )
 def test_a_ratio_only_method_depends_on_the_ratio_alone(method, extra, after):
     """What lets the tuner fix ``r``: scaling ``q`` and ``r`` together (x1e4) leaves the
-    estimate as it was (exactly up to rounding for the steady-state gains)."""
+    estimate unchanged (exactly up to rounding for the steady-state gains)."""
     assert estimators.method_class(method).ratio_only == ("q", "r")
     _, y, _ = _sine(n=3000, sigma=1e-3)
     a = estimators.differentiate(y, H, method, q=1e3, r=1e-6, **extra)
@@ -381,7 +411,7 @@ def test_the_tuner_fixes_r_at_the_datas_noise_and_searches_q_over_the_whole_rati
     box = {b.name: b for b in tune.search_bounds("kalman", H, len(y), 1000, noise_var=noise_var)}
     assert set(box) == {"q", "form"}
     q_box = box["q"]
-    assert (q_box.name, q_box.low, q_box.high) == ("q", 1e-6, 1e6)  # q/r's former 12 decades
+    assert (q_box.name, q_box.low, q_box.high) == ("q", 1e-6, 1e6)  # the 12 decades of q / r
     # the tuned q is the best of a fine sweep of q at that r (the 1-D search finds it)
     sweep = [
         tune.Objective(y, H, v, "velocity", t >= 1.0, "kalman")({**res.params, "q": q})

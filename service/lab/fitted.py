@@ -25,7 +25,7 @@ import numpy as np
 import estimators
 from estimators import wiener
 
-from .tune import MAX_WINDOW, Objective, TuneResult, defaults, is_dead
+from .objective import MAX_WINDOW, Objective, TuneResult, defaults, is_dead
 
 FOLDS = 5
 PASTS = 10  # windows tried, log-spaced from MIN_PAST
@@ -84,33 +84,42 @@ def cross_validated(y, taps, rows, b, quantity, exact=True):
     return float(sse[j]), RIDGES[j], pred[:, j], gram, xtb
 
 
+def _best_window(obj: Objective, windows: list[int]) -> tuple[dict[str, Any], dict[str, int]]:
+    """The window and ridge of least cross-validated MSE over ``windows`` (past
+    samples), the fit's Gram matrices with them; and the candidates counted as dead or
+    not finite."""
+    order = estimators.DERIVATIVE_ORDER[obj.quantity]
+    max_lag, idx = obj.max_lag, obj.scored  # target sample t: its estimate at t + max_lag
+    scale = obj.h**order
+    b = obj.target[idx] * scale
+    var = float(np.var(obj.target[idx]))
+    best: dict[str, Any] = {"cv": math.inf}
+    counts = {"evaluations": 0, "dead": 0, "not_finite": 0}
+    for past in windows:
+        taps = past + max_lag + 1
+        if not np.isfinite(obj.y[idx.min() - past : idx.max() + max_lag + 1]).all():
+            counts["not_finite"] += 1  # (a gap in the record: its windows have no estimate)
+            continue
+        sse, ridge, pred, gram, xtb = cross_validated(obj.y, taps, idx + max_lag, b, obj.quantity)
+        counts["evaluations"] += len(RIDGES)
+        cv = sse / len(b) / scale**2
+        if is_dead(cv, pred / scale, var):
+            counts["dead"] += 1
+            continue
+        if cv < best["cv"]:
+            best = {"cv": cv, "past": past, "ridge": ridge, "taps": taps, "gram": gram, "xtb": xtb}
+    return best, counts
+
+
 def tune_fitted(obj: Objective) -> TuneResult:
     """The fitted method ``obj.method`` tuned as the module says, against ``obj``'s
     target over its scored samples (``obj.scored``, the same for every method), delayed
     by its whole budget ``obj.max_lag``."""
     t0 = time.perf_counter()
     order = estimators.DERIVATIVE_ORDER[obj.quantity]
-    max_lag = obj.max_lag
-    idx = obj.scored  # target samples t; the estimate of t is made at k = t + D
-    scale = obj.h**order
-    b = obj.target[idx] * scale
-    var = float(np.var(obj.target[idx]))
-    best: dict[str, Any] = {"cv": math.inf}
-    evaluations = dead = not_finite = 0
+    max_lag, idx = obj.max_lag, obj.scored
     windows = pasts(min(int(idx.min()), MAX_WINDOW)) if idx.size else []
-    for past in windows:
-        taps = past + max_lag + 1
-        if not np.isfinite(obj.y[idx.min() - past : idx.max() + max_lag + 1]).all():
-            not_finite += 1  # (a gap in the record: its windows have no estimate)
-            continue
-        sse, ridge, pred, gram, xtb = cross_validated(obj.y, taps, idx + max_lag, b, obj.quantity)
-        evaluations += len(RIDGES)
-        cv = sse / len(b) / scale**2
-        if is_dead(cv, pred / scale, var):
-            dead += 1
-            continue
-        if cv < best["cv"]:
-            best = {"cv": cv, "past": past, "ridge": ridge, "taps": taps, "gram": gram, "xtb": xtb}
+    best, counts = _best_window(obj, windows)
     own = {**defaults(obj.method), "quantity": obj.quantity}
     found = math.isfinite(best["cv"])
     params, fit_mse = own, math.inf
@@ -125,7 +134,7 @@ def tune_fitted(obj: Objective) -> TuneResult:
         }
         fit_mse = obj(params)  # the class itself, streamed: the taps as the service runs them
         found = math.isfinite(fit_mse)
-    counts = {"dead": dead + obj.dead, "not_finite": not_finite + obj.not_finite}
+    dead, not_finite = counts["dead"] + obj.dead, counts["not_finite"] + obj.not_finite
     # the default (the central difference, 1 sample late) where the budget allows it
     default_mse = obj(own) if own["lag_samples"] <= max_lag and order == 1 else math.inf
     res = TuneResult(
@@ -134,9 +143,10 @@ def tune_fitted(obj: Objective) -> TuneResult:
         best["cv"] if found else math.inf,
         own,
         default_mse,
-        evaluations + len(obj.cache),
+        counts["evaluations"] + len(obj.cache),
+        dead=dead,
+        not_finite=not_finite,
         delay_s=max_lag * obj.h if found else 0.0,
-        **counts,
     )
     if found:
         res.edges = [

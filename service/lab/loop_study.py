@@ -34,6 +34,7 @@ from plant.simulation import PlantSimulation
 from ..core.feedback import FEEDBACK_TRUTH, parse_feedback
 from ..core.metrics import LoopMetrics
 from .parallel import run_each
+from .study import check_steady
 
 LOOP_COLUMNS = (
     "h",
@@ -60,7 +61,9 @@ class LoopSpec:
 
 
 def run_loop(spec: LoopSpec) -> dict:
-    """One closed-loop run and its figures (see the module's docstring)."""
+    """One closed-loop run and its figures (see the module's docstring); ValueError if
+    it ends before its steady start."""
+    check_steady(spec.duration, spec.start)
     b, ch = spec.bench, spec.control_h
     sim = PlantSimulation(h=ch, f=spec.f, rig=b.rig, controller=b.controller, control_h=ch)
     n = round(spec.duration / ch)
@@ -97,6 +100,7 @@ def run_loop_grid(
     progress=lambda m: print(m, file=sys.stderr),
 ) -> list[dict]:
     """Rows of :data:`LOOP_COLUMNS`, ``h`` x ``f`` x feedback (each distinct loop once)."""
+    check_steady(duration, start)
     for fb in feedbacks:  # every spec is checked before the first run
         for h in hs:
             parse_feedback(fb, bench.control_h or h, f"--feedback {fb!r}: ")

@@ -44,6 +44,16 @@ DEFAULT_F = tuple(round(0.1 * k, 1) for k in range(1, 11))
 DEFAULT_H = (1e-3, 5e-3)
 
 
+def check_steady(duration: float, start: float) -> None:
+    """ValueError unless a run of ``duration`` s has a steady state to score after
+    ``start`` s (scored over ``[start, duration]``: an empty interval has no MSE)."""
+    if not duration > start:
+        raise ValueError(
+            f"the run's duration ({duration:g} s) must be longer than the steady start "
+            f"({start:g} s): nothing would be scored over [{start:g}, {duration:g}] s"
+        )
+
+
 @dataclass(frozen=True)
 class RunSpec:
     h: float
@@ -88,7 +98,9 @@ def estimate(tr: Traces, h: float, methods: tuple[MethodConfig, ...]) -> Traces:
 
 def metric_rows(spec: RunSpec, tr: Traces) -> list[dict]:
     """One row per method, quantity and reference: MSE and STD over ``[start, end]``
-    (against the smoothed reference up to ``end - D``: its fit needs ``D`` samples after)."""
+    (against the smoothed reference up to ``end - D``: its fit needs ``D`` samples after);
+    ValueError if the run ends before ``start``."""
+    check_steady(spec.duration, spec.start)
     sel = tr.t >= spec.start - 1e-9 * spec.h
     v_s, a_s, _ = smoothed.offline(tr.y, spec.h, spec.smoothed_window)
     fit = {"y": tr.y, "v": v_s, "a": a_s}
@@ -128,7 +140,10 @@ def run_grid(
     workers: int | None = None,
     progress: Callable[[str], None] = lambda m: print(m, file=sys.stderr),
 ) -> tuple[list[dict], list[tuple[RunSpec, Traces]]]:
-    """Run every spec (in ``workers`` processes, default one per core)."""
+    """Run every spec (in ``workers`` processes, default one per core), each checked
+    for a steady state to score before the first runs."""
+    for s in specs:
+        check_steady(s.duration, s.start)
     rows: list[dict] = []
     traces: list[tuple[RunSpec, Traces]] = []
     t0 = time.perf_counter()

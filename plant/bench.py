@@ -1,8 +1,8 @@
-"""`derivscope bench rig`: simulation speed as a multiple of real time."""
+"""`derivscope bench rig`: simulation speed as a multiple of real time (its rows;
+`derivscope bench rig` prints them)."""
 
 from __future__ import annotations
 
-import json
 import time
 from collections.abc import Callable
 from typing import Any
@@ -46,15 +46,3 @@ def run(
             }
         )
     return rows
-
-
-def report(rows: list[dict], as_json: bool) -> str:
-    if as_json:
-        return "\n".join(json.dumps(r) for r in rows)
-    lines = [f"{'rigs':>5} {'h (ms)':>7} {'substep (ms)':>13} {'x real time':>12}  loop on"]
-    for r in rows:
-        lines.append(
-            f"{r['rigs']:>5} {r['h'] * 1e3:7.3f} {r['substep'] * 1e3:13.3f} "
-            f"{r['x_realtime']:12.1f}  {r['feedback'] or 'the true state (open)'}"
-        )
-    return "\n".join(lines)

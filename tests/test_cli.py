@@ -129,7 +129,8 @@ def test_bench_rig_closes_the_loop_when_asked(capsys):
                 "0.2",
                 "--json",
                 "--feedback",
-                "backward H=0.005",
+                "backward",
+                "H=0.005",
             ]
         )
         == 0

@@ -6,13 +6,14 @@ arrays is printed as a memory-bandwidth yardstick so every figure also reads as 
 
 from __future__ import annotations
 
-import json
 import time
 from collections.abc import Callable, Iterator
 
 import numpy as np
 
 import estimators
+
+from .report import Column, Format, render
 
 H = 1e-3
 
@@ -35,19 +36,66 @@ def _cases(methods: list[str]) -> Iterator[tuple[str, str, dict]]:
             yield "sliding_mode[implicit]", m, {"discretization": "implicit"}
 
 
+MIN_SAMPLES = 10_000  # the stream's chunks start after 5000 samples of warm-up
+WARM = 5000
+
+
+def _batch_rows(label, method, params, arrays, copy_rate, repeat) -> list[dict]:
+    """``method`` over each whole array (best of ``repeat``), as a multiple of a copy."""
+    rows = []
+    for arr, ch in arrays:
+        dt = _best(lambda a=arr: estimators.differentiate(a, H, method, **params), repeat)
+        rate = arr.size / dt
+        row = {"method": label, "mode": "batch", "channels": ch, "samples_per_s": rate}
+        rows.append(row | {"vs_copy": rate / copy_rate[ch]})
+    return rows
+
+
+def _stream_row(label, method, params, y, repeat) -> dict:
+    """``method`` fed 10-sample chunks after ``WARM`` samples (best of ``repeat``)."""
+    est = estimators.create(method, H, **params)
+    est.update(y[:WARM])
+    chunks = [y[i : i + 10] for i in range(WARM, min(WARM + 20_000, len(y) - 9), 10)]
+    dt = _best(lambda: [est.update(x) for x in chunks], repeat)
+    return {
+        "method": label,
+        "mode": "stream",
+        "channels": 1,
+        "samples_per_s": 10 * len(chunks) / dt,
+        "us_per_chunk": dt / len(chunks) * 1e6,
+    }
+
+
+def _loop_row(label, method, params, y) -> dict:
+    """``method`` fed one sample a call from Python, over ``WARM`` samples."""
+    est = estimators.create(method, H, **params)
+    singles = [y[i : i + 1] for i in range(WARM)]
+    dt = _best(lambda: [est.update(x) for x in singles], 1)
+    rate = len(singles) / dt
+    return {"method": label, "mode": "python_loop", "channels": 1, "samples_per_s": rate}
+
+
 def run(
     methods: list[str] | None = None,
     samples: int = 1_000_000,
     channels: int = 64,
     repeat: int = 5,
 ) -> list[dict]:
-    """Measure and return one row per (method, mode, channels)."""
+    """Measure and return one row per (method, mode, channels): batches of ``samples``
+    (one channel) and of ``channels`` channels of ``samples / channels`` (at least 1000),
+    the stream in 10-sample chunks, the per-sample Python loop."""
+    if samples < MIN_SAMPLES:
+        raise ValueError(f"samples must be >= {MIN_SAMPLES}, got {samples}")
+    cases = list(_cases(estimators.expand(methods or ["all"])))
+    for _, method, _ in cases:
+        estimators.method_class(method)  # an unknown name: said before any measurement
     rng = np.random.default_rng(0)
     y1 = 0.04 * np.sin(np.arange(samples) * H) + 1e-5 * rng.standard_normal(samples)
     per_ch = max(samples // channels, 1000)
     yc = np.repeat(y1[:per_ch, None], channels, axis=1)
+    arrays = ((y1, 1), (yc, channels))
     rows = []
-    for arr, label in ((y1, 1), (yc, channels)):
+    for arr, label in arrays:
         dt = _best(lambda a=arr: np.copy(a), repeat)
         rows.append(
             {
@@ -58,66 +106,45 @@ def run(
             }
         )
     copy_rate = {r["channels"]: r["samples_per_s"] for r in rows}
-    for label, method, params in _cases(estimators.expand(methods or ["all"])):
-        estimators.differentiate(y1[:5000], H, method, **params)  # compile / warm up
-        for arr, ch in ((y1, 1), (yc, channels)):
-            dt = _best(
-                lambda a=arr, m=method, p=params: estimators.differentiate(a, H, m, **p), repeat
-            )
-            rows.append(
-                {
-                    "method": label,
-                    "mode": "batch",
-                    "channels": ch,
-                    "samples_per_s": arr.size / dt,
-                    "vs_copy": arr.size / dt / copy_rate[ch],
-                }
-            )
-        est = estimators.create(method, H, **params)
-        est.update(y1[:5000])
-        chunks = [y1[i : i + 10] for i in range(5000, 25000, 10)]
-        dt = _best(lambda e=est, c=chunks: [e.update(x) for x in c], repeat)
-        rows.append(
-            {
-                "method": label,
-                "mode": "stream",
-                "channels": 1,
-                "samples_per_s": 10 * len(chunks) / dt,
-                "us_per_chunk": dt / len(chunks) * 1e6,
-            }
-        )
-        est = estimators.create(method, H, **params)
-        singles = [y1[i : i + 1] for i in range(5000)]
-        dt = _best(lambda e=est, s=singles: [e.update(x) for x in s], 1)
-        rows.append(
-            {
-                "method": label,
-                "mode": "python_loop",
-                "channels": 1,
-                "samples_per_s": len(singles) / dt,
-            }
-        )
+    for label, method, params in cases:
+        estimators.differentiate(y1[:WARM], H, method, **params)  # compile / warm up
+        rows += _batch_rows(label, method, params, arrays, copy_rate, repeat)
+        rows.append(_stream_row(label, method, params, y1, repeat))
+        rows.append(_loop_row(label, method, params, y1))
     return rows
 
 
-def report(rows: list[dict], as_json: bool) -> str:
-    """Render rows as JSON lines or a table (with batch / python-loop speed-up)."""
-    if as_json:
-        return "\n".join(json.dumps(r) for r in rows)
-    loop = {r["method"]: r["samples_per_s"] for r in rows if r["mode"] == "python_loop"}
-    lines = [
-        f"{'method':24} {'mode':12} {'ch':>3} {'Msamples/s':>11} {'us/chunk':>9} {'ratio':>10}"
-    ]
+def by_method(rows: list[dict]) -> list[dict]:
+    """One row per method of :func:`run`'s rows: its batch rates at 1 and at many
+    channels, its stream's cost per 10-sample chunk, its per-sample loop's rate."""
+    out: dict[str, dict] = {}
     for r in rows:
-        us = f"{r['us_per_chunk']:9.1f}" if "us_per_chunk" in r else " " * 9
-        if r["mode"] == "batch" and r["method"] != "numpy_copy":
-            ratio = f"{r['vs_copy']:.3f}xcopy"
+        m = out.setdefault(r["method"], {"method": r["method"]})
+        if r["mode"] == "batch":
+            m["batch_1" if r["channels"] == 1 else "batch_n"] = r["samples_per_s"] / 1e6
+            m["channels"] = max(m.get("channels", 1), r["channels"])
         elif r["mode"] == "stream":
-            ratio = f"{r['samples_per_s'] / loop[r['method']]:.0f}xloop"
+            m["us_per_chunk"] = r["us_per_chunk"]
         else:
-            ratio = ""
-        lines.append(
-            f"{r['method']:24} {r['mode']:12} {r['channels']:>3} "
-            f"{r['samples_per_s'] / 1e6:11.2f} {us} {ratio:>10}"
-        )
-    return "\n".join(lines)
+            m["loop"] = r["samples_per_s"] / 1e6
+    return list(out.values())
+
+
+def columns(rows: list[dict]) -> list[Column]:
+    """The table of :func:`by_method`'s rows."""
+    many = max((r.get("channels", 1) for r in rows), default=1)
+    return [
+        Column("method", "method"),
+        Column("batch 1 ch (M samples/s)", "batch_1", ".1f"),
+        Column(f"batch {many} ch (M samples/s)", "batch_n", ".1f"),
+        Column("stream (us per 10 samples)", "us_per_chunk", ".1f"),
+        Column("Python loop (M samples/s)", "loop", ".2f"),
+    ]
+
+
+def report(rows: list[dict], fmt: Format) -> str:
+    """JSON lines of :func:`run`'s rows, or their table by method."""
+    if fmt == Format.JSON:
+        return render(rows, [], fmt)
+    table = by_method(rows)
+    return render(table, columns(table), fmt)

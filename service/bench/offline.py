@@ -1,4 +1,5 @@
-"""`derivscope bench service`: the service's processing cost per rig, without the network.
+"""`derivscope bench service --offline`: the service's processing cost per rig, without
+the network.
 
 Decode, every estimator, errors and metrics, estimate encoding, Rerun recording to a
 file: the work the worker thread does per message, timed on pre-encoded batches.
@@ -6,7 +7,6 @@ file: the work the worker thread does per message, timed on pre-encoded batches.
 
 from __future__ import annotations
 
-import json
 import tempfile
 import time
 from pathlib import Path
@@ -18,6 +18,22 @@ from ..core import messages
 from ..core.config import ServiceConfig, log_interval
 from ..core.pipeline import RigPipeline
 from ..core.recording.recorder import Recorder, open_recording
+from .report import Column, Format, render
+
+
+def _seconds(payloads: list[bytes], cfg: ServiceConfig, recorder: Recorder | None) -> float:
+    """Wall time of one rig's pre-encoded messages through decode, the pipeline, the
+    estimates' encoding and ``recorder`` (if any)."""
+    pipe = RigPipeline("rig0", cfg)
+    t0 = time.perf_counter()
+    for p in payloads:
+        b = wire.decode_position(p, "rig0")
+        res, _, _ = pipe.accept(b)
+        messages.encode_estimates(b.rig, b.seq, b.t, res.estimates)
+        if recorder is not None:
+            recorder.add(res)
+            recorder.maybe_flush("rig0", pipe.last_t)
+    return time.perf_counter() - t0
 
 
 def run(seconds: float = 5.0, batch: int = 10, h: float = 1e-3) -> list[dict]:
@@ -28,22 +44,13 @@ def run(seconds: float = 5.0, batch: int = 10, h: float = 1e-3) -> list[dict]:
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for record in (False, True):
-            recorder = None
             if record:
                 rec, _ = open_recording(rrd=Path(tmp) / "b.rrd", say=lambda m: None)
-                recorder = Recorder(rec, [m.name for m in cfg.methods], log_interval(cfg, False))
-            pipe = RigPipeline("rig0", cfg)
-            t0 = time.perf_counter()
-            for p in payloads:
-                b = wire.decode_position(p, "rig0")
-                res, _, _ = pipe.accept(b)
-                messages.encode_estimates(b.rig, b.seq, b.t, res.estimates)
-                if recorder is not None:
-                    recorder.add(res)
-                    recorder.maybe_flush("rig0", pipe.last_t)
-            dt = time.perf_counter() - t0
-            if recorder is not None:
-                recorder.close()
+                names = [m.name for m in cfg.methods]
+                with Recorder(rec, names, log_interval(cfg, False)) as recorder:
+                    dt = _seconds(payloads, cfg, recorder)
+            else:
+                dt = _seconds(payloads, cfg, None)
             rows.append(
                 {
                     "mode": "estimate+record" if record else "estimate",
@@ -56,13 +63,14 @@ def run(seconds: float = 5.0, batch: int = 10, h: float = 1e-3) -> list[dict]:
     return rows
 
 
-def report(rows: list[dict], as_json: bool) -> str:
-    if as_json:
-        return "\n".join(json.dumps(r) for r in rows)
-    lines = [f"{'mode':18} {'methods':>7} {'batch':>5} {'us/message':>11} {'x real time':>12}"]
-    for r in rows:
-        lines.append(
-            f"{r['mode']:18} {r['methods']:>7} {r['batch']:>5} "
-            f"{r['us_per_message']:11.0f} {r['x_realtime']:12.1f}"
-        )
-    return "\n".join(lines)
+COLUMNS = [
+    Column("mode", "mode"),
+    Column("methods", "methods"),
+    Column("batch", "batch"),
+    Column("us per message", "us_per_message", ".0f"),
+    Column("x real time", "x_realtime", ".1f"),
+]
+
+
+def report(rows: list[dict], fmt: Format) -> str:
+    return render(rows, COLUMNS, fmt)

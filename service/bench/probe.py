@@ -3,7 +3,8 @@
 ``publish``: one simulated rig at batch 1, real time, recording when each sample left
 (``time.monotonic_ns``, one clock for every process of the machine). ``listen``: the
 third process, recording when each sample's estimates (one message, every configured
-method) arrived. Both write ``{seq: ns}`` as JSON on SIGTERM or at the end.
+method) arrived; it prints ``{"schema": READY_SCHEMA, ...}`` on stdout once subscribed.
+Both write ``{seq: ns}`` as JSON on SIGTERM or at the end.
 
     python -m service.bench.probe publish --connect tcp/127.0.0.1:P --seconds 10 --out a.json
     python -m service.bench.probe listen --connect tcp/127.0.0.1:P --methods 4 --out b.json
@@ -29,6 +30,7 @@ from ..core import messages, zenoh_session
 from ..core.stop_signal import StopSignal
 
 RIG = "probe0"
+READY_SCHEMA = "derivscope.bench_probe_ready/1"  # the listener's line on stdout once subscribed
 
 
 def publish(args: argparse.Namespace, stop: StopSignal) -> dict[int, int]:
@@ -82,7 +84,7 @@ def listen(args: argparse.Namespace, stop: StopSignal) -> dict[int, int]:
     sub = session.declare_subscriber(
         messages.estimates_key(RIG), zenoh.handlers.Callback(on_estimate, indirect=False)
     )
-    print("listening", file=sys.stderr, flush=True)
+    print(json.dumps({"schema": READY_SCHEMA, "role": "listen"}), flush=True)
     try:
         stop.wait()
     finally:

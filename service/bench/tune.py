@@ -35,6 +35,7 @@ from __future__ import annotations
 import json
 import math
 import statistics
+import sys
 import time
 import warnings
 
@@ -44,9 +45,11 @@ import estimators
 
 from ..core import smoothed
 from ..lab import reference_window, tune
+from . import settings
+from .report import FIGURES, Column, Format, Table, as_figures, cell, render
 
 DT, DURATION, START = 1e-3, 4.0, 1.0
-PROBLEMS = [(p, s) for p in ("sine", "triangle", "pop_dyn") for s in (0.01, 0.1)]
+PROBLEMS = [(p, s) for p in settings.PROBLEMS for s in settings.NOISE_LEVELS]
 SMOOTH = ("sine", "pop_dyn")
 MAX_DELAY = 0.05  # s
 DELAYED = ("algebraic", "kalman_smoother", "matern_smoother", "wiener_fir")
@@ -274,33 +277,85 @@ def run(problems=PROBLEMS, with_pynumdiff: bool = True):
     yield summary
 
 
-def _text(row: dict) -> str:
-    if "problem" not in row:
-        return "summary: " + ", ".join(
-            f"{k} {v:.3g}" if isinstance(v, float) else f"{k} {v}" for k, v in row.items()
-        )
-    lines = [
-        f"{row['problem']} noise {row['noise']:g}: smoothed window "
-        f"{row['smoothed_window_s']:.3f} s, truth-free pick {row['truth_free_pick']} "
-        f"(x{row['truth_free_ratio']:.2f} of the best {row['best_causal_mse']:.4g}), "
-        f"delayed <= {MAX_DELAY * 1e3:g} ms {row['delayed_mse']:.4g} ({row['delayed_pick']}); "
-        f"best local polynomial with that delay {row['local_polynomial_at_max_delay_mse']:.4g}"
+def problem_columns(with_pynumdiff: bool) -> list[Column]:
+    """The table of the problems' rows (one per problem), PyNumDiff's columns if run."""
+    ms = f"{MAX_DELAY * 1e3:g} ms"
+    ours = [
+        Column("problem", "problem"),
+        Column("noise", "noise", "g"),
+        Column("smoothed window (s)", "smoothed_window_s", ".3f"),
+        Column("best causal (derivscope)", "best_causal_mse", ".3g"),
+        Column(
+            "truth-free pick: true MSE / best",
+            lambda r: f"{r['truth_free_ratio']:.3f} ({r['truth_free_pick']})",
+        ),
+        Column(
+            f"delayed <= {ms} (derivscope)",
+            lambda r: f"{cell(r['delayed_mse'], '.3g')} ({r['delayed_pick'].split()[0]})",
+        ),
+        Column(f"best local polynomial, {ms}", "local_polynomial_at_max_delay_mse", ".3g"),
     ]
-    if "pynumdiff" in row:
-        lines.append(
-            f"  PyNumDiff: forward Kalman {row['pynumdiff_causal_mse']:.4g}, non-causal best "
-            f"{row['pynumdiff_noncausal_mse']:.4g} (rtsdiff "
-            f"{row['pynumdiff']['rtsdiff']['mse']:.4g}, savgoldiff "
-            f"{row['pynumdiff']['savgoldiff']['mse']:.4g}); its RTS held to "
-            f"{MAX_DELAY * 1e3:g} ms {row['pynumdiff_rts_at_max_delay_mse']:.4g}; "
-            f"{row['pynumdiff_wall_s']:.1f} s"
-        )
-    for m, r in row["methods"].items():
-        lines.append(
-            f"  {m:26} truth {r['mse_truth']:10.4g}  truth-free {r['mse_truth_free']:10.4g}  "
-            f"x{r['ratio']:.2f}"
-        )
-    return "\n".join(lines)
+    if not with_pynumdiff:
+        return ours
+    return [
+        *ours[:4],
+        Column("PyNumDiff forward Kalman", "pynumdiff_causal_mse", ".3g"),
+        *ours[4:],
+        Column(f"PyNumDiff RTS held to {ms}", "pynumdiff_rts_at_max_delay_mse", ".3g"),
+        Column(
+            "PyNumDiff non-causal best",
+            lambda r: f"{r['pynumdiff_noncausal_mse']:.3g} ({_noncausal_pick(r)})",
+        ),
+        Column("delayed / non-causal", "delayed_vs_noncausal", ".2f"),
+        Column(
+            "wall s: derivscope / PyNumDiff",
+            lambda r: f"{_derivscope_wall(r):.0f} / {r['pynumdiff_wall_s']:.0f}",
+        ),
+    ]
+
+
+def _noncausal_pick(row: dict) -> str:
+    p = row["pynumdiff"]
+    return "rtsdiff" if p["rtsdiff"]["mse"] <= p["savgoldiff"]["mse"] else "savgoldiff"
+
+
+def _derivscope_wall(row: dict) -> float:
+    return row["wall_s_truth"] + row["wall_s_truth_free"] + row["wall_s_delayed"]
+
+
+def method_table(rows: list[dict]) -> tuple[list[dict], list[Column]]:
+    """Per method (rows) and problem (columns): the truth-tuned MSE and, in brackets,
+    the truth-free pick's true MSE over it (``dead``: no setting explains the target)."""
+    names = list(dict.fromkeys(m for r in rows for m in r["methods"]))
+    out = []
+    for m in names:
+        line = {"method": m}
+        for r in rows:
+            f = r["methods"].get(m)
+            live = f is not None and math.isfinite(f["mse_truth"])
+            text = f"{f['mse_truth']:.3g} (x{f['ratio']:.3f})" if live else "dead"
+            line[f"{r['problem']} {r['noise']:g}"] = text
+        out.append(line)
+    heads = [f"{r['problem']} {r['noise']:g}" for r in rows]
+    return out, [Column("method", "method"), *(Column(h, h) for h in heads)]
+
+
+def report(rows, fmt: Format, with_pynumdiff: bool, out=None) -> None:
+    """Print the rows of :func:`run` as they come: JSON lines (non-finite figures as
+    null), or the problems' table, then the methods' table and the summary."""
+    out = out or sys.stdout
+    problems = Table(problem_columns(with_pynumdiff), fmt, out)
+    done = []
+    for row in rows:
+        if fmt == Format.JSON:
+            print(json.dumps(_finite(row)), file=out, flush=True)
+        elif "problem" in row:
+            problems.add(row)
+            done.append(row)
+        else:
+            table, columns = method_table(done)
+            print("", render(table, columns, fmt), "", sep="\n", file=out)
+            print(render(as_figures(row), FIGURES, fmt), file=out, flush=True)
 
 
 def _finite(x):
@@ -314,12 +369,8 @@ def _finite(x):
     return x
 
 
-def main(args) -> int:
-    problems = PROBLEMS
-    if args.problems:
-        problems = [(p, s) for p, s in problems if p in args.problems]
-    if args.noise:
-        problems = [(p, s) for p, s in problems if s in args.noise]
-    for row in run(problems, with_pynumdiff=not args.no_pynumdiff):
-        print(json.dumps(_finite(row)) if args.json else _text(row), flush=True)
+def main(bench: settings.TuneBench, fmt: Format) -> int:
+    """The problems and noise levels ``bench`` names, each row printed as it comes."""
+    chosen = [(p, s) for p, s in PROBLEMS if p in bench.problems and s in bench.noise_levels]
+    report(run(chosen, with_pynumdiff=bench.pynumdiff), fmt, bench.pynumdiff)
     return 0

@@ -49,6 +49,19 @@ def rig(args: argparse.Namespace) -> int:
     )
     if piped:
         print(f"input: {source.summary()}", file=sys.stderr)
+    if args.json:
+        import json
+
+        rigs = list(source.rig_ids)
+        summary = {
+            "schema": "derivscope.rig_summary/1",
+            "rigs": rigs,
+            "samples_per_rig": stats.samples,
+            "samples": stats.samples * len(rigs),
+            "messages": stats.messages,
+            "seconds": stats.elapsed,
+        }
+        print(json.dumps(summary), flush=True)
     return 0
 
 

@@ -1,0 +1,49 @@
+"""What each bench runs by default: one dataclass per `derivscope bench` sub-command,
+the single place its defaults are written (the command line's help reads them). Light:
+the parser imports it."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+STEPS = (1, 5, 10, 20, 30, 50, 60, 80, 100)  # rigs per step of `bench service`
+PROBLEMS = ("sine", "triangle", "pop_dyn")  # PyNumDiff's test problems
+NOISE_LEVELS = (0.01, 0.1)  # the std of PyNumDiff's white noise on them
+
+
+@dataclass(frozen=True)
+class EstimatorsBench:
+    methods: tuple[str, ...] = ("all",)
+    samples: int = 1_000_000  # one channel's batch; many channels share it out
+    channels: int = 64
+    repeat: int = 5  # best of
+
+
+@dataclass(frozen=True)
+class RigBench:
+    rigs: tuple[int, ...] = (1, 20)
+    seconds: float = 5.0  # simulated, per run (best of 3)
+    feedback: tuple[str, ...] = ()  # METHOD [P=V ...]: the loop closed through it
+
+
+@dataclass(frozen=True)
+class ServiceBench:
+    steps: tuple[int, ...] = STEPS
+    step_seconds: float = 20.0
+    workers: int = 0  # 0: one process; N: a router and N members
+    overload: int | None = None  # rigs of the overload run (None: the steps)
+    overload_seconds: float = 120.0
+    plot: str | None = None  # a PNG of latency and CPU against rigs
+    out: str | None = None  # the recordings' and logs' folder (None: a temporary one)
+
+
+@dataclass(frozen=True)
+class OfflineBench:
+    seconds: float = 5.0  # of one 1 kHz rig's stream
+
+
+@dataclass(frozen=True)
+class TuneBench:
+    problems: tuple[str, ...] = PROBLEMS
+    noise_levels: tuple[float, ...] = NOISE_LEVELS
+    pynumdiff: bool = True  # PyNumDiff's own optimiser beside the tuner

@@ -1,0 +1,101 @@
+"""One step of `derivscope bench service`: ``rigs`` rigs at 1 kHz, batch 10, real time,
+into one `derivscope serve` (or a group of ``workers``) for ``seconds``; its row of
+figures (samples sent and estimated, backlog, latency, CPU, memory, recording size)."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import signal
+import sys
+import time
+from pathlib import Path
+
+from viewer.recording_files import member_files
+
+from ..core import zenoh_session
+from ..core.processes import cpu_seconds, rss_mb
+from .launch import Publisher, logged, samples_published, serve_cmd, start_rigs
+from .status import BATCH, H, StatusClient
+
+GROUP = "derivscope"  # the group `serve --workers` forms
+
+
+def _watch(svc, status: StatusClient, pubs: list[Publisher]) -> tuple[float, list[float]]:
+    """While the publishers run: the service's CPU (cores, from its first estimated
+    sample to the publishers' end) and its RSS (MB) every 0.5 s."""
+    rss, cpu0, t0 = [], None, None
+    while any(p.running() for p in pubs):
+        if cpu0 is None:
+            st = status.get(timeout=1.0) or {}
+            if st.get("samples_in", 0) > 0:  # the stream is on: measure from here
+                cpu0, t0 = cpu_seconds(svc.pid), time.monotonic()
+        rss.append(rss_mb(svc.pid))
+        time.sleep(0.5)
+    cpu = (cpu_seconds(svc.pid) - (cpu0 or 0.0)) / (time.monotonic() - (t0 or 1.0))
+    return cpu, rss
+
+
+def _recording(rrd: Path, final: dict, rigs: int, batch: int, workers: int) -> tuple[int, float]:
+    """The recording's size (bytes; a group's member files, removed) and the backlog
+    (s of data: a group's merged, one service's queue peak over its messages per s)."""
+    if not workers:
+        return rrd.stat().st_size, final["queue"]["peak_messages"] / (rigs / (batch * H))
+    files = member_files(rrd)
+    size = sum(f.stat().st_size for f in files)
+    for f in files:
+        f.unlink(missing_ok=True)
+    return size, final["backlog_s"]
+
+
+def _say_losses(rigs: int, sent: int, final: dict) -> None:
+    """On stderr (the rows keep their keys): where samples went when fewer were
+    estimated than sent, and recording hand-over items dropped."""
+    if sent > int(final.get("samples_in", 0)):
+        short = {
+            r: (x.get("first_seq"), x.get("samples"), x.get("rejected"))
+            for r, x in final.get("rigs", {}).items()
+            if x.get("samples") != sent // rigs or x.get("rejected")
+        }
+        why = {k: v for k, v in final.get("rejected", {}).items() if v}
+        line = {"rigs": rigs, "rejected": why, "short_rigs": dict(list(short.items())[:10])}
+        print(json.dumps(line), file=sys.stderr, flush=True)
+    lost = (final.get("recording") or {}).get("dropped")
+    if lost:  # the recording yields the CPU to the live path
+        print(json.dumps({"rigs": rigs, "recording_dropped": lost}), file=sys.stderr, flush=True)
+
+
+def run_step(rigs: int, seconds: float, out: Path, batch: int = BATCH, workers: int = 0) -> dict:
+    """One step: ``rigs`` rigs at 1 kHz for ``seconds``; the row. With ``workers``,
+    `serve --workers` (a router and that many members; CPU and RSS are the group's)."""
+    port = zenoh_session.free_port()
+    name = f"bench{rigs}"
+    rrd = out / f"step_{rigs}.rrd"
+    with logged(serve_cmd(port, rrd, name, rigs=rigs, workers=workers), out, name) as svc:
+        group = GROUP if workers else None
+        with StatusClient(port, name, group, max(1, workers)) as status:
+            status.wait_up()
+            with contextlib.ExitStack() as stack:
+                pubs = start_rigs(stack, port, rigs, seconds, out, batch)
+                cpu, rss = _watch(svc, status, pubs)
+                sent = samples_published(pubs)
+            final = status.settle()
+        svc.send_signal(signal.SIGTERM)
+        svc.communicate(timeout=60)
+    estimated = int(final.get("samples_in", 0))
+    lat = final.get("latency_ms") or {"p50": float("nan"), "p99": float("nan")}
+    size, backlog = _recording(rrd, final, rigs, batch, workers)
+    _say_losses(rigs, sent, final)
+    row = {"workers": workers} if workers else {}
+    return row | {
+        "rigs": rigs,
+        "samples_sent": sent,
+        "samples_estimated": estimated,
+        "dropped": max(0, sent - estimated),
+        "backlog_s": round(backlog, 4),
+        "latency_p50_ms": round(lat["p50"], 3),
+        "latency_p99_ms": round(lat["p99"], 3),
+        "service_cpu": round(cpu, 3),
+        "rss_mb": round(max(rss) if rss else float("nan"), 1),
+        "rrd_kb_per_rig_s": round(size / 1024 / (rigs * seconds), 1),
+    }

@@ -1,0 +1,245 @@
+"""`derivscope bench estimators|rig|service|tune`: each benchmark a sub-command with its
+own options (checked at parse time), its figures as a text table, JSON lines
+(``--json``) or a markdown table (``--markdown``). The benches themselves live in
+service/bench."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+
+from ..bench.report import Format, add_format_options
+from ..bench.settings import (
+    NOISE_LEVELS,
+    PROBLEMS,
+    EstimatorsBench,
+    OfflineBench,
+    RigBench,
+    ServiceBench,
+    TuneBench,
+)
+from .arg_types import at_least, positive
+
+
+class Renamed(argparse.Action):
+    """An option's former spelling: refused (exit 2) with a message naming ``new``."""
+
+    def __init__(self, option_strings, dest, new: str, why: str = "", **kw) -> None:
+        kw.update(nargs="*", help=argparse.SUPPRESS, default=argparse.SUPPRESS)
+        super().__init__(option_strings, dest, **kw)
+        self.new, self.why = new, why
+
+    def __call__(self, parser, namespace, values, option_string=None) -> None:
+        why = f" ({self.why})" if self.why else ""
+        parser.error(f"{option_string} is spelled {self.new} here{why}")
+
+
+def feedback_word(text: str) -> str:
+    """One word of ``--feedback METHOD [P=V ...]`` (a quoted spec with spaces in it is
+    refused: the method and each parameter are separate words, as in `rig`)."""
+    if len(text.split()) > 1:
+        words = " ".join(text.split())
+        raise argparse.ArgumentTypeError(
+            f"give the method and its parameters as separate words: --feedback {words}"
+        )
+    return text
+
+
+def _estimators_parser(sub) -> None:
+    d = EstimatorsBench()
+    p = sub.add_parser("estimators", help="throughput of every registered method")
+    p.add_argument(
+        "--methods",
+        nargs="+",
+        default=list(d.methods),
+        metavar="NAME",
+        help="methods to run (names, all, study, delayed; default: %(default)s)",
+    )
+    p.add_argument(
+        "--samples",
+        type=at_least(10_000, int),
+        default=d.samples,
+        help="one channel's batch length (default %(default)s)",
+    )
+    p.add_argument(
+        "--repeat", type=positive(int), default=d.repeat, help="best of N (default %(default)s)"
+    )
+    add_format_options(p)
+
+
+def _rig_parser(sub) -> None:
+    d = RigBench()
+    p = sub.add_parser("rig", help="the simulation's speed as a multiple of real time")
+    p.add_argument(
+        "--rigs",
+        type=positive(int),
+        nargs="+",
+        default=list(d.rigs),
+        metavar="N",
+        help="rig counts, one run each (default %(default)s)",
+    )
+    p.add_argument(
+        "--seconds",
+        type=positive(float),
+        default=d.seconds,
+        help="simulated s per run (default %(default)s)",
+    )
+    p.add_argument(
+        "--feedback",
+        nargs="+",
+        type=feedback_word,
+        default=None,
+        metavar=("METHOD", "P=V"),
+        help="close the loop through the sensor and this differentiator at the control "
+        "period, as `rig --feedback` (e.g. backward H=0.005)",
+    )
+    add_format_options(p)
+
+
+def _service_parser(sub) -> None:
+    d, off = ServiceBench(), OfflineBench()
+    p = sub.add_parser("service", help="the live service end to end (or the worker alone)")
+    p.add_argument(
+        "--offline",
+        action="store_true",
+        help="the worker alone, without Zenoh or processes (with --seconds only)",
+    )
+    p.add_argument(
+        "--seconds",
+        type=positive(float),
+        default=None,
+        help=f"--offline: s of one 1 kHz rig's stream (default {off.seconds:g})",
+    )
+    g = p.add_argument_group("the live service (not with --offline)")
+    g.add_argument(
+        "--rigs",
+        type=positive(int),
+        nargs="+",
+        default=None,
+        metavar="N",
+        help=f"the steps, rigs each (default {' '.join(map(str, d.steps))})",
+    )
+    g.add_argument(
+        "--step-seconds",
+        type=positive(float),
+        default=None,
+        help=f"s per step (default {d.step_seconds:g})",
+    )
+    g.add_argument(
+        "--overload",
+        type=positive(int),
+        default=None,
+        metavar="RIGS",
+        help="only the overload run: RIGS rigs for --overload-seconds",
+    )
+    g.add_argument(
+        "--overload-seconds",
+        type=positive(float),
+        default=None,
+        help=f"the overload run, s (default {d.overload_seconds:g}: the RSS growth is also "
+        "given over the last 60 s)",
+    )
+    g.add_argument(
+        "--workers",
+        type=at_least(1, int),
+        default=None,
+        metavar="N",
+        help="each step a group: serve --workers N (a router and N members), after a "
+        "kill -9 handover run",
+    )
+    g.add_argument("--out", default=None, help="folder for recordings and logs (a temp dir)")
+    g.add_argument("--plot", default=None, metavar="PNG", help="a latency and CPU figure")
+    add_format_options(p)
+
+
+def _tune_parser(sub) -> None:
+    p = sub.add_parser("tune", help="the tuner on PyNumDiff's problems, against its optimiser")
+    p.add_argument(
+        "--problems",
+        nargs="+",
+        choices=PROBLEMS,
+        default=list(PROBLEMS),
+        help="PyNumDiff's problems to run (default: %(default)s)",
+    )
+    p.add_argument(
+        "--noise-levels",
+        type=float,
+        nargs="+",
+        choices=NOISE_LEVELS,
+        default=list(NOISE_LEVELS),
+        metavar="STD",
+        help="the std of the problems' white noise, PyNumDiff's levels (default: %(default)s)",
+    )
+    p.add_argument(
+        "--noise",
+        action=Renamed,
+        new="--noise-levels",
+        why="PyNumDiff's noise levels; --noise is metres of sensor noise elsewhere",
+    )
+    p.add_argument(
+        "--no-pynumdiff", action="store_true", help="skip PyNumDiff's own optimiser (faster)"
+    )
+    add_format_options(p)
+
+
+def add_parser(subparsers) -> None:
+    """Register `bench` and its sub-commands on ``subparsers``."""
+    b = subparsers.add_parser("bench", help="measure throughput and latency (prints figures)")
+    sub = b.add_subparsers(dest="bench", required=True, metavar="BENCH")
+    _estimators_parser(sub)
+    _rig_parser(sub)
+    _service_parser(sub)
+    _tune_parser(sub)
+    b.set_defaults(run=run)
+
+
+LIVE_ONLY = ("rigs", "step_seconds", "overload", "overload_seconds", "workers", "out", "plot")
+
+
+def _service_bench(args: argparse.Namespace) -> ServiceBench | OfflineBench:
+    """The service bench the options ask for; ValueError for options of the other mode."""
+    flag = lambda name: "--" + name.replace("_", "-")  # noqa: E731
+    given = [flag(k) for k in LIVE_ONLY if getattr(args, k) is not None]
+    if args.offline:
+        if given:
+            raise ValueError(f"bench service --offline runs the worker alone: not {given[0]}")
+        return OfflineBench(**({"seconds": args.seconds} if args.seconds else {}))
+    if args.seconds is not None:
+        raise ValueError("bench service --seconds is --offline's (the steps: --step-seconds)")
+    if args.overload is not None and (args.rigs or args.workers or args.plot):
+        raise ValueError("bench service --overload is one run: not with --rigs/--workers/--plot")
+    set_ = {k: getattr(args, k) for k in LIVE_ONLY if getattr(args, k) is not None}
+    if "rigs" in set_:
+        set_["steps"] = tuple(set_.pop("rigs"))
+    return dataclasses.replace(ServiceBench(), **set_)
+
+
+def run(args: argparse.Namespace) -> int:
+    """The sub-command's bench, its figures on stdout in ``args.format``."""
+    fmt = Format(args.format)
+    if args.bench == "estimators":
+        from ..bench import estimators
+
+        d = EstimatorsBench()
+        rows = estimators.run(args.methods, args.samples, d.channels, args.repeat)
+        print(estimators.report(rows, fmt))
+    elif args.bench == "rig":
+        from ..bench import rig
+
+        print(rig.report(rig.run(args.rigs, args.seconds, args.feedback), fmt))
+    elif args.bench == "service":
+        bench = _service_bench(args)
+        if isinstance(bench, OfflineBench):
+            from ..bench import offline
+
+            print(offline.report(offline.run(seconds=bench.seconds), fmt))
+        else:
+            from ..bench import live
+
+            return live.main(bench, fmt)
+    else:
+        from ..bench import tune
+
+        bench = TuneBench(tuple(args.problems), tuple(args.noise_levels), not args.no_pynumdiff)
+        return tune.main(bench, fmt)
+    return 0

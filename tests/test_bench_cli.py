@@ -16,6 +16,7 @@ from service.bench.report import Column, Format, Table, markdown
 from service.cli import main
 from service.core import zenoh_session
 
+from .markdown import tables
 from .procs import derivscope_cmd, running
 
 
@@ -23,25 +24,6 @@ def _bench(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
     return subprocess.run(
         derivscope_cmd("bench", *args), capture_output=True, text=True, timeout=timeout
     )
-
-
-def _markdown_tables(text: str) -> list[list[dict]]:
-    """Every markdown table in ``text``: a list of rows, each ``{header: cell}``."""
-    tables, lines = [], text.splitlines()
-    i = 0
-    while i < len(lines):
-        if lines[i].startswith("| ") and i + 1 < len(lines) and lines[i + 1].startswith("|---"):
-            head = [c.strip() for c in lines[i].strip("|").split(" | ")]
-            rows, i = [], i + 2
-            while i < len(lines) and lines[i].startswith("| "):
-                cells = [c.strip() for c in lines[i].strip("|").split(" | ")]
-                assert len(cells) == len(head), lines[i]
-                rows.append(dict(zip(head, cells, strict=True)))
-                i += 1
-            tables.append(rows)
-        else:
-            i += 1
-    return tables
 
 
 def _json_lines(text: str) -> list[dict]:
@@ -98,7 +80,7 @@ def test_bench_estimators_as_json_and_as_markdown():
     assert all(r["vs_copy"] > 0 for r in rows if r["mode"] == "batch" and "vs_copy" in r)
     md = _bench(*args, "--repeat", "1", "--markdown")
     assert md.returncode == 0, md.stderr
-    (table,) = _markdown_tables(md.stdout)
+    (table,) = tables(md.stdout)
     assert [r["method"] for r in table] == [
         "numpy_copy",
         "backward",
@@ -115,7 +97,7 @@ def test_bench_estimators_as_json_and_as_markdown():
 def test_bench_rig_as_markdown_and_json():
     md = _bench("rig", "--rigs", "1", "2", "--seconds", "0.2", "--markdown")
     assert md.returncode == 0, md.stderr
-    (table,) = _markdown_tables(md.stdout)
+    (table,) = tables(md.stdout)
     assert [int(r["rigs"]) for r in table] == [1, 2]
     assert all(float(r["x real time"]) > 0 for r in table)
     assert {r["loop on"] for r in table} == {"the true state (open)"}
@@ -141,7 +123,7 @@ def test_bench_service_offline_as_markdown_and_json():
         assert r["x_realtime"] == pytest.approx(0.5 / (50 * r["us_per_message"] * 1e-6))
     md = _bench("service", "--offline", "--seconds", "0.5", "--markdown")
     assert md.returncode == 0, md.stderr
-    (table,) = _markdown_tables(md.stdout)
+    (table,) = tables(md.stdout)
     assert [r["mode"] for r in table] == ["estimate", "estimate+record"]
     assert {r["methods"] for r in table} == {str(rows[0]["methods"])}
     assert all(float(r["us per message"]) > 0 and float(r["x real time"]) > 0 for r in table)
@@ -160,7 +142,7 @@ def test_a_table_streams_its_rows_in_each_format():
         for r in rows:
             table.add(r)
         out[fmt] = buf.getvalue()
-    assert _markdown_tables(out[Format.MARKDOWN]) == [
+    assert tables(out[Format.MARKDOWN]) == [
         [{"name": "a\\|b", "x (ms)": "12.3"}, {"name": "c", "x (ms)": "-"}]
     ]
     assert out[Format.MARKDOWN] == markdown(rows, cols) + "\n"

@@ -4,6 +4,7 @@ Kalman smoother."""
 
 from __future__ import annotations
 
+import io
 import json
 import math
 import subprocess
@@ -13,10 +14,13 @@ import pytest
 
 import estimators
 from estimators import Estimator, Param, observers
+from service.bench import tune as bench_tune
+from service.bench.report import Format
 from service.core import smoothed
 from service.core.config import load
 from service.lab import reference_window, tune
 
+from .markdown import tables
 from .procs import derivscope_cmd
 
 H = 1e-3
@@ -337,7 +341,14 @@ def test_bench_tune_prints_a_row_and_the_summary():
     pytest.importorskip("pynumdiff")
     proc = subprocess.run(
         derivscope_cmd(
-            "bench", "tune", "--json", "--problems", "sine", "--noise", "0.01", "--no-pynumdiff"
+            "bench",
+            "tune",
+            "--json",
+            "--problems",
+            "sine",
+            "--noise-levels",
+            "0.01",
+            "--no-pynumdiff",
         ),
         capture_output=True,
         text=True,
@@ -360,6 +371,19 @@ def test_bench_tune_prints_a_row_and_the_summary():
     assert lp["mse"] < row["best_causal_mse"] and lp["degree"] in range(1, 9)
     assert 0 < row["truth_free_ratio"] <= 1.5
     assert summary["truth_free_ratio_worst"] == row["truth_free_ratio"]
+    # the same figures as `--markdown` prints them: the problems', the methods' tables
+    md = io.StringIO()
+    bench_tune.report([row, summary], Format.MARKDOWN, with_pynumdiff=False, out=md)
+    problems, methods, figures = tables(md.getvalue())
+    (p,) = problems
+    assert (p["problem"], p["noise"]) == ("sine", "0.01")
+    assert float(p["best causal (derivscope)"]) == pytest.approx(row["best_causal_mse"], rel=2e-3)
+    assert p["truth-free pick: true MSE / best"].endswith(f"({row['truth_free_pick']})")
+    assert [m["method"] for m in methods] == list(row["methods"])
+    for m in methods:
+        f = row["methods"][m["method"]]
+        assert m["sine 0.01"] == f"{f['mse_truth']:.3g} (x{f['ratio']:.3f})"
+    assert {r["figure"]: r["value"] for r in figures}["truth_free_target_met"] == "true"
 
 
 @pytest.mark.parametrize(("past", "future", "degree"), [(30, 10, 2), (100, 50, 5), (7, 7, 3)])

@@ -103,7 +103,7 @@ def run_handover(rigs: int, out: Path, before: float = 6.0, after: float = 6.0) 
         procs, session = _group_up(stack, port, out)
         _collect(stack, session, seen)
         seconds = before + after + 2.0
-        pubs = start_rigs(stack, port, rigs, seconds, out)
+        pubs = start_rigs(stack, port, rigs, seconds, out, "handover")
         t_start = time.monotonic()
         while not seen and time.monotonic() - t_start < 30:
             time.sleep(0.05)

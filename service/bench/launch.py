@@ -93,13 +93,13 @@ class Publisher:
 
 
 def start_rigs(
-    stack: contextlib.ExitStack, port: int, rigs: int, seconds: float, out: Path, batch=BATCH
+    stack: contextlib.ExitStack, port: int, rigs: int, seconds: float, out: Path, run: str
 ) -> list[Publisher]:
     """The publishers of :func:`rig_cmds`, entered on ``stack`` (each stopped with its
-    process group on the way out), their stderr in ``out/rigs_<first rig>.log``."""
+    process group on the way out), their stderr in ``out/<run>_rigs<first rig>.log``."""
     pubs = []
-    for i, cmd in enumerate(rig_cmds(port, rigs, seconds, batch)):
-        name = f"rigs_{i * RIGS_PER_PUBLISHER}"
+    for i, cmd in enumerate(rig_cmds(port, rigs, seconds)):
+        name = f"{run}_rigs{i * RIGS_PER_PUBLISHER}"
         pubs.append(Publisher(stack.enter_context(logged(cmd, out, name)), out / f"{name}.log"))
     return pubs
 

@@ -77,7 +77,7 @@ def run_overload(rigs: int, seconds: float, out: Path) -> dict:
         with StatusClient(port, "benchover") as status:
             status.wait_up()
             with contextlib.ExitStack() as stack:
-                pubs = start_rigs(stack, port, rigs, seconds, out)
+                pubs = start_rigs(stack, port, rigs, seconds, out, "benchover")
                 rss, warm = _watch(svc, status, pubs, rigs)
                 sent = samples_published(pubs)
             st = status.settle()

@@ -36,11 +36,11 @@ def _watch(svc, status: StatusClient, pubs: list[Publisher]) -> tuple[float, lis
     return cpu, rss
 
 
-def _recording(rrd: Path, final: dict, rigs: int, batch: int, workers: int) -> tuple[int, float]:
+def _recording(rrd: Path, final: dict, rigs: int, workers: int) -> tuple[int, float]:
     """The recording's size (bytes; a group's member files, removed) and the backlog
     (s of data: a group's merged, one service's queue peak over its messages per s)."""
     if not workers:
-        return rrd.stat().st_size, final["queue"]["peak_messages"] / (rigs / (batch * H))
+        return rrd.stat().st_size, final["queue"]["peak_messages"] / (rigs / (BATCH * H))
     files = member_files(rrd)
     size = sum(f.stat().st_size for f in files)
     for f in files:
@@ -65,7 +65,7 @@ def _say_losses(rigs: int, sent: int, final: dict) -> None:
         print(json.dumps({"rigs": rigs, "recording_dropped": lost}), file=sys.stderr, flush=True)
 
 
-def run_step(rigs: int, seconds: float, out: Path, batch: int = BATCH, workers: int = 0) -> dict:
+def run_step(rigs: int, seconds: float, out: Path, workers: int = 0) -> dict:
     """One step: ``rigs`` rigs at 1 kHz for ``seconds``; the row. With ``workers``,
     `serve --workers` (a router and that many members; CPU and RSS are the group's)."""
     port = zenoh_session.free_port()
@@ -76,7 +76,7 @@ def run_step(rigs: int, seconds: float, out: Path, batch: int = BATCH, workers: 
         with StatusClient(port, name, group, max(1, workers)) as status:
             status.wait_up()
             with contextlib.ExitStack() as stack:
-                pubs = start_rigs(stack, port, rigs, seconds, out, batch)
+                pubs = start_rigs(stack, port, rigs, seconds, out, name)
                 cpu, rss = _watch(svc, status, pubs)
                 sent = samples_published(pubs)
             final = status.settle()
@@ -84,7 +84,7 @@ def run_step(rigs: int, seconds: float, out: Path, batch: int = BATCH, workers: 
         svc.communicate(timeout=60)
     estimated = int(final.get("samples_in", 0))
     lat = final.get("latency_ms") or {"p50": float("nan"), "p99": float("nan")}
-    size, backlog = _recording(rrd, final, rigs, batch, workers)
+    size, backlog = _recording(rrd, final, rigs, workers)
     _say_losses(rigs, sent, final)
     row = {"workers": workers} if workers else {}
     return row | {

@@ -287,7 +287,7 @@ def problem_columns(with_pynumdiff: bool) -> list[Column]:
         Column("best causal (derivscope)", "best_causal_mse", ".3g"),
         Column(
             "truth-free pick: true MSE / best",
-            lambda r: f"{r['truth_free_ratio']:.3f} ({r['truth_free_pick']})",
+            lambda r: f"{cell(r['truth_free_ratio'], '.3f')} ({r['truth_free_pick']})",
         ),
         Column(
             f"delayed <= {ms} (derivscope)",
@@ -304,19 +304,24 @@ def problem_columns(with_pynumdiff: bool) -> list[Column]:
         Column(f"PyNumDiff RTS held to {ms}", "pynumdiff_rts_at_max_delay_mse", ".3g"),
         Column(
             "PyNumDiff non-causal best",
-            lambda r: f"{r['pynumdiff_noncausal_mse']:.3g} ({_noncausal_pick(r)})",
+            lambda r: f"{cell(r['pynumdiff_noncausal_mse'], '.3g')} ({_noncausal_pick(r)})",
         ),
         Column("delayed / non-causal", "delayed_vs_noncausal", ".2f"),
         Column(
             "wall s: derivscope / PyNumDiff",
-            lambda r: f"{_derivscope_wall(r):.0f} / {r['pynumdiff_wall_s']:.0f}",
+            lambda r: f"{_derivscope_wall(r):.0f} / {cell(r['pynumdiff_wall_s'], '.0f')}",
         ),
     ]
 
 
 def _noncausal_pick(row: dict) -> str:
     p = row["pynumdiff"]
-    return "rtsdiff" if p["rtsdiff"]["mse"] <= p["savgoldiff"]["mse"] else "savgoldiff"
+    return min(("rtsdiff", "savgoldiff"), key=lambda k: _or_inf(p[k]["mse"]))
+
+
+def _or_inf(x: float | None) -> float:
+    """A figure for comparison: none (JSON's null) or NaN as infinity."""
+    return math.inf if x is None or not math.isfinite(x) else x
 
 
 def _derivscope_wall(row: dict) -> float:
@@ -332,8 +337,8 @@ def method_table(rows: list[dict]) -> tuple[list[dict], list[Column]]:
         line = {"method": m}
         for r in rows:
             f = r["methods"].get(m)
-            live = f is not None and math.isfinite(f["mse_truth"])
-            text = f"{f['mse_truth']:.3g} (x{f['ratio']:.3f})" if live else "dead"
+            live = f is not None and math.isfinite(_or_inf(f["mse_truth"]))
+            text = f"{f['mse_truth']:.3g} (x{cell(f['ratio'], '.3f')})" if live else "dead"
             line[f"{r['problem']} {r['noise']:g}"] = text
         out.append(line)
     heads = [f"{r['problem']} {r['noise']:g}" for r in rows]

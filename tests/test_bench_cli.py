@@ -38,7 +38,7 @@ def _json_lines(text: str) -> list[dict]:
     [
         (["estimators", "--overload", "5"], "unrecognized arguments: --overload 5"),
         (["rig", "--step-seconds", "3"], "unrecognized arguments: --step-seconds"),
-        (["tune", "--noise", "0.01"], "--noise is spelled --noise-levels here"),
+        (["tune", "--noise", "0.01"], "--noise: use --noise-levels"),
         (["tune", "--noise-levels", "0.5"], "invalid choice: 0.5"),
         (
             ["rig", "--feedback", "backward H=0.005"],

@@ -266,10 +266,17 @@ def test_tune_keeps_the_default_delay_budget_of_zero():
 
 
 def _commands():
+    """Every command's parser by name, nested ones (``bench service``) included."""
     import argparse
 
-    sub = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
-    return sub.choices
+    def walk(parser, prefix):
+        for a in parser._actions:
+            if isinstance(a, argparse._SubParsersAction):
+                for name, sub in a.choices.items():
+                    yield f"{prefix}{name}", sub
+                    yield from walk(sub, f"{prefix}{name} ")
+
+    return dict(walk(build_parser(), ""))
 
 
 def _help_of(parser, action) -> str:
@@ -294,7 +301,8 @@ def test_every_option_has_help_and_shows_its_default():
             text = _help_of(parser, a) if a.help else ""
             if not text.strip():
                 missing.append(where)
-            shows = a.default not in (None, False, [], argparse.SUPPRESS)
+            # (a flag's default is its absence: nothing to show)
+            shows = a.nargs != 0 and a.default not in (None, False, [], argparse.SUPPRESS)
             if shows and _shown(a.default) not in text:
                 hidden_default.append(f"{where} ({a.default!r}): {text}")
     assert not missing, f"options without help: {missing}"

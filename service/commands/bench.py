@@ -172,7 +172,7 @@ def _tune_parser(sub) -> None:
 def add_parser(subparsers) -> None:
     """Register `bench` and its sub-commands on ``subparsers``."""
     b = subparsers.add_parser("bench", help="measure throughput and latency (prints figures)")
-    sub = b.add_subparsers(dest="bench", required=True, metavar="BENCH")
+    sub = b.add_subparsers(dest="bench", required=True, metavar="BENCH", help="the benchmark")
     _estimators_parser(sub)
     _rig_parser(sub)
     _service_parser(sub)

@@ -189,7 +189,7 @@ def default_text() -> str:
         "",
         _line("control_h", d.control_h, ("s", "period of the position loop", *CONTROL_H_RANGE)),
         '# feedback = "sliding_mode L=20"  # the controller runs on this differentiator',
-        "#   (METHOD P=V ...: a registered method, see estimators/README.md); absent: the true state",
+        "#   (METHOD P=V ...: a method of estimators/README.md); absent: the true state",
         "",
         "[plant]",
     ]

@@ -16,7 +16,7 @@ from plant import wire
 from plant.sources import ReferenceSource
 from service.core import messages, pipeline
 from service.core.config import ServiceConfig, load
-from service.core.recording.recorder import BackgroundRecorder, Recorder, open_recording
+from service.core.recording.process import RecorderProcess
 from service.core.zenoh_session import make_config
 from service.live.intake import ALIVE, SAMPLE, Intake, Item
 from service.live.service import Service
@@ -98,8 +98,7 @@ def test_overload_is_shed_counted_and_the_stream_resumes(tmp_path, port, slow_pi
     methods = load(methods=["backward", "sliding_mode"]).methods
     cfg = ServiceConfig(methods=methods, queue_messages=16, queue_bytes=1 << 20)
     out = tmp_path / "overload.rrd"
-    rec, _ = open_recording(rrd=out, say=lambda m: None)
-    recorder = BackgroundRecorder(Recorder(rec, [m.name for m in methods], 0.1))
+    recorder = RecorderProcess({"rrd": out}, [m.name for m in methods], 0.1, log_as=None)
     endpoint = f"tcp/127.0.0.1:{port}"
     logs: list[str] = []
     svc_session = zenoh.open(make_config([endpoint]))

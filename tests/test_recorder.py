@@ -4,6 +4,8 @@ with many rigs, and the recording process writing what the in-process one writes
 from __future__ import annotations
 
 import os
+import pickle
+import sys
 import time
 
 import numpy as np
@@ -11,21 +13,23 @@ import pytest
 
 import estimators
 from plant.sources import SimulatedRig
+from plant.wire import LoopSignals, PositionBatch, Signals
 from service.core import smoothed
 from service.core.config import MethodConfig, ServiceConfig
 from service.core.pipeline import RigPipeline
-from service.core.recording.recorder import (
+from service.core.recording import handover
+from service.core.recording.handover import pack
+from service.core.recording.process import NICE, RecorderProcess
+from service.core.recording.rerun_writer import (
     FLUSH_BUDGET,
     MAX_LOG_INTERVAL,
-    NICE,
-    Recorder,
-    RecorderProcess,
+    RerunRecorder,
     open_recording,
-    pack,
-    unpack,
 )
+from service.core.segment import BatchResult
 
 from . import rrd
+from .procs import derivscope_cmd, running
 
 
 def _results(duration: float = 1.0, batch: int = 10, rig: str = "rig0"):
@@ -35,9 +39,9 @@ def _results(duration: float = 1.0, batch: int = 10, rig: str = "rig0"):
     return [pipe.accept(bs[0])[0] for bs in src.batches(batch)]
 
 
-def _record(path, results, **kw) -> Recorder:
+def _record(path, results, **kw) -> RerunRecorder:
     rec, _ = open_recording(rrd=path, say=lambda m: None)
-    r = Recorder(rec, [m.name for m in ServiceConfig().methods], **kw)
+    r = RerunRecorder(rec, [m.name for m in ServiceConfig().methods], **kw)
     for res in results:
         r.add(res)
     r.close()
@@ -88,7 +92,7 @@ def test_record_rate_keeps_every_kth_sample(tmp_path):
 def test_the_log_interval_grows_with_the_number_of_rigs(tmp_path):
     rec, _ = open_recording(rrd=tmp_path / "m.rrd", say=lambda m: None)
     said: list[str] = []
-    r = Recorder(rec, ["backward"], log_interval=0.1, say=said.append)
+    r = RerunRecorder(rec, ["backward"], log_interval=0.1, say=said.append)
     rigs = int(1.5 * FLUSH_BUDGET)
     for i in range(rigs):
         r.add_rig(f"rig{i}")
@@ -100,15 +104,107 @@ def test_the_log_interval_grows_with_the_number_of_rigs(tmp_path):
     assert r.effective_interval == MAX_LOG_INTERVAL
 
 
-def test_pack_round_trips_what_the_recorder_needs():
-    res = _results(duration=0.3)[-1]
-    names = [m.name for m in ServiceConfig().methods]
-    back = unpack(*pack(res, names), names)
-    np.testing.assert_array_equal(back.batch.t, res.batch.t)
-    np.testing.assert_array_equal(back.batch.analytic.v, res.batch.analytic.v)
-    np.testing.assert_array_equal(back.errors, res.errors)
-    for n in names:
-        np.testing.assert_array_equal(back.estimates[n].acceleration, res.estimates[n].acceleration)
+# -- the hand-over: named columns, every field as it was ---------------------------------
+
+
+def _loop_result(n: int = 12) -> BatchResult:
+    """A segment with every part filled: both references, a loop, errors, a late method."""
+    rng = np.random.default_rng(3)
+
+    def col():
+        return rng.standard_normal(n)
+
+    t = 1e-3 * np.arange(40, 40 + n)
+    batch = PositionBatch(
+        "rig9",
+        40,
+        1e-3,
+        t,
+        col(),
+        Signals(col(), col(), col()),
+        Signals(col(), col(), col()),
+        LoopSignals(col(), col(), col(), "backward"),
+    )
+    ests = {m: estimators.Estimate(batch.y, col(), col()) for m in ("backward", "smoother")}
+    errors = rng.standard_normal((n, 2, 2))
+    methods = ("backward", "smoother")
+    return BatchResult(batch, ests, errors, "truth", methods=methods, delays=(0, 30))
+
+
+def _pickled(seg):
+    return pickle.loads(pickle.dumps(seg, protocol=pickle.HIGHEST_PROTOCOL))
+
+
+def test_every_field_of_a_segment_survives_the_hand_over_exactly():
+    res = _loop_result()
+    seg = _pickled(pack(res, ["backward", "smoother"]))
+    b, cols = res.batch, seg.columns
+    assert (seg.rig, seg.seq, seg.h, seg.primary) == ("rig9", 40, 1e-3, "truth")
+    assert seg.methods == ("backward", "smoother") and seg.delays == (0, 30) and seg.has_loop
+    assert cols.dtype.names == handover.column_names(seg.methods)
+    want = {"t": b.t, "y": b.y, "loop/u": b.loop.u, "loop/sigma": b.loop.sigma}
+    want["loop/e"] = b.loop.e
+    for ref in ("analytic", "truth"):
+        for part in "yva":
+            want[handover.reference_column(ref, part)] = getattr(getattr(b, ref), part)
+    for j, m in enumerate(seg.methods):
+        for qi, q in enumerate(("velocity", "acceleration")):
+            want[handover.estimate_column(q, m)] = getattr(res.estimates[m], q)
+            want[handover.error_column(q, m)] = res.errors[:, j, qi]
+    assert set(want) == set(cols.dtype.names)  # every field checked
+    for name, values in want.items():
+        np.testing.assert_array_equal(cols[name], values, err_msg=name)
+
+
+def test_what_a_segment_lacks_is_nan():
+    res = _loop_result()
+    bare = PositionBatch(res.batch.rig, 40, 1e-3, res.batch.t, res.batch.y)  # no refs, loop
+    ests = {"backward": res.estimates["backward"]}  # "smoother" without an estimate
+    seg = _pickled(pack(BatchResult(bare, ests, None, None), ["backward", "smoother"]))
+    cols = seg.columns
+    assert not seg.has_loop and seg.primary is None and seg.delays == ()
+    np.testing.assert_array_equal(cols["velocity/backward"], ests["backward"].velocity)
+    lacking = [c for c in cols.dtype.names if c not in ("t", "y", "velocity/backward")]
+    lacking.remove("acceleration/backward")
+    assert len(lacking) == 6 + 2 + 4 + 3  # references, smoother's estimates, errors, loop
+    for name in lacking:
+        assert np.isnan(cols[name]).all(), name
+
+
+def test_a_method_added_midway_gets_its_own_fields_and_no_delay():
+    res = _loop_result()
+    seg = _pickled(pack(res, ["backward", "smoother", "added"]))  # the recording's methods
+    assert seg.delays == (0, 30, 0)
+    for q in ("velocity", "acceleration"):
+        assert np.isnan(seg.columns[handover.estimate_column(q, "added")]).all()
+        assert np.isnan(seg.columns[handover.error_column(q, "added")]).all()
+    np.testing.assert_array_equal(seg.columns["error/acceleration/smoother"], res.errors[:, 1, 1])
+    reordered = BatchResult(  # the segment's methods in another order: placed by name
+        res.batch,
+        res.estimates,
+        res.errors[:, ::-1],
+        "truth",
+        methods=("smoother", "backward"),
+        delays=(30, 0),
+    )
+    again = pack(reordered, ["backward", "smoother", "added"])
+    assert again.delays == (0, 30, 0)
+    np.testing.assert_array_equal(again.block, seg.block)
+
+
+def test_a_rigs_segments_are_merged_in_order_and_the_other_items_keep_their_place():
+    a1, a2, a3 = (pack(r, ["backward"]) for r in _results(duration=0.03, rig="a"))
+    (b1,) = (pack(r, ["backward"]) for r in _results(duration=0.01, rig="b"))
+    items = [("add_segment", a1), ("warn", "a"), ("add_segment", b1), ("add_segment", a2)]
+    items.append(("add_segment", a3))
+    merged = [(it[0], _pickled(it[1]) if it[0] == "add_segment" else it[1]) for it in items]
+    merged = handover.merge(merged)
+    assert [it[0] for it in merged] == ["add_segment", "warn", "add_segment"]
+    a, b = merged[0][1], merged[2][1]
+    assert (a.rig, a.seq, len(a), b.rig, len(b)) == ("a", a1.seq, 30, "b", 10)
+    np.testing.assert_array_equal(a.block, np.concatenate([a1.block, a2.block, a3.block]))
+    t = np.concatenate([s.columns["t"] for s in (a1, a2, a3)])
+    np.testing.assert_array_equal(a.columns["t"], t)
 
 
 def test_the_recording_process_writes_what_the_recorder_writes(tmp_path):
@@ -170,6 +266,46 @@ def test_a_fair_recording_process_is_nice_on_every_thread(tmp_path):
     assert rrd.verify(tmp_path / "fair.rrd").returncode == 0
 
 
+# -- starting and stopping the recording process quietly ---------------------------------
+
+
+def test_a_recording_process_closed_at_once_is_quiet_and_complete(tmp_path, capfd):
+    with RecorderProcess({"rrd": tmp_path / "at_once.rrd"}, ["backward"], 0.1) as proc:
+        pass  # (closed before its child has even booted)
+    assert proc._child.proc.exitcode == 0
+    assert capfd.readouterr().err == ""  # the child's stderr too (it shares the fd)
+    assert rrd.verify(tmp_path / "at_once.rrd").returncode == 0
+    proc.close()  # a second close does nothing
+
+
+_ABANDONED = """
+import os, signal, sys, time
+from service.core.recording.process import RecorderProcess
+signal.signal(signal.SIGINT, lambda *a: None)  # the owner lives on; its child must too
+proc = RecorderProcess({"rrd": sys.argv[1]}, ["backward"], 0.1)
+time.sleep(0.1)
+os.killpg(0, signal.SIGINT)  # a Ctrl-C to the whole group while the child boots
+time.sleep(0.2)
+sys.exit(3)  # and its owner stops without closing it
+"""
+
+
+def test_an_owner_that_stops_early_leaves_no_traceback_and_a_complete_recording(tmp_path):
+    out = tmp_path / "abandoned.rrd"
+    with running([sys.executable, "-c", _ABANDONED, str(out)]) as p:
+        _, err = p.communicate(timeout=120)
+    assert p.returncode == 3 and err == ""
+    assert rrd.verify(out).returncode == 0  # ended (footer included) before its owner
+
+
+def test_a_serve_that_cannot_start_prints_its_error_and_nothing_from_the_recording(tmp_path):
+    cmd = derivscope_cmd("serve", "--zenoh-config", str(tmp_path / "missing.json5"))
+    with running(cmd, cwd=tmp_path) as p:
+        _, err = p.communicate(timeout=120)
+    assert p.returncode == 2 and "missing.json5" in err
+    assert "Traceback" not in err and "Error" not in err, err
+
+
 # -- delayed methods (smoothers): scored and drawn at the time they are of ---------------
 
 LATE = (
@@ -214,7 +350,7 @@ def test_a_delayed_method_is_recorded_at_the_time_it_is_of(tmp_path, where):
     path = tmp_path / "r.rrd"
     if where.startswith("thread"):
         rec, _ = open_recording(rrd=path, say=lambda m: None)
-        r = Recorder(rec, names, log_interval=0.1)
+        r = RerunRecorder(rec, names, log_interval=0.1)
         for k, res in enumerate(results):
             if where.endswith("midway") and k == len(results) // 2:
                 assert r._bufs["rig0"].n > 0  # rows are held for the delayed methods
@@ -258,7 +394,7 @@ def test_rows_held_for_a_delayed_method_go_out_when_it_is_removed_and_on_a_new_r
     rerun = [again.accept(bs[0])[0] for bs in SimulatedRig(duration=0.5, seed=6).batches(10)]
     names = [m.name for m in LATE]
     rec, _ = open_recording(rrd=tmp_path / "r.rrd", say=lambda m: None)
-    r = Recorder(rec, names, log_interval=0.1)
+    r = RerunRecorder(rec, names, log_interval=0.1)
     for res in results:
         r.add(res)
     assert r._bufs["rig0"].n < 200 and r._bufs["rig0"].capacity <= 1024  # sent as it went

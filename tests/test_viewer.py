@@ -159,11 +159,11 @@ def _blueprint_components(path: Path) -> set[str]:
 
 @pytest.mark.parametrize("live", [True, False])
 def test_the_service_sends_a_scrolling_blueprint_only_to_live_sinks(tmp_path, live):
-    from service.core.recording.recorder import Recorder, open_recording
+    from service.core.recording.rerun_writer import RerunRecorder, open_recording
 
     path = tmp_path / "bp.rrd"
     rec, _ = open_recording(rrd=path, say=lambda m: None)
-    recorder = Recorder(rec, ["backward"])
+    recorder = RerunRecorder(rec, ["backward"])
     blueprint.attach_blueprint(recorder, live_window=10.0 if live else None)
     recorder.add_rig("rig7")  # a new rig: the blueprint is sent again, with its tab
     recorder.close()
@@ -173,11 +173,11 @@ def test_the_service_sends_a_scrolling_blueprint_only_to_live_sinks(tmp_path, li
 
 
 def test_a_new_rig_adds_its_tab_without_resending_the_others(tmp_path):
-    from service.core.recording.recorder import Recorder, open_recording
+    from service.core.recording.rerun_writer import RerunRecorder, open_recording
 
     path = tmp_path / "bp.rrd"
     rec, _ = open_recording(rrd=path, say=lambda m: None)
-    recorder = Recorder(rec, ["backward"])
+    recorder = RerunRecorder(rec, ["backward"])
     blueprint.attach_blueprint(recorder)
     for rig in ["a", "b", "c"]:
         recorder.add_rig(rig)

@@ -17,7 +17,7 @@ from plant.sources import SimulatedRig
 from ..core import messages
 from ..core.config import ServiceConfig, log_interval
 from ..core.pipeline import RigPipeline
-from ..core.recording.recorder import Recorder, open_recording
+from ..core.recording.rerun_writer import RerunRecorder, open_recording
 
 
 def run(seconds: float = 5.0, batch: int = 10, h: float = 1e-3) -> list[dict]:
@@ -31,7 +31,8 @@ def run(seconds: float = 5.0, batch: int = 10, h: float = 1e-3) -> list[dict]:
             recorder = None
             if record:
                 rec, _ = open_recording(rrd=Path(tmp) / "b.rrd", say=lambda m: None)
-                recorder = Recorder(rec, [m.name for m in cfg.methods], log_interval(cfg, False))
+                names = [m.name for m in cfg.methods]
+                recorder = RerunRecorder(rec, names, log_interval(cfg, False))
             pipe = RigPipeline("rig0", cfg)
             t0 = time.perf_counter()
             for p in payloads:

@@ -13,7 +13,7 @@ from viewer import style
 
 from ..core.config import ServiceConfig, log_interval
 from ..core.pipeline import ALL_REFERENCES, QUANTITIES, RigPipeline
-from ..core.recording.recorder import Recorder, open_recording
+from ..core.recording.rerun_writer import RerunRecorder, open_recording
 from .study import RunSpec, Traces
 
 UNITS = {"velocity": "m/s", "acceleration": "m/s²"}
@@ -115,7 +115,7 @@ def record_traces(traces: list[tuple[RunSpec, Traces]], config: ServiceConfig, p
     from viewer.blueprint import attach_blueprint
 
     rec, _ = open_recording(rrd=path, say=lambda m: None)
-    recorder = Recorder(rec, [m.name for m in config.methods], log_interval(config, False))
+    recorder = RerunRecorder(rec, [m.name for m in config.methods], log_interval(config, False))
     attach_blueprint(recorder)
     for spec, tr in traces:
         rig = f"h{spec.h * 1e3:g}ms_f{spec.f:g}"

@@ -56,7 +56,7 @@ def serve(args: argparse.Namespace) -> int:
     from ..core import messages, zenoh_session
     from ..core.config import log_interval
     from ..core.line_log import LineLog
-    from ..core.recording.recorder import RecorderProcess
+    from ..core.recording.process import RecorderProcess
     from .service import Service
 
     cfg = service_config(args)  # (checked here, before any member starts)

@@ -16,7 +16,8 @@ from plant import wire
 from plant.sources import ReferenceSource
 from service.core import messages, pipeline
 from service.core.config import ServiceConfig, load
-from service.core.recording.process import RecorderProcess
+from service.core.recording.rerun_writer import RerunRecorder, open_recording
+from service.core.recording.thread import RecorderThread
 from service.core.zenoh_session import make_config
 from service.live.intake import ALIVE, SAMPLE, Intake, Item
 from service.live.service import Service
@@ -98,7 +99,8 @@ def test_overload_is_shed_counted_and_the_stream_resumes(tmp_path, port, slow_pi
     methods = load(methods=["backward", "sliding_mode"]).methods
     cfg = ServiceConfig(methods=methods, queue_messages=16, queue_bytes=1 << 20)
     out = tmp_path / "overload.rrd"
-    recorder = RecorderProcess({"rrd": out}, [m.name for m in methods], 0.1, log_as=None)
+    rec, _ = open_recording(rrd=out, say=lambda m: None)
+    recorder = RecorderThread(RerunRecorder(rec, [m.name for m in methods], 0.1))
     endpoint = f"tcp/127.0.0.1:{port}"
     logs: list[str] = []
     svc_session = zenoh.open(make_config([endpoint]))

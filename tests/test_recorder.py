@@ -1,5 +1,6 @@
 """The Rerun recorder: 2-D entities read back, the recording rate, the interval raised
-with many rigs, and the recording process writing what the in-process one writes."""
+with many rigs; the hand-over's named columns; the recording process and thread writing
+what the in-process one writes, and the process started and stopped quietly."""
 
 from __future__ import annotations
 
@@ -19,6 +20,7 @@ from service.core.config import MethodConfig, ServiceConfig
 from service.core.pipeline import RigPipeline
 from service.core.recording import handover
 from service.core.recording.handover import pack
+from service.core.recording.interface import Recording
 from service.core.recording.process import NICE, RecorderProcess
 from service.core.recording.rerun_writer import (
     FLUSH_BUDGET,
@@ -26,6 +28,7 @@ from service.core.recording.rerun_writer import (
     RerunRecorder,
     open_recording,
 )
+from service.core.recording.thread import RecorderThread
 from service.core.segment import BatchResult
 
 from . import rrd
@@ -207,17 +210,24 @@ def test_a_rigs_segments_are_merged_in_order_and_the_other_items_keep_their_plac
     np.testing.assert_array_equal(a.columns["t"], t)
 
 
-def test_the_recording_process_writes_what_the_recorder_writes(tmp_path):
+@pytest.mark.parametrize("where", ["process", "thread"])
+def test_the_recording_process_and_thread_write_what_the_recorder_writes(tmp_path, where):
     results = _results(duration=2.0)
-    _record(tmp_path / "thread.rrd", results, log_interval=0.1)
+    _record(tmp_path / "in_process.rrd", results, log_interval=0.1)
     names = [m.name for m in ServiceConfig().methods]
-    proc = RecorderProcess({"rrd": str(tmp_path / "proc.rrd")}, names, 0.1)
-    for res in results:
-        proc.add(res)
-        proc.commit()
-    proc.close()
-    assert rrd.verify(tmp_path / "proc.rrd").returncode == 0
-    a, b = rrd.scalars(tmp_path / "thread.rrd"), rrd.scalars(tmp_path / "proc.rrd")
+    out = tmp_path / f"{where}.rrd"
+    if where == "process":
+        recording = RecorderProcess({"rrd": str(out)}, names, 0.1)
+    else:
+        rec, _ = open_recording(rrd=out, say=lambda m: None)
+        recording = RecorderThread(RerunRecorder(rec, names, 0.1))
+    with recording:
+        for res in results:
+            recording.add(res)
+            recording.commit()
+    assert isinstance(recording, Recording) and recording.stats().dropped == 0
+    assert rrd.verify(out).returncode == 0
+    a, b = rrd.scalars(tmp_path / "in_process.rrd"), rrd.scalars(out)
     assert set(a) == set(b)
     for key in a:
         np.testing.assert_array_equal(a[key][0], b[key][0])
@@ -340,7 +350,7 @@ def test_a_delayed_method_is_scored_against_the_sample_it_is_of():
         assert np.isnan(err[d:, i, 0][~ok]).all()
 
 
-@pytest.mark.parametrize("where", ["thread", "process", "thread, a method added midway"])
+@pytest.mark.parametrize("where", ["in process", "process", "in process, a method added midway"])
 def test_a_delayed_method_is_recorded_at_the_time_it_is_of(tmp_path, where):
     """Every sample of a delayed method in the row of the sample it is of; also when a
     variant is added while rows are held for it (they are widened and filled, not sent
@@ -348,7 +358,7 @@ def test_a_delayed_method_is_recorded_at_the_time_it_is_of(tmp_path, where):
     _, results = _late_results()
     names = [m.name for m in LATE]
     path = tmp_path / "r.rrd"
-    if where.startswith("thread"):
+    if where.startswith("in process"):
         rec, _ = open_recording(rrd=path, say=lambda m: None)
         r = RerunRecorder(rec, names, log_interval=0.1)
         for k, res in enumerate(results):

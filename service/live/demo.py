@@ -1,8 +1,8 @@
-"""`derivscope demo`: a simulated rig and the service on loopback, in one command.
+"""`derivscope demo`: a simulated rig and the service on loopback, in one process.
 
 Two embedded Zenoh peers (no router): the service listens on a free 127.0.0.1 port,
-the rig connects to it; the recording runs in its own process, as in `serve`. Faster
-than real time by default; writes a recording and prints the steady-state table.
+the rig connects to it. Faster than real time by default; writes a recording and
+prints the steady-state table.
 """
 
 from __future__ import annotations
@@ -19,7 +19,8 @@ from ..core import zenoh_session
 from ..core.config import ServiceConfig, log_interval
 from ..core.metrics import LOOP_FIGURES
 from ..core.pipeline import ALL_REFERENCES, QUANTITIES
-from ..core.recording.process import MAX_IN_FLIGHT, RecorderProcess
+from ..core.recording.rerun_writer import RerunRecorder, open_recording
+from ..core.recording.thread import RecorderThread
 from .service import Service
 
 
@@ -49,20 +50,15 @@ def run(
     runs once the service is up, before the first sample (e.g. to wait for a tool).
     ``stop`` (an Event-like flag) ends the publication early; what was sent is still
     estimated, recorded and summed up."""
+    from viewer.blueprint import attach_blueprint
+
     port = port or zenoh_session.free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
-    recorder = RecorderProcess(  # its own process, at nice 10: it shares a busy machine
-        {"rrd": rrd},
-        [m.name for m in config.methods],
-        log_interval(config, live=False),
-        config.record_rate,
-        cpu="fair",
-        log_as=None,
-        max_in_flight=MAX_IN_FLIGHT if source.total is None else 1 << 30,  # finite: all
-    )
-    path = recorder.path
-    if rrd is None:
-        log(f"no sink given: recording to {path}")
+    rec, path = open_recording(rrd=rrd, say=log)
+    interval = log_interval(config, live=False)
+    inner = RerunRecorder(rec, [m.name for m in config.methods], interval, config.record_rate)
+    attach_blueprint(inner)
+    recorder = RecorderThread(inner)
     if source.total is not None:  # a finite demo never sheds: its queue holds all of it
         messages = math.ceil(source.total / batch) * len(source.rig_ids) + 16
         config = replace(

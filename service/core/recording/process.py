@@ -26,6 +26,7 @@ import numpy as np
 from ..segment import BatchResult
 from .handover import Segment, merge, pack
 from .interface import LogLevel, RecordingContext, RecordingStats
+from .sinks import with_default_sink
 
 POLL = 0.05  # wall s between hand-overs: each wakes the feeder thread and the child
 MAX_IN_FLIGHT = 64 << 20  # bytes handed to the recording process and not yet recorded
@@ -156,8 +157,6 @@ class RecorderProcess(RecordingContext):
     ) -> None:
         import multiprocessing as mp
         from multiprocessing import util
-
-        from .rerun_writer import with_default_sink
 
         sinks, note = with_default_sink(dict(sinks))
         self.path = Path(sinks["rrd"]) if sinks.get("rrd") else None  # the .rrd written

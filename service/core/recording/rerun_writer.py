@@ -6,12 +6,11 @@ dashboard view (entity layout in :mod:`viewer.entities`): about nine calls per r
 flush, every ``log_interval`` s of sample time (raised with the number of rigs so flushes
 stay within :data:`FLUSH_BUDGET`). ``record_rate`` decimates what is recorded (the
 full-rate estimates stay on Zenoh). It runs where it is called; :mod:`.process` runs one
-in a child process, off the worker's GIL.
+in a child process, off the worker's GIL, and :mod:`.thread` on a thread of its own.
 """
 
 from __future__ import annotations
 
-import datetime as _dt
 import sys
 import time
 from collections.abc import Callable
@@ -25,8 +24,9 @@ from viewer import style
 
 from ..segment import BatchResult
 from .handover import Segment, pack
-from .interface import LogLevel, RecordingContext
+from .interface import LogLevel, RecordingContext, RecordingStats
 from .rig_buffer import RigBuffer
+from .sinks import with_default_sink
 from .tables import loop_markdown, summary_markdown
 
 APP_ID = "derivscope"
@@ -34,15 +34,6 @@ FLUSH_BUDGET = 20.0  # rig flushes per second of sample time, all rigs together
 MAX_LOG_INTERVAL = 2.0  # s of sample time: the most a rig's buffers hold (bounded memory)
 NOW_INTERVAL = 2.0  # s of sample time between updates of the table and the bar charts
 BLUEPRINT_DEBOUNCE = 2.0  # wall s: new rigs arriving together get one blueprint
-
-
-def with_default_sink(sinks: dict) -> tuple[dict, str | None]:
-    """``sinks`` (:func:`open_recording`'s keywords) with a timestamped .rrd file in the
-    working directory when none is given, and the line that says so (None: given)."""
-    if sinks.get("rrd") or sinks.get("connect") or sinks.get("serve"):
-        return sinks, None
-    rrd = f"derivscope-{_dt.datetime.now():%Y%m%d-%H%M%S}.rrd"
-    return {**sinks, "rrd": rrd}, f"no sink given: recording to {rrd}"
 
 
 def open_recording(
@@ -189,6 +180,9 @@ class RerunRecorder(RecordingContext):
     @property
     def rigs(self) -> list[str]:
         return list(self._rigs)
+
+    def stats(self) -> RecordingStats:
+        return RecordingStats(rigs=len(self._rigs))
 
     # -- data ---------------------------------------------------------------
     def _every(self, h: float) -> int:

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
-from functools import cached_property, lru_cache
+from functools import lru_cache
 
 import numpy as np
 
@@ -84,11 +84,12 @@ class Segment:
     def __len__(self) -> int:
         return len(self.block)
 
-    @cached_property
+    @property
     def columns(self) -> np.ndarray:
         """The segment's columns by name: a structured view of ``block``, one row per
         sample, fields :func:`column_names` of ``methods``."""
-        return self.block.view(columns_dtype(self.methods)).reshape(len(self.block))
+        dtype = columns_dtype(self.methods)  # (a view by buffer: no field-by-field checks)
+        return np.ndarray((len(self.block),), dtype, buffer=self.block)
 
     def __reduce__(self):  # the header and the block (not the view of it)
         header = (self.rig, self.seq, self.h, self.primary, self.methods, self.delays)

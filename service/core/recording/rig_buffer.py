@@ -3,6 +3,9 @@ laid out as the dashboard's views (:mod:`viewer.entities`)."""
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+from functools import lru_cache
+
 import numpy as np
 
 from viewer import entities as ent
@@ -12,6 +15,7 @@ from .handover import (
     REFERENCES,
     SIGNAL_PARTS,
     Segment,
+    column_names,
     error_column,
     estimate_column,
     loop_column,
@@ -20,6 +24,58 @@ from .handover import (
 
 # the part of a reference signal each derivative view shows, by quantity
 _REFERENCE_PART = dict(zip(ent.QUANTITIES, SIGNAL_PARTS[1:], strict=True))
+
+
+@dataclass(frozen=True)
+class _Columns:
+    """Where one buffer array's columns come from in a segment's block: the field of
+    each (``fields``), NaN for the columns the segment lacks (``absent``)."""
+
+    fields: np.ndarray
+    absent: np.ndarray | None
+
+    @classmethod
+    def of(cls, names: list[str], index: dict[str, int]) -> _Columns:
+        fields = np.array([index.get(n, 0) for n in names], dtype=np.intp)
+        absent = np.array([n not in index for n in names])
+        return cls(fields, absent if absent.any() else None)
+
+    def gather(self, dst: np.ndarray, rows: slice, block: np.ndarray) -> None:
+        dst[rows] = block[:, self.fields]
+        if self.absent is not None:
+            dst[rows, self.absent] = np.nan
+
+
+@dataclass(frozen=True)
+class _ViewFields:
+    """A segment's fields as the buffer's arrays hold them (see :class:`RigBuffer`)."""
+
+    t: int
+    pos: _Columns
+    der: tuple[_Columns, ...]
+    err: tuple[_Columns, ...]
+    loop: _Columns
+
+
+@lru_cache(maxsize=64)
+def _view_fields(seg_methods: tuple[str, ...], methods: tuple[str, ...]) -> _ViewFields:
+    """Each buffer column's field in a segment of ``seg_methods``, for a recording of
+    ``methods`` (found by name once per pair of method lists)."""
+    index = {name: i for i, name in enumerate(column_names(seg_methods))}
+    pos = ["y", *(reference_column(r, "y") for r in REFERENCES)]
+    der = [
+        [*(reference_column(r, _REFERENCE_PART[q]) for r in REFERENCES)]
+        + [estimate_column(q, m) for m in methods]
+        for q in ent.QUANTITIES
+    ]
+    err = [[error_column(q, m) for m in methods] for q in ent.QUANTITIES]
+    return _ViewFields(
+        index["t"],
+        _Columns.of(pos, index),
+        tuple(_Columns.of(names, index) for names in der),
+        tuple(_Columns.of(names, index) for names in err),
+        _Columns.of([loop_column(p) for p in LOOP_PARTS], index),
+    )
 
 
 class RigBuffer:
@@ -89,30 +145,22 @@ class RigBuffer:
     def append(self, seg: Segment, keep: slice | np.ndarray, methods: list[str]) -> None:
         """The rows ``keep`` of ``seg`` after those held; ``methods`` are the recording's
         (a method the segment lacks gets NaN)."""
-        cols = seg.columns[keep]
+        block = seg.block[keep]
         self.hold = max(seg.delays, default=0)  # (0 again once the last one is removed)
-        k = len(cols)
+        k = len(block)
         if self.n + k > len(self.t):
             self._alloc(max(2 * len(self.t), self.n + k))
         rows = slice(self.n, self.n + k)
-        self.t[rows] = cols["t"]
-        self.seq[rows] = np.rint(cols["t"] / seg.h)  # (t = seq h: exact; a run may have gaps)
-        self.pos[rows, 0] = cols["y"]
-        for r, ref in enumerate(REFERENCES):
-            self.pos[rows, 1 + r] = cols[reference_column(ref, "y")]
-        has = set(seg.methods)
-        for qi, q in enumerate(ent.QUANTITIES):
-            der, err = self.der[qi], self.err[qi]
-            for r, ref in enumerate(REFERENCES):
-                der[rows, r] = cols[reference_column(ref, _REFERENCE_PART[q])]
-            for i, name in enumerate(methods):
-                known = name in has
-                der[rows, 2 + i] = cols[estimate_column(q, name)] if known else np.nan
-                err[rows, i] = cols[error_column(q, name)] if known else np.nan
+        fields = _view_fields(seg.methods, tuple(methods))
+        self.t[rows] = block[:, fields.t]
+        self.seq[rows] = np.rint(block[:, fields.t] / seg.h)  # (t = seq h: exact; gaps may be)
+        for dst, src in zip(
+            (self.pos, *self.der, *self.err), (fields.pos, *fields.der, *fields.err), strict=True
+        ):
+            src.gather(dst, rows, block)
         if seg.has_loop:
             self.has_loop = True
-            for j, part in enumerate(LOOP_PARTS):
-                self.loop[rows, j] = cols[loop_column(part)]
+            fields.loop.gather(self.loop, rows, block)
         else:
             self.loop[rows] = np.nan
         self.n += k

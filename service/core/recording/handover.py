@@ -110,13 +110,14 @@ def pack(res: BatchResult, methods: Sequence[str]) -> Segment:
     n = len(b.t)
     absent = np.full(n, np.nan)
     ests = [res.estimates.get(name) for name in methods]
+    sigs = (b.analytic, b.truth)
     series = [
         b.t,
         b.y,
-        *(getattr(s, p) if s else absent for s in (b.analytic, b.truth) for p in SIGNAL_PARTS),
+        *(absent if s is None else getattr(s, p) for s in sigs for p in SIGNAL_PARTS),
         *(absent if e is None else getattr(e, q) for q in QUANTITIES for e in ests),
         *_errors(res, methods).reshape(-1, n),
-        *(getattr(b.loop, p) if b.loop else absent for p in LOOP_PARTS),
+        *(absent if b.loop is None else getattr(b.loop, p) for p in LOOP_PARTS),
     ]
     block = np.ascontiguousarray(np.array(series, dtype=np.float64).T)
     delays = _delays(res, methods)

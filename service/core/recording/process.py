@@ -236,8 +236,9 @@ class RecorderProcess(RecordingContext):
         size = _nbytes(items)
         child = self._child
         behind = self._sent - child.consumed.value + size > self.max_in_flight
-        if behind or self._handed - child.done.value >= self.max_cycles or child.feeder.broken:
-            self._refused += len(items)  # the recording is behind: its memory stays bounded
+        behind = behind or self._handed - child.done.value >= self.max_cycles
+        if behind or child.feeder.broken or not self._closer.still_active():
+            self._refused += len(items)  # behind (its memory stays bounded), ended or closed
             return
         child.feeder.put(size, items)
         self._sent += size

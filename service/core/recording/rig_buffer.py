@@ -153,7 +153,8 @@ class RigBuffer:
         rows = slice(self.n, self.n + k)
         fields = _view_fields(seg.methods, tuple(methods))
         self.t[rows] = block[:, fields.t]
-        self.seq[rows] = np.rint(block[:, fields.t] / seg.h)  # (t = seq h: exact; gaps may be)
+        # t = seq h exactly; the sample numbers, as a merged run may have gaps
+        self.seq[rows] = np.rint(block[:, fields.t] / seg.h)
         for dst, src in zip(
             (self.pos, *self.der, *self.err), (fields.pos, *fields.der, *fields.err), strict=True
         ):

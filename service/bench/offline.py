@@ -17,11 +17,11 @@ from plant.sources import SimulatedRig
 from ..core import messages
 from ..core.config import ServiceConfig, log_interval
 from ..core.pipeline import RigPipeline
-from ..core.recording.recorder import Recorder, open_recording
+from ..core.recording.rerun_writer import RerunRecorder, open_recording
 from .report import Column, Format, render
 
 
-def _seconds(payloads: list[bytes], cfg: ServiceConfig, recorder: Recorder | None) -> float:
+def _seconds(payloads: list[bytes], cfg: ServiceConfig, recorder: RerunRecorder | None) -> float:
     """Wall time of one rig's pre-encoded messages through decode, the pipeline, the
     estimates' encoding and ``recorder`` (if any)."""
     pipe = RigPipeline("rig0", cfg)
@@ -47,7 +47,7 @@ def run(seconds: float = 5.0, batch: int = 10, h: float = 1e-3) -> list[dict]:
             if record:
                 rec, _ = open_recording(rrd=Path(tmp) / "b.rrd", say=lambda m: None)
                 names = [m.name for m in cfg.methods]
-                with Recorder(rec, names, log_interval(cfg, False)) as recorder:
+                with RerunRecorder(rec, names, log_interval(cfg, False)) as recorder:
                     dt = _seconds(payloads, cfg, recorder)
             else:
                 dt = _seconds(payloads, cfg, None)

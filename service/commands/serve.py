@@ -244,7 +244,7 @@ def _recorder(args: argparse.Namespace, cfg):
     """The recording process: Rerun never holds the worker's GIL; live viewers scroll
     over the last --live-window s, a file alone opens on its whole range."""
     from ..core.config import log_interval
-    from ..core.recording.recorder import RecorderProcess
+    from ..core.recording.process import RecorderProcess
 
     live = args.viewer is not None or args.rerun_server is not None
     sinks = {

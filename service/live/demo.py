@@ -19,7 +19,8 @@ from ..core import zenoh_session
 from ..core.config import ServiceConfig, log_interval
 from ..core.metrics import LOOP_FIGURES
 from ..core.pipeline import ALL_REFERENCES, QUANTITIES
-from ..core.recording.recorder import BackgroundRecorder, Recorder, open_recording
+from ..core.recording.rerun_writer import RerunRecorder, open_recording
+from ..core.recording.thread import RecorderThread
 from .service import Service
 
 
@@ -55,9 +56,9 @@ def run(
     endpoint = f"tcp/127.0.0.1:{port}"
     rec, path = open_recording(rrd=rrd, say=log)
     interval = log_interval(config, live=False)
-    inner = Recorder(rec, [m.name for m in config.methods], interval, config.record_rate)
+    inner = RerunRecorder(rec, [m.name for m in config.methods], interval, config.record_rate)
     attach_blueprint(inner)
-    recorder = BackgroundRecorder(inner)
+    recorder = RecorderThread(inner)
     if source.total is not None:  # a finite demo never sheds: its queue holds all of it
         messages = math.ceil(source.total / batch) * len(source.rig_ids) + 16
         config = replace(

@@ -203,7 +203,7 @@ def test_a_run_that_ends_before_its_steady_state_is_refused(argv, named, tmp_pat
     assert main(argv) == 2
     err = capsys.readouterr().err
     assert f"usage: derivscope {argv[0]}" in err  # a usage error of the command
-    assert all(n in err for n in named) and "nothing would be" in err, err
+    assert all(n in err for n in named) and "give a longer --duration" in err, err
     assert not out.exists()  # nothing run, nothing written
 
 

@@ -90,7 +90,7 @@ def run(args: argparse.Namespace) -> int:
     if not args.methods and not args.config:
         args.methods = ["all"]  # the analysis ranks every registered method by default
     cfg = service_config(args)
-    check_steady_state(args.duration, cfg.steady_start, "ranked")
+    check_steady_state(args.duration, cfg.steady_start, "no method could be ranked")
     for m in cfg.methods:
         estimators_check(m, args.h)
     out = Path(args.out)

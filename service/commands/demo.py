@@ -29,7 +29,7 @@ def run(args: argparse.Namespace) -> int:
 
     cfg = service_config(args)
     if args.source in ("rig", "reference") and args.duration > 0:  # (0: until stopped)
-        check_steady_state(args.duration, cfg.steady_start, "in the error table")
+        check_steady_state(args.duration, cfg.steady_start, "the error table would be empty")
     source = make_source(args)
     stop = stop_signal()  # SIGINT/SIGTERM: stop publishing, still sum up
     result = demo_run.run(source, cfg, rrd=args.rrd, batch=args.batch, speed=args.speed, stop=stop)

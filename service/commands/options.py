@@ -312,12 +312,14 @@ def add_zenoh_arguments(p: argparse.ArgumentParser, listen: bool) -> None:
         add_arguments(p, listen=[], connect=[SERVICE_ENDPOINT])
 
 
-def check_steady_state(duration: float, steady_start: float, what: str = "scored") -> None:
+def check_steady_state(
+    duration: float, steady_start: float, consequence: str = "every MSE would be NaN"
+) -> None:
     """UsageError when a run of ``duration`` s ends before its steady state starts."""
     if steady_start >= duration:
         raise UsageError(
             f"--duration {duration:g} s ends before --steady-start {steady_start:g} s: "
-            f"nothing would be {what}; give a longer --duration or an earlier --steady-start"
+            f"{consequence}; give a longer --duration or an earlier --steady-start"
         )
 
 

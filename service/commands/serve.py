@@ -178,6 +178,8 @@ def run(args: argparse.Namespace) -> int:
     from ..core.stop_signal import stop_signal
 
     stop = stop_signal()
+    if stop.is_set():  # SIGINT/SIGTERM during start-up: nothing to start, nothing to stop
+        return 0
     # stderr from its own thread: a pipe nobody reads never stops the worker
     with contextlib.closing(LineLog()) as log:
         with _running(args, cfg, log) as service:

@@ -34,6 +34,10 @@ class Renamed(argparse.Action):
         parser.error(f"{option_string} is spelled {self.new} here{why}")
 
 
+def _words(values) -> str:
+    return " ".join(f"{v:g}" if isinstance(v, float) else str(v) for v in values)
+
+
 def feedback_word(text: str) -> str:
     """One word of ``--feedback METHOD [P=V ...]`` (a quoted spec with spaces in it is
     refused: the method and each parameter are separate words, as in `rig`)."""
@@ -53,7 +57,7 @@ def _estimators_parser(sub) -> None:
         nargs="+",
         default=list(d.methods),
         metavar="NAME",
-        help="methods to run (names, all, study, delayed; default: %(default)s)",
+        help=f"methods to run: names, all, study, delayed (default {_words(d.methods)})",
     )
     p.add_argument(
         "--samples",
@@ -76,13 +80,13 @@ def _rig_parser(sub) -> None:
         nargs="+",
         default=list(d.rigs),
         metavar="N",
-        help="rig counts, one run each (default %(default)s)",
+        help=f"rig counts, one run each (default {_words(d.rigs)})",
     )
     p.add_argument(
         "--seconds",
         type=positive(float),
         default=d.seconds,
-        help="simulated s per run (default %(default)s)",
+        help=f"simulated s per run (default {d.seconds:g})",
     )
     p.add_argument(
         "--feedback",
@@ -117,7 +121,7 @@ def _service_parser(sub) -> None:
         nargs="+",
         default=None,
         metavar="N",
-        help=f"the steps, rigs each (default {' '.join(map(str, d.steps))})",
+        help=f"the steps, rigs each (default {_words(d.steps)})",
     )
     g.add_argument(
         "--step-seconds",
@@ -159,7 +163,8 @@ def _tune_parser(sub) -> None:
         nargs="+",
         choices=PROBLEMS,
         default=list(PROBLEMS),
-        help="PyNumDiff's problems to run (default: %(default)s)",
+        metavar="NAME",
+        help=f"PyNumDiff's problems to run: {_words(PROBLEMS)} (default all)",
     )
     p.add_argument(
         "--noise-levels",
@@ -168,7 +173,8 @@ def _tune_parser(sub) -> None:
         choices=NOISE_LEVELS,
         default=list(NOISE_LEVELS),
         metavar="STD",
-        help="the std of the problems' white noise, PyNumDiff's levels (default: %(default)s)",
+        help=f"the std of the problems' white noise: PyNumDiff's levels {_words(NOISE_LEVELS)} "
+        "(default both)",
     )
     p.add_argument(
         "--noise",

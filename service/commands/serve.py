@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import os
 import sys
 
 from ..core.config import ServiceConfig
@@ -185,8 +186,6 @@ def run(args: argparse.Namespace) -> int:
         with _running(args, cfg, log) as service:
             _say_started(args, cfg, service, log)
             if args.member_of:  # a member of `serve --workers`: stop if the supervisor died
-                import os
-
                 while not stop.wait(1.0) and os.getppid() == args.member_of:
                     pass
             else:

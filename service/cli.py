@@ -51,7 +51,9 @@ class _Version(argparse.Action):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="derivscope", description=DESCRIPTION, epilog=EPILOG)
+    p = argparse.ArgumentParser(
+        prog="derivscope", description=DESCRIPTION, epilog=EPILOG, allow_abbrev=False
+    )
     p.add_argument("--version", action=_Version, help="print the version and exit")
     sub = p.add_subparsers(dest="command", required=True)
     for name in COMMANDS:

@@ -503,3 +503,11 @@ def _answers(connect: str) -> bool:
         timeout=60,
     )
     return proc.returncode == 0
+
+
+@pytest.mark.parametrize("argv", [["serve", "--work", "2"], ["bench", "service", "--step", "5"]])
+def test_an_abbreviated_option_is_refused(argv, capsys):
+    # serve --workers hands its own options on to its members by their full names: an
+    # abbreviation would reach each member and start members of its own
+    assert main(argv) == 2
+    assert "unrecognized arguments" in capsys.readouterr().err

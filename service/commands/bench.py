@@ -38,7 +38,9 @@ def feedback_word(text: str) -> str:
 
 def _estimators_parser(sub) -> None:
     d = EstimatorsBench()
-    p = sub.add_parser("estimators", help="throughput of every registered method")
+    p = sub.add_parser(
+        "estimators", allow_abbrev=False, help="throughput of every registered method"
+    )
     p.add_argument(
         "--methods",
         nargs="+",
@@ -60,7 +62,9 @@ def _estimators_parser(sub) -> None:
 
 def _rig_parser(sub) -> None:
     d = RigBench()
-    p = sub.add_parser("rig", help="the simulation's speed as a multiple of real time")
+    p = sub.add_parser(
+        "rig", allow_abbrev=False, help="the simulation's speed as a multiple of real time"
+    )
     p.add_argument(
         "--rigs",
         type=positive(int),
@@ -89,7 +93,9 @@ def _rig_parser(sub) -> None:
 
 def _service_parser(sub) -> None:
     d, off = ServiceBench(), OfflineBench()
-    p = sub.add_parser("service", help="the live service end to end (or the worker alone)")
+    p = sub.add_parser(
+        "service", allow_abbrev=False, help="the live service end to end (or the worker alone)"
+    )
     p.add_argument(
         "--offline",
         action="store_true",
@@ -144,7 +150,9 @@ def _service_parser(sub) -> None:
 
 
 def _tune_parser(sub) -> None:
-    p = sub.add_parser("tune", help="the tuner on PyNumDiff's problems, against its optimiser")
+    p = sub.add_parser(
+        "tune", allow_abbrev=False, help="the tuner on PyNumDiff's problems, against its optimiser"
+    )
     p.add_argument(
         "--problems",
         nargs="+",
@@ -177,7 +185,9 @@ def _tune_parser(sub) -> None:
 
 def add_parser(subparsers) -> None:
     """Register `bench` and its sub-commands on ``subparsers``."""
-    b = subparsers.add_parser("bench", help="measure throughput and latency (prints figures)")
+    b = subparsers.add_parser(
+        "bench", allow_abbrev=False, help="measure throughput and latency (prints figures)"
+    )
     sub = b.add_subparsers(dest="bench", required=True, metavar="BENCH", help="the benchmark")
     _estimators_parser(sub)
     _rig_parser(sub)

@@ -50,6 +50,7 @@ def add_command(
     """The sub-parser of command ``name``, dispatched to ``run(args)``; a
     :class:`UsageError` that ``run`` raises is reported with this command's usage."""
     kwargs.setdefault("description", help[0].upper() + help[1:] + ".")
+    kwargs.setdefault("allow_abbrev", False)  # serve --workers passes options on by name
     p = subparsers.add_parser(name, help=help, **kwargs)
     p.set_defaults(run=run, usage_error=p.error)
     return p

@@ -25,20 +25,11 @@ class Format(StrEnum):
 def add_format_options(parser: argparse.ArgumentParser) -> None:
     """``--json`` and ``--markdown`` (mutually exclusive) as ``args.format``."""
     g = parser.add_mutually_exclusive_group()
-    g.add_argument(
-        "--json",
-        dest="format",
-        action="store_const",
-        const=Format.JSON,
-        help="one JSON object per line (the figures' own keys)",
-    )
-    g.add_argument(
-        "--markdown",
-        dest="format",
-        action="store_const",
-        const=Format.MARKDOWN,
-        help="a markdown table of the same figures",
-    )
+    for fmt, what in (
+        (Format.JSON, "one JSON object per line (the figures' own keys)"),
+        (Format.MARKDOWN, "a markdown table of the same figures"),
+    ):
+        g.add_argument(f"--{fmt}", dest="format", action="store_const", const=fmt, help=what)
     parser.set_defaults(format=Format.TEXT)
 
 

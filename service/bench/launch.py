@@ -15,11 +15,11 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
+from ..core import messages
 from ..core.processes import running
 from .status import BATCH
 
 RIGS_PER_PUBLISHER = 30
-RIG_SUMMARY_SCHEMA = "derivscope.rig_summary/1"  # `derivscope rig --json`'s exit line
 
 
 def derivscope(*args: str) -> list[str]:
@@ -84,11 +84,11 @@ class Publisher:
                 msg = json.loads(line)
             except ValueError:
                 continue
-            if isinstance(msg, dict) and msg.get("schema") == RIG_SUMMARY_SCHEMA:
+            if isinstance(msg, dict) and msg.get("schema") == messages.RIG_SUMMARY_SCHEMA:
                 return msg
         raise RuntimeError(
             f"a rig publisher (exit code {self.proc.returncode}) printed no "
-            f"{RIG_SUMMARY_SCHEMA} line; its log: {self.log}"
+            f"{messages.RIG_SUMMARY_SCHEMA} line; its log: {self.log}"
         )
 
 

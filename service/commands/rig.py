@@ -6,10 +6,9 @@ import argparse
 import json
 import sys
 
+from ..core import messages
 from .arg_types import at_least
 from .options import add_command, add_pacing_arguments, add_source_arguments, add_zenoh_arguments
-
-SUMMARY_SCHEMA = "derivscope.rig_summary/1"  # the one line `rig --json` prints at exit
 
 
 def add_parser(subparsers) -> None:
@@ -31,7 +30,7 @@ def add_parser(subparsers) -> None:
     p.add_argument(
         "--json",
         action="store_true",
-        help=f"at exit, one JSON line on stdout: what was published ({SUMMARY_SCHEMA})",
+        help=f"at exit, one JSON line on stdout: what was published ({messages.RIG_SUMMARY_SCHEMA})",
     )
     add_zenoh_arguments(p, listen=False)
 
@@ -39,7 +38,7 @@ def add_parser(subparsers) -> None:
 def summary(stats, rig_ids: list[str]) -> dict:
     """What ``rig --json`` prints: the figures of the stderr line ``published ...``."""
     return {
-        "schema": SUMMARY_SCHEMA,
+        "schema": messages.RIG_SUMMARY_SCHEMA,
         "rigs": list(rig_ids),
         "samples_per_rig": stats.samples,
         "samples": stats.samples * len(rig_ids),

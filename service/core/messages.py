@@ -14,6 +14,7 @@ from .ownership import DEFAULT_GROUP, member_key
 ESTIMATES_SCHEMA = "derivscope.estimates/1"
 METRICS_SCHEMA = "derivscope.metrics/2"
 STATUS_SCHEMA = "derivscope.status/3"
+RIG_SUMMARY_SCHEMA = "derivscope.rig_summary/1"  # the one line `rig --json` prints at exit
 
 #: counters of rejected input, in the order the status lists them
 REJECT_KINDS = (

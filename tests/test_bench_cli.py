@@ -14,7 +14,7 @@ import pytest
 from service.bench import launch
 from service.bench.report import Column, Format, Table, markdown
 from service.cli import main
-from service.core import zenoh_session
+from service.core import messages, zenoh_session
 
 from .markdown import tables
 from .procs import derivscope_cmd, running
@@ -165,7 +165,7 @@ def test_a_rig_publishers_summary_is_read_from_its_json_line(tmp_path):
             stack.enter_context(launch.logged(cmd, tmp_path, "rigs")), tmp_path / "rigs.log"
         )
         summary = pub.summary(timeout=120)
-    assert summary["schema"] == launch.RIG_SUMMARY_SCHEMA
+    assert summary["schema"] == messages.RIG_SUMMARY_SCHEMA
     assert summary["rigs"] == ["rig0", "rig1"] and summary["samples_per_rig"] == 300
     assert summary["samples"] == 600 and summary["messages"] == 60
     assert summary["seconds"] >= 0

@@ -30,7 +30,8 @@ def add_parser(subparsers) -> None:
     p.add_argument(
         "--json",
         action="store_true",
-        help=f"at exit, one JSON line on stdout: what was published ({messages.RIG_SUMMARY_SCHEMA})",
+        help="at exit, one JSON line on stdout: what was published "
+        f"({messages.RIG_SUMMARY_SCHEMA})",
     )
     add_zenoh_arguments(p, listen=False)
 

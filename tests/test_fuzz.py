@@ -13,9 +13,10 @@ from hypothesis import strategies as st
 
 from plant import wire
 from service.core.config import ServiceConfig, load
+from service.core.kinds import ItemKind
 from service.core.pipeline import RigPipeline
 from service.core.zenoh_session import make_config
-from service.live.intake import SAMPLE, Item
+from service.live.intake import Item
 from service.live.service import Service
 
 FAST = settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -144,7 +145,7 @@ def test_the_service_counts_every_message_once_and_accepts_what_the_model_does(s
                 pass  # seq_jump
             else:
                 m[0], m[1], m[2] = h, seq + n, m[2] + n
-        items.append(Item(SAMPLE, wire.position_key(rig), payload, 0.0))
+        items.append(Item(ItemKind.SAMPLE, wire.position_key(rig), payload, 0.0))
     svc._handle_items(items)
     assert svc.counts["messages_in"] == len(items)
     accepted = sum(p.messages for p in svc.rigs.values())

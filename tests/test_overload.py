@@ -16,9 +16,10 @@ from plant import wire
 from plant.sources import ReferenceSource
 from service.core import messages, pipeline
 from service.core.config import ServiceConfig, load
+from service.core.kinds import ItemKind
 from service.core.recording.recorder import BackgroundRecorder, Recorder, open_recording
 from service.core.zenoh_session import make_config
-from service.live.intake import ALIVE, SAMPLE, Intake, Item
+from service.live.intake import Intake, Item
 from service.live.service import Service
 
 from . import rrd
@@ -26,7 +27,7 @@ from .procs import derivscope_cmd, running
 
 
 def _item(rig: str, n: int = 10) -> Item:
-    return Item(SAMPLE, wire.position_key(rig), b"x" * n, time.monotonic())
+    return Item(ItemKind.SAMPLE, wire.position_key(rig), b"x" * n, time.monotonic())
 
 
 def test_intake_bounds_messages_and_bytes_and_counts_per_rig():
@@ -34,12 +35,12 @@ def test_intake_bounds_messages_and_bytes_and_counts_per_rig():
     assert all(q.put(_item("a")) for _ in range(3))
     assert not q.put(_item("a")) and not q.put(_item("b"))  # full: shed, counted
     assert q.size() == (3, 30) and q.peak_messages == 3
-    assert [i.kind for i in q.take(0.0)] == [SAMPLE] * 3
+    assert [i.kind for i in q.take(0.0)] == [ItemKind.SAMPLE] * 3
     assert q.put(_item("a", 90)) and not q.put(_item("c", 20))  # over the byte bound
     assert q.take_shed() == {"a": 1, "b": 1, "c": 1} and q.take_shed() == {}
-    bad_key = Item(SAMPLE, "derivscope/rig/\x00evil/position", b"x" * 50, 0.0)
+    bad_key = Item(ItemKind.SAMPLE, "derivscope/rig/\x00evil/position", b"x" * 50, 0.0)
     assert not q.put(bad_key) and q.take_shed() == {"?": 1}  # not a valid rig name
-    assert q.put(Item(ALIVE, wire.alive_key("a")))  # liveliness still gets through
+    assert q.put(Item(ItemKind.ALIVE, wire.alive_key("a")))  # liveliness still gets through
     q.close()
     assert not q.put(_item("a")) and len(q.take(0.0)) == 2 and q.take(0.0) is None
 
@@ -58,7 +59,7 @@ def test_a_shed_before_the_rigs_first_message_is_handled_is_a_gap_not_a_seq_jump
         t0 = time.monotonic()
 
         def put(i):  # flat out: 10 us apart
-            item = Item(SAMPLE, wire.position_key("rig0"), payloads[i], t0 + 1e-5 * i)
+            item = Item(ItemKind.SAMPLE, wire.position_key("rig0"), payloads[i], t0 + 1e-5 * i)
             return svc.intake.put(item)
 
         def worker_pass():  # what the worker does once per take, in its order
@@ -83,14 +84,14 @@ def slow_pipeline(monkeypatch):
     """Every segment takes 3 ms more: the worker falls behind a flat-out publisher."""
     slow = threading.Event()
     slow.set()
-    original = pipeline.RigPipeline._process
+    original = pipeline.RigPipeline.estimate
 
-    def process(self, *args, **kw):
+    def estimate(self, *args, **kw):
         if slow.is_set():
             time.sleep(0.003)
         return original(self, *args, **kw)
 
-    monkeypatch.setattr(pipeline.RigPipeline, "_process", process)
+    monkeypatch.setattr(pipeline.RigPipeline, "estimate", estimate)
     return slow
 
 
@@ -234,8 +235,10 @@ def test_bookkeeping_is_bounded_and_names_are_escaped():
     svc = Service(ServiceConfig(), session=None, log=lines.append)
     evil = ["a\x00b", "x\u202egnp.exe", "ok_name"]
     names = evil + [f"r{i}" for i in range(20_000)]
-    items = [Item(SAMPLE, f"derivscope/rig/{n}/position", b"{not json", 0.0) for n in names]
-    items += [Item(ALIVE, wire.alive_key(n), b"", 0.0, True) for n in names]
+    items = [
+        Item(ItemKind.SAMPLE, f"derivscope/rig/{n}/position", b"{not json", 0.0) for n in names
+    ]
+    items += [Item(ItemKind.ALIVE, wire.alive_key(n), b"", 0.0, True) for n in names]
     svc._handle_items(items)
     svc._take_snapshot()
     st = svc.status()

@@ -9,23 +9,25 @@ import orjson
 
 from plant.wire import DECODE_KINDS, PREFIX, json_default
 
+from .kinds import RejectKind
 from .ownership import DEFAULT_GROUP, member_key
 
 ESTIMATES_SCHEMA = "derivscope.estimates/1"
 METRICS_SCHEMA = "derivscope.metrics/2"
 STATUS_SCHEMA = "derivscope.status/3"
 
-#: counters of rejected input, in the order the status lists them
-REJECT_KINDS = (
-    *DECODE_KINDS,
-    "gap",
-    "duplicate",
-    "seq_jump",
-    "h_change",
-    "too_many_rigs",
-    "bad_params",
-    "overload",
-    "callback_error",
+#: counters of rejected input, in the order the status lists them (the decoder's kinds
+#: first: ``RejectKind(kind)`` fails at import if the decoder names one the enum lacks)
+REJECT_KINDS: tuple[RejectKind, ...] = (
+    *(RejectKind(kind) for kind in DECODE_KINDS),
+    RejectKind.GAP,
+    RejectKind.DUPLICATE,
+    RejectKind.SEQ_JUMP,
+    RejectKind.H_CHANGE,
+    RejectKind.TOO_MANY_RIGS,
+    RejectKind.BAD_PARAMS,
+    RejectKind.OVERLOAD,
+    RejectKind.CALLBACK_ERROR,
 )
 
 _OPTS = orjson.OPT_SERIALIZE_NUMPY

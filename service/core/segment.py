@@ -1,5 +1,5 @@
-"""A segment: contiguous position messages of one rig estimated as one batch, and what
-estimating and scoring it produced."""
+"""A segment: contiguous position messages of one rig estimated as one batch (as the gate
+let them through), and what estimating and scoring it produced."""
 
 from __future__ import annotations
 
@@ -9,6 +9,8 @@ import numpy as np
 
 import estimators
 from plant.wire import LoopSignals, PositionBatch, Signals
+
+from .gate import Decision
 
 
 @dataclass
@@ -28,6 +30,19 @@ class BatchResult:
     messages: int = 1  # position messages merged into this segment
     methods: tuple[str, ...] = ()  # the methods of ``errors``' second axis, in order
     delays: tuple[int, ...] = ()  # samples each of ``methods`` is late (a smoother); () none
+
+
+@dataclass(slots=True)
+class Segment:
+    """Accepted batches of one rig estimated as one, and the gate's decision before them."""
+
+    opening: Decision  # of its first batch (NEXT: the stream goes on, other signals)
+    batches: list[PositionBatch]
+    indices: list[int]  # which of the batches given to the gate in one call
+
+    def batch(self) -> PositionBatch:
+        """Its batches as one."""
+        return concat(self.batches)
 
 
 def concat(batches: list[PositionBatch]) -> PositionBatch:

@@ -15,16 +15,12 @@ from dataclasses import dataclass
 
 from plant.wire import RIG_ID, rig_from_key
 
-SAMPLE = "sample"
-ALIVE = "alive"  # a rig's liveliness token came or went
-MEMBERS = "members"  # the service group's member set changed
-INFO = "info"  # a rig's answer to what it is (derivscope/rig/<rig>/info)
-VARIANT = "variant"  # a request to add or remove a method variant (a query to answer)
+from ..core.kinds import ItemKind
 
 
 @dataclass(slots=True)
 class Item:
-    kind: str  # SAMPLE, ALIVE, MEMBERS or INFO
+    kind: ItemKind
     key: str
     payload: bytes = b""
     arrival: float = 0.0  # time.monotonic() when the callback ran
@@ -53,10 +49,10 @@ class Intake:
         """Queue ``item``; False (and counted) when it had to be shed or we are closed."""
         n = len(item.payload)
         with self._cond:
-            if self._closed and item.kind != SAMPLE:
+            if self._closed and item.kind != ItemKind.SAMPLE:
                 return False
             # liveliness changes are tiny and must not be lost: they may use a second bound
-            limit = self.max_messages if item.kind == SAMPLE else 2 * self.max_messages
+            limit = self.max_messages if item.kind == ItemKind.SAMPLE else 2 * self.max_messages
             if self._closed or len(self._items) >= limit or self._bytes + n > self.max_bytes:
                 rig = rig_from_key(item.key)
                 self._shed[rig if rig and RIG_ID.match(rig) else "?"] += 1
@@ -101,7 +97,7 @@ class Intake:
         """Shed everything still queued (at shutdown past its deadline); per rig."""
         with self._cond:
             for item in self._items:
-                if item.kind == SAMPLE:
+                if item.kind == ItemKind.SAMPLE:
                     rig = rig_from_key(item.key)
                     self._shed[rig if rig and RIG_ID.match(rig) else "?"] += 1
                     self.shed_total += 1

@@ -31,10 +31,14 @@ from plant import wire
 
 from ..core import messages, zenoh_session
 from ..core.config import MethodConfig, ServiceConfig
+from ..core.kinds import ItemKind
 from ..core.ownership import Membership, member_from_key, member_key, members_keys, owner
 from ..core.pipeline import SMOOTHED, RigPipeline
-from .intake import ALIVE, INFO, MEMBERS, SAMPLE, VARIANT, Intake, Item
+from .intake import Intake, Item
 from .prometheus import LatencyHistogram
+
+ALIVE, INFO, MEMBERS = ItemKind.ALIVE, ItemKind.INFO, ItemKind.MEMBERS
+SAMPLE, VARIANT = ItemKind.SAMPLE, ItemKind.VARIANT
 
 WARN_CAP = 20  # warnings printed per (rig, kind) before they are only counted ...
 WARN_CAP_TOTAL = 2000  # ... and in all: new names cannot dodge the cap
@@ -73,6 +77,11 @@ YIELD_BACKLOG = 1024
 GATHER_MIN = 0.02  # s
 BUSY_HIGH, BUSY_LOW = 0.6, 0.15
 BUSY_PERIOD = 0.5  # s over which the busy fraction is measured
+
+
+def _named(counts: dict) -> dict[str, int]:
+    """Counters by kind with plain string keys (a JSON encoder's keys must be ``str``)."""
+    return {str(k): n for k, n in counts.items()}
 
 
 class LatencyRing:
@@ -425,9 +434,9 @@ class Service:
                 pipe = RigPipeline("warm-up", cfg)
                 for batches in ReferenceSource(h=1e-3, duration=0.03).batches(n):
                     pipe.accept_many([dataclasses.replace(b, truth=b.analytic) for b in batches])
-                rolling = pipe.rolling_moments()
-                pipe.metrics(rolling)
-                pipe.rolling_table("analytic", rolling)
+                moments = pipe.scorer.moments()
+                pipe.scorer.metrics(moments)
+                pipe.scorer.rolling_table("analytic", moments)
             except Exception as exc:  # noqa: BLE001 - a warm-up never stops the service
                 self.log(f"warm-up skipped: {exc!r}")
                 return
@@ -600,13 +609,6 @@ class Service:
                 self._reject(rig, "too_many_rigs", f"already serving {self.config.max_rigs} rigs")
             return
 
-        def publish(b: wire.PositionBatch, estimates: dict, indices: list[int]) -> None:
-            self._publish(b, estimates, pipe.delays_s())
-            done = time.monotonic()
-            for i in indices:  # arrival -> published, per position message
-                self.latency.add(done, entries[i][1])
-                self.latency_hist.add(done - entries[i][1])
-
         batches = [b for b, _ in entries]
         silent = pipe.state == "stale" or rig in self._silent
         if silent:  # it speaks again (a gap, or a new run if its seq went back)
@@ -614,7 +616,18 @@ class Service:
         self._last_seen[rig] = entries[-1][1]
         arrivals = [a for _, a in entries]
         unstable_before = pipe.unstable
-        results, warnings, rejections = pipe.accept_many(batches, publish, arrivals)
+        admitted = pipe.admit(batches, arrivals)
+        results, warnings, rejections = [], [], admitted.rejections
+        for seg in admitted.segments:
+            warnings += pipe.open(seg)
+            b = seg.batch()
+            estimates = pipe.estimate(b)
+            self._publish(b, estimates, pipe.delays_s())
+            done = time.monotonic()
+            for i in seg.indices:  # arrival -> published, per position message
+                self.latency.add(done, entries[i][1])
+                self.latency_hist.add(done - entries[i][1])
+            results.append(pipe.score(b, estimates, len(seg.batches)))
         self._ask_info_if_wanted(rig, pipe)  # a new rig or a new run: what is it?
         if pipe.unstable and pipe.unstable != unstable_before:  # said once per run
             text = f"loop on {pipe.feedback}: {pipe.unstable}"
@@ -664,7 +677,7 @@ class Service:
         now = time.monotonic()
         until = now + SHED_GRACE
         if rig in self.rigs:
-            self.rigs[rig].shed_until = until
+            self.rigs[rig].stream.shed_until = until
             return
         for name in [n for n, t in self._shed_until.items() if t < now]:
             del self._shed_until[name]  # (expired: the dict stays small)
@@ -819,7 +832,7 @@ class Service:
             if len(self.rigs) >= self.config.max_rigs:
                 return None
             pipe = RigPipeline(rig, self.config)
-            pipe.shed_until = self._shed_until.pop(rig, -np.inf)
+            pipe.stream.shed_until = self._shed_until.pop(rig, -np.inf)
             pipe.state = "online" if self._alive.get(rig, True) else "offline"
             self.rigs[rig] = pipe
             before = self._taken_from.get(rig)
@@ -866,7 +879,7 @@ class Service:
         if not force and t - self._last_metrics.get(rig, -np.inf) < 1.0 / self.config.metrics_rate:
             return
         self._last_metrics[rig] = t
-        rolling = pipe.rolling_moments()  # once, for the message and the recording
+        moments = pipe.scorer.moments()  # once, for the message and the recording
         msg = {
             "schema": messages.METRICS_SCHEMA,
             "rig": rig,
@@ -875,7 +888,7 @@ class Service:
             "window": self.config.metrics_window,
             "steady_start": self.config.steady_start,
             "smoothed": {"window_s": self.config.smoothed_window, "delay_s": pipe.smoothed_delay()},
-            "methods": pipe.metrics(rolling),
+            "methods": pipe.scorer.metrics(moments),
         }
         loop = pipe.loop_status()
         if loop is not None:
@@ -888,7 +901,7 @@ class Service:
             # without an analytic reference or the truth (a real bench), the dashboard's
             # figures are against the smoothed reference
             primary = primary or SMOOTHED
-            table = pipe.rolling_table(primary, rolling)
+            table = pipe.scorer.rolling_table(primary, moments)
             self.recorder.add_metrics(rig, t, table, primary, pipe.method_names)
         if self.on_metrics is not None:
             self.on_metrics(rig, msg)
@@ -906,7 +919,7 @@ class Service:
                 "first_seq": p.first_seq,
                 "next_seq": p.next_seq,
                 "t": None if not np.isfinite(p.last_t) else p.last_t,
-                "rejected": dict(self.rejected_by_rig.get(name, Counter()) + p.rejected),
+                "rejected": _named(self.rejected_by_rig.get(name, Counter()) + p.rejected),
                 "unavailable_methods": dict(p.unavailable),
                 "info": p.info,
                 "info_error": p.info_error,
@@ -919,7 +932,7 @@ class Service:
             for name, p in self.rigs.items()
         }
         for name, c in self.rejected_by_rig.items():
-            rigs.setdefault(name, {"state": "rejected", "rejected": dict(c)})
+            rigs.setdefault(name, {"state": "rejected", "rejected": _named(c)})
         rejected = Counter(self.rejected)
         with self._lock:
             rejected["callback_error"] += self._callback_errors
@@ -957,8 +970,8 @@ class Service:
             "estimates_out": self.counts["estimates_out"],
             "metrics_out": self.counts["metrics_out"],
             "internal_errors": self.counts["internal_errors"],
-            "rejected": {k: rejected.get(k, 0) for k in messages.REJECT_KINDS}
-            | {k: v for k, v in rejected.items() if k not in messages.REJECT_KINDS},
+            "rejected": {str(k): rejected.get(k, 0) for k in messages.REJECT_KINDS}
+            | _named({k: v for k, v in rejected.items() if k not in messages.REJECT_KINDS}),
             "recording": recording,
         }
         with self._lock:

@@ -1,0 +1,103 @@
+"""The estimator bank of one rig: one estimator per configured method, at the rig's
+sampling period, all stepped on the same samples."""
+
+from __future__ import annotations
+
+import numpy as np
+
+import estimators
+
+from .config import MethodConfig
+from .kinds import RejectKind, StreamWarning
+
+
+class EstimatorBank:
+    """The estimators of one rig (``bank[name]``), the methods that cannot run at its
+    ``h`` (``unavailable``: name -> why) and each method's delay in whole samples."""
+
+    def __init__(self, methods: tuple[MethodConfig, ...]) -> None:
+        self.methods = tuple(methods)
+        self.names = [m.name for m in self.methods]
+        self.h: float | None = None  # s (None: no stream yet)
+        self.estimators: dict[str, estimators.Estimator] = {}
+        self.unavailable: dict[str, str] = {}
+        self.delays: tuple[int, ...] = ()  # per method, samples late (none late: ())
+
+    def __getitem__(self, name: str) -> estimators.Estimator:
+        return self.estimators[name]
+
+    def start(self, h: float) -> list[StreamWarning]:
+        """Every method afresh at sampling period ``h`` (s); a warning (``bad_params``)
+        for each that cannot run at it."""
+        self.h = h
+        self.estimators.clear()
+        self.unavailable.clear()
+        warnings = []
+        for m in self.methods:
+            try:
+                self.estimators[m.name] = estimators.create(m.method, h, **m.params)
+            except ValueError as exc:
+                self.unavailable[m.name] = str(exc)
+                why = f"method {m.name} cannot run at h = {h:g} s: {exc}"
+                warnings.append((RejectKind.BAD_PARAMS, why))
+        self._set_delays()
+        return warnings
+
+    def set_methods(
+        self, methods: tuple[MethodConfig, ...]
+    ) -> tuple[list[int], list[StreamWarning]]:
+        """Run ``methods`` from now on: the ones kept go on untouched, the ones gone are
+        dropped, the new ones (last) start afresh at this ``h``. Returns the kept ones'
+        old indices, in order, and a warning for each new one that cannot run."""
+        old = self.names
+        names = [m.name for m in methods]
+        kept = [n for n in old if n in names]
+        added = [m for m in methods if m.name not in old]
+        if [n for n in names if n in old] != kept or names[len(kept) :] != [m.name for m in added]:
+            raise ValueError("kept methods keep their order; new ones come last")
+        for name in set(old) - set(names):
+            self.estimators.pop(name, None)
+            self.unavailable.pop(name, None)
+        self.methods = tuple(methods)
+        self.names = names
+        warnings = []
+        if self.h is not None:
+            for m in added:
+                try:
+                    self.estimators[m.name] = estimators.create(m.method, self.h, **m.params)
+                except ValueError as exc:
+                    self.unavailable[m.name] = str(exc)
+                    warnings.append((RejectKind.BAD_PARAMS, f"method {m.name} cannot run: {exc}"))
+            self._set_delays()
+        return [old.index(n) for n in kept], warnings
+
+    def reset(self) -> None:
+        """A gap: every estimator starts afresh on the next sample (same ``h``)."""
+        for est in self.estimators.values():
+            est.reset()
+
+    def forget(self) -> None:
+        """A new run: no estimators until its ``h`` is known (:meth:`start`)."""
+        self.h = None
+        self.estimators.clear()
+        self.delays = ()
+
+    def _set_delays(self) -> None:
+        """Each method's delay in whole samples: its estimator's ``delay`` (s) over
+        ``h``, rounded (0 for a method that cannot run)."""
+        h = self.h
+        delays = tuple(
+            int(round((self.estimators[n].delay if n in self.estimators else 0.0) / h))
+            for n in self.names
+        )
+        self.delays = delays if max(delays, default=0) else ()
+
+    def delays_s(self) -> dict[str, float]:
+        """The delayed methods' delays (s): their estimate at ``t`` is of ``t - delay``."""
+        if not self.delays:
+            return {}
+        return {n: d * self.h for n, d in zip(self.names, self.delays, strict=True) if d}
+
+    def estimate(self, y: np.ndarray) -> dict[str, estimators.Estimate]:
+        """Every running method's estimates of the positions ``y`` (m), in order."""
+        return {name: est.update(y) for name, est in self.estimators.items()}

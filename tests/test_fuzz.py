@@ -128,8 +128,8 @@ def test_the_service_counts_every_message_once_and_accepts_what_the_model_does(s
     nothing raises out of the service, every message is accepted or counted under exactly
     one kind, and the accepted samples are those of the model (first, h change, seq
     ahead by at most 1 s of samples: else duplicate or seq_jump)."""
-    svc = Service(ServiceConfig(methods=load(methods=["backward"]).methods), session, log=None)
-    svc.log = lambda m: None
+    cfg = ServiceConfig(methods=load(methods=["backward"]).methods)
+    svc = Service(cfg, session, log=lambda m: None)
     items, model = [], {"r1": [None, None, 0], "r2": [None, None, 0]}  # h, next, samples
     for rig, p in messages:
         if isinstance(p, bytes):
@@ -146,11 +146,10 @@ def test_the_service_counts_every_message_once_and_accepts_what_the_model_does(s
             else:
                 m[0], m[1], m[2] = h, seq + n, m[2] + n
         items.append(Item(ItemKind.SAMPLE, wire.position_key(rig), payload, 0.0))
-    svc._handle_items(items)
+    svc.worker.handle_items(items)
     assert svc.counts["messages_in"] == len(items)
-    accepted = sum(p.messages for p in svc.rigs.values())
-    assert accepted + sum(svc.rejected.values()) - svc.rejected["gap"] - svc.rejected[
-        "h_change"
-    ] == len(items)
+    accepted = sum(r.pipe.messages for r in svc.rigs.values())
+    rejected = svc.ledger.rejected
+    assert accepted + sum(rejected.values()) - rejected["gap"] - rejected["h_change"] == len(items)
     for rig, (_, _, samples) in model.items():
-        assert (svc.rigs[rig].samples if rig in svc.rigs else 0) == samples
+        assert (svc.rigs[rig].pipe.samples if rig in svc.rigs else 0) == samples

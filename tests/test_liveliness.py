@@ -9,6 +9,7 @@ from plant.sources import ReferenceSource
 from service.core.config import load
 from service.core.zenoh_session import make_config
 from service.live.service import Service
+from service.live.serving import RigServing
 
 from .procs import wait_until
 
@@ -22,7 +23,7 @@ def test_offline_then_a_new_run(port):
     cfg = load(methods=["backward"])
     svc_session = zenoh.open(make_config([f"tcp/127.0.0.1:{port}"]))
     rig_session = zenoh.open(make_config(None, [f"tcp/127.0.0.1:{port}"]))
-    svc = Service(cfg, svc_session, None, log=logs.append).start()
+    svc = Service(cfg, svc_session, log=logs.append).start()
     try:
         rig = lambda: svc.status()["rigs"].get("rig0", {})  # noqa: E731
         publish(ReferenceSource(duration=0.2), rig_session, speed=0, wait=10, log=logs.append)
@@ -88,11 +89,11 @@ def test_an_error_in_the_workers_housekeeping_is_counted_and_serving_goes_on(por
     def broken(self, now):
         raise RuntimeError("housekeeping bug")
 
-    monkeypatch.setattr(Service, "_check_silence", broken)
+    monkeypatch.setattr(RigServing, "check_silence", broken)
     logs: list[str] = []
     svc_session = zenoh.open(make_config([f"tcp/127.0.0.1:{port}"]))
     rig_session = zenoh.open(make_config(None, [f"tcp/127.0.0.1:{port}"]))
-    svc = Service(load(methods=["backward"]), svc_session, None, log=logs.append).start()
+    svc = Service(load(methods=["backward"]), svc_session, log=logs.append).start()
     try:
         publish(ReferenceSource(duration=0.5), rig_session, speed=0, wait=10, log=logs.append)
         assert _wait(lambda: svc.counts["samples_in"] == 500), logs
@@ -103,7 +104,7 @@ def test_an_error_in_the_workers_housekeeping_is_counted_and_serving_goes_on(por
         said = [m for m in logs if "internal error in the silence check" in m]
         assert len(said) == 1 and "housekeeping bug" in said[0]  # once, however often
         assert _wait(lambda: svc.status()["internal_errors"] > 1)  # in the status too
-        assert svc._worker.is_alive()
+        assert svc._thread.is_alive()
     finally:
         svc.stop()
         rig_session.close()

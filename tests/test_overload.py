@@ -64,17 +64,17 @@ def test_a_shed_before_the_rigs_first_message_is_handled_is_a_gap_not_a_seq_jump
 
         def worker_pass():  # what the worker does once per take, in its order
             items = svc.intake.take(0.0)
-            svc._file_shed(svc.intake.take_shed(), "queue full")
-            svc._handle_items(items)
+            svc.worker.file_shed(svc.intake.take_shed(), "queue full")
+            svc.worker.handle_items(items)
 
         flood = [put(i) for i in range(200)]  # 2 queued, 198 shed, 2 s of samples
         worker_pass()
         assert put(200) and put(201)
         worker_pass()
-        st = svc.rigs["rig0"].rejected
+        st = svc.rigs["rig0"].pipe.rejected
     finally:
         session.close()
-    assert flood.count(False) == 198 and svc.rejected["overload"] == 198
+    assert flood.count(False) == 198 and svc.ledger.rejected["overload"] == 198
     assert st["seq_jump"] == 0 and st["gap"] == 1, st
     assert svc.counts["samples_in"] == 4 * 10  # the four queued messages were estimated
 
@@ -229,7 +229,7 @@ def test_kill_9_of_the_service_still_leaves_a_verified_recording(tmp_path, port)
 def test_bookkeeping_is_bounded_and_names_are_escaped():
     """20 000 distinct names do not grow the status, the log or memory without bound, and
     a name with a NUL or a right-to-left override is printed escaped."""
-    from service.live import service as svc_mod
+    from service.live import ledger
 
     lines: list[str] = []
     svc = Service(ServiceConfig(), session=None, log=lines.append)
@@ -239,14 +239,14 @@ def test_bookkeeping_is_bounded_and_names_are_escaped():
         Item(ItemKind.SAMPLE, f"derivscope/rig/{n}/position", b"{not json", 0.0) for n in names
     ]
     items += [Item(ItemKind.ALIVE, wire.alive_key(n), b"", 0.0, True) for n in names]
-    svc._handle_items(items)
-    svc._take_snapshot()
+    svc.worker.handle_items(items)
+    svc.worker.take_snapshot()
     st = svc.status()
     assert sum(st["rejected"].values()) == len(names)  # every one counted
-    assert len(st["rigs"]) <= svc_mod.MAX_NAMES + 1  # kept apart, then summed
+    assert len(st["rigs"]) <= ledger.MAX_NAMES + 1  # kept apart, then summed
     assert sum(r["rejected"]["not_json"] for r in st["rigs"].values()) == len(names)
-    assert len(lines) <= svc_mod.WARN_CAP_TOTAL + 1  # the global cap holds
-    assert len(svc._alive) <= 2 * svc.config.max_rigs
+    assert len(lines) <= ledger.WARN_CAP_TOTAL + 1  # the global cap holds
+    assert len(svc.rigs.alive) <= 2 * svc.config.max_rigs
     assert not any("\x00" in line or "\u202e" in line for line in lines)
     assert any("'a\\x00b'" in line for line in lines)
     assert len(orjson.dumps(st)) < 100_000
@@ -290,22 +290,21 @@ def test_kill_9_of_the_whole_group_loses_about_a_second_and_view_repairs_it(tmp_
 
 def test_a_busy_worker_gathers_input_and_stops_when_the_load_goes():
     from service.core.config import ServiceConfig
-    from service.live.service import GATHER_MIN, Service
+    from service.live.service import Service
+    from service.live.worker import GATHER_MIN
 
     said: list[str] = []
     svc = Service(ServiceConfig(max_gather=0.16), session=None, log=said.append)
-    svc.rigs = {"a": None, "b": None}
+    gathering = svc.worker.gathering
     steps = []
     for busy in (0.5, 0.9, 0.9, 0.9, 0.9, 0.9, 0.4, 0.2, 0.1, 0.1, 0.1, 0.1):
-        svc._set_gathering(busy)
-        steps.append(svc.gather)
+        gathering.adapt(busy, rigs=2)
+        steps.append(gathering.interval)
     # off until busy, then doubling to the cap, held in the band, halved to off
     assert steps == [0.0, GATHER_MIN, 0.04, 0.08, 0.16, 0.16, 0.16, 0.16, 0.08, 0.04, 0.02, 0.0]
     assert "gathering input" in said[0] and "as input comes again" in said[-1]
-    svc.rigs = {"a": None}  # one rig alone never waits for more input
-    svc._set_gathering(0.99)
-    assert svc.gather == 0.0
-    never = Service(ServiceConfig(max_gather=0.0), session=None, log=said.append)
-    never.rigs = {"a": None, "b": None}
-    never._set_gathering(0.99)
-    assert never.gather == 0.0
+    gathering.adapt(0.99, rigs=1)  # one rig alone never waits for more input
+    assert gathering.interval == 0.0
+    never = Service(ServiceConfig(max_gather=0.0), session=None, log=said.append).worker.gathering
+    never.adapt(0.99, rigs=2)
+    assert never.interval == 0.0

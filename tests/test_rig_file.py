@@ -172,7 +172,7 @@ def test_a_bad_info_answer_is_refused_and_the_stream_served(port, answer, error)
     rig_session = zenoh.open(make_config(None, [f"tcp/127.0.0.1:{port}"]))
     key = wire.info_key("rig0")
     bad = rig_session.declare_queryable(key, lambda q: q.reply(key, answer))
-    svc = Service(load(methods=["backward"]), svc_session, None, log=logs.append).start()
+    svc = Service(load(methods=["backward"]), svc_session, log=logs.append).start()
     try:
         publish(ReferenceSource(duration=0.2), rig_session, speed=0, wait=10, log=logs.append)
         rig = lambda: svc.status()["rigs"].get("rig0", {})  # noqa: E731
@@ -236,7 +236,7 @@ def test_a_new_run_under_the_same_name_is_asked_again(port):
     logs: list[str] = []
     svc_session = zenoh.open(make_config([f"tcp/127.0.0.1:{port}"]))
     rig_session = zenoh.open(make_config(None, [f"tcp/127.0.0.1:{port}"]))
-    svc = Service(load(methods=["backward"]), svc_session, None, log=logs.append).start()
+    svc = Service(load(methods=["backward"]), svc_session, log=logs.append).start()
     rig = lambda: svc.status()["rigs"].get("rig0", {})  # noqa: E731
     mass = lambda: (rig().get("info") or {}).get("plant", {}).get("M")  # noqa: E731
     try:

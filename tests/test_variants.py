@@ -204,7 +204,7 @@ def test_a_request_asked_again_is_applied_once_and_answered_the_same(port):
 
     svc_session = zenoh.open(make_config([f"tcp/127.0.0.1:{port}"]))
     client = zenoh.open(make_config(None, [f"tcp/127.0.0.1:{port}"]))
-    svc = Service(load(methods=["backward"]), svc_session, None, log=lambda m: None).start()
+    svc = Service(load(methods=["backward"]), svc_session, log=lambda m: None).start()
     try:
         add = {"op": "add", "name": "bw5", "method": "backward", "params": {"H": 0.005}}
         first = ask(client, messages.DEFAULT_GROUP, {**add, "id": "r1"}, 5.0)

@@ -10,6 +10,7 @@ import sys
 import zenoh
 
 from . import messages, zenoh_session
+from .kinds import RigState
 
 
 def query(session: zenoh.Session, group: str, timeout: float = 2.0) -> list[dict]:
@@ -38,8 +39,8 @@ def table(group: str, members: list[dict]) -> str:
     lines = [f"group {group}: {len(members)} member(s)", head]
     total_rigs = total_rate = total_bad = 0
     for st in members:
-        rigs = {k: r for k, r in st.get("rigs", {}).items() if r.get("state") != "rejected"}
-        online = sum(1 for r in rigs.values() if r.get("state") == "online")
+        rigs = {k: r for k, r in st.get("rigs", {}).items() if r.get("state") != RigState.REJECTED}
+        online = sum(1 for r in rigs.values() if r.get("state") == RigState.ONLINE)
         lat = st.get("latency_ms") or {}
         ho = st.get("handovers") or {}
         bad = sum((st.get("rejected") or {}).values())

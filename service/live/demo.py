@@ -80,8 +80,8 @@ def run(
         complete = service.wait_for(expected, 5.0 if stopped else timeout) and not stopped
         service.stop()
         status = service.status()
-        metrics = {rig: pipe.metrics() for rig, pipe in service.rigs.items()}
-        loops = {rig: p.loop_status() for rig, p in service.rigs.items() if p.loop is not None}
+        metrics = {rig: r.pipe.metrics() for rig, r in service.rigs.items()}
+        loops = {rig: r.pipe.loop_status() for rig, r in service.rigs.items() if r.pipe.loop}
     finally:
         if rig_session is not None:
             rig_session.close()

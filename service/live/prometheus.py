@@ -17,12 +17,13 @@ from prometheus_client.core import (
     HistogramMetricFamily,
 )
 
+from ..core.kinds import RigState
 from ..core.messages import REJECT_KINDS
 
 DEFAULT_PORT = 9464
 #: latency buckets, s: batch-1 latencies are ~1 ms, a service that gathers 20-300 ms
 LATENCY_BUCKETS = (0.0005, 0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0)
-RIG_STATES = ("online", "offline", "stale")
+RIG_STATES = (RigState.ONLINE, RigState.OFFLINE, RigState.STALE)
 
 
 class LatencyHistogram:
@@ -55,71 +56,86 @@ class StatusCollector:
 
     def collect(self):
         s = self.service.status()
-        member = s.get("name", "")
-
-        def counter(name: str, doc: str, value: float) -> CounterMetricFamily:
-            return CounterMetricFamily(f"derivscope_{name}", doc, value=value)
-
-        yield counter("samples_in", "position samples estimated", s["samples_in"])
-        yield counter("messages_in", "position messages handled", s["messages_in"])
-        yield counter("estimates_out", "method estimates published", s["estimates_out"])
-        yield counter("metrics_out", "metrics messages published", s["metrics_out"])
-        yield counter(
-            "internal_errors",
-            "errors in the worker's housekeeping, status or recording hand-over (served on)",
-            s.get("internal_errors", 0),
-        )
-        if s.get("recording") is not None:
-            yield counter(
-                "recording_dropped",
-                "items the recording fell too far behind to take (the stream was served)",
-                s["recording"].get("dropped", 0),
-            )
-        rejected = CounterMetricFamily(
-            "derivscope_rejected", "position messages rejected, by kind", labels=["kind"]
-        )
-        for kind in REJECT_KINDS:
-            rejected.add_metric([kind], s["rejected"].get(kind, 0))
-        yield rejected
-        rigs = s.get("rigs", {})
-        per_rig = CounterMetricFamily(
-            "derivscope_rig_samples", "samples estimated per rig", labels=["rig"]
-        )
-        per_rig_bad = CounterMetricFamily(
-            "derivscope_rig_rejected", "messages rejected per rig and kind", labels=["rig", "kind"]
-        )
-        states = {state: 0 for state in RIG_STATES}
-        for rig, r in rigs.items():
-            per_rig.add_metric([rig], r.get("samples", 0))
-            for kind, n in (r.get("rejected") or {}).items():
-                per_rig_bad.add_metric([rig, kind], n)
-            states[r.get("state", "online")] = states.get(r.get("state", "online"), 0) + 1
-        yield per_rig
-        yield per_rig_bad
-        by_state = GaugeMetricFamily("derivscope_rigs", "rigs by state", labels=["state"])
-        for state, n in states.items():
-            by_state.add_metric([state], n)
-        yield by_state
-        q = s["queue"]
-        yield GaugeMetricFamily("derivscope_queue_messages", "messages queued", value=q["messages"])
-        yield GaugeMetricFamily("derivscope_queue_bytes", "payload bytes queued", value=q["bytes"])
-        yield GaugeMetricFamily(
-            "derivscope_queue_oldest_seconds", "age of the oldest queued message", q["oldest_s"]
-        )
-        yield GaugeMetricFamily(
-            "derivscope_worker_busy_ratio", "fraction of time the worker works", s["worker"]["busy"]
-        )
-        yield GaugeMetricFamily(
-            "derivscope_samples_per_second", "samples estimated per second", s["samples_per_s"]
-        )
-        yield GaugeMetricFamily("derivscope_uptime_seconds", "since the start", s["uptime_s"])
+        yield from _counters(s)
+        yield from _per_rig(s.get("rigs", {}))
+        yield from _gauges(s)
         hist = self.service.latency_hist
+        member = s.get("name", "")
         yield HistogramMetricFamily(
             "derivscope_latency_seconds",
             f"arrival to estimates published, per position message (member {member})",
             buckets=hist.cumulative(),
             sum_value=hist.total,
         )
+
+
+def _counters(s: dict):
+    """The service's totals and its rejections by kind."""
+
+    def counter(name: str, doc: str, value: float) -> CounterMetricFamily:
+        return CounterMetricFamily(f"derivscope_{name}", doc, value=value)
+
+    yield counter("samples_in", "position samples estimated", s["samples_in"])
+    yield counter("messages_in", "position messages handled", s["messages_in"])
+    yield counter("estimates_out", "method estimates published", s["estimates_out"])
+    yield counter("metrics_out", "metrics messages published", s["metrics_out"])
+    yield counter(
+        "internal_errors",
+        "errors in the worker's housekeeping, status or recording hand-over (served on)",
+        s.get("internal_errors", 0),
+    )
+    if s.get("recording") is not None:
+        yield counter(
+            "recording_dropped",
+            "items the recording fell too far behind to take (the stream was served)",
+            s["recording"].get("dropped", 0),
+        )
+    rejected = CounterMetricFamily(
+        "derivscope_rejected", "position messages rejected, by kind", labels=["kind"]
+    )
+    for kind in REJECT_KINDS:
+        rejected.add_metric([kind], s["rejected"].get(kind, 0))
+    yield rejected
+
+
+def _per_rig(rigs: dict):
+    """Samples and rejections per rig, and the rigs by state."""
+    per_rig = CounterMetricFamily(
+        "derivscope_rig_samples", "samples estimated per rig", labels=["rig"]
+    )
+    per_rig_bad = CounterMetricFamily(
+        "derivscope_rig_rejected", "messages rejected per rig and kind", labels=["rig", "kind"]
+    )
+    states = {state: 0 for state in RIG_STATES}
+    for rig, r in rigs.items():
+        per_rig.add_metric([rig], r.get("samples", 0))
+        for kind, n in (r.get("rejected") or {}).items():
+            per_rig_bad.add_metric([rig, kind], n)
+        state = r.get("state", RigState.ONLINE)
+        states[state] = states.get(state, 0) + 1
+    yield per_rig
+    yield per_rig_bad
+    by_state = GaugeMetricFamily("derivscope_rigs", "rigs by state", labels=["state"])
+    for state, n in states.items():
+        by_state.add_metric([state], n)
+    yield by_state
+
+
+def _gauges(s: dict):
+    """The queue, the worker's load, the rate and the uptime."""
+    q = s["queue"]
+    yield GaugeMetricFamily("derivscope_queue_messages", "messages queued", value=q["messages"])
+    yield GaugeMetricFamily("derivscope_queue_bytes", "payload bytes queued", value=q["bytes"])
+    yield GaugeMetricFamily(
+        "derivscope_queue_oldest_seconds", "age of the oldest queued message", q["oldest_s"]
+    )
+    yield GaugeMetricFamily(
+        "derivscope_worker_busy_ratio", "fraction of time the worker works", s["worker"]["busy"]
+    )
+    yield GaugeMetricFamily(
+        "derivscope_samples_per_second", "samples estimated per second", s["samples_per_s"]
+    )
+    yield GaugeMetricFamily("derivscope_uptime_seconds", "since the start", s["uptime_s"])
 
 
 def parse_address(text: str) -> tuple[str, int]:

@@ -1,0 +1,82 @@
+"""What the service publishes per rig: the estimates message of each segment and the
+metrics message, on JSON publishers declared on first use."""
+
+from __future__ import annotations
+
+import contextlib
+from collections import Counter
+from collections.abc import Callable
+
+import zenoh
+
+from plant.wire import PositionBatch
+
+from ..core import messages
+from ..core.config import ServiceConfig
+from ..core.pipeline import RigPipeline
+from ..core.scorer import Moments
+
+
+def metrics_message(config: ServiceConfig, rig: str, pipe: RigPipeline, moments: Moments) -> dict:
+    """The ``derivscope.metrics`` message of ``rig`` now, from its scorer's ``moments``."""
+    msg = {
+        "schema": messages.METRICS_SCHEMA,
+        "rig": rig,
+        "t": pipe.last_t,
+        "seq": pipe.next_seq - 1,
+        "window": config.metrics_window,
+        "steady_start": config.steady_start,
+        "smoothed": {"window_s": config.smoothed_window, "delay_s": pipe.smoothed_delay()},
+        "methods": pipe.scorer.metrics(moments),
+    }
+    loop = pipe.loop_status()
+    if loop is not None:
+        msg["loop"] = loop
+    return msg
+
+
+class Publisher:
+    """The lazily declared JSON publishers of one service member (``member``: the name
+    the estimates carry), counting what goes out in ``counts``."""
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        member: str,
+        counts: Counter,
+        on_metrics: Callable[[str, dict], None] | None = None,
+    ) -> None:
+        self.session = session
+        self.member = member
+        self.counts = counts
+        self.on_metrics = on_metrics  # (rig, message): each metrics message, once sent
+        self._pubs: dict[str, zenoh.Publisher] = {}
+
+    def _publisher(self, key: str) -> zenoh.Publisher:
+        pub = self._pubs.get(key)
+        if pub is None:
+            pub = self._pubs[key] = self.session.declare_publisher(
+                key, encoding=zenoh.Encoding.APPLICATION_JSON
+            )
+        return pub
+
+    def estimates(self, b: PositionBatch, estimates: dict, delays: dict[str, float]) -> None:
+        """Every method's estimates of segment ``b``, one message."""
+        payload = messages.encode_estimates(b.rig, b.seq, b.t, estimates, self.member, delays)
+        self._publisher(messages.estimates_key(b.rig)).put(payload)
+        self.counts["samples_in"] += len(b)
+        self.counts["estimates_out"] += len(estimates)
+
+    def metrics(self, rig: str, msg: dict) -> None:
+        """A metrics message (:func:`metrics_message`) of ``rig``."""
+        self._publisher(messages.metrics_key(rig)).put(messages.encode_json(msg))
+        self.counts["metrics_out"] += 1
+        if self.on_metrics is not None:
+            self.on_metrics(rig, msg)
+
+    def close(self) -> None:
+        """Undeclare every publisher."""
+        for p in self._pubs.values():
+            with contextlib.suppress(Exception):
+                p.undeclare()
+        self._pubs.clear()

@@ -1,0 +1,224 @@
+"""What the service does with each rig it serves, in the worker thread.
+
+A rig's batches take one road, top to bottom (:meth:`RigServing.serve`): the gate
+admits them into segments; per segment the estimator bank estimates, the estimates
+are published, the scorer scores; then the warnings are said, the metrics published
+when due, and the results recorded. Nothing calls back up. Besides: a rig's first
+message (a new rig, or one taken over), its liveliness token, its answer to what it
+is, its silence, and the rigs a change of the group moves.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections import Counter
+from collections.abc import Callable
+
+from plant import wire
+
+from ..core import messages
+from ..core.config import ServiceConfig
+from ..core.kinds import RejectKind, RigState
+from ..core.recording.interface import LogLevel, Recording
+from ..core.scorer import SMOOTHED
+from .group_tracker import GroupTracker
+from .ledger import Ledger
+from .prometheus import LatencyHistogram
+from .publisher import Publisher, metrics_message
+from .rig import Rig, RigTable
+from .status import LatencyRing
+
+Entries = list[tuple[wire.PositionBatch, float]]  # decoded batches and their arrival (s)
+
+
+class RigServing:
+    """The per-rig work of the worker; ``config`` is the one running (variants in)."""
+
+    def __init__(
+        self,
+        config: ServiceConfig,
+        rigs: RigTable,
+        group: GroupTracker,
+        ledger: Ledger,
+        counts: Counter,
+        publisher: Publisher,
+        recording: Recording,
+        latency: tuple[LatencyRing, LatencyHistogram],
+        log: Callable[[str], None],
+        ask_info: Callable[[str], None],
+    ) -> None:
+        self.config = config
+        self.rigs = rigs
+        self.group = group
+        self.ledger = ledger
+        self.publisher = publisher
+        self.recording = recording
+        self.latency, self.latency_hist = latency  # arrival -> published, per message
+        self.log = log
+        self.ask_info = ask_info  # queries a rig for what it is (the answer comes queued)
+        self.counts = counts  # the service's: messages_in
+
+    # -- a rig's batches ---------------------------------------------------------
+    def serve(self, name: str, entries: Entries) -> None:
+        """The batches of rig ``name`` taken in one pass, in arrival order."""
+        rig = self._rig(name, entries[0][0].seq)
+        if rig is None:
+            for _ in entries:
+                text = f"already serving {self.config.max_rigs} rigs"
+                self.ledger.refuse(name, RejectKind.TOO_MANY_RIGS, text)
+            return
+        pipe = rig.pipe
+        arrivals = [a for _, a in entries]
+        quiet = rig.quiet
+        if quiet:  # it speaks again (a gap, or a new run if its seq went back)
+            self.log(f"[{name}] active again after {rig.silence(arrivals[0]):.1f} s")
+        rig.last_seen = arrivals[-1]
+        unstable_before = pipe.unstable
+        admitted = pipe.admit([b for b, _ in entries], arrivals)  # the gate
+        warnings, results = [], []
+        for seg in admitted.segments:
+            warnings += pipe.open(seg)
+            b = seg.batch()
+            estimates = pipe.estimate(b)  # estimate
+            self.publisher.estimates(b, estimates, pipe.delays_s())  # publish
+            done = time.monotonic()
+            for i in seg.indices:
+                self.latency.add(done, arrivals[i])
+                self.latency_hist.add(done - arrivals[i])
+            results.append(pipe.score(b, estimates, len(seg.batches)))  # score
+        self._ask_info_if_wanted(rig)  # a new rig or a new run: what is it?
+        if pipe.unstable and pipe.unstable != unstable_before:  # said once per run
+            text = f"loop on {pipe.feedback}: {pipe.unstable}"
+            self.log(f"[{name}] {text}")
+            self.recording.warn(name, pipe.last_t, text)
+        if quiet:
+            rig.back()
+        self.counts["messages_in"] += len(entries)
+        for kind, text in warnings:
+            self.ledger.note(name, kind, text)
+        for r in admitted.rejections:
+            self.ledger.note(name, r.kind, r.message)
+        self.metrics(rig, primary=results[-1].primary if results else None)
+        for res in results:  # record
+            self.recording.add(res)
+
+    def _rig(self, name: str, seq: int) -> Rig | None:
+        """The served rig ``name``, served from now on if it is new (None: the table is
+        full); its first message has ``seq``."""
+        rig = self.rigs.get(name)
+        if rig is not None:
+            return rig
+        if self.group.moved():
+            # a sample that overtook its group change (the callbacks switch ownership
+            # before the change is queued): act on the change first, so it counts
+            self.reconcile_members()
+        if self.rigs.full():
+            return None
+        rig = self.rigs.add(name, self.config)
+        before = self.group.claim(rig, seq)
+        if before is not None:
+            self.log(f"[{name}] taken over from {before}: its stream starts afresh")
+            self.recording.warn(name, None, f"taken over from {before}: the stream starts afresh")
+            return rig
+        # (a valid name: the decoder checked it)
+        gone = (
+            " (offline: its liveliness token is already gone)"
+            if rig.pipe.state == RigState.OFFLINE
+            else ""
+        )
+        self.log(f"[{name}] new rig{gone}")
+        return rig
+
+    def metrics(self, rig: Rig, primary: str | None = None, final: bool = False) -> None:
+        """Publish ``rig``'s metrics message when one is due (``metrics_rate`` in sample
+        time; ``final``: now, and not recorded) and record its table against ``primary``
+        (the smoothed reference when the stream has neither analytic nor truth)."""
+        pipe = rig.pipe
+        t = pipe.last_t
+        if not math.isfinite(t):
+            return
+        if not final and t - rig.last_metrics < 1.0 / self.config.metrics_rate:
+            return
+        rig.last_metrics = t
+        moments = pipe.scorer.moments()  # once, for the message and the recording
+        msg = metrics_message(self.config, rig.name, pipe, moments)
+        self.publisher.metrics(rig.name, msg)
+        if final:
+            return
+        if "loop" in msg:
+            self.recording.add_loop_figures(rig.name, t, msg["loop"])
+        primary = primary or SMOOTHED
+        table = pipe.scorer.rolling_table(primary, moments)
+        self.recording.add_metrics(rig.name, t, table, primary, pipe.method_names)
+
+    def finish(self) -> None:
+        """Every served rig's final metrics (at stop)."""
+        for rig in self.rigs.values():
+            self.metrics(rig, final=True)
+
+    # -- a rig's events ------------------------------------------------------------
+    def _ask_info_if_wanted(self, rig: Rig) -> None:
+        """A new rig, or a new run of one (its description was forgotten), is asked."""
+        if rig.pipe.info_wanted:
+            rig.pipe.info_wanted = False
+            self.ask_info(rig.name)
+
+    def alive(self, name: str | None, alive: bool) -> None:
+        """A rig's liveliness token came or went. Liveliness travels apart from data and
+        may overtake it: it is kept for a rig not served yet too (valid names, bounded)."""
+        if not RigTable.valid(name):
+            return
+        rig = self.rigs.get(name)
+        if rig is None:
+            self.rigs.note_alive(name, alive)
+            return
+        if not alive:
+            self.log(f"[{name}] offline (liveliness token gone)")
+        if rig.token(alive):
+            self.log(f"[{name}] back online: a new run, its stream starts afresh")
+            self._ask_info_if_wanted(rig)  # it may be another bench under the name
+        self.recording.warn(name, rig.pipe.last_t, f"rig {rig.pipe.state} (liveliness)")
+
+    def info(self, name: str | None, payload: bytes) -> None:
+        """Keep a rig's description (status) and write it in its recorded log."""
+        rig = self.rigs.get(name) if name else None
+        if rig is None:
+            return
+        pipe = rig.pipe
+        try:
+            pipe.info = wire.decode_info(payload, name, wire.INFO_MAX_BYTES)
+            pipe.info_error = None
+        except wire.WireError as exc:
+            pipe.info_error = str(exc)
+            self.log(f"[{name}] rig info refused ({exc.kind}): {exc}")
+            return
+        described = {k: v for k, v in pipe.info.items() if k != "schema"}
+        text = "rig parameters (SI units): " + messages.encode_json(described).decode()
+        self.recording.warn(name, pipe.last_t, text, level=LogLevel.INFO)
+
+    def check_silence(self, now: float) -> None:
+        """Rigs silent too long go stale, then offline (either way their next data is a
+        gap, or a new run if their seq went back)."""
+        cfg = self.config
+        for name, rig in self.rigs.items():
+            quiet = rig.silence(now)
+            moved = rig.quiet_for(quiet, cfg.stale_after, cfg.offline_after)
+            if moved == RigState.STALE:
+                self.log(f"[{name}] stale: no data for {quiet:.1f} s")
+                self.recording.warn(name, rig.pipe.last_t, f"rig stale: no data for {quiet:.1f} s")
+            elif moved == RigState.OFFLINE:
+                self.log(f"[{name}] offline: no data for {quiet:.1f} s")
+                self.recording.warn(name, rig.pipe.last_t, "rig offline (silent)")
+
+    def reconcile_members(self) -> None:
+        """The member set changed: hand the rigs we no longer own to their new owner
+        (final metrics, counted, said) and note the ones we take over."""
+        change = self.group.change()
+        if change is None:
+            return
+        for name, to in self.group.leaving(change):
+            rig = self.rigs.remove(name)
+            self.metrics(rig, final=True)
+            self.group.hand_out(rig, to, change.why)
+        self.group.take_over(change, self.rigs.live())

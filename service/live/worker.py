@@ -1,0 +1,289 @@
+"""The service's worker thread: it takes everything the intake holds, handles it in
+arrival order, and keeps house between takes.
+
+Per take: the messages the intake shed before it are filed first (the gaps they leave
+in these items are then known to be ours, not an implausible jump); samples are decoded
+and grouped by rig, and each rig's batches served once (a liveliness change, a group
+change or a variants request first serves what arrived before it: order matters); then
+the recording's hand-over. Every :data:`~.status.SNAPSHOT_INTERVAL` s: the silence check
+and the status snapshot; every ``status_interval`` s: the status line. An error in one
+of these steps is counted and said once, and the worker goes on serving.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from collections import Counter
+from collections.abc import Callable
+
+from plant import wire
+
+from ..core.kinds import ItemKind, RejectKind
+from ..core.recording.interface import Recording
+from . import status
+from .intake import Intake, Item
+from .ledger import Ledger
+from .serving import Entries, RigServing
+from .status import SNAPSHOT_INTERVAL, LatencyRing
+from .variants_controller import VariantsController
+
+SHED_GRACE = 1.0  # s after a shed in which a gap in that rig's stream is ours (overload)
+SWITCH_INTERVAL = 0.0005  # s: the GIL hand-over the service asks for (default 5 ms)
+# A busy worker hands the GIL to a waiting Zenoh callback only every SWITCH_INTERVAL, so
+# under overload callbacks (one per message) would be capped near 2000/s; a worker that
+# is behind (a take of YIELD_BACKLOG messages or more) yields after each rig, and every
+# YIELD_EVERY decoded messages. Below that, yielding costs more than it gives.
+YIELD_EVERY = 256
+YIELD_BACKLOG = 1024
+# A busy worker gathers input: a pass over a rig costs about the same for one message as
+# for five (measured: 26 us per sample at one 10-sample message per pass, 8 us at five),
+# so a worker busy more than BUSY_HIGH of the time starts its passes at most every
+# ``gather`` s (each rig's messages merge into one segment): GATHER_MIN at first,
+# doubled while still that busy (up to the config's ``max_gather``), halved when busy
+# falls below BUSY_LOW, off below GATHER_MIN. Latency under that load grows by about
+# gather / 2; a single rig never gathers.
+GATHER_MIN = 0.02  # s
+BUSY_HIGH, BUSY_LOW = 0.6, 0.15
+BUSY_PERIOD = 0.5  # s over which the busy fraction is measured
+BACKLOG_SAID_EVERY = 10.0  # s: the recording's backlog is said at most this often
+
+
+class Gathering:
+    """The worker's pass interval (``interval``, s; 0: as input comes), adapted to how
+    busy it is (see :data:`GATHER_MIN`), up to ``top`` s."""
+
+    def __init__(self, top: float, log: Callable[[str], None]) -> None:
+        self.top = top
+        self.log = log
+        self.interval = 0.0
+        self.busy = 0.0  # fraction of the last BUSY_PERIOD the worker spent working
+
+    def adapt(self, busy: float, rigs: int) -> None:
+        """The worker was busy a fraction ``busy`` of the last period, serving ``rigs``."""
+        self.busy = busy
+        was, top = self.interval, self.top
+        if rigs <= 1 or top < GATHER_MIN:
+            self.interval = 0.0
+        elif busy > BUSY_HIGH:
+            self.interval = min(top, max(GATHER_MIN, 2 * self.interval))
+        elif busy < BUSY_LOW and self.interval:
+            self.interval = self.interval / 2 if self.interval / 2 >= GATHER_MIN else 0.0
+        if self.interval and not was:
+            self.log(
+                f"worker busy {busy:.0%}: gathering input, a pass at most every "
+                f"{self.interval * 1e3:.0f} ms (up to {top * 1e3:.0f} ms while this "
+                "busy; latency grows by about half of it)"
+            )
+        elif was and not self.interval:
+            self.log(f"worker busy {busy:.0%}: passes as input comes again")
+
+
+class SampleRate:
+    """Samples estimated per second, over the last second or more."""
+
+    def __init__(self) -> None:
+        self._mark = (time.monotonic(), 0)
+        self.per_s = 0.0
+
+    def update(self, now: float, total: int) -> None:
+        mark_t, mark_n = self._mark
+        if now - mark_t >= 1.0:
+            self.per_s = (total - mark_n) / (now - mark_t)
+            self._mark = (now, total)
+
+
+class Worker:
+    """The loop of the service's worker thread (:meth:`run`) and what it keeps: the
+    last status snapshot, the longest wait in the queue, the gathering interval."""
+
+    def __init__(
+        self,
+        intake: Intake,
+        serving: RigServing,
+        variants: VariantsController,
+        ledger: Ledger,
+        counts: Counter,
+        recording: Recording,
+        recorded: bool,
+        latency: LatencyRing,
+        log: Callable[[str], None],
+        status_interval: float = 0.0,
+    ) -> None:
+        self.intake = intake
+        self.serving = serving
+        self.variants = variants
+        self.ledger = ledger
+        self.counts = counts  # the service's: internal_errors, samples_in
+        self.recording = recording
+        self.recorded = recorded  # False: the status's recording block is null
+        self.latency = latency
+        self.log = log
+        self.status_interval = status_interval
+        self.max_payload = serving.config.max_payload
+        self.gathering = Gathering(serving.config.max_gather, log)
+        self.rate = SampleRate()
+        self.max_wait = 0.0  # s, the longest a message waited in the queue
+        self.drain_deadline = math.inf  # monotonic s: past it, what is queued is shed
+        self.started = time.monotonic()
+        self._failed_steps: set[str] = set()  # housekeeping steps that raised (said once)
+        self._said_dropped, self._said_at = 0, -math.inf
+        self._snapshot: dict | None = None
+        self._lock = threading.Lock()  # the snapshot, read by status queries
+
+    # -- the loop ------------------------------------------------------------------
+    def run(self) -> None:
+        next_status = time.monotonic() + self.status_interval
+        next_snapshot = time.monotonic() + SNAPSHOT_INTERVAL
+        period_start, worked = time.monotonic(), 0.0
+        while True:
+            if time.monotonic() > self.drain_deadline:
+                self.file_shed(self.intake.drop_all(), "the service stopped before")
+            items = self.intake.take(timeout=0.2)
+            if items is None:
+                break
+            began = time.monotonic()
+            self.file_shed(self.intake.take_shed(), "queue full")
+            if items:
+                self.handle_items(items)
+            self.guarded("recording hand-over", self.recording.commit)
+            now = time.monotonic()
+            worked += now - began
+            if now - period_start >= BUSY_PERIOD:
+                self.gathering.adapt(worked / (now - period_start), len(self.serving.rigs))
+                period_start, worked = now, 0.0
+            gather = self.gathering.interval
+            if gather and now < self.drain_deadline:
+                rest = began + gather - now
+                if rest > 0:
+                    time.sleep(rest)
+            if now >= next_snapshot:
+                next_snapshot = now + SNAPSHOT_INTERVAL
+                self.guarded("silence check", self.serving.check_silence, now)
+                self.guarded("status snapshot", self.take_snapshot)
+            if self.status_interval > 0 and now >= next_status:
+                next_status = now + self.status_interval
+                self.guarded("status line", lambda: self.log(status.status_line(self.status())))
+
+    def guarded(self, what: str, fn, *args) -> None:
+        """Run a housekeeping step; an error in it is counted (``internal_errors``) and
+        said the first time for each step, and the worker goes on serving (the samples
+        never wait for the status)."""
+        try:
+            fn(*args)
+        except Exception as exc:  # noqa: BLE001 - housekeeping never stops the worker
+            self.counts["internal_errors"] += 1
+            if what not in self._failed_steps:
+                self._failed_steps.add(what)
+                self.log(f"internal error in the {what} (counted, the worker goes on): {exc!r}")
+
+    # -- one take --------------------------------------------------------------------
+    def handle_items(self, items: list[Item]) -> None:
+        """Decode in arrival order, group by rig, serve each rig once per group."""
+        if not items:
+            return
+        self.max_wait = max(self.max_wait, time.monotonic() - items[0].arrival)
+        pending: dict[str, Entries] = {}
+        for i, item in enumerate(items):
+            if i % YIELD_EVERY == YIELD_EVERY - 1:
+                time.sleep(0)  # (only a take of more than YIELD_EVERY messages gets here)
+            kind = item.kind
+            if kind == ItemKind.SAMPLE:
+                key_rig = wire.rig_from_key(item.key)
+                try:
+                    batch = wire.decode_position(item.payload, key_rig, self.max_payload)
+                except wire.WireError as exc:
+                    self.ledger.refuse(exc.rig or key_rig, exc.kind, str(exc))
+                    continue
+                except Exception as exc:  # noqa: BLE001 - a decoder bug must not stop the rest
+                    text = f"decoder error: {exc!r}"
+                    self.ledger.refuse(key_rig, RejectKind.CALLBACK_ERROR, text)
+                    continue
+                pending.setdefault(batch.rig, []).append((batch, item.arrival))
+            elif kind == ItemKind.ALIVE:
+                rig = wire.rig_from_key(item.key)
+                if rig in pending:
+                    self._serve(rig, pending.pop(rig))
+                self.serving.alive(rig, item.alive)
+            elif kind == ItemKind.INFO:
+                try:
+                    self.serving.info(wire.rig_from_key(item.key), item.payload)
+                except Exception as exc:  # noqa: BLE001 - an answer never stops the worker
+                    self.log(f"rig info not kept: {exc!r}")
+            else:  # MEMBERS, VARIANT: what arrived before them, first
+                for rig, entries in pending.items():
+                    self._serve(rig, entries)
+                pending.clear()
+                if kind == ItemKind.MEMBERS:
+                    self.serving.reconcile_members()
+                else:
+                    self._variant(item)
+        behind = len(items) >= YIELD_BACKLOG
+        for rig, entries in pending.items():
+            self._serve(rig, entries)
+            if behind:
+                time.sleep(0)  # let Zenoh's callbacks in (see YIELD_EVERY)
+
+    def _serve(self, rig: str, entries: Entries) -> None:
+        try:
+            self.serving.serve(rig, entries)
+        except Exception as exc:  # noqa: BLE001 - never stop serving the other rigs
+            self.ledger.reject(rig, RejectKind.CALLBACK_ERROR, f"internal error: {exc!r}")
+
+    def _variant(self, item: Item) -> None:
+        try:
+            self.serving.config = self.variants.handle(item, self.serving.config)
+        except Exception as exc:  # noqa: BLE001 - a request never stops the worker
+            self.log(f"variant request failed: {exc!r}")
+
+    def file_shed(self, shed: Counter, why: str) -> None:
+        """File messages the intake shed as ``overload`` rejections of their rigs."""
+        now = time.monotonic()
+        for rig, n in shed.items():
+            self.serving.rigs.note_shed(rig, now, now + SHED_GRACE)
+            text = (
+                f"{n} message(s) shed: {why} (bounds {self.intake.max_messages} messages, "
+                f"{self.intake.max_bytes} bytes); the stream resumes after a gap"
+            )
+            self.ledger.refuse(rig if rig != "?" else None, RejectKind.OVERLOAD, text, n)
+
+    # -- the status ------------------------------------------------------------------
+    def take_snapshot(self) -> None:
+        """The status as the worker sees it now (read by queries from other threads);
+        the samples rate updated, a recording that falls behind said."""
+        now = time.monotonic()
+        self.rate.update(now, self.counts["samples_in"])
+        stats = self.recording.stats() if self.recorded else None
+        if stats is not None:
+            self._say_backlog(stats.dropped, now)
+        g, s = self.gathering, self.serving
+        snap = status.snapshot(
+            s.config,
+            s.rigs,
+            self.ledger,
+            s.group,
+            self.counts,
+            {"busy": round(g.busy, 3), "gather_s": g.interval},
+            self.rate.per_s,
+            stats,
+        )
+        with self._lock:
+            self._snapshot = snap
+
+    def _say_backlog(self, dropped: int, now: float) -> None:
+        if dropped > self._said_dropped and now >= self._said_at + BACKLOG_SAID_EVERY:
+            self._said_dropped, self._said_at = dropped, now
+            self.log(
+                f"the recording is behind: {dropped} items not recorded so far (its "
+                "process cannot keep up; every estimate is still on Zenoh; "
+                "--recording-cpu fair gives it a share of a busy machine)"
+            )
+
+    def status(self) -> dict:
+        """The status as the queryable answers it (the last snapshot, at most
+        :data:`SNAPSHOT_INTERVAL` old, plus the queue as it is now)."""
+        with self._lock:
+            snap = self._snapshot
+        uptime = time.monotonic() - self.started
+        return status.live_status(snap, self.intake, self.latency, uptime, self.max_wait)

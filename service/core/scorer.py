@@ -110,8 +110,7 @@ class Scorer:
         window = max(1, round(self.window / h))
         self.rolling = RollingMoments(window, self._channels)
         self._start_smoothed()
-        self._past_refs = self._past_fits = None
-        self.set_delays(delays)
+        self.set_delays(delays, fresh=True)
         self.rolling_s = RollingMoments(window, self._s_channels)
         self.loop.metrics = None  # made again at this h when the loop comes
 
@@ -120,15 +119,17 @@ class Scorer:
         self.smoother = SmoothedReference(self.h, self.smoothed_window)
         self.delayed = DelayLine(self.smoother.delay, self._s_channels)
 
-    def set_delays(self, delays: tuple[int, ...]) -> None:
+    def set_delays(self, delays: tuple[int, ...], fresh: bool = False) -> None:
         """The methods' delays (samples): if any is late, the references' and the fit's
-        recent past to score it against (afresh when the longest delay changed: a
-        delayed method's first samples after that go unscored)."""
+        recent past to score it against (afresh when the longest delay changed, or when
+        ``fresh``: a delayed method's first samples after that go unscored)."""
         longest = max(delays, default=0)
         self.delays = delays if longest else ()
-        if not longest:
+        if fresh or not longest:
             self._past_refs = self._past_fits = None
-        elif self._past_refs is None or self._past_refs.length != longest:
+        if not longest:
+            return
+        if self._past_refs is None or self._past_refs.length != longest:
             self._past_refs = History(longest, 4)
             self._past_fits = History(max(1, longest - self.smoother.delay), 2)
 
@@ -146,8 +147,7 @@ class Scorer:
             self.rolling_s.reset()
             self._start_smoothed()
             if self.delays:
-                delays, self._past_refs, self._past_fits = self.delays, None, None
-                self.set_delays(delays)
+                self.set_delays(self.delays, fresh=True)
         self.loop.reset()
 
     def forget(self) -> None:

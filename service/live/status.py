@@ -80,6 +80,7 @@ def snapshot(
     ledger: Ledger,
     group: GroupTracker,
     counts: Counter,
+    *,
     worker: dict,
     samples_per_s: float,
     recording: RecordingStats | None,

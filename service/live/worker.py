@@ -264,9 +264,9 @@ class Worker:
             self.ledger,
             s.group,
             self.counts,
-            {"busy": round(g.busy, 3), "gather_s": g.interval},
-            self.rate.per_s,
-            stats,
+            worker={"busy": round(g.busy, 3), "gather_s": g.interval},
+            samples_per_s=self.rate.per_s,
+            recording=stats,
         )
         with self._lock:
             self._snapshot = snap

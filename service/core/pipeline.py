@@ -22,6 +22,8 @@ import dataclasses
 from collections import Counter
 from dataclasses import dataclass
 
+import numpy as np
+
 import estimators
 from plant.wire import PositionBatch
 
@@ -38,6 +40,7 @@ __all__ = [
     "REFERENCES",
     "SMOOTHED",
     "Admitted",
+    "MetricsReport",
     "Rejection",
     "RigPipeline",
     "Segment",
@@ -60,6 +63,20 @@ class Admitted:
 
     segments: list[Segment]
     rejections: list[Rejection]
+
+
+@dataclass(frozen=True)
+class MetricsReport:
+    """What one metrics tick of a rig publishes and records, computed once."""
+
+    t: float  # s, the last sample estimated
+    seq: int  # of that sample
+    smoothed_delay: float | None  # s (None before a stream)
+    methods: dict  # rolling and steady MSE/STD per method, quantity and reference
+    loop: dict | None  # the loop's figures (None: no loop)
+    primary: str  # the reference of ``table``
+    table: np.ndarray | None  # rolling [MSE, STD] against ``primary`` (None: not asked)
+    names: list[str]  # the methods of ``table``'s first axis
 
 
 @dataclass
@@ -137,6 +154,21 @@ class RigPipeline:
     def rolling_table(self, primary: str):
         """Rolling ``[MSE, STD]`` against ``primary``, shape ``(methods, 2, 2)``."""
         return self.scorer.rolling_table(primary)
+
+    def report(self, primary: str, table: bool = True) -> MetricsReport:
+        """The metrics now, for the metrics message and (``table``) the recording's
+        rolling table against ``primary``: the moments are computed once for both."""
+        moments = self.scorer.moments()
+        return MetricsReport(
+            self.last_t,
+            self.stream.next_seq - 1,
+            self.scorer.smoothed_delay(),
+            self.scorer.metrics(moments),
+            self.scorer.loop.status(),
+            primary,
+            self.scorer.rolling_table(primary, moments) if table else None,
+            self.bank.names,
+        )
 
     # -- the steps ------------------------------------------------------------
     def admit(self, batches: list[PositionBatch], arrivals: list[float] | None = None) -> Admitted:

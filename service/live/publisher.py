@@ -13,25 +13,23 @@ from plant.wire import PositionBatch
 
 from ..core import messages
 from ..core.config import ServiceConfig
-from ..core.pipeline import RigPipeline
-from ..core.scorer import Moments
+from ..core.pipeline import MetricsReport
 
 
-def metrics_message(config: ServiceConfig, rig: str, pipe: RigPipeline, moments: Moments) -> dict:
-    """The ``derivscope.metrics`` message of ``rig`` now, from its scorer's ``moments``."""
+def metrics_message(config: ServiceConfig, rig: str, report: MetricsReport) -> dict:
+    """The ``derivscope.metrics`` message of ``rig`` from its metrics ``report``."""
     msg = {
         "schema": messages.METRICS_SCHEMA,
         "rig": rig,
-        "t": pipe.last_t,
-        "seq": pipe.next_seq - 1,
+        "t": report.t,
+        "seq": report.seq,
         "window": config.metrics_window,
         "steady_start": config.steady_start,
-        "smoothed": {"window_s": config.smoothed_window, "delay_s": pipe.smoothed_delay()},
-        "methods": pipe.scorer.metrics(moments),
+        "smoothed": {"window_s": config.smoothed_window, "delay_s": report.smoothed_delay},
+        "methods": report.methods,
     }
-    loop = pipe.loop_status()
-    if loop is not None:
-        msg["loop"] = loop
+    if report.loop is not None:
+        msg["loop"] = report.loop
     return msg
 
 

@@ -261,9 +261,7 @@ class Service:
                 pipe = RigPipeline("warm-up", cfg)
                 for batches in ReferenceSource(h=1e-3, duration=0.03).batches(n):
                     pipe.accept_many([dataclasses.replace(b, truth=b.analytic) for b in batches])
-                moments = pipe.scorer.moments()
-                pipe.scorer.metrics(moments)
-                pipe.scorer.rolling_table("analytic", moments)
+                pipe.report("analytic")  # the metrics message's and the recording's
             except Exception as exc:  # noqa: BLE001 - a warm-up never stops the service
                 self.log(f"warm-up skipped: {exc!r}")
                 return

@@ -141,16 +141,13 @@ class RigServing:
         if not final and t - rig.last_metrics < 1.0 / self.config.metrics_rate:
             return
         rig.last_metrics = t
-        moments = pipe.scorer.moments()  # once, for the message and the recording
-        msg = metrics_message(self.config, rig.name, pipe, moments)
-        self.publisher.metrics(rig.name, msg)
+        report = pipe.report(primary or SMOOTHED, table=not final)
+        self.publisher.metrics(rig.name, metrics_message(self.config, rig.name, report))
         if final:
             return
-        if "loop" in msg:
-            self.recording.add_loop_figures(rig.name, t, msg["loop"])
-        primary = primary or SMOOTHED
-        table = pipe.scorer.rolling_table(primary, moments)
-        self.recording.add_metrics(rig.name, t, table, primary, pipe.method_names)
+        if report.loop is not None:
+            self.recording.add_loop_figures(rig.name, t, report.loop)
+        self.recording.add_metrics(rig.name, t, report.table, report.primary, report.names)
 
     def finish(self) -> None:
         """Every served rig's final metrics (at stop)."""

@@ -74,22 +74,23 @@ class RigServing:
         if quiet:  # it speaks again (a gap, or a new run if its seq went back)
             self.log(f"[{name}] active again after {rig.silence(arrivals[0]):.1f} s")
         rig.last_seen = arrivals[-1]
-        unstable_before = pipe.unstable
+        loop = pipe.scorer.loop
+        unstable_before = loop.unstable
         admitted = pipe.admit([b for b, _ in entries], arrivals)  # the gate
         warnings, results = [], []
         for seg in admitted.segments:
             warnings += pipe.open(seg)
             b = seg.batch()
             estimates = pipe.estimate(b)  # estimate
-            self.publisher.estimates(b, estimates, pipe.delays_s())  # publish
+            self.publisher.estimates(b, estimates, pipe.bank.delays_s())  # publish
             done = time.monotonic()
             for i in seg.indices:
                 self.latency.add(done, arrivals[i])
                 self.latency_hist.add(done - arrivals[i])
             results.append(pipe.score(b, estimates, len(seg.batches)))  # score
         self._ask_info_if_wanted(rig)  # a new rig or a new run: what is it?
-        if pipe.unstable and pipe.unstable != unstable_before:  # said once per run
-            text = f"loop on {pipe.feedback}: {pipe.unstable}"
+        if loop.unstable and loop.unstable != unstable_before:  # said once per run
+            text = f"loop on {loop.feedback}: {loop.unstable}"
             self.log(f"[{name}] {text}")
             self.recording.warn(name, pipe.last_t, text)
         if quiet:

@@ -1,5 +1,5 @@
 """The service's states and kinds, as ``StrEnum``: each member is its wire string, so the
-status, the logs and the counters carry the same text as before they had a type."""
+status, the logs and the counters carry the text the wire format documents."""
 
 from __future__ import annotations
 

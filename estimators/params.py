@@ -128,61 +128,85 @@ def resolve(
     for p in specs:
         allowed = p.range_text(h)
         if p.kind == ParamKind.WINDOW:
-            secs, samp = given.get(p.name), given.get(p.name + "_samples")
-            if secs is not None and samp is not None:
-                raise ValueError(f"give {p.name} (s) or {p.name}_samples, not both")
-            if secs is not None:
-                x = _finite_number(p.name, secs, allowed)
-                n = round(x / h)
-                if abs(n * h - x) > 1e-6 * max(x, h):
-                    raise ValueError(
-                        f"{p.name} = {x:g} s is not a whole number of samples of h = {h:g} s; "
-                        f"allowed: {allowed}"
-                    )
-                label = p.name
-            elif samp is not None:
-                x = _finite_number(p.name + "_samples", samp, allowed)
-                if x != round(x):
-                    raise ValueError(f"{p.name}_samples must be a whole number, got {samp!r}")
-                n, label = int(x), p.name + "_samples"
-            else:
-                n, label = int(p.default), p.name
-            if not (p.low <= n <= p.high):
-                raise ValueError(f"{label} out of range: must satisfy {allowed}, got {n} samples")
+            n = _window_samples(p, h, given, allowed)
             out[p.name] = n * h
             out[p.name + "_samples"] = n
-        elif p.kind == ParamKind.CHOICE:
-            v = given.get(p.name, p.default)
-            if v not in p.choices:
-                raise ValueError(f"{p.name} must be {allowed}, got {v!r}")
-            out[p.name] = v
-        elif p.kind == ParamKind.FLOATS:
-            v = given.get(p.name, p.default)
-            try:
-                vals = tuple(float(x) for x in v)
-            except (TypeError, ValueError):
-                raise ValueError(f"{p.name} must be {allowed}, got {v!r}") from None
-            if len(vals) != p.length or not all(math.isfinite(x) and x > 0 for x in vals):
-                raise ValueError(f"{p.name} must be {allowed}, got {v!r}")
-            out[p.name] = vals
-        elif p.kind == ParamKind.COEFFICIENTS:
-            v = given.get(p.name, p.default)
-            if isinstance(v, (str, bytes)):
-                raise ValueError(f"{p.name} must be {allowed}, got a string")
-            try:
-                vals = tuple(float(x) for x in v)
-            except (TypeError, ValueError):
-                raise ValueError(f"{p.name} must be {allowed}, got {v!r:.80}") from None
-            if not 1 <= len(vals) <= MAX_COEFFICIENTS or not all(map(math.isfinite, vals)):
-                raise ValueError(f"{p.name} must be {allowed}, got {len(vals)} value(s)")
-            out[p.name] = vals
         else:
-            v = _finite_number(p.name, given.get(p.name, p.default), allowed)
-            if p.kind == ParamKind.INT:
-                if v != round(v):
-                    raise ValueError(f"{p.name} must be a whole number in {allowed}, got {v!r}")
-                v = int(v)
-            if not (p.low <= v <= p.high):
-                raise ValueError(f"{p.name} out of range: must be in {allowed}, got {v!r}")
-            out[p.name] = v
+            out[p.name] = _CHECKS.get(p.kind, _number)(p, given.get(p.name, p.default), allowed)
     return out
+
+
+def _window_samples(p: Param, h: float, given: Mapping[str, Any], allowed: str) -> int:
+    """A window given as ``X`` (s, a whole number of samples of ``h``), as ``X_samples``
+    or by its default; its length in samples, within the parameter's range."""
+    secs, samp = given.get(p.name), given.get(p.name + "_samples")
+    if secs is not None and samp is not None:
+        raise ValueError(f"give {p.name} (s) or {p.name}_samples, not both")
+    if secs is not None:
+        x = _finite_number(p.name, secs, allowed)
+        n = round(x / h)
+        if abs(n * h - x) > 1e-6 * max(x, h):
+            raise ValueError(
+                f"{p.name} = {x:g} s is not a whole number of samples of h = {h:g} s; "
+                f"allowed: {allowed}"
+            )
+        label = p.name
+    elif samp is not None:
+        x = _finite_number(p.name + "_samples", samp, allowed)
+        if x != round(x):
+            raise ValueError(f"{p.name}_samples must be a whole number, got {samp!r}")
+        n, label = int(x), p.name + "_samples"
+    else:
+        n, label = int(p.default), p.name
+    if not (p.low <= n <= p.high):
+        raise ValueError(f"{label} out of range: must satisfy {allowed}, got {n} samples")
+    return n
+
+
+def _choice(p: Param, v: Any, allowed: str) -> Any:
+    if v not in p.choices:
+        raise ValueError(f"{p.name} must be {allowed}, got {v!r}")
+    return v
+
+
+def _floats(p: Param, v: Any, allowed: str) -> tuple[float, ...]:
+    """``p.length`` finite positive numbers."""
+    try:
+        vals = tuple(float(x) for x in v)
+    except (TypeError, ValueError):
+        raise ValueError(f"{p.name} must be {allowed}, got {v!r}") from None
+    if len(vals) != p.length or not all(math.isfinite(x) and x > 0 for x in vals):
+        raise ValueError(f"{p.name} must be {allowed}, got {v!r}")
+    return vals
+
+
+def _coefficients(p: Param, v: Any, allowed: str) -> tuple[float, ...]:
+    """1 .. :data:`MAX_COEFFICIENTS` finite numbers (a filter's taps)."""
+    if isinstance(v, (str, bytes)):
+        raise ValueError(f"{p.name} must be {allowed}, got a string")
+    try:
+        vals = tuple(float(x) for x in v)
+    except (TypeError, ValueError):
+        raise ValueError(f"{p.name} must be {allowed}, got {v!r:.80}") from None
+    if not 1 <= len(vals) <= MAX_COEFFICIENTS or not all(map(math.isfinite, vals)):
+        raise ValueError(f"{p.name} must be {allowed}, got {len(vals)} value(s)")
+    return vals
+
+
+def _number(p: Param, v: Any, allowed: str) -> float | int:
+    """A finite number in ``[p.low, p.high]`` (a whole one for an integer parameter)."""
+    v = _finite_number(p.name, v, allowed)
+    if p.kind == ParamKind.INT:
+        if v != round(v):
+            raise ValueError(f"{p.name} must be a whole number in {allowed}, got {v!r}")
+        v = int(v)
+    if not (p.low <= v <= p.high):
+        raise ValueError(f"{p.name} out of range: must be in {allowed}, got {v!r}")
+    return v
+
+
+_CHECKS = {
+    ParamKind.CHOICE: _choice,
+    ParamKind.FLOATS: _floats,
+    ParamKind.COEFFICIENTS: _coefficients,
+}

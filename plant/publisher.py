@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
+import contextlib
 import math
 import sys
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 
 import zenoh
@@ -119,24 +120,7 @@ def publish(
     check_pacing(batch, speed)
     stop = stop or threading.Event()
     stats = PublishStats()
-    pubs: dict[str, zenoh.Publisher] = {}
-    infos: list = []
-    tokens: list = []
-    try:  # every entity declared so far is undeclared, whatever fails
-        for rig in source.rig_ids:
-            pubs[rig] = session.declare_publisher(
-                wire.position_key(rig),
-                encoding=zenoh.Encoding.APPLICATION_JSON,
-                congestion_control=zenoh.CongestionControl.BLOCK,
-                reliability=zenoh.Reliability.RELIABLE,
-            )
-        for rig in source.rig_ids:  # before the tokens: who sees a rig alive can ask
-            info = getattr(source, "info", lambda _: None)(rig)
-            if info is not None:
-                key = wire.info_key(rig)
-                infos.append(session.declare_queryable(key, _info_replier(key, info, stats)))
-        for rig in source.rig_ids:
-            tokens.append(session.liveliness().declare_token(wire.alive_key(rig)))
+    with _declared(source, session, stats) as pubs:
         if wait > 0:
             log(f"waiting for a subscriber on {wire.POSITION_KEYS} ...")
             if not wait_for_subscribers(list(pubs.values()), wait, stop) and not stop.is_set():
@@ -144,17 +128,8 @@ def publish(
         start = time.monotonic()
         loss = _LossWatch(pubs[source.rig_ids[0]], log)
         for batches in source.batches(batch):
-            if stop.is_set():
+            if stop.is_set() or not _paced(batches[0], source.h, start, speed, stop, stats):
                 break
-            if speed > 0:
-                last = batches[0].seq + len(batches[0]) - 1
-                due = start + last * source.h / speed
-                now = time.monotonic()
-                if due > now:
-                    if stop.wait(due - now):
-                        break
-                else:
-                    stats.max_lag = max(stats.max_lag, now - due)
             for b in batches:
                 pubs[b.rig].put(wire.encode_position(b))
                 stats.messages += 1
@@ -163,7 +138,52 @@ def publish(
         loss.end()
         stats.unseen = loss.total
         stats.elapsed = time.monotonic() - start
-    finally:
-        for entity in (*tokens, *infos, *pubs.values()):
-            entity.undeclare()
     return stats
+
+
+@contextlib.contextmanager
+def _declared(
+    source: Source, session: zenoh.Session, stats: PublishStats
+) -> Iterator[dict[str, zenoh.Publisher]]:
+    """Each rig's publisher, its info queryable (a source that knows its benches) and its
+    liveliness token, in that order (who sees a rig alive can ask what it is); every
+    entity declared is undeclared on the way out, whatever fails."""
+    with contextlib.ExitStack() as declared:
+        pubs: dict[str, zenoh.Publisher] = {}
+        for rig in source.rig_ids:
+            pubs[rig] = session.declare_publisher(
+                wire.position_key(rig),
+                encoding=zenoh.Encoding.APPLICATION_JSON,
+                congestion_control=zenoh.CongestionControl.BLOCK,
+                reliability=zenoh.Reliability.RELIABLE,
+            )
+            declared.callback(pubs[rig].undeclare)
+        for rig in source.rig_ids:
+            info = getattr(source, "info", lambda _: None)(rig)
+            if info is not None:
+                key = wire.info_key(rig)
+                queryable = session.declare_queryable(key, _info_replier(key, info, stats))
+                declared.callback(queryable.undeclare)
+        for rig in source.rig_ids:
+            declared.callback(session.liveliness().declare_token(wire.alive_key(rig)).undeclare)
+        yield pubs
+
+
+def _paced(
+    first: wire.PositionBatch,
+    h: float,
+    start: float,
+    speed: float,
+    stop: threading.Event,
+    stats: PublishStats,
+) -> bool:
+    """Wait until the batch's last sample exists (``start + t_last / speed``; at once for
+    ``speed`` 0, or when late: the lag is kept); False if stopped meanwhile."""
+    if speed <= 0:
+        return True
+    due = start + (first.seq + len(first) - 1) * h / speed
+    now = time.monotonic()
+    if due > now:
+        return not stop.wait(due - now)
+    stats.max_lag = max(stats.max_lag, now - due)
+    return True

@@ -6,11 +6,15 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from .arg_types import at_least, positive
+from .arg_types import positive
 from .options import (
     UsageError,
     add_command,
+    add_duration_argument,
+    add_frequency_argument,
+    add_period_argument,
     add_plant_arguments,
+    add_seed_argument,
     add_service_arguments,
     check_steady_state,
 )
@@ -22,20 +26,8 @@ NYQUIST_SHARE = 0.9  # the response stops at this share of the Nyquist frequency
 def add_parser(subparsers) -> None:
     p = add_command(subparsers, "analyze", run, "frequency response, delay, noise gain, ranking")
     add_service_arguments(p, methods="all")
-    p.add_argument(
-        "--h",
-        type=positive(float),
-        default=1e-3,
-        metavar="S",
-        help="sampling period, s (%(default)g)",
-    )
-    p.add_argument(
-        "--f",
-        type=positive(float),
-        default=0.5,
-        metavar="HZ",
-        help="operating frequency, Hz (%(default)g)",
-    )
+    add_period_argument(p)
+    add_frequency_argument(p, what="operating frequency")
     add_plant_arguments(p.add_argument_group("the simulated bench"))
     p.add_argument(
         "--fmin",
@@ -51,20 +43,8 @@ def add_parser(subparsers) -> None:
         metavar="HZ",
         help=f"highest frequency, Hz (%(default)g, capped at {NYQUIST_SHARE:g} x Nyquist)",
     )
-    p.add_argument(
-        "--duration",
-        type=positive(float),
-        default=20.0,
-        metavar="S",
-        help="rig run, s (%(default)g)",
-    )
-    p.add_argument(
-        "--seed",
-        type=at_least(0, int),
-        default=0,
-        metavar="N",
-        help="sensor noise seed (%(default)s)",
-    )
+    add_duration_argument(p, "rig run, s")
+    add_seed_argument(p)
     p.add_argument(
         "--rank-by",
         choices=["velocity", "acceleration"],

@@ -131,38 +131,84 @@ def add_source_arguments(p: argparse.ArgumentParser, endless: bool) -> None:
     add_plant_arguments(g)
 
 
-def _add_trajectory_arguments(g, endless: bool) -> None:
-    """The sampled reference: ``--h``, ``--f``, ``--amplitude``, ``--duration``."""
+def add_period_argument(g, default: float | list[float] = 1e-3) -> None:
+    """``--h``: the sampling period in s (several with a list ``default``: a grid)."""
+    many = isinstance(default, list)
+    shown = " ".join(f"{h:g}" for h in default) if many else "%(default)g"
     g.add_argument(
         "--h",
         type=positive(float),
-        default=1e-3,
+        nargs="+" if many else None,
+        default=default,
         metavar="S",
-        help="sampling period, s (%(default)g)",
+        help=f"sampling period{'s' if many else ''}, s ({shown})",
     )
+
+
+def add_frequency_argument(
+    g, default: float | list[float] = 0.5, what: str = "reference frequency"
+) -> None:
+    """``--f``: the reference's frequency in Hz (several with a list ``default``)."""
+    many = isinstance(default, list)
+    shown = f"{default[0]:g} .. {default[-1]:g}" if many else "%(default)g"
     g.add_argument(
         "--f",
         type=positive(float),
-        default=0.5,
+        nargs="+" if many else None,
+        default=default,
         metavar="HZ",
-        help="reference frequency, Hz (%(default)g)",
+        help=f"{what.removesuffix('y') + 'ies' if many else what}, Hz ({shown})",
     )
-    if endless:
-        g.add_argument(
-            "--duration",
-            type=at_least(0),
-            default=20.0,
-            metavar="S",
-            help="s of sample time; 0 = endless (%(default)g)",
-        )
-    else:
-        g.add_argument(
-            "--duration",
-            type=positive(float),
-            default=20.0,
-            metavar="S",
-            help="s of sample time (%(default)g)",
-        )
+
+
+def add_duration_argument(g, what: str = "s of sample time", endless: bool = False) -> None:
+    """``--duration`` in s (> 0; with ``endless``, 0 runs until stopped)."""
+    g.add_argument(
+        "--duration",
+        type=at_least(0) if endless else positive(float),
+        default=20.0,
+        metavar="S",
+        help=f"{what}{'; 0 = endless' if endless else ''} (%(default)g)",
+    )
+
+
+def add_seed_argument(g, what: str = "sensor noise seed") -> None:
+    """``--seed``: the sensor noise's seed (a whole number >= 0)."""
+    g.add_argument(
+        "--seed",
+        type=at_least(0, int),
+        default=0,
+        metavar="N",
+        help=f"{what} (%(default)s)",
+    )
+
+
+def add_group_argument(g, what: str = "the group to ask") -> None:
+    """``--group``: a service group's name (the configuration's default when absent)."""
+    g.add_argument(
+        "--group",
+        type=service_setting("group", str),
+        default=None,
+        help=f"{what} ({default(ServiceConfig, 'group')})",
+    )
+
+
+def add_answer_timeout(g, seconds: float) -> None:
+    """``--timeout``: how long a query waits for the group's answers, s."""
+    g.add_argument(
+        "--timeout",
+        type=positive(float),
+        default=seconds,
+        metavar="S",
+        help="s to wait for answers (%(default)g)",
+    )
+
+
+def _add_trajectory_arguments(g, endless: bool) -> None:
+    """The sampled reference: ``--h``, ``--f``, ``--amplitude``, ``--duration``."""
+    add_period_argument(g)
+    add_frequency_argument(g)
+    add_duration_argument(g, endless=endless)
     g.add_argument(
         "--amplitude",
         type=positive(float),
@@ -174,13 +220,7 @@ def _add_trajectory_arguments(g, endless: bool) -> None:
 
 def _add_rigs_arguments(g) -> None:
     """Which simulated rigs: ``--rigs``, ``--first-rig``, ``--seed``, ``--feedback``."""
-    g.add_argument(
-        "--seed",
-        type=at_least(0, int),
-        default=0,
-        metavar="N",
-        help="sensor noise seed, rig i gets seed + i (%(default)s)",
-    )
+    add_seed_argument(g, "sensor noise seed, rig i gets seed + i")
     g.add_argument(
         "--rigs",
         nargs="+",

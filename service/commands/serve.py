@@ -19,6 +19,7 @@ from .options import (
     LIVE_WINDOW,
     UsageError,
     add_command,
+    add_group_argument,
     add_service_arguments,
     add_zenoh_arguments,
     default,
@@ -99,12 +100,7 @@ def _add_sinks(p: argparse.ArgumentParser) -> None:
 
 def _add_group(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("service group (rigs shared among members, one owner each)")
-    g.add_argument(
-        "--group",
-        type=service_setting("group", str),
-        default=None,
-        help=f"the group this service joins ({default(ServiceConfig, 'group')})",
-    )
+    add_group_argument(g, "the group this service joins")
     g.add_argument(
         "--workers",
         nargs="?",

@@ -7,11 +7,15 @@ import argparse
 import sys
 from pathlib import Path
 
-from .arg_types import at_least, positive
+from .arg_types import at_least
 from .options import (
     UsageError,
     add_command,
+    add_duration_argument,
+    add_frequency_argument,
+    add_period_argument,
     add_plant_arguments,
+    add_seed_argument,
     add_service_arguments,
     check_steady_state,
 )
@@ -27,36 +31,10 @@ def add_parser(subparsers) -> None:
     )
     add_service_arguments(p)
     p.add_argument("--out", default="study", help="output folder (%(default)s/)")
-    p.add_argument(
-        "--h",
-        type=positive(float),
-        nargs="+",
-        metavar="S",
-        default=H_GRID,
-        help=f"sampling periods, s ({' '.join(f'{h:g}' for h in H_GRID)})",
-    )
-    p.add_argument(
-        "--f",
-        type=positive(float),
-        nargs="+",
-        metavar="HZ",
-        default=F_GRID,
-        help=f"reference frequencies, Hz ({F_GRID[0]:g} .. {F_GRID[-1]:g} by {F_GRID[0]:g})",
-    )
-    p.add_argument(
-        "--duration",
-        type=positive(float),
-        default=20.0,
-        metavar="S",
-        help="s per run (%(default)g)",
-    )
-    p.add_argument(
-        "--seed",
-        type=at_least(0, int),
-        default=0,
-        metavar="N",
-        help="sensor noise seed (%(default)s)",
-    )
+    add_period_argument(p, H_GRID)
+    add_frequency_argument(p, F_GRID)
+    add_duration_argument(p, "s per run")
+    add_seed_argument(p)
     p.add_argument(
         "--source",
         choices=["rig", "reference"],

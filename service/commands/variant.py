@@ -6,8 +6,14 @@ import argparse
 import sys
 
 from ..core.config import ServiceConfig
-from .arg_types import positive, service_setting
-from .options import UsageError, add_command, add_zenoh_arguments, default
+from .options import (
+    UsageError,
+    add_answer_timeout,
+    add_command,
+    add_group_argument,
+    add_zenoh_arguments,
+    default,
+)
 
 
 def add_parser(subparsers) -> None:
@@ -18,19 +24,8 @@ def add_parser(subparsers) -> None:
     p.add_argument(
         "spec", nargs="*", metavar="ARG", help="add: NAME METHOD [PARAM=VALUE ...]; remove: NAME"
     )
-    p.add_argument(
-        "--group",
-        type=service_setting("group", str),
-        default=None,
-        help=f"the group to ask ({default(ServiceConfig, 'group')})",
-    )
-    p.add_argument(
-        "--timeout",
-        type=positive(float),
-        default=5.0,
-        metavar="S",
-        help="s to wait for answers (%(default)g)",
-    )
+    add_group_argument(p)
+    add_answer_timeout(p, 5.0)
     add_zenoh_arguments(p, listen=False)
 
 

@@ -115,32 +115,32 @@ def record_traces(traces: list[tuple[RunSpec, Traces]], config: ServiceConfig, p
     from viewer.blueprint import attach_blueprint
 
     rec, _ = open_recording(rrd=path, say=lambda m: None)
-    recorder = RerunRecorder(rec, [m.name for m in config.methods], log_interval(config, False))
-    attach_blueprint(recorder)
-    for spec, tr in traces:
-        rig = f"h{spec.h * 1e3:g}ms_f{spec.f:g}"
-        pipe = RigPipeline(rig, config)
-        n = max(1, round(0.05 / spec.h))  # 50 ms batches, as a live stream would send
-        last_metrics = -math.inf
-        for i in range(0, len(tr.t), n):
-            s = slice(i, i + n)
-            b = Batch(
-                rig,
-                i,
-                spec.h,
-                tr.t[s],
-                tr.y[s],
-                Signals(*(tr.analytic[k][s] for k in "yva")),
-                Signals(*(tr.truth[k][s] for k in "yva")),
-            )
-            res, _, _ = pipe.accept(b)
-            recorder.add(res)
-            if pipe.last_t - last_metrics >= 1.0 / config.metrics_rate:
-                last_metrics = pipe.last_t
-                table = pipe.rolling_table(res.primary)
-                recorder.add_metrics(rig, pipe.last_t, table, res.primary)
-            recorder.maybe_flush(rig, pipe.last_t)
-    recorder.close()
+    names = [m.name for m in config.methods]
+    with RerunRecorder(rec, names, log_interval(config, False)) as recorder:
+        attach_blueprint(recorder)
+        for spec, tr in traces:
+            rig = f"h{spec.h * 1e3:g}ms_f{spec.f:g}"
+            pipe = RigPipeline(rig, config)
+            n = max(1, round(0.05 / spec.h))  # 50 ms batches, as a live stream would send
+            last_metrics = -math.inf
+            for i in range(0, len(tr.t), n):
+                s = slice(i, i + n)
+                b = Batch(
+                    rig,
+                    i,
+                    spec.h,
+                    tr.t[s],
+                    tr.y[s],
+                    Signals(*(tr.analytic[k][s] for k in "yva")),
+                    Signals(*(tr.truth[k][s] for k in "yva")),
+                )
+                res, _, _ = pipe.accept(b)
+                recorder.add(res)
+                if pipe.last_t - last_metrics >= 1.0 / config.metrics_rate:
+                    last_metrics = pipe.last_t
+                    table = pipe.rolling_table(res.primary)
+                    recorder.add_metrics(rig, pipe.last_t, table, res.primary)
+                recorder.maybe_flush(rig, pipe.last_t)
     return path
 
 

@@ -7,6 +7,7 @@ prints the steady-state table.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import sys
 from dataclasses import dataclass, replace
@@ -66,13 +67,16 @@ def run(
             queue_messages=max(config.queue_messages, messages),
             queue_bytes=max(config.queue_bytes, 1 << 30),
         )
-    svc_session = zenoh_session.open_session(zenoh_session.make_config([endpoint]))
-    rig_session = None
-    try:
+    with contextlib.ExitStack() as sessions:
+        svc_session = sessions.enter_context(
+            zenoh_session.open_session(zenoh_session.make_config([endpoint]))
+        )
         service = Service(config, svc_session, recorder, log=lambda m: None).start()
         if before_publish is not None:
             before_publish(svc_session)
-        rig_session = zenoh_session.open_session(zenoh_session.make_config(None, [endpoint]))
+        rig_session = sessions.enter_context(
+            zenoh_session.open_session(zenoh_session.make_config(None, [endpoint]))
+        )
         stats = publish(
             source, rig_session, batch=batch, speed=speed, stop=stop, wait=10.0, log=log
         )
@@ -83,10 +87,6 @@ def run(
         status = service.status()
         metrics = {rig: r.pipe.metrics() for rig, r in service.rigs.items()}
         loops = {rig: r.pipe.loop_status() for rig, r in service.rigs.items() if r.pipe.loop}
-    finally:
-        if rig_session is not None:
-            rig_session.close()
-        svc_session.close()
     return DemoResult(path, status, metrics, complete, loops)
 
 

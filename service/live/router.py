@@ -34,8 +34,7 @@ def open_router(conf: zenoh.Config) -> zenoh.Session:
 
 def run(args: argparse.Namespace) -> int:
     stop = args.stop
-    session = open_router(router_config(args))
-    try:
+    with open_router(router_config(args)):
         print(
             f"derivscope router: Zenoh {zenoh_session.endpoints_text(args)}; "
             "rigs and services connect with --connect. Ctrl-C to stop.",
@@ -43,6 +42,4 @@ def run(args: argparse.Namespace) -> int:
             flush=True,
         )
         stop.wait()
-    finally:
-        session.close()
     return 0

@@ -216,8 +216,8 @@ def test_the_recording_process_and_thread_write_what_the_recorder_writes(tmp_pat
     _record(tmp_path / "in_process.rrd", results, log_interval=0.1)
     names = [m.name for m in ServiceConfig().methods]
     out = tmp_path / f"{where}.rrd"
-    if where == "process":
-        recording = RecorderProcess({"rrd": str(out)}, names, 0.1)
+    if where == "process":  # (at nice 10: a busy machine gives SCHED_IDLE no CPU at all)
+        recording = RecorderProcess({"rrd": str(out)}, names, 0.1, cpu="fair")
     else:
         rec, _ = open_recording(rrd=out, say=lambda m: None)
         recording = RecorderThread(RerunRecorder(rec, names, 0.1))

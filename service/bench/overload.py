@@ -13,6 +13,7 @@ import time
 from pathlib import Path
 
 from ..core import zenoh_session
+from ..core.kinds import RejectKind
 from ..core.processes import process_group
 from .launch import Publisher, logged, samples_published, serve_cmd, start_rigs, verify_rrd
 from .status import StatusClient
@@ -89,7 +90,7 @@ def run_overload(rigs: int, seconds: float, out: Path) -> dict:
     return {
         "overload_rigs": rigs,
         "seconds": seconds,
-        "shed_messages": rejected.get("overload"),
+        "shed_messages": rejected.get(RejectKind.OVERLOAD),
         "rejected": {k: v for k, v in rejected.items() if v},
         "samples_sent": sent,
         "samples_estimated": st.get("samples_in"),

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import contextlib
 from collections import Counter
-from collections.abc import Callable
 
 import zenoh
 
@@ -42,12 +41,10 @@ class Publisher:
         session: zenoh.Session,
         member: str,
         counts: Counter,
-        on_metrics: Callable[[str, dict], None] | None = None,
     ) -> None:
         self.session = session
         self.member = member
         self.counts = counts
-        self.on_metrics = on_metrics  # (rig, message): each metrics message, once sent
         self._pubs: dict[str, zenoh.Publisher] = {}
 
     def _publisher(self, key: str) -> zenoh.Publisher:
@@ -69,8 +66,6 @@ class Publisher:
         """A metrics message (:func:`metrics_message`) of ``rig``."""
         self._publisher(messages.metrics_key(rig)).put(messages.encode_json(msg))
         self.counts["metrics_out"] += 1
-        if self.on_metrics is not None:
-            self.on_metrics(rig, msg)
 
     def close(self) -> None:
         """Undeclare every publisher."""

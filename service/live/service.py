@@ -69,7 +69,6 @@ class Service:
         recording: Recording = NO_RECORDING,
         log: Callable[[str], None] = lambda m: print(m, file=sys.stderr),
         status_interval: float = 0.0,
-        on_metrics: Callable[[str, dict], None] | None = None,
         connects: bool = False,
     ) -> None:
         self.session = session
@@ -83,7 +82,7 @@ class Service:
         self.rigs = RigTable(config.max_rigs)
         self.ledger = Ledger(self.rigs, self.counts, log, recording)
         self.group = GroupTracker(config, self.rigs, log, recording)
-        self.publisher = Publisher(session, config.name, self.counts, on_metrics)
+        self.publisher = Publisher(session, config.name, self.counts)
         self.variants = VariantsController(config, self.rigs, recording, log)
         self.serving = RigServing(
             config,

@@ -4,6 +4,15 @@ A truncated Taylor expansion of order ``N`` on a past window ``[t - T, t]`` and 
 annihilator give every derivative up to ``N`` as an integral of the signal over the
 window: ``P~(T) x(t) = int_0^T Q(tau) y(t - tau) dtau`` with ``x = [y, y', ..., y^(N)]``.
 Solving that triangular system pointwise gives FIR kernels over the last ``T/h`` samples.
+
+On the samples' own times the window is the time span ``[t - T, t]`` and the integral
+is taken over the samples in it (:func:`window_weights`): sample ``i``, ``tau_i`` back,
+stands for the cell ``[tau_i, tau_(i+1))`` reaching to the next older sample (to ``T``
+for the oldest), weighted by the kernel at the cell's midpoint times its width; on a
+perfect clock these are the study's midpoint taps. That rule is of order one in the
+step (it is exact on constants for the position only); ``kernel="exact"`` adds the least
+change to the weights that makes the window's discrete moments those of the continuous
+kernel, so the estimate is exact on polynomials of degree ``N`` at any sample times.
 """
 
 from __future__ import annotations
@@ -13,12 +22,14 @@ import math
 from dataclasses import dataclass
 from math import comb, factorial
 
+import numba
 import numpy as np
 from numpy.polynomial import Legendre, Polynomial
 from scipy import special
 
 from . import jacobi
 from .base import Estimator
+from .compiled import write3, write_nan
 from .fir import fir_filter
 from .history import History
 from .params import Param
@@ -125,6 +136,131 @@ def moment_exact_kernels(
     return out
 
 
+WINDOW_ROOM = 4  # the window on own times holds up to this many T/h samples
+
+
+@numba.njit(cache=True, inline="always")
+def _horner(coef, x):  # pragma: no cover - compiled
+    acc = 0.0
+    for j in range(coef.shape[0] - 1, -1, -1):
+        acc = acc * x + coef[j]
+    return acc
+
+
+@numba.njit(cache=True, nogil=True)
+def _solve_small(G, r):  # pragma: no cover - compiled
+    """``G x = r`` by Gaussian elimination with partial pivoting (``G``, ``r`` overwritten)."""
+    m = r.shape[0]
+    for k in range(m):
+        piv = k
+        for i in range(k + 1, m):
+            if abs(G[i, k]) > abs(G[piv, k]):
+                piv = i
+        if piv != k:
+            for j in range(m):
+                G[k, j], G[piv, j] = G[piv, j], G[k, j]
+            r[k], r[piv] = r[piv], r[k]
+        for i in range(k + 1, m):
+            f = G[i, k] / G[k, k]
+            for j in range(k, m):
+                G[i, j] -= f * G[k, j]
+            r[i] -= f * r[k]
+    for k in range(m - 1, -1, -1):
+        acc = r[k]
+        for j in range(k + 1, m):
+            acc -= G[k, j] * r[j]
+        r[k] = acc / G[k, k]
+    return r
+
+
+@numba.njit(cache=True, nogil=True)
+def window_weights(tau, T, q_coef, alpha, beta, basis, moments, exact, w):  # pragma: no cover
+    """The weights ``w[n, i]`` (``n`` = position, velocity, acceleration) of the samples
+    ``tau[i]`` s back (``0 <= tau[0] < tau[1] < .. < T``) in the window integral
+    ``x_n(t) = int_0^T K_n(tau) y(t - tau) dtau``: ``w0[n, i] = (e_i - tau_i)
+    K_n((tau_i + e_i) / 2)``, ``e_i = tau_(i+1)`` (``T`` for the oldest); with ``exact``,
+    plus the least (2-norm) change that gives ``sum_i w[n, i] P_m(tau_i / T) =
+    moments[n, m]`` for the basis ``P_m`` (monomial coefficients, rows of ``basis``).
+    Returns False when the moment conditions cannot be met (fewer samples than
+    conditions)."""
+    k = tau.shape[0]
+    two_t = 2.0 / T
+    for i in range(k):
+        end = tau[i + 1] if i + 1 < k else T
+        mid = 0.5 * (tau[i] + end)
+        x = 1.0 - two_t * mid
+        weight = 1.0
+        if alpha != 0.0:
+            weight *= (1.0 - x) ** alpha
+        if beta != 0.0:
+            weight *= (1.0 + x) ** beta
+        scale = two_t
+        for n in range(3):
+            w[n, i] = (end - tau[i]) * scale * weight * _horner(q_coef[n], x)
+            scale *= -two_t
+    if not exact:
+        return True
+    m = basis.shape[0]
+    if k < m:
+        return False
+    A = np.empty((m, k))
+    for j in range(m):
+        for i in range(k):
+            A[j, i] = _horner(basis[j], tau[i] / T)
+    G0 = A @ A.T
+    for n in range(3):
+        r = moments[n] - A @ w[n, :k]
+        lam = _solve_small(G0.copy(), r)
+        for i in range(k):
+            acc = 0.0
+            for j in range(m):
+                acc += A[j, i] * lam[j]
+            w[n, i] += acc
+    return True
+
+
+@numba.njit(cache=True, nogil=True)
+def _own_times(ext_t, ext, first, T, ready, q_coef, alpha, beta, basis, moments, exact, out):
+    """The window integral at each sample ``first + j`` of ``ext`` (``(rows, c)``, oldest
+    first, times ``ext_t`` on the method's clock; NaN times before the start): over the
+    samples less than ``T`` back; NaN until the stream reaches ``ready`` s back and while
+    a non-finite sample is in the window."""  # pragma: no cover - compiled
+    rows, c = ext.shape
+    w = np.empty((3, rows))
+    tau = np.empty(rows)
+    for j in range(rows - first):
+        k = first + j
+        tk = ext_t[k]
+        lo = k
+        while lo > 0 and ext_t[lo - 1] == ext_t[lo - 1] and tk - ext_t[lo - 1] < T:
+            lo -= 1
+        size = k - lo + 1
+        oldest = ext_t[0] == ext_t[0] and lo == 0 and tk - ext_t[0] < T
+        ok = tk - ext_t[lo] >= ready and not oldest
+        if ok:
+            for i in range(size):
+                tau[i] = tk - ext_t[k - i]
+            ok = window_weights(tau[:size], T, q_coef, alpha, beta, basis, moments, exact, w)
+        for ch in range(c):
+            if not ok:
+                write_nan(out, j, ch)
+                continue
+            p = v = a = 0.0
+            bad = False
+            for i in range(size):
+                yi = ext[k - i, ch]
+                if not math.isfinite(yi):
+                    bad = True
+                    break
+                p += w[0, i] * yi
+                v += w[1, i] * yi
+                a += w[2, i] * yi
+            if bad:
+                write_nan(out, j, ch)
+            else:
+                write3(out, j, ch, p, v, a)
+
+
 def unit_cutoff(point: JacobiPoint, n: int = 1) -> float:
     """Cutoff (Hz) of the continuous derivative-``n`` estimator with ``T = 1 s``: the
     lowest frequency where ``|G(f) / (j 2 pi f)^n|`` falls below -3 dB. Kernels scale as
@@ -213,11 +349,67 @@ class Algebraic(Estimator):
         if not np.isfinite(self.kernels).all():
             raise ValueError(f"alpha, beta = {p['alpha']}, {p['beta']}: kernel not finite")
         self.delay = jacobi.delay(p["theta"], p["T"])  # s, of the continuous estimator
+        # what the window on own times needs: Q_n's coefficients, the lag basis, moments
+        N, T, pt = p["N"], p["T"], self.point
+        coefs = [
+            jacobi.kernel_polynomial(n, pt.alpha, pt.beta, pt.N, pt.theta).coef for n in range(3)
+        ]
+        self._q_coef = np.zeros((3, max(len(c) for c in coefs)))
+        for n, c in enumerate(coefs):
+            self._q_coef[n, : len(c)] = c
+        basis = _lag_basis(N)
+        self._basis = np.zeros((N + 1, N + 1))
+        for m, P in enumerate(basis):
+            self._basis[m, : len(P.coef)] = P.coef
+        self._moments = np.stack(
+            [jacobi.moments(n, pt.alpha, pt.beta, pt.N, pt.theta, T, basis) for n in range(3)]
+        )
 
     def _init_state(self, channels: int) -> None:
-        self._hist = History(self.params["T_samples"] - 1, channels, fill=0.0)
+        taps = self.params["T_samples"]
+        room = WINDOW_ROOM * taps
+        self._hist = History(room, channels, fill=0.0)
+        self._times = History(room, 1)  # s on the method's clock; NaN before the start
+        self._clock = 0.0
+        self._count = 0  # samples since the start
+        self._even = taps  # steps of h in a row, up to the newest (the start counts as even)
 
-    def _step(self, y: np.ndarray):
-        warmup = self._hist.length - self._hist.filled
-        out = fir_filter(self._hist.extend(y), self.kernels, warmup=warmup)
+    def _step(self, y: np.ndarray, steps: np.ndarray):
+        taps = self.params["T_samples"]
+        n = y.shape[0]
+        clock = self._clock + np.cumsum(np.where(np.isnan(steps), 0.0, steps))
+        if self._count == 0:
+            clock -= clock[0]  # the first sample is at 0 on the method's clock
+        self._clock = float(clock[-1])
+        uneven = (steps != self.h) & ~np.isnan(steps)
+        even_before = self._even
+        if uneven.any():
+            last = int(np.flatnonzero(uneven)[-1])
+            self._even = n - 1 - last
+        else:
+            self._even = min(taps, self._even + n)
+        ext = self._hist.extend(y)
+        ext_t = self._times.extend(clock[:, None])[:, 0]
+        rows = ext.shape[0] - n
+        if not uneven.any() and even_before >= taps - 1:
+            warmup = max(0, taps - 1 - self._count)
+            self._count += n
+            out = fir_filter(ext[rows - (taps - 1) :], self.kernels, warmup=warmup)
+            return out[0], out[1], out[2]
+        self._count += n
+        out = np.empty((3, n, y.shape[1]))
+        _own_times(
+            np.ascontiguousarray(ext_t),
+            np.ascontiguousarray(ext),
+            rows,
+            float(self.params["T"]),
+            float(self.params["T"]) - 1.5 * self.h,
+            self._q_coef,
+            self.point.alpha,
+            self.point.beta,
+            self._basis,
+            self._moments,
+            self.params["kernel"] == "exact",
+            out,
+        )
         return out[0], out[1], out[2]

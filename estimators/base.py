@@ -1,13 +1,26 @@
-"""The streaming estimator interface every method implements."""
+"""The streaming estimator interface every method implements.
+
+Every method steps on the samples' own times: ``update(y, t)`` takes each sample's
+timestamp (s) and hands the subclass the step before each sample. Steps within
+:data:`SNAP` of the nominal period ``h`` are taken as ``h`` exactly, so a stream on a
+perfect clock gives bit for bit what ``update(y)`` (steps of ``h``) gives. A step longer
+than :data:`PAUSE_STEPS` ``h`` (a pause of the sampling clock) restarts the method at the
+sample after it, as does, for a method that needs uniform steps (``uniform_steps``),
+any step other than ``h``; each restart is counted in ``restarts``.
+"""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
+import numba
 import numpy as np
 
 from .params import Param, resolve
+
+SNAP = 1e-6  # relative to h: a step this close to h is h (a perfect clock's rounding)
+PAUSE_STEPS = 10.0  # a step longer than this many h is a pause: the method restarts
 
 #: the derivatives every method estimates, in this order (the fields of :class:`Estimate`)
 QUANTITIES = ("velocity", "acceleration")
@@ -33,9 +46,10 @@ class Estimator:
     """Causal differentiator fed block by block: ``update(y) -> Estimate``.
 
     Subclasses set ``name`` and ``PARAMS`` and implement ``_setup`` (after the
-    parameters are resolved), ``_init_state(channels)`` and ``_step(y2d)`` on a
-    C-contiguous float64 array of shape ``(n, channels)``. Feeding a signal in any
-    chunking gives the same outputs as feeding it at once.
+    parameters are resolved), ``_init_state(channels)`` (a fresh start) and ``_step(y2d,
+    steps)`` on a C-contiguous float64 array of shape ``(n, channels)`` and the step (s)
+    before each sample (NaN at a fresh start). Feeding a signal in any chunking gives
+    the same outputs as feeding it at once.
     """
 
     name: ClassVar[str] = ""
@@ -48,6 +62,9 @@ class Estimator:
     # through their ratio (a Kalman model's q / r: the steady-state gain's one degree of
     # freedom); the tuner then fixes the denominator at the data's value
     ratio_only: ClassVar[tuple[str, str] | None] = None
+    # True: the method's discretisation holds at the one step h only (fitted taps, a
+    # steady-state gain): any other step restarts it (NaN until its window refills)
+    uniform_steps: bool = False
     delay: float = 0.0  # s: the estimate at sample k is of the time k h - delay
 
     def __init__(self, h: float, **params: Any) -> None:
@@ -55,6 +72,14 @@ class Estimator:
         self.h: float = self.params["h"]
         self._setup()
         self._channels: int | None = None
+        self._t_last: float | None = None  # s, the time of the last sample consumed
+        self.restarts = 0  # restarts at a pause (or, uniform_steps, at a step other than h)
+        self.last_restart: float | None = None  # s, the time of the sample it restarted at
+
+    @property
+    def max_step(self) -> float:
+        """The longest step (s) the method steps over; a longer one restarts it."""
+        return PAUSE_STEPS * self.h
 
     # -- public API ------------------------------------------------------
     @property
@@ -62,8 +87,10 @@ class Estimator:
         """Number of channels fixed by the first ``update`` (None before)."""
         return self._channels
 
-    def update(self, y: np.ndarray) -> Estimate:
-        """Consume samples ``y`` (m), shape ``(n,)`` or ``(n, channels)``, oldest first."""
+    def update(self, y: np.ndarray, t: np.ndarray | None = None) -> Estimate:
+        """Consume samples ``y`` (m), shape ``(n,)`` or ``(n, channels)``, oldest first,
+        taken at the times ``t`` (s, shape ``(n,)``, strictly increasing and after the
+        last sample consumed; None: each ``h`` after the one before)."""
         arr = np.asarray(y, dtype=np.float64)
         if arr.ndim not in (1, 2):
             raise ValueError(f"y must have shape (n,) or (n, channels), got {arr.shape}")
@@ -80,13 +107,59 @@ class Estimator:
                 f"y has {c} channels but this estimator was started with {self._channels}; "
                 "call reset() to change"
             )
-        p, v, a = self._step(y2)
+        steps = self._steps(y2.shape[0], t)
+        breaks = _breaks(steps, self.max_step, self.h, self.uniform_steps)
+        if not len(breaks):
+            p, v, a = self._step(y2, steps)
+        else:
+            p, v, a = self._step_restarting(y2, steps, breaks, t)
         shape = arr.shape
         return Estimate(p.reshape(shape), v.reshape(shape), a.reshape(shape))
 
+    def _steps(self, n: int, t: np.ndarray | None) -> np.ndarray:
+        """The step (s) before each of ``n`` samples at ``t``, snapped to ``h`` within
+        :data:`SNAP`; NaN before the first sample of a stream. Records the last time."""
+        steps = np.empty(n)
+        last = np.nan if self._t_last is None else self._t_last
+        if t is None:
+            steps[:] = self.h
+            if self._t_last is None:
+                steps[:1] = np.nan
+                last = -self.h
+            self._t_last = last + n * self.h
+            return steps
+        ts = np.asarray(t, dtype=np.float64)
+        if ts.shape != (n,):
+            raise ValueError(f"t must have shape ({n},) like y's first axis, got {ts.shape}")
+        bad = _snapped_steps(ts, last, self.h, SNAP, steps)
+        if bad >= 0:
+            before = "the last sample's" if bad == 0 else f"t[{bad - 1}]"
+            raise ValueError(
+                f"t[{bad}] = {ts[bad]!r} s is not finite or not after {before} time: "
+                "sample times must be finite and strictly increasing"
+            )
+        if n:
+            self._t_last = float(ts[-1])
+        return steps
+
+    def _step_restarting(self, y2, steps, breaks, t):
+        """``_step`` piece by piece, the method restarted at each of ``breaks``."""
+        parts = []
+        edges = [0, *breaks.tolist(), y2.shape[0]]
+        for lo, hi in zip(edges[:-1], edges[1:], strict=True):
+            if lo in breaks:
+                self._init_state(self._channels)
+                self.restarts += 1
+                self.last_restart = float(t[lo])  # (breaks need times: t is given)
+                steps[lo] = np.nan
+            if hi > lo:
+                parts.append(self._step(np.ascontiguousarray(y2[lo:hi]), steps[lo:hi]))
+        return tuple(np.concatenate([p[i] for p in parts]) for i in range(3))
+
     def reset(self) -> None:
-        """Forget all history (and the channel count)."""
+        """Forget all history (and the channel count and the last sample's time)."""
         self._channels = None
+        self._t_last = None
 
     def __repr__(self) -> str:
         shown = ", ".join(f"{k}={v!r}" for k, v in self.params.items() if k != "h")
@@ -99,5 +172,43 @@ class Estimator:
     def _init_state(self, channels: int) -> None:
         raise NotImplementedError
 
-    def _step(self, y: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _step(self, y: np.ndarray, steps: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         raise NotImplementedError
+
+
+@numba.njit(cache=True, nogil=True)
+def _snapped_steps(t, last, h, snap, out):  # pragma: no cover - compiled
+    """``out[i] = t[i] - t[i-1]`` (``t[-1] = last``; NaN if ``last`` is NaN), ``h`` where
+    within ``snap h`` of it. Returns the index of the first time that is not finite or
+    not after the one before, or -1."""
+    prev = last
+    for i in range(t.shape[0]):
+        ti = t[i]
+        if not np.isfinite(ti) or ti <= prev:
+            return i
+        d = ti - prev
+        out[i] = h if abs(d - h) <= snap * h else d
+        prev = ti
+    return -1
+
+
+@numba.njit(cache=True, nogil=True)
+def _break_count(steps, max_step, h, uniform):  # pragma: no cover - compiled
+    count = 0
+    for d in steps:
+        if d > max_step or (uniform and d != h and not np.isnan(d)):
+            count += 1
+    return count
+
+
+def _breaks(steps: np.ndarray, max_step: float, h: float, uniform: bool) -> np.ndarray:
+    """Indices of the samples after a step the method cannot take (it restarts there)."""
+    if not _break_count(steps, max_step, h, uniform):
+        return _NO_BREAKS
+    off = steps > max_step
+    if uniform:
+        off |= (steps != h) & ~np.isnan(steps)
+    return np.flatnonzero(off)
+
+
+_NO_BREAKS = np.empty(0, dtype=np.int64)

@@ -41,10 +41,12 @@ def nonrecursive_gains(m: int, recursive: tuple[float, ...] = RECURSIVE_GAINS) -
 
 
 @numba.njit(cache=True, nogil=True)
-def _run(y, s, fresh, h, nf, gain, expo, taylor, out):  # pragma: no cover - compiled
+def _run(y, steps, s, ds, fresh, nf, gain, expo, taylor, out):  # pragma: no cover - compiled
+    """The explicit schemes; ``ds[ch]`` is ``F(s, f)`` of the last sample, applied with
+    the step to the next when that step is known (on steps of ``h``: the same IEEE
+    operations as ``s[k+1] = s[k] + h F(s[k], f[k])``)."""
     n, c = y.shape
     m = s.shape[1] - 1
-    ds = np.empty(m + 1)
     fact = np.ones(m + 2)
     for i in range(1, m + 2):
         fact[i] = fact[i - 1] * i
@@ -60,28 +62,30 @@ def _run(y, s, fresh, h, nf, gain, expo, taylor, out):  # pragma: no cover - com
                     s[ch, j] = 0.0
                 s[ch, nf] = f
                 fresh[ch] = False
+            else:
+                h = steps[t]
+                for j in range(m + 1):
+                    inc = h * ds[ch, j]
+                    if taylor:
+                        hp = h
+                        for l in range(2, m - j + 1):
+                            hp *= h
+                            inc += hp / fact[l] * s[ch, j + l]
+                    s[ch, j] += inc
             write3(out, t, ch, s[ch, nf], s[ch, nf + 1], s[ch, nf + 2])
             sigma = s[ch, 0] - f if nf == 0 else s[ch, 0]
             a = abs(sigma)
             sg = 1.0 if sigma > 0 else (-1.0 if sigma < 0 else 0.0)
             for j in range(m + 1):
-                ds[j] = -gain[j] * (a ** expo[j]) * sg
+                ds[ch, j] = -gain[j] * (a ** expo[j]) * sg
                 if j < m:
-                    ds[j] += s[ch, j + 1]
+                    ds[ch, j] += s[ch, j + 1]
                 if j == nf - 1:
-                    ds[j] -= f
-            for j in range(m + 1):
-                inc = h * ds[j]
-                if taylor:
-                    hp = h
-                    for l in range(2, m - j + 1):
-                        hp *= h
-                        inc += hp / fact[l] * s[ch, j + l]
-                s[ch, j] += inc
+                    ds[ch, j] -= f
 
 
 @numba.njit(cache=True, nogil=True)
-def _run_implicit(y, s, fresh, h, nf, gain, out):  # pragma: no cover - compiled
+def _run_implicit(y, steps, s, fresh, nf, gain, out):  # pragma: no cover - compiled
     """Implicit Euler with the set-valued sign: ``s[k+1] = s[k] + h F(s[k+1], f[k+1])``.
 
     Back-substitution down the chain gives ``sigma' = w - S sum_j h^(j+1) g_j x^(m-j)``
@@ -90,8 +94,6 @@ def _run_implicit(y, s, fresh, h, nf, gain, out):  # pragma: no cover - compiled
     n, c = y.shape
     m = s.shape[1] - 1
     hp = np.ones(m + 2)
-    for j in range(1, m + 2):
-        hp[j] = hp[j - 1] * h
     for ch in range(c):
         for t in range(n):
             f = y[t, ch]
@@ -106,6 +108,9 @@ def _run_implicit(y, s, fresh, h, nf, gain, out):  # pragma: no cover - compiled
                 fresh[ch] = False
                 write3(out, t, ch, s[ch, nf], s[ch, nf + 1], s[ch, nf + 2])
                 continue
+            h = steps[t]  # the actual step: its powers
+            for j in range(1, m + 2):
+                hp[j] = hp[j - 1] * h
             w = -hp[nf] * f
             for j in range(m + 1):
                 w += hp[j] * s[ch, j]
@@ -169,19 +174,21 @@ class FilteringDifferentiator(Estimator):
 
     def _init_state(self, channels: int) -> None:
         self._s = np.zeros((channels, self._m + 1))
+        self._ds = np.zeros((channels, self._m + 1))  # explicit: F(s, f) of the last sample
         self._fresh = np.ones(channels, dtype=np.bool_)
 
-    def _step(self, y: np.ndarray):
+    def _step(self, y: np.ndarray, steps: np.ndarray):
         out = np.empty((3,) + y.shape)
         d = self.params["discretization"]
         if d == "implicit":
-            _run_implicit(y, self._s, self._fresh, self.h, self._nf, self._gain, out)
+            _run_implicit(y, steps, self._s, self._fresh, self._nf, self._gain, out)
         else:
             _run(
                 y,
+                steps,
                 self._s,
+                self._ds,
                 self._fresh,
-                self.h,
                 self._nf,
                 self._gain,
                 self._expo,

@@ -2,6 +2,12 @@
 
 Acceleration applies the same formula a second time, in series, to the velocity
 estimate (the study's "double backward" and "double three-point").
+
+On the samples' own times the nodes are the samples ``n`` and ``2 n`` back, at their
+actual times: the backward difference is the slope of the chord through its two nodes,
+the three-point formula the derivative at the newest node of the parabola through its
+three (exact on a straight line and on a parabola respectively, whatever the spacing).
+A span within ``SNAP`` of ``H`` is ``H``: on a perfect clock these are the formulas below.
 """
 
 from __future__ import annotations
@@ -11,7 +17,7 @@ import math
 import numba
 import numpy as np
 
-from .base import Estimator
+from .base import SNAP, Estimator
 from .compiled import write3
 from .params import Param
 
@@ -34,32 +40,63 @@ def three_point_difference(ext: np.ndarray, n: int, H: float) -> np.ndarray:
     return (3.0 * ext[2 * n :] - 4.0 * ext[n:-n] + ext[: -2 * n]) / (2.0 * H)
 
 
+@numba.njit(cache=True, inline="always")
+def _chord(x0, x1, d1):  # pragma: no cover - compiled
+    return (x0 - x1) / d1
+
+
+@numba.njit(cache=True, inline="always")
+def _parabola(x0, x1, x2, d1, d2):  # pragma: no cover - compiled
+    """The derivative at the newest node of the parabola through ``x0`` (now), ``x1``
+    (``d1`` s before) and ``x2`` (``d2`` s before that)."""
+    d12 = d1 + d2
+    return x0 * (1.0 / d1 + 1.0 / d12) - x1 * (d12 / (d1 * d2)) + x2 * (d1 / (d2 * d12))
+
+
 @numba.njit(cache=True, nogil=True)
-def _series_run(y, ybuf, vbuf, pos, n, H, lags, out):  # pragma: no cover - compiled
+def _series_run(y, steps, ybuf, vbuf, tbuf, clock, pos, n, H, lags, out):  # pragma: no cover
     """The series finite difference sample by sample, tails in rings of ``lags n`` rows
-    (oldest at ``pos``): ``D(x)(t) = (x(t) - x(t-n)) / H`` for ``lags = 1``, ``(3 x(t) -
-    4 x(t-n) + x(t-2n)) / (2H)`` for 2; velocity ``D(y)``, acceleration ``D(v)``. The
-    same IEEE operations, in the same order, as :func:`backward_difference` and
-    :func:`three_point_difference` on arrays. Returns the next ``pos``."""
+    (oldest at ``pos``; ``tbuf`` the samples' times on the method's own clock, which
+    adds up the steps): ``D(x)(t) = (x(t) - x(t-n)) / H`` for ``lags = 1``, ``(3 x(t) -
+    4 x(t-n) + x(t-2n)) / (2H)`` for 2 where each span is ``H`` to :data:`SNAP`, the
+    chord or the parabola on the actual spans otherwise; velocity ``D(y)``,
+    acceleration ``D(v)``. On uniform spans the same IEEE operations, in the same order,
+    as :func:`backward_difference` and :func:`three_point_difference` on arrays.
+    Returns the next ``pos`` and the clock."""
     span = lags * n
     two_h = 2.0 * H
+    tol = SNAP * H
     for t in range(y.shape[0]):
+        clock = clock + steps[t] if not np.isnan(steps[t]) else 0.0
         older = (pos + n) % span  # x(t - n) when lags = 2 (x(t - 2n) is at pos)
+        d1 = clock - tbuf[older if lags == 2 else pos]
+        even1 = abs(d1 - H) <= tol
+        if lags == 2:
+            d2 = tbuf[older] - tbuf[pos]
+            even = even1 and abs(d2 - H) <= tol
         for ch in range(y.shape[1]):
             yt = y[t, ch]
             if not math.isfinite(yt):
                 yt = np.nan
             if lags == 1:
-                vt = (yt - ybuf[pos, ch]) / H
-                at = (vt - vbuf[pos, ch]) / H
-            else:
+                if even1:
+                    vt = (yt - ybuf[pos, ch]) / H
+                    at = (vt - vbuf[pos, ch]) / H
+                else:
+                    vt = _chord(yt, ybuf[pos, ch], d1)
+                    at = _chord(vt, vbuf[pos, ch], d1)
+            elif even:
                 vt = (3.0 * yt - 4.0 * ybuf[older, ch] + ybuf[pos, ch]) / two_h
                 at = (3.0 * vt - 4.0 * vbuf[older, ch] + vbuf[pos, ch]) / two_h
+            else:
+                vt = _parabola(yt, ybuf[older, ch], ybuf[pos, ch], d1, d2)
+                at = _parabola(vt, vbuf[older, ch], vbuf[pos, ch], d1, d2)
             ybuf[pos, ch] = yt
             vbuf[pos, ch] = vt
             write3(out, t, ch, yt, vt, at)
+        tbuf[pos] = clock
         pos = (pos + 1) % span
-    return pos
+    return pos, clock
 
 
 class _SeriesDifference(Estimator):
@@ -75,14 +112,19 @@ class _SeriesDifference(Estimator):
         span = self._lags * self.params["H_samples"]
         self._y_ring = np.full((span, channels), np.nan)  # the samples before: NaN
         self._v_ring = np.full((span, channels), np.nan)
+        self._t_ring = np.full(span, np.nan)  # s, on the method's clock
+        self._clock = 0.0
         self._pos = 0
 
-    def _step(self, y: np.ndarray):
+    def _step(self, y: np.ndarray, steps: np.ndarray):
         out = np.empty((3, *y.shape))
-        self._pos = _series_run(
+        self._pos, self._clock = _series_run(
             y,
+            steps,
             self._y_ring,
             self._v_ring,
+            self._t_ring,
+            self._clock,
             self._pos,
             self.params["H_samples"],
             float(self.params["H"]),

@@ -101,6 +101,7 @@ class KalmanSmoother(Estimator):
     name = "kalman_smoother"
     linear = True
     delayed = True
+    uniform_steps = True  # steady-state gains / taps of the one step h
     ratio_only = ("q", "r")  # (steady-state gains: exactly)
     PARAMS = (
         Param("lag", "window", 20, 0, 100_000, unit="s", doc="smoothing lag L (its delay)"),
@@ -119,7 +120,7 @@ class KalmanSmoother(Estimator):
         self._head = np.zeros(channels, dtype=np.int64)
         self._count = np.zeros(channels, dtype=np.int64)
 
-    def _step(self, y: np.ndarray):
+    def _step(self, y: np.ndarray, steps: np.ndarray):
         out = np.empty((3,) + y.shape)
         _smooth(y, self._buf, self._head, self._count, self.h, self.gains, out)
         return out[0], out[1], out[2]

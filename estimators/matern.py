@@ -201,6 +201,7 @@ class MaternSmoother(Estimator):
 
     name = "matern_smoother"
     delayed = True
+    uniform_steps = True  # steady-state gains / taps of the one step h
     PARAMS = (
         Param("lag", "window", 20, 0, 100_000, unit="s", doc="smoothing lag L (its delay)"),
         Param(
@@ -268,7 +269,7 @@ class MaternSmoother(Estimator):
         self._ll = np.zeros((channels, self.params["window_samples"], levels))
         self._evidence = np.zeros((channels, levels))
 
-    def _step(self, y: np.ndarray):
+    def _step(self, y: np.ndarray, steps: np.ndarray):
         out = np.empty((3,) + y.shape)
         _bank(
             y,

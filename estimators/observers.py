@@ -1,9 +1,10 @@
 """Linear observers of a constant-acceleration model: Kalman filter and high-gain observer.
 
-Model (sampled exactly at ``h``)::
+Model (sampled exactly at each actual step ``h_k = t_k - t_(k-1)``: ``h`` on a perfect
+clock)::
 
-    x = [p, v, a],  x[k+1] = F x[k] + w[k],  y[k] = p[k] + n[k]
-    F = [[1, h, h^2/2], [0, 1, h], [0, 0, 1]]
+    x = [p, v, a],  x[k] = F(h_k) x[k-1] + w[k],  y[k] = p[k] + n[k]
+    F(h) = [[1, h, h^2/2], [0, 1, h], [0, 0, 1]]
 
 Both run in filter form, the estimate at sample ``k`` using ``y[k]``::
 
@@ -12,6 +13,11 @@ Both run in filter form, the estimate at sample ``k`` using ``y[k]``::
 with the Kalman gain (time-varying, or its steady state: the alpha-beta-gamma filter) or
 the gain that puts every error pole at ``exp(-omega0 h)`` (the discrete image of the
 binomial high-gain observer ``(s + omega0)^3``). Exact on quadratics once converged.
+
+On a step ``h_k`` other than ``h`` the Kalman filter predicts with ``F(h_k)`` and the
+white-jerk ``Q(h_k)``; the high-gain observer takes the gain of the triple pole
+``p = exp(-omega0 h_k)`` in closed form (:func:`triple_pole_gain`). The steady-state
+(alpha-beta-gamma) gain belongs to the one step ``h``: that form needs uniform steps.
 """
 
 from __future__ import annotations
@@ -124,10 +130,20 @@ def pole_placement_gain(h: float, pole: float) -> np.ndarray:
     return phi @ np.linalg.solve(O, np.array([0.0, 0.0, 1.0]))
 
 
+def triple_pole_gain(h: float, pole: float) -> np.ndarray:
+    """The gain of :func:`pole_placement_gain` in closed form: with ``q = 1 - pole``,
+    ``det(z I - (I - K C) F(h)) = (z - pole)^3`` gives ``K = [1 - pole^3,
+    3 q^2 (1 + pole) / (2 h), q^3 / h^2]`` (the fading-memory filter's gains)."""
+    q = 1.0 - pole
+    return np.array([1.0 - pole**3, 1.5 * q * q * (1.0 + pole) / h, q**3 / (h * h)])
+
+
 @numba.njit(cache=True, nogil=True)
-def _constant_gain(y, x, fresh, h, k0, k1, k2, out):  # pragma: no cover - compiled
+def _constant_gain(y, steps, x, fresh, h, k0, k1, k2, omega, out):  # pragma: no cover
+    """Filter-form observer with the gain ``k`` on steps of ``h``; on another step
+    ``dt`` the triple-pole gain of ``exp(-omega dt)`` (``omega > 0``; the
+    alpha-beta-gamma form gets steps of ``h`` only)."""
     n, c = y.shape
-    hh = 0.5 * h * h
     for ch in range(c):
         p, v, a = x[ch, 0], x[ch, 1], x[ch, 2]
         f = fresh[ch]
@@ -141,24 +157,33 @@ def _constant_gain(y, x, fresh, h, k0, k1, k2, out):  # pragma: no cover - compi
                 p, v, a = yt, 0.0, 0.0
                 f = False
             else:
-                pm = p + h * v + hh * a
-                vm = v + h * a
+                dt = steps[t]
+                g0, g1, g2 = k0, k1, k2
+                if dt != h:
+                    pole = math.exp(-omega * dt)
+                    q = -math.expm1(-omega * dt)
+                    g0 = 1.0 - pole * pole * pole
+                    g1 = 1.5 * q * q * (1.0 + pole) / dt
+                    g2 = q * q * q / (dt * dt)
+                hh = 0.5 * dt * dt
+                pm = p + dt * v + hh * a
+                vm = v + dt * a
                 e = yt - pm
-                p = pm + k0 * e
-                v = vm + k1 * e
-                a = a + k2 * e
+                p = pm + g0 * e
+                v = vm + g1 * e
+                a = a + g2 * e
             write3(out, t, ch, p, v, a)
         x[ch, 0], x[ch, 1], x[ch, 2] = p, v, a
         fresh[ch] = f
 
 
 @numba.njit(cache=True, nogil=True)
-def _kalman(y, x, P, fresh, h, Q, r, p0, out):  # pragma: no cover - compiled
+def _kalman(y, steps, x, P, fresh, nominal, Q, q, r, p0, out):  # pragma: no cover - compiled
     """Kalman recursion with ``F`` written out and the symmetric covariance in six
-    scalars (``P`` holds ``p00, p01, p02, p11, p12, p22`` per channel)."""
+    scalars (``P`` holds ``p00, p01, p02, p11, p12, p22`` per channel); ``Q`` is the
+    process noise of a step of ``nominal`` (s), that of another step ``dt`` is computed from the
+    white-jerk density ``q`` as :func:`white_jerk_q`."""
     n, c = y.shape
-    hc = 0.5 * h * h
-    q00, q01, q02, q11, q12, q22 = Q[0, 0], Q[0, 1], Q[0, 2], Q[1, 1], Q[1, 2], Q[2, 2]
     for ch in range(c):
         x0, x1, x2 = x[ch, 0], x[ch, 1], x[ch, 2]
         p00, p01, p02, p11, p12, p22 = P[ch, 0], P[ch, 1], P[ch, 2], P[ch, 3], P[ch, 4], P[ch, 5]
@@ -175,6 +200,15 @@ def _kalman(y, x, P, fresh, h, Q, r, p0, out):  # pragma: no cover - compiled
                 p11, p12, p22 = p0[1, 1], p0[1, 2], p0[2, 2]
                 f = False
             else:
+                dt = steps[t]
+                if dt == nominal:
+                    q00, q01, q02 = Q[0, 0], Q[0, 1], Q[0, 2]
+                    q11, q12, q22 = Q[1, 1], Q[1, 2], Q[2, 2]
+                else:
+                    q00, q01, q02 = q * (dt**5 / 20), q * (dt**4 / 8), q * (dt**3 / 6)
+                    q11, q12, q22 = q * (dt**3 / 3), q * (dt**2 / 2), q * dt
+                h = dt
+                hc = 0.5 * h * h
                 # prediction: x^- = F x, P^- = F P F^T + Q
                 m0 = x0 + h * x1 + hc * x2
                 m1 = x1 + h * x2
@@ -217,10 +251,13 @@ class _ConstantGainCA(Estimator):
         self._x = np.zeros((channels, 3))
         self._fresh = np.ones(channels, dtype=np.bool_)
 
-    def _step(self, y: np.ndarray):
+    #: rad/s: the bandwidth whose triple pole gives the gain of another step (0: none)
+    omega = 0.0
+
+    def _step(self, y: np.ndarray, steps: np.ndarray):
         out = np.empty((3,) + y.shape)
         k0, k1, k2 = self.gain
-        _constant_gain(y, self._x, self._fresh, self.h, k0, k1, k2, out)
+        _constant_gain(y, steps, self._x, self._fresh, self.h, k0, k1, k2, self.omega, out)
         return out[0], out[1], out[2]
 
 
@@ -243,7 +280,9 @@ class Kalman(_ConstantGainCA):
     )
 
     def _setup(self) -> None:  # the steady-state gain only where it is used
-        self.gain = self._gain() if self.params["form"] == "alpha_beta_gamma" else None
+        steady = self.params["form"] == "alpha_beta_gamma"
+        self.gain = self._gain() if steady else None
+        self.uniform_steps = steady  # the steady-state gain holds at the step h only
 
     def _gain(self) -> np.ndarray:
         return steady_state_gain(self.h, self.params["q"], self.params["r"])
@@ -252,18 +291,20 @@ class Kalman(_ConstantGainCA):
         super()._init_state(channels)
         self._P = np.zeros((channels, 6))  # p00, p01, p02, p11, p12, p22
 
-    def _step(self, y: np.ndarray):
+    def _step(self, y: np.ndarray, steps: np.ndarray):
         if self.params["form"] == "alpha_beta_gamma":
-            return super()._step(y)
+            return super()._step(y, steps)
         out = np.empty((3,) + y.shape)
         p0 = np.diag([self.params["r"], 1.0, 100.0])
         _kalman(
             y,
+            steps,
             self._x,
             self._P,
             self._fresh,
             self.h,
             white_jerk_q(self.h, self.params["q"]),
+            self.params["q"],
             self.params["r"],
             p0,
             out,
@@ -273,8 +314,8 @@ class Kalman(_ConstantGainCA):
 
 class HighGainObserver(_ConstantGainCA):
     """Linear high-gain observer with binomial gains: continuous poles ``(s + omega0)^3``
-    (gains ``3 omega0, 3 omega0^2, omega0^3``), realised exactly at ``h`` as the
-    discrete observer with the triple pole ``exp(-omega0 h)``. Finite from the first
+    (gains ``3 omega0, 3 omega0^2, omega0^3``), realised exactly at each step ``h_k`` as
+    the discrete observer with the triple pole ``exp(-omega0 h_k)``. Finite from the first
     sample; converges in a few ``1/omega0``."""
 
     name = "high_gain_observer"
@@ -284,6 +325,7 @@ class HighGainObserver(_ConstantGainCA):
         w = self.params["omega0"]
         if w * self.h > 20:
             raise ValueError(f"omega0 out of range: omega0 h = {w * self.h:g} must be <= 20")
+        self.omega = w
         super()._setup()
 
     def _gain(self) -> np.ndarray:

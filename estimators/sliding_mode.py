@@ -7,12 +7,12 @@ Non-recursive form, ``e = z0 - f``::
     z2' = -lambda_0 L sign(e)
 
 with ``lambda_2 = l_2``, ``lambda_1 = l_1 sqrt(l_2)``, ``lambda_0 = l_0`` from Levant's
-recursive gains ``l = (1.1, 1.5, 2)``. Three discrete-time realisations at the sampling
-period ``h``:
+recursive gains ``l = (1.1, 1.5, 2)``. Three discrete-time realisations, each on the
+actual step ``h_n = t_n - t_(n-1)`` (the sampling period ``h`` on a perfect clock):
 
-* ``explicit_euler`` (the study's): ``z[n+1] = z[n] + h F(z[n], f[n])``;
-* ``taylor``: Livne & Levant (2014), the same plus the Taylor term ``h^2/2 z2`` in ``z0``;
-* ``implicit``: implicit Euler ``z[n+1] = z[n] + h F(z[n+1], f[n+1])`` with the set-valued
+* ``explicit_euler`` (the study's): ``z[n+1] = z[n] + h_(n+1) F(z[n], f[n])``;
+* ``taylor``: Livne & Levant (2014), the same plus the Taylor term ``h_(n+1)^2/2 z2`` in ``z0``;
+* ``implicit``: implicit Euler ``z[n+1] = z[n] + h_(n+1) F(z[n+1], f[n+1])`` with the set-valued
   sign (Brogliato-Polyakov style): one scalar cubic per step, solved exactly by Newton;
   no discretisation chattering on noise-free input.
 
@@ -38,11 +38,15 @@ DISCRETIZATIONS = ("explicit_euler", "taylor", "implicit")
 
 
 @numba.njit(cache=True, nogil=True)
-def _run(y, z, need_init, h, a0, a1, a2, mode, out):  # pragma: no cover - compiled
+def _run(y, steps, z, dz, need_init, a0, a1, a2, mode, out):  # pragma: no cover - compiled
+    """Every scheme on the actual step ``dt`` before each sample. The explicit ones keep
+    the derivative ``dz = F(z, f)`` of the last sample and apply it with the step to the
+    next, when that step is known: on steps of ``h`` the same IEEE operations as
+    ``z[n+1] = z[n] + h F(z[n], f[n])``."""
     n, c = y.shape
-    h2, h3 = h * h, h * h * h
     for ch in range(c):
         z0, z1, z2 = z[ch, 0], z[ch, 1], z[ch, 2]
+        d0, d1, d2 = dz[ch, 0], dz[ch, 1], dz[ch, 2]
         fresh = need_init[ch]
         for t in range(n):
             f = y[t, ch]
@@ -50,6 +54,7 @@ def _run(y, z, need_init, h, a0, a1, a2, mode, out):  # pragma: no cover - compi
                 write_nan(out, t, ch)
                 fresh = True
                 continue
+            h = steps[t]
             if fresh:
                 z0, z1, z2 = f, 0.0, 0.0
                 fresh = False
@@ -57,9 +62,15 @@ def _run(y, z, need_init, h, a0, a1, a2, mode, out):  # pragma: no cover - compi
                 if mode == 2:
                     continue
             elif mode != 2:  # explicit schemes: the prior estimate of time t
+                z0 = z0 + h * d0
+                if mode == 1:
+                    z0 += 0.5 * (h * h) * z2
+                z1 = z1 + h * d1
+                z2 = z2 + h * d2
                 write3(out, t, ch, z0, z1, z2)
             if mode == 2:
                 # implicit Euler: e' = w - s (h a2 |e'|^(2/3) + h^2 a1 |e'|^(1/3) + h^3 a0)
+                h2, h3 = h * h, h * h * h
                 w = z0 + h * z1 + h2 * z2 - f
                 if abs(w) <= h3 * a0:
                     x = 0.0
@@ -87,12 +98,8 @@ def _run(y, z, need_init, h, a0, a1, a2, mode, out):  # pragma: no cover - compi
                 d0 = -a2 * phi * phi * s + z1
                 d1 = -a1 * phi * s + z2
                 d2 = -a0 * s
-                z0 = z0 + h * d0
-                if mode == 1:
-                    z0 += 0.5 * h2 * z2
-                z1 = z1 + h * d1
-                z2 = z2 + h * d2
         z[ch, 0], z[ch, 1], z[ch, 2] = z0, z1, z2
+        dz[ch, 0], dz[ch, 1], dz[ch, 2] = d0, d1, d2
         need_init[ch] = fresh
 
 
@@ -130,9 +137,21 @@ class SlidingMode(Estimator):
 
     def _init_state(self, channels: int) -> None:
         self._z = np.zeros((channels, 3))
+        self._dz = np.zeros((channels, 3))  # explicit schemes: F(z, f) of the last sample
         self._need_init = np.ones(channels, dtype=np.bool_)
 
-    def _step(self, y: np.ndarray):
+    def _step(self, y: np.ndarray, steps: np.ndarray):
         out = np.empty((3,) + y.shape)
-        _run(y, self._z, self._need_init, self.h, self._a0, self._a1, self._a2, self._mode, out)
+        _run(
+            y,
+            steps,
+            self._z,
+            self._dz,
+            self._need_init,
+            self._a0,
+            self._a1,
+            self._a2,
+            self._mode,
+            out,
+        )
         return out[0], out[1], out[2]

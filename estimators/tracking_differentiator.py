@@ -1,8 +1,10 @@
 """Han's discrete tracking differentiator (Han 2009, "From PID to active disturbance
 rejection control"), with the time-optimal synthesis function ``fhan``::
 
-    x1[k+1] = x1[k] + h x2[k]
-    x2[k+1] = x2[k] + h u[k],   u[k] = fhan(x1[k] - y[k], x2[k], r, h0)
+    x1[k+1] = x1[k] + h_(k+1) x2[k]
+    x2[k+1] = x2[k] + h_(k+1) u[k],   u[k] = fhan(x1[k] - y[k], x2[k], r, h0)
+
+(``h_(k+1) = t_(k+1) - t_k``, the actual step: ``h`` on a perfect clock)
 
 ``x1`` tracks ``y``, ``x2`` its derivative; ``u`` (the commanded second derivative) is
 the acceleration estimate. ``r`` (m/s^2) bounds the tracked acceleration: the speed
@@ -43,10 +45,12 @@ def fhan(x1, x2, r, h0):
 
 
 @numba.njit(cache=True, nogil=True)
-def _run(y, x, fresh, h, r, h0, out):  # pragma: no cover - compiled
+def _run(y, steps, x, fresh, r, h0, out):  # pragma: no cover - compiled
+    """``x[ch] = [x1, x2, u]`` of the last sample; the step to the next sample is applied
+    when it is known (on steps of ``h``: the same IEEE operations as Han's recursion)."""
     n, c = y.shape
     for ch in range(c):
-        x1, x2 = x[ch, 0], x[ch, 1]
+        x1, x2, u = x[ch, 0], x[ch, 1], x[ch, 2]
         f = fresh[ch]
         for t in range(n):
             yt = y[t, ch]
@@ -57,11 +61,13 @@ def _run(y, x, fresh, h, r, h0, out):  # pragma: no cover - compiled
             if f:
                 x1, x2 = yt, 0.0
                 f = False
+            else:
+                h = steps[t]
+                x1 = x1 + h * x2
+                x2 = x2 + h * u
             u = fhan(x1 - yt, x2, r, h0)
             write3(out, t, ch, x1, x2, u)
-            x1 = x1 + h * x2
-            x2 = x2 + h * u
-        x[ch, 0], x[ch, 1] = x1, x2
+        x[ch, 0], x[ch, 1], x[ch, 2] = x1, x2, u
         fresh[ch] = f
 
 
@@ -75,10 +81,10 @@ class TrackingDifferentiator(Estimator):
     )
 
     def _init_state(self, channels: int) -> None:
-        self._x = np.zeros((channels, 2))
+        self._x = np.zeros((channels, 3))  # x1, x2 and u of the last sample
         self._fresh = np.ones(channels, dtype=np.bool_)
 
-    def _step(self, y: np.ndarray):
+    def _step(self, y: np.ndarray, steps: np.ndarray):
         out = np.empty((3,) + y.shape)
-        _run(y, self._x, self._fresh, self.h, self.params["r"], self.params["h0"], out)
+        _run(y, steps, self._x, self._fresh, self.params["r"], self.params["h0"], out)
         return out[0], out[1], out[2]

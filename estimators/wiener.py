@@ -40,6 +40,7 @@ class WienerFIR(Estimator):
     name = "wiener_fir"
     linear = True
     delayed = True
+    uniform_steps = True  # steady-state gains / taps of the one step h
     fitted = True  # the taps come from a fit (service/lab/fitted.py), not from a search
     PARAMS = (
         Param("lag", "window", 1, 0, MAX_COEFFICIENTS, unit="s", doc="delay D"),
@@ -71,7 +72,7 @@ class WienerFIR(Estimator):
     def _init_state(self, channels: int) -> None:
         self._hist = History(self.kernels.shape[1] - 1, channels)
 
-    def _step(self, y: np.ndarray):
+    def _step(self, y: np.ndarray, steps: np.ndarray):
         warmup = self._hist.length - self._hist.filled
         out = fir_filter(self._hist.extend(y), self.kernels, warmup=warmup)
         none = np.full_like(out[0], np.nan)  # the derivative the taps do not give

@@ -18,9 +18,11 @@ import numpy as np
 import orjson
 
 ENCODING = "application/json"
-POSITION_SCHEMA = "derivscope.position/3"
-#: schemas read as well: /2 is /3 without the optional ``loop``
-ACCEPTED_SCHEMAS = (POSITION_SCHEMA, "derivscope.position/2")
+POSITION_SCHEMA = "derivscope.position/4"
+#: the versions whose ``t`` is on the grid ``(seq + i) h`` (/2 is /3 without ``loop``)
+GRIDDED_SCHEMAS = ("derivscope.position/3", "derivscope.position/2")
+#: schemas read: /4 carries each sample's own time; /3 and /2 are read as they were
+ACCEPTED_SCHEMAS = (POSITION_SCHEMA, *GRIDDED_SCHEMAS)
 LEGACY_SCHEMAS = {"derivscope.position/1": "field 'reference' is called 'analytic' in /2"}
 
 PREFIX = "derivscope"
@@ -29,7 +31,7 @@ ALIVE_KEYS = f"{PREFIX}/rig/*/alive"
 INFO_SCHEMA = "derivscope.rig_info/1"
 INFO_MAX_BYTES = 64 << 10
 RIG_ID = re.compile(r"^[A-Za-z0-9_.\-]{1,64}$")
-TIME_TOLERANCE = 1e-6  # relative to h: t must equal (seq + i) h to this tolerance
+TIME_TOLERANCE = 1e-6  # relative to h: a /3 message's t must equal (seq + i) h to this
 SEQ_LIMIT = 2**63  # seq is a signed 64-bit sample counter
 H_RANGE = (1e-6, 1.0)  # s
 
@@ -117,7 +119,9 @@ class LoopSignals:
 
 @dataclass(frozen=True)
 class PositionBatch:
-    """One position message: samples ``seq .. seq + n - 1`` of a rig, ``t = seq_i h``.
+    """One position message: samples ``seq .. seq + n - 1`` of a rig taken at the times
+    ``t`` (s, strictly increasing: the sampling clock's own, ``(seq + i) h`` on a perfect
+    one); ``h`` is the nominal sampling period (s).
 
     ``analytic`` is the reference trajectory with its analytic derivatives (when the
     source knows it); ``truth`` the plant's true state (simulation only); ``loop``
@@ -301,7 +305,8 @@ def decode_position(
 
     Checks, in order: size, JSON, schema, field names and types (numbers only, no
     overflow, ``0 <= seq < 2**63``), rig id (and that it matches the key's), ``h`` in
-    [1 us, 1 s], equal lengths, and ``t_i = (seq + i) h`` within ``1e-6 h``.
+    [1 us, 1 s], equal lengths, and the times: strictly increasing and finite (/4), or
+    ``t_i = (seq + i) h`` within ``1e-6 h`` (/3 and /2, read as they were).
     """
     rig = key_rig
     if len(payload) > max_bytes:
@@ -329,8 +334,9 @@ def decode_position(
     if len(msg.y) != n:
         raise WireError("length", f"t has {n} values, y has {len(msg.y)}", rig)
     t = np.array(msg.t)
-    i = _first_off_time(msg.t, t, msg.seq, h)
-    if i is not None:
+    if msg.schema == POSITION_SCHEMA:
+        _check_own_times(msg.t, t, rig)
+    elif (i := _first_off_time(msg.t, t, msg.seq, h)) is not None:
         expected = float(msg.seq + i) * h
         raise WireError(
             "time",
@@ -355,6 +361,31 @@ def _loop(lp: _LoopMsg, n: int, rig: str) -> LoopSignals:
         lp.feedback,
         lp.unstable,
     )
+
+
+def _check_own_times(ts: list, t: np.ndarray, rig: str) -> None:
+    """A /4 message's times: finite and strictly increasing (the clock may be any). A
+    message of a few samples is checked on Python floats (no array set-up)."""
+    if len(ts) <= SHORT:
+        prev = -math.inf
+        for i, ti in enumerate(ts):
+            if not math.isfinite(ti):
+                raise WireError("nonfinite", f"t[{i}] is {ti!r}", rig)
+            if ti <= prev:
+                raise _time_order(ts, i, rig)
+            prev = ti
+        return
+    if not np.isfinite(t).all():
+        i = int(np.flatnonzero(~np.isfinite(t))[0])
+        raise WireError("nonfinite", f"t[{i}] is {t[i]!r}", rig)
+    back = np.flatnonzero(np.diff(t) <= 0.0)
+    if len(back):
+        raise _time_order(ts, int(back[0]) + 1, rig)
+
+
+def _time_order(ts: list, i: int, rig: str) -> WireError:
+    what = "repeats" if ts[i] == ts[i - 1] else "goes back from"
+    return WireError("time", f"t[{i}] = {ts[i]!r} s {what} t[{i - 1}] = {ts[i - 1]!r} s", rig)
 
 
 SHORT = 8  # samples up to which the time check runs on Python floats (no array set-up)

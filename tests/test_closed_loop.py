@@ -26,7 +26,7 @@ class Oracle(Estimator):
     def _init_state(self, channels: int) -> None:
         pass
 
-    def _step(self, y):
+    def _step(self, y, steps):
         now = self.sim.last_truth
         return now[0][None, :].copy(), now[1][None, :].copy(), now[2][None, :].copy()
 
@@ -139,7 +139,7 @@ def test_the_loop_travels_on_the_wire_and_a_short_loop_is_refused():
         np.testing.assert_array_equal(getattr(got.loop, k), getattr(b.loop, k))
     assert got.loop.feedback == "backward H=0.005" and got.loop.unstable is None
     msg = json.loads(wire.encode_position(b))
-    assert msg["schema"] == "derivscope.position/3"
+    assert msg["schema"] == wire.POSITION_SCHEMA
     msg["loop"]["e"] = msg["loop"]["e"][:3]
     with pytest.raises(wire.WireError, match=r"loop.e has 3 values") as exc:
         wire.decode_position(json.dumps(msg).encode(), "rig0")

@@ -33,7 +33,7 @@ class ToyGain(Estimator):
     def _init_state(self, channels: int) -> None:
         pass
 
-    def _step(self, y):
+    def _step(self, y, steps):
         return y.copy(), self.params["g"] * y, np.zeros_like(y)
 
 

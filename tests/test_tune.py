@@ -103,7 +103,7 @@ class TwoBasins(Estimator):
     def _init_state(self, channels: int) -> None:
         pass
 
-    def _step(self, y):
+    def _step(self, y, steps):
         a, b = self.params["a"], self.params["b"]
         decoy = 0.1 + 0.05 * ((a - 0.5) ** 2 + (b - 0.5) ** 2)
         c, s = math.cos(math.pi / 6), math.sin(math.pi / 6)

@@ -366,37 +366,41 @@ class Algebraic(Estimator):
         )
 
     def _init_state(self, channels: int) -> None:
-        taps = self.params["T_samples"]
-        room = WINDOW_ROOM * taps
+        room = WINDOW_ROOM * self.params["T_samples"]
         self._hist = History(room, channels, fill=0.0)
-        self._times = History(room, 1)  # s on the method's clock; NaN before the start
-        self._clock = 0.0
+        # s, the samples' times on the method's clock (NaN before the start), kept only
+        # while the window is not uniform (None: every step in the window is h)
+        self._times: History | None = None
+        self._clock = 0.0  # s, the newest sample's time on the method's clock
         self._count = 0  # samples since the start
-        self._even = taps  # steps of h in a row, up to the newest (the start counts as even)
+        self._even = room  # steps of h in a row, up to the newest (the start counts as even)
 
     def _step(self, y: np.ndarray, steps: np.ndarray):
         taps = self.params["T_samples"]
         n = y.shape[0]
-        clock = self._clock + np.cumsum(np.where(np.isnan(steps), 0.0, steps))
-        if self._count == 0:
-            clock -= clock[0]  # the first sample is at 0 on the method's clock
-        self._clock = float(clock[-1])
-        uneven = (steps != self.h) & ~np.isnan(steps)
+        last_uneven = _last_uneven(steps, self.h)
         even_before = self._even
-        if uneven.any():
-            last = int(np.flatnonzero(uneven)[-1])
-            self._even = n - 1 - last
-        else:
-            self._even = min(taps, self._even + n)
+        self._even = n - 1 - last_uneven if last_uneven >= 0 else self._even + n
         ext = self._hist.extend(y)
-        ext_t = self._times.extend(clock[:, None])[:, 0]
         rows = ext.shape[0] - n
-        if not uneven.any() and even_before >= taps - 1:
+        if last_uneven < 0 and even_before >= taps - 1:  # a uniform window throughout
+            self._times = None
+            self._clock += n * self.h
             warmup = max(0, taps - 1 - self._count)
             self._count += n
             out = fir_filter(ext[rows - (taps - 1) :], self.kernels, warmup=warmup)
             return out[0], out[1], out[2]
+        if self._times is None:  # the window so far was uniform: its times are
+            self._times = History(rows, 1)
+            real = min(self._count, rows)
+            past = self._clock - self.h * np.arange(real - 1, -1, -1.0)
+            self._times.extend(past[:, None])
+        clock = self._clock + np.cumsum(np.where(np.isnan(steps), 0.0, steps))
+        if self._count == 0:
+            clock -= clock[0]  # the first sample is at 0 on the method's clock
+        self._clock = float(clock[-1])
         self._count += n
+        ext_t = self._times.extend(clock[:, None])[:, 0]
         out = np.empty((3, n, y.shape[1]))
         _own_times(
             np.ascontiguousarray(ext_t),
@@ -413,3 +417,12 @@ class Algebraic(Estimator):
             out,
         )
         return out[0], out[1], out[2]
+
+
+@numba.njit(cache=True, nogil=True)
+def _last_uneven(steps, h):  # pragma: no cover - compiled
+    """The index of the last step other than ``h`` (NaN, a fresh start, is even), or -1."""
+    for i in range(steps.shape[0] - 1, -1, -1):
+        if steps[i] != h and not np.isnan(steps[i]):
+            return i
+    return -1

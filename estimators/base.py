@@ -108,6 +108,9 @@ class Estimator:
                 "call reset() to change"
             )
         steps = self._steps(y2.shape[0], t)
+        if not len(steps):
+            empty = np.empty(arr.shape)
+            return Estimate(empty, empty.copy(), empty.copy())
         breaks = _breaks(steps, self.max_step, self.h, self.uniform_steps)
         if not len(breaks):
             p, v, a = self._step(y2, steps)
@@ -133,9 +136,9 @@ class Estimator:
             raise ValueError(f"t must have shape ({n},) like y's first axis, got {ts.shape}")
         bad = _snapped_steps(ts, last, self.h, SNAP, steps)
         if bad >= 0:
-            before = "the last sample's" if bad == 0 else f"t[{bad - 1}]"
+            before = "the last sample's time" if bad == 0 else f"t[{bad - 1}]"
             raise ValueError(
-                f"t[{bad}] = {ts[bad]!r} s is not finite or not after {before} time: "
+                f"t[{bad}] = {float(ts[bad])!r} s is not finite or not after {before}: "
                 "sample times must be finite and strictly increasing"
             )
         if n:

@@ -148,7 +148,7 @@ class Estimator:
     def _step_restarting(self, y2, steps, breaks, t):
         """``_step`` piece by piece, the method restarted at each of ``breaks``."""
         parts = []
-        edges = [0, *breaks.tolist(), y2.shape[0]]
+        edges = sorted({0, *breaks.tolist(), y2.shape[0]})
         for lo, hi in zip(edges[:-1], edges[1:], strict=True):
             if lo in breaks:
                 self._init_state(self._channels)

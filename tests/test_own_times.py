@@ -206,12 +206,22 @@ def test_the_ode_based_methods_converge_with_the_step_on_a_free_running_clock(me
 def test_a_pause_restarts_each_method_and_nothing_spikes(method, params):
     t = _free_running(4000, 0.3, seed=9)
     t[2000:] += 0.3  # a 0.3 s stall of the clock
+    t[3000:] += 0.3  # another, at the start of a block
     y = 0.04 * np.sin(2 * np.pi * 0.5 * t)
     est = estimators.create(method, H, **params)
-    out = est.update(y, t)
+    out = est.update(y[:3000], t[:3000])
     assert est.restarts >= 1
     if not est.uniform_steps:
         assert est.restarts == 1 and est.last_restart == t[2000]
+    late = est.update(y[3000:], t[3000:])
+    if not est.uniform_steps:
+        assert est.restarts == 2 and est.last_restart == t[3000]
+    out = estimators.Estimate(
+        *(
+            np.concatenate((getattr(out, q), getattr(late, q)))
+            for q in ("position", "velocity", "acceleration")
+        )
+    )
     v_max = 0.04 * np.pi
     for q, bound in (("velocity", 3 * v_max), ("acceleration", 300 * v_max * np.pi)):
         x = getattr(out, q)[2000:]

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -40,7 +42,7 @@ def test_duplicate_and_older_batches_are_dropped():
     assert pipe.accept(bs[5])[2] is None and pipe.samples == 60
 
 
-def test_gap_resets_estimators_and_window():
+def test_a_gap_is_counted_and_one_longer_than_a_pause_restarts_the_estimators():
     cfg = ServiceConfig(methods=load(methods=["backward"]).methods)
     pipe = RigPipeline("r", cfg)
     bs = _batches(ReferenceSource(duration=1.0), n=50)
@@ -48,10 +50,66 @@ def test_gap_resets_estimators_and_window():
         pipe.accept(b)
     res, warn, rej = pipe.accept(bs[8])
     assert rej is None and [k for k, _ in warn] == ["gap"] and pipe.rejected["gap"] == 1
-    # after the reset the backward difference needs H = 100 samples of history again
+    assert pipe.lost == 100 and "100 samples lost over 0.101 s" in warn[0][1]
+    # 0.1 s without a sample is a pause: the backward difference restarts and needs
+    # H = 100 samples of history again; the metrics' windows go on
     assert np.isnan(res.estimates["backward"].velocity).all()
-    assert pipe.metrics()["backward"]["velocity"]["analytic"]["rolling"]["n"] == 0
+    assert pipe.bank.restarts()["backward"] == {"count": 1, "last_t": float(bs[8].t[0])}
+    assert pipe.metrics()["backward"]["velocity"]["analytic"]["rolling"]["n"] > 0
     assert pipe.next_seq == bs[8].seq + 50
+
+
+def _own_time_batches(rng, n_batches=120, size=10, h=1e-3):
+    """Batches of a free-running clock (steps h (1 + 0.5 u)), 1 % of the samples lost
+    (seq jumps) and a 0.25 s pause after batch 60: what a DAQ's messages look like."""
+    from plant.wire import PositionBatch, Signals
+
+    out, seq, t = [], 0, 0.0
+    for i in range(n_batches):
+        steps = h * (1 + 0.5 * rng.uniform(-1, 1, size))
+        if i == 60:
+            steps[0] += 0.25
+        times = t + np.cumsum(steps)
+        y = 0.04 * np.sin(np.pi * times)
+        v = 0.04 * np.pi * np.cos(np.pi * times)
+        a = -0.04 * np.pi**2 * np.sin(np.pi * times)
+        out.append(PositionBatch("r", seq, h, times, y, Signals(y, v, a)))
+        t = float(times[-1])
+        seq += size + (1 if rng.uniform() < 0.1 else 0)  # a sample lost after it
+    return out
+
+
+def test_a_free_running_stream_is_estimated_as_the_library_does_on_its_times():
+    cfg = ServiceConfig(methods=load(methods=["study", "kalman"]).methods)
+    pipe = RigPipeline("r", cfg)
+    bs = _own_time_batches(np.random.default_rng(3))
+    results, warnings, rejections = pipe.accept_many(bs)
+    assert not rejections
+    lost = sum(b2.seq - (b1.seq + len(b1)) for b1, b2 in zip(bs[:-1], bs[1:], strict=True))
+    assert lost > 0 and pipe.lost == lost and pipe.rejected["gap"] == lost
+    t = np.concatenate([b.t for b in bs])
+    y = np.concatenate([b.y for b in bs])
+    for m in ("backward", "three_point", "algebraic", "sliding_mode", "kalman"):
+        got = np.concatenate([r.estimates[m].velocity for r in results])
+        est = estimators.create(m, 1e-3)
+        want = est.update(y, t).velocity
+        np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-15, err_msg=m)
+        assert np.array_equal(np.isnan(got), np.isnan(want)), m
+        assert pipe.bank.restarts()[m]["count"] == 1 == est.restarts  # the pause only
+    steps = pipe.steps.summary()
+    assert 0.5e-3 <= steps["min"] and steps["max"] >= 0.25 and 0.9e-3 < steps["median"] < 1.1e-3
+
+
+def test_a_batch_whose_time_does_not_follow_the_stream_is_refused():
+    bs = _own_time_batches(np.random.default_rng(4), n_batches=3)
+    pipe = RigPipeline("r", ServiceConfig())
+    pipe.accept(bs[0])
+    back = dataclasses.replace(bs[1], t=bs[1].t - (bs[1].t[0] - bs[0].t[-1]))  # starts at the last
+    res, warn, rej = pipe.accept(back)
+    assert (
+        res is None and rej.kind == "time" and "not after the stream's last sample" in rej.message
+    )
+    assert pipe.accept(bs[1])[2] is None and pipe.rejected["time"] == 1
 
 
 def test_h_change_restarts_with_the_new_period():

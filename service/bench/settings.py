@@ -47,3 +47,11 @@ class TuneBench:
     problems: tuple[str, ...] = PROBLEMS
     noise_levels: tuple[float, ...] = NOISE_LEVELS
     pynumdiff: bool = True  # PyNumDiff's own optimiser beside the tuner
+
+
+@dataclass(frozen=True)
+class JitterBench:
+    methods: tuple[str, ...] = ("all",)
+    jitters: tuple[float, ...] = (0.0, 0.2, 0.5)  # each step h (1 + F u), u in [-1, 1]
+    drop: float = 0.01  # the fraction of samples lost at the non-zero jitter levels
+    seed: int = 0

@@ -1,4 +1,4 @@
-"""`derivscope bench estimators|rig|service|tune`: each benchmark a sub-command with its
+"""`derivscope bench estimators|rig|service|tune|jitter`: each benchmark a sub-command with its
 own options (checked at parse time), its figures as a text table, JSON lines
 (``--json``) or a markdown table (``--markdown``). The benches themselves live in
 service/bench."""
@@ -13,12 +13,13 @@ from ..bench.settings import (
     NOISE_LEVELS,
     PROBLEMS,
     EstimatorsBench,
+    JitterBench,
     OfflineBench,
     RigBench,
     ServiceBench,
     TuneBench,
 )
-from .arg_types import at_least, positive, retire
+from .arg_types import at_least, between, positive, retire
 
 
 def _words(values) -> str:
@@ -183,6 +184,33 @@ def _tune_parser(sub) -> None:
     add_format_options(p)
 
 
+def _jitter_parser(sub) -> None:
+    d = JitterBench()
+    p = sub.add_parser(
+        "jitter",
+        allow_abbrev=False,
+        help="each method on a free-running DAQ's samples against a perfect clock's",
+    )
+    p.add_argument(
+        "--methods",
+        nargs="+",
+        default=list(d.methods),
+        metavar="NAME",
+        help=f"methods to run: names, all, study (default {_words(d.methods)}: every causal one)",
+    )
+    p.add_argument(
+        "--jitter",
+        type=between(0.0, 0.99),
+        nargs="+",
+        default=list(d.jitters),
+        metavar="F",
+        help=f"jitter levels, each step h (1 + F u) (default {_words(d.jitters)}; "
+        f"{d.drop * 100:g} %% of the samples dropped at the non-zero ones)",
+    )
+    p.add_argument("--seed", type=int, default=d.seed, help="the rig's seed (default %(default)s)")
+    add_format_options(p)
+
+
 def add_parser(subparsers) -> None:
     """Register `bench` and its sub-commands on ``subparsers``."""
     b = subparsers.add_parser(
@@ -193,6 +221,7 @@ def add_parser(subparsers) -> None:
     _rig_parser(sub)
     _service_parser(sub)
     _tune_parser(sub)
+    _jitter_parser(sub)
     b.set_defaults(run=run)
 
 
@@ -240,6 +269,14 @@ def run(args: argparse.Namespace) -> int:
             from ..bench import live
 
             return live.main(bench, fmt)
+    elif args.bench == "jitter":
+        from ..bench import jitter
+
+        rows = jitter.run(args.methods, tuple(args.jitter), JitterBench().drop, args.seed)
+        print(jitter.report(rows, fmt))
+        if fmt is Format.TEXT:
+            t = jitter.target(rows)
+            print(f"target {t['target']}: {'met' if t['met'] else 'NOT met'}")
     else:
         from ..bench import tune
 

@@ -20,6 +20,12 @@ def add_parser(subparsers) -> None:
     )
     add_group_argument(p)
     p.add_argument("--json", action="store_true", help="the members' status objects")
+    p.add_argument(
+        "--rigs",
+        action="store_true",
+        help="also one line per rig: nominal h, recent steps (min/median/max), lost samples, "
+        "method restarts",
+    )
     add_answer_timeout(p, 2.0)
     add_zenoh_arguments(p, listen=False)
 

@@ -98,6 +98,18 @@ class EstimatorBank:
             return {}
         return {n: d * self.h for n, d in zip(self.names, self.delays, strict=True) if d}
 
-    def estimate(self, y: np.ndarray) -> dict[str, estimators.Estimate]:
-        """Every running method's estimates of the positions ``y`` (m), in order."""
-        return {name: est.update(y) for name, est in self.estimators.items()}
+    def estimate(
+        self, y: np.ndarray, t: np.ndarray | None = None
+    ) -> dict[str, estimators.Estimate]:
+        """Every running method's estimates of the positions ``y`` (m) taken at the times
+        ``t`` (s; None: each ``h`` after the one before), in order."""
+        return {name: est.update(y, t) for name, est in self.estimators.items()}
+
+    def restarts(self) -> dict[str, dict]:
+        """Per running method that restarted (a pause, or a step it cannot take): how
+        often and at which sample time (s) last."""
+        return {
+            name: {"count": est.restarts, "last_t": est.last_restart}
+            for name, est in self.estimators.items()
+            if est.restarts
+        }

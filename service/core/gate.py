@@ -1,5 +1,9 @@
 """The stream rules of one rig: what a batch is, given the stream so far.
 
+Continuity is judged by ``seq`` (a jump is lost samples, counted) and by time order (a
+batch's first sample must come after the stream's last), never by a grid: the samples
+carry their own times, and the estimators step on them.
+
 :func:`classify` answers only: the batch continues the stream, starts one, brings a
 new sampling period, follows a gap, begins a new run of the rig, or is dropped; with
 the warnings to say and, for a drop, the rejection. It changes nothing. Whoever holds
@@ -33,7 +37,7 @@ class StreamAction(StrEnum):
     NEXT = "next"  # contiguous with the stream: estimated with it
     START = "start"  # the first batch of a stream: the estimators start at its h
     H_CHANGE = "h_change"  # a new sampling period: estimators and metrics start afresh
-    GAP = "gap"  # samples were lost: the estimators and the windows restart
+    GAP = "gap"  # samples were lost (counted): the estimators step over the time they took
     NEW_RUN = "new_run"  # another run of the rig: the old one is forgotten, then a start
     DROP = "drop"  # refused (the decision's rejection says why)
 
@@ -64,6 +68,7 @@ class Decision:
     rejection: Rejection | None = None
     rival: Rival | None = None  # DROP and NEW_RUN: the refused stream followed from now on
     state: RigState | None = None  # the rig's state after it (None: as it was)
+    lost: int = 0  # GAP: the samples the seq jumped over
 
     @property
     def counted(self) -> RejectKind | None:
@@ -90,6 +95,7 @@ class Stream:
     next_seq: int | None = None  # the seq that would continue it
     first_seq: int | None = None  # of this run: a joiner mid-stream shows
     last_arrival: float | None = None  # wall s of the last accepted message
+    last_t: float | None = None  # s, the time of the last accepted sample
     rival: Rival | None = None
     shed_until: float = float("-inf")  # wall s: the service shed messages of it, gaps expected
 
@@ -99,12 +105,13 @@ class Stream:
         if self.first_seq is None:
             self.first_seq = b.seq
         self.next_seq = b.seq + len(b)
+        self.last_t = float(b.t[-1])
         if arrival is not None:
             self.last_arrival = arrival
 
     def forget(self) -> None:
         """A new run: nothing of the old stream is expected any more."""
-        self.h = self.next_seq = self.first_seq = None
+        self.h = self.next_seq = self.first_seq = self.last_t = None
 
 
 def classify(
@@ -138,12 +145,19 @@ def classify(
             f"{expected}, more than the time since the last message allows: dropped"
         )
         return _refused(stream, b, arrival, Rejection(RejectKind.SEQ_JUMP, why))
-    if b.seq > expected:
+    if stream.last_t is not None and not b.t[0] > stream.last_t:
         why = (
-            f"expected seq {expected}, got {b.seq} ({b.seq - expected} samples lost): "
-            "estimators and window reset"
+            f"seq {b.seq} is at t = {float(b.t[0])!r} s, not after the stream's last sample "
+            f"at {stream.last_t!r} s (time must increase): dropped"
         )
-        return Decision(StreamAction.GAP, ((RejectKind.GAP, why),))
+        return Decision(StreamAction.DROP, rejection=Rejection(RejectKind.TIME, why))
+    if b.seq > expected:
+        lost = b.seq - expected
+        why = (
+            f"expected seq {expected}, got {b.seq} ({lost} samples lost over "
+            f"{float(b.t[0]) - stream.last_t:.4g} s): the estimators step over it"
+        )
+        return Decision(StreamAction.GAP, ((RejectKind.GAP, why),), lost=lost)
     return NEXT
 
 

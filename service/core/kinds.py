@@ -24,10 +24,10 @@ class RejectKind(StrEnum):
     FIELDS = "fields"
     LENGTH = "length"
     NONFINITE = "nonfinite"
-    TIME = "time"
+    TIME = "time"  # (also the stream rules': a batch whose time is not after the last one)
     OVERSIZE = "oversize"
     # the stream rules'
-    GAP = "gap"  # samples lost: the estimators restart after it (counted, accepted)
+    GAP = "gap"  # samples lost: counted, accepted (the estimators step over their time)
     DUPLICATE = "duplicate"  # seq already seen: dropped
     SEQ_JUMP = "seq_jump"  # seq further ahead than the time since the last message allows
     H_CHANGE = "h_change"  # a new sampling period: the estimators restart (accepted)

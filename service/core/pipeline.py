@@ -33,6 +33,7 @@ from .gate import Rejection, Stream, StreamAction, classify
 from .kinds import RejectKind, RigState, StreamWarning
 from .scorer import ALL_REFERENCES, QUANTITIES, REFERENCES, SMOOTHED, Scorer
 from .segment import BatchResult, Segment
+from .steps import StepLog
 
 __all__ = [
     "ALL_REFERENCES",
@@ -92,12 +93,14 @@ class RigPipeline:
     info: dict | None = None  # what the rig says it is (derivscope/rig/<rig>/info)
     info_error: str | None = None  # why its answer was refused
     info_wanted: bool = True  # ask it (a new rig, or a new run: another bench, maybe)
+    lost: int = 0  # samples the stream's seq jumped over (gaps)
 
     def __post_init__(self) -> None:
         self.stream = Stream()
         self.bank = EstimatorBank(self.config.methods)
         self.scorer = Scorer(self.config, self.bank.names)
         self.last_t = float("nan")  # s, the last sample estimated
+        self.steps = StepLog()
 
     # -- reading --------------------------------------------------------------
     @property
@@ -189,6 +192,7 @@ class RigPipeline:
                 kind = d.counted
                 if kind is not None:
                     self.rejected[kind] += 1
+                self.lost += d.lost
                 if d.state is not None:
                     self.state = d.state
                 if action is StreamAction.DROP:
@@ -221,15 +225,13 @@ class RigPipeline:
             warnings += self._start(seg.batches[0].h)
         if d.action is StreamAction.H_CHANGE:
             self.scorer.restart_steady()
-        elif d.action is StreamAction.GAP:
-            self.bank.reset()
-            self.scorer.reset()
         return warnings
 
     def estimate(self, b: PositionBatch) -> dict[str, estimators.Estimate]:
-        """Every method's estimates of ``b`` (a segment's batch)."""
+        """Every method's estimates of ``b`` (a segment's batch), at its samples' times."""
+        self.steps.push(b.t)
         self.last_t = float(b.t[-1])
-        return self.bank.estimate(b.y)
+        return self.bank.estimate(b.y, b.t)
 
     def score(self, b: PositionBatch, estimates: dict, messages: int = 1) -> BatchResult:
         """Errors and metrics of ``b``'s estimates (``messages``: batches merged in it)."""
@@ -275,6 +277,7 @@ class RigPipeline:
         self._forget_run()
 
     def _forget_run(self) -> None:
+        self.steps = StepLog()
         self.bank.forget()
         self.scorer.forget()
         self.info = self.info_error = None  # asked again: the run may be another bench

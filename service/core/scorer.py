@@ -118,6 +118,7 @@ class Scorer:
         """The smoothed reference and the methods' delay line afresh (nothing before)."""
         self.smoother = SmoothedReference(self.h, self.smoothed_window)
         self.delayed = DelayLine(self.smoother.delay, self._s_channels)
+        self._fit_times = DelayLine(self.smoother.delay, 1)  # s, of the samples fitted
 
     def set_delays(self, delays: tuple[int, ...], fresh: bool = False) -> None:
         """The methods' delays (samples): if any is late, the references' and the fit's
@@ -213,7 +214,7 @@ class Scorer:
         """The smoothed reference of the samples ``D`` before these, against the
         estimates of those samples (the delay line's output): the same pairs as offline."""
         n, m, _ = d.shape
-        v_s, a_s = self.smoother.update(b.y)
+        v_s, a_s = self.smoother.update(b.y, b.t)
         fit = np.stack((v_s, a_s), axis=1)
         if self.delays:
             late, fit = self._late_pairs(d, fit)
@@ -222,7 +223,7 @@ class Scorer:
             fit = fit[:, None, :]
         e_s = (late - fit).reshape(n, m * 2)
         self.rolling_s.update(e_s)
-        self.steady_s.update(b.t - self.smoother.delay * b.h, e_s)
+        self.steady_s.update(self._fit_times.push(b.t[:, None])[:, 0], e_s)
 
     def _late_pairs(self, d: np.ndarray, fit: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``(estimates, fits)``, each ``(n, methods, 2)``, of the same samples: a method

@@ -11,13 +11,20 @@ sensor's noise (a little of it, averaged over ``W``) and its bandwidth is limite
 ranks methods well where the motion is slow against ``W`` and says nothing of errors the
 sensor itself hides. Streaming and offline give the same numbers (one FIR filter, the
 fit's coefficients): :func:`offline` for the study and the tuner.
+
+On the samples' own times the fit is the least-squares cubic on the ``W`` samples'
+actual times, centred on sample ``k``'s (:func:`local_fit`); a window whose steps are
+all ``h`` (to ``SNAP``) is the FIR filter above, and one that spans a pause of the
+sampling clock (a step longer than ``PAUSE_STEPS h``) gives no fit (NaN).
 """
 
 from __future__ import annotations
 
+import numba
 import numpy as np
 from scipy.signal import savgol_coeffs
 
+from estimators.base import PAUSE_STEPS, SNAP
 from estimators.fir import fir_filter
 from estimators.history import History
 
@@ -39,8 +46,49 @@ def kernels(h: float, window: float) -> np.ndarray:
     return np.array(rows)
 
 
+@numba.njit(cache=True, nogil=True)
+def local_fit(ext_t, ext, h, order, out):  # pragma: no cover - compiled
+    """``out[:, j]``: velocity (m/s) and acceleration (m/s^2) at the centre sample of the
+    window ``ext[j : j + W]`` (times ``ext_t``) of the least-squares polynomial of
+    ``order`` on the samples' actual times; NaN where the window holds a non-finite
+    sample or time, or a step longer than ``PAUSE_STEPS h``."""
+    w = ext.shape[0] - out.shape[1] + 1
+    d = (w - 1) // 2
+    scale = d * h  # s: the lags in units of half a window (a well-conditioned system)
+    m = order + 1
+    for j in range(out.shape[1]):
+        tc = ext_t[j + d]
+        ok = np.isfinite(tc)
+        for i in range(w):
+            ti, yi = ext_t[j + i], ext[j + i]
+            if not (np.isfinite(ti) and np.isfinite(yi)):
+                ok = False
+            elif i > 0 and ti - ext_t[j + i - 1] > PAUSE_STEPS * h:
+                ok = False
+        if not ok:
+            out[0, j] = np.nan
+            out[1, j] = np.nan
+            continue
+        G = np.zeros((m, m))
+        r = np.zeros(m)
+        for i in range(w):
+            u = (ext_t[j + i] - tc) / scale
+            p = np.empty(m)
+            p[0] = 1.0
+            for k in range(1, m):
+                p[k] = p[k - 1] * u
+            for a in range(m):
+                r[a] += p[a] * ext[j + i]
+                for b in range(m):
+                    G[a, b] += p[a] * p[b]
+        c = np.linalg.solve(G, r)
+        out[0, j] = c[1] / scale
+        out[1, j] = 2.0 * c[2] / (scale * scale)
+
+
 class SmoothedReference:
-    """Streams ``y`` (m) in blocks; each block's output belongs ``delay`` samples back."""
+    """Streams ``y`` (m) in blocks, at the times ``t`` (s; None: each ``h`` after the
+    one before); each block's output belongs ``delay`` samples back."""
 
     def __init__(self, h: float, window: float = WINDOW) -> None:
         self.h = h
@@ -49,11 +97,36 @@ class SmoothedReference:
         w = self._k.shape[1]
         self.delay = (w - 1) // 2  # samples
         self._hist = History(w - 1, 1)  # NaN before the first sample: no fit reaches back
+        self._times = History(w - 1, 1)  # s, of those samples
+        self._even = w  # steps of h in a row up to the newest (the start counts as even)
+        self._t_last: float | None = None
 
-    def update(self, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def update(self, y: np.ndarray, t: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """``(v_s, a_s)`` of the samples ``delay`` before each of ``y``'s (NaN while the
         window is not full)."""
-        out = fir_filter(self._hist.extend(np.asarray(y, float)[:, None]), self._k)
+        y = np.asarray(y, float)
+        n = len(y)
+        w = self._k.shape[1]
+        if t is None:
+            last = self._t_last if self._t_last is not None else -self.h
+            t = last + self.h * np.arange(1, n + 1)
+        t = np.asarray(t, float)
+        steps = np.diff(t, prepend=np.nan if self._t_last is None else self._t_last)
+        uneven = np.abs(steps - self.h) > SNAP * self.h
+        uneven[np.isnan(steps)] = False
+        even_before = self._even
+        if n:
+            self._t_last = float(t[-1])
+            hit = np.flatnonzero(uneven)
+            self._even = n - 1 - int(hit[-1]) if len(hit) else self._even + n
+        ext = self._hist.extend(y[:, None])
+        ext_t = self._times.extend(t[:, None])
+        if not uneven.any() and even_before >= w - 1:
+            out = fir_filter(ext, self._k)
+        else:
+            out = np.empty((2, n))
+            local_fit(ext_t[:, 0].copy(), ext[:, 0].copy(), self.h, ORDER, out)
+            out = out[:, :, None]
         return out[0, :, 0], out[1, :, 0]
 
 
@@ -76,13 +149,15 @@ class DelayLine:
         return self._hist.extend(rows).copy()
 
 
-def offline(y: np.ndarray, h: float, window: float = WINDOW) -> tuple[np.ndarray, np.ndarray, int]:
+def offline(
+    y: np.ndarray, h: float, window: float = WINDOW, t: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray, int]:
     """``(v_s, a_s, D)`` of a whole record, aligned with ``y`` (``v_s[k]`` is the fit at
     sample ``k``; NaN for the first and last ``D`` samples): what the live reference
     gives ``D`` samples late."""
     ref = SmoothedReference(h, window)  # the live reference over the whole record
     d = ref.delay
-    late_v, late_a = ref.update(y)  # output k is the fit at sample k - d
+    late_v, late_a = ref.update(y, t)  # output k is the fit at sample k - d
     v, a = np.full(len(y), np.nan), np.full(len(y), np.nan)
     v[: len(y) - d], a[: len(y) - d] = late_v[d:], late_a[d:]
     return v, a, d

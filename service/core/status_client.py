@@ -58,6 +58,35 @@ def table(group: str, members: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def _steps_ms(r: dict) -> str:
+    st = r.get("steps")
+    if not st:
+        return "-"
+    return f"{st['min'] * 1e3:.3g}/{st['median'] * 1e3:.3g}/{st['max'] * 1e3:.3g}"
+
+
+def rig_table(members: list[dict]) -> str:
+    """One line per served rig: its nominal ``h`` next to its recent steps (min/median/
+    max, ms), samples, samples lost and method restarts (pauses)."""
+    head = (
+        f"{'rig':20} {'member':16} {'state':8} {'h ms':>7} {'steps ms min/med/max':>22} "
+        f"{'samples':>9} {'lost':>6} {'restarts':>8}"
+    )
+    lines = [head]
+    for st in members:
+        for name, r in sorted((st.get("rigs") or {}).items()):
+            if r.get("state") == RigState.REJECTED:
+                continue
+            h = r.get("h")
+            restarts = sum(x.get("count", 0) for x in (r.get("restarts") or {}).values())
+            lines.append(
+                f"{name:20} {str(st.get('name')):16} {str(r.get('state')):8} "
+                f"{'-' if h is None else f'{h * 1e3:.4g}':>7} {_steps_ms(r):>22} "
+                f"{r.get('samples', 0):>9} {r.get('lost_samples', 0):>6} {restarts:>8}"
+            )
+    return "\n".join(lines)
+
+
 def run(args: argparse.Namespace) -> int:
     session = zenoh_session.open_session(zenoh_session.config_from_args(args))
     try:
@@ -69,6 +98,8 @@ def run(args: argparse.Namespace) -> int:
         print(json.dumps({"group": args.group, "members": members}))
     else:
         print(table(args.group, members))
+        if getattr(args, "rigs", False):
+            print(rig_table(members))
     if not members:
         print(
             f"derivscope status: no member of group {args.group!r} answered within "

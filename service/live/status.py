@@ -57,13 +57,16 @@ def rig_status(rig: Rig, refused: Counter | None, handovers: int) -> dict:
     return {
         "state": p.state,
         "h": p.h,
+        "steps": p.steps.summary(),  # s: min, median, max of the recent sampling steps
         "samples": p.samples,
+        "lost_samples": p.lost,
         "messages": p.messages,
         "first_seq": p.first_seq,
         "next_seq": p.next_seq,
         "t": None if not np.isfinite(p.last_t) else p.last_t,
         "rejected": _named((refused or Counter()) + p.rejected),
         "unavailable_methods": dict(p.unavailable),
+        "restarts": p.bank.restarts(),
         "info": p.info,
         "info_error": p.info_error,
         "handovers": handovers,

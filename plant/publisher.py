@@ -128,7 +128,7 @@ def publish(
         start = time.monotonic()
         loss = _LossWatch(pubs[source.rig_ids[0]], log)
         for batches in source.batches(batch):
-            if stop.is_set() or not _paced(batches[0], source.h, start, speed, stop, stats):
+            if stop.is_set() or not _paced(batches[0], start, speed, stop, stats):
                 break
             for b in batches:
                 pubs[b.rig].put(wire.encode_position(b))
@@ -171,7 +171,6 @@ def _declared(
 
 def _paced(
     first: wire.PositionBatch,
-    h: float,
     start: float,
     speed: float,
     stop: threading.Event,
@@ -181,7 +180,7 @@ def _paced(
     ``speed`` 0, or when late: the lag is kept); False if stopped meanwhile."""
     if speed <= 0:
         return True
-    due = start + (first.seq + len(first) - 1) * h / speed
+    due = start + float(first.t[-1]) / speed  # (a sample's own time: a log's pauses too)
     now = time.monotonic()
     if due > now:
         return not stop.wait(due - now)

@@ -1,11 +1,13 @@
 """Sample sources behind one interface: the simulated rig, the analytic reference
-through the sensor, and the replay of a recording. Each yields ``PositionBatch``es."""
+through the sensor, and the replay of a recording or a DAQ's log (each sample at its
+own time; :mod:`plant.log_reader` reads it). Each yields ``PositionBatch``es."""
 
 from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Iterator
+import sys
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -13,12 +15,22 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from .log_reader import (
+    OPTIONAL_GROUPS,
+    BadLine,
+    LayoutError,
+    LogFormat,
+    LogLayout,
+    LogReader,
+    Refusals,
+    check_period,
+    duration_text,
+    median_period,
+)
 from .params import ControllerParams, RigParams, SensorParams
 from .sensor import Sensor, SensorArray
 from .simulation import CONTROL_H, PlantSimulation
 from .wire import RIG_ID, LoopSignals, PositionBatch, Signals
-
-REPLAY_TIME_TOLERANCE = 1e-3  # relative: every step must be within 0.1 % of the median h
 
 
 class Source:
@@ -228,82 +240,116 @@ class ReferenceSource(_SineRigs):
         ]
 
 
-REPLAY_COLUMNS = ("t", "y")
-OPTIONAL_GROUPS = {
-    "analytic": ("analytic_y", "analytic_v", "analytic_a"),
-    "truth": ("truth_y", "truth_v", "truth_a"),
-}
+REPLAY_SUFFIXES = {".parquet": LogFormat.PARQUET, ".pq": LogFormat.PARQUET}  # else text
 
 
-def load_recording(path: str | Path) -> pd.DataFrame:
-    """Read and check a recording (.csv or .parquet): columns ``t`` (s), ``y`` (m) and
-    optionally ``analytic_{y,v,a}`` and ``truth_{y,v,a}`` (SI units). Rows are
-    numbered from 0 (the first data row). Raises ValueError naming problem and row."""
+def _say(message: str) -> None:
+    print(message, file=sys.stderr, flush=True)
+
+
+@dataclass(frozen=True)
+class Recording:
+    """A log read whole: its columns (``t`` s, re-based: the first sample at 0; ``y`` m;
+    the optional groups' columns, SI), and how it was read."""
+
+    columns: dict[str, np.ndarray]
+    reader: LogReader
+    refused: Refusals
+
+
+def load_recording(
+    path: str | Path, layout: LogLayout | None = None, log: Callable[[str], None] = _say
+) -> Recording:
+    """Read a log: a text table (.csv, .tsv, .txt, any other name; lines numbered from 1)
+    or a .parquet table (rows numbered from 0), laid out as ``layout`` says
+    (:mod:`plant.log_reader`). A refused line is said through ``log`` (the first
+    :data:`~plant.log_reader.SAID_CAP`) and skipped; ValueError for a log that cannot
+    be read (no file, a layout that does not fit, fewer than 2 samples)."""
     path = Path(path)
     if not path.is_file():
         raise ValueError(f"{path}: no such file")
+    if path.suffix.lower() in (".jsonl", ".ndjson"):
+        raise ValueError(
+            f"{path}: a replay reads tables (text or .parquet); pipe a jsonl log in: "
+            f"derivscope rig --source stdin --format jsonl < {path.name}"
+        )
+    fmt = REPLAY_SUFFIXES.get(path.suffix.lower(), LogFormat.CSV)
     try:
-        if path.suffix.lower() in (".parquet", ".pq"):
-            df = pd.read_parquet(path)
-        else:
-            df = pd.read_csv(path)
-    except Exception as exc:  # pandas raises many types for unreadable files
+        reader = LogReader(layout, fmt)
+        entries = _entries(path, reader)
+    except LayoutError as exc:  # (options that do not fit the format, a table's header)
+        raise ValueError(f"{path}: {exc}") from None
+    except Exception as exc:  # noqa: BLE001 - pandas and pyarrow raise many kinds for a bad file
         raise ValueError(f"{path}: cannot read ({exc})") from None
-    missing = [c for c in REPLAY_COLUMNS if c not in df.columns]
-    if missing:
-        raise ValueError(
-            f"{path}: missing column(s) {missing}; need t (s) and y (m), got {list(df.columns)}"
-        )
-    for group, cols in OPTIONAL_GROUPS.items():
-        present = [c for c in cols if c in df.columns]
-        if present and len(present) != 3:
-            raise ValueError(f"{path}: {group} needs all of {list(cols)}, got {present}")
-    used = [c for c in df.columns if c in REPLAY_COLUMNS or c.split("_")[0] in OPTIONAL_GROUPS]
-    for c in used:
-        vals = pd.to_numeric(df[c], errors="coerce").to_numpy(dtype=float)
-        bad = ~np.isfinite(vals)
-        if bad.any():
-            i = int(np.flatnonzero(bad)[0])
-            raise ValueError(f"{path}: row {i}: column {c} is not a finite number ({df[c][i]!r})")
-        df[c] = vals
-    if len(df) < 2:
-        raise ValueError(f"{path}: needs at least 2 rows, got {len(df)}")
-    t = df["t"].to_numpy()
-    dt = np.diff(t)
-    if (dt <= 0).any():
-        i = int(np.flatnonzero(dt <= 0)[0]) + 1
-        raise ValueError(
-            f"{path}: row {i}: time {t[i]!r} s does not increase (previous {t[i - 1]!r})"
-        )
-    h = float(np.median(dt))
-    off = np.abs(dt - h) > REPLAY_TIME_TOLERANCE * h
-    if off.any():
-        i = int(np.flatnonzero(off)[0]) + 1
-        raise ValueError(
-            f"{path}: row {i}: time step {float(dt[i - 1]):.6g} s differs from the sampling "
-            f"period {h:.6g} s by more than {REPLAY_TIME_TOLERANCE:.1%} (non-uniform sampling)"
-        )
-    return df[used].reset_index(drop=True)
+    refused = Refusals(log, f"{path.name}: ")
+    samples = []
+    for where, parse, item in entries:
+        try:
+            sample = parse(item)
+        except BadLine as exc:
+            refused.add(where, exc)
+            continue
+        except LayoutError as exc:
+            raise ValueError(f"{path}: {where}: {exc}") from None
+        if sample is not None:
+            samples.append(sample)
+    if refused.total:
+        log(f"{path.name}: refused {refused.total} line(s): {refused}")
+    if len(samples) < 2:
+        raise ValueError(f"{path}: {len(samples)} sample(s) read, a replay needs at least 2")
+    columns = {"t": np.array([s.t for s in samples]), "y": np.array([s.y for s in samples])}
+    for group, cols in OPTIONAL_GROUPS.items():  # (a table has a group in every row or none)
+        if getattr(samples[0], group) is not None:
+            values = np.array([getattr(s, group) for s in samples]).T
+            columns.update(zip(cols, values, strict=True))
+    return Recording(columns, reader, refused)
+
+
+def _entries(path: Path, reader: LogReader) -> Iterator[tuple[str, Callable, Any]]:
+    """``(where, how to read it, what)`` for each line of a text log or row of a table;
+    the file is read (and a table's header taken) at once."""
+    if reader.fmt is LogFormat.PARQUET:
+        df = pd.read_parquet(path)
+        reader.header([str(c) for c in df.columns])
+        rows = zip(*(df[c].tolist() for c in df.columns), strict=True)  # (Python scalars)
+        return ((f"row {i}", reader.row, row) for i, row in enumerate(rows))
+    lines = path.read_text(encoding="utf-8-sig", errors="replace").split("\n")
+    return ((f"line {n}", reader.line, text) for n, text in enumerate(lines, 1))
 
 
 @dataclass
 class ReplaySource(Source):
-    """A recorded rig, re-timed on its own uniform grid ``t_i = i h`` (``h`` the median step)."""
+    """A recorded rig (:func:`load_recording`): each sample at its own time, re-based
+    so that the first is at t = 0, ``seq`` counting the samples; ``h`` is the nominal
+    period (s): given, or the median step. What it read is said through ``log``."""
 
     path: str | Path = ""
     rig_id: str | None = None
+    h: float | None = None
+    layout: LogLayout | None = None
+    log: Callable[[str], None] = _say
 
     def __post_init__(self) -> None:
-        self.df = load_recording(self.path)
-        t = self.df["t"].to_numpy()
-        self.h = float(np.median(np.diff(t)))
         name = self.rig_id or Path(self.path).stem
         if not RIG_ID.match(name):
             raise ValueError(f"rig id {name!r} must match {RIG_ID.pattern} (use --rig-id)")
+        if self.h is not None:
+            self.h, given = check_period(self.h), "--h"
+        rec = load_recording(self.path, self.layout, self.log)
+        t = rec.columns["t"]
+        file = Path(self.path).name
+        if self.h is None:
+            units = rec.reader.layout.units
+            self.h, given = median_period(t, units, f"{file}: the median step"), "the median step"
+        self.log(
+            f"{file}: {len(t)} samples over {duration_text(t[-1])}, "
+            f"{rec.reader.steps_text()}; nominal period h = {duration_text(self.h)} ({given}); "
+            f"{rec.reader.origin()}"
+        )
         self.rig_ids = [name]
-        self.total = len(self.df)
+        self.total = len(t)
         self.index = 0
-        self._cols = {c: self.df[c].to_numpy() for c in self.df.columns}
+        self._cols = rec.columns
 
     def read(self, n: int) -> list[PositionBatch]:
         n = _remaining(self.total, self.index, n)
@@ -315,13 +361,12 @@ class ReplaySource(Source):
             for g, cols in OPTIONAL_GROUPS.items()
         }
         first, self.index = self.index, self.index + n
-        t = (first + np.arange(n)) * self.h
         return [
             PositionBatch(
                 self.rig_ids[0],
                 first,
                 self.h,
-                t,
+                self._cols["t"][sl],
                 self._cols["y"][sl],
                 groups["analytic"],
                 groups["truth"],

@@ -121,18 +121,24 @@ def add_source_arguments(p: argparse.ArgumentParser, endless: bool) -> None:
         "--format",
         choices=["csv", "jsonl"],
         default="csv",
-        help="stdin: csv with a header (t,y[,analytic_y,...]) or one JSON object a line "
-        "(%(default)s)",
+        help="stdin: csv, a table as --columns, --units and --delimiter describe, or jsonl, "
+        "one JSON object a line (%(default)s)",
     )
-    g.add_argument("--file", default=None, help="replay: a .csv or .parquet recording")
+    g.add_argument(
+        "--file",
+        default=None,
+        help="replay: a recording or a DAQ's log (a text table: .csv, .tsv, .txt; or .parquet)",
+    )
     g.add_argument("--rig-id", default=None, help="replay, stdin: rig id (the file's stem; stdin)")
+    _add_log_arguments(g)
     _add_trajectory_arguments(g, endless)
     _add_rigs_arguments(g)
     add_plant_arguments(g)
 
 
-def add_period_argument(g, default: float | list[float] = 1e-3) -> None:
-    """``--h``: the sampling period in s (several with a list ``default``: a grid)."""
+def add_period_argument(g, default: float | list[float] = 1e-3, note: str = "") -> None:
+    """``--h``: the sampling period in s (several with a list ``default``: a grid);
+    ``note`` ends its help. Given, ``h_given`` is set (a log's source infers it else)."""
     many = isinstance(default, list)
     shown = " ".join(f"{h:g}" for h in default) if many else "%(default)g"
     g.add_argument(
@@ -140,9 +146,18 @@ def add_period_argument(g, default: float | list[float] = 1e-3) -> None:
         type=positive(float),
         nargs="+" if many else None,
         default=default,
+        action=_Given,
         metavar="S",
-        help=f"sampling period{'s' if many else ''}, s ({shown})",
+        help=f"sampling period{'s' if many else ''}, s ({shown}){note}",
     )
+
+
+class _Given(argparse.Action):
+    """Stores the value and sets ``<dest>_given``: the option was on the command line."""
+
+    def __call__(self, parser, namespace, values, option_string=None) -> None:
+        setattr(namespace, self.dest, values)
+        setattr(namespace, f"{self.dest}_given", True)
 
 
 def add_frequency_argument(
@@ -206,7 +221,7 @@ def add_answer_timeout(g, seconds: float) -> None:
 
 def _add_trajectory_arguments(g, endless: bool) -> None:
     """The sampled reference: ``--h``, ``--f``, ``--amplitude``, ``--duration``."""
-    add_period_argument(g)
+    add_period_argument(g, note="; replay, stdin: the nominal period (default: the median step)")
     add_frequency_argument(g)
     add_duration_argument(g, endless=endless)
     g.add_argument(
@@ -216,6 +231,72 @@ def _add_trajectory_arguments(g, endless: bool) -> None:
         metavar="M",
         help="reference amplitude, m (%(default)g)",
     )
+
+
+def _add_log_arguments(g) -> None:
+    """How a real rig's log is laid out (replay, stdin): ``--columns``, ``--units``,
+    ``--delimiter`` (checked at parse time by :mod:`plant.log_reader`)."""
+    from plant.log_reader import Delimiter, Units, parse_columns, parse_units
+
+    g.add_argument(
+        "--columns",
+        type=_parsed_by(parse_columns),
+        default=None,
+        metavar="t=COL,y=COL",
+        help="replay, stdin: the time and position columns, each a header name or a 0-based "
+        "index (default: the header's t and y; a headerless log of two columns is t, y)",
+    )
+    g.add_argument(
+        "--units",
+        type=_parsed_by(parse_units),
+        default=Units(),
+        metavar="t=U,y=U",
+        help="replay, stdin: the log's units, time s, ms or us, position m, mm or um (t=s,y=m)",
+    )
+    g.add_argument(
+        "--delimiter",
+        type=Delimiter,
+        choices=list(Delimiter),
+        default=Delimiter.AUTO,
+        help="replay, stdin: what separates a text log's values (auto: from its first line: a "
+        "tab, else a semicolon, else a comma, else whitespace)",
+    )
+
+
+def _parsed_by(parse: Callable[[str], object]) -> Callable[[str], object]:
+    """An argument type whose ValueError argparse shows (as the option's usage error)."""
+
+    def checked(text: str) -> object:
+        try:
+            return parse(text)
+        except ValueError as exc:
+            raise argparse.ArgumentTypeError(str(exc)) from None
+
+    return checked
+
+
+def _log_source(args: argparse.Namespace):
+    """A real rig's log, replayed (``--file``) or piped in (stdin), as the log options
+    describe it; ``--h`` only if given (else the source infers it)."""
+    from plant.log_reader import Delimiter, LogLayout, Units
+
+    layout = LogLayout(
+        getattr(args, "columns", None),
+        getattr(args, "delimiter", Delimiter.AUTO),
+        getattr(args, "units", Units()),
+    )
+    h = args.h if getattr(args, "h_given", False) else None
+    command = getattr(args, "command", None) or "rig"
+    say = lambda m: print(f"derivscope {command}: {m}", file=sys.stderr, flush=True)  # noqa: E731
+    if args.source == "replay":
+        from plant.sources import ReplaySource
+
+        if not args.file:
+            raise UsageError("--source replay needs --file FILE (a text table or .parquet)")
+        return ReplaySource(path=args.file, rig_id=args.rig_id, h=h, layout=layout, log=say)
+    from plant.pipe_source import PipeSource
+
+    return PipeSource(h, getattr(args, "format", "csv"), args.rig_id, log=say, layout=layout)
 
 
 def _add_rigs_arguments(g) -> None:
@@ -420,15 +501,8 @@ def make_source(args: argparse.Namespace):
     from plant import sources
 
     duration = None if args.duration is None or args.duration <= 0 else args.duration
-    if args.source == "replay":
-        if not args.file:
-            raise UsageError("--source replay needs --file FILE (.csv or .parquet)")
-        return sources.ReplaySource(path=args.file, rig_id=args.rig_id)
-    if args.source == "stdin":
-        from plant.pipe_source import PipeSource
-
-        say = lambda m: print(f"derivscope rig: {m}", file=sys.stderr, flush=True)  # noqa: E731
-        return PipeSource(args.h, getattr(args, "format", "csv"), args.rig_id, log=say)
+    if args.source in ("replay", "stdin"):
+        return _log_source(args)
     count, files = rig_count_and_files(args)
     if files and getattr(args, "rig_config", None):
         raise UsageError("--rig-config describes every rig: give it or --rigs FILE ..., not both")

@@ -105,17 +105,15 @@ def run(args: argparse.Namespace) -> int:
 
 def _samples(args: argparse.Namespace):
     """The whole run to tune on (one batch) and what it is, for the report."""
-    if args.file:
-        from plant.sources import ReplaySource
+    from .options import make_source
 
-        src = ReplaySource(path=args.file)
+    if args.file:  # a recording, whatever --source says (laid out as the log options say)
+        args.source = "replay"
         what = f"recording {args.file}"
     else:
-        from .options import make_source
-
         args.rigs, args.rig_id = 1, None
-        src = make_source(args)
         what = f"{args.source} at f = {args.f:g} Hz"
+    src = make_source(args)
     return src.read(src.total)[0], what
 
 

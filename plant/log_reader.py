@@ -141,6 +141,10 @@ class Units:
     t: TimeUnit = TimeUnit.S
     y: LengthUnit = LengthUnit.M
 
+    def __str__(self) -> str:
+        """As ``--units`` takes them: ``t=ms,y=mm``."""
+        return f"t={self.t},y={self.y}"
+
 
 @dataclass(frozen=True)
 class LogLayout:
@@ -230,8 +234,8 @@ class LogReader:
         self.steps = (math.inf, 0.0)  # the shortest and the longest step, s
         self._delimiter = None if layout.delimiter is Delimiter.AUTO else layout.delimiter
         self._index: dict[str, int] | None = None  # column -> its index in a row
-        self._width = 0  # values a row has (the first line's)
-        self._named = False  # the rows came with a header
+        self._width: int | None = None  # values a row has (None: the first row's)
+        self._named = False  # the width is the header's
         self._last = -math.inf  # the previous sample's time as the log has it
         self._last_t = 0.0  # ... and re-based, s
         t, y = layout.units.t.per_si, layout.units.y.per_si
@@ -256,17 +260,19 @@ class LogReader:
             if not all(_is_number(c) for c in cells):
                 self.header(cells)
                 return None
-            self._resolve(None, len(cells))
+            self._resolve(None)
         return self.row(cells)
 
     def header(self, names: Sequence[str]) -> None:
         """A table's column names (a text log's header line, a parquet file's columns)."""
-        self._resolve([str(n).strip().strip('"') for n in names], len(names))
+        self._resolve([str(n).strip().strip('"') for n in names])
 
     def row(self, cells: Sequence[Any]) -> Sample:
         """The sample of one row of values (after the header, if any)."""
         assert self._index is not None, "header() before row()"
-        if len(cells) != self._width:
+        if self._width is None:
+            self._set_width(len(cells))
+        elif len(cells) != self._width:
             first = "the header has" if self._named else "the first line has"
             raise BadLine(Fault.COLUMNS, f"{len(cells)} values, {first} {self._width}")
         return self._sample({k: cells[i] for k, i in self._index.items()})
@@ -283,22 +289,41 @@ class LogReader:
         return self._sample({k: obj[key] for k, key in keys.items() if key in obj})
 
     # -- which column is which ------------------------------------------------------------
-    def _resolve(self, names: list[str] | None, width: int) -> None:
-        """Each used column's index, from the header ``names`` (None: headerless)."""
+    def _resolve(self, names: list[str] | None) -> None:
+        """Each used column's index, from the header ``names`` (None: headerless). Rows
+        must have as many values as a header that names a used column; else as the
+        first row (a header that only precedes indices may split otherwise: names with
+        spaces between whitespace-separated values)."""
         cols = self.layout.columns
-        if cols is not None:
-            index = {"t": self._find("t", cols.t, names, width)}
-            index["y"] = self._find("y", cols.y, names, width)
-        elif names is None:
-            if width != 2:
-                raise LayoutError(
-                    f"no header and {width} columns: say which hold the time and the "
-                    "position with --columns t=COL,y=COL (0-based indices)"
-                )
+        if cols is None and names is not None:
+            index = self._by_convention(names)
+        elif cols is None:
             index = {"t": 0, "y": 1}
         else:
-            index = self._by_convention(names)
-        self._index, self._width, self._named = index, width, names is not None
+            index = {k: self._find(k, c, names) for k, c in (("t", cols.t), ("y", cols.y))}
+        self._named = names is not None and (cols is None or not self._indices_only)
+        self._index = index
+        self._width = None
+        if self._named:
+            self._set_width(len(names))
+
+    @property
+    def _indices_only(self) -> bool:
+        cols = self.layout.columns
+        return cols is not None and isinstance(cols.t, int) and isinstance(cols.y, int)
+
+    def _set_width(self, width: int) -> None:
+        """Every row's width (the header's or the first row's), checked against the
+        columns asked for."""
+        if self.layout.columns is None and not self._named and width != 2:
+            raise LayoutError(
+                f"no header and {width} columns: say which hold the time and the position "
+                "with --columns t=COL,y=COL (0-based indices)"
+            )
+        for key, i in self._index.items():
+            if i >= width:
+                raise LayoutError(f"--columns {key}={i}: the log has {width} column(s)")
+        self._width = width
 
     @staticmethod
     def _by_convention(names: list[str]) -> dict[str, int]:
@@ -318,13 +343,9 @@ class LogReader:
         return index
 
     @staticmethod
-    def _find(key: str, col: Column, names: list[str] | None, width: int) -> int:
+    def _find(key: str, col: Column, names: list[str] | None) -> int:
         if isinstance(col, int):
-            if col >= width:
-                raise LayoutError(
-                    f"--columns {key}={col}: the log has {width} column(s), 0 .. {width - 1}"
-                )
-            return col
+            return col  # (checked against the first row)
         if names is None:
             raise LayoutError(
                 f"--columns {key}={col}: the log has no header (its first line is numbers); "

@@ -251,13 +251,12 @@ def _add_log_arguments(g) -> None:
         type=_parsed_by(parse_units),
         default=Units(),
         metavar="t=U,y=U",
-        help="replay, stdin: the log's units, time s, ms or us, position m, mm or um (t=s,y=m)",
+        help="replay, stdin: the log's units, time s, ms or us, position m, mm or um (%(default)s)",
     )
     g.add_argument(
         "--delimiter",
-        type=Delimiter,
-        choices=list(Delimiter),
-        default=Delimiter.AUTO,
+        choices=[d.value for d in Delimiter],
+        default=Delimiter.AUTO.value,
         help="replay, stdin: what separates a text log's values (auto: from its first line: a "
         "tab, else a semicolon, else a comma, else whitespace)",
     )
@@ -282,7 +281,7 @@ def _log_source(args: argparse.Namespace):
 
     layout = LogLayout(
         getattr(args, "columns", None),
-        getattr(args, "delimiter", Delimiter.AUTO),
+        Delimiter(getattr(args, "delimiter", Delimiter.AUTO)),
         getattr(args, "units", Units()),
     )
     h = args.h if getattr(args, "h_given", False) else None

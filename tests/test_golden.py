@@ -3,7 +3,8 @@
 A fixed input goes through the real command line (``derivscope serve`` in one process,
 two ``derivscope rig`` in others, Zenoh on loopback): ``bench``, a replayed recording
 with its analytic reference and its truth, in real time; ``daq``, a rig piped in with
-no reference and :data:`GAP_ROWS` missing (a gap: the estimators restart). The service
+no reference and :data:`GAP_ROWS` missing (a long step of its own clock: the estimators
+restart). The service
 runs its default methods, a delayed one and one more, each of these two with a
 parameter. The test collects every estimates and metrics message, reads the recording
 back and compares with ``tests/data/golden_service.npz``:
@@ -62,7 +63,7 @@ FORMAT = 1  # of the golden file's layout (not of the service's messages)
 
 H = 1e-3  # s, both rigs' sampling period
 ROWS = 1000  # rows of each rig's input file
-GAP_ROWS = (600, 630)  # the daq rig's rows [a, b) never sent: a gap of 30 samples
+GAP_ROWS = (600, 630)  # the daq rig's rows [a, b) never sent: a step of 31 ms (31 h)
 RIGS = ("bench", "daq")
 # the service's default methods, a delayed method and one more
 METHODS = ["study", "kalman_smoother", "tracking_differentiator"]
@@ -537,12 +538,14 @@ def _by_seq(metrics: list[dict], rig: str) -> dict[int, set[str]]:
 
 def _seq_of(t_ns: np.ndarray, series: dict[str, np.ndarray], rig: str) -> np.ndarray:
     """The sample number of each recorded time (the estimates give ``t`` of each ``seq``;
-    -1 for a time no sample has)."""
+    -1 for a time no sample has). Rerun truncates seconds to whole ns: a recorded time
+    may be 1 ns short of the sample's own time rounded."""
     ns = np.rint(series[f"est/{rig}/t"] * 1e9).astype(np.int64)
     order = np.argsort(ns)
     ns, seq = ns[order], series[f"est/{rig}/seq"][order]
-    at = np.minimum(np.searchsorted(ns, t_ns), len(ns) - 1)
-    return np.where(ns[at] == t_ns, seq[at], -1)
+    at = np.clip(np.searchsorted(ns, t_ns), 1, len(ns) - 1)
+    at = np.where(np.abs(ns[at - 1] - t_ns) < np.abs(ns[at] - t_ns), at - 1, at)
+    return np.where(np.abs(ns[at] - t_ns) <= 1, seq[at], -1)
 
 
 # -- the tests -------------------------------------------------------------------------------
@@ -608,7 +611,8 @@ def test_metrics_messages_at_the_ticks_both_runs_took(served, golden):
     for rig in RIGS:
         got, want = _by_seq(served.metrics, rig), _by_seq(golden[0].metrics, rig)
         common = sorted(got.keys() & want.keys())
-        assert common and common[-1] == ROWS - 1, (rig, sorted(got), sorted(want))
+        last = expected_samples()[rig] - 1  # (seq counts the samples sent)
+        assert common and common[-1] == last, (rig, sorted(got), sorted(want))
         for s in common:
             for g, w in itertools.product(got[s], want[s]):
                 if (d := metrics_difference(json.loads(g), json.loads(w))) is not None:

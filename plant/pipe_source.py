@@ -149,7 +149,8 @@ class PipeSource(Source):
             self._ahead.clear()
             return
         what = f"median of the first {steps} steps"
-        self.h = median_period([s.t for s in self._ahead], self.reader.layout.units, what)
+        units = self.reader.layout.units
+        self.h = median_period([s.t for s in self._ahead], units, f"{NAME}: the {what}")
         self.log(f"{NAME}: nominal period h = {duration_text(self.h)} ({what})")
 
     def read(self, n: int) -> list[PositionBatch]:

@@ -33,7 +33,7 @@ def run(args: argparse.Namespace) -> int:
     source = make_source(args)
     stop = stop_signal()  # SIGINT/SIGTERM: stop publishing, still sum up
     result = demo_run.run(source, cfg, rrd=args.rrd, batch=args.batch, speed=args.speed, stop=stop)
-    end = (source.total or 0) * source.h
+    end = (source.total or 0) * (source.h or 0.0)  # (a pipe that brought no step has no h)
     print(demo_run.table(result.metrics, cfg.steady_start, end))
     if result.loops:
         print(demo_run.loop_table(result.loops))

@@ -45,6 +45,7 @@ INFER_STEPS = 50  # a pipe's nominal period: the median of its first this many s
 # an inferred period's significant digits: a clock's float noise is dropped (0.005, not
 # 0.0050000000000000044), far within what the estimators take as a step of h (1e-6 h)
 PERIOD_DIGITS = 9
+FAR = 10  # a log's steps this many times off a given nominal period are said
 
 
 class _Unit(StrEnum):
@@ -455,8 +456,24 @@ def median_period(t: Sequence[float] | np.ndarray, units: Units, what: str) -> f
     unit a time in ms read as s would need)."""
     h = float(f"{np.median(np.diff(np.asarray(t, dtype=float))):.{PERIOD_DIGITS}g}")
     if not H_RANGE[0] <= h <= H_RANGE[1]:
-        hint = "; is the time in ms? (--units t=ms)" if h > 1 and units.t is TimeUnit.S else ""
         raise ValueError(
-            f"{what}, {h:g} s, is not a sampling period in [{H_RANGE[0]:g}, {H_RANGE[1]:g}] s{hint}"
+            f"{what}, {h:g} s, is not a sampling period in [{H_RANGE[0]:g}, {H_RANGE[1]:g}] "
+            f"s{_unit_hint(h, units)}"
         )
     return h
+
+
+def _unit_hint(step: float, units: Units) -> str:
+    """What steps of ``step`` s may mean: a time in ms read as seconds."""
+    return "; is the time in ms? (--units t=ms)" if step > 1 and units.t is TimeUnit.S else ""
+
+
+def off_period(h: float, step: float, units: Units, what: str = "its median step") -> str | None:
+    """A warning when a log's ``step`` (s; ``what`` names it) is :data:`FAR` times off the
+    given nominal period ``h`` (s), else None."""
+    if h / FAR <= step <= h * FAR:
+        return None
+    return (
+        f"{what}, {duration_text(step)}, is far from the nominal period --h "
+        f"{duration_text(h)}{_unit_hint(step, units)}"
+    )

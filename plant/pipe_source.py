@@ -35,6 +35,7 @@ from .log_reader import (
     check_period,
     duration_text,
     median_period,
+    off_period,
 )
 from .sources import Source
 from .wire import RIG_ID, PositionBatch, Signals
@@ -66,6 +67,7 @@ class PipeSource(Source):
             raise ValueError(f"rig id {name!r} must match {RIG_ID.pattern} (use --rig-id)")
         self.reader = LogReader(layout, LogFormat(fmt))
         self.h = h
+        self._h_given = h is not None
         self.fmt = fmt
         self.rig_ids = [name]
         self.total = None
@@ -106,6 +108,10 @@ class PipeSource(Source):
                     continue
                 if self.reader.samples == 1:
                     self.log(f"{NAME}: time re-based: {self.reader.origin()}")
+                elif self.reader.samples == 2 and self._h_given:
+                    step, units = self.reader.steps[1], self.reader.layout.units
+                    if warning := off_period(self.h, step, units, "its first step"):
+                        self.log(f"{NAME}: {warning}")
                 self._queue.put(sample)
         except (OSError, UnicodeDecodeError) as exc:
             self.log(f"{NAME}: input ended: {exc}")

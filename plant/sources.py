@@ -26,6 +26,7 @@ from .log_reader import (
     check_period,
     duration_text,
     median_period,
+    off_period,
 )
 from .params import ControllerParams, RigParams, SensorParams
 from .sensor import Sensor, SensorArray
@@ -338,9 +339,11 @@ class ReplaySource(Source):
         rec = load_recording(self.path, self.layout, self.log)
         t = rec.columns["t"]
         file = Path(self.path).name
+        units = rec.reader.layout.units
         if self.h is None:
-            units = rec.reader.layout.units
             self.h, given = median_period(t, units, f"{file}: the median step"), "the median step"
+        elif warning := off_period(self.h, float(np.median(np.diff(t))), units):
+            self.log(f"{file}: {warning}")
         self.log(
             f"{file}: {len(t)} samples over {duration_text(t[-1])}, "
             f"{rec.reader.steps_text()}; nominal period h = {duration_text(self.h)} ({given}); "

@@ -161,6 +161,28 @@ def test_a_replay_at_real_time_keeps_the_pauses(tmp_path, port):
     assert max(arrival[i + 1] - arrival[i] for i in range(20)) < 0.15
 
 
+def test_a_given_h_far_from_the_logs_steps_is_said(tmp_path):
+    """`--h 0.017` on a log in ms read as seconds: it runs, and says what is likely wrong."""
+    text, t, _ = daq_log(200)
+    (tmp_path / "log.csv").write_text(text)
+    logs: list[str] = []
+    src = ReplaySource(path=tmp_path / "log.csv", h=0.017, log=logs.append)
+    assert src.h == 0.017
+    assert logs[0].startswith("log.csv: its median step, 20.")
+    assert logs[0].endswith(
+        " s, is far from the nominal period --h 17 ms; is the time in ms? (--units t=ms)"
+    )
+    logs.clear()
+    _read_all(PipeSource(0.017, stream=io.StringIO(text), log=logs.append))
+    assert [m for m in logs if "far" in m] == [
+        f"stdin: its first step, {duration_text(t[1] * 1e3)}, is far from the nominal period "
+        "--h 17 ms; is the time in ms? (--units t=ms)"
+    ]
+    logs.clear()
+    ReplaySource(path=tmp_path / "log.csv", h=0.017, layout=MS_MM, log=logs.append)
+    assert not [m for m in logs if "far" in m]
+
+
 @pytest.mark.parametrize(
     ("sep", "name"),
     [(",", "a.csv"), ("\t", "a.tsv"), (";", "a.csv"), ("   ", "a.txt"), (" \t ", "a.dat")],

@@ -4,6 +4,7 @@ cannot be used named and skipped, the same by both sources; bad specs are usage 
 
 from __future__ import annotations
 
+import dataclasses
 import io
 import json
 import subprocess
@@ -28,6 +29,7 @@ from plant.log_reader import (
 )
 from plant.pipe_source import PipeSource
 from plant.sources import ReplaySource
+from plant.wire import PositionBatch
 from service.cli import build_parser, main
 from service.commands.options import make_source
 
@@ -61,6 +63,13 @@ def _read_all(src, n: int = 25) -> list:
     while batch := src.read(n):
         out += batch
     return out
+
+
+def _joined(batches) -> PositionBatch:
+    """The batches a pipe gave, as one (it may hand its lines over in several)."""
+    assert batches, "nothing was read"
+    t, y = _stream(batches)
+    return dataclasses.replace(batches[0], t=t, y=y)
 
 
 def _stream(batches) -> tuple[np.ndarray, np.ndarray]:
@@ -202,7 +211,7 @@ def test_a_given_delimiter_is_used():
     """A header ``t;ms,y;mm`` would make auto-detection split on semicolons."""
     text = "t;ms,y;mm\n0,1\n2,3\n"
     layout = LogLayout(Columns("t;ms", "y;mm"), Delimiter.COMMA, Units(TimeUnit.MS))
-    (b,) = _read_all(PipeSource(None, stream=io.StringIO(text), log=print, layout=layout))
+    b = _joined(_read_all(PipeSource(None, stream=io.StringIO(text), log=print, layout=layout)))
     assert b.t.tolist() == [0.0, 0.002] and b.y.tolist() == [1.0, 3.0]
     with pytest.raises(LayoutError, match="header: missing column"):
         LogReader(LogLayout(delimiter=Delimiter.TAB)).line("t,y")
@@ -211,7 +220,7 @@ def test_a_given_delimiter_is_used():
 def test_columns_by_name_and_by_index(tmp_path):
     by_name = "Time (ms)\tValve (V)\tPosition (mm)\n5\t1.0\t20\n21\t2.0\t21.5\n"
     layout = LogLayout(Columns("Time (ms)", "Position (mm)"), units=MS_MM.units)
-    (b,) = _read_all(PipeSource(None, stream=io.StringIO(by_name), log=print, layout=layout))
+    b = _joined(_read_all(PipeSource(None, stream=io.StringIO(by_name), log=print, layout=layout)))
     assert b.t.tolist() == [0.0, 0.016] and b.y.tolist() == [0.02, 0.0215]
     # indices: headerless, and under a header whose names hold spaces between
     # whitespace-separated values (the header is passed over, not counted)
@@ -240,7 +249,7 @@ def test_units_are_converted_to_si(spec, per_s, per_m):
     src = PipeSource(
         1e-3, stream=io.StringIO(text), log=print, layout=LogLayout(units=parse_units(spec))
     )
-    (b,) = _read_all(src)
+    b = _joined(_read_all(src))
     assert b.t.tolist() == [(a - 1234.5) / per_s for a, _ in cells]
     assert b.y.tolist() == [y / per_m for _, y in cells]
 
@@ -275,7 +284,7 @@ def test_both_sources_refuse_the_same_lines_with_their_numbers(tmp_path):
     ]
     logs.clear()
     src = PipeSource(None, stream=io.StringIO(BAD_LINES), log=logs.append, layout=MS_MM)
-    (p,) = _read_all(src)
+    p = _joined(_read_all(src))
     assert p.t.tolist() == b.t.tolist() and p.y.tolist() == b.y.tolist() and p.seq == 0
     assert [m for m in logs if "skipped" in m] == [f"stdin: {m}" for m in REFUSED]
 
@@ -310,7 +319,9 @@ def test_options_that_do_not_fit_the_format(tmp_path):
         ReplaySource(path=tmp_path / "p.parquet", layout=LogLayout(delimiter=Delimiter.TAB))
     obj = '{"time_ms": 5, "pos": 2}\n{"time_ms": 7, "pos": 3}\n'
     layout = LogLayout(Columns("time_ms", "pos"), units=MS_MM.units)
-    (b,) = _read_all(PipeSource(None, "jsonl", stream=io.StringIO(obj), log=print, layout=layout))
+    b = _joined(
+        _read_all(PipeSource(None, "jsonl", stream=io.StringIO(obj), log=print, layout=layout))
+    )
     assert b.t.tolist() == [0.0, 0.002] and b.y.tolist() == [0.002, 0.003]
 
 

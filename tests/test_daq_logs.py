@@ -367,3 +367,14 @@ def test_a_bad_header_on_stdin_ends_the_rig_with_the_error(port):
         _, err = proc.communicate("a,b\n1,2\n", timeout=60)
     assert proc.returncode == 2, err
     assert "stdin: line 1: --columns t=time: no such column; the header has ['a', 'b']" in err
+
+
+def test_tune_refuses_a_free_running_log_saying_what_to_do(tmp_path, capsys):
+    text, _, _ = daq_log(600)
+    (tmp_path / "log.tsv").write_text(text)
+    argv = ["tune", "--file", str(tmp_path / "log.tsv"), "--columns", "t=0,y=1"]
+    argv += ["--units", "t=ms,y=mm", "--methods", "backward", "--out", str(tmp_path / "x.toml")]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert "is not uniformly sampled" in err and "rig --source replay" in err
+    assert not (tmp_path / "x.toml").exists()

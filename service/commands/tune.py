@@ -80,6 +80,7 @@ def run(args: argparse.Namespace) -> int:
     if not args.file and args.source in ("rig", "reference"):
         check_steady_state(args.duration, args.steady_start)
     b, what = _samples(args)
+    _check_uniform(b, what)
     target, ref_text, ref = _target(args, b, what)
     start = min(args.steady_start, b.t[-1] / 2)
     sel = (b.t >= start) & np.isfinite(target)  # (the smoothed fit stops D before the end)
@@ -115,6 +116,24 @@ def _samples(args: argparse.Namespace):
         what = f"{args.source} at f = {args.f:g} Hz"
     src = make_source(args)
     return src.read(src.total)[0], what
+
+
+UNIFORM_TOLERANCE = 1e-3  # relative: the tuner takes a recording whose steps are h to this
+
+
+def _check_uniform(b, what: str) -> None:
+    """The tuner scores on a uniform grid (its windows, its truth-free reference): a
+    recording from a free-running DAQ is refused, saying what to do instead."""
+    import numpy as np
+
+    steps = np.diff(b.t)
+    if len(steps) and np.abs(steps - b.h).max() > UNIFORM_TOLERANCE * b.h:
+        raise ValueError(
+            f"the {what} is not uniformly sampled (steps {steps.min() * 1e3:.4g} to "
+            f"{steps.max() * 1e3:.4g} ms around h = {b.h * 1e3:.4g} ms): tune searches on a "
+            "uniform grid only; such a log is estimated live as it is (rig --source replay "
+            "with serve), or tune on a uniformly sampled run of the same bench"
+        )
 
 
 def _target(args: argparse.Namespace, b, what: str):

@@ -33,7 +33,10 @@ def run(args: argparse.Namespace) -> int:
     source = make_source(args)
     stop = stop_signal()  # SIGINT/SIGTERM: stop publishing, still sum up
     result = demo_run.run(source, cfg, rrd=args.rrd, batch=args.batch, speed=args.speed, stop=stop)
-    end = (source.total or 0) * (source.h or 0.0)  # (a pipe that brought no step has no h)
+    # the end of the steady window: the last sample's own time (a log's pauses included)
+    # and its nominal period
+    rigs = result.status.get("rigs", {}).values()
+    end = max((r["t"] + r["h"] for r in rigs if r.get("t") is not None and r.get("h")), default=0.0)
     print(demo_run.table(result.metrics, cfg.steady_start, end))
     if result.loops:
         print(demo_run.loop_table(result.loops))

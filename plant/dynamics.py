@@ -211,44 +211,94 @@ def twisting(e, de, dde, ctrl, h, G):
 
 
 @numba.njit(cache=True)
-def simulate(state, ctrl, first, n, hc, k, substeps, P, G, amp, omega, truth, ref, u_log):
-    """Advance every rig over samples ``first .. first + n - 1`` (``h = k hc``).
+def reference(t, amp, omega, out):
+    """The reference ``A sin(w t)`` and its two derivatives at ``t`` (s) into ``out`` (3,)."""
+    yr = amp * math.sin(omega * t)
+    out[0] = yr
+    out[1] = amp * omega * math.cos(omega * t)
+    out[2] = -omega * omega * yr
 
-    The controller runs ``k`` times per sampling period, at the control period ``hc``:
-    control step ``c`` is at ``t = c hc``, sample ``i`` at control step ``i k`` (so a
-    stream sampled every ``k`` control steps is exactly every k-th sample of the
-    stream sampled at every one). ``state`` (R, 5) and the controller's ``ctrl`` (R, 2)
-    are updated in place. For each sample the true ``[y, v, a]`` at the sampling
-    instant go to ``truth`` (3, n, R), the reference to ``ref`` (3, n, R)
-    and the command computed at that instant to ``u_log`` (n, R); the controller sees the
-    true states at each control instant and its output is held over the control period
-    (zero-order hold), integrated by ``substeps`` RK4 steps.
+
+@numba.njit(cache=True)
+def references(times, count, amp, omega, ref):
+    """:func:`reference` at ``times[j, r]`` (s) into ``ref[:, j, r]`` for ``j < count[r]``."""
+    now = np.empty(3)
+    for r in range(times.shape[1]):
+        for j in range(count[r]):
+            reference(times[j, r], amp[r], omega[r], now)
+            ref[0, j, r], ref[1, j, r], ref[2, j, r] = now[0], now[1], now[2]
+
+
+@numba.njit(cache=True)
+def _sample(s, t, P, truth, j, r, d):
+    """The true ``[y, v, a]`` of state ``s`` at ``t`` into ``truth[:, j, r]`` (``d``: work)."""
+    derivative(s, 0.0, t, P, d)  # the acceleration does not depend on u directly
+    truth[0, j, r] = s[0]
+    truth[1, j, r] = s[1]
+    truth[2, j, r] = d[1]
+
+
+@numba.njit(cache=True)
+def control_period(s, u, t, dt, substeps, P, tau, lo, hi, r, truth, w):
+    """Integrate state ``s`` over one control period from ``t`` (s): ``substeps`` RK4
+    steps of ``dt`` with the command ``u`` (V) held. Samples ``j = lo .. hi - 1`` of rig
+    ``r``, at ``t + tau[j, r]`` (sorted, in ``[0, substeps dt)``), get the true ``[y, v,
+    a]`` in ``truth[:, j, r]``: the state at the sub-step boundary ``t + i dt`` before
+    the instant advanced to it by one RK4 step of ``tau - i dt`` (the same scheme as the
+    plant's, so the error is RK4's, O(dt^5) per step). ``w``: work arrays (7, 5)."""
+    k1, k2, k3, k4, tmp, c, d = w[0], w[1], w[2], w[3], w[4], w[5], w[6]
+    j = lo
+    for i in range(substeps):
+        t0 = t + i * dt
+        while j < hi and (i == substeps - 1 or tau[j, r] < (i + 1) * dt):
+            rest = tau[j, r] - i * dt
+            c[:] = s
+            if rest > 0.0:
+                rk4_step(c, u, t0, rest, P, k1, k2, k3, k4, tmp)
+            _sample(c, t0 + rest, P, truth, j, r, d)
+            j += 1
+        rk4_step(s, u, t0, dt, P, k1, k2, k3, k4, tmp)
+
+
+@numba.njit(cache=True)
+def simulate(
+    state, ctrl, first, steps, hc, substeps, P, G, amp, omega, at, tau, times, count, truth, ref, u
+):
+    """Advance every rig over control steps ``first .. first + steps - 1`` (step ``c``
+    at ``t = c hc``), sampling it on the way.
+
+    ``state`` (R, 5) and the controller's ``ctrl`` (R, 2) are updated in place. The
+    controller sees the true states at each control instant; its output is held over
+    the control period (zero-order hold), integrated by ``substeps`` RK4 steps. Sample
+    ``j < count[r]`` of rig ``r`` is taken ``tau[j, r]`` s after control step ``first +
+    at[j, r]`` (sorted; (m, R) arrays): its true ``[y, v, a]`` go to ``truth[:, j, r]``,
+    the reference at ``times[j, r]`` (s) to ``ref[:, j, r]`` (3, m, R), the command held
+    then to ``u[j, r]``. A sample at ``tau = 0`` is the state at the control instant (a
+    stream on the control clock: every ``k``-th control step, ``tau = 0``).
     """
     R = state.shape[0]
     dt = hc / substeps
     d = np.empty(5)
-    k1, k2, k3, k4, tmp = np.empty(5), np.empty(5), np.empty(5), np.empty(5), np.empty(5)
+    w = np.empty((7, 5))
+    now = np.empty(3)
     for r in range(R):
         s = state[r]
-        for j in range(n):
-            for c in range(k):
-                t = ((first + j) * k + c) * hc
-                yr = amp[r] * math.sin(omega[r] * t)
-                vr = amp[r] * omega[r] * math.cos(omega[r] * t)
-                ar = -omega[r] * omega[r] * yr
-                derivative(s, 0.0, t, P, d)  # acceleration does not depend on u directly
-                if c == 0:
-                    truth[0, j, r] = s[0]
-                    truth[1, j, r] = s[1]
-                    truth[2, j, r] = d[1]
-                    ref[0, j, r] = yr
-                    ref[1, j, r] = vr
-                    ref[2, j, r] = ar
-                u = twisting(s[0] - yr, s[1] - vr, d[1] - ar, ctrl[r], hc, G)
-                if c == 0:
-                    u_log[j, r] = u
-                for i in range(substeps):
-                    rk4_step(s, u, t + i * dt, dt, P, k1, k2, k3, k4, tmp)
+        j = 0
+        for c in range(steps):
+            t = (first + c) * hc
+            reference(t, amp[r], omega[r], now)
+            derivative(s, 0.0, t, P, d)  # the acceleration does not depend on u directly
+            ur = twisting(s[0] - now[0], s[1] - now[1], d[1] - now[2], ctrl[r], hc, G)
+            lo = j
+            while j < count[r] and at[j, r] == c:
+                u[j, r] = ur
+                reference(times[j, r], amp[r], omega[r], now)
+                ref[0, j, r], ref[1, j, r], ref[2, j, r] = now[0], now[1], now[2]
+                j += 1
+            while lo < j and tau[lo, r] == 0.0:  # on the control instant: the state itself
+                truth[0, lo, r], truth[1, lo, r], truth[2, lo, r] = s[0], s[1], d[1]
+                lo += 1
+            control_period(s, ur, t, dt, substeps, P, tau, lo, j, r, truth, w)
 
 
 @numba.njit(cache=True)
@@ -258,10 +308,7 @@ def observe(state, t, P, amp, omega, truth, ref):
     :func:`simulate` computes at a control instant, for a loop closed outside."""
     d = np.empty(5)
     for r in range(state.shape[0]):
-        yr = amp[r] * math.sin(omega[r] * t)
-        ref[0, r] = yr
-        ref[1, r] = amp[r] * omega[r] * math.cos(omega[r] * t)
-        ref[2, r] = -omega[r] * omega[r] * yr
+        reference(t, amp[r], omega[r], ref[:, r])
         derivative(state[r], 0.0, t, P, d)
         truth[0, r] = state[r, 0]
         truth[1, r] = state[r, 1]
@@ -269,22 +316,22 @@ def observe(state, t, P, amp, omega, truth, ref):
 
 
 @numba.njit(cache=True)
-def act(state, ctrl, t, hc, substeps, P, G, e, de, dde, u, sigma):
+def act(state, ctrl, t, hc, substeps, P, G, e, de, dde, u, sigma, tau, lo, hi, truth):
     """One control period from ``t`` for every rig, the controller fed from outside:
     tracking error ``e`` (m) and its derivatives ``de`` (m/s), ``dde`` (m/s^2) as the
     loop measured and estimated them. Writes the command ``u`` (V, held over the
     period) and the sliding variable ``sigma = de + lam e`` (m/s). A rig whose
     feedback is not finite (its differentiator has no estimate yet) gets ``u = 0``
-    (valve centred) and its gain is left as it is."""
+    (valve centred) and its gain is left as it is. Samples ``lo[r] .. hi[r] - 1`` of
+    rig ``r``, ``tau`` s into the period, get their true ``[y, v, a]`` in ``truth``
+    (:func:`control_period`)."""
     dt = hc / substeps
-    k1, k2, k3, k4, tmp = np.empty(5), np.empty(5), np.empty(5), np.empty(5), np.empty(5)
+    w = np.empty((7, 5))
     for r in range(state.shape[0]):
-        s = state[r]
         if math.isfinite(e[r]) and math.isfinite(de[r]) and math.isfinite(dde[r]):
             ur = twisting(e[r], de[r], dde[r], ctrl[r], hc, G)
         else:
             ur = 0.0
         u[r] = ur
         sigma[r] = de[r] + G[C_LAM] * e[r]
-        for i in range(substeps):
-            rk4_step(s, ur, t + i * dt, dt, P, k1, k2, k3, k4, tmp)
+        control_period(state[r], ur, t, dt, substeps, P, tau, lo[r], hi[r], r, truth, w)

@@ -159,3 +159,52 @@ class SensorParams:
             raise ValueError(f"sensor noise_std must be >= 0 m, got {self.noise_std!r}")
         if not math.isfinite(self.bias):
             raise ValueError(f"sensor bias must be finite, got {self.bias!r}")
+
+
+@dataclass(frozen=True)
+class DaqParams:
+    """The data acquisition's clock (``plant/daq.py``): a free-running sampling loop of
+    nominal period ``h``. The defaults are a perfect clock (samples at ``seq h``, none
+    lost, no stalls).
+
+    - ``jitter`` F in [0, 1): step ``i`` is ``h (1 + F u_i)``, ``u_i ~ U[-1, 1]``
+      independent; the instants are the running sum of the steps (no clock behind them);
+    - ``drop`` P in [0, 0.5]: each sample is lost with probability P (never published;
+      ``seq`` jumps over it);
+    - ``pause_every``, ``pause_length`` (s; both 0: no stalls): the loop stalls at the
+      events of a Poisson process of rate ``1 / pause_every`` on its running time (the
+      time it spends sampling, stalls excluded), each stall adding ``pause_length`` to
+      the step it falls in; no sample is taken during a stall and ``seq`` does not count
+      it.
+    """
+
+    jitter: float = 0.0  # 1, relative half-width of each step's spread
+    drop: float = 0.0  # 1, probability that a sample is lost
+    pause_every: float = 0.0  # s, mean running time between stalls (0: no stalls)
+    pause_length: float = 0.0  # s, each stall's length
+
+    @property
+    def on_grid(self) -> bool:
+        """True when the samples are at ``seq h`` exactly (no jitter, no stalls)."""
+        return self.jitter == 0 and self.pause_every == 0
+
+    def validate(self) -> None:
+        """ValueError naming the first setting out of range."""
+        for name in ("jitter", "drop", "pause_every", "pause_length"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not (isinstance(v, int | float) and math.isfinite(v)):
+                raise ValueError(f"daq {name} must be a finite number, got {v!r}")
+        if not 0 <= self.jitter < 1:
+            raise ValueError(f"daq jitter must be in [0, 1) (steps h (1 +- F)), got {self.jitter}")
+        if not 0 <= self.drop <= 0.5:
+            raise ValueError(f"daq drop must be a probability in [0, 0.5], got {self.drop}")
+        if self.pause_every < 0 or self.pause_length < 0:
+            raise ValueError(
+                f"daq pause_every and pause_length must be >= 0 s, got {self.pause_every} "
+                f"and {self.pause_length}"
+            )
+        if (self.pause_every > 0) != (self.pause_length > 0):
+            raise ValueError(
+                "daq pauses need both pause_every and pause_length > 0 (both 0: no pauses), "
+                f"got pause_every = {self.pause_every} s, pause_length = {self.pause_length} s"
+            )

@@ -19,7 +19,8 @@ from .sources import Source
 @dataclass
 class PublishStats:
     messages: int = 0
-    samples: int = 0  # per rig
+    samples: int = 0  # per rig (the most of any: a DAQ that loses samples loses its own)
+    total: int = 0  # samples of every rig
     elapsed: float = 0.0  # wall seconds from the first deadline's origin
     max_lag: float = 0.0  # worst lateness of a batch behind its deadline (s)
     unseen: int = 0  # samples (all rigs) published while no subscriber matched
@@ -111,11 +112,12 @@ def publish(
 ) -> PublishStats:
     """Publish every rig of ``source`` on ``derivscope/rig/<rig>/position``.
 
-    ``speed`` is the multiple of real time (0: as fast as possible). Batch ``k`` of
-    ``batch`` samples leaves when its last sample exists: at ``start + t_last / speed``,
-    so pacing never drifts. Holds a liveliness token per rig while it runs, and, for a
-    source that knows what its benches are (``source.info(rig)``), answers queries on
-    ``derivscope/rig/<rig>/info`` with it (:func:`wire.encode_info`).
+    ``speed`` is the multiple of real time (0: as fast as possible). What the source
+    reads for ``batch`` sampling periods leaves when its last sample exists: at ``start
+    + t_last / speed`` (``t_last`` its sample time), so pacing never drifts. Holds a
+    liveliness token per rig while it runs, and, for a source that knows what its
+    benches are (``source.info(rig)``), answers queries on ``derivscope/rig/<rig>/info``
+    with it (:func:`wire.encode_info`).
     """
     check_pacing(batch, speed)
     stop = stop or threading.Event()
@@ -128,13 +130,16 @@ def publish(
         start = time.monotonic()
         loss = _LossWatch(pubs[source.rig_ids[0]], log)
         for batches in source.batches(batch):
-            if stop.is_set() or not _paced(batches[0], source.h, start, speed, stop, stats):
+            if stop.is_set() or not _paced(batches, start, speed, stop, stats):
                 break
+            per_rig: dict[str, int] = {}
             for b in batches:
                 pubs[b.rig].put(wire.encode_position(b))
                 stats.messages += 1
-            stats.samples += len(batches[0])
-            loss.batch(sum(len(b) for b in batches))
+                per_rig[b.rig] = per_rig.get(b.rig, 0) + len(b)
+            stats.samples += max(per_rig.values())
+            stats.total += sum(per_rig.values())
+            loss.batch(sum(per_rig.values()))
         loss.end()
         stats.unseen = loss.total
         stats.elapsed = time.monotonic() - start
@@ -170,18 +175,18 @@ def _declared(
 
 
 def _paced(
-    first: wire.PositionBatch,
-    h: float,
+    batches: list[wire.PositionBatch],
     start: float,
     speed: float,
     stop: threading.Event,
     stats: PublishStats,
 ) -> bool:
-    """Wait until the batch's last sample exists (``start + t_last / speed``; at once for
-    ``speed`` 0, or when late: the lag is kept); False if stopped meanwhile."""
+    """Wait until the last sample of ``batches`` exists (``start + t_last / speed``, its
+    own sample time; at once for ``speed`` 0, or when late: the lag is kept); False if
+    stopped meanwhile."""
     if speed <= 0:
         return True
-    due = start + (first.seq + len(first) - 1) * h / speed
+    due = start + max(float(b.t[-1]) for b in batches) / speed
     now = time.monotonic()
     if due > now:
         return not stop.wait(due - now)

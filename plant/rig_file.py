@@ -1,4 +1,4 @@
-"""Rig description files: a bench's plant, controller, sensor and control period in TOML.
+"""Rig description files: a bench's plant, controller, sensor, DAQ and control period in TOML.
 
 Every key has a unit and an allowed range; :func:`load` refuses unknown keys, wrong
 types and values out of range with an error naming the key (and the file), and
@@ -11,6 +11,8 @@ types and values out of range with an error naming the key (and the file), and
     law = "adaptive_twisting"
     [sensor]
     bits = 16
+    [daq]
+    jitter = 0.0
 """
 
 from __future__ import annotations
@@ -20,7 +22,7 @@ import tomllib
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 
-from .params import CONTROL_LAWS, ControllerParams, RigParams, SensorParams
+from .params import CONTROL_LAWS, ControllerParams, DaqParams, RigParams, SensorParams
 from .simulation import CONTROL_H
 
 # key: (unit, what it is, lowest, highest). The ranges are what a bench of this class
@@ -67,17 +69,31 @@ SENSOR_KEYS: dict[str, tuple[str, str, float, float]] = {
     "noise_std": ("m", "white noise standard deviation", 0.0, 1e-2),
     "bias": ("m", "constant bias", -1.0, 1.0),
 }
+DAQ_KEYS: dict[str, tuple[str, str, float, float]] = {
+    "jitter": ("1", "free-running sampling: each step h (1 + jitter u), u ~ U[-1, 1]", 0.0, 1.0),
+    "drop": ("1", "probability that a sample is lost (never published; seq skips it)", 0.0, 0.5),
+    "pause_every": ("s", "mean running time between stalls (0: no stalls)", 0.0, 1e6),
+    "pause_length": ("s", "each stall's length, no sample taken (0: no stalls)", 0.0, 3600.0),
+}
 CONTROL_H_RANGE = (1e-5, 0.1)  # s
 INTEGER_KEYS = {"bits"}
+OPEN_ABOVE = {"jitter"}  # keys whose highest value is excluded (jitter 1: a step of 0)
+SECTIONS = {
+    "plant": (PLANT_KEYS, RigParams),
+    "controller": (CONTROLLER_KEYS, ControllerParams),
+    "sensor": (SENSOR_KEYS, SensorParams),
+    "daq": (DAQ_KEYS, DaqParams),
+}
 
 
 @dataclass(frozen=True)
 class RigDescription:
-    """One bench: its plant, position controller, sensor and control period (s)."""
+    """One bench: its plant, position controller, sensor, DAQ and control period (s)."""
 
     rig: RigParams = field(default_factory=RigParams)
     controller: ControllerParams = field(default_factory=ControllerParams)
     sensor: SensorParams = field(default_factory=SensorParams)
+    daq: DaqParams = field(default_factory=DaqParams)
     control_h: float = CONTROL_H
     source: str | None = None  # the file it came from
     # what the position controller runs on: None, the true state (idealised); else a
@@ -85,14 +101,16 @@ class RigDescription:
     feedback: str | None = None
 
 
-def _value(where: str, key: str, v, spec: tuple, integer: bool = False):
+def _value(where: str, key: str, v, spec: tuple, integer: bool = False, open_above=False):
     unit, _, lo, hi = spec
     kind = "an integer" if integer else "a number"
     ok_type = isinstance(v, int) if integer else isinstance(v, int | float)
     if isinstance(v, bool) or not ok_type:
         raise ValueError(f"{where}{key} must be {kind} ({unit}), got {v!r}")
-    if not (math.isfinite(v) and lo <= v <= hi):
-        raise ValueError(f"{where}{key} = {v!r} is out of range: allowed {lo:g} .. {hi:g} {unit}")
+    if not (math.isfinite(v) and lo <= v <= hi and not (open_above and v == hi)):
+        top = f"< {hi:g}" if open_above else f"{hi:g}"
+        shown = "" if unit == "1" else f" {unit}"  # a ratio has no unit to name
+        raise ValueError(f"{where}{key} = {v!r} is out of range: allowed {lo:g} .. {top}{shown}")
     return v if integer else float(v)
 
 
@@ -101,8 +119,8 @@ def checked(name: str | None, key: str, v, where: str = ""):
     unit and range, as in a file (the command line's overrides use it too)."""
     if name is None:
         return _value(where, key, v, ("s", "", *CONTROL_H_RANGE))
-    keys = {"plant": PLANT_KEYS, "controller": CONTROLLER_KEYS, "sensor": SENSOR_KEYS}[name]
-    return _value(f"{where}{name}.", key, v, keys[key], key in INTEGER_KEYS)
+    keys = SECTIONS[name][0]
+    return _value(f"{where}{name}.", key, v, keys[key], key in INTEGER_KEYS, key in OPEN_ABOVE)
 
 
 def _section(where: str, name: str, table, keys: dict, cls) -> object:
@@ -134,7 +152,7 @@ def _section(where: str, name: str, table, keys: dict, cls) -> object:
 def parse(data: dict, source: str | None = None) -> RigDescription:
     """A description from parsed TOML (``source`` names it in errors)."""
     where = f"{source}: " if source else ""
-    sections = {"plant", "controller", "sensor", "control_h", "feedback"}
+    sections = {*SECTIONS, "control_h", "feedback"}
     for key in data:
         if key not in sections:
             raise ValueError(f"{where}unknown key {key} (allowed: {', '.join(sorted(sections))})")
@@ -147,13 +165,16 @@ def parse(data: dict, source: str | None = None) -> RigDescription:
             f'{where}feedback must be a text like "sliding_mode L=20" (at most 200 '
             f"characters), got {feedback!r}"
         )
+    tables = {
+        name: _section(where, name, data.get(name, {}), keys, cls)
+        for name, (keys, cls) in SECTIONS.items()
+    }
     return RigDescription(
         feedback=feedback,
-        rig=_section(where, "plant", data.get("plant", {}), PLANT_KEYS, RigParams),
-        controller=_section(
-            where, "controller", data.get("controller", {}), CONTROLLER_KEYS, ControllerParams
-        ),
-        sensor=_section(where, "sensor", data.get("sensor", {}), SENSOR_KEYS, SensorParams),
+        rig=tables["plant"],
+        controller=tables["controller"],
+        sensor=tables["sensor"],
+        daq=tables["daq"],
         control_h=control_h,
         source=source,
     )
@@ -176,7 +197,8 @@ def load(path: str | Path) -> RigDescription:
 def _line(key: str, value, spec: tuple) -> str:
     unit, what, lo, hi = spec
     text = f'"{value}"' if isinstance(value, str) else repr(value)
-    return f"{f'{key} = {text}':<34}# {unit}: {what} ({lo:g} .. {hi:g})"
+    top = f"<{hi:g}" if key in OPEN_ABOVE else f"{hi:g}"
+    return f"{f'{key} = {text}':<34}# {unit}: {what} ({lo:g} .. {top})"
 
 
 def default_text() -> str:
@@ -184,7 +206,7 @@ def default_text() -> str:
     d = RigDescription()
     out = [
         "# derivscope rig description: the simulated bench (plant, position controller,",
-        "# sensor, control period). SI units; every key optional (defaults below).",
+        "# sensor, DAQ, control period). SI units; every key optional (defaults below).",
         "# Use: derivscope rig --rig-config THIS.toml (also demo, study, tune).",
         "",
         _line("control_h", d.control_h, ("s", "period of the position loop", *CONTROL_H_RANGE)),
@@ -200,16 +222,21 @@ def default_text() -> str:
     out += [_line(k, getattr(d.controller, k), spec) for k, spec in CONTROLLER_KEYS.items()]
     out += ["", "[sensor]"]
     out += [_line(k, getattr(d.sensor, k), spec) for k, spec in SENSOR_KEYS.items()]
+    out += [
+        "",
+        "[daq]",
+        "# the sampling loop's clock, nominal period h (the defaults: samples at seq h, none",
+        "# lost, no stalls); stalls: a Poisson process of mean interval pause_every on the",
+        "# loop's running time, each adding pause_length to one step (plant/README.md)",
+    ]
+    out += [_line(k, getattr(d.daq, k), spec) for k, spec in DAQ_KEYS.items()]
     return "\n".join(out) + "\n"
 
 
 def _check_tables_cover_the_parameters() -> None:
     """Every parameter of the dataclasses has a key here (run by the tests)."""
-    for cls, keys, extra in (
-        (RigParams, PLANT_KEYS, set()),
-        (ControllerParams, CONTROLLER_KEYS, {"law"}),
-        (SensorParams, SENSOR_KEYS, set()),
-    ):
+    for keys, cls in SECTIONS.values():
+        extra = {"law"} if cls is ControllerParams else set()
         missing = {f.name for f in fields(cls)} - set(keys) - extra
         if missing:
             raise AssertionError(f"{cls.__name__}: no rig-file key for {sorted(missing)}")

@@ -15,11 +15,14 @@ class Sensor:
     """Measures a true position (m) like a ``bits``-bit ADC over ``span`` centred on 0.
 
     ``y_meas = clip(q round((y + bias + n) / q), -span/2, span/2 - q)``, ``n ~ N(0, std^2)``
-    drawn from a generator seeded with ``seed``: the same seed and the same true
+    drawn from a generator seeded with ``seed`` (a number or a ``SeedSequence``): the
+    same seed and the same true
     positions give the same samples bit for bit, whatever the block sizes.
     """
 
-    def __init__(self, params: SensorParams | None = None, seed: int = 0) -> None:
+    def __init__(
+        self, params: SensorParams | None = None, seed: int | np.random.SeedSequence = 0
+    ) -> None:
         self.params = params or SensorParams()
         self.params.validate()
         self.seed = seed

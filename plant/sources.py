@@ -13,7 +13,8 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from .params import ControllerParams, RigParams, SensorParams
+from .daq import DaqClock, DaqStream, Samples, seed_sequence
+from .params import ControllerParams, DaqParams, RigParams, SensorParams
 from .sensor import Sensor, SensorArray
 from .simulation import CONTROL_H, PlantSimulation
 from .wire import RIG_ID, LoopSignals, PositionBatch, Signals
@@ -47,10 +48,31 @@ def _remaining(total: int | None, index: int, n: int) -> int:
     return n if total is None else max(0, min(n, total - index))
 
 
+@dataclass(frozen=True)
+class _Columns:
+    """One rig's signals at the samples its DAQ took in a block (aligned with them)."""
+
+    y: np.ndarray
+    analytic: Signals
+    truth: Signals
+    loop: LoopSignals | None = None
+
+
+def _cut(s, lo: int, hi: int):
+    """``s`` (Signals or LoopSignals) restricted to samples ``lo .. hi - 1``."""
+    if isinstance(s, LoopSignals):
+        return LoopSignals(s.u[lo:hi], s.sigma[lo:hi], s.e[lo:hi], s.feedback, s.unstable)
+    return Signals(s.y[lo:hi], s.v[lo:hi], s.a[lo:hi])
+
+
 @dataclass
 class _SineRigs(Source):
-    """``rigs`` rigs tracking ``A sin(2 pi f t)``, sampled every ``h`` through the sensor;
-    rig ``i`` (named ``rig{first_rig + i}``) uses sensor seed ``seed + first_rig + i``."""
+    """``rigs`` rigs tracking ``A sin(2 pi f t)``, sampled by a DAQ of nominal period ``h``
+    through the sensor; rig ``i`` (named ``rig{first_rig + i}``) uses seed ``seed +
+    first_rig + i`` for its sensor and its DAQ (:mod:`plant.daq`, ``daq``: the perfect
+    clock by default). ``read(n)`` covers the next ``n`` sampling periods of time: a
+    rig's samples in them, in one message per run of consecutive ``seq`` (a lost sample
+    splits it), about ``n`` of them when the DAQ runs free, exactly ``n`` on the grid."""
 
     h: float = 1e-3
     f: float = 0.5
@@ -60,6 +82,7 @@ class _SineRigs(Source):
     rigs: int = 1
     sensor: SensorParams = field(default_factory=SensorParams)
     first_rig: int = 0
+    daq: DaqParams = field(default_factory=DaqParams)
 
     def __post_init__(self) -> None:
         if not (isinstance(self.first_rig, int) and 0 <= self.first_rig <= 1_000_000):
@@ -68,10 +91,50 @@ class _SineRigs(Source):
             v = getattr(self, name)
             if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
+        self.daq.validate()
         first = self.first_rig
         self.sensors = [Sensor(self.sensor, self.seed + first + i) for i in range(self.rigs)]
+        self.clocks = [DaqClock(self.daq, self.h, self.seed + first + i) for i in range(self.rigs)]
         self.rig_ids = rig_names(self.rigs, first)
         self.total = None if self.duration is None else round(self.duration / self.h)
+        self.index = 0  # sampling periods read so far
+
+    def read(self, n: int) -> list[PositionBatch]:
+        """The samples of the next ``n`` sampling periods (a block without any sample
+        published, every one lost or stalled, is skipped: [] only at the end)."""
+        while (periods := _remaining(self.total, self.index, n)) > 0:
+            if self.daq.on_grid:  # the samples are the periods' own instants
+                taken = [c.take(periods) for c in self.clocks]
+            else:
+                end = self._window_end(periods)
+                taken = [c.until(end) for c in self.clocks]
+            columns = self._sample(periods, taken)
+            self.index += periods
+            out = [
+                PositionBatch(
+                    rig,
+                    tk.seq + lo,
+                    self.h,
+                    tk.t[lo:hi],
+                    col.y[lo:hi],
+                    _cut(col.analytic, lo, hi),
+                    _cut(col.truth, lo, hi),
+                    None if col.loop is None else _cut(col.loop, lo, hi),
+                )
+                for rig, tk, col in zip(self.rig_ids, taken, columns, strict=True)
+                for lo, hi in tk.runs()
+            ]
+            if out:
+                return out
+        return []
+
+    def _window_end(self, periods: int) -> float:
+        """The end (s) of the next ``periods`` sampling periods."""
+        return (self.index + periods) * self.h
+
+    def _sample(self, periods: int, taken: list[Samples]) -> list[_Columns]:
+        """Each rig's signals at its samples ``taken`` over the next ``periods``."""
+        raise NotImplementedError
 
 
 @dataclass
@@ -99,6 +162,10 @@ class SimulatedRig(_SineRigs):
         if (self.feedback is None) != (self.feedback_name in (None, "truth")):
             raise ValueError("a feedback method needs its estimator (and only it does)")
         self._sensor_array: SensorArray | None = None  # the loop's (made at its first step)
+        # a closed loop reads the sensors at the control instants: a free-running DAQ
+        # reads them at its own, with noise of its own
+        seeds = (self.seed + self.first_rig + i for i in range(self.rigs))
+        self._daq_sensors = [Sensor(self.sensor, seed_sequence(s, DaqStream.NOISE)) for s in seeds]
 
     def _measure(self, y: np.ndarray) -> np.ndarray:
         """One sample of every rig's sensor (the loop's, at the control period)."""
@@ -108,7 +175,7 @@ class SimulatedRig(_SineRigs):
 
     def info(self, rig: str) -> dict:
         """What the bench is (``derivscope/rig/<rig>/info``, the rig's Rerun log): the
-        plant, controller and sensor parameters (SI units), the periods (s)."""
+        plant, controller, sensor and DAQ parameters (SI units), the periods (s)."""
         return {
             "rig": rig,
             "kind": "simulated",
@@ -119,46 +186,57 @@ class SimulatedRig(_SineRigs):
             "plant": dataclasses.asdict(self.rig),
             "controller": dataclasses.asdict(self.controller),
             "sensor": dataclasses.asdict(self.sensor),
+            "daq": dataclasses.asdict(self.daq),
             "description": self.description,
             "feedback": self.feedback_name or "truth (not published)",
         }
 
-    def read(self, n: int) -> list[PositionBatch]:
-        first = self.sim.index
-        n = _remaining(self.total, first, n)
-        if n == 0:
-            return []
+    def _window_end(self, periods: int) -> float:
+        return self.sim.window(periods)[1]
+
+    def _sample(self, periods: int, taken: list[Samples]) -> list[_Columns]:
+        """The plant at the DAQ's instants (on the grid: the sampling instants, the
+        sensor's noise drawn at the control rate, every k-th used; free: the instants
+        ``taken``, the physics integrated to each), through the sensor."""
+        at = None if self.daq.on_grid else [tk.t for tk in taken]
+        counts = [len(tk) for tk in taken]
         loop = None
         if self.feedback is not None:
-            truth, ref, y, loop = self.sim.advance_closed(n, self._measure, self.feedback)
+            truth, ref, y, loop = self.sim.advance_closed(
+                periods, self._measure, self.feedback, at=at
+            )
+            if y is None:  # the DAQ's own readings
+                ys = [
+                    s.measure(truth.y[:m, i])
+                    for i, (s, m) in enumerate(zip(self._daq_sensors, counts, strict=True))
+                ]
+            else:
+                ys = list(y.T)
         else:
-            truth, ref, u = self.sim.advance(n)
-            # (n, R) as the transpose of (R, n): each rig's column is contiguous
+            truth, ref, u = self.sim.advance(periods, at)
             k = self.sim.k
-            y = np.array([s.measure(truth.y[:, i], k) for i, s in enumerate(self.sensors)]).T
+            ys = [
+                s.measure(truth.y[:m, i], k)
+                for i, (s, m) in enumerate(zip(self.sensors, counts, strict=True))
+            ]
             if self.feedback_name is not None:
                 loop = self.sim.loop_of(truth, ref, u)
-        t = (first + np.arange(n)) * self.h
         return [
-            PositionBatch(
-                rig,
-                first,
-                self.h,
-                t,
-                y[:, i],
-                Signals(ref.y[:, i], ref.v[:, i], ref.a[:, i]),
-                Signals(truth.y[:, i], truth.v[:, i], truth.a[:, i]),
+            _Columns(
+                ys[i],
+                Signals(ref.y[:m, i], ref.v[:m, i], ref.a[:m, i]),
+                Signals(truth.y[:m, i], truth.v[:m, i], truth.a[:m, i]),
                 None
                 if loop is None
                 else LoopSignals(
-                    loop.u[:, i],
-                    loop.sigma[:, i],
-                    loop.e[:, i],
+                    loop.u[:m, i],
+                    loop.sigma[:m, i],
+                    loop.e[:m, i],
                     self.feedback_name,
                     self.sim.unstable[i],
                 ),
             )
-            for i, rig in enumerate(self.rig_ids)
+            for i, m in enumerate(counts)
         ]
 
 
@@ -172,6 +250,7 @@ def simulated_rig(bench, **kw) -> SimulatedRig:
         rig=bench.rig,
         controller=bench.controller,
         control_h=bench.control_h,
+        daq=bench.daq,
         description=bench.source,
     )
 
@@ -208,24 +287,17 @@ class ReferenceSource(_SineRigs):
     """The analytic reference ``A sin(2 pi f t)`` through the sensor, no dynamics
     (its truth is the reference itself)."""
 
-    def __post_init__(self) -> None:
-        super().__post_init__()
-        self.index = 0
-
-    def read(self, n: int) -> list[PositionBatch]:
-        n = _remaining(self.total, self.index, n)
-        if n == 0:
-            return []
-        t = (self.index + np.arange(n)) * self.h
+    def _sample(self, periods: int, taken: list[Samples]) -> list[_Columns]:
+        """The reference at each rig's instants, through its sensor."""
         w = 2 * math.pi * self.f
-        ref = Signals(
-            self.A * np.sin(w * t), self.A * w * np.cos(w * t), -self.A * w * w * np.sin(w * t)
-        )
-        first, self.index = self.index, self.index + n
-        return [
-            PositionBatch(rig, first, self.h, t, self.sensors[i].measure(ref.y), ref, ref)
-            for i, rig in enumerate(self.rig_ids)
-        ]
+        out = []
+        for s, tk in zip(self.sensors, taken, strict=True):
+            t = tk.t
+            ref = Signals(
+                self.A * np.sin(w * t), self.A * w * np.cos(w * t), -self.A * w * w * np.sin(w * t)
+            )
+            out.append(_Columns(s.measure(ref.y), ref, ref))
+        return out
 
 
 REPLAY_COLUMNS = ("t", "y")

@@ -14,7 +14,7 @@ import dataclasses
 import sys
 from collections.abc import Callable
 
-from plant.params import CONTROL_H, CONTROL_LAWS, ControllerParams, SensorParams
+from plant.params import CONTROL_H, CONTROL_LAWS, ControllerParams, DaqParams, SensorParams
 
 from ..core.config import ServiceConfig
 from ..core.feedback import FEEDBACK_TRUTH
@@ -33,6 +33,13 @@ from .arg_types import (
 LIVE_WINDOW = 10.0  # s of sample time a live view scrolls over (serve, view)
 MAX_BATCH = 100_000  # samples per message a publisher takes
 DEFAULT_RIGS = 1  # rigs a simulated source runs when --rigs is not given
+# the simulated DAQ's flags: option dest -> the rig file's [daq] key
+DAQ_FLAGS = {
+    "jitter": "jitter",
+    "drop": "drop",
+    "pause_every": "pause_every",
+    "pause_length": "pause_length",
+}
 
 
 class UsageError(ValueError):
@@ -56,9 +63,10 @@ def add_command(
     return p
 
 
-def add_plant_arguments(g) -> None:
-    """The simulated bench: ``--rig-config``, ``--control-law``, ``--control-h`` and the
-    sensor; a flag given overrides the rig file's value, checked as the file's is."""
+def add_plant_arguments(g, jitter_axis: bool = False) -> None:
+    """The simulated bench: ``--rig-config``, ``--control-law``, ``--control-h``, the
+    sensor and the DAQ (:func:`add_daq_arguments`); a flag given overrides the rig
+    file's value, checked as the file's is."""
     law = default(ControllerParams, "law")
     g.add_argument(
         "--rig-config",
@@ -102,6 +110,47 @@ def add_plant_arguments(g) -> None:
         default=None,
         metavar="N",
         help=f"sensor ADC bits over the stroke ({sensor['bits']})",
+    )
+    add_daq_arguments(g, jitter_axis)
+
+
+def add_daq_arguments(g, jitter_axis: bool = False) -> None:
+    """The simulated DAQ's clock (a rig file's ``[daq]`` keys, checked as the file's are):
+    ``--jitter``, ``--drop``, ``--pause-every``, ``--pause-length``. ``jitter_axis``:
+    ``--jitter F [F ...]``, several values (a study's axis)."""
+    g.add_argument(
+        "--jitter",
+        type=rig_setting("daq", "jitter"),
+        nargs="+" if jitter_axis else None,
+        default=None,
+        metavar="F",
+        help="free-running DAQ: each sampling step is h (1 + F u), u uniform in [-1, 1], "
+        f"0 <= F < 1 ({default(DaqParams, 'jitter'):g}: the perfect clock)"
+        + ("; several: an axis of the study" if jitter_axis else ""),
+    )
+    g.add_argument(
+        "--drop",
+        type=rig_setting("daq", "drop"),
+        default=None,
+        metavar="P",
+        help="DAQ: each sample is lost with probability P, 0 .. 0.5 (never published; seq "
+        f"jumps over it) ({default(DaqParams, 'drop'):g})",
+    )
+    g.add_argument(
+        "--pause-every",
+        type=rig_setting("daq", "pause_every"),
+        default=None,
+        metavar="S",
+        help="DAQ stalls: mean running time between them, s, a Poisson process; with "
+        f"--pause-length ({default(DaqParams, 'pause_every'):g}: none)",
+    )
+    g.add_argument(
+        "--pause-length",
+        type=rig_setting("daq", "pause_length"),
+        default=None,
+        metavar="S",
+        help="DAQ stalls: each one's length, s, no sample taken and not counted by seq "
+        f"({default(DaqParams, 'pause_length'):g}: none)",
     )
 
 
@@ -378,6 +427,18 @@ def rig_description(args: argparse.Namespace, path: str | None = None):
     }
     if sensor:
         d = dataclasses.replace(d, sensor=dataclasses.replace(d.sensor, **sensor))
+    daq = {
+        key: v
+        for flag, key in DAQ_FLAGS.items()
+        if (v := getattr(args, flag, None)) is not None and not isinstance(v, list)
+    }
+    if daq:
+        d = dataclasses.replace(d, daq=dataclasses.replace(d.daq, **daq))
+        try:
+            d.daq.validate()
+        except ValueError as exc:  # a flag with the file's other key, or alone
+            where = f" over {d.source}'s [daq]" if d.source else ""
+            raise UsageError(f"--pause-every/--pause-length{where}: {exc}") from None
     law = getattr(args, "control_law", None)
     if law is not None:
         d = dataclasses.replace(d, controller=dataclasses.replace(d.controller, law=law))
@@ -420,6 +481,12 @@ def make_source(args: argparse.Namespace):
     from plant import sources
 
     duration = None if args.duration is None or args.duration <= 0 else args.duration
+    given = [f"--{f.replace('_', '-')}" for f in DAQ_FLAGS if getattr(args, f, None) is not None]
+    if given and args.source not in ("rig", "reference"):
+        raise UsageError(
+            f"{', '.join(given)}: the simulated DAQ's clock (--source rig or reference), "
+            f"not --source {args.source}, whose samples bring their own times"
+        )
     if args.source == "replay":
         if not args.file:
             raise UsageError("--source replay needs --file FILE (.csv or .parquet)")
@@ -437,8 +504,10 @@ def make_source(args: argparse.Namespace):
     first = getattr(args, "first_rig", 0)
     common = dict(h=args.h, f=args.f, A=args.amplitude, duration=duration, seed=args.seed)
     if args.source == "reference":
-        sensor = rig_description(args).sensor
-        return sources.ReferenceSource(**common, rigs=count, sensor=sensor, first_rig=first)
+        bench = rig_description(args)
+        return sources.ReferenceSource(
+            **common, rigs=count, sensor=bench.sensor, daq=bench.daq, first_rig=first
+        )
     benches = [check_periods(args.h, rig_description(args, f)) for f in files or [None]]
     flag = getattr(args, "feedback", None)
     loops = [_loop(args.h, b, flag) for b in benches]

@@ -42,7 +42,7 @@ def summary(stats, rig_ids: list[str]) -> dict:
         "schema": messages.RIG_SUMMARY_SCHEMA,
         "rigs": list(rig_ids),
         "samples_per_rig": stats.samples,
-        "samples": stats.samples * len(rig_ids),
+        "samples": stats.total,
         "messages": stats.messages,
         "seconds": stats.elapsed,
     }
@@ -86,7 +86,11 @@ def _published_line(stats, rigs: int) -> str:
     unseen = (
         f"; {stats.unseen} samples published while no service received them" if stats.unseen else ""
     )
+    if stats.total == stats.samples * rigs:
+        count = f"{stats.samples} samples x {rigs} rig(s)"
+    else:  # a DAQ that loses samples: the rigs differ
+        count = f"{stats.total} samples of {rigs} rig(s) (at most {stats.samples} a rig)"
     return (
-        f"published {stats.samples} samples x {rigs} rig(s) in {stats.messages} messages "
+        f"published {count} in {stats.messages} messages "
         f"over {stats.elapsed:.2f} s (worst lag {stats.max_lag * 1e3:.1f} ms{unseen})"
     )

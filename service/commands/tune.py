@@ -111,10 +111,17 @@ def _samples(args: argparse.Namespace):
         src = ReplaySource(path=args.file)
         what = f"recording {args.file}"
     else:
+        from plant.params import DaqParams
+
         from .options import make_source
 
         args.rigs, args.rig_id = 1, None
         src = make_source(args)
+        if src.daq != DaqParams():  # the tuner's objective steps on the nominal h
+            raise UsageError(
+                "tune runs on a stream sampled every h: no --jitter, --drop or pauses "
+                "(nor a [daq] table in the rig file)"
+            )
         what = f"{args.source} at f = {args.f:g} Hz"
     return src.read(src.total)[0], what
 

@@ -79,20 +79,28 @@ class Traces:
 
 
 def simulate(spec: RunSpec) -> Traces:
-    """The run's samples, from the simulated rig or the reference through the sensor."""
+    """The run's samples, from the simulated rig or the reference through the sensor,
+    at the bench's DAQ's instants (its lost samples left out)."""
     kw = dict(h=spec.h, f=spec.f, duration=spec.duration, seed=spec.seed)
     if spec.source == "rig":
         src = simulated_rig(spec.bench, **kw)
     else:
-        src = ReferenceSource(**kw, sensor=spec.bench.sensor)
-    batch = src.read(src.total)[0]
-    sig = lambda s: {"y": s.y, "v": s.v, "a": s.a}  # noqa: E731
-    return Traces(batch.t, batch.y, sig(batch.analytic), sig(batch.truth))
+        src = ReferenceSource(**kw, sensor=spec.bench.sensor, daq=spec.bench.daq)
+    batches = src.read(src.total)  # the whole run: one message per run of consecutive seq
+
+    def joined(group: str | None, name: str) -> np.ndarray:
+        return np.concatenate([getattr(getattr(b, group) if group else b, name) for b in batches])
+
+    def signals(group: str) -> dict[str, np.ndarray]:
+        return {q: joined(group, q) for q in "yva"}
+
+    return Traces(joined(None, "t"), joined(None, "y"), signals("analytic"), signals("truth"))
 
 
 def estimate(tr: Traces, h: float, methods: tuple[MethodConfig, ...]) -> Traces:
+    """Every method over the run, stepping on the samples' own times ``tr.t``."""
     for m in methods:
-        tr.estimates[m.name] = estimators.differentiate(tr.y, h, m.method, **m.params)
+        tr.estimates[m.name] = estimators.create(m.method, h, **m.params).update(tr.y, tr.t)
     return tr
 
 

@@ -431,3 +431,19 @@ def test_a_daq_flag_beside_a_file_names_the_file(tmp_path):
     path.write_text("[daq]\npause_every = 3.0\npause_length = 0.1\n")
     with pytest.raises(UsageError, match=f"over {path}'s \\[daq\\]: daq pauses need both"):
         _source("--rig-config", str(path), "--pause-length", "0")
+
+
+def test_the_service_takes_a_free_running_rigs_stream_a_lost_sample_a_gap():
+    from service.core.config import ServiceConfig
+    from service.live import demo
+
+    def rig():
+        return SimulatedRig(duration=3.0, seed=11, daq=FREE)
+
+    sent = _stream(rig())["rig0"]
+    lost_runs = int((np.diff(sent["seq"]) > 1).sum())
+    res = demo.run(rig(), ServiceConfig(steady_start=1.0), log=lambda m: None)
+    assert res.complete and res.status["samples_in"] == len(sent["t"])
+    rejected = {k: v for k, v in res.status["rejected"].items() if v}
+    assert rejected == {"gap": lost_runs} and lost_runs > 100
+    assert res.status["rigs"]["rig0"]["t"] == sent["t"][-1]  # its own time, not seq h

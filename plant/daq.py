@@ -66,6 +66,8 @@ class Samples:
     def runs(self) -> list[tuple[int, int]]:
         """``(lo, hi)`` index ranges of the kept samples with consecutive ``seq``: one
         message each (a lost sample splits a batch)."""
+        if self.kept.all():  # the usual case, without array work
+            return [(0, len(self.kept))] if len(self.kept) else []
         edges = np.flatnonzero(np.diff(np.concatenate(([0], self.kept.astype(np.int8), [0]))))
         return [(int(a), int(b)) for a, b in zip(edges[::2], edges[1::2], strict=True)]
 

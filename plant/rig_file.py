@@ -70,8 +70,8 @@ SENSOR_KEYS: dict[str, tuple[str, str, float, float]] = {
     "bias": ("m", "constant bias", -1.0, 1.0),
 }
 DAQ_KEYS: dict[str, tuple[str, str, float, float]] = {
-    "jitter": ("1", "free-running sampling: each step h (1 + jitter u), u ~ U[-1, 1]", 0.0, 1.0),
-    "drop": ("1", "probability that a sample is lost (never published; seq skips it)", 0.0, 0.5),
+    "jitter": ("1", "each sampling step h (1 + jitter u), u ~ U[-1, 1]", 0.0, 1.0),
+    "drop": ("1", "probability that a sample is lost (seq skips it)", 0.0, 0.5),
     "pause_every": ("s", "mean running time between stalls (0: no stalls)", 0.0, 1e6),
     "pause_length": ("s", "each stall's length, no sample taken (0: no stalls)", 0.0, 3600.0),
 }

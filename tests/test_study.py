@@ -161,6 +161,115 @@ def test_figures_recording_and_summary(short_study):
     assert "## velocity error vs truth, h = 1 ms" in md and "| 0.5 |" in md and "**" in md
 
 
+JITTER_METHODS = ["backward", "sliding_mode", "kalman_smoother"]
+
+
+@pytest.fixture(scope="module")
+def jitter_study(tmp_path_factory):
+    out = tmp_path_factory.mktemp("jitter_study")
+    proc = subprocess.run(
+        derivscope_cmd(
+            "study",
+            *("--f", "0.5", "--h", "1e-3", "--duration", "4", "--steady-start", "2"),
+            *("--jitter", "0", "0.5", "--methods", *JITTER_METHODS, "--out", str(out)),
+        ),
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert "[2/2]" in proc.stderr and "] h = 1 ms, jitter 0.5, f = 0.5 Hz (" in proc.stderr
+    return out
+
+
+def _jitter_spec(jitter: float) -> study.RunSpec:
+    from plant.params import DaqParams
+    from plant.rig_file import RigDescription
+
+    bench = RigDescription(daq=DaqParams(jitter=jitter))
+    return study.RunSpec(h=1e-3, f=0.5, duration=4.0, start=2.0, bench=bench)
+
+
+def test_the_jitter_axis_steps_the_methods_on_the_samples_times(jitter_study):
+    cols, rows = _rows(jitter_study / "metrics.csv")
+    assert cols == list(study.JITTER_METRIC_COLUMNS)
+    assert {r["jitter"] for r in rows} == {"0.0", "0.5"}
+    refs = {j: {r["reference"] for r in rows if r["jitter"] == j} for j in ("0.0", "0.5")}
+    assert refs == {"0.0": {"analytic", "truth", "smoothed"}, "0.5": {"analytic", "truth"}}
+    row = next(
+        r
+        for r in rows
+        if r["jitter"] == "0.5"
+        and r["method"] == "backward"
+        and r["quantity"] == "velocity"
+        and r["reference"] == "truth"
+    )
+    tr = study.simulate(_jitter_spec(0.5))
+    steps = np.diff(tr.t)
+    assert steps.min() < 0.6e-3 and steps.max() > 1.4e-3  # the run is the jittered one
+    sel = tr.t >= 2.0
+    on_times = estimators.create("backward", 1e-3).update(tr.y, tr.t).velocity
+    e = (on_times - tr.truth["v"])[sel]
+    assert float(row["mse"]) == pytest.approx(np.mean(e**2), rel=1e-12)
+    nominal = estimators.create("backward", 1e-3).update(tr.y).velocity  # steps of h
+    assert float(row["mse"]) != pytest.approx(np.mean(((nominal - tr.truth["v"])[sel]) ** 2))
+    # a method whose gains hold at the one step h restarts at every other step
+    est = {(r["jitter"], r["method"]): float(r["estimated"]) for r in rows}
+    assert est[("0.0", "kalman_smoother")] == 1.0 and est[("0.5", "kalman_smoother")] < 0.05
+    assert est[("0.5", "backward")] == 1.0
+
+
+def test_the_jitter_axis_zero_is_the_plain_grid_and_the_change_is_relative(jitter_study):
+    _, rows = _rows(jitter_study / "metrics.csv")
+    spec = study.RunSpec(
+        h=1e-3, f=0.5, duration=4.0, start=2.0, methods=load(methods=JITTER_METHODS).methods
+    )
+    _, plain, _ = study.run_one(spec)
+    zero = [r for r in rows if r["jitter"] == "0.0"]
+    assert [(r["method"], r["quantity"], r["reference"], r["mse"]) for r in zero] == [
+        (r["method"], r["quantity"], r["reference"], repr(r["mse"])) for r in plain
+    ]
+    cols, change = _rows(jitter_study / "jitter.csv")
+    assert cols == list(study.JITTER_COLUMNS)
+    idx = {(r["jitter"], r["method"], r["quantity"], r["reference"]): r for r in rows}
+    assert len(change) == len(JITTER_METHODS) * 2 * 2  # method x quantity x (analytic, truth)
+    for c in change:
+        k = (c["method"], c["quantity"], c["reference"])
+        lo, hi = float(idx[("0.0", *k)]["mse"]), float(idx[("0.5", *k)]["mse"])
+        if np.isfinite(hi):
+            assert float(c["mse_change_pct"]) == pytest.approx((hi - lo) / lo * 100, rel=1e-12)
+    names = {p.name for p in jitter_study.glob("*.png")}
+    assert {
+        "metrics_vs_f_h1ms.png",
+        "metrics_vs_f_h1ms_jitter0.5.png",
+        "metrics_vs_jitter_h1ms.png",
+        "traces_f0.5_h1ms.png",
+        "traces_f0.5_h1ms_jitter0.5.png",
+    } == names
+    md = (jitter_study / "summary.md").read_text()
+    assert "## velocity error vs truth, h = 1 ms, jitter 0.5: MSE (STD)" in md
+    assert "## Sensitivity to the DAQ's jitter: change from jitter 0, % (MSE / STD)" in md
+    assert "/rig/h1ms_f0.5_jitter0.5/velocity/backward" in rrd.scalars(jitter_study / "study.rrd")
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["--jitter", "1"], "--jitter: daq.jitter = 1.0 is out of range: allowed 0 .. < 1"),
+        (["--jitter", "0", "0.1", "0"], "--jitter 0 0.1 0: each value once"),
+        (["--feedback", "truth", "--jitter", "0.1"], "--jitter: the closed-loop study's"),
+    ],
+)
+def test_a_bad_jitter_axis_exits_2(tmp_path, argv, message):
+    proc = subprocess.run(
+        derivscope_cmd("study", "--out", str(tmp_path), "--steady-start", "1", *argv),
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert proc.returncode == 2 and message in proc.stderr, proc.stderr
+
+
 def test_tuner_finds_the_analytic_backward_optimum():
     # y = A sin(wt) + white noise: J(H) = A^2 |(1 - e^{-jwH})/H - jw|^2 / 2 + 2 sigma^2 / H^2
     A, f, h, sigma, n = 0.04, 0.5, 1e-3, 1e-4, 100_000

@@ -1,5 +1,6 @@
 """`derivscope study`: the study's comparison protocol on the simulated rig (or, with
-``--feedback``, the same grid with the rig's loop closed through each differentiator)."""
+``--feedback``, the same grid with the rig's loop closed through each differentiator);
+``--jitter F [F ...]`` adds the DAQ's jitter as an axis of the grid."""
 
 from __future__ import annotations
 
@@ -9,6 +10,7 @@ from pathlib import Path
 
 from .arg_types import at_least
 from .options import (
+    DAQ_FLAGS,
     UsageError,
     add_command,
     add_duration_argument,
@@ -59,7 +61,7 @@ def add_parser(subparsers) -> None:
         "repeatable (--feedback truth --feedback backward H=0.005); 'all': the true state "
         "and every --methods method at its settings; writes loop.csv, loop_h*.png, loop.md",
     )
-    add_plant_arguments(p.add_argument_group("the simulated bench"))
+    add_plant_arguments(p.add_argument_group("the simulated bench"), jitter_axis=True)
 
 
 def feedback_specs(groups: list[list[str]]) -> list[str]:
@@ -81,6 +83,14 @@ def run(args: argparse.Namespace) -> int:
     feedbacks = feedback_specs(args.feedback) if args.feedback else None
     if feedbacks and args.source != "rig":
         raise UsageError("--feedback closes the simulated rig's loop: --source rig only")
+    daq_flags = [f"--{f.replace('_', '-')}" for f in DAQ_FLAGS if getattr(args, f) is not None]
+    if args.jitter and len(set(args.jitter)) < len(args.jitter):
+        raise UsageError(f"--jitter {' '.join(f'{j:g}' for j in args.jitter)}: each value once")
+    if feedbacks and daq_flags:
+        raise UsageError(
+            f"{', '.join(daq_flags)}: the closed-loop study's figures come from the control "
+            "loop, which the DAQ does not change; leave the DAQ's options out of --feedback"
+        )
     for h in args.h:
         for m in cfg.methods:  # every method must run at every h of the grid
             estimators_check(m, h)
@@ -96,10 +106,15 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _grid_study(args: argparse.Namespace, cfg, bench, out: Path) -> int:
+    import dataclasses
     import time
 
     from ..lab import study as study_mod
 
+    jitters = args.jitter or [bench.daq.jitter]  # the bench's own without the axis
+    benches = [
+        dataclasses.replace(bench, daq=dataclasses.replace(bench.daq, jitter=j)) for j in jitters
+    ]
     specs = [
         study_mod.RunSpec(
             h=h,
@@ -109,10 +124,11 @@ def _grid_study(args: argparse.Namespace, cfg, bench, out: Path) -> int:
             seed=args.seed,
             source=args.source,
             methods=cfg.methods,
-            bench=bench,
+            bench=b,
             smoothed_window=cfg.smoothed_window,
         )
         for h in args.h
+        for b in benches
         for f in args.f
     ]
     trace_f = min(args.f, key=lambda f: abs(f - TRACE_F))
@@ -127,25 +143,52 @@ def _grid_study(args: argparse.Namespace, cfg, bench, out: Path) -> int:
 
 
 def _write_grid(args: argparse.Namespace, cfg, bench, out: Path, rows, traces) -> list[Path]:
-    """The grid's tables, figures, recording and summary; the files written."""
+    """The grid's tables, figures, recording and summary; the files written. With a
+    jitter axis the rows say their jitter, the figures of a jitter other than 0 are
+    named after it, and jitter.csv holds each method's change along the axis."""
     from ..lab import study as study_mod
     from ..lab import study_report as report
 
+    axis = args.jitter is not None
     names = [m.name for m in cfg.methods]
-    files = [study_mod.write_csv(out / "metrics.csv", rows, study_mod.METRIC_COLUMNS)]
-    sens = study_mod.sensitivity(rows, min(args.h), max(args.h)) if len(args.h) > 1 else []
-    if sens:
-        files.append(
-            study_mod.write_csv(out / "sensitivity.csv", sens, study_mod.SENSITIVITY_COLUMNS)
-        )
-    agree = report.agreement(rows)
+    groups = study_mod.by_jitter(rows)
+    columns = study_mod.JITTER_METRIC_COLUMNS if axis else study_mod.METRIC_COLUMNS
+    files = [study_mod.write_csv(out / "metrics.csv", rows, columns)]
+    sens = {
+        j: study_mod.sensitivity(g, min(args.h), max(args.h)) if len(args.h) > 1 else []
+        for j, g in groups.items()
+    }
+    for j, part in sens.items():
+        for row in part:
+            row["jitter"] = j
+    if any(sens.values()):
+        columns = study_mod.JITTER_SENSITIVITY_COLUMNS if axis else study_mod.SENSITIVITY_COLUMNS
+        every = [row for part in sens.values() for row in part]
+        files.append(study_mod.write_csv(out / "sensitivity.csv", every, columns))
+    change = study_mod.jitter_change(rows) if len(groups) > 1 else []
+    if change:
+        files.append(study_mod.write_csv(out / "jitter.csv", change, study_mod.JITTER_COLUMNS))
+    # the smoothed reference is scored on the perfect clock only: one jitter's rows at most
+    agree = report.agreement(next((g for g in groups.values() if _smoothed(g)), []))
     if agree:
         files.append(study_mod.write_csv(out / "agreement.csv", agree, report.AGREEMENT_COLUMNS))
-    for h in args.h:
-        path = out / f"metrics_vs_f_h{h * 1e3:g}ms.png"
-        files.append(report.plot_metrics_vs_f(rows, h, names, path))
+    for j, g in groups.items():
+        for h in args.h:
+            path = out / f"metrics_vs_f_h{h * 1e3:g}ms{_tail(j)}.png"
+            files.append(report.plot_metrics_vs_f(g, h, names, path))
+    if len(groups) > 1:
+        trace_f = min(args.f, key=lambda f: abs(f - TRACE_F))
+        for h in args.h:
+            path = out / f"metrics_vs_jitter_h{h * 1e3:g}ms.png"
+            title = (
+                f"h = {h * 1e3:g} ms, f_eq = {trace_f:g} Hz; solid: vs truth, dashed: vs analytic"
+            )
+            fixed = {"h": h, "f_eq": trace_f}
+            files.append(
+                report.plot_metrics_vs(rows, "jitter", fixed, names, path, "jitter F", title)
+            )
     for spec, tr in traces:
-        path = out / f"traces_f{spec.f:g}_h{spec.h * 1e3:g}ms.png"
+        path = out / f"traces_f{spec.f:g}_h{spec.h * 1e3:g}ms{_tail(spec.jitter)}.png"
         files.append(report.plot_traces(tr, spec, names, path))
     files.append(report.record_traces(traces, cfg, out / "study.rrd"))
     loop = "at h (coupled)" if bench.control_h is None else f"at {bench.control_h * 1e3:g} ms"
@@ -153,9 +196,11 @@ def _write_grid(args: argparse.Namespace, cfg, bench, out: Path, rows, traces) -
         f"Bench: {bench.source or 'the default rig'}; controller {bench.controller.law}, "
         f"control loop {loop}; source {args.source}."
     )
-    md = report.summary_markdown(
-        rows, sens, names, args.h, args.f, cfg.steady_start, args.duration, about
-    )
+    md = report.summary_header(cfg.steady_start, args.duration, about)
+    for j, g in groups.items():
+        label = f", jitter {j:g}" if axis else ""
+        md += report.summary_tables(g, sens[j], names, args.h, args.f, label)
+    md += report.jitter_markdown(change, names, args.h)
     if agree:
         md += (
             f"\n## The smoothed reference against the truth (W = {cfg.smoothed_window:g} s)\n\n"
@@ -165,6 +210,15 @@ def _write_grid(args: argparse.Namespace, cfg, bench, out: Path, rows, traces) -
         )
     (out / "summary.md").write_text(md)
     return [*files, out / "summary.md"]
+
+
+def _tail(jitter: float) -> str:
+    """A file name's mark of a jitter other than 0 (``_jitter0.1``)."""
+    return f"_jitter{jitter:g}" if jitter else ""
+
+
+def _smoothed(rows: list[dict]) -> bool:
+    return any(r["reference"] == "smoothed" for r in rows)
 
 
 def _loop_study(args: argparse.Namespace, cfg, bench, out: Path, feedbacks: list[str]) -> int:

@@ -1,9 +1,10 @@
 """`derivscope study`: the study's protocol (method notes, section 5) on the simulated rig.
 
-For every ``h`` and ``f_eq``: a seeded run, every method at its settings (window
-parameters held in samples, as in the study), MSE and STD of the velocity and
-acceleration errors over ``[start, duration]`` against the analytic reference and the
-truth. Runs go to a pool of processes (one per core).
+For every ``h`` and ``f_eq`` (and, as an axis of its own, every DAQ jitter ``F``): a
+seeded run, every method at its settings (window parameters held in samples, as in the
+study) stepping on the samples' own times, MSE and STD of the velocity and acceleration
+errors over ``[start, duration]`` against the analytic reference and the truth (and the
+smoothed reference, on the perfect clock). Runs go to a pool of processes (one per core).
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 import estimators
+from plant.params import DaqParams
 from plant.rig_file import RigDescription
 from plant.sources import ReferenceSource, simulated_rig
 
@@ -38,6 +40,25 @@ SENSITIVITY_COLUMNS = (
     "mse_change_pct",
     "std_1ms",
     "std_5ms",
+    "std_change_pct",
+)
+# a study with a jitter axis: each row says its jitter, and how much of the steady state
+# the method estimated (a method that needs steps of h restarts at every other step)
+JITTER_METRIC_COLUMNS = ("h", "jitter", *METRIC_COLUMNS[1:], "estimated")
+JITTER_SENSITIVITY_COLUMNS = ("jitter", *SENSITIVITY_COLUMNS)
+JITTER_COLUMNS = (
+    "h",
+    "f_eq",
+    "method",
+    "quantity",
+    "reference",
+    "jitter_base",
+    "jitter",
+    "mse_base",
+    "mse",
+    "mse_change_pct",
+    "std_base",
+    "std",
     "std_change_pct",
 )
 DEFAULT_F = tuple(round(0.1 * k, 1) for k in range(1, 11))
@@ -63,8 +84,19 @@ class RunSpec:
     seed: int = 0
     source: str = "rig"  # or "reference": the analytic reference through the sensor
     methods: tuple[MethodConfig, ...] = ()
-    bench: RigDescription = field(default_factory=RigDescription)  # plant, loop, sensor
+    bench: RigDescription = field(default_factory=RigDescription)  # plant, loop, sensor, DAQ
     smoothed_window: float = smoothed.WINDOW  # s: the smoothed reference's fit
+
+    @property
+    def jitter(self) -> float:
+        """The DAQ's jitter ``F`` (1): each sampling step ``h (1 + F u)``."""
+        return self.bench.daq.jitter
+
+    @property
+    def label(self) -> str:
+        """The run's name: ``h1ms_f0.5`` (``_jitter0.1`` off the perfect clock's steps)."""
+        tail = f"_jitter{self.jitter:g}" if self.jitter else ""
+        return f"h{self.h * 1e3:g}ms_f{self.f:g}{tail}"
 
 
 @dataclass
@@ -106,27 +138,34 @@ def estimate(tr: Traces, h: float, methods: tuple[MethodConfig, ...]) -> Traces:
 
 def metric_rows(spec: RunSpec, tr: Traces) -> list[dict]:
     """One row per method, quantity and reference: MSE and STD over ``[start, end]``
-    (against the smoothed reference up to ``end - D``: its fit needs ``D`` samples after);
-    ValueError if the run ends before ``start``."""
+    (against the smoothed reference up to ``end - D``: its fit needs ``D`` samples after),
+    and the share of those samples the method estimated; ValueError if the run ends
+    before ``start``. The smoothed reference fits samples every ``h``: it is scored on a
+    perfect clock only."""
     check_steady(spec.duration, spec.start)
     sel = tr.t >= spec.start - 1e-9 * spec.h
-    v_s, a_s, _ = smoothed.offline(tr.y, spec.h, spec.smoothed_window)
-    fit = {"y": tr.y, "v": v_s, "a": a_s}
+    targets = {"analytic": tr.analytic, "truth": tr.truth}
+    if spec.bench.daq == DaqParams():
+        v_s, a_s, _ = smoothed.offline(tr.y, spec.h, spec.smoothed_window)
+        targets["smoothed"] = {"y": tr.y, "v": v_s, "a": a_s}
     rows = []
     for name, est in tr.estimates.items():
         for q in QUANTITIES:
             e_val = getattr(est, q)
-            for ref, target in (("analytic", tr.analytic), ("truth", tr.truth), ("smoothed", fit)):
+            estimated = float(np.isfinite(e_val[sel]).mean())
+            for ref, target in targets.items():
                 mse, std = mse_std((e_val - target["v" if q == "velocity" else "a"])[sel])
                 rows.append(
                     {
                         "h": spec.h,
+                        "jitter": spec.jitter,
                         "f_eq": spec.f,
                         "method": name,
                         "quantity": q,
                         "reference": ref,
                         "mse": mse,
                         "std": std,
+                        "estimated": estimated,
                     }
                 )
     return rows
@@ -160,14 +199,20 @@ def run_grid(
         rows += r
         if tr is not None:
             traces.append((spec, tr))
+        jitter = f", jitter {spec.jitter:g}" if spec.jitter else ""
         progress(
-            f"[{k}/{len(specs)}] h = {spec.h * 1e3:g} ms, f = {spec.f:g} Hz "
+            f"[{k}/{len(specs)}] h = {spec.h * 1e3:g} ms{jitter}, f = {spec.f:g} Hz "
             f"({time.perf_counter() - t0:.1f} s)"
         )
-    order = {(s.h, s.f): i for i, s in enumerate(specs)}
-    rows.sort(key=lambda r: order[(r["h"], r["f_eq"])])
-    traces.sort(key=lambda st: order[(st[0].h, st[0].f)])
+    order = {(s.h, s.jitter, s.f): i for i, s in enumerate(specs)}
+    rows.sort(key=lambda r: order[(r["h"], r["jitter"], r["f_eq"])])
+    traces.sort(key=lambda st: order[(st[0].h, st[0].jitter, st[0].f)])
     return rows, traces
+
+
+def _change_pct(lo: float, hi: float) -> float:
+    """``(hi - lo) / lo`` in % (NaN for ``lo = 0``)."""
+    return (hi - lo) / lo * 100.0 if lo else float("nan")
 
 
 def sensitivity(rows: list[dict], h_lo: float = 1e-3, h_hi: float = 5e-3) -> list[dict]:
@@ -181,7 +226,32 @@ def sensitivity(rows: list[dict], h_lo: float = 1e-3, h_hi: float = 5e-3) -> lis
         row = {"method": m, "f_eq": f, "quantity": q, "reference": ref}
         for k in ("mse", "std"):
             row[f"{k}_1ms"], row[f"{k}_5ms"] = lo[k], hi[k]
-            row[f"{k}_change_pct"] = (hi[k] - lo[k]) / lo[k] * 100.0 if lo[k] else float("nan")
+            row[f"{k}_change_pct"] = _change_pct(lo[k], hi[k])
+        out.append(row)
+    return out
+
+
+def by_jitter(rows: list[dict]) -> dict[float, list[dict]]:
+    """The rows of each jitter of the grid, in increasing jitter."""
+    return {j: [r for r in rows if r["jitter"] == j] for j in sorted({r["jitter"] for r in rows})}
+
+
+def jitter_change(rows: list[dict]) -> list[dict]:
+    """Per h, f_eq, method, quantity, reference and jitter ``F`` above the grid's lowest
+    ``F_0`` (0: the perfect clock's steps): ``(metric_F - metric_F0) / metric_F0`` in %."""
+    base = min(r["jitter"] for r in rows)
+    key = lambda r: (r["h"], r["f_eq"], r["method"], r["quantity"], r["reference"])  # noqa: E731
+    lows = {key(r): r for r in rows if r["jitter"] == base}
+    out = []
+    for r in rows:
+        lo = lows.get(key(r))
+        if r["jitter"] == base or lo is None:
+            continue
+        row = dict(zip(JITTER_COLUMNS[:5], key(r), strict=True))
+        row.update(jitter_base=base, jitter=r["jitter"])
+        for k in ("mse", "std"):
+            row[f"{k}_base"], row[k] = lo[k], r[k]
+            row[f"{k}_change_pct"] = _change_pct(lo[k], r[k])
         out.append(row)
     return out
 

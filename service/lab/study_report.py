@@ -35,6 +35,21 @@ def _plt():
 def plot_metrics_vs_f(rows: list[dict], h: float, methods: list[str], path: Path) -> Path:
     """MSE and STD against f_eq (log scale), velocity and acceleration; solid = truth,
     dashed = analytic reference."""
+    title = f"h = {h * 1e3:g} ms, steady state; solid: vs truth, dashed: vs analytic"
+    return plot_metrics_vs(rows, "f_eq", {"h": h}, methods, path, "f_eq (Hz)", title)
+
+
+def plot_metrics_vs(
+    rows: list[dict],
+    x: str,
+    fixed: dict,
+    methods: list[str],
+    path: Path,
+    xlabel: str,
+    title: str,
+) -> Path:
+    """MSE and STD (log scale) against the rows' ``x`` over the rows matching ``fixed``
+    (column -> value), velocity and acceleration; solid = truth, dashed = analytic."""
     plt = _plt()
     fig, axes = plt.subplots(2, 2, figsize=(11, 7.5), sharex=True)
     for j, q in enumerate(QUANTITIES):
@@ -43,9 +58,9 @@ def plot_metrics_vs_f(rows: list[dict], h: float, methods: list[str], path: Path
             for k, m in enumerate(methods):
                 for ref, ls in (("truth", "-"), ("analytic", "--")):
                     sel = sorted(
-                        (r["f_eq"], r[stat])
+                        (r[x], r[stat])
                         for r in rows
-                        if r["h"] == h
+                        if all(r[c] == v for c, v in fixed.items())
                         and r["method"] == m
                         and r["quantity"] == q
                         and r["reference"] == ref
@@ -66,9 +81,9 @@ def plot_metrics_vs_f(rows: list[dict], h: float, methods: list[str], path: Path
             ax.set_title(f"{stat.upper()} of the {q} error ({unit})")
             ax.grid(True, which="both", alpha=0.3)
             if i == 1:
-                ax.set_xlabel("f_eq (Hz)")
+                ax.set_xlabel(xlabel)
     axes[0, 0].legend(fontsize=7, ncol=2)
-    fig.suptitle(f"h = {h * 1e3:g} ms, steady state; solid: vs truth, dashed: vs analytic")
+    fig.suptitle(title)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -103,7 +118,8 @@ def plot_traces(
         ax.grid(True, alpha=0.3)
     axes[0].legend(fontsize=8, ncol=3)
     axes[1].set_xlabel("t (s)")
-    fig.suptitle(f"f_eq = {spec.f:g} Hz, h = {spec.h * 1e3:g} ms ({spec.source})")
+    jitter = f", DAQ jitter {spec.jitter:g}" if spec.jitter else ""
+    fig.suptitle(f"f_eq = {spec.f:g} Hz, h = {spec.h * 1e3:g} ms{jitter} ({spec.source})")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -119,7 +135,7 @@ def record_traces(traces: list[tuple[RunSpec, Traces]], config: ServiceConfig, p
     with RerunRecorder(rec, names, log_interval(config, False)) as recorder:
         attach_blueprint(recorder)
         for spec, tr in traces:
-            rig = f"h{spec.h * 1e3:g}ms_f{spec.f:g}"
+            rig = spec.label
             pipe = RigPipeline(rig, config)
             n = max(1, round(0.05 / spec.h))  # 50 ms batches, as a live stream would send
             last_metrics = -math.inf
@@ -159,16 +175,34 @@ def summary_markdown(
     bench: str = "",
 ) -> str:
     """The tables of summary.md (``bench``: a line saying which bench and loop ran)."""
-    idx = {(r["h"], r["f_eq"], r["method"], r["quantity"], r["reference"]): r for r in rows}
-    out = [
+    return summary_header(start, duration, bench) + summary_tables(rows, sens, methods, hs, fs)
+
+
+def summary_header(start: float, duration: float, bench: str = "") -> str:
+    """summary.md's title and what its tables hold."""
+    return (
         f"# derivscope study\n\nSteady state [{start:g}, {duration:g}] s; MSE in "
         "(m/s)² or (m/s²)², STD in m/s or m/s². Best of each row in bold.\n"
         + (f"\n{bench}\n" if bench else "")
-    ]
+    )
+
+
+def summary_tables(
+    rows: list[dict],
+    sens: list[dict],
+    methods: list[str],
+    hs: list[float],
+    fs: list[float],
+    label: str = "",
+) -> str:
+    """The error tables of one set of runs (``label`` ends each heading, e.g. a jitter)."""
+    idx = {(r["h"], r["f_eq"], r["method"], r["quantity"], r["reference"]): r for r in rows}
+    refs = [ref for ref in ALL_REFERENCES if any(r["reference"] == ref for r in rows)]
+    out = []
     for h in hs:
         for q in QUANTITIES:
-            for ref in ALL_REFERENCES:
-                out.append(f"\n## {q} error vs {ref}, h = {h * 1e3:g} ms: MSE (STD)\n")
+            for ref in refs:
+                out.append(f"\n## {q} error vs {ref}, h = {h * 1e3:g} ms{label}: MSE (STD)\n")
                 out.append("| f_eq (Hz) | " + " | ".join(methods) + " |")
                 out.append("|---" * (len(methods) + 1) + "|")
                 for f in fs:
@@ -181,9 +215,9 @@ def summary_markdown(
                         txt.append(f"**{t}**" if best is not None and v == best else t)
                     out.append(f"| {f:g} | " + " | ".join(txt) + " |")
     if sens:
-        out.append("\n## Sensitivity to h: change from 1 ms to 5 ms, % (MSE / STD)\n")
+        out.append(f"\n## Sensitivity to h{label}: change from 1 ms to 5 ms, % (MSE / STD)\n")
         for q in QUANTITIES:
-            for ref in ALL_REFERENCES:
+            for ref in refs:
                 out.append(f"\n### {q} vs {ref}\n")
                 out.append("| f_eq (Hz) | " + " | ".join(methods) + " |")
                 out.append("|---" * (len(methods) + 1) + "|")
@@ -200,6 +234,38 @@ def summary_markdown(
                             f"{s['mse_change_pct']:+.0f} / {s['std_change_pct']:+.0f}" if s else "-"
                         )
                     out.append(f"| {f:g} | " + " | ".join(cells) + " |")
+    return "\n".join(out) + "\n"
+
+
+def jitter_markdown(change: list[dict], methods: list[str], hs: list[float]) -> str:
+    """The jitter axis: each method's change from the lowest jitter, % (MSE / STD)."""
+    if not change:
+        return ""
+    base = change[0]["jitter_base"]
+    out = [
+        f"\n## Sensitivity to the DAQ's jitter: change from jitter {base:g}, % (MSE / STD)\n",
+        "Each sampling step h (1 + F u), u uniform in [-1, 1]; the methods step on the "
+        "samples' own times.\n",
+    ]
+    by = {
+        (c["h"], c["quantity"], c["reference"], c["f_eq"], c["jitter"], c["method"]): c
+        for c in change
+    }
+    conditions = sorted({(c["f_eq"], c["jitter"]) for c in change})
+    for h in hs:
+        for q in QUANTITIES:
+            for ref in ("analytic", "truth"):
+                out.append(f"\n### {q} vs {ref}, h = {h * 1e3:g} ms\n")
+                out.append("| f_eq (Hz) | jitter | " + " | ".join(methods) + " |")
+                out.append("|---" * (len(methods) + 2) + "|")
+                for f, j in conditions:
+                    cells = []
+                    for m in methods:
+                        c = by.get((h, q, ref, f, j, m))
+                        cells.append(
+                            f"{c['mse_change_pct']:+.0f} / {c['std_change_pct']:+.0f}" if c else "-"
+                        )
+                    out.append(f"| {f:g} | {j:g} | " + " | ".join(cells) + " |")
     return "\n".join(out) + "\n"
 
 

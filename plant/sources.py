@@ -32,6 +32,11 @@ class Source:
     def read(self, n: int) -> list[PositionBatch]:
         raise NotImplementedError
 
+    def read_periods(self, n: int) -> list[PositionBatch] | None:
+        """What :meth:`read` returns, None at the end (a source on a sampling clock says
+        [] for a stretch with no sample)."""
+        return self.read(n) or None
+
     def batches(self, n: int) -> Iterator[list[PositionBatch]]:
         while True:
             out = self.read(n)
@@ -46,6 +51,15 @@ def rig_names(count: int, first: int = 0) -> list[str]:
 
 def _remaining(total: int | None, index: int, n: int) -> int:
     return n if total is None else max(0, min(n, total - index))
+
+
+def _first_published(read_periods, n: int) -> list[PositionBatch]:
+    """``read_periods(n)`` until a block publishes something ([] at the end): a block
+    whose samples were all lost or stalled is not the end of the stream."""
+    while (out := read_periods(n)) is not None:
+        if out:
+            return out
+    return []
 
 
 @dataclass(frozen=True)
@@ -102,31 +116,35 @@ class _SineRigs(Source):
     def read(self, n: int) -> list[PositionBatch]:
         """The samples of the next ``n`` sampling periods (a block without any sample
         published, every one lost or stalled, is skipped: [] only at the end)."""
-        while (periods := _remaining(self.total, self.index, n)) > 0:
-            if self.daq.on_grid:  # the samples are the periods' own instants
-                taken = [c.take(periods) for c in self.clocks]
-            else:
-                end = self._window_end(periods)
-                taken = [c.until(end) for c in self.clocks]
-            columns = self._sample(periods, taken)
-            self.index += periods
-            out = [
-                PositionBatch(
-                    rig,
-                    tk.seq + lo,
-                    self.h,
-                    tk.t[lo:hi],
-                    col.y[lo:hi],
-                    _cut(col.analytic, lo, hi),
-                    _cut(col.truth, lo, hi),
-                    None if col.loop is None else _cut(col.loop, lo, hi),
-                )
-                for rig, tk, col in zip(self.rig_ids, taken, columns, strict=True)
-                for lo, hi in tk.runs()
-            ]
-            if out:
-                return out
-        return []
+        return _first_published(self.read_periods, n)
+
+    def read_periods(self, n: int) -> list[PositionBatch] | None:
+        """The samples of exactly the next ``n`` sampling periods ([] if none was
+        published); None at the end."""
+        periods = _remaining(self.total, self.index, n)
+        if periods == 0:
+            return None
+        if self.daq.on_grid:  # the samples are the periods' own instants
+            taken = [c.take(periods) for c in self.clocks]
+        else:
+            end = self._window_end(periods)
+            taken = [c.until(end) for c in self.clocks]
+        columns = self._sample(periods, taken)
+        self.index += periods
+        return [
+            PositionBatch(
+                rig,
+                tk.seq + lo,
+                self.h,
+                tk.t[lo:hi],
+                col.y[lo:hi],
+                _cut(col.analytic, lo, hi),
+                _cut(col.truth, lo, hi),
+                None if col.loop is None else _cut(col.loop, lo, hi),
+            )
+            for rig, tk, col in zip(self.rig_ids, taken, columns, strict=True)
+            for lo, hi in tk.runs()
+        ]
 
     def _window_end(self, periods: int) -> float:
         """The end (s) of the next ``periods`` sampling periods."""
@@ -273,7 +291,15 @@ class Lab(Source):
         self.total = parts[0].total
 
     def read(self, n: int) -> list[PositionBatch]:
-        return [b for p in self.parts for b in p.read(n)]
+        """The next ``n`` sampling periods of every rig, side by side in time (a rig
+        whose DAQ stalls publishes nothing in them, the others go on)."""
+        return _first_published(self.read_periods, n)
+
+    def read_periods(self, n: int) -> list[PositionBatch] | None:
+        parts = [p.read_periods(n) for p in self.parts]
+        if all(p is None for p in parts):
+            return None
+        return [b for p in parts if p for b in p]
 
     def info(self, rig: str) -> dict | None:
         for p in self.parts:

@@ -447,3 +447,17 @@ def test_the_service_takes_a_free_running_rigs_stream_a_lost_sample_a_gap():
     rejected = {k: v for k, v in res.status["rejected"].items() if v}
     assert rejected == {"gap": lost_runs} and lost_runs > 100
     assert res.status["rigs"]["rig0"]["t"] == sent["t"][-1]  # its own time, not seq h
+
+
+def test_a_lab_keeps_its_rigs_side_by_side_in_time_while_one_stalls(tmp_path):
+    steady, stalling = tmp_path / "steady.toml", tmp_path / "stalling.toml"
+    steady.write_text("[daq]\njitter = 0.1\n")
+    stalling.write_text("[daq]\npause_every = 0.05\npause_length = 0.2\n")
+    lab = _source("--rigs", str(steady), str(stalling))
+    reads, alone = 0, 0
+    while batches := lab.read(10):
+        t = np.concatenate([b.t for b in batches])
+        assert t.max() - t.min() < 10 * H  # one block of 10 periods, whoever stalls
+        reads += 1
+        alone += {b.rig for b in batches} == {"rig0"}
+    assert reads > 50 and alone > 20  # rig1 stalled in those, rig0 went on

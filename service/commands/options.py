@@ -380,7 +380,8 @@ def add_pacing_arguments(p: argparse.ArgumentParser, speed: float) -> None:
         type=between(1, MAX_BATCH, int),
         default=10,
         metavar="N",
-        help="samples per message (%(default)s)",
+        help="samples per message (%(default)s; a free-running DAQ: sampling periods, "
+        "so about as many)",
     )
     p.add_argument(
         "--speed",

@@ -112,7 +112,14 @@ def _samples(args: argparse.Namespace):
         args.source = "replay"
         what = f"recording {args.file}"
     else:
+        from plant.params import DaqParams
+
         args.rigs, args.rig_id = 1, None
+        if make_source(args).daq != DaqParams():  # the tuner's objective steps on h
+            raise UsageError(
+                "tune runs on a stream sampled every h: no --jitter, --drop or pauses "
+                "(nor a [daq] table in the rig file)"
+            )
         what = f"{args.source} at f = {args.f:g} Hz"
     src = make_source(args)
     return src.read(src.total)[0], what

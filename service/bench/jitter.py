@@ -44,11 +44,14 @@ COLUMNS = [
 
 
 def stream(jitter: float, drop: float, seed: int, duration: float = DURATION):
-    """``(t, y, v_true)`` of one simulated rig's whole run through a DAQ with ``jitter``
-    and ``drop`` (the default rig, sensor and controller)."""
+    """``(t, y, v_true, dropped)`` of one simulated rig's whole run through a DAQ with
+    ``jitter`` and ``drop`` (the default rig, sensor and controller); ``dropped`` the
+    fraction of samples lost."""
+    from plant.params import DaqParams
     from plant.sources import SimulatedRig
 
-    rig = SimulatedRig(h=H, duration=duration, seed=seed, jitter=jitter, drop=drop)
+    daq = DaqParams(jitter=jitter, drop=drop)
+    rig = SimulatedRig(h=H, duration=duration, seed=seed, daq=daq)
     parts = [b for batches in rig.batches(1000) for b in batches]
     t = np.concatenate([b.t for b in parts])
     y = np.concatenate([b.y for b in parts])

@@ -107,34 +107,37 @@ class Estimator:
                 f"y has {c} channels but this estimator was started with {self._channels}; "
                 "call reset() to change"
             )
-        steps = self._steps(y2.shape[0], t)
+        steps, breaks = self._steps(y2.shape[0], t)
         if not len(steps):
             empty = np.empty(arr.shape)
             return Estimate(empty, empty.copy(), empty.copy())
-        breaks = _breaks(steps, self.max_step, self.h, self.uniform_steps)
-        if not len(breaks):
+        if not breaks:
             p, v, a = self._step(y2, steps)
         else:
-            p, v, a = self._step_restarting(y2, steps, breaks, t)
+            p, v, a = self._step_restarting(y2, steps, _breaks(steps, self), t)
         shape = arr.shape
         return Estimate(p.reshape(shape), v.reshape(shape), a.reshape(shape))
 
-    def _steps(self, n: int, t: np.ndarray | None) -> np.ndarray:
+    def _steps(self, n: int, t: np.ndarray | None) -> tuple[np.ndarray, int]:
         """The step (s) before each of ``n`` samples at ``t``, snapped to ``h`` within
-        :data:`SNAP`; NaN before the first sample of a stream. Records the last time."""
+        :data:`SNAP`, NaN before the first sample of a stream; and how many of them the
+        method cannot take (it restarts there). Records the last time."""
         steps = np.empty(n)
-        last = np.nan if self._t_last is None else self._t_last
         if t is None:
             steps[:] = self.h
-            if self._t_last is None:
+            last = self._t_last
+            if last is None:
                 steps[:1] = np.nan
                 last = -self.h
             self._t_last = last + n * self.h
-            return steps
+            return steps, 0
         ts = np.asarray(t, dtype=np.float64)
         if ts.shape != (n,):
             raise ValueError(f"t must have shape ({n},) like y's first axis, got {ts.shape}")
-        bad = _snapped_steps(ts, last, self.h, SNAP, steps)
+        last = np.nan if self._t_last is None else self._t_last
+        bad, breaks = _snapped_steps(
+            ts, last, self.h, SNAP, self.max_step, self.uniform_steps, steps
+        )
         if bad >= 0:
             before = "the last sample's time" if bad == 0 else f"t[{bad - 1}]"
             raise ValueError(
@@ -143,7 +146,7 @@ class Estimator:
             )
         if n:
             self._t_last = float(ts[-1])
-        return steps
+        return steps, breaks
 
     def _step_restarting(self, y2, steps, breaks, t):
         """``_step`` piece by piece, the method restarted at each of ``breaks``."""
@@ -180,38 +183,30 @@ class Estimator:
 
 
 @numba.njit(cache=True, nogil=True)
-def _snapped_steps(t, last, h, snap, out):  # pragma: no cover - compiled
+def _snapped_steps(t, last, h, snap, max_step, uniform, out):  # pragma: no cover - compiled
     """``out[i] = t[i] - t[i-1]`` (``t[-1] = last``; NaN if ``last`` is NaN), ``h`` where
     within ``snap h`` of it. Returns the index of the first time that is not finite or
-    not after the one before, or -1."""
+    not after the one before (-1: none) and the number of steps longer than
+    ``max_step`` (or, ``uniform``, other than ``h``)."""
     prev = last
+    breaks = 0
     for i in range(t.shape[0]):
         ti = t[i]
         if not np.isfinite(ti) or ti <= prev:
-            return i
+            return i, breaks
         d = ti - prev
-        out[i] = h if abs(d - h) <= snap * h else d
-        prev = ti
-    return -1
-
-
-@numba.njit(cache=True, nogil=True)
-def _break_count(steps, max_step, h, uniform):  # pragma: no cover - compiled
-    count = 0
-    for d in steps:
+        if abs(d - h) <= snap * h:
+            d = h
+        out[i] = d
         if d > max_step or (uniform and d != h and not np.isnan(d)):
-            count += 1
-    return count
+            breaks += 1
+        prev = ti
+    return -1, breaks
 
 
-def _breaks(steps: np.ndarray, max_step: float, h: float, uniform: bool) -> np.ndarray:
-    """Indices of the samples after a step the method cannot take (it restarts there)."""
-    if not _break_count(steps, max_step, h, uniform):
-        return _NO_BREAKS
-    off = steps > max_step
-    if uniform:
-        off |= (steps != h) & ~np.isnan(steps)
+def _breaks(steps: np.ndarray, est: Estimator) -> np.ndarray:
+    """Indices of the samples after a step ``est`` cannot take (it restarts there)."""
+    off = steps > est.max_step
+    if est.uniform_steps:
+        off |= (steps != est.h) & ~np.isnan(steps)
     return np.flatnonzero(off)
-
-
-_NO_BREAKS = np.empty(0, dtype=np.int64)

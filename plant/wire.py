@@ -14,6 +14,7 @@ from dataclasses import dataclass
 from typing import Annotated, Any
 
 import msgspec
+import numba
 import numpy as np
 import orjson
 
@@ -364,23 +365,31 @@ def _loop(lp: _LoopMsg, n: int, rig: str) -> LoopSignals:
 
 
 def _check_own_times(ts: list, t: np.ndarray, rig: str) -> None:
-    """A /4 message's times: finite and strictly increasing (the clock may be any). A
-    message of a few samples is checked on Python floats (no array set-up)."""
-    if len(ts) <= SHORT:
-        prev = -math.inf
-        for i, ti in enumerate(ts):
-            if not math.isfinite(ti):
-                raise WireError("nonfinite", f"t[{i}] is {ti!r}", rig)
-            if ti <= prev:
-                raise _time_order(ts, i, rig)
-            prev = ti
-        return
-    if not np.isfinite(t).all():
-        i = int(np.flatnonzero(~np.isfinite(t))[0])
-        raise WireError("nonfinite", f"t[{i}] is {t[i]!r}", rig)
-    back = np.flatnonzero(np.diff(t) <= 0.0)
-    if len(back):
-        raise _time_order(ts, int(back[0]) + 1, rig)
+    """A /4 message's times: finite and strictly increasing (the clock may be any): one
+    compiled pass (a message's check costs less than building its arrays)."""
+    i, kind = _first_bad_time(t)
+    if kind == _NONFINITE:
+        raise WireError("nonfinite", f"t[{i}] is {ts[i]!r}", rig)
+    if kind == _OUT_OF_ORDER:
+        raise _time_order(ts, i, rig)
+
+
+_NONFINITE, _OUT_OF_ORDER = 1, 2
+
+
+@numba.njit(cache=True, nogil=True)
+def _first_bad_time(t):  # pragma: no cover - compiled
+    """``(i, kind)``: the first time that is not finite (kind 1) or not after the one
+    before (kind 2); ``(-1, 0)`` when all are good."""
+    prev = -np.inf
+    for i in range(t.shape[0]):
+        ti = t[i]
+        if not np.isfinite(ti):
+            return i, 1
+        if ti <= prev:
+            return i, 2
+        prev = ti
+    return -1, 0
 
 
 def _time_order(ts: list, i: int, rig: str) -> WireError:

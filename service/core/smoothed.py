@@ -86,6 +86,20 @@ def local_fit(ext_t, ext, h, order, out):  # pragma: no cover - compiled
         out[1, j] = 2.0 * c[2] / (scale * scale)
 
 
+@numba.njit(cache=True, nogil=True)
+def _last_uneven(t, last, h):  # pragma: no cover - compiled
+    """The index of the last sample of ``t`` whose step (from ``last`` for the first; NaN:
+    none) is more than ``SNAP h`` off ``h``, or -1."""
+    found = -1
+    prev = last
+    for i in range(t.shape[0]):
+        d = t[i] - prev
+        if abs(d - h) > SNAP * h:  # (False for NaN: the first sample of a stream)
+            found = i
+        prev = t[i]
+    return found
+
+
 class SmoothedReference:
     """Streams ``y`` (m) in blocks, at the times ``t`` (s; None: each ``h`` after the
     one before); each block's output belongs ``delay`` samples back."""
@@ -111,17 +125,14 @@ class SmoothedReference:
             last = self._t_last if self._t_last is not None else -self.h
             t = last + self.h * np.arange(1, n + 1)
         t = np.asarray(t, float)
-        steps = np.diff(t, prepend=np.nan if self._t_last is None else self._t_last)
-        uneven = np.abs(steps - self.h) > SNAP * self.h
-        uneven[np.isnan(steps)] = False
+        last_uneven = _last_uneven(t, np.nan if self._t_last is None else self._t_last, self.h)
         even_before = self._even
         if n:
             self._t_last = float(t[-1])
-            hit = np.flatnonzero(uneven)
-            self._even = n - 1 - int(hit[-1]) if len(hit) else self._even + n
+            self._even = n - 1 - last_uneven if last_uneven >= 0 else self._even + n
         ext = self._hist.extend(y[:, None])
         ext_t = self._times.extend(t[:, None])
-        if not uneven.any() and even_before >= w - 1:
+        if last_uneven < 0 and even_before >= w - 1:
             out = fir_filter(ext, self._k)
         else:
             out = np.empty((2, n))

@@ -222,11 +222,17 @@ def test_a_pause_restarts_each_method_and_nothing_spikes(method, params):
             for q in ("position", "velocity", "acceleration")
         )
     )
+    # after each restart no estimate goes beyond what the stream's own start gave (the
+    # same fresh state), nor the velocity beyond the signal's
     v_max = 0.04 * np.pi
-    for q, bound in (("velocity", 3 * v_max), ("acceleration", 300 * v_max * np.pi)):
-        x = getattr(out, q)[2000:]
-        finite = x[np.isfinite(x)]
-        assert len(finite) == 0 or np.abs(finite).max() < bound, (q, np.abs(finite).max())
+    for q in ("velocity", "acceleration"):
+        x = getattr(out, q)
+        start = x[:2000][np.isfinite(x[:2000])]
+        after = x[2000:][np.isfinite(x[2000:])]
+        if len(after):
+            assert np.abs(after).max() <= 1.5 * np.abs(start).max(), q
+        if q == "velocity" and len(after):
+            assert np.abs(after).max() < 1.5 * v_max
 
 
 @pytest.mark.parametrize("method", ["kalman_smoother", "matern_smoother", "wiener_fir"])

@@ -14,7 +14,6 @@ from dataclasses import dataclass
 from typing import Annotated, Any
 
 import msgspec
-import numba
 import numpy as np
 import orjson
 
@@ -367,29 +366,13 @@ def _loop(lp: _LoopMsg, n: int, rig: str) -> LoopSignals:
 def _check_own_times(ts: list, t: np.ndarray, rig: str) -> None:
     """A /4 message's times: finite and strictly increasing (the clock may be any): one
     compiled pass (a message's check costs less than building its arrays)."""
-    i, kind = _first_bad_time(t)
-    if kind == _NONFINITE:
+    from .time_check import NONFINITE, OUT_OF_ORDER, first_bad_time  # (numba: not at import)
+
+    i, kind = first_bad_time(t)
+    if kind == NONFINITE:
         raise WireError("nonfinite", f"t[{i}] is {ts[i]!r}", rig)
-    if kind == _OUT_OF_ORDER:
+    if kind == OUT_OF_ORDER:
         raise _time_order(ts, i, rig)
-
-
-_NONFINITE, _OUT_OF_ORDER = 1, 2
-
-
-@numba.njit(cache=True, nogil=True)
-def _first_bad_time(t):  # pragma: no cover - compiled
-    """``(i, kind)``: the first time that is not finite (kind 1) or not after the one
-    before (kind 2); ``(-1, 0)`` when all are good."""
-    prev = -np.inf
-    for i in range(t.shape[0]):
-        ti = t[i]
-        if not np.isfinite(ti):
-            return i, 1
-        if ti <= prev:
-            return i, 2
-        prev = ti
-    return -1, 0
 
 
 def _time_order(ts: list, i: int, rig: str) -> WireError:

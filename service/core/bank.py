@@ -7,6 +7,7 @@ import numpy as np
 
 import estimators
 
+from .budget import method_refusal
 from .config import MethodConfig
 from .kinds import RejectKind, StreamWarning
 
@@ -34,14 +35,26 @@ class EstimatorBank:
         self.unavailable.clear()
         warnings = []
         for m in self.methods:
-            try:
-                self.estimators[m.name] = estimators.create(m.method, h, **m.params)
-            except ValueError as exc:
-                self.unavailable[m.name] = str(exc)
-                why = f"method {m.name} cannot run at h = {h:g} s: {exc}"
-                warnings.append((RejectKind.BAD_PARAMS, why))
+            warning = self._create(m, h)
+            if warning is not None:
+                warnings.append(warning)
         self._set_delays()
         return warnings
+
+    def _create(self, m: MethodConfig, h: float) -> StreamWarning | None:
+        """``m``'s estimator at ``h`` (s), unless its parameters cannot run there
+        (``bad_params``) or its windows would exceed the per-method budget (``budget``):
+        then it is named in ``unavailable`` and the warning returned."""
+        over = method_refusal(m.method, h, m.params)
+        if over is not None:
+            self.unavailable[m.name] = over
+            return (RejectKind.BUDGET, f"method {m.name} does not run: {over}")
+        try:
+            self.estimators[m.name] = estimators.create(m.method, h, **m.params)
+        except ValueError as exc:
+            self.unavailable[m.name] = str(exc)
+            return (RejectKind.BAD_PARAMS, f"method {m.name} cannot run at h = {h:g} s: {exc}")
+        return None
 
     def set_methods(
         self, methods: tuple[MethodConfig, ...]
@@ -63,11 +76,9 @@ class EstimatorBank:
         warnings = []
         if self.h is not None:
             for m in added:
-                try:
-                    self.estimators[m.name] = estimators.create(m.method, self.h, **m.params)
-                except ValueError as exc:
-                    self.unavailable[m.name] = str(exc)
-                    warnings.append((RejectKind.BAD_PARAMS, f"method {m.name} cannot run: {exc}"))
+                warning = self._create(m, self.h)
+                if warning is not None:
+                    warnings.append(warning)
             self._set_delays()
         return [old.index(n) for n in kept], warnings
 

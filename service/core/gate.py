@@ -18,6 +18,7 @@ while the current one has stopped replaces it (a new run: see :class:`Rival`).
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from enum import StrEnum
 
@@ -29,6 +30,8 @@ SEQ_JUMP_SPEED = 100.0  # a stream may run ahead of the wall clock by this facto
 SEQ_JUMP_SLACK = 1.0  # ... plus this many s of sample time; further is a "seq_jump"
 RIVAL_WINDOW = 1.0  # wall s a rival stream must keep arriving, contiguous, to take over ...
 MAIN_SILENT = 0.5  # ... while the current stream has been silent this long (wall s)
+H_CHANGES = 3  # a stream may change its h this many times ...
+H_CHANGE_WINDOW = 10.0  # ... within this many wall s; a further change is refused (h_flip)
 
 
 class StreamAction(StrEnum):
@@ -98,6 +101,7 @@ class Stream:
     last_t: float | None = None  # s, the time of the last accepted sample
     rival: Rival | None = None
     shed_until: float = float("-inf")  # wall s: the service shed messages of it, gaps expected
+    h_changes: list[float] = dataclasses.field(default_factory=list)  # wall s of recent ones
 
     def advance(self, b: PositionBatch, arrival: float | None) -> None:
         """``b`` was accepted: the stream goes on after it."""
@@ -133,6 +137,15 @@ def classify(
     if stream.h is None:
         return START
     if b.h != stream.h:
+        recent = [
+            a for a in stream.h_changes if arrival is not None and arrival - a < H_CHANGE_WINDOW
+        ]
+        if len(recent) >= H_CHANGES:
+            why = (
+                f"h changed {len(recent)} times in {H_CHANGE_WINDOW:g} s (now {b.h:g} s at seq "
+                f"{b.seq}, the stream's {stream.h:g} s): refused until it settles"
+            )
+            return Decision(StreamAction.DROP, rejection=Rejection(RejectKind.H_FLIP, why))
         why = f"h changed from {stream.h:g} s to {b.h:g} s at seq {b.seq}: reset"
         return Decision(StreamAction.H_CHANGE, ((RejectKind.H_CHANGE, why),))
     expected = stream.next_seq

@@ -31,6 +31,8 @@ class RejectKind(StrEnum):
     DUPLICATE = "duplicate"  # seq already seen: dropped
     SEQ_JUMP = "seq_jump"  # seq further ahead than the time since the last message allows
     H_CHANGE = "h_change"  # a new sampling period: the estimators restart (accepted)
+    H_FLIP = "h_flip"  # h changing again and again: refused until it settles (no rebuilds)
+    BUDGET = "budget"  # a rig or method whose windows at its h exceed the per-rig budget
     NEW_RUN = "new_run"  # another run of the rig: a warning, never counted as a rejection
     # the service's
     TOO_MANY_RIGS = "too_many_rigs"

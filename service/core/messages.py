@@ -25,6 +25,8 @@ REJECT_KINDS: tuple[RejectKind, ...] = (
     RejectKind.DUPLICATE,
     RejectKind.SEQ_JUMP,
     RejectKind.H_CHANGE,
+    RejectKind.H_FLIP,
+    RejectKind.BUDGET,
     RejectKind.TOO_MANY_RIGS,
     RejectKind.BAD_PARAMS,
     RejectKind.OVERLOAD,

@@ -28,8 +28,9 @@ import estimators
 from plant.wire import PositionBatch
 
 from .bank import EstimatorBank
+from .budget import rig_refusal
 from .config import MethodConfig, ServiceConfig
-from .gate import Rejection, Stream, StreamAction, classify
+from .gate import H_CHANGES, Rejection, Stream, StreamAction, classify
 from .kinds import RejectKind, RigState, StreamWarning
 from .scorer import ALL_REFERENCES, QUANTITIES, REFERENCES, SMOOTHED, Scorer
 from .segment import BatchResult, Segment
@@ -186,6 +187,10 @@ class RigPipeline:
         seg = None
         for index, b in enumerate(batches):
             arrival = None if arrivals is None else arrivals[index]
+            if b.h != stream.h and (over := self.over_budget(b.h)) is not None:
+                self.rejected[RejectKind.BUDGET] += 1  # (nothing built: the stream waits)
+                rejections.append(Rejection(RejectKind.BUDGET, over, index))
+                continue
             d = classify(stream, self.state, b, arrival)
             action = d.action
             if action is not StreamAction.NEXT:
@@ -202,6 +207,8 @@ class RigPipeline:
                 if action is StreamAction.NEW_RUN:
                     stream.rival = d.rival
                     stream.forget()
+                if action is StreamAction.H_CHANGE and arrival is not None:
+                    stream.h_changes = [*stream.h_changes[-(H_CHANGES - 1) :], arrival]
             if seg is not None and action is StreamAction.NEXT and _same_signals(seg.batches[0], b):
                 seg.batches.append(b)
                 seg.indices.append(index)
@@ -212,6 +219,11 @@ class RigPipeline:
             self.samples += len(b)
             self.messages += 1
         return Admitted(segments, rejections)
+
+    def over_budget(self, h: float) -> str | None:
+        """Why this rig cannot be scored at ``h`` (s) within its budget (None: it can);
+        checked before anything is built for a new ``h``."""
+        return rig_refusal(self.config, h, len(self.bank.methods))
 
     def open(self, seg: Segment) -> list[StreamWarning]:
         """Apply the decision that opens ``seg`` to the bank and the scorer (before it is
@@ -266,8 +278,8 @@ class RigPipeline:
     def _start(self, h: float) -> list[StreamWarning]:
         """The estimators afresh at sampling period ``h`` (s); ``bad_params`` counted."""
         warnings = self.bank.start(h)
-        if warnings:
-            self.rejected[RejectKind.BAD_PARAMS] += len(warnings)
+        for kind, _ in warnings:
+            self.rejected[kind] += 1
         self.scorer.start(h, self.bank.delays)
         return warnings
 

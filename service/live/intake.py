@@ -3,7 +3,9 @@
 Bounded in messages and in bytes: when either bound would be exceeded the incoming
 message is shed (tail drop) and counted against the rig its key names, so the
 backlog, and with it latency and memory, is bounded by the queue's size, never by the
-length of the run. The worker takes everything queued in one call.
+length of the run. No rig may hold more than its share of either bound
+(:data:`SHARE`): one that floods its own key is shed first, and the others' messages
+still find room. The worker takes everything queued in one call.
 """
 
 from __future__ import annotations
@@ -17,6 +19,8 @@ from plant.wire import RIG_ID, rig_from_key
 
 from ..core.kinds import ItemKind
 
+SHARE = 8  # one rig may hold at most 1/SHARE of the queue's messages and of its bytes
+
 
 @dataclass(slots=True)
 class Item:
@@ -26,6 +30,7 @@ class Item:
     arrival: float = 0.0  # time.monotonic() when the callback ran
     alive: bool = True
     request: object = None  # VARIANT: the Zenoh query the worker answers
+    rig: str | None = None  # SAMPLE: the rig its key names (its share of the queue)
 
 
 class Intake:
@@ -44,6 +49,9 @@ class Intake:
         self._shed: Counter = Counter()  # rig (or "?") -> messages shed since last take
         self.shed_total = 0
         self.peak_messages = 0
+        self.share_messages = max(1, max_messages // SHARE)
+        self.share_bytes = max(1, max_bytes // SHARE)
+        self._held: dict[str, list[int]] = {}  # rig -> [messages, bytes] queued now
 
     def put(self, item: Item) -> bool:
         """Queue ``item``; False (and counted) when it had to be shed or we are closed."""
@@ -53,11 +61,26 @@ class Intake:
                 return False
             # liveliness changes are tiny and must not be lost: they may use a second bound
             limit = self.max_messages if item.kind == ItemKind.SAMPLE else 2 * self.max_messages
-            if self._closed or len(self._items) >= limit or self._bytes + n > self.max_bytes:
+            held = self._held.get(item.rig) if item.rig is not None else None
+            if (
+                self._closed
+                or len(self._items) >= limit
+                or self._bytes + n > self.max_bytes
+                or (
+                    held is not None
+                    and (held[0] >= self.share_messages or held[1] + n > self.share_bytes)
+                )
+            ):
                 rig = rig_from_key(item.key)
                 self._shed[rig if rig and RIG_ID.match(rig) else "?"] += 1
                 self.shed_total += 1
                 return False
+            if item.rig is not None:
+                if held is None:
+                    self._held[item.rig] = [1, n]
+                else:
+                    held[0] += 1
+                    held[1] += n
             self._items.append(item)
             self._bytes += n
             if len(self._items) > self.peak_messages:
@@ -79,6 +102,7 @@ class Intake:
             items = list(self._items)
             self._items.clear()
             self._bytes = 0
+            self._held.clear()
             return items
 
     def take_shed(self) -> Counter:
@@ -103,6 +127,7 @@ class Intake:
                     self.shed_total += 1
             self._items.clear()
             self._bytes = 0
+            self._held.clear()
         return self.take_shed()
 
     def size(self) -> tuple[int, int]:

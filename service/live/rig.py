@@ -10,6 +10,7 @@ the data and may overtake it) and the messages of theirs the intake shed.
 from __future__ import annotations
 
 import math
+from collections import OrderedDict
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 
@@ -85,6 +86,9 @@ class RigTable(Mapping[str, Rig]):
         self._served: dict[str, Rig] = {}
         self.alive: dict[str, bool] = {}  # rigs not served: token present (<= 2 max_rigs)
         self.shed_until: dict[str, float] = {}  # rigs not served: their gaps are ours until
+        # rigs that went offline and gave their slot to a new one: their last status
+        # (the newest MAX_NAMES), so the status still shows what became of them
+        self.retired: OrderedDict[str, dict] = OrderedDict()
 
     def __getitem__(self, name: str) -> Rig:
         return self._served[name]
@@ -103,11 +107,26 @@ class RigTable(Mapping[str, Rig]):
 
     def add(self, name: str, config: ServiceConfig) -> Rig:
         """Serve ``name`` from now on, with what was known of it before."""
+        self.retired.pop(name, None)  # (served again: its live status replaces it)
         pipe = RigPipeline(name, config)
         pipe.stream.shed_until = self.shed_until.pop(name, -math.inf)
         alive = self.alive.pop(name, True)
         pipe.state = RigState.ONLINE if alive else RigState.OFFLINE
         rig = self._served[name] = Rig(name, pipe, alive)
+        return rig
+
+    def offline_longest(self) -> Rig | None:
+        """The served rig offline the longest (its slot can go to a new rig), or None."""
+        gone = [r for r in self._served.values() if r.pipe.state == RigState.OFFLINE]
+        return min(gone, key=lambda r: r.last_seen or -math.inf, default=None)
+
+    def retire(self, name: str, summary: dict) -> Rig:
+        """Serve the offline ``name`` no more, keeping ``summary`` (its last status)."""
+        rig = self.remove(name)
+        self.retired.pop(name, None)
+        self.retired[name] = summary
+        while len(self.retired) > MAX_NAMES:
+            self.retired.popitem(last=False)
         return rig
 
     def remove(self, name: str) -> Rig:

@@ -40,6 +40,7 @@ from . import status
 from .group_tracker import JOIN_WAIT, GroupTracker
 from .intake import Intake, Item
 from .ledger import Ledger
+from .member_check import MemberCheck
 from .prometheus import LatencyHistogram
 from .publisher import Publisher
 from .rig import RigTable
@@ -111,6 +112,7 @@ class Service:
         )
         self._thread: threading.Thread | None = None
         self._entities: list = []
+        self.member_check: MemberCheck | None = None  # (made when joining the group)
 
     @property
     def config(self) -> ServiceConfig:
@@ -133,7 +135,7 @@ class Service:
             if not self.group.is_ours(rig):  # another member's: dropped by key alone
                 return
             payload = sample.payload.to_bytes()
-            self.intake.put(Item(ItemKind.SAMPLE, key, payload, time.monotonic()))
+            self.intake.put(Item(ItemKind.SAMPLE, key, payload, time.monotonic(), rig=rig))
         except Exception:  # noqa: BLE001 - a callback must never raise into Zenoh
             self.ledger.callback_failed()
 
@@ -168,8 +170,16 @@ class Service:
             name = member_from_key(self.group.group, sample.key_expr)
             if name is None or name == self.group.name:
                 return
-            if self.group.member_seen(name, sample.kind == zenoh.SampleKind.PUT):
-                key = str(sample.key_expr)
+            self.member_check.token(name, sample.kind == zenoh.SampleKind.PUT)
+        except Exception:  # noqa: BLE001
+            self.ledger.callback_failed()
+
+    def _member_moved(self, name: str, present: bool) -> None:
+        """A member answered as itself (``present``), or an admitted one's token went:
+        ownership changes now; the worker hands over or takes over, in order."""
+        try:
+            if self.group.member_seen(name, present):
+                key = member_key(self.group.group, name)
                 self.intake.put(Item(ItemKind.MEMBERS, key, b"", time.monotonic()))
         except Exception:  # noqa: BLE001
             self.ledger.callback_failed()
@@ -234,6 +244,24 @@ class Service:
                 f"a member named {name!r} is already in group {group!r}: give this one "
                 "another --name"
             )
+        self.member_check = MemberCheck(
+            self.session,
+            group,
+            lambda m: self._member_moved(m, True),
+            lambda m: self._member_moved(m, False),
+            self.log,
+        )
+        if present:  # a token counts once its member answers as itself (no ghosts)
+            answered = zenoh_session.ask_members(
+                self.session,
+                group,
+                messages.group_status_keys(group),
+                lambda m: messages.status_key(m, group),
+                "name",
+                timeout,
+            )
+            present = present & {str(st.get("name")) for st in answered}
+            self.member_check.admitted_now(present)
         rigs = []
         if present:  # joining a running group: the live rigs we own were someone's
             for reply in live.get(wire.ALIVE_KEYS, timeout=timeout):
@@ -268,6 +296,8 @@ class Service:
     def stop(self, drain_timeout: float = 5.0) -> None:
         """Stop taking input, process what is queued (shedding what is left after
         ``drain_timeout`` s, counted), publish final metrics and close the recording."""
+        if self.member_check is not None:
+            self.member_check.close()
         for e in self._entities:
             with contextlib.suppress(Exception):
                 e.undeclare()
@@ -294,7 +324,11 @@ class Service:
     # -- status -----------------------------------------------------------------
     def status(self) -> dict:
         """The service's state as the status queryable answers it."""
-        return self.worker.status()
+        out = self.worker.status()
+        check = self.member_check
+        if check is not None:  # tokens that never answered as a member: not members
+            out["unverified_members"] = {"pending": check.pending, "seen": check.unverified}
+        return out
 
     def status_line(self) -> str:
         return status.status_line(self.status())

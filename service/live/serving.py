@@ -27,7 +27,7 @@ from .ledger import Ledger
 from .prometheus import LatencyHistogram
 from .publisher import Publisher, metrics_message
 from .rig import Rig, RigTable
-from .status import LatencyRing
+from .status import LatencyRing, rig_status
 
 Entries = list[tuple[wire.PositionBatch, float]]  # decoded batches and their arrival (s)
 
@@ -114,7 +114,7 @@ class RigServing:
             # a sample that overtook its group change (the callbacks switch ownership
             # before the change is queued): act on the change first, so it counts
             self.reconcile_members()
-        if self.rigs.full():
+        if self.rigs.full() and not self._free_a_slot(name):
             return None
         rig = self.rigs.add(name, self.config)
         before = self.group.claim(rig, seq)
@@ -130,6 +130,22 @@ class RigServing:
         )
         self.log(f"[{name}] new rig{gone}")
         return rig
+
+    def _free_a_slot(self, newcomer: str) -> bool:
+        """The table is full: the rig offline the longest gives its slot to ``newcomer``
+        (its last status is kept); False when every served rig is online or stale."""
+        old = self.rigs.offline_longest()
+        if old is None:
+            return False
+        summary = rig_status(
+            old, self.ledger.by_rig.get(old.name), self.group.by_rig.get(old.name, 0)
+        )
+        summary["retired"] = True
+        self.rigs.retire(old.name, summary)
+        why = f"offline, its slot goes to {newcomer} (max_rigs {self.config.max_rigs})"
+        self.log(f"[{old.name}] {why}")
+        self.recording.warn(old.name, old.pipe.last_t, why)
+        return True
 
     def metrics(self, rig: Rig, primary: str | None = None, final: bool = False) -> None:
         """Publish ``rig``'s metrics message when one is due (``metrics_rate`` in sample

@@ -94,6 +94,8 @@ def snapshot(
         name: rig_status(rig, ledger.by_rig.get(name), group.by_rig.get(name, 0))
         for name, rig in rigs.items()
     }
+    for name, summary in getattr(rigs, "retired", {}).items():
+        out.setdefault(name, summary)  # offline, its slot given to a new rig
     for name, c in ledger.by_rig.items():
         out.setdefault(name, {"state": RigState.REJECTED, "rejected": _named(c)})
     rejected = Counter(ledger.rejected)

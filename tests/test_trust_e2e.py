@@ -1,0 +1,84 @@
+"""Peers that lie or blunder, against a real `serve` and a real 1 kHz rig on loopback:
+ghost member tokens never take a rig, offline rigs give their slots back, a tiny ``h``
+is refused without costing memory; the good rig is estimated throughout."""
+
+from __future__ import annotations
+
+import json
+import time
+
+from plant import wire
+from service.core import messages
+from service.core.processes import rss_mb
+
+from .procs import derivscope_cmd, running, wait_until
+from .test_service_e2e import Client, _msg, _status_ok
+
+
+def _rate(client: Client, rig: str, seconds: float) -> float:
+    """Estimates messages of ``rig`` per s over the next ``seconds``."""
+    with client.lock:
+        before = len(client.estimates.get((rig, "backward"), []))
+    time.sleep(seconds)
+    with client.lock:
+        return (len(client.estimates.get((rig, "backward"), [])) - before) / seconds
+
+
+def test_ghosts_slots_and_a_tiny_h_leave_the_good_rig_alone(port):
+    serve = derivscope_cmd(
+        *("serve", "--listen", f"tcp/127.0.0.1:{port}", "--status-interval", "0"),
+        *("--max-rigs", "4"),
+    )
+    rig = derivscope_cmd("rig", "--duration", "0", "--connect", f"tcp/127.0.0.1:{port}")
+    with running(serve) as svc, running(rig):
+        client = Client(port)
+        live = client.session.liveliness()
+        try:
+            assert wait_until(lambda: _status_ok(client), 30)
+            assert wait_until(lambda: _rate(client, "rig0", 0.5) > 80, 30)
+            # 1. fifty member tokens with nothing behind them
+            group = messages.status_key("x", "derivscope").rsplit("/member/", 1)[0]
+            ghosts = [live.declare_token(f"{group}/member/ghost{i}") for i in range(50)]
+            time.sleep(1.0)
+            assert _rate(client, "rig0", 2.0) > 90  # 100 messages/s: none taken away
+            st = client.status()
+            assert st["members"] == ["derivscope"]
+            assert st["unverified_members"]["seen"] == 50
+            assert st["rigs"]["rig0"]["handovers"] == 0
+            for g in ghosts:
+                g.undeclare()
+            # 2. three one-message rigs whose tokens go: their slots come back
+            for name in ("a", "b", "c"):
+                token = live.declare_token(wire.alive_key(name))
+                client.put(name, json.dumps(_msg(name, 0)).encode())
+                assert wait_until(lambda n=name: n in client.status()["rigs"], 10)
+                token.undeclare()
+            assert wait_until(
+                lambda: all(client.status()["rigs"][n]["state"] == "offline" for n in "abc"), 10
+            )
+            for name in ("d", "e"):  # the table (4) is full: an offline rig gives way
+                client.put(name, json.dumps(_msg(name, 0)).encode())
+            assert wait_until(lambda: "e" in client.status()["rigs"], 10)
+            st = client.status()
+            assert {"d", "e"} <= set(st["rigs"]) and st["rejected"]["too_many_rigs"] == 0
+            retired = [n for n in "abc" if st["rigs"][n].get("retired")]
+            assert len(retired) == 2 and st["rigs"][retired[0]]["samples"] == 10
+            # 3. a rig at h = 1 us: refused by its budget, no memory spent on it
+            rss = rss_mb(svc.pid)
+            for seq in range(0, 50, 10):
+                client.put("tiny", json.dumps(_msg("tiny", seq, h=1e-6)).encode())
+            assert wait_until(
+                lambda: (
+                    client.status()["rigs"].get("tiny", {}).get("rejected", {}).get("budget") == 5
+                ),
+                10,
+            )
+            assert _rate(client, "rig0", 1.0) > 90
+            assert rss_mb(svc.pid) - rss < 50  # (a 5 s window at 1 us would be 916 MiB)
+        finally:
+            client.close()
+        svc.terminate()
+        _, err = svc.communicate(timeout=30)
+    assert "member token 'ghost" in err and "has no status behind it" in err
+    assert "its slot goes to d" in err
+    assert "per-rig budget" in err

@@ -7,6 +7,7 @@ from __future__ import annotations
 import time
 
 import numpy as np
+import pytest
 
 from plant import wire
 from plant.wire import PositionBatch
@@ -49,11 +50,17 @@ def test_the_budget_holds_the_figures_it_says():
     assert need == 8 * (5_000_000 * 24 + 4 * 20_000) > budget.RIG_BYTES
 
 
-def test_a_method_beyond_its_budget_does_not_run_and_the_others_do():
+def test_a_method_beyond_its_budget_is_refused_at_start_or_kept_off_a_rig():
     big = MethodConfig("big", "algebraic", {"T_samples": 1_000_000})
-    cfg = ServiceConfig(methods=(big, MethodConfig("backward", "backward", {})))
+    with pytest.raises(ValueError, match="method 'big': its windows .* per-method budget"):
+        ServiceConfig(methods=(big,))
+    # half a second of window: 500 samples at 1 ms, 500000 at 1 us (32 MiB a rig)
+    half = MethodConfig("big", "algebraic", {"T": 0.5})
+    cfg = ServiceConfig(
+        methods=(half, MethodConfig("backward", "backward", {})), metrics_window=0.01
+    )
     pipe = RigPipeline("r", cfg)
-    res, warnings, rej = pipe.accept(_batch(0, 1e-3, 300))
+    res, warnings, rej = pipe.accept(_batch(0, 1e-6, 300))
     assert rej is None and list(res.estimates) == ["backward"]
     assert [k for k, _ in warnings] == [RejectKind.BUDGET]
     assert "per-method budget of 16 MiB" in pipe.unavailable["big"]

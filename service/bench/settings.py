@@ -55,3 +55,21 @@ class JitterBench:
     jitters: tuple[float, ...] = (0.0, 0.2, 0.5)  # each step h (1 + F u), u in [-1, 1]
     drop: float = 0.01  # the fraction of samples lost at the non-zero jitter levels
     seed: int = 0
+
+
+ATTACKS = (
+    "ghost_members",
+    "forged_estimates",
+    "tiny_h",
+    "h_flip",
+    "slot_fill",
+    "variant_heavy",
+    "flood",
+)
+
+
+@dataclass(frozen=True)
+class AttackBench:
+    attacks: tuple[str, ...] = ATTACKS
+    seconds: float = 15.0  # of each attack
+    port: int = 7560  # the first service's; each attack its own, counting up

@@ -1,5 +1,5 @@
-"""`derivscope bench estimators|rig|service|tune|jitter`: each benchmark a sub-command with its
-own options (checked at parse time), its figures as a text table, JSON lines
+"""`derivscope bench estimators|rig|service|tune|jitter|attack`: each benchmark a
+sub-command with its own options (checked at parse time), its figures as a text table, JSON lines
 (``--json``) or a markdown table (``--markdown``). The benches themselves live in
 service/bench."""
 
@@ -10,8 +10,10 @@ import dataclasses
 
 from ..bench.report import Format, add_format_options
 from ..bench.settings import (
+    ATTACKS,
     NOISE_LEVELS,
     PROBLEMS,
+    AttackBench,
     EstimatorsBench,
     JitterBench,
     OfflineBench,
@@ -19,7 +21,7 @@ from ..bench.settings import (
     ServiceBench,
     TuneBench,
 )
-from .arg_types import at_least, between, positive, retire
+from .arg_types import at_least, between, port, positive, retire
 
 
 def _words(values) -> str:
@@ -211,6 +213,36 @@ def _jitter_parser(sub) -> None:
     add_format_options(p)
 
 
+def _attack_parser(sub) -> None:
+    d = AttackBench()
+    p = sub.add_parser(
+        "attack",
+        allow_abbrev=False,
+        help="a real service and a good rig against one hostile peer at a time",
+    )
+    p.add_argument(
+        "--attacks",
+        nargs="+",
+        choices=ATTACKS,
+        default=list(d.attacks),
+        metavar="NAME",
+        help=f"the attacks, one after the other (default {_words(d.attacks)})",
+    )
+    p.add_argument(
+        "--seconds",
+        type=positive(float),
+        default=d.seconds,
+        help="each attack's length, s (default %(default)s)",
+    )
+    p.add_argument(
+        "--port",
+        type=port(),
+        default=d.port,
+        help="the first service's port on 127.0.0.1 (each attack the next; default %(default)s)",
+    )
+    add_format_options(p)
+
+
 def add_parser(subparsers) -> None:
     """Register `bench` and its sub-commands on ``subparsers``."""
     b = subparsers.add_parser(
@@ -222,6 +254,7 @@ def add_parser(subparsers) -> None:
     _service_parser(sub)
     _tune_parser(sub)
     _jitter_parser(sub)
+    _attack_parser(sub)
     b.set_defaults(run=run)
 
 
@@ -269,6 +302,18 @@ def run(args: argparse.Namespace) -> int:
             from ..bench import live
 
             return live.main(bench, fmt)
+    elif args.bench == "attack":
+        from ..bench import attack
+
+        rows = attack.run(args.attacks, args.seconds, args.port)
+        print(attack.report(rows, fmt))
+        if fmt is Format.TEXT:
+            t = attack.target(rows)
+            skipped = f" (not measured: {', '.join(t['skipped'])})" if t["skipped"] else ""
+            print(
+                f"targets kept >= 0.99, RSS <= 100 MB, recovered <= 2 s: "
+                f"{'met' if t['met'] else 'NOT met'}{skipped}"
+            )
     elif args.bench == "jitter":
         from ..bench import jitter
 

@@ -11,12 +11,13 @@ figures); a method whose windows would exceed :data:`METHOD_BYTES` does not run 
 
 from __future__ import annotations
 
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import estimators
 from estimators.params import ParamKind, resolve
 
-from .config import ServiceConfig
+if TYPE_CHECKING:  # (config checks methods against the budget: no import cycle)
+    from .config import ServiceConfig
 
 RIG_BYTES = 64 << 20  # the scoring's windows of one rig, at most
 METHOD_BYTES = 16 << 20  # one method's windows on one rig, at most

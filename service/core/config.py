@@ -120,6 +120,8 @@ def validate(cfg: ServiceConfig) -> None:
     _positive("max_gather", cfg.max_gather, 0, 10)
     import estimators
 
+    from .budget import method_refusal
+
     seen = set()
     for m in cfg.methods:
         if not _NAME.match(m.name):
@@ -127,6 +129,9 @@ def validate(cfg: ServiceConfig) -> None:
         if m.name in seen:
             raise ValueError(f"method {m.name!r} is configured twice")
         seen.add(m.name)
+        over = method_refusal(m.method, VALIDATION_H, m.params)
+        if over is not None:  # (checked before anything is built)
+            raise ValueError(f"method {m.name!r}: {over}")
         try:
             estimators.create(m.method, VALIDATION_H, **m.params)
         except ValueError as exc:

@@ -77,18 +77,23 @@ def _steady_merge(t, e, start, n_acc, mean_acc, m2_acc):  # pragma: no cover - c
         n_acc[k] = nt
 
 
+FIRST_ROWS = 256  # the ring's rows at first: it grows to the window as rows come
+
+
 class RollingMoments:
     """Sum, sum of squares and count of the finite values among the last ``window`` rows.
 
     The sums are of ``e - shift`` with ``shift`` near the window's mean (re-chosen at
-    every exact recompute), so the variance does not cancel catastrophically.
+    every exact recompute), so the variance does not cancel catastrophically. The ring
+    grows (doubling) to ``window`` rows as rows come, so a stream that sent a few
+    samples costs a few hundred rows, not a whole window.
     """
 
     def __init__(self, window: int, channels: int) -> None:
         if window < 1:
             raise ValueError(f"rolling window must be >= 1 sample, got {window}")
         self.window = window
-        self.ring = np.full((window, channels), np.nan)
+        self.ring = np.full((min(window, FIRST_ROWS), channels), np.nan)
         self.reset()
 
     def reset(self) -> None:
@@ -102,14 +107,19 @@ class RollingMoments:
 
     def reshape_channels(self, keep: np.ndarray, add: int) -> None:
         """Keep the channels ``keep`` (old indices, in order) and append ``add`` empty ones."""
-        w = self.window
-        self.ring = np.concatenate((self.ring[:, keep], np.full((w, add), np.nan)), axis=1)
+        rows = self.ring.shape[0]
+        self.ring = np.concatenate((self.ring[:, keep], np.full((rows, add), np.nan)), axis=1)
         for name in ("s1", "s2", "count", "shift"):
             setattr(self, name, np.concatenate((getattr(self, name)[keep], np.zeros(add))))
 
     def update(self, e: np.ndarray) -> None:
         """Push rows ``e`` of shape ``(n, channels)``."""
         n, w = e.shape[0], self.window
+        rows = self.ring.shape[0]
+        if rows < w and self.pos + n > rows:  # (not wrapped yet: rows [0, pos) are filled)
+            grown = np.full((min(w, max(2 * rows, self.pos + n)), self.ring.shape[1]), np.nan)
+            grown[:rows] = self.ring
+            self.ring = grown
         if n >= w:
             self.ring[:] = e[-w:]
             self.pos = 0

@@ -325,6 +325,7 @@ class Service:
     def status(self) -> dict:
         """The service's state as the status queryable answers it."""
         out = self.worker.status()
+        out["variants_refused"] = self.variants.refused
         check = self.member_check
         if check is not None:  # tokens that never answered as a member: not members
             out["unverified_members"] = {"pending": check.pending, "seen": check.unverified}

@@ -46,6 +46,7 @@ class VariantsController:
         self.recording = recording
         self.log = log
         self._answers: OrderedDict[str, tuple[bool, str | None]] = OrderedDict()
+        self.refused = 0  # requests refused (a bad or over-budget method, the cap, ...)
 
     def handle(self, item: Item, config: ServiceConfig) -> ServiceConfig:
         """``{"op": "add", "name", "method", "params"}``, ``{"op": "remove", "name"}`` or
@@ -69,6 +70,9 @@ class VariantsController:
                 return config
             new = dataclasses.replace(config, methods=self._methods(op, req, config))  # validates
         except ValueError as exc:
+            self.refused += 1
+            if self.refused <= 20:  # (then only counted: a peer may keep asking)
+                self.log(f"[service] variant refused: {exc}")
             self.answer(item.request, config, False, str(exc), req_id)
             return config
         warnings = self._apply(new)

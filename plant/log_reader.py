@@ -32,7 +32,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from .wire import H_RANGE
+from .wire import H_RANGE, clipped
 
 REQUIRED_COLUMNS = ("t", "y")
 OPTIONAL_GROUPS = {
@@ -404,9 +404,9 @@ def _number(key: str, cell: Any) -> float:
     try:
         v = float(cell)
     except (TypeError, ValueError):
-        raise BadLine(Fault.VALUES, f"{key} is not a number ({cell!r})") from None
+        raise BadLine(Fault.VALUES, f"{key} is not a number ({clipped(cell)})") from None
     if not math.isfinite(v):
-        raise BadLine(Fault.VALUES, f"{key} is not finite ({cell!r})")
+        raise BadLine(Fault.VALUES, f"{key} is not finite ({clipped(cell)})")
     return v
 
 

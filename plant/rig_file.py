@@ -184,13 +184,21 @@ def load(path: str | Path) -> RigDescription:
     """Read and check a rig description file."""
     path = Path(path)
     try:
-        text = path.read_text()
+        text = path.read_text(encoding="utf-8")
     except FileNotFoundError:
         raise ValueError(f"no such rig description file: {path}") from None
+    except UnicodeDecodeError as exc:
+        raise ValueError(
+            f"{path}: not a text (UTF-8) file: {exc.reason} at byte {exc.start}"
+        ) from None
+    except OSError as exc:
+        raise ValueError(f"{path}: cannot read it ({exc.strerror})") from None
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ValueError(f"{path}: not valid TOML: {exc}") from None
+    except RecursionError:
+        raise ValueError(f"{path}: not valid TOML: nested too deep") from None
     return parse(data, str(path))
 
 

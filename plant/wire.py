@@ -39,6 +39,18 @@ H_RANGE = (1e-6, 1.0)  # s
 DECODE_KINDS = ("not_json", "schema", "fields", "length", "nonfinite", "time", "oversize")
 
 
+SHOWN_CHARS = 80  # the most of a peer's text (a name, a cell) a message repeats
+
+
+def clipped(value: object, limit: int = SHOWN_CHARS) -> str:
+    """``repr(value)`` for a message, at most ``limit`` characters of it: a peer's
+    60 kB name or a 5 MB number is said by its start and its length, not echoed."""
+    text = repr(value)
+    if len(text) <= limit:
+        return text
+    return f"{text[:limit]}... ({len(str(value))} characters)"
+
+
 def position_key(rig: str) -> str:
     return f"{PREFIX}/rig/{rig}/position"
 
@@ -69,7 +81,9 @@ def decode_info(payload: bytes, rig: str, max_bytes: int = INFO_MAX_BYTES) -> di
     if not isinstance(info, dict) or info.get("schema") != INFO_SCHEMA:
         raise WireError("schema", f"rig info must be a {INFO_SCHEMA} object", rig)
     if info.get("rig") != rig:
-        raise WireError("fields", f"rig info names {info.get('rig')!r}, not {rig!r}", rig)
+        raise WireError(
+            "fields", f"rig info names {clipped(info.get('rig'))}, not {clipped(rig)}", rig
+        )
     try:  # what the service keeps it writes again (status, Rerun): it must encode
         orjson.dumps(info)
     except (TypeError, orjson.JSONEncodeError):
@@ -323,9 +337,11 @@ def decode_position(
         raise _invalid(payload, msgspec.ValidationError("schema"), rig)
     r = msg.rig
     if not RIG_ID.match(r):
-        raise WireError("fields", f"rig must match {RIG_ID.pattern}, got {r!r}", rig)
+        raise WireError("fields", f"rig must match {RIG_ID.pattern}, got {clipped(r)}", rig)
     if key_rig is not None and r != key_rig:
-        raise WireError("fields", f"payload rig {r!r} differs from the key's {key_rig!r}", rig)
+        raise WireError(
+            "fields", f"payload rig {clipped(r)} differs from the key's {clipped(key_rig)}", rig
+        )
     rig = r
     h = msg.h
     if not H_RANGE[0] <= h <= H_RANGE[1]:

@@ -99,3 +99,51 @@ def test_a_flooding_rig_is_held_to_its_share_and_the_others_keep_every_message()
     taken = intake.take(0.0)
     assert len(taken) == 800 // SHARE + 50
     assert all(intake.put(item("flood")) for _ in range(800 // SHARE))  # its share again
+
+
+def test_a_peers_long_text_is_said_by_its_start_and_its_length(tmp_path):
+    import json
+
+    from plant.log_reader import BadLine, LogReader
+    from service.live.ledger import shown
+
+    name = "r" * 60_000
+    payload = json.dumps(
+        {"schema": wire.POSITION_SCHEMA, "rig": name, "seq": 0, "h": 1e-3, "t": [0.0], "y": [0.0]}
+    ).encode()
+    try:
+        wire.decode_position(payload, "x" * 60_000, max_bytes=1 << 20)
+    except wire.WireError as exc:
+        text = str(exc)
+    assert len(text) < 400 and "(60000 characters)" in text
+    assert len(shown("\x00" * 60_000)) < 200
+    reader = LogReader()
+    reader.line("t,y")
+    try:
+        reader.line("0," + "9" * 5_000_000)
+    except BadLine as exc:
+        assert len(str(exc)) < 300 and "(5000000 characters)" in str(exc)
+    else:
+        raise AssertionError("a 5 MB number was taken")
+
+
+def test_a_rig_file_that_is_not_text_or_nests_too_deep_is_named(tmp_path):
+    from plant import rig_file
+
+    deep, garbage = tmp_path / "deep.toml", tmp_path / "garbage.toml"
+    deep.write_text("a = " + "[" * 100_000 + "]" * 100_000)
+    garbage.write_bytes(bytes(range(128, 256)) * 4)
+    with pytest.raises(ValueError, match=r"deep.toml: not valid TOML: nested too deep"):
+        rig_file.load(deep)
+    with pytest.raises(ValueError, match=r"garbage.toml: not a text \(UTF-8\) file"):
+        rig_file.load(garbage)
+
+
+def test_view_refuses_random_bytes_without_writing_a_repaired_file(tmp_path):
+    from viewer.view import readable
+
+    junk = tmp_path / "junk.rrd"
+    junk.write_bytes(np.random.default_rng(0).bytes(4096))
+    with pytest.raises(ValueError, match="not a Rerun recording"):
+        readable(junk)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["junk.rrd"]

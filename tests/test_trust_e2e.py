@@ -82,3 +82,23 @@ def test_ghosts_slots_and_a_tiny_h_leave_the_good_rig_alone(port):
     assert "member token 'ghost" in err and "has no status behind it" in err
     assert "its slot goes to d" in err
     assert "per-rig budget" in err
+
+
+def test_h_flipping_heavy_variants_and_a_flood_leave_the_good_rig_alone(port):
+    """The attack bench's own runs, shortened: each attacker in its own process against a
+    real service and a real 1 kHz rig."""
+    import subprocess
+
+    cmd = derivscope_cmd(
+        *("bench", "attack", "--attacks", "h_flip", "variant_heavy", "flood"),
+        *("--seconds", "3", "--port", str(port), "--json"),
+    )
+    out = subprocess.run(cmd, capture_output=True, text=True, timeout=240)
+    assert out.returncode == 0, out.stderr
+    rows = {r["attack"]: r for r in map(json.loads, out.stdout.splitlines())}
+    for row in rows.values():
+        assert row["good_rig_samples_kept"] >= 0.99, row
+        assert row["recovered_s"] <= 2.0, row
+    assert rows["h_flip"]["refused"]["budget"] > 0  # 1 us and 2 us: refused before a rebuild
+    assert rows["variant_heavy"]["refused"]["variants_refused"] == 4
+    assert rows["flood"]["refused"]["overload"] > 0

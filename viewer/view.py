@@ -239,6 +239,9 @@ def _rerun_quiet(*cmd: str, timeout: float = 300) -> subprocess.CompletedProcess
     return subprocess.CompletedProcess(proc.args, proc.returncode, out, err)
 
 
+RRD_MAGIC = b"RRF2"  # how every .rrd file this Rerun writes begins
+
+
 def readable(path: str | Path, say=lambda m: print(m, file=sys.stderr)) -> Path:
     """``path`` if it verifies, else a repaired copy beside it.
 
@@ -250,6 +253,10 @@ def readable(path: str | Path, say=lambda m: print(m, file=sys.stderr)) -> Path:
     path = Path(path)
     if not path.is_file():
         raise ValueError(f"{path}: no such recording")
+    with path.open("rb") as f:
+        head = f.read(len(RRD_MAGIC))
+    if head != RRD_MAGIC:  # not a recording at all: nothing to repair
+        raise ValueError(f"{path}: not a Rerun recording (it does not start with {RRD_MAGIC!r})")
     if _rerun_quiet("rrd", "verify", str(path)).returncode == 0:
         return path
     fixed = path.with_name(path.stem + ".repaired.rrd")

@@ -131,7 +131,8 @@ def one(attack: str, seconds: float, port: int, out: Path) -> dict:
         }
     endpoint = f"tcp/127.0.0.1:{port}"
     serve = derivscope(
-        *("serve", "--listen", endpoint, "--status-interval", "0", "--name", "derivscope")
+        *("serve", "--listen", endpoint, "--status-interval", "0", "--name", "derivscope"),
+        *("--rrd", str(out / f"serve-{attack}.rrd")),
     )
     rig = derivscope("rig", "--duration", "0", "--connect", endpoint, "--rig-id", GOOD)
     with logged(serve, out, f"serve-{attack}") as svc:

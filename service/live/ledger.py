@@ -34,7 +34,12 @@ def shown(rig: str | None) -> str:
     no right-to-left override reaches a terminal or a log)."""
     if rig is None:
         return "?"
-    return rig if wire.RIG_ID.match(rig) else ascii(rig)
+    if wire.RIG_ID.match(rig):
+        return rig
+    text = ascii(rig)
+    if len(text) <= wire.SHOWN_CHARS:
+        return text
+    return f"{text[: wire.SHOWN_CHARS]}... ({len(rig)} characters)"
 
 
 class Ledger:

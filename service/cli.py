@@ -27,6 +27,7 @@ COMMANDS = (
     "study",
     "tune",
     "analyze",
+    "security",
 )
 # commands that run until SIGINT/SIGTERM: their stop flag is installed before any import
 STOPPED_BY_SIGNAL = ("rig", "serve", "demo", "view", "router")

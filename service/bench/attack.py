@@ -7,9 +7,12 @@ process group's resident memory after the attack less before), ``refused`` (how 
 service counted the attack: its rejection counters' growth, the member tokens that never
 answered, the rigs whose slot went to another), ``recovered_s`` (from the attack's end
 until the good rig's estimates are again within 50 samples of its newest position).
-Targets: kept >= 0.99, growth <= 100 MB, recovered <= 2 s. ``forged_estimates`` needs
-the secured deployment (mutual TLS and ACL), which this build does not make: its row
-says so instead of figures.
+Targets: kept >= 0.99, growth <= 100 MB, recovered <= 2 s. ``forged_estimates`` runs in
+the secured deployment (``security init``: the service a member, the good rig and the
+bench's observer identities of their own, the attacker a viewer's): it puts fake
+estimates of the good rig and declares 50 ghost member tokens; ``forged_seen`` counts the
+fakes that reached the observer and ``members`` the group the service saw (targets: 0
+and the service alone).
 """
 
 from __future__ import annotations
@@ -28,6 +31,7 @@ from plant import wire
 
 from ..core import messages, zenoh_session
 from ..core.processes import rss_mb, running
+from .attacker import Attack
 from .launch import derivscope, logged
 from .report import Column, Format, render
 
@@ -42,6 +46,8 @@ COLUMNS = [
     Column("RSS growth (MB)", "rss_growth_mb", ".1f"),
     Column("recovered (s)", "recovered_s", ".2f"),
     Column("refused", lambda r: _refused_text(r.get("refused")) or r.get("skipped", "-")),
+    Column("forged seen", "forged_seen"),
+    Column("members", lambda r: " ".join(r["members"]) if r.get("members") else None),
 ]
 
 
@@ -54,11 +60,13 @@ def _refused_text(refused: dict | None) -> str:
 class Observer:
     """The bench's own session: the good rig's positions and estimates, by seq."""
 
-    def __init__(self, endpoint: str) -> None:
-        self.session = zenoh_session.open_session(zenoh_session.make_config(None, [endpoint]))
+    def __init__(self, endpoint: str, config: Path | None = None) -> None:
+        conf = zenoh_session.make_config(None, None if config else [endpoint], config)
+        self.session = zenoh_session.open_session(conf)
+        self.forged = 0  # estimates messages that did not come from the service
         self.lock = threading.Lock()
         self.published: dict[int, float] = {}  # first seq of a message -> arrival (s)
-        self.estimated: dict[int, int] = {}  # sample seq -> 1 (estimated)
+        self.estimated: dict[int, float] = {}  # sample seq -> arrival of its estimate (s)
         self.newest_pos = -1
         self.newest_est = -1
         self.subs = [
@@ -76,8 +84,11 @@ class Observer:
     def _on_estimates(self, s: zenoh.Sample) -> None:
         m = json.loads(s.payload.to_bytes())
         with self.lock:
+            if m.get("service") != "derivscope":
+                self.forged += 1
+                return
             for k in range(len(m["t"])):
-                self.estimated[m["seq"] + k] = 1
+                self.estimated[m["seq"] + k] = time.monotonic()
             self.newest_est = max(self.newest_est, m["seq"] + len(m["t"]) - 1)
 
     def window(self, start: float, end: float) -> float:
@@ -89,6 +100,7 @@ class Observer:
             return sum(1 for q in seqs if q in self.estimated) / len(seqs)
 
     def lag(self) -> int:
+        """Samples between the newest position and the newest estimate."""
         with self.lock:
             return self.newest_pos - self.newest_est
 
@@ -124,19 +136,28 @@ def _counted(before: dict, after: dict) -> dict:
 
 def one(attack: str, seconds: float, port: int, out: Path) -> dict:
     """One attack against a fresh service and good rig; its row."""
-    if attack == "forged_estimates":
-        return {
-            "attack": attack,
-            "skipped": "needs the secured deployment (security init): not built yet",
-        }
     endpoint = f"tcp/127.0.0.1:{port}"
+    secured = attack == Attack.FORGED_ESTIMATES
+    if secured:  # every process an identity of its own, the attacker a viewer
+        from ..core import security
+
+        lab = out / "lab"
+        ids = security.Identities((GOOD,), ("derivscope",), ("observer", "attacker"))
+        security.init(lab, ids, port=port)
+        confs = {k: ("--zenoh-config", str(lab / f"{k}.json5")) for k in ("derivscope", GOOD)}
+        serve_net, rig_net = confs["derivscope"], confs[GOOD]
+        peer_at, observer_conf = str(lab / "attacker.json5"), lab / "observer.json5"
+    else:
+        serve_net, rig_net = ("--listen", endpoint), ("--connect", endpoint)
+        peer_at, observer_conf = endpoint, None
     serve = derivscope(
-        *("serve", "--listen", endpoint, "--status-interval", "0", "--name", "derivscope"),
+        *("serve", *serve_net, "--status-interval", "0", "--name", "derivscope"),
         *("--rrd", str(out / f"serve-{attack}.rrd")),
     )
-    rig = derivscope("rig", "--duration", "0", "--connect", endpoint, "--rig-id", GOOD)
+    rig = derivscope("rig", "--duration", "0", *rig_net, "--rig-id", GOOD)
     with logged(serve, out, f"serve-{attack}") as svc:
-        obs = Observer(endpoint)
+        time.sleep(1.0 if secured else 0.0)  # (the observer dials the member)
+        obs = Observer(endpoint, observer_conf)
         try:
             zenoh_session.wait_connected(obs.session, 10.0)
             with logged(rig, out, f"rig-{attack}"):
@@ -148,7 +169,7 @@ def one(attack: str, seconds: float, port: int, out: Path) -> dict:
                 time.sleep(SETTLE)
                 before, rss0 = obs.status(), rss_mb(svc.pid)
                 start = time.monotonic()
-                cmd = [sys.executable, "-m", "service.bench.attacker", attack, endpoint]
+                cmd = [sys.executable, "-m", "service.bench.attacker", attack, peer_at]
                 with running([*cmd, str(seconds)]) as peer:
                     peer.wait(timeout=seconds + 60)
                 end = time.monotonic()
@@ -156,9 +177,10 @@ def one(attack: str, seconds: float, port: int, out: Path) -> dict:
                 time.sleep(1.0)
                 after, rss1 = obs.status(), rss_mb(svc.pid)
                 kept = obs.window(start, end)
+                forged = obs.forged
         finally:
             obs.close()
-    return {
+    row = {
         "attack": attack,
         "seconds": seconds,
         "good_rig_samples_kept": kept,
@@ -166,6 +188,9 @@ def one(attack: str, seconds: float, port: int, out: Path) -> dict:
         "refused": _counted(before, after),
         "recovered_s": recovered,
     }
+    if secured:
+        row |= {"forged_seen": forged, "members": after.get("members")}
+    return row
 
 
 def _recovered(obs: Observer, end: float, limit: float = 30.0) -> float:
@@ -193,6 +218,8 @@ def target(rows: list[dict]) -> dict:
         and r["good_rig_samples_kept"] >= TARGETS["good_rig_samples_kept"]
         and r["rss_growth_mb"] <= TARGETS["rss_growth_mb"]
         and r["recovered_s"] <= TARGETS["recovered_s"]
+        and r.get("forged_seen", 0) == 0
+        and r.get("members", ["derivscope"]) == ["derivscope"]
         for r in rows
     )
     return {"met": met, "skipped": [r["attack"] for r in rows if "skipped" in r]}

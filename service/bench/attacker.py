@@ -25,6 +25,8 @@ class Attack(StrEnum):
     SLOT_FILL = "slot_fill"  # 80 one-message rigs whose tokens go, then a late one
     VARIANT_HEAVY = "variant_heavy"  # variants with a million-sample algebraic window
     FLOOD = "flood"  # one-sample messages on its own key, as fast as it can
+    # (secured deployment, as a viewer identity) fake estimates and ghost member tokens
+    FORGED_ESTIMATES = "forged_estimates"
 
 
 def _message(rig: str, seq: int, h: float, n: int) -> bytes:
@@ -35,7 +37,11 @@ def _message(rig: str, seq: int, h: float, n: int) -> bytes:
 
 
 def run(attack: Attack, endpoint: str, seconds: float, group: str = "derivscope") -> None:
-    conf = zenoh_session.make_config(None, [endpoint])
+    """``endpoint``: a Zenoh locator, or the attacker's own config file (``*.json5``)."""
+    if endpoint.endswith(".json5"):
+        conf = zenoh_session.make_config(None, None, endpoint)
+    else:
+        conf = zenoh_session.make_config(None, [endpoint])
     session = zenoh_session.open_session(conf)
     zenoh_session.wait_connected(session, 5.0)
     live = session.liveliness()
@@ -88,6 +94,15 @@ def run(attack: Attack, endpoint: str, seconds: float, group: str = "derivscope"
                     json.dumps({**req, "id": f"heavy{i}"}).encode(),
                 )
             time.sleep(max(0.0, end - time.monotonic()))
+        elif attack is Attack.FORGED_ESTIMATES:
+            held = [live.declare_token(member_key(group, f"ghost{i}")) for i in range(50)]
+            forged = {"schema": messages.ESTIMATES_SCHEMA, "rig": "rig0", "service": "forger"}
+            seq = 0
+            while time.monotonic() < end:
+                msg = {**forged, "seq": seq, "t": [0.0], "methods": {}}
+                session.put(messages.estimates_key("rig0"), json.dumps(msg).encode())
+                seq += 1
+                time.sleep(0.01)
         elif attack is Attack.FLOOD:
             pub = session.declare_publisher(wire.position_key("flood"))
             seq = 0

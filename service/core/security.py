@@ -14,10 +14,10 @@ everything not allowed is denied):
   rig info, liveliness): it cannot publish, declare a token or answer a query, so it can
   neither forge estimates nor pose as a member, nor add variants.
 
-Members are Zenoh peers that listen (mutual TLS); rigs and viewers are peers that do not
-listen and connect to the first member (or the router given), gossip off: no two of them
-ever reach each other past a member (a peer may start before its member: it connects
-when the member is up).
+Members are Zenoh peers that listen (mutual TLS). Rigs are peers that do not listen and
+connect to the first member (or the router given), gossip off: they may start before it.
+Viewers are Zenoh clients of it: it routes to them what the access control lets them
+see, so what one viewer puts reaches another only through the member's rules.
 """
 
 from __future__ import annotations
@@ -216,7 +216,10 @@ def init(
         written.append(_write(d / f"{m}.json5", conf))
     for who in (*ids.rigs, *ids.viewers):
         conf = {
-            "mode": "peer",
+            # a rig may start before its member (a peer connects when the member is up);
+            # a viewer is a client: the member routes to it what it may see, and nothing
+            # but its member reaches it
+            "mode": "peer" if who in ids.rigs else "client",
             "listen": {"endpoints": []},
             "connect": {"endpoints": [first]},
             "scouting": scouting,

@@ -125,3 +125,55 @@ def _alive(port: int) -> bool:
         return True
     except OSError:
         return False
+
+
+def test_slow_scrapers_cost_a_bounded_number_of_threads(monkeypatch):
+    """100 connections that never send a request: at most MAX_SCRAPERS threads serve
+    them (the others are closed at once), each dropped after its timeout; a scrape
+    afterwards is answered."""
+    import socket
+    import threading
+    import time
+
+    from service.live import prometheus
+
+    monkeypatch.setattr(prometheus._Handler, "timeout", 0.5)
+
+    from service.core import messages
+
+    class Quiet:  # a service with nothing to say: every figure the collector reads, zero
+        latency_hist = LatencyHistogram()
+
+        def status(self):
+            zero = dict.fromkeys(
+                ("samples_in", "messages_in", "estimates_out", "metrics_out", "uptime_s"), 0
+            )
+            queue = {"messages": 0, "bytes": 0, "max_messages": 1, "max_bytes": 1}
+            queue |= {"peak_messages": 0, "oldest_s": 0.0, "max_wait_s": 0.0}
+            return zero | {
+                "name": "quiet",
+                "rigs": {},
+                "rejected": dict.fromkeys(map(str, messages.REJECT_KINDS), 0),
+                "samples_per_s": 0.0,
+                "queue": queue,
+                "worker": {"busy": 0.0, "gather_s": 0.0},
+                "recording": None,
+                "internal_errors": 0,
+            }
+
+    server = prometheus.serve_metrics(Quiet(), f"127.0.0.1:{free_port()}")
+    host, port = server.server_address[:2]
+    before = threading.active_count()
+    idle = [socket.create_connection((host, port), timeout=5) for _ in range(100)]
+    try:
+        time.sleep(0.5)
+        assert threading.active_count() - before <= prometheus.MAX_SCRAPERS
+        assert server.turned_away > 0
+        time.sleep(1.0)  # their timeouts pass
+        with urllib.request.urlopen(f"http://{host}:{port}/metrics", timeout=5) as r:
+            assert r.status == 200
+    finally:
+        for s in idle:
+            s.close()
+        server.shutdown()
+        server.server_close()

@@ -9,8 +9,11 @@ keeps, so a scrape costs the worker nothing.
 from __future__ import annotations
 
 import bisect
+import socketserver
+import threading
+from wsgiref.simple_server import WSGIRequestHandler, WSGIServer, make_server
 
-from prometheus_client import CollectorRegistry, start_http_server
+from prometheus_client import CollectorRegistry, make_wsgi_app
 from prometheus_client.core import (
     CounterMetricFamily,
     GaugeMetricFamily,
@@ -150,10 +153,49 @@ def parse_address(text: str) -> tuple[str, int]:
     return host or "127.0.0.1", number
 
 
+SCRAPE_TIMEOUT = 5.0  # s a connection may take to send its request and read the answer
+MAX_SCRAPERS = 16  # connections served at once; more are closed at once (counted)
+
+
+class _Handler(WSGIRequestHandler):
+    timeout = SCRAPE_TIMEOUT  # (a connection that sends nothing is dropped, not kept)
+
+    def log_message(self, format, *args) -> None:  # noqa: A002 - the base class's name
+        pass  # (scrapes are not news)
+
+
+class _BoundedServer(socketserver.ThreadingMixIn, WSGIServer):
+    """A threaded WSGI server that serves at most :data:`MAX_SCRAPERS` connections at
+    once, each for at most :data:`SCRAPE_TIMEOUT` s of silence: 500 slow clients cost
+    16 threads, not 500."""
+
+    daemon_threads = True
+    request_queue_size = 128  # (connections waiting to be accepted, then served or closed)
+
+    def __init__(self, *args, **kw) -> None:
+        super().__init__(*args, **kw)
+        self.slots = threading.BoundedSemaphore(MAX_SCRAPERS)
+        self.turned_away = 0
+
+    def process_request(self, request, client_address) -> None:
+        if not self.slots.acquire(blocking=False):
+            self.turned_away += 1
+            self.shutdown_request(request)
+            return
+        super().process_request(request, client_address)
+
+    def process_request_thread(self, request, client_address) -> None:
+        try:
+            super().process_request_thread(request, client_address)
+        finally:
+            self.slots.release()
+
+
 def serve_metrics(service, address: str):
     """Start the HTTP endpoint (``/metrics``); returns its server (``shutdown()``)."""
     host, port = parse_address(address)
     registry = CollectorRegistry(auto_describe=False)
     registry.register(StatusCollector(service))
-    server, _ = start_http_server(port, addr=host, registry=registry)
+    server = make_server(host, port, make_wsgi_app(registry), _BoundedServer, _Handler)
+    threading.Thread(target=server.serve_forever, name="prometheus", daemon=True).start()
     return server

@@ -13,6 +13,7 @@ from hypothesis import strategies as st
 
 from plant import wire
 from service.core.config import ServiceConfig, load
+from service.core.gate import H_CHANGES
 from service.core.kinds import ItemKind
 from service.core.pipeline import RigPipeline
 from service.core.zenoh_session import make_config
@@ -127,10 +128,13 @@ def test_the_service_counts_every_message_once_and_accepts_what_the_model_does(s
     """Arbitrary mixes of garbage and valid batches for two rigs, all arriving at once:
     nothing raises out of the service, every message is accepted or counted under exactly
     one kind, and the accepted samples are those of the model (first, h change, seq
-    ahead by at most 1 s of samples: else duplicate or seq_jump)."""
+    ahead by at most 1 s of samples: else duplicate or seq_jump; at most H_CHANGES changes
+    of h, then h_flip)."""
     cfg = ServiceConfig(methods=load(methods=["backward"]).methods)
     svc = Service(cfg, session, log=lambda m: None)
-    items, model = [], {"r1": [None, None, 0], "r2": [None, None, 0]}  # h, next, samples
+    # per rig: h, next seq, samples, h changes (all arrive at once: past H_CHANGES, a
+    # further change is refused as h_flip)
+    items, model = [], {"r1": [None, None, 0, 0], "r2": [None, None, 0, 0]}
     for rig, p in messages:
         if isinstance(p, bytes):
             payload = p
@@ -139,11 +143,14 @@ def test_the_service_counts_every_message_once_and_accepts_what_the_model_does(s
             t = (seq + np.arange(n)) * h
             payload = wire.encode_position(wire.PositionBatch(rig, seq, h, t, np.sin(t)))
             m = model[rig]
-            if m[0] is not None and h == m[0] and seq < m[1]:
+            if m[0] is not None and h != m[0] and m[3] >= H_CHANGES:
+                pass  # h_flip
+            elif m[0] is not None and h == m[0] and seq < m[1]:
                 pass  # duplicate
             elif m[0] is not None and h == m[0] and (seq - m[1]) * h > 1.0 + 1e-12:
                 pass  # seq_jump
             else:
+                m[3] += m[0] is not None and h != m[0]
                 m[0], m[1], m[2] = h, seq + n, m[2] + n
         items.append(Item(ItemKind.SAMPLE, wire.position_key(rig), payload, 0.0))
     svc.worker.handle_items(items)
@@ -151,5 +158,5 @@ def test_the_service_counts_every_message_once_and_accepts_what_the_model_does(s
     accepted = sum(r.pipe.messages for r in svc.rigs.values())
     rejected = svc.ledger.rejected
     assert accepted + sum(rejected.values()) - rejected["gap"] - rejected["h_change"] == len(items)
-    for rig, (_, _, samples) in model.items():
+    for rig, (_, _, samples, _) in model.items():
         assert (svc.rigs[rig].pipe.samples if rig in svc.rigs else 0) == samples

@@ -147,3 +147,11 @@ def test_view_refuses_random_bytes_without_writing_a_repaired_file(tmp_path):
     with pytest.raises(ValueError, match="not a Rerun recording"):
         readable(junk)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["junk.rrd"]
+
+
+def test_a_variants_cost_is_its_cost_times_the_rigs_it_would_run_on():
+    # 200000-sample windows: 12 MiB a rig (under the per-method budget), 768 MiB on 64
+    assert budget.method_refusal("algebraic", 1e-3, {"T_samples": 200_000}) is None
+    assert budget.variant_refusal("algebraic", {"T_samples": 200_000}, [1e-3] * 16) is None
+    why = budget.variant_refusal("algebraic", {"T_samples": 200_000}, [1e-3] * 64)
+    assert why is not None and "on the 64 rigs served" in why and "256 MiB" in why

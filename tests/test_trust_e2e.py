@@ -24,6 +24,28 @@ def _rate(client: Client, rig: str, seconds: float) -> float:
         return (len(client.estimates.get((rig, "backward"), [])) - before) / seconds
 
 
+def _same_as_the_library(positions: list[dict], estimates: list[dict]) -> None:
+    """The service's backward estimates of every sample it estimated equal the library's
+    on the positions the rig published (from the first sample seen on)."""
+    import numpy as np
+
+    import estimators
+
+    pos = sorted(positions, key=lambda m: m["seq"])
+    first = pos[0]["seq"]
+    seq = np.concatenate([m["seq"] + np.arange(len(m["t"])) for m in pos])
+    assert (np.diff(seq) == 1).all(), "the watcher missed positions"
+    t = np.concatenate([m["t"] for m in pos])
+    y = np.concatenate([m["y"] for m in pos])
+    want = estimators.create("backward", pos[0]["h"]).update(y, t).velocity
+    est = [m for m in estimates if m["seq"] >= first + 200]  # its window filled from here
+    assert len(est) > 100
+    for m in est:
+        i = m["seq"] - first
+        got = np.array(m["velocity"], dtype=float)
+        np.testing.assert_allclose(got, want[i : i + len(got)], rtol=1e-12, atol=1e-15)
+
+
 def test_ghosts_slots_and_a_tiny_h_leave_the_good_rig_alone(port):
     serve = derivscope_cmd(
         *("serve", "--listen", f"tcp/127.0.0.1:{port}", "--status-interval", "0"),
@@ -33,6 +55,11 @@ def test_ghosts_slots_and_a_tiny_h_leave_the_good_rig_alone(port):
     with running(serve) as svc, running(rig):
         client = Client(port)
         live = client.session.liveliness()
+        positions: list[dict] = []
+        watch = client.session.declare_subscriber(
+            wire.position_key("rig0"),
+            lambda s: positions.append(json.loads(s.payload.to_bytes())),
+        )
         try:
             assert wait_until(lambda: _status_ok(client), 30)
             assert wait_until(lambda: _rate(client, "rig0", 0.5) > 80, 30)
@@ -76,9 +103,12 @@ def test_ghosts_slots_and_a_tiny_h_leave_the_good_rig_alone(port):
             assert _rate(client, "rig0", 1.0) > 90
             assert rss_mb(svc.pid) - rss < 50  # (a 5 s window at 1 us would be 916 MiB)
         finally:
+            watch.undeclare()
             client.close()
         svc.terminate()
         _, err = svc.communicate(timeout=30)
+    # throughout, the good rig was estimated as the library estimates its samples
+    _same_as_the_library(positions, client.estimates[("rig0", "backward")])
     assert "member token 'ghost" in err and "has no status behind it" in err
     assert "its slot goes to d" in err
     assert "per-rig budget" in err

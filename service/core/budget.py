@@ -21,6 +21,7 @@ if TYPE_CHECKING:  # (config checks methods against the budget: no import cycle)
 
 RIG_BYTES = 64 << 20  # the scoring's windows of one rig, at most
 METHOD_BYTES = 16 << 20  # one method's windows on one rig, at most
+VARIANT_BYTES = 256 << 20  # one variant's windows on every rig it would run on, at most
 FLOAT = 8  # bytes
 # a window of W samples costs a method about this many W floats per channel: the
 # algebraic window's history (4 W) and kernels (3 W), rings of the differences (2 W)
@@ -71,4 +72,19 @@ def method_refusal(method: str, h: float, params: dict[str, Any]) -> str | None:
     return (
         f"its windows at h = {h:g} s would cost {need / 2**20:.0f} MiB per rig, beyond "
         f"the per-method budget of {METHOD_BYTES / 2**20:.0f} MiB"
+    )
+
+
+def variant_refusal(method: str, params: dict[str, Any], periods: list[float]) -> str | None:
+    """Why a variant that would run on rigs at ``periods`` (s, one per rig) costs more
+    than :data:`VARIANT_BYTES` in all: its cost on each rig, summed (None: it fits)."""
+    try:
+        need = sum(method_bytes(method, h, params) for h in periods)
+    except ValueError:
+        return None  # (bad parameters: said by the configuration's own check)
+    if need <= VARIANT_BYTES:
+        return None
+    return (
+        f"on the {len(periods)} rigs served its windows would cost {need / 2**20:.0f} MiB, "
+        f"beyond a variant's budget of {VARIANT_BYTES / 2**20:.0f} MiB"
     )

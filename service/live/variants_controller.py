@@ -19,6 +19,7 @@ import estimators
 from estimators.params import shortened
 
 from ..core import messages
+from ..core.budget import variant_refusal
 from ..core.config import MethodConfig, ServiceConfig
 from ..core.kinds import StreamWarning
 from ..core.recording.interface import Recording
@@ -99,6 +100,10 @@ class VariantsController:
             if new.method not in estimators.METHODS:
                 known = ", ".join(sorted(estimators.METHODS))
                 raise ValueError(f"unknown method {new.method!r}; known: {known}")
+            periods = [r.pipe.h for r in self.rigs.values() if r.pipe.h is not None]
+            over = variant_refusal(new.method, params, periods)
+            if over is not None:  # its cost times the rigs it would run on
+                raise ValueError(f"variant {new.name!r}: {over}")
             return (*methods, new)
         if op == "remove":
             if name in self.configured:

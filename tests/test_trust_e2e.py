@@ -102,6 +102,18 @@ def test_ghosts_slots_and_a_tiny_h_leave_the_good_rig_alone(port):
             )
             assert _rate(client, "rig0", 1.0) > 90
             assert rss_mb(svc.pid) - rss < 50  # (a 5 s window at 1 us would be 916 MiB)
+            # 4. a 100 MB message: refused as oversize and counted (Zenoh has reassembled
+            # it before the callback; the service does not copy it)
+            import zenoh
+
+            block = zenoh.CongestionControl.BLOCK  # (else Zenoh drops it at the sender)
+            client.session.put(
+                wire.position_key("huge"), b"x" * (100 << 20), congestion_control=block
+            )
+            assert wait_until(
+                lambda: client.status()["rigs"].get("huge", {}).get("rejected") == {"oversize": 1},
+                20,
+            )
         finally:
             watch.undeclare()
             client.close()
@@ -112,6 +124,7 @@ def test_ghosts_slots_and_a_tiny_h_leave_the_good_rig_alone(port):
     assert "member token 'ghost" in err and "has no status behind it" in err
     assert "its slot goes to d" in err
     assert "per-rig budget" in err
+    assert "[huge] oversize: payload of 104857600 bytes > cap 1048576" in err
 
 
 def test_h_flipping_heavy_variants_and_a_flood_leave_the_good_rig_alone(port):

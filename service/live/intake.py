@@ -31,6 +31,7 @@ class Item:
     alive: bool = True
     request: object = None  # VARIANT: the Zenoh query the worker answers
     rig: str | None = None  # SAMPLE: the rig its key names (its share of the queue)
+    oversize: int = 0  # SAMPLE: bytes of a payload over the cap (not copied: refused)
 
 
 class Intake:

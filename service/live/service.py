@@ -113,6 +113,7 @@ class Service:
         self._thread: threading.Thread | None = None
         self._entities: list = []
         self.member_check: MemberCheck | None = None  # (made when joining the group)
+        self.max_payload = config.max_payload
 
     @property
     def config(self) -> ServiceConfig:
@@ -133,6 +134,11 @@ class Service:
             key = str(sample.key_expr)
             rig = key.split("/", 3)[2]  # derivscope/rig/<rig>/position: the subscription
             if not self.group.is_ours(rig):  # another member's: dropped by key alone
+                return
+            size = len(sample.payload)
+            if size > self.max_payload:  # refused as oversize without copying it
+                item = Item(ItemKind.SAMPLE, key, b"", time.monotonic(), rig=rig, oversize=size)
+                self.intake.put(item)
                 return
             payload = sample.payload.to_bytes()
             self.intake.put(Item(ItemKind.SAMPLE, key, payload, time.monotonic(), rig=rig))

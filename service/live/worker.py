@@ -191,6 +191,10 @@ class Worker:
             kind = item.kind
             if kind == ItemKind.SAMPLE:
                 key_rig = wire.rig_from_key(item.key)
+                if item.oversize:  # (its payload was never copied)
+                    text = f"payload of {item.oversize} bytes > cap {self.max_payload}"
+                    self.ledger.refuse(key_rig, RejectKind.OVERSIZE, text)
+                    continue
                 try:
                     batch = wire.decode_position(item.payload, key_rig, self.max_payload)
                 except wire.WireError as exc:

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from service.cli import build_parser, main
-from service.commands.options import make_source
+from service.commands.sources import make_source
 
 from .procs import derivscope_cmd
 

@@ -219,7 +219,7 @@ def test_the_service_scores_records_and_reports_the_loop(tmp_path):
 
 def test_a_rig_file_names_the_feedback_and_the_command_line_overrides_it(tmp_path):
     from service.cli import build_parser
-    from service.commands.options import make_source
+    from service.commands.sources import make_source
 
     good = tmp_path / "bench.toml"
     good.write_text('feedback = "backward H=0.005"\n')

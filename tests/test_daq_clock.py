@@ -19,7 +19,8 @@ from plant.params import DaqParams, SensorParams
 from plant.simulation import PlantSimulation
 from plant.sources import ReferenceSource, SimulatedRig
 from service.cli import build_parser
-from service.commands.options import UsageError, make_source
+from service.commands.options import UsageError
+from service.commands.sources import make_source
 
 from . import perfect_clock
 from .procs import derivscope_cmd

@@ -31,7 +31,7 @@ from plant.pipe_source import PipeSource
 from plant.sources import ReplaySource
 from plant.wire import PositionBatch
 from service.cli import build_parser, main
-from service.commands.options import make_source
+from service.commands.sources import make_source
 
 from .procs import derivscope_cmd, running
 from .test_rig_publisher import Collector

@@ -12,7 +12,7 @@ import pytest
 from plant import rig_file
 from plant.sources import Lab, SimulatedRig
 from service.cli import build_parser
-from service.commands.options import make_source
+from service.commands.sources import make_source
 
 from .procs import derivscope_cmd
 

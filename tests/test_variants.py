@@ -14,7 +14,7 @@ import zenoh
 
 import estimators
 from service.cli import build_parser
-from service.commands.options import make_source
+from service.commands.sources import make_source
 from service.core import messages
 from service.core.zenoh_session import make_config
 

@@ -59,7 +59,8 @@ def run(args: argparse.Namespace) -> int:
 
     from ..lab import analyze as analyze_mod
     from ..lab import study as study_mod
-    from .options import check_periods, estimators_check, rig_description, service_config
+    from .options import estimators_check, service_config
+    from .sources import check_periods, rig_description
 
     fmax = min(args.fmax, NYQUIST_SHARE * 0.5 / args.h)
     if args.fmin >= fmax:

@@ -25,7 +25,8 @@ def add_parser(subparsers) -> None:
 def run(args: argparse.Namespace) -> int:
     from ..core.stop_signal import stop_signal
     from ..live import demo as demo_run
-    from .options import make_source, service_config
+    from .options import service_config
+    from .sources import make_source
 
     cfg = service_config(args)
     if args.source in ("rig", "reference") and args.duration > 0:  # (0: until stopped)

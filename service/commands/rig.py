@@ -55,7 +55,7 @@ def run(args: argparse.Namespace) -> int:
 
     from ..core import zenoh_session
     from ..core.stop_signal import stop_signal
-    from .options import make_source
+    from .sources import make_source
 
     if args.print_config:
         from plant.rig_file import default_text

@@ -76,7 +76,8 @@ def feedback_specs(groups: list[list[str]]) -> list[str]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from .options import check_periods, estimators_check, rig_description, service_config
+    from .options import estimators_check, service_config
+    from .sources import check_periods, rig_description
 
     cfg = service_config(args)
     check_steady_state(args.duration, cfg.steady_start)

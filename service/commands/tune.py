@@ -106,7 +106,7 @@ def run(args: argparse.Namespace) -> int:
 
 def _samples(args: argparse.Namespace):
     """The whole run to tune on (one batch) and what it is, for the report."""
-    from .options import make_source
+    from .sources import make_source
 
     if args.file:  # a recording, whatever --source says (laid out as the log options say)
         args.source = "replay"

@@ -49,6 +49,8 @@ class PipeSource(Source):
     """One rig whose samples come from ``stream`` (standard input by default); ``h``
     the nominal period (s), None to infer it; ``layout`` how a csv stream is laid out."""
 
+    kind = "pipe"
+
     def __init__(
         self,
         h: float | None = None,

@@ -15,6 +15,8 @@ import zenoh
 from . import wire
 from .sources import Source
 
+UNASKED_AFTER = 5.0  # s matched without a service asking what a rig is: none serves it
+
 
 @dataclass
 class PublishStats:
@@ -43,15 +45,24 @@ def wait_for_subscribers(
 
 class _LossWatch:
     """Says when nobody receives the samples (Zenoh's matching status, checked at most
-    every 0.1 s) and how many went unseen: "no service for 7.1 s: 7050 samples unseen"."""
+    every 0.1 s) and how many went unseen: "no service for 7.1 s: 7050 samples unseen".
+    And when a subscriber matches but no service asks what a rig is within
+    :data:`UNASKED_AFTER` s (a service asks each rig it serves, at its first samples):
+    none serves that rig, e.g. because an access control refuses its samples, silently
+    on the rig's side (said once)."""
 
-    def __init__(self, pub: zenoh.Publisher, log: Callable[[str], None]) -> None:
+    def __init__(
+        self, pub: zenoh.Publisher, log: Callable[[str], None], rigs: list[str], asked: set[str]
+    ) -> None:
         self.pub, self.log = pub, log
+        self.rigs, self.asked = rigs, asked  # (asked: filled by the info queryables)
         self.total = 0
         self.pending = 0  # samples since the last check
         self.since: float | None = None  # when the current loss began
         self.lost = 0  # samples of the current loss
         self.next_check = 0.0
+        self.matched_since: float | None = None
+        self.said_unasked = False
 
     def batch(self, samples: int) -> None:
         self.pending += samples
@@ -66,9 +77,28 @@ class _LossWatch:
                 self.log("no service receives the samples (no matching subscriber)")
             self.lost += self.pending
             self.total += self.pending
-        elif self.since is not None:
-            self._report(now)
+            self.matched_since = None
+        else:
+            if self.since is not None:
+                self._report(now)
+            if self.matched_since is None:
+                self.matched_since = now
+            elif now - self.matched_since >= UNASKED_AFTER and not self.said_unasked:
+                self._say_unasked()
         self.pending = 0
+
+    def _say_unasked(self) -> None:
+        unasked = [r for r in self.rigs if r not in self.asked]
+        if unasked:
+            self.said_unasked = True
+            names = ", ".join(unasked[:5]) + (
+                f" and {len(unasked) - 5} more" if unasked[5:] else ""
+            )
+            self.log(
+                f"no service serves {names}: a subscriber matches, but none asked what the "
+                f"rig is in {UNASKED_AFTER:g} s (in a secured deployment: its access control "
+                "refuses this identity's samples for that rig)"
+            )
 
     def _report(self, now: float) -> None:
         self.log(f"no service for {now - self.since:.1f} s: {self.lost} samples unseen")
@@ -81,11 +111,15 @@ class _LossWatch:
             self._report(time.monotonic())
 
 
-def _info_replier(key: str, info: dict, stats: PublishStats) -> Callable[[zenoh.Query], None]:
+def _info_replier(
+    key: str, info: dict, stats: PublishStats, asked: set[str]
+) -> Callable[[zenoh.Query], None]:
     payload = wire.encode_info(info)
+    rig = info["rig"]
 
     def reply(query: zenoh.Query) -> None:
         try:
+            asked.add(rig)
             query.reply(key, payload, encoding=zenoh.Encoding.APPLICATION_JSON)
         except Exception:  # noqa: BLE001 - a callback must never raise into Zenoh
             stats.info_errors += 1  # the asker times out and shows no info
@@ -115,20 +149,21 @@ def publish(
     ``speed`` is the multiple of real time (0: as fast as possible). What the source
     reads for ``batch`` sampling periods leaves when its last sample exists: at ``start
     + t_last / speed`` (``t_last`` its sample time), so pacing never drifts. Holds a
-    liveliness token per rig while it runs, and, for a source that knows what its
-    benches are (``source.info(rig)``), answers queries on ``derivscope/rig/<rig>/info``
-    with it (:func:`wire.encode_info`).
+    liveliness token per rig while it runs, and answers queries on
+    ``derivscope/rig/<rig>/info`` with what the rig is (``source.info(rig)``,
+    :func:`wire.encode_info`).
     """
     check_pacing(batch, speed)
     stop = stop or threading.Event()
     stats = PublishStats()
-    with _declared(source, session, stats) as pubs:
+    asked: set[str] = set()  # the rigs a service asked about
+    with _declared(source, session, stats, asked) as pubs:
         if wait > 0:
             log(f"waiting for a subscriber on {wire.POSITION_KEYS} ...")
             if not wait_for_subscribers(list(pubs.values()), wait, stop) and not stop.is_set():
                 log(f"no subscriber after {wait:g} s; publishing anyway")
         start = time.monotonic()
-        loss = _LossWatch(pubs[source.rig_ids[0]], log)
+        loss = _LossWatch(pubs[source.rig_ids[0]], log, source.rig_ids, asked)
         for batches in source.batches(batch):
             if stop.is_set() or not _paced(batches, start, speed, stop, stats):
                 break
@@ -148,11 +183,11 @@ def publish(
 
 @contextlib.contextmanager
 def _declared(
-    source: Source, session: zenoh.Session, stats: PublishStats
+    source: Source, session: zenoh.Session, stats: PublishStats, asked: set[str]
 ) -> Iterator[dict[str, zenoh.Publisher]]:
-    """Each rig's publisher, its info queryable (a source that knows its benches) and its
-    liveliness token, in that order (who sees a rig alive can ask what it is); every
-    entity declared is undeclared on the way out, whatever fails."""
+    """Each rig's publisher, its info queryable and its liveliness token, in that order
+    (who sees a rig alive can ask what it is); every entity declared is undeclared on
+    the way out, whatever fails."""
     with contextlib.ExitStack() as declared:
         pubs: dict[str, zenoh.Publisher] = {}
         for rig in source.rig_ids:
@@ -164,11 +199,9 @@ def _declared(
             )
             declared.callback(pubs[rig].undeclare)
         for rig in source.rig_ids:
-            info = getattr(source, "info", lambda _: None)(rig)
-            if info is not None:
-                key = wire.info_key(rig)
-                queryable = session.declare_queryable(key, _info_replier(key, info, stats))
-                declared.callback(queryable.undeclare)
+            key = wire.info_key(rig)
+            replier = _info_replier(key, source.info(rig), stats, asked)
+            declared.callback(session.declare_queryable(key, replier).undeclare)
         for rig in source.rig_ids:
             declared.callback(session.liveliness().declare_token(wire.alive_key(rig)).undeclare)
         yield pubs

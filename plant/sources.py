@@ -41,9 +41,15 @@ class Source:
     h: float
     rig_ids: list[str]
     total: int | None  # samples per rig, None for endless
+    kind = "source"  # what a rig of it is, in its description
 
     def read(self, n: int) -> list[PositionBatch]:
         raise NotImplementedError
+
+    def info(self, rig: str) -> dict:
+        """What rig ``rig`` is (``derivscope/rig/<rig>/info``); a source that knows its
+        benches says more."""
+        return {"rig": rig, "kind": self.kind, "h": self.h}
 
     def read_periods(self, n: int) -> list[PositionBatch] | None:
         """What :meth:`read` returns, None at the end (a source on a sampling clock says
@@ -314,11 +320,9 @@ class Lab(Source):
             return None
         return [b for p in parts if p for b in p]
 
-    def info(self, rig: str) -> dict | None:
-        for p in self.parts:
-            if rig in p.rig_ids and hasattr(p, "info"):
-                return p.info(rig)
-        return None
+    def info(self, rig: str) -> dict:
+        part = next((p for p in self.parts if rig in p.rig_ids), None)
+        return part.info(rig) if part is not None else super().info(rig)
 
 
 @dataclass
@@ -427,6 +431,7 @@ class ReplaySource(Source):
     h: float | None = None
     layout: LogLayout | None = None
     log: Callable[[str], None] = _say
+    kind = "replay"
 
     def __post_init__(self) -> None:
         name = self.rig_id or Path(self.path).stem

@@ -20,7 +20,7 @@ from service.core.kinds import ItemKind
 from service.core.recording.rerun_writer import RerunRecorder, open_recording
 from service.core.recording.thread import RecorderThread
 from service.core.zenoh_session import make_config
-from service.live.intake import Intake, Item
+from service.live.intake import Intake, Item, ShedReason
 from service.live.service import Service
 
 from . import rrd
@@ -38,9 +38,11 @@ def test_intake_bounds_messages_and_bytes_and_counts_per_rig():
     assert q.size() == (3, 30) and q.peak_messages == 3
     assert [i.kind for i in q.take(0.0)] == [ItemKind.SAMPLE] * 3
     assert q.put(_item("a", 90)) and not q.put(_item("c", 20))  # over the byte bound
-    assert q.take_shed() == {"a": 1, "b": 1, "c": 1} and q.take_shed() == {}
+    full = ShedReason.QUEUE_FULL
+    assert q.take_shed() == {("a", full): 1, ("b", full): 1, ("c", full): 1}
+    assert q.take_shed() == {}
     bad_key = Item(ItemKind.SAMPLE, "derivscope/rig/\x00evil/position", b"x" * 50, 0.0)
-    assert not q.put(bad_key) and q.take_shed() == {"?": 1}  # not a valid rig name
+    assert not q.put(bad_key) and q.take_shed() == {("?", full): 1}  # not a valid rig name
     assert q.put(Item(ItemKind.ALIVE, wire.alive_key("a")))  # liveliness still gets through
     q.close()
     assert not q.put(_item("a")) and len(q.take(0.0)) == 2 and q.take(0.0) is None
@@ -65,7 +67,7 @@ def test_a_shed_before_the_rigs_first_message_is_handled_is_a_gap_not_a_seq_jump
 
         def worker_pass():  # what the worker does once per take, in its order
             items = svc.intake.take(0.0)
-            svc.worker.file_shed(svc.intake.take_shed(), "queue full")
+            svc.worker.file_shed(svc.intake.take_shed())
             svc.worker.handle_items(items)
 
         flood = [put(i) for i in range(200)]  # 2 queued, 198 shed, 2 s of samples

@@ -1,8 +1,8 @@
 """The secured deployment `derivscope security init` writes, with real processes on
 loopback: a member, a rig and two viewers, mutual TLS and access control keyed on the
 certificates. Forged estimates and ghost member tokens from a viewer never reach anyone,
-a viewer cannot add variants, and an identity outside the access control is refused and
-says so on its side."""
+a viewer cannot add variants, and an identity outside the access control, or a rig
+publishing under another rig's name, is refused and says so on its side."""
 
 from __future__ import annotations
 
@@ -50,12 +50,17 @@ def test_the_secured_deployment_keeps_liars_out(tmp_path, port):
     d = tmp_path / "lab"
     init = derivscope_cmd(
         *("security", "init", str(d), "--rigs", "rig0", "--members", "svc"),
-        *("--viewers", "v1", "v2", "--port", str(port)),
+        *("--viewers", "v1", "--port", str(port)),
     )
     out = subprocess.run(init, capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stderr
+    # a second viewer and a second rig, added later: signed by the same CA
+    add = derivscope_cmd("security", "add", str(d), "--viewers", "v2", "--rigs", "rig1")
+    out = subprocess.run(add, capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
     assert {p.name for p in d.glob("*.json5")} == {
         "rig0.json5",
+        "rig1.json5",
         "svc.json5",
         "v1.json5",
         "v2.json5",
@@ -68,14 +73,19 @@ def test_the_secured_deployment_keeps_liars_out(tmp_path, port):
     with running(serve) as svc, running(rig):
         v1, v2 = _session(d / "v1.json5"), _session(d / "v2.json5")
         got = {"real": 0, "forged": 0}
+        got_v2 = {"real": 0, "forged": 0}
 
-        def on_estimates(sample) -> None:
-            m = json.loads(sample.payload.to_bytes())
-            got["forged" if m.get("service") == "forger" else "real"] += 1
+        def counter(got: dict):
+            def on_estimates(sample) -> None:
+                m = json.loads(sample.payload.to_bytes())
+                got["forged" if m.get("service") == "forger" else "real"] += 1
 
-        sub = v1.declare_subscriber(messages.estimates_key("*"), on_estimates)
+            return on_estimates
+
+        sub = v1.declare_subscriber(messages.estimates_key("*"), counter(got))
+        sub_v2 = v2.declare_subscriber(messages.estimates_key("*"), counter(got_v2))
         try:
-            assert wait_until(lambda: got["real"] > 50, 30), got
+            assert wait_until(lambda: got["real"] > 50 and got_v2["real"] > 50, 30), got
             forged = {"schema": messages.ESTIMATES_SCHEMA, "rig": "rig0", "service": "forger"}
             for _ in range(20):
                 v2.put(messages.estimates_key("rig0"), json.dumps({**forged, "seq": 0}))
@@ -95,6 +105,16 @@ def test_the_secured_deployment_keeps_liars_out(tmp_path, port):
                 t0 = time.monotonic()
                 err = _stderr_until(bad, "no service receives the samples", timeout=20)
                 said = time.monotonic() - t0
+            # rig0's identity publishing as rig1: matched, refused by the members, and
+            # told so by the silence of the services
+            impostor = derivscope_cmd(
+                *("rig", "--zenoh-config", str(d / "rig0.json5"), "--first-rig", "1"),
+                *("--wait", "5", "--duration", "0"),
+            )
+            with running(impostor, stderr=subprocess.PIPE) as bad:
+                t0 = time.monotonic()
+                err_impostor = _stderr_until(bad, "no service serves rig1", timeout=30)
+                said_impostor = time.monotonic() - t0
             time.sleep(1.0)
             st = None
             for reply in v1.get(messages.status_key("svc", "derivscope"), timeout=5.0):
@@ -103,13 +123,16 @@ def test_the_secured_deployment_keeps_liars_out(tmp_path, port):
             ghost.undeclare()
         finally:
             sub.undeclare()
+            sub_v2.undeclare()
             v1.close()
             v2.close()
         svc.terminate()
         svc.communicate(timeout=30)
-    assert got["forged"] == 0 and got["real"] > 50
+    # (v2 sees its own forgeries: a session delivers its puts to its own subscribers)
+    assert got["forged"] == 0 and got["real"] > 50 and got_v2["real"] > 50
     assert not [a for a in asked if a.ok is not None]  # a viewer gets no variants answer
     assert st["members"] == ["svc"] and st["unverified_members"]["seen"] == 0
     assert list(st["rigs"]) == ["rig0"] and st["rigs"]["rig0"]["rejected"] == {}
     assert st["methods"] == ["backward", "three_point", "algebraic", "sliding_mode"]
     assert "no service receives the samples" in err and said < 10, err
+    assert "access control refuses" in err_impostor and said_impostor < 15, err_impostor

@@ -4,6 +4,7 @@ flooding rig held to its share of the queue."""
 
 from __future__ import annotations
 
+import json
 import time
 
 import numpy as np
@@ -16,7 +17,7 @@ from service.core.config import MethodConfig, ServiceConfig
 from service.core.gate import H_CHANGE_WINDOW, H_CHANGES
 from service.core.kinds import ItemKind, RejectKind
 from service.core.pipeline import RigPipeline
-from service.live.intake import SHARE, Intake, Item
+from service.live.intake import RATE_BURST, RATE_MARGIN, SHARE, Intake, Item, ShedReason
 
 
 def _batch(seq: int, h: float, n: int = 10, rig: str = "r") -> PositionBatch:
@@ -95,10 +96,40 @@ def test_a_flooding_rig_is_held_to_its_share_and_the_others_keep_every_message()
     flood = [intake.put(item("flood")) for _ in range(5000)]
     good = [intake.put(item("good")) for _ in range(50)]
     assert sum(flood) == 800 // SHARE and all(good)
-    assert intake.take_shed() == {"flood": 5000 - 800 // SHARE}
+    assert intake.take_shed() == {("flood", ShedReason.RIG_SHARE): 5000 - 800 // SHARE}
     taken = intake.take(0.0)
     assert len(taken) == 800 // SHARE + 50
     assert all(intake.put(item("flood")) for _ in range(800 // SHARE))  # its share again
+
+
+def _sample(rig: str, at: float) -> Item:
+    return Item(ItemKind.SAMPLE, wire.position_key(rig), b"x" * 100, at, rig=rig)
+
+
+def test_a_busy_queue_holds_each_rig_to_its_declared_rate_and_an_idle_one_to_nothing():
+    h = 1e-3  # declared: 1000 samples/s, so at most 1000 messages/s
+    intake = Intake(max_messages=80_000, max_bytes=1 << 30)
+    intake.declare_rate("flood", h)
+    intake.declare_rate("good", h)
+    burst = int(RATE_MARGIN / h * RATE_BURST)  # what the bucket holds
+    # an idle queue (the worker takes every message at once): flat out, nothing is shed
+    t0 = time.monotonic()
+    for i in range(3 * burst):
+        assert intake.put(_sample("flood", t0)), i
+        intake.take(0.0)
+    assert intake.take_shed() == {}
+    # a busy queue: one rig at 100x its rate for 2 s, the other at its own rate
+    busy = [_sample("busy", t0) for _ in range(intake.busy_messages)]
+    assert all(intake.put(b) for b in busy)
+    t0, flood_in, good_in = t0 + 10.0, 0, 0
+    for k in range(200_000):  # 100 000 messages/s for 2 s
+        flood_in += intake.put(_sample("flood", t0 + k * 1e-5))
+        if k % 100 == 0:
+            good_in += intake.put(_sample("good", t0 + k * 1e-5))
+    assert good_in == 2000  # every one of its messages
+    # the flooder: its bucket's burst, then RATE_MARGIN times its rate (to one message)
+    assert abs(flood_in - (burst + RATE_MARGIN / h * 2.0)) <= 2
+    assert intake.take_shed() == {("flood", ShedReason.OVER_RATE): 200_000 - flood_in}
 
 
 def test_a_peers_long_text_is_said_by_its_start_and_its_length(tmp_path):
@@ -155,3 +186,33 @@ def test_a_variants_cost_is_its_cost_times_the_rigs_it_would_run_on():
     assert budget.variant_refusal("algebraic", {"T_samples": 200_000}, [1e-3] * 16) is None
     why = budget.variant_refusal("algebraic", {"T_samples": 200_000}, [1e-3] * 64)
     assert why is not None and "on the 64 rigs served" in why and "256 MiB" in why
+
+
+def test_security_add_signs_new_identities_with_the_deployments_ca(tmp_path):
+    from cryptography.x509 import load_pem_x509_certificate
+
+    from service.core import security
+
+    d = tmp_path / "lab"
+    security.init(d, security.Identities(("rig0",), ("svc",)), port=17000)
+    ca_before = (d / "ca.pem").read_bytes()
+    rig0_key = (d / "rig0.key").read_bytes()
+    new = security.Identities(("rig1",), ("svc2",), ("v1",), needs_member=False)
+    written = security.add(d, new)
+    assert [p.name for p in written] == ["rig1.json5", "svc2.json5", "v1.json5", "svc.json5"]
+    ca = load_pem_x509_certificate((d / "ca.pem").read_bytes())
+    assert (d / "ca.pem").read_bytes() == ca_before and (d / "rig0.key").read_bytes() == rig0_key
+    for who in ("rig1", "svc2", "v1"):
+        cert = load_pem_x509_certificate((d / f"{who}.pem").read_bytes())
+        cert.verify_directly_issued_by(ca)  # raises unless the deployment's CA signed it
+    acl = json.loads((d / "svc.json5").read_text())["access_control"]
+    assert {"id": "rig rig1", "cert_common_names": ["rig1"]} in acl["subjects"]
+    members = next(s for s in acl["subjects"] if s["id"] == "members")
+    assert members["cert_common_names"] == ["svc", "svc2"]
+    svc2 = json.loads((d / "svc2.json5").read_text())  # the next port, dialling the first
+    assert svc2["listen"]["endpoints"] == ["tls/127.0.0.1:17001"]
+    assert svc2["connect"]["endpoints"] == ["tls/localhost:17000"]
+    with pytest.raises(ValueError, match="distinct: rig1 twice"):
+        security.add(d, security.Identities(("rig1",), (), needs_member=False))
+    with pytest.raises(ValueError, match="not a deployment written by security init"):
+        security.add(tmp_path, new)

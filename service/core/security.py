@@ -43,11 +43,14 @@ class Identities:
     rigs: tuple[str, ...]
     members: tuple[str, ...]
     viewers: tuple[str, ...] = ()
+    needs_member: bool = True  # False: identities to add to a deployment that has them
 
     def __post_init__(self) -> None:
         names = [*self.rigs, *self.members, *self.viewers]
-        if not self.members:
+        if self.needs_member and not self.members:
             raise ValueError("a deployment needs at least one member (--members NAME ...)")
+        if not names:
+            raise ValueError("name at least one identity (--rigs, --members, --viewers)")
         for n in names:
             if not n or not all(c.isalnum() or c in "_.-" for c in n) or len(n) > 64:
                 raise ValueError(f"identity {n!r}: 1-64 characters of A-Za-z0-9_.-")
@@ -180,13 +183,17 @@ def _tls(d: Path, name: str, listens: bool) -> dict:
     return {"link": {"tls": tls}}
 
 
+MANIFEST = "deployment.json"  # who the deployment holds and where its members listen
+
+
 def init(
     directory: str | Path, ids: Identities, connect: str | None = None, port: int = FIRST_PORT
 ) -> list[Path]:
     """Write the CA (``ca.pem``, ``ca.key``), each identity's ``<name>.pem`` and
-    ``<name>.key`` and its Zenoh config ``<name>.json5``; returns the configs written.
-    Members listen on ``tls/127.0.0.1:<port + i>``; the others connect to ``connect``
-    (default: the first member)."""
+    ``<name>.key`` and its Zenoh config ``<name>.json5``, and the deployment's manifest
+    (:data:`MANIFEST`); returns the configs written. Members listen on
+    ``tls/127.0.0.1:<port + i>``; the others connect to ``connect`` (default: the first
+    member)."""
     d = Path(directory)
     d.mkdir(parents=True, exist_ok=True)
     ca_key = ec.generate_private_key(ec.SECP256R1())
@@ -194,16 +201,62 @@ def init(
     (d / "ca.pem").write_bytes(ca.public_bytes(serialization.Encoding.PEM))
     (d / "ca.key").write_bytes(_pem_key(ca_key))
     (d / "ca.key").chmod(0o600)
-    for who in (*ids.rigs, *ids.members, *ids.viewers):
+    _issue(d, (*ids.rigs, *ids.members, *ids.viewers), ca_key, ca.subject)
+    _save_manifest(d, ids, connect, port)
+    return list(_write_configs(d, ids, connect, port).values())
+
+
+def add(directory: str | Path, new: Identities) -> list[Path]:
+    """Add identities to the deployment in ``directory`` (made by :func:`init`), signed
+    by its CA: their certificates and configs, and every member's config again (its
+    access control names them; a running member reads it when it restarts). Returns
+    the new identities' configs, then the members'."""
+    d = Path(directory)
+    try:
+        manifest = json.loads((d / MANIFEST).read_text())
+        ca_key = serialization.load_pem_private_key((d / "ca.key").read_bytes(), None)
+        ca = x509.load_pem_x509_certificate((d / "ca.pem").read_bytes())
+    except (OSError, ValueError) as exc:
+        raise ValueError(f"{d} is not a deployment written by security init: {exc}") from None
+    ids = Identities(
+        (*manifest["rigs"], *new.rigs),
+        (*manifest["members"], *new.members),
+        (*manifest["viewers"], *new.viewers),
+    )
+    _issue(d, (*new.rigs, *new.members, *new.viewers), ca_key, ca.subject)
+    _save_manifest(d, ids, manifest["connect"], manifest["port"])
+    written = _write_configs(d, ids, manifest["connect"], manifest["port"])
+    added = [written[n] for n in (*new.rigs, *new.members, *new.viewers)]
+    return added + [written[m] for m in ids.members if m not in new.members]
+
+
+def _issue(d: Path, names, ca_key, ca_name: x509.Name) -> None:
+    """A key and a certificate signed by the CA for each of ``names``."""
+    for who in names:
         key = ec.generate_private_key(ec.SECP256R1())
-        cert = _certificate(who, key, ca_key, ca.subject)
+        cert = _certificate(who, key, ca_key, ca_name)
         (d / f"{who}.key").write_bytes(_pem_key(key))
         (d / f"{who}.key").chmod(0o600)
         (d / f"{who}.pem").write_bytes(cert.public_bytes(serialization.Encoding.PEM))
+
+
+def _save_manifest(d: Path, ids: Identities, connect: str | None, port: int) -> None:
+    manifest = {
+        "rigs": list(ids.rigs),
+        "members": list(ids.members),
+        "viewers": list(ids.viewers),
+        "connect": connect,
+        "port": port,
+    }
+    (d / MANIFEST).write_text(json.dumps(manifest, indent=2) + "\n")
+
+
+def _write_configs(d: Path, ids: Identities, connect: str | None, port: int) -> dict[str, Path]:
+    """Every identity's Zenoh config, by name (the members' hold the access control)."""
     first = connect or f"tls/localhost:{port}"
     acl = access_control(ids)
     scouting = {"multicast": {"enabled": False}, "gossip": {"enabled": False}}
-    written = []
+    written = {}
     for i, m in enumerate(ids.members):
         conf = {
             "mode": "peer",
@@ -213,7 +266,7 @@ def init(
             "transport": _tls(d, m, listens=True),
             "access_control": acl,
         }
-        written.append(_write(d / f"{m}.json5", conf))
+        written[m] = _write(d / f"{m}.json5", conf)
     for who in (*ids.rigs, *ids.viewers):
         conf = {
             # a rig may start before its member (a peer connects when the member is up);
@@ -225,7 +278,7 @@ def init(
             "scouting": scouting,
             "transport": _tls(d, who, listens=False),
         }
-        written.append(_write(d / f"{who}.json5", conf))
+        written[who] = _write(d / f"{who}.json5", conf)
     return written
 
 

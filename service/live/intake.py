@@ -3,23 +3,68 @@
 Bounded in messages and in bytes: when either bound would be exceeded the incoming
 message is shed (tail drop) and counted against the rig its key names, so the
 backlog, and with it latency and memory, is bounded by the queue's size, never by the
-length of the run. No rig may hold more than its share of either bound
-(:data:`SHARE`): one that floods its own key is shed first, and the others' messages
-still find room. The worker takes everything queued in one call.
+length of the run. Two fair shares keep one rig from crowding out the others:
+
+* no rig may hold more than 1/:data:`SHARE` of either bound;
+* while the queue is busy (:data:`BUSY_SHARE` of a rig's share or more queued), a rig
+  that sends more than :data:`RATE_MARGIN` times its declared rate is shed first. A
+  rig within its declared rate ``1/h`` samples/s sends at most ``1/h`` messages/s (a
+  message holds one sample or more), so its messages are metered by a token bucket
+  filled at ``RATE_MARGIN / h`` messages/s and holding :data:`RATE_BURST` s of them.
+  An idle queue meters nothing: a replay published flat out is not held back while
+  the worker keeps up.
+
+Every shed message is counted against the rig its key names, with its reason
+(:class:`ShedReason`). The worker takes everything queued in one call.
 """
 
 from __future__ import annotations
 
+import math
 import threading
 import time
 from collections import Counter, deque
 from dataclasses import dataclass
+from enum import StrEnum
 
 from plant.wire import RIG_ID, rig_from_key
 
 from ..core.kinds import ItemKind
 
 SHARE = 8  # one rig may hold at most 1/SHARE of the queue's messages and of its bytes
+BUSY_SHARE = 0.25  # the queue is busy from this fraction of a rig's share queued
+RATE_MARGIN = 2.0  # a busy queue meters a rig at this many times its declared rate
+RATE_BURST = 1.0  # s: the bucket holds this long a run of messages at the metered rate
+RATE_TABLE = 1024  # rigs metered at most (a rig beyond it keeps its queue share only)
+
+
+class ShedReason(StrEnum):
+    QUEUE_FULL = "queue full"
+    RIG_SHARE = "over its share of the queue"
+    OVER_RATE = "over its declared rate while the queue is busy"
+    STOPPED = "the service stopped before they were handled"
+
+
+class RateBucket:
+    """A token bucket of messages: filled at ``rate`` messages/s up to ``rate *
+    RATE_BURST``; each message takes one token (the level never goes below 0)."""
+
+    __slots__ = ("rate", "level", "at")
+
+    def __init__(self, rate: float, now: float) -> None:
+        self.rate = rate
+        self.level = rate * RATE_BURST
+        self.at = now
+
+    def take(self, now: float) -> bool:
+        """One message at ``now`` (s): True if a token was there."""
+        if now > self.at:
+            self.level = min(self.rate * RATE_BURST, self.level + (now - self.at) * self.rate)
+            self.at = now
+        if self.level >= 1.0:
+            self.level -= 1.0
+            return True
+        return False
 
 
 @dataclass(slots=True)
@@ -47,12 +92,26 @@ class Intake:
         self._cond = threading.Condition()
         self._waiting = False
         self._closed = False
-        self._shed: Counter = Counter()  # rig (or "?") -> messages shed since last take
+        self._shed: Counter = Counter()  # (rig or "?", ShedReason) -> shed since last take
         self.shed_total = 0
         self.peak_messages = 0
         self.share_messages = max(1, max_messages // SHARE)
         self.share_bytes = max(1, max_bytes // SHARE)
         self._held: dict[str, list[int]] = {}  # rig -> [messages, bytes] queued now
+        self.busy_messages = max(1, int(self.share_messages * BUSY_SHARE))
+        self._buckets: dict[str, RateBucket] = {}  # rig -> its declared rate's meter
+
+    def declare_rate(self, rig: str, h: float) -> None:
+        """Rig ``rig`` samples every ``h`` s (its accepted ``h``): meter it from now."""
+        if not (h > 0 and math.isfinite(h)):
+            return
+        rate = RATE_MARGIN / h
+        with self._cond:
+            bucket = self._buckets.get(rig)
+            if bucket is not None:
+                bucket.rate = rate
+            elif len(self._buckets) < RATE_TABLE:
+                self._buckets[rig] = RateBucket(rate, time.monotonic())
 
     def put(self, item: Item) -> bool:
         """Queue ``item``; False (and counted) when it had to be shed or we are closed."""
@@ -63,18 +122,24 @@ class Intake:
             # liveliness changes are tiny and must not be lost: they may use a second bound
             limit = self.max_messages if item.kind == ItemKind.SAMPLE else 2 * self.max_messages
             held = self._held.get(item.rig) if item.rig is not None else None
-            if (
-                self._closed
-                or len(self._items) >= limit
-                or self._bytes + n > self.max_bytes
-                or (
-                    held is not None
-                    and (held[0] >= self.share_messages or held[1] + n > self.share_bytes)
-                )
+            bucket = self._buckets.get(item.rig) if item.rig is not None else None
+            reason = None
+            if self._closed:
+                reason = ShedReason.STOPPED
+            elif len(self._items) >= limit or self._bytes + n > self.max_bytes:
+                reason = ShedReason.QUEUE_FULL
+            elif held is not None and (
+                held[0] >= self.share_messages or held[1] + n > self.share_bytes
             ):
-                rig = rig_from_key(item.key)
-                self._shed[rig if rig and RIG_ID.match(rig) else "?"] += 1
-                self.shed_total += 1
+                reason = ShedReason.RIG_SHARE
+            elif (
+                bucket is not None
+                and not bucket.take(item.arrival)
+                and len(self._items) >= self.busy_messages
+            ):
+                reason = ShedReason.OVER_RATE
+            if reason is not None:
+                self._count_shed(item, reason)
                 return False
             if item.rig is not None:
                 if held is None:
@@ -106,8 +171,14 @@ class Intake:
             self._held.clear()
             return items
 
+    def _count_shed(self, item: Item, reason: ShedReason) -> None:
+        rig = rig_from_key(item.key)
+        self._shed[(rig if rig and RIG_ID.match(rig) else "?", reason)] += 1
+        self.shed_total += 1
+
     def take_shed(self) -> Counter:
-        """Messages shed per rig since the last call."""
+        """Messages shed since the last call, per ``(rig, ShedReason)`` (``"?"``: a key
+        that names no valid rig)."""
         with self._cond:
             shed, self._shed = self._shed, Counter()
             return shed
@@ -119,13 +190,11 @@ class Intake:
             self._cond.notify_all()
 
     def drop_all(self) -> Counter:
-        """Shed everything still queued (at shutdown past its deadline); per rig."""
+        """Shed everything still queued (at shutdown past its deadline)."""
         with self._cond:
             for item in self._items:
                 if item.kind == ItemKind.SAMPLE:
-                    rig = rig_from_key(item.key)
-                    self._shed[rig if rig and RIG_ID.match(rig) else "?"] += 1
-                    self.shed_total += 1
+                    self._count_shed(item, ShedReason.STOPPED)
             self._items.clear()
             self._bytes = 0
             self._held.clear()

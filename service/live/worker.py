@@ -23,7 +23,7 @@ from plant import wire
 from ..core.kinds import ItemKind, RejectKind
 from ..core.recording.interface import Recording
 from . import status
-from .intake import Intake, Item
+from .intake import RATE_MARGIN, SHARE, Intake, Item, ShedReason
 from .ledger import Ledger
 from .serving import Entries, RigServing
 from .status import SNAPSHOT_INTERVAL, LatencyRing
@@ -139,12 +139,12 @@ class Worker:
         period_start, worked = time.monotonic(), 0.0
         while True:
             if time.monotonic() > self.drain_deadline:
-                self.file_shed(self.intake.drop_all(), "the service stopped before")
+                self.file_shed(self.intake.drop_all())
             items = self.intake.take(timeout=0.2)
             if items is None:
                 break
             began = time.monotonic()
-            self.file_shed(self.intake.take_shed(), "queue full")
+            self.file_shed(self.intake.take_shed())
             if items:
                 self.handle_items(items)
             self.guarded("recording hand-over", self.recording.commit)
@@ -234,6 +234,11 @@ class Worker:
             self.serving.serve(rig, entries)
         except Exception as exc:  # noqa: BLE001 - never stop serving the other rigs
             self.ledger.reject(rig, RejectKind.CALLBACK_ERROR, f"internal error: {exc!r}")
+            return
+        served = self.serving.rigs.get(rig)
+        h = served.pipe.h if served is not None else None
+        if h is not None:  # its declared rate meters it while the queue is busy
+            self.intake.declare_rate(rig, h)
 
     def _variant(self, item: Item) -> None:
         try:
@@ -241,15 +246,20 @@ class Worker:
         except Exception as exc:  # noqa: BLE001 - a request never stops the worker
             self.log(f"variant request failed: {exc!r}")
 
-    def file_shed(self, shed: Counter, why: str) -> None:
-        """File messages the intake shed as ``overload`` rejections of their rigs."""
+    def file_shed(self, shed: Counter) -> None:
+        """File messages the intake shed (per ``(rig, ShedReason)``) as ``overload``
+        rejections of their rigs, each with its reason."""
         now = time.monotonic()
-        for rig, n in shed.items():
+        q = self.intake
+        for (rig, reason), n in shed.items():
             self.serving.rigs.note_shed(rig, now, now + SHED_GRACE)
-            text = (
-                f"{n} message(s) shed: {why} (bounds {self.intake.max_messages} messages, "
-                f"{self.intake.max_bytes} bytes); the stream resumes after a gap"
-            )
+            if reason == ShedReason.RIG_SHARE:
+                bounds = f"1/{SHARE}: {q.share_messages} messages, {q.share_bytes} bytes"
+            elif reason == ShedReason.OVER_RATE:
+                bounds = f"{RATE_MARGIN:g} x 1/h messages/s, from {q.busy_messages} queued"
+            else:
+                bounds = f"bounds {q.max_messages} messages, {q.max_bytes} bytes"
+            text = f"{n} message(s) shed: {reason} ({bounds}); the stream resumes after a gap"
             self.ledger.refuse(rig if rig != "?" else None, RejectKind.OVERLOAD, text, n)
 
     # -- the status ------------------------------------------------------------------

@@ -24,6 +24,26 @@ def _rate(client: Client, rig: str, seconds: float) -> float:
         return (len(client.estimates.get((rig, "backward"), [])) - before) / seconds
 
 
+def _samples_rate(client: Client, rig: str, seconds: float) -> float:
+    """Samples of ``rig`` estimated per s over the next ``seconds`` (a busy service
+    gathers input: fewer messages, the same samples)."""
+
+    def count() -> int:
+        with client.lock:
+            return sum(len(m["velocity"]) for m in client.estimates.get((rig, "backward"), []))
+
+    before = count()
+    time.sleep(seconds)
+    return (count() - before) / seconds
+
+
+def _every_sample_once(estimates: list[dict]) -> None:
+    """The estimates messages cover each sample from the first to the last exactly once."""
+    spans = sorted((m["seq"], m["seq"] + len(m["velocity"])) for m in estimates)
+    for (_, end), (start, _) in zip(spans, spans[1:], strict=False):
+        assert start == end, f"samples {end} .. {start - 1} missing or twice"
+
+
 def _same_as_the_library(positions: list[dict], estimates: list[dict]) -> None:
     """The service's backward estimates of every sample it estimated equal the library's
     on the positions the rig published (from the first sample seen on)."""
@@ -128,20 +148,52 @@ def test_ghosts_slots_and_a_tiny_h_leave_the_good_rig_alone(port):
 
 
 def test_h_flipping_heavy_variants_and_a_flood_leave_the_good_rig_alone(port):
-    """The attack bench's own runs, shortened: each attacker in its own process against a
-    real service and a real 1 kHz rig."""
-    import subprocess
+    """The attack bench's attackers, each in its own process for 3 s, one after the other
+    against one real service and a real 1 kHz rig: the rig is estimated at its rate
+    during each and as the library estimates it throughout."""
+    import sys
 
-    cmd = derivscope_cmd(
-        *("bench", "attack", "--attacks", "h_flip", "variant_heavy", "flood"),
-        *("--seconds", "3", "--port", str(port), "--json"),
-    )
-    out = subprocess.run(cmd, capture_output=True, text=True, timeout=240)
-    assert out.returncode == 0, out.stderr
-    rows = {r["attack"]: r for r in map(json.loads, out.stdout.splitlines())}
-    for row in rows.values():
-        assert row["good_rig_samples_kept"] >= 0.99, row
-        assert row["recovered_s"] <= 2.0, row
-    assert rows["h_flip"]["refused"]["budget"] > 0  # 1 us and 2 us: refused before a rebuild
-    assert rows["variant_heavy"]["refused"]["variants_refused"] == 4
-    assert rows["flood"]["refused"]["overload"] > 0
+    endpoint = f"tcp/127.0.0.1:{port}"
+    serve = derivscope_cmd("serve", "--listen", endpoint, "--status-interval", "0")
+    rig = derivscope_cmd("rig", "--duration", "0", "--connect", endpoint)
+    with running(serve) as svc, running(rig):
+        client = Client(port)
+        positions: list[dict] = []
+        watch = client.session.declare_subscriber(
+            wire.position_key("rig0"),
+            lambda s: positions.append(json.loads(s.payload.to_bytes())),
+        )
+        try:
+            assert wait_until(lambda: _status_ok(client), 30)
+            assert wait_until(lambda: _rate(client, "rig0", 0.5) > 80, 30)
+            rates, rss = {}, {}
+            for attack in ("h_flip", "variant_heavy", "flood"):
+                before = rss_mb(svc.pid)
+                cmd = [sys.executable, "-m", "service.bench.attacker", attack, endpoint, "3"]
+                with running(cmd) as peer:
+                    time.sleep(0.5)
+                    rates[attack] = _samples_rate(client, "rig0", 2.0)
+                    peer.wait(timeout=60)
+                rss[attack] = rss_mb(svc.pid) - before
+            assert wait_until(lambda: _samples_rate(client, "rig0", 0.5) > 900, 5)
+            st = client.status()
+        finally:
+            watch.undeclare()
+            client.close()
+        svc.terminate()
+        _, err = svc.communicate(timeout=30)
+    # 1000 samples/s throughout (the flood's callbacks cost the service CPU: its latency
+    # grows while the flood lasts, no sample is lost)
+    assert rates["h_flip"] > 900 and rates["variant_heavy"] > 900, rates
+    assert rates["flood"] > 500, rates
+    _every_sample_once(client.estimates[("rig0", "backward")])
+    _same_as_the_library(positions, client.estimates[("rig0", "backward")])
+    assert st["rigs"]["rig0"]["rejected"] == {}
+    # h flipping between 1 us and 2 us: refused by the budget, nothing rebuilt or kept
+    assert st["rigs"]["flip"]["rejected"]["budget"] > 0 and rss["h_flip"] < 50
+    # four variants of a million-sample window: each refused by its cost on these rigs
+    assert st["variants_refused"] == 4 and rss["variant_heavy"] < 50, st["variants_refused"]
+    assert not [m for m in st["methods"] if m.startswith("heavy")]
+    # the flood: shed first, counted against the flooder, the others keep every sample
+    assert st["rigs"]["flood"]["rejected"]["overload"] > 0 and rss["flood"] < 100
+    assert "[flood] overload:" in err and "over its" in err

@@ -6,12 +6,13 @@ backlog, and with it latency and memory, is bounded by the queue's size, never b
 length of the run. Two fair shares keep one rig from crowding out the others:
 
 * no rig may hold more than 1/:data:`SHARE` of either bound;
-* while the queue is busy (:data:`BUSY_SHARE` of a rig's share or more queued), a rig
-  that sends more than :data:`RATE_MARGIN` times its declared rate is shed first. A
+* while the worker is busy (it says so: :attr:`Intake.metering`) or the queue is
+  (:data:`BUSY_SHARE` of a rig's share or more queued), a rig that sends more than
+  :data:`RATE_MARGIN` times its declared rate is shed first. A
   rig within its declared rate ``1/h`` samples/s sends at most ``1/h`` messages/s (a
   message holds one sample or more), so its messages are metered by a token bucket
   filled at ``RATE_MARGIN / h`` messages/s and holding :data:`RATE_BURST` s of them.
-  An idle queue meters nothing: a replay published flat out is not held back while
+  An idle worker meters nothing: a replay published flat out is not held back while
   the worker keeps up.
 
 Every shed message is counted against the rig its key names, with its reason
@@ -41,7 +42,7 @@ RATE_TABLE = 1024  # rigs metered at most (a rig beyond it keeps its queue share
 class ShedReason(StrEnum):
     QUEUE_FULL = "queue full"
     RIG_SHARE = "over its share of the queue"
-    OVER_RATE = "over its declared rate while the queue is busy"
+    OVER_RATE = "over its declared rate while the service is busy"
     STOPPED = "the service stopped before they were handled"
 
 
@@ -100,6 +101,7 @@ class Intake:
         self._held: dict[str, list[int]] = {}  # rig -> [messages, bytes] queued now
         self.busy_messages = max(1, int(self.share_messages * BUSY_SHARE))
         self._buckets: dict[str, RateBucket] = {}  # rig -> its declared rate's meter
+        self.metering = False  # set by the worker while it is busy serving several rigs
 
     def declare_rate(self, rig: str, h: float) -> None:
         """Rig ``rig`` samples every ``h`` s (its accepted ``h``): meter it from now."""
@@ -135,7 +137,7 @@ class Intake:
             elif (
                 bucket is not None
                 and not bucket.take(item.arrival)
-                and len(self._items) >= self.busy_messages
+                and (self.metering or len(self._items) >= self.busy_messages)
             ):
                 reason = ShedReason.OVER_RATE
             if reason is not None:

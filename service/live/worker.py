@@ -48,6 +48,7 @@ GATHER_MIN = 0.02  # s
 BUSY_HIGH, BUSY_LOW = 0.6, 0.15
 BUSY_PERIOD = 0.5  # s over which the busy fraction is measured
 BACKLOG_SAID_EVERY = 10.0  # s: the recording's backlog is said at most this often
+METER_HOLD = 5.0  # s of a quiet worker (busy < BUSY_LOW) before the intake stops metering
 
 
 class Gathering:
@@ -78,6 +79,34 @@ class Gathering:
             )
         elif was and not self.interval:
             self.log(f"worker busy {busy:.0%}: passes as input comes again")
+
+
+class Metering:
+    """When the intake meters each rig at its declared rate (:attr:`Intake.metering`):
+    from a period busier than :data:`BUSY_HIGH` with several rigs served, until the
+    worker has been quiet (below :data:`BUSY_LOW`) for :data:`METER_HOLD` s, so that a
+    flood held back does not let itself in again as soon as the worker breathes."""
+
+    def __init__(self, intake: Intake, log: Callable[[str], None]) -> None:
+        self.intake, self.log = intake, log
+        self.quiet_since: float | None = None
+
+    def adapt(self, busy: float, rigs: int, now: float) -> None:
+        if not self.intake.metering:
+            if busy > BUSY_HIGH and rigs > 1:
+                self.intake.metering, self.quiet_since = True, None
+                self.log(
+                    f"worker busy {busy:.0%}: a rig over {RATE_MARGIN:g} x its declared rate "
+                    "is shed first (counted as overload)"
+                )
+            return
+        if busy >= BUSY_LOW:
+            self.quiet_since = None
+        elif self.quiet_since is None:
+            self.quiet_since = now
+        elif now - self.quiet_since >= METER_HOLD:
+            self.intake.metering = False
+            self.log(f"worker quiet for {METER_HOLD:g} s: every rig's messages are taken again")
 
 
 class SampleRate:
@@ -123,6 +152,7 @@ class Worker:
         self.status_interval = status_interval
         self.max_payload = serving.config.max_payload
         self.gathering = Gathering(serving.config.max_gather, log)
+        self.metering = Metering(intake, log)
         self.rate = SampleRate()
         self.max_wait = 0.0  # s, the longest a message waited in the queue
         self.drain_deadline = math.inf  # monotonic s: past it, what is queued is shed
@@ -151,7 +181,9 @@ class Worker:
             now = time.monotonic()
             worked += now - began
             if now - period_start >= BUSY_PERIOD:
-                self.gathering.adapt(worked / (now - period_start), len(self.serving.rigs))
+                busy, rigs = worked / (now - period_start), len(self.serving.rigs)
+                self.gathering.adapt(busy, rigs)
+                self.metering.adapt(busy, rigs, now)
                 period_start, worked = now, 0.0
             gather = self.gathering.interval
             if gather and now < self.drain_deadline:

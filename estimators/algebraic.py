@@ -147,7 +147,7 @@ def _horner(coef, x):  # pragma: no cover - compiled
     return acc
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True)
 def _solve_small(G, r):  # pragma: no cover - compiled
     """``G x = r`` by Gaussian elimination with partial pivoting (``G``, ``r`` overwritten)."""
     m = r.shape[0]
@@ -173,7 +173,7 @@ def _solve_small(G, r):  # pragma: no cover - compiled
     return r
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True)
 def window_weights(tau, T, q_coef, alpha, beta, basis, moments, exact, w):  # pragma: no cover
     """The weights ``w[n, i]`` (``n`` = position, velocity, acceleration) of the samples
     ``tau[i]`` s back (``0 <= tau[0] < tau[1] < .. < T``) in the window integral
@@ -219,7 +219,7 @@ def window_weights(tau, T, q_coef, alpha, beta, basis, moments, exact, w):  # pr
     return True
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True)
 def _own_times(ext_t, ext, first, T, ready, q_coef, alpha, beta, basis, moments, exact, out):
     """The window integral at each sample ``first + j`` of ``ext`` (``(rows, c)``, oldest
     first, times ``ext_t`` on the method's clock; NaN times before the start): over the
@@ -419,7 +419,7 @@ class Algebraic(Estimator):
         return out[0], out[1], out[2]
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True)
 def _last_uneven(steps, h):  # pragma: no cover - compiled
     """The index of the last step other than ``h`` (NaN, a fresh start, is even), or -1."""
     for i in range(steps.shape[0] - 1, -1, -1):

@@ -182,7 +182,7 @@ class Estimator:
         raise NotImplementedError
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True)
 def _snapped_steps(t, last, h, snap, max_step, uniform, out):  # pragma: no cover - compiled
     """``out[i] = t[i] - t[i-1]`` (``t[-1] = last``; NaN if ``last`` is NaN), ``h`` where
     within ``snap h`` of it. Returns the index of the first time that is not finite or

@@ -40,7 +40,7 @@ def nonrecursive_gains(m: int, recursive: tuple[float, ...] = RECURSIVE_GAINS) -
     return lam
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True)
 def _run(y, steps, s, ds, fresh, nf, gain, expo, taylor, out):  # pragma: no cover - compiled
     """The explicit schemes; ``ds[ch]`` is ``F(s, f)`` of the last sample, applied with
     the step to the next when that step is known (on steps of ``h``: the same IEEE
@@ -84,7 +84,7 @@ def _run(y, steps, s, ds, fresh, nf, gain, expo, taylor, out):  # pragma: no cov
                     ds[ch, j] -= f
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True)
 def _run_implicit(y, steps, s, fresh, nf, gain, out):  # pragma: no cover - compiled
     """Implicit Euler with the set-valued sign: ``s[k+1] = s[k] + h F(s[k+1], f[k+1])``.
 

@@ -53,7 +53,7 @@ def _parabola(x0, x1, x2, d1, d2):  # pragma: no cover - compiled
     return x0 * (1.0 / d1 + 1.0 / d12) - x1 * (d12 / (d1 * d2)) + x2 * (d1 / (d2 * d12))
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True)
 def _series_run(y, steps, ybuf, vbuf, tbuf, clock, pos, n, H, lags, out):  # pragma: no cover
     """The series finite difference sample by sample, tails in rings of ``lags n`` rows
     (oldest at ``pos``; ``tbuf`` the samples' times on the method's own clock, which

@@ -20,7 +20,7 @@ _DIRECT_MAX_WORK = 1 << 17  # samples * taps below which the direct product is u
 _LOOP_MAX_SAMPLES = 32  # blocks up to this many samples are filtered by compiled loops
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True)
 def _direct_loops(ext, kernels, out):  # pragma: no cover - compiled
     """``out[j, t, c] = sum_i kernels[j, i] ext[t + m - 1 - i, c]``, NaN where the window
     holds a non-finite sample: a short block without array set-up (a 1-sample block is

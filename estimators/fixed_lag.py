@@ -52,7 +52,7 @@ def model_lag_gains(F: np.ndarray, Q: np.ndarray, r: float, lag: int, **riccati)
     return out, s
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True)
 def _smooth(y, buf, head, count, h, G, out):  # pragma: no cover - compiled
     """``buf[ch, j]`` is a ring of the ``L + 1`` latest smoothed states; ``head[ch]`` the
     slot of the newest, ``count[ch]`` how many states the ring holds since the start."""

@@ -93,7 +93,7 @@ def sampled_model(h: float, alpha: float, order: int, q: float) -> tuple[np.ndar
     return F, 0.5 * (Q + Q.T)
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True)
 def _bank(y, F, K, Gout, M3, S, x, hist, nu, idx, ll, evidence, out):  # pragma: no cover
     """Each level ``j`` runs its steady-state filter ``x_j`` (transition ``F``, shared;
     gain ``K[j]``) and gives

@@ -138,7 +138,7 @@ def triple_pole_gain(h: float, pole: float) -> np.ndarray:
     return np.array([1.0 - pole**3, 1.5 * q * q * (1.0 + pole) / h, q**3 / (h * h)])
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True)
 def _constant_gain(y, steps, x, fresh, h, k0, k1, k2, omega, out):  # pragma: no cover
     """Filter-form observer with the gain ``k`` on steps of ``h``; on another step
     ``dt`` the triple-pole gain of ``exp(-omega dt)`` (``omega > 0``; the
@@ -177,7 +177,7 @@ def _constant_gain(y, steps, x, fresh, h, k0, k1, k2, omega, out):  # pragma: no
         fresh[ch] = f
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True)
 def _kalman(y, steps, x, P, fresh, nominal, Q, q, r, p0, out):  # pragma: no cover - compiled
     """Kalman recursion with ``F`` written out and the symmetric covariance in six
     scalars (``P`` holds ``p00, p01, p02, p11, p12, p22`` per channel); ``Q`` is the

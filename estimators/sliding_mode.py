@@ -37,7 +37,7 @@ from .params import Param
 DISCRETIZATIONS = ("explicit_euler", "taylor", "implicit")
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True)
 def _run(y, steps, z, dz, need_init, a0, a1, a2, mode, out):  # pragma: no cover - compiled
     """Every scheme on the actual step ``dt`` before each sample. The explicit ones keep
     the derivative ``dz = F(z, f)`` of the last sample and apply it with the step to the

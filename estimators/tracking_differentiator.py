@@ -44,7 +44,7 @@ def fhan(x1, x2, r, h0):
     return -r * (a / d - _sign(a)) * sa - r * _sign(a)
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True)
 def _run(y, steps, x, fresh, r, h0, out):  # pragma: no cover - compiled
     """``x[ch] = [x1, x2, u]`` of the last sample; the step to the next sample is applied
     when it is known (on steps of ``h``: the same IEEE operations as Han's recursion)."""

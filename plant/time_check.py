@@ -9,7 +9,7 @@ import numpy as np
 NONFINITE, OUT_OF_ORDER = 1, 2
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True)
 def first_bad_time(t):  # pragma: no cover - compiled
     """``(i, kind)``: the first time that is not finite (:data:`NONFINITE`) or not after
     the one before (:data:`OUT_OF_ORDER`); ``(-1, 0)`` when all are good."""

@@ -294,17 +294,20 @@ def test_kill_9_of_the_whole_group_loses_about_a_second_and_view_repairs_it(tmp_
 def test_a_busy_worker_gathers_input_and_stops_when_the_load_goes():
     from service.core.config import ServiceConfig
     from service.live.service import Service
-    from service.live.worker import GATHER_MIN
+    from service.live.worker import GATHER_GROWTH, GATHER_MIN
 
     said: list[str] = []
     svc = Service(ServiceConfig(max_gather=0.16), session=None, log=said.append)
     gathering = svc.worker.gathering
     steps = []
-    for busy in (0.5, 0.9, 0.9, 0.9, 0.9, 0.9, 0.4, 0.2, 0.1, 0.1, 0.1, 0.1):
-        gathering.adapt(busy, rigs=2)
+    busy = [0.5] + [0.9] * 11 + [0.5] + [0.1] * 9
+    for b in busy:
+        gathering.adapt(b, rigs=2)
         steps.append(gathering.interval)
-    # off until busy, then doubling to the cap, held in the band, halved to off
-    assert steps == [0.0, GATHER_MIN, 0.04, 0.08, 0.16, 0.16, 0.16, 0.16, 0.08, 0.04, 0.02, 0.0]
+    # off until busy, then growing to the cap, held in the band, shorter to off
+    grown = [min(0.16, GATHER_MIN * GATHER_GROWTH**k) for k in range(11)]
+    shrunk = [0.16 / GATHER_GROWTH**k for k in range(1, 10)]
+    assert steps == pytest.approx([0.0, *grown, 0.16, *[s for s in shrunk if s >= GATHER_MIN], 0.0])
     assert "gathering input" in said[0] and "as input comes again" in said[-1]
     gathering.adapt(0.99, rigs=1)  # one rig alone never waits for more input
     assert gathering.interval == 0.0

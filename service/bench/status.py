@@ -82,6 +82,7 @@ def merge(members: list[dict]) -> dict:
         "rejected": {},
         "rigs": {},
         "queue": {"messages": sum(m["queue"]["messages"] for m in members)},
+        "worker": {"passes": sum((m.get("worker") or {}).get("passes", 0) for m in members)},
     }
     backlog, p50, p99 = 0.0, [], []
     for m in members:

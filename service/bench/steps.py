@@ -21,19 +21,30 @@ from .status import BATCH, H, StatusClient
 GROUP = "derivscope"  # the group `serve --workers` forms
 
 
-def _watch(svc, status: StatusClient, pubs: list[Publisher]) -> tuple[float, list[float]]:
+def _passes(st: dict | None) -> int | None:
+    """The worker passes a status counts (a group's merged: every member's)."""
+    return (st.get("worker") or {}).get("passes") if st else None
+
+
+def _watch(
+    svc, status: StatusClient, pubs: list[Publisher]
+) -> tuple[float, list[float], float | None]:
     """While the publishers run: the service's CPU (cores, from its first estimated
-    sample to the publishers' end) and its RSS (MB) every 0.5 s."""
-    rss, cpu0, t0 = [], None, None
+    sample to the publishers' end), its RSS (MB) every 0.5 s, and its worker passes
+    per s over the same time."""
+    rss, cpu0, t0, passes0 = [], None, None, None
     while any(p.running() for p in pubs):
         if cpu0 is None:
             st = status.get(timeout=1.0) or {}
             if st.get("samples_in", 0) > 0:  # the stream is on: measure from here
-                cpu0, t0 = cpu_seconds(svc.pid), time.monotonic()
+                cpu0, t0, passes0 = cpu_seconds(svc.pid), time.monotonic(), _passes(st)
         rss.append(rss_mb(svc.pid))
         time.sleep(0.5)
-    cpu = (cpu_seconds(svc.pid) - (cpu0 or 0.0)) / (time.monotonic() - (t0 or 1.0))
-    return cpu, rss
+    elapsed = time.monotonic() - (t0 or 1.0)
+    cpu = (cpu_seconds(svc.pid) - (cpu0 or 0.0)) / elapsed
+    passes1 = _passes(status.get(timeout=1.0))
+    rate = None if None in (passes0, passes1) else (passes1 - passes0) / elapsed
+    return cpu, rss, rate
 
 
 def _recording(rrd: Path, final: dict, rigs: int, workers: int) -> tuple[int, float]:
@@ -77,7 +88,7 @@ def run_step(rigs: int, seconds: float, out: Path, workers: int = 0) -> dict:
             status.wait_up()
             with contextlib.ExitStack() as stack:
                 pubs = start_rigs(stack, port, rigs, seconds, out, name)
-                cpu, rss = _watch(svc, status, pubs)
+                cpu, rss, passes = _watch(svc, status, pubs)
                 sent = samples_published(pubs)
             final = status.settle()
         svc.send_signal(signal.SIGTERM)
@@ -96,6 +107,7 @@ def run_step(rigs: int, seconds: float, out: Path, workers: int = 0) -> dict:
         "latency_p50_ms": round(lat["p50"], 3),
         "latency_p99_ms": round(lat["p99"], 3),
         "service_cpu": round(cpu, 3),
+        "passes_per_s": None if passes is None else round(passes, 1),
         "rss_mb": round(max(rss) if rss else float("nan"), 1),
         "rrd_kb_per_rig_s": round(size / 1024 / (rigs * seconds), 1),
     }

@@ -46,7 +46,7 @@ def kernels(h: float, window: float) -> np.ndarray:
     return np.array(rows)
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True)
 def local_fit(ext_t, ext, h, order, out):  # pragma: no cover - compiled
     """``out[:, j]``: velocity (m/s) and acceleration (m/s^2) at the centre sample of the
     window ``ext[j : j + W]`` (times ``ext_t``) of the least-squares polynomial of
@@ -86,7 +86,7 @@ def local_fit(ext_t, ext, h, order, out):  # pragma: no cover - compiled
         out[1, j] = 2.0 * c[2] / (scale * scale)
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True)
 def _last_uneven(t, last, h):  # pragma: no cover - compiled
     """The index of the last sample of ``t`` whose step (from ``last`` for the first; NaN:
     none) is more than ``SNAP h`` off ``h``, or -1."""

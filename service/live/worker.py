@@ -37,15 +37,18 @@ SWITCH_INTERVAL = 0.0005  # s: the GIL hand-over the service asks for (default 5
 # YIELD_EVERY decoded messages. Below that, yielding costs more than it gives.
 YIELD_EVERY = 256
 YIELD_BACKLOG = 1024
-# A busy worker gathers input: a pass over a rig costs about the same for one message as
-# for five (measured: 26 us per sample at one 10-sample message per pass, 8 us at five),
-# so a worker busy more than BUSY_HIGH of the time starts its passes at most every
-# ``gather`` s (each rig's messages merge into one segment): GATHER_MIN at first,
-# doubled while still that busy (up to the config's ``max_gather``), halved when busy
-# falls below BUSY_LOW, off below GATHER_MIN. Latency under that load grows by about
-# gather / 2; a single rig never gathers.
-GATHER_MIN = 0.02  # s
-BUSY_HIGH, BUSY_LOW = 0.6, 0.15
+# A busy worker gathers input: a pass over a rig has a fixed cost (its pipeline's
+# steps, about 55 us, measured offline) besides its cost per message (about 11 us for
+# 10 samples), so merging a rig's messages into one segment per pass frees the worker.
+# Without waiting, a busy worker merges what arrived during its last pass anyway; a
+# worker busy more than BUSY_HIGH of the time also waits for input, starting its passes
+# at most every ``gather`` s: GATHER_MIN at first, GATHER_GROWTH times longer while
+# still that busy (up to the config's ``max_gather``), GATHER_GROWTH times shorter
+# below BUSY_LOW, off below GATHER_MIN. Latency under that load grows by about the
+# interval; a single rig never gathers.
+GATHER_MIN = 0.005  # s
+GATHER_GROWTH = 1.5
+BUSY_HIGH, BUSY_LOW = 0.75, 0.4
 BUSY_PERIOD = 0.5  # s over which the busy fraction is measured
 BACKLOG_SAID_EVERY = 10.0  # s: the recording's backlog is said at most this often
 METER_HOLD = 5.0  # s of a quiet worker (busy < BUSY_LOW) before the intake stops metering
@@ -68,9 +71,10 @@ class Gathering:
         if rigs <= 1 or top < GATHER_MIN:
             self.interval = 0.0
         elif busy > BUSY_HIGH:
-            self.interval = min(top, max(GATHER_MIN, 2 * self.interval))
+            self.interval = min(top, max(GATHER_MIN, GATHER_GROWTH * self.interval))
         elif busy < BUSY_LOW and self.interval:
-            self.interval = self.interval / 2 if self.interval / 2 >= GATHER_MIN else 0.0
+            shorter = self.interval / GATHER_GROWTH
+            self.interval = shorter if shorter >= GATHER_MIN else 0.0
         if self.interval and not was:
             self.log(
                 f"worker busy {busy:.0%}: gathering input, a pass at most every "
@@ -155,6 +159,7 @@ class Worker:
         self.metering = Metering(intake, log)
         self.rate = SampleRate()
         self.max_wait = 0.0  # s, the longest a message waited in the queue
+        self.passes = 0  # takes that held something
         self.drain_deadline = math.inf  # monotonic s: past it, what is queued is shed
         self.started = time.monotonic()
         self._failed_steps: set[str] = set()  # housekeeping steps that raised (said once)
@@ -176,6 +181,7 @@ class Worker:
             began = time.monotonic()
             self.file_shed(self.intake.take_shed())
             if items:
+                self.passes += 1
                 self.handle_items(items)
             self.guarded("recording hand-over", self.recording.commit)
             now = time.monotonic()
@@ -310,7 +316,7 @@ class Worker:
             self.ledger,
             s.group,
             self.counts,
-            worker={"busy": round(g.busy, 3), "gather_s": g.interval},
+            worker={"busy": round(g.busy, 3), "gather_s": g.interval, "passes": self.passes},
             samples_per_s=self.rate.per_s,
             recording=stats,
         )

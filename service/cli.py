@@ -27,6 +27,7 @@ COMMANDS = (
     "study",
     "tune",
     "analyze",
+    "export",
     "security",
 )
 # commands that run until SIGINT/SIGTERM: their stop flag is installed before any import

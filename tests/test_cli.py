@@ -97,7 +97,9 @@ def test_every_command_is_wired():
     import argparse
 
     sub = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
-    names = "bench rig serve router status variant demo view study tune analyze security".split()
+    names = (
+        "bench rig serve router status variant demo view study tune analyze export security".split()
+    )
     assert set(sub.choices) == set(names)
     out = subprocess.run(derivscope_cmd("--help"), capture_output=True, text=True, timeout=60)
     assert out.returncode == 0 and "{" + ",".join(names) + "}" in out.stdout

@@ -73,3 +73,10 @@ class AttackBench:
     attacks: tuple[str, ...] = ATTACKS
     seconds: float = 15.0  # of each attack
     port: int = 7560  # the first service's; each attack its own, counting up
+
+
+@dataclass(frozen=True)
+class ExportBench:
+    types: tuple[str, ...] = ("double", "float")
+    seconds: float = 20.0  # of each golden recording of the simulated rig
+    h: float = 1e-3  # s: the study's sampling period

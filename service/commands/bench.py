@@ -1,4 +1,4 @@
-"""`derivscope bench estimators|rig|service|tune|jitter|attack`: each benchmark a
+"""`derivscope bench estimators|rig|service|tune|jitter|attack|export`: each benchmark a
 sub-command with its own options (checked at parse time), its figures as a text table, JSON lines
 (``--json``) or a markdown table (``--markdown``). The benches themselves live in
 service/bench."""
@@ -15,6 +15,7 @@ from ..bench.settings import (
     PROBLEMS,
     AttackBench,
     EstimatorsBench,
+    ExportBench,
     JitterBench,
     OfflineBench,
     RigBench,
@@ -243,6 +244,29 @@ def _attack_parser(sub) -> None:
     add_format_options(p)
 
 
+def _export_parser(sub) -> None:
+    d = ExportBench()
+    p = sub.add_parser(
+        "export",
+        allow_abbrev=False,
+        help="every exportable method as C: its difference from the library, time, size",
+    )
+    p.add_argument(
+        "--types",
+        nargs="+",
+        choices=("double", "float"),
+        default=list(d.types),
+        help=f"the C types (default {_words(d.types)})",
+    )
+    p.add_argument(
+        "--seconds",
+        type=positive(float),
+        default=d.seconds,
+        help="s of each simulated rig recording (default %(default)g)",
+    )
+    add_format_options(p)
+
+
 def add_parser(subparsers) -> None:
     """Register `bench` and its sub-commands on ``subparsers``."""
     b = subparsers.add_parser(
@@ -255,6 +279,7 @@ def add_parser(subparsers) -> None:
     _tune_parser(sub)
     _jitter_parser(sub)
     _attack_parser(sub)
+    _export_parser(sub)
     b.set_defaults(run=run)
 
 
@@ -314,6 +339,16 @@ def run(args: argparse.Namespace) -> int:
                 f"targets kept >= 0.99, RSS <= 100 MB, recovered <= 2 s: "
                 f"{'met' if t['met'] else 'NOT met'}{skipped}"
             )
+    elif args.bench == "export":
+        from ..bench import export
+
+        bench = ExportBench(tuple(args.types), args.seconds)
+        rows = export.run(bench)
+        print(export.report(rows, fmt))
+        if fmt is Format.TEXT:
+            t = export.target(rows)
+            missed = f" (missed: {', '.join(t['missed'])})" if t["missed"] else ""
+            print(f"target {t['target']}: {'met' if t['met'] else 'NOT met'}{missed}")
     elif args.bench == "jitter":
         from ..bench import jitter
 

@@ -34,10 +34,20 @@ VARIANTS = [(m, {}) for m in export_c.exportable_methods()] + [
     ("wiener_fir", {"weights": (1.0, -2.0, 1.0), "lag_samples": 1, "quantity": "acceleration"}),
     ("kalman_smoother", {"lag_samples": 5}),
 ]
-# in float, the position's resolution at the rig's 4 cm (3.7e-9 m) is near the
-# innovation of the full Kalman filter's acceleration gain and the implicit scheme's
-# linear zone (h^3 a0 = 1.1e-8 m at 1 ms): these miss 1e-4 of the range and are held to 1e-3
-FLOAT_LIMITED = {"kalman_4", "sliding_mode_13"}
+# in float the position's resolution at the rig's 4 cm (3.7e-9 m) is near what these act
+# on (the sign of z0 - y: its flips are the chattering; the implicit scheme's linear
+# zone; the full Kalman filter's acceleration gain on the innovation): a flipped sign
+# moves the chattering, so they are held to 1e-3 of the range on these short recordings
+# (the bench's 20 s shows up to 3e-2: service/README.md)
+FLOAT_LIMITED = {
+    "sliding_mode_3",
+    "kalman_4",
+    "filtering_differentiator_7",
+    "sliding_mode_12",
+    "sliding_mode_13",
+    "filtering_differentiator_16",
+    "filtering_differentiator_17",
+}
 
 
 def _names():

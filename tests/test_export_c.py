@@ -1,17 +1,20 @@
 """`derivscope export c`: the exported C, compiled with cc and run on a simulated rig's
 recording, equals the library (warm-up, reset and pauses included) in both types; it
-has no allocation and no global state; bad requests are refused by name."""
+has no allocation and no global state; bad requests, and the variants float cannot
+hold to 1e-4, are refused by name."""
 
 from __future__ import annotations
 
 import re
 import shutil
 import subprocess
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 import estimators
+from service.bench import export as bench_export
 from service.cli import main
 from service.lab import export_c
 from service.lab.export_c import files, golden
@@ -33,37 +36,32 @@ VARIANTS = [(m, {}) for m in export_c.exportable_methods()] + [
     ("wiener_fir", {"weights": (0.2, 0.3, 0.0, -0.3, -0.2), "lag_samples": 2}),
     ("wiener_fir", {"weights": (1.0, -2.0, 1.0), "lag_samples": 1, "quantity": "acceleration"}),
     ("kalman_smoother", {"lag_samples": 5}),
+    ("filtering_differentiator", {"discretization": "taylor"}),
+    ("filtering_differentiator", {"n_f": 3}),
 ]
-# in float the position's resolution at the rig's 4 cm (3.7e-9 m) is near what these act
-# on (the sign of z0 - y: its flips are the chattering; the implicit scheme's linear
-# zone; the full Kalman filter's acceleration gain on the innovation): a flipped sign
-# moves the chattering, so they are held to 1e-3 of the range on these short recordings
-# (the bench's 20 s shows up to 3e-2: service/README.md)
-FLOAT_LIMITED = {
-    "sliding_mode_3",
-    "kalman_4",
-    "filtering_differentiator_7",
-    "sliding_mode_12",
-    "sliding_mode_13",
-    "filtering_differentiator_16",
-    "filtering_differentiator_17",
-}
 
 
 def _names():
     return [f"{m}_{i}" for i, (m, _) in enumerate(VARIANTS)]
 
 
+def _offered(ctype, method, params) -> bool:
+    if ctype is not export_c.CType.FLOAT:
+        return True
+    return export_c.float_refusal(method, export_c.resolved(method, H, params)) is None
+
+
 @pytest.fixture(scope="module")
 def exported(tmp_path_factory):
-    """Every variant written in both types, and each type's check program (one cc run
-    each, with -pedantic)."""
+    """Every variant written in both types (but float's refused ones), and each type's
+    check program (one cc run each, with -pedantic)."""
     out = {}
     for ctype in export_c.CType:
         folder = tmp_path_factory.mktemp(f"export_{ctype}")
         written = [
             files.write(export_c.export(m, H, p, name, ctype), folder, SECONDS)
             for name, (m, p) in zip(_names(), VARIANTS, strict=True)
+            if _offered(ctype, m, p)
         ]
         out[ctype] = (folder, written, files.build_checks(written, folder, files.STRICT_CFLAGS))
     return out
@@ -73,18 +71,38 @@ def exported(tmp_path_factory):
 def test_every_exported_method_equals_the_library(exported, ctype):
     """Each variant's check: step on the perfect clock (two halves, a reset between),
     step_dt on the free-running DAQ's times (pauses restart it), two instances at once;
-    the same NaN (warm-up) and flags as the library, the values within the tolerance."""
+    the same NaN (warm-up) and flags as the library, the values within the type's
+    tolerance (1e-12 of the range in double, 1e-4 in float: every offered variant)."""
     _, written, program = exported[ctype]
     bad = {}
     for w in written:
         r = files.run_check(program, w)
         assert "NaN on one side only: 0; wrong flags: 0" in r.output, r.output
-        limit = 1e-3 if ctype == "float" and w.exported.name in FLOAT_LIMITED else ctype.tolerance
-        if not r.max_rel_diff <= limit:
+        if not r.max_rel_diff <= ctype.tolerance:
             bad[w.exported.name] = r.max_rel_diff
         assert r.state_bytes == w.exported.state_bytes, w.exported.name  # as the header says
         assert f"state: {r.state_bytes} bytes" in w.exported.header
     assert not bad, f"{ctype}: beyond the tolerance: {bad}"
+
+
+def test_float_offers_the_sliding_modes_on_the_positions_error(exported):
+    """In float the explicit sliding modes are written on ``z0 - y`` (float resolves that
+    error, not the 4 cm position it is the difference of); in double on the position, as
+    the library (bit for bit). The variants refused in float are the table's."""
+    folder, written, _ = exported[export_c.CType.FLOAT]
+    names = {w.exported.name for w in written}
+    refused = set(_names()) - names
+    assert refused == {
+        "kalman_4",
+        "sliding_mode_13",
+        "filtering_differentiator_15",
+        "filtering_differentiator_16",
+    }
+    sm = (folder / "sliding_mode_3.c").read_text()
+    assert "s->yl = y;" in sm and "position = y + s->z0" in sm
+    _, double, _ = exported[export_c.CType.DOUBLE]
+    (sm_double,) = (w for w in double if w.exported.name == "sliding_mode_3")
+    assert "yl" not in sm_double.source.read_text()
 
 
 def test_the_vectors_hold_warm_up_reset_and_restarts():
@@ -266,6 +284,58 @@ def test_a_tuned_file_exports_every_method_it_can(tmp_path, capsys):
     hdr = (out / "sm_implicit.h").read_text()
     assert "tuned: yes, derivscope tune: velocity MSE vs truth" in hdr
     assert "L = 20 m/s^3" in hdr and "discretization = implicit" in hdr
+
+
+def test_a_tuned_file_in_float_names_the_variants_float_refuses(tmp_path, capsys):
+    """`--tuned --type float`: the implicit sliding mode (and matern_smoother) named on
+    stderr with the reason, the others written and checked."""
+    tuned = tmp_path / "tuned.toml"
+    tuned.write_text(TUNED)
+    out = tmp_path / "c"
+    argv = ["export", "c", "--tuned", str(tuned), "--out", str(out), "--type", "float"]
+    assert main([*argv, "--check", "--seconds", "1"]) == 0
+    captured = capsys.readouterr()
+    why = export_c.float_refusal("sliding_mode", {"discretization": "implicit"})
+    assert (
+        "not exported: sm_implicit: sliding_mode (discretization implicit) cannot be exported "
+        f"in float: {why.reason}; export --type double"
+    ) in captured.err
+    assert "not exported: matern_smoother (matern_smoother)" in captured.err
+    assert captured.out.count(" ok") == 2
+    assert sorted(p.name for p in out.glob("*.h")) == ["backward.h", "wiener_fir.h"]
+
+
+@pytest.mark.parametrize("refused", export_c.FLOAT_REFUSED, ids=lambda r: r.label)
+def test_float_refuses_what_it_cannot_hold_by_name_and_why(tmp_path, capsys, refused):
+    """Each variant of the table: `--type float` exits 2 naming it with its reason and
+    the measured figure, and writes nothing; `--type double` writes it."""
+    params = [f"{k}={v[-1]}" for k, v in refused.where.items()]
+    argv = ["export", "c", refused.method, *params, "--h", "0.001", "--type", "float"]
+    assert main([*argv, "--out", str(tmp_path / "c")]) == 2
+    err = capsys.readouterr().err
+    assert f"{refused.label} cannot be exported in float: {refused.reason}" in err
+    assert re.search(r"\d\.\de-\d of (the|its) range over 20 s", refused.reason)
+    assert not (tmp_path / "c").exists()
+    argv[-1] = "double"
+    assert main([*argv, "--out", str(tmp_path / "d"), "--seconds", "0.5"]) == 0
+
+
+def test_the_manual_names_what_float_refuses():
+    """service/README.md's export section says which variants float refuses (the table's
+    labels) and the bench's table there marks them not offered."""
+    readme = (Path(__file__).parents[1] / "service" / "README.md").read_text()
+    section = readme[readme.index("## Export to a controller") :]
+    section = section[: section.index("\n## ", 1)]
+    for r in export_c.FLOAT_REFUSED:
+        assert f"`{r.label}`" in section, r.label
+    not_offered = [
+        label
+        for label, m, p in bench_export.VARIANTS
+        if export_c.float_refusal(m, export_c.resolved(m, H, p))
+    ]
+    assert len(not_offered) == 3
+    for label in not_offered:
+        assert f"| {label} | float | - | - | - | - | - | not offered |" in section
 
 
 @pytest.mark.parametrize(

@@ -7,7 +7,9 @@ with a reset and the free-running DAQ's with pauses), ``ns_per_sample`` (``NAME_
 this machine), ``state_bytes`` (the compiled ``sizeof``) and ``macs_per_sample``.
 
 Targets: ``max_rel_diff <= 1e-12`` in double and ``<= 1e-4`` in float, at most 1 us per
-sample, no compiler warning (a warning is an error: the bench stops)."""
+sample, no compiler warning (a warning is an error: the bench stops). A variant not
+offered in float (``export_c.FLOAT_REFUSED``) is a row with ``refused``, the reason, in
+place of the figures."""
 
 from __future__ import annotations
 
@@ -44,7 +46,7 @@ COLUMNS = [
     Column("state bytes", "state_bytes", "d"),
     Column("MACs/sample", "macs_per_sample", "d"),
     Column("steps", "steps"),
-    Column("target met", "met"),
+    Column("target met", lambda r: "not offered" if "refused" in r else r["met"]),
 ]
 
 
@@ -59,15 +61,23 @@ def run(bench: ExportBench | None = None) -> list[dict]:
     with tempfile.TemporaryDirectory(prefix="derivscope-export-") as tmp:
         for ctype in bench.types:
             out = Path(tmp) / ctype
-            written = [
-                files.write(
-                    export_c.export(m, bench.h, p, _c_name(label), ctype), out, bench.seconds
-                )
-                for label, m, p in VARIANTS
-            ]
+            refused, written = {}, []
+            for label, m, p in VARIANTS:
+                try:
+                    exp = export_c.export(m, bench.h, p, _c_name(label), ctype)
+                except export_c.Refused:
+                    why = export_c.float_refusal(m, export_c.resolved(m, bench.h, p))
+                    refused[label] = {"method": label, "type": ctype, "refused": why.reason}
+                    continue
+                written.append(files.write(exp, out, bench.seconds))
             program = files.build_checks(written, out, files.CFLAGS)
             tol = export_c.CType(ctype).tolerance
-            for (label, _, _), w in zip(VARIANTS, written, strict=True):
+            checked = iter(written)
+            for label, _, _ in VARIANTS:
+                if label in refused:
+                    rows.append(refused[label])
+                    continue
+                w = next(checked)
                 r = files.run_check(program, w, timing=True)
                 ok = r.max_rel_diff <= tol and (r.ns_per_sample or 0.0) <= TARGET_NS
                 rows.append(
@@ -87,12 +97,15 @@ def run(bench: ExportBench | None = None) -> list[dict]:
 
 
 def target(rows: list[dict]) -> dict:
-    """Whether every row is within its type's tolerance and 1 us per sample."""
-    missed = [f"{r['method']} ({r['type']})" for r in rows if not r["met"]]
+    """Whether every offered row is within its type's tolerance and 1 us per sample, and
+    the variants not offered."""
+    name = lambda r: f"{r['method']} ({r['type']})"  # noqa: E731
+    missed = [name(r) for r in rows if "refused" not in r and not r["met"]]
     return {
         "target": "max_rel_diff <= 1e-12 (double), 1e-4 (float); <= 1 us per sample",
         "met": not missed,
         "missed": missed,
+        "not_offered": [name(r) for r in rows if "refused" in r],
     }
 
 

@@ -349,6 +349,8 @@ def run(args: argparse.Namespace) -> int:
             t = export.target(rows)
             missed = f" (missed: {', '.join(t['missed'])})" if t["missed"] else ""
             print(f"target {t['target']}: {'met' if t['met'] else 'NOT met'}{missed}")
+            if t["not_offered"]:
+                print(f"not offered (export refuses them): {', '.join(t['not_offered'])}")
     elif args.bench == "jitter":
         from ..bench import jitter
 

@@ -130,13 +130,17 @@ def run(args: argparse.Namespace) -> int:
             continue
         try:
             exported.append(export_c.export(method, h, params, name, args.type, tuned))
+        except export_c.Refused as exc:
+            if args.tuned is None:
+                raise
+            skipped.append(f"{name}: {exc}")
         except ValueError as exc:
             where = f"[methods.{name}] of {args.tuned}: " if args.tuned else ""
             raise ValueError(f"{where}{exc}") from None
     for line in skipped:
         print(f"derivscope: not exported: {line}", file=sys.stderr)
     if not exported:
-        raise ValueError(f"--tuned {args.tuned}: no method of it can be exported")
+        raise ValueError(f"--tuned {args.tuned}: no method of it can be exported in {args.type}")
     out = Path(args.out)
     written = []
     for exp in exported:

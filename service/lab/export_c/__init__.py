@@ -2,13 +2,17 @@
 
 :func:`export` builds the library's estimator (so its parameters are checked and its
 coefficients computed exactly as the library computes them) and hands it to the code of
-its family: :mod:`.differences`, :mod:`.fir`, :mod:`.sliding`, :mod:`.observers`.
+its family: :mod:`.differences`, :mod:`.fir`, :mod:`.sliding`, :mod:`.observers` (in
+float, :data:`FLOAT_FORMS`: the sliding modes on the position's error). The variants that
+cannot meet float's 1e-4 of the range are refused in float by name and why
+(:data:`FLOAT_REFUSED`).
 :mod:`.files` writes the header, the source, the golden vectors (:mod:`.golden`) and the
 check program that compares the C with them.
 """
 
 from __future__ import annotations
 
+import functools
 import re
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -21,12 +25,17 @@ from . import differences, fir, observers, sliding
 from .c_code import COMMON_FIELDS, CType, MethodCode, Steps, header_text, source_text, state_bytes
 
 __all__ = [
+    "FLOAT_REFUSED",
     "CType",
     "Exported",
+    "FloatRefusal",
+    "Refused",
     "Steps",
     "exportable_methods",
     "export",
+    "float_refusal",
     "refusal",
+    "resolved",
 ]
 
 #: registry method -> its C code from a built estimator
@@ -43,6 +52,14 @@ FAMILIES: dict[str, Callable[[Any], MethodCode]] = {
     "wiener_fir": fir.wiener_fir,
 }
 
+#: registry method -> its C code in float where that is another arrangement of the same
+#: arithmetic (on the error of the position, which float resolves; the position of 4 cm
+#: it is the difference of, float resolves to 3.7e-9 m)
+FLOAT_FORMS: dict[str, Callable[[Any], MethodCode]] = {
+    "sliding_mode": functools.partial(sliding.sliding_mode, errors=True),
+    "filtering_differentiator": functools.partial(sliding.filtering_differentiator, errors=True),
+}
+
 #: registry methods that are not exported, and why
 REFUSED = {
     "matern_smoother": (
@@ -52,6 +69,71 @@ REFUSED = {
         "one-model form"
     ),
 }
+
+
+@dataclass(frozen=True)
+class FloatRefusal:
+    """A variant not offered in float: the method, the parameters that select it (each
+    with the values it is refused at) and why, with the figure measured on the bench's
+    20 s (``max_rel_diff`` of the float C against the library)."""
+
+    method: str
+    where: dict[str, tuple[Any, ...]]
+    reason: str
+
+    @property
+    def label(self) -> str:
+        """``method (param value, ...)``: the variant as the messages name it."""
+        sel = ", ".join(f"{k} {' or '.join(map(str, v))}" for k, v in self.where.items())
+        return f"{self.method} ({sel})"
+
+    def matches(self, method: str, params: dict[str, Any]) -> bool:
+        """Whether ``method`` with its resolved ``params`` is this variant."""
+        return method == self.method and all(params[k] in v for k, v in self.where.items())
+
+
+_CHAOTIC = (
+    "its discrete trajectory is sensitive to the last bit: the library's own operations "
+    "rearranged in double (on the position's error) differ from it by {double} of the range "
+    "over 20 s, float by {float}"
+)
+
+#: the variants ``--type float`` refuses (each measured on `derivscope bench export`'s
+#: 20 s of the rig; the others meet 1e-4 of the range in float): the command, the bench
+#: and the docs (service/README.md, checked by tests/test_export_c.py) read this table
+FLOAT_REFUSED = (
+    FloatRefusal(
+        "sliding_mode",
+        {"discretization": ("implicit",)},
+        _CHAOTIC.format(double="1.6e-2", float="2.5e-2"),
+    ),
+    FloatRefusal(
+        "filtering_differentiator",
+        {"discretization": ("implicit",)},
+        _CHAOTIC.format(double="1.3e-2", float="1.7e-2"),
+    ),
+    FloatRefusal(
+        "filtering_differentiator",
+        {"discretization": ("taylor",), "n_f": (2, 3)},
+        "from n_f = 2 its Taylor terms weigh the position itself (4 cm) by h^2/2 into the "
+        "innermost integral state s_0 (at most 3e-7 on the rig), and in float the "
+        "chattering of its sign goes elsewhere: 9.1e-3 of the range over 20 s at n_f = 2, "
+        "1.9e-2 at n_f = 3 (n_f <= 1, or explicit_euler at any n_f, in float)",
+    ),
+    FloatRefusal(
+        "kalman",
+        {"form": ("kalman",)},
+        "its covariance starts at P0 = diag(r, 1, 100) (r = 3e-11 m^2 by default: a spread "
+        "of 1e13, float holds 1e7): in the transient after each start its gains differ "
+        "from double's by up to 1.6e-3, the acceleration by 9.0e-4 of its range over 20 s "
+        "(form=alpha_beta_gamma, the steady gain, in float)",
+    ),
+)
+
+
+class Refused(ValueError):
+    """A variant :func:`export` does not write in the type asked for."""
+
 
 _C_NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_]{0,47}$")
 C_KEYWORDS = frozenset(
@@ -72,6 +154,18 @@ def refusal(method: str) -> str | None:
     if method in FAMILIES:
         return None
     return REFUSED.get(method, "no C exporter for this method")
+
+
+def resolved(method: str, h: float, params: dict[str, Any] | None = None) -> dict[str, Any]:
+    """``method``'s parameters at ``h`` as the library resolves ``params`` (defaults
+    filled); ValueError as :func:`estimators.create`."""
+    return dict(estimators.create(method, h, **(params or {})).params)
+
+
+def float_refusal(method: str, params: dict[str, Any]) -> FloatRefusal | None:
+    """The entry of :data:`FLOAT_REFUSED` for ``method`` with its resolved ``params``
+    (None: it is offered in float)."""
+    return next((r for r in FLOAT_REFUSED if r.matches(method, params)), None)
 
 
 def check_name(name: str) -> str:
@@ -120,14 +214,21 @@ def export(
 ) -> Exported:
     """``method`` with ``params`` at the step ``h`` (s) as C named ``name`` (default the
     method's); ``tuned`` says what the parameters were tuned on. ValueError for an unknown
-    method or parameter, a bad value, or a method that cannot be exported."""
+    method or parameter, a bad value, or a method that cannot be exported (:class:`Refused`
+    for a variant of :data:`FLOAT_REFUSED` in float)."""
     why = refusal(method)
     if why is not None:
         raise ValueError(f"method {method!r} cannot be exported to C: {why}")
     ctype = CType(ctype)
     name = check_name(name or method)
     est = estimators.create(method, h, **(params or {}))
-    code = FAMILIES[method](est)
+    why = float_refusal(method, est.params) if ctype is CType.FLOAT else None
+    if why is not None:
+        raise Refused(
+            f"{why.label} cannot be exported in float: {why.reason}; export --type double"
+        )
+    family = FLOAT_FORMS.get(method) if ctype is CType.FLOAT else None
+    code = (family or FAMILIES[method])(est)
     fields = code.fields + COMMON_FIELDS
     nbytes = state_bytes(fields, ctype)
     described = describe(name, est, code, ctype, nbytes, tuned)

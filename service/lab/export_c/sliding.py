@@ -26,20 +26,22 @@ if (!isfinite(y)) {
     return;
 }
 if (s->need_init) {
-    s->z0 = y;
+    s->z0 = @Y0@;
     s->z1 = 0.0;
     s->z2 = 0.0;
     s->need_init = 0;
 } else {
     s->z0 = s->z0 + dt * s->d0;
 @TAYLOR@
+@SHIFT@
     s->z1 = s->z1 + dt * s->d1;
     s->z2 = s->z2 + dt * s->d2;
 }
-out->position = s->z0;
+@LAST@
+out->position = @Z0@;
 out->velocity = s->z1;
 out->acceleration = s->z2;
-e = s->z0 - y;
+e = @E@;
 phi = pow(fabs(e), 1.0 / 3.0);
 sg = e > 0.0 ? 1.0 : (e < 0.0 ? -1.0 : 0.0);
 s->d0 = -@A2@ * phi * phi * sg + s->z1;
@@ -58,18 +60,19 @@ if (!isfinite(y)) {
     return;
 }
 if (s->need_init) {
-    s->z0 = y;
+    s->z0 = @Y0@;
     s->z1 = 0.0;
     s->z2 = 0.0;
     s->need_init = 0;
-    out->position = s->z0;
+@LAST@
+    out->position = @Z0@;
     out->velocity = s->z1;
     out->acceleration = s->z2;
     return;
 }
 h2 = dt * dt;
 h3 = dt * dt * dt;
-w = s->z0 + dt * s->z1 + h2 * s->z2 - y;
+w = @W0@ + dt * s->z1 + h2 * s->z2@MINUS_Y@;
 if (fabs(w) <= h3 * @A0@) {
     x = 0.0;
     sg = w / (h3 * @A0@);
@@ -91,22 +94,61 @@ if (fabs(w) <= h3 * @A0@) {
 }
 s->z2 = s->z2 - dt * @A0@ * sg;
 s->z1 = s->z1 - dt * @A1@ * x * sg + dt * s->z2;
-s->z0 = s->z0 - dt * @A2@ * x * x * sg + dt * s->z1;
-out->position = s->z0;
+s->z0 = @W0@ - dt * @A2@ * x * x * sg + dt * s->z1;
+@LAST@
+out->position = @Z0@;
 out->velocity = s->z1;
 out->acceleration = s->z2;
 """
 
 
-def sliding_mode(est) -> MethodCode:
+def _fill(code: str, parts: dict[str, str]) -> str:
+    """``code`` with each ``@KEY@`` of ``parts`` replaced (a line left empty dropped)."""
+    for key, text in parts.items():
+        code = code.replace(f"@{key}@", text)
+    return "\n".join(line for line in code.split("\n") if line.strip() or not line)
+
+
+#: the error form's placeholders: ``z0`` holds ``z0 - y`` of the last sample, ``yl`` that
+#: sample (``y - yl`` is exact in float on a sampled signal: the encoder's steps)
+_SM_ERROR = {
+    "Y0": "0.0",
+    "SHIFT": "    s->z0 = s->z0 - (y - s->yl);",
+    "LAST": "s->yl = y;",
+    "Z0": "y + s->z0",
+    "E": "s->z0",
+    "W0": "(s->z0 - (y - s->yl))",
+    "MINUS_Y": "",
+}
+#: the library's form: ``z0`` the position estimate
+_SM_POSITION = {
+    "Y0": "y",
+    "SHIFT": "",
+    "LAST": "",
+    "Z0": "s->z0",
+    "E": "s->z0 - y",
+    "W0": "s->z0",
+    "MINUS_Y": " - y",
+}
+
+
+def sliding_mode(est, errors: bool = False) -> MethodCode:
     """Levant's second-order differentiator with ``a0 = l0 L``, ``a1 = l1 sqrt(l2)
-    L^(2/3)``, ``a2 = l2 L^(1/3)``."""
+    L^(2/3)``, ``a2 = l2 L^(1/3)``; ``errors``: on the error ``z0 - y`` (float's form)."""
     mode = est._mode
     implicit = mode == 2
     core = _SM_IMPLICIT if implicit else _SM_EXPLICIT
     core = core.replace("@TAYLOR@", "    s->z0 += 0.5 * (dt * dt) * s->z2;" if mode == 1 else "")
+    core = _fill(core, _SM_ERROR if errors else _SM_POSITION)
     d = est.params["discretization"]
     names = ["z0", "z1", "z2"] + ([] if implicit else ["d0", "d1", "d2"])
+    names += ["yl"] if errors else []
+    notes = ["finite from the first sample (the state starts at [y0, 0, 0])"]
+    if errors:
+        notes.append(
+            "z0 holds z0 - y of the last sample (yl): float resolves that error, not the "
+            "position of 4 cm it is the difference of"
+        )
     return MethodCode(
         method=est.name,
         summary="z0' = -a2 |e|^(2/3) sign(e) + z1, z1' = -a1 |e|^(1/3) sign(e) + z2, "
@@ -118,7 +160,7 @@ def sliding_mode(est) -> MethodCode:
         macs=(11 if mode == 1 else 9) if not implicit else 18,
         calls="1 pow" if not implicit else "1 pow and a few Newton steps off the linear zone",
         steps=Steps.OWN_TIMES,
-        notes=["finite from the first sample (the state starts at [y0, 0, 0])"],
+        notes=notes,
         values={"A0": lit(est._a0), "A1": lit(est._a1), "A2": lit(est._a2)},
     )
 
@@ -146,7 +188,7 @@ if (s->need_init) {
     for (j = 0; j < @M1@; ++j) {
         s->s[j] = 0.0;
     }
-    s->s[@NF@] = y;
+    s->s[@NF@] = @Y0@;
     s->need_init = 0;
 } else {
     for (j = 0; j < @M1@; ++j) {
@@ -154,8 +196,10 @@ if (s->need_init) {
 @TAYLOR@
         s->s[j] += inc;
     }
+@SHIFT@
 }
-out->position = s->s[@NF@];
+@LAST@
+out->position = @POSITION@;
 out->velocity = s->s[@NF@ + 1];
 out->acceleration = s->s[@NF@ + 2];
 sigma = @SIGMA@;
@@ -166,9 +210,7 @@ for (j = 0; j < @M1@; ++j) {
     if (j < @M@) {
         s->ds[j] += s->s[j + 1];
     }
-    if (j == @NF@ - 1) {
-        s->ds[j] -= y;
-    }
+@MINUS_Y@
 }
 """
 
@@ -178,7 +220,7 @@ _FD_TAYLOR = """
             int32_t l;
             for (l = 2; l < @M1@ - j; ++l) {
                 hp *= dt;
-                inc += hp / FACT[l] * s->s[j + l];
+                inc += hp / FACT[l] * @HIGHER@;
             }
         }
 """
@@ -197,9 +239,10 @@ if (s->need_init) {
     for (j = 0; j < @M1@; ++j) {
         s->s[j] = 0.0;
     }
-    s->s[@NF@] = y;
+    s->s[@NF@] = @Y0@;
     s->need_init = 0;
-    out->position = s->s[@NF@];
+@LAST@
+    out->position = @POSITION@;
     out->velocity = s->s[@NF@ + 1];
     out->acceleration = s->s[@NF@ + 2];
     return;
@@ -208,7 +251,8 @@ hp[0] = 1.0;
 for (j = 1; j < @M@ + 2; ++j) {
     hp[j] = hp[j - 1] * dt;
 }
-w = -hp[@NF@] * y;
+@SHIFT@
+w = @W0@;
 for (j = 0; j < @M1@; ++j) {
     w += hp[j] * s->s[j];
 }
@@ -242,13 +286,12 @@ if (fabs(w) <= cm) {
 nxt = 0.0;
 for (j = @M@; j >= 0; --j) {
     real v = s->s[j] + dt * (-GAIN[j] * ipow(x, @M@ - j) * sg + nxt);
-    if (j == @NF@ - 1) {
-        v -= dt * y;
-    }
+@MINUS_DT_Y@
     s->s[j] = v;
     nxt = v;
 }
-out->position = s->s[@NF@];
+@LAST@
+out->position = @POSITION@;
 out->velocity = s->s[@NF@ + 1];
 out->acceleration = s->s[@NF@ + 2];
 """
@@ -270,8 +313,34 @@ static real ipow(real x, int32_t k)
 """
 
 
-def filtering_differentiator(est) -> MethodCode:
-    """Order ``m = 2 + n_f`` on the ``n_f``-fold integral, written on the error states."""
+#: the error form's placeholders: ``s_(n_f)`` holds its difference from the last sample
+#: (``yl``), as :data:`_SM_ERROR`
+_FD_ERROR = {
+    "Y0": "0.0",
+    "SHIFT": "    s->s[@NF@] -= y - s->yl;",
+    "LAST": "s->yl = y;",
+    "POSITION": "y + s->s[@NF@]",
+    "HIGHER": "(j + l == @NF@ ? s->yl + s->s[j + l] : s->s[j + l])",
+    "MINUS_Y": "",
+    "W0": "0.0",
+    "MINUS_DT_Y": "",
+}
+#: the library's form: ``s_(n_f)`` the position estimate
+_FD_POSITION = {
+    "Y0": "y",
+    "SHIFT": "",
+    "LAST": "",
+    "POSITION": "s->s[@NF@]",
+    "HIGHER": "s->s[j + l]",
+    "MINUS_Y": "    if (j == @NF@ - 1) {\n        s->ds[j] -= y;\n    }",
+    "W0": "-hp[@NF@] * y",
+    "MINUS_DT_Y": "    if (j == @NF@ - 1) {\n        v -= dt * y;\n    }",
+}
+
+
+def filtering_differentiator(est, errors: bool = False) -> MethodCode:
+    """Order ``m = 2 + n_f`` on the ``n_f``-fold integral, written on the error states;
+    ``errors``: ``s_(n_f)`` too (float's form)."""
     m, nf = est._m, est._nf
     d = est.params["discretization"]
     implicit = d == "implicit"
@@ -284,26 +353,35 @@ def filtering_differentiator(est) -> MethodCode:
     if implicit:
         core = _FD_IMPLICIT
     else:
-        core = _FD_EXPLICIT.replace(
-            "@TAYLOR@", _FD_TAYLOR.strip("\n") if d == "taylor" else ""
-        ).replace("@SIGMA@", "s->s[0] - y" if nf == 0 else "s->s[0]")
+        core = _FD_EXPLICIT.replace("@TAYLOR@", _FD_TAYLOR.strip("\n") if d == "taylor" else "")
+        core = core.replace("@SIGMA@", "s->s[0] - y" if nf == 0 and not errors else "s->s[0]")
+    core = _fill(core, _FD_ERROR if errors else _FD_POSITION)
     taylor_macs = sum(3 * max(0, m - j - 1) for j in range(m + 1)) if d == "taylor" else 0
     # implicit: the step's powers, w, the gain, and per state its update and x's power
     implicit_macs = (m + 1) + (m + 2) + 1 + sum(3 + (m - j) for j in range(m + 1))
+    fresh = _FD_FRESH if not implicit else _FD_FRESH.replace("    s->ds[j] = 0.0;\n", "")
+    notes = ["finite from the first sample (the state starts at s_(n_f) = y0, the rest 0)"]
+    if errors:
+        fresh += "s->yl = 0.0;\n"
+        notes.append(
+            f"s[{nf}] holds s_(n_f) - y of the last sample (yl): float resolves that "
+            "error, not the position of 4 cm it is the difference of"
+        )
     return MethodCode(
         method=est.name,
         summary=f"s_j' = -lambda_(m-j) L^((j+1)/(m+1)) |sigma|^((m-j)/(m+1)) sign(sigma) + "
         f"s_(j+1) [- y at j = n_f - 1], m = {m}, n_f = {nf}; {d}",
         fields=[Field("s", m + 1, doc="the error states s_0..s_m")]
         + ([] if implicit else [Field("ds", m + 1, doc="F(s, y) of the last sample")])
+        + ([Field("yl", doc="the last sample")] if errors else [])
         + [Field("need_init", integer=True, doc="1: the next finite sample starts the state")],
-        fresh=_FD_FRESH if not implicit else _FD_FRESH.replace("    s->ds[j] = 0.0;\n", ""),
+        fresh=fresh,
         core=core,
         constants=constants,
         helpers=_IPOW if implicit else "",
         macs=(3 * (m + 1) + taylor_macs) if not implicit else implicit_macs,
         calls=f"{m + 1} pow" if not implicit else "1 pow and a few Newton steps",
         steps=Steps.OWN_TIMES,
-        notes=["finite from the first sample (the state starts at s_(n_f) = y0, the rest 0)"],
+        notes=notes,
         values={"M": str(m), "M1": str(m + 1), "NF": str(nf)},
     )

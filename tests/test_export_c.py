@@ -326,8 +326,9 @@ def test_the_manual_names_what_float_refuses():
     readme = (Path(__file__).parents[1] / "service" / "README.md").read_text()
     section = readme[readme.index("## Export to a controller") :]
     section = section[: section.index("\n## ", 1)]
+    words = " ".join(section.split())  # a label may wrap
     for r in export_c.FLOAT_REFUSED:
-        assert f"`{r.label}`" in section, r.label
+        assert f"`{r.label}`" in words, r.label
     not_offered = [
         label
         for label, m, p in bench_export.VARIANTS

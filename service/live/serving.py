@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import math
 import time
+import zlib
 from collections import Counter
 from collections.abc import Callable
 
@@ -155,9 +156,15 @@ class RigServing:
         t = pipe.last_t
         if not math.isfinite(t):
             return
-        if not final and t - rig.last_metrics < 1.0 / self.config.metrics_rate:
+        period = 1.0 / self.config.metrics_rate
+        if not final and t - rig.last_metrics < period:
             return
-        rig.last_metrics = t
+        # each rig's messages at its own phase of the period (its name's): rigs that
+        # started together do not all report in the same pass
+        first = rig.last_metrics == -math.inf
+        rig.last_metrics = t - (
+            zlib.crc32(rig.name.encode()) % 997 / 997 * period if first else 0.0
+        )
         report = pipe.report(primary or SMOOTHED, table=not final)
         self.publisher.metrics(rig.name, metrics_message(self.config, rig.name, report))
         if final:

@@ -114,19 +114,28 @@ def test_bench_rig_as_markdown_and_json():
 
 
 def test_bench_service_offline_as_markdown_and_json():
+    import numpy as np
+
     js = _bench("service", "--offline", "--seconds", "0.5", "--json")
     assert js.returncode == 0, js.stderr
-    rows = _json_lines(js.stdout)
-    assert [r["mode"] for r in rows] == ["estimate", "estimate+record"]
+    *rows, fit = _json_lines(js.stdout)
+    assert [r["mode"] for r in rows] == ["estimate"] * 5 + ["estimate+record"]
+    assert [r["messages_per_pass"] for r in rows] == [1, 2, 5, 10, 20, 1]
     assert all(r["us_per_message"] > 0 and r["batch"] == 10 for r in rows)
     for r in rows:  # 0.5 s at 1 kHz in batches of 10: 50 messages
         assert r["x_realtime"] == pytest.approx(0.5 / (50 * r["us_per_message"] * 1e-6))
+    # the fit: us per message = per rig and pass / k + per message, least squares
+    k = np.array([r["messages_per_pass"] for r in rows[:5]], dtype=float)
+    us = np.array([r["us_per_message"] for r in rows[:5]])
+    want = np.linalg.lstsq(np.stack((1 / k, np.ones(5)), 1), us)[0]
+    assert [fit["per_rig_pass_us"], fit["per_message_us"]] == pytest.approx(want, abs=0.051)
     md = _bench("service", "--offline", "--seconds", "0.5", "--markdown")
     assert md.returncode == 0, md.stderr
-    (table,) = tables(md.stdout)
-    assert [r["mode"] for r in table] == ["estimate", "estimate+record"]
+    table, fitted = tables(md.stdout)
+    assert [r["mode"] for r in table] == ["estimate"] * 5 + ["estimate+record"]
     assert {r["methods"] for r in table} == {str(rows[0]["methods"])}
     assert all(float(r["us per message"]) > 0 and float(r["x real time"]) > 0 for r in table)
+    assert set(fitted[0]) == {"us per rig and pass", "us per message"}
 
 
 # --- the shared table and the rigs' summaries -------------------------------------------

@@ -2,7 +2,10 @@
 the network.
 
 Decode, every estimator, errors and metrics, estimate encoding, Rerun recording to a
-file: the work the worker thread does per message, timed on pre-encoded batches.
+file: the work the worker thread does per message, timed on pre-encoded batches. The
+``estimate`` rows give one rig's messages ``messages_per_pass`` at a time (a busy worker
+merges what arrived for a rig into one segment), and the last row the least-squares fit
+of the cost of one rig's pass, ``per_rig_pass_us + messages * per_message_us``.
 """
 
 from __future__ import annotations
@@ -10,6 +13,8 @@ from __future__ import annotations
 import tempfile
 import time
 from pathlib import Path
+
+import numpy as np
 
 from plant import wire
 from plant.sources import SimulatedRig
@@ -20,20 +25,38 @@ from ..core.pipeline import RigPipeline
 from ..core.recording.rerun_writer import RerunRecorder, open_recording
 from .report import Column, Format, render
 
+PASSES = (1, 2, 5, 10, 20)  # messages of one rig per pass, the estimate rows
 
-def _seconds(payloads: list[bytes], cfg: ServiceConfig, recorder: RerunRecorder | None) -> float:
-    """Wall time of one rig's pre-encoded messages through decode, the pipeline, the
-    estimates' encoding and ``recorder`` (if any)."""
+
+def _seconds(
+    payloads: list[bytes], cfg: ServiceConfig, recorder: RerunRecorder | None, per_pass: int = 1
+) -> float:
+    """Wall time of one rig's pre-encoded messages through decode, the pipeline (their
+    ``per_pass`` at a time, one segment), the estimates' encoding and ``recorder``."""
     pipe = RigPipeline("rig0", cfg)
     t0 = time.perf_counter()
-    for p in payloads:
-        b = wire.decode_position(p, "rig0")
-        res, _, _ = pipe.accept(b)
-        messages.encode_estimates(b.rig, b.seq, b.t, res.estimates)
-        if recorder is not None:
-            recorder.add(res)
-            recorder.maybe_flush("rig0", pipe.last_t)
+    for i in range(0, len(payloads), per_pass):
+        batches = [wire.decode_position(p, "rig0") for p in payloads[i : i + per_pass]]
+        results, _, _ = pipe.accept_many(batches)
+        for res in results:
+            b = res.batch
+            messages.encode_estimates(b.rig, b.seq, b.t, res.estimates)
+            if recorder is not None:
+                recorder.add(res)
+                recorder.maybe_flush("rig0", pipe.last_t)
     return time.perf_counter() - t0
+
+
+def _fit(rows: list[dict]) -> dict:
+    """``us_per_message = per_rig_pass_us / k + per_message_us`` over the rows (k:
+    messages per pass), least squares."""
+    k = np.array([r["messages_per_pass"] for r in rows], dtype=float)
+    us = np.array([r["us_per_message"] for r in rows])
+    (per_pass, per_message), *_ = np.linalg.lstsq(np.stack((1 / k, np.ones_like(k)), 1), us)
+    return {
+        "per_rig_pass_us": round(float(per_pass), 1),
+        "per_message_us": round(float(per_message), 1),
+    }
 
 
 def run(seconds: float = 5.0, batch: int = 10, h: float = 1e-3) -> list[dict]:
@@ -41,36 +64,44 @@ def run(seconds: float = 5.0, batch: int = 10, h: float = 1e-3) -> list[dict]:
     cfg = ServiceConfig()
     src = SimulatedRig(h=h, duration=seconds)
     payloads = [wire.encode_position(bs[0]) for bs in src.batches(batch)]
-    rows = []
+    _seconds(payloads[:50], cfg, None)  # (compiles the kernels)
+
+    def row(mode: str, per_pass: int, dt: float) -> dict:
+        return {
+            "mode": mode,
+            "methods": len(cfg.methods),
+            "batch": batch,
+            "messages_per_pass": per_pass,
+            "us_per_message": dt / len(payloads) * 1e6,
+            "x_realtime": seconds / dt,
+        }
+
+    rows = [row("estimate", k, _seconds(payloads, cfg, None, k)) for k in PASSES]
+    fit = _fit(rows)
     with tempfile.TemporaryDirectory() as tmp:
-        for record in (False, True):
-            if record:
-                rec, _ = open_recording(rrd=Path(tmp) / "b.rrd", say=lambda m: None)
-                names = [m.name for m in cfg.methods]
-                with RerunRecorder(rec, names, log_interval(cfg, False)) as recorder:
-                    dt = _seconds(payloads, cfg, recorder)
-            else:
-                dt = _seconds(payloads, cfg, None)
-            rows.append(
-                {
-                    "mode": "estimate+record" if record else "estimate",
-                    "methods": len(cfg.methods),
-                    "batch": batch,
-                    "us_per_message": dt / len(payloads) * 1e6,
-                    "x_realtime": seconds / dt,
-                }
-            )
-    return rows
+        rec, _ = open_recording(rrd=Path(tmp) / "b.rrd", say=lambda m: None)
+        names = [m.name for m in cfg.methods]
+        with RerunRecorder(rec, names, log_interval(cfg, False)) as recorder:
+            rows.append(row("estimate+record", 1, _seconds(payloads, cfg, recorder)))
+    return [*rows, fit]
 
 
 COLUMNS = [
     Column("mode", "mode"),
     Column("methods", "methods"),
     Column("batch", "batch"),
+    Column("messages per pass", "messages_per_pass"),
     Column("us per message", "us_per_message", ".0f"),
     Column("x real time", "x_realtime", ".1f"),
+]
+FIT_COLUMNS = [
+    Column("us per rig and pass", "per_rig_pass_us", ".0f"),
+    Column("us per message", "per_message_us", ".0f"),
 ]
 
 
 def report(rows: list[dict], fmt: Format) -> str:
-    return render(rows, COLUMNS, fmt)
+    *runs, fit = rows
+    if fmt is Format.JSON:
+        return render(rows, COLUMNS, fmt)
+    return render(runs, COLUMNS, fmt) + "\n\n" + render([fit], FIT_COLUMNS, fmt)

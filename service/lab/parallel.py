@@ -24,3 +24,30 @@ def run_each(
         futures = {pool.submit(fn, item): item for item in items}
         for future in as_completed(futures):
             yield futures[future], future.result()
+
+
+class Workers:
+    """A pool of ``workers`` processes kept for many batches (a search's candidates come a
+    few at a time; a pool per batch would pay its start-up each time); 1: in this
+    process. Use as a context manager."""
+
+    def __init__(self, workers: int | None = None) -> None:
+        self.workers = workers or os.cpu_count() or 1
+        self._pool = ProcessPoolExecutor(self.workers) if self.workers > 1 else None
+
+    def map(self, fn: Callable[[Any], Any], items: Sequence[Any]) -> list[Any]:
+        """``[fn(item) for item in items]``, spread over the pool, in order."""
+        if self._pool is None or len(items) <= 1:
+            return [fn(item) for item in items]
+        return list(self._pool.map(fn, items))
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(cancel_futures=True)
+            self._pool = None
+
+    def __enter__(self) -> Workers:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

@@ -126,8 +126,15 @@ def _start(obj: Objective, bounds: list[Bounds], fixed: dict[str, Any]) -> dict[
     return start
 
 
-def _search(obj: Objective, bounds: list[Bounds], start: dict[str, Any], seed: int) -> dict:
-    """The best point of the module's search within ``bounds``, from ``start``."""
+def _search(
+    obj: Objective,
+    bounds: list[Bounds],
+    start: dict[str, Any],
+    seed: int,
+    exhaustive: int = EXHAUSTIVE,
+) -> dict:
+    """The best point of the module's search within ``bounds``, from ``start``; a
+    discrete box of at most ``exhaustive`` points is tried whole."""
 
     def point(u: np.ndarray) -> dict[str, Any]:
         return {**start, **{b.name: b.at(x) for b, x in zip(bounds, u, strict=True)}}
@@ -135,13 +142,18 @@ def _search(obj: Objective, bounds: list[Bounds], start: dict[str, Any], seed: i
     def score(u: np.ndarray) -> float:
         return obj(point(u))
 
-    grid = _exhaustive(bounds)
+    ahead = getattr(obj, "prefetch", None)  # an objective that runs candidates together
+    if ahead is not None:
+        score.prefetch = lambda us: ahead([point(u) for u in us])
+    grid = _exhaustive(bounds, exhaustive)
     if grid is not None:  # a small discrete box: try every point
+        _prefetch(score, grid)
         return min((point(u) for u in grid), key=obj)
     if not bounds:
         return dict(start)
     u0 = np.array([b.unit(start[b.name]) for b in bounds])
     cloud = [u0, *_sobol(len(bounds), seed)]
+    _prefetch(score, cloud)
     scored = sorted(((score(u), i) for i, u in enumerate(cloud)), key=lambda s: s[0])
     starts: list[np.ndarray] = []
     for f, i in scored:  # the best points of distinct basins (far apart in the cube)
@@ -159,15 +171,20 @@ def _search(obj: Objective, bounds: list[Bounds], start: dict[str, Any], seed: i
 
 
 def tune_method(
-    obj: Objective, bounds: list[Bounds], seed: int = 0, fixed: dict[str, Any] | None = None
+    obj: Objective,
+    bounds: list[Bounds],
+    seed: int = 0,
+    fixed: dict[str, Any] | None = None,
+    exhaustive: int = EXHAUSTIVE,
 ) -> TuneResult:
-    """The search of the module's docstring within ``bounds``: every point of a small
-    discrete box, else a Sobol global stage and local searches from distinct basins.
-    ``fixed`` (see :func:`fixed_params`) replaces defaults that are not searched."""
+    """The search of the module's docstring within ``bounds``: every point of a discrete
+    box of at most ``exhaustive`` points, else a Sobol global stage and local searches
+    from distinct basins. ``fixed`` (see :func:`fixed_params`) replaces defaults that are
+    not searched."""
     t0 = time.perf_counter()
     fixed = fixed or {}
     start = _start(obj, bounds, fixed)
-    params = _search(obj, bounds, start, seed)
+    params = _search(obj, bounds, start, seed, exhaustive)
     mse = obj(params)
     own = defaults(obj.method)
     default = {**start, **{k: own[k] for k in fixed}}  # (in the box, unfixed)
@@ -236,9 +253,17 @@ def tune_all(
     return out
 
 
-def _exhaustive(bounds: list[Bounds]) -> list[np.ndarray] | None:
-    """Every point of a box of whole numbers and choices with at most ``EXHAUSTIVE``
-    points (unit coordinates), else None."""
+def _prefetch(score, points: list[np.ndarray]) -> None:
+    """Hand ``points`` to an objective that runs candidates together (in parallel)
+    before they are scored one by one; nothing for one that does not."""
+    ahead = getattr(score, "prefetch", None)
+    if ahead is not None:
+        ahead(points)
+
+
+def _exhaustive(bounds: list[Bounds], most: int = EXHAUSTIVE) -> list[np.ndarray] | None:
+    """Every point of a box of whole numbers and choices with at most ``most`` points
+    (unit coordinates), else None."""
     axes = []
     for b in bounds:
         if b.enumerated:
@@ -247,7 +272,7 @@ def _exhaustive(bounds: list[Bounds]) -> list[np.ndarray] | None:
             axes.append([b.unit(x) for x in range(int(b.low), int(b.high) + 1)])
         else:
             return None
-    if not axes or math.prod(len(a) for a in axes) > EXHAUSTIVE:
+    if not axes or math.prod(len(a) for a in axes) > most:
         return None
     return [np.array(p) for p in itertools.product(*axes)]
 
@@ -300,12 +325,16 @@ def _compass(score, bounds: list[Bounds], u: np.ndarray, step: float) -> tuple[n
             else:
                 trials = [u[i] - step, u[i] + step]
             best = None
+            moves = []
             for x in trials:
                 x = min(max(x, 0.0), 1.0)
                 if x == u[i]:
                     continue
                 v = u.copy()
                 v[i] = x
+                moves.append(v)
+            _prefetch(score, moves)
+            for v in moves:
                 fv = score(v)
                 if fv < f * (1 - GAIN) and (best is None or fv < best[1]):
                     best = (v, fv)
@@ -326,12 +355,14 @@ def _scan_windows(score, bounds: list[Bounds], u: np.ndarray, f: float):
         while True:
             w = b.at(u[i])
             reach = max(3, round(0.05 * w))
-            trials = []
+            near = []
             for x in range(max(int(b.low), w - reach), min(int(b.high), w + reach) + 1):
                 v = u.copy()
                 v[i] = b.unit(x)
                 if b.at(v[i]) == x and x != w:
-                    trials.append((score(v), x, v))
+                    near.append((x, v))
+            _prefetch(score, [v for _, v in near])
+            trials = [(score(v), x, v) for x, v in near]
             better = min((t for t in trials if t[0] < f), default=None, key=lambda t: t[0])
             if better is None:
                 break

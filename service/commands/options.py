@@ -151,9 +151,13 @@ def add_daq_arguments(g, jitter_axis: bool = False) -> None:
     )
 
 
-def add_source_arguments(p: argparse.ArgumentParser, endless: bool) -> None:
+def add_source_arguments(
+    p: argparse.ArgumentParser, endless: bool, rig_feedback: bool = True, many_f: bool = False
+) -> None:
     """Where samples come from (``rig``, ``demo``, ``tune``). ``endless``: the command
-    takes ``--duration 0`` as "until stopped"."""
+    takes ``--duration 0`` as "until stopped"; ``rig_feedback``: the rigs' ``--feedback
+    METHOD [P=V ...]`` (``tune`` has its own ``--feedback``); ``many_f``: ``--f`` takes
+    several frequencies (a list, default ``[0.5]``)."""
     g = p.add_argument_group("source")
     g.add_argument(
         "--source",
@@ -177,8 +181,8 @@ def add_source_arguments(p: argparse.ArgumentParser, endless: bool) -> None:
     )
     g.add_argument("--rig-id", default=None, help="replay, stdin: rig id (the file's stem; stdin)")
     _add_log_arguments(g)
-    _add_trajectory_arguments(g, endless)
-    _add_rigs_arguments(g)
+    _add_trajectory_arguments(g, endless, many_f)
+    _add_rigs_arguments(g, rig_feedback)
     add_plant_arguments(g)
 
 
@@ -192,13 +196,13 @@ def add_period_argument(g, default: float | list[float] = 1e-3, note: str = "") 
         type=positive(float),
         nargs="+" if many else None,
         default=default,
-        action=_Given,
+        action=Given,
         metavar="S",
         help=f"sampling period{'s' if many else ''}, s ({shown}){note}",
     )
 
 
-class _Given(argparse.Action):
+class Given(argparse.Action):
     """Stores the value and sets ``<dest>_given``: the option was on the command line."""
 
     def __call__(self, parser, namespace, values, option_string=None) -> None:
@@ -228,6 +232,7 @@ def add_duration_argument(g, what: str = "s of sample time", endless: bool = Fal
         "--duration",
         type=at_least(0) if endless else positive(float),
         default=20.0,
+        action=Given,
         metavar="S",
         help=f"{what}{'; 0 = endless' if endless else ''} (%(default)g)",
     )
@@ -265,10 +270,10 @@ def add_answer_timeout(g, seconds: float) -> None:
     )
 
 
-def _add_trajectory_arguments(g, endless: bool) -> None:
+def _add_trajectory_arguments(g, endless: bool, many_f: bool = False) -> None:
     """The sampled reference: ``--h``, ``--f``, ``--amplitude``, ``--duration``."""
     add_period_argument(g, note="; replay, stdin: the nominal period (default: the median step)")
-    add_frequency_argument(g)
+    add_frequency_argument(g, [0.5] if many_f else 0.5)
     add_duration_argument(g, endless=endless)
     g.add_argument(
         "--amplitude",
@@ -320,8 +325,9 @@ def _parsed_by(parse: Callable[[str], object]) -> Callable[[str], object]:
     return checked
 
 
-def _add_rigs_arguments(g) -> None:
-    """Which simulated rigs: ``--rigs``, ``--first-rig``, ``--seed``, ``--feedback``."""
+def _add_rigs_arguments(g, feedback: bool = True) -> None:
+    """Which simulated rigs: ``--rigs``, ``--first-rig``, ``--seed``, ``--feedback``
+    (with ``feedback``)."""
     add_seed_argument(g, "sensor noise seed, rig i gets seed + i")
     g.add_argument(
         "--rigs",
@@ -339,6 +345,8 @@ def _add_rigs_arguments(g) -> None:
         metavar="K",
         help="number of the first rig, rig{K}.. (%(default)s)",
     )
+    if not feedback:
+        return
     g.add_argument(
         "--feedback",
         nargs="+",

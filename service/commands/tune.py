@@ -7,13 +7,24 @@ import argparse
 from pathlib import Path
 
 from ..core.config import ServiceConfig
-from .arg_types import at_least, retire, window_or_auto
-from .options import UsageError, add_command, add_source_arguments, check_steady_state, default
+from .arg_types import at_least, positive, retire, window_or_auto
+from .options import (
+    Given,
+    UsageError,
+    add_command,
+    add_source_arguments,
+    check_steady_state,
+    default,
+)
+
+LOOP_SEEDS = (0, 1)  # the loop objective's sensor seeds
+LOOP_DURATION, LOOP_START = 10.0, 4.0  # s: a loop candidate's run and its steady start
 
 
 def add_parser(subparsers) -> None:
     p = add_command(subparsers, "tune", run, "search each method's parameters for the least MSE")
-    add_source_arguments(p, endless=False)
+    add_source_arguments(p, endless=False, rig_feedback=False, many_f=True)
+    _add_loop_arguments(p)
     p.add_argument(
         "--quantity",
         choices=["velocity", "acceleration"],
@@ -56,8 +67,9 @@ def add_parser(subparsers) -> None:
         "--steady-start",
         type=at_least(0),
         default=default(ServiceConfig, "steady_start"),
+        action=Given,
         metavar="S",
-        help="score from this sample time, s (%(default)g)",
+        help=f"score from this sample time, s (%(default)g; --feedback: {LOOP_START:g})",
     )
     retire(p, "--start", "renamed, use --steady-start")
     p.add_argument(
@@ -72,11 +84,64 @@ def add_parser(subparsers) -> None:
     p.add_argument("--out", default="tuned.toml", help="config file to write (%(default)s)")
 
 
+def _add_loop_arguments(p) -> None:
+    """``--feedback`` (the loop objective) and its options."""
+    g = p.add_argument_group("closed-loop tuning (--feedback)")
+    g.add_argument(
+        "--feedback",
+        nargs="*",
+        default=None,
+        metavar="",
+        help="tune each method for the simulated rig's closed loop instead (the controller on "
+        "the method's estimate): least RMS tracking error over the steady state of runs at "
+        "each --f and --seeds, a lost loop invalid; takes no method (the methods are "
+        f"--methods); runs of --duration s (default {LOOP_DURATION:g}) from --steady-start",
+    )
+    g.add_argument(
+        "--seeds",
+        type=at_least(0, int),
+        nargs="+",
+        default=list(LOOP_SEEDS),
+        metavar="N",
+        help=f"--feedback: the sensor seeds each candidate runs at "
+        f"({' '.join(map(str, LOOP_SEEDS))})",
+    )
+    g.add_argument(
+        "--max-valve-tv",
+        type=positive(float),
+        default=None,
+        metavar="V_PER_S",
+        help="--feedback: a candidate whose valve activity (the command's total variation "
+        "per s, mean over its runs) exceeds this is invalid (none)",
+    )
+    g.add_argument(
+        "--valve-weight",
+        type=at_least(0),
+        default=0.0,
+        metavar="W",
+        help="--feedback: minimise RMS tracking (mm) + W x valve activity (V/s) (%(default)g)",
+    )
+    g.add_argument(
+        "--workers",
+        type=at_least(1, int),
+        default=None,
+        metavar="N",
+        help="--feedback: processes running candidates (default: one per core)",
+    )
+
+
 def run(args: argparse.Namespace) -> int:
     import numpy as np
 
     from ..lab import tune as tune_mod
 
+    if args.feedback is not None:
+        return _run_loop(args)
+    if len(args.f) > 1:
+        raise UsageError(
+            f"--f {' '.join(f'{f:g}' for f in args.f)}: one frequency (several with --feedback)"
+        )
+    args.f = args.f[0]
     if not args.file and args.source in ("rig", "reference"):
         check_steady_state(args.duration, args.steady_start)
     b, what = _samples(args)
@@ -211,3 +276,55 @@ def _print_results(results) -> None:
         f"{runs} runs in {wall:.1f} s; {dead} dead candidate(s) rejected (R^2 < "
         f"{tune_mod.DEAD_R2:.0%} or an output that barely moves)"
     )
+
+
+def _run_loop(args: argparse.Namespace) -> int:
+    """``tune --feedback``: each method searched for the closed loop (``lab.loop_tune``).
+
+    The rigs' ``--feedback METHOD [P=V ...]`` of ``rig`` and ``demo`` names one loop to
+    run; here the loop's method is what is searched, so ``--feedback`` takes no method
+    and a rig file's ``feedback`` key is refused."""
+    import estimators
+
+    from ..lab import loop_tune
+    from .sources import rig_description
+
+    if args.feedback:
+        raise UsageError(
+            f"--feedback {' '.join(args.feedback)}: tune --feedback takes no method (it "
+            "searches each --methods method for the loop); run one setting's loop with "
+            "rig --feedback METHOD P=V"
+        )
+    if args.file or args.source != "rig":
+        raise UsageError("--feedback tunes on the simulated rig's loop: --source rig, no --file")
+    duration = args.duration if getattr(args, "duration_given", False) else LOOP_DURATION
+    start = args.steady_start if getattr(args, "steady_start_given", False) else LOOP_START
+    check_steady_state(duration, start)
+    bench = rig_description(args)
+    if bench.feedback:
+        raise UsageError(
+            f"{bench.source}: feedback = {bench.feedback!r}: tune --feedback searches the "
+            "loop's method itself; leave the rig file's feedback out"
+        )
+    if not bench.control_h:
+        raise UsageError("--feedback: the loop runs at a control period; not --control-h same")
+    goal = loop_tune.LoopGoal(
+        tuple(args.f),
+        tuple(dict.fromkeys(args.seeds)),
+        duration,
+        start,
+        args.max_valve_tv,
+        args.valve_weight,
+    )
+    methods = estimators.expand(args.methods or ["all"])
+    fitted = [m for m in methods if estimators.method_class(m).fitted]
+    if fitted and args.methods and set(fitted) & set(args.methods):
+        raise UsageError(
+            f"{', '.join(fitted)}: fitted to an open-loop target; tune it without --feedback"
+        )
+    methods = [m for m in methods if m not in fitted]
+    print(goal.describe())
+    results = loop_tune.tune_loop(methods, bench, goal, args.bounds, args.workers, progress=print)
+    Path(args.out).write_text(loop_tune.loop_toml(results, bench))
+    print(f"wrote {args.out} (derivscope serve --config {args.out}; rig --feedback as above)")
+    return 0

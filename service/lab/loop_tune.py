@@ -10,8 +10,11 @@ steady state of each run ``k`` the loop's own figures (``rms_tracking_k`` m,
 
 ``W`` (``--valve-weight``) in mm of RMS tracking error per V/s of valve activity (held
 here in m per V/s). A candidate is **invalid**, never a pick, when any of its runs is
-unstable or loses the reference, when a figure is not finite, or when ``valve_tv``
-exceeds the budget ``max_valve_tv`` (``--max-valve-tv``, V/s); each is counted.
+unstable (the rig's own test: an end stop, or ``|y - y_ref| > 2 A``), when the loop is
+**lost** though held (``rms_tracking > A / 4``, 10 mm at the protocol's ``A = 40 mm``: the
+carriage oscillates across the stroke rather than following), when a figure is not
+finite, or when ``valve_tv`` exceeds the budget ``max_valve_tv`` (``--max-valve-tv``,
+V/s); each is counted.
 
 The search is the tuner's own (``tune.tune_method``: its box, its Sobol global stage,
 its local searches), at the loop's period ``control_h``; a candidate's runs, and the
@@ -28,6 +31,7 @@ from typing import Any
 
 import estimators
 from plant.rig_file import RigDescription
+from plant.simulation import PlantSimulation
 
 from .loop_study import LoopSpec, run_loop
 from .parallel import Workers
@@ -35,6 +39,7 @@ from .search_box import fixed_params, parse_bounds, search_bounds
 from .tune import TuneResult, config_toml, param_text, tune_method
 
 FIGURES = ("rms_tracking", "rms_chattering", "valve_tv")  # m, m, V/s
+LOST_SHARE = 0.25  # RMS tracking above this share of the amplitude: a lost loop
 EXHAUSTIVE = 64  # a discrete box of at most this many candidates is run whole
 
 
@@ -42,6 +47,7 @@ class Rejection(StrEnum):
     """Why a loop candidate is invalid."""
 
     UNSTABLE = "unstable"  # a run lost the reference or hit an end stop
+    LOST = "lost"  # held, but tracking worse than LOST_SHARE of the amplitude (RMS)
     NOT_FINITE = "not_finite"  # a figure is not finite
     OVER_BUDGET = "over_budget"  # valve_tv above --max-valve-tv
     REFUSED = "refused"  # the estimator refuses the setting at control_h
@@ -197,6 +203,8 @@ class LoopObjective:
             return Rejection.UNSTABLE
         if not all(math.isfinite(fig[k]) for k in FIGURES):
             return Rejection.NOT_FINITE
+        if fig["rms_tracking"] > LOST_SHARE * PlantSimulation.A:
+            return Rejection.LOST
         if self.goal.max_valve_tv is not None and fig["valve_tv"] > self.goal.max_valve_tv:
             return Rejection.OVER_BUDGET
         return None

@@ -1,0 +1,122 @@
+"""`derivscope tune --feedback`: the loop tuner's picks hold the loop, respect the valve
+budget, and its TOML runs the same loop again through `rig --feedback`."""
+
+from __future__ import annotations
+
+import math
+import tomllib
+
+from plant.rig_file import RigDescription
+from service.cli import build_parser, main
+from service.core.feedback import parse_feedback
+from service.lab import loop_tune
+from service.lab.loop_study import LoopSpec, run_loop
+
+SHORT = loop_tune.LoopGoal(fs=(0.5,), seeds=(0,), duration=4.0, start=2.0)
+
+
+def _tune(method, goal=SHORT, bounds=None, workers=1):
+    (r,) = loop_tune.tune_loop([method], RigDescription(), goal, bounds, workers)
+    return r
+
+
+def test_the_loop_tuner_never_picks_an_unstable_candidate_in_a_mostly_unstable_box():
+    # H >= 80 samples loses the loop within these 4 s; 30-40 holds it at 8-20 mm RMS
+    r = _tune("three_point", bounds=["H_samples=30:2000"], workers=2)
+    assert r.found and r.figures["stable"] and r.result.params["H_samples"] < 60
+    assert r.rejected["unstable"] >= 20  # most of the global stage lost the loop
+    assert not r.default_figures["stable"]  # the study's H = 100 samples cannot close it
+
+
+def test_a_box_where_every_candidate_is_unstable_or_lost_gives_no_pick():
+    r = _tune("backward", bounds=["H_samples=200:400"])
+    assert not r.found and r.figures is None
+    assert r.rejected["unstable"] > 0 and r.rejected["lost"] > 0  # held at 40 mm RMS: lost
+    assert r.rejected["unstable"] + r.rejected["lost"] == r.result.evaluations
+    assert "no valid setting" in loop_tune.result_line(r)
+
+
+def test_the_valve_budget_is_honoured_and_the_weight_trades_tracking_for_valve():
+    free = _tune("backward", bounds=["H_samples=2:30"])
+    budget = 0.8 * free.figures["valve_tv"]
+    held = _tune(
+        "backward",
+        loop_tune.LoopGoal(**{**SHORT.__dict__, "max_valve_tv": budget}),
+        ["H_samples=2:30"],
+    )
+    assert held.found and held.figures["valve_tv"] <= budget
+    assert held.rejected["over_budget"] > 0
+    assert held.figures["rms_tracking"] >= free.figures["rms_tracking"]
+    weighted = _tune(
+        "backward",
+        loop_tune.LoopGoal(**{**SHORT.__dict__, "valve_weight": 0.01}),
+        ["H_samples=2:30"],
+    )
+    assert weighted.figures["valve_tv"] < free.figures["valve_tv"]
+
+
+def test_the_tuned_toml_runs_the_same_loop_through_rig_feedback(tmp_path):
+    goal = loop_tune.LoopGoal(fs=(0.3, 0.5), seeds=(0, 1), duration=4.0, start=2.0)
+    results = loop_tune.tune_loop(
+        ["backward", "three_point"], RigDescription(), goal, ["H_samples=2:20"], 2
+    )
+    path = tmp_path / "loop.toml"
+    path.write_text(loop_tune.loop_toml(results, RigDescription()))
+    text = path.read_text()
+    assert "f = 0.3, 0.5 Hz, seeds 0, 1" in text and "RMS tracking error" in text
+    data = tomllib.loads(text)
+    assert set(data["methods"]) == {"backward", "three_point"}
+    from service.core.config import load
+
+    assert {m.name for m in load(path).methods} == {"backward", "three_point"}  # a serve config
+    parser = build_parser()
+    for r, spec in zip(results, loop_tune.tuned_feedbacks(str(path)), strict=True):
+        words = parser.parse_args(["rig", "--feedback", *spec.split()]).feedback
+        name, _ = parse_feedback(" ".join(words), 1e-3)
+        runs = [
+            run_loop(LoopSpec(1e-3, f, name, goal.duration, goal.start, s, RigDescription()))
+            for f in goal.fs
+            for s in goal.seeds
+        ]
+        again = loop_tune.loop_figures(runs)
+        assert again == r.figures
+        assert f"rms_tracking = {again['rms_tracking'] * 1e3:.4f} mm" in text
+
+
+def test_parallel_and_serial_candidates_give_the_same_pick():
+    a = _tune("backward", bounds=["H_samples=2:30"], workers=1)
+    b = _tune("backward", bounds=["H_samples=2:30"], workers=2)
+    assert a.result.params == b.result.params and a.figures == b.figures
+
+
+def test_tune_feedback_command_writes_the_loop_toml_and_refuses_a_method(tmp_path, capsys):
+    out = tmp_path / "t.toml"
+    args = [
+        "tune",
+        "--feedback",
+        "--methods",
+        "backward",
+        "--bounds",
+        "H_samples=2:12",
+        "--duration",
+        "3",
+        "--steady-start",
+        "1.5",
+        "--seeds",
+        "0",
+        "--workers",
+        "1",
+        "--max-valve-tv",
+        "5000",
+        "--out",
+        str(out),
+    ]
+    parser = build_parser()
+    ns = parser.parse_args(args)
+    assert ns.run(ns) == 0
+    text = out.read_text()
+    assert "valve activity <= 5000 V/s, over [1.5, 3] s at f = 0.5 Hz, seeds 0" in text
+    assert "rig --feedback backward H_samples=" in text
+    assert math.isfinite(tomllib.loads(text)["methods"]["backward"]["H_samples"])
+    assert main(["tune", "--feedback", "backward", "H=0.005"]) == 2
+    assert "takes no method" in capsys.readouterr().err

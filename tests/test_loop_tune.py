@@ -120,3 +120,49 @@ def test_tune_feedback_command_writes_the_loop_toml_and_refuses_a_method(tmp_pat
     assert math.isfinite(tomllib.loads(text)["methods"]["backward"]["H_samples"])
     assert main(["tune", "--feedback", "backward", "H=0.005"]) == 2
     assert "takes no method" in capsys.readouterr().err
+
+
+def test_front_writes_the_named_columns_marks_unstable_settings_and_draws_from_the_csv(
+    tmp_path, monkeypatch
+):
+    import csv
+
+    import matplotlib.axes
+
+    from service.lab import loop_front
+
+    args = ["study", "--feedback", "backward", "--front", "--f", "0.5", "--h", "1e-3"]
+    args += ["--duration", "4", "--steady-start", "2", "--workers", "2", "--out", str(tmp_path)]
+    assert main(args) == 0
+    with open(tmp_path / "loop_front.csv", newline="") as fh:
+        reader = csv.DictReader(fh)
+        assert tuple(reader.fieldnames) == loop_front.FRONT_COLUMNS
+        rows = list(reader)
+    assert rows[0]["method"] == "truth" and rows[0]["stable"] == "True"
+    sweep = [r for r in rows if r["method"] == "backward"]
+    assert len(sweep) >= 10 and sweep[0]["params"] == "H_samples=1"
+    assert {r["stable"] for r in sweep} == {"True", "False"}  # long windows lose the loop
+    assert (tmp_path / "loop_front.png").stat().st_size > 0
+
+    drawn = []
+    real = matplotlib.axes.Axes.plot
+    monkeypatch.setattr(
+        matplotlib.axes.Axes,
+        "plot",
+        lambda self, *a, **k: drawn.append((list(a[0]), list(a[1]), a[2])) or real(self, *a, **k),
+    )
+    edited = tmp_path / "edited.csv"
+    edited.write_text(
+        "method,params,rms_tracking,rms_chattering,valve_tv,stable\n"
+        "truth,,0.0006,0.0001,350,True\n"
+        "three_point,H_samples=3,0.0012,0.001,2000,True\n"
+        "three_point,H_samples=5,0.0015,0.0007,1100,True\n"
+        "three_point,H_samples=90,0.06,0.01,300,False\n"
+    )
+    loop_front.plot_front(edited, tmp_path / "edited.png")
+    marks = {m: (x, y) for x, y, m in drawn}
+    assert marks["*"] == ([350.0], [0.6])  # the true-state loop, a point
+    assert marks["x"] == ([300.0], [60.0])  # the unstable setting, a cross
+    x, y = marks["o-"]
+    assert x[:2] == [2000.0, 1100.0] and y[:2] == [1.2, 1.5] and math.isnan(x[2])
+    assert marks["--"] == ([1100.0, 2000.0], [1.5, 1.2])  # the Pareto front

@@ -80,3 +80,26 @@ class ExportBench:
     types: tuple[str, ...] = ("double", "float")
     seconds: float = 20.0  # of each golden recording of the simulated rig
     h: float = 1e-3  # s: the study's sampling period
+
+
+LOOP_METHODS = ("backward", "three_point", "algebraic", "sliding_mode", "kalman")
+# the closed-loop manual's hand-picked settings (plant/README.md), by method
+HAND_PICKED = {
+    "three_point": "three_point H=0.005",
+    "backward": "backward H=0.005",
+    "kalman": "kalman",
+    "algebraic": "algebraic T=0.02",
+}
+
+
+@dataclass(frozen=True)
+class LoopTuneBench:
+    methods: tuple[str, ...] = LOOP_METHODS
+    f: float = 0.5  # Hz: the tuning's and the figures' reference frequency
+    check_fs: tuple[float, ...] = tuple(round(0.1 * k, 1) for k in range(1, 11))  # the study's
+    seeds: tuple[int, ...] = (0, 1)  # of each tuning candidate
+    duration: float = 10.0  # s: a tuning candidate's run ...
+    start: float = 4.0  # ... scored from this s
+    protocol_duration: float = 20.0  # s: the pick's figures, the study's protocol ...
+    protocol_start: float = 5.0  # ... from this s, seed 0
+    workers: int = 0  # 0: one per core

@@ -1,4 +1,4 @@
-"""`derivscope bench estimators|rig|service|tune|jitter|attack|export`: each benchmark a
+"""`derivscope bench estimators|rig|service|tune|loop-tune|jitter|attack|export`: each benchmark a
 sub-command with its own options (checked at parse time), its figures as a text table, JSON lines
 (``--json``) or a markdown table (``--markdown``). The benches themselves live in
 service/bench."""
@@ -17,6 +17,7 @@ from ..bench.settings import (
     EstimatorsBench,
     ExportBench,
     JitterBench,
+    LoopTuneBench,
     OfflineBench,
     RigBench,
     ServiceBench,
@@ -187,6 +188,31 @@ def _tune_parser(sub) -> None:
     add_format_options(p)
 
 
+def _loop_tune_parser(sub) -> None:
+    d = LoopTuneBench()
+    p = sub.add_parser(
+        "loop-tune",
+        allow_abbrev=False,
+        help="each method tuned for the closed loop, its pick against the hand-picked and "
+        "the true-state loop",
+    )
+    p.add_argument(
+        "--methods",
+        nargs="+",
+        default=list(d.methods),
+        metavar="NAME",
+        help=f"registry names (default {_words(d.methods)})",
+    )
+    p.add_argument(
+        "--workers",
+        type=at_least(1, int),
+        default=None,
+        metavar="N",
+        help="processes running candidates (default: one per core)",
+    )
+    add_format_options(p)
+
+
 def _jitter_parser(sub) -> None:
     d = JitterBench()
     p = sub.add_parser(
@@ -277,6 +303,7 @@ def add_parser(subparsers) -> None:
     _rig_parser(sub)
     _service_parser(sub)
     _tune_parser(sub)
+    _loop_tune_parser(sub)
     _jitter_parser(sub)
     _attack_parser(sub)
     _export_parser(sub)
@@ -359,6 +386,11 @@ def run(args: argparse.Namespace) -> int:
         if fmt is Format.TEXT:
             t = jitter.target(rows)
             print(f"target {t['target']}: {'met' if t['met'] else 'NOT met'}")
+    elif args.bench == "loop-tune":
+        from ..bench import loop_tune
+
+        bench = LoopTuneBench(methods=tuple(args.methods), workers=args.workers or 0)
+        return loop_tune.main(bench, fmt)
     else:
         from ..bench import tune
 

@@ -61,6 +61,20 @@ def add_parser(subparsers) -> None:
         "repeatable (--feedback truth --feedback backward H=0.005); 'all': the true state "
         "and every --methods method at its settings; writes loop.csv, loop_h*.png, loop.md",
     )
+    p.add_argument(
+        "--front",
+        action="store_true",
+        help="with --feedback: sweep each method's main parameter (window or scale) over the "
+        "tuner's box instead of the grid; writes loop_front.csv (pooled over --f) and "
+        "loop_front.png, RMS tracking against valve activity, a curve per method",
+    )
+    p.add_argument(
+        "--tuned",
+        default=None,
+        metavar="FILE",
+        help="with --feedback all: each method at its setting in FILE (a tune --feedback "
+        "TOML) rather than the study's",
+    )
     add_plant_arguments(p.add_argument_group("the simulated bench"), jitter_axis=True)
 
 
@@ -82,6 +96,10 @@ def run(args: argparse.Namespace) -> int:
     cfg = service_config(args)
     check_steady_state(args.duration, cfg.steady_start)
     feedbacks = feedback_specs(args.feedback) if args.feedback else None
+    if (args.front or args.tuned) and not feedbacks:
+        raise UsageError("--front and --tuned are the closed-loop study's: add --feedback")
+    if args.tuned and feedbacks != ["all"]:
+        raise UsageError("--tuned FILE gives every method its setting: --feedback all with it")
     if feedbacks and args.source != "rig":
         raise UsageError("--feedback closes the simulated rig's loop: --source rig only")
     daq_flags = [f"--{f.replace('_', '-')}" for f in DAQ_FLAGS if getattr(args, f) is not None]
@@ -229,6 +247,12 @@ def _loop_study(args: argparse.Namespace, cfg, bench, out: Path, feedbacks: list
     from ..lab import loop_study, study
 
     specs = [" ".join([m.method, *(f"{k}={v}" for k, v in m.params.items())]) for m in cfg.methods]
+    if args.tuned:
+        from ..lab.loop_tune import tuned_feedbacks
+
+        specs = tuned_feedbacks(args.tuned)
+    if args.front:
+        return _front(args, cfg, bench, out, loop_study.feedback_list(feedbacks, specs))
     t0 = time.perf_counter()
     rows = loop_study.run_loop_grid(
         args.h,
@@ -266,4 +290,25 @@ def _loop_study(args: argparse.Namespace, cfg, bench, out: Path, feedbacks: list
     print(f"\n{n_runs} closed-loop runs in {took:.1f} s, {len(failed)} row(s) unstable; wrote:")
     for f in files:
         print(f"  {f}")
+    return 0
+
+
+def _front(args: argparse.Namespace, cfg, bench, out: Path, feedbacks: list[str]) -> int:
+    """``study --feedback ... --front``: each method's sweep (see ``lab.loop_front``)."""
+    import time
+
+    from ..lab import loop_front
+
+    t0 = time.perf_counter()
+    rows = loop_front.front_rows(
+        feedbacks, args.f, bench, args.duration, cfg.steady_start, args.seed, args.workers
+    )
+    took = time.perf_counter() - t0
+    csv_path = loop_front.write_front(out / "loop_front.csv", rows)
+    png = loop_front.plot_front(csv_path, out / "loop_front.png")
+    print(f"Pareto front over f = {', '.join(f'{f:g}' for f in args.f)} Hz:\n")
+    print(loop_front.front_markdown(rows))
+    failed = sum(not r["stable"] for r in rows)
+    print(f"\n{len(rows)} settings in {took:.1f} s, {failed} unstable; wrote:")
+    print(f"  {csv_path}\n  {png}")
     return 0

@@ -6,8 +6,9 @@ loop's period, ``FRONT_POINTS`` log-spaced values, windows rounded to whole samp
 other parameters as the ``--feedback`` words give them; each setting runs the closed
 loop at every ``--f`` (``loop_study.run_loop``), its figures pooled over them as the loop
 tuner pools them (``loop_tune.loop_figures``: RMS of the runs' RMS tracking and
-chattering, m; mean valve activity, V/s; stable when every run held). The true-state loop
-is one point. ``loop_front.csv`` holds the rows; the figure is drawn from that file.
+chattering, m; mean valve activity, V/s). ``stable`` is the loop tuner's validity: every
+run held and the loop is not lost (RMS tracking within ``A / 4``). The true-state loop is
+one point. ``loop_front.csv`` holds the rows; the figure is drawn from that file.
 """
 
 from __future__ import annotations
@@ -17,10 +18,11 @@ import math
 from pathlib import Path
 
 from plant.rig_file import RigDescription
+from plant.simulation import PlantSimulation
 
 from ..core.feedback import FEEDBACK_TRUTH
 from .loop_study import LoopSpec, run_loop
-from .loop_tune import feedback_spec, loop_figures
+from .loop_tune import LOST_SHARE, feedback_spec, loop_figures
 from .parallel import run_each
 from .search_box import BoundKind, search_bounds
 
@@ -81,6 +83,7 @@ def front_rows(
     rows = []
     for method, fb in settings:
         fig = loop_figures([done[LoopSpec(ch, f, fb, duration, start, seed, bench)] for f in fs])
+        fig["stable"] = fig["stable"] and fig["rms_tracking"] <= LOST_SHARE * PlantSimulation.A
         params = " ".join(fb.split()[1:])
         rows.append({"method": method, "params": params, **{k: fig[k] for k in FRONT_COLUMNS[2:]}})
     return rows

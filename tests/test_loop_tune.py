@@ -3,6 +3,7 @@ budget, and its TOML runs the same loop again through `rig --feedback`."""
 
 from __future__ import annotations
 
+import csv
 import math
 import tomllib
 
@@ -125,8 +126,6 @@ def test_tune_feedback_command_writes_the_loop_toml_and_refuses_a_method(tmp_pat
 def test_front_writes_the_named_columns_marks_unstable_settings_and_draws_from_the_csv(
     tmp_path, monkeypatch
 ):
-    import csv
-
     import matplotlib.axes
 
     from service.lab import loop_front
@@ -166,3 +165,16 @@ def test_front_writes_the_named_columns_marks_unstable_settings_and_draws_from_t
     x, y = marks["o-"]
     assert x[:2] == [2000.0, 1100.0] and y[:2] == [1.2, 1.5] and math.isnan(x[2])
     assert marks["--"] == ([1100.0, 2000.0], [1.5, 1.2])  # the Pareto front
+
+
+def test_study_tuned_runs_each_method_at_its_loop_tuned_setting(tmp_path):
+    tuned = tmp_path / "loop.toml"
+    tuned.write_text("[methods.backward]\nH_samples = 5\n\n[methods.kalman]\nq = 4000.0\n")
+    args = ["study", "--feedback", "all", "--tuned", str(tuned), "--f", "0.5", "--h", "1e-3"]
+    args += ["--duration", "4", "--steady-start", "2", "--workers", "1", "--out", str(tmp_path)]
+    assert main(args) == 0
+    with open(tmp_path / "loop.csv", newline="") as fh:
+        feedbacks = [r["feedback"] for r in csv.DictReader(fh)]
+    assert feedbacks == ["truth", "backward H_samples=5", "kalman q=4000.0"]
+    assert main(["study", "--feedback", "backward", "--tuned", str(tuned)]) == 2
+    assert main(["study", "--tuned", str(tuned)]) == 2

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-STEPS = (1, 5, 10, 20, 30, 50, 60, 80, 100)  # rigs per step of `bench service`
+STEPS = (1, 5, 10, 20, 30, 50, 60, 80, 100, 120)  # rigs per step of `bench service`
 PROBLEMS = ("sine", "triangle", "pop_dyn")  # PyNumDiff's test problems
 NOISE_LEVELS = (0.01, 0.1)  # the std of PyNumDiff's white noise on them
 

@@ -199,8 +199,11 @@ def _declared(
             )
             declared.callback(pubs[rig].undeclare)
         for rig in source.rig_ids:
+            info = source.info(rig)
+            if info is None:  # (a source that says nothing of a rig answers no query)
+                continue
             key = wire.info_key(rig)
-            replier = _info_replier(key, source.info(rig), stats, asked)
+            replier = _info_replier(key, info, stats, asked)
             declared.callback(session.declare_queryable(key, replier).undeclare)
         for rig in source.rig_ids:
             declared.callback(session.liveliness().declare_token(wire.alive_key(rig)).undeclare)

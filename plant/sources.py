@@ -46,9 +46,9 @@ class Source:
     def read(self, n: int) -> list[PositionBatch]:
         raise NotImplementedError
 
-    def info(self, rig: str) -> dict:
+    def info(self, rig: str) -> dict | None:
         """What rig ``rig`` is (``derivscope/rig/<rig>/info``); a source that knows its
-        benches says more."""
+        benches says more (None: nothing, and no query is answered)."""
         return {"rig": rig, "kind": self.kind, "h": self.h}
 
     def read_periods(self, n: int) -> list[PositionBatch] | None:

@@ -175,7 +175,12 @@ def test_a_bad_info_answer_is_refused_and_the_stream_served(port, answer, error)
     bad = rig_session.declare_queryable(key, lambda q: q.reply(key, answer))
     svc = Service(load(methods=["backward"]), svc_session, log=logs.append).start()
     try:
-        publish(ReferenceSource(duration=0.2), rig_session, speed=0, wait=10, log=logs.append)
+
+        class Silent(ReferenceSource):  # its info is the bad queryable's alone
+            def info(self, rig: str) -> None:
+                return None
+
+        publish(Silent(duration=0.2), rig_session, speed=0, wait=10, log=logs.append)
         rig = lambda: svc.status()["rigs"].get("rig0", {})  # noqa: E731
         assert wait_until(lambda: rig().get("info_error") and rig().get("samples") == 200, 20)
         assert error in rig()["info_error"] and rig()["info"] is None

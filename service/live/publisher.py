@@ -46,25 +46,35 @@ class Publisher:
         self.member = member
         self.counts = counts
         self._pubs: dict[str, zenoh.Publisher] = {}
+        self._learning: set[str] = set()  # keys whose publisher has not matched yet
 
-    def _publisher(self, key: str) -> zenoh.Publisher:
+    def _put(self, key: str, payload: bytes) -> None:
+        """``payload`` on ``key``: through the key's publisher once it has a match; until
+        then through the session, which already knows the subscribers (a new publisher's
+        first puts would be lost while it learns of them)."""
         pub = self._pubs.get(key)
         if pub is None:
             pub = self._pubs[key] = self.session.declare_publisher(
                 key, encoding=zenoh.Encoding.APPLICATION_JSON
             )
-        return pub
+            self._learning.add(key)
+        if key in self._learning:
+            if not pub.matching_status.matching:
+                self.session.put(key, payload, encoding=zenoh.Encoding.APPLICATION_JSON)
+                return
+            self._learning.discard(key)
+        pub.put(payload)
 
     def estimates(self, b: PositionBatch, estimates: dict, delays: dict[str, float]) -> None:
         """Every method's estimates of segment ``b``, one message."""
         payload = messages.encode_estimates(b.rig, b.seq, b.t, estimates, self.member, delays)
-        self._publisher(messages.estimates_key(b.rig)).put(payload)
+        self._put(messages.estimates_key(b.rig), payload)
         self.counts["samples_in"] += len(b)
         self.counts["estimates_out"] += len(estimates)
 
     def metrics(self, rig: str, msg: dict) -> None:
         """A metrics message (:func:`metrics_message`) of ``rig``."""
-        self._publisher(messages.metrics_key(rig)).put(messages.encode_json(msg))
+        self._put(messages.metrics_key(rig), messages.encode_json(msg))
         self.counts["metrics_out"] += 1
 
     def close(self) -> None:

@@ -24,6 +24,16 @@ def _rate(client: Client, rig: str, seconds: float) -> float:
         return (len(client.estimates.get((rig, "backward"), [])) - before) / seconds
 
 
+def _watch_positions(client: Client, rig: str):
+    """Every position message ``rig`` publishes from now on (a list filled as they come),
+    and the subscriber to undeclare."""
+    positions: list[dict] = []
+    watch = client.session.declare_subscriber(
+        wire.position_key(rig), lambda s: positions.append(json.loads(s.payload.to_bytes()))
+    )
+    return positions, watch
+
+
 def _samples_rate(client: Client, rig: str, seconds: float) -> float:
     """Samples of ``rig`` estimated per s over the next ``seconds`` (a busy service
     gathers input: fewer messages, the same samples)."""
@@ -75,11 +85,7 @@ def test_ghosts_slots_and_a_tiny_h_leave_the_good_rig_alone(port):
     with running(serve) as svc, running(rig):
         client = Client(port)
         live = client.session.liveliness()
-        positions: list[dict] = []
-        watch = client.session.declare_subscriber(
-            wire.position_key("rig0"),
-            lambda s: positions.append(json.loads(s.payload.to_bytes())),
-        )
+        positions, watch = _watch_positions(client, "rig0")
         try:
             assert wait_until(lambda: _status_ok(client), 30)
             assert wait_until(lambda: _rate(client, "rig0", 0.5) > 80, 30)
@@ -158,11 +164,7 @@ def test_h_flipping_heavy_variants_and_a_flood_leave_the_good_rig_alone(port):
     rig = derivscope_cmd("rig", "--duration", "0", "--connect", endpoint)
     with running(serve) as svc, running(rig):
         client = Client(port)
-        positions: list[dict] = []
-        watch = client.session.declare_subscriber(
-            wire.position_key("rig0"),
-            lambda s: positions.append(json.loads(s.payload.to_bytes())),
-        )
+        positions, watch = _watch_positions(client, "rig0")
         try:
             assert wait_until(lambda: _status_ok(client), 30)
             assert wait_until(lambda: _rate(client, "rig0", 0.5) > 80, 30)

@@ -108,6 +108,9 @@ class Intake:
         if not (h > 0 and math.isfinite(h)):
             return
         rate = RATE_MARGIN / h
+        known = self._buckets.get(rig)
+        if known is not None and known.rate == rate:
+            return  # (called for every rig served in a pass: unchanged, no lock taken)
         with self._cond:
             bucket = self._buckets.get(rig)
             if bucket is not None:

@@ -4,6 +4,7 @@ metrics message, on JSON publishers declared on first use."""
 from __future__ import annotations
 
 import contextlib
+import time
 from collections import Counter
 
 import zenoh
@@ -13,6 +14,8 @@ from plant.wire import PositionBatch
 from ..core import messages
 from ..core.config import ServiceConfig
 from ..core.pipeline import MetricsReport
+
+LEARNING_S = 1.0  # s after its declaration that a publisher may still be learning its matches
 
 
 def metrics_message(config: ServiceConfig, rig: str, report: MetricsReport) -> dict:
@@ -46,23 +49,25 @@ class Publisher:
         self.member = member
         self.counts = counts
         self._pubs: dict[str, zenoh.Publisher] = {}
-        self._learning: set[str] = set()  # keys whose publisher has not matched yet
+        self._learning: dict[str, float] = {}  # key -> until when its publisher learns
 
     def _put(self, key: str, payload: bytes) -> None:
-        """``payload`` on ``key``: through the key's publisher once it has a match; until
-        then through the session, which already knows the subscribers (a new publisher's
-        first puts would be lost while it learns of them)."""
+        """``payload`` on ``key``: through the key's publisher, except in its first
+        :data:`LEARNING_S` s while it has no match, through the session, which already
+        knows the subscribers (a new publisher's first puts are lost while it learns of
+        them); past that, a key nobody subscribes to costs no more than any other."""
         pub = self._pubs.get(key)
         if pub is None:
             pub = self._pubs[key] = self.session.declare_publisher(
                 key, encoding=zenoh.Encoding.APPLICATION_JSON
             )
-            self._learning.add(key)
-        if key in self._learning:
-            if not pub.matching_status.matching:
+            self._learning[key] = time.monotonic() + LEARNING_S
+        until = self._learning.get(key)
+        if until is not None:
+            if time.monotonic() < until and not pub.matching_status.matching:
                 self.session.put(key, payload, encoding=zenoh.Encoding.APPLICATION_JSON)
                 return
-            self._learning.discard(key)
+            del self._learning[key]
         pub.put(payload)
 
     def estimates(self, b: PositionBatch, estimates: dict, delays: dict[str, float]) -> None:

@@ -60,9 +60,18 @@ def _refused_text(refused: dict | None) -> str:
 class Observer:
     """The bench's own session: the good rig's positions and estimates, by seq."""
 
-    def __init__(self, endpoint: str, config: Path | None = None) -> None:
+    def __init__(self, endpoint: str, config: Path | None = None, timeout: float = 30.0) -> None:
         conf = zenoh_session.make_config(None, None if config else [endpoint], config)
-        self.session = zenoh_session.open_session(conf)
+        # a client (the secured deployment's viewer) cannot open before its member listens
+        deadline = time.monotonic() + timeout
+        while True:
+            try:
+                self.session = zenoh_session.open_session(conf)
+                break
+            except ValueError:
+                if time.monotonic() > deadline:
+                    raise
+                time.sleep(0.2)
         self.forged = 0  # estimates messages that did not come from the service
         self.lock = threading.Lock()
         self.published: dict[int, float] = {}  # first seq of a message -> arrival (s)
@@ -156,7 +165,6 @@ def one(attack: str, seconds: float, port: int, out: Path) -> dict:
     )
     rig = derivscope("rig", "--duration", "0", *rig_net, "--rig-id", GOOD)
     with logged(serve, out, f"serve-{attack}") as svc:
-        time.sleep(1.0 if secured else 0.0)  # (the observer dials the member)
         obs = Observer(endpoint, observer_conf)
         try:
             zenoh_session.wait_connected(obs.session, 10.0)

@@ -20,6 +20,17 @@ from enum import StrEnum
 
 import numpy as np
 
+#: a step's first lines for a method that starts afresh at a sample that is not a number
+#: (the library restarts it there): every output NaN, the state to be set up again
+NOT_FINITE = """if (!isfinite(y)) {
+    out->position = NAN;
+    out->velocity = NAN;
+    out->acceleration = NAN;
+    s->need_init = 1;
+    return;
+}
+"""
+
 SNAP = 1e-6  # relative to h: a step this close to h is h (estimators.base.SNAP)
 PAUSE_STEPS = 10.0  # a longer step restarts the method (estimators.base.PAUSE_STEPS)
 

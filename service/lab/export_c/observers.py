@@ -10,17 +10,9 @@ import numpy as np
 
 from estimators.observers import white_jerk_q
 
-from .c_code import Field, MethodCode, Steps, array, lit
+from .c_code import NOT_FINITE, Field, MethodCode, Steps, array, lit
 
-_NOT_FINITE = """
-if (!isfinite(y)) {
-    out->position = NAN;
-    out->velocity = NAN;
-    out->acceleration = NAN;
-    s->need_init = 1;
-    return;
-}
-"""
+_NOT_FINITE = "\n" + NOT_FINITE
 
 _X_FRESH = """
 s->p = 0.0;

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .c_code import Field, MethodCode, Steps, array, lit
+from .c_code import NOT_FINITE, Field, MethodCode, Steps, array, lit
 
 
 def _fresh(names: list[str]) -> str:
@@ -16,16 +16,12 @@ def _fresh(names: list[str]) -> str:
 
 # explicit schemes (mode 0 Euler, 1 Taylor): the derivative F(z, f) of the last sample is
 # applied with the step to this one; the output is that prediction
-_SM_EXPLICIT = """
+_SM_EXPLICIT = (
+    """
 real e, phi, sg;
-if (!isfinite(y)) {
-    out->position = NAN;
-    out->velocity = NAN;
-    out->acceleration = NAN;
-    s->need_init = 1;
-    return;
-}
-if (s->need_init) {
+"""
+    + NOT_FINITE
+    + """if (s->need_init) {
     s->z0 = @Y0@;
     s->z1 = 0.0;
     s->z2 = 0.0;
@@ -48,18 +44,15 @@ s->d0 = -@A2@ * phi * phi * sg + s->z1;
 s->d1 = -@A1@ * phi * sg + s->z2;
 s->d2 = -@A0@ * sg;
 """
+)
 
 # implicit Euler with the set-valued sign: one scalar cubic per step (Newton)
-_SM_IMPLICIT = """
+_SM_IMPLICIT = (
+    """
 real h2, h3, w, x, sg;
-if (!isfinite(y)) {
-    out->position = NAN;
-    out->velocity = NAN;
-    out->acceleration = NAN;
-    s->need_init = 1;
-    return;
-}
-if (s->need_init) {
+"""
+    + NOT_FINITE
+    + """if (s->need_init) {
     s->z0 = @Y0@;
     s->z1 = 0.0;
     s->z2 = 0.0;
@@ -100,6 +93,7 @@ out->position = @Z0@;
 out->velocity = s->z1;
 out->acceleration = s->z2;
 """
+)
 
 
 def _fill(code: str, parts: dict[str, str]) -> str:
@@ -174,17 +168,13 @@ for (j = 0; j < @M1@; ++j) {
 s->need_init = 1;
 """
 
-_FD_EXPLICIT = """
+_FD_EXPLICIT = (
+    """
 real sigma, a, sg;
 int32_t j;
-if (!isfinite(y)) {
-    out->position = NAN;
-    out->velocity = NAN;
-    out->acceleration = NAN;
-    s->need_init = 1;
-    return;
-}
-if (s->need_init) {
+"""
+    + NOT_FINITE
+    + """if (s->need_init) {
     for (j = 0; j < @M1@; ++j) {
         s->s[j] = 0.0;
     }
@@ -213,6 +203,7 @@ for (j = 0; j < @M1@; ++j) {
 @MINUS_Y@
 }
 """
+)
 
 _FD_TAYLOR = """
         {
@@ -225,17 +216,13 @@ _FD_TAYLOR = """
         }
 """
 
-_FD_IMPLICIT = """
+_FD_IMPLICIT = (
+    """
 real hp[@M@ + 2], w, cm, x, sg, nxt;
 int32_t j;
-if (!isfinite(y)) {
-    out->position = NAN;
-    out->velocity = NAN;
-    out->acceleration = NAN;
-    s->need_init = 1;
-    return;
-}
-if (s->need_init) {
+"""
+    + NOT_FINITE
+    + """if (s->need_init) {
     for (j = 0; j < @M1@; ++j) {
         s->s[j] = 0.0;
     }
@@ -295,6 +282,7 @@ out->position = @POSITION@;
 out->velocity = s->s[@NF@ + 1];
 out->acceleration = s->s[@NF@ + 2];
 """
+)
 
 _IPOW = """
 /* x^k, k >= 0, by squaring (as the library's compiled integer power) */

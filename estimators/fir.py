@@ -67,9 +67,13 @@ def fir_filter(ext: np.ndarray, kernels: np.ndarray, warmup: int = 0) -> np.ndar
     else:
         clean = ext
     if n * m <= _DIRECT_MAX_WORK:
-        s0, s1 = clean.strides  # (n, c, m) windows, oldest..newest, without a copy
-        win = as_strided(clean, (n, c, m), (s0, s1, s0), writeable=False)
-        out = np.moveaxis(win @ kernels[:, ::-1].T, 2, 0)  # (k, n, c)
+        s0, s1 = clean.strides  # windows, oldest..newest, without a copy
+        if c == 1:  # one (n, m) x (m, k) product (not n products of one row each)
+            win = as_strided(clean, (n, m), (s0, s0), writeable=False)
+            out = np.ascontiguousarray((win @ kernels[:, ::-1].T).T)[:, :, None]
+        else:
+            win = as_strided(clean, (n, c, m), (s0, s1, s0), writeable=False)
+            out = np.ascontiguousarray(np.moveaxis(win @ kernels[:, ::-1].T, 2, 0))
     else:
         out = _overlap_save(clean, kernels, n)
     if any_bad:

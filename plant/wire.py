@@ -359,10 +359,20 @@ def decode_position(
             f"t[{i}] = {t[i]!r} s but sample {msg.seq + i} at h = {h} s is {expected!r}",
             rig,
         )
-    analytic = _signals("analytic", msg.analytic, n, rig)
-    truth = _signals("truth", msg.truth, n, rig)
+    rows = [msg.y]  # the numbers as one (rows, n) array: one conversion, not one a row
+    for name, s in (("analytic", msg.analytic), ("truth", msg.truth)):
+        if s is not None:
+            _check_lengths(name, s, n, rig)
+            rows += (s.y, s.v, s.a)
+    block = np.array(rows)
+    analytic = truth = None
+    if msg.analytic is not None:
+        analytic = Signals(block[1], block[2], block[3])
+    if msg.truth is not None:
+        first = 4 if analytic is not None else 1
+        truth = Signals(block[first], block[first + 1], block[first + 2])
     loop = None if msg.loop is None else _loop(msg.loop, n, rig)
-    return PositionBatch(rig, msg.seq, float(h), t, np.array(msg.y), analytic, truth, loop)
+    return PositionBatch(rig, msg.seq, float(h), t, block[0], analytic, truth, loop)
 
 
 def _loop(lp: _LoopMsg, n: int, rig: str) -> LoopSignals:
@@ -379,15 +389,21 @@ def _loop(lp: _LoopMsg, n: int, rig: str) -> LoopSignals:
     )
 
 
+_time_check = None  # plant.time_check, once imported
+
+
 def _check_own_times(ts: list, t: np.ndarray, rig: str) -> None:
     """A /4 message's times: finite and strictly increasing (the clock may be any): one
     compiled pass (a message's check costs less than building its arrays)."""
-    from .time_check import NONFINITE, OUT_OF_ORDER, first_bad_time  # (numba: not at import)
+    global _time_check
+    if _time_check is None:  # (numba: compiled at first use, not at import)
+        from . import time_check
 
-    i, kind = first_bad_time(t)
-    if kind == NONFINITE:
+        _time_check = time_check
+    i, kind = _time_check.first_bad_time(t)
+    if kind == _time_check.NONFINITE:
         raise WireError("nonfinite", f"t[{i}] is {ts[i]!r}", rig)
-    if kind == OUT_OF_ORDER:
+    if kind == _time_check.OUT_OF_ORDER:
         raise _time_order(ts, i, rig)
 
 
@@ -415,11 +431,8 @@ def _first_off_time(ts: list, t: np.ndarray, seq: int, h: float) -> int | None:
     return int(np.flatnonzero(bad)[0]) if bad.any() else None
 
 
-def _signals(name: str, s: _SignalsMsg | None, n: int, rig: str) -> Signals | None:
-    if s is None:
-        return None
+def _check_lengths(name: str, s: _SignalsMsg, n: int, rig: str) -> None:
     for k in ("y", "v", "a"):
         m = len(getattr(s, k))
         if m != n:
             raise WireError("length", f"{name}.{k} has {m} values, t has {n}", rig)
-    return Signals(np.array(s.y), np.array(s.v), np.array(s.a))

@@ -294,21 +294,36 @@ def test_kill_9_of_the_whole_group_loses_about_a_second_and_view_repairs_it(tmp_
 def test_a_busy_worker_gathers_input_and_stops_when_the_load_goes():
     from service.core.config import ServiceConfig
     from service.live.service import Service
-    from service.live.worker import GATHER_GROWTH, GATHER_MIN
+    from service.live.worker import GATHER_BOUND, GATHER_GROWTH, GATHER_MIN, GatherState
 
     said: list[str] = []
     svc = Service(ServiceConfig(max_gather=0.16), session=None, log=said.append)
     gathering = svc.worker.gathering
-    steps = []
-    busy = [0.5] + [0.9] * 11 + [0.5] + [0.1] * 9
+    steps, states = [], []
+    # busy, then saturated, then busy again, then quiet
+    busy = [0.5] + [0.8] * 4 + [0.95] * 8 + [0.8] * 2 + [0.6] * 8 + [0.1] * 3
     for b in busy:
         gathering.adapt(b, rigs=2)
         steps.append(gathering.interval)
-    # off until busy, then growing to the cap, held in the band, shorter to off
-    grown = [min(0.16, GATHER_MIN * GATHER_GROWTH**k) for k in range(11)]
-    shrunk = [0.16 / GATHER_GROWTH**k for k in range(1, 10)]
-    assert steps == pytest.approx([0.0, *grown, 0.16, *[s for s in shrunk if s >= GATHER_MIN], 0.0])
-    assert "gathering input" in said[0] and "as input comes again" in said[-1]
+        states.append(gathering.state)
+    # off until busy; growing to the latency bound and held there while busy
+    busy_part = [min(GATHER_BOUND, GATHER_MIN * GATHER_GROWTH**k) for k in range(4)]
+    assert steps[:5] == pytest.approx([0.0, *busy_part])
+    assert states[4] == GatherState.BUSY
+    # saturated: past the bound, to the cap
+    saturated = steps[5:13]
+    assert all(b > a for a, b in zip(saturated, saturated[1:], strict=False) if a < 0.16)
+    assert saturated[-1] == 0.16 and states[12] == GatherState.SATURATED
+    # busy but not saturated: held; below BUSY_HIGH: back to the bound, then held there
+    assert steps[13:15] == [0.16, 0.16]
+    back = [max(GATHER_BOUND, 0.16 / GATHER_GROWTH**k) for k in range(1, 9)]
+    assert steps[15:23] == pytest.approx(back)
+    assert steps[22] == GATHER_BOUND and states[22] == GatherState.BUSY
+    # quiet: shorter, then off
+    assert steps[23:] == pytest.approx([GATHER_BOUND / GATHER_GROWTH, 0.0, 0.0])
+    assert states[-1] == GatherState.OFF
+    assert "gathering input" in said[0] and "saturated" in said[1]
+    assert "within the 10 ms bound again" in said[2] and "as input comes again" in said[-1]
     gathering.adapt(0.99, rigs=1)  # one rig alone never waits for more input
     assert gathering.interval == 0.0
     never = Service(ServiceConfig(max_gather=0.0), session=None, log=said.append).worker.gathering

@@ -17,6 +17,7 @@ import threading
 import time
 from collections import Counter
 from collections.abc import Callable
+from enum import StrEnum
 
 from plant import wire
 
@@ -38,20 +39,31 @@ SWITCH_INTERVAL = 0.0005  # s: the GIL hand-over the service asks for (default 5
 YIELD_EVERY = 256
 YIELD_BACKLOG = 1024
 # A busy worker gathers input: a pass over a rig has a fixed cost (its pipeline's
-# steps, about 55 us, measured offline) besides its cost per message (about 11 us for
+# steps, about 45 us, measured offline) besides its cost per message (about 35 us for
 # 10 samples), so merging a rig's messages into one segment per pass frees the worker.
 # Without waiting, a busy worker merges what arrived during its last pass anyway; a
 # worker busy more than BUSY_HIGH of the time also waits for input, starting its passes
 # at most every ``gather`` s: GATHER_MIN at first, GATHER_GROWTH times longer while
-# still that busy (up to the config's ``max_gather``), GATHER_GROWTH times shorter
-# below BUSY_LOW, off below GATHER_MIN. Latency under that load grows by about the
-# interval; a single rig never gathers.
+# still that busy, up to GATHER_BOUND (latency grows by about the interval: at this
+# bound estimates stay within two message periods at batch 10); past it only while the
+# worker is saturated (busier than BUSY_SATURATED: it would fall behind), up to the
+# config's ``max_gather``. GATHER_GROWTH times shorter below BUSY_LOW, and from past
+# the bound back to it below BUSY_HIGH; off below GATHER_MIN. A single rig never gathers.
 GATHER_MIN = 0.005  # s
+GATHER_BOUND = 0.01  # s
 GATHER_GROWTH = 1.5
-BUSY_HIGH, BUSY_LOW = 0.75, 0.4
+BUSY_HIGH, BUSY_LOW, BUSY_SATURATED = 0.75, 0.4, 0.9
 BUSY_PERIOD = 0.5  # s over which the busy fraction is measured
 BACKLOG_SAID_EVERY = 10.0  # s: the recording's backlog is said at most this often
 METER_HOLD = 5.0  # s of a quiet worker (busy < BUSY_LOW) before the intake stops metering
+
+
+class GatherState(StrEnum):
+    """Why the worker waits between passes (the status's ``worker.gathering``)."""
+
+    OFF = "off"  # passes as input comes
+    BUSY = "busy"  # busier than BUSY_HIGH: within GATHER_BOUND
+    SATURATED = "saturated"  # past GATHER_BOUND, so as not to fall behind
 
 
 class Gathering:
@@ -68,21 +80,40 @@ class Gathering:
         """The worker was busy a fraction ``busy`` of the last period, serving ``rigs``."""
         self.busy = busy
         was, top = self.interval, self.top
+        bound = min(top, GATHER_BOUND)
         if rigs <= 1 or top < GATHER_MIN:
             self.interval = 0.0
-        elif busy > BUSY_HIGH:
+        elif busy > BUSY_SATURATED:
             self.interval = min(top, max(GATHER_MIN, GATHER_GROWTH * self.interval))
+        elif busy > BUSY_HIGH:  # up to the bound (held past it)
+            if self.interval < bound:
+                self.interval = min(bound, max(GATHER_MIN, GATHER_GROWTH * self.interval))
         elif busy < BUSY_LOW and self.interval:
             shorter = self.interval / GATHER_GROWTH
             self.interval = shorter if shorter >= GATHER_MIN else 0.0
+        elif self.interval > bound:  # busy no more than BUSY_HIGH: back towards the bound
+            self.interval = max(bound, self.interval / GATHER_GROWTH)
         if self.interval and not was:
             self.log(
                 f"worker busy {busy:.0%}: gathering input, a pass at most every "
-                f"{self.interval * 1e3:.0f} ms (up to {top * 1e3:.0f} ms while this "
-                "busy; latency grows by about half of it)"
+                f"{self.interval * 1e3:.0f} ms (up to {bound * 1e3:.0f} ms while this busy, "
+                f"{top * 1e3:.0f} ms while saturated; latency grows by about the interval)"
             )
+        elif was <= bound < self.interval:
+            self.log(
+                f"worker saturated (busy {busy:.0%}): passes up to every {top * 1e3:.0f} ms, "
+                f"past the {bound * 1e3:.0f} ms latency bound, so as not to fall behind"
+            )
+        elif was > bound >= self.interval and self.interval:
+            self.log(f"worker busy {busy:.0%}: passes within the {bound * 1e3:.0f} ms bound again")
         elif was and not self.interval:
             self.log(f"worker busy {busy:.0%}: passes as input comes again")
+
+    @property
+    def state(self) -> GatherState:
+        if not self.interval:
+            return GatherState.OFF
+        return GatherState.SATURATED if self.interval > GATHER_BOUND else GatherState.BUSY
 
 
 class Metering:
@@ -316,7 +347,12 @@ class Worker:
             self.ledger,
             s.group,
             self.counts,
-            worker={"busy": round(g.busy, 3), "gather_s": g.interval, "passes": self.passes},
+            worker={
+                "busy": round(g.busy, 3),
+                "gather_s": g.interval,
+                "gathering": g.state,
+                "passes": self.passes,
+            },
             samples_per_s=self.rate.per_s,
             recording=stats,
         )

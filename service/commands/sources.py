@@ -88,6 +88,11 @@ def make_source(args: argparse.Namespace):
         )
     if args.source in ("replay", "stdin"):
         return _log_source(args)
+    if getattr(args, "rig_id", None) is not None:
+        raise UsageError(
+            f"--rig-id names a replayed or piped rig, not --source {args.source}'s: its rigs "
+            "are rig<N> from --first-rig N"
+        )
     count, files = rig_count_and_files(args)
     if files and getattr(args, "rig_config", None):
         raise UsageError("--rig-config describes every rig: give it or --rigs FILE ..., not both")

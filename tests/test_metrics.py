@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
-from service.core.metrics import RollingMoments, SteadyMoments
+from service.core.metrics import FIRST_ROWS, RollingMoments, SteadyMoments
 
 
 def _brute(e):
@@ -31,6 +33,33 @@ def test_rolling_matches_brute_force_with_nans(chunk):
         for j in range(3):
             bm, bs = _brute(e[max(0, end - w) : end, j])
             np.testing.assert_allclose([mse[j], std[j]], [bm, bs], rtol=1e-10, equal_nan=True)
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    window=st.sampled_from([FIRST_ROWS + 1, 600, 5000]),
+    chunks=st.lists(
+        st.one_of(st.integers(1, 40), st.sampled_from([FIRST_ROWS, 2 * FIRST_ROWS, 970])),
+        min_size=1,
+        max_size=30,
+    ),
+)
+def test_rolling_is_the_last_window_whatever_the_chunks(window, chunks):
+    """While its ring grows to the window (from FIRST_ROWS rows), a chunk that ends on
+    the ring's last row must not wrap it: the window would be the ring's size."""
+    rng = np.random.default_rng(len(chunks))
+    e = rng.standard_normal((sum(chunks), 2))
+    e[::13, 1] = np.nan
+    r = RollingMoments(window, 2)
+    end = 0
+    for n in chunks:
+        r.update(e[end : end + n])
+        end += n
+        mse, std, cnt = r.mse_std()
+        for j in range(2):
+            part = e[max(0, end - window) : end, j]
+            assert cnt[j] == np.isfinite(part).sum()
+            np.testing.assert_allclose([mse[j], std[j]], _brute(part), rtol=1e-9, equal_nan=True)
 
 
 def test_rolling_window_of_nans_is_nan():

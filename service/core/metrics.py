@@ -116,8 +116,8 @@ class RollingMoments:
         """Push rows ``e`` of shape ``(n, channels)``."""
         n, w = e.shape[0], self.window
         rows = self.ring.shape[0]
-        if rows < w and self.pos + n > rows:  # (not wrapped yet: rows [0, pos) are filled)
-            grown = np.full((min(w, max(2 * rows, self.pos + n)), self.ring.shape[1]), np.nan)
+        if rows < w and self.pos + n >= rows:  # (never wrapped: rows [0, pos) are filled)
+            grown = np.full((min(w, max(2 * rows, self.pos + n + 1)), self.ring.shape[1]), np.nan)
             grown[:rows] = self.ring
             self.ring = grown
         if n >= w:

@@ -66,7 +66,7 @@ NOISE_RANGE = "--noise: sensor.noise_std = -1.0 is out of range: allowed 0 .. 0.
         (["demo", "--methods", "nope"], "unknown method 'nope'"),
         (["demo", "--param", "backward.H=-1"], "method 'backward'"),
         (["rig", "--source", "replay"], "needs --file"),
-        (["rig", "--rig-id", "mine", "--duration", "0.01"], "--rig-id names a replayed or piped"),
+        (["rig", "--rig-id", "mine", "--duration", "0.01"], "--rig-id mine: it names a replayed"),
         (
             ["rig", "--batch", "0", "--wait", "0", "--duration", "0.01"],
             "--batch: 0 is out of range",

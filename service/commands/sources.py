@@ -88,10 +88,11 @@ def make_source(args: argparse.Namespace):
         )
     if args.source in ("replay", "stdin"):
         return _log_source(args)
-    if getattr(args, "rig_id", None) is not None:
+    named = getattr(args, "rig_id", None)
+    if named is not None and named != f"rig{getattr(args, 'first_rig', 0)}":
         raise UsageError(
-            f"--rig-id names a replayed or piped rig, not --source {args.source}'s: its rigs "
-            "are rig<N> from --first-rig N"
+            f"--rig-id {named}: it names a replayed or piped rig; --source {args.source}'s "
+            "rigs are rig<N> from --first-rig N"
         )
     count, files = rig_count_and_files(args)
     if files and getattr(args, "rig_config", None):

@@ -6,12 +6,16 @@ from __future__ import annotations
 import csv
 import math
 import tomllib
+from dataclasses import replace
+
+import pytest
 
 from plant.rig_file import RigDescription
+from plant.simulation import PlantSimulation
 from service.cli import build_parser, main
 from service.core.feedback import parse_feedback
 from service.lab import loop_tune
-from service.lab.loop_study import LoopSpec, run_loop
+from service.lab.loop_study import GiveUp, LoopRuns, LoopSpec, Stop, run_loop, run_loops
 
 SHORT = loop_tune.LoopGoal(fs=(0.5,), seeds=(0,), duration=4.0, start=2.0)
 
@@ -25,7 +29,8 @@ def test_the_loop_tuner_never_picks_an_unstable_candidate_in_a_mostly_unstable_b
     # H >= 80 samples loses the loop within these 4 s; 30-40 holds it at 8-20 mm RMS
     r = _tune("three_point", bounds=["H_samples=30:2000"], workers=2)
     assert r.found and r.figures["stable"] and r.result.params["H_samples"] < 60
-    assert r.rejected["unstable"] >= 20  # most of the global stage lost the loop
+    invalid = r.rejected["unstable"] + r.rejected["lost"]  # (a run stopped once lost: lost)
+    assert r.rejected["unstable"] >= 10 and invalid >= 0.75 * r.result.evaluations
     assert not r.default_figures["stable"]  # the study's H = 100 samples cannot close it
 
 
@@ -37,13 +42,19 @@ def test_a_box_where_every_candidate_is_unstable_or_lost_gives_no_pick():
     assert "no valid setting" in loop_tune.result_line(r)
 
 
-def test_the_valve_budget_is_honoured_and_the_weight_trades_tracking_for_valve():
-    free = _tune("backward", bounds=["H_samples=2:30"])
+@pytest.fixture(scope="module")
+def free_backward():
+    """backward tuned over 2-20 samples in one process, no budget, no weight."""
+    return _tune("backward", bounds=["H_samples=2:20"], workers=1)
+
+
+def test_the_valve_budget_is_honoured_and_the_weight_trades_tracking_for_valve(free_backward):
+    free = free_backward
     budget = 0.8 * free.figures["valve_tv"]
     held = _tune(
         "backward",
         loop_tune.LoopGoal(**{**SHORT.__dict__, "max_valve_tv": budget}),
-        ["H_samples=2:30"],
+        ["H_samples=2:20"],
     )
     assert held.found and held.figures["valve_tv"] <= budget
     assert held.rejected["over_budget"] > 0
@@ -51,15 +62,46 @@ def test_the_valve_budget_is_honoured_and_the_weight_trades_tracking_for_valve()
     weighted = _tune(
         "backward",
         loop_tune.LoopGoal(**{**SHORT.__dict__, "valve_weight": 0.01}),
-        ["H_samples=2:30"],
+        ["H_samples=2:20"],
     )
     assert weighted.figures["valve_tv"] < free.figures["valve_tv"]
+
+
+def test_seeds_run_together_give_each_seeds_own_run_bit_for_bit():
+    spec = LoopSpec(1e-3, 0.5, "kalman q=3000", 3.0, 1.5)
+    rows, stopped = run_loops(LoopRuns(spec, (4, 7)))
+    alone = [run_loop(replace(spec, seed=s)) for s in (4, 7)]
+    assert stopped == "" and rows == alone and rows[0] != rows[1]
+
+
+@pytest.mark.parametrize(
+    ("feedback", "budget", "why"),
+    [
+        ("backward H_samples=300", None, {Stop.UNSTABLE, Stop.LOST}),  # loses the loop
+        ("backward H_samples=4", 100.0, {Stop.OVER_BUDGET}),  # holds it, valve ~1000 V/s
+        ("backward H_samples=4", None, {""}),  # valid: runs out
+    ],
+)
+def test_a_run_stops_early_only_once_its_verdict_is_sure(feedback, budget, why):
+    spec = LoopSpec(1e-3, 0.5, feedback, 4.0, 2.0)
+    goal = loop_tune.LoopGoal(seeds=(0, 1), duration=4.0, start=2.0, max_valve_tv=budget)
+    obj = loop_tune.LoopObjective("backward", RigDescription(), goal)
+    give_up = GiveUp(2, loop_tune.LOST_SHARE * PlantSimulation.A, budget)
+    rows, stopped = run_loops(LoopRuns(spec, (0, 1), give_up))
+    full, _ = run_loops(LoopRuns(spec, (0, 1)))
+    assert stopped in why
+    early, whole = loop_tune.loop_figures(rows, stopped), loop_tune.loop_figures(full)
+    assert (obj.rejection(early) is None) == (obj.rejection(whole) is None)
+    if stopped:  # the rest of the run was spared
+        assert obj.rejection(whole) is not None and rows != full
+    else:
+        assert rows == full
 
 
 def test_the_tuned_toml_runs_the_same_loop_through_rig_feedback(tmp_path):
     goal = loop_tune.LoopGoal(fs=(0.3, 0.5), seeds=(0, 1), duration=4.0, start=2.0)
     results = loop_tune.tune_loop(
-        ["backward", "three_point"], RigDescription(), goal, ["H_samples=2:20"], 2
+        ["backward", "three_point"], RigDescription(), goal, ["H_samples=2:12"], 2
     )
     path = tmp_path / "loop.toml"
     path.write_text(loop_tune.loop_toml(results, RigDescription()))
@@ -84,10 +126,10 @@ def test_the_tuned_toml_runs_the_same_loop_through_rig_feedback(tmp_path):
         assert f"rms_tracking = {again['rms_tracking'] * 1e3:.4f} mm" in text
 
 
-def test_parallel_and_serial_candidates_give_the_same_pick():
-    a = _tune("backward", bounds=["H_samples=2:30"], workers=1)
-    b = _tune("backward", bounds=["H_samples=2:30"], workers=2)
-    assert a.result.params == b.result.params and a.figures == b.figures
+def test_parallel_and_serial_candidates_give_the_same_pick(free_backward):
+    b = _tune("backward", bounds=["H_samples=2:20"], workers=2)
+    assert free_backward.result.params == b.result.params
+    assert free_backward.figures == b.figures
 
 
 def test_tune_feedback_command_writes_the_loop_toml_and_refuses_a_method(tmp_path, capsys):

@@ -3,21 +3,31 @@
 
 On the default bench, per method: the loop tuner at ``f`` (runs of ``duration`` s scored
 from ``start`` s, ``seeds``), then the pick on the study's protocol (20 s, steady state
-``[5, 20] s``, seed 0), the figures the closed-loop manual's tables hold:
+``[5, 20] s``) over ``protocol_seeds``: seeds none of the tuning's (the pick is checked
+out of sample, its figure not the optimist's one it was chosen on), the same for the
+pick, the hand-picked setting and the true state (common random numbers: the ratios
+compare settings on the same sensor noise). The figures are pooled over those seeds as
+the tuner pools its runs (``loop_tune.loop_figures``):
 
 * ``rms_tracking_mm``, ``valve_tv`` (V/s): the pick's loop at ``f``;
 * ``vs_truth = rms_tracking / rms_tracking(true-state loop)`` at ``f``;
 * ``vs_hand_picked = rms_tracking / rms_tracking(hand-picked setting)`` at ``f`` (the
   manual's, :data:`~.settings.HAND_PICKED`; none for a method without one), with the
-  hand-picked setting's ``hand_picked_valve_tv``;
-* ``stable_all_f``: the pick holds the loop at every ``check_fs`` (the study's 0.1-1 Hz);
-* ``tune_s``: the tuning's wall time.
+  hand-picked setting's ``hand_picked_mm`` and ``hand_picked_valve_tv``, and
+  ``valve_vs_hand_picked``, the pick's valve activity over the hand-picked one's (the
+  price of a lower ``vs_hand_picked``, when above 1);
+* ``stable_all_f``: the pick holds the loop at every ``check_fs`` (the study's 0.1-1 Hz)
+  and every seed;
+* ``tune_s``: the tuning's wall time (``workers`` processes: the figure depends on the
+  cores free).
 
 Targets: every pick ``stable_all_f`` and ``vs_hand_picked <= 1``; the best pick at or
 below the best hand-picked figure; each tuning under 2 minutes.
 """
 
 from __future__ import annotations
+
+import os
 
 from .report import Column, Format, render
 from .settings import HAND_PICKED, LoopTuneBench
@@ -30,8 +40,10 @@ COLUMNS = [
     Column("RMS tracking (mm)", "rms_tracking_mm", ".3f"),
     Column("vs truth", "vs_truth", ".2f"),
     Column("vs hand-picked", "vs_hand_picked", ".3f"),
+    Column("hand-picked (mm)", "hand_picked_mm", ".3f"),
     Column("valve (V/s)", "valve_tv", ".0f"),
     Column("hand-picked valve (V/s)", "hand_picked_valve_tv", ".0f"),
+    Column("valve vs hand-picked", "valve_vs_hand_picked", ".2f"),
     Column("stable 0.1-1 Hz", "stable_all_f"),
     Column("tune (s)", "tune_s", ".1f"),
 ]
@@ -42,7 +54,7 @@ def run(bench: LoopTuneBench, progress=lambda m: None) -> list[dict]:
     from plant.rig_file import RigDescription
 
     from ..lab import loop_tune
-    from ..lab.loop_study import LoopSpec, run_loop
+    from ..lab.loop_study import LoopRuns, LoopSpec, run_loops
     from ..lab.parallel import run_each
 
     rig = RigDescription()
@@ -50,40 +62,49 @@ def run(bench: LoopTuneBench, progress=lambda m: None) -> list[dict]:
     workers = bench.workers or None
     results = loop_tune.tune_loop(list(bench.methods), rig, goal, None, workers, progress)
 
-    def protocol(feedback: str, f: float) -> LoopSpec:
-        return LoopSpec(
+    def protocol(feedback: str, f: float) -> LoopRuns:
+        spec = LoopSpec(
             rig.control_h or 1e-3, f, feedback, bench.protocol_duration, bench.protocol_start
         )
+        return LoopRuns(spec, bench.protocol_seeds)
 
-    specs = {protocol("truth", bench.f)}
-    specs |= {protocol(fb, bench.f) for m, fb in HAND_PICKED.items() if m in bench.methods}
-    specs |= {protocol(r.feedback, f) for r in results if r.found for f in bench.check_fs}
-    specs |= {protocol(r.feedback, bench.f) for r in results if r.found}
-    figures = dict(run_each(run_loop, sorted(specs, key=repr), workers))
+    tasks = {protocol("truth", bench.f)}
+    tasks |= {protocol(fb, bench.f) for m, fb in HAND_PICKED.items() if m in bench.methods}
+    tasks |= {protocol(r.feedback, f) for r in results if r.found for f in bench.check_fs}
+    ran = run_each(run_loops, sorted(tasks, key=repr), workers)
+    figures = {task: loop_tune.loop_figures(rows) for task, (rows, _) in ran}
     truth = figures[protocol("truth", bench.f)]
+    cores = workers or os.cpu_count() or 1  # the processes candidates ran in (Workers')
     rows = []
     for r in results:
         hand = HAND_PICKED.get(r.method)
         hand_fig = figures[protocol(hand, bench.f)] if hand else None
-        row = {"method": r.method, "params": loop_tune.param_text(r.result.settings)}
+        row = {
+            "method": r.method,
+            "params": loop_tune.param_text(r.result.settings),
+            "workers": cores,
+        }
         if not r.found:
             rows.append({**row, "params": None, "stable_all_f": False, "tune_s": r.result.wall_s})
             continue
         pick = figures[protocol(r.feedback, bench.f)]
         held = all(figures[protocol(r.feedback, f)]["stable"] for f in bench.check_fs)
+        hand_ok = hand_fig is not None and hand_fig["stable"]
         rows.append(
             {
                 **row,
                 "rms_tracking_mm": pick["rms_tracking"] * 1e3,
                 "vs_truth": pick["rms_tracking"] / truth["rms_tracking"],
-                "vs_hand_picked": (
-                    pick["rms_tracking"] / hand_fig["rms_tracking"]
-                    if hand_fig and hand_fig["stable"]
-                    else None
-                ),
+                "vs_hand_picked": pick["rms_tracking"] / hand_fig["rms_tracking"]
+                if hand_ok
+                else None,
                 "valve_tv": pick["valve_tv"],
                 "hand_picked": hand,
+                "hand_picked_mm": hand_fig["rms_tracking"] * 1e3 if hand_ok else None,
                 "hand_picked_valve_tv": hand_fig["valve_tv"] if hand_fig else None,
+                "valve_vs_hand_picked": pick["valve_tv"] / hand_fig["valve_tv"]
+                if hand_ok
+                else None,
                 "stable_all_f": held,
                 "tune_s": r.result.wall_s,
             }

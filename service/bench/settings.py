@@ -101,5 +101,8 @@ class LoopTuneBench:
     duration: float = 10.0  # s: a tuning candidate's run ...
     start: float = 4.0  # ... scored from this s
     protocol_duration: float = 20.0  # s: the pick's figures, the study's protocol ...
-    protocol_start: float = 5.0  # ... from this s, seed 0
+    protocol_start: float = 5.0  # ... from this s, ...
+    # ... over these sensor seeds, the same for the pick, the hand-picked setting and the
+    # true state (common random numbers), none of the tuning's (a check out of sample)
+    protocol_seeds: tuple[int, ...] = (10, 11, 12, 13)
     workers: int = 0  # 0: one per core

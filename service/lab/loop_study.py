@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import sys
 from dataclasses import dataclass, field
+from enum import StrEnum
 
 import numpy as np
 
@@ -60,32 +61,113 @@ class LoopSpec:
     bench: RigDescription = field(default_factory=RigDescription)
 
 
+@dataclass(frozen=True)
+class GiveUp:
+    """When a tuner's runs stop before their end: the candidate they belong to (``runs``
+    runs in all, over every ``f`` and seed) is invalid as soon as one run is unstable,
+    or as soon as the runs simulated so far already put its pooled RMS tracking over
+    ``lost_rms`` (m) or its mean valve activity over ``max_valve_tv`` (V/s, None: no
+    budget). Both figures only grow with more samples (sums of squares and of ``|du|``
+    over the steady state, the other runs' at least 0), so a stop never changes a
+    verdict, only spares the rest of the run."""
+
+    runs: int
+    lost_rms: float
+    max_valve_tv: float | None = None
+
+
+class Stop(StrEnum):
+    """Why runs under a :class:`GiveUp` stopped early ("" in the rows: they ran out)."""
+
+    UNSTABLE = "unstable"
+    LOST = "lost"
+    OVER_BUDGET = "over_budget"
+
+
+@dataclass(frozen=True)
+class LoopRuns:
+    """``spec``'s loop once per sensor seed of ``seeds`` (``spec.seed`` ignored),
+    simulated together, one rig per seed; ``give_up``: stop early (None: run out)."""
+
+    spec: LoopSpec
+    seeds: tuple[int, ...]
+    give_up: GiveUp | None = None
+
+
+BLOCK = 0.25  # s: the closed loop is simulated in blocks this long (a stop is checked after each)
+
+
 def run_loop(spec: LoopSpec) -> dict:
     """One closed-loop run and its figures (see the module's docstring); ValueError if
     it ends before its steady start."""
+    (row,), _ = run_loops(LoopRuns(spec, (spec.seed,)))
+    return row
+
+
+def run_loops(runs: LoopRuns) -> tuple[list[dict], str]:
+    """The rows of ``runs`` (one per seed, each what :func:`run_loop` gives for that seed,
+    bit for bit, while not stopped) and why they stopped (a :class:`Stop`, "" when they
+    ran out). A stopped run's figures are those of the samples simulated."""
+    spec, seeds, give_up = runs.spec, runs.seeds, runs.give_up
     check_steady(spec.duration, spec.start)
-    b, ch = spec.bench, spec.control_h
-    sim = PlantSimulation(h=ch, f=spec.f, rig=b.rig, controller=b.controller, control_h=ch)
+    b, ch, R = spec.bench, spec.control_h, len(seeds)
+    sim = PlantSimulation(h=ch, f=spec.f, rig=b.rig, controller=b.controller, control_h=ch, rigs=R)
     n = round(spec.duration / ch)
-    if spec.feedback == FEEDBACK_TRUTH:
-        truth, ref, u = sim.advance(n)
-    else:
+    est, measure = None, None
+    if spec.feedback != FEEDBACK_TRUTH:
         _, est = parse_feedback(spec.feedback, ch)
-        sensor = SensorArray([Sensor(b.sensor, spec.seed)])
-        truth, ref, _, loop = sim.advance_closed(n, sensor.measure, est)
-        u = loop.u
-    figures = LoopMetrics(ch, window=1, steady_start=spec.start)
-    figures.update(np.arange(n) * ch, u[:, 0], truth.y[:, 0] - ref.y[:, 0])
-    steady = {name: f["steady"] for name, f in figures.figures().items()}
-    why = sim.unstable[0]
-    return {
-        "control_h": ch,
-        "f_eq": spec.f,
-        "feedback": spec.feedback,
-        **{name: float("nan") if x is None else x for name, x in steady.items()},
-        "stable": why is None,
-        "condition": why or "",
-    }
+        measure = SensorArray([Sensor(b.sensor, s) for s in seeds]).measure
+    u, e = np.empty((n, R)), np.empty((n, R))  # command (V), true tracking error (m)
+    t = np.arange(n) * ch
+    steady = t >= spec.start  # as LoopMetrics counts its steady state
+    block = max(1, round(BLOCK / ch)) if give_up else n
+    done, stopped = 0, ""
+    while done < n and not stopped:
+        m = min(block, n - done)
+        if est is None:
+            truth, ref, u[done : done + m] = sim.advance(m)
+        else:
+            truth, ref, _, loop = sim.advance_closed(m, measure, est)
+            u[done : done + m] = loop.u
+        e[done : done + m] = truth.y - ref.y
+        done += m
+        if give_up:
+            stopped = _stop(give_up, sim, u[:done], e[:done], steady, ch)
+    rows = []
+    for r, why in enumerate(sim.unstable):
+        fig = LoopMetrics(ch, window=1, steady_start=spec.start)
+        fig.update(t[:done], u[:done, r], e[:done, r])
+        figures = {name: f["steady"] for name, f in fig.figures().items()}
+        rows.append(
+            {
+                "control_h": ch,
+                "f_eq": spec.f,
+                "feedback": spec.feedback,
+                **{name: float("nan") if x is None else x for name, x in figures.items()},
+                "stable": why is None,
+                "condition": why or "",
+            }
+        )
+    return rows, stopped
+
+
+def _stop(give_up: GiveUp, sim, u: np.ndarray, e: np.ndarray, steady: np.ndarray, ch) -> str:
+    """Why the runs simulated so far (``u`` V, ``e`` m, ``(k, R)``, the first ``k`` of
+    a whole run's samples; ``steady``: which of them are in the steady state) can stop
+    now (:class:`GiveUp`), "" while the verdict is open."""
+    if any(why is not None for why in sim.unstable):
+        return Stop.UNSTABLE
+    k = len(e)
+    whole = give_up.runs * int(steady.sum())  # steady samples of all the candidate's runs
+    sq = float(np.sum(e[steady[:k]] ** 2))  # m^2, over these runs' steady samples so far
+    margin = 1 + 1e-9  # the sums are rounded: stop only past the bound
+    if sq > whole * give_up.lost_rms**2 * margin:
+        return Stop.LOST
+    budget = give_up.max_valve_tv
+    if budget is None:
+        return ""
+    tv = float(np.sum(np.abs(np.diff(u, axis=0))[steady[1:k]]))  # V, |du| at steady samples
+    return Stop.OVER_BUDGET if tv / ch > whole * budget * margin else ""
 
 
 def run_loop_grid(

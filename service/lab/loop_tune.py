@@ -16,9 +16,18 @@ carriage oscillates across the stroke rather than following), when a figure is n
 finite, or when ``valve_tv`` exceeds the budget ``max_valve_tv`` (``--max-valve-tv``,
 V/s); each is counted.
 
+Every candidate runs on the same seeds (common random numbers: two candidates are
+compared on the same sensor noise, not on their luck); a candidate's seeds at one ``f``
+are simulated together, one rig per seed (``loop_study.run_loops``, each seed's figures
+bit for bit its own run's), and its runs stop as soon as the candidate is sure to be
+invalid (``loop_study.GiveUp``: a run unstable, the pooled tracking already past
+``A / 4`` or the valve activity past the budget; a candidate stopped as lost before a
+run would have gone unstable is counted lost).
+
 The search is the tuner's own (``tune.tune_method``: its box, its Sobol global stage,
-its local searches), at the loop's period ``control_h``; a candidate's runs, and the
-global stage's candidates together, are spread over processes (``parallel.Workers``).
+its local searches, with this module's :data:`PLAN`), at the loop's period
+``control_h``; the candidates a stage hands over together are spread over processes
+(``parallel.Workers``), a lone candidate's seeds split over them.
 """
 
 from __future__ import annotations
@@ -29,18 +38,28 @@ from dataclasses import dataclass, field
 from enum import StrEnum
 from typing import Any
 
+import numpy as np
+
 import estimators
 from plant.rig_file import RigDescription
 from plant.simulation import PlantSimulation
 
-from .loop_study import LoopSpec, run_loop
+from .loop_study import GiveUp, LoopRuns, LoopSpec, run_loops
 from .parallel import Workers
 from .search_box import fixed_params, parse_bounds, search_bounds
-from .tune import TuneResult, config_toml, param_text, tune_method
+from .tune import Plan, TuneResult, config_toml, param_text, tune_method
 
 FIGURES = ("rms_tracking", "rms_chattering", "valve_tv")  # m, m, V/s
 LOST_SHARE = 0.25  # RMS tracking above this share of the amplitude: a lost loop
-EXHAUSTIVE = 64  # a discrete box of at most this many candidates is run whole
+# how the tuner's search spends its candidates here (each is ~0.2 s of simulation per
+# frequency): a discrete box of at most 64 is run whole; the three local starts are
+# ranked after a compass search down to steps of 1/16 and only the best goes on (the
+# compass to its finest step, the simplex, ...); a simplex stops once 1e-3 of the
+# unit cube wide and within 0.1 % of J (the figures differ by ~0.5 % from seed to seed:
+# finer steps chase the sensor noise of the seeds)
+PLAN = Plan(
+    exhaustive=64, starts=3, refine=1, rank_step=1 / 16, simplex_xatol=1e-3, simplex_ftol=1e-3
+)
 
 
 class Rejection(StrEnum):
@@ -98,10 +117,10 @@ def _word(v: Any) -> str:
     return str(v) if isinstance(v, str) else repr(v)
 
 
-def loop_figures(runs: list[dict]) -> dict[str, Any]:
+def loop_figures(runs: list[dict], stopped: str = "") -> dict[str, Any]:
     """The figures of one candidate from its runs: RMS of the runs' RMS tracking and
-    chattering (m), mean valve activity (V/s), whether every run held, and the first
-    failure."""
+    chattering (m), mean valve activity (V/s), whether every run held, the first
+    failure, and why its runs stopped early (a ``loop_study.Stop``, "": they ran out)."""
     n = len(runs)
     failed = [r["condition"] for r in runs if not r["stable"]]
     return {
@@ -110,6 +129,7 @@ def loop_figures(runs: list[dict]) -> dict[str, Any]:
         "valve_tv": sum(r["valve_tv"] for r in runs) / n,
         "stable": not failed,
         "condition": failed[0] if failed else "",
+        "stopped": str(stopped),
     }
 
 
@@ -148,8 +168,9 @@ class LoopObjective:
     def not_finite(self) -> int:
         return self.rejected[Rejection.NOT_FINITE]
 
-    def specs(self, params: dict[str, Any]) -> list[LoopSpec] | None:
-        """The runs of one candidate (None: the estimator refuses it)."""
+    def runs(self, params: dict[str, Any]) -> list[LoopRuns] | None:
+        """The runs of one candidate, one task per frequency over every seed (None: the
+        estimator refuses it), each to stop as soon as the candidate is invalid."""
         from ..core.feedback import parse_feedback
         from .objective import estimator_params
 
@@ -159,30 +180,52 @@ class LoopObjective:
         except ValueError:
             return None
         g = self.goal
+        give_up = GiveUp(len(g.fs) * len(g.seeds), LOST_SHARE * PlantSimulation.A, g.max_valve_tv)
         return [
-            LoopSpec(self.h, f, spec, g.duration, g.start, seed, self.bench)
+            LoopRuns(
+                LoopSpec(self.h, f, spec, g.duration, g.start, 0, self.bench), g.seeds, give_up
+            )
             for f in g.fs
-            for seed in g.seeds
         ]
 
     def prefetch(self, candidates: list[dict[str, Any]]) -> None:
         """Run every new candidate of ``candidates`` at once (over the pool)."""
-        todo, runs = [], []
+        todo, tasks = [], []
         for params in candidates:
             key = _key(params)
             if key in self.figures or any(k == key for k, _ in todo):
                 continue
-            specs = self.specs(params)
-            if specs is None:
+            runs = self.runs(params)
+            if runs is None:
                 self.figures[key] = None
                 continue
-            todo.append((key, len(specs)))
-            runs += specs
-        done = self.pool.map(run_loop, runs) if self.pool else [run_loop(s) for s in runs]
+            todo.append((key, len(runs)))
+            tasks += runs
+        tasks, parts = self._spread(tasks)
+        done = self.pool.map(run_loops, tasks) if self.pool else [run_loops(t) for t in tasks]
+        done = _joined(done, parts)
         at = 0
         for key, n in todo:
-            self.figures[key] = loop_figures(done[at : at + n])
+            part = done[at : at + n]
+            stops = [why for _, why in part if why]
+            self.figures[key] = loop_figures([r for rows, _ in part for r in rows], *stops[:1])
             at += n
+
+    def _spread(self, tasks: list[LoopRuns]) -> tuple[list[LoopRuns], list[int]]:
+        """``tasks`` with their seeds split so that there are as many tasks as workers
+        where there are fewer (a lone candidate of a local search still uses every core;
+        otherwise a task's seeds run together, one simulation for all), and how many
+        pieces each task became."""
+        workers = self.pool.workers if self.pool else 1
+        if not tasks or len(tasks) >= workers:
+            return tasks, [1] * len(tasks)
+        out, parts = [], []
+        for task in tasks:
+            k = min(len(task.seeds), math.ceil(workers / len(tasks)))
+            groups = [g.tolist() for g in np.array_split(np.array(task.seeds), k)]
+            out += [LoopRuns(task.spec, tuple(g), task.give_up) for g in groups]
+            parts.append(k)
+        return out, parts
 
     def pick_figures(self, params: dict[str, Any]) -> dict[str, Any] | None:
         """The loop figures of a setting (None: refused at ``control_h``)."""
@@ -201,6 +244,8 @@ class LoopObjective:
             return Rejection.REFUSED
         if not fig["stable"]:
             return Rejection.UNSTABLE
+        if fig["stopped"]:  # lost or over budget before the runs' end (GiveUp)
+            return Rejection(fig["stopped"])
         if not all(math.isfinite(fig[k]) for k in FIGURES):
             return Rejection.NOT_FINITE
         if fig["rms_tracking"] > LOST_SHARE * PlantSimulation.A:
@@ -208,6 +253,18 @@ class LoopObjective:
         if self.goal.max_valve_tv is not None and fig["valve_tv"] > self.goal.max_valve_tv:
             return Rejection.OVER_BUDGET
         return None
+
+
+def _joined(done: list[tuple[list[dict], str]], parts: list[int]):
+    """The results of tasks split into ``parts`` pieces each, joined back (rows in
+    order, the first piece's reason to stop)."""
+    out, at = [], 0
+    for k in parts:
+        pieces = done[at : at + k]
+        stops = [why for _, why in pieces if why]
+        out.append(([r for rows, _ in pieces for r in rows], stops[0] if stops else ""))
+        at += k
+    return out
 
 
 def _key(params: dict[str, Any]) -> tuple:
@@ -277,7 +334,7 @@ def tune_loop(
             t0 = time.perf_counter()
             obj = LoopObjective(m, bench, goal, pool)
             fixed = fixed_params(m, noise_var, overrides[m])
-            res = tune_method(obj, box(m, overrides[m]), fixed=fixed, exhaustive=EXHAUSTIVE)
+            res = tune_method(obj, box(m, overrides[m]), fixed=fixed, plan=PLAN)
             res.wall_s = time.perf_counter() - t0
             out.append(
                 LoopTuneResult(

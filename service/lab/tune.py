@@ -41,6 +41,7 @@ from __future__ import annotations
 import itertools
 import math
 import time
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -83,6 +84,7 @@ __all__ = [
     "BoundKind",
     "Bounds",
     "Objective",
+    "Plan",
     "TuneResult",
     "config_toml",
     "defaults",
@@ -105,6 +107,26 @@ STARTS = 3  # local searches, from the best global points of distinct basins
 APART = 0.25  # ... at least this far apart in some coordinate of the unit cube
 GLOBAL_PER_DIM = 32  # Sobol points per dimension (rounded up to a power of two)
 GAIN = 1e-4  # a move must lower the MSE by this fraction to count
+
+
+@dataclass(frozen=True)
+class Plan:
+    """How much the search spends: a discrete box of at most ``exhaustive`` points is
+    tried whole; otherwise ``starts`` local searches, of which the ``refine`` best after
+    their first compass search (down to ``rank_step``, None: its finest) go on to the
+    rest (the others stop there), each
+    Nelder-Mead stage stopping
+    after ``simplex_evals`` evaluations per continuous dimension or when its simplex is
+    both ``simplex_xatol`` wide (unit cube) and its values within ``simplex_ftol`` of
+    the objective where it started (relative; 0: only the budget stops it)."""
+
+    exhaustive: int = EXHAUSTIVE
+    starts: int = STARTS
+    refine: int = STARTS  # of the starts, the best this many after their first compass
+    rank_step: float | None = None  # the starts' first compass stops here (None: finest)
+    simplex_evals: int = 100
+    simplex_xatol: float = 1e-5
+    simplex_ftol: float = 0.0
 
 
 def _sobol(d: int, seed: int = 0) -> np.ndarray:
@@ -131,10 +153,10 @@ def _search(
     bounds: list[Bounds],
     start: dict[str, Any],
     seed: int,
-    exhaustive: int = EXHAUSTIVE,
+    plan: Plan,
 ) -> dict:
-    """The best point of the module's search within ``bounds``, from ``start``; a
-    discrete box of at most ``exhaustive`` points is tried whole."""
+    """The best point of the module's search within ``bounds``, from ``start``, as
+    ``plan`` spends it."""
 
     def point(u: np.ndarray) -> dict[str, Any]:
         return {**start, **{b.name: b.at(x) for b, x in zip(bounds, u, strict=True)}}
@@ -145,7 +167,7 @@ def _search(
     ahead = getattr(obj, "prefetch", None)  # an objective that runs candidates together
     if ahead is not None:
         score.prefetch = lambda us: ahead([point(u) for u in us])
-    grid = _exhaustive(bounds, exhaustive)
+    grid = _exhaustive(bounds, plan.exhaustive)
     if grid is not None:  # a small discrete box: try every point
         _prefetch(score, grid)
         return min((point(u) for u in grid), key=obj)
@@ -160,11 +182,17 @@ def _search(
         far = all(np.max(np.abs(cloud[i] - u)) >= APART for u in starts)
         if far and math.isfinite(f):
             starts.append(cloud[i])
-        if len(starts) == STARTS:
+        if len(starts) == plan.starts:
             break
     best_u, best_f = (cloud[scored[0][1]], scored[0][0])
-    for u in starts:
-        u, f = _local(score, bounds, u.copy())
+    coarse = [_compass(score, bounds, u.copy(), 0.25, plan.rank_step) for u in starts]
+    refined = sorted(range(len(coarse)), key=lambda k: coarse[k][1])[: plan.refine]
+    for k in range(len(coarse)):
+        u, f = coarse[k]
+        if k in refined:
+            if plan.rank_step is not None:  # the compass on down to its finest step
+                u, f = _compass(score, bounds, u, plan.rank_step / 2)
+            u, f = _refine(score, bounds, u, f, plan)
         if f < best_f:
             best_u, best_f = u, f
     return point(best_u)
@@ -175,16 +203,16 @@ def tune_method(
     bounds: list[Bounds],
     seed: int = 0,
     fixed: dict[str, Any] | None = None,
-    exhaustive: int = EXHAUSTIVE,
+    plan: Plan = Plan(),
 ) -> TuneResult:
-    """The search of the module's docstring within ``bounds``: every point of a discrete
-    box of at most ``exhaustive`` points, else a Sobol global stage and local searches
-    from distinct basins. ``fixed`` (see :func:`fixed_params`) replaces defaults that are
-    not searched."""
+    """The search of the module's docstring within ``bounds``: every point of a small
+    discrete box, else a Sobol global stage and local searches from distinct basins, as
+    ``plan`` spends them. ``fixed`` (see :func:`fixed_params`) replaces defaults that
+    are not searched."""
     t0 = time.perf_counter()
     fixed = fixed or {}
     start = _start(obj, bounds, fixed)
-    params = _search(obj, bounds, start, seed, exhaustive)
+    params = _search(obj, bounds, start, seed, plan)
     mse = obj(params)
     own = defaults(obj.method)
     default = {**start, **{k: own[k] for k in fixed}}  # (in the box, unfixed)
@@ -277,11 +305,10 @@ def _exhaustive(bounds: list[Bounds], most: int = EXHAUSTIVE) -> list[np.ndarray
     return [np.array(p) for p in itertools.product(*axes)]
 
 
-def _local(score, bounds: list[Bounds], u: np.ndarray) -> tuple[np.ndarray, float]:
-    """From ``u``: a compass search, Nelder-Mead over the continuous coordinates (it
-    follows a valley across the axes, where a compass search stalls), the compass again,
-    and a scan of each window's neighbourhood."""
-    u, f = _compass(score, bounds, u, 0.25)
+def _refine(score, bounds: list[Bounds], u: np.ndarray, f: float, plan: Plan):
+    """From ``u`` (objective ``f``), where a compass search ended: Nelder-Mead over the
+    continuous coordinates (it follows a valley across the axes, where a compass search
+    stalls), the compass again, and a scan of each window's neighbourhood."""
     free = [i for i, b in enumerate(bounds) if b.kind in (BoundKind.FLOAT, BoundKind.LINEAR)]
     if free:
 
@@ -299,9 +326,9 @@ def _local(score, bounds: list[Bounds], u: np.ndarray) -> tuple[np.ndarray, floa
             method="Nelder-Mead",
             bounds=[(0.0, 1.0)] * len(free),
             options={
-                "maxfev": 100 * len(free),
-                "xatol": 1e-5,
-                "fatol": 0.0,
+                "maxfev": plan.simplex_evals * len(free),
+                "xatol": plan.simplex_xatol,
+                "fatol": plan.simplex_ftol * abs(f) if math.isfinite(f) else 0.0,
                 "initial_simplex": simplex,
             },
         )
@@ -313,10 +340,14 @@ def _local(score, bounds: list[Bounds], u: np.ndarray) -> tuple[np.ndarray, floa
     return _scan_windows(score, bounds, u, f)
 
 
-def _compass(score, bounds: list[Bounds], u: np.ndarray, step: float) -> tuple[np.ndarray, float]:
-    """Coordinate-wise pattern search in the unit cube from ``u``."""
+def _compass(
+    score, bounds: list[Bounds], u: np.ndarray, step: float, finest: float | None = None
+) -> tuple[np.ndarray, float]:
+    """Coordinate-wise pattern search in the unit cube from ``u``, its step halved down
+    to ``finest`` (None: the module's finest for the box's dimensions)."""
     f = score(u)
-    finest = FINEST_STEP if len(bounds) > 3 else FINEST_STEP / 4
+    if finest is None:
+        finest = FINEST_STEP if len(bounds) > 3 else FINEST_STEP / 4
     while step >= finest:
         improved = False
         for i, b in enumerate(bounds):

@@ -220,3 +220,34 @@ def test_study_tuned_runs_each_method_at_its_loop_tuned_setting(tmp_path):
     assert feedbacks == ["truth", "backward H_samples=5", "kalman q=4000.0"]
     assert main(["study", "--feedback", "backward", "--tuned", str(tuned)]) == 2
     assert main(["study", "--tuned", str(tuned)]) == 2
+
+
+def test_bench_loop_tune_checks_the_pick_and_the_hand_picked_on_the_same_held_out_seeds():
+    from service.bench import loop_tune as bench_loop_tune
+    from service.bench.settings import HAND_PICKED, LoopTuneBench
+
+    bench = LoopTuneBench(
+        methods=("backward",),
+        check_fs=(0.5,),
+        seeds=(0,),
+        duration=3.0,
+        start=1.5,
+        protocol_duration=3.0,
+        protocol_start=1.5,
+        protocol_seeds=(10, 11),
+        workers=2,
+    )
+    (row,) = bench_loop_tune.run(bench)
+    assert not set(bench.seeds) & set(bench.protocol_seeds)  # checked out of sample
+
+    def pooled(feedback):  # each seed alone, by run_loop
+        runs = [run_loop(LoopSpec(1e-3, 0.5, feedback, 3.0, 1.5, s)) for s in (10, 11)]
+        return loop_tune.loop_figures(runs)
+
+    pick = pooled(row["feedback"])
+    hand = pooled(HAND_PICKED["backward"])
+    assert row["rms_tracking_mm"] == pick["rms_tracking"] * 1e3
+    assert row["vs_hand_picked"] == pick["rms_tracking"] / hand["rms_tracking"]
+    assert row["valve_vs_hand_picked"] == pick["valve_tv"] / hand["valve_tv"]
+    assert row["hand_picked_mm"] == hand["rms_tracking"] * 1e3
+    assert row["stable_all_f"] and row["workers"] == 2 and row["tune_s"] > 0

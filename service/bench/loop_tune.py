@@ -9,6 +9,7 @@ pick, the hand-picked setting and the true state (common random numbers: the rat
 compare settings on the same sensor noise). The figures are pooled over those seeds as
 the tuner pools its runs (``loop_tune.loop_figures``):
 
+* ``feedback``: the pick as ``rig --feedback`` words;
 * ``rms_tracking_mm``, ``valve_tv`` (V/s): the pick's loop at ``f``;
 * ``vs_truth = rms_tracking / rms_tracking(true-state loop)`` at ``f``;
 * ``vs_hand_picked = rms_tracking / rms_tracking(hand-picked setting)`` at ``f`` (the
@@ -19,7 +20,8 @@ the tuner pools its runs (``loop_tune.loop_figures``):
 * ``stable_all_f``: the pick holds the loop at every ``check_fs`` (the study's 0.1-1 Hz)
   and every seed;
 * ``tune_s``: the tuning's wall time (``workers`` processes: the figure depends on the
-  cores free).
+  cores free), and the ``candidates`` it ran (what the time is spent on, whatever the
+  machine's load).
 
 Targets: every pick ``stable_all_f`` and ``vs_hand_picked <= 1``; the best pick at or
 below the best hand-picked figure; each tuning under 2 minutes.
@@ -83,6 +85,7 @@ def run(bench: LoopTuneBench, progress=lambda m: None) -> list[dict]:
             "method": r.method,
             "params": loop_tune.param_text(r.result.settings),
             "workers": cores,
+            "candidates": r.result.evaluations,
         }
         if not r.found:
             rows.append({**row, "params": None, "stable_all_f": False, "tune_s": r.result.wall_s})
@@ -93,6 +96,7 @@ def run(bench: LoopTuneBench, progress=lambda m: None) -> list[dict]:
         rows.append(
             {
                 **row,
+                "feedback": r.feedback,
                 "rms_tracking_mm": pick["rms_tracking"] * 1e3,
                 "vs_truth": pick["rms_tracking"] / truth["rms_tracking"],
                 "vs_hand_picked": pick["rms_tracking"] / hand_fig["rms_tracking"]

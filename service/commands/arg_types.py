@@ -121,6 +121,18 @@ def http_address(text: str) -> str:
     return text
 
 
+def listen_address(text: str) -> tuple[str, int]:
+    """``[HOST:]PORT`` a server listens on (host 127.0.0.1 unless given; port 0: any)."""
+    host, _, number = text.rpartition(":")
+    try:
+        port = int(number)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected [HOST:]PORT, got {text!r}") from None
+    if not 0 <= port <= 65535:
+        raise argparse.ArgumentTypeError(f"port must be in [0, 65535], got {port}")
+    return host.strip("[]") or "127.0.0.1", port
+
+
 def window_or_auto(text: str) -> float | str:
     """``auto`` or a smoothed reference's window in s (the range the service takes)."""
     if text == "auto":

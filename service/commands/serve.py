@@ -14,7 +14,15 @@ import os
 import sys
 
 from ..core.config import ServiceConfig
-from .arg_types import at_least, http_address, port, positive, retire, service_setting
+from .arg_types import (
+    at_least,
+    http_address,
+    listen_address,
+    port,
+    positive,
+    retire,
+    service_setting,
+)
 from .options import (
     LIVE_WINDOW,
     UsageError,
@@ -27,6 +35,7 @@ from .options import (
 )
 
 RERUN_PORT = 9876  # Rerun's own default gRPC port
+FOXGLOVE_PORT = 8765  # the port the Foxglove app proposes for a WebSocket connection
 PROMETHEUS_PORT = "9464"  # the port Prometheus exporters conventionally take
 STATUS_INTERVAL_TTY = 5.0  # s between status lines on a terminal ...
 STATUS_INTERVAL_PIPE = 30.0  # ... and into a file or a pipe
@@ -89,6 +98,18 @@ def _add_sinks(p: argparse.ArgumentParser) -> None:
         help="serve the status as Prometheus metrics on http://HOST:PORT/metrics "
         "(127.0.0.1:%(const)s)",
     )
+    f = p.add_argument_group("foxglove sinks (combinable with the Rerun sinks)")
+    f.add_argument(
+        "--foxglove",
+        nargs="?",
+        type=listen_address,
+        const=listen_address(str(FOXGLOVE_PORT)),
+        default=None,
+        metavar="[HOST:]PORT",
+        help="host a Foxglove WebSocket server the Foxglove app connects to "
+        f"(127.0.0.1:{FOXGLOVE_PORT})",
+    )
+    f.add_argument("--mcap", default=None, metavar="FILE", help="write an MCAP file")
     g.add_argument(
         "--live-window",
         type=positive(float),
@@ -160,6 +181,10 @@ def check(args: argparse.Namespace) -> None:
         )
     if args.prometheus is not None:
         raise UsageError("--prometheus serves one member: with --workers start members apart")
+    if args.foxglove is not None or args.mcap is not None:
+        raise UsageError(
+            "--foxglove and --mcap record one member: with --workers start members apart"
+        )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -209,6 +234,7 @@ def _running(args: argparse.Namespace, cfg, log):
         session = zenoh_session.open_session(conf, say)  # a --listen port taken
         stack.callback(session.close)
         _check_rerun_port(args)
+        _check_foxglove(args)
         recorder = _recorder(args, cfg)  # the recording process starts only now
         service = Service(
             cfg, session, recorder, log=log, status_interval=interval, connects=connects
@@ -237,6 +263,30 @@ def _check_rerun_port(args: argparse.Namespace) -> None:
             ) from None
 
 
+def _check_foxglove(args: argparse.Namespace) -> None:
+    """ValueError when ``--foxglove``'s port is taken or ``--mcap``'s file cannot be
+    written (before the recording process that would open them starts)."""
+    import socket
+    from pathlib import Path
+
+    if args.foxglove is not None:
+        host, number = args.foxglove
+        with socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET) as s:
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            try:
+                s.bind((host, number))
+            except OSError as exc:
+                raise ValueError(f"--foxglove {host}:{number}: {exc.strerror or exc}") from None
+    if args.mcap is not None:
+        path = Path(args.mcap)
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            with path.open("ab"):
+                pass
+        except OSError as exc:
+            raise ValueError(f"--mcap {path}: {exc.strerror or exc}") from None
+
+
 def _recorder(args: argparse.Namespace, cfg):
     """The recording process: Rerun never holds the worker's GIL; live viewers scroll
     over the last --live-window s, a file alone opens on its whole range."""
@@ -259,7 +309,16 @@ def _recorder(args: argparse.Namespace, cfg):
         cfg.record_rate,
         live_window=args.live_window if live else None,
         cpu=args.recording_cpu,
+        foxglove=_foxglove_sinks(args),
     )
+
+
+def _foxglove_sinks(args: argparse.Namespace) -> dict | None:
+    """:class:`~service.core.recording.foxglove_writer.FoxgloveSinks`' keywords (None:
+    neither --foxglove nor --mcap)."""
+    if args.foxglove is None and args.mcap is None:
+        return None
+    return {"server": args.foxglove, "mcap": args.mcap}
 
 
 @contextlib.contextmanager

@@ -1,5 +1,6 @@
-"""A :class:`~.rerun_writer.RerunRecorder` in a child process, so Rerun's work never
-holds the service's GIL.
+"""The recorders (:class:`~.rerun_writer.RerunRecorder`, a
+:class:`~.foxglove_writer.FoxgloveRecorder`, or both) in a child process, so their work
+never holds the service's GIL.
 
 The service's calls only collect items; ``commit()`` (once per worker cycle) hands them
 over as one message, pickled and written to a pipe by a feeder thread, so a full pipe
@@ -26,7 +27,7 @@ import numpy as np
 from ..segment import BatchResult
 from .handover import Segment, merge, pack
 from .interface import LogLevel, RecordingContext, RecordingStats
-from .sinks import with_default_sink
+from .sinks import has_rerun_sink, with_default_sink
 
 POLL = 0.05  # wall s between hand-overs: each wakes the feeder thread and the child
 MAX_IN_FLIGHT = 64 << 20  # bytes handed to the recording process and not yet recorded
@@ -137,11 +138,12 @@ def _signals_blocked():
 
 class RecorderProcess(RecordingContext):
     """A :class:`~.rerun_writer.RerunRecorder` in a child process (see the module's
-    docstring). ``sinks`` are :func:`~.rerun_writer.open_recording`'s keywords; the
-    child's lines start with ``log_as`` (None: it says only its errors). Closing it,
-    also at once after starting it, ends the recording; one its owner never closed is
-    closed when it is collected or, at the latest, when the interpreter exits (before
-    multiprocessing joins its children)."""
+    docstring). ``sinks`` are :func:`~.rerun_writer.open_recording`'s keywords,
+    ``foxglove`` :class:`~.foxglove_writer.FoxgloveSinks`' (given alone, no Rerun
+    recording is made); the child's lines start with ``log_as`` (None: it says only
+    its errors). Closing it, also at once after starting it, ends the recording; one its
+    owner never closed is closed when it is collected or, at the latest, when the
+    interpreter exits (before multiprocessing joins its children)."""
 
     def __init__(
         self,
@@ -154,12 +156,16 @@ class RecorderProcess(RecordingContext):
         cpu: str = "idle",
         log_as: str | None = "derivscope serve",
         max_in_flight: int = MAX_IN_FLIGHT,
+        foxglove: dict | None = None,
     ) -> None:
         import multiprocessing as mp
         from multiprocessing import util
 
-        sinks, note = with_default_sink(dict(sinks))
-        self.path = Path(sinks["rrd"]) if sinks.get("rrd") else None  # the .rrd written
+        if foxglove and not has_rerun_sink(sinks):
+            sinks, note = None, None  # Foxglove alone: no Rerun recording, no default file
+        else:
+            sinks, note = with_default_sink(dict(sinks))
+        self.path = Path(sinks["rrd"]) if sinks and sinks.get("rrd") else None  # the .rrd
         self.max_cycles = max_cycles
         self.max_in_flight = max_in_flight
         self._refused = 0  # items not handed over: the recording was behind
@@ -169,6 +175,7 @@ class RecorderProcess(RecordingContext):
         self._methods = list(method_names)
         self._last_commit = -np.inf
         args = (sinks, note, self._methods, log_interval, record_rate, live_window, cpu, log_as)
+        args = (*args, foxglove)
         self._child = _Child(mp.get_context("spawn"), args)
         self._closer = util.Finalize(self, self._child.end, exitpriority=10)
 
@@ -312,14 +319,13 @@ def _recorder_main(
     live_window: float | None,
     cpu: str,
     log_as: str | None,
+    foxglove: dict | None = None,
 ) -> None:  # pragma: no cover - runs in the child process (tested end to end)
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # its owner decides when it stops
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
     signal.pthread_sigmask(signal.SIG_UNBLOCK, _STOP_SIGNALS)
-    from viewer.blueprint import attach_blueprint
-
     from ..line_log import LineLog
-    from .rerun_writer import RerunRecorder, open_recording
+    from .fanout import open_recorders
 
     got_cpu.value = _yield_cpu(cpu).encode()  # the recording waits; the live path not
     log = LineLog()  # a pipe nobody reads must not stop the recording
@@ -327,22 +333,21 @@ def _recorder_main(
     shout = lambda m: log(f"{log_as or 'derivscope'}: {m}")  # noqa: E731
     if note:
         say(note)
+    settings = (methods, log_interval, record_rate, live_window)
     try:
-        rec, _ = open_recording(**sinks, say=say)
+        recorder, sync = open_recorders(sinks, foxglove, settings, say)
     except Exception as exc:  # noqa: BLE001 - a sink that cannot open: said, not raised
         shout(f"the recording could not start: {exc}")
         log.close()
         return
-    recorder = RerunRecorder(rec, methods, log_interval, record_rate, say)
-    attach_blueprint(recorder, live_window=live_window)
     try:
-        _record(conn, recorder, rec, (consumed, done, rigs_recorded), shout)
+        _record(conn, recorder, sync, (consumed, done, rigs_recorded), shout)
     finally:
         recorder.close()
         log.close()
 
 
-def _record(conn, recorder, rec, counters, shout) -> None:  # pragma: no cover - the child
+def _record(conn, recorder, sync, counters, shout) -> None:  # pragma: no cover - the child
     """Apply each hand-over to ``recorder`` until the end mark, the pipe's end or the
     parent's death; ``counters`` (bytes, hand-overs, rigs) tell the parent how far."""
     consumed, done, rigs_recorded = counters
@@ -371,7 +376,7 @@ def _record(conn, recorder, rec, counters, shout) -> None:  # pragma: no cover -
         if now >= next_sync:  # wait for Rerun's writer: a writer behind the batcher would
             next_sync = now + SYNC_INTERVAL  # queue chunks without bound in this process
             with contextlib.suppress(Exception):
-                rec.flush(timeout_sec=SYNC_TIMEOUT)
+                sync(SYNC_TIMEOUT)
         consumed.value += size
         done.value += 1
         rigs_recorded.value = len(recorder.rigs)

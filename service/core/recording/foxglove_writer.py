@@ -1,0 +1,284 @@
+"""The Foxglove recording: a live WebSocket server the Foxglove app connects to, an MCAP
+file, or both, fed the same hand-over as the Rerun recording.
+
+:class:`FoxgloveSinks` holds the SDK's context and its sinks; :class:`FoxgloveRecorder`
+turns segments, rolling figures and log lines into JSON messages on the channels of
+:mod:`viewer.foxglove_topics` (created on a rig's first message, each with its schema),
+one message per sample, stamped with the sample time. A channel no sink takes (a live
+server with nobody subscribed, and no file) costs nothing: its messages are not encoded.
+It runs where it is called: :mod:`.process` runs it in the recording process, beside the
+Rerun recorder or alone.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import orjson
+
+from estimators import QUANTITIES
+from viewer import foxglove_topics as fx
+
+from .handover import REFERENCES, SIGNAL_PARTS, Segment, error_column, estimate_column
+from .interface import LogLevel, RecordingContext, RecordingStats
+
+_PARTS = dict(zip(("position", "velocity", "acceleration"), SIGNAL_PARTS, strict=True))
+
+
+def ns(t: float) -> int:
+    """Sample time ``t`` (s) as a message's log time (ns, not before 0)."""
+    return max(0, round(t * 1e9))
+
+
+class FoxgloveSinks:
+    """The SDK's context with a WebSocket server on ``host:port`` and/or an MCAP file at
+    ``mcap`` (overwritten); :meth:`close` finishes the file and stops the server."""
+
+    def __init__(
+        self,
+        server: tuple[str, int] | None = None,
+        mcap: str | Path | None = None,
+        say: Callable[[str], None] = lambda m: None,
+    ) -> None:
+        import foxglove
+        from foxglove.mcap import MCAPWriteOptions
+
+        self._fg = foxglove
+        self.context = foxglove.Context()
+        self.server = self.writer = None
+        self.path = Path(mcap) if mcap else None
+        try:
+            if self.path is not None:
+                self.path.parent.mkdir(parents=True, exist_ok=True)
+                opts = MCAPWriteOptions(compression_threads=0)  # (one thread: its process's)
+                self.writer = foxglove.open_mcap(
+                    self.path, allow_overwrite=True, context=self.context, writer_options=opts
+                )
+                say(f"writing MCAP to {self.path}")
+            if server is not None:
+                host, port = server
+                self.server = foxglove.start_server(
+                    name="derivscope", host=host, port=port, context=self.context
+                )
+                say(f"Foxglove WebSocket server on ws://{host}:{self.server.port}")
+        except BaseException:
+            self.close()
+            raise
+
+    def channel(self, topic: str, stream: str):
+        """A JSON channel on ``topic`` with the schema of ``stream`` (registered once)."""
+        name, _ = fx.SCHEMAS[stream]
+        schema = self._fg.Schema(name=name, encoding="jsonschema", data=fx.schema_bytes(stream))
+        return self._fg.Channel(topic, schema=schema, message_encoding="json", context=self.context)
+
+    def close(self) -> None:
+        if self.writer is not None:
+            self.writer.close()
+            self.writer = None
+        if self.server is not None:
+            self.server.stop()
+            self.server = None
+
+
+class _Rig:
+    """A rig's channels (by stream, opened on first use) and the last sample time seen."""
+
+    def __init__(self, sinks: FoxgloveSinks, rig: str) -> None:
+        self._sinks = sinks
+        self._rig = rig
+        self._channels: dict[str, object] = {}
+
+    def channel(self, stream: str):
+        ch = self._channels.get(stream)
+        if ch is None:
+            topic = fx.rig_topic(self._rig, stream)
+            ch = self._channels[stream] = self._sinks.channel(topic, stream)
+        return ch
+
+
+class FoxgloveRecorder(RecordingContext):
+    """Segments, figures and log lines to Foxglove channels (see the module's docstring).
+    ``record_rate`` decimates the per-sample channels as it does the Rerun recording's."""
+
+    def __init__(
+        self,
+        sinks: FoxgloveSinks,
+        method_names: list[str],
+        record_rate: float | None = None,
+        say: Callable[[str], None] = lambda m: None,
+    ) -> None:
+        self.sinks = sinks
+        self.methods = list(method_names)
+        self.record_rate = record_rate
+        self.say = say
+        self._rigs: dict[str, _Rig] = {}
+        self._service_log = None
+        self._last_t = 0.0  # s: the latest sample time seen (a line without a time gets it)
+
+    @property
+    def rigs(self) -> list[str]:
+        return list(self._rigs)
+
+    def stats(self) -> RecordingStats:
+        return RecordingStats(rigs=len(self._rigs))
+
+    def _rig(self, rig: str) -> _Rig:
+        r = self._rigs.get(rig)
+        if r is None:
+            r = self._rigs[rig] = _Rig(self.sinks, rig)
+        return r
+
+    def set_methods(self, names: list[str]) -> None:
+        self.methods = self.methods + [n for n in names if n not in self.methods]
+
+    # -- per sample --------------------------------------------------------------
+    def _rows(self, seg: Segment) -> np.ndarray:
+        """The rows of ``seg`` recorded: all, or one sample in ``1 / (h record_rate)``."""
+        cols = seg.columns
+        if not self.record_rate:
+            return cols
+        k = max(1, round(1.0 / (seg.h * self.record_rate)))
+        return cols[np.rint(cols["t"] / seg.h).astype(np.int64) % k == 0] if k > 1 else cols
+
+    def add_segment(self, seg: Segment) -> None:
+        """One message per sample on the rig's position, estimates and loop channels."""
+        r = self._rig(seg.rig)
+        cols = self._rows(seg)
+        if not len(cols):
+            return
+        t = cols["t"]
+        self._last_t = max(self._last_t, float(t[-1]))
+        stamps = [ns(x) for x in t.tolist()]
+        ch = r.channel("position")
+        if ch.has_sinks():
+            _log_all(ch, stamps, _position_messages(cols))
+        ch = r.channel("estimates")
+        if ch.has_sinks():
+            _log_all(ch, stamps, _estimate_messages(seg, cols))
+        if seg.has_loop:
+            ch = r.channel("loop")
+            if ch.has_sinks():
+                rows = np.column_stack([t, cols["loop/u"], cols["loop/sigma"], cols["loop/e"]])
+                msgs = (dict(zip(("t", "u", "sigma", "e"), v, strict=True)) for v in rows.tolist())
+                _log_all(ch, stamps, msgs)
+
+    def add(self, res) -> None:
+        from .handover import pack
+
+        self.add_segment(pack(res, self.methods))
+
+    # -- per scoring -------------------------------------------------------------
+    def add_metrics(
+        self,
+        rig: str,
+        t: float,
+        table: np.ndarray,
+        primary: str | None,
+        methods: list[str] | None = None,
+    ) -> None:
+        """The rolling ``[MSE, STD]`` figures per method (``table[method, quantity, stat]``)
+        as one message at sample time ``t``."""
+        if primary is None:
+            return
+        ch = self._rig(rig).channel("metrics")
+        if not ch.has_sinks():
+            return
+        names = list(methods) if methods is not None else self.methods
+        ch.log(orjson.dumps(metrics_message(t, primary, names, table)), log_time=ns(t))
+
+    def add_loop_figures(self, rig: str, t: float, loop: dict) -> None:
+        ch = self._rig(rig).channel("loop_figures")
+        if ch.has_sinks():
+            ch.log(orjson.dumps({"t": t, **loop}), log_time=ns(t))
+
+    def warn(
+        self, rig: str | None, t: float | None, text: str, level: LogLevel = LogLevel.WARN
+    ) -> None:
+        """A ``foxglove.Log`` line on the rig's log (the service's when ``rig`` is None),
+        at sample time ``t`` (the latest sample time seen when None)."""
+        if rig is None:
+            if self._service_log is None:
+                self._service_log = self.sinks.channel(fx.SERVICE_LOG, "log")
+            ch = self._service_log
+        else:
+            ch = self._rig(rig).channel("log")
+        if t is None or not np.isfinite(t):
+            t = self._last_t
+        stamp = ns(t)
+        msg = {
+            "timestamp": {"sec": stamp // 10**9, "nsec": stamp % 10**9},
+            "level": fx.LOG_LEVEL.get(str(level), 3),
+            "message": text,
+            "name": rig or "service",
+            "file": "",
+            "line": 0,
+        }
+        ch.log(orjson.dumps(msg), log_time=stamp)
+
+    def flush(self) -> None:
+        """Nothing is held: each message goes out as it is made."""
+
+    def close(self) -> None:
+        self.sinks.close()
+
+
+def _log_all(ch, stamps: list[int], msgs) -> None:
+    for stamp, msg in zip(stamps, msgs, strict=False):
+        ch.log(orjson.dumps(msg), log_time=stamp)
+
+
+def _position_messages(cols: np.ndarray):
+    """``{"t", "measured", "analytic", "truth"}`` per row (a reference the stream does not
+    carry: null)."""
+    refs = [r for r in REFERENCES if not np.isnan(cols[f"{r}/y"]).all()]
+    names = ["t", "y"] + [f"{r}/{p}" for r in refs for p in SIGNAL_PARTS]
+    rows = np.column_stack([cols[n] for n in names]).tolist()
+    parts = list(_PARTS)
+    for v in rows:
+        msg = {"t": v[0], "measured": v[1], "analytic": None, "truth": None}
+        for i, r in enumerate(refs):
+            msg[r] = dict(zip(parts, v[2 + 3 * i : 5 + 3 * i], strict=True))
+        yield msg
+
+
+def _estimate_messages(seg: Segment, cols: np.ndarray):
+    """``{"t", "reference", "methods": {name: estimates, errors[, delay]}}`` per row."""
+    keys = [q for q in QUANTITIES] + [f"{q}_error" for q in QUANTITIES]
+    names = ["t"]
+    for m in seg.methods:
+        names += [estimate_column(q, m) for q in QUANTITIES]
+        names += [error_column(q, m) for q in QUANTITIES]
+    rows = np.column_stack([cols[n] for n in names]).tolist()
+    delays = dict(zip(seg.methods, seg.delays, strict=True)) if seg.delays else {}
+    k = len(keys)
+    for v in rows:
+        methods = {}
+        for i, m in enumerate(seg.methods):
+            est = dict(zip(keys, v[1 + k * i : 1 + k * (i + 1)], strict=True))
+            if delays.get(m):
+                est["delay"] = delays[m] * seg.h
+            methods[m] = est
+        yield {"t": v[0], "reference": seg.primary, "methods": methods}
+
+
+def metrics_message(t: float, primary: str, names: list[str], table: np.ndarray) -> dict:
+    """The metrics channel's message: per method, then as the rows of a table."""
+    methods, rows = {}, []
+    for i, m in enumerate(names):
+        figs = {
+            q: {"mse": _num(table[i, qi, 0]), "std": _num(table[i, qi, 1])}
+            for qi, q in enumerate(QUANTITIES)
+        }
+        methods[m] = figs
+        rows.append(
+            {"method": m, "t": t}
+            | {f"{q}_{s}": figs[q][s] for q in QUANTITIES for s in ("mse", "std")}
+        )
+    return {"t": t, "reference": primary, "methods": methods, "table": rows}
+
+
+def _num(x) -> float | None:
+    x = float(x)
+    return x if np.isfinite(x) else None

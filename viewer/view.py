@@ -28,6 +28,7 @@ import rerun as rr
 import rerun.chunk as rc
 
 from . import blueprint, recording_files
+from . import entities as ent
 from .ports import free_port
 
 
@@ -52,6 +53,19 @@ def rigs_in_all(paths: list[Path]) -> list[str]:
 
 def rigs_in(path: str | Path) -> list[str]:
     """The rig ids a recording holds data for (from its entity paths)."""
+    return [rig for rig, _ in _rig_entities(path)]
+
+
+def loop_rigs_in(paths: list[Path]) -> list[str]:
+    """The rigs of recordings that carry a position loop (``rig/<rig>/loop/...``)."""
+    out: list[str] = []
+    for p in paths:
+        out += [rig for rig, loop in _rig_entities(p) if loop and rig not in out]
+    return out
+
+
+def _rig_entities(path: str | Path) -> list[tuple[str, bool]]:
+    """``(rig, has a loop)`` for each rig a recording holds data for, in order."""
     path = Path(path)
     if not path.is_file():
         raise ValueError(f"{path}: no such recording")
@@ -59,12 +73,13 @@ def rigs_in(path: str | Path) -> list[str]:
         paths = rc.RrdReader(str(path)).store().schema().entity_paths()
     except Exception as exc:  # the reader raises its own error types
         raise ValueError(f"{path}: not a readable Rerun recording ({exc})") from None
-    rigs = []
+    rigs: dict[str, bool] = {}
     for p in paths:
         parts = str(p).strip("/").split("/")
-        if len(parts) >= 2 and parts[0] == "rig" and parts[1] not in rigs:
-            rigs.append(parts[1])
-    return rigs
+        if len(parts) >= 2 and parts[0] == "rig":
+            loop = len(parts) >= 4 and parts[2] == "loop" and parts[3] in ent.LOOP_SIGNALS
+            rigs[parts[1]] = rigs.get(parts[1], False) or loop
+    return list(rigs.items())
 
 
 def has_display() -> bool:
@@ -268,6 +283,23 @@ def readable(path: str | Path, say=lambda m: print(m, file=sys.stderr)) -> Path:
     return fixed
 
 
+def _save_foxglove_layout(args, files: list[Path] | None) -> int:
+    """``view --foxglove-layout FILE.json``: the layout for the recordings' rigs (or
+    ``--rigs``) and ``--methods``; a path that cannot be written is a ValueError."""
+    from . import foxglove_layout
+
+    rigs = args.rigs or (rigs_in_all(files) if files else ["rig0"])
+    loops = loop_rigs_in(files) if files else []
+    try:
+        path = foxglove_layout.save(args.foxglove_layout, rigs, args.methods, loops)
+    except OSError as exc:
+        raise ValueError(
+            f"--foxglove-layout {args.foxglove_layout}: {exc.strerror or exc}"
+        ) from None
+    print(f"Foxglove layout for {', '.join(rigs)} ({', '.join(args.methods)}) written to {path}")
+    return 0
+
+
 def main(args) -> int:
     """Entry of `derivscope view` (arguments parsed in service/commands/view.py;
     ``args.stop`` is its signal-safe stop flag)."""
@@ -282,6 +314,8 @@ def main(args) -> int:
         files = [readable(f) for f in recording_files.resolve(targets)]
         if len(files) > 1:
             print(f"opening {len(files)} files as one recording: {' '.join(map(str, files))}")
+    if getattr(args, "foxglove_layout", None):
+        return _save_foxglove_layout(args, files)
     if args.save_blueprint:
         rigs = rigs_in_all(files) if files else (args.rigs or ["rig0"])
         path = blueprint.save(args.save_blueprint, rigs, args.live_window)

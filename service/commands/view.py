@@ -41,12 +41,36 @@ def add_parser(subparsers) -> None:
         metavar="FILE.rbl",
         help="write the dashboard blueprint and exit",
     )
-    p.add_argument("--rigs", nargs="+", default=None, help="rigs for --save-blueprint (rig0)")
+    p.add_argument(
+        "--rigs",
+        nargs="+",
+        default=None,
+        help="rigs for --save-blueprint and --foxglove-layout (a recording's, else rig0)",
+    )
+    p.add_argument(
+        "--foxglove-layout",
+        default=None,
+        metavar="FILE.json",
+        help="write a Foxglove layout with the dashboard's views and exit",
+    )
+    p.add_argument(
+        "--methods",
+        nargs="+",
+        default=None,
+        metavar="NAME",
+        help="--foxglove-layout: the service's methods, in its order (default study); the "
+        "words study, all, delayed as for serve",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
+    import estimators
     from viewer import view
 
+    if args.foxglove_layout is not None:
+        args.methods = estimators.expand(args.methods or ["study"])
+    elif args.methods is not None:
+        raise ValueError("view --methods names the methods of --foxglove-layout")
     if args.live_window is None and any("://" in t for t in args.target or []):
         args.live_window = LIVE_WINDOW
     return view.main(args)

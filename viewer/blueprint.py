@@ -54,7 +54,7 @@ def rig_view(rig: str, live_window: float | None = None) -> rrb.Container:
             rrb.BarChartView(
                 origin=ent.bars(rig, q),
                 name=f"rolling MSE, {q}",
-                plot_legend=rrb.PlotLegend(visible=False),  # bars in table order and colour
+                plot_legend=rrb.PlotLegend(visible=True),  # a bar per method: its name
             )
             for q in ent.QUANTITIES
         ],

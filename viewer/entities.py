@@ -10,8 +10,8 @@ column (names and colours from :mod:`viewer.style`), so a rig costs a handful of
 * ``rig/<rig>/metrics/<mse|std>/<quantity>``: every method (rolling figures)
 * ``rig/<rig>/loop/<command|sliding|tracking>`` and ``rig/<rig>/loop/summary``: what
   the rig's position loop did (rigs that publish it: ``rig --feedback``)
-* ``rig/<rig>/summary`` (markdown table), ``rig/<rig>/bars/<quantity>`` (a bar per method,
-  in method order), ``rig/<rig>/log``
+* ``rig/<rig>/summary`` (markdown table), ``rig/<rig>/bars/<quantity>/<method>`` (one bar
+  each: its place in method order and its colour static), ``rig/<rig>/log``
 """
 
 from __future__ import annotations
@@ -71,7 +71,8 @@ def summary(rig: str) -> str:
 
 
 def bars(rig: str, quantity: str, method: str | None = None) -> str:
-    """Bar charts of the current rolling MSE: one bar per method, in method order."""
+    """Bar charts of the current rolling MSE (``method``: that method's bar; the view's
+    origin without it)."""
     return f"rig/{rig}/bars/{quantity}" + (f"/{method}" if method else "")
 
 

@@ -21,7 +21,6 @@ ANALYTIC = (140, 140, 140)  # mid grey, wide: the analytic reference
 TRUTH = (240, 200, 0)  # gold, wide
 REF_WIDTH = 3.0
 EST_WIDTH = 1.5
-BARS = (120, 160, 220)  # the rolling-MSE bar charts: one bar per method, in method order
 
 
 def method_color(index: int) -> tuple[int, int, int]:

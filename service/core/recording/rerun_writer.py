@@ -32,7 +32,7 @@ from .tables import loop_markdown, summary_markdown
 APP_ID = "derivscope"
 FLUSH_BUDGET = 20.0  # rig flushes per second of sample time, all rigs together
 MAX_LOG_INTERVAL = 2.0  # s of sample time: the most a rig's buffers hold (bounded memory)
-NOW_INTERVAL = 2.0  # s of sample time between updates of the table and the bar charts
+NOW_INTERVAL = 1.0  # s of sample time between updates of the table and the bar charts
 BLUEPRINT_DEBOUNCE = 2.0  # wall s: new rigs arriving together get one blueprint
 
 
@@ -244,15 +244,28 @@ class RerunRecorder(RecordingContext):
         self.add_rig(rig)
         buf = self._bufs[rig]
         buf.metrics.append((t, table))
-        if t - buf.last_now < NOW_INTERVAL:
-            return
+        buf.latest = (t, table, primary)
+        if t - buf.last_now >= NOW_INTERVAL:
+            self._log_now(rig, buf)
+
+    def _log_now(self, rig: str, buf: RigBuffer) -> None:
+        """The table of the current figures and the bar charts of the rolling MSE at the
+        sample time of the rig's latest figures: a bar per method, its own entity (its
+        name in the legend), colour and place (in method order), logged once as static;
+        each update sends the bars' values alone."""
+        t, table, primary = buf.latest
         buf.last_now = t
         self.rec.set_time(ent.TIMELINE, duration=t)
         md = summary_markdown(self.methods, table, primary, t)
         self.rec.log(ent.summary(rig), rr.TextDocument(md, media_type="text/markdown"))
-        for qi, q in enumerate(ent.QUANTITIES):  # a bar per method, in method order
-            mse = np.nan_to_num(table[:, qi, 0], nan=0.0)
-            self.rec.log(ent.bars(rig, q), rr.BarChart(mse, color=style.BARS))
+        for qi, q in enumerate(ent.QUANTITIES):
+            for i, m in enumerate(self.methods):
+                path = ent.bars(rig, q, m)
+                if path not in buf.bars_styled:
+                    buf.bars_styled.add(path)
+                    self.rec.log(path, _bar_style(i, self._color_of[m]), static=True)
+                mse = float(np.nan_to_num(table[i, qi, 0], nan=0.0))
+                self.rec.log(path, rr.BarChart.from_fields(values=[mse]))
 
     def warn(
         self, rig: str | None, t: float | None, text: str, level: LogLevel = LogLevel.WARN
@@ -323,9 +336,12 @@ class RerunRecorder(RecordingContext):
         self.rec.log(ent.loop(rig, "summary"), rr.TextDocument(md, media_type="text/markdown"))
 
     def flush(self) -> None:
-        """Send every buffered column (rows held for a delayed method too)."""
+        """Send every buffered column (rows held for a delayed method too), and the current
+        figures where newer ones came since they were last shown."""
         for rig, buf in self._bufs.items():
             self._flush_rig(rig, buf, final=True)
+            if buf.latest is not None and buf.latest[0] > buf.last_now:
+                self._log_now(rig, buf)
 
     def close(self) -> None:
         """Send what is left, flush the sinks and end the stream (the .rrd gets its footer)."""
@@ -333,3 +349,13 @@ class RerunRecorder(RecordingContext):
         self._maybe_send_blueprint(force=True)
         self.rec.flush(timeout_sec=10.0)
         self.rec.disconnect()
+
+
+def _bar_style(index: int, color) -> list:
+    """A method's bar: its place (``index``, in method order) and colour."""
+    return [
+        rr.components.ColorBatch([color]).described(rr.BarChart.descriptor_color()),
+        rr.components.TensorDataBatch(np.array([float(index)])).described(
+            rr.BarChart.descriptor_abscissa()
+        ),
+    ]

@@ -95,6 +95,8 @@ class RigBuffer:
         self.hold = 0  # samples: the latest segment's delayed methods fill rows this late
         self._alloc(capacity)
         self.metrics: list[tuple[float, np.ndarray]] = []
+        self.latest: tuple[float, np.ndarray, str] | None = None  # (t, table, primary)
+        self.bars_styled: set[str] = set()  # bar entities whose colour and place are sent
         self.last_flush = -np.inf
         self.last_now = -np.inf
         self.last_loop_now = -np.inf

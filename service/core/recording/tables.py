@@ -14,7 +14,8 @@ def summary_markdown(methods: list[str], table: np.ndarray, primary: str, t: flo
     cols = [(qi, si) for qi in range(len(ent.QUANTITIES)) for si in range(len(ent.STATS))]
     head = " | ".join(f"{ent.QUANTITIES[qi][:3]}. {ent.STATS[si].upper()}" for qi, si in cols)
     lines = [
-        f"**Rolling error vs {primary}** at t = {t:.1f} s (velocity m/s, acceleration m/s²)",
+        f"**Rolling error vs {primary}** at t = {t:.2f} s of sample time (velocity m/s, "
+        "acceleration m/s²)",
         "",
         f"| method | {head} |",
         "|---" * (len(cols) + 1) + "|",
@@ -25,9 +26,10 @@ def summary_markdown(methods: list[str], table: np.ndarray, primary: str, t: flo
         best[c] = float(np.min(column[np.isfinite(column)])) if np.isfinite(column).any() else None
     for i, m in enumerate(methods):
         cells = []
+        idle = "warming up" if not np.isfinite(table[i]).any() else "-"  # (no figure yet)
         for c in cols:
             v = table[i, c[0], c[1]]
-            txt = f"{v:.3e}" if np.isfinite(v) else "-"
+            txt = f"{v:.3e}" if np.isfinite(v) else idle
             cells.append(f"**{txt}**" if best[c] is not None and v == best[c] else txt)
         lines.append(f"| {m} | " + " | ".join(cells) + " |")
     return "\n".join(lines)

@@ -24,6 +24,7 @@ COMMANDS = (
     "variant",
     "demo",
     "view",
+    "convert",
     "study",
     "tune",
     "analyze",

@@ -317,3 +317,35 @@ def test_bad_ports_and_paths_are_refused_at_start(tmp_path, port):
     assert p.returncode == 2 and "--foxglove-layout /proc/no/such" in p.stderr, p.stderr
     p = run("serve", "--workers", "2", "--mcap", str(tmp_path / "x.mcap"))
     assert p.returncode == 2 and "--workers" in p.stderr, p.stderr
+
+
+def test_convert_rewrites_the_recording_as_the_mcap_serve_wrote(served, tmp_path):
+    out = tmp_path / "converted.mcap"
+    proc = subprocess.run(
+        derivscope_cmd("convert", str(served.rrd), "--mcap", str(out)),
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert proc.returncode == 0, proc.stderr
+    schemas, converted = _read(out)
+    live_schemas, live = _read(served.mcap)
+    for stream in ("position", "estimates", "metrics", "log"):
+        topic = fx.rig_topic("rig0", stream)
+        assert schemas[topic].data == live_schemas[topic].data
+    for stream in ("position", "estimates"):  # the recording keeps times to the ns
+        topic = fx.rig_topic("rig0", stream)
+        assert len(converted[topic]) == len(live[topic]), stream
+        for (stamp, got), (live_stamp, want) in zip(converted[topic], live[topic], strict=True):
+            assert abs(stamp - live_stamp) <= 1 and abs(got.pop("t") - want.pop("t")) < 2e-9
+            assert got == want, stream
+    assert len(converted[fx.rig_topic("rig0", "metrics")]) >= 5
+    logs = [m["message"] for _, m in converted[fx.rig_topic("rig0", "log")]]
+    assert any("first sample" in x for x in logs)
+    p = subprocess.run(
+        derivscope_cmd("convert", str(tmp_path / "none.rrd"), "--mcap", str(out)),
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert p.returncode == 2 and "no such recording" in p.stderr, p.stderr

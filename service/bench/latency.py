@@ -58,14 +58,15 @@ def _times(path: Path) -> dict[int, int]:
     return {int(k): v for k, v in json.loads(path.read_text()).items()}
 
 
-def run_latency(seconds: float, out: Path) -> dict:
+def run_latency(seconds: float, out: Path, sinks: tuple[str, ...] = ()) -> dict:
     """One rig at batch 1 for ``seconds``: publication (rig process) -> last method's
     estimate (third process), percentiles in ms; the service's own (arrival ->
     published) beside them."""
     steal0, all0 = steal_ticks()
     port = zenoh_session.free_port()
     sent_f, recv_f = out / "latency_sent.json", out / "latency_recv.json"
-    with logged(serve_cmd(port, out / "latency.rrd", "benchlat"), out, "benchlat") as svc:
+    cmd = serve_cmd(port, out / "latency.rrd", "benchlat", sinks)
+    with logged(cmd, out, "benchlat") as svc:
         with StatusClient(port, "benchlat") as status:
             methods = len(status.wait_up()["methods"])
             _probe(f"tcp/127.0.0.1:{port}", methods, seconds, sent_f, recv_f)

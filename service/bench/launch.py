@@ -49,6 +49,19 @@ def serve_cmd(
     )
 
 
+def sink_args(out: Path, name: str, foxglove: bool | None, mcap: bool | None) -> tuple:
+    """`serve`'s options for the Foxglove sinks a bench adds: a WebSocket server on a
+    free loopback port, an MCAP file ``out/<name>.mcap``."""
+    from ..core import zenoh_session
+
+    args: tuple[str, ...] = ()
+    if foxglove:
+        args += ("--foxglove", f"127.0.0.1:{zenoh_session.free_port()}")
+    if mcap:
+        args += ("--mcap", str(out / f"{name}.mcap"))
+    return args
+
+
 def rig_cmds(port: int, rigs: int, seconds: float, batch: int = BATCH) -> list[list[str]]:
     """`derivscope rig --json` publishers of ``rigs`` rigs (``RIGS_PER_PUBLISHER`` a
     process) at 1 kHz in real time for ``seconds``, connected to ``port``."""

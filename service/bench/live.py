@@ -29,6 +29,7 @@ from pathlib import Path
 
 from .handover import HANDOVER_RIGS, run_handover
 from .latency import run_latency
+from .launch import sink_args
 from .overload import run_overload
 from .report import FIGURES, Column, Format, Table, as_figures, render
 from .settings import ServiceBench
@@ -64,16 +65,18 @@ def run(bench: ServiceBench, fmt: Format, out: Path) -> None:
         return
     # the latency run first, on a quiet machine (after the 100-rig step the disk is
     # still writing its recording back)
-    lat = run_latency(max(20.0, bench.step_seconds), out)
+    sinks = lambda name: sink_args(out, name, bench.foxglove, bench.mcap)  # noqa: E731
+    lat = run_latency(max(20.0, bench.step_seconds), out, sinks("benchlat"))
     if bench.workers:
         print(json.dumps(run_handover(HANDOVER_RIGS, out)), file=sys.stderr, flush=True)
     rows = []
     table = Table(_columns(STEP_KEYS, bench.workers), fmt)
     for rigs in bench.steps:
-        row = run_step(rigs, bench.step_seconds, out, workers=bench.workers)
+        row = run_step(rigs, bench.step_seconds, out, bench.workers, sinks(f"bench{rigs}"))
         rows.append(row)
         table.add(row)
         (out / f"step_{rigs}.rrd").unlink(missing_ok=True)
+        (out / f"bench{rigs}.mcap").unlink(missing_ok=True)
     final = summary(rows, lat, bench.workers)
     if fmt != Format.JSON:
         print()

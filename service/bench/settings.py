@@ -35,6 +35,8 @@ class ServiceBench:
     overload_seconds: float = 120.0
     plot: str | None = None  # a PNG of latency and CPU against rigs
     out: str | None = None  # the recordings' and logs' folder (None: a temporary one)
+    foxglove: bool | None = None  # serve --foxglove too (a WebSocket server, nobody on it)
+    mcap: bool | None = None  # serve --mcap too (an MCAP file beside the .rrd)
 
 
 @dataclass(frozen=True)

@@ -76,13 +76,16 @@ def _say_losses(rigs: int, sent: int, final: dict) -> None:
         print(json.dumps({"rigs": rigs, "recording_dropped": lost}), file=sys.stderr, flush=True)
 
 
-def run_step(rigs: int, seconds: float, out: Path, workers: int = 0) -> dict:
+def run_step(
+    rigs: int, seconds: float, out: Path, workers: int = 0, sinks: tuple[str, ...] = ()
+) -> dict:
     """One step: ``rigs`` rigs at 1 kHz for ``seconds``; the row. With ``workers``,
     `serve --workers` (a router and that many members; CPU and RSS are the group's)."""
     port = zenoh_session.free_port()
     name = f"bench{rigs}"
     rrd = out / f"step_{rigs}.rrd"
-    with logged(serve_cmd(port, rrd, name, rigs=rigs, workers=workers), out, name) as svc:
+    cmd = serve_cmd(port, rrd, name, sinks, rigs=rigs, workers=workers)
+    with logged(cmd, out, name) as svc:
         group = GROUP if workers else None
         with StatusClient(port, name, group, max(1, workers)) as status:
             status.wait_up()

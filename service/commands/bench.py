@@ -151,6 +151,14 @@ def _service_parser(sub) -> None:
     )
     g.add_argument("--out", default=None, help="folder for recordings and logs (a temp dir)")
     g.add_argument("--plot", default=None, metavar="PNG", help="a latency and CPU figure")
+    for sink, what in (("foxglove", "a Foxglove WebSocket server"), ("mcap", "an MCAP file")):
+        g.add_argument(
+            f"--{sink}",
+            action="store_const",
+            const=True,
+            default=None,
+            help=f"serve --{sink} too: {what} beside the Rerun recording",
+        )
     add_format_options(p)
 
 
@@ -310,7 +318,10 @@ def add_parser(subparsers) -> None:
     b.set_defaults(run=run)
 
 
-LIVE_ONLY = ("rigs", "step_seconds", "overload", "overload_seconds", "workers", "out", "plot")
+LIVE_ONLY = (
+    *("rigs", "step_seconds", "overload", "overload_seconds", "workers", "out", "plot"),
+    *("foxglove", "mcap"),
+)
 
 
 def _service_bench(args: argparse.Namespace) -> ServiceBench | OfflineBench:

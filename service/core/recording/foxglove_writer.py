@@ -73,6 +73,12 @@ class FoxgloveSinks:
         schema = self._fg.Schema(name=name, encoding="jsonschema", data=fx.schema_bytes(stream))
         return self._fg.Channel(topic, schema=schema, message_encoding="json", context=self.context)
 
+    def __enter__(self) -> FoxgloveSinks:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
     def close(self) -> None:
         if self.writer is not None:
             self.writer.close()

@@ -12,7 +12,10 @@ Rerun recorder or alone.
 
 from __future__ import annotations
 
+import json
 from collections.abc import Callable
+from dataclasses import dataclass
+from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
@@ -21,7 +24,15 @@ import orjson
 from estimators import QUANTITIES
 from viewer import foxglove_topics as fx
 
-from .handover import REFERENCES, SIGNAL_PARTS, Segment, error_column, estimate_column
+from .handover import (
+    REFERENCES,
+    SIGNAL_PARTS,
+    Segment,
+    error_column,
+    estimate_column,
+    loop_column,
+    reference_column,
+)
 from .interface import LogLevel, RecordingContext, RecordingStats
 
 _PARTS = dict(zip(("position", "velocity", "acceleration"), SIGNAL_PARTS, strict=True))
@@ -159,16 +170,17 @@ class FoxgloveRecorder(RecordingContext):
         stamps = [ns(x) for x in t.tolist()]
         ch = r.channel("position")
         if ch.has_sinks():
-            _log_all(ch, stamps, _position_messages(cols))
+            refs = tuple(x for x in REFERENCES if not np.isnan(cols[f"{x}/y"]).all())
+            _log_all(ch, stamps, position_template(refs).messages(cols))
         ch = r.channel("estimates")
         if ch.has_sinks():
-            _log_all(ch, stamps, _estimate_messages(seg, cols))
+            delays = tuple(d * seg.h for d in seg.delays)
+            template = estimates_template(seg.methods, delays, seg.primary)
+            _log_all(ch, stamps, template.messages(cols))
         if seg.has_loop:
             ch = r.channel("loop")
             if ch.has_sinks():
-                rows = np.column_stack([t, cols["loop/u"], cols["loop/sigma"], cols["loop/e"]])
-                msgs = (dict(zip(("t", "u", "sigma", "e"), v, strict=True)) for v in rows.tolist())
-                _log_all(ch, stamps, msgs)
+                _log_all(ch, stamps, LOOP_TEMPLATE.messages(cols))
 
     def add(self, res) -> None:
         from .handover import pack
@@ -230,43 +242,81 @@ class FoxgloveRecorder(RecordingContext):
         self.sinks.close()
 
 
-def _log_all(ch, stamps: list[int], msgs) -> None:
-    for stamp, msg in zip(stamps, msgs, strict=False):
-        ch.log(orjson.dumps(msg), log_time=stamp)
+def _log_all(ch, stamps: list[int], payloads) -> None:
+    for stamp, payload in zip(stamps, payloads, strict=False):
+        ch.log(payload, log_time=stamp)
 
 
-def _position_messages(cols: np.ndarray):
-    """``{"t", "measured", "analytic", "truth"}`` per row (a reference the stream does not
-    carry: null)."""
-    refs = [r for r in REFERENCES if not np.isnan(cols[f"{r}/y"]).all()]
-    names = ["t", "y"] + [f"{r}/{p}" for r in refs for p in SIGNAL_PARTS]
-    rows = np.column_stack([cols[n] for n in names]).tolist()
-    parts = list(_PARTS)
-    for v in rows:
-        msg = {"t": v[0], "measured": v[1], "analytic": None, "truth": None}
-        for i, r in enumerate(refs):
-            msg[r] = dict(zip(parts, v[2 + 3 * i : 5 + 3 * i], strict=True))
-        yield msg
+_SLOT = "\x00"  # where a column's value goes in a template (json.dumps spells it \u0000)
 
 
-def _estimate_messages(seg: Segment, cols: np.ndarray):
-    """``{"t", "reference", "methods": {name: estimates, errors[, delay]}}`` per row."""
-    keys = [q for q in QUANTITIES] + [f"{q}_error" for q in QUANTITIES]
-    names = ["t"]
-    for m in seg.methods:
-        names += [estimate_column(q, m) for q in QUANTITIES]
-        names += [error_column(q, m) for q in QUANTITIES]
-    rows = np.column_stack([cols[n] for n in names]).tolist()
-    delays = dict(zip(seg.methods, seg.delays, strict=True)) if seg.delays else {}
-    k = len(keys)
-    for v in rows:
-        methods = {}
-        for i, m in enumerate(seg.methods):
-            est = dict(zip(keys, v[1 + k * i : 1 + k * (i + 1)], strict=True))
-            if delays.get(m):
-                est["delay"] = delays[m] * seg.h
-            methods[m] = est
-        yield {"t": v[0], "reference": seg.primary, "methods": methods}
+class RowTemplate:
+    """Per-sample JSON messages of one shape, filled from a segment's columns.
+
+    ``shape`` is the message as a nested dict whose leaves are either constants or
+    :class:`Column` (a segment column's name): it is spelled as JSON once; the rows'
+    values are spelled by one ``orjson`` call on the whole block (a float's shortest
+    round-trip text, NaN and infinities as ``null``) and go into their places as text.
+    A dict per sample and its encoding cost about twice as much.
+    """
+
+    def __init__(self, shape: dict) -> None:
+        self.columns: list[str] = []
+        text = json.dumps(self._slots(shape), separators=(",", ":"))
+        self.text = text.replace("%", "%%").replace('"\\u0000"', "%s")
+
+    def _slots(self, node):
+        if isinstance(node, dict):
+            return {k: self._slots(v) for k, v in node.items()}
+        if isinstance(node, Column):
+            self.columns.append(node.name)
+            return _SLOT
+        return node
+
+    def messages(self, cols: np.ndarray) -> list[bytes]:
+        """One message per row of the structured array ``cols``."""
+        block = np.column_stack([cols[n] for n in self.columns])
+        spelled = orjson.dumps(block, option=orjson.OPT_SERIALIZE_NUMPY).decode()
+        text = self.text
+        return [(text % tuple(r.split(","))).encode() for r in spelled[2:-2].split("],[")]
+
+
+@dataclass(frozen=True)
+class Column:
+    """A leaf of a :class:`RowTemplate`'s shape: the segment column ``name``."""
+
+    name: str
+
+
+@lru_cache(maxsize=64)
+def position_template(refs: tuple[str, ...]) -> RowTemplate:
+    """``{"t", "measured", "analytic", "truth"}``; a reference not in ``refs``: null."""
+    shape = {"t": Column("t"), "measured": Column("y")}
+    for r in REFERENCES:
+        shape[r] = (
+            {k: Column(reference_column(r, p)) for k, p in _PARTS.items()} if r in refs else None
+        )
+    return RowTemplate(shape)
+
+
+@lru_cache(maxsize=64)
+def estimates_template(
+    methods: tuple[str, ...], delays: tuple[float, ...], primary: str | None
+) -> RowTemplate:
+    """``{"t", "reference", "methods": {name: estimates, errors[, delay (s)]}}``."""
+    out = {}
+    for i, m in enumerate(methods):
+        est = {q: Column(estimate_column(q, m)) for q in QUANTITIES}
+        est |= {f"{q}_error": Column(error_column(q, m)) for q in QUANTITIES}
+        if delays and delays[i]:
+            est["delay"] = delays[i]
+        out[m] = est
+    return RowTemplate({"t": Column("t"), "reference": primary, "methods": out})
+
+
+LOOP_TEMPLATE = RowTemplate(
+    {"t": Column("t"), **{p: Column(loop_column(p)) for p in ("u", "sigma", "e")}}
+)
 
 
 def metrics_message(t: float, primary: str, names: list[str], table: np.ndarray) -> dict:

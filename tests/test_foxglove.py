@@ -15,6 +15,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
 import pytest
 import zenoh
 from mcap.reader import make_reader
@@ -29,6 +30,7 @@ from service.core.zenoh_session import free_port, make_config
 from viewer import foxglove_layout, style
 from viewer import foxglove_topics as fx
 
+from . import rrd
 from .procs import derivscope_cmd, running, wait_until
 
 SUBPROTOCOL = "foxglove.sdk.v1"  # what the SDK's server speaks (and the app offers)
@@ -142,8 +144,8 @@ def served(tmp_path_factory) -> Served:
     rig0's estimates meanwhile; the service stopped by SIGTERM after the rig ended."""
     tmp = tmp_path_factory.mktemp("foxglove")
     port, ws_port = free_port(), free_port()
-    mcap, rrd = tmp / "run.mcap", tmp / "run.rrd"
-    cmd = _serve(port, "--foxglove", str(ws_port), "--mcap", str(mcap), "--rrd", str(rrd))
+    mcap, rec = tmp / "run.mcap", tmp / "run.rrd"
+    cmd = _serve(port, "--foxglove", str(ws_port), "--mcap", str(mcap), "--rrd", str(rec))
     client = FoxgloveClient(f"ws://127.0.0.1:{ws_port}", fx.rig_topic("rig0", "estimates"))
     with running(cmd) as svc:
         est = ZenohEstimates(port)
@@ -161,7 +163,7 @@ def served(tmp_path_factory) -> Served:
             client.stop.set()
             client.join(10)
             est.close()
-    return Served(dict(est.by_t), client, mcap, rrd, err)
+    return Served(dict(est.by_t), client, mcap, rec, err)
 
 
 def _read(path: Path) -> tuple[dict, dict[str, list[tuple[int, dict]]]]:
@@ -342,6 +344,20 @@ def test_convert_rewrites_the_recording_as_the_mcap_serve_wrote(served, tmp_path
     assert len(converted[fx.rig_topic("rig0", "metrics")]) >= 5
     logs = [m["message"] for _, m in converted[fx.rig_topic("rig0", "log")]]
     assert any("first sample" in x for x in logs)
+    back = tmp_path / "back.rrd"  # and the reverse: every recorded series comes back
+    proc = subprocess.run(
+        derivscope_cmd("convert", str(out), "--rrd", str(back)),
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert proc.returncode == 0, proc.stderr
+    before, after = rrd.scalars(served.rrd), rrd.scalars(back)
+    assert set(after) == set(before) and len(before) > 20
+    for key, (t, v) in before.items():
+        assert np.allclose(after[key][0], t, rtol=0, atol=2e-9) and np.array_equal(
+            after[key][1], v
+        ), key
     p = subprocess.run(
         derivscope_cmd("convert", str(tmp_path / "none.rrd"), "--mcap", str(out)),
         capture_output=True,

@@ -1,5 +1,5 @@
 """A Rerun recording (.rrd) made by the service, rewritten as an MCAP file with the
-channels `serve --mcap` writes (:mod:`.foxglove_writer`).
+channels `serve --mcap` writes (:mod:`.foxglove_writer`), and the reverse.
 
 The recording's views are read back (:mod:`viewer.entities`: one 2-D scalar column per
 view, its series named by the static ``SeriesLines``), each rig's samples joined on the
@@ -8,6 +8,10 @@ sample time into one :class:`~.handover.Segment` and handed to a
 What the recording did not keep the file cannot have: a recording made with
 ``--record-rate`` has its decimated samples; a smoother's estimates are at the sample
 time they are of (the recording placed them there), so its ``delay`` is not given.
+
+The reverse reads the file's position, estimates and loop channels into one segment per
+rig (a smoother's ``delay`` places its values, as the live recording does) and hands
+them to a :class:`~.rerun_writer.RerunRecorder` with the figures and the log lines.
 """
 
 from __future__ import annotations
@@ -19,11 +23,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import orjson
 
 from estimators import QUANTITIES
 from viewer import entities as ent
+from viewer import foxglove_topics as fx
 
-from .foxglove_writer import FoxgloveRecorder, FoxgloveSinks
+from .foxglove_writer import SIGNAL_KEYS, FoxgloveRecorder, FoxgloveSinks
 from .handover import (
     REFERENCES,
     SIGNAL_PARTS,
@@ -212,4 +218,124 @@ def rrd_to_mcap(rrd: str | Path, mcap: str | Path, say: Callable[[str], None]) -
         for rig, t, text, level in sorted(read.logs, key=lambda x: x[1] or 0.0):
             rec.warn(rig, t, text, LogLevel(level) if level in ("INFO", "WARN") else "WARN")
     say(f"{rrd} -> {mcap}: " + ", ".join(f"{r} {n} samples" for r, n in written.items()))
+    return written
+
+
+def _read_mcap(path: Path) -> dict[str, dict[str, list[dict]]]:
+    """``{rig or None: {stream: [message, ...]}}`` of an MCAP file `serve --mcap` wrote
+    (the service's log under None), each stream in file order."""
+    from mcap.exceptions import McapError
+    from mcap.reader import make_reader
+
+    out: dict = defaultdict(lambda: defaultdict(list))
+    prefix = fx.rig_topic("", "")[:-2]  # "/derivscope/rig"
+    try:
+        with path.open("rb") as f:
+            for _, ch, msg in make_reader(f).iter_messages(log_time_order=False):
+                if ch.topic == fx.SERVICE_LOG:
+                    out[None]["log"].append(orjson.loads(msg.data))
+                elif ch.topic.startswith(prefix + "/"):
+                    rig, _, stream = ch.topic[len(prefix) + 1 :].rpartition("/")
+                    out[rig][stream].append(orjson.loads(msg.data))
+    except (McapError, orjson.JSONDecodeError, ValueError) as exc:
+        raise ValueError(f"{path}: not a readable MCAP file of the service ({exc})") from None
+    return out
+
+
+def _mcap_segment(rig: str, streams: dict[str, list[dict]]) -> Segment:
+    """Every sample of ``rig``'s position and estimates channels as one segment."""
+    est = {m["t"]: m for m in streams.get("estimates", [])}
+    pos = {m["t"]: m for m in streams.get("position", [])}
+    loop = {m["t"]: m for m in streams.get("loop", [])}
+    t = np.array(sorted(set(est) | set(pos)))
+    methods: list[str] = []
+    for m in est.values():
+        methods += [name for name in m["methods"] if name not in methods]
+    h = float(np.median(np.diff(t))) if len(t) > 1 else 1e-3
+    names = column_names(tuple(methods))
+    block = np.full((len(t), len(names)), np.nan)
+    col = {name: i for i, name in enumerate(names)}
+    delays = [0] * len(methods)
+    primary = None
+    for row, ti in enumerate(t.tolist()):
+        block[row, col["t"]] = ti
+        p = pos.get(ti)
+        if p is not None:
+            block[row, col["y"]] = _f(p.get("measured"))
+            for r in REFERENCES:
+                for key, part in SIGNAL_KEYS.items():
+                    block[row, col[reference_column(r, part)]] = _f((p.get(r) or {}).get(key))
+        e = est.get(ti)
+        if e is not None:
+            primary = e.get("reference") or primary
+            for i, name in enumerate(methods):
+                values = e["methods"].get(name) or {}
+                for q in QUANTITIES:
+                    block[row, col[estimate_column(q, name)]] = _f(values.get(q))
+                    block[row, col[error_column(q, name)]] = _f(values.get(f"{q}_error"))
+                if values.get("delay"):
+                    delays[i] = round(values["delay"] / h)
+        lp = loop.get(ti)
+        if lp is not None:
+            for part in ("u", "sigma", "e"):
+                block[row, col[loop_column(part)]] = _f(lp.get(part))
+    seq = round(t[0] / h) if len(t) else 0
+    late = tuple(delays) if any(delays) else ()
+    return Segment(rig, seq, h, primary, tuple(methods), late, bool(loop), block)
+
+
+def _f(v) -> float:
+    return np.nan if v is None else float(v)
+
+
+def mcap_to_rrd(mcap: str | Path, rrd: str | Path, say: Callable[[str], None]) -> dict:
+    """Write the Rerun recording ``rrd`` (with the dashboard) from an MCAP file the
+    service wrote; what was written, per rig (samples)."""
+    from viewer.blueprint import attach_blueprint
+
+    from .rerun_writer import RerunRecorder, open_recording
+
+    mcap = Path(mcap)
+    if not mcap.is_file():
+        raise ValueError(f"{mcap}: no such MCAP file")
+    read = _read_mcap(mcap)
+    segments = {rig: _mcap_segment(rig, s) for rig, s in read.items() if rig is not None}
+    segments = {rig: seg for rig, seg in segments.items() if len(seg)}
+    if not segments:
+        raise ValueError(f"{mcap}: no rig's samples in this file (not one the service wrote?)")
+    methods: list[str] = []
+    for seg in segments.values():
+        methods += [m for m in seg.methods if m not in methods]
+    rec, _ = open_recording(rrd=rrd, say=say)
+    with RerunRecorder(rec, methods, log_interval=1.0, say=say) as recorder:
+        attach_blueprint(recorder)
+        for rig, seg in segments.items():
+            for start in range(0, len(seg), 1000):  # (in pieces, as the service sends them)
+                piece = seg.block[start : start + 1000]
+                seq = seg.seq + start
+                recorder.add_segment(
+                    Segment(
+                        rig, seq, seg.h, seg.primary, seg.methods, seg.delays, seg.has_loop, piece
+                    )
+                )
+            for m in read[rig].get("metrics", []):
+                names = list(m["methods"])
+                table = np.array(
+                    [
+                        [[_f(m["methods"][n][q][s]) for s in ent.STATS] for q in QUANTITIES]
+                        for n in names
+                    ]
+                ).reshape(len(names), len(QUANTITIES), len(ent.STATS))
+                recorder.add_metrics(rig, m["t"], table, m.get("reference"), names)
+            for m in read[rig].get("loop_figures", []):
+                recorder.add_loop_figures(rig, m.pop("t"), m)
+        for rig, streams in read.items():
+            for line in streams.get("log", []):
+                stamp = line["timestamp"]["sec"] + line["timestamp"]["nsec"] * 1e-9
+                level = (
+                    LogLevel.INFO if line.get("level") == fx.LOG_LEVEL["INFO"] else LogLevel.WARN
+                )
+                recorder.warn(rig, stamp, line["message"], level)
+    written = {rig: len(seg) for rig, seg in segments.items()}
+    say(f"{mcap} -> {rrd}: " + ", ".join(f"{r} {n} samples" for r, n in written.items()))
     return written

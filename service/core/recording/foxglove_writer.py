@@ -35,7 +35,8 @@ from .handover import (
 )
 from .interface import LogLevel, RecordingContext, RecordingStats
 
-_PARTS = dict(zip(("position", "velocity", "acceleration"), SIGNAL_PARTS, strict=True))
+#: a reference's fields in a position message, and its columns' parts
+SIGNAL_KEYS = dict(zip(("position", "velocity", "acceleration"), SIGNAL_PARTS, strict=True))
 
 
 def ns(t: float) -> int:
@@ -294,7 +295,9 @@ def position_template(refs: tuple[str, ...]) -> RowTemplate:
     shape = {"t": Column("t"), "measured": Column("y")}
     for r in REFERENCES:
         shape[r] = (
-            {k: Column(reference_column(r, p)) for k, p in _PARTS.items()} if r in refs else None
+            {k: Column(reference_column(r, p)) for k, p in SIGNAL_KEYS.items()}
+            if r in refs
+            else None
         )
     return RowTemplate(shape)
 

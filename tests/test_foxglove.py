@@ -127,9 +127,17 @@ class Served:
     err: str
 
 
+def _derivscope(*args: str) -> subprocess.CompletedProcess:
+    """``derivscope ARGS`` to its end, its output kept."""
+    return subprocess.run(derivscope_cmd(*args), capture_output=True, text=True, timeout=120)
+
+
+def _serve_args(port: int, *sinks: str) -> list[str]:
+    return ["serve", "--listen", f"tcp/127.0.0.1:{port}", "--status-interval", "0", *sinks]
+
+
 def _serve(port: int, *sinks: str) -> list[str]:
-    listen = ("--listen", f"tcp/127.0.0.1:{port}", "--status-interval", "0")
-    return derivscope_cmd("serve", *listen, *sinks)
+    return derivscope_cmd(*_serve_args(port, *sinks))
 
 
 def _rig(port: int, duration: str) -> list[str]:
@@ -252,12 +260,7 @@ def test_mcap_cut_by_sigterm_mid_stream(tmp_path, port):
 
 def test_layout_names_every_channel_it_plots(served, tmp_path):
     path = tmp_path / "layout.json"
-    proc = subprocess.run(
-        derivscope_cmd("view", "--foxglove-layout", str(path), "--rigs", "rig0"),
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
+    proc = _derivscope("view", "--foxglove-layout", str(path), "--rigs", "rig0")
     assert proc.returncode == 0, proc.stderr
     layout = json.loads(path.read_text())
     topics = foxglove_layout.topics_of(layout)
@@ -301,34 +304,26 @@ def _values(node, key: str) -> list[str]:
 
 
 def test_bad_ports_and_paths_are_refused_at_start(tmp_path, port):
-    def run(*args: str) -> subprocess.CompletedProcess:
-        return subprocess.run(derivscope_cmd(*args), capture_output=True, text=True, timeout=120)
-
     for bad, said in (("70000", "port must be in [0, 65535]"), ("x", "expected [HOST:]PORT")):
-        p = run("serve", "--foxglove", bad)
+        p = _derivscope("serve", "--foxglove", bad)
         assert p.returncode == 2 and said in p.stderr, p.stderr
     with socket.socket() as taken:
         taken.bind(("127.0.0.1", 0))
         taken.listen()
         busy = taken.getsockname()[1]
-        p = run(*_serve(port, "--foxglove", str(busy))[3:])
+        p = _derivscope(*_serve_args(port, "--foxglove", str(busy)))
         assert p.returncode == 2 and f"--foxglove 127.0.0.1:{busy}" in p.stderr, p.stderr
-    p = run(*_serve(port, "--mcap", "/proc/no/such/run.mcap")[3:])
+    p = _derivscope(*_serve_args(port, "--mcap", "/proc/no/such/run.mcap"))
     assert p.returncode == 2 and "--mcap /proc/no/such/run.mcap" in p.stderr, p.stderr
-    p = run("view", "--foxglove-layout", "/proc/no/such/layout.json")
+    p = _derivscope("view", "--foxglove-layout", "/proc/no/such/layout.json")
     assert p.returncode == 2 and "--foxglove-layout /proc/no/such" in p.stderr, p.stderr
-    p = run("serve", "--workers", "2", "--mcap", str(tmp_path / "x.mcap"))
+    p = _derivscope("serve", "--workers", "2", "--mcap", str(tmp_path / "x.mcap"))
     assert p.returncode == 2 and "--workers" in p.stderr, p.stderr
 
 
 def test_convert_rewrites_the_recording_as_the_mcap_serve_wrote(served, tmp_path):
     out = tmp_path / "converted.mcap"
-    proc = subprocess.run(
-        derivscope_cmd("convert", str(served.rrd), "--mcap", str(out)),
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
+    proc = _derivscope("convert", str(served.rrd), "--mcap", str(out))
     assert proc.returncode == 0, proc.stderr
     schemas, converted = _read(out)
     live_schemas, live = _read(served.mcap)
@@ -345,12 +340,7 @@ def test_convert_rewrites_the_recording_as_the_mcap_serve_wrote(served, tmp_path
     logs = [m["message"] for _, m in converted[fx.rig_topic("rig0", "log")]]
     assert any("first sample" in x for x in logs)
     back = tmp_path / "back.rrd"  # and the reverse: every recorded series comes back
-    proc = subprocess.run(
-        derivscope_cmd("convert", str(out), "--rrd", str(back)),
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
+    proc = _derivscope("convert", str(out), "--rrd", str(back))
     assert proc.returncode == 0, proc.stderr
     before, after = rrd.scalars(served.rrd), rrd.scalars(back)
     assert set(after) == set(before) and len(before) > 20
@@ -358,10 +348,5 @@ def test_convert_rewrites_the_recording_as_the_mcap_serve_wrote(served, tmp_path
         assert np.allclose(after[key][0], t, rtol=0, atol=2e-9) and np.array_equal(
             after[key][1], v
         ), key
-    p = subprocess.run(
-        derivscope_cmd("convert", str(tmp_path / "none.rrd"), "--mcap", str(out)),
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
+    p = _derivscope("convert", str(tmp_path / "none.rrd"), "--mcap", str(out))
     assert p.returncode == 2 and "no such recording" in p.stderr, p.stderr

@@ -239,6 +239,11 @@ def test_mcap_holds_every_sample_of_every_method(served):
     _check_mcap(served.mcap, served.zenoh)
     assert served.rrd.stat().st_size > 0  # the Rerun recording beside it
     assert f"writing MCAP to {served.mcap}" in served.err
+    _, by_topic = _read(served.mcap)
+    logs = [m for _, m in by_topic[fx.rig_topic("rig0", "log")]]
+    first = [m for m in logs if "first sample" in m["message"]]
+    assert len(first) == 1 and first[0]["level"] == fx.LOG_LEVEL["INFO"]
+    assert any("offline" in m["message"] and m["level"] == fx.LOG_LEVEL["WARN"] for m in logs)
 
 
 def test_mcap_cut_by_sigterm_mid_stream(tmp_path, port):
@@ -338,7 +343,7 @@ def test_convert_rewrites_the_recording_as_the_mcap_serve_wrote(served, tmp_path
             assert got == want, stream
     assert len(converted[fx.rig_topic("rig0", "metrics")]) >= 5
     logs = [m["message"] for _, m in converted[fx.rig_topic("rig0", "log")]]
-    assert any("first sample" in x for x in logs)
+    assert len([x for x in logs if "first sample" in x]) == 1
     back = tmp_path / "back.rrd"  # and the reverse: every recorded series comes back
     proc = _derivscope("convert", str(out), "--rrd", str(back))
     assert proc.returncode == 0, proc.stderr

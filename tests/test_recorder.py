@@ -262,6 +262,22 @@ def test_the_recording_process_and_its_threads_run_below_the_live_path(tmp_path)
     assert rrd.verify(tmp_path / "idle.rrd").returncode == 0
 
 
+@pytest.mark.skipif(not hasattr(os, "SCHED_IDLE"), reason="Linux's scheduling policies")
+def test_the_foxglove_sinks_run_below_the_live_path_too(tmp_path):
+    """The Foxglove server's and the MCAP writer's threads, started in the recording
+    process after it set its policy, have it too."""
+    names = [m.name for m in ServiceConfig().methods]
+    fox = {"server": ("127.0.0.1", 0), "mcap": str(tmp_path / "idle.mcap")}
+    proc = RecorderProcess({"rrd": str(tmp_path / "idle.rrd")}, names, 0.1, foxglove=fox)
+    try:
+        tasks = _threads_once_recording(proc)
+        assert {os.sched_getscheduler(t) for t in tasks} == {os.SCHED_IDLE}
+    finally:
+        proc.close()
+    assert rrd.verify(tmp_path / "idle.rrd").returncode == 0
+    assert (tmp_path / "idle.mcap").stat().st_size > 0
+
+
 @pytest.mark.skipif(not os.path.isdir("/proc/self/task"), reason="Linux's per-thread nice")
 def test_a_fair_recording_process_is_nice_on_every_thread(tmp_path):
     names = [m.name for m in ServiceConfig().methods]

@@ -206,7 +206,7 @@ def rrd_to_mcap(rrd: str | Path, mcap: str | Path, say: Callable[[str], None]) -
     written = {}
     with FoxgloveSinks(mcap=mcap) as sinks:
         methods = _methods(read, rigs[0])
-        rec = FoxgloveRecorder(sinks, methods)
+        rec = FoxgloveRecorder(sinks, methods, announce=False)  # (the recording's own line)
         for rig in rigs:
             seg = rig_segment(read, rig)
             rec.set_methods(list(seg.methods))

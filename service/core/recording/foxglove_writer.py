@@ -118,7 +118,8 @@ class _Rig:
 
 class FoxgloveRecorder(RecordingContext):
     """Segments, figures and log lines to Foxglove channels (see the module's docstring).
-    ``record_rate`` decimates the per-sample channels as it does the Rerun recording's."""
+    ``record_rate`` decimates the per-sample channels as it does the Rerun recording's;
+    ``announce``: a rig's first sample is said in its log, as in the Rerun recording."""
 
     def __init__(
         self,
@@ -126,13 +127,16 @@ class FoxgloveRecorder(RecordingContext):
         method_names: list[str],
         record_rate: float | None = None,
         say: Callable[[str], None] = lambda m: None,
+        announce: bool = True,
     ) -> None:
         self.sinks = sinks
+        self.announce = announce
         self.methods = list(method_names)
         self.record_rate = record_rate
         self.say = say
         self._rigs: dict[str, _Rig] = {}
         self._service_log = None
+        self._announced: set[str] = set()  # rigs whose first sample was said
         self._last_t = 0.0  # s: the latest sample time seen (a line without a time gets it)
 
     @property
@@ -167,6 +171,10 @@ class FoxgloveRecorder(RecordingContext):
         if not len(cols):
             return
         t = cols["t"]
+        if self.announce and seg.rig not in self._announced:
+            self._announced.add(seg.rig)
+            text = f"rig {seg.rig}: first sample seq {seg.seq}, h = {seg.h:g} s"
+            self.warn(seg.rig, float(t[0]), text, LogLevel.INFO)
         self._last_t = max(self._last_t, float(t[-1]))
         stamps = [ns(x) for x in t.tolist()]
         ch = r.channel("position")

@@ -98,7 +98,8 @@ def test_every_command_is_wired():
 
     sub = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
     names = (
-        "bench rig serve router status variant demo view study tune analyze export security".split()
+        "bench rig serve router status variant demo view convert study tune analyze export "
+        "security".split()
     )
     assert set(sub.choices) == set(names)
     out = subprocess.run(derivscope_cmd("--help"), capture_output=True, text=True, timeout=60)

@@ -355,3 +355,53 @@ def test_convert_rewrites_the_recording_as_the_mcap_serve_wrote(served, tmp_path
         ), key
     p = _derivscope("convert", str(tmp_path / "none.rrd"), "--mcap", str(out))
     assert p.returncode == 2 and "no such recording" in p.stderr, p.stderr
+
+
+def test_a_loop_rig_gets_its_loop_tab():
+    layout = json.loads(foxglove_layout.build(["rig0", "rig1"], METHODS, loops=["rig1"]).to_json())
+    tabs = [t["title"] for t in layout["content"]["tabs"]]
+    assert tabs == ["rig0", "rig1", "rig1 loop", "service log"]
+    topics = foxglove_layout.topics_of(layout)
+    assert {fx.rig_topic("rig1", "loop"), fx.rig_topic("rig1", "loop_figures")} <= topics
+    assert fx.rig_topic("rig0", "loop") not in topics
+    loop_fields = {
+        s["value"].rsplit(".", 1)[1] for s in _plot_series(layout) if "/loop" in s["value"]
+    }
+    assert loop_fields == set(fx.SCHEMAS["loop"][1]["properties"]) - {"t"}
+
+
+def test_the_recorder_writes_a_loop_and_the_service_log(tmp_path):
+    """A rig with a position loop (its loop channels) and a delayed method, in process:
+    each sample's values as the segment holds them, NaN as null."""
+    from service.core.recording.foxglove_writer import FoxgloveRecorder, FoxgloveSinks
+    from service.core.recording.handover import Segment, columns_dtype, loop_column
+
+    methods = ("backward", "savgol")
+    names = columns_dtype(methods).names
+    rng = np.random.default_rng(0)
+    block = rng.normal(size=(50, len(names)))
+    block[:, 0] = np.arange(50) * 1e-3
+    block[::5, names.index("velocity/savgol")] = np.nan
+    seg = Segment("rig7", 0, 1e-3, "truth", methods, (0, 4), True, block)
+    path = tmp_path / "loop.mcap"
+    with FoxgloveSinks(mcap=path) as sinks:
+        rec = FoxgloveRecorder(sinks, list(methods))
+        rec.add_segment(seg)
+        rec.add_loop_figures("rig7", 0.049, {"feedback": "backward", "unstable": None})
+        rec.warn(None, None, "a line of the service")
+    schemas, by_topic = _read(path)
+    assert schemas[fx.rig_topic("rig7", "loop")].name == "derivscope.Loop"
+    cols = seg.columns
+    loop = [m for _, m in by_topic[fx.rig_topic("rig7", "loop")]]
+    assert [m["t"] for m in loop] == cols["t"].tolist()
+    for part in ("u", "sigma", "e"):
+        assert [m[part] for m in loop] == cols[loop_column(part)].tolist()
+    est = [m for _, m in by_topic[fx.rig_topic("rig7", "estimates")]]
+    savgol = [m["methods"]["savgol"] for m in est]
+    assert all(s["delay"] == 4e-3 for s in savgol) and "delay" not in est[0]["methods"]["backward"]
+    want = [None if np.isnan(v) else v for v in cols["velocity/savgol"].tolist()]
+    assert [s["velocity"] for s in savgol] == want
+    ((stamp, fig),) = by_topic[fx.rig_topic("rig7", "loop_figures")]
+    assert stamp == ns(0.049) and fig["feedback"] == "backward"
+    ((stamp, line),) = by_topic[fx.SERVICE_LOG]
+    assert line["name"] == "service" and stamp == ns(cols["t"][-1])  # the latest sample time

@@ -101,7 +101,7 @@ class FoxgloveSinks:
 
 
 class _Rig:
-    """A rig's channels (by stream, opened on first use) and the last sample time seen."""
+    """A rig's channels, by stream, each opened on first use."""
 
     def __init__(self, sinks: FoxgloveSinks, rig: str) -> None:
         self._sinks = sinks

@@ -11,11 +11,13 @@ from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 
 import zenoh
+from zenoh import ext
 
 from . import wire
 from .sources import Source
 
 UNASKED_AFTER = 5.0  # s matched without a service asking what a rig is: none serves it
+HEARTBEAT = 0.5  # s: a rig with a history says its last message's number this often
 
 
 @dataclass
@@ -52,9 +54,15 @@ class _LossWatch:
     on the rig's side (said once)."""
 
     def __init__(
-        self, pub: zenoh.Publisher, log: Callable[[str], None], rigs: list[str], asked: set[str]
+        self,
+        pub: zenoh.Publisher,
+        log: Callable[[str], None],
+        rigs: list[str],
+        asked: set[str],
+        history: float = 0.0,
     ) -> None:
         self.pub, self.log = pub, log
+        self.history = history  # s of messages each rig keeps for a service that comes
         self.rigs, self.asked = rigs, asked  # (asked: filled by the info queryables)
         self.total = 0
         self.pending = 0  # samples since the last check
@@ -101,7 +109,16 @@ class _LossWatch:
             )
 
     def _report(self, now: float) -> None:
-        self.log(f"no service for {now - self.since:.1f} s: {self.lost} samples unseen")
+        gone = now - self.since
+        kept = (
+            f" (within the rigs' {self.history:g} s history: a service that comes back "
+            "fetches them)"
+            if gone <= self.history
+            else f" (the rigs keep the last {self.history:g} s of them)"
+            if self.history > 0
+            else ""
+        )
+        self.log(f"no service for {gone:.1f} s: {self.lost} samples unseen{kept}")
         self.since, self.lost = None, 0
 
     def end(self) -> None:
@@ -143,6 +160,7 @@ def publish(
     stop: threading.Event | None = None,
     wait: float = math.inf,
     log: Callable[[str], None] = lambda m: print(m, file=sys.stderr),
+    history: float = 0.0,
 ) -> PublishStats:
     """Publish every rig of ``source`` on ``derivscope/rig/<rig>/position``.
 
@@ -152,18 +170,27 @@ def publish(
     liveliness token per rig while it runs, and answers queries on
     ``derivscope/rig/<rig>/info`` with what the rig is (``source.info(rig)``,
     :func:`wire.encode_info`).
+
+    ``history`` > 0 (s): each rig publishes through a Zenoh advanced publisher that keeps
+    its last ``history`` s of messages (at the source's nominal rate) for a subscriber
+    that asks (a service that starts late or comes back), detects its subscribers'
+    misses (a heartbeat every :data:`HEARTBEAT` s) and announces itself; a plain
+    subscriber receives the same messages. Its samples carry Zenoh timestamps when the
+    session timestamps (a history fetched by age needs them).
     """
     check_pacing(batch, speed)
+    check_history(history)
     stop = stop or threading.Event()
     stats = PublishStats()
     asked: set[str] = set()  # the rigs a service asked about
-    with _declared(source, session, stats, asked) as pubs:
+    kept = cached_messages(history, source.h, batch)
+    with _declared(source, session, stats, asked, kept) as (pubs, probes):
         if wait > 0:
             log(f"waiting for a subscriber on {wire.POSITION_KEYS} ...")
-            if not wait_for_subscribers(list(pubs.values()), wait, stop) and not stop.is_set():
+            if not wait_for_subscribers(list(probes.values()), wait, stop) and not stop.is_set():
                 log(f"no subscriber after {wait:g} s; publishing anyway")
         start = time.monotonic()
-        loss = _LossWatch(pubs[source.rig_ids[0]], log, source.rig_ids, asked)
+        loss = _LossWatch(probes[source.rig_ids[0]], log, source.rig_ids, asked, history)
         for batches in source.batches(batch):
             if stop.is_set() or not _paced(batches, start, speed, stop, stats):
                 break
@@ -181,23 +208,55 @@ def publish(
     return stats
 
 
+def check_history(history: float) -> None:
+    """ValueError for a history length the publisher cannot keep."""
+    if not (math.isfinite(history) and 0 <= history <= 3600):
+        raise ValueError(f"--history must be in [0, 3600] s (0: none), got {history!r}")
+
+
+def cached_messages(history: float, h: float, batch: int) -> int:
+    """Messages a rig keeps for ``history`` s at one message of ``batch`` samples every
+    ``batch h`` s (0: no history)."""
+    if history <= 0:
+        return 0
+    return max(1, math.ceil(history / (batch * h)))
+
+
 @contextlib.contextmanager
 def _declared(
-    source: Source, session: zenoh.Session, stats: PublishStats, asked: set[str]
-) -> Iterator[dict[str, zenoh.Publisher]]:
-    """Each rig's publisher, its info queryable and its liveliness token, in that order
-    (who sees a rig alive can ask what it is); every entity declared is undeclared on
-    the way out, whatever fails."""
+    source: Source, session: zenoh.Session, stats: PublishStats, asked: set[str], kept: int
+) -> Iterator[tuple[dict, dict[str, zenoh.Publisher]]]:
+    """Each rig's publisher (an advanced one keeping ``kept`` messages, or a plain one
+    for none) with a plain one beside it for its matching status (an advanced publisher
+    has none), its info queryable and its liveliness token, in that order (who sees a
+    rig alive can ask what it is); every entity declared is undeclared on the way out,
+    whatever fails."""
     with contextlib.ExitStack() as declared:
-        pubs: dict[str, zenoh.Publisher] = {}
+        pubs: dict = {}
+        probes: dict[str, zenoh.Publisher] = {}
+        qos = {
+            "encoding": zenoh.Encoding.APPLICATION_JSON,
+            "congestion_control": zenoh.CongestionControl.BLOCK,
+            "reliability": zenoh.Reliability.RELIABLE,
+        }
         for rig in source.rig_ids:
-            pubs[rig] = session.declare_publisher(
-                wire.position_key(rig),
-                encoding=zenoh.Encoding.APPLICATION_JSON,
-                congestion_control=zenoh.CongestionControl.BLOCK,
-                reliability=zenoh.Reliability.RELIABLE,
-            )
-            declared.callback(pubs[rig].undeclare)
+            key = wire.position_key(rig)
+            probes[rig] = session.declare_publisher(key, **qos)
+            declared.callback(probes[rig].undeclare)
+            if kept:
+                pubs[rig] = ext.declare_advanced_publisher(
+                    session,
+                    key,
+                    **qos,
+                    cache=ext.CacheConfig(max_samples=kept),
+                    sample_miss_detection=ext.MissDetectionConfig(
+                        heartbeat=HEARTBEAT, sporadic_heartbeat=None
+                    ),
+                    publisher_detection=True,
+                )
+                declared.callback(pubs[rig].undeclare)
+            else:
+                pubs[rig] = probes[rig]
         for rig in source.rig_ids:
             info = source.info(rig)
             if info is None:  # (a source that says nothing of a rig answers no query)
@@ -207,7 +266,7 @@ def _declared(
             declared.callback(session.declare_queryable(key, replier).undeclare)
         for rig in source.rig_ids:
             declared.callback(session.liveliness().declare_token(wire.alive_key(rig)).undeclare)
-        yield pubs
+        yield pubs, probes
 
 
 def _paced(

@@ -492,6 +492,7 @@ def service_config(args: argparse.Namespace) -> ServiceConfig:
         record_rate=getattr(args, "record_rate", None),
         max_gather=getattr(args, "max_gather", None),
         smoothed_window=getattr(args, "smoothed_window", None),
+        history=getattr(args, "history", None),
         metrics_window=args.window,
         steady_start=args.steady_start,
         metrics_rate=args.metrics_rate,

@@ -10,6 +10,8 @@ from ..core import messages
 from .arg_types import at_least
 from .options import add_command, add_pacing_arguments, add_source_arguments, add_zenoh_arguments
 
+DEFAULT_HISTORY = 30.0  # s of messages a rig keeps for a service that comes back
+
 
 def add_parser(subparsers) -> None:
     p = add_command(subparsers, "rig", run, "stream a (simulated or replayed) rig over Zenoh")
@@ -26,6 +28,14 @@ def add_parser(subparsers) -> None:
         default=None,
         metavar="S",
         help="seconds to wait for a subscriber before the first sample (default: until one)",
+    )
+    p.add_argument(
+        "--history",
+        type=at_least(0),
+        default=DEFAULT_HISTORY,
+        metavar="S",
+        help="seconds of messages each rig keeps on Zenoh for a service that starts late or "
+        f"comes back (0: none; default {DEFAULT_HISTORY:g}); see service/README.md#recovery",
     )
     p.add_argument(
         "--json",
@@ -54,6 +64,7 @@ def run(args: argparse.Namespace) -> int:
     from plant.publisher import publish
 
     from ..core import zenoh_session
+    from ..core.progress import ProgressKeeper
     from ..core.stop_signal import stop_signal
     from .sources import make_source
 
@@ -70,10 +81,23 @@ def run(args: argparse.Namespace) -> int:
         args.speed = 0.0
     say = lambda m: print(f"derivscope rig: {m}", file=sys.stderr, flush=True)  # noqa: E731
     conf = zenoh_session.config_from_args(args)
-    with contextlib.closing(zenoh_session.open_session(conf, say)) as session:
+    if args.history > 0:  # a history fetched by age needs the samples' timestamps
+        zenoh_session.timestamped(conf)
+    with (
+        contextlib.closing(zenoh_session.open_session(conf, say)) as session,
+        ProgressKeeper(session, source.rig_ids),
+    ):
         say(f"{len(source.rig_ids)} rig(s); Zenoh {zenoh_session.endpoints_text(args)}")
         wait = float("inf") if args.wait is None else args.wait
-        stats = publish(source, session, batch=args.batch, speed=args.speed, stop=stop, wait=wait)
+        stats = publish(
+            source,
+            session,
+            batch=args.batch,
+            speed=args.speed,
+            stop=stop,
+            wait=wait,
+            history=args.history,
+        )
     print(_published_line(stats, len(source.rig_ids)), file=sys.stderr)
     if piped:
         print(f"input: {source.summary()}", file=sys.stderr)

@@ -141,6 +141,13 @@ def _add_overload(p: argparse.ArgumentParser) -> None:
     )
     setting(
         g,
+        "--history",
+        "history",
+        "s of each rig's estimates and metrics kept on Zenoh for a late listener (0: none)",
+        metavar="S",
+    )
+    setting(
+        g,
         "--max-gather",
         "max_gather",
         "longest pass interval of a busy worker, s (0: never gather)",
@@ -200,6 +207,7 @@ def _running(args: argparse.Namespace, cfg, log):
     from ..live.service import Service
 
     conf = zenoh_session.config_from_args(args)  # a missing or broken --zenoh-config
+    zenoh_session.timestamped(conf)  # its estimates' history is fetched by age
     connects = bool(json.loads(conf.get_json("connect/endpoints") or "[]"))
     interval = args.status_interval
     if interval is None:

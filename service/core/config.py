@@ -20,6 +20,7 @@ TOML layout::
     record_rate = 0            # Hz of sample time recorded to Rerun (0: every sample)
     max_gather = 0.16          # s: a busy worker's longest pass interval (0: never gather)
     smoothed_window = 0.02     # s: the zero-phase fit of the smoothed reference (delay W/2)
+    history = 2.0              # s of estimates and metrics kept on Zenoh for late listeners
 
     (no [methods] table: the study's four at the study's settings)
     [methods.backward]         # a method with its parameters ...
@@ -69,6 +70,7 @@ class ServiceConfig:
     record_rate: float = 0.0
     max_gather: float = 0.16
     smoothed_window: float = 0.02  # s (service.core.smoothed)
+    history: float = 2.0  # s of each rig's estimates and metrics kept for late listeners
 
     def __post_init__(self) -> None:
         if not self.methods:
@@ -118,6 +120,7 @@ def validate(cfg: ServiceConfig) -> None:
     _positive("queue_bytes", cfg.queue_bytes, 1024, 1 << 34)
     _positive("record_rate", cfg.record_rate, 0, 1e6)
     _positive("max_gather", cfg.max_gather, 0, 10)
+    _positive("history", cfg.history, 0, 3600)
     import estimators
 
     from .budget import method_refusal

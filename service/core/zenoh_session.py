@@ -73,6 +73,12 @@ def make_config(
     return conf
 
 
+def timestamped(conf: zenoh.Config) -> None:
+    """The session stamps what it publishes with its hybrid logical clock (Zenoh's
+    ``timestamping``): a history is fetched by age, and a sample's age is known."""
+    conf.insert_json5("timestamping/enabled", "true")
+
+
 def add_arguments(p: argparse.ArgumentParser, listen: list[str], connect: list[str]) -> None:
     """The Zenoh options every command shares, with this command's defaults (which a
     ``--zenoh-config`` file replaces; explicit ``--listen``/``--connect`` override it)."""

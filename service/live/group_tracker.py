@@ -138,9 +138,10 @@ class GroupTracker:
         self.recording.warn(rig.name, rig.pipe.last_t, f"handed over to {to} ({why})")
         self.others[rig.name] = time.monotonic()
 
-    def take_over(self, change: MemberChange, live: set[str]) -> None:
+    def take_over(self, change: MemberChange, live: set[str]) -> list[str]:
         """Note the live rigs (``live``: by their tokens, or another member's recent
-        messages) that ``change`` gave us, not served yet."""
+        messages) that ``change`` gave us, not served yet; returns them."""
+        taken = []
         now = time.monotonic()
         live = live | {r for r, t in self.others.items() if now - t < self.stale_after}
         for rig in sorted(live):
@@ -154,6 +155,8 @@ class GroupTracker:
             if before is not None and before != self.name:
                 self.others.pop(rig, None)
                 self.note_taken(rig, before, change.why)
+                taken.append(rig)
+        return taken
 
     def note_taken(self, rig: str, before: str, why: str) -> None:
         """Count a handover in: ``rig`` was ``before``'s and is ours now (its pipeline,

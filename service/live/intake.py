@@ -13,7 +13,8 @@ length of the run. Two fair shares keep one rig from crowding out the others:
   message holds one sample or more), so its messages are metered by a token bucket
   filled at ``RATE_MARGIN / h`` messages/s and holding :data:`RATE_BURST` s of them.
   An idle worker meters nothing: a replay published flat out is not held back while
-  the worker keeps up.
+  the worker keeps up. Messages fetched from a rig's history (:attr:`Item.recovered`)
+  are a catch-up, not a flood: they are not metered, and keep both bounds.
 
 Every shed message is counted against the rig its key names, with its reason
 (:class:`ShedReason`). The worker takes everything queued in one call.
@@ -78,6 +79,7 @@ class Item:
     request: object = None  # VARIANT: the Zenoh query the worker answers
     rig: str | None = None  # SAMPLE: the rig its key names (its share of the queue)
     oversize: int = 0  # SAMPLE: bytes of a payload over the cap (not copied: refused)
+    recovered: bool = False  # SAMPLE: fetched from the rig's history, not live
 
 
 class Intake:
@@ -139,6 +141,7 @@ class Intake:
                 reason = ShedReason.RIG_SHARE
             elif (
                 bucket is not None
+                and not item.recovered
                 and not bucket.take(item.arrival)
                 and (self.metering or len(self._items) >= self.busy_messages)
             ):

@@ -1,19 +1,28 @@
 """What the service publishes per rig: the estimates message of each segment and the
-metrics message, on JSON publishers declared on first use."""
+metrics message, on JSON publishers declared on first use.
+
+With a history (``serve --history S``) each key's publisher is a Zenoh advanced one
+keeping about its last ``S`` s of messages, so a listener that comes late fetches them
+(a plain subscriber receives the same messages). Each estimates message carries, as its
+Zenoh attachment, the seq after it and the group (:func:`~..core.progress.attachment`):
+the rig's side learns from it how far the rig was estimated."""
 
 from __future__ import annotations
 
 import contextlib
+import math
 import time
 from collections import Counter
 
 import zenoh
+from zenoh import ext
 
 from plant.wire import PositionBatch
 
 from ..core import messages
 from ..core.config import ServiceConfig
 from ..core.pipeline import MetricsReport
+from ..core.progress import attachment
 
 LEARNING_S = 1.0  # s after its declaration that a publisher may still be learning its matches
 
@@ -44,47 +53,68 @@ class Publisher:
         session: zenoh.Session,
         member: str,
         counts: Counter,
+        group: str = "derivscope",
+        history: float = 0.0,
     ) -> None:
         self.session = session
         self.member = member
         self.counts = counts
-        self._pubs: dict[str, zenoh.Publisher] = {}
+        self.group = group
+        self.history = history  # s of messages each key keeps (0: plain publishers)
+        self._pubs: dict[str, zenoh.Publisher] = {}  # its matching status (and its puts)
+        self._kept: dict[str, ext.AdvancedPublisher] = {}  # the puts, with a history
         self._learning: dict[str, float] = {}  # key -> until when its publisher learns
 
-    def _put(self, key: str, payload: bytes) -> None:
-        """``payload`` on ``key``: through the key's publisher, except in its first
-        :data:`LEARNING_S` s while it has no match, through the session, which already
-        knows the subscribers (a new publisher's first puts are lost while it learns of
-        them); past that, a key nobody subscribes to costs no more than any other."""
+    def _put(self, key: str, payload: bytes, per_s: float, att: bytes | None = None) -> None:
+        """``payload`` on ``key`` (about ``per_s`` messages a second: its history's
+        size): through the key's publisher, except in its first :data:`LEARNING_S` s
+        while it has no match, through the session, which already knows the subscribers
+        (a new publisher's first puts are lost while it learns of them); past that, a key
+        nobody subscribes to costs no more than any other."""
         pub = self._pubs.get(key)
         if pub is None:
             pub = self._pubs[key] = self.session.declare_publisher(
                 key, encoding=zenoh.Encoding.APPLICATION_JSON
             )
+            if self.history > 0:
+                kept = max(1, min(100_000, math.ceil(self.history * per_s)))
+                self._kept[key] = ext.declare_advanced_publisher(
+                    self.session,
+                    key,
+                    encoding=zenoh.Encoding.APPLICATION_JSON,
+                    cache=ext.CacheConfig(max_samples=kept),
+                    publisher_detection=True,
+                )
             self._learning[key] = time.monotonic() + LEARNING_S
         until = self._learning.get(key)
         if until is not None:
             if time.monotonic() < until and not pub.matching_status.matching:
-                self.session.put(key, payload, encoding=zenoh.Encoding.APPLICATION_JSON)
+                self.session.put(
+                    key, payload, encoding=zenoh.Encoding.APPLICATION_JSON, attachment=att
+                )
                 return
             del self._learning[key]
-        pub.put(payload)
+        self._kept.get(key, pub).put(payload, attachment=att)
 
     def estimates(self, b: PositionBatch, estimates: dict, delays: dict[str, float]) -> None:
         """Every method's estimates of segment ``b``, one message."""
         payload = messages.encode_estimates(b.rig, b.seq, b.t, estimates, self.member, delays)
-        self._put(messages.estimates_key(b.rig), payload)
+        per_s = 1.0 / (len(b) * b.h) if b.h > 0 else 1.0
+        att = attachment(b.seq + len(b), self.group)
+        self._put(messages.estimates_key(b.rig), payload, per_s, att)
         self.counts["samples_in"] += len(b)
         self.counts["estimates_out"] += len(estimates)
 
-    def metrics(self, rig: str, msg: dict) -> None:
-        """A metrics message (:func:`metrics_message`) of ``rig``."""
-        self._put(messages.metrics_key(rig), messages.encode_json(msg))
+    def metrics(self, rig: str, msg: dict, per_s: float = 10.0) -> None:
+        """A metrics message (:func:`metrics_message`) of ``rig`` (about ``per_s`` a
+        second)."""
+        self._put(messages.metrics_key(rig), messages.encode_json(msg), per_s)
         self.counts["metrics_out"] += 1
 
     def close(self) -> None:
         """Undeclare every publisher."""
-        for p in self._pubs.values():
+        for p in [*self._kept.values(), *self._pubs.values()]:
             with contextlib.suppress(Exception):
                 p.undeclare()
         self._pubs.clear()
+        self._kept.clear()

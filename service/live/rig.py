@@ -37,6 +37,10 @@ class Rig:
     last_seen: float | None = None  # monotonic s of its last message
     taken_from: str | None = None  # the group member it was taken over from
     last_metrics: float = -math.inf  # sample time (s) of its last metrics message
+    samples_live: int = 0  # estimated and published as they came
+    samples_recovered: int = 0  # estimated and published from the rig's history
+    samples_rewarmed: int = 0  # estimated before, run again unpublished to warm up
+    samples_unrecovered: int = 0  # lost for good: neither seen nor in the history
 
     def silence(self, now: float) -> float:
         """Seconds since its last message (0 before the first)."""

@@ -27,6 +27,7 @@ from collections import Counter
 from collections.abc import Callable
 
 import zenoh
+from zenoh import ext
 
 from plant import wire
 
@@ -43,6 +44,7 @@ from .ledger import Ledger
 from .member_check import MemberCheck
 from .prometheus import LatencyHistogram
 from .publisher import Publisher
+from .recovery import CatchUp, Recovery
 from .rig import RigTable
 from .serving import RigServing
 from .status import LatencyRing
@@ -83,7 +85,11 @@ class Service:
         self.rigs = RigTable(config.max_rigs)
         self.ledger = Ledger(self.rigs, self.counts, log, recording)
         self.group = GroupTracker(config, self.rigs, log, recording)
-        self.publisher = Publisher(session, config.name, self.counts)
+        self.publisher = Publisher(session, config.name, self.counts, config.group, config.history)
+        self.recovery = Recovery()
+        self._adv_rigs: set[str] = set()  # rigs that keep a history (bounded by _publishers)
+        self.catch_up = CatchUp(session, config.group, self.recovery, self._on_caught, log)
+        self._publishers: dict[tuple[str, int], str] = {}  # a rig's advanced publisher -> rig
         self.variants = VariantsController(config, self.rigs, recording, log)
         self.serving = RigServing(
             config,
@@ -96,6 +102,8 @@ class Service:
             (self.latency, self.latency_hist),
             log,
             self._ask_info,
+            self.recovery,
+            self._catch_up,
         )
         recorded = not isinstance(recording, NoRecording)
         self.worker = Worker(
@@ -129,11 +137,18 @@ class Service:
         return self.group.membership
 
     # -- Zenoh side (callbacks: hand on only) ----------------------------------
-    def _on_sample(self, sample: zenoh.Sample) -> None:
+    def _on_sample(self, sample: zenoh.Sample, caught: bool = False) -> None:
+        """A position message: of the shared subscription, or (``caught``) of a rig's
+        catch-up subscriber; a rig fed by its catch-up subscriber is taken from it only."""
         try:
             key = str(sample.key_expr)
             rig = key.split("/", 3)[2]  # derivscope/rig/<rig>/position: the subscription
+            if (rig in self.recovery.catching) != caught:
+                return
             if not self.group.is_ours(rig):  # another member's: dropped by key alone
+                return
+            recovered = self.recovery.take(rig, sample)
+            if recovered is None:  # estimated before (by us or the member we take over from)
                 return
             size = len(sample.payload)
             if size > self.max_payload:  # refused as oversize without copying it
@@ -141,9 +156,49 @@ class Service:
                 self.intake.put(item)
                 return
             payload = sample.payload.to_bytes()
-            self.intake.put(Item(ItemKind.SAMPLE, key, payload, time.monotonic(), rig=rig))
+            item = Item(ItemKind.SAMPLE, key, payload, time.monotonic(), rig=rig)
+            item.recovered = recovered
+            self.intake.put(item)
         except Exception:  # noqa: BLE001 - a callback must never raise into Zenoh
             self.ledger.callback_failed()
+
+    def _on_caught(self, sample: zenoh.Sample) -> None:
+        self._on_sample(sample, caught=True)
+
+    def _on_publisher(self, sample: zenoh.Sample) -> None:
+        """A rig's advanced publisher (one with a history) announced itself: its misses
+        name the rig, and a rig of ours is fed by a catch-up subscriber from now on."""
+        try:
+            parts = str(sample.key_expr).split("/")
+            at = parts.index("@adv")
+            rig = parts[2]
+            room = len(self._publishers) < 4 * self.rigs.max_rigs
+            if sample.kind == zenoh.SampleKind.PUT and room and RigTable.valid(rig):
+                self._publishers[(parts[at + 2], int(parts[at + 3]))] = rig
+                self._adv_rigs.add(rig)
+                if self.group.membership.owns(rig):
+                    self.catch_up.request(rig)
+        except Exception:  # noqa: BLE001
+            self.ledger.callback_failed()
+
+    def _on_miss(self, miss) -> None:
+        """Zenoh could not recover ``miss.nb`` messages of a publisher: the rig's next gap
+        is a loss for good."""
+        try:
+            src = miss.source
+            rig = self._publishers.get((str(src.zid), int(src.eid)))
+            self.recovery.missed[rig or "?"] += miss.nb
+        except Exception:  # noqa: BLE001
+            self.ledger.callback_failed()
+
+    def _catch_up(self, taken: list[str]) -> None:
+        """Worker: the rigs ``taken`` over from a member that left, and those handed
+        out: the ones with a history get (or lose) a catch-up subscriber."""
+        for rig in [r for r in self.recovery.catching if not self.group.membership.owns(r)]:
+            self.catch_up.drop(rig)
+        for rig in taken:
+            if rig in self._adv_rigs:
+                self.catch_up.request(rig)
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
         try:
@@ -185,6 +240,10 @@ class Service:
         ownership changes now; the worker hands over or takes over, in order."""
         try:
             if self.group.member_seen(name, present):
+                if not present:  # its rigs we own now: fed by their catch-up subscribers
+                    owns = self.group.membership.owns
+                    for rig in [r for r in list(self._adv_rigs) if owns(r)]:
+                        self.catch_up.request(rig)
                 key = member_key(self.group.group, name)
                 self.intake.put(Item(ItemKind.MEMBERS, key, b"", time.monotonic()))
         except Exception:  # noqa: BLE001
@@ -228,8 +287,16 @@ class Service:
         self._thread.daemon = True
         self._thread.start()
         me, group = self.group.name, self.group.group
+        positions = ext.declare_advanced_subscriber(
+            s,
+            wire.POSITION_KEYS,
+            self._on_sample,
+            recovery=ext.RecoveryConfig(periodic_queries=None, heartbeat=True),
+        )
         self._entities += [
-            s.declare_subscriber(wire.POSITION_KEYS, self._on_sample),
+            positions.detect_publishers(self._on_publisher, history=True),
+            positions.sample_miss_listener(self._on_miss),
+            positions,
             s.liveliness().declare_subscriber(wire.ALIVE_KEYS, self._on_alive, history=True),
             s.declare_queryable(messages.status_key(me, group), self._on_query),
             s.declare_queryable(messages.variants_key(me, group), self._on_variants),
@@ -308,6 +375,7 @@ class Service:
             with contextlib.suppress(Exception):
                 e.undeclare()
         self._entities = []
+        self.catch_up.close()
         if self._thread is not None:
             self.worker.drain_deadline = time.monotonic() + drain_timeout
             self.intake.close()

@@ -27,10 +27,12 @@ from .group_tracker import GroupTracker
 from .ledger import Ledger
 from .prometheus import LatencyHistogram
 from .publisher import Publisher, metrics_message
+from .recovery import Recovery
 from .rig import Rig, RigTable
 from .status import LatencyRing, rig_status
 
-Entries = list[tuple[wire.PositionBatch, float]]  # decoded batches and their arrival (s)
+# decoded batches, their arrival (monotonic s) and whether they came from a history
+Entries = list[tuple[wire.PositionBatch, float, bool]]
 
 
 class RigServing:
@@ -48,6 +50,8 @@ class RigServing:
         latency: tuple[LatencyRing, LatencyHistogram],
         log: Callable[[str], None],
         ask_info: Callable[[str], None],
+        recovery: Recovery | None = None,
+        catch_up: Callable[[list[str]], None] = lambda rigs: None,
     ) -> None:
         self.config = config
         self.rigs = rigs
@@ -59,6 +63,8 @@ class RigServing:
         self.log = log
         self.ask_info = ask_info  # queries a rig for what it is (the answer comes queued)
         self.counts = counts  # the service's: messages_in
+        self.recovery = recovery or Recovery()
+        self.catch_up = catch_up  # fetches the history of rigs taken over from a dead member
 
     # -- a rig's batches ---------------------------------------------------------
     def serve(self, name: str, entries: Entries) -> None:
@@ -69,15 +75,19 @@ class RigServing:
                 text = f"already serving {self.config.max_rigs} rigs"
                 self.ledger.refuse(name, RejectKind.TOO_MANY_RIGS, text)
             return
+        entries = self._resume(rig, entries)
+        if not entries:
+            return
         pipe = rig.pipe
-        arrivals = [a for _, a in entries]
+        arrivals = [a for _, a, _ in entries]
         quiet = rig.quiet
         if quiet:  # it speaks again (a gap, or a new run if its seq went back)
             self.log(f"[{name}] active again after {rig.silence(arrivals[0]):.1f} s")
         rig.last_seen = arrivals[-1]
         loop = pipe.scorer.loop
         unstable_before = loop.unstable
-        admitted = pipe.admit([b for b, _ in entries], arrivals)  # the gate
+        lost_before = pipe.lost
+        admitted = pipe.admit([b for b, _, _ in entries], arrivals)  # the gate
         warnings, results = [], []
         for seg in admitted.segments:
             warnings += pipe.open(seg)
@@ -88,6 +98,11 @@ class RigServing:
             for i in seg.indices:
                 self.latency.add(done, arrivals[i])
                 self.latency_hist.add(done - arrivals[i])
+                n = len(entries[i][0])
+                if entries[i][2]:
+                    rig.samples_recovered += n
+                else:
+                    rig.samples_live += n
             results.append(pipe.score(b, estimates, len(seg.batches)))  # score
         self._ask_info_if_wanted(rig)  # a new rig or a new run: what is it?
         if loop.unstable and loop.unstable != unstable_before:  # said once per run
@@ -97,6 +112,9 @@ class RigServing:
         if quiet:
             rig.back()
         self.counts["messages_in"] += len(entries)
+        missed = self.recovery.missed.pop(name, 0)
+        if missed and pipe.lost > lost_before:  # Zenoh could not recover these: said once
+            self._unrecovered(rig, pipe.lost - lost_before, f"{missed} message(s) missed for good")
         for kind, text in warnings:
             self.ledger.note(name, kind, text)
         for r in admitted.rejections:
@@ -104,6 +122,37 @@ class RigServing:
         self.metrics(rig, primary=results[-1].primary if results else None)
         for res in results:  # record
             self.recording.add(res)
+
+    def _resume(self, rig: Rig, entries: Entries) -> Entries:
+        """Cut ``rig``'s batches at its resume point (what a service of the group
+        estimated before): the ones before it warm the estimators up, unpublished; a
+        resume point past which nothing was left in the rig's history is counted and
+        said. Returns the batches to serve."""
+        cut = self.recovery.split(
+            rig.name, [b.seq for b, _, _ in entries], [len(b) for b, _, _ in entries]
+        )
+        if cut is None:
+            return entries
+        if cut.warm:
+            pipe = rig.pipe
+            warm = [entries[i][0] for i in cut.warm]
+            admitted = pipe.admit(warm, [entries[i][1] for i in cut.warm])
+            for seg in admitted.segments:
+                pipe.open(seg)
+                pipe.estimate(seg.batch())
+            rig.samples_rewarmed += sum(len(b) for b in warm)
+        if cut.unrecovered:
+            why = "older than the rig's history, or published while no service could fetch it"
+            self._unrecovered(rig, cut.unrecovered, why)
+        return [entries[i] for i in cut.rest]
+
+    def _unrecovered(self, rig: Rig, n: int, why: str) -> None:
+        """``n`` samples of ``rig`` are lost for good: counted and said (log and
+        recording)."""
+        rig.samples_unrecovered += n
+        text = f"{n} samples could not be recovered ({why}); the estimators restart after them"
+        self.log(f"[{rig.name}] {text}")
+        self.recording.warn(rig.name, rig.pipe.last_t, text)
 
     def _rig(self, name: str, seq: int) -> Rig | None:
         """The served rig ``name``, served from now on if it is new (None: the table is
@@ -166,7 +215,8 @@ class RigServing:
             zlib.crc32(rig.name.encode()) % 997 / 997 * period if first else 0.0
         )
         report = pipe.report(primary or SMOOTHED, table=not final)
-        self.publisher.metrics(rig.name, metrics_message(self.config, rig.name, report))
+        msg = metrics_message(self.config, rig.name, report)
+        self.publisher.metrics(rig.name, msg, self.config.metrics_rate)
         if final:
             return
         if report.loop is not None:
@@ -242,4 +292,5 @@ class RigServing:
             rig = self.rigs.remove(name)
             self.metrics(rig, final=True)
             self.group.hand_out(rig, to, change.why)
-        self.group.take_over(change, self.rigs.live())
+            self.recovery.forget(name)
+        self.catch_up(self.group.take_over(change, self.rigs.live()))

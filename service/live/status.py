@@ -60,6 +60,10 @@ def rig_status(rig: Rig, refused: Counter | None, handovers: int) -> dict:
         "steps": p.steps.summary(),  # s: min, median, max of the recent sampling steps
         "samples": p.samples,
         "lost_samples": p.lost,
+        "samples_live": rig.samples_live,
+        "samples_recovered": rig.samples_recovered,
+        "samples_rewarmed": rig.samples_rewarmed,
+        "samples_unrecovered": rig.samples_unrecovered,
         "messages": p.messages,
         "first_seq": p.first_seq,
         "next_seq": p.next_seq,

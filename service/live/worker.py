@@ -242,7 +242,7 @@ class Worker:
                     text = f"decoder error: {exc!r}"
                     self.ledger.refuse(key_rig, RejectKind.CALLBACK_ERROR, text)
                     continue
-                pending.setdefault(batch.rig, []).append((batch, item.arrival))
+                pending.setdefault(batch.rig, []).append((batch, item.arrival, item.recovered))
             elif kind == ItemKind.ALIVE:
                 rig = wire.rig_from_key(item.key)
                 if rig in pending:

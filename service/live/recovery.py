@@ -1,0 +1,174 @@
+"""What a service recovers of the samples it did not see, and where each rig resumes.
+
+Rigs keep a history of their messages on Zenoh (advanced publishers); the service
+subscribes with history and recovery, so a service that starts or comes back gets
+each rig's cached messages first, and one that takes a dead member's rigs over
+fetches theirs through a catch-up subscriber of its own per rig (:attr:`catching`:
+the shared subscription's messages of such a rig are not taken twice).
+
+Where a rig resumes is what the rig's side says was estimated (:mod:`..core.progress`):
+in the callbacks, a cached message published more than :data:`WARM_UP_S` s before the
+rig learned its last estimate is not taken at all (:meth:`Recovery.take`, on the
+samples' Zenoh timestamps, on the rig's own clock); in the worker, the messages before
+the resume seq warm the estimators up without being published
+(:meth:`Recovery.split`), and the first message past a resume seq that lies beyond it
+is a loss the history could not cover (counted per rig, said once).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import queue
+import threading
+import time
+from collections import Counter
+from dataclasses import dataclass
+
+import zenoh
+from zenoh import ext
+
+from plant.wire import position_key
+
+from ..core.progress import Progress, ask_progress
+
+WARM_UP_S = 2.0  # s of samples before the resume point fetched to warm the estimators up
+RECOVERED_AGE = 0.5  # s: a message older than this when it arrives came from a history
+
+
+def timestamp_unix(ts: zenoh.Timestamp | None) -> float | None:
+    """A Zenoh timestamp as unix s (None: none)."""
+    if ts is None:
+        return None
+    return ts.get_time_as_ntp64().as_secs_f64()
+
+
+@dataclass(slots=True)
+class Split:
+    """A rig's batches cut at its resume point (indices into the entries)."""
+
+    warm: list[int]  # before the resume seq: estimated, not published
+    rest: list[int]  # from it on: served as any
+    unrecovered: int  # samples between the resume seq and the first batch of ``rest``
+
+
+class Recovery:
+    """The resume points (:attr:`resume`, by rig), the rigs fed by their own catch-up
+    subscriber (:attr:`catching`) and the messages not taken because they were
+    estimated already (:attr:`skipped`, by rig). Written by the worker and read by the
+    callbacks (one lock)."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self.resume: dict[str, Progress] = {}
+        self.catching: set[str] = set()
+        self.skipped: Counter = Counter()  # rig -> messages estimated before, not taken
+        self.missed: Counter = Counter()  # rig -> messages Zenoh said were missed for good
+
+    def set_resume(self, points: dict[str, Progress]) -> None:
+        with self._lock:
+            self.resume.update(points)
+
+    def take(self, rig: str, sample: zenoh.Sample) -> bool | None:
+        """Callback thread: None when ``sample`` of ``rig`` was estimated already (it is
+        not taken); else whether it came from a history (older than
+        :data:`RECOVERED_AGE` s when it arrives)."""
+        at = timestamp_unix(sample.timestamp)
+        if at is None:
+            return False
+        point = self.resume.get(rig)
+        if point is not None and at < point.at - WARM_UP_S:
+            self.skipped[rig] += 1
+            return None
+        return time.time() - at > RECOVERED_AGE
+
+    def split(self, rig: str, first_seqs: list[int], lengths: list[int]) -> Split | None:
+        """Worker: the batches (``first_seqs``, ``lengths``) of ``rig`` cut at its resume
+        point, which is then spent once a batch reaches it (None: no resume point)."""
+        point = self.resume.get(rig)
+        if point is None:
+            return None
+        n = point.next_seq
+        warm = [i for i, (s, k) in enumerate(zip(first_seqs, lengths, strict=True)) if s + k <= n]
+        rest = [i for i in range(len(first_seqs)) if first_seqs[i] + lengths[i] > n]
+        unrecovered = 0
+        if rest:
+            unrecovered = max(0, first_seqs[rest[0]] - n)
+            with self._lock:
+                self.resume.pop(rig, None)
+        return Split(warm, rest, unrecovered)
+
+    def forget(self, rig: str) -> None:
+        """``rig`` is no longer ours: no resume point, no catch-up feed."""
+        with self._lock:
+            self.resume.pop(rig, None)
+            self.catching.discard(rig)
+
+
+class CatchUp:
+    """Gives each rig with a history that becomes ours (it appears, or we take it over)
+    a catch-up subscriber of its own, from a thread of its own (a query and a
+    declaration never wait in a Zenoh callback or the worker): it asks where the
+    group's estimates of the rig ended, then subscribes with history and recovery; the
+    rig's messages come from it only from the request on (:attr:`Recovery.catching`)."""
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        group: str,
+        recovery: Recovery,
+        on_sample,
+        log,
+    ) -> None:
+        self.session, self.group = session, group
+        self.recovery, self.on_sample, self.log = recovery, on_sample, log
+        self._subs: dict[str, object] = {}
+        self._queue: queue.SimpleQueue = queue.SimpleQueue()
+        self._thread = threading.Thread(target=self._run, name="derivscope-catch-up", daemon=True)
+        self._thread.start()
+
+    def request(self, rig: str) -> None:
+        """Any thread: ``rig`` is ours and has a history; from now on its messages come
+        from its catch-up subscriber."""
+        if rig in self.recovery.catching:
+            return
+        self.recovery.catching.add(rig)
+        self._queue.put(rig)
+
+    def drop(self, rig: str) -> None:
+        """``rig`` is ours no more: its catch-up subscriber goes."""
+        self.recovery.forget(rig)
+        self._queue.put(("drop", rig))
+
+    def close(self) -> None:
+        self._queue.put(None)
+        self._thread.join(timeout=5)
+        for sub in self._subs.values():
+            with contextlib.suppress(Exception):
+                sub.undeclare()
+        self._subs.clear()
+
+    def _run(self) -> None:
+        while (job := self._queue.get()) is not None:
+            try:
+                if isinstance(job, tuple):
+                    sub = self._subs.pop(job[1], None)
+                    if sub is not None:
+                        sub.undeclare()
+                elif job not in self._subs and job in self.recovery.catching:
+                    self._subscribe(job)
+            except Exception as exc:  # noqa: BLE001 - one rig's catch-up never stops the rest
+                self.log(f"[{job}] catch-up failed: {exc!r}")
+
+    def _subscribe(self, rig: str) -> None:
+        points = ask_progress(self.session, self.group, rig)
+        self.recovery.set_resume(points)
+        self._subs[rig] = ext.declare_advanced_subscriber(
+            self.session,
+            position_key(rig),
+            self.on_sample,
+            history=ext.HistoryConfig(),
+            recovery=ext.RecoveryConfig(periodic_queries=None, heartbeat=True),
+        )
+        point = points.get(rig)
+        if point is not None:
+            self.log(f"[{rig}] fetching its history from seq {point.next_seq} (estimated before)")

@@ -55,12 +55,14 @@ class Publisher:
         counts: Counter,
         group: str = "derivscope",
         history: float = 0.0,
+        log=lambda m: None,
     ) -> None:
         self.session = session
         self.member = member
         self.counts = counts
         self.group = group
         self.history = history  # s of messages each key keeps (0: plain publishers)
+        self.log = log
         self._pubs: dict[str, zenoh.Publisher] = {}  # its matching status (and its puts)
         self._kept: dict[str, ext.AdvancedPublisher] = {}  # the puts, with a history
         self._learning: dict[str, float] = {}  # key -> until when its publisher learns
@@ -77,14 +79,7 @@ class Publisher:
                 key, encoding=zenoh.Encoding.APPLICATION_JSON
             )
             if self.history > 0:
-                kept = max(1, min(100_000, math.ceil(self.history * per_s)))
-                self._kept[key] = ext.declare_advanced_publisher(
-                    self.session,
-                    key,
-                    encoding=zenoh.Encoding.APPLICATION_JSON,
-                    cache=ext.CacheConfig(max_samples=kept),
-                    publisher_detection=True,
-                )
+                self._keep(key, max(1, min(100_000, math.ceil(self.history * per_s))))
             self._learning[key] = time.monotonic() + LEARNING_S
         until = self._learning.get(key)
         if until is not None:
@@ -95,6 +90,21 @@ class Publisher:
                 return
             del self._learning[key]
         self._kept.get(key, pub).put(payload, attachment=att)
+
+    def _keep(self, key: str, kept: int) -> None:
+        """``key``'s advanced publisher keeping ``kept`` messages; a session that does
+        not timestamp (a history is fetched by age) keeps none, said once."""
+        try:
+            self._kept[key] = ext.declare_advanced_publisher(
+                self.session,
+                key,
+                encoding=zenoh.Encoding.APPLICATION_JSON,
+                cache=ext.CacheConfig(max_samples=kept),
+                publisher_detection=True,
+            )
+        except zenoh.ZError as exc:
+            self.history = 0.0
+            self.log(f"estimates and metrics keep no history: {exc}")
 
     def estimates(self, b: PositionBatch, estimates: dict, delays: dict[str, float]) -> None:
         """Every method's estimates of segment ``b``, one message."""

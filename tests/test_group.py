@@ -128,6 +128,14 @@ def _rig_cmd(router: int, rigs: int, first: int, seconds: float) -> list[str]:
     )
 
 
+def _close(v: np.ndarray, off: np.ndarray, tol: float) -> bool:
+    try:
+        np.testing.assert_allclose(v, off, rtol=0, atol=tol)
+    except AssertionError:
+        return False
+    return True
+
+
 def _check_offline(watch: Watch, rig: str, service: str) -> int:
     """The estimates ``service`` published for ``rig`` (from its first) equal offline
     computation over the samples from there; the number of samples compared."""
@@ -142,10 +150,21 @@ def _check_offline(watch: Watch, rig: str, service: str) -> int:
             return 0
         while any(s not in ys for s in range(rows[-1][2], ends[-1], BATCH)):
             rows, ends = rows[:-1], ends[:-1]  # its positions are still on their way here
-        y = np.concatenate([ys[s] for s in range(first, ends[-1], BATCH)])
         v = np.array([np.nan if e is None else e for x in rows for e in x[3]])
+        # a member that started the rig afresh equals the offline library from its
+        # first sample; one that took it over from where the group's estimates ended
+        # warmed its estimators up on the samples before: the offline library from the
+        # earliest of them the test saw (within the warm-up's reach)
+        y = np.concatenate([ys[s] for s in range(first, ends[-1], BATCH)])
         off = estimators.differentiate(y, 1e-3, method).velocity
-        np.testing.assert_allclose(v, off, rtol=0, atol=1e-9 * np.nanmax(np.abs(off)))
+        tol = 1e-9 * np.nanmax(np.abs(off))
+        if not _close(v, off, tol):
+            start = first
+            while start - BATCH in ys and first - start < 2000:
+                start -= BATCH
+            y = np.concatenate([ys[s] for s in range(start, ends[-1], BATCH)])
+            off = estimators.differentiate(y, 1e-3, method).velocity[first - start :]
+            np.testing.assert_allclose(v, off, rtol=0, atol=tol)
         compared += len(v)
     return compared
 

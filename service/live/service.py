@@ -176,7 +176,9 @@ class Service:
             if sample.kind == zenoh.SampleKind.PUT and room and RigTable.valid(rig):
                 self._publishers[(parts[at + 2], int(parts[at + 3]))] = rig
                 self._adv_rigs.add(rig)
-                if self.group.membership.owns(rig):
+                # (a member that joined a running group takes its rigs live from their
+                # owner's hand-over, as without a history)
+                if self.group.membership.owns(rig) and not self.group.joined_members:
                     self.catch_up.request(rig)
         except Exception:  # noqa: BLE001
             self.ledger.callback_failed()

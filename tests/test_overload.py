@@ -48,6 +48,30 @@ def test_intake_bounds_messages_and_bytes_and_counts_per_rig():
     assert not q.put(_item("a")) and len(q.take(0.0)) == 2 and q.take(0.0) is None
 
 
+def test_a_history_past_the_rigs_share_waits_in_order_and_its_backlog_is_bounded():
+    q = Intake(max_messages=16, max_bytes=1 << 20)  # a rig's share: 2 messages
+    for i in range(10):  # a history of 10 messages, then a live one behind it
+        old = _item("a")
+        old.payload, old.recovered, old.rig = str(i).encode(), True, "a"
+        assert q.put(old)
+    live = _item("a")
+    live.payload, live.rig = b"live", "a"
+    other = _item("b")
+    other.rig = "b"
+    assert q.put(live) and q.put(other)  # (another rig's message is not held back)
+    got, passes = [], 0
+    while items := q.take(0.0):
+        got += [i.payload for i in items if i.rig == "a"]
+        passes += 1
+    assert got == [str(i).encode() for i in range(10)] + [b"live"] and passes == 6
+    assert q.take_shed() == {}
+    for _ in range(2 + 4 * 16 + 2):  # its share, then the backlogs (4 x the queue)
+        old = _item("c")
+        old.recovered, old.rig = True, "c"
+        q.put(old)
+    assert q.take_shed() == {("c", ShedReason.QUEUE_FULL): 2}
+
+
 def test_a_shed_before_the_rigs_first_message_is_handled_is_a_gap_not_a_seq_jump(port):
     """A flood that fills the queue before the worker has seen the rig at all: the shed
     is filed before the rig's pipeline exists, and the gap it leaves is still ours (CI

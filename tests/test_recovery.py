@@ -1,64 +1,81 @@
-"""Nothing lost across a restart: real processes on loopback behind a router (a rig with
-a history, `serve` killed with kill -9 and started again, a plain and an advanced
-subscriber of the test's own)."""
+"""Nothing lost across restarts and handovers: real processes on loopback behind a router
+(rigs with a history, `serve` killed with kill -9 and started again, a group member
+killed with kill -9, a plain and an advanced subscriber of the test's own)."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
 import threading
+import time
+import uuid
 
 import numpy as np
+import rerun.chunk as rc
 import zenoh
 from zenoh import ext
 
 import estimators
 from plant import wire
-from service.core import messages
+from service.core import messages, ownership
 from service.core.zenoh_session import make_config
 
+from . import rrd
 from .procs import derivscope_cmd, running, wait_until
 
 DURATION = 12.0  # s of a 1 kHz rig (it outlives the restart: its history dies with it)
-RIG = "rig0"
+RIG, SHORT = "rig0", "rig1"  # a 30 s history; a 1 s one, shorter than the outage
 
 
 class Watch:
-    """The test's session: every estimate (per seq, how often), every position message
-    through a plain subscriber, and the status."""
+    """The test's session: per rig, every estimate (per seq, how often, by whom), every
+    position message through a plain subscriber, and the status."""
 
     def __init__(self, port: int) -> None:
         self.session = zenoh.open(make_config(None, [f"tcp/127.0.0.1:{port}"]))
         self.lock = threading.Lock()
-        self.times: dict[int, int] = {}  # seq -> times estimated
-        self.velocity: dict[int, float] = {}  # seq -> backward's velocity
-        self.positions: dict[int, float] = {}  # seq -> y, as a plain subscriber got it
+        self.times: dict[str, dict[int, int]] = {}  # rig -> seq -> times estimated
+        self.velocity: dict[str, dict[int, float]] = {}  # rig -> seq -> backward's velocity
+        self.positions: dict[str, dict[int, float]] = {}  # rig -> seq -> y (plain subscriber)
+        self.by: dict[str, set[str]] = {}  # rig -> the members that estimated it
         self.subs = [
-            self.session.declare_subscriber(messages.estimates_key(RIG), self._on_est),
-            self.session.declare_subscriber(wire.position_key(RIG), self._on_pos),
+            self.session.declare_subscriber(messages.estimates_key("*"), self._on_est),
+            self.session.declare_subscriber(wire.position_key("*"), self._on_pos),
         ]
 
     def _on_est(self, s: zenoh.Sample) -> None:
         m = json.loads(s.payload.to_bytes())
         v = m["methods"]["backward"]["velocity"]
         with self.lock:
+            times = self.times.setdefault(m["rig"], {})
+            vel = self.velocity.setdefault(m["rig"], {})
+            self.by.setdefault(m["rig"], set()).add(m["service"])
             for i in range(len(m["t"])):
                 seq = m["seq"] + i
-                self.times[seq] = self.times.get(seq, 0) + 1
-                self.velocity[seq] = v[i]
+                times[seq] = times.get(seq, 0) + 1
+                vel[seq] = v[i]
 
     def _on_pos(self, s: zenoh.Sample) -> None:
-        b = wire.decode_position(s.payload.to_bytes(), RIG, 1 << 20)
+        rig = wire.rig_from_key(str(s.key_expr))
+        b = wire.decode_position(s.payload.to_bytes(), rig, 1 << 20)
         with self.lock:
+            ys = self.positions.setdefault(rig, {})
             for i in range(len(b)):
-                self.positions[b.seq + i] = float(b.y[i])
+                ys[b.seq + i] = float(b.y[i])
 
-    def served(self) -> bool:
-        for reply in self.session.get("derivscope/service/*/member/*/status", timeout=2):
-            if reply.ok is not None:
-                return True
-        return False
+    def count(self, rig: str) -> int:
+        with self.lock:
+            return len(self.times.get(rig, {}))
+
+    def last(self, rig: str) -> int:
+        with self.lock:
+            return max(self.times.get(rig, {0: 0}))
+
+    def served(self, group: str = "*") -> int:
+        replies = self.session.get(f"derivscope/service/{group}/member/*/status", timeout=2)
+        return sum(r.ok is not None for r in replies)
 
     def close(self) -> None:
         for s in self.subs:
@@ -66,53 +83,96 @@ class Watch:
         self.session.close()
 
 
+def _offline_equal(watch: Watch, rig: str, first: int) -> int:
+    """Backward's estimates of ``rig`` from seq ``first`` on equal the offline library
+    over the positions from there (a plain subscriber's); the samples compared."""
+    with watch.lock:
+        ys, vel = dict(watch.positions[rig]), dict(watch.velocity[rig])
+    seqs = [s for s in sorted(ys) if s >= first]
+    assert seqs[: len(seqs) // 2] == list(range(first, first + len(seqs) // 2))
+    y = np.array([ys[s] for s in seqs])
+    ref = estimators.create("backward", 1e-3).update(y).velocity
+    got = np.array([vel.get(s, np.nan) for s in seqs], dtype=float)
+    ok = np.isfinite(ref)
+    np.testing.assert_allclose(got[ok], ref[ok], rtol=1e-9, atol=1e-12)
+    return int(ok.sum())
+
+
+def _times(path) -> np.ndarray:
+    """The sample times (s) backward's velocity of :data:`RIG` has in a recording."""
+    return rrd.scalars(path)[f"/rig/{RIG}/velocity/backward"][0]
+
+
 def test_a_restarted_service_estimates_every_sample_once(tmp_path, port):
     ep = f"tcp/127.0.0.1:{port}"
-    serve = derivscope_cmd(
-        "serve", "--connect", ep, "--status-interval", "0", "--rrd", str(tmp_path / "a.rrd")
-    )
-    rig = derivscope_cmd(
-        "rig", "--duration", str(DURATION), "--connect", ep, "--wait", "30", "--history", "30"
-    )
+    rec_id = str(uuid.uuid4())
+
+    def serve(name: str) -> list[str]:
+        return derivscope_cmd(
+            "serve",
+            *("--connect", ep, "--status-interval", "0", "--recording-id", rec_id),
+            *("--rrd", str(tmp_path / name)),
+        )
+
+    def rig(first: int, history: str) -> list[str]:
+        return derivscope_cmd(
+            "rig",
+            *("--duration", str(DURATION), "--connect", ep, "--wait", "30"),
+            *("--first-rig", str(first), "--history", history),
+        )
+
+    n = int(DURATION * 1000)
     with running(derivscope_cmd("router", "--listen", ep)):
         watch = Watch(port)
         try:
-            with running(serve) as first:
+            with running(serve("a.rrd")) as first:
                 assert wait_until(watch.served, 60), "the first service did not answer"
-                with running(rig) as r:
-                    assert wait_until(lambda: len(watch.times) > 1500, 60)
+                with running(rig(0, "30")) as r, running(rig(1, "1")) as r1:
+                    assert wait_until(lambda: min(map(watch.count, (RIG, SHORT))) > 1500, 60)
                     os.killpg(first.pid, signal.SIGKILL)
                     first.wait(10)
-                    stopped = max(watch.times)
-                    with running(serve) as second:  # (the rig goes on alone meanwhile)
-                        assert r.wait(60) == 0
-                        assert wait_until(lambda: len(watch.times) >= DURATION * 1000, 30), len(
-                            watch.times
-                        )
+                    stopped = watch.last(RIG)
+                    time.sleep(1.5)  # longer than rig1's history
+                    with running(serve("b.rrd")) as second:  # (the rigs go on alone meanwhile)
+                        assert r.wait(60) == 0 and r1.wait(60) == 0
+                        done = lambda: watch.count(RIG) >= n and watch.last(SHORT) == n - 1  # noqa: E731
+                        assert wait_until(done, 30), (watch.count(RIG), watch.last(SHORT))
                         status = _status(watch)
                         second.send_signal(signal.SIGTERM)
                         err = second.communicate(timeout=30)[1]
             assert f"[{RIG}] fetching its history from seq {stopped + 1}" in err, err
             with watch.lock:
-                times, velocity, positions = (
-                    dict(watch.times),
-                    dict(watch.velocity),
-                    watch.positions,
-                )
-            n = int(DURATION * 1000)
+                times = dict(watch.times[RIG])
+                short = dict(watch.times[SHORT])
             assert sorted(times) == list(range(n))  # every sample ...
             assert set(times.values()) == {1}  # ... once
             # a plain subscriber got the position messages, unchanged, on the same key
-            assert len(positions) >= n - 2000 and all(np.isfinite(list(positions.values())))
+            assert len(watch.positions[RIG]) >= n - 2000
+            assert all(np.isfinite(list(watch.positions[RIG].values())))
             # equal to the offline library on the whole stream (the restart warmed it up)
-            y = np.array([positions[i] for i in sorted(positions)])
-            ref = estimators.create("backward", 1e-3).update(y).velocity
-            got = np.array([velocity[i] for i in sorted(positions)], dtype=float)
-            ok = np.isfinite(ref)
-            np.testing.assert_allclose(got[ok], ref[ok], rtol=1e-9, atol=1e-12)
+            assert _offline_equal(watch, RIG, 0) > n - 2000
             rig_st = status["rigs"][RIG]
             assert rig_st["samples_recovered"] > 0 and rig_st["samples_unrecovered"] == 0
             assert rig_st["samples_live"] + rig_st["samples_recovered"] == n - stopped - 1
+
+            # a history shorter than the outage: the loss is counted, named, and the
+            # estimators start afresh after it (equal to the offline library from there)
+            assert set(short.values()) == {1}
+            gap = [s for s in range(n) if s not in short]
+            resumed = gap[-1] + 1
+            assert gap and gap == list(range(gap[0], resumed)), gap[:3]
+            assert status["rigs"][SHORT]["samples_unrecovered"] == len(gap)
+            assert f"[{SHORT}] {len(gap)} samples could not be recovered" in err, err
+            assert _offline_equal(watch, SHORT, resumed) > 200
+
+            # the second recording continues the first: one recording, one timeline
+            runs = [rc.RrdReader(str(tmp_path / f)).recordings() for f in ("a.rrd", "b.rrd")]
+            assert {(x.recording_id, x.application_id) for r in runs for x in r} == {
+                (rec_id, "derivscope")
+            }
+            t_a, t_b = _times(tmp_path / "a.rrd"), _times(tmp_path / "b.rrd")
+            assert t_a.max() < t_b.min() <= (stopped + 1) * 1e-3 + 0.05
+            assert t_b.max() >= (n - 1) * 1e-3 - 0.05
         finally:
             watch.close()
 
@@ -141,9 +201,9 @@ def test_a_late_advanced_subscriber_gets_the_recent_estimates(port):
                 lambda s: got.append(json.loads(s.payload.to_bytes())["seq"]),
                 history=ext.HistoryConfig(),
             )
-            assert wait_until(lambda: len(got) > 50, 10), len(got)
+            assert wait_until(lambda: got and got[-1] >= 1900, 20), got[-3:]
             sub.undeclare()
-            assert got == sorted(got) and got[-1] >= 1900
+            assert len(got) > 50 and got == sorted(got)
         finally:
             session.close()
 
@@ -153,3 +213,52 @@ def _answers(session: zenoh.Session) -> bool:
         if reply.ok is not None:
             return True
     return False
+
+
+def test_a_handover_after_kill_9_leaves_no_gap_and_no_duplicate(tmp_path, port):
+    ep = f"tcp/127.0.0.1:{port}"
+    names = ("ma", "mb")  # rig0 and rig1 are ma's, rig2 and rig3 mb's
+    rigs = [f"rig{i}" for i in range(4)]
+    owner = {r: ownership.owner(set(names), r) for r in rigs}
+    seconds = 8.0
+    n = int(seconds * 1000)
+
+    def member(name: str) -> list[str]:
+        return derivscope_cmd(
+            "serve",
+            *("--group", "rectest", "--name", name, "--status-interval", "0"),
+            *("--connect", ep, "--listen", "tcp/127.0.0.1:0", "--rrd", str(tmp_path / name)),
+        )
+
+    rig = derivscope_cmd(
+        "rig",
+        *("--rigs", "4", "--duration", f"{seconds:g}", "--connect", ep, "--wait", "30"),
+    )
+    with contextlib.ExitStack() as stack:
+        stack.enter_context(running(derivscope_cmd("router", "--listen", ep)))
+        procs = {m: stack.enter_context(running(member(m))) for m in names}
+        watch = Watch(port)
+        stack.callback(watch.close)
+        assert wait_until(lambda: watch.served("rectest") == 2, 60), "members did not come up"
+        time.sleep(1.0)  # (each sees the other before the rigs come)
+        r = stack.enter_context(running(rig))
+        assert wait_until(lambda: min(map(watch.count, rigs)) > 1500, 60)
+        os.killpg(procs["ma"].pid, signal.SIGKILL)
+        procs["ma"].wait(10)
+        stopped = [x for x in rigs if owner[x] == "ma"]
+        assert r.wait(60) == 0
+        assert wait_until(lambda: all(watch.count(x) >= n for x in rigs), 30), [
+            watch.count(x) for x in rigs
+        ]
+        procs["mb"].send_signal(signal.SIGTERM)
+        err = procs["mb"].communicate(timeout=30)[1]
+        with watch.lock:
+            times = {x: dict(watch.times[x]) for x in rigs}
+            by = {x: set(watch.by[x]) for x in rigs}
+    for x in rigs:
+        assert sorted(times[x]) == list(range(n)), x  # no gap ...
+        assert set(times[x].values()) == {1}, x  # ... and no duplicate
+        assert by[x] == ({"ma", "mb"} if owner[x] == "ma" else {"mb"}), (x, by[x])
+    for x in stopped:  # the survivor resumed from where ma's estimates ended
+        assert f"[{x}] fetching its history from seq" in err, err
+    assert _offline_equal(watch, "rig0", 0) > n - 2000

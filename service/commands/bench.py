@@ -1,7 +1,7 @@
-"""`derivscope bench estimators|rig|service|tune|loop-tune|jitter|attack|export`: each benchmark a
-sub-command with its own options (checked at parse time), its figures as a text table, JSON lines
-(``--json``) or a markdown table (``--markdown``). The benches themselves live in
-service/bench."""
+"""`derivscope bench estimators|rig|service|tune|loop-tune|jitter|attack|export|recovery`:
+each benchmark a sub-command with its own options (checked at parse time), its figures as a
+text table, JSON lines (``--json``) or a markdown table (``--markdown``). The benches
+themselves live in service/bench."""
 
 from __future__ import annotations
 
@@ -293,6 +293,27 @@ def _export_parser(sub) -> None:
     add_format_options(p)
 
 
+def _recovery_parser(sub) -> None:
+    from ..bench.recovery import SCENARIOS
+
+    p = sub.add_parser(
+        "recovery",
+        allow_abbrev=False,
+        help="10 rigs with their histories through service restarts and a group kill -9: "
+        "samples lost, estimated twice, catch-up time",
+    )
+    p.add_argument(
+        "--scenarios",
+        nargs="+",
+        choices=SCENARIOS,
+        default=list(SCENARIOS),
+        metavar="NAME",
+        help=f"the scenarios, one after the other (default {_words(SCENARIOS)})",
+    )
+    p.add_argument("--out", default=None, help="folder for recordings and logs (a temp dir)")
+    add_format_options(p)
+
+
 def add_parser(subparsers) -> None:
     """Register `bench` and its sub-commands on ``subparsers``."""
     b = subparsers.add_parser(
@@ -307,6 +328,7 @@ def add_parser(subparsers) -> None:
     _jitter_parser(sub)
     _attack_parser(sub)
     _export_parser(sub)
+    _recovery_parser(sub)
     b.set_defaults(run=run)
 
 
@@ -386,6 +408,13 @@ def run(args: argparse.Namespace) -> int:
         if fmt is Format.TEXT:
             t = jitter.target(rows)
             print(f"target {t['target']}: {'met' if t['met'] else 'NOT met'}")
+    elif args.bench == "recovery":
+        from pathlib import Path
+
+        from ..bench import recovery
+
+        out = Path(args.out) if args.out else None
+        return recovery.main(tuple(args.scenarios), out, fmt)
     elif args.bench == "loop-tune":
         from ..bench import loop_tune
 

@@ -110,7 +110,13 @@ def _add_group(p: argparse.ArgumentParser) -> None:
         metavar="N",
         help="start N members of the group here, behind one router (N or 0: one per core)",
     )
-    g.add_argument("--recording-id", default=None, help=argparse.SUPPRESS)  # set by --workers
+    g.add_argument(
+        "--recording-id",
+        default=None,
+        metavar="ID",
+        help="the Rerun recording id (default: a new one each start); a restarted service "
+        "given its previous id records into a new file that continues the same run",
+    )
     g.add_argument("--member-of", type=int, default=None, help=argparse.SUPPRESS)
 
 

@@ -14,7 +14,10 @@ length of the run. Two fair shares keep one rig from crowding out the others:
   filled at ``RATE_MARGIN / h`` messages/s and holding :data:`RATE_BURST` s of them.
   An idle worker meters nothing: a replay published flat out is not held back while
   the worker keeps up. Messages fetched from a rig's history (:attr:`Item.recovered`)
-  are a catch-up, not a flood: they are not metered, and keep both bounds.
+  are a catch-up, not a flood: they are not metered, and keep both bounds. A history
+  that arrives faster than the worker takes it waits in a backlog of its rig (bounded
+  in all by :data:`BACKLOG` times the queue's bounds) and enters the queue at most a
+  share per pass; the rig's later messages queue behind it, in order.
 
 Every shed message is counted against the rig its key names, with its reason
 (:class:`ShedReason`). The worker takes everything queued in one call.
@@ -38,6 +41,7 @@ BUSY_SHARE = 0.25  # the queue is busy from this fraction of a rig's share queue
 RATE_MARGIN = 2.0  # a busy queue meters a rig at this many times its declared rate
 RATE_BURST = 1.0  # s: the bucket holds this long a run of messages at the metered rate
 RATE_TABLE = 1024  # rigs metered at most (a rig beyond it keeps its queue share only)
+BACKLOG = 4  # the histories waiting for the queue: at most this many times its bounds
 
 
 class ShedReason(StrEnum):
@@ -45,6 +49,9 @@ class ShedReason(StrEnum):
     RIG_SHARE = "over its share of the queue"
     OVER_RATE = "over its declared rate while the service is busy"
     STOPPED = "the service stopped before they were handled"
+
+
+_ROOM = (ShedReason.QUEUE_FULL, ShedReason.RIG_SHARE)  # a history waits for these
 
 
 class RateBucket:
@@ -104,6 +111,8 @@ class Intake:
         self.busy_messages = max(1, int(self.share_messages * BUSY_SHARE))
         self._buckets: dict[str, RateBucket] = {}  # rig -> its declared rate's meter
         self.metering = False  # set by the worker while it is busy serving several rigs
+        self._backlog: dict[str, deque[Item]] = {}  # rig -> its history waiting for room
+        self._backlog_size = [0, 0]  # messages, bytes in all the backlogs
 
     def declare_rate(self, rig: str, h: float) -> None:
         """Rig ``rig`` samples every ``h`` s (its accepted ``h``): meter it from now."""
@@ -146,6 +155,11 @@ class Intake:
                 and (self.metering or len(self._items) >= self.busy_messages)
             ):
                 reason = ShedReason.OVER_RATE
+            behind = item.rig in self._backlog  # (its rig's history still waits: in order)
+            if reason is not ShedReason.STOPPED and (
+                behind or (item.recovered and reason in _ROOM)
+            ):
+                return self._wait_for_room(item, n)
             if reason is not None:
                 self._count_shed(item, reason)
                 return False
@@ -163,10 +177,44 @@ class Intake:
                 self._cond.notify()
         return True
 
+    def _wait_for_room(self, item: Item, n: int) -> bool:
+        """Lock held: ``item`` (a history's, or one behind it) into its rig's backlog;
+        False (shed, counted as a full queue) past the backlogs' bound."""
+        size = self._backlog_size
+        if size[0] >= BACKLOG * self.max_messages or size[1] + n > BACKLOG * self.max_bytes:
+            self._count_shed(item, ShedReason.QUEUE_FULL)
+            return False
+        self._backlog.setdefault(item.rig, deque()).append(item)
+        size[0] += 1
+        size[1] += n
+        return True
+
+    def _refill(self) -> None:
+        """Lock held: each backlog's oldest messages into the queue, up to the rig's
+        share and the queue's bounds."""
+        for rig in list(self._backlog):
+            waiting = self._backlog[rig]
+            held = self._held.setdefault(rig, [0, 0])
+            while waiting:
+                n = len(waiting[0].payload)
+                full = len(self._items) >= self.max_messages or self._bytes + n > self.max_bytes
+                if full or held[0] >= self.share_messages or held[1] + n > self.share_bytes:
+                    break
+                self._items.append(waiting.popleft())
+                self._bytes += n
+                held[0] += 1
+                held[1] += n
+                self._backlog_size[0] -= 1
+                self._backlog_size[1] -= n
+            if not waiting:
+                del self._backlog[rig]
+
     def take(self, timeout: float) -> list[Item] | None:
         """Everything queued (waiting up to ``timeout`` s for something); None once
-        closed and empty."""
+        closed and empty. The backlogs then fill the queue for the next call."""
         with self._cond:
+            if not self._items and self._backlog:
+                self._refill()
             if not self._items and not self._closed:
                 self._waiting = True
                 self._cond.wait(timeout)
@@ -177,6 +225,7 @@ class Intake:
             self._items.clear()
             self._bytes = 0
             self._held.clear()
+            self._refill()
             return items
 
     def _count_shed(self, item: Item, reason: ShedReason) -> None:
@@ -203,9 +252,14 @@ class Intake:
             for item in self._items:
                 if item.kind == ItemKind.SAMPLE:
                     self._count_shed(item, ShedReason.STOPPED)
+            for waiting in self._backlog.values():
+                for item in waiting:
+                    self._count_shed(item, ShedReason.STOPPED)
             self._items.clear()
             self._bytes = 0
             self._held.clear()
+            self._backlog.clear()
+            self._backlog_size = [0, 0]
         return self.take_shed()
 
     def size(self) -> tuple[int, int]:

@@ -148,27 +148,48 @@ class CatchUp:
         self._subs.clear()
 
     def _run(self) -> None:
-        while (job := self._queue.get()) is not None:
-            try:
+        while True:
+            jobs = [self._queue.get()]
+            with contextlib.suppress(queue.Empty):
+                while True:  # what queued meanwhile: one progress query for all of it
+                    jobs.append(self._queue.get_nowait())
+            for job in jobs:
                 if isinstance(job, tuple):
                     sub = self._subs.pop(job[1], None)
                     if sub is not None:
-                        sub.undeclare()
-                elif job not in self._subs and job in self.recovery.catching:
-                    self._subscribe(job)
-            except Exception as exc:  # noqa: BLE001 - one rig's catch-up never stops the rest
-                self.log(f"[{job}] catch-up failed: {exc!r}")
+                        with contextlib.suppress(Exception):
+                            sub.undeclare()
+            rigs = [j for j in jobs if isinstance(j, str)]
+            rigs = [r for r in dict.fromkeys(rigs) if r not in self._subs]
+            rigs = [r for r in rigs if r in self.recovery.catching]
+            if rigs:
+                self._subscribe(rigs)
+            if None in jobs:
+                return
 
-    def _subscribe(self, rig: str) -> None:
-        points = ask_progress(self.session, self.group, rig)
-        self.recovery.set_resume(points)
-        self._subs[rig] = ext.declare_advanced_subscriber(
-            self.session,
-            position_key(rig),
-            self.on_sample,
-            history=ext.HistoryConfig(),
-            recovery=ext.RecoveryConfig(periodic_queries=None, heartbeat=True),
-        )
-        point = points.get(rig)
-        if point is not None:
-            self.log(f"[{rig}] fetching its history from seq {point.next_seq} (estimated before)")
+    def _subscribe(self, rigs: list[str]) -> None:
+        """Where the group's estimates of ``rigs`` ended (one query), then each one's
+        catch-up subscriber."""
+        try:
+            known = ask_progress(self.session, self.group, "*" if len(rigs) > 1 else rigs[0])
+        except Exception as exc:  # noqa: BLE001 - no answer: each rig from its history's start
+            self.log(f"progress query failed: {exc!r}")
+            known = {}
+        self.recovery.set_resume({r: p for r, p in known.items() if r in rigs})
+        for rig in rigs:
+            try:
+                self._subs[rig] = ext.declare_advanced_subscriber(
+                    self.session,
+                    position_key(rig),
+                    self.on_sample,
+                    history=ext.HistoryConfig(),
+                    recovery=ext.RecoveryConfig(periodic_queries=None, heartbeat=True),
+                )
+            except Exception as exc:  # noqa: BLE001 - one rig's catch-up never stops the rest
+                self.log(f"[{rig}] catch-up failed: {exc!r}; taken live")
+                self.recovery.catching.discard(rig)
+                continue
+            point = known.get(rig)
+            if point is not None:
+                msg = f"[{rig}] fetching its history from seq {point.next_seq} (estimated before)"
+                self.log(msg)

@@ -88,6 +88,7 @@ class Service:
         self.publisher = Publisher(session, config.name, self.counts, config.group, config.history)
         self.recovery = Recovery()
         self._adv_rigs: set[str] = set()  # rigs that keep a history (bounded by _publishers)
+        self._before: set[str] = set()  # rigs running as the service started (a past to fetch)
         self.catch_up = CatchUp(session, config.group, self.recovery, self._on_caught, log)
         self._publishers: dict[tuple[str, int], str] = {}  # a rig's advanced publisher -> rig
         self.variants = VariantsController(config, self.rigs, recording, log)
@@ -176,12 +177,26 @@ class Service:
             if sample.kind == zenoh.SampleKind.PUT and room and RigTable.valid(rig):
                 self._publishers[(parts[at + 2], int(parts[at + 3]))] = rig
                 self._adv_rigs.add(rig)
-                # (a member that joined a running group takes its rigs live from their
-                # owner's hand-over, as without a history)
-                if self.group.membership.owns(rig) and not self.group.joined_members:
+                # only a rig that ran before we started has a past to fetch (one that
+                # appears later is taken live from its first message, even if its
+                # process is gone before a catch-up could be declared); a member that
+                # joined a running group takes its rigs live from their owner's
+                # hand-over, as without a history
+                owned = self.group.membership.owns(rig) and not self.group.joined_members
+                if owned and rig in self._before:
                     self.catch_up.request(rig)
         except Exception:  # noqa: BLE001
             self.ledger.callback_failed()
+
+    @staticmethod
+    def _rigs_running(session: zenoh.Session) -> set[str]:
+        """The rigs whose liveliness tokens are up as the service starts."""
+        out = set()
+        with contextlib.suppress(zenoh.ZError):
+            for reply in session.liveliness().get(wire.ALIVE_KEYS, timeout=1.0):
+                if reply.ok is not None:
+                    out.add(wire.rig_from_key(str(reply.ok.key_expr)))
+        return out
 
     def _on_miss(self, miss) -> None:
         """Zenoh could not recover ``miss.nb`` messages of a publisher: the rig's next gap
@@ -289,6 +304,7 @@ class Service:
         self._thread.daemon = True
         self._thread.start()
         me, group = self.group.name, self.group.group
+        self._before = self._rigs_running(s)
         positions = ext.declare_advanced_subscriber(
             s,
             wire.POSITION_KEYS,

@@ -70,7 +70,7 @@ def run(args: argparse.Namespace) -> int:
     conf.insert_json5("listen/endpoints", json.dumps([*listen, f"tcp/127.0.0.1:{private}"]))
     hub = router.open_router(conf)
     base = args.name or "derivscope"
-    rec_id = str(uuid.uuid4())
+    rec_id = args.recording_id or str(uuid.uuid4())
     rrd = args.rrd if args.rrd or args.viewer else "derivscope.rrd"
     common = _without(args.argv, _OWN)  # the member's own options, as given
     members = [Member(f"{base}-{i}", common) for i in range(n)]

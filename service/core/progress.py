@@ -162,7 +162,14 @@ def ask_progress(
 
 def _replies(session: zenoh.Session, selector: str, timeout: float) -> Iterator[bytes]:
     try:
-        for reply in session.get(selector, timeout=timeout):
+        # every rig process's answer (the default target would take one queryable's)
+        replies = session.get(
+            selector,
+            target=zenoh.QueryTarget.ALL,
+            consolidation=zenoh.ConsolidationMode.NONE,
+            timeout=timeout,
+        )
+        for reply in replies:
             if reply.ok is not None:
                 yield reply.ok.payload.to_bytes()
     except zenoh.ZError:

@@ -33,6 +33,8 @@ from ..core.progress import Progress, ask_progress
 
 WARM_UP_S = 2.0  # s of samples before the resume point fetched to warm the estimators up
 RECOVERED_AGE = 0.5  # s: a message older than this when it arrives came from a history
+RETRY_DELAY = 0.2  # s before a catch-up subscriber is declared again
+RETRIES = 3  # times a catch-up subscriber whose history did not come is declared again
 
 
 def timestamp_unix(ts: zenoh.Timestamp | None) -> float | None:
@@ -49,6 +51,7 @@ class Split:
     warm: list[int]  # before the resume seq: estimated, not published
     rest: list[int]  # from it on: served as any
     unrecovered: int  # samples between the resume seq and the first batch of ``rest``
+    retry: bool = False  # no history came before a live batch past the point: ask again
 
 
 class Recovery:
@@ -63,6 +66,7 @@ class Recovery:
         self.catching: set[str] = set()
         self.skipped: Counter = Counter()  # rig -> messages estimated before, not taken
         self.missed: Counter = Counter()  # rig -> messages Zenoh said were missed for good
+        self.retries: Counter = Counter()  # rig -> history queries asked again
 
     def set_resume(self, points: dict[str, Progress]) -> None:
         with self._lock:
@@ -81,9 +85,17 @@ class Recovery:
             return None
         return time.time() - at > RECOVERED_AGE
 
-    def split(self, rig: str, first_seqs: list[int], lengths: list[int]) -> Split | None:
+    def split(
+        self, rig: str, first_seqs: list[int], lengths: list[int], live: bool = False
+    ) -> Split | None:
         """Worker: the batches (``first_seqs``, ``lengths``) of ``rig`` cut at its resume
-        point, which is then spent once a batch reaches it (None: no resume point)."""
+        point, which is then spent once a batch reaches it (None: no resume point).
+
+        ``live``: the first batch past the point came live. When nothing of the rig's
+        history came before it and it lies beyond the point, the history query found
+        no cache yet (its route had not reached this session): the point is kept, the
+        batches are dropped (empty ``rest``) and the caller asks again (at most
+        :data:`RETRIES` times; its messages are all in the history)."""
         point = self.resume.get(rig)
         if point is None:
             return None
@@ -93,6 +105,9 @@ class Recovery:
         unrecovered = 0
         if rest:
             unrecovered = max(0, first_seqs[rest[0]] - n)
+            if unrecovered and live and not warm and self.retries[rig] < RETRIES:
+                self.retries[rig] += 1
+                return Split([], [], 0, retry=True)
             with self._lock:
                 self.resume.pop(rig, None)
         return Split(warm, rest, unrecovered)
@@ -134,6 +149,11 @@ class CatchUp:
         self.recovery.catching.add(rig)
         self._queue.put(rig)
 
+    def retry(self, rig: str) -> None:
+        """Worker: ``rig``'s catch-up subscriber got no history: declared again."""
+        self.log(f"[{rig}] no history came from its cache yet: asking again")
+        self._queue.put(("retry", rig))
+
     def drop(self, rig: str) -> None:
         """``rig`` is ours no more: its catch-up subscriber goes."""
         self.recovery.forget(rig)
@@ -159,6 +179,11 @@ class CatchUp:
                     if sub is not None:
                         with contextlib.suppress(Exception):
                             sub.undeclare()
+            again = [j[1] for j in jobs if isinstance(j, tuple) and j[0] == "retry"]
+            for rig in again:
+                if rig in self.recovery.catching:
+                    time.sleep(RETRY_DELAY)
+                    self._declare(rig)
             rigs = [j for j in jobs if isinstance(j, str)]
             rigs = [r for r in dict.fromkeys(rigs) if r not in self._subs]
             rigs = [r for r in rigs if r in self.recovery.catching]
@@ -177,19 +202,23 @@ class CatchUp:
             known = {}
         self.recovery.set_resume({r: p for r, p in known.items() if r in rigs})
         for rig in rigs:
-            try:
-                self._subs[rig] = ext.declare_advanced_subscriber(
-                    self.session,
-                    position_key(rig),
-                    self.on_sample,
-                    history=ext.HistoryConfig(),
-                    recovery=ext.RecoveryConfig(periodic_queries=None, heartbeat=True),
-                )
-            except Exception as exc:  # noqa: BLE001 - one rig's catch-up never stops the rest
-                self.log(f"[{rig}] catch-up failed: {exc!r}; taken live")
-                self.recovery.catching.discard(rig)
-                continue
-            point = known.get(rig)
-            if point is not None:
+            if self._declare(rig) and (point := known.get(rig)) is not None:
                 msg = f"[{rig}] fetching its history from seq {point.next_seq} (estimated before)"
                 self.log(msg)
+
+    def _declare(self, rig: str) -> bool:
+        """``rig``'s catch-up subscriber (history, then live); False (taken live from
+        the shared subscription) if it could not be declared."""
+        try:
+            self._subs[rig] = ext.declare_advanced_subscriber(
+                self.session,
+                position_key(rig),
+                self.on_sample,
+                history=ext.HistoryConfig(),
+                recovery=ext.RecoveryConfig(periodic_queries=None, heartbeat=True),
+            )
+            return True
+        except Exception as exc:  # noqa: BLE001 - one rig's catch-up never stops the rest
+            self.log(f"[{rig}] catch-up failed: {exc!r}; taken live")
+            self.recovery.catching.discard(rig)
+            return False

@@ -34,7 +34,7 @@ from plant import wire
 from ..core import messages, zenoh_session
 from ..core.config import ServiceConfig
 from ..core.kinds import ItemKind
-from ..core.ownership import member_from_key, member_key, members_keys
+from ..core.ownership import member_from_key, member_key, members_keys, owner
 from ..core.pipeline import RigPipeline
 from ..core.recording.interface import NoRecording, Recording
 from . import status
@@ -105,6 +105,7 @@ class Service:
             self._ask_info,
             self.recovery,
             self._catch_up,
+            self.catch_up.retry,
         )
         recorded = not isinstance(recording, NoRecording)
         self.worker = Worker(
@@ -256,11 +257,16 @@ class Service:
         """A member answered as itself (``present``), or an admitted one's token went:
         ownership changes now; the worker hands over or takes over, in order."""
         try:
-            if self.group.member_seen(name, present):
-                if not present:  # its rigs we own now: fed by their catch-up subscribers
-                    owns = self.group.membership.owns
-                    for rig in [r for r in list(self._adv_rigs) if owns(r)]:
+            if not present and name in self.group.membership.members:
+                # the rigs with a history that its leaving gives us: fed by their catch-up
+                # subscribers, asked for before ownership moves (none of their live
+                # messages is taken ahead of the history it continues)
+                me, members = self.group.name, self.group.membership.members - {name}
+                owns = self.group.membership.owns
+                for rig in [r for r in list(self._adv_rigs) if not owns(r)]:
+                    if owner(members, rig) == me:
                         self.catch_up.request(rig)
+            if self.group.member_seen(name, present):
                 key = member_key(self.group.group, name)
                 self.intake.put(Item(ItemKind.MEMBERS, key, b"", time.monotonic()))
         except Exception:  # noqa: BLE001

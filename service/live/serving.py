@@ -52,6 +52,7 @@ class RigServing:
         ask_info: Callable[[str], None],
         recovery: Recovery | None = None,
         catch_up: Callable[[list[str]], None] = lambda rigs: None,
+        catch_up_retry: Callable[[str], None] = lambda rig: None,
     ) -> None:
         self.config = config
         self.rigs = rigs
@@ -65,6 +66,7 @@ class RigServing:
         self.counts = counts  # the service's: messages_in
         self.recovery = recovery or Recovery()
         self.catch_up = catch_up  # fetches the history of rigs taken over from a dead member
+        self.catch_up_retry = catch_up_retry  # declares a rig's catch-up subscriber again
 
     # -- a rig's batches ---------------------------------------------------------
     def serve(self, name: str, entries: Entries) -> None:
@@ -128,11 +130,15 @@ class RigServing:
         estimated before): the ones before it warm the estimators up, unpublished; a
         resume point past which nothing was left in the rig's history is counted and
         said. Returns the batches to serve."""
-        cut = self.recovery.split(
-            rig.name, [b.seq for b, _, _ in entries], [len(b) for b, _, _ in entries]
-        )
+        seqs, lengths = [b.seq for b, _, _ in entries], [len(b) for b, _, _ in entries]
+        n = self.recovery.resume[rig.name].next_seq if rig.name in self.recovery.resume else 0
+        first_live = next((not r for b, _, r in entries if b.seq + len(b) > n), False)
+        cut = self.recovery.split(rig.name, seqs, lengths, live=first_live)
         if cut is None:
             return entries
+        if cut.retry:  # its history did not come: asked again (these come again with it)
+            self.catch_up_retry(rig.name)
+            return []
         if cut.warm:
             pipe = rig.pipe
             warm = [entries[i][0] for i in cut.warm]

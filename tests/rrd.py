@@ -13,7 +13,11 @@ import rerun.chunk as rc
 
 
 def _chunks(path: str | Path):
-    return rc.RrdReader(str(path)).store().stream().to_chunks()
+    reader = rc.RrdReader(str(path))
+    try:
+        return reader.store().stream().to_chunks()
+    except RuntimeError:  # a file whose writer was killed has no footer: read it whole
+        return reader.stream().to_chunks()
 
 
 def scalars(path: str | Path) -> dict[str, tuple[np.ndarray, np.ndarray]]:

@@ -160,7 +160,7 @@ def _check_offline(watch: Watch, rig: str, service: str) -> int:
         tol = 1e-9 * np.nanmax(np.abs(off))
         if not _close(v, off, tol):
             start = first
-            while start - BATCH in ys and first - start < 2000:
+            while start - BATCH in ys and first - start < 10000:
                 start -= BATCH
             y = np.concatenate([ys[s] for s in range(start, ends[-1], BATCH)])
             off = estimators.differentiate(y, 1e-3, method).velocity[first - start :]

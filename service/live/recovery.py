@@ -31,8 +31,13 @@ from plant.wire import position_key
 
 from ..core.progress import Progress, ask_progress
 
-WARM_UP_S = 2.0  # s of samples before the resume point fetched to warm the estimators up
+# s: a cached message published this long before the rig learned its last estimate is
+# not taken; the estimates may lag their samples by seconds on a loaded host, and what
+# is taken before the resume point only warms the estimators up
+WARM_UP_S = 10.0
 RECOVERED_AGE = 0.5  # s: a message older than this when it arrives came from a history
+SETTLE_POLL = 0.3  # s between the progress answers a joining member compares
+SETTLE_MAX = 5.0  # s a joining member waits at most for its rigs' owner to stop
 RETRY_DELAY = 0.2  # s before a catch-up subscriber is declared again
 RETRIES = 3  # times a catch-up subscriber whose history did not come is declared again
 
@@ -67,6 +72,7 @@ class Recovery:
         self.skipped: Counter = Counter()  # rig -> messages estimated before, not taken
         self.missed: Counter = Counter()  # rig -> messages Zenoh said were missed for good
         self.retries: Counter = Counter()  # rig -> history queries asked again
+        self.historied: set[str] = set()  # rigs whose advanced publisher announced itself
 
     def set_resume(self, points: dict[str, Progress]) -> None:
         with self._lock:
@@ -105,7 +111,8 @@ class Recovery:
         unrecovered = 0
         if rest:
             unrecovered = max(0, first_seqs[rest[0]] - n)
-            if unrecovered and live and not warm and self.retries[rig] < RETRIES:
+            again = rig in self.historied and self.retries[rig] < RETRIES
+            if unrecovered and live and not warm and again:
                 self.retries[rig] += 1
                 return Split([], [], 0, retry=True)
             with self._lock:
@@ -141,13 +148,13 @@ class CatchUp:
         self._thread = threading.Thread(target=self._run, name="derivscope-catch-up", daemon=True)
         self._thread.start()
 
-    def request(self, rig: str) -> None:
+    def request(self, rig: str, settle: bool = False) -> None:
         """Any thread: ``rig`` is ours and has a history; from now on its messages come
         from its catch-up subscriber."""
         if rig in self.recovery.catching:
             return
         self.recovery.catching.add(rig)
-        self._queue.put(rig)
+        self._queue.put(("settle", rig) if settle else rig)
 
     def retry(self, rig: str) -> None:
         """Worker: ``rig``'s catch-up subscriber got no history: declared again."""
@@ -174,7 +181,7 @@ class CatchUp:
                 while True:  # what queued meanwhile: one progress query for all of it
                     jobs.append(self._queue.get_nowait())
             for job in jobs:
-                if isinstance(job, tuple):
+                if isinstance(job, tuple) and job[0] != "settle":
                     sub = self._subs.pop(job[1], None)
                     if sub is not None:
                         with contextlib.suppress(Exception):
@@ -184,11 +191,22 @@ class CatchUp:
                 if rig in self.recovery.catching:
                     time.sleep(RETRY_DELAY)
                     self._declare(rig)
+            settle = [j[1] for j in jobs if isinstance(j, tuple) and j[0] == "settle"]
+            if settle:
+                try:
+                    self._settle(settle)
+                except Exception as exc:  # noqa: BLE001
+                    self.log(f"catch-up of {', '.join(settle)} failed: {exc!r}; taken live")
+                    self.recovery.catching.difference_update(settle)
             rigs = [j for j in jobs if isinstance(j, str)]
             rigs = [r for r in dict.fromkeys(rigs) if r not in self._subs]
             rigs = [r for r in rigs if r in self.recovery.catching]
             if rigs:
-                self._subscribe(rigs)
+                try:
+                    self._subscribe(rigs)
+                except Exception as exc:  # noqa: BLE001 - the thread serves every later rig
+                    self.log(f"catch-up of {', '.join(rigs)} failed: {exc!r}; taken live")
+                    self.recovery.catching.difference_update(rigs)
             if None in jobs:
                 return
 
@@ -205,6 +223,24 @@ class CatchUp:
             if self._declare(rig) and (point := known.get(rig)) is not None:
                 msg = f"[{rig}] fetching its history from seq {point.next_seq} (estimated before)"
                 self.log(msg)
+
+    def _settle(self, rigs: list[str]) -> None:
+        """Rigs we got by joining a running group: their owner goes on estimating them
+        until it sees us; their resume points once its estimates have stopped (two
+        answers :data:`SETTLE_POLL` s apart agree, at most :data:`SETTLE_MAX` s)."""
+        rigs = [r for r in dict.fromkeys(rigs) if r not in self._subs]
+        deadline, last = time.monotonic() + SETTLE_MAX, None
+        while True:
+            known = ask_progress(self.session, self.group)
+            now = {r: known[r].next_seq for r in rigs if r in known}
+            if now == last or time.monotonic() > deadline:
+                break
+            last = now
+            time.sleep(SETTLE_POLL)
+        self.recovery.set_resume({r: p for r, p in known.items() if r in rigs})
+        for rig in rigs:
+            if rig in self.recovery.catching and self._declare(rig) and rig in known:
+                self.log(f"[{rig}] resumes from seq {known[rig].next_seq}, where its owner stopped")
 
     def _declare(self, rig: str) -> bool:
         """``rig``'s catch-up subscriber (history, then live); False (taken live from

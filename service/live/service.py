@@ -87,8 +87,8 @@ class Service:
         self.group = GroupTracker(config, self.rigs, log, recording)
         self.publisher = Publisher(session, config.name, self.counts, config.group, config.history)
         self.recovery = Recovery()
-        self._adv_rigs: set[str] = set()  # rigs that keep a history (bounded by _publishers)
-        self._before: set[str] = set()  # rigs running as the service started (a past to fetch)
+        self._adv_rigs = self.recovery.historied  # rigs that keep a history (bounded)
+        self._fetched: set[str] = set()  # rigs seen once (asked for their past if they had one)
         self.catch_up = CatchUp(session, config.group, self.recovery, self._on_caught, log)
         self._publishers: dict[tuple[str, int], str] = {}  # a rig's advanced publisher -> rig
         self.variants = VariantsController(config, self.rigs, recording, log)
@@ -149,6 +149,8 @@ class Service:
                 return
             if not self.group.is_ours(rig):  # another member's: dropped by key alone
                 return
+            if not caught and rig not in self._fetched and self._fetch_past(rig, sample):
+                return  # (this message comes again, from its history)
             recovered = self.recovery.take(rig, sample)
             if recovered is None:  # estimated before (by us or the member we take over from)
                 return
@@ -169,7 +171,7 @@ class Service:
 
     def _on_publisher(self, sample: zenoh.Sample) -> None:
         """A rig's advanced publisher (one with a history) announced itself: its misses
-        name the rig, and a rig of ours is fed by a catch-up subscriber from now on."""
+        name the rig, and a member that leaves gives us its rigs with their history."""
         try:
             parts = str(sample.key_expr).split("/")
             at = parts.index("@adv")
@@ -178,26 +180,27 @@ class Service:
             if sample.kind == zenoh.SampleKind.PUT and room and RigTable.valid(rig):
                 self._publishers[(parts[at + 2], int(parts[at + 3]))] = rig
                 self._adv_rigs.add(rig)
-                # only a rig that ran before we started has a past to fetch (one that
-                # appears later is taken live from its first message, even if its
-                # process is gone before a catch-up could be declared); a member that
-                # joined a running group takes its rigs live from their owner's
-                # hand-over, as without a history
-                owned = self.group.membership.owns(rig) and not self.group.joined_members
-                if owned and rig in self._before:
-                    self.catch_up.request(rig)
         except Exception:  # noqa: BLE001
             self.ledger.callback_failed()
 
-    @staticmethod
-    def _rigs_running(session: zenoh.Session) -> set[str]:
-        """The rigs whose liveliness tokens are up as the service starts."""
-        out = set()
-        with contextlib.suppress(zenoh.ZError):
-            for reply in session.liveliness().get(wire.ALIVE_KEYS, timeout=1.0):
-                if reply.ok is not None:
-                    out.add(wire.rig_from_key(str(reply.ok.key_expr)))
-        return out
+    def _fetch_past(self, rig: str, sample: zenoh.Sample) -> bool:
+        """Callback, a rig of ours seen for the first time: True if it has a past to
+        fetch (its first message here is not its seq 0: it ran before we subscribed, or
+        its messages went elsewhere), which its catch-up subscriber then brings first.
+        A rig that starts after us is taken live from its first message, even if its
+        process is gone before a catch-up could be declared. A member that joined a
+        running group waits until the owner's estimates of the rig stop."""
+        if len(self._fetched) >= 4 * self.rigs.max_rigs:
+            return False
+        self._fetched.add(rig)
+        try:
+            seq = wire.decode_position(sample.payload.to_bytes(), rig, self.max_payload).seq
+        except wire.WireError:
+            return False  # (refused by the worker, named)
+        if seq == 0:
+            return False
+        self.catch_up.request(rig, settle=bool(self.group.joined_members))
+        return True
 
     def _on_miss(self, miss) -> None:
         """Zenoh could not recover ``miss.nb`` messages of a publisher: the rig's next gap
@@ -310,7 +313,6 @@ class Service:
         self._thread.daemon = True
         self._thread.start()
         me, group = self.group.name, self.group.group
-        self._before = self._rigs_running(s)
         positions = ext.declare_advanced_subscriber(
             s,
             wire.POSITION_KEYS,

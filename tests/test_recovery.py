@@ -110,7 +110,8 @@ def test_a_restarted_service_estimates_every_sample_once(tmp_path, port):
     def serve(name: str) -> list[str]:
         return derivscope_cmd(
             "serve",
-            *("--connect", ep, "--status-interval", "0", "--recording-id", rec_id),
+            *("--connect", ep, "--listen", "tcp/127.0.0.1:0", "--status-interval", "0"),
+            *("--recording-id", rec_id),
             *("--rrd", str(tmp_path / name)),
         )
 

@@ -186,7 +186,7 @@ def run_restart(out: Path, kill: bool) -> dict:
     scenario = "kill9_restart" if kill else "sigterm_restart"
     port = zenoh_session.free_port()
     ep = f"tcp/127.0.0.1:{port}"
-    serve = _serve(port, out, scenario, "--connect", ep)
+    serve = _serve(port, out, scenario, "--connect", ep, "--listen", "tcp/127.0.0.1:0")
     with contextlib.ExitStack() as stack:
         stack.enter_context(logged(derivscope("router", "--listen", ep), out, f"{scenario}_router"))
         watch = stack.enter_context(Watch(port))

@@ -38,8 +38,8 @@ WARM_UP_S = 10.0
 RECOVERED_AGE = 0.5  # s: a message older than this when it arrives came from a history
 SETTLE_POLL = 0.3  # s between the progress answers a joining member compares
 SETTLE_MAX = 5.0  # s a joining member waits at most for its rigs' owner to stop
-RETRY_DELAY = 0.2  # s before a catch-up subscriber is declared again
-RETRIES = 3  # times a catch-up subscriber whose history did not come is declared again
+HOLD_S = 5.0  # s a rig's live messages past its resume point wait for its history
+HOLD_MESSAGES = 8192  # messages of one rig held at most meanwhile
 
 
 def timestamp_unix(ts: zenoh.Timestamp | None) -> float | None:
@@ -56,7 +56,7 @@ class Split:
     warm: list[int]  # before the resume seq: estimated, not published
     rest: list[int]  # from it on: served as any
     unrecovered: int  # samples between the resume seq and the first batch of ``rest``
-    retry: bool = False  # no history came before a live batch past the point: ask again
+    hold: bool = False  # the history has not filled the way to the point yet: wait
 
 
 class Recovery:
@@ -71,7 +71,8 @@ class Recovery:
         self.catching: set[str] = set()
         self.skipped: Counter = Counter()  # rig -> messages estimated before, not taken
         self.missed: Counter = Counter()  # rig -> messages Zenoh said were missed for good
-        self.retries: Counter = Counter()  # rig -> history queries asked again
+        self.hold_until: dict[str, float] = {}  # rig -> monotonic s its live messages wait
+        self.held: dict[str, list] = {}  # rig -> its entries waiting for the history (worker)
         self.historied: set[str] = set()  # rigs whose advanced publisher announced itself
 
     def set_resume(self, points: dict[str, Progress]) -> None:
@@ -91,32 +92,35 @@ class Recovery:
             return None
         return time.time() - at > RECOVERED_AGE
 
-    def split(
-        self, rig: str, first_seqs: list[int], lengths: list[int], live: bool = False
-    ) -> Split | None:
-        """Worker: the batches (``first_seqs``, ``lengths``) of ``rig`` cut at its resume
-        point, which is then spent once a batch reaches it (None: no resume point).
+    def split(self, rig: str, first_seqs: list[int], lengths: list[int]) -> Split | None:
+        """Worker: the batches (``first_seqs``, ``lengths``, sorted by seq) of ``rig``
+        cut at its resume point, which is then spent (None: no resume point).
 
-        ``live``: the first batch past the point came live. When nothing of the rig's
-        history came before it and it lies beyond the point, the history query found
-        no cache yet (its route had not reached this session): the point is kept, the
-        batches are dropped (empty ``rest``) and the caller asks again (at most
-        :data:`RETRIES` times; its messages are all in the history)."""
+        A catch-up subscriber may deliver live messages before its history: while the
+        batches past the point do not run on from it without a gap, they are held
+        (``hold``; the caller keeps them and merges them with the next ones) for at
+        most :data:`HOLD_S` s or :data:`HOLD_MESSAGES` messages; past that the gap is
+        a loss, counted."""
         point = self.resume.get(rig)
         if point is None:
             return None
         n = point.next_seq
         warm = [i for i, (s, k) in enumerate(zip(first_seqs, lengths, strict=True)) if s + k <= n]
         rest = [i for i in range(len(first_seqs)) if first_seqs[i] + lengths[i] > n]
-        unrecovered = 0
-        if rest:
-            unrecovered = max(0, first_seqs[rest[0]] - n)
-            again = rig in self.historied and self.retries[rig] < RETRIES
-            if unrecovered and live and not warm and again:
-                self.retries[rig] += 1
-                return Split([], [], 0, retry=True)
-            with self._lock:
-                self.resume.pop(rig, None)
+        if not rest:
+            return Split(warm, rest, 0)
+        unrecovered = max(0, first_seqs[rest[0]] - n)
+        ends = [first_seqs[i] + lengths[i] for i in rest]
+        gaps = unrecovered > 0 or any(
+            first_seqs[i] > e for i, e in zip(rest[1:], ends, strict=False)
+        )
+        now = time.monotonic()
+        until = self.hold_until.setdefault(rig, now + HOLD_S)
+        if gaps and now < until and len(first_seqs) < HOLD_MESSAGES:
+            return Split([], [], 0, hold=True)
+        with self._lock:
+            self.resume.pop(rig, None)
+            self.hold_until.pop(rig, None)
         return Split(warm, rest, unrecovered)
 
     def forget(self, rig: str) -> None:
@@ -156,11 +160,6 @@ class CatchUp:
         self.recovery.catching.add(rig)
         self._queue.put(("settle", rig) if settle else rig)
 
-    def retry(self, rig: str) -> None:
-        """Worker: ``rig``'s catch-up subscriber got no history: declared again."""
-        self.log(f"[{rig}] no history came from its cache yet: asking again")
-        self._queue.put(("retry", rig))
-
     def drop(self, rig: str) -> None:
         """``rig`` is ours no more: its catch-up subscriber goes."""
         self.recovery.forget(rig)
@@ -186,11 +185,6 @@ class CatchUp:
                     if sub is not None:
                         with contextlib.suppress(Exception):
                             sub.undeclare()
-            again = [j[1] for j in jobs if isinstance(j, tuple) and j[0] == "retry"]
-            for rig in again:
-                if rig in self.recovery.catching:
-                    time.sleep(RETRY_DELAY)
-                    self._declare(rig)
             settle = [j[1] for j in jobs if isinstance(j, tuple) and j[0] == "settle"]
             if settle:
                 try:

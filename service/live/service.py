@@ -105,7 +105,6 @@ class Service:
             self._ask_info,
             self.recovery,
             self._catch_up,
-            self.catch_up.retry,
         )
         recorded = not isinstance(recording, NoRecording)
         self.worker = Worker(

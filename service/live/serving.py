@@ -52,7 +52,6 @@ class RigServing:
         ask_info: Callable[[str], None],
         recovery: Recovery | None = None,
         catch_up: Callable[[list[str]], None] = lambda rigs: None,
-        catch_up_retry: Callable[[str], None] = lambda rig: None,
     ) -> None:
         self.config = config
         self.rigs = rigs
@@ -66,7 +65,6 @@ class RigServing:
         self.counts = counts  # the service's: messages_in
         self.recovery = recovery or Recovery()
         self.catch_up = catch_up  # fetches the history of rigs taken over from a dead member
-        self.catch_up_retry = catch_up_retry  # declares a rig's catch-up subscriber again
 
     # -- a rig's batches ---------------------------------------------------------
     def serve(self, name: str, entries: Entries) -> None:
@@ -130,14 +128,19 @@ class RigServing:
         estimated before): the ones before it warm the estimators up, unpublished; a
         resume point past which nothing was left in the rig's history is counted and
         said. Returns the batches to serve."""
+        if rig.name not in self.recovery.resume:
+            return entries
+        # in seq order, with what was held (a history may come after live messages)
+        by_seq: dict[int, tuple] = {}
+        for e in self.recovery.held.pop(rig.name, []) + entries:
+            by_seq.setdefault(e[0].seq, e)
+        entries = [by_seq[s] for s in sorted(by_seq)]
         seqs, lengths = [b.seq for b, _, _ in entries], [len(b) for b, _, _ in entries]
-        n = self.recovery.resume[rig.name].next_seq if rig.name in self.recovery.resume else 0
-        first_live = next((not r for b, _, r in entries if b.seq + len(b) > n), False)
-        cut = self.recovery.split(rig.name, seqs, lengths, live=first_live)
+        cut = self.recovery.split(rig.name, seqs, lengths)
         if cut is None:
             return entries
-        if cut.retry:  # its history did not come: asked again (these come again with it)
-            self.catch_up_retry(rig.name)
+        if cut.hold:  # its history has not come yet: these wait for it
+            self.recovery.held[rig.name] = entries
             return []
         if cut.warm:
             pipe = rig.pipe
@@ -252,6 +255,10 @@ class RigServing:
             return
         if not alive:
             self.log(f"[{name}] offline (liveliness token gone)")
+            held = self.recovery.held.pop(name, None)
+            if held:  # no history will come now: what waited for it is served
+                self.recovery.hold_until[name] = 0.0
+                self.serve(name, held)
         if rig.token(alive):
             self.log(f"[{name}] back online: a new run, its stream starts afresh")
             self._ask_info_if_wanted(rig)  # it may be another bench under the name

@@ -38,6 +38,7 @@ WARM_UP_S = 10.0
 RECOVERED_AGE = 0.5  # s: a message older than this when it arrives came from a history
 SETTLE_POLL = 0.3  # s between the progress answers a joining member compares
 SETTLE_MAX = 5.0  # s a joining member waits at most for its rigs' owner to stop
+HISTORY_WAIT = 1.5  # s a catch-up waits for one rig's history before the next rig's
 HOLD_S = 5.0  # s a rig's live messages past its resume point wait for its history
 HOLD_MESSAGES = 8192  # messages of one rig held at most meanwhile
 
@@ -238,15 +239,28 @@ class CatchUp:
 
     def _declare(self, rig: str) -> bool:
         """``rig``'s catch-up subscriber (history, then live); False (taken live from
-        the shared subscription) if it could not be declared."""
+        the shared subscription) if it could not be declared. One history at a time:
+        it returns once the rig's messages come live (or after :data:`HISTORY_WAIT` s);
+        histories asked for together lost all but a few of their replies."""
+        live, old = threading.Event(), threading.Event()
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            at = timestamp_unix(sample.timestamp)
+            if at is not None and time.time() - at > RECOVERED_AGE:
+                old.set()
+            elif old.is_set():  # (a live message may come ahead of the history)
+                live.set()
+            self.on_sample(sample)
+
         try:
             self._subs[rig] = ext.declare_advanced_subscriber(
                 self.session,
                 position_key(rig),
-                self.on_sample,
+                on_sample,
                 history=ext.HistoryConfig(),
                 recovery=ext.RecoveryConfig(periodic_queries=None, heartbeat=True),
             )
+            live.wait(HISTORY_WAIT)
             return True
         except Exception as exc:  # noqa: BLE001 - one rig's catch-up never stops the rest
             self.log(f"[{rig}] catch-up failed: {exc!r}; taken live")

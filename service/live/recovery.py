@@ -18,6 +18,7 @@ is a loss the history could not cover (counted per rig, said once).
 from __future__ import annotations
 
 import contextlib
+import math
 import queue
 import threading
 import time
@@ -73,6 +74,7 @@ class Recovery:
         self.skipped: Counter = Counter()  # rig -> messages estimated before, not taken
         self.missed: Counter = Counter()  # rig -> messages Zenoh said were missed for good
         self.hold_until: dict[str, float] = {}  # rig -> monotonic s its live messages wait
+        self.declared_at: dict[str, float] = {}  # rig -> monotonic s its catch-up was declared
         self.held: dict[str, list] = {}  # rig -> its entries waiting for the history (worker)
         self.historied: set[str] = set()  # rigs whose advanced publisher announced itself
 
@@ -99,9 +101,9 @@ class Recovery:
 
         A catch-up subscriber may deliver live messages before its history: while the
         batches past the point do not run on from it without a gap, they are held
-        (``hold``; the caller keeps them and merges them with the next ones) for at
-        most :data:`HOLD_S` s or :data:`HOLD_MESSAGES` messages; past that the gap is
-        a loss, counted."""
+        (``hold``; the caller keeps them and merges them with the next ones) until
+        :data:`HOLD_S` s after its catch-up subscriber was declared, at most
+        :data:`HOLD_MESSAGES` messages; past that the gap is a loss, counted."""
         point = self.resume.get(rig)
         if point is None:
             return None
@@ -116,18 +118,21 @@ class Recovery:
             first_seqs[i] > e for i, e in zip(rest[1:], ends, strict=False)
         )
         now = time.monotonic()
-        until = self.hold_until.setdefault(rig, now + HOLD_S)
+        declared = self.declared_at.get(rig)  # (its history can only come after this)
+        until = self.hold_until.get(rig, math.inf if declared is None else declared + HOLD_S)
         if gaps and now < until and len(first_seqs) < HOLD_MESSAGES:
             return Split([], [], 0, hold=True)
         with self._lock:
             self.resume.pop(rig, None)
             self.hold_until.pop(rig, None)
+            self.declared_at.pop(rig, None)
         return Split(warm, rest, unrecovered)
 
     def forget(self, rig: str) -> None:
         """``rig`` is no longer ours: no resume point, no catch-up feed."""
         with self._lock:
             self.resume.pop(rig, None)
+            self.declared_at.pop(rig, None)
             self.catching.discard(rig)
 
 
@@ -252,6 +257,7 @@ class CatchUp:
                 live.set()
             self.on_sample(sample)
 
+        self.recovery.declared_at[rig] = time.monotonic()
         try:
             self._subs[rig] = ext.declare_advanced_subscriber(
                 self.session,

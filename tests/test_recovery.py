@@ -99,8 +99,10 @@ def _offline_equal(watch: Watch, rig: str, first: int) -> int:
 
 
 def _times(path) -> np.ndarray:
-    """The sample times (s) backward's velocity of :data:`RIG` has in a recording."""
-    return rrd.scalars(path)[f"/rig/{RIG}/velocity/backward"][0]
+    """The sample times (s) backward's velocity of :data:`RIG` has in a recording (a
+    writer killed with kill -9 may have written none of them yet)."""
+    found = rrd.scalars(path).get(f"/rig/{RIG}/velocity/backward")
+    return np.zeros(0) if found is None else found[0]
 
 
 def test_a_restarted_service_estimates_every_sample_once(tmp_path, port):
@@ -172,7 +174,7 @@ def test_a_restarted_service_estimates_every_sample_once(tmp_path, port):
                 (rec_id, "derivscope")
             }
             t_a, t_b = _times(tmp_path / "a.rrd"), _times(tmp_path / "b.rrd")
-            assert t_a.max() < t_b.min() <= (stopped + 1) * 1e-3 + 0.05
+            assert t_a.max(initial=0.0) < t_b.min() <= (stopped + 1) * 1e-3 + 0.05
             assert t_b.max() >= (n - 1) * 1e-3 - 0.05
         finally:
             watch.close()

@@ -113,6 +113,7 @@ class Intake:
         self.metering = False  # set by the worker while it is busy serving several rigs
         self._backlog: dict[str, deque[Item]] = {}  # rig -> its history waiting for room
         self._backlog_size = [0, 0]  # messages, bytes in all the backlogs
+        self._recovering: set[str] = set()  # rigs with history messages queued now
 
     def declare_rate(self, rig: str, h: float) -> None:
         """Rig ``rig`` samples every ``h`` s (its accepted ``h``): meter it from now."""
@@ -155,11 +156,13 @@ class Intake:
                 and (self.metering or len(self._items) >= self.busy_messages)
             ):
                 reason = ShedReason.OVER_RATE
-            behind = item.rig in self._backlog  # (its rig's history still waits: in order)
-            if reason is not ShedReason.STOPPED and (
-                behind or (item.recovered and reason in _ROOM)
-            ):
+            # its rig's history still waits (in order), or fills the rig's share now
+            behind = item.rig in self._backlog
+            catching_up = item.recovered or item.rig in self._recovering
+            if reason is not ShedReason.STOPPED and (behind or (catching_up and reason in _ROOM)):
                 return self._wait_for_room(item, n)
+            if item.recovered:
+                self._recovering.add(item.rig)
             if reason is not None:
                 self._count_shed(item, reason)
                 return False
@@ -225,6 +228,7 @@ class Intake:
             self._items.clear()
             self._bytes = 0
             self._held.clear()
+            self._recovering = set(self._backlog)
             self._refill()
             return items
 

@@ -39,7 +39,7 @@ WARM_UP_S = 10.0
 RECOVERED_AGE = 0.5  # s: a message older than this when it arrives came from a history
 SETTLE_POLL = 0.3  # s between the progress answers a joining member compares
 SETTLE_MAX = 5.0  # s a joining member waits at most for its rigs' owner to stop
-HISTORY_WAIT = 5.0  # s a catch-up waits for one rig's history before the next rig's
+HISTORY_WAIT = 1.5  # s a catch-up waits for one rig's history before the next rig's
 HOLD_S = 10.0  # s a rig's live messages past its resume point wait for its history
 HOLD_MESSAGES = 8192  # messages of one rig held at most meanwhile
 

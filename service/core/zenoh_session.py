@@ -73,10 +73,23 @@ def make_config(
     return conf
 
 
+HISTORY_WAIT_BEFORE_DROP_US = 200_000  # us a full transmit queue holds a history's reply
+
+
 def timestamped(conf: zenoh.Config) -> None:
     """The session stamps what it publishes with its hybrid logical clock (Zenoh's
     ``timestamping``): a history is fetched by age, and a sample's age is known."""
     conf.insert_json5("timestamping/enabled", "true")
+
+
+def holds_history_replies(conf: zenoh.Config) -> None:
+    """A history's replies (a burst of thousands of messages) wait for room in a full
+    transmit queue for :data:`HISTORY_WAIT_BEFORE_DROP_US` us before they are dropped
+    (Zenoh's 1 ms lost whole histories on a loaded host)."""
+    conf.insert_json5(
+        "transport/link/tx/queue/congestion_control/drop/wait_before_drop",
+        str(HISTORY_WAIT_BEFORE_DROP_US),
+    )
 
 
 def add_arguments(p: argparse.ArgumentParser, listen: list[str], connect: list[str]) -> None:

@@ -131,7 +131,13 @@ def _add_group(p: argparse.ArgumentParser) -> None:
         metavar="N",
         help="start N members of the group here, behind one router (N or 0: one per core)",
     )
-    g.add_argument("--recording-id", default=None, help=argparse.SUPPRESS)  # set by --workers
+    g.add_argument(
+        "--recording-id",
+        default=None,
+        metavar="ID",
+        help="the Rerun recording id (default: a new one each start); a restarted service "
+        "given its previous id records into a new file that continues the same run",
+    )
     g.add_argument("--member-of", type=int, default=None, help=argparse.SUPPRESS)
 
 
@@ -159,6 +165,13 @@ def _add_overload(p: argparse.ArgumentParser) -> None:
         default="idle",
         help="the recording process's CPU share (%(default)s): idle, SCHED_IDLE (only what "
         "the live path leaves; Linux); fair, nice 10 (a share even on a busy machine)",
+    )
+    setting(
+        g,
+        "--history",
+        "history",
+        "s of each rig's estimates and metrics kept on Zenoh for a late listener (0: none)",
+        metavar="S",
     )
     setting(
         g,
@@ -225,6 +238,7 @@ def _running(args: argparse.Namespace, cfg, log):
     from ..live.service import Service
 
     conf = zenoh_session.config_from_args(args)  # a missing or broken --zenoh-config
+    zenoh_session.timestamped(conf)  # its estimates' history is fetched by age
     connects = bool(json.loads(conf.get_json("connect/endpoints") or "[]"))
     interval = args.status_interval
     if interval is None:

@@ -27,13 +27,14 @@ from collections import Counter
 from collections.abc import Callable
 
 import zenoh
+from zenoh import ext
 
 from plant import wire
 
 from ..core import messages, zenoh_session
 from ..core.config import ServiceConfig
 from ..core.kinds import ItemKind
-from ..core.ownership import member_from_key, member_key, members_keys
+from ..core.ownership import member_from_key, member_key, members_keys, owner
 from ..core.pipeline import RigPipeline
 from ..core.recording.interface import NoRecording, Recording
 from . import status
@@ -43,6 +44,7 @@ from .ledger import Ledger
 from .member_check import MemberCheck
 from .prometheus import LatencyHistogram
 from .publisher import Publisher
+from .recovery import CatchUp, Recovery
 from .rig import RigTable
 from .serving import RigServing
 from .status import LatencyRing
@@ -83,7 +85,12 @@ class Service:
         self.rigs = RigTable(config.max_rigs)
         self.ledger = Ledger(self.rigs, self.counts, log, recording)
         self.group = GroupTracker(config, self.rigs, log, recording)
-        self.publisher = Publisher(session, config.name, self.counts)
+        self.publisher = Publisher(session, config.name, self.counts, config.group, config.history)
+        self.recovery = Recovery()
+        self._adv_rigs = self.recovery.historied  # rigs that keep a history (bounded)
+        self._fetched: set[str] = set()  # rigs seen once (asked for their past if they had one)
+        self.catch_up = CatchUp(session, config.group, self.recovery, self._on_caught, log)
+        self._publishers: dict[tuple[str, int], str] = {}  # a rig's advanced publisher -> rig
         self.variants = VariantsController(config, self.rigs, recording, log)
         self.serving = RigServing(
             config,
@@ -96,6 +103,8 @@ class Service:
             (self.latency, self.latency_hist),
             log,
             self._ask_info,
+            self.recovery,
+            self._catch_up,
         )
         recorded = not isinstance(recording, NoRecording)
         self.worker = Worker(
@@ -129,11 +138,20 @@ class Service:
         return self.group.membership
 
     # -- Zenoh side (callbacks: hand on only) ----------------------------------
-    def _on_sample(self, sample: zenoh.Sample) -> None:
+    def _on_sample(self, sample: zenoh.Sample, caught: bool = False) -> None:
+        """A position message: of the shared subscription, or (``caught``) of a rig's
+        catch-up subscriber; a rig fed by its catch-up subscriber is taken from it only."""
         try:
             key = str(sample.key_expr)
             rig = key.split("/", 3)[2]  # derivscope/rig/<rig>/position: the subscription
+            if (rig in self.recovery.catching) != caught:
+                return
             if not self.group.is_ours(rig):  # another member's: dropped by key alone
+                return
+            if not caught and rig not in self._fetched and self._fetch_past(rig, sample):
+                return  # (this message comes again, from its history)
+            recovered = self.recovery.take(rig, sample)
+            if recovered is None:  # estimated before (by us or the member we take over from)
                 return
             size = len(sample.payload)
             if size > self.max_payload:  # refused as oversize without copying it
@@ -141,9 +159,66 @@ class Service:
                 self.intake.put(item)
                 return
             payload = sample.payload.to_bytes()
-            self.intake.put(Item(ItemKind.SAMPLE, key, payload, time.monotonic(), rig=rig))
+            item = Item(ItemKind.SAMPLE, key, payload, time.monotonic(), rig=rig)
+            item.recovered = recovered
+            self.intake.put(item)
         except Exception:  # noqa: BLE001 - a callback must never raise into Zenoh
             self.ledger.callback_failed()
+
+    def _on_caught(self, sample: zenoh.Sample) -> None:
+        self._on_sample(sample, caught=True)
+
+    def _on_publisher(self, sample: zenoh.Sample) -> None:
+        """A rig's advanced publisher (one with a history) announced itself: its misses
+        name the rig, and a member that leaves gives us its rigs with their history."""
+        try:
+            parts = str(sample.key_expr).split("/")
+            at = parts.index("@adv")
+            rig = parts[2]
+            room = len(self._publishers) < 4 * self.rigs.max_rigs
+            if sample.kind == zenoh.SampleKind.PUT and room and RigTable.valid(rig):
+                self._publishers[(parts[at + 2], int(parts[at + 3]))] = rig
+                self._adv_rigs.add(rig)
+        except Exception:  # noqa: BLE001
+            self.ledger.callback_failed()
+
+    def _fetch_past(self, rig: str, sample: zenoh.Sample) -> bool:
+        """Callback, a rig of ours seen for the first time: True if it has a past to
+        fetch (its first message here is not its seq 0: it ran before we subscribed, or
+        its messages went elsewhere), which its catch-up subscriber then brings first.
+        A rig that starts after us is taken live from its first message, even if its
+        process is gone before a catch-up could be declared. A member that joined a
+        running group waits until the owner's estimates of the rig stop."""
+        if len(self._fetched) >= 4 * self.rigs.max_rigs:
+            return False
+        self._fetched.add(rig)
+        try:
+            seq = wire.decode_position(sample.payload.to_bytes(), rig, self.max_payload).seq
+        except wire.WireError:
+            return False  # (refused by the worker, named)
+        if seq == 0:
+            return False
+        self.catch_up.request(rig, settle=bool(self.group.joined_members))
+        return True
+
+    def _on_miss(self, miss) -> None:
+        """Zenoh could not recover ``miss.nb`` messages of a publisher: the rig's next gap
+        is a loss for good."""
+        try:
+            src = miss.source
+            rig = self._publishers.get((str(src.zid), int(src.eid)))
+            self.recovery.missed[rig or "?"] += miss.nb
+        except Exception:  # noqa: BLE001
+            self.ledger.callback_failed()
+
+    def _catch_up(self, taken: list[str]) -> None:
+        """Worker: the rigs ``taken`` over from a member that left, and those handed
+        out: the ones with a history get (or lose) a catch-up subscriber."""
+        for rig in [r for r in self.recovery.catching if not self.group.membership.owns(r)]:
+            self.catch_up.drop(rig)
+        for rig in taken:
+            if rig in self._adv_rigs:
+                self.catch_up.request(rig)
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
         try:
@@ -184,6 +259,15 @@ class Service:
         """A member answered as itself (``present``), or an admitted one's token went:
         ownership changes now; the worker hands over or takes over, in order."""
         try:
+            if not present and name in self.group.membership.members:
+                # the rigs with a history that its leaving gives us: fed by their catch-up
+                # subscribers, asked for before ownership moves (none of their live
+                # messages is taken ahead of the history it continues)
+                me, members = self.group.name, self.group.membership.members - {name}
+                owns = self.group.membership.owns
+                for rig in [r for r in list(self._adv_rigs) if not owns(r)]:
+                    if owner(members, rig) == me:
+                        self.catch_up.request(rig)
             if self.group.member_seen(name, present):
                 key = member_key(self.group.group, name)
                 self.intake.put(Item(ItemKind.MEMBERS, key, b"", time.monotonic()))
@@ -228,8 +312,16 @@ class Service:
         self._thread.daemon = True
         self._thread.start()
         me, group = self.group.name, self.group.group
+        positions = ext.declare_advanced_subscriber(
+            s,
+            wire.POSITION_KEYS,
+            self._on_sample,
+            recovery=ext.RecoveryConfig(periodic_queries=None, heartbeat=True),
+        )
         self._entities += [
-            s.declare_subscriber(wire.POSITION_KEYS, self._on_sample),
+            positions.detect_publishers(self._on_publisher, history=True),
+            positions.sample_miss_listener(self._on_miss),
+            positions,
             s.liveliness().declare_subscriber(wire.ALIVE_KEYS, self._on_alive, history=True),
             s.declare_queryable(messages.status_key(me, group), self._on_query),
             s.declare_queryable(messages.variants_key(me, group), self._on_variants),
@@ -308,6 +400,7 @@ class Service:
             with contextlib.suppress(Exception):
                 e.undeclare()
         self._entities = []
+        self.catch_up.close()
         if self._thread is not None:
             self.worker.drain_deadline = time.monotonic() + drain_timeout
             self.intake.close()

@@ -183,7 +183,16 @@ def publish(
     stop = stop or threading.Event()
     stats = PublishStats()
     asked: set[str] = set()  # the rigs a service asked about
-    kept = cached_messages(history, source.h, batch)
+    h = source.h
+    if h is None:  # (a piped log's period is known from its first samples only)
+        h = HISTORY_H
+        if history > 0:
+            log(
+                f"the nominal period is not known yet: the history keeps "
+                f"{cached_messages(history, h, batch)} messages ({history:g} s at "
+                f"h = {h * 1e3:g} ms; --h sizes it)"
+            )
+    kept = cached_messages(history, h, batch)
     with _declared(source, session, stats, asked, kept) as (pubs, probes):
         if wait > 0:
             log(f"waiting for a subscriber on {wire.POSITION_KEYS} ...")
@@ -206,6 +215,9 @@ def publish(
         stats.unseen = loss.total
         stats.elapsed = time.monotonic() - start
     return stats
+
+
+HISTORY_H = 1e-3  # s: the period a history is sized for when the source's is not known yet
 
 
 def check_history(history: float) -> None:

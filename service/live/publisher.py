@@ -70,9 +70,10 @@ class Publisher:
     def _put(self, key: str, payload: bytes, per_s: float, att: bytes | None = None) -> None:
         """``payload`` on ``key`` (about ``per_s`` messages a second: its history's
         size): through the key's publisher, except in its first :data:`LEARNING_S` s
-        while it has no match, through the session, which already knows the subscribers
-        (a new publisher's first puts are lost while it learns of them); past that, a key
-        nobody subscribes to costs no more than any other."""
+        while it has no match (with a history: all of them), through the session, which
+        already knows the subscribers (a new publisher's first puts are lost while it
+        learns of them); past that, a key nobody subscribes to costs no more than any
+        other."""
         pub = self._pubs.get(key)
         if pub is None:
             pub = self._pubs[key] = self.session.declare_publisher(
@@ -83,7 +84,10 @@ class Publisher:
             self._learning[key] = time.monotonic() + LEARNING_S
         until = self._learning.get(key)
         if until is not None:
-            if time.monotonic() < until and not pub.matching_status.matching:
+            # the advanced publisher (a history) has no matching status of its own: it
+            # takes over once its learning time is up, even if the plain one matched
+            learning = key in self._kept or not pub.matching_status.matching
+            if time.monotonic() < until and learning:
                 self.session.put(
                     key, payload, encoding=zenoh.Encoding.APPLICATION_JSON, attachment=att
                 )

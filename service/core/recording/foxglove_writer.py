@@ -31,6 +31,7 @@ from .handover import (
     error_column,
     estimate_column,
     loop_column,
+    recorded_rows,
     reference_column,
 )
 from .interface import LogLevel, RecordingContext, RecordingStats
@@ -159,10 +160,7 @@ class FoxgloveRecorder(RecordingContext):
     def _rows(self, seg: Segment) -> np.ndarray:
         """The rows of ``seg`` recorded: all, or one sample in ``1 / (h record_rate)``."""
         cols = seg.columns
-        if not self.record_rate:
-            return cols
-        k = max(1, round(1.0 / (seg.h * self.record_rate)))
-        return cols[np.rint(cols["t"] / seg.h).astype(np.int64) % k == 0] if k > 1 else cols
+        return cols[recorded_rows(cols["t"], seg.h, self.record_rate)]
 
     def add_segment(self, seg: Segment) -> None:
         """One message per sample on the rig's position, estimates and loop channels."""

@@ -48,6 +48,20 @@ def loop_column(part: str) -> str:
 
 
 @lru_cache(maxsize=64)
+def decimation(h: float, record_rate: float | None) -> int:
+    """``k``: one sample in ``k`` is recorded (``k = 1 / (h record_rate)``, or 1)."""
+    return max(1, round(1.0 / (h * record_rate))) if record_rate else 1
+
+
+def recorded_rows(t: np.ndarray, h: float, record_rate: float | None) -> slice | np.ndarray:
+    """The samples at times ``t`` (s) to record: all of them, or those whose sample
+    number ``t / h`` is a multiple of :func:`decimation` (the same ones in every sink)."""
+    k = decimation(h, record_rate)
+    if k == 1:
+        return slice(None)
+    return np.flatnonzero(np.rint(t / h).astype(np.int64) % k == 0)
+
+
 def column_names(methods: tuple[str, ...]) -> tuple[str, ...]:
     """The fields of a segment for ``methods``, in order: sample time ``t`` (s), measured
     position ``y`` (m), the references, every method's estimates (quantity by quantity),

@@ -23,7 +23,7 @@ from viewer import entities as ent
 from viewer import style
 
 from ..segment import BatchResult
-from .handover import Segment, pack
+from .handover import Segment, decimation, pack, recorded_rows
 from .interface import LogLevel, RecordingContext, RecordingStats
 from .rig_buffer import RigBuffer
 from .sinks import with_default_sink
@@ -185,18 +185,6 @@ class RerunRecorder(RecordingContext):
         return RecordingStats(rigs=len(self._rigs))
 
     # -- data ---------------------------------------------------------------
-    def _every(self, h: float) -> int:
-        """``k``: one sample in ``k`` is recorded (``k = 1 / (h record_rate)``, or 1)."""
-        return max(1, round(1.0 / (h * self.record_rate))) if self.record_rate else 1
-
-    def _keep(self, t: np.ndarray, h: float) -> slice | np.ndarray:
-        """The samples to record: all of them, or those whose sample number ``t / h`` is
-        a multiple of :meth:`_every`."""
-        k = self._every(h)
-        if k == 1:
-            return slice(None)
-        return np.flatnonzero(np.rint(t / h).astype(np.int64) % k == 0)
-
     def add(self, res: BatchResult) -> None:
         """Keep a segment's measurements, references, estimates and errors for the next
         flush."""
@@ -215,9 +203,10 @@ class RerunRecorder(RecordingContext):
             self.rec.log(ent.log(rig), rr.TextLog(text, level=LogLevel.INFO))
         if buf.n and round(t[0] / seg.h) <= buf.seq[buf.n - 1]:
             self._flush_rig(rig, buf, final=True)  # a new run: its rows after the old ones
-        keep = self._keep(t, seg.h)
+        keep = recorded_rows(t, seg.h, self.record_rate)
         rows = buf.n + (len(t) if isinstance(keep, slice) else len(keep))
-        per_interval = self.effective_interval / (seg.h * self._every(seg.h))  # rows recorded
+        every = decimation(seg.h, self.record_rate)
+        per_interval = self.effective_interval / (seg.h * every)  # rows recorded
         if buf.n and rows > buf.capacity and rows > per_interval:
             self._flush_rig(rig, buf)  # past one log interval's rows: send early rather
             buf.last_flush = float(t[0])  # than grow (memory per rig stays bounded);

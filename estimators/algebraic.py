@@ -365,57 +365,78 @@ class Algebraic(Estimator):
             [jacobi.moments(n, pt.alpha, pt.beta, pt.N, pt.theta, T, basis) for n in range(3)]
         )
 
+    STATE = {"_hist": 1, "_times": 1, "_timed": 0, "_clock": 0, "_count": 0, "_even": 0}
+
     def _init_state(self, channels: int) -> None:
         room = WINDOW_ROOM * self.params["T_samples"]
         self._hist = History(room, channels, fill=0.0)
-        # s, the samples' times on the method's clock (NaN before the start), kept only
-        # while the window is not uniform (None: every step in the window is h)
-        self._times: History | None = None
-        self._clock = 0.0  # s, the newest sample's time on the method's clock
-        self._count = 0  # samples since the start
-        self._even = room  # steps of h in a row, up to the newest (the start counts as even)
+        # s, each channel's samples' times on its own clock (NaN before its start), kept
+        # only while its window is not uniform (``_timed``; else its column is stale)
+        self._times = History(room, channels)
+        self._timed = np.zeros(channels, dtype=np.bool_)
+        self._clock = np.zeros(channels)  # s, the newest sample's time on that clock
+        self._count = np.zeros(channels, dtype=np.int64)  # samples since the start
+        # steps of h in a row, up to the newest (the start counts as even)
+        self._even = np.full(channels, room, dtype=np.int64)
 
     def _step(self, y: np.ndarray, steps: np.ndarray):
         taps = self.params["T_samples"]
         n = y.shape[0]
         last_uneven = _last_uneven(steps, self.h)
-        even_before = self._even
-        self._even = n - 1 - last_uneven if last_uneven >= 0 else self._even + n
+        even_before = self._even.copy()
+        if last_uneven >= 0:
+            self._even[:] = n - 1 - last_uneven
+        else:
+            self._even += n
         ext = self._hist.extend(y)
         rows = ext.shape[0] - n
-        if last_uneven < 0 and even_before >= taps - 1:  # a uniform window throughout
-            self._times = None
-            self._clock += n * self.h
-            warmup = max(0, taps - 1 - self._count)
-            self._count += n
-            out = fir_filter(ext[rows - (taps - 1) :], self.kernels, warmup=warmup)
-            return out[0], out[1], out[2]
-        if self._times is None:  # the window so far was uniform: its times are
-            self._times = History(rows, 1)
-            real = min(self._count, rows)
-            past = self._clock - self.h * np.arange(real - 1, -1, -1.0)
-            self._times.extend(past[:, None])
-        clock = self._clock + np.cumsum(np.where(np.isnan(steps), 0.0, steps))
-        if self._count == 0:
-            clock -= clock[0]  # the first sample is at 0 on the method's clock
-        self._clock = float(clock[-1])
-        self._count += n
-        ext_t = self._times.extend(clock[:, None])[:, 0]
+        # a uniform window throughout: the FIR taps (per channel, as it stands)
+        fast = (last_uneven < 0) & (even_before >= taps - 1)
         out = np.empty((3, n, y.shape[1]))
-        _own_times(
-            np.ascontiguousarray(ext_t),
-            np.ascontiguousarray(ext),
-            rows,
-            float(self.params["T"]),
-            float(self.params["T"]) - 1.5 * self.h,
-            self._q_coef,
-            self.point.alpha,
-            self.point.beta,
-            self._basis,
-            self._moments,
-            self.params["kernel"] == "exact",
-            out,
-        )
+        if fast.any():
+            cols = np.flatnonzero(fast)
+            warmup = np.maximum(0, taps - 1 - self._count[cols])
+            part = ext[rows - (taps - 1) :]
+            part = part if fast.all() else part[:, cols]
+            out[:, :, cols] = fir_filter(part, self.kernels, warmup=warmup)
+            self._clock[cols] += n * self.h
+            self._count[cols] += n
+            self._timed[cols] = False
+        if fast.all():
+            return out[0], out[1], out[2]
+        slow = np.flatnonzero(~fast)
+        for ch in slow:  # the window was uniform so far: its times are
+            if not self._timed[ch]:
+                real = min(int(self._count[ch]), rows)
+                self._times.set_tail(ch, self._clock[ch] - self.h * np.arange(real - 1, -1, -1.0))
+        times = np.full((n, y.shape[1]), np.nan)
+        rise = np.cumsum(np.where(np.isnan(steps), 0.0, steps))
+        for ch in slow:
+            clock = self._clock[ch] + rise
+            if self._count[ch] == 0:
+                clock -= clock[0]  # the first sample is at 0 on the method's clock
+            times[:, ch] = clock
+            self._clock[ch] = clock[-1]
+            self._count[ch] += n
+            self._timed[ch] = True
+        ext_t = self._times.extend(times)
+        for ch in slow:
+            part = np.empty((3, n, 1))
+            _own_times(
+                np.ascontiguousarray(ext_t[:, ch]),
+                np.ascontiguousarray(ext[:, ch : ch + 1]),
+                rows,
+                float(self.params["T"]),
+                float(self.params["T"]) - 1.5 * self.h,
+                self._q_coef,
+                self.point.alpha,
+                self.point.beta,
+                self._basis,
+                self._moments,
+                self.params["kernel"] == "exact",
+                part,
+            )
+            out[:, :, ch] = part[:, :, 0]
         return out[0], out[1], out[2]
 
 

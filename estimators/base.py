@@ -66,6 +66,10 @@ class Estimator:
     # steady-state gain): any other step restarts it (NaN until its window refills)
     uniform_steps: bool = False
     delay: float = 0.0  # s: the estimate at sample k is of the time k h - delay
+    # every attribute ``_init_state`` sets that holds the channels' state, with its
+    # channel axis (a :class:`~estimators.history.History`: its columns): what lets a
+    # :class:`~estimators.channels.ChannelBank` run any subset of its channels in one call
+    STATE: ClassVar[dict[str, int]] = {}
 
     def __init__(self, h: float, **params: Any) -> None:
         self.params: dict[str, Any] = resolve(self.name, self.PARAMS, h, params)
@@ -107,7 +111,7 @@ class Estimator:
                 f"y has {c} channels but this estimator was started with {self._channels}; "
                 "call reset() to change"
             )
-        steps, breaks = self._steps(y2.shape[0], t)
+        steps, breaks, self._t_last = self._steps_after(y2.shape[0], t, self._t_last)
         if not len(steps):
             empty = np.empty(arr.shape)
             return Estimate(empty, empty.copy(), empty.copy())
@@ -118,35 +122,34 @@ class Estimator:
         shape = arr.shape
         return Estimate(p.reshape(shape), v.reshape(shape), a.reshape(shape))
 
-    def _steps(self, n: int, t: np.ndarray | None) -> tuple[np.ndarray, int]:
-        """The step (s) before each of ``n`` samples at ``t``, snapped to ``h`` within
-        :data:`SNAP`, NaN before the first sample of a stream; and how many of them the
-        method cannot take (it restarts there). Records the last time."""
+    def _steps_after(
+        self, n: int, t: np.ndarray | None, last: float | None
+    ) -> tuple[np.ndarray, int, float | None]:
+        """The step (s) before each of ``n`` samples at ``t`` after a last sample at
+        ``last`` (s; None: a fresh start), snapped to ``h`` within :data:`SNAP`, NaN
+        before the first sample of a stream; how many of them the method cannot take
+        (it restarts there); and the new last time."""
         steps = np.empty(n)
         if t is None:
             steps[:] = self.h
-            last = self._t_last
             if last is None:
                 steps[:1] = np.nan
                 last = -self.h
-            self._t_last = last + n * self.h
-            return steps, 0
+            return steps, 0, last + n * self.h
         ts = np.asarray(t, dtype=np.float64)
         if ts.shape != (n,):
             raise ValueError(f"t must have shape ({n},) like y's first axis, got {ts.shape}")
-        last = np.nan if self._t_last is None else self._t_last
         bad, breaks = _snapped_steps(
-            ts, last, self.h, SNAP, self.max_step, self.uniform_steps, steps
-        )
+            ts, np.nan if last is None else last, self.h, SNAP, self.max_step,
+            self.uniform_steps, steps,
+        )  # fmt: skip
         if bad >= 0:
             before = "the last sample's time" if bad == 0 else f"t[{bad - 1}]"
             raise ValueError(
                 f"t[{bad}] = {float(ts[bad])!r} s is not finite or not after {before}: "
                 "sample times must be finite and strictly increasing"
             )
-        if n:
-            self._t_last = float(ts[-1])
-        return steps, breaks
+        return steps, breaks, (float(ts[-1]) if n else last)
 
     def _step_restarting(self, y2, steps, breaks, t):
         """``_step`` piece by piece, the method restarted at each of ``breaks``."""

@@ -172,6 +172,8 @@ class FilteringDifferentiator(Estimator):
         self._expo = (m - j) / (m + 1)
         self._m, self._nf = m, nf
 
+    STATE = {"_s": 0, "_ds": 0, "_fresh": 0}
+
     def _init_state(self, channels: int) -> None:
         self._s = np.zeros((channels, self._m + 1))
         self._ds = np.zeros((channels, self._m + 1))  # explicit: F(s, f) of the last sample

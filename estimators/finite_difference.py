@@ -55,48 +55,53 @@ def _parabola(x0, x1, x2, d1, d2):  # pragma: no cover - compiled
 
 @numba.njit(cache=True)
 def _series_run(y, steps, ybuf, vbuf, tbuf, clock, pos, n, H, lags, out):  # pragma: no cover
-    """The series finite difference sample by sample, tails in rings of ``lags n`` rows
-    (oldest at ``pos``; ``tbuf`` the samples' times on the method's own clock, which
-    adds up the steps): ``D(x)(t) = (x(t) - x(t-n)) / H`` for ``lags = 1``, ``(3 x(t) -
-    4 x(t-n) + x(t-2n)) / (2H)`` for 2 where each span is ``H`` to :data:`SNAP`, the
-    chord or the parabola on the actual spans otherwise; velocity ``D(y)``,
-    acceleration ``D(v)``. On uniform spans the same IEEE operations, in the same order,
-    as :func:`backward_difference` and :func:`three_point_difference` on arrays.
-    Returns the next ``pos`` and the clock."""
+    """The series finite difference sample by sample, each channel's tails in rings of
+    ``lags n`` rows (its oldest at ``pos[ch]``; ``tbuf`` its samples' times on its own
+    clock ``clock[ch]``, which adds up the steps): ``D(x)(t) = (x(t) - x(t-n)) / H`` for
+    ``lags = 1``, ``(3 x(t) - 4 x(t-n) + x(t-2n)) / (2H)`` for 2 where each span is ``H``
+    to :data:`SNAP`, the chord or the parabola on the actual spans otherwise; velocity
+    ``D(y)``, acceleration ``D(v)``. On uniform spans the same IEEE operations, in the
+    same order, as :func:`backward_difference` and :func:`three_point_difference` on
+    arrays. Updates ``clock`` and ``pos`` in place."""
     span = lags * n
     two_h = 2.0 * H
     tol = SNAP * H
-    for t in range(y.shape[0]):
-        clock = clock + steps[t] if not np.isnan(steps[t]) else 0.0
-        older = (pos + n) % span  # x(t - n) when lags = 2 (x(t - 2n) is at pos)
-        d1 = clock - tbuf[older if lags == 2 else pos]
-        even1 = abs(d1 - H) <= tol
-        if lags == 2:
-            d2 = tbuf[older] - tbuf[pos]
-            even = even1 and abs(d2 - H) <= tol
-        for ch in range(y.shape[1]):
+    for ch in range(y.shape[1]):
+        ck = clock[ch]
+        p = pos[ch]
+        for t in range(y.shape[0]):
+            ck = ck + steps[t] if not np.isnan(steps[t]) else 0.0
+            older = (p + n) % span  # x(t - n) when lags = 2 (x(t - 2n) is at p)
+            d1 = ck - tbuf[older if lags == 2 else p, ch]
+            even1 = abs(d1 - H) <= tol
+            d2 = 0.0
+            even = even1
+            if lags == 2:
+                d2 = tbuf[older, ch] - tbuf[p, ch]
+                even = even1 and abs(d2 - H) <= tol
             yt = y[t, ch]
             if not math.isfinite(yt):
                 yt = np.nan
             if lags == 1:
                 if even1:
-                    vt = (yt - ybuf[pos, ch]) / H
-                    at = (vt - vbuf[pos, ch]) / H
+                    vt = (yt - ybuf[p, ch]) / H
+                    at = (vt - vbuf[p, ch]) / H
                 else:
-                    vt = _chord(yt, ybuf[pos, ch], d1)
-                    at = _chord(vt, vbuf[pos, ch], d1)
+                    vt = _chord(yt, ybuf[p, ch], d1)
+                    at = _chord(vt, vbuf[p, ch], d1)
             elif even:
-                vt = (3.0 * yt - 4.0 * ybuf[older, ch] + ybuf[pos, ch]) / two_h
-                at = (3.0 * vt - 4.0 * vbuf[older, ch] + vbuf[pos, ch]) / two_h
+                vt = (3.0 * yt - 4.0 * ybuf[older, ch] + ybuf[p, ch]) / two_h
+                at = (3.0 * vt - 4.0 * vbuf[older, ch] + vbuf[p, ch]) / two_h
             else:
-                vt = _parabola(yt, ybuf[older, ch], ybuf[pos, ch], d1, d2)
-                at = _parabola(vt, vbuf[older, ch], vbuf[pos, ch], d1, d2)
-            ybuf[pos, ch] = yt
-            vbuf[pos, ch] = vt
+                vt = _parabola(yt, ybuf[older, ch], ybuf[p, ch], d1, d2)
+                at = _parabola(vt, vbuf[older, ch], vbuf[p, ch], d1, d2)
+            ybuf[p, ch] = yt
+            vbuf[p, ch] = vt
             write3(out, t, ch, yt, vt, at)
-        tbuf[pos] = clock
-        pos = (pos + 1) % span
-    return pos, clock
+            tbuf[p, ch] = ck
+            p = (p + 1) % span
+        clock[ch] = ck
+        pos[ch] = p
 
 
 class _SeriesDifference(Estimator):
@@ -107,18 +112,19 @@ class _SeriesDifference(Estimator):
 
     PARAMS = (_H,)
     _lags = 1
+    STATE = {"_y_ring": 1, "_v_ring": 1, "_t_ring": 1, "_clock": 0, "_pos": 0}
 
     def _init_state(self, channels: int) -> None:
         span = self._lags * self.params["H_samples"]
         self._y_ring = np.full((span, channels), np.nan)  # the samples before: NaN
         self._v_ring = np.full((span, channels), np.nan)
-        self._t_ring = np.full(span, np.nan)  # s, on the method's clock
-        self._clock = 0.0
-        self._pos = 0
+        self._t_ring = np.full((span, channels), np.nan)  # s, on each channel's clock
+        self._clock = np.zeros(channels)  # s, the newest sample's time on that clock
+        self._pos = np.zeros(channels, dtype=np.int64)  # each ring's oldest row
 
     def _step(self, y: np.ndarray, steps: np.ndarray):
         out = np.empty((3, *y.shape))
-        self._pos, self._clock = _series_run(
+        _series_run(
             y,
             steps,
             self._y_ring,

@@ -43,12 +43,14 @@ def _direct_loops(ext, kernels, out):  # pragma: no cover - compiled
                 out[j, t, ch] = acc
 
 
-def fir_filter(ext: np.ndarray, kernels: np.ndarray, warmup: int = 0) -> np.ndarray:
+def fir_filter(ext: np.ndarray, kernels: np.ndarray, warmup: int | np.ndarray = 0) -> np.ndarray:
     """Filter ``ext`` (shape ``(m + n - 1, c)``, its first ``m - 1`` rows history) by
     ``kernels`` (shape ``(k, m)``, tap ``i`` multiplies the sample ``i`` steps back).
 
     Returns shape ``(k, n, c)``: ``out[j, t] = sum_i kernels[j, i] * ext[t + m - 1 - i]``;
-    the first ``warmup`` rows (windows reaching back before the first sample) are NaN.
+    the first ``warmup`` rows (windows reaching back before the first sample; one count
+    per channel, or one for all) are NaN. Each channel's output is bit for bit what
+    filtering that channel alone gives.
     """
     k, m = kernels.shape
     n = ext.shape[0] - (m - 1)
@@ -58,8 +60,7 @@ def fir_filter(ext: np.ndarray, kernels: np.ndarray, warmup: int = 0) -> np.ndar
     if n <= _LOOP_MAX_SAMPLES:
         out = np.empty((k, n, c))
         _direct_loops(np.ascontiguousarray(ext), np.ascontiguousarray(kernels), out)
-        out[:, :warmup] = np.nan
-        return out
+        return _warm(out, warmup)
     any_bad = not np.isfinite(ext).all()
     if any_bad:
         bad = ~np.isfinite(ext)
@@ -67,20 +68,30 @@ def fir_filter(ext: np.ndarray, kernels: np.ndarray, warmup: int = 0) -> np.ndar
     else:
         clean = ext
     if n * m <= _DIRECT_MAX_WORK:
-        s0, s1 = clean.strides  # windows, oldest..newest, without a copy
-        if c == 1:  # one (n, m) x (m, k) product (not n products of one row each)
-            win = as_strided(clean, (n, m), (s0, s0), writeable=False)
-            out = np.ascontiguousarray((win @ kernels[:, ::-1].T).T)[:, :, None]
-        else:
-            win = as_strided(clean, (n, c, m), (s0, s1, s0), writeable=False)
-            out = np.ascontiguousarray(np.moveaxis(win @ kernels[:, ::-1].T, 2, 0))
+        # per channel, one (n, m) x (m, k) product (not n products of one row each; and
+        # the same sums for a channel whatever the others, as a batched product is not)
+        taps = kernels[:, ::-1].T
+        out = np.empty((k, n, c))
+        for ch in range(c):
+            col = np.ascontiguousarray(clean[:, ch])
+            (s0,) = col.strides  # windows, oldest..newest, without a copy
+            win = as_strided(col, (n, m), (s0, s0), writeable=False)
+            out[:, :, ch] = (win @ taps).T
     else:
         out = _overlap_save(clean, kernels, n)
     if any_bad:
         cs = np.concatenate((np.zeros((1, c), dtype=np.int64), np.cumsum(bad, axis=0)))
         hit = (cs[m:] - cs[:-m]) > 0  # (n, c): window [t, t + m) holds a bad sample
         out[:, hit] = np.nan
-    out[:, :warmup] = np.nan
+    return _warm(out, warmup)
+
+
+def _warm(out: np.ndarray, warmup: int | np.ndarray) -> np.ndarray:
+    """``out`` (``(k, n, c)``) with its first ``warmup`` rows NaN (per channel if an array)."""
+    if np.ndim(warmup) == 0:
+        out[:, : int(warmup)] = np.nan
+    elif np.any(warmup):
+        out[:, np.arange(out.shape[1])[:, None] < np.asarray(warmup)[None, :]] = np.nan
     return out
 
 

@@ -114,6 +114,8 @@ class KalmanSmoother(Estimator):
         self.gains = lag_gains(self.h, p["q"], p["r"], p["lag_samples"])
         self.delay = p["lag_samples"] * self.h  # s
 
+    STATE = {"_buf": 0, "_head": 0, "_count": 0}
+
     def _init_state(self, channels: int) -> None:
         m = self.gains.shape[0]
         self._buf = np.zeros((channels, m, 3))

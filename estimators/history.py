@@ -38,6 +38,37 @@ class History:
         rows = self._buf.shape[0]
         self._buf = np.concatenate((self._buf[:, keep], np.full((rows, add), self.fill)), axis=1)
 
+    @property
+    def channels(self) -> int:
+        return self._buf.shape[1]
+
+    def take(self, idx: np.ndarray) -> History:
+        """A history of the channels ``idx`` only (their tails copied; ``filled`` as here)."""
+        out = History.__new__(History)
+        out.length, out.fill, out.filled = self.length, self.fill, self.filled
+        out._buf = np.empty((self.length + _SPARE, len(idx)))
+        out._buf[: self.length] = self._buf[self._end - self.length : self._end, idx]
+        out._end = self.length
+        return out
+
+    def put(self, idx: np.ndarray, part: History) -> None:
+        """Write ``part``'s tails (a history of the same length) into the channels ``idx``."""
+        tail = self._buf[self._end - self.length : self._end]
+        tail[:, idx] = part._buf[part._end - part.length : part._end]
+
+    def set_tail(self, channel: int, values: np.ndarray) -> None:
+        """Channel ``channel``'s tail: ``fill`` then ``values`` (its newest rows, oldest first)."""
+        col = self._buf[self._end - self.length : self._end, channel]
+        col[: self.length - len(values)] = self.fill
+        if len(values):
+            col[self.length - len(values) :] = values
+
+    def concat(self, other: History) -> History:
+        """A history of these channels then ``other``'s (same length)."""
+        out = self.take(np.arange(self.channels))
+        out._buf = np.concatenate((out._buf, other.take(np.arange(other.channels))._buf), axis=1)
+        return out
+
     def extend(self, block: np.ndarray) -> np.ndarray:
         """Return ``concat(tail, block)`` and keep its last ``length`` rows. The result
         is a view, valid until the next call."""

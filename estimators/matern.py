@@ -259,6 +259,8 @@ class MaternSmoother(Estimator):
         self.transition = F  # (k + 1, k + 1), every level's
         self.delay = lag * self.h  # s
 
+    STATE = {"_x": 0, "_hist": 0, "_nu": 0, "_idx": 0, "_ll": 0, "_evidence": 0}
+
     def _init_state(self, channels: int) -> None:
         levels, dim = self.filter_gains.shape
         lag = self.params["lag_samples"]

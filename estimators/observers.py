@@ -247,6 +247,8 @@ class _ConstantGainCA(Estimator):
     def _setup(self) -> None:
         self.gain = self._gain()
 
+    STATE = {"_x": 0, "_fresh": 0}
+
     def _init_state(self, channels: int) -> None:
         self._x = np.zeros((channels, 3))
         self._fresh = np.ones(channels, dtype=np.bool_)
@@ -286,6 +288,8 @@ class Kalman(_ConstantGainCA):
 
     def _gain(self) -> np.ndarray:
         return steady_state_gain(self.h, self.params["q"], self.params["r"])
+
+    STATE = {**_ConstantGainCA.STATE, "_P": 0}
 
     def _init_state(self, channels: int) -> None:
         super()._init_state(channels)

@@ -135,6 +135,8 @@ class SlidingMode(Estimator):
         self._a2 = l2 * L ** (1.0 / 3.0)
         self._mode = DISCRETIZATIONS.index(self.params["discretization"])
 
+    STATE = {"_z": 0, "_dz": 0, "_need_init": 0}
+
     def _init_state(self, channels: int) -> None:
         self._z = np.zeros((channels, 3))
         self._dz = np.zeros((channels, 3))  # explicit schemes: F(z, f) of the last sample

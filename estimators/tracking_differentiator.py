@@ -80,6 +80,8 @@ class TrackingDifferentiator(Estimator):
         Param("h0", "window", 10, 1, 10**5, unit="s", doc="filter factor (>= h; 10 h)"),
     )
 
+    STATE = {"_x": 0, "_fresh": 0}
+
     def _init_state(self, channels: int) -> None:
         self._x = np.zeros((channels, 3))  # x1, x2 and u of the last sample
         self._fresh = np.ones(channels, dtype=np.bool_)

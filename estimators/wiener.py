@@ -69,11 +69,15 @@ class WienerFIR(Estimator):
         self.kernels = kernels
         self.delay = lag * self.h  # s
 
+    STATE = {"_hist": 1, "_count": 0}
+
     def _init_state(self, channels: int) -> None:
         self._hist = History(self.kernels.shape[1] - 1, channels)
+        self._count = np.zeros(channels, dtype=np.int64)  # samples since the start
 
     def _step(self, y: np.ndarray, steps: np.ndarray):
-        warmup = self._hist.length - self._hist.filled
+        warmup = np.maximum(0, self._hist.length - self._count)
+        self._count += y.shape[0]
         out = fir_filter(self._hist.extend(y), self.kernels, warmup=warmup)
         none = np.full_like(out[0], np.nan)  # the derivative the taps do not give
         return (out[0], out[1], none) if self._row == 1 else (out[0], none, out[1])

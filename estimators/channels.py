@@ -1,0 +1,192 @@
+"""Many independent streams through one method: a bank of channels that join, restart
+and leave while it runs.
+
+A :class:`ChannelBank` holds one method at one ``h`` for any number of channels (a lab's
+rigs, say), each with its own history and its own sample times. :meth:`ChannelBank.update`
+takes whatever new samples some of the channels have and runs them in as few calls of
+the method's kernel as their steps allow: channels whose new samples have the same steps
+(the usual case: rigs on a good clock, one message each) go through one call on a
+``(n, channels)`` block. Each channel's estimates are bit for bit what a fresh
+single-channel estimator fed that channel's samples alone gives, whatever the other
+channels do, because every method's kernel treats its channels independently and keeps
+all of a channel's state (including its clock) on a channel axis (:attr:`Estimator.STATE`).
+"""
+
+from __future__ import annotations
+
+import copy
+from collections.abc import Hashable, Mapping
+
+import numpy as np
+
+from .base import Estimate, Estimator, _breaks
+from .history import History
+from .registry import create
+
+#: one channel's new samples: positions (m, shape ``(n,)``) and their times (s; None:
+#: each ``h`` after the one before)
+Block = tuple[np.ndarray, np.ndarray | None]
+
+
+def take_channels(est: Estimator, idx: np.ndarray) -> Estimator:
+    """An estimator like ``est`` holding only the state of its channels ``idx`` (copies)."""
+    part = copy.copy(est)
+    for name, axis in est.STATE.items():
+        value = getattr(est, name)
+        if isinstance(value, History):
+            setattr(part, name, value.take(idx))
+        else:
+            setattr(part, name, np.take(value, idx, axis=axis))
+    part._channels = len(idx)
+    part.restarts, part.last_restart = 0, None
+    return part
+
+
+def put_channels(est: Estimator, idx: np.ndarray, part: Estimator) -> None:
+    """Write ``part``'s state (from :func:`take_channels`) back into ``est``'s channels ``idx``."""
+    for name, axis in est.STATE.items():
+        value, new = getattr(est, name), getattr(part, name)
+        if isinstance(value, History):
+            value.put(idx, new)
+        else:
+            where = [slice(None)] * value.ndim
+            where[axis] = idx
+            value[tuple(where)] = new
+
+
+def fresh_channels(est: Estimator, count: int) -> Estimator:
+    """An estimator like ``est`` with ``count`` channels at a fresh start."""
+    part = copy.copy(est)
+    part._init_state(count)
+    part._channels = count
+    part.restarts, part.last_restart = 0, None
+    return part
+
+
+def append_channels(est: Estimator, part: Estimator) -> None:
+    """Append ``part``'s channels after ``est``'s."""
+    for name, axis in est.STATE.items():
+        value, new = getattr(est, name), getattr(part, name)
+        if isinstance(value, History):
+            setattr(est, name, value.concat(new))
+        else:
+            setattr(est, name, np.concatenate((value, new), axis=axis))
+    est._channels = (est._channels or 0) + part._channels
+
+
+class ChannelBank:
+    """One method at one ``h`` (s) over channels named by any hashable key.
+
+    ``join(key)`` adds a channel at a fresh start, ``reset(key)`` starts it afresh (a
+    gap, a new run), ``leave(key)`` drops it; ``update({key: (y, t), ...})`` steps the
+    channels that have new samples (the others wait) and returns their estimates.
+    ``restarts[key]`` and ``last_restart[key]`` count each channel's restarts at a pause
+    (or a step its method cannot take), as :class:`Estimator` does for its stream.
+    """
+
+    def __init__(self, method: str, h: float, **params) -> None:
+        self._est = create(method, h, **params)
+        if not self._est.STATE and self._est._init_state is not Estimator._init_state:
+            raise ValueError(f"method {method!r} does not declare its per-channel STATE")
+        self._est._init_state(0)
+        self._est._channels = 0
+        self.keys: list[Hashable] = []
+        self._index: dict[Hashable, int] = {}
+        self._last: list[float | None] = []  # s, each channel's last sample (None: fresh)
+        self.restarts: dict[Hashable, int] = {}
+        self.last_restart: dict[Hashable, float | None] = {}
+
+    @property
+    def estimator(self) -> Estimator:
+        """The method as configured (its ``params``, ``delay``, ``h``); not to be stepped."""
+        return self._est
+
+    def __len__(self) -> int:
+        return len(self.keys)
+
+    def __contains__(self, key: Hashable) -> bool:
+        return key in self._index
+
+    def join(self, key: Hashable) -> None:
+        """A new channel ``key``, at a fresh start."""
+        if key in self._index:
+            raise ValueError(f"channel {key!r} is already in the bank")
+        append_channels(self._est, fresh_channels(self._est, 1))
+        self._index[key] = len(self.keys)
+        self.keys.append(key)
+        self._last.append(None)
+        self.restarts[key] = 0
+        self.last_restart[key] = None
+
+    def reset(self, key: Hashable) -> None:
+        """Channel ``key`` starts afresh on its next sample (its restart count stays)."""
+        j = self._index[key]
+        put_channels(self._est, np.array([j]), fresh_channels(self._est, 1))
+        self._last[j] = None
+
+    def leave(self, key: Hashable) -> None:
+        """Drop channel ``key`` and its state."""
+        j = self._index.pop(key)
+        keep = np.array([i for i in range(len(self.keys)) if i != j], dtype=np.int64)
+        part = take_channels(self._est, keep)
+        for name in self._est.STATE:
+            setattr(self._est, name, getattr(part, name))
+        self._est._channels = len(keep)
+        del self.keys[j], self._last[j]
+        del self.restarts[key], self.last_restart[key]
+        self._index = {k: i for i, k in enumerate(self.keys)}
+
+    def update(self, blocks: Mapping[Hashable, Block]) -> dict[Hashable, Estimate]:
+        """Step each channel of ``blocks`` on its new samples; their estimates by key.
+
+        Every block is checked (shape, times after the channel's last) before any state
+        changes: a ValueError names the channel and changes nothing."""
+        est = self._est
+        plans = []
+        for key, (y, t) in blocks.items():
+            if key not in self._index:
+                raise ValueError(f"channel {key!r} is not in the bank (join it first)")
+            col = np.asarray(y, dtype=np.float64)
+            if col.ndim != 1:
+                raise ValueError(f"channel {key!r}: y must have shape (n,), got {col.shape}")
+            j = self._index[key]
+            try:
+                steps, breaks, last = est._steps_after(col.shape[0], t, self._last[j])
+            except ValueError as exc:
+                raise ValueError(f"channel {key!r}: {exc}") from None
+            plans.append((key, j, col, t, steps, breaks, last))
+        out: dict[Hashable, Estimate] = {}
+        groups: dict[bytes, list] = {}
+        for plan in plans:
+            key, j, col, t, steps, breaks, last = plan
+            self._last[j] = last
+            if not len(col):
+                empty = np.empty(0)
+                out[key] = Estimate(empty, empty.copy(), empty.copy())
+            elif breaks:
+                out[key] = self._restarting(key, j, col, t, steps)
+            else:
+                groups.setdefault(steps.tobytes(), []).append(plan)
+        for group in groups.values():
+            idx = np.array([p[1] for p in group], dtype=np.int64)
+            y2 = np.stack([p[2] for p in group], axis=1)
+            steps = group[0][4]
+            if len(idx) == len(self.keys) and (idx == np.arange(len(idx))).all():
+                p, v, a = est._step(y2, steps)  # every channel, in order: in place
+            else:
+                part = take_channels(est, idx)
+                p, v, a = part._step(y2, steps)
+                put_channels(est, idx, part)
+            for i, plan in enumerate(group):
+                out[plan[0]] = Estimate(p[:, i], v[:, i], a[:, i])
+        return out
+
+    def _restarting(self, key, j, col, t, steps) -> Estimate:
+        """Channel ``j`` alone, restarted where its steps say (its count kept)."""
+        idx = np.array([j])
+        part = take_channels(self._est, idx)
+        p, v, a = part._step_restarting(col[:, None].copy(), steps, _breaks(steps, part), t)
+        put_channels(self._est, idx, part)
+        self.restarts[key] += part.restarts
+        self.last_restart[key] = part.last_restart
+        return Estimate(p[:, 0], v[:, 0], a[:, 0])

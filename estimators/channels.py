@@ -74,6 +74,16 @@ def append_channels(est: Estimator, part: Estimator) -> None:
     est._channels = (est._channels or 0) + part._channels
 
 
+def _undeclared_state(est: Estimator) -> list[str]:
+    """The attributes ``est``'s ``_init_state`` sets that its ``STATE`` does not name
+    (state the bank could not gather for a subset of channels)."""
+    probe = copy.copy(est)
+    before = dict(vars(probe))
+    probe._init_state(1)
+    set_now = [k for k, v in vars(probe).items() if k not in before or v is not before[k]]
+    return sorted(k for k in set_now if k not in est.STATE)
+
+
 class ChannelBank:
     """One method at one ``h`` (s) over channels named by any hashable key.
 
@@ -86,8 +96,11 @@ class ChannelBank:
 
     def __init__(self, method: str, h: float, **params) -> None:
         self._est = create(method, h, **params)
-        if not self._est.STATE and self._est._init_state is not Estimator._init_state:
-            raise ValueError(f"method {method!r} does not declare its per-channel STATE")
+        undeclared = _undeclared_state(self._est)
+        if undeclared:
+            raise ValueError(
+                f"method {method!r} keeps state its STATE does not declare: {undeclared}"
+            )
         self._est._init_state(0)
         self._est._channels = 0
         self.keys: list[Hashable] = []

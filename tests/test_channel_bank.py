@@ -111,3 +111,23 @@ def test_a_channel_with_a_bad_time_is_named_and_nothing_changes():
         bank.update({"rig3": (np.zeros(1), None)})
     with pytest.raises(ValueError, match="already"):
         bank.join("rig1")
+
+
+def test_a_method_whose_state_is_not_declared_is_refused_with_its_name():
+    class Hidden(estimators.Estimator):
+        name = "hidden_state"
+        STATE = {"_x": 0}
+
+        def _init_state(self, channels):
+            self._x = np.zeros((channels, 1))
+            self._secret = np.zeros(channels)
+
+        def _step(self, y, steps):
+            return y.copy(), y.copy(), y.copy()
+
+    estimators.register(Hidden)
+    try:
+        with pytest.raises(ValueError, match=r"hidden_state.*\['_secret'\]"):
+            ChannelBank("hidden_state", H)
+    finally:
+        estimators.unregister("hidden_state")

@@ -165,3 +165,110 @@ def test_a_free_running_simulated_rig_through_serve_is_estimated_as_the_library_
         assert len(finite) > 0.5 * len(t) and np.abs(finite).max() < 3 * np.abs(v_true).max(), m
     # a method that needs uniform steps restarts at every other step: it says so, no guess
     assert st["restarts"]["kalman_smoother"]["count"] > len(t) / 2
+
+
+def _runs(msgs: list[dict]) -> list[list[dict]]:
+    """A rig's messages in arrival order, cut into runs where its seq goes back."""
+    runs: list[list[dict]] = []
+    for m in msgs:
+        if not runs or m["seq"] < runs[-1][-1]["seq"]:
+            runs.append([])
+        runs[-1].append(m)
+    return runs
+
+
+def _columns(msgs: list[dict], *keys: str) -> list[np.ndarray]:
+    return [np.array(np.concatenate([m[k] for m in msgs]), dtype=float) for k in keys]
+
+
+def test_a_lab_of_rigs_that_pause_restart_and_get_a_variant_is_estimated_rig_by_rig(port):
+    """Six rigs through one service, whose estimators are channels of shared banks: three
+    free-running (jittered, lossy, stalled), three on a perfect clock that stop and run
+    again (a new run each), and a variant added while they stream. Each rig's estimates of
+    each run equal the library's on that run's samples alone, the variant's from the
+    sample it started at."""
+    import json
+    import threading
+
+    from plant import wire
+
+    seen: dict[str, list[dict]] = {}
+    lock = threading.Lock()
+
+    def on_position(sample) -> None:
+        m = json.loads(sample.payload.to_bytes())
+        with lock:
+            seen.setdefault(m["rig"], []).append(m)
+
+    connect = ("--connect", f"tcp/127.0.0.1:{port}", "--wait", "20")
+    free = derivscope_cmd(
+        *("rig", "--rigs", "3", "--duration", "14", "--speed", "2", "--seed", "5"),
+        *("--jitter", "0.5", "--drop", "0.01", "--pause-every", "1.5", "--pause-length", "0.2"),
+        *connect,
+    )
+    clocked = ("rig", "--rigs", "3", "--first-rig", "3", "--duration", "2", "--speed", "2")
+    with running(_serve(port)):
+        client = Client(port)
+        sub = client.session.declare_subscriber(wire.position_key("*"), on_position)
+        try:
+            assert wait_until(lambda: _status_ok(client), 30), "service did not answer"
+            with running(free) as r:
+                with running(derivscope_cmd(*clocked, *connect)) as first:
+                    assert first.wait(timeout=60) == 0
+                add = subprocess.run(
+                    derivscope_cmd(
+                        *("variant", "add", "kal2", "kalman", "q=2000"),
+                        *("--connect", f"tcp/127.0.0.1:{port}"),
+                    ),
+                    capture_output=True,
+                    text=True,
+                    timeout=60,
+                )
+                assert add.returncode == 0, add.stderr
+                with running(derivscope_cmd(*clocked, "--seed", "9", *connect)) as again:
+                    assert again.wait(timeout=60) == 0
+                assert r.wait(timeout=120) == 0
+            with lock:
+                totals = {rig: sum(len(m["t"]) for m in ms) for rig, ms in seen.items()}
+            assert sorted(totals) == [f"rig{i}" for i in range(6)]
+
+            def all_estimated() -> bool:
+                with client.lock:
+                    got = {
+                        rig: sum(len(m["t"]) for m in client.estimates.get((rig, "kalman"), []))
+                        for rig in totals
+                    }
+                return got == totals
+
+            assert wait_until(all_estimated, 30)
+        finally:
+            sub.undeclare()
+            client.close()
+    h = 1e-3
+    for rig, msgs in seen.items():
+        runs = _runs(msgs)
+        assert len(runs) == (1 if rig in ("rig0", "rig1", "rig2") else 2), rig
+        for method in (*METHODS, "kal2"):
+            with client.lock:
+                published = _runs(client.estimates.get((rig, method), []))
+            if method == "kal2" and len(published) < len(runs):
+                published = [[], *published]  # (added during the first run of rig3..5)
+            assert len(published) == len(runs), (rig, method)
+            for k, (run, est) in enumerate(zip(runs, published, strict=True)):
+                t, y = _columns(run, "t", "y")
+                if method == "kal2":
+                    if not est:
+                        continue
+                    start = int(np.searchsorted(t, est[0]["t"][0]))  # its first sample
+                    t, y = t[start:], y[start:]
+                got_t, got_v = _columns(est, "t", "velocity")
+                assert np.array_equal(got_t, t), (rig, method, k)
+                lib = estimators.create("kalman", h, q=2000.0) if method == "kal2" else None
+                want = (lib or estimators.create(method, h)).update(y, t).velocity
+                np.testing.assert_allclose(
+                    got_v, want, rtol=1e-12, atol=1e-15, err_msg=f"{rig} run {k} {method}"
+                )
+                assert np.array_equal(np.isnan(got_v), np.isnan(want)), (rig, method, k)
+    with client.lock:  # the variant ran mid-run on the free rigs, from the start of a new run
+        assert client.estimates.get(("rig0", "kal2")), "the variant never ran on rig0"
+        assert client.estimates["rig3", "kal2"][0]["seq"] == 0

@@ -27,7 +27,7 @@ import numpy as np
 import estimators
 from plant.wire import PositionBatch
 
-from .bank import EstimatorBank
+from .bank import ChannelPool, EstimatorBank, estimate_rigs
 from .budget import rig_refusal
 from .config import MethodConfig, ServiceConfig
 from .gate import H_CHANGES, Rejection, Stream, StreamAction, classify
@@ -95,10 +95,12 @@ class RigPipeline:
     info_error: str | None = None  # why its answer was refused
     info_wanted: bool = True  # ask it (a new rig, or a new run: another bench, maybe)
     lost: int = 0  # samples the stream's seq jumped over (gaps)
+    # the channel banks this rig's estimators are channels of (None: its own)
+    pool: ChannelPool | None = dataclasses.field(default=None, repr=False)
 
     def __post_init__(self) -> None:
         self.stream = Stream()
-        self.bank = EstimatorBank(self.config.methods)
+        self.bank = EstimatorBank(self.config.methods, key=self.rig, pool=self.pool)
         self.scorer = Scorer(self.config, self.bank.names)
         self.last_t = float("nan")  # s, the last sample estimated
         self.steps = StepLog()
@@ -241,9 +243,12 @@ class RigPipeline:
 
     def estimate(self, b: PositionBatch) -> dict[str, estimators.Estimate]:
         """Every method's estimates of ``b`` (a segment's batch), at its samples' times."""
+        self._estimated(b)
+        return self.bank.estimate(b.y, b.t)
+
+    def _estimated(self, b: PositionBatch) -> None:
         self.steps.push(b.t)
         self.last_t = float(b.t[-1])
-        return self.bank.estimate(b.y, b.t)
 
     def score(self, b: PositionBatch, estimates: dict, messages: int = 1) -> BatchResult:
         """Errors and metrics of ``b``'s estimates (``messages``: batches merged in it)."""
@@ -304,3 +309,14 @@ class RigPipeline:
         if self.bank.h is not None:
             self.scorer.set_delays(self.bank.delays)
         return warnings
+
+
+def estimate_many(
+    work: list[tuple[RigPipeline, PositionBatch]],
+) -> list[dict[str, estimators.Estimate] | ValueError]:
+    """:meth:`RigPipeline.estimate` for one segment's batch of each of several rigs
+    (distinct rigs sharing a :class:`ChannelPool`), in one call per method bank; per
+    rig, its estimates or the ValueError its batch gave."""
+    for pipe, b in work:
+        pipe._estimated(b)
+    return estimate_rigs([(pipe.bank, b.y, b.t) for pipe, b in work])

@@ -16,6 +16,7 @@ from dataclasses import dataclass
 
 from plant import wire
 
+from ..core.bank import ChannelPool
 from ..core.config import ServiceConfig
 from ..core.kinds import RigState
 from ..core.pipeline import RigPipeline
@@ -88,6 +89,7 @@ class RigTable(Mapping[str, Rig]):
     def __init__(self, max_rigs: int) -> None:
         self.max_rigs = max_rigs
         self._served: dict[str, Rig] = {}
+        self.pool = ChannelPool()  # the served rigs' estimators, one bank per method and h
         self.alive: dict[str, bool] = {}  # rigs not served: token present (<= 2 max_rigs)
         self.shed_until: dict[str, float] = {}  # rigs not served: their gaps are ours until
         # rigs that went offline and gave their slot to a new one: their last status
@@ -112,7 +114,7 @@ class RigTable(Mapping[str, Rig]):
     def add(self, name: str, config: ServiceConfig) -> Rig:
         """Serve ``name`` from now on, with what was known of it before."""
         self.retired.pop(name, None)  # (served again: its live status replaces it)
-        pipe = RigPipeline(name, config)
+        pipe = RigPipeline(name, config, pool=self.pool)
         pipe.stream.shed_until = self.shed_until.pop(name, -math.inf)
         alive = self.alive.pop(name, True)
         pipe.state = RigState.ONLINE if alive else RigState.OFFLINE
@@ -136,6 +138,7 @@ class RigTable(Mapping[str, Rig]):
     def remove(self, name: str) -> Rig:
         """Serve ``name`` no more (its liveliness stays known)."""
         rig = self._served.pop(name)
+        rig.pipe.bank.forget()  # (its channels leave the shared banks)
         self.note_alive(name, rig.alive)
         return rig
 

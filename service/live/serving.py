@@ -15,12 +15,14 @@ import time
 import zlib
 from collections import Counter
 from collections.abc import Callable
+from dataclasses import dataclass, field
 
 from plant import wire
 
 from ..core import messages
 from ..core.config import ServiceConfig
 from ..core.kinds import RejectKind, RigState
+from ..core.pipeline import Admitted, Segment, estimate_many
 from ..core.recording.interface import LogLevel, Recording
 from ..core.scorer import SMOOTHED
 from .group_tracker import GroupTracker
@@ -33,6 +35,28 @@ from .status import LatencyRing, rig_status
 
 # decoded batches, their arrival (monotonic s) and whether they came from a history
 Entries = list[tuple[wire.PositionBatch, float, bool]]
+
+
+@dataclass(slots=True)
+class _RigPass:
+    """One rig's part of a pass while the rigs' segments are estimated together."""
+
+    rig: Rig
+    entries: Entries
+    arrivals: list[float]
+    quiet: bool  # it was quiet before this pass
+    unstable_before: str | None
+    lost_before: int
+    admitted: Admitted | None = None
+    segments: list[Segment] = field(default_factory=list)
+    next: int = 0  # the next segment to estimate
+    warnings: list = field(default_factory=list)
+    results: list = field(default_factory=list)
+    failed: bool = False
+
+
+def _raise(rig: str, exc: Exception) -> None:
+    raise exc
 
 
 class RigServing:
@@ -69,56 +93,115 @@ class RigServing:
     # -- a rig's batches ---------------------------------------------------------
     def serve(self, name: str, entries: Entries) -> None:
         """The batches of rig ``name`` taken in one pass, in arrival order."""
+        self.serve_many({name: entries})
+
+    def serve_many(
+        self, pending: dict[str, Entries], failed: Callable[[str, Exception], None] | None = None
+    ) -> None:
+        """The batches of each rig in ``pending`` taken in one pass: each rig's gate,
+        then every rig's next segment estimated together (one call per method bank),
+        published and scored, round by round, then each rig's warnings, metrics and
+        recording. A rig whose work raises goes to ``failed`` (None: raise) and the
+        others go on."""
+        failed = failed or _raise
+        passes: list[_RigPass] = []
+        for name, entries in pending.items():
+            try:
+                p = self._admit(name, entries)
+            except Exception as exc:  # noqa: BLE001 - never stop serving the other rigs
+                failed(name, exc)
+                continue
+            if p is not None:
+                passes.append(p)
+        live = passes
+        while live:  # round r: the r-th segment of every rig that has one
+            work, opened = [], []
+            for p in live:
+                seg = p.segments[p.next]
+                p.next += 1
+                try:
+                    p.warnings += p.rig.pipe.open(seg)
+                    work.append((p.rig.pipe, seg.batch()))
+                    opened.append((p, seg))
+                except Exception as exc:  # noqa: BLE001
+                    p.failed = True
+                    failed(p.rig.name, exc)
+            estimates = estimate_many(work) if work else []
+            for (p, seg), (_, b), est in zip(opened, work, estimates, strict=True):
+                try:
+                    if isinstance(est, Exception):
+                        raise est
+                    self._publish(p, seg, b, est)
+                except Exception as exc:  # noqa: BLE001
+                    p.failed = True
+                    failed(p.rig.name, exc)
+            live = [p for p in live if not p.failed and p.next < len(p.segments)]
+        for p in passes:
+            if p.failed:
+                continue
+            try:
+                self._finish(p)
+            except Exception as exc:  # noqa: BLE001
+                failed(p.rig.name, exc)
+
+    def _admit(self, name: str, entries: Entries) -> _RigPass | None:
+        """A rig's gate over its batches of this pass (None: nothing to estimate)."""
         rig = self._rig(name, entries[0][0].seq)
         if rig is None:
             for _ in entries:
                 text = f"already serving {self.config.max_rigs} rigs"
                 self.ledger.refuse(name, RejectKind.TOO_MANY_RIGS, text)
-            return
+            return None
         entries = self._resume(rig, entries)
         if not entries:
-            return
+            return None
         pipe = rig.pipe
         arrivals = [a for _, a, _ in entries]
         quiet = rig.quiet
         if quiet:  # it speaks again (a gap, or a new run if its seq went back)
             self.log(f"[{name}] active again after {rig.silence(arrivals[0]):.1f} s")
         rig.last_seen = arrivals[-1]
+        p = _RigPass(rig, entries, arrivals, quiet, pipe.scorer.loop.unstable, pipe.lost)
+        p.admitted = pipe.admit([b for b, _, _ in entries], arrivals)  # the gate
+        p.segments = p.admitted.segments
+        return p
+
+    def _publish(self, p: _RigPass, seg, b: wire.PositionBatch, estimates: dict) -> None:
+        """Publish one segment's estimates, note their latency, score them."""
+        rig, pipe, entries, arrivals = p.rig, p.rig.pipe, p.entries, p.arrivals
+        self.publisher.estimates(b, estimates, pipe.bank.delays_s())  # publish
+        done = time.monotonic()
+        for i in seg.indices:
+            self.latency.add(done, arrivals[i])
+            self.latency_hist.add(done - arrivals[i])
+            n = len(entries[i][0])
+            if entries[i][2]:
+                rig.samples_recovered += n
+            else:
+                rig.samples_live += n
+        p.results.append(pipe.score(b, estimates, len(seg.batches)))  # score
+
+    def _finish(self, p: _RigPass) -> None:
+        """A rig's pass after its segments: warnings said, metrics, the recording."""
+        rig, pipe, name = p.rig, p.rig.pipe, p.rig.name
         loop = pipe.scorer.loop
-        unstable_before = loop.unstable
-        lost_before = pipe.lost
-        admitted = pipe.admit([b for b, _, _ in entries], arrivals)  # the gate
-        warnings, results = [], []
-        for seg in admitted.segments:
-            warnings += pipe.open(seg)
-            b = seg.batch()
-            estimates = pipe.estimate(b)  # estimate
-            self.publisher.estimates(b, estimates, pipe.bank.delays_s())  # publish
-            done = time.monotonic()
-            for i in seg.indices:
-                self.latency.add(done, arrivals[i])
-                self.latency_hist.add(done - arrivals[i])
-                n = len(entries[i][0])
-                if entries[i][2]:
-                    rig.samples_recovered += n
-                else:
-                    rig.samples_live += n
-            results.append(pipe.score(b, estimates, len(seg.batches)))  # score
         self._ask_info_if_wanted(rig)  # a new rig or a new run: what is it?
-        if loop.unstable and loop.unstable != unstable_before:  # said once per run
+        if loop.unstable and loop.unstable != p.unstable_before:  # said once per run
             text = f"loop on {loop.feedback}: {loop.unstable}"
             self.log(f"[{name}] {text}")
             self.recording.warn(name, pipe.last_t, text)
-        if quiet:
+        if p.quiet:
             rig.back()
-        self.counts["messages_in"] += len(entries)
+        self.counts["messages_in"] += len(p.entries)
         missed = self.recovery.missed.pop(name, 0)
-        if missed and pipe.lost > lost_before:  # Zenoh could not recover these: said once
-            self._unrecovered(rig, pipe.lost - lost_before, f"{missed} message(s) missed for good")
-        for kind, text in warnings:
+        if missed and pipe.lost > p.lost_before:  # Zenoh could not recover these: said once
+            why = f"{missed} message(s) missed for good"
+            self._unrecovered(rig, pipe.lost - p.lost_before, why)
+        for kind, text in p.warnings:
             self.ledger.note(name, kind, text)
-        for r in admitted.rejections:
+        for r in p.admitted.rejections:
             self.ledger.note(name, r.kind, r.message)
+        results = p.results
         self.metrics(rig, primary=results[-1].primary if results else None)
         for res in results:  # record
             self.recording.add(res)

@@ -34,10 +34,12 @@ SHED_GRACE = 1.0  # s after a shed in which a gap in that rig's stream is ours (
 SWITCH_INTERVAL = 0.0005  # s: the GIL hand-over the service asks for (default 5 ms)
 # A busy worker hands the GIL to a waiting Zenoh callback only every SWITCH_INTERVAL, so
 # under overload callbacks (one per message) would be capped near 2000/s; a worker that
-# is behind (a take of YIELD_BACKLOG messages or more) yields after each rig, and every
-# YIELD_EVERY decoded messages. Below that, yielding costs more than it gives.
+# is behind (a take of YIELD_BACKLOG messages or more) yields after every YIELD_RIGS
+# rigs served together, and every YIELD_EVERY decoded messages. Below that, yielding
+# costs more than it gives.
 YIELD_EVERY = 256
 YIELD_BACKLOG = 1024
+YIELD_RIGS = 16
 # A busy worker gathers input: a pass over a rig has a fixed cost (its pipeline's
 # steps, about 45 us, measured offline) besides its cost per message (about 35 us for
 # 10 samples), so merging a rig's messages into one segment per pass frees the worker.
@@ -292,22 +294,29 @@ class Worker:
                     self.serving.reconcile_members()
                 else:
                     self._variant(item)
-        behind = len(items) >= YIELD_BACKLOG
-        for rig, entries in pending.items():
-            self._serve(rig, entries)
-            if behind:
-                time.sleep(0)  # let Zenoh's callbacks in (see YIELD_EVERY)
+        if len(items) < YIELD_BACKLOG:
+            self._serve_many(pending)
+            return
+        rigs = list(pending)
+        for lo in range(0, len(rigs), YIELD_RIGS):  # a long take: let Zenoh's callbacks in
+            self._serve_many({rig: pending[rig] for rig in rigs[lo : lo + YIELD_RIGS]})
+            time.sleep(0)
 
     def _serve(self, rig: str, entries: Entries) -> None:
-        try:
-            self.serving.serve(rig, entries)
-        except Exception as exc:  # noqa: BLE001 - never stop serving the other rigs
-            self.ledger.reject(rig, RejectKind.CALLBACK_ERROR, f"internal error: {exc!r}")
-            return
-        served = self.serving.rigs.get(rig)
-        h = served.pipe.h if served is not None else None
-        if h is not None:  # its declared rate meters it while the queue is busy
-            self.intake.declare_rate(rig, h)
+        self._serve_many({rig: entries})
+
+    def _serve_many(self, pending: dict[str, Entries]) -> None:
+        """Serve the rigs of ``pending`` together (their estimators in one call per
+        method); a rig whose work raises is rejected (counted) and the others go on."""
+        self.serving.serve_many(pending, self._failed)
+        for rig in pending:
+            served = self.serving.rigs.get(rig)
+            h = served.pipe.h if served is not None else None
+            if h is not None:  # its declared rate meters it while the queue is busy
+                self.intake.declare_rate(rig, h)
+
+    def _failed(self, rig: str, exc: Exception) -> None:
+        self.ledger.reject(rig, RejectKind.CALLBACK_ERROR, f"internal error: {exc!r}")
 
     def _variant(self, item: Item) -> None:
         try:

@@ -149,12 +149,17 @@ class ChannelBank:
         del self.restarts[key], self.last_restart[key]
         self._index = {k: i for i, k in enumerate(self.keys)}
 
-    def update(self, blocks: Mapping[Hashable, Block]) -> dict[Hashable, Estimate]:
+    def update(
+        self, blocks: Mapping[Hashable, Block], steps_cache: dict | None = None
+    ) -> dict[Hashable, Estimate]:
         """Step each channel of ``blocks`` on its new samples; their estimates by key.
 
         Every block is checked (shape, times after the channel's last) before any state
-        changes: a ValueError names the channel and changes nothing."""
+        changes: a ValueError names the channel and changes nothing. ``steps_cache``
+        (a dict kept for one set of blocks) lets the banks of other methods fed the same
+        blocks reuse the steps computed here, where their clock rules are the same."""
         est = self._est
+        rules = (est.h, est.max_step, est.uniform_steps)
         plans = []
         for key, (y, t) in blocks.items():
             if key not in self._index:
@@ -163,10 +168,16 @@ class ChannelBank:
             if col.ndim != 1:
                 raise ValueError(f"channel {key!r}: y must have shape (n,), got {col.shape}")
             j = self._index[key]
-            try:
-                steps, breaks, last = est._steps_after(col.shape[0], t, self._last[j])
-            except ValueError as exc:
-                raise ValueError(f"channel {key!r}: {exc}") from None
+            which = (id(y), id(t), self._last[j], rules)
+            known = None if steps_cache is None else steps_cache.get(which)
+            if known is None:
+                try:
+                    known = est._steps_after(col.shape[0], t, self._last[j])
+                except ValueError as exc:
+                    raise ValueError(f"channel {key!r}: {exc}") from None
+                if steps_cache is not None:
+                    steps_cache[which] = known
+            steps, breaks, last = known
             plans.append((key, j, col, t, steps, breaks, last))
         out: dict[Hashable, Estimate] = {}
         groups: dict[bytes, list] = {}
@@ -190,14 +201,17 @@ class ChannelBank:
                 part = take_channels(est, idx)
                 p, v, a = part._step(y2, steps)
                 put_channels(est, idx, part)
+            # each channel's row contiguous (what an encoder writes without a copy)
+            p, v, a = (np.ascontiguousarray(x.T) for x in (p, v, a))
             for i, plan in enumerate(group):
-                out[plan[0]] = Estimate(p[:, i], v[:, i], a[:, i])
+                out[plan[0]] = Estimate(p[i], v[i], a[i])
         return out
 
     def _restarting(self, key, j, col, t, steps) -> Estimate:
         """Channel ``j`` alone, restarted where its steps say (its count kept)."""
         idx = np.array([j])
         part = take_channels(self._est, idx)
+        steps = steps.copy()  # (restarting marks them; another bank may share them)
         p, v, a = part._step_restarting(col[:, None].copy(), steps, _breaks(steps, part), t)
         put_channels(self._est, idx, part)
         self.restarts[key] += part.restarts

@@ -131,3 +131,27 @@ def test_a_method_whose_state_is_not_declared_is_refused_with_its_name():
             ChannelBank("hidden_state", H)
     finally:
         estimators.unregister("hidden_state")
+
+
+def test_banks_fed_the_same_blocks_share_their_steps_only_where_their_clock_rules_agree():
+    """One steps cache for the banks of four methods, two of which restart at any step
+    other than h (wiener_fir, kalman_smoother): each still gives its own estimates."""
+    rng = np.random.default_rng(3)
+    methods = ("kalman", "backward", "wiener_fir", "kalman_smoother")
+    banks = {m: ChannelBank(m, H, **PARAMS.get(m, {})) for m in methods}
+    refs = {(m, k): _create(m) for m in methods for k in KEYS}
+    for bank in banks.values():
+        for k in KEYS:
+            bank.join(k)
+    clocks = {
+        k: _Channel("kalman", rng, c)
+        for k, c in zip(KEYS, ("perfect", "jitter", "pauses", "perfect"), strict=True)
+    }
+    for _ in range(12):
+        blocks = {k: clocks[k].samples(int(rng.integers(1, 30))) for k in KEYS}
+        cache: dict = {}
+        for m, bank in banks.items():
+            got = bank.update(blocks, cache)
+            for k, (y, t) in blocks.items():
+                _same(got[k], refs[m, k].update(y, t), f"{m} {k}")
+    assert len(cache) == 2 * len(KEYS)  # (two sets of clock rules per channel)

@@ -192,9 +192,10 @@ def estimate_rigs(
             blocks.setdefault(id(cb), (cb, {}))[1][bank.key] = (y, t)
     by_key: dict[Hashable, dict] = {}
     failed: dict[Hashable, ValueError] = {}
+    steps: dict = {}  # (each rig's steps, computed once for its methods of the same clock rules)
     for cb, part in blocks.values():
         try:
-            done = cb.update(part)
+            done = cb.update(part, steps)
         except ValueError:  # one rig's bad block: the others of this bank one by one
             done = {}
             for key, block in part.items():

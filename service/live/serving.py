@@ -1,11 +1,12 @@
 """What the service does with each rig it serves, in the worker thread.
 
-A rig's batches take one road, top to bottom (:meth:`RigServing.serve`): the gate
-admits them into segments; per segment the estimator bank estimates, the estimates
-are published, the scorer scores; then the warnings are said, the metrics published
-when due, and the results recorded. Nothing calls back up. Besides: a rig's first
-message (a new rig, or one taken over), its liveliness token, its answer to what it
-is, its silence, and the rigs a change of the group moves.
+A pass's batches take one road, top to bottom (:meth:`RigServing.serve_many`): per rig
+the gate admits them into segments; then, segment by segment, every rig's estimators
+run together (they are channels of shared banks: one call per method), every rig's
+estimates are published, then each rig's scorer scores; then per rig the warnings are
+said, the metrics published when due, and the results recorded. Nothing calls back up.
+Besides: a rig's first message (a new rig, or one taken over), its liveliness token, its
+answer to what it is, its silence, and the rigs a change of the group moves.
 """
 
 from __future__ import annotations
@@ -100,9 +101,9 @@ class RigServing:
     ) -> None:
         """The batches of each rig in ``pending`` taken in one pass: each rig's gate,
         then every rig's next segment estimated together (one call per method bank),
-        published and scored, round by round, then each rig's warnings, metrics and
-        recording. A rig whose work raises goes to ``failed`` (None: raise) and the
-        others go on."""
+        published, then scored, round by round, then each rig's warnings, metrics and
+        recording: a rig's estimates wait for no other rig's scoring. A rig whose work
+        raises goes to ``failed`` (None: raise) and the others go on."""
         failed = failed or _raise
         passes: list[_RigPass] = []
         for name, entries in pending.items():
@@ -127,11 +128,19 @@ class RigServing:
                     p.failed = True
                     failed(p.rig.name, exc)
             estimates = estimate_many(work) if work else []
+            published = []  # every rig's estimates out first, then the scoring
             for (p, seg), (_, b), est in zip(opened, work, estimates, strict=True):
                 try:
                     if isinstance(est, Exception):
                         raise est
                     self._publish(p, seg, b, est)
+                    published.append((p, seg, b, est))
+                except Exception as exc:  # noqa: BLE001
+                    p.failed = True
+                    failed(p.rig.name, exc)
+            for p, seg, b, est in published:
+                try:
+                    p.results.append(p.rig.pipe.score(b, est, len(seg.batches)))
                 except Exception as exc:  # noqa: BLE001
                     p.failed = True
                     failed(p.rig.name, exc)
@@ -167,7 +176,7 @@ class RigServing:
         return p
 
     def _publish(self, p: _RigPass, seg, b: wire.PositionBatch, estimates: dict) -> None:
-        """Publish one segment's estimates, note their latency, score them."""
+        """Publish one segment's estimates and note their latency."""
         rig, pipe, entries, arrivals = p.rig, p.rig.pipe, p.entries, p.arrivals
         self.publisher.estimates(b, estimates, pipe.bank.delays_s())  # publish
         done = time.monotonic()
@@ -179,7 +188,6 @@ class RigServing:
                 rig.samples_recovered += n
             else:
                 rig.samples_live += n
-        p.results.append(pipe.score(b, estimates, len(seg.batches)))  # score
 
     def _finish(self, p: _RigPass) -> None:
         """A rig's pass after its segments: warnings said, metrics, the recording."""

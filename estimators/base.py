@@ -139,10 +139,10 @@ class Estimator:
         ts = np.asarray(t, dtype=np.float64)
         if ts.shape != (n,):
             raise ValueError(f"t must have shape ({n},) like y's first axis, got {ts.shape}")
+        before = np.nan if last is None else last
         bad, breaks = _snapped_steps(
-            ts, np.nan if last is None else last, self.h, SNAP, self.max_step,
-            self.uniform_steps, steps,
-        )  # fmt: skip
+            ts, before, self.h, SNAP, self.max_step, self.uniform_steps, steps
+        )
         if bad >= 0:
             before = "the last sample's time" if bad == 0 else f"t[{bad - 1}]"
             raise ValueError(

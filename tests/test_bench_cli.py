@@ -118,7 +118,14 @@ def test_bench_service_offline_as_markdown_and_json():
 
     js = _bench("service", "--offline", "--seconds", "0.5", "--json")
     assert js.returncode == 0, js.stderr
-    *rows, fit = _json_lines(js.stdout)
+    lines = _json_lines(js.stdout)
+    (fit,) = [r for r in lines if "per_rig_pass_us" in r]
+    rows = [r for r in lines if r.get("mode") in ("estimate", "estimate+record")]
+    lab = [r for r in lines if r.get("mode") == "lab"]
+    assert [(r["rigs"], r["banks"]) for r in lab] == [
+        (k, banks) for k in (1, 10, 60) for banks in ("own", "shared")
+    ]
+    assert all(r["us_per_rig_pass"] > 0 and r["methods"] == rows[0]["methods"] for r in lab)
     assert [r["mode"] for r in rows] == ["estimate"] * 5 + ["estimate+record"]
     assert [r["messages_per_pass"] for r in rows] == [1, 2, 5, 10, 20, 1]
     assert all(r["us_per_message"] > 0 and r["batch"] == 10 for r in rows)
@@ -131,7 +138,8 @@ def test_bench_service_offline_as_markdown_and_json():
     assert [fit["per_rig_pass_us"], fit["per_message_us"]] == pytest.approx(want, abs=0.051)
     md = _bench("service", "--offline", "--seconds", "0.5", "--markdown")
     assert md.returncode == 0, md.stderr
-    table, fitted = tables(md.stdout)
+    table, fitted, labs = tables(md.stdout)
+    assert [r["banks"] for r in labs] == ["own", "shared"] * 3
     assert [r["mode"] for r in table] == ["estimate"] * 5 + ["estimate+record"]
     assert {r["methods"] for r in table} == {str(rows[0]["methods"])}
     assert all(float(r["us per message"]) > 0 and float(r["x real time"]) > 0 for r in table)

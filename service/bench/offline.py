@@ -111,6 +111,12 @@ def run(seconds: float = 5.0, batch: int = 10, h: float = 1e-3) -> list[dict]:
 
     rows = [row("estimate", k, _seconds(payloads, cfg, None, k)) for k in PASSES]
     fit = _fit(rows)
+    with tempfile.TemporaryDirectory() as tmp:
+        rec, _ = open_recording(rrd=Path(tmp) / "b.rrd", say=lambda m: None)
+        names = [m.name for m in cfg.methods]
+        with RerunRecorder(rec, names, log_interval(cfg, False)) as recorder:
+            rows.append(row("estimate+record", 1, _seconds(payloads, cfg, recorder)))
+    rows.append(fit)
     lab = batches[: max(50, len(batches) // 5)]  # (60 rigs x the whole stream is long)
     for rigs in LAB_RIGS:
         for shared in (False, True):
@@ -126,12 +132,7 @@ def run(seconds: float = 5.0, batch: int = 10, h: float = 1e-3) -> list[dict]:
                     "us_per_rig_pass": dt / (rigs * len(lab)) * 1e6,
                 }
             )
-    with tempfile.TemporaryDirectory() as tmp:
-        rec, _ = open_recording(rrd=Path(tmp) / "b.rrd", say=lambda m: None)
-        names = [m.name for m in cfg.methods]
-        with RerunRecorder(rec, names, log_interval(cfg, False)) as recorder:
-            rows.append(row("estimate+record", 1, _seconds(payloads, cfg, recorder)))
-    return [*rows, fit]
+    return rows
 
 
 COLUMNS = [

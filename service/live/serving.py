@@ -114,7 +114,7 @@ class RigServing:
                 continue
             if p is not None:
                 passes.append(p)
-        live = passes
+        live = [p for p in passes if p.segments]  # (a pass may have refused every batch)
         while live:  # round r: the r-th segment of every rig that has one
             work, opened = [], []
             for p in live:

@@ -308,7 +308,11 @@ class Worker:
     def _serve_many(self, pending: dict[str, Entries]) -> None:
         """Serve the rigs of ``pending`` together (their estimators in one call per
         method); a rig whose work raises is rejected (counted) and the others go on."""
-        self.serving.serve_many(pending, self._failed)
+        try:
+            self.serving.serve_many(pending, self._failed)
+        except Exception as exc:  # noqa: BLE001 - a fault of the pass itself: every rig in it
+            for rig in pending:
+                self._failed(rig, exc)
         for rig in pending:
             served = self.serving.rigs.get(rig)
             h = served.pipe.h if served is not None else None

@@ -84,6 +84,10 @@ def _undeclared_state(est: Estimator) -> list[str]:
     return sorted(k for k in set_now if k not in est.STATE)
 
 
+def _channel_of(plan: tuple) -> int:
+    return plan[0]
+
+
 class ChannelBank:
     """One method at one ``h`` (s) over channels named by any hashable key.
 
@@ -160,42 +164,44 @@ class ChannelBank:
         blocks reuse the steps computed here, where their clock rules are the same."""
         est = self._est
         rules = (est.h, est.max_step, est.uniform_steps)
+        index, lasts = self._index, self._last
         plans = []
         for key, (y, t) in blocks.items():
-            if key not in self._index:
+            j = index.get(key)
+            if j is None:
                 raise ValueError(f"channel {key!r} is not in the bank (join it first)")
-            col = np.asarray(y, dtype=np.float64)
+            col = y if type(y) is np.ndarray and y.dtype == np.float64 else np.asarray(y, float)
             if col.ndim != 1:
                 raise ValueError(f"channel {key!r}: y must have shape (n,), got {col.shape}")
-            j = self._index[key]
-            which = (id(y), id(t), self._last[j], rules)
+            which = (id(y), id(t), lasts[j], rules)
             known = None if steps_cache is None else steps_cache.get(which)
             if known is None:
                 try:
-                    known = est._steps_after(col.shape[0], t, self._last[j])
+                    steps, breaks, last = est._steps_after(col.shape[0], t, lasts[j])
                 except ValueError as exc:
                     raise ValueError(f"channel {key!r}: {exc}") from None
+                known = (steps, breaks, last, steps.tobytes())
                 if steps_cache is not None:
                     steps_cache[which] = known
-            steps, breaks, last = known
-            plans.append((key, j, col, t, steps, breaks, last))
+            plans.append((j, key, col, t, known))
         out: dict[Hashable, Estimate] = {}
         groups: dict[bytes, list] = {}
         for plan in plans:
-            key, j, col, t, steps, breaks, last = plan
-            self._last[j] = last
+            j, key, col, t, (steps, breaks, last, pattern) = plan
+            lasts[j] = last
             if not len(col):
                 empty = np.empty(0)
                 out[key] = Estimate(empty, empty.copy(), empty.copy())
             elif breaks:
                 out[key] = self._restarting(key, j, col, t, steps)
             else:
-                groups.setdefault(steps.tobytes(), []).append(plan)
+                groups.setdefault(pattern, []).append(plan)
         for group in groups.values():
-            idx = np.array([p[1] for p in group], dtype=np.int64)
+            group.sort(key=_channel_of)  # (in channel order: all of them, in place)
+            idx = np.array([p[0] for p in group], dtype=np.int64)
             y2 = np.stack([p[2] for p in group], axis=1)
-            steps = group[0][4]
-            if len(idx) == len(self.keys) and (idx == np.arange(len(idx))).all():
+            steps = group[0][4][0]
+            if len(idx) == len(self.keys) and idx[-1] == len(idx) - 1:
                 p, v, a = est._step(y2, steps)  # every channel, in order: in place
             else:
                 part = take_channels(est, idx)
@@ -204,7 +210,7 @@ class ChannelBank:
             # each channel's row contiguous (what an encoder writes without a copy)
             p, v, a = (np.ascontiguousarray(x.T) for x in (p, v, a))
             for i, plan in enumerate(group):
-                out[plan[0]] = Estimate(p[i], v[i], a[i])
+                out[plan[1]] = Estimate(p[i], v[i], a[i])
         return out
 
     def _restarting(self, key, j, col, t, steps) -> Estimate:

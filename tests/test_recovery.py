@@ -20,7 +20,9 @@ from zenoh import ext
 import estimators
 from plant import wire
 from service.core import messages, ownership
-from service.core.zenoh_session import make_config
+from service.core.progress import Progress
+from service.core.zenoh_session import make_config, timestamped
+from service.live.history_fetch import Fetched, RigFetch
 
 from . import rrd
 from .procs import derivscope_cmd, running, wait_until
@@ -143,7 +145,8 @@ def test_a_restarted_service_estimates_every_sample_once(tmp_path, port):
                         status = _status(watch)
                         second.send_signal(signal.SIGTERM)
                         err = second.communicate(timeout=30)[1]
-            assert f"[{RIG}] fetching its history from seq {stopped + 1}" in err, err
+            said = f"[{RIG}] resumes from seq {stopped + 1} (estimated before): its history came ("
+            assert said in err, err
             with watch.lock:
                 times = dict(watch.times[RIG])
                 short = dict(watch.times[SHORT])
@@ -263,5 +266,86 @@ def test_a_handover_after_kill_9_leaves_no_gap_and_no_duplicate(tmp_path, port):
         assert set(times[x].values()) == {1}, x  # ... and no duplicate
         assert by[x] == ({"ma", "mb"} if owner[x] == "ma" else {"mb"}), (x, by[x])
     for x in stopped:  # the survivor resumed from where ma's estimates ended
-        assert f"[{x}] fetching its history from seq" in err, err
+        assert f"[{x}] resumes from seq" in err and "its history came (" in err, err
     assert _offline_equal(watch, "rig0", 0) > n - 2000
+
+
+class _Rig:
+    """A rig of the test's own: an advanced publisher keeping ``kept`` messages of 10
+    samples each, publishing one every 5 ms from a thread until stopped."""
+
+    def __init__(self, ep: str, kept: int, first: int) -> None:
+        conf = make_config([ep], None)
+        timestamped(conf)
+        self.session = zenoh.open(conf)
+        self.pub = ext.declare_advanced_publisher(
+            self.session, wire.position_key(RIG), cache=ext.CacheConfig(max_samples=kept)
+        )
+        self.next = 0
+        for _ in range(first):
+            self.put()
+        self.stop = threading.Event()
+        self.thread = threading.Thread(target=self._run)
+
+    def put(self) -> None:
+        t = (self.next + np.arange(10)) * 1e-3
+        self.pub.put(wire.encode_position(wire.PositionBatch(RIG, self.next, 1e-3, t, t)))
+        self.next += 10
+
+    def _run(self) -> None:
+        while not self.stop.wait(0.005):
+            self.put()
+
+    def close(self) -> None:
+        self.stop.set()
+        self.thread.join()
+        self.pub.undeclare()
+        self.session.close()
+
+
+def _catch_up(ep: str, rig: _Rig, resume: int) -> tuple[list[int], Fetched]:
+    """A catch-up of the test's rig resuming at seq ``resume``, run while it publishes;
+    the seqs handed on (its history, then live ones) and what it said."""
+    session = zenoh.open(make_config(None, [ep]))
+    try:
+        seqs: list[int] = []
+
+        def forward(s: zenoh.Sample) -> None:
+            seqs.append(wire.decode_position(s.payload.to_bytes(), RIG, 1 << 20).seq)
+
+        point = Progress(RIG, "g", resume, time.time())
+        fetch = RigFetch(session, RIG, forward, point, since=None)
+        sub = session.declare_subscriber(wire.position_key(RIG), fetch.on_live)
+        rig.thread.start()
+        got = fetch.run(time.monotonic() + 5.0)
+        end = rig.next
+        assert wait_until(lambda: seqs and seqs[-1] >= end, 10)  # live ones go on after it
+        sub.undeclare()
+        return seqs, got
+    finally:
+        session.close()
+
+
+def test_a_catch_up_hands_on_the_history_then_the_live_messages_in_order(port):
+    ep = f"tcp/127.0.0.1:{port}"
+    rig = _Rig(ep, kept=1000, first=300)
+    try:
+        seqs, got = _catch_up(ep, rig, resume=1500)
+    finally:
+        rig.close()
+    assert got.complete and got.first == 0 and got.history >= 300 and got.shed == 0
+    assert seqs == list(range(0, seqs[-1] + 1, 10))  # every message once, in order
+
+
+def test_a_catch_up_past_the_cache_says_so_and_goes_on_live(port):
+    ep = f"tcp/127.0.0.1:{port}"
+    rig = _Rig(ep, kept=50, first=300)  # seqs 2500-2990 kept: 1000-2490 are gone
+    try:
+        t0 = time.monotonic()
+        seqs, got = _catch_up(ep, rig, resume=1000)
+        took = time.monotonic() - t0
+    finally:
+        rig.close()
+    assert not got.complete and got.first is not None and got.first >= 2500
+    assert took < 3.0 and got.queries == 1  # (the cache's oldest is past the point)
+    assert seqs[0] == got.first and seqs == list(range(seqs[0], seqs[-1] + 1, 10))

@@ -1,24 +1,25 @@
 """What a service recovers of the samples it did not see, and where each rig resumes.
 
-Rigs keep a history of their messages on Zenoh (advanced publishers); the service
-subscribes with history and recovery, so a service that starts or comes back gets
-each rig's cached messages first, and one that takes a dead member's rigs over
-fetches theirs through a catch-up subscriber of its own per rig (:attr:`catching`:
-the shared subscription's messages of such a rig are not taken twice).
+Rigs keep a history of their messages on Zenoh (advanced publishers). A rig that
+becomes ours with a past (a service that starts or comes back while it runs, or one
+that takes a dead member's rigs over) gets a catch-up of its own (:class:`CatchUp`,
+:mod:`.history_fetch`): its live messages come from a subscription of its own and wait
+while its history is fetched from the rig's cache and checked, then both go on in order
+(:attr:`Recovery.catching`: the shared subscription's messages of such a rig are not
+taken twice).
 
 Where a rig resumes is what the rig's side says was estimated (:mod:`..core.progress`):
-in the callbacks, a cached message published more than :data:`WARM_UP_S` s before the
-rig learned its last estimate is not taken at all (:meth:`Recovery.take`, on the
-samples' Zenoh timestamps, on the rig's own clock); in the worker, the messages before
-the resume seq warm the estimators up without being published
-(:meth:`Recovery.split`), and the first message past a resume seq that lies beyond it
-is a loss the history could not cover (counted per rig, said once).
+its history is asked for from :data:`WARM_UP_S` s before the rig learned its last
+estimate, and in the callbacks an older cached message is not taken at all
+(:meth:`Recovery.take`, on the samples' Zenoh timestamps, on the rig's own clock); in
+the worker, the messages before the resume seq warm the estimators up without being
+published (:meth:`Recovery.split`), and the first message past a resume seq that lies
+beyond it is a loss the history could not cover (counted per rig, said once).
 """
 
 from __future__ import annotations
 
 import contextlib
-import math
 import queue
 import threading
 import time
@@ -26,11 +27,11 @@ from collections import Counter
 from dataclasses import dataclass
 
 import zenoh
-from zenoh import ext
 
 from plant.wire import position_key
 
 from ..core.progress import Progress, ask_progress
+from .history_fetch import FETCH_S, RigFetch, timestamp_unix
 
 # s: a cached message published this long before the rig learned its last estimate is
 # not taken; the estimates may lag their samples by seconds on a loaded host, and what
@@ -39,16 +40,6 @@ WARM_UP_S = 10.0
 RECOVERED_AGE = 0.5  # s: a message older than this when it arrives came from a history
 SETTLE_POLL = 0.3  # s between the progress answers a joining member compares
 SETTLE_MAX = 5.0  # s a joining member waits at most for its rigs' owner to stop
-HISTORY_WAIT = 1.5  # s a catch-up waits for one rig's history before the next rig's
-HOLD_S = 10.0  # s a rig's live messages past its resume point wait for its history
-HOLD_MESSAGES = 8192  # messages of one rig held at most meanwhile
-
-
-def timestamp_unix(ts: zenoh.Timestamp | None) -> float | None:
-    """A Zenoh timestamp as unix s (None: none)."""
-    if ts is None:
-        return None
-    return ts.get_time_as_ntp64().as_secs_f64()
 
 
 @dataclass(slots=True)
@@ -58,7 +49,6 @@ class Split:
     warm: list[int]  # before the resume seq: estimated, not published
     rest: list[int]  # from it on: served as any
     unrecovered: int  # samples between the resume seq and the first batch of ``rest``
-    hold: bool = False  # the history has not filled the way to the point yet: wait
 
 
 class Recovery:
@@ -73,9 +63,6 @@ class Recovery:
         self.catching: set[str] = set()
         self.skipped: Counter = Counter()  # rig -> messages estimated before, not taken
         self.missed: Counter = Counter()  # rig -> messages Zenoh said were missed for good
-        self.hold_until: dict[str, float] = {}  # rig -> monotonic s its live messages wait
-        self.declared_at: dict[str, float] = {}  # rig -> monotonic s its catch-up was declared
-        self.held: dict[str, list] = {}  # rig -> its entries waiting for the history (worker)
         self.historied: set[str] = set()  # rigs whose advanced publisher announced itself
 
     def set_resume(self, points: dict[str, Progress]) -> None:
@@ -97,13 +84,10 @@ class Recovery:
 
     def split(self, rig: str, first_seqs: list[int], lengths: list[int]) -> Split | None:
         """Worker: the batches (``first_seqs``, ``lengths``, sorted by seq) of ``rig``
-        cut at its resume point, which is then spent (None: no resume point).
-
-        A catch-up subscriber may deliver live messages before its history: while the
-        batches past the point do not run on from it without a gap, they are held
-        (``hold``; the caller keeps them and merges them with the next ones) until
-        :data:`HOLD_S` s after its catch-up subscriber was declared, at most
-        :data:`HOLD_MESSAGES` messages; past that the gap is a loss, counted."""
+        cut at its resume point, which is then spent once a batch reaches past it (None:
+        no resume point). A rig's catch-up hands its history on before its live
+        messages, in order (:mod:`.history_fetch`): a gap between the point and the
+        first batch past it is what the history could not cover."""
         point = self.resume.get(rig)
         if point is None:
             return None
@@ -112,36 +96,24 @@ class Recovery:
         rest = [i for i in range(len(first_seqs)) if first_seqs[i] + lengths[i] > n]
         if not rest:
             return Split(warm, rest, 0)
-        unrecovered = max(0, first_seqs[rest[0]] - n)
-        ends = [first_seqs[i] + lengths[i] for i in rest]
-        gaps = unrecovered > 0 or any(
-            first_seqs[i] > e for i, e in zip(rest[1:], ends, strict=False)
-        )
-        now = time.monotonic()
-        declared = self.declared_at.get(rig)  # (its history can only come after this)
-        until = self.hold_until.get(rig, math.inf if declared is None else declared + HOLD_S)
-        if gaps and now < until and len(first_seqs) < HOLD_MESSAGES:
-            return Split([], [], 0, hold=True)
         with self._lock:
             self.resume.pop(rig, None)
-            self.hold_until.pop(rig, None)
-            self.declared_at.pop(rig, None)
-        return Split(warm, rest, unrecovered)
+        return Split(warm, rest, max(0, first_seqs[rest[0]] - n))
 
     def forget(self, rig: str) -> None:
         """``rig`` is no longer ours: no resume point, no catch-up feed."""
         with self._lock:
             self.resume.pop(rig, None)
-            self.declared_at.pop(rig, None)
             self.catching.discard(rig)
 
 
 class CatchUp:
     """Gives each rig with a history that becomes ours (it appears, or we take it over)
-    a catch-up subscriber of its own, from a thread of its own (a query and a
-    declaration never wait in a Zenoh callback or the worker): it asks where the
-    group's estimates of the rig ended, then subscribes with history and recovery; the
-    rig's messages come from it only from the request on (:attr:`Recovery.catching`)."""
+    a catch-up of its own, from a thread of its own (a query and a declaration never
+    wait in a Zenoh callback or the worker): it asks where the group's estimates of the
+    rig ended, subscribes to the rig's live messages (they wait) and fetches its
+    history (:class:`~.history_fetch.RigFetch`); the rig's messages come from it only
+    from the request on (:attr:`Recovery.catching`)."""
 
     def __init__(
         self,
@@ -212,17 +184,14 @@ class CatchUp:
 
     def _subscribe(self, rigs: list[str]) -> None:
         """Where the group's estimates of ``rigs`` ended (one query), then each one's
-        catch-up subscriber."""
+        catch-up."""
         try:
             known = ask_progress(self.session, self.group, "*" if len(rigs) > 1 else rigs[0])
         except Exception as exc:  # noqa: BLE001 - no answer: each rig from its history's start
             self.log(f"progress query failed: {exc!r}")
             known = {}
         self.recovery.set_resume({r: p for r, p in known.items() if r in rigs})
-        for rig in rigs:
-            if self._declare(rig) and (point := known.get(rig)) is not None:
-                msg = f"[{rig}] fetching its history from seq {point.next_seq} (estimated before)"
-                self.log(msg)
+        self._fetch(rigs, known, "resumes from seq {} (estimated before)")
 
     def _settle(self, rigs: list[str]) -> None:
         """Rigs we got by joining a running group: their owner goes on estimating them
@@ -238,35 +207,43 @@ class CatchUp:
             last = now
             time.sleep(SETTLE_POLL)
         self.recovery.set_resume({r: p for r, p in known.items() if r in rigs})
+        rigs = [r for r in rigs if r in self.recovery.catching]
+        self._fetch(rigs, known, "resumes from seq {}, where its owner stopped")
+
+    def _fetch(self, rigs: list[str], known: dict[str, Progress], said: str) -> None:
+        """Each rig's live subscription first (its messages wait), then each one's
+        history, one rig at a time (histories asked for together lost replies); a line
+        each on what came."""
+        fetches = {}
         for rig in rigs:
-            if rig in self.recovery.catching and self._declare(rig) and rig in known:
-                self.log(f"[{rig}] resumes from seq {known[rig].next_seq}, where its owner stopped")
+            point = known.get(rig)
+            since = None if point is None else point.at - WARM_UP_S
+            fetch = RigFetch(self.session, rig, self.on_sample, point, since)
+            if self._declare(rig, fetch):
+                fetches[rig] = fetch
+        for rig, fetch in fetches.items():
+            try:
+                got = fetch.run(time.monotonic() + FETCH_S)
+            except Exception as exc:  # noqa: BLE001 - one rig's catch-up never stops the rest
+                self.log(f"[{rig}] history fetch failed: {exc!r}; taken live")
+                fetch.give_up()
+                continue
+            point = known.get(rig)
+            where = "" if point is None else said.format(point.next_seq) + ": "
+            first = "" if got.first is None else f" from seq {got.first}"
+            what = f"{got.history} messages{first}, {got.queries} queries in {got.elapsed:.2f} s"
+            if got.complete and not got.shed:
+                self.log(f"[{rig}] {where}its history came ({what})")
+            else:
+                shed = f"; {got.shed} live messages shed" if got.shed else ""
+                self.log(f"[{rig}] {where}its history came incomplete ({what}{shed})")
 
-    def _declare(self, rig: str) -> bool:
-        """``rig``'s catch-up subscriber (history, then live); False (taken live from
-        the shared subscription) if it could not be declared. One history at a time:
-        it returns once the rig's messages come live (or after :data:`HISTORY_WAIT` s);
-        histories asked for together lost all but a few of their replies."""
-        live, old = threading.Event(), threading.Event()
-
-        def on_sample(sample: zenoh.Sample) -> None:
-            at = timestamp_unix(sample.timestamp)
-            if at is not None and time.time() - at > RECOVERED_AGE:
-                old.set()
-            elif old.is_set():  # (a live message may come ahead of the history)
-                live.set()
-            self.on_sample(sample)
-
-        self.recovery.declared_at[rig] = time.monotonic()
+    def _declare(self, rig: str, fetch: RigFetch) -> bool:
+        """``rig``'s live subscription of its catch-up (its messages wait for the
+        history); False (taken live from the shared subscription) if it could not be
+        declared."""
         try:
-            self._subs[rig] = ext.declare_advanced_subscriber(
-                self.session,
-                position_key(rig),
-                on_sample,
-                history=ext.HistoryConfig(),
-                recovery=ext.RecoveryConfig(periodic_queries=None, heartbeat=True),
-            )
-            live.wait(HISTORY_WAIT)
+            self._subs[rig] = self.session.declare_subscriber(position_key(rig), fetch.on_live)
             return True
         except Exception as exc:  # noqa: BLE001 - one rig's catch-up never stops the rest
             self.log(f"[{rig}] catch-up failed: {exc!r}; taken live")

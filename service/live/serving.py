@@ -130,18 +130,14 @@ class RigServing:
         said. Returns the batches to serve."""
         if rig.name not in self.recovery.resume:
             return entries
-        # in seq order, with what was held (a history may come after live messages)
-        by_seq: dict[int, tuple] = {}
-        for e in self.recovery.held.pop(rig.name, []) + entries:
+        by_seq: dict[int, tuple] = {}  # (in seq order, once each)
+        for e in entries:
             by_seq.setdefault(e[0].seq, e)
         entries = [by_seq[s] for s in sorted(by_seq)]
         seqs, lengths = [b.seq for b, _, _ in entries], [len(b) for b, _, _ in entries]
         cut = self.recovery.split(rig.name, seqs, lengths)
         if cut is None:
             return entries
-        if cut.hold:  # its history has not come yet: these wait for it
-            self.recovery.held[rig.name] = entries
-            return []
         if cut.warm:
             pipe = rig.pipe
             warm = [entries[i][0] for i in cut.warm]
@@ -255,10 +251,6 @@ class RigServing:
             return
         if not alive:
             self.log(f"[{name}] offline (liveliness token gone)")
-            held = self.recovery.held.pop(name, None)
-            if held:  # no history will come now: what waited for it is served
-                self.recovery.hold_until[name] = 0.0
-                self.serve(name, held)
         if rig.token(alive):
             self.log(f"[{name}] back online: a new run, its stream starts afresh")
             self._ask_info_if_wanted(rig)  # it may be another bench under the name

@@ -11,6 +11,10 @@ from dataclasses import asdict, dataclass, fields
 
 CONTROL_H = 1e-3  # s: the position loop's period, the usual rate of such benches
 RHO_ANR = 1.185  # kg/m^3, air density at ISO 8778 reference conditions (20 C, 1 atm)
+# s of its messages a rig keeps on Zenoh for a service that comes back (0: none), and
+# what it keeps when neither its rig file nor the command line says
+HISTORY_RANGE = (0.0, 3600.0)
+DEFAULT_HISTORY = 30.0
 
 
 @dataclass(frozen=True)

@@ -14,6 +14,7 @@ import zenoh
 from zenoh import ext
 
 from . import wire
+from .params import HISTORY_RANGE
 from .sources import Source
 
 UNASKED_AFTER = 5.0  # s matched without a service asking what a rig is: none serves it
@@ -160,7 +161,7 @@ def publish(
     stop: threading.Event | None = None,
     wait: float = math.inf,
     log: Callable[[str], None] = lambda m: print(m, file=sys.stderr),
-    history: float = 0.0,
+    history: float | dict[str, float] = 0.0,
 ) -> PublishStats:
     """Publish every rig of ``source`` on ``derivscope/rig/<rig>/position``.
 
@@ -171,35 +172,44 @@ def publish(
     ``derivscope/rig/<rig>/info`` with what the rig is (``source.info(rig)``,
     :func:`wire.encode_info`).
 
-    ``history`` > 0 (s): each rig publishes through a Zenoh advanced publisher that keeps
-    its last ``history`` s of messages (at the source's nominal rate) for a subscriber
+    ``history`` > 0 (s; or per rig, by name: a rig not named keeps none): each rig
+    publishes through a Zenoh advanced publisher that keeps its last ``history`` s of
+    messages (at the source's nominal rate) for a subscriber
     that asks (a service that starts late or comes back), detects its subscribers'
     misses (a heartbeat every :data:`HEARTBEAT` s) and announces itself; a plain
     subscriber receives the same messages. Its samples carry Zenoh timestamps when the
     session timestamps (a history fetched by age needs them).
     """
     check_pacing(batch, speed)
-    check_history(history)
+    histories = (
+        {r: history.get(r, 0.0) for r in source.rig_ids}
+        if isinstance(history, dict)
+        else dict.fromkeys(source.rig_ids, history)
+    )
+    for s in histories.values():
+        check_history(s)
+    longest = max(histories.values(), default=0.0)
     stop = stop or threading.Event()
     stats = PublishStats()
     asked: set[str] = set()  # the rigs a service asked about
     h = source.h
     if h is None:  # (a piped log's period is known from its first samples only)
         h = HISTORY_H
-        if history > 0:
+        if longest > 0:
             log(
                 f"the nominal period is not known yet: the history keeps "
-                f"{cached_messages(history, h, batch)} messages ({history:g} s at "
+                f"{cached_messages(longest, h, batch)} messages ({longest:g} s at "
                 f"h = {h * 1e3:g} ms; --h sizes it)"
             )
-    kept = cached_messages(history, h, batch)
+    kept = {r: cached_messages(s, h, batch) for r, s in histories.items()}
     with _declared(source, session, stats, asked, kept) as (pubs, probes):
         if wait > 0:
             log(f"waiting for a subscriber on {wire.POSITION_KEYS} ...")
             if not wait_for_subscribers(list(probes.values()), wait, stop) and not stop.is_set():
                 log(f"no subscriber after {wait:g} s; publishing anyway")
         start = time.monotonic()
-        loss = _LossWatch(probes[source.rig_ids[0]], log, source.rig_ids, asked, history)
+        shortest = min(histories.values(), default=0.0)  # (what every rig still holds)
+        loss = _LossWatch(probes[source.rig_ids[0]], log, source.rig_ids, asked, shortest)
         for batches in source.batches(batch):
             if stop.is_set() or not _paced(batches, start, speed, stop, stats):
                 break
@@ -222,8 +232,9 @@ HISTORY_H = 1e-3  # s: the period a history is sized for when the source's is no
 
 def check_history(history: float) -> None:
     """ValueError for a history length the publisher cannot keep."""
-    if not (math.isfinite(history) and 0 <= history <= 3600):
-        raise ValueError(f"--history must be in [0, 3600] s (0: none), got {history!r}")
+    lo, hi = HISTORY_RANGE
+    if not (math.isfinite(history) and lo <= history <= hi):
+        raise ValueError(f"--history must be in [{lo:g}, {hi:g}] s (0: none), got {history!r}")
 
 
 def cached_messages(history: float, h: float, batch: int) -> int:
@@ -236,10 +247,14 @@ def cached_messages(history: float, h: float, batch: int) -> int:
 
 @contextlib.contextmanager
 def _declared(
-    source: Source, session: zenoh.Session, stats: PublishStats, asked: set[str], kept: int
+    source: Source,
+    session: zenoh.Session,
+    stats: PublishStats,
+    asked: set[str],
+    kept: dict[str, int],
 ) -> Iterator[tuple[dict, dict[str, zenoh.Publisher]]]:
-    """Each rig's publisher (an advanced one keeping ``kept`` messages, or a plain one
-    for none) with a plain one beside it for its matching status (an advanced publisher
+    """Each rig's publisher (an advanced one keeping ``kept[rig]`` messages, or a plain
+    one for none) with a plain one beside it for its matching status (an advanced publisher
     has none), its info queryable and its liveliness token, in that order (who sees a
     rig alive can ask what it is); every entity declared is undeclared on the way out,
     whatever fails."""
@@ -255,12 +270,12 @@ def _declared(
             key = wire.position_key(rig)
             probes[rig] = session.declare_publisher(key, **qos)
             declared.callback(probes[rig].undeclare)
-            if kept:
+            if kept[rig]:
                 pubs[rig] = ext.declare_advanced_publisher(
                     session,
                     key,
                     **qos,
-                    cache=ext.CacheConfig(max_samples=kept),
+                    cache=ext.CacheConfig(max_samples=kept[rig]),
                     sample_miss_detection=ext.MissDetectionConfig(
                         heartbeat=HEARTBEAT, sporadic_heartbeat=None
                     ),

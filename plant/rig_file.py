@@ -22,7 +22,15 @@ import tomllib
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 
-from .params import CONTROL_LAWS, ControllerParams, DaqParams, RigParams, SensorParams
+from .params import (
+    CONTROL_LAWS,
+    DEFAULT_HISTORY,
+    HISTORY_RANGE,
+    ControllerParams,
+    DaqParams,
+    RigParams,
+    SensorParams,
+)
 from .simulation import CONTROL_H
 
 # key: (unit, what it is, lowest, highest). The ranges are what a bench of this class
@@ -99,6 +107,9 @@ class RigDescription:
     # what the position controller runs on: None, the true state (idealised); else a
     # differentiator as ``"METHOD P=V ..."`` (checked against the registry by service/)
     feedback: str | None = None
+    # s of its messages the rig keeps on Zenoh for a service that comes back (0: none;
+    # None: the command's default)
+    history: float | None = None
 
 
 def _value(where: str, key: str, v, spec: tuple, integer: bool = False, open_above=False):
@@ -118,7 +129,8 @@ def checked(name: str | None, key: str, v, where: str = ""):
     """``v`` for ``[name] key`` (``name`` None: a top-level key) checked against the key's
     unit and range, as in a file (the command line's overrides use it too)."""
     if name is None:
-        return _value(where, key, v, ("s", "", *CONTROL_H_RANGE))
+        top = HISTORY_RANGE if key == "history" else CONTROL_H_RANGE
+        return _value(where, key, v, ("s", "", *top))
     keys = SECTIONS[name][0]
     return _value(f"{where}{name}.", key, v, keys[key], key in INTEGER_KEYS, key in OPEN_ABOVE)
 
@@ -152,13 +164,16 @@ def _section(where: str, name: str, table, keys: dict, cls) -> object:
 def parse(data: dict, source: str | None = None) -> RigDescription:
     """A description from parsed TOML (``source`` names it in errors)."""
     where = f"{source}: " if source else ""
-    sections = {*SECTIONS, "control_h", "feedback"}
+    sections = {*SECTIONS, "control_h", "feedback", "history"}
     for key in data:
         if key not in sections:
             raise ValueError(f"{where}unknown key {key} (allowed: {', '.join(sorted(sections))})")
     control_h = CONTROL_H
     if "control_h" in data:
         control_h = checked(None, "control_h", data["control_h"], where)
+    history = None
+    if "history" in data:
+        history = checked(None, "history", data["history"], where)
     feedback = data.get("feedback")
     if feedback is not None and not (isinstance(feedback, str) and 0 < len(feedback) <= 200):
         raise ValueError(
@@ -171,6 +186,7 @@ def parse(data: dict, source: str | None = None) -> RigDescription:
     }
     return RigDescription(
         feedback=feedback,
+        history=history,
         rig=tables["plant"],
         controller=tables["controller"],
         sensor=tables["sensor"],
@@ -220,6 +236,9 @@ def default_text() -> str:
         _line("control_h", d.control_h, ("s", "period of the position loop", *CONTROL_H_RANGE)),
         '# feedback = "sliding_mode L=20"  # the controller runs on this differentiator',
         "#   (METHOD P=V ...: a method of estimators/README.md); absent: the true state",
+        f"# {f'history = {DEFAULT_HISTORY:g}':<32}# s: its messages kept on Zenoh for a service",
+        f"#   that comes back ({HISTORY_RANGE[0]:g} .. {HISTORY_RANGE[1]:g}; 0: none); absent: "
+        f"rig --history's, default {DEFAULT_HISTORY:g}",
         "",
         "[plant]",
     ]

@@ -46,6 +46,8 @@ def test_print_config_writes_the_default_file():
         ("[controller]\nratio = 0.999\nK_min = 5.0\nK_max = 4.0\n", "K_min (5.0) must not"),
         ("[valve]\ntau = 1.0\n", "unknown key valve"),
         ("control_h = 1.0\n", "control_h = 1.0 is out of range: allowed 1e-05 .. 0.1 s"),
+        ("history = -1\n", "history = -1 is out of range: allowed 0 .. 3600 s"),
+        ('history = "long"\n', "history must be a number (s), got 'long'"),
         ("plant = 3\n", "[plant] must be a table"),
         ("[plant\n", "not valid TOML"),
         ("[plant]\np_supply = 1.6e5\np_exhaust = 1.8e5\n", "p_exhaust must be below p_supply"),
@@ -293,3 +295,44 @@ def test_bad_bench_options_exit_2_before_anything_runs(argv, message, capsys):
     assert main(argv) == 2
     assert message in capsys.readouterr().err
     assert not Path("/tmp/derivscope-never").exists()
+
+
+def test_each_rig_keeps_the_history_its_file_says(tmp_path, port):
+    """``history`` in rig files: each rig of ``--rigs FILE ...`` keeps its own (a real
+    rig process; its caches asked with plain queries), ``--history`` overrides them."""
+    import zenoh
+
+    from plant import wire
+    from service.commands.rig import histories
+    from service.core.zenoh_session import make_config
+
+    from .procs import running, wait_until
+
+    kept, none = tmp_path / "kept.toml", tmp_path / "none.toml"
+    kept.write_text("history = 2.5\n")
+    none.write_text("history = 0\n")
+    args = build_parser().parse_args(["rig", "--rigs", str(kept), str(none)])
+    assert histories(args, ["rig0", "rig1"]) == {"rig0": 2.5, "rig1": 0.0}
+    over = build_parser().parse_args(["rig", "--rigs", str(kept), "--history", "4"])
+    assert histories(over, ["rig0"]) == 4.0
+    plain = build_parser().parse_args(["rig", "--source", "reference", "--rig-config", str(kept)])
+    assert histories(plain, ["rig0"]) == 2.5
+
+    ep = f"tcp/127.0.0.1:{port}"
+    rig = derivscope_cmd(
+        "rig", *("--rigs", str(kept), str(none), "--duration", "30", "--listen", ep)
+    )
+    with running(rig), zenoh.open(make_config(None, [ep])) as s:
+        s.declare_subscriber(wire.position_key("*"), lambda _: None)  # (it waits for one)
+
+        def cached(r: str) -> int:
+            replies = s.get(
+                f"{wire.position_key(r)}/@adv/**",
+                consolidation=zenoh.ConsolidationMode.NONE,
+                accept_replies=zenoh.ReplyKeyExpr.ANY,
+                timeout=2,
+            )
+            return sum(x.ok is not None for x in replies)
+
+        assert wait_until(lambda: cached("rig0") == 250, 60)  # 2.5 s in messages of 10 ms
+        assert cached("rig1") == 0

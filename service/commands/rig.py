@@ -6,11 +6,11 @@ import argparse
 import json
 import sys
 
+from plant.params import DEFAULT_HISTORY
+
 from ..core import messages
 from .arg_types import at_least
 from .options import add_command, add_pacing_arguments, add_source_arguments, add_zenoh_arguments
-
-DEFAULT_HISTORY = 30.0  # s of messages a rig keeps for a service that comes back
 
 
 def add_parser(subparsers) -> None:
@@ -32,10 +32,11 @@ def add_parser(subparsers) -> None:
     p.add_argument(
         "--history",
         type=at_least(0),
-        default=DEFAULT_HISTORY,
+        default=None,
         metavar="S",
         help="seconds of messages each rig keeps on Zenoh for a service that starts late or "
-        f"comes back (0: none; default {DEFAULT_HISTORY:g}); see service/README.md#recovery",
+        f"comes back (0: none; default: the rig file's `history`, else {DEFAULT_HISTORY:g}); "
+        "see service/README.md#recovery",
     )
     p.add_argument(
         "--json",
@@ -56,6 +57,26 @@ def summary(stats, rig_ids: list[str]) -> dict:
         "messages": stats.messages,
         "seconds": stats.elapsed,
     }
+
+
+def histories(args: argparse.Namespace, rig_ids: list[str]) -> float | dict[str, float]:
+    """The s of messages each rig keeps: ``--history``, else each simulated rig's file's
+    ``history`` (``--rigs FILE ...``: by rig; ``--rig-config``: every rig), else
+    :data:`DEFAULT_HISTORY`."""
+    from plant import rig_file
+
+    from .sources import rig_count_and_files
+
+    if args.history is not None:
+        return args.history
+    if args.source not in ("rig", "reference"):
+        return DEFAULT_HISTORY
+    files = rig_count_and_files(args)[1] or [getattr(args, "rig_config", None)]
+    said = [rig_file.load(f).history if f else None for f in files]
+    kept = [DEFAULT_HISTORY if s is None else s for s in said]
+    if len(kept) == 1:
+        return kept[0]
+    return dict(zip(rig_ids, kept, strict=True))
 
 
 def run(args: argparse.Namespace) -> int:
@@ -80,8 +101,10 @@ def run(args: argparse.Namespace) -> int:
         source.stop = stop
         args.speed = 0.0
     say = lambda m: print(f"derivscope rig: {m}", file=sys.stderr, flush=True)  # noqa: E731
+    history = histories(args, source.rig_ids)
+    longest = max(history.values()) if isinstance(history, dict) else history
     conf = zenoh_session.config_from_args(args)
-    if args.history > 0:  # a history fetched by age needs the samples' timestamps
+    if longest > 0:  # a history fetched by age needs the samples' timestamps
         zenoh_session.timestamped(conf)
         zenoh_session.holds_history_replies(conf)
     with (
@@ -97,7 +120,7 @@ def run(args: argparse.Namespace) -> int:
             speed=args.speed,
             stop=stop,
             wait=wait,
-            history=args.history,
+            history=history,
         )
     print(_published_line(stats, len(source.rig_ids)), file=sys.stderr)
     if piped:

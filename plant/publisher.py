@@ -8,7 +8,7 @@ import sys
 import threading
 import time
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import zenoh
 from zenoh import ext
@@ -30,6 +30,7 @@ class PublishStats:
     max_lag: float = 0.0  # worst lateness of a batch behind its deadline (s)
     unseen: int = 0  # samples (all rigs) published while no subscriber matched
     info_errors: int = 0  # info queries that could not be answered
+    ends: dict[str, int] = field(default_factory=dict)  # rig -> the seq after its last sample
 
 
 def wait_for_subscribers(
@@ -100,9 +101,7 @@ class _LossWatch:
         unasked = [r for r in self.rigs if r not in self.asked]
         if unasked:
             self.said_unasked = True
-            names = ", ".join(unasked[:5]) + (
-                f" and {len(unasked) - 5} more" if unasked[5:] else ""
-            )
+            names = rig_names(unasked)
             self.log(
                 f"no service serves {names}: a subscriber matches, but none asked what the "
                 f"rig is in {UNASKED_AFTER:g} s (in a secured deployment: its access control "
@@ -127,6 +126,12 @@ class _LossWatch:
             self.lost += self.pending
             self.total += self.pending
             self._report(time.monotonic())
+
+
+def rig_names(rigs: list[str], most: int = 5) -> str:
+    """``rigs`` named in a line: the first ``most``, then how many more."""
+    more = f" and {len(rigs) - most} more" if rigs[most:] else ""
+    return ", ".join(rigs[:most]) + more
 
 
 def _info_replier(
@@ -162,6 +167,7 @@ def publish(
     wait: float = math.inf,
     log: Callable[[str], None] = lambda m: print(m, file=sys.stderr),
     history: float | dict[str, float] = 0.0,
+    drain: Callable[[dict[str, int], set[str], threading.Event], None] | None = None,
 ) -> PublishStats:
     """Publish every rig of ``source`` on ``derivscope/rig/<rig>/position``.
 
@@ -179,6 +185,12 @@ def publish(
     misses (a heartbeat every :data:`HEARTBEAT` s) and announces itself; a plain
     subscriber receives the same messages. Its samples carry Zenoh timestamps when the
     session timestamps (a history fetched by age needs them).
+
+    ``drain(ends, asked, stop)``, if given, is called after the last sample while every
+    entity is still declared (a history can still be fetched): ``ends`` each rig's seq
+    after its last sample, ``asked`` the rigs a service asked what they are (it grows);
+    it returns when the rig may close (a session closed at once loses what its transmit
+    queue still holds).
     """
     check_pacing(batch, speed)
     histories = (
@@ -218,12 +230,15 @@ def publish(
                 pubs[b.rig].put(wire.encode_position(b))
                 stats.messages += 1
                 per_rig[b.rig] = per_rig.get(b.rig, 0) + len(b)
+                stats.ends[b.rig] = b.seq + len(b)
             stats.samples += max(per_rig.values())
             stats.total += sum(per_rig.values())
             loss.batch(sum(per_rig.values()))
         loss.end()
         stats.unseen = loss.total
         stats.elapsed = time.monotonic() - start
+        if drain is not None and not stop.is_set():
+            drain(dict(stats.ends), asked, stop)
     return stats
 
 

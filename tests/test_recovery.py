@@ -20,7 +20,7 @@ from zenoh import ext
 import estimators
 from plant import wire
 from service.core import messages, ownership
-from service.core.progress import Progress
+from service.core.progress import Progress, ProgressKeeper, attachment
 from service.core.zenoh_session import make_config, timestamped
 from service.live.history_fetch import Fetched, RigFetch
 
@@ -349,3 +349,38 @@ def test_a_catch_up_past_the_cache_says_so_and_goes_on_live(port):
     assert not got.complete and got.first is not None and got.first >= 2500
     assert took < 3.0 and got.queries == 1  # (the cache's oldest is past the point)
     assert seqs[0] == got.first and seqs == list(range(seqs[0], seqs[-1] + 1, 10))
+
+
+def test_a_rig_at_its_end_waits_for_its_last_samples_to_be_estimated(port):
+    """The rig's side (:class:`ProgressKeeper`): a rig a service estimates closes only
+    once its last sample was estimated (a session closed at once loses what its transmit
+    queue still holds), a rig nothing serves does not wait, a stop ends the wait."""
+    ep = f"tcp/127.0.0.1:{port}"
+    rig_session = zenoh.open(make_config([ep], None))
+    svc = zenoh.open(make_config(None, [ep]))
+    try:
+        with ProgressKeeper(rig_session, [RIG, SHORT, "rig2"]) as keeper:
+            pub = svc.declare_publisher(messages.estimates_key(RIG))
+            assert wait_until(lambda: pub.matching_status.matching, 10)
+
+            def estimate(upto: int) -> None:
+                pub.put(b"{}", attachment=attachment(upto, "g"))
+
+            estimate(500)
+            assert wait_until(lambda: keeper.furthest(RIG) == 500, 10)
+            threading.Timer(0.5, estimate, (1000,)).start()
+            stop = threading.Event()
+            t0 = time.monotonic()
+            # RIG estimated to its end half a second later; rig2 neither estimated nor asked
+            behind = keeper.wait_for({RIG: 1000, "rig2": 50}, set(), 5.0, stop, grace=0.2)
+            assert behind == [] and 0.4 < time.monotonic() - t0 < 3.0
+            t0 = time.monotonic()
+            assert keeper.wait_for({SHORT: 10}, {SHORT}, 0.5, stop) == [SHORT]
+            assert time.monotonic() - t0 >= 0.5  # a service asked about it: waited for it
+            threading.Timer(0.2, stop.set).start()
+            t0 = time.monotonic()
+            assert keeper.wait_for({RIG: 2000}, set(), 5.0, stop) == [RIG]
+            assert time.monotonic() - t0 < 2.0
+    finally:
+        svc.close()
+        rig_session.close()

@@ -12,6 +12,8 @@ from ..core import messages
 from .arg_types import at_least
 from .options import add_command, add_pacing_arguments, add_source_arguments, add_zenoh_arguments
 
+END_WAIT = 10.0  # s a rig at its end waits at most for its last samples to be estimated
+
 
 def add_parser(subparsers) -> None:
     p = add_command(subparsers, "rig", run, "stream a (simulated or replayed) rig over Zenoh")
@@ -82,7 +84,7 @@ def histories(args: argparse.Namespace, rig_ids: list[str]) -> float | dict[str,
 def run(args: argparse.Namespace) -> int:
     import contextlib
 
-    from plant.publisher import publish
+    from plant.publisher import publish, rig_names
 
     from ..core import zenoh_session
     from ..core.progress import ProgressKeeper
@@ -109,8 +111,17 @@ def run(args: argparse.Namespace) -> int:
         zenoh_session.holds_history_replies(conf)
     with (
         contextlib.closing(zenoh_session.open_session(conf, say)) as session,
-        ProgressKeeper(session, source.rig_ids),
+        ProgressKeeper(session, source.rig_ids) as keeper,
     ):
+
+        def drain(ends: dict[str, int], asked: set[str], stop) -> None:
+            behind = keeper.wait_for(ends, asked, END_WAIT, stop)
+            if behind and not stop.is_set():
+                say(
+                    f"{rig_names(behind)}: not estimated to the end after {END_WAIT:g} s; "
+                    "stopping anyway"
+                )
+
         say(f"{len(source.rig_ids)} rig(s); Zenoh {zenoh_session.endpoints_text(args)}")
         wait = float("inf") if args.wait is None else args.wait
         stats = publish(
@@ -121,6 +132,7 @@ def run(args: argparse.Namespace) -> int:
             stop=stop,
             wait=wait,
             history=history,
+            drain=drain,
         )
     print(_published_line(stats, len(source.rig_ids)), file=sys.stderr)
     if piped:

@@ -28,6 +28,7 @@ from .messages import estimates_key
 
 PROGRESS_SCHEMA = "derivscope.progress/1"
 ASK_TIMEOUT = 1.0  # s a service waits for the rigs' answers
+SERVED_GRACE = 2.0  # s a rig at its end waits for a service to show it serves the rig
 
 
 def progress_key(rig: str) -> str:
@@ -132,6 +133,38 @@ class ProgressKeeper:
         with self._lock:
             known = self._by.get((rig, group))
         return None if known is None else known[0]
+
+    def furthest(self, rig: str) -> int | None:
+        """The seq after the last estimated by any group (None: none yet)."""
+        with self._lock:
+            seqs = [seq for (r, _), (seq, _) in self._by.items() if r == rig]
+        return max(seqs, default=None)
+
+    def wait_for(
+        self,
+        ends: dict[str, int],
+        served: set[str],
+        timeout: float,
+        stop: threading.Event,
+        grace: float = SERVED_GRACE,
+    ) -> list[str]:
+        """Wait until every rig of ``ends`` that a service serves (it estimated the rig,
+        or asked what it is: ``served``, which may grow; a rig neither within ``grace``
+        s has none) was estimated up to its end (``ends``: the seq after its last
+        sample), at most ``timeout`` s or until ``stop``; the rigs still behind."""
+        began = time.monotonic()
+        while True:
+            waited = time.monotonic() - began
+            behind = []
+            for rig, end in ends.items():
+                got = self.furthest(rig)
+                if got is not None and got >= end:
+                    continue
+                if got is None and rig not in served and waited >= grace:
+                    continue  # nothing serves it
+                behind.append(rig)
+            if not behind or waited >= timeout or stop.wait(0.02):
+                return behind
 
 
 def _decode(payload: bytes) -> Progress | None:

@@ -132,14 +132,14 @@ class CatchUp:
 
     def request(self, rig: str, settle: bool = False) -> None:
         """Any thread: ``rig`` is ours and has a history; from now on its messages come
-        from its catch-up subscriber."""
+        from its catch-up."""
         if rig in self.recovery.catching:
             return
         self.recovery.catching.add(rig)
         self._queue.put(("settle", rig) if settle else rig)
 
     def drop(self, rig: str) -> None:
-        """``rig`` is ours no more: its catch-up subscriber goes."""
+        """``rig`` is ours no more: its catch-up subscription goes."""
         self.recovery.forget(rig)
         self._queue.put(("drop", rig))
 

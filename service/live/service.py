@@ -140,7 +140,7 @@ class Service:
     # -- Zenoh side (callbacks: hand on only) ----------------------------------
     def _on_sample(self, sample: zenoh.Sample, caught: bool = False) -> None:
         """A position message: of the shared subscription, or (``caught``) of a rig's
-        catch-up subscriber; a rig fed by its catch-up subscriber is taken from it only."""
+        catch-up; a rig fed by its catch-up is taken from it only."""
         try:
             key = str(sample.key_expr)
             rig = key.split("/", 3)[2]  # derivscope/rig/<rig>/position: the subscription
@@ -185,7 +185,7 @@ class Service:
     def _fetch_past(self, rig: str, sample: zenoh.Sample) -> bool:
         """Callback, a rig of ours seen for the first time: True if it has a past to
         fetch (its first message here is not its seq 0: it ran before we subscribed, or
-        its messages went elsewhere), which its catch-up subscriber then brings first.
+        its messages went elsewhere), which its catch-up then brings first.
         A rig that starts after us is taken live from its first message, even if its
         process is gone before a catch-up could be declared. A member that joined a
         running group waits until the owner's estimates of the rig stop."""
@@ -213,7 +213,7 @@ class Service:
 
     def _catch_up(self, taken: list[str]) -> None:
         """Worker: the rigs ``taken`` over from a member that left, and those handed
-        out: the ones with a history get (or lose) a catch-up subscriber."""
+        out: the ones with a history get (or lose) a catch-up."""
         for rig in [r for r in self.recovery.catching if not self.group.membership.owns(r)]:
             self.catch_up.drop(rig)
         for rig in taken:
@@ -260,8 +260,8 @@ class Service:
         ownership changes now; the worker hands over or takes over, in order."""
         try:
             if not present and name in self.group.membership.members:
-                # the rigs with a history that its leaving gives us: fed by their catch-up
-                # subscribers, asked for before ownership moves (none of their live
+                # the rigs with a history that its leaving gives us: fed by their catch-ups,
+                # asked for before ownership moves (none of their live
                 # messages is taken ahead of the history it continues)
                 me, members = self.group.name, self.group.membership.members - {name}
                 owns = self.group.membership.owns

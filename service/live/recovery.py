@@ -122,9 +122,11 @@ class CatchUp:
         recovery: Recovery,
         on_sample,
         log,
+        max_payload: int = 1 << 20,
     ) -> None:
         self.session, self.group = session, group
         self.recovery, self.on_sample, self.log = recovery, on_sample, log
+        self.max_payload = max_payload  # bytes: a larger message is not read for its seq
         self._subs: dict[str, object] = {}
         self._queue: queue.SimpleQueue = queue.SimpleQueue()
         self._thread = threading.Thread(target=self._run, name="derivscope-catch-up", daemon=True)
@@ -218,7 +220,7 @@ class CatchUp:
         for rig in rigs:
             point = known.get(rig)
             since = None if point is None else point.at - WARM_UP_S
-            fetch = RigFetch(self.session, rig, self.on_sample, point, since)
+            fetch = RigFetch(self.session, rig, self.on_sample, point, since, self.max_payload)
             if self._declare(rig, fetch):
                 fetches[rig] = fetch
         for rig, fetch in fetches.items():

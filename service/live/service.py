@@ -89,7 +89,9 @@ class Service:
         self.recovery = Recovery()
         self._adv_rigs = self.recovery.historied  # rigs that keep a history (bounded)
         self._fetched: set[str] = set()  # rigs seen once (asked for their past if they had one)
-        self.catch_up = CatchUp(session, config.group, self.recovery, self._on_caught, log)
+        self.catch_up = CatchUp(
+            session, config.group, self.recovery, self._on_caught, log, config.max_payload
+        )
         self._publishers: dict[tuple[str, int], str] = {}  # a rig's advanced publisher -> rig
         self.variants = VariantsController(config, self.rigs, recording, log)
         self.serving = RigServing(

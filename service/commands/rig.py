@@ -6,11 +6,13 @@ import argparse
 import json
 import sys
 
+from plant.params import DEFAULT_HISTORY
+
 from ..core import messages
 from .arg_types import at_least
 from .options import add_command, add_pacing_arguments, add_source_arguments, add_zenoh_arguments
 
-DEFAULT_HISTORY = 30.0  # s of messages a rig keeps for a service that comes back
+END_WAIT = 10.0  # s a rig at its end waits at most for its last samples to be estimated
 
 
 def add_parser(subparsers) -> None:
@@ -32,10 +34,11 @@ def add_parser(subparsers) -> None:
     p.add_argument(
         "--history",
         type=at_least(0),
-        default=DEFAULT_HISTORY,
+        default=None,
         metavar="S",
         help="seconds of messages each rig keeps on Zenoh for a service that starts late or "
-        f"comes back (0: none; default {DEFAULT_HISTORY:g}); see service/README.md#recovery",
+        f"comes back (0: none; default: the rig file's `history`, else {DEFAULT_HISTORY:g}); "
+        "see service/README.md#recovery",
     )
     p.add_argument(
         "--json",
@@ -58,10 +61,30 @@ def summary(stats, rig_ids: list[str]) -> dict:
     }
 
 
+def histories(args: argparse.Namespace, rig_ids: list[str]) -> float | dict[str, float]:
+    """The s of messages each rig keeps: ``--history``, else each simulated rig's file's
+    ``history`` (``--rigs FILE ...``: by rig; ``--rig-config``: every rig), else
+    :data:`DEFAULT_HISTORY`."""
+    from plant import rig_file
+
+    from .sources import rig_count_and_files
+
+    if args.history is not None:
+        return args.history
+    if args.source not in ("rig", "reference"):
+        return DEFAULT_HISTORY
+    files = rig_count_and_files(args)[1] or [getattr(args, "rig_config", None)]
+    said = [rig_file.load(f).history if f else None for f in files]
+    kept = [DEFAULT_HISTORY if s is None else s for s in said]
+    if len(kept) == 1:
+        return kept[0]
+    return dict(zip(rig_ids, kept, strict=True))
+
+
 def run(args: argparse.Namespace) -> int:
     import contextlib
 
-    from plant.publisher import publish
+    from plant.publisher import publish, rig_names
 
     from ..core import zenoh_session
     from ..core.progress import ProgressKeeper
@@ -80,14 +103,25 @@ def run(args: argparse.Namespace) -> int:
         source.stop = stop
         args.speed = 0.0
     say = lambda m: print(f"derivscope rig: {m}", file=sys.stderr, flush=True)  # noqa: E731
+    history = histories(args, source.rig_ids)
+    longest = max(history.values()) if isinstance(history, dict) else history
     conf = zenoh_session.config_from_args(args)
-    if args.history > 0:  # a history fetched by age needs the samples' timestamps
+    if longest > 0:  # a history fetched by age needs the samples' timestamps
         zenoh_session.timestamped(conf)
         zenoh_session.holds_history_replies(conf)
     with (
         contextlib.closing(zenoh_session.open_session(conf, say)) as session,
-        ProgressKeeper(session, source.rig_ids),
+        ProgressKeeper(session, source.rig_ids) as keeper,
     ):
+
+        def drain(ends: dict[str, int], asked: set[str], stop) -> None:
+            behind = keeper.wait_for(ends, asked, END_WAIT, stop)
+            if behind and not stop.is_set():
+                say(
+                    f"{rig_names(behind)}: not estimated to the end after {END_WAIT:g} s; "
+                    "stopping anyway"
+                )
+
         say(f"{len(source.rig_ids)} rig(s); Zenoh {zenoh_session.endpoints_text(args)}")
         wait = float("inf") if args.wait is None else args.wait
         stats = publish(
@@ -97,7 +131,8 @@ def run(args: argparse.Namespace) -> int:
             speed=args.speed,
             stop=stop,
             wait=wait,
-            history=args.history,
+            history=history,
+            drain=drain,
         )
     print(_published_line(stats, len(source.rig_ids)), file=sys.stderr)
     if piped:

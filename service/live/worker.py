@@ -40,9 +40,10 @@ SWITCH_INTERVAL = 0.0005  # s: the GIL hand-over the service asks for (default 5
 YIELD_EVERY = 256
 YIELD_BACKLOG = 1024
 YIELD_RIGS = 16
-# A busy worker gathers input: a pass over a rig has a fixed cost (its pipeline's
-# steps, about 45 us, measured offline) besides its cost per message (about 35 us for
-# 10 samples), so merging a rig's messages into one segment per pass frees the worker.
+# A busy worker gathers input: a pass over a rig has a fixed cost (its gate, scorer,
+# publication and recording hand-over; its estimators run with every other rig's, in
+# one call per method) besides its cost per message (`bench service --offline`), so
+# merging a rig's messages into one segment per pass frees the worker.
 # Without waiting, a busy worker merges what arrived during its last pass anyway; a
 # worker busy more than BUSY_HIGH of the time also waits for input, starting its passes
 # at most every ``gather`` s: GATHER_MIN at first, GATHER_GROWTH times longer while

@@ -74,6 +74,42 @@ def texts(path: str | Path, component: str) -> dict[str, list[str]]:
     return out
 
 
+def chunks_per_entity(path: str | Path) -> dict[str, int]:
+    """How many chunks (static ones left out) each entity of a recording has."""
+    out: dict[str, int] = defaultdict(int)
+    for ch in _chunks(path):
+        if not ch.is_static:
+            out[str(ch.entity_path)] += 1
+    return dict(out)
+
+
+def bar_charts(path: str | Path) -> dict[str, dict]:
+    """Each bar entity's static abscissa and colour and its values over time."""
+    out: dict[str, dict] = {}
+    for ch in _chunks(path):
+        rb = ch.to_record_batch()
+        entity = str(ch.entity_path)
+        if "/bars/" not in entity:
+            continue
+        got = out.setdefault(entity, {"values": []})
+        names = rb.schema.names
+        if "BarChart:abscissa" in names:
+            got["abscissa"] = _tensor_values(rb.column("BarChart:abscissa").to_pylist()[0][0])
+        if "BarChart:color" in names:
+            rgba = rb.column("BarChart:color").to_pylist()[0][0]
+            got["color"] = ((rgba >> 24) & 255, (rgba >> 16) & 255, (rgba >> 8) & 255)
+        if "BarChart:values" in names:
+            values = rb.column("BarChart:values").to_pylist()
+            got["values"] += [_tensor_values(v[0])[0] for v in values]
+    return out
+
+
+def _tensor_values(t: dict) -> list[float]:
+    """A Rerun tensor's values (a dict of shape and buffer) as floats."""
+    buf = t["buffer"]
+    return [float(x) for x in (buf[1] if isinstance(buf, tuple) else buf)]
+
+
 def rerun_cli() -> str:
     return str(Path(sys.executable).with_name("rerun"))
 

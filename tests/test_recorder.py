@@ -30,6 +30,7 @@ from service.core.recording.rerun_writer import (
 )
 from service.core.recording.thread import RecorderThread
 from service.core.segment import BatchResult
+from viewer import style
 
 from . import rrd
 from .procs import derivscope_cmd, running
@@ -105,6 +106,40 @@ def test_the_log_interval_grows_with_the_number_of_rigs(tmp_path):
         r.add_rig(f"rig{i}")
     r.close()
     assert r.effective_interval == MAX_LOG_INTERVAL
+
+
+def test_a_files_figures_are_held_and_go_out_a_chunk_per_interval(tmp_path):
+    """Held for ``figures_interval``, the rolling series, the table and the bars keep every
+    row (every metrics point; one table and bar row per NOW_INTERVAL, the last of the last
+    figures), sent as one chunk per entity per interval instead of one per update."""
+    names = [m.name for m in ServiceConfig().methods]
+    rec, _ = open_recording(rrd=tmp_path / "f.rrd", say=lambda m: None)
+    r = RerunRecorder(rec, names, log_interval=1.0, figures_interval=5.0)
+    for res in _results(duration=12.0, batch=100):
+        r.add(res)
+        t = float(res.batch.t[-1])
+        table = np.full((len(names), 2, 2), t)  # (each figure its own sample time)
+        table[:, 1, 0] = 2 * t  # the acceleration's MSE
+        r.add_metrics("rig0", t, table, "truth")
+    r.close()
+    path = tmp_path / "f.rrd"
+    metric_t, metric_v = rrd.scalars(path)["/rig/rig0/metrics/mse/velocity/backward"]
+    assert len(metric_t) == 120  # a point per 0.1 s message
+    np.testing.assert_allclose(metric_v, metric_t, atol=1e-9)
+    tables = rrd.texts(path, "TextDocument:text")["/rig/rig0/summary"]
+    assert len(tables) == 13  # t = 0.099 s, then 1.099 ... 11.099, then the last: 11.999
+    assert "at t = 0.10 s" in tables[0] and "at t = 12.00 s" in tables[-1], tables[-1]
+    bars = rrd.bar_charts(path)
+    for q, scale in (("velocity", 1), ("acceleration", 2)):
+        for i, m in enumerate(names):
+            got = bars[f"/rig/rig0/bars/{q}/{m}"]
+            assert got["abscissa"] == [float(i)] and got["color"] == style.method_color(i)
+            want = [scale * (k + 0.099) for k in range(12)] + [scale * 11.999]
+            np.testing.assert_allclose(got["values"], want, atol=1e-9)
+    chunks = rrd.chunks_per_entity(path)
+    for entity in ("summary", "bars/velocity/backward", "metrics/std/acceleration"):
+        assert chunks[f"/rig/rig0/{entity}"] <= 4, (entity, chunks)  # at 1 s, 6, 11, the end
+    assert chunks["/rig/rig0/position"] >= 12  # the per-sample series every log interval
 
 
 # -- the hand-over: named columns, every field as it was ---------------------------------

@@ -69,7 +69,7 @@ def test_current_figures_are_of_the_recordings_end_and_name_every_method(two_rig
     assert [r.split("|")[1].strip() for r in rows] == methods
     cells = [c.strip("* ") for r in rows for c in r.split("|")[2:-1]]
     assert len(cells) == 4 * len(methods) and all(float(c) > 0 for c in cells), table
-    bars = _bar_components(two_rig_recording)
+    bars = rrd.bar_charts(two_rig_recording)
     for qi, q in enumerate(("velocity", "acceleration")):
         for i, m in enumerate(methods):
             got = bars[f"/rig/rig0/bars/{q}/{m}"]
@@ -77,32 +77,6 @@ def test_current_figures_are_of_the_recordings_end_and_name_every_method(two_rig
             assert got["color"] == style.method_color(i)
             mse = float(rows[i].split("|")[2 + 2 * qi].strip("* "))  # the table's MSE
             assert f"{got['values'][-1]:.3e}" == f"{mse:.3e}", (q, m)
-
-
-def _bar_components(path: Path) -> dict[str, dict]:
-    """Each bar entity's static abscissa and colour and its values over time."""
-    out: dict[str, dict] = {}
-    for ch in rc.RrdReader(str(path)).store().stream().to_chunks():
-        rb = ch.to_record_batch()
-        entity = str(ch.entity_path)
-        if "/bars/" not in entity:
-            continue
-        got = out.setdefault(entity, {"values": []})
-        names = rb.schema.names
-        if "BarChart:abscissa" in names:
-            got["abscissa"] = _tensor(rb.column("BarChart:abscissa").to_pylist()[0][0])
-        if "BarChart:color" in names:
-            rgba = rb.column("BarChart:color").to_pylist()[0][0]
-            got["color"] = ((rgba >> 24) & 255, (rgba >> 16) & 255, (rgba >> 8) & 255)
-        if "BarChart:values" in names:
-            got["values"] += [_tensor(v[0])[0] for v in rb.column("BarChart:values").to_pylist()]
-    return out
-
-
-def _tensor(t: dict) -> list[float]:
-    """A Rerun tensor's values (a dict of shape and buffer) as floats."""
-    buf = t["buffer"]
-    return [float(x) for x in (buf[1] if isinstance(buf, tuple) else buf)]
 
 
 def test_recording_carries_the_blueprint(two_rig_recording):

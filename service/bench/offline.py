@@ -20,7 +20,7 @@ from plant import wire
 from plant.sources import SimulatedRig
 
 from ..core import messages
-from ..core.config import ServiceConfig, log_interval
+from ..core.config import ServiceConfig, figures_interval, log_interval
 from ..core.pipeline import RigPipeline
 from ..core.recording.rerun_writer import RerunRecorder, open_recording
 from .report import Column, Format, render
@@ -81,7 +81,8 @@ def run(seconds: float = 5.0, batch: int = 10, h: float = 1e-3) -> list[dict]:
     with tempfile.TemporaryDirectory() as tmp:
         rec, _ = open_recording(rrd=Path(tmp) / "b.rrd", say=lambda m: None)
         names = [m.name for m in cfg.methods]
-        with RerunRecorder(rec, names, log_interval(cfg, False)) as recorder:
+        held = figures_interval(live=False)
+        with RerunRecorder(rec, names, log_interval(cfg, False), figures_interval=held) as recorder:
             rows.append(row("estimate+record", 1, _seconds(payloads, cfg, recorder)))
     return [*rows, fit]
 

@@ -404,7 +404,7 @@ def add_service_arguments(p: argparse.ArgumentParser, methods: str = "study") ->
         type=service_setting("log_interval"),
         default=None,
         metavar="S",
-        help="s of sample time between Rerun batches (0.1 with a live viewer, 1 for a file "
+        help="s of sample time between Rerun batches (0.1 with a live viewer, 2 for a file "
         "alone; raised with many rigs)",
     )
 

@@ -10,7 +10,7 @@ TOML layout::
     steady_start = 5.0         # s, steady-state metrics from this sample time
     metrics_rate = 10.0        # Hz of sample time, derivscope/rig/<rig>/metrics
     log_interval = 0.1         # s of sample time between Rerun batches (default: 0.1 with
-                               # a live viewer, 1 for a file alone: bigger chunks, smaller)
+                               # a live viewer, 2 for a file alone: bigger chunks, smaller)
     max_payload = 1048576      # bytes
     max_rigs = 64
     stale_after = 3.0          # s of silence before a rig is "stale" ...
@@ -60,7 +60,7 @@ class ServiceConfig:
     metrics_window: float = 5.0
     steady_start: float = 5.0
     metrics_rate: float = 10.0
-    log_interval: float | None = None  # None: 0.1 s with a live sink, 1 s for a file alone
+    log_interval: float | None = None  # None: 0.1 s with a live sink, 2 s for a file alone
     max_payload: int = 1 << 20
     max_rigs: int = 64
     stale_after: float = 3.0
@@ -90,7 +90,10 @@ def _positive(name: str, v: Any, lo: float, hi: float) -> None:
 
 
 LIVE_LOG_INTERVAL = 0.1  # s of sample time: a live viewer sees new data this often
-FILE_LOG_INTERVAL = 1.0  # s: a file alone gets bigger chunks (cheaper, ~15 % smaller)
+FILE_LOG_INTERVAL = 2.0  # s: a file alone gets bigger chunks (cheaper and smaller)
+# s: a file alone gets its figures (rolling metrics, table, bars) a chunk per entity this
+# often, not one per update (a chunk costs its schema: 1-2 kB, a bar chart's 2.4 kB)
+FILE_FIGURES_INTERVAL = 10.0
 
 
 def log_interval(cfg: ServiceConfig, live: bool) -> float:
@@ -98,6 +101,13 @@ def log_interval(cfg: ServiceConfig, live: bool) -> float:
     if cfg.log_interval is not None:
         return cfg.log_interval
     return LIVE_LOG_INTERVAL if live else FILE_LOG_INTERVAL
+
+
+def figures_interval(live: bool) -> float:
+    """s of sample time a Rerun recording holds its figures before it sends them: with
+    every flush when a viewer watches live, every :data:`FILE_FIGURES_INTERVAL` for a
+    file alone."""
+    return 0.0 if live else FILE_FIGURES_INTERVAL
 
 
 def validate(cfg: ServiceConfig) -> None:

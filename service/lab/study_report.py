@@ -11,7 +11,7 @@ from plant.wire import PositionBatch as Batch
 from plant.wire import Signals
 from viewer import style
 
-from ..core.config import ServiceConfig, log_interval
+from ..core.config import ServiceConfig, figures_interval, log_interval
 from ..core.pipeline import ALL_REFERENCES, QUANTITIES, RigPipeline
 from ..core.recording.rerun_writer import RerunRecorder, open_recording
 from .study import RunSpec, Traces
@@ -132,7 +132,8 @@ def record_traces(traces: list[tuple[RunSpec, Traces]], config: ServiceConfig, p
 
     rec, _ = open_recording(rrd=path, say=lambda m: None)
     names = [m.name for m in config.methods]
-    with RerunRecorder(rec, names, log_interval(config, False)) as recorder:
+    held = figures_interval(live=False)
+    with RerunRecorder(rec, names, log_interval(config, False), figures_interval=held) as recorder:
         attach_blueprint(recorder)
         for spec, tr in traces:
             rig = spec.label

@@ -17,7 +17,7 @@ from plant.publisher import publish
 from plant.sources import Source
 
 from ..core import zenoh_session
-from ..core.config import ServiceConfig, log_interval
+from ..core.config import ServiceConfig, figures_interval, log_interval
 from ..core.metrics import LOOP_FIGURES
 from ..core.pipeline import ALL_REFERENCES, QUANTITIES
 from ..core.recording.rerun_writer import RerunRecorder, open_recording
@@ -57,7 +57,9 @@ def run(
     endpoint = f"tcp/127.0.0.1:{port}"
     rec, path = open_recording(rrd=rrd, say=log)
     interval = log_interval(config, live=False)
-    inner = RerunRecorder(rec, [m.name for m in config.methods], interval, config.record_rate)
+    names = [m.name for m in config.methods]
+    held = figures_interval(live=False)
+    inner = RerunRecorder(rec, names, interval, config.record_rate, figures_interval=held)
     attach_blueprint(inner)
     recorder = RecorderThread(inner)
     if source.total is not None:  # a finite demo never sheds: its queue holds all of it

@@ -60,10 +60,13 @@ def open_recorders(
         if sinks is not None:
             from viewer.blueprint import attach_blueprint
 
+            from ..config import figures_interval
             from .rerun_writer import RerunRecorder, open_recording
 
             rec, _ = open_recording(**sinks, say=say)
-            rerun = RerunRecorder(rec, methods, log_interval, record_rate, say)
+            live = bool(sinks.get("connect") or sinks.get("serve"))
+            held = figures_interval(live)
+            rerun = RerunRecorder(rec, methods, log_interval, record_rate, say, held)
             attach_blueprint(rerun, live_window=live_window)
             recorders.append(rerun)
             sync = lambda timeout: rec.flush(timeout_sec=timeout)  # noqa: E731

@@ -4,8 +4,12 @@
 :class:`~.rig_buffer.RigBuffer` and sends them with one 2-D ``send_columns`` per
 dashboard view (entity layout in :mod:`viewer.entities`): about nine calls per rig per
 flush, every ``log_interval`` s of sample time (raised with the number of rigs so flushes
-stay within :data:`FLUSH_BUDGET`). ``record_rate`` decimates what is recorded (the
-full-rate estimates stay on Zenoh). It runs where it is called; :mod:`.process` runs one
+stay within :data:`FLUSH_BUDGET`). The figures (rolling MSE and STD, the table of the
+current figures and the bars of the rolling MSE, one row each per :data:`NOW_INTERVAL`)
+are held for ``figures_interval`` s of sample time and sent with a flush, as columns too:
+a file gets one chunk per figure entity every few seconds instead of one per update
+(each chunk costs its schema, about 1-2 kB). ``record_rate`` decimates what is recorded
+(the full-rate estimates stay on Zenoh). It runs where it is called; :mod:`.process` runs one
 in a child process, off the worker's GIL, and :mod:`.thread` on a thread of its own.
 """
 
@@ -17,6 +21,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
 import rerun as rr
 
 from viewer import entities as ent
@@ -33,6 +38,7 @@ APP_ID = "derivscope"
 FLUSH_BUDGET = 20.0  # rig flushes per second of sample time, all rigs together
 MAX_LOG_INTERVAL = 2.0  # s of sample time: the most a rig's buffers hold (bounded memory)
 NOW_INTERVAL = 1.0  # s of sample time between updates of the table and the bar charts
+MEDIA_TYPE = "text/markdown"  # the tables' text
 BLUEPRINT_DEBOUNCE = 2.0  # wall s: new rigs arriving together get one blueprint
 
 
@@ -83,12 +89,14 @@ class RerunRecorder(RecordingContext):
         log_interval: float = 0.1,
         record_rate: float | None = None,
         say: Callable[[str], None] = lambda m: None,
+        figures_interval: float = 0.0,
     ) -> None:
         self.rec = rec
         self.methods = list(method_names)
         self._color_of = {m: style.method_color(i) for i, m in enumerate(self.methods)}
         self.colors = [self._color_of[m] for m in self.methods]
         self.log_interval = log_interval
+        self.figures_interval = figures_interval  # s of sample time (0: with every flush)
         self.record_rate = record_rate
         self.say = say
         self.effective_interval = log_interval
@@ -116,6 +124,7 @@ class RerunRecorder(RecordingContext):
             return
         for rig, buf in self._bufs.items():
             self._flush_rig(rig, buf)
+            self._send_figures(rig, buf)  # (their tables have the old methods' rows)
         for name in new:
             self._color_of[name] = style.method_color(len(self._color_of))
         self.methods = self.methods + new
@@ -222,8 +231,9 @@ class RerunRecorder(RecordingContext):
         methods: list[str] | None = None,
     ) -> None:
         """One point of rolling MSE and STD per method (``table[method, quantity, stat]``
-        against ``primary``; its rows are ``methods``, by default the recording's); the
-        table and the bar charts every :data:`NOW_INTERVAL`."""
+        against ``primary``; its rows are ``methods``, by default the recording's); a row
+        of the table and the bar charts every :data:`NOW_INTERVAL`. Held for the flush
+        that sends the figures."""
         if primary is None:
             return
         if methods is not None and list(methods) != self.methods:
@@ -235,26 +245,55 @@ class RerunRecorder(RecordingContext):
         buf.metrics.append((t, table))
         buf.latest = (t, table, primary)
         if t - buf.last_now >= NOW_INTERVAL:
-            self._log_now(rig, buf)
+            self._now(buf)
 
-    def _log_now(self, rig: str, buf: RigBuffer) -> None:
-        """The table of the current figures and the bar charts of the rolling MSE at the
-        sample time of the rig's latest figures: a bar per method, its own entity (its
-        name in the legend), colour and place (in method order), logged once as static;
-        each update sends the bars' values alone."""
+    def _now(self, buf: RigBuffer) -> None:
+        """A row of the table of the current figures and of the bar charts of the rolling
+        MSE, at the sample time of the rig's latest figures."""
         t, table, primary = buf.latest
         buf.last_now = t
-        self.rec.set_time(ent.TIMELINE, duration=t)
         md = summary_markdown(self.methods, table, primary, t)
-        self.rec.log(ent.summary(rig), rr.TextDocument(md, media_type="text/markdown"))
-        for qi, q in enumerate(ent.QUANTITIES):
-            for i, m in enumerate(self.methods):
-                path = ent.bars(rig, q, m)
-                if path not in buf.bars_styled:
-                    buf.bars_styled.add(path)
-                    self.rec.log(path, _bar_style(i, self._color_of[m]), static=True)
-                mse = float(np.nan_to_num(table[i, qi, 0], nan=0.0))
-                self.rec.log(path, rr.BarChart.from_fields(values=[mse]))
+        buf.now.append((t, md, np.nan_to_num(table[:, :, 0], nan=0.0)))
+
+    def _send_figures(self, rig: str, buf: RigBuffer) -> None:
+        """The figures held for ``rig``: its rolling MSE and STD series, the table and
+        the bar charts (a bar per method, its own entity, so its name is in the legend,
+        its colour and place in method order logged once as static), the loop's table;
+        each entity's rows in one ``send_columns``."""
+        newest = _newest(buf)
+        if newest is None:
+            return
+        buf.last_figures = newest
+        points, buf.metrics = buf.metrics, []
+        if points:
+            t = np.array([p[0] for p in points])
+            tables = np.stack([p[1] for p in points])  # (n, method, quantity, stat)
+            for qi, q in enumerate(ent.QUANTITIES):
+                for si, s in enumerate(ent.STATS):
+                    self._send(ent.metric(rig, s, q), t, tables[:, :, qi, si])
+        rows, buf.now = buf.now, []
+        if rows:
+            t = np.array([r[0] for r in rows])
+            self._send_text(ent.summary(rig), t, [r[1] for r in rows])
+            mse = np.stack([r[2] for r in rows])  # (n, method, quantity)
+            for qi, q in enumerate(ent.QUANTITIES):
+                for i, m in enumerate(self.methods[: mse.shape[1]]):
+                    path = ent.bars(rig, q, m)
+                    if path not in buf.bars_styled:
+                        buf.bars_styled.add(path)
+                        self.rec.log(path, _bar_style(i, self._color_of[m]), static=True)
+                    self.rec.send_columns(
+                        path, indexes=[_time_column(t)], columns=_bar_values(mse[:, i, qi])
+                    )
+        loop_rows, buf.loop_now = buf.loop_now, []
+        if loop_rows:
+            t = np.array([r[0] for r in loop_rows])
+            self._send_text(ent.loop(rig, "summary"), t, [r[1] for r in loop_rows])
+
+    def _figures_due(self, buf: RigBuffer) -> bool:
+        """Whether the rig's held figures reach ``figures_interval`` s past the last sent."""
+        newest = _newest(buf)
+        return newest is not None and newest - buf.last_figures >= self.figures_interval
 
     def warn(
         self, rig: str | None, t: float | None, text: str, level: LogLevel = LogLevel.WARN
@@ -278,10 +317,13 @@ class RerunRecorder(RecordingContext):
 
     def _send(self, path: str, t: np.ndarray, values: np.ndarray) -> None:
         self.rec.send_columns(
-            path,
-            indexes=[rr.TimeColumn(ent.TIMELINE, duration=t)],
-            columns=rr.Scalars.columns(scalars=values),
+            path, indexes=[_time_column(t)], columns=rr.Scalars.columns(scalars=values)
         )
+
+    def _send_text(self, path: str, t: np.ndarray, texts: list[str]) -> None:
+        """Markdown documents at sample times ``t`` (s), one row each."""
+        columns = rr.TextDocument.columns(text=texts, media_type=[MEDIA_TYPE] * len(texts))
+        self.rec.send_columns(path, indexes=[_time_column(t)], columns=columns)
 
     def _flush_rig(self, rig: str, buf: RigBuffer, final: bool = False) -> None:
         n = buf.ready(final)  # (rows a delayed method has still to fill wait)
@@ -294,13 +336,8 @@ class RerunRecorder(RecordingContext):
             if buf.has_loop:
                 self._send_loop(rig, buf, t, n)
         buf.sent(n)  # the arrays were converted by send_columns: reused from here on
-        points, buf.metrics = buf.metrics, []
-        if points:
-            t = np.array([p[0] for p in points])
-            tables = np.stack([p[1] for p in points])  # (n, method, quantity, stat)
-            for qi, q in enumerate(ent.QUANTITIES):
-                for si, s in enumerate(ent.STATS):
-                    self._send(ent.metric(rig, s, q), t, tables[:, :, qi, si])
+        if final or self._figures_due(buf):
+            self._send_figures(rig, buf)
 
     def _send_loop(self, rig: str, buf: RigBuffer, t: np.ndarray, n: int) -> None:
         """The loop's signals, a view each (their units differ); its tab the first time."""
@@ -315,22 +352,20 @@ class RerunRecorder(RecordingContext):
 
     def add_loop_figures(self, rig: str, t: float, loop: dict) -> None:
         """The loop's current figures (``LoopMetrics.figures`` and what it runs on), as
-        a small table every :data:`NOW_INTERVAL` of sample time."""
+        a small table every :data:`NOW_INTERVAL` of sample time (held with the figures)."""
         buf = self._bufs.get(rig)
         if buf is None or t - buf.last_loop_now < NOW_INTERVAL:
             return
         buf.last_loop_now = t
-        self.rec.set_time(ent.TIMELINE, duration=t)
-        md = loop_markdown(loop, t)
-        self.rec.log(ent.loop(rig, "summary"), rr.TextDocument(md, media_type="text/markdown"))
+        buf.loop_now.append((t, loop_markdown(loop, t)))
 
     def flush(self) -> None:
         """Send every buffered column (rows held for a delayed method too), and the current
         figures where newer ones came since they were last shown."""
         for rig, buf in self._bufs.items():
-            self._flush_rig(rig, buf, final=True)
             if buf.latest is not None and buf.latest[0] > buf.last_now:
-                self._log_now(rig, buf)
+                self._now(buf)
+            self._flush_rig(rig, buf, final=True)
 
     def close(self) -> None:
         """Send what is left, flush the sinks and end the stream (the .rrd gets its footer)."""
@@ -338,6 +373,24 @@ class RerunRecorder(RecordingContext):
         self._maybe_send_blueprint(force=True)
         self.rec.flush(timeout_sec=10.0)
         self.rec.disconnect()
+
+
+def _newest(buf: RigBuffer) -> float | None:
+    """The sample time (s) of the newest figure ``buf`` holds (None: it holds none)."""
+    return max((float(x[-1][0]) for x in (buf.metrics, buf.now, buf.loop_now) if x), default=None)
+
+
+def _time_column(t: np.ndarray) -> rr.TimeColumn:
+    """Sample times ``t`` (s) on the recording's timeline."""
+    return rr.TimeColumn(ent.TIMELINE, duration=t)
+
+
+def _bar_values(values: np.ndarray) -> list[rr.ComponentColumn]:
+    """A one-bar chart per value (a row each) as ``send_columns`` takes them (the SDK
+    builds one tensor at a time: the rows are joined as Arrow arrays)."""
+    rows = [rr.components.TensorDataBatch(np.array([v])).as_arrow_array() for v in values]
+    batch = rr.components.TensorDataBatch(pa.concat_arrays(rows))
+    return [rr.ComponentColumn(rr.BarChart.descriptor_values(), batch)]
 
 
 def _bar_style(index: int, color) -> list:

@@ -94,9 +94,12 @@ class RigBuffer:
         self.t = None
         self.hold = 0  # samples: the latest segment's delayed methods fill rows this late
         self._alloc(capacity)
-        self.metrics: list[tuple[float, np.ndarray]] = []
+        self.metrics: list[tuple[float, np.ndarray]] = []  # (t, table): rolling figures
         self.latest: tuple[float, np.ndarray, str] | None = None  # (t, table, primary)
+        self.now: list[tuple[float, str, np.ndarray]] = []  # (t, table's markdown, MSEs)
+        self.loop_now: list[tuple[float, str]] = []  # (t, the loop table's markdown)
         self.bars_styled: set[str] = set()  # bar entities whose colour and place are sent
+        self.last_figures = -np.inf  # s: the sample time the held figures last went out
         self.last_flush = -np.inf
         self.last_now = -np.inf
         self.last_loop_now = -np.inf

@@ -13,9 +13,11 @@ Rerun recorder or alone.
 from __future__ import annotations
 
 import json
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 from functools import lru_cache
+from itertools import repeat
 from pathlib import Path
 
 import numpy as np
@@ -174,7 +176,7 @@ class FoxgloveRecorder(RecordingContext):
             text = f"rig {seg.rig}: first sample seq {seg.seq}, h = {seg.h:g} s"
             self.warn(seg.rig, float(t[0]), text, LogLevel.INFO)
         self._last_t = max(self._last_t, float(t[-1]))
-        stamps = [ns(x) for x in t.tolist()]
+        stamps = stamps_ns(t)
         ch = r.channel("position")
         if ch.has_sinks():
             refs = tuple(x for x in REFERENCES if not np.isnan(cols[f"{x}/y"]).all())
@@ -249,22 +251,30 @@ class FoxgloveRecorder(RecordingContext):
         self.sinks.close()
 
 
-def _log_all(ch, stamps: list[int], payloads) -> None:
-    for stamp, payload in zip(stamps, payloads, strict=False):
-        ch.log(payload, log_time=stamp)
+def _log_all(ch, stamps: list[int], payloads: list[bytes]) -> None:
+    """Each payload on ``ch`` at its stamp (ns): the SDK's own call, looped in C (the
+    channel's Python wrapper only checks the payload's type, bytes here)."""
+    deque(map(ch.base.log, payloads, stamps, repeat(None, len(stamps))), maxlen=0)
+
+
+def stamps_ns(t: np.ndarray) -> list[int]:
+    """Sample times ``t`` (s) as log times (ns, not before 0), as :func:`ns` spells each."""
+    return np.maximum(np.rint(t * 1e9), 0).astype(np.int64).tolist()
 
 
 _SLOT = "\x00"  # where a column's value goes in a template (json.dumps spells it \u0000)
+_ROW_END = "\n"  # between the messages of a block (JSON text escapes every newline)
 
 
 class RowTemplate:
     """Per-sample JSON messages of one shape, filled from a segment's columns.
 
     ``shape`` is the message as a nested dict whose leaves are either constants or
-    :class:`Column` (a segment column's name): it is spelled as JSON once; the rows'
-    values are spelled by one ``orjson`` call on the whole block (a float's shortest
-    round-trip text, NaN and infinities as ``null``) and go into their places as text.
-    A dict per sample and its encoding cost about twice as much.
+    :class:`Column` (a segment column's name): it is spelled as JSON once, as a format
+    string. A block's values are spelled by one ``orjson`` call (a float's shortest
+    round-trip text, NaN and infinities as ``null``) and put into their places by one
+    format of the template repeated for every row: the work is a few C calls per block,
+    none per row. A dict per sample and its encoding cost about four times as much.
     """
 
     def __init__(self, shape: dict) -> None:
@@ -282,10 +292,16 @@ class RowTemplate:
 
     def messages(self, cols: np.ndarray) -> list[bytes]:
         """One message per row of the structured array ``cols``."""
-        block = np.column_stack([cols[n] for n in self.columns])
+        n = len(cols)
+        if not n:
+            return []
+        block = np.empty((n, len(self.columns)))
+        for j, name in enumerate(self.columns):
+            block[:, j] = cols[name]
         spelled = orjson.dumps(block, option=orjson.OPT_SERIALIZE_NUMPY).decode()
-        text = self.text
-        return [(text % tuple(r.split(","))).encode() for r in spelled[2:-2].split("],[")]
+        values = spelled[2:-2].replace("],[", ",").split(",")
+        filled = _ROW_END.join([self.text] * n) % tuple(values)
+        return filled.encode().split(_ROW_END.encode())
 
 
 @dataclass(frozen=True)

@@ -67,7 +67,9 @@ class FoxgloveSinks:
         try:
             if self.path is not None:
                 self.path.parent.mkdir(parents=True, exist_ok=True)
-                opts = MCAPWriteOptions(compression_threads=0)  # (one thread: its process's)
+                # one thread, its process's; zstd level 1: about half the time of the default
+                # level on these messages, and files about as small
+                opts = MCAPWriteOptions(compression_threads=0, compression_level=1)
                 self.writer = foxglove.open_mcap(
                     self.path, allow_overwrite=True, context=self.context, writer_options=opts
                 )
@@ -263,7 +265,7 @@ def stamps_ns(t: np.ndarray) -> list[int]:
 
 
 _SLOT = "\x00"  # where a column's value goes in a template (json.dumps spells it \u0000)
-_ROW_END = "\n"  # between the messages of a block (JSON text escapes every newline)
+_ROW_END = b"\n"  # between the messages of a block (JSON text escapes every newline)
 
 
 class RowTemplate:
@@ -271,16 +273,17 @@ class RowTemplate:
 
     ``shape`` is the message as a nested dict whose leaves are either constants or
     :class:`Column` (a segment column's name): it is spelled as JSON once, as a format
-    string. A block's values are spelled by one ``orjson`` call (a float's shortest
+    bytes string. A block's values are spelled by one ``orjson`` call (a float's shortest
     round-trip text, NaN and infinities as ``null``) and put into their places by one
     format of the template repeated for every row: the work is a few C calls per block,
-    none per row. A dict per sample and its encoding cost about four times as much.
+    none per row (about 2 us per 4-method estimates message). A dict per sample and its
+    encoding cost about four times as much.
     """
 
     def __init__(self, shape: dict) -> None:
         self.columns: list[str] = []
         text = json.dumps(self._slots(shape), separators=(",", ":"))
-        self.text = text.replace("%", "%%").replace('"\\u0000"', "%s")
+        self.text = text.replace("%", "%%").replace('"\\u0000"', "%b").encode()
 
     def _slots(self, node):
         if isinstance(node, dict):
@@ -298,10 +301,9 @@ class RowTemplate:
         block = np.empty((n, len(self.columns)))
         for j, name in enumerate(self.columns):
             block[:, j] = cols[name]
-        spelled = orjson.dumps(block, option=orjson.OPT_SERIALIZE_NUMPY).decode()
-        values = spelled[2:-2].replace("],[", ",").split(",")
-        filled = _ROW_END.join([self.text] * n) % tuple(values)
-        return filled.encode().split(_ROW_END.encode())
+        spelled = orjson.dumps(block, option=orjson.OPT_SERIALIZE_NUMPY)  # [[v,...],...]
+        values = spelled[2:-2].replace(b"],[", b",").split(b",")
+        return (_ROW_END.join([self.text] * n) % tuple(values)).split(_ROW_END)
 
 
 @dataclass(frozen=True)

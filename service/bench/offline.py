@@ -25,7 +25,7 @@ from plant.sources import SimulatedRig
 
 from ..core import messages
 from ..core.bank import ChannelPool
-from ..core.config import ServiceConfig, log_interval
+from ..core.config import ServiceConfig, figures_interval, log_interval
 from ..core.pipeline import RigPipeline, estimate_many
 from ..core.recording.rerun_writer import RerunRecorder, open_recording
 from .report import Column, Format, render
@@ -114,7 +114,8 @@ def run(seconds: float = 5.0, batch: int = 10, h: float = 1e-3) -> list[dict]:
     with tempfile.TemporaryDirectory() as tmp:
         rec, _ = open_recording(rrd=Path(tmp) / "b.rrd", say=lambda m: None)
         names = [m.name for m in cfg.methods]
-        with RerunRecorder(rec, names, log_interval(cfg, False)) as recorder:
+        held = figures_interval(live=False)
+        with RerunRecorder(rec, names, log_interval(cfg, False), figures_interval=held) as recorder:
             rows.append(row("estimate+record", 1, _seconds(payloads, cfg, recorder)))
     rows.append(fit)
     lab = batches[: max(50, len(batches) // 5)]  # (60 rigs x the whole stream is long)

@@ -13,9 +13,11 @@ Rerun recorder or alone.
 from __future__ import annotations
 
 import json
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 from functools import lru_cache
+from itertools import repeat
 from pathlib import Path
 
 import numpy as np
@@ -65,7 +67,9 @@ class FoxgloveSinks:
         try:
             if self.path is not None:
                 self.path.parent.mkdir(parents=True, exist_ok=True)
-                opts = MCAPWriteOptions(compression_threads=0)  # (one thread: its process's)
+                # one thread, its process's; zstd level 1: about half the time of the default
+                # level on these messages, and files about as small
+                opts = MCAPWriteOptions(compression_threads=0, compression_level=1)
                 self.writer = foxglove.open_mcap(
                     self.path, allow_overwrite=True, context=self.context, writer_options=opts
                 )
@@ -174,7 +178,7 @@ class FoxgloveRecorder(RecordingContext):
             text = f"rig {seg.rig}: first sample seq {seg.seq}, h = {seg.h:g} s"
             self.warn(seg.rig, float(t[0]), text, LogLevel.INFO)
         self._last_t = max(self._last_t, float(t[-1]))
-        stamps = [ns(x) for x in t.tolist()]
+        stamps = stamps_ns(t)
         ch = r.channel("position")
         if ch.has_sinks():
             refs = tuple(x for x in REFERENCES if not np.isnan(cols[f"{x}/y"]).all())
@@ -249,28 +253,37 @@ class FoxgloveRecorder(RecordingContext):
         self.sinks.close()
 
 
-def _log_all(ch, stamps: list[int], payloads) -> None:
-    for stamp, payload in zip(stamps, payloads, strict=False):
-        ch.log(payload, log_time=stamp)
+def _log_all(ch, stamps: list[int], payloads: list[bytes]) -> None:
+    """Each payload on ``ch`` at its stamp (ns): the SDK's own call, looped in C (the
+    channel's Python wrapper only checks the payload's type, bytes here)."""
+    deque(map(ch.base.log, payloads, stamps, repeat(None, len(stamps))), maxlen=0)
+
+
+def stamps_ns(t: np.ndarray) -> list[int]:
+    """Sample times ``t`` (s) as log times (ns, not before 0), as :func:`ns` spells each."""
+    return np.maximum(np.rint(t * 1e9), 0).astype(np.int64).tolist()
 
 
 _SLOT = "\x00"  # where a column's value goes in a template (json.dumps spells it \u0000)
+_ROW_END = b"\n"  # between the messages of a block (JSON text escapes every newline)
 
 
 class RowTemplate:
     """Per-sample JSON messages of one shape, filled from a segment's columns.
 
     ``shape`` is the message as a nested dict whose leaves are either constants or
-    :class:`Column` (a segment column's name): it is spelled as JSON once; the rows'
-    values are spelled by one ``orjson`` call on the whole block (a float's shortest
-    round-trip text, NaN and infinities as ``null``) and go into their places as text.
-    A dict per sample and its encoding cost about twice as much.
+    :class:`Column` (a segment column's name): it is spelled as JSON once, as a format
+    bytes string. A block's values are spelled by one ``orjson`` call (a float's shortest
+    round-trip text, NaN and infinities as ``null``) and put into their places by one
+    format of the template repeated for every row: the work is a few C calls per block,
+    none per row (about 2 us per 4-method estimates message). A dict per sample and its
+    encoding cost about four times as much.
     """
 
     def __init__(self, shape: dict) -> None:
         self.columns: list[str] = []
         text = json.dumps(self._slots(shape), separators=(",", ":"))
-        self.text = text.replace("%", "%%").replace('"\\u0000"', "%s")
+        self.text = text.replace("%", "%%").replace('"\\u0000"', "%b").encode()
 
     def _slots(self, node):
         if isinstance(node, dict):
@@ -282,10 +295,15 @@ class RowTemplate:
 
     def messages(self, cols: np.ndarray) -> list[bytes]:
         """One message per row of the structured array ``cols``."""
-        block = np.column_stack([cols[n] for n in self.columns])
-        spelled = orjson.dumps(block, option=orjson.OPT_SERIALIZE_NUMPY).decode()
-        text = self.text
-        return [(text % tuple(r.split(","))).encode() for r in spelled[2:-2].split("],[")]
+        n = len(cols)
+        if not n:
+            return []
+        block = np.empty((n, len(self.columns)))
+        for j, name in enumerate(self.columns):
+            block[:, j] = cols[name]
+        spelled = orjson.dumps(block, option=orjson.OPT_SERIALIZE_NUMPY)  # [[v,...],...]
+        values = spelled[2:-2].replace(b"],[", b",").split(b",")
+        return (_ROW_END.join([self.text] * n) % tuple(values)).split(_ROW_END)
 
 
 @dataclass(frozen=True)

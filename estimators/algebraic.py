@@ -390,6 +390,14 @@ class Algebraic(Estimator):
             self._even += n
         ext = self._hist.extend(y)
         rows = ext.shape[0] - n
+        if last_uneven < 0 and even_before.min() >= taps - 1:  # every window uniform
+            count = self._count
+            warmup = 0 if count.min() >= taps - 1 else np.maximum(0, taps - 1 - count)
+            out = fir_filter(ext[rows - (taps - 1) :], self.kernels, warmup=warmup)
+            self._clock += n * self.h
+            count += n
+            self._timed[:] = False
+            return out[0], out[1], out[2]
         # a uniform window throughout: the FIR taps (per channel, as it stands)
         fast = (last_uneven < 0) & (even_before >= taps - 1)
         out = np.empty((3, n, y.shape[1]))

@@ -184,6 +184,8 @@ class ChannelBank:
                 if steps_cache is not None:
                     steps_cache[which] = known
             plans.append((j, key, col, t, known))
+        if len(plans) == 1 and plans[0][4][1] == 0 and len(plans[0][2]):
+            return self._one(plans[0])  # (one rig's block: no grouping)
         out: dict[Hashable, Estimate] = {}
         groups: dict[bytes, list] = {}
         for plan in plans:
@@ -212,6 +214,20 @@ class ChannelBank:
             for i, plan in enumerate(group):
                 out[plan[1]] = Estimate(p[i], v[i], a[i])
         return out
+
+    def _one(self, plan: tuple) -> dict[Hashable, Estimate]:
+        """One channel's block, stepped without a pause in it."""
+        j, key, col, _, (steps, _, last, _) = plan
+        self._last[j] = last
+        y2 = np.ascontiguousarray(col[:, None])
+        if len(self.keys) == 1:
+            p, v, a = self._est._step(y2, steps)
+        else:
+            idx = np.array([j])
+            part = take_channels(self._est, idx)
+            p, v, a = part._step(y2, steps)
+            put_channels(self._est, idx, part)
+        return {key: Estimate(p[:, 0], v[:, 0], a[:, 0])}
 
     def _restarting(self, key, j, col, t, steps) -> Estimate:
         """Channel ``j`` alone, restarted where its steps say (its count kept)."""

@@ -76,7 +76,8 @@ class WienerFIR(Estimator):
         self._count = np.zeros(channels, dtype=np.int64)  # samples since the start
 
     def _step(self, y: np.ndarray, steps: np.ndarray):
-        warmup = np.maximum(0, self._hist.length - self._count)
+        length, count = self._hist.length, self._count
+        warmup = 0 if count.min() >= length else np.maximum(0, length - count)
         self._count += y.shape[0]
         out = fir_filter(self._hist.extend(y), self.kernels, warmup=warmup)
         none = np.full_like(out[0], np.nan)  # the derivative the taps do not give

@@ -166,8 +166,8 @@ class EstimatorBank:
     ) -> dict[str, estimators.Estimate]:
         """Every running method's estimates of the positions ``y`` (m) taken at the times
         ``t`` (s; None: each ``h`` after the one before), in order."""
-        key = self.key
-        return {name: bank.update({key: (y, t)})[key] for name, bank in self.estimators.items()}
+        key, block, steps = self.key, {self.key: (y, t)}, {}  # (steps: once for all methods)
+        return {name: bank.update(block, steps)[key] for name, bank in self.estimators.items()}
 
     def restarts(self) -> dict[str, dict]:
         """Per running method that restarted (a pause, or a step it cannot take): how

@@ -398,20 +398,16 @@ class Algebraic(Estimator):
             count += n
             self._timed[:] = False
             return out[0], out[1], out[2]
-        # a uniform window throughout: the FIR taps (per channel, as it stands)
+        # some channels' windows uniform throughout (the FIR taps), the others' not
         fast = (last_uneven < 0) & (even_before >= taps - 1)
         out = np.empty((3, n, y.shape[1]))
         if fast.any():
             cols = np.flatnonzero(fast)
             warmup = np.maximum(0, taps - 1 - self._count[cols])
-            part = ext[rows - (taps - 1) :]
-            part = part if fast.all() else part[:, cols]
-            out[:, :, cols] = fir_filter(part, self.kernels, warmup=warmup)
+            out[:, :, cols] = fir_filter(ext[rows - (taps - 1) :, cols], self.kernels, warmup)
             self._clock[cols] += n * self.h
             self._count[cols] += n
             self._timed[cols] = False
-        if fast.all():
-            return out[0], out[1], out[2]
         slow = np.flatnonzero(~fast)
         for ch in slow:  # the window was uniform so far: its times are
             if not self._timed[ch]:

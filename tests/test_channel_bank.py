@@ -37,6 +37,7 @@ class _Channel:
         self.method, self.rng, self.clock = method, rng, clock
         self.t = float(rng.uniform(0.0, 5.0))  # s, where its samples start
         self.est = _create(method)
+        self.restarts = 0  # of its runs before the current one (a reset keeps the count)
 
     def samples(self, n: int) -> tuple[np.ndarray, np.ndarray | None]:
         steps = np.full(n, H)
@@ -79,6 +80,7 @@ def test_each_channel_is_its_own_single_channel_estimator(method, passes, clock,
             ref = refs[key]
             if action == "reset":
                 bank.reset(key)
+                ref.restarts += ref.est.restarts
                 ref.est = _create(method)
             elif action == "feed":
                 y, t = ref.samples(n)
@@ -88,12 +90,10 @@ def test_each_channel_is_its_own_single_channel_estimator(method, passes, clock,
         assert set(got) == set(blocks)
         for key, want in wanted.items():
             _same(got[key], want, f"pass {k}, channel {key}")
-    for key, ref in refs.items():
-        assert bank.restarts[key] >= 0
-        if clock != "pauses":
-            continue
-        # restarts counted per channel (the reference's run since its last reset only)
-        assert bank.restarts[key] >= ref.est.restarts
+    for key, ref in refs.items():  # each channel's restarts, counted as its own stream
+        assert bank.restarts[key] == ref.restarts + ref.est.restarts, key
+        if ref.est.restarts:
+            assert bank.last_restart[key] == ref.est.last_restart, key
 
 
 def test_a_channel_with_a_bad_time_is_named_and_nothing_changes():

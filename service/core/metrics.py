@@ -114,22 +114,33 @@ class RollingMoments:
 
     def update(self, e: np.ndarray) -> None:
         """Push rows ``e`` of shape ``(n, channels)``."""
-        n, w = e.shape[0], self.window
-        rows = self.ring.shape[0]
-        if rows < w and self.pos + n >= rows:  # (never wrapped: rows [0, pos) are filled)
-            grown = np.full((min(w, max(2 * rows, self.pos + n + 1)), self.ring.shape[1]), np.nan)
-            grown[:rows] = self.ring
-            self.ring = grown
-        if n >= w:
-            self.ring[:] = e[-w:]
+        n = e.shape[0]
+        if not self.make_room(n):
+            self.ring[:] = e[-self.window :]
             self.pos = 0
             self._exact()
             return
         self.pos = _rolling_push(
             self.ring, self.pos, self.shift, self.s1, self.s2, self.count, np.ascontiguousarray(e)
         )
+        self.pushed(n)
+
+    def make_room(self, n: int) -> bool:
+        """Grow the ring for ``n`` more rows; False when ``n`` rows fill the whole
+        window (they replace it: :meth:`update` recomputes exactly), True when they go
+        through :func:`_rolling_push` (then :meth:`pushed`)."""
+        w = self.window
+        rows = self.ring.shape[0]
+        if rows < w and self.pos + n >= rows:  # (never wrapped: rows [0, pos) are filled)
+            grown = np.full((min(w, max(2 * rows, self.pos + n + 1)), self.ring.shape[1]), np.nan)
+            grown[:rows] = self.ring
+            self.ring = grown
+        return n < w
+
+    def pushed(self, n: int) -> None:
+        """``n`` rows went through :func:`_rolling_push`: an exact recompute once a window."""
         self.since_exact += n
-        if self.since_exact >= w:
+        if self.since_exact >= self.window:
             self._exact()
 
     def _exact(self) -> None:

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
 import estimators
@@ -20,7 +21,7 @@ from estimators.history import History
 from plant.wire import PositionBatch
 
 from .config import ServiceConfig
-from .metrics import LoopMetrics, RollingMoments, SteadyMoments
+from .metrics import LoopMetrics, RollingMoments, SteadyMoments, _rolling_push, _steady_merge
 from .smoothed import DelayLine, SmoothedReference
 
 QUANTITIES = estimators.QUANTITIES
@@ -40,6 +41,51 @@ class Moments:
     steady: Figures
     rolling_s: Figures | None  # per (method, quantity) against the smoothed reference
     steady_s: Figures
+
+
+@numba.njit(cache=True)
+def _delayed(tail, rows):  # pragma: no cover - compiled
+    """The rows ``len(tail)`` before each of ``rows``; ``tail`` becomes the newest."""
+    n, d = rows.shape[0], tail.shape[0]
+    ext = np.empty((d + n, rows.shape[1]))
+    ext[:d] = tail
+    ext[d:] = rows
+    tail[:] = ext[n:]
+    return ext[:n]
+
+
+@numba.njit(cache=True)
+def _score_block(
+    d, ref, t, fit, start, late, late_t, main, pos, steady, smooth, pos_s, steady_s
+):  # pragma: no cover - compiled
+    """One block's scoring when no method is late, in one call: the errors
+    ``e[i, j, q, r] = d[i, j, q] - ref[i, q, r]`` into the rolling window ``main`` (ring,
+    shift, s1, s2, count at ``pos``) and the steady sums (n, mean, M2 from ``start`` s);
+    the estimates ``D`` samples back (the delay line ``late``, their times ``late_t``)
+    against the smoothed fit ``fit`` into ``smooth`` and ``steady_s``. Returns the
+    errors and the two rings' new positions."""
+    n, m = d.shape[0], d.shape[1]
+    err = np.empty((n, m * 4))
+    for i in range(n):
+        for j in range(m):
+            for q in range(2):
+                for r in range(2):
+                    err[i, j * 4 + q * 2 + r] = d[i, j, q] - ref[i, q, r]
+    ring, shift, s1, s2, count = main
+    pos = _rolling_push(ring, pos, shift, s1, s2, count, err)
+    if not t[n - 1] < start:
+        _steady_merge(t, err, start, steady[0], steady[1], steady[2])
+    back = _delayed(late, d.reshape(n, m * 2))
+    e_s = np.empty((n, m * 2))
+    for i in range(n):
+        for k in range(m * 2):
+            e_s[i, k] = back[i, k] - fit[k % 2, i]
+    ring, shift, s1, s2, count = smooth
+    pos_s = _rolling_push(ring, pos_s, shift, s1, s2, count, e_s)
+    t_back = _delayed(late_t, t.reshape(n, 1))[:, 0]
+    if not t_back[n - 1] < start:
+        _steady_merge(t_back, e_s, start, steady_s[0], steady_s[1], steady_s[2])
+    return err, pos, pos_s
 
 
 class LoopScore:
@@ -201,14 +247,48 @@ class Scorer:
             past = self._past_refs.extend(ref.reshape(n, 4))
             ref = np.stack([past[len(past) - n - k : len(past) - k] for k in self.delays], 1)
             ref = ref.reshape(n, m, 2, 2)
-        err = d - ref  # (n, m, 2, 2), by broadcasting
-        flat = err.reshape(n, -1)
-        self.rolling.update(flat)
-        self.steady.update(b.t, flat)
-        self._score_smoothed(b, d.reshape(n, m, 2))
+        if not self.delays and self._one_call(n):
+            err = self._score_in_one_call(b, d, ref).reshape(n, m, 2, 2)
+        else:
+            err = d - ref  # (n, m, 2, 2), by broadcasting
+            flat = err.reshape(n, -1)
+            self.rolling.update(flat)
+            self.steady.update(b.t, flat)
+            self._score_smoothed(b, d.reshape(n, m, 2))
         if b.loop is not None:
             self.loop.update(b)
         return None if primary is None else err[:, :, :, REFERENCES.index(primary)]
+
+    def _one_call(self, n: int) -> bool:
+        """Whether a block of ``n`` rows is scored by :func:`_score_block` (both rolling
+        windows longer than it; made room for)."""
+        return self.rolling.make_room(n) & self.rolling_s.make_room(n)
+
+    def _score_in_one_call(self, b: PositionBatch, d: np.ndarray, ref: np.ndarray) -> np.ndarray:
+        """:meth:`score`'s errors and moments, and the smoothed reference's, when no method
+        is late: what the two-step path gives, in one compiled call."""
+        n = len(b)
+        fit = self.smoother.fit(b.y, b.t)
+        r, rs = self.rolling, self.rolling_s
+        t = np.ascontiguousarray(b.t, dtype=np.float64)
+        err, r.pos, rs.pos = _score_block(
+            d[..., 0],
+            ref[:, 0],
+            t,
+            fit,
+            float(self.steady.start),
+            self.delayed.tail,
+            self._fit_times.tail,
+            (r.ring, r.shift, r.s1, r.s2, r.count),
+            r.pos,
+            (self.steady.n, self.steady.mean, self.steady.m2),
+            (rs.ring, rs.shift, rs.s1, rs.s2, rs.count),
+            rs.pos,
+            (self.steady_s.n, self.steady_s.mean, self.steady_s.m2),
+        )
+        r.pushed(n)
+        rs.pushed(n)
+        return err
 
     def _score_smoothed(self, b: PositionBatch, d: np.ndarray) -> None:
         """The smoothed reference of the samples ``D`` before these, against the

@@ -25,8 +25,6 @@ import numpy as np
 from scipy.signal import savgol_coeffs
 
 from estimators.base import PAUSE_STEPS, SNAP
-from estimators.fir import fir_filter
-from estimators.history import History
 
 WINDOW = 0.02  # s: the default fit window W (chosen from measurements: README)
 ORDER = 3  # the local polynomial's order (cubic: exact on a parabola, unbiased velocity)
@@ -100,45 +98,83 @@ def _last_uneven(t, last, h):  # pragma: no cover - compiled
     return found
 
 
+@numba.njit(cache=True)
+def _smooth_block(tail_y, tail_t, y, t, last, h, kernels, even_before, out):  # pragma: no cover
+    """The fit's ``out[:, j]`` (velocity m/s, acceleration m/s^2) for the block ``y`` at
+    times ``t`` after the ``tail`` (the last ``W - 1`` samples and their times, updated
+    in place): the FIR ``out[q, j] = sum_i kernels[q, i] ext[j + W - 1 - i]`` where the
+    block's steps are all ``h`` and the tail was too (``even_before`` steps in a row),
+    else :func:`local_fit` on the actual times. NaN where a window holds a non-finite
+    sample. Returns the index of the block's last uneven step (-1: none)."""
+    n, m = y.shape[0], tail_y.shape[0]
+    w = m + 1
+    uneven = _last_uneven(t, last, h)
+    ext_y = np.empty(m + n)
+    ext_t = np.empty(m + n)
+    ext_y[:m] = tail_y
+    ext_y[m:] = y
+    ext_t[:m] = tail_t
+    ext_t[m:] = t
+    if uneven < 0 and even_before >= m:
+        for j in range(n):
+            bad = False
+            for i in range(w):
+                if not np.isfinite(ext_y[j + w - 1 - i]):
+                    bad = True
+                    break
+            for q in range(kernels.shape[0]):
+                if bad:
+                    out[q, j] = np.nan
+                    continue
+                acc = 0.0
+                for i in range(w):
+                    acc += kernels[q, i] * ext_y[j + w - 1 - i]
+                out[q, j] = acc
+    else:
+        local_fit(ext_t, ext_y, h, ORDER, out)
+    tail_y[:] = ext_y[n:]
+    tail_t[:] = ext_t[n:]
+    return uneven
+
+
 class SmoothedReference:
     """Streams ``y`` (m) in blocks, at the times ``t`` (s; None: each ``h`` after the
-    one before); each block's output belongs ``delay`` samples back."""
+    one before); each block's output belongs ``delay`` samples back. The same numbers
+    whatever the blocks (one compiled loop for any block)."""
 
     def __init__(self, h: float, window: float = WINDOW) -> None:
         self.h = h
         self.window = window
-        self._k = kernels(h, window)
+        self._k = np.ascontiguousarray(kernels(h, window))
         w = self._k.shape[1]
         self.delay = (w - 1) // 2  # samples
-        self._hist = History(w - 1, 1)  # NaN before the first sample: no fit reaches back
-        self._times = History(w - 1, 1)  # s, of those samples
+        self._tail_y = np.full(w - 1, np.nan)  # NaN before the first sample: no fit reaches back
+        self._tail_t = np.full(w - 1, np.nan)  # s, of those samples
         self._even = w  # steps of h in a row up to the newest (the start counts as even)
-        self._t_last: float | None = None
+        self._t_last = np.nan  # s (NaN: no sample yet)
 
     def update(self, y: np.ndarray, t: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """``(v_s, a_s)`` of the samples ``delay`` before each of ``y``'s (NaN while the
         window is not full)."""
-        y = np.asarray(y, float)
+        fit = self.fit(y, t)
+        return fit[0], fit[1]
+
+    def fit(self, y: np.ndarray, t: np.ndarray | None = None) -> np.ndarray:
+        """:meth:`update`'s ``(v_s, a_s)`` as the rows of one ``(2, n)`` array."""
+        y = np.ascontiguousarray(y, dtype=np.float64)
         n = len(y)
-        w = self._k.shape[1]
         if t is None:
-            last = self._t_last if self._t_last is not None else -self.h
+            last = self._t_last if self._t_last == self._t_last else -self.h
             t = last + self.h * np.arange(1, n + 1)
-        t = np.asarray(t, float)
-        last_uneven = _last_uneven(t, np.nan if self._t_last is None else self._t_last, self.h)
-        even_before = self._even
+        t = np.ascontiguousarray(t, dtype=np.float64)
+        out = np.empty((2, n))
+        uneven = _smooth_block(
+            self._tail_y, self._tail_t, y, t, self._t_last, self.h, self._k, self._even, out
+        )
         if n:
             self._t_last = float(t[-1])
-            self._even = n - 1 - last_uneven if last_uneven >= 0 else self._even + n
-        ext = self._hist.extend(y[:, None])
-        ext_t = self._times.extend(t[:, None])
-        if last_uneven < 0 and even_before >= w - 1:
-            out = fir_filter(ext, self._k)
-        else:
-            out = np.empty((2, n))
-            local_fit(ext_t[:, 0].copy(), ext[:, 0].copy(), self.h, ORDER, out)
-            out = out[:, :, None]
-        return out[0, :, 0], out[1, :, 0]
+            self._even = n - 1 - uneven if uneven >= 0 else self._even + n
+        return out
 
 
 class DelayLine:
@@ -147,17 +183,20 @@ class DelayLine:
 
     def __init__(self, delay: int, channels: int) -> None:
         self.delay = delay
-        self._hist = History(delay, channels)
+        self.tail = np.full((delay, channels), np.nan)  # the last ``delay`` rows, oldest first
 
     def reshape_channels(self, keep: np.ndarray, add: int) -> None:
-        self._hist.reshape_channels(keep, add)
+        """Keep the channels ``keep`` (old indices, in order) and append ``add`` new ones."""
+        self.tail = np.concatenate((self.tail[:, keep], np.full((self.delay, add), np.nan)), 1)
 
     def push(self, rows: np.ndarray) -> np.ndarray:
-        return self._hist.extend(rows)[: rows.shape[0]].copy()
+        return self.push_ext(rows)[: rows.shape[0]]
 
     def push_ext(self, rows: np.ndarray) -> np.ndarray:
-        """The ``delay`` rows before ``rows``, then ``rows`` (a copy)."""
-        return self._hist.extend(rows).copy()
+        """The ``delay`` rows before ``rows``, then ``rows`` (a new array)."""
+        ext = np.concatenate((self.tail, rows))
+        self.tail = ext[rows.shape[0] :].copy()
+        return ext
 
 
 def offline(

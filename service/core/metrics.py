@@ -77,6 +77,44 @@ def _steady_merge(t, e, start, n_acc, mean_acc, m2_acc):  # pragma: no cover - c
         n_acc[k] = nt
 
 
+@numba.njit(cache=True)
+def _rolling_figures(shift, s1, s2, count):  # pragma: no cover - compiled
+    """Per channel of the shifted sums over ``count`` values: ``dm = s1 / count``,
+    ``var = max(s2 / count - dm^2, 0)``, ``MSE = var + (shift + dm)^2``, ``STD =
+    sqrt(var)``; NaN where ``count`` is 0."""
+    k = count.shape[0]
+    mse, std = np.empty(k), np.empty(k)
+    for i in range(k):
+        c = count[i]
+        if c > 0:
+            dm = s1[i] / c
+            var = s2[i] / c - dm * dm
+            if var < 0.0:
+                var = 0.0
+            mean = shift[i] + dm
+            mse[i] = var + mean * mean
+            std[i] = np.sqrt(var)
+        else:
+            mse[i] = std[i] = np.nan
+    return mse, std
+
+
+@numba.njit(cache=True)
+def _steady_figures(n, mean, m2):  # pragma: no cover - compiled
+    """Per channel: ``var = M2 / n``, ``MSE = var + mean^2``, ``STD = sqrt(var)``; NaN
+    where ``n`` is 0."""
+    k = n.shape[0]
+    mse, std = np.empty(k), np.empty(k)
+    for i in range(k):
+        if n[i] > 0:
+            var = m2[i] / n[i]
+            mse[i] = var + mean[i] * mean[i]
+            std[i] = np.sqrt(var)
+        else:
+            mse[i] = std[i] = np.nan
+    return mse, std
+
+
 FIRST_ROWS = 256  # the ring's rows at first: it grows to the window as rows come
 
 
@@ -154,12 +192,8 @@ class RollingMoments:
 
     def mse_std(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(mse, std, n)`` per channel; NaN where the window holds no finite value."""
-        with np.errstate(invalid="ignore", divide="ignore"):
-            c = np.where(self.count > 0, self.count, np.nan)
-            dm = self.s1 / c  # mean of e - shift
-            var = np.maximum(self.s2 / c - dm * dm, 0.0)
-            mean = self.shift + dm
-        return var + mean * mean, np.sqrt(var), self.count.copy()
+        mse, std = _rolling_figures(self.shift, self.s1, self.s2, self.count)
+        return mse, std, self.count.copy()
 
 
 class SteadyMoments:
@@ -191,10 +225,8 @@ class SteadyMoments:
 
     def mse_std(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(mse, std, n)`` per channel; NaN where no sample was taken yet."""
-        with np.errstate(invalid="ignore", divide="ignore"):
-            n = np.where(self.n > 0, self.n, np.nan)
-            var = self.m2 / n
-            return var + self.mean**2 * (n / n), np.sqrt(var), self.n.copy()
+        mse, std = _steady_figures(self.n, self.mean, self.m2)
+        return mse, std, self.n.copy()
 
 
 def mse_std(e: np.ndarray) -> tuple[float, float]:

@@ -340,26 +340,23 @@ class Scorer:
     def metrics(self, moments: Moments) -> dict:
         """Rolling and steady-state MSE/STD per method, quantity and reference (the
         smoothed one a fit's delay late)."""
-        rm, rs, rn = moments.rolling or (None, None, None)
-        sm, ss, sn = moments.steady
+        lists = lambda f: None if f is None else [a.tolist() for a in f]  # noqa: E731
+        rolling, (sm, ss, sn) = lists(moments.rolling), lists(moments.steady)
+        rolling_s, (tm, ts, tn) = lists(moments.rolling_s), lists(moments.steady_s)
         out: dict = {name: {q: {} for q in QUANTITIES} for name in self.names}
         for k, (name, q, r) in enumerate(self.channel_keys):
-            entry = {"steady": {"mse": float(sm[k]), "std": float(ss[k]), "n": int(sn[k])}}
-            if rm is not None:
-                entry["rolling"] = {"mse": float(rm[k]), "std": float(rs[k]), "n": int(rn[k])}
+            entry = {"steady": {"mse": sm[k], "std": ss[k], "n": int(sn[k])}}
+            if rolling is not None:
+                rm, rs, rn = rolling
+                entry["rolling"] = {"mse": rm[k], "std": rs[k], "n": int(rn[k])}
             out[name][q][r] = entry
-        srm = moments.rolling_s
-        ssm, sss, ssn = moments.steady_s
         for i, name in enumerate(self.names):
             for qi, q in enumerate(QUANTITIES):
                 k = 2 * i + qi
-                entry = {"steady": {"mse": float(ssm[k]), "std": float(sss[k]), "n": int(ssn[k])}}
-                if srm is not None:
-                    entry["rolling"] = {
-                        "mse": float(srm[0][k]),
-                        "std": float(srm[1][k]),
-                        "n": int(srm[2][k]),
-                    }
+                entry = {"steady": {"mse": tm[k], "std": ts[k], "n": int(tn[k])}}
+                if rolling_s is not None:
+                    rm, rs, rn = rolling_s
+                    entry["rolling"] = {"mse": rm[k], "std": rs[k], "n": int(rn[k])}
                 out[name][q][SMOOTHED] = entry
         return out
 

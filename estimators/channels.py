@@ -165,7 +165,10 @@ class ChannelBank:
         est = self._est
         rules = (est.h, est.max_step, est.uniform_steps)
         index, lasts = self._index, self._last
-        plans = []
+        cache = {} if steps_cache is None else steps_cache
+        plans = []  # (channel, key, y, t, (steps, breaks, last, pattern))
+        groups: dict[bytes, list] = {}  # the plain plans by their steps
+        others = []  # the empty and the restarting ones
         for key, (y, t) in blocks.items():
             j = index.get(key)
             if j is None:
@@ -174,36 +177,41 @@ class ChannelBank:
             if col.ndim != 1:
                 raise ValueError(f"channel {key!r}: y must have shape (n,), got {col.shape}")
             which = (id(y), id(t), lasts[j], rules)
-            known = None if steps_cache is None else steps_cache.get(which)
+            known = cache.get(which)
             if known is None:
                 try:
                     steps, breaks, last = est._steps_after(col.shape[0], t, lasts[j])
                 except ValueError as exc:
                     raise ValueError(f"channel {key!r}: {exc}") from None
-                known = (steps, breaks, last, steps.tobytes())
-                if steps_cache is not None:
-                    steps_cache[which] = known
-            plans.append((j, key, col, t, known))
-        if len(plans) == 1 and plans[0][4][1] == 0 and len(plans[0][2]):
+                known = cache[which] = (steps, breaks, last, steps.tobytes())
+            plan = (j, key, col, t, known)
+            plans.append(plan)
+            if known[1] or not col.shape[0]:
+                others.append(plan)
+            else:
+                group = groups.get(known[3])
+                if group is None:
+                    groups[known[3]] = [plan]
+                else:
+                    group.append(plan)
+        if len(plans) == 1 and not others:
             return self._one(plans[0])  # (one rig's block: no grouping)
+        for plan in plans:  # (every block is good: the state may change now)
+            lasts[plan[0]] = plan[4][2]
         out: dict[Hashable, Estimate] = {}
-        groups: dict[bytes, list] = {}
-        for plan in plans:
-            j, key, col, t, (steps, breaks, last, pattern) = plan
-            lasts[j] = last
-            if not len(col):
+        for j, key, col, t, known in others:
+            if not col.shape[0]:
                 empty = np.empty(0)
                 out[key] = Estimate(empty, empty.copy(), empty.copy())
-            elif breaks:
-                out[key] = self._restarting(key, j, col, t, steps)
             else:
-                groups.setdefault(pattern, []).append(plan)
+                out[key] = self._restarting(key, j, col, t, known[0])
+        channels = len(self.keys)
         for group in groups.values():
             group.sort(key=_channel_of)  # (in channel order: all of them, in place)
             idx = np.array([p[0] for p in group], dtype=np.int64)
             y2 = np.stack([p[2] for p in group], axis=1)
             steps = group[0][4][0]
-            if len(idx) == len(self.keys) and idx[-1] == len(idx) - 1:
+            if len(idx) == channels and idx[-1] == channels - 1:
                 p, v, a = est._step(y2, steps)  # every channel, in order: in place
             else:
                 part = take_channels(est, idx)

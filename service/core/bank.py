@@ -186,30 +186,32 @@ def estimate_rigs(
     """Every running method's estimates for each ``(bank, y, t)`` (rigs' banks, one item
     per rig), in one :meth:`ChannelBank.update` per shared channel bank; per item, its
     estimates by method name, or the ValueError its samples gave (the others go on)."""
-    blocks: dict[int, tuple[ChannelBank, dict]] = {}
+    blocks: dict[ChannelBank, dict] = {}  # each shared bank's blocks, by rig key
     for bank, y, t in items:
+        block = (y, t)
         for cb in bank.estimators.values():
-            blocks.setdefault(id(cb), (cb, {}))[1][bank.key] = (y, t)
-    by_key: dict[Hashable, dict] = {}
+            part = blocks.get(cb)
+            if part is None:
+                part = blocks[cb] = {}
+            part[bank.key] = block
+    done: dict[ChannelBank, dict] = {}  # each bank's estimates, by rig key
     failed: dict[Hashable, ValueError] = {}
     steps: dict = {}  # (each rig's steps, computed once for its methods of the same clock rules)
-    for cb, part in blocks.values():
+    for cb, part in blocks.items():
         try:
-            done = cb.update(part, steps)
+            done[cb] = cb.update(part, steps)
         except ValueError:  # one rig's bad block: the others of this bank one by one
-            done = {}
+            got = done[cb] = {}
             for key, block in part.items():
                 try:
-                    done.update(cb.update({key: block}))
+                    got.update(cb.update({key: block}))
                 except ValueError as exc:
                     failed.setdefault(key, exc)
-        for key, est in done.items():
-            by_key.setdefault(key, {})[id(cb)] = est
     out: list = []
     for bank, _, _ in items:
-        if bank.key in failed:
-            out.append(failed[bank.key])
-            continue
-        got = by_key.get(bank.key, {})
-        out.append({name: got[id(cb)] for name, cb in bank.estimators.items()})
+        key = bank.key
+        if key in failed:
+            out.append(failed[key])
+        else:
+            out.append({name: done[cb][key] for name, cb in bank.estimators.items()})
     return out

@@ -318,14 +318,21 @@ def test_kill_9_of_the_whole_group_loses_about_a_second_and_view_repairs_it(tmp_
 def test_a_busy_worker_gathers_input_and_stops_when_the_load_goes():
     from service.core.config import ServiceConfig
     from service.live.service import Service
-    from service.live.worker import GATHER_BOUND, GATHER_GROWTH, GATHER_MIN, GatherState
+    from service.live.worker import (
+        BUSY_SATURATED,
+        GATHER_BOUND,
+        GATHER_GROWTH,
+        GATHER_MIN,
+        GatherState,
+    )
 
     said: list[str] = []
     svc = Service(ServiceConfig(max_gather=0.16), session=None, log=said.append)
     gathering = svc.worker.gathering
     steps, states = [], []
     # busy, then saturated, then busy again, then quiet
-    busy = [0.5] + [0.8] * 4 + [0.95] * 8 + [0.8] * 2 + [0.6] * 8 + [0.1] * 3
+    full = (1 + BUSY_SATURATED) / 2  # busier than saturated
+    busy = [0.5] + [0.8] * 4 + [full] * 8 + [0.8] * 2 + [0.6] * 8 + [0.1] * 3
     for b in busy:
         gathering.adapt(b, rigs=2)
         steps.append(gathering.interval)
@@ -347,7 +354,10 @@ def test_a_busy_worker_gathers_input_and_stops_when_the_load_goes():
     assert steps[23:] == pytest.approx([GATHER_BOUND / GATHER_GROWTH, 0.0, 0.0])
     assert states[-1] == GatherState.OFF
     assert "gathering input" in said[0] and "saturated" in said[1]
-    assert "within the 10 ms bound again" in said[2] and "as input comes again" in said[-1]
+    assert (
+        f"within the {GATHER_BOUND * 1e3:g} ms bound again" in said[2]
+        and "as input comes again" in said[-1]
+    )
     gathering.adapt(0.99, rigs=1)  # one rig alone never waits for more input
     assert gathering.interval == 0.0
     never = Service(ServiceConfig(max_gather=0.0), session=None, log=said.append).worker.gathering

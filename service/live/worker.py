@@ -48,14 +48,17 @@ YIELD_RIGS = 16
 # worker busy more than BUSY_HIGH of the time also waits for input, starting its passes
 # at most every ``gather`` s: GATHER_MIN at first, GATHER_GROWTH times longer while
 # still that busy, up to GATHER_BOUND (latency grows by about the interval: at this
-# bound estimates stay within two message periods at batch 10); past it only while the
-# worker is saturated (busier than BUSY_SATURATED: it would fall behind), up to the
+# bound, shorter than a 10-sample message's period at 1 kHz, a pass still takes each
+# rig's message as it comes, and estimates stay within the 20 ms target at 60 rigs);
+# past it only while the worker is saturated (busier than BUSY_SATURATED: it would fall
+# behind; at 60 rigs it keeps up at 0.8-0.9 busy, so a lower threshold only adds
+# latency), up to the
 # config's ``max_gather``. GATHER_GROWTH times shorter below BUSY_LOW, and from past
 # the bound back to it below BUSY_HIGH; off below GATHER_MIN. A single rig never gathers.
 GATHER_MIN = 0.005  # s
-GATHER_BOUND = 0.01  # s
+GATHER_BOUND = 0.0075  # s
 GATHER_GROWTH = 1.5
-BUSY_HIGH, BUSY_LOW, BUSY_SATURATED = 0.75, 0.4, 0.9
+BUSY_HIGH, BUSY_LOW, BUSY_SATURATED = 0.75, 0.4, 0.95
 BUSY_PERIOD = 0.5  # s over which the busy fraction is measured
 BACKLOG_SAID_EVERY = 10.0  # s: the recording's backlog is said at most this often
 METER_HOLD = 5.0  # s of a quiet worker (busy < BUSY_LOW) before the intake stops metering
@@ -99,16 +102,16 @@ class Gathering:
         if self.interval and not was:
             self.log(
                 f"worker busy {busy:.0%}: gathering input, a pass at most every "
-                f"{self.interval * 1e3:.0f} ms (up to {bound * 1e3:.0f} ms while this busy, "
+                f"{self.interval * 1e3:.3g} ms (up to {bound * 1e3:g} ms while this busy, "
                 f"{top * 1e3:.0f} ms while saturated; latency grows by about the interval)"
             )
         elif was <= bound < self.interval:
             self.log(
                 f"worker saturated (busy {busy:.0%}): passes up to every {top * 1e3:.0f} ms, "
-                f"past the {bound * 1e3:.0f} ms latency bound, so as not to fall behind"
+                f"past the {bound * 1e3:g} ms latency bound, so as not to fall behind"
             )
         elif was > bound >= self.interval and self.interval:
-            self.log(f"worker busy {busy:.0%}: passes within the {bound * 1e3:.0f} ms bound again")
+            self.log(f"worker busy {busy:.0%}: passes within the {bound * 1e3:g} ms bound again")
         elif was and not self.interval:
             self.log(f"worker busy {busy:.0%}: passes as input comes again")
 

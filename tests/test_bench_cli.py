@@ -52,6 +52,8 @@ def _json_lines(text: str) -> list[dict]:
         (["service", "--offline", "--rigs", "5"], "runs the worker alone: not --rigs"),
         (["service", "--seconds", "3"], "--seconds is --offline's"),
         (["service", "--overload", "9", "--workers", "2"], "--overload is one run"),
+        (["service", "--latency-only", "--rigs", "5"], "--latency-only is one run"),
+        (["service", "--offline", "--latency-only"], "runs the worker alone: not --latency-only"),
         (["nosuch"], "invalid choice: 'nosuch'"),
     ],
 )

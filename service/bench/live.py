@@ -13,7 +13,8 @@ the largest step with nothing dropped and a backlog under 1 s, and the latency o
 rig at batch 1 from publication in the rig's process to the arrival of the last
 method's estimate in a third process (``latency.py``). With ``--workers N`` every step
 runs a group of N and a kill -9 handover run comes first (``handover.py``, its row on
-stderr). ``--overload RIGS`` runs only the overload check (``overload.py``).
+stderr). ``--overload RIGS`` runs only the overload check (``overload.py``),
+``--latency-only`` only the latency run.
 
 Every figure comes from structured output: the service's status queries, the rigs'
 JSON summary lines, the probe's files.
@@ -67,6 +68,9 @@ def run(bench: ServiceBench, fmt: Format, out: Path) -> None:
     # still writing its recording back)
     sinks = lambda name: sink_args(out, name, bench.foxglove, bench.mcap)  # noqa: E731
     lat = run_latency(max(20.0, bench.step_seconds), out, sinks("benchlat"))
+    if bench.latency_only:
+        print(render([lat] if fmt == Format.JSON else as_figures(lat), FIGURES, fmt))
+        return
     if bench.workers:
         print(json.dumps(run_handover(HANDOVER_RIGS, out)), file=sys.stderr, flush=True)
     rows = []

@@ -33,6 +33,7 @@ class ServiceBench:
     workers: int = 0  # 0: one process; N: a router and N members
     overload: int | None = None  # rigs of the overload run (None: the steps)
     overload_seconds: float = 120.0
+    latency_only: bool | None = None  # only the latency run (one rig at batch 1)
     plot: str | None = None  # a PNG of latency and CPU against rigs
     out: str | None = None  # the recordings' and logs' folder (None: a temporary one)
     foxglove: bool | None = None  # serve --foxglove too (a WebSocket server, nobody on it)

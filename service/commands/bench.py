@@ -142,6 +142,14 @@ def _service_parser(sub) -> None:
         "given over the last 60 s)",
     )
     g.add_argument(
+        "--latency-only",
+        action="store_const",
+        const=True,
+        default=None,
+        help="only the latency run: one rig at batch 1 for --step-seconds (at least 20 s), "
+        "its row with the service's own latency beside it",
+    )
+    g.add_argument(
         "--workers",
         type=at_least(1, int),
         default=None,
@@ -342,7 +350,7 @@ def add_parser(subparsers) -> None:
 
 LIVE_ONLY = (
     *("rigs", "step_seconds", "overload", "overload_seconds", "workers", "out", "plot"),
-    *("foxglove", "mcap"),
+    *("latency_only", "foxglove", "mcap"),
 )
 
 
@@ -358,6 +366,10 @@ def _service_bench(args: argparse.Namespace) -> ServiceBench | OfflineBench:
         raise ValueError("bench service --seconds is --offline's (the steps: --step-seconds)")
     if args.overload is not None and (args.rigs or args.workers or args.plot):
         raise ValueError("bench service --overload is one run: not with --rigs/--workers/--plot")
+    if args.latency_only and (args.overload or args.rigs or args.workers or args.plot):
+        raise ValueError(
+            "bench service --latency-only is one run: not with --overload/--rigs/--workers/--plot"
+        )
     set_ = {k: getattr(args, k) for k in LIVE_ONLY if getattr(args, k) is not None}
     if "rigs" in set_:
         set_["steps"] = tuple(set_.pop("rigs"))

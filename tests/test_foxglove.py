@@ -372,21 +372,25 @@ def test_a_loop_rig_gets_its_loop_tab():
 
 def test_the_recorder_writes_a_loop_and_the_service_log(tmp_path):
     """A rig with a position loop (its loop channels) and a delayed method, in process:
-    each sample's values as the segment holds them, NaN as null."""
-    from service.core.recording.foxglove_writer import FoxgloveRecorder, FoxgloveSinks
+    each sample's values as the segment holds them, NaN as null, every message of the
+    slices between which the recorder paces itself."""
+    from service.core.recording.foxglove_writer import SLICE, FoxgloveRecorder, FoxgloveSinks
     from service.core.recording.handover import Segment, columns_dtype, loop_column
 
     methods = ("backward", "savgol")
     names = columns_dtype(methods).names
     rng = np.random.default_rng(0)
-    block = rng.normal(size=(50, len(names)))
-    block[:, 0] = np.arange(50) * 1e-3
+    n = 5 * SLICE + 3  # (a last slice shorter than the others)
+    block = rng.normal(size=(n, len(names)))
+    block[:, 0] = np.arange(n) * 1e-3
     block[::5, names.index("velocity/savgol")] = np.nan
     seg = Segment("rig7", 0, 1e-3, "truth", methods, (0, 4), True, block)
     path = tmp_path / "loop.mcap"
+    paced = []
     with FoxgloveSinks(mcap=path) as sinks:
-        rec = FoxgloveRecorder(sinks, list(methods))
+        rec = FoxgloveRecorder(sinks, list(methods), pace=lambda: paced.append(1))
         rec.add_segment(seg)
+        assert len(paced) == 3 * 5  # between the 6 slices of each per-sample channel
         rec.add_loop_figures("rig7", 0.049, {"feedback": "backward", "unstable": None})
         rec.warn(None, None, "a line of the service")
     schemas, by_topic = _read(path)

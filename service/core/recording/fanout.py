@@ -46,13 +46,18 @@ class Fanout(RecordingContext):
 
 
 def open_recorders(
-    sinks: dict | None, foxglove: dict | None, settings: tuple, say: Callable[[str], None]
+    sinks: dict | None,
+    foxglove: dict | None,
+    settings: tuple,
+    say: Callable[[str], None],
+    pace: Callable[[], None] = lambda: None,
 ) -> tuple[object, Callable[[float], None]]:
     """The recorder of the recording process and how to wait for its writers (a Rerun
     recording's flush, with a timeout in s): Rerun on ``sinks``
     (:func:`~.rerun_writer.open_recording`'s keywords; None: none), Foxglove on
-    ``foxglove`` (:class:`~.foxglove_writer.FoxgloveSinks`' keywords; None: none);
-    ``settings`` are the methods, the log interval, the record rate and the live window."""
+    ``foxglove`` (:class:`~.foxglove_writer.FoxgloveSinks`' keywords; None: none; its
+    ``pace`` between slices of messages); ``settings`` are the methods, the log interval,
+    the record rate and the live window."""
     methods, log_interval, record_rate, live_window = settings
     recorders: list = []
     sync = lambda timeout: None  # noqa: E731
@@ -74,7 +79,7 @@ def open_recorders(
             from .foxglove_writer import FoxgloveRecorder, FoxgloveSinks
 
             fox = FoxgloveSinks(**foxglove, say=say)
-            recorders.append(FoxgloveRecorder(fox, methods, record_rate, say))
+            recorders.append(FoxgloveRecorder(fox, methods, record_rate, say, pace=pace))
     except BaseException:
         for r in recorders:
             r.close()

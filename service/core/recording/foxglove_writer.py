@@ -7,14 +7,15 @@ turns segments, rolling figures and log lines into JSON messages on the channels
 one message per sample, stamped with the sample time. A channel no sink takes (a live
 server with nobody subscribed, and no file) costs nothing: its messages are not encoded.
 It runs where it is called: :mod:`.process` runs it in the recording process, beside the
-Rerun recorder or alone.
+Rerun recorder or alone, and gives it ``pace``, called between slices of :data:`SLICE`
+messages (a pause there while the recording keeps up: see :class:`.process.Pacer`).
 """
 
 from __future__ import annotations
 
 import json
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from functools import lru_cache
 from itertools import repeat
@@ -40,6 +41,7 @@ from .interface import LogLevel, RecordingContext, RecordingStats
 
 #: a reference's fields in a position message, and its columns' parts
 SIGNAL_KEYS = dict(zip(("position", "velocity", "acceleration"), SIGNAL_PARTS, strict=True))
+SLICE = 10  # messages logged between two calls of a recorder's ``pace`` (about 30-60 us)
 
 
 def ns(t: float) -> int:
@@ -124,7 +126,8 @@ class _Rig:
 class FoxgloveRecorder(RecordingContext):
     """Segments, figures and log lines to Foxglove channels (see the module's docstring).
     ``record_rate`` decimates the per-sample channels as it does the Rerun recording's;
-    ``announce``: a rig's first sample is said in its log, as in the Rerun recording."""
+    ``announce``: a rig's first sample is said in its log, as in the Rerun recording;
+    ``pace`` is called after each :data:`SLICE` per-sample messages but the last."""
 
     def __init__(
         self,
@@ -133,8 +136,10 @@ class FoxgloveRecorder(RecordingContext):
         record_rate: float | None = None,
         say: Callable[[str], None] = lambda m: None,
         announce: bool = True,
+        pace: Callable[[], None] = lambda: None,
     ) -> None:
         self.sinks = sinks
+        self.pace = pace
         self.announce = announce
         self.methods = list(method_names)
         self.record_rate = record_rate
@@ -182,16 +187,24 @@ class FoxgloveRecorder(RecordingContext):
         ch = r.channel("position")
         if ch.has_sinks():
             refs = tuple(x for x in REFERENCES if not np.isnan(cols[f"{x}/y"]).all())
-            _log_all(ch, stamps, position_template(refs).messages(cols))
+            self._log_all(ch, stamps, position_template(refs).messages(cols))
         ch = r.channel("estimates")
         if ch.has_sinks():
             delays = tuple(d * seg.h for d in seg.delays)
             template = estimates_template(seg.methods, delays, seg.primary)
-            _log_all(ch, stamps, template.messages(cols))
+            self._log_all(ch, stamps, template.messages(cols))
         if seg.has_loop:
             ch = r.channel("loop")
             if ch.has_sinks():
-                _log_all(ch, stamps, LOOP_TEMPLATE.messages(cols))
+                self._log_all(ch, stamps, LOOP_TEMPLATE.messages(cols))
+
+    def _log_all(self, ch, stamps: list[int], payloads: list[bytes]) -> None:
+        """Each payload on ``ch`` at its stamp (ns), :data:`SLICE` at a time with
+        ``pace`` between the slices."""
+        for i in range(0, len(stamps), SLICE):
+            if i:
+                self.pace()
+            _log_all(ch, stamps[i : i + SLICE], payloads[i : i + SLICE])
 
     def add(self, res) -> None:
         from .handover import pack
@@ -253,7 +266,7 @@ class FoxgloveRecorder(RecordingContext):
         self.sinks.close()
 
 
-def _log_all(ch, stamps: list[int], payloads: list[bytes]) -> None:
+def _log_all(ch, stamps: Sequence[int], payloads: Sequence[bytes]) -> None:
     """Each payload on ``ch`` at its stamp (ns): the SDK's own call, looped in C (the
     channel's Python wrapper only checks the payload's type, bytes here)."""
     deque(map(ch.base.log, payloads, stamps, repeat(None, len(stamps))), maxlen=0)

@@ -27,6 +27,7 @@ import numpy as np
 from ..segment import BatchResult
 from .handover import Segment, merge, pack
 from .interface import LogLevel, RecordingContext, RecordingStats
+from .pacing import Pacer
 from .sinks import has_rerun_sink, with_default_sink
 
 POLL = 0.05  # wall s between hand-overs: each wakes the feeder thread and the child
@@ -334,22 +335,24 @@ def _recorder_main(
     if note:
         say(note)
     settings = (methods, log_interval, record_rate, live_window)
+    pacer = Pacer(conn, POLL / 2)  # a hand-over's work over at most half the interval
     try:
-        recorder, sync = open_recorders(sinks, foxglove, settings, say)
+        recorder, sync = open_recorders(sinks, foxglove, settings, say, pacer)
     except Exception as exc:  # noqa: BLE001 - a sink that cannot open: said, not raised
         shout(f"the recording could not start: {exc}")
         log.close()
         return
     try:
-        _record(conn, recorder, sync, (consumed, done, rigs_recorded), shout)
+        _record(conn, recorder, sync, (consumed, done, rigs_recorded), shout, pacer)
     finally:
         recorder.close()
         log.close()
 
 
-def _record(conn, recorder, sync, counters, shout) -> None:  # pragma: no cover - the child
+def _record(conn, recorder, sync, counters, shout, pacer) -> None:  # pragma: no cover
     """Apply each hand-over to ``recorder`` until the end mark, the pipe's end or the
-    parent's death; ``counters`` (bytes, hand-overs, rigs) tell the parent how far."""
+    parent's death; ``counters`` (bytes, hand-overs, rigs) tell the parent how far;
+    ``pacer`` is started with each hand-over (the recorder calls it between slices)."""
     consumed, done, rigs_recorded = counters
     parent = os.getppid()
     errors = 0
@@ -365,6 +368,7 @@ def _record(conn, recorder, sync, counters, shout) -> None:  # pragma: no cover 
             return
         if items is None:
             return
+        pacer.start()
         for name, *args in items:
             try:
                 getattr(recorder, name)(*args)

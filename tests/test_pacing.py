@@ -37,10 +37,10 @@ def test_a_young_hand_over_with_nothing_waiting_is_paced():
 def test_a_waiting_hand_over_ends_the_pauses_until_the_next_start():
     reader, writer = _pipe()
     with reader, writer:
-        pacer = Pacer(reader, budget=10.0, pause=1.0)
+        pacer = Pacer(reader, budget=10.0, pause=0.1)
         pacer.start()
         writer.send("the next hand-over")
-        assert _timed(pacer, 10) < 0.5  # 10 s if each call paused
+        assert _timed(pacer, 10) < 0.5  # 1 s if each call paused
         assert pacer.pauses == 0
         assert reader.recv() == "the next hand-over"  # (the pacer only looks)
         pacer.start()

@@ -16,11 +16,7 @@ from collections.abc import Callable
 
 import zenoh
 
-# What Zenoh's channel holds: past it, Zenoh's receiving thread waits (the stream's own
-# backpressure, as a callback waiting for the GIL gave), so a flooding peer cannot fill
-# the process with its messages (tests/test_trust_e2e.py: with 16384 the good rig's rate
-# fell below half during a flood); at 100 rigs the hand-on drains it every few ms.
-CHANNEL_MESSAGES = 1 << 10
+CHANNEL_MESSAGES = 1 << 14  # what Zenoh's channel holds (the intake bounds and sheds)
 
 
 class PositionDrain:

@@ -29,15 +29,10 @@ class PositionDrain:
         self._handler = handler
         self._take = take
         self._thread = threading.Thread(target=self._run, name="derivscope-positions", daemon=True)
-        self.wakes = 0  # bursts handed on (one hold of the GIL each)
 
     def start(self) -> PositionDrain:
         self._thread.start()
         return self
-
-    @property
-    def running(self) -> bool:
-        return self._thread.is_alive()
 
     def join(self, timeout: float | None = None) -> None:
         """Wait until the thread ends (after the subscriber is undeclared)."""
@@ -49,7 +44,6 @@ class PositionDrain:
         while True:
             try:
                 sample = recv()  # (waits without the GIL)
-                self.wakes += 1
                 while sample is not None:  # then all that waits, in one hold of the GIL
                     self._take(sample)
                     sample = try_recv()

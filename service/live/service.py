@@ -42,7 +42,6 @@ from .group_tracker import JOIN_WAIT, GroupTracker
 from .intake import Intake, Item
 from .ledger import Ledger
 from .member_check import MemberCheck
-from .position_drain import CHANNEL_MESSAGES, PositionDrain
 from .prometheus import LatencyHistogram
 from .publisher import Publisher
 from .recovery import CatchUp, Recovery
@@ -124,7 +123,6 @@ class Service:
         )
         self._thread: threading.Thread | None = None
         self._entities: list = []
-        self._drain: PositionDrain | None = None  # hands the position messages on
         self.member_check: MemberCheck | None = None  # (made when joining the group)
         self.max_payload = config.max_payload
 
@@ -319,10 +317,9 @@ class Service:
         positions = ext.declare_advanced_subscriber(
             s,
             wire.POSITION_KEYS,
-            zenoh.handlers.FifoChannel(CHANNEL_MESSAGES),
+            self._on_sample,
             recovery=ext.RecoveryConfig(periodic_queries=None, heartbeat=True),
         )
-        self._drain = PositionDrain(positions.handler, self._on_sample).start()
         self._entities += [
             positions.detect_publishers(self._on_publisher, history=True),
             positions.sample_miss_listener(self._on_miss),
@@ -405,9 +402,6 @@ class Service:
             with contextlib.suppress(Exception):
                 e.undeclare()
         self._entities = []
-        if self._drain is not None:
-            self._drain.join(drain_timeout)  # (the subscriber is gone: its channel closed)
-            self._drain = None
         self.catch_up.close()
         if self._thread is not None:
             self.worker.drain_deadline = time.monotonic() + drain_timeout

@@ -14,7 +14,7 @@ import numpy as np
 
 
 @numba.njit(cache=True)
-def _rolling_push(ring, pos, shift, s1, s2, count, e):  # pragma: no cover - compiled
+def rolling_push(ring, pos, shift, s1, s2, count, e):  # pragma: no cover - compiled
     """Push rows ``e`` into the ring at ``pos``: subtract what leaves the window from the
     shifted sums, add what enters (non-finite values are not counted). Returns the new
     position."""
@@ -51,7 +51,7 @@ def _rolling_push(ring, pos, shift, s1, s2, count, e):  # pragma: no cover - com
 
 
 @numba.njit(cache=True)
-def _steady_merge(t, e, start, n_acc, mean_acc, m2_acc):  # pragma: no cover - compiled
+def steady_merge(t, e, start, n_acc, mean_acc, m2_acc):  # pragma: no cover - compiled
     """Merge the finite ``e`` rows with ``t >= start`` into per-channel (count, mean, M2)
     with Chan's pairwise formula: ``M2 = M2_a + M2_b + delta^2 n_a n_b / n``."""
     n, c = e.shape
@@ -158,7 +158,7 @@ class RollingMoments:
             self.pos = 0
             self._exact()
             return
-        self.pos = _rolling_push(
+        self.pos = rolling_push(
             self.ring, self.pos, self.shift, self.s1, self.s2, self.count, np.ascontiguousarray(e)
         )
         self.pushed(n)
@@ -166,7 +166,7 @@ class RollingMoments:
     def make_room(self, n: int) -> bool:
         """Grow the ring for ``n`` more rows; False when ``n`` rows fill the whole
         window (they replace it: :meth:`update` recomputes exactly), True when they go
-        through :func:`_rolling_push` (then :meth:`pushed`)."""
+        through :func:`rolling_push` (then :meth:`pushed`)."""
         w = self.window
         rows = self.ring.shape[0]
         if rows < w and self.pos + n >= rows:  # (never wrapped: rows [0, pos) are filled)
@@ -176,7 +176,7 @@ class RollingMoments:
         return n < w
 
     def pushed(self, n: int) -> None:
-        """``n`` rows went through :func:`_rolling_push`: an exact recompute once a window."""
+        """``n`` rows went through :func:`rolling_push`: an exact recompute once a window."""
         self.since_exact += n
         if self.since_exact >= self.window:
             self._exact()
@@ -214,7 +214,7 @@ class SteadyMoments:
         """Merge rows ``e`` (shape ``(n, channels)``) taken at sample times ``t`` (s)."""
         if t[-1] < self.start:
             return
-        _steady_merge(
+        steady_merge(
             np.ascontiguousarray(t, dtype=np.float64),
             np.ascontiguousarray(e, dtype=np.float64),
             float(self.start),

@@ -21,7 +21,7 @@ from estimators.history import History
 from plant.wire import PositionBatch
 
 from .config import ServiceConfig
-from .metrics import LoopMetrics, RollingMoments, SteadyMoments, _rolling_push, _steady_merge
+from .metrics import LoopMetrics, RollingMoments, SteadyMoments, rolling_push, steady_merge
 from .smoothed import DelayLine, SmoothedReference
 
 QUANTITIES = estimators.QUANTITIES
@@ -72,19 +72,19 @@ def _score_block(
                 for r in range(2):
                     err[i, j * 4 + q * 2 + r] = d[i, j, q] - ref[i, q, r]
     ring, shift, s1, s2, count = main
-    pos = _rolling_push(ring, pos, shift, s1, s2, count, err)
+    pos = rolling_push(ring, pos, shift, s1, s2, count, err)
     if not t[n - 1] < start:
-        _steady_merge(t, err, start, steady[0], steady[1], steady[2])
+        steady_merge(t, err, start, steady[0], steady[1], steady[2])
     back = _delayed(late, d.reshape(n, m * 2))
     e_s = np.empty((n, m * 2))
     for i in range(n):
         for k in range(m * 2):
             e_s[i, k] = back[i, k] - fit[k % 2, i]
     ring, shift, s1, s2, count = smooth
-    pos_s = _rolling_push(ring, pos_s, shift, s1, s2, count, e_s)
+    pos_s = rolling_push(ring, pos_s, shift, s1, s2, count, e_s)
     t_back = _delayed(late_t, t.reshape(n, 1))[:, 0]
     if not t_back[n - 1] < start:
-        _steady_merge(t_back, e_s, start, steady_s[0], steady_s[1], steady_s[2])
+        steady_merge(t_back, e_s, start, steady_s[0], steady_s[1], steady_s[2])
     return err, pos, pos_s
 
 
@@ -340,7 +340,10 @@ class Scorer:
     def metrics(self, moments: Moments) -> dict:
         """Rolling and steady-state MSE/STD per method, quantity and reference (the
         smoothed one a fit's delay late)."""
-        lists = lambda f: None if f is None else [a.tolist() for a in f]  # noqa: E731
+
+        def lists(figs: Figures | None) -> list | None:  # (one conversion an array)
+            return None if figs is None else [a.tolist() for a in figs]
+
         rolling, (sm, ss, sn) = lists(moments.rolling), lists(moments.steady)
         rolling_s, (tm, ts, tn) = lists(moments.rolling_s), lists(moments.steady_s)
         out: dict = {name: {q: {} for q in QUANTITIES} for name in self.names}

@@ -22,7 +22,7 @@ from plant.wire import PositionBatch
 
 from .config import ServiceConfig
 from .metrics import LoopMetrics, RollingMoments, SteadyMoments, rolling_push, steady_merge
-from .smoothed import DelayLine, SmoothedReference
+from .smoothed import DelayLine, SmoothedReference, delayed_rows
 
 QUANTITIES = estimators.QUANTITIES
 REFERENCES = ("analytic", "truth")  # what an error is taken against, sample by sample
@@ -41,17 +41,6 @@ class Moments:
     steady: Figures
     rolling_s: Figures | None  # per (method, quantity) against the smoothed reference
     steady_s: Figures
-
-
-@numba.njit(cache=True)
-def _delayed(tail, rows):  # pragma: no cover - compiled
-    """The rows ``len(tail)`` before each of ``rows``; ``tail`` becomes the newest."""
-    n, d = rows.shape[0], tail.shape[0]
-    ext = np.empty((d + n, rows.shape[1]))
-    ext[:d] = tail
-    ext[d:] = rows
-    tail[:] = ext[n:]
-    return ext[:n]
 
 
 @numba.njit(cache=True)
@@ -75,14 +64,14 @@ def _score_block(
     pos = rolling_push(ring, pos, shift, s1, s2, count, err)
     if not t[n - 1] < start:
         steady_merge(t, err, start, steady[0], steady[1], steady[2])
-    back = _delayed(late, d.reshape(n, m * 2))
+    back = delayed_rows(late, d.reshape(n, m * 2))
     e_s = np.empty((n, m * 2))
     for i in range(n):
         for k in range(m * 2):
             e_s[i, k] = back[i, k] - fit[k % 2, i]
     ring, shift, s1, s2, count = smooth
     pos_s = rolling_push(ring, pos_s, shift, s1, s2, count, e_s)
-    t_back = _delayed(late_t, t.reshape(n, 1))[:, 0]
+    t_back = delayed_rows(late_t, t.reshape(n, 1))[:, 0]
     if not t_back[n - 1] < start:
         steady_merge(t_back, e_s, start, steady_s[0], steady_s[1], steady_s[2])
     return err, pos, pos_s

@@ -177,6 +177,18 @@ class SmoothedReference:
         return out
 
 
+@numba.njit(cache=True)
+def delayed_rows(tail, rows):  # pragma: no cover - compiled
+    """The rows ``len(tail)`` before each of ``rows`` (a new array); ``tail`` (updated in
+    place) becomes the newest ``len(tail)`` rows."""
+    n, d = rows.shape[0], tail.shape[0]
+    ext = np.empty((d + n, rows.shape[1]))
+    ext[:d] = tail
+    ext[d:] = rows
+    tail[:] = ext[n:]
+    return ext[:n]
+
+
 class DelayLine:
     """The last ``delay`` rows of a ``(n, channels)`` stream: each block comes out as the
     rows ``delay`` samples before it (NaN before the first)."""
@@ -190,7 +202,8 @@ class DelayLine:
         self.tail = np.concatenate((self.tail[:, keep], np.full((self.delay, add), np.nan)), 1)
 
     def push(self, rows: np.ndarray) -> np.ndarray:
-        return self.push_ext(rows)[: rows.shape[0]]
+        """The rows ``delay`` samples before each of ``rows``."""
+        return delayed_rows(self.tail, np.ascontiguousarray(rows, dtype=np.float64))
 
     def push_ext(self, rows: np.ndarray) -> np.ndarray:
         """The ``delay`` rows before ``rows``, then ``rows`` (a new array)."""

@@ -292,6 +292,38 @@ def simulated_rig(bench, **kw) -> SimulatedRig:
     )
 
 
+class Precomputed(Source):
+    """A finite ``source`` read to its end before the stream starts, in blocks of
+    ``block`` sampling periods; :meth:`read` then hands out the same blocks from memory.
+    A load test's publisher spends its CPU on encoding and sending, not on simulating
+    (the simulated bench costs about 60 us of CPU per rig and message of 10 samples,
+    :mod:`plant.bench`); the samples are those the source would have streamed."""
+
+    def __init__(self, source: Source, block: int) -> None:
+        if source.total is None:
+            raise ValueError("a precomputed stream needs a duration (an endless one has no end)")
+        if not (isinstance(block, int) and block >= 1):
+            raise ValueError(f"block must be an integer >= 1 sampling period, got {block!r}")
+        self.source, self.block = source, block
+        self.h, self.rig_ids, self.total = source.h, source.rig_ids, source.total
+        self.kind = source.kind
+        self._blocks = list(source.batches(block))
+        self._next = 0
+
+    def info(self, rig: str) -> dict | None:
+        return self.source.info(rig)
+
+    def read(self, n: int) -> list[PositionBatch]:
+        """The next block (``n`` must be the ``block`` it was read in); [] at the end."""
+        if n != self.block:
+            raise ValueError(f"this stream was precomputed in blocks of {self.block}, not {n}")
+        if self._next >= len(self._blocks):
+            return []
+        out, self._blocks[self._next] = self._blocks[self._next], []  # (sent: let it go)
+        self._next += 1
+        return out
+
+
 class Lab(Source):
     """Several sources side by side as one (a heterogeneous lab: a rig per description
     file); they share the sampling period and the duration."""

@@ -9,6 +9,7 @@ import threading
 import time
 
 import numpy as np
+import pytest
 import zenoh
 
 from plant import wire
@@ -48,7 +49,9 @@ class Collector:
         self.session.close()
 
 
-def test_subscriber_gets_exactly_the_offline_simulation(port):
+@pytest.mark.parametrize("precompute", [False, True], ids=["live", "precomputed"])
+def test_subscriber_gets_exactly_the_offline_simulation(port, precompute):
+    """Live or simulated before the stream (``--precompute``): the same messages."""
     col = Collector(port)
     try:
         cmd = derivscope_cmd(
@@ -65,6 +68,7 @@ def test_subscriber_gets_exactly_the_offline_simulation(port):
             "10",
             "--connect",
             f"tcp/127.0.0.1:{port}",
+            *(["--precompute"] if precompute else []),
         )
         with running(cmd) as proc:
             _, err = proc.communicate(timeout=120)
@@ -218,3 +222,37 @@ def test_remote_peers_cannot_read_the_admin_space(port):
     finally:
         client.close()
         svc.close()
+
+
+def _flat(batches):
+    return [(b.rig, b.seq, b.t.tolist(), b.y.tolist(), b.truth.v.tolist()) for b in batches]
+
+
+def test_a_precomputed_stream_hands_out_the_sources_own_blocks_then_ends():
+    """Read ahead in blocks of 10, the stream is the source's own, block for block, a
+    free-running DAQ's losses and stalls included; then it ends, and it refuses an
+    endless source and another block size."""
+    from plant.params import DaqParams
+    from plant.sources import Precomputed
+
+    daq = DaqParams(jitter=0.2, drop=0.05, pause_every=0.2, pause_length=0.01)
+    make = lambda: SimulatedRig(duration=0.5, seed=3, rigs=3, daq=daq)  # noqa: E731
+    want = [_flat(bs) for bs in make().batches(10)]
+    ahead = Precomputed(make(), 10)
+    got = [_flat(bs) for bs in ahead.batches(10)]
+    assert got == want and len(got) >= 40
+    assert ahead.read(10) == [] and ahead.rig_ids == ["rig0", "rig1", "rig2"]
+    assert ahead.info("rig1") == make().info("rig1")
+    with pytest.raises(ValueError, match="blocks of 10, not 5"):
+        ahead.read(5)
+    with pytest.raises(ValueError, match="needs a duration"):
+        Precomputed(SimulatedRig(duration=None), 10)
+
+
+def test_precompute_refuses_an_endless_or_piped_stream_by_name():
+    for extra in (["--duration", "0"], ["--source", "stdin"]):
+        cmd = derivscope_cmd("rig", "--precompute", "--wait", "0", *extra)
+        with running(cmd, stdin=subprocess.DEVNULL) as proc:
+            _, err = proc.communicate(timeout=60)
+        assert proc.returncode == 2, err
+        assert "--precompute reads the stream to its end" in err

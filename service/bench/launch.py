@@ -62,9 +62,14 @@ def sink_args(out: Path, name: str, foxglove: bool | None, mcap: bool | None) ->
     return args
 
 
-def rig_cmds(port: int, rigs: int, seconds: float, batch: int = BATCH) -> list[list[str]]:
+def rig_cmds(
+    port: int, rigs: int, seconds: float, batch: int = BATCH, precompute: bool = False
+) -> list[list[str]]:
     """`derivscope rig --json` publishers of ``rigs`` rigs (``RIGS_PER_PUBLISHER`` a
-    process) at 1 kHz in real time for ``seconds``, connected to ``port``."""
+    process) at 1 kHz in real time for ``seconds``, connected to ``port``. With
+    ``precompute`` each simulates its whole stream before the first sample, so that
+    while it streams the host's CPU goes to the service, not to simulating the benches
+    (about 15 MB of memory per rig and 20 s)."""
     out = []
     for first in range(0, rigs, RIGS_PER_PUBLISHER):
         n = min(RIGS_PER_PUBLISHER, rigs - first)
@@ -74,6 +79,7 @@ def rig_cmds(port: int, rigs: int, seconds: float, batch: int = BATCH) -> list[l
                 *("--rigs", str(n), "--first-rig", str(first), "--seed", "0", "--speed", "1"),
                 *("--duration", f"{seconds:g}", "--batch", str(batch), "--wait", "20"),
                 *("--connect", f"tcp/127.0.0.1:{port}", "--json"),
+                *(["--precompute"] if precompute else []),
             )
         )
     return out
@@ -106,12 +112,18 @@ class Publisher:
 
 
 def start_rigs(
-    stack: contextlib.ExitStack, port: int, rigs: int, seconds: float, out: Path, run: str
+    stack: contextlib.ExitStack,
+    port: int,
+    rigs: int,
+    seconds: float,
+    out: Path,
+    run: str,
+    precompute: bool = False,
 ) -> list[Publisher]:
     """The publishers of :func:`rig_cmds`, entered on ``stack`` (each stopped with its
     process group on the way out), their stderr in ``out/<run>_rigs<first rig>.log``."""
     pubs = []
-    for i, cmd in enumerate(rig_cmds(port, rigs, seconds)):
+    for i, cmd in enumerate(rig_cmds(port, rigs, seconds, precompute=precompute)):
         name = f"{run}_rigs{i * RIGS_PER_PUBLISHER}"
         pubs.append(Publisher(stack.enter_context(logged(cmd, out, name)), out / f"{name}.log"))
     return pubs

@@ -90,7 +90,7 @@ def run_step(
         with StatusClient(port, name, group, max(1, workers)) as status:
             status.wait_up()
             with contextlib.ExitStack() as stack:
-                pubs = start_rigs(stack, port, rigs, seconds, out, name)
+                pubs = start_rigs(stack, port, rigs, seconds, out, name, precompute=True)
                 cpu, rss, passes = _watch(svc, status, pubs)
                 sent = samples_published(pubs)
             final = status.settle()

@@ -41,6 +41,13 @@ def add_parser(subparsers) -> None:
         "see service/README.md#recovery",
     )
     p.add_argument(
+        "--precompute",
+        action="store_true",
+        help="simulate (or read) the whole stream before its first sample, then stream it "
+        "from memory: publishing costs only encoding and sending (a load test's "
+        "publishers leave the CPU to the service); needs a --duration",
+    )
+    p.add_argument(
         "--json",
         action="store_true",
         help="at exit, one JSON line on stdout: what was published "
@@ -99,6 +106,8 @@ def run(args: argparse.Namespace) -> int:
     source = make_source(args)
     stop = stop_signal()
     piped = args.source == "stdin"
+    if args.precompute:
+        source = _precomputed(source, args, piped)
     if piped:  # samples leave as they arrive: the input paces the stream
         source.stop = stop
         args.speed = 0.0
@@ -140,6 +149,19 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(summary(stats, source.rig_ids)), flush=True)
     return 0
+
+
+def _precomputed(source, args: argparse.Namespace, piped: bool):
+    """``source`` read to its end in blocks of ``--batch`` (UsageError: a piped or an
+    endless stream has no end to read to)."""
+    from plant.sources import Precomputed
+
+    from .options import UsageError
+
+    if piped or source.total is None:
+        what = "piped samples" if piped else "an endless stream (--duration 0)"
+        raise UsageError(f"--precompute reads the stream to its end: not {what}")
+    return Precomputed(source, args.batch)
 
 
 def _published_line(stats, rigs: int) -> str:

@@ -27,16 +27,17 @@ def _passes(st: dict | None) -> int | None:
 
 
 def _watch(
-    svc, status: StatusClient, pubs: list[Publisher]
+    svc, status: StatusClient, pubs: list[Publisher], rigs: int
 ) -> tuple[float, list[float], float | None]:
-    """While the publishers run: the service's CPU (cores, from its first estimated
-    sample to the publishers' end), its RSS (MB) every 0.5 s, and its worker passes
-    per s over the same time."""
+    """While the publishers run: the service's CPU (cores, from the moment every one of
+    the ``rigs`` streams, each publisher having simulated its stream first, to the
+    publishers' end), its RSS (MB) every 0.5 s, and its worker passes per s over the
+    same time."""
     rss, cpu0, t0, passes0 = [], None, None, None
     while any(p.running() for p in pubs):
         if cpu0 is None:
             st = status.get(timeout=1.0) or {}
-            if st.get("samples_in", 0) > 0:  # the stream is on: measure from here
+            if len(st.get("rigs") or {}) >= rigs:  # every stream is on: measure from here
                 cpu0, t0, passes0 = cpu_seconds(svc.pid), time.monotonic(), _passes(st)
         rss.append(rss_mb(svc.pid))
         time.sleep(0.5)
@@ -91,7 +92,7 @@ def run_step(
             status.wait_up()
             with contextlib.ExitStack() as stack:
                 pubs = start_rigs(stack, port, rigs, seconds, out, name, precompute=True)
-                cpu, rss, passes = _watch(svc, status, pubs)
+                cpu, rss, passes = _watch(svc, status, pubs, rigs)
                 sent = samples_published(pubs)
             final = status.settle()
         svc.send_signal(signal.SIGTERM)

@@ -5,7 +5,15 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
+
+# One OpenBLAS thread unless the environment says otherwise, set before numpy loads: the
+# estimators' matrices are small (a few states' Riccati solves and fits), a second thread
+# gains nothing on them, and its spinning waits took as much CPU again on 2 cores
+# (`derivscope bench tune`: 57 s wall and 59 s CPU with OpenBLAS's default, 31 s and 23 s
+# with one thread).
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 DESCRIPTION = (
     "derivscope streams the position of an electropneumatic rig (simulated, replayed or "

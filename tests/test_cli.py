@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -515,3 +517,18 @@ def test_an_abbreviated_option_is_refused(argv, capsys):
     # abbreviation would reach each member and start members of its own
     assert main(argv) == 2
     assert "unrecognized arguments" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("given", [None, "3"])
+def test_the_command_line_runs_one_openblas_thread_unless_the_environment_says(given):
+    """Set before numpy loads (a second thread's spinning waits cost as much CPU again on
+    the estimators' small matrices); a value the user gave is kept."""
+    env = {k: v for k, v in os.environ.items() if k != "OPENBLAS_NUM_THREADS"}
+    if given is not None:
+        env["OPENBLAS_NUM_THREADS"] = given
+    code = (
+        "import sys, os, service.cli; "
+        "print(os.environ['OPENBLAS_NUM_THREADS'], 'numpy' in sys.modules)"
+    )
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
+    assert out.stdout.split() == [given or "1", "False"], out.stderr

@@ -390,7 +390,7 @@ def test_the_recorder_writes_a_loop_and_the_service_log(tmp_path):
     with FoxgloveSinks(mcap=path) as sinks:
         rec = FoxgloveRecorder(sinks, list(methods), pace=lambda: paced.append(1))
         rec.add_segment(seg)
-        assert len(paced) == 3 * 5  # between the 6 slices of each per-sample channel
+        assert len(paced) == 5  # between the 6 slices (every per-sample channel in each)
         rec.add_loop_figures("rig7", 0.049, {"feedback": "backward", "unstable": None})
         rec.warn(None, None, "a line of the service")
     schemas, by_topic = _read(path)

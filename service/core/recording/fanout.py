@@ -11,11 +11,13 @@ _ITEMS = ("add_segment", "add_metrics", "add_loop_figures", "warn", "set_methods
 
 
 class Fanout(RecordingContext):
-    """Each hand-over item to every recorder; one that raises does not keep the item from
-    the others (the first error is raised after all have had it)."""
+    """Each hand-over item to every recorder, ``pace`` called between two (the recording
+    process yields the CPU there); one that raises does not keep the item from the others
+    (the first error is raised after all have had it)."""
 
-    def __init__(self, recorders: list) -> None:
+    def __init__(self, recorders: list, pace: Callable[[], None] = lambda: None) -> None:
         self.recorders = list(recorders)
+        self.pace = pace
 
     def __getattr__(self, name: str):
         if name not in _ITEMS:
@@ -23,7 +25,9 @@ class Fanout(RecordingContext):
 
         def apply(*args) -> None:
             error = None
-            for rec in self.recorders:
+            for i, rec in enumerate(self.recorders):
+                if i:
+                    self.pace()
                 try:
                     getattr(rec, name)(*args)
                 except Exception as exc:  # noqa: BLE001 - raised after the others had it
@@ -55,9 +59,9 @@ def open_recorders(
     """The recorder of the recording process and how to wait for its writers (a Rerun
     recording's flush, with a timeout in s): Rerun on ``sinks``
     (:func:`~.rerun_writer.open_recording`'s keywords; None: none), Foxglove on
-    ``foxglove`` (:class:`~.foxglove_writer.FoxgloveSinks`' keywords; None: none; its
-    ``pace`` between slices of messages); ``settings`` are the methods, the log interval,
-    the record rate and the live window."""
+    ``foxglove`` (:class:`~.foxglove_writer.FoxgloveSinks`' keywords; None: none);
+    ``pace`` is called between slices of its messages and between the recorders;
+    ``settings`` are the methods, the log interval, the record rate and the live window."""
     methods, log_interval, record_rate, live_window = settings
     recorders: list = []
     sync = lambda timeout: None  # noqa: E731
@@ -84,4 +88,4 @@ def open_recorders(
         for r in recorders:
             r.close()
         raise
-    return (recorders[0] if len(recorders) == 1 else Fanout(recorders)), sync
+    return (recorders[0] if len(recorders) == 1 else Fanout(recorders, pace)), sync

@@ -8,7 +8,7 @@ one message per sample, stamped with the sample time. A channel no sink takes (a
 server with nobody subscribed, and no file) costs nothing: its messages are not encoded.
 It runs where it is called: :mod:`.process` runs it in the recording process, beside the
 Rerun recorder or alone, and gives it ``pace``, called between slices of :data:`SLICE`
-messages (a pause there while the recording keeps up: see :class:`.process.Pacer`).
+samples (the recording process yields the CPU there: see :mod:`.yielding`).
 """
 
 from __future__ import annotations
@@ -41,7 +41,7 @@ from .interface import LogLevel, RecordingContext, RecordingStats
 
 #: a reference's fields in a position message, and its columns' parts
 SIGNAL_KEYS = dict(zip(("position", "velocity", "acceleration"), SIGNAL_PARTS, strict=True))
-SLICE = 10  # messages logged between two calls of a recorder's ``pace`` (about 30-60 us)
+SLICE = 10  # samples spelled and logged between two ``pace`` calls (about 0.06 ms of CPU)
 
 
 def ns(t: float) -> int:
@@ -127,7 +127,7 @@ class FoxgloveRecorder(RecordingContext):
     """Segments, figures and log lines to Foxglove channels (see the module's docstring).
     ``record_rate`` decimates the per-sample channels as it does the Rerun recording's;
     ``announce``: a rig's first sample is said in its log, as in the Rerun recording;
-    ``pace`` is called after each :data:`SLICE` per-sample messages but the last."""
+    ``pace`` is called after each slice of :data:`SLICE` samples but the last."""
 
     def __init__(
         self,
@@ -172,7 +172,8 @@ class FoxgloveRecorder(RecordingContext):
         return cols[recorded_rows(cols["t"], seg.h, self.record_rate)]
 
     def add_segment(self, seg: Segment) -> None:
-        """One message per sample on the rig's position, estimates and loop channels."""
+        """One message per sample on the rig's position, estimates and loop channels,
+        spelled and logged :data:`SLICE` samples at a time with ``pace`` between."""
         r = self._rig(seg.rig)
         cols = self._rows(seg)
         if not len(cols):
@@ -183,28 +184,28 @@ class FoxgloveRecorder(RecordingContext):
             text = f"rig {seg.rig}: first sample seq {seg.seq}, h = {seg.h:g} s"
             self.warn(seg.rig, float(t[0]), text, LogLevel.INFO)
         self._last_t = max(self._last_t, float(t[-1]))
-        stamps = stamps_ns(t)
+        streams = []  # (channel, template) of the channels a sink takes
         ch = r.channel("position")
         if ch.has_sinks():
             refs = tuple(x for x in REFERENCES if not np.isnan(cols[f"{x}/y"]).all())
-            self._log_all(ch, stamps, position_template(refs).messages(cols))
+            streams.append((ch, position_template(refs)))
         ch = r.channel("estimates")
         if ch.has_sinks():
             delays = tuple(d * seg.h for d in seg.delays)
-            template = estimates_template(seg.methods, delays, seg.primary)
-            self._log_all(ch, stamps, template.messages(cols))
+            streams.append((ch, estimates_template(seg.methods, delays, seg.primary)))
         if seg.has_loop:
             ch = r.channel("loop")
             if ch.has_sinks():
-                self._log_all(ch, stamps, LOOP_TEMPLATE.messages(cols))
-
-    def _log_all(self, ch, stamps: list[int], payloads: list[bytes]) -> None:
-        """Each payload on ``ch`` at its stamp (ns), :data:`SLICE` at a time with
-        ``pace`` between the slices."""
-        for i in range(0, len(stamps), SLICE):
+                streams.append((ch, LOOP_TEMPLATE))
+        if not streams:
+            return
+        stamps = stamps_ns(t)
+        for i in range(0, len(cols), SLICE):
             if i:
                 self.pace()
-            _log_all(ch, stamps[i : i + SLICE], payloads[i : i + SLICE])
+            part = cols[i : i + SLICE]
+            for ch, template in streams:
+                _log_all(ch, stamps[i : i + SLICE], template.messages(part))
 
     def add(self, res) -> None:
         from .handover import pack

@@ -27,8 +27,8 @@ import numpy as np
 from ..segment import BatchResult
 from .handover import Segment, merge, pack
 from .interface import LogLevel, RecordingContext, RecordingStats
-from .pacing import Pacer
 from .sinks import has_rerun_sink, with_default_sink
+from .yielding import yield_cpu
 
 POLL = 0.05  # wall s between hand-overs: each wakes the feeder thread and the child
 MAX_IN_FLIGHT = 64 << 20  # bytes handed to the recording process and not yet recorded
@@ -335,24 +335,23 @@ def _recorder_main(
     if note:
         say(note)
     settings = (methods, log_interval, record_rate, live_window)
-    pacer = Pacer(conn, POLL / 2)  # a hand-over's work over at most half the interval
     try:
-        recorder, sync = open_recorders(sinks, foxglove, settings, say, pacer)
+        recorder, sync = open_recorders(sinks, foxglove, settings, say, yield_cpu)
     except Exception as exc:  # noqa: BLE001 - a sink that cannot open: said, not raised
         shout(f"the recording could not start: {exc}")
         log.close()
         return
     try:
-        _record(conn, recorder, sync, (consumed, done, rigs_recorded), shout, pacer)
+        _record(conn, recorder, sync, (consumed, done, rigs_recorded), shout)
     finally:
         recorder.close()
         log.close()
 
 
-def _record(conn, recorder, sync, counters, shout, pacer) -> None:  # pragma: no cover
+def _record(conn, recorder, sync, counters, shout) -> None:  # pragma: no cover
     """Apply each hand-over to ``recorder`` until the end mark, the pipe's end or the
-    parent's death; ``counters`` (bytes, hand-overs, rigs) tell the parent how far;
-    ``pacer`` is started with each hand-over (the recorder calls it between slices)."""
+    parent's death, yielding the CPU after each item (see :mod:`.yielding`);
+    ``counters`` (bytes, hand-overs, rigs) tell the parent how far."""
     consumed, done, rigs_recorded = counters
     parent = os.getppid()
     errors = 0
@@ -368,7 +367,6 @@ def _record(conn, recorder, sync, counters, shout, pacer) -> None:  # pragma: no
             return
         if items is None:
             return
-        pacer.start()
         for name, *args in items:
             try:
                 getattr(recorder, name)(*args)
@@ -376,6 +374,7 @@ def _record(conn, recorder, sync, counters, shout, pacer) -> None:  # pragma: no
                 errors += 1
                 if errors <= 5:
                     shout(f"recording error: {exc!r}")
+            yield_cpu()  # a live-path thread woken meanwhile runs now
         now = time.monotonic()
         if now >= next_sync:  # wait for Rerun's writer: a writer behind the batcher would
             next_sync = now + SYNC_INTERVAL  # queue chunks without bound in this process

@@ -2,8 +2,16 @@
 
 from __future__ import annotations
 
-import atexit
 import os
+
+# One OpenBLAS thread in the test process and every process it starts (they inherit the
+# environment), set before numpy loads: the estimators' small matrices (Riccati solves
+# of a candidate's setup) gain nothing from a second thread, whose spinning waits took
+# as much CPU again on 2 shared cores (measured: `bench tune` 57 s wall, 59 s CPU with
+# the default, 31 s and 23 s with one thread).
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import atexit
 import shutil
 import subprocess
 import sys

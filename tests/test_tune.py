@@ -288,9 +288,9 @@ def test_tune_command_with_a_delay_budget_and_bounds(tmp_path):
         derivscope_cmd(
             "tune",
             "--duration",
-            "6",
+            "4",
             "--steady-start",
-            "2",
+            "1",
             "--methods",
             "backward",
             "algebraic",

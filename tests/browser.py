@@ -3,9 +3,11 @@ image check that tells a drawn dashboard from a blank or loading page."""
 
 from __future__ import annotations
 
+import contextlib
 import shutil
 import tempfile
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -83,54 +85,68 @@ def plots_drawn(png: bytes, rgb: Colours) -> bool:
     return c.pixels >= 3000 and c.spread >= 0.5
 
 
-def screenshot_when(
-    url: str,
-    rgb: Colours,
-    timeout: float = 150.0,
-    out: Path | None = None,
-    settle: float = 0.0,
-    running_for: float = float("inf"),
-) -> tuple[bytes, bool, str]:
-    """Open ``url``, wait for the Rerun app, screenshot until ``plots_drawn`` or timeout
-    (then ``settle`` s more, for the rest of a recording to stream in), or until the app
-    has been running ``running_for`` s without drawing them.
-
-    Returns ``(last png, drawn?, note)``; fails fast if the viewer panicked.
-    """
+@contextlib.contextmanager
+def chromium() -> Iterator[Chromium]:
+    """One headless Chromium (a throwaway profile) for several pages, quit on the way out."""
     with tempfile.TemporaryDirectory(prefix="chromium-profile-") as profile:
         drv = _driver(profile)
         try:
-            drv.get(url)
-            deadline = time.monotonic() + timeout
-            png, note = b"", "timeout"
-            running_since = None
-            while time.monotonic() < deadline:
-                state = drv.execute_script(
-                    "const h = window._handle;"
-                    "if (!h) return 'loading';"
-                    "try { if (h.has_panicked && h.has_panicked()) return 'panicked'; }"
-                    "catch (e) { return 'panicked'; }"
-                    "return 'running';"
-                )
-                if state == "panicked" or "Rerun crashed" in (drv.page_source or ""):
-                    png = drv.get_screenshot_as_png()
-                    note = "the web viewer panicked"
-                    break
-                png = drv.get_screenshot_as_png()
-                if state == "running" and running_since is None:
-                    running_since = time.monotonic()
-                if state == "running" and plots_drawn(png, rgb):
-                    note = "drawn"
-                    if settle > 0:
-                        time.sleep(settle)
-                        png = drv.get_screenshot_as_png()
-                    break
-                if running_since is not None and time.monotonic() - running_since > running_for:
-                    note = f"running {running_for:g} s, not drawn"
-                    break
-                time.sleep(0.5)
-            if out is not None and png:
-                out.write_bytes(png)
-            return png, note == "drawn", note
+            yield Chromium(drv)
         finally:
             drv.quit()
+
+
+@dataclass
+class Chromium:
+    """A running headless Chromium: pages opened one after the other in its one tab."""
+
+    drv: object  # selenium's webdriver.Chrome
+
+    def screenshot_when(
+        self,
+        url: str,
+        rgb: Colours,
+        timeout: float = 150.0,
+        out: Path | None = None,
+        settle: float = 0.0,
+        running_for: float = float("inf"),
+    ) -> tuple[bytes, bool, str]:
+        """Open ``url``, wait for the Rerun app, screenshot until ``plots_drawn`` or
+        timeout (then ``settle`` s more, for the rest of a recording to stream in), or
+        until the app has been running ``running_for`` s without drawing them.
+
+        Returns ``(last png, drawn?, note)``; fails fast if the viewer panicked.
+        """
+        drv = self.drv
+        drv.get(url)
+        deadline = time.monotonic() + timeout
+        png, note = b"", "timeout"
+        running_since = None
+        while time.monotonic() < deadline:
+            state = drv.execute_script(
+                "const h = window._handle;"
+                "if (!h) return 'loading';"
+                "try { if (h.has_panicked && h.has_panicked()) return 'panicked'; }"
+                "catch (e) { return 'panicked'; }"
+                "return 'running';"
+            )
+            if state == "panicked" or "Rerun crashed" in (drv.page_source or ""):
+                png = drv.get_screenshot_as_png()
+                note = "the web viewer panicked"
+                break
+            png = drv.get_screenshot_as_png()
+            if state == "running" and running_since is None:
+                running_since = time.monotonic()
+            if state == "running" and plots_drawn(png, rgb):
+                note = "drawn"
+                if settle > 0:
+                    time.sleep(settle)
+                    png = drv.get_screenshot_as_png()
+                break
+            if running_since is not None and time.monotonic() - running_since > running_for:
+                note = f"running {running_for:g} s, not drawn"
+                break
+            time.sleep(0.5)
+        if out is not None and png:
+            out.write_bytes(png)
+        return png, note == "drawn", note

@@ -133,14 +133,15 @@ def test_web_viewer_draws_the_dashboard_in_headless_chromium(tmp_path, two_rig_r
     shot = artefacts / "dashboard.png"
     # every method's colour: lines drawn over each other still count
     colour = [style.method_color(i) for i in range(len(ServiceConfig().methods))]
-    with view.serve_web(recording=two_rig_recording) as web:
+    # one Chromium for both pages: one start, and the viewer's code compiled once
+    with view.serve_web(recording=two_rig_recording) as web, browser.chromium() as page:
         assert web.url.startswith("http://127.0.0.1:")
-        png, drawn, note = browser.screenshot_when(web.url, colour, out=shot, settle=5.0)
+        png, drawn, note = page.screenshot_when(web.url, colour, out=shot, settle=5.0)
         assert drawn, f"{note}; screenshot in {shot}: {browser.count_colour(png, colour)}"
         # negative control: the same viewer without a recording shows no dashboard (in
         # 8 s of the app running: the recording above is drawn by its first screenshot then)
         welcome = web.url.split("?")[0] + "?renderer=webgl&persist=0"
-        png2, drawn2, note2 = browser.screenshot_when(welcome, colour, timeout=90, running_for=8)
+        png2, drawn2, note2 = page.screenshot_when(welcome, colour, timeout=90, running_for=8)
         assert note2 == "running 8 s, not drawn", note2
         assert png2 and not drawn2
     assert browser.plots_drawn(shot.read_bytes(), colour)

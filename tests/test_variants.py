@@ -44,6 +44,11 @@ class Tap:
         with self.lock:
             self.est.append(json.loads(s.payload.to_bytes()))
 
+    def has_sample(self, seq: int) -> bool:
+        """Whether the estimates of sample ``seq`` came in."""
+        with self.lock:
+            return any(m["seq"] <= seq < m["seq"] + len(m["t"]) for m in self.est)
+
     def close(self) -> None:
         for s in self.subs:
             s.undeclare()
@@ -89,7 +94,8 @@ def test_a_variant_added_and_removed_while_a_rig_streams(tmp_path, port):
                     assert bad.returncode == 1 and why in bad.stderr, (args, bad.stderr)
                 _, err = pub.communicate(timeout=60)
                 assert pub.returncode == 0, err
-            time.sleep(1.0)
+            # (the rig waited for its last sample's estimates: on their way here)
+            assert wait_until(lambda: tap.has_sample(12000 - 1), 10)
         finally:
             tap.close()
         svc.send_signal(signal.SIGTERM)
@@ -155,7 +161,7 @@ def test_a_delayed_variant_is_published_with_its_delay_and_recorded_at_its_time(
                 assert "wf = wiener_fir {'lag': 0.01, 'weights': '<40 values>'" in add.stdout
                 _, err = pub.communicate(timeout=60)
                 assert pub.returncode == 0, err
-            time.sleep(1.0)
+            assert wait_until(lambda: tap.has_sample(6000 - 1), 10)  # (as above)
         finally:
             tap.close()
         svc.send_signal(signal.SIGTERM)

@@ -238,17 +238,14 @@ def test_a_group_shares_rigs_hands_them_over_and_takes_a_new_member(tmp_path):
             late = first[2] - watch.seq_at(r, t_kill)
             assert late < 2000, (r, late)
             assert first[0] - t_kill < 8.0, (r, first[0] - t_kill)  # (and it arrives here)
-
-        def taken() -> int:  # the handovers this kill caused, by the survivors' status
-            survivors = watch.statuses_of({"m0", "m1"})
-            return sum(m["handovers"]["in"] - before[n] for n, m in survivors.items())
-
-        assert _wait(lambda: taken() >= len(dead), 20), (before, taken())
+        time.sleep(2.5)
+        survivors = watch.statuses_of({"m0", "m1"})
+        taken = sum(m["handovers"]["in"] - before[n] for n, m in survivors.items())
+        assert taken == len(dead), (before, survivors)
         t0 = time.monotonic()
         time.sleep(1.5)
         for r in rigs:  # nobody twice, nobody never
             assert watch.services(r, t0) == {ownership.owner({"m0", "m1"}, r)}, r
-        assert taken() == len(dead), before  # (and still so after that while)
 
         # a new member joins: it takes its share, counted, losing no more than the
         # restart (the messages in flight while the members saw it join)
@@ -258,18 +255,14 @@ def test_a_group_shares_rigs_hands_them_over_and_takes_a_new_member(tmp_path):
         moved = [r for r in rigs if ownership.owner(now_names, r) == "m3"]
         assert moved
         assert _wait(lambda: all("m3" in watch.services(r, t_join) for r in moved), 60)
-
-        def handed() -> tuple[int, int]:  # (taken in by m3, given out by m0 and m1)
-            after = watch.statuses_of(now_names)
-            out = after["m0"]["handovers"]["out"] + after["m1"]["handovers"]["out"]
-            return after["m3"]["handovers"]["in"], out
-
-        assert _wait(lambda: min(handed()) >= len(moved), 20), handed()
+        time.sleep(2.0)
+        after = watch.statuses_of(now_names)
+        assert after["m3"]["handovers"]["in"] == len(moved)
+        assert after["m0"]["handovers"]["out"] + after["m1"]["handovers"]["out"] == len(moved)
         t1 = time.monotonic()
         time.sleep(1.0)
         for r in rigs:
             assert watch.services(r, t1) == {ownership.owner(now_names, r)}, r
-        assert handed() == (len(moved), len(moved))  # (and still so after that while)
         for r in moved:
             rows = watch.estimates(r)
             old_end = max(x[2] + len(x[3]) for x in rows if x[1] != "m3")

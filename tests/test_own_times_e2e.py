@@ -5,6 +5,7 @@ lossy), each estimated sample for sample as the library estimates the same sampl
 from __future__ import annotations
 
 import subprocess
+from pathlib import Path
 
 import numpy as np
 
@@ -17,11 +18,13 @@ from .test_service_e2e import Client, _status_ok
 METHODS = ("backward", "three_point", "algebraic", "sliding_mode", "kalman")
 
 
-def _serve(port: int, methods: tuple[str, ...] = METHODS) -> list[str]:
+def _serve(port: int, rrd: Path, methods: tuple[str, ...] = METHODS) -> list[str]:
+    """`serve` on ``port``, recording to ``rrd`` (its default file would land in the
+    working directory)."""
     return derivscope_cmd(
         "serve",
         *("--listen", f"tcp/127.0.0.1:{port}", "--status-interval", "0"),
-        *("--methods", *methods),
+        *("--methods", *methods, "--rrd", str(rrd)),
     )
 
 
@@ -59,7 +62,7 @@ def test_a_daq_log_replayed_and_piped_in_is_estimated_sample_for_sample(tmp_path
     )
     piped = derivscope_cmd("rig", "--source", "stdin", "--rig-id", "piped", *layout, *connect)
     h = float(np.median(np.diff(t)))
-    with running(_serve(port)):
+    with running(_serve(port, tmp_path / "serve.rrd")):
         client = Client(port)
         try:
             assert wait_until(lambda: _status_ok(client), 30), "service did not answer"
@@ -104,7 +107,9 @@ def test_a_daq_log_replayed_and_piped_in_is_estimated_sample_for_sample(tmp_path
     assert abs(st["rigs"]["replayed"]["h"] - h) < 1e-6 * h
 
 
-def test_a_free_running_simulated_rig_through_serve_is_estimated_as_the_library_does(port):
+def test_a_free_running_simulated_rig_through_serve_is_estimated_as_the_library_does(
+    tmp_path, port
+):
     """A jittered, stalled and lossy DAQ: every sample the rig published is estimated at
     its own time exactly as the library estimates the same samples; the lost samples are
     counted, each stall restarts every method and nothing spikes."""
@@ -125,7 +130,7 @@ def test_a_free_running_simulated_rig_through_serve_is_estimated_as_the_library_
         *("--jitter", "0.5", "--drop", "0.01", "--pause-every", "1.5", "--pause-length", "0.2"),
         *("--connect", f"tcp/127.0.0.1:{port}", "--wait", "20"),
     )
-    with running(_serve(port, (*METHODS, "kalman_smoother"))):
+    with running(_serve(port, tmp_path / "serve.rrd", (*METHODS, "kalman_smoother"))):
         client = Client(port)
         sub = client.session.declare_subscriber(wire.position_key("*"), on_position)
         try:
@@ -181,7 +186,7 @@ def _columns(msgs: list[dict], *keys: str) -> list[np.ndarray]:
     return [np.array(np.concatenate([m[k] for m in msgs]), dtype=float) for k in keys]
 
 
-def test_a_lab_of_rigs_that_pause_restart_and_get_a_variant_is_estimated_rig_by_rig(port):
+def test_a_lab_of_rigs_that_pause_restart_and_get_a_variant_is_estimated_rig_by_rig(tmp_path, port):
     """Six rigs through one service, whose estimators are channels of shared banks: three
     free-running (jittered, lossy, stalled), three on a perfect clock that stop and run
     again (a new run each), and a variant added while they stream. Each rig's estimates of
@@ -207,7 +212,7 @@ def test_a_lab_of_rigs_that_pause_restart_and_get_a_variant_is_estimated_rig_by_
         *connect,
     )
     clocked = ("rig", "--rigs", "3", "--first-rig", "3", "--duration", "2", "--speed", "2")
-    with running(_serve(port)):
+    with running(_serve(port, tmp_path / "serve.rrd")):
         client = Client(port)
         sub = client.session.declare_subscriber(wire.position_key("*"), on_position)
         try:

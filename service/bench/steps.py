@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import math
 import signal
 import sys
 import time
@@ -30,19 +31,24 @@ def _watch(
     svc, status: StatusClient, pubs: list[Publisher], rigs: int
 ) -> tuple[float, list[float], float | None]:
     """While the publishers run: the service's CPU (cores, from the moment every one of
-    the ``rigs`` streams, each publisher having simulated its stream first, to the
-    publishers' end), its RSS (MB) every 0.5 s, and its worker passes per s over the
-    same time."""
-    rss, cpu0, t0, passes0 = [], None, None, None
+    the ``rigs`` streams, each publisher having simulated its stream first, or else from
+    its first estimated sample, to the publishers' end), its RSS (MB) every 0.5 s, and its
+    worker passes per s over the same time."""
+    rss, first, every = [], None, None  # (cpu s, monotonic s, passes) marks
     while any(p.running() for p in pubs):
-        if cpu0 is None:
+        if every is None:
             st = status.get(timeout=1.0) or {}
+            mark = (cpu_seconds(svc.pid), time.monotonic(), _passes(st))
+            if first is None and st.get("samples_in", 0) > 0:
+                first = mark
             if len(st.get("rigs") or {}) >= rigs:  # every stream is on: measure from here
-                cpu0, t0, passes0 = cpu_seconds(svc.pid), time.monotonic(), _passes(st)
+                every = mark
         rss.append(rss_mb(svc.pid))
         time.sleep(0.5)
-    elapsed = time.monotonic() - (t0 or 1.0)
-    cpu = (cpu_seconds(svc.pid) - (cpu0 or 0.0)) / elapsed
+    # (a step in which some rig never streamed: from the first sample; none: NaN)
+    cpu0, t0, passes0 = every or first or (math.nan, time.monotonic(), None)
+    elapsed = max(1e-9, time.monotonic() - t0)
+    cpu = (cpu_seconds(svc.pid) - cpu0) / elapsed
     passes1 = _passes(status.get(timeout=1.0))
     rate = None if None in (passes0, passes1) else (passes1 - passes0) / elapsed
     return cpu, rss, rate

@@ -2,16 +2,8 @@
 
 from __future__ import annotations
 
-import os
-
-# One OpenBLAS thread in the test process and every process it starts (they inherit the
-# environment), set before numpy loads: the estimators' small matrices (Riccati solves
-# of a candidate's setup) gain nothing from a second thread, whose spinning waits took
-# as much CPU again on 2 shared cores (measured: `bench tune` 57 s wall, 59 s CPU with
-# the default, 31 s and 23 s with one thread).
-os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-
 import atexit
+import os
 import shutil
 import subprocess
 import sys
@@ -20,6 +12,7 @@ from pathlib import Path
 
 import pytest
 
+import service.cli  # noqa: F401 - its one OpenBLAS thread, set before numpy loads, here too
 from service.core.zenoh_session import free_port
 
 # Keep Rerun's analytics off and its config out of the real HOME for every test process.

@@ -1,10 +1,12 @@
 """Causal FIR filtering of a sample stream by a few kernels at once.
 
-Compiled loops for blocks of a few samples (a live rig's messages), the direct
-sliding-window matrix product for medium blocks, FFT overlap-save for long ones; the
-three agree to ~1e-15 of the output's scale (their sums run in different orders). A
-window that holds any non-finite sample gives NaN, so a NaN leaves the output once it
-leaves the window.
+Compiled loops for blocks up to :data:`_DIRECT_MAX_WORK` samples times taps (a live
+rig's messages, a worker's merged segments), FFT overlap-save for longer ones. The loops
+sum every output in one order (the newest sample's tap first), whatever the block: a
+stream cut into blocks within that bound is filtered bit for bit as in any other such
+cut; the FFT agrees with them to ~1e-15 of the output's scale (its sums run in another
+order). A window that holds any non-finite sample gives NaN, so a NaN leaves the output
+once it leaves the window.
 """
 
 from __future__ import annotations
@@ -14,33 +16,53 @@ import math
 import numba
 import numpy as np
 import scipy.fft as sfft
-from numpy.lib.stride_tricks import as_strided, sliding_window_view
+from numpy.lib.stride_tricks import sliding_window_view
 
-_DIRECT_MAX_WORK = 1 << 17  # samples * taps below which the direct product is used
-_LOOP_MAX_SAMPLES = 32  # blocks up to this many samples are filtered by compiled loops
+_DIRECT_MAX_WORK = 1 << 17  # samples * taps up to which the compiled loops filter
+_PER_OUTPUT_MAX = 4  # blocks up to this many samples: one output at a time (no set-up)
 
 
 @numba.njit(cache=True)
 def _direct_loops(ext, kernels, out):  # pragma: no cover - compiled
-    """``out[j, t, c] = sum_i kernels[j, i] ext[t + m - 1 - i, c]``, NaN where the window
-    holds a non-finite sample: a short block without array set-up (a 1-sample block is
-    ~30x cheaper than the matrix product's views)."""
+    """``out[j, t, c] = sum_i kernels[j, i] ext[t + m - 1 - i, c]``, summed from ``i = 0``
+    up, NaN where the window holds a non-finite sample. A block of a few samples one
+    output at a time; a longer one tap by tap over a channel's whole block (the inner
+    loop runs over samples and vectorises), the same sums in the same order."""
     k, m = kernels.shape
-    for t in range(out.shape[1]):
+    n = out.shape[1]
+    rows = ext.shape[0]
+    if n <= _PER_OUTPUT_MAX:
+        for t in range(n):
+            for ch in range(ext.shape[1]):
+                for j in range(k):
+                    acc = 0.0
+                    for i in range(m):
+                        acc += kernels[j, i] * ext[t + m - 1 - i, ch]
+                    out[j, t, ch] = acc
+    else:
+        col = np.empty(rows)
+        acc = np.empty(n)
         for ch in range(ext.shape[1]):
-            bad = False
-            for i in range(m):
-                if not math.isfinite(ext[t + m - 1 - i, ch]):
-                    bad = True
-                    break
+            for r in range(rows):
+                col[r] = ext[r, ch]
             for j in range(k):
-                if bad:
-                    out[j, t, ch] = np.nan
-                    continue
-                acc = 0.0
+                acc[:] = 0.0
                 for i in range(m):
-                    acc += kernels[j, i] * ext[t + m - 1 - i, ch]
-                out[j, t, ch] = acc
+                    w = kernels[j, i]
+                    base = m - 1 - i
+                    for t in range(n):
+                        acc[t] += w * col[base + t]
+                for t in range(n):
+                    out[j, t, ch] = acc[t]
+    for ch in range(ext.shape[1]):  # NaN where the window [t, t + m) holds a bad sample
+        last_bad = -1
+        for r in range(rows):
+            if not math.isfinite(ext[r, ch]):
+                last_bad = r
+            t = r - (m - 1)
+            if t >= 0 and last_bad >= t:
+                for j in range(k):
+                    out[j, t, ch] = np.nan
 
 
 def fir_filter(ext: np.ndarray, kernels: np.ndarray, warmup: int | np.ndarray = 0) -> np.ndarray:
@@ -57,28 +79,13 @@ def fir_filter(ext: np.ndarray, kernels: np.ndarray, warmup: int | np.ndarray = 
     c = ext.shape[1]
     if n <= 0:
         return np.empty((k, 0, c))
-    if n <= _LOOP_MAX_SAMPLES:
+    if n * m <= _DIRECT_MAX_WORK:
         out = np.empty((k, n, c))
         _direct_loops(np.ascontiguousarray(ext), np.ascontiguousarray(kernels), out)
         return _warm(out, warmup)
-    any_bad = not np.isfinite(ext).all()
-    if any_bad:
-        bad = ~np.isfinite(ext)
-        clean = np.where(bad, 0.0, ext)
-    else:
-        clean = ext
-    if n * m <= _DIRECT_MAX_WORK:
-        # per channel, one (n, m) x (m, k) product (not n products of one row each; and
-        # the same sums for a channel whatever the others, as a batched product is not)
-        taps = kernels[:, ::-1].T
-        out = np.empty((k, n, c))
-        for ch in range(c):
-            col = np.ascontiguousarray(clean[:, ch])
-            (s0,) = col.strides  # windows, oldest..newest, without a copy
-            win = as_strided(col, (n, m), (s0, s0), writeable=False)
-            out[:, :, ch] = (win @ taps).T
-    else:
-        out = _overlap_save(clean, kernels, n)
+    bad = ~np.isfinite(ext)
+    any_bad = bad.any()
+    out = _overlap_save(np.where(bad, 0.0, ext) if any_bad else ext, kernels, n)
     if any_bad:
         cs = np.concatenate((np.zeros((1, c), dtype=np.int64), np.cumsum(bad, axis=0)))
         hit = (cs[m:] - cs[:-m]) > 0  # (n, c): window [t, t + m) holds a bad sample

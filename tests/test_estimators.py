@@ -121,6 +121,43 @@ def test_chunk_invariance(method, params, chunk):
             np.testing.assert_allclose(parts[q], whole[q], rtol=0, atol=1e-12 * scale)
 
 
+FIR_VARIANTS = [(m, p) for m, p in ALL_VARIANTS if m not in BIT_EXACT]
+
+
+@pytest.mark.parametrize(("method", "params"), FIR_VARIANTS)
+def test_fir_methods_are_chunk_invariant_bit_for_bit_within_the_compiled_range(method, params):
+    """Blocks up to the compiled loops' bound (samples times taps) are summed in one
+    order whatever their size: any cut of a stream into such blocks (a live rig's
+    messages, the worker's merged segments) gives the same bits, non-finite samples
+    included; only longer blocks (the FFT) round otherwise."""
+    from estimators.fir import _DIRECT_MAX_WORK
+
+    taps = estimators.create(method, H_S, **params).kernels.shape[1]
+    longest = _DIRECT_MAX_WORK // taps  # samples of the longest block the loops take
+    span = min(longest, 1000)  # (a short kernel's bound is past any stream worth cutting)
+    y = _signal(3 * taps + 4 * span + 37)  # warm, then a NaN's window, then warm again
+    y[taps + span] = np.nan  # (a non-finite sample leaves the output as its window does)
+    rng = np.random.default_rng(3)
+    outs = []
+    for cut in ("ones", "random", "longest"):
+        est = estimators.create(method, H_S, **params)
+        sizes = {
+            "ones": [1] * len(y),
+            "random": rng.integers(1, min(longest, len(y)) + 1, size=len(y)).tolist(),
+            "longest": [longest] * len(y),
+        }[cut]
+        parts, i = [], 0
+        for size in sizes:
+            if i >= len(y):
+                break
+            parts.append(_outputs(est, y[i : i + size]))
+            i += size
+        outs.append(np.concatenate(parts, axis=1))
+    assert np.isnan(outs[0]).any() and np.isfinite(outs[0]).any()
+    for other in outs[1:]:
+        np.testing.assert_array_equal(other, outs[0])
+
+
 @pytest.mark.parametrize(("method", "params"), ALL_VARIANTS)
 def test_channels_are_independent(method, params):
     y = _signal(1500, channels=3)

@@ -4,7 +4,7 @@ A fixed input goes through the real command line (``derivscope serve`` in one pr
 two ``derivscope rig`` in others, Zenoh on loopback): ``bench``, a replayed recording
 with its analytic reference and its truth, in real time; ``daq``, a rig piped in with
 no reference and :data:`GAP_ROWS` missing (a long step of its own clock: the estimators
-restart). The service
+restart), its lines written as a DAQ delivers them (:func:`feed_daq`). The service
 runs its default methods, a delayed one and one more, each of these two with a
 parameter. The test collects every estimates and metrics message, reads the recording
 back and compares with ``tests/data/golden_service.npz``:
@@ -16,8 +16,9 @@ back and compares with ``tests/data/golden_service.npz``:
 * the recording: its entities and their series names; every per-sample entity
   (position, velocity and acceleration with their references, errors), time and values,
   exactly;
-* but a FIR-filtered method (:data:`BLOCK_ROUNDED`) exactly only in the segments both
-  runs had: its last bits follow the block size, and timing decides the blocks;
+* but a FIR-filtered method (:data:`BLOCK_ROUNDED`) to :data:`BLOCK_ATOL` where either
+  run filtered a sample in a block long enough for the FFT (timing decides the blocks;
+  every shorter block sums in one order);
 * the metrics messages and the recording's rolling-metrics entities at every ``seq``
   both runs took a metric at: exactly, but for the MSE and STD figures, which depend on
   timing in their last bits (:data:`FIGURES_RTOL`).
@@ -40,6 +41,7 @@ stored once.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import hashlib
 import itertools
 import json
@@ -84,14 +86,25 @@ METRICS_ENTITY = "/metrics/"  # in an entity path: rolling figures, one row per 
 # figures are compared to this; counts, times and everything else exactly.
 FIGURES_RTOL = 1e-9
 # Methods whose outputs depend in their last bits on how the samples were split into
-# blocks: FIR filtering (estimators/fir.py) sums in compiled loops for blocks of up to 32
-# samples, by a matrix product for medium ones and by FFT overlap-save for long ones;
-# tests/test_estimators.py holds them chunk-invariant to 1e-12 of the output's scale
-# (the other methods bit for bit). A sample of theirs that came in a segment the golden
-# run had too is compared exactly, any other to BLOCK_ATOL of the series' largest value.
+# blocks: FIR filtering (estimators/fir.py) sums in compiled loops, in one order whatever
+# the block, for blocks of up to _DIRECT_MAX_WORK samples times taps (655 samples of the
+# algebraic's 200 taps), and by FFT overlap-save for longer ones (tests/test_estimators.py:
+# bit for bit within the loops' range, to 1e-12 of the output's scale across it). The
+# worker merges what is queued into one segment, split where the estimators restart
+# (this input: the daq rig's long step); a sample of theirs that either run filtered in
+# a piece longer than that is compared to BLOCK_ATOL of the series' largest value, any
+# other exactly.
 BLOCK_ROUNDED = ("algebraic",)
 BLOCK_ATOL = 1e-12
 TIMEOUT = 60.0  # s, for each wait of a run
+# The piped rig's lines are written DAQ_ROWS at a time, each group when its last row
+# exists (the rows' own times, from the first estimates on), as a DAQ delivers them. A
+# pipe written flat out arrives in one burst that the worker merges into one segment:
+# one estimates message of the whole stream (about 320 kB), which Zenoh fragments
+# through a transmit queue of two 64 kB batches and, under its drop policy, drops whole
+# when the service's transmit thread does not run within 50 ms (a loaded host): the
+# test would see none of the rig's samples.
+DAQ_ROWS = 10
 
 
 # -- the input ----------------------------------------------------------------------------
@@ -216,6 +229,8 @@ def run_service(workdir: Path, port: int, inputs: dict[str, str]) -> Run:
     logs = {name: open(workdir / f"{name}.log", "w+") for name in ("serve", "bench", "daq")}
     session = _session(port)
     collector = _Collector(session)
+    stop = threading.Event()  # (ends the feeder of the piped rig)
+    feeder = None
     try:
         with running(serve, stdout=logs["serve"], stderr=subprocess.STDOUT) as svc:
             # a publisher's samples before its first match are lost: the rigs start once
@@ -223,10 +238,16 @@ def run_service(workdir: Path, port: int, inputs: dict[str, str]) -> Run:
             up = wait_until(lambda: svc.poll() is not None or _status_ok(session), TIMEOUT)
             assert up and svc.poll() is None, _tail(logs["serve"])
             with (
-                open(workdir / "daq.csv") as daq_in,
                 running(bench, stdout=logs["bench"], stderr=subprocess.STDOUT) as p_bench,
-                running(daq, stdin=daq_in, stdout=logs["daq"], stderr=subprocess.STDOUT) as p_daq,
+                running(
+                    daq, stdin=subprocess.PIPE, stdout=logs["daq"], stderr=subprocess.STDOUT
+                ) as p_daq,
             ):
+                started = lambda: collector.samples()["daq"] > 0  # noqa: E731
+                feeder = threading.Thread(
+                    target=feed_daq, args=(p_daq.stdin, inputs["daq"], started, stop)
+                )
+                feeder.start()
                 want = expected_samples()
                 done = wait_until(lambda: collector.samples() == want, TIMEOUT)
                 assert done, f"samples {collector.samples()}, want {want}: {_tail(logs['serve'])}"
@@ -236,12 +257,41 @@ def run_service(workdir: Path, port: int, inputs: dict[str, str]) -> Run:
             assert svc.wait(timeout=TIMEOUT) == 0, _tail(logs["serve"])
         time.sleep(0.2)  # (the last metrics, sent as the service stops, come in)
     finally:
+        stop.set()
+        if feeder is not None:
+            feeder.join(timeout=TIMEOUT)
         collector.close()
         session.close()
         for f in logs.values():
             f.close()
     with collector.lock:
         return Run(collector.estimates, collector.metrics, rrd, time.monotonic() - began)
+
+
+def feed_daq(pipe, text: str, started, stop: threading.Event) -> None:
+    """Write the piped rig's CSV ``text`` to ``pipe`` as a DAQ delivers it: the header
+    and the first :data:`DAQ_ROWS` rows, then, once ``started()`` (its first estimates
+    came back: the rig publishes) or :data:`TIMEOUT` s, :data:`DAQ_ROWS` rows at a time
+    when the last of them exists; then the end of input. The samples carry the rows'
+    own times: the pace decides how they arrive, not their numbers."""
+    header, *rows = text.splitlines(keepends=True)
+    times = [float(r.split(",", 1)[0]) for r in rows]
+    try:
+        pipe.write(header + "".join(rows[:DAQ_ROWS]))
+        pipe.flush()
+        wait_until(lambda: started() or stop.is_set(), TIMEOUT)
+        origin = time.monotonic() - times[DAQ_ROWS - 1]
+        for lo in range(DAQ_ROWS, len(rows), DAQ_ROWS):
+            hi = min(lo + DAQ_ROWS, len(rows))
+            if stop.wait(max(0.0, origin + times[hi - 1] - time.monotonic())):
+                return
+            pipe.write("".join(rows[lo:hi]))
+            pipe.flush()
+    except (BrokenPipeError, ValueError):  # (the rig is gone: its log says why)
+        return
+    finally:
+        with contextlib.suppress(BrokenPipeError, ValueError):
+            pipe.close()
 
 
 def _tail(f, n: int = 3000) -> str:
@@ -453,11 +503,24 @@ def difference(got: np.ndarray, want: np.ndarray, loose: np.ndarray | None = Non
     return f"{len(where)} of {got.size} differ, first at {i}: {got[i]!r}, golden {want[i]!r}"
 
 
-def same_segment(got: np.ndarray, want: np.ndarray, seq: np.ndarray) -> np.ndarray:
-    """For each ``seq``: did it come in a segment (``seq``, samples) both runs had?"""
+def restarts(rig: str) -> list[int]:
+    """The seqs at which ``rig``'s estimators restart (the daq rig's long step)."""
+    return [GAP_ROWS[0]] if rig == "daq" else []
+
+
+def fft_filtered(segs: np.ndarray, seq: np.ndarray, rig: str) -> np.ndarray:
+    """For each ``seq``: did the FIR filter it in a block longer than its compiled loops
+    take (a segment (``seq``, samples) between two restarts: one block)?"""
+    import estimators
+    from estimators.fir import _DIRECT_MAX_WORK
+
+    longest = _DIRECT_MAX_WORK // estimators.create("algebraic", H).kernels.shape[1]
     out = np.zeros(len(seq), dtype=bool)
-    for start, n in {tuple(x) for x in got.tolist()} & {tuple(x) for x in want.tolist()}:
-        out[(seq >= start) & (seq < start + n)] = True
+    for start, n in segs.tolist():
+        edges = [start, *(r for r in restarts(rig) if start < r < start + n), start + n]
+        for lo, hi in zip(edges[:-1], edges[1:], strict=True):
+            if hi - lo > longest:
+                out[(seq >= lo) & (seq < hi)] = True
     return out
 
 
@@ -472,7 +535,7 @@ def _method_and_rig(key: str) -> tuple[str, str]:
 
 def per_sample_differences(got: Golden, want: Golden, keys: list[str]) -> dict[str, str]:
     """The series ``keys`` (one row per sample each) missing or different; a series of
-    a :data:`BLOCK_ROUNDED` method loosely outside the segments both runs had."""
+    a :data:`BLOCK_ROUNDED` method loosely where either run filtered by FFT."""
     out = {k: "missing" for k in keys if k not in got.series}
     for k in [k for k in keys if k in got.series]:
         method, rig = _method_and_rig(k)
@@ -482,7 +545,9 @@ def per_sample_differences(got: Golden, want: Golden, keys: list[str]) -> dict[s
                 seq = want.series[f"est/{rig}/seq"]
             else:
                 seq = _seq_of(want.series[k.rsplit(":", 1)[0] + ":time"], want.series, rig)
-            loose = ~same_segment(got.segments[rig], want.segments[rig], seq)
+            loose = fft_filtered(got.segments[rig], seq, rig) | fft_filtered(
+                want.segments[rig], seq, rig
+            )
         if (d := difference(got.series[k], want.series[k], loose)) is not None:
             out[k] = d
     return out

@@ -141,9 +141,18 @@ def _check_offline(watch: Watch, rig: str, service: str) -> int:
     computation over the samples from there; the number of samples compared."""
     compared = 0
     for method in METHODS:
-        rows = sorted((x for x in watch.est[(rig, method)] if x[1] == service), key=lambda x: x[2])
+        rows = sorted(
+            (x for x in watch.estimates(rig, method) if x[1] == service), key=lambda x: x[2]
+        )
         first, ends = rows[0][2], [x[2] + len(x[3]) for x in rows]
-        assert [x[2] for x in rows[1:]] == ends[:-1], (rig, method)  # contiguous
+        missing = [
+            (e, s) for e, s in zip(ends[:-1], [x[2] for x in rows[1:]], strict=True) if e != s
+        ]
+        if missing:  # (the member's status of the rig: a gap it counted, or a message lost here)
+            said = {m["name"]: m["rigs"].get(rig) for m in watch.members()}.get(service)
+            raise AssertionError(
+                f"{rig} {method} by {service}: seqs [end, next) missing {missing}; {said}"
+            )
         with watch.lock:  # every sample the member estimated, as the test saw them
             ys = dict(watch.y[rig])
         if first not in ys:  # the test's subscription came too late for this rig's start

@@ -279,12 +279,17 @@ def test_bookkeeping_is_bounded_and_names_are_escaped():
     assert len(orjson.dumps(st)) < 100_000
 
 
-def test_kill_9_of_the_whole_group_loses_about_a_second_and_view_repairs_it(tmp_path, port):
+def test_kill_9_of_the_whole_group_loses_only_what_the_recording_held_and_view_repairs_it(
+    tmp_path, port
+):
     """No process survives to write the footer: `derivscope view` repairs the file
-    (`rerun rrd merge`) and everything older than about a second of the kill is there."""
+    (`rerun rrd merge`) and everything but the rows the recording still held is there: a
+    file alone gets a rig's rows every ``FILE_LOG_INTERVAL`` s of sample time, and the
+    hand-over, Rerun's batcher and its writer hold about a second more."""
     import json
     import os
 
+    from service.core.config import FILE_LOG_INTERVAL
     from service.core.messages import status_key
     from viewer import view
 
@@ -312,7 +317,8 @@ def test_kill_9_of_the_whole_group_loses_about_a_second_and_view_repairs_it(tmp_
     assert fixed != out and rrd.verify(fixed).returncode == 0
     assert view.rigs_in(fixed) == ["rig0"]
     t, _ = rrd.scalars(fixed)["/rig/rig0/position/measured"]
-    assert len(t) >= samples - 2000  # at most ~1 s flush + ~1 s write-back lost
+    held = round((FILE_LOG_INTERVAL + 1.0) / 1e-3)  # samples of a 1 kHz rig
+    assert len(t) >= samples - held, (len(t), samples, held)
 
 
 def test_a_busy_worker_gathers_input_and_stops_when_the_load_goes():

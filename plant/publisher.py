@@ -222,12 +222,12 @@ def publish(
         start = time.monotonic()
         shortest = min(histories.values(), default=0.0)  # (what every rig still holds)
         loss = _LossWatch(probes[source.rig_ids[0]], log, source.rig_ids, asked, shortest)
-        for batches in source.batches(batch):
-            if stop.is_set() or not _paced(batches, start, speed, stop, stats):
+        for block in source.messages(batch):
+            if stop.is_set() or not _paced(block, start, speed, stop, stats):
                 break
             per_rig: dict[str, int] = {}
-            for b in batches:
-                pubs[b.rig].put(wire.encode_position(b))
+            for b, payload in block:
+                pubs[b.rig].put(payload)
                 stats.messages += 1
                 per_rig[b.rig] = per_rig.get(b.rig, 0) + len(b)
                 stats.ends[b.rig] = b.seq + len(b)
@@ -312,18 +312,18 @@ def _declared(
 
 
 def _paced(
-    batches: list[wire.PositionBatch],
+    block: list[tuple[wire.PositionBatch, bytes]],
     start: float,
     speed: float,
     stop: threading.Event,
     stats: PublishStats,
 ) -> bool:
-    """Wait until the last sample of ``batches`` exists (``start + t_last / speed``, its
+    """Wait until the last sample of ``block``'s batches exists (``start + t_last / speed``, its
     own sample time; at once for ``speed`` 0, or when late: the lag is kept); False if
     stopped meanwhile."""
     if speed <= 0:
         return True
-    due = start + max(float(b.t[-1]) for b in batches) / speed
+    due = start + max(float(b.t[-1]) for b, _ in block) / speed
     now = time.monotonic()
     if due > now:
         return not stop.wait(due - now)

@@ -32,7 +32,7 @@ from .log_reader import (
 from .params import ControllerParams, DaqParams, RigParams, SensorParams
 from .sensor import Sensor, SensorArray
 from .simulation import CONTROL_H, PlantSimulation
-from .wire import RIG_ID, LoopSignals, PositionBatch, Signals
+from .wire import RIG_ID, LoopSignals, PositionBatch, Signals, encode_position
 
 
 class Source:
@@ -62,6 +62,11 @@ class Source:
             if not out:
                 return
             yield out
+
+    def messages(self, n: int) -> Iterator[list[tuple[PositionBatch, bytes]]]:
+        """:meth:`batches`, each batch beside its wire message (:func:`encode_position`)."""
+        for block in self.batches(n):
+            yield [(b, encode_position(b)) for b in block]
 
 
 def rig_names(count: int, first: int = 0) -> list[str]:
@@ -294,10 +299,11 @@ def simulated_rig(bench, **kw) -> SimulatedRig:
 
 class Precomputed(Source):
     """A finite ``source`` read to its end before the stream starts, in blocks of
-    ``block`` sampling periods; :meth:`read` then hands out the same blocks from memory.
-    A load test's publisher spends its CPU on encoding and sending, not on simulating
-    (the simulated bench costs about 60 us of CPU per rig and message of 10 samples,
-    :mod:`plant.bench`); the samples are those the source would have streamed."""
+    ``block`` sampling periods, and encoded; :meth:`read` and :meth:`messages` then
+    hand out the same blocks and wire messages from memory. A load test's publisher
+    spends its CPU on sending, not on simulating (the simulated bench costs about 60 us
+    of CPU per rig and message of 10 samples, :mod:`plant.bench`) nor on encoding
+    (about 14 us a message); the samples are those the source would have streamed."""
 
     def __init__(self, source: Source, block: int) -> None:
         if source.total is None:
@@ -307,7 +313,7 @@ class Precomputed(Source):
         self.source, self.block = source, block
         self.h, self.rig_ids, self.total = source.h, source.rig_ids, source.total
         self.kind = source.kind
-        self._blocks = list(source.batches(block))
+        self._blocks = list(source.messages(block))
         self._next = 0
 
     def info(self, rig: str) -> dict | None:
@@ -315,6 +321,13 @@ class Precomputed(Source):
 
     def read(self, n: int) -> list[PositionBatch]:
         """The next block (``n`` must be the ``block`` it was read in); [] at the end."""
+        return [b for b, _ in self._take(n)]
+
+    def messages(self, n: int) -> Iterator[list[tuple[PositionBatch, bytes]]]:
+        while out := self._take(n):
+            yield out
+
+    def _take(self, n: int) -> list[tuple[PositionBatch, bytes]]:
         if n != self.block:
             raise ValueError(f"this stream was precomputed in blocks of {self.block}, not {n}")
         if self._next >= len(self._blocks):

@@ -242,6 +242,11 @@ def test_a_precomputed_stream_hands_out_the_sources_own_blocks_then_ends():
     got = [_flat(bs) for bs in ahead.batches(10)]
     assert got == want and len(got) >= 40
     assert ahead.read(10) == [] and ahead.rig_ids == ["rig0", "rig1", "rig2"]
+    # its wire messages, encoded ahead, are the live source's, message for message
+    live = [[(b.rig, b.seq, p) for b, p in block] for block in make().messages(10)]
+    told = [[(b.rig, b.seq, p) for b, p in block] for block in Precomputed(make(), 10).messages(10)]
+    assert told == live and len(told) == len(want)
+    assert all(wire.decode_position(p).seq == seq for block in told for _, seq, p in block)
     assert ahead.info("rig1") == make().info("rig1")
     with pytest.raises(ValueError, match="blocks of 10, not 5"):
         ahead.read(5)

@@ -84,7 +84,7 @@ def encode_estimates(
     name to anything with those three arrays; ``service`` names the group member that
     computed it. A delayed method (a smoother) also has ``delay`` (s, from ``delays``):
     its values at ``t`` are of the time ``t - delay``. One message for all methods: one
-    encode and one put per segment."""
+    encode and one put per segment (or per part of a long one)."""
     delays = delays or {}
     out = {}
     for name, e in estimates.items():

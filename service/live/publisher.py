@@ -17,6 +17,7 @@ from collections import Counter
 import zenoh
 from zenoh import ext
 
+from estimators import Estimate
 from plant.wire import PositionBatch
 
 from ..core import messages
@@ -25,6 +26,12 @@ from ..core.pipeline import MetricsReport
 from ..core.progress import attachment
 
 LEARNING_S = 1.0  # s after its declaration that a publisher may still be learning its matches
+# The most samples one estimates message covers (about 330 bytes a sample with four
+# methods: 33 kB). Zenoh sends a message under its default congestion control only if
+# it fits its transmit queue within its wait (1 ms, 50 ms for a message in pieces), and
+# drops it whole otherwise, uncounted: a long merged segment (a service that fell
+# behind, or a rig piped in flat out) goes out in messages that each fit one batch.
+MAX_MESSAGE_SAMPLES = 100
 
 
 def metrics_message(config: ServiceConfig, rig: str, report: MetricsReport) -> dict:
@@ -111,13 +118,20 @@ class Publisher:
             self.log(f"estimates and metrics keep no history: {exc}")
 
     def estimates(self, b: PositionBatch, estimates: dict, delays: dict[str, float]) -> None:
-        """Every method's estimates of segment ``b``, one message."""
-        payload = messages.encode_estimates(b.rig, b.seq, b.t, estimates, self.member, delays)
-        per_s = 1.0 / (len(b) * b.h) if b.h > 0 else 1.0
-        att = attachment(b.seq + len(b), self.group)
-        self._put(messages.estimates_key(b.rig), payload, per_s, att)
-        self.counts["samples_in"] += len(b)
-        self.counts["estimates_out"] += len(estimates)
+        """Every method's estimates of segment ``b``: one message, or one per
+        :data:`MAX_MESSAGE_SAMPLES` samples of a longer segment, in order."""
+        n = len(b)
+        per_s = 1.0 / (min(n, MAX_MESSAGE_SAMPLES) * b.h) if b.h > 0 else 1.0
+        key = messages.estimates_key(b.rig)
+        for lo in range(0, max(n, 1), MAX_MESSAGE_SAMPLES):
+            hi = min(n, lo + MAX_MESSAGE_SAMPLES)
+            part = estimates if lo == 0 and hi == n else _samples(estimates, lo, hi)
+            payload = messages.encode_estimates(
+                b.rig, b.seq + lo, b.t[lo:hi], part, self.member, delays
+            )
+            self._put(key, payload, per_s, attachment(b.seq + hi, self.group))
+            self.counts["estimates_out"] += len(estimates)
+        self.counts["samples_in"] += n
 
     def metrics(self, rig: str, msg: dict, per_s: float = 10.0) -> None:
         """A metrics message (:func:`metrics_message`) of ``rig`` (about ``per_s`` a
@@ -132,3 +146,11 @@ class Publisher:
                 p.undeclare()
         self._pubs.clear()
         self._kept.clear()
+
+
+def _samples(estimates: dict, lo: int, hi: int) -> dict[str, Estimate]:
+    """Every method's estimates of samples ``[lo, hi)`` of a segment (views)."""
+    return {
+        name: Estimate(e.position[lo:hi], e.velocity[lo:hi], e.acceleration[lo:hi])
+        for name, e in estimates.items()
+    }

@@ -1,0 +1,76 @@
+"""The service's estimates publisher over a real Zenoh session on loopback: a long
+segment goes out in messages of at most MAX_MESSAGE_SAMPLES samples, in order, which
+together are the segment, each with the seq after it as its attachment."""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+from collections import Counter
+
+import numpy as np
+import zenoh
+
+from estimators import Estimate
+from plant.wire import PositionBatch
+from service.core import messages
+from service.core.progress import read_attachment
+from service.core.zenoh_session import make_config
+from service.live.publisher import MAX_MESSAGE_SAMPLES, Publisher
+
+
+def _segment(n: int, seq: int) -> tuple[PositionBatch, dict]:
+    h = 1e-3
+    t = (seq + np.arange(n)) * h
+    rng = np.random.default_rng(n)
+    est = {
+        "a": Estimate(rng.normal(size=n), rng.normal(size=n), rng.normal(size=n)),
+        "b": Estimate(np.full(n, np.nan), rng.normal(size=n), rng.normal(size=n)),
+    }
+    return PositionBatch("rig7", seq, h, t, rng.normal(size=n)), est
+
+
+def test_a_long_segment_goes_out_in_messages_of_at_most_the_cap_in_order(port):
+    n, seq = 2 * MAX_MESSAGE_SAMPLES + 37, 5000
+    got, lock, done = [], threading.Lock(), threading.Event()
+
+    def on(sample: zenoh.Sample) -> None:
+        with lock:
+            got.append((json.loads(sample.payload.to_bytes()), sample.attachment.to_bytes()))
+            if sum(len(m["t"]) for m, _ in got) >= n + 10:
+                done.set()
+
+    listen = f"tcp/127.0.0.1:{port}"
+    with (
+        zenoh.open(make_config([listen], [])) as pub_session,
+        zenoh.open(make_config([], [listen])) as sub_session,
+    ):
+        sub = sub_session.declare_subscriber(messages.estimates_key("rig7"), on)
+        counts = Counter()
+        publisher = Publisher(pub_session, "member0", counts)
+        b, est = _segment(n, seq)
+        short, short_est = _segment(10, seq + n)
+        time.sleep(0.5)  # (the subscriber known to the session)
+        publisher.estimates(b, est, {})
+        publisher.estimates(short, short_est, {})
+        assert done.wait(20), f"got {sum(len(m['t']) for m, _ in got)} of {n + 10} samples"
+        sub.undeclare()
+        publisher.close()
+    sizes = [len(m["t"]) for m, _ in got]
+    assert sizes == [MAX_MESSAGE_SAMPLES, MAX_MESSAGE_SAMPLES, 37, 10]
+    starts = [m["seq"] for m, _ in got]
+    assert starts == [seq, seq + MAX_MESSAGE_SAMPLES, seq + 2 * MAX_MESSAGE_SAMPLES, seq + n]
+    assert [read_attachment(a) for _, a in got] == [
+        (s + k, "derivscope") for s, k in zip(starts, sizes, strict=True)
+    ]
+    parts = got[:3]
+    t = np.concatenate([m["t"] for m, _ in parts])
+    assert np.array_equal(t, b.t)
+    for name, e in est.items():
+        for q in ("position", "velocity", "acceleration"):
+            values = np.concatenate(
+                [np.array(m["methods"][name][q], dtype=float) for m, _ in parts]
+            )
+            assert np.array_equal(values, getattr(e, q), equal_nan=True), (name, q)
+    assert counts["samples_in"] == n + 10 and counts["estimates_out"] == 4 * len(est)

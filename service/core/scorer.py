@@ -48,23 +48,27 @@ def _score_block(
     d, ref, t, fit, start, late, late_t, main, pos, steady, smooth, pos_s, steady_s
 ):  # pragma: no cover - compiled
     """One block's scoring when no method is late, in one call: the errors
-    ``e[i, j, q, r] = d[i, j, q] - ref[i, q, r]`` into the rolling window ``main`` (ring,
-    shift, s1, s2, count at ``pos``) and the steady sums (n, mean, M2 from ``start`` s);
-    the estimates ``D`` samples back (the delay line ``late``, their times ``late_t``)
-    against the smoothed fit ``fit`` into ``smooth`` and ``steady_s``. Returns the
-    errors and the two rings' new positions."""
-    n, m = d.shape[0], d.shape[1]
+    ``e[i, j, q, r] = d[2 j + q, i] - ref[2 r + q, i]`` (``d``: each method's velocity
+    and acceleration rows, ``ref``: analytic v, a, truth v, a) into the rolling window
+    ``main`` (ring, shift, s1, s2, count at ``pos``) and the steady sums (n, mean, M2 from
+    ``start`` s); the estimates ``D`` samples back (the delay line ``late``, their times
+    ``late_t``) against the smoothed fit ``fit`` into ``smooth`` and ``steady_s``. Returns
+    the errors and the two rings' new positions."""
+    n, m = d.shape[1], d.shape[0] // 2
     err = np.empty((n, m * 4))
+    rows = np.empty((n, m * 2))
     for i in range(n):
         for j in range(m):
             for q in range(2):
+                x = d[j * 2 + q, i]
+                rows[i, j * 2 + q] = x
                 for r in range(2):
-                    err[i, j * 4 + q * 2 + r] = d[i, j, q] - ref[i, q, r]
+                    err[i, j * 4 + q * 2 + r] = x - ref[r * 2 + q, i]
     ring, shift, s1, s2, count = main
     pos = rolling_push(ring, pos, shift, s1, s2, count, err)
     if not t[n - 1] < start:
         steady_merge(t, err, start, steady[0], steady[1], steady[2])
-    back = delayed_rows(late, d.reshape(n, m * 2))
+    back = delayed_rows(late, rows)
     e_s = np.empty((n, m * 2))
     for i in range(n):
         for k in range(m * 2):
@@ -75,6 +79,17 @@ def _score_block(
     if not t_back[n - 1] < start:
         steady_merge(t_back, e_s, start, steady_s[0], steady_s[1], steady_s[2])
     return err, pos, pos_s
+
+
+def _nan(n: int, cache: dict[int, np.ndarray] = {}) -> np.ndarray:  # noqa: B006 - the cache
+    """A read-only row of ``n`` NaN (what a missing method or reference scores with)."""
+    row = cache.get(n)
+    if row is None:
+        if len(cache) > 64:
+            cache.clear()
+        row = cache[n] = np.full(n, np.nan)
+        row.flags.writeable = False
+    return row
 
 
 class LoopScore:
@@ -217,33 +232,30 @@ class Scorer:
         and steady moments; the smoothed reference's pairs; the loop's figures. Returns
         the errors against ``primary`` (None: no reference in the stream)."""
         n, m = len(b), len(self.names)
-        d = np.empty((n, m, 2, 1))  # estimates: velocity, acceleration per method
-        for i, name in enumerate(self.names):
+        nan = _nan(n)
+        rows = []  # estimates: velocity, acceleration per method, one row each (2 m, n)
+        for name in self.names:
             e = est.get(name)
-            if e is None:
-                d[:, i] = np.nan
-            else:
-                d[:, i, 0, 0] = e.velocity
-                d[:, i, 1, 0] = e.acceleration
-        ref = np.empty((n, 1, 2, 2))  # references: quantity x (analytic, truth)
-        for r, sig in enumerate((b.analytic, b.truth)):
-            if sig is None:
-                ref[:, 0, :, r] = np.nan
-            else:
-                ref[:, 0, 0, r] = sig.v
-                ref[:, 0, 1, r] = sig.a
-        if self.delays:  # a late method against the references of the sample it is of
-            past = self._past_refs.extend(ref.reshape(n, 4))
-            ref = np.stack([past[len(past) - n - k : len(past) - k] for k in self.delays], 1)
-            ref = ref.reshape(n, m, 2, 2)
+            rows += (nan, nan) if e is None else (e.velocity, e.acceleration)
+        d2 = np.array(rows) if rows else np.empty((0, n))
+        refs = []  # references: analytic v, a, truth v, a, one row each (4, n)
+        for sig in (b.analytic, b.truth):
+            refs += (nan, nan) if sig is None else (sig.v, sig.a)
+        ref2 = np.array(refs)
         if not self.delays and self._one_call(n):
-            err = self._score_in_one_call(b, d, ref).reshape(n, m, 2, 2)
+            err = self._score_in_one_call(b, d2, ref2).reshape(n, m, 2, 2)
         else:
+            d = d2.reshape(m, 2, n).transpose(2, 0, 1)[..., None]  # (n, m, 2, 1)
+            ref = ref2.reshape(2, 2, n).transpose(2, 1, 0)[:, None]  # (n, 1, quantity, ref)
+            if self.delays:  # a late method against the references of the sample it is of
+                past = self._past_refs.extend(np.ascontiguousarray(ref.reshape(n, 4)))
+                ref = np.stack([past[len(past) - n - k : len(past) - k] for k in self.delays], 1)
+                ref = ref.reshape(n, m, 2, 2)
             err = d - ref  # (n, m, 2, 2), by broadcasting
             flat = err.reshape(n, -1)
             self.rolling.update(flat)
             self.steady.update(b.t, flat)
-            self._score_smoothed(b, d.reshape(n, m, 2))
+            self._score_smoothed(b, np.ascontiguousarray(d.reshape(n, m, 2)))
         if b.loop is not None:
             self.loop.update(b)
         return None if primary is None else err[:, :, :, REFERENCES.index(primary)]
@@ -255,14 +267,15 @@ class Scorer:
 
     def _score_in_one_call(self, b: PositionBatch, d: np.ndarray, ref: np.ndarray) -> np.ndarray:
         """:meth:`score`'s errors and moments, and the smoothed reference's, when no method
-        is late: what the two-step path gives, in one compiled call."""
+        is late (``d``: each method's velocity and acceleration rows; ``ref``: analytic v,
+        a, truth v, a): what the two-step path gives, in one compiled call."""
         n = len(b)
         fit = self.smoother.fit(b.y, b.t)
         r, rs = self.rolling, self.rolling_s
         t = np.ascontiguousarray(b.t, dtype=np.float64)
         err, r.pos, rs.pos = _score_block(
-            d[..., 0],
-            ref[:, 0],
+            d,
+            ref,
             t,
             fit,
             float(self.steady.start),

@@ -112,8 +112,9 @@ class Chromium:
         running_for: float = float("inf"),
     ) -> tuple[bytes, bool, str]:
         """Open ``url``, wait for the Rerun app, screenshot until ``plots_drawn`` or
-        timeout (then ``settle`` s more, for the rest of a recording to stream in), or
-        until the app has been running ``running_for`` s without drawing them.
+        timeout (then until two screenshots 0.5 s apart are the same, at most ``settle``
+        s more: the rest of a recording streamed in), or until the app has been running
+        ``running_for`` s without drawing them.
 
         Returns ``(last png, drawn?, note)``; fails fast if the viewer panicked.
         """
@@ -139,9 +140,12 @@ class Chromium:
                 running_since = time.monotonic()
             if state == "running" and plots_drawn(png, rgb):
                 note = "drawn"
-                if settle > 0:
-                    time.sleep(settle)
-                    png = drv.get_screenshot_as_png()
+                still_by = time.monotonic() + settle
+                while time.monotonic() < still_by:
+                    time.sleep(0.5)
+                    last, png = png, drv.get_screenshot_as_png()
+                    if png == last:
+                        break
                 break
             if running_since is not None and time.monotonic() - running_since > running_for:
                 note = f"running {running_for:g} s, not drawn"

@@ -11,9 +11,9 @@ import subprocess
 
 import pytest
 
-from service.bench import launch
+from service.bench import launch, rig
 from service.bench.report import Column, Format, Table, markdown
-from service.cli import main
+from service.cli import build_parser, main
 from service.core import messages, zenoh_session
 
 from .markdown import tables
@@ -104,19 +104,26 @@ def test_bench_rig_as_markdown_and_json():
     assert all(float(r["x real time"]) > 0 for r in table)
     assert {r["loop on"] for r in table} == {"the true state (open)"}
     assert {float(r["h (ms)"]) for r in table} == {1.0}
-    js = _bench("rig", "--rigs", "1", "--seconds", "0.2", "--feedback", "backward", "H=0.005")
-    assert js.returncode == 0, js.stderr  # the text table, the loop named in it
-    assert "backward H=0.005" in js.stdout.splitlines()[1]
     js = _bench(
         "rig", "--rigs", "1", "--seconds", "0.2", "--feedback", "backward", "H=0.005", "--json"
     )
+    assert js.returncode == 0, js.stderr
     (row,) = _json_lines(js.stdout)
     assert row["feedback"] == "backward H=0.005" and row["rigs"] == 1
     assert row["x_realtime"] == pytest.approx(row["simulated_s"] / row["wall_s"])
+    # without --json the bench prints its text table: the same run's, the loop named in it
+    args = build_parser().parse_args(["bench", "rig", "--feedback", "backward", "H=0.005"])
+    assert args.format is Format.TEXT
+    text = rig.report([row], Format.TEXT).splitlines()
+    assert len(text) == 2 and "backward H=0.005" in text[1]
 
 
-def test_bench_service_offline_as_markdown_and_json():
+def test_bench_service_offline_as_json_and_as_markdown():
+    """One run's JSON lines, and the markdown tables the bench prints for the same figures
+    (the bench takes seconds a run: its markdown is rendered from the run's parsed rows)."""
     import numpy as np
+
+    from service.bench import offline
 
     js = _bench("service", "--offline", "--seconds", "0.5", "--json")
     assert js.returncode == 0, js.stderr
@@ -138,14 +145,23 @@ def test_bench_service_offline_as_markdown_and_json():
     us = np.array([r["us_per_message"] for r in rows[:5]])
     want = np.linalg.lstsq(np.stack((1 / k, np.ones(5)), 1), us)[0]
     assert [fit["per_rig_pass_us"], fit["per_message_us"]] == pytest.approx(want, abs=0.051)
-    md = _bench("service", "--offline", "--seconds", "0.5", "--markdown")
-    assert md.returncode == 0, md.stderr
-    table, fitted, labs = tables(md.stdout)
+    table, fitted, labs = tables(offline.report(lines, Format.MARKDOWN))
     assert [r["banks"] for r in labs] == ["own", "shared"] * 3
     assert [r["mode"] for r in table] == ["estimate"] * 5 + ["estimate+record"]
     assert {r["methods"] for r in table} == {str(rows[0]["methods"])}
     assert all(float(r["us per message"]) > 0 and float(r["x real time"]) > 0 for r in table)
-    assert set(fitted[0]) == {"us per rig and pass", "us per message"}
+    for r, row in zip(table, rows, strict=True):  # each cell the run's own figure
+        assert r["us per message"] == f"{row['us_per_message']:.0f}"
+        assert r["x real time"] == f"{row['x_realtime']:.1f}"
+    for r, row in zip(labs, lab, strict=True):
+        assert int(r["rigs per pass"]) == row["rigs"]
+        assert r["us per rig and pass (1 message)"] == f"{row['us_per_rig_pass']:.0f}"
+    assert fitted == [
+        {
+            "us per rig and pass": f"{fit['per_rig_pass_us']:.0f}",
+            "us per message": f"{fit['per_message_us']:.0f}",
+        }
+    ]
 
 
 # --- the shared table and the rigs' summaries -------------------------------------------

@@ -153,6 +153,18 @@ def test_ghosts_slots_and_a_tiny_h_leave_the_good_rig_alone(port):
     assert "[huge] oversize: payload of 104857600 bytes > cap 1048576" in err
 
 
+WARM_SAMPLES = 3000  # a rig's samples served before an attack's memory is measured
+
+
+def _served(client: Client, rig: str) -> int:
+    """Samples of ``rig`` the service has served (0 before its status lists it)."""
+    try:
+        st = client.status(timeout=1.0)
+    except AssertionError:  # (no reply yet)
+        return 0
+    return int(st.get("rigs", {}).get(rig, {}).get("samples", 0))
+
+
 def test_h_flipping_heavy_variants_and_a_flood_leave_the_good_rig_alone(port):
     """The attack bench's attackers, each in its own process for 3 s, one after the other
     against one real service and a real 1 kHz rig: the rig is estimated at its rate
@@ -168,6 +180,10 @@ def test_h_flipping_heavy_variants_and_a_flood_leave_the_good_rig_alone(port):
         try:
             assert wait_until(lambda: _status_ok(client), 30)
             assert wait_until(lambda: _rate(client, "rig0", 0.5) > 80, 30)
+            # the service warmed up before the first attack's RSS is taken: 3 s of the rig
+            # (windows filled and recomputed, metrics taken, every kernel compiled), so an
+            # attack's growth is its own, not the first seconds' of any stream
+            assert wait_until(lambda: _served(client, "rig0") >= WARM_SAMPLES, 30)
             rates, rss = {}, {}
             for attack in ("h_flip", "variant_heavy", "flood"):
                 before = rss_mb(svc.pid)

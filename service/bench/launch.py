@@ -67,9 +67,9 @@ def rig_cmds(
 ) -> list[list[str]]:
     """`derivscope rig --json` publishers of ``rigs`` rigs (``RIGS_PER_PUBLISHER`` a
     process) at 1 kHz in real time for ``seconds``, connected to ``port``. With
-    ``precompute`` each simulates its whole stream before the first sample, so that
-    while it streams the host's CPU goes to the service, not to simulating the benches
-    (about 15 MB of memory per rig and 20 s)."""
+    ``precompute`` each simulates and encodes its whole stream before the first sample,
+    so that while it streams the host's CPU goes to the service, not to simulating the
+    benches (about 18 MB of memory per rig and 20 s)."""
     out = []
     for first in range(0, rigs, RIGS_PER_PUBLISHER):
         n = min(RIGS_PER_PUBLISHER, rigs - first)

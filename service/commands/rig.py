@@ -43,8 +43,8 @@ def add_parser(subparsers) -> None:
     p.add_argument(
         "--precompute",
         action="store_true",
-        help="simulate (or read) the whole stream before its first sample, then stream it "
-        "from memory: publishing costs only encoding and sending (a load test's "
+        help="simulate (or read) and encode the whole stream before its first sample, then "
+        "stream it from memory: publishing costs only sending (a load test's "
         "publishers leave the CPU to the service); needs a --duration",
     )
     p.add_argument(

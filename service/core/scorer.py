@@ -81,17 +81,6 @@ def _score_block(
     return err, pos, pos_s
 
 
-def _nan(n: int, cache: dict[int, np.ndarray] = {}) -> np.ndarray:  # noqa: B006 - the cache
-    """A read-only row of ``n`` NaN (what a missing method or reference scores with)."""
-    row = cache.get(n)
-    if row is None:
-        if len(cache) > 64:
-            cache.clear()
-        row = cache[n] = np.full(n, np.nan)
-        row.flags.writeable = False
-    return row
-
-
 class LoopScore:
     """A rig's position loop, from what it publishes: its figures (:class:`LoopMetrics`,
     made at the stream's ``h`` when the loop first comes), what its controller runs on
@@ -232,7 +221,7 @@ class Scorer:
         and steady moments; the smoothed reference's pairs; the loop's figures. Returns
         the errors against ``primary`` (None: no reference in the stream)."""
         n, m = len(b), len(self.names)
-        nan = _nan(n)
+        nan = np.full(n, np.nan)  # (a missing method's or reference's row)
         rows = []  # estimates: velocity, acceleration per method, one row each (2 m, n)
         for name in self.names:
             e = est.get(name)

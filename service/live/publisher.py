@@ -30,7 +30,8 @@ LEARNING_S = 1.0  # s after its declaration that a publisher may still be learni
 # methods: 33 kB). Zenoh sends a message under its default congestion control only if
 # it fits its transmit queue within its wait (1 ms, 50 ms for a message in pieces), and
 # drops it whole otherwise, uncounted: a long merged segment (a service that fell
-# behind, or a rig piped in flat out) goes out in messages that each fit one batch.
+# behind, or a rig piped in flat out) goes out in messages that each fit one batch. (A
+# burst of many such messages into a full queue can still lose some, uncounted.)
 MAX_MESSAGE_SAMPLES = 100
 
 

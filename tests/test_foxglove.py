@@ -26,7 +26,7 @@ from estimators import QUANTITIES
 from service.core import messages
 from service.core.config import ServiceConfig
 from service.core.recording.foxglove_writer import ns
-from service.core.zenoh_session import free_port, make_config
+from service.core.zenoh_session import free_port, make_config, wait_connected
 from viewer import foxglove_layout, style
 from viewer import foxglove_topics as fx
 
@@ -39,13 +39,17 @@ METHODS = [m.name for m in ServiceConfig().methods]
 
 
 class ZenohEstimates:
-    """The test's own Zenoh session: every estimate it receives, by sample time."""
+    """The test's own Zenoh session: every estimate it receives, by sample time. It
+    returns once connected to the service (which may still be starting: a session
+    retries its connect with a back-off of up to seconds, and a rig started before it
+    is connected has its first estimates go past it)."""
 
     def __init__(self, port: int) -> None:
         self.session = zenoh.open(make_config(None, [f"tcp/127.0.0.1:{port}"]))
         self.lock = threading.Lock()
         self.by_t: dict[float, dict] = {}
         self.sub = self.session.declare_subscriber(messages.estimates_key("*"), self._on)
+        assert wait_connected(self.session, 60.0), "the test's session reached no service"
 
     def _on(self, s: zenoh.Sample) -> None:
         m = json.loads(s.payload.to_bytes())

@@ -16,7 +16,7 @@ from estimators import Estimate
 from plant.wire import PositionBatch
 from service.core import messages
 from service.core.progress import read_attachment
-from service.core.zenoh_session import make_config
+from service.core.zenoh_session import make_config, serving
 from service.live.publisher import MAX_MESSAGE_SAMPLES, Publisher
 
 
@@ -74,3 +74,41 @@ def test_a_long_segment_goes_out_in_messages_of_at_most_the_cap_in_order(port):
             )
             assert np.array_equal(values, getattr(e, q), equal_nan=True), (name, q)
     assert counts["samples_in"] == n + 10 and counts["estimates_out"] == 4 * len(est)
+
+
+def _burst_arrives(port: int, conf: zenoh.Config) -> tuple[int, int]:
+    """A pass that caught up: 30 messages of 100 samples of four methods (about 33 kB
+    each) put in a row right after the subscriber matched; the samples that arrived of
+    those sent."""
+    n = 30 * MAX_MESSAGE_SAMPLES
+    got, lock = [0], threading.Lock()
+
+    def on(sample: zenoh.Sample) -> None:
+        with lock:
+            got[0] += len(json.loads(sample.payload.to_bytes())["t"])
+
+    listen = f"tcp/127.0.0.1:{port}"
+    with (
+        zenoh.open(conf) as pub_session,
+        zenoh.open(make_config([], [listen])) as sub_session,
+    ):
+        sub = sub_session.declare_subscriber(messages.estimates_key("rig7"), on)
+        publisher = Publisher(pub_session, "member0", Counter())
+        b, est = _segment(n, 0)
+        est = {**est, "c": est["a"], "d": est["b"]}
+        time.sleep(0.5)  # (the subscriber known to the session)
+        publisher.estimates(b, est, {})
+        deadline = time.monotonic() + 10
+        while got[0] < n and time.monotonic() < deadline:
+            time.sleep(0.05)
+        sub.undeclare()
+        publisher.close()
+    return got[0], n
+
+
+def test_a_burst_of_a_caught_up_pass_reaches_a_fresh_subscriber_whole(port):
+    # Zenoh's own wait of 1 ms for room in a full transmit queue dropped most of such a
+    # burst (a new link's socket takes it slowly); the service's session waits longer
+    conf = serving(make_config([f"tcp/127.0.0.1:{port}"], []))
+    got, sent = _burst_arrives(port, conf)
+    assert got == sent, f"{got} of {sent} samples arrived"

@@ -23,7 +23,7 @@ from .procs import derivscope_cmd, running
 from .procs import wait_until as _wait
 
 GROUP = "testlab"
-METHODS = ("backward", "sliding_mode")  # the test watches these two (its CPU is shared)
+METHODS = ("backward", "sliding_mode")  # the members run and the test watches these two
 BATCH = 50  # samples per message: 30 rigs at 1 kHz in few messages
 
 
@@ -108,6 +108,8 @@ def _member_cmd(name: str, router: int, tmp, *extra: str) -> list[str]:
         "0",
         "--rrd",
         str(tmp / f"{name}.rrd"),
+        "--methods",
+        *METHODS,
         *extra,
     )
 
@@ -195,7 +197,8 @@ def test_a_group_shares_rigs_hands_them_over_and_takes_a_new_member(tmp_path):
             # the stack stops them)
             stack.enter_context(running(_rig_cmd(router, 10, first, 120)))
         assert _wait(lambda: all(watch.estimates(r) for r in rigs), 30), "not every rig served"
-        time.sleep(2.0)
+        # (the members' own status lists every rig before the CLI is asked for it)
+        assert _wait(lambda: sum(len(m["rigs"]) for m in watch.members()) == 30, 30)
 
         # every rig estimated by exactly one member: the estimates' publishers, the
         # members' status (asked by the CLI) and rendezvous hashing agree
@@ -223,6 +226,9 @@ def test_a_group_shares_rigs_hands_them_over_and_takes_a_new_member(tmp_path):
         assert "3 member(s)" in table and all(n in table for n in names)
         assert table.splitlines()[-1].split()[:2] == ["total", "30"]
         # each member's estimates are what offline computation gives over what it received
+        # (once every rig's cover more than 3 s)
+        covered = lambda r: sum(len(x[3]) for x in watch.estimates(r))  # noqa: E731
+        assert _wait(lambda: all(covered(r) > 3000 for r in rigs), 30)
         compared = [_check_offline(watch, r, served[r]) for r in rigs]
         assert sum(n > 2 * 1000 for n in compared) >= 25, compared  # (the rest: see above)
 
@@ -247,10 +253,14 @@ def test_a_group_shares_rigs_hands_them_over_and_takes_a_new_member(tmp_path):
             late = first[2] - watch.seq_at(r, t_kill)
             assert late < 2000, (r, late)
             assert first[0] - t_kill < 8.0, (r, first[0] - t_kill)  # (and it arrives here)
-        time.sleep(2.5)
-        survivors = watch.statuses_of({"m0", "m1"})
-        taken = sum(m["handovers"]["in"] - before[n] for n, m in survivors.items())
-        assert taken == len(dead), (before, survivors)
+        survivors: dict[str, dict] = {}
+
+        def taken() -> int:  # (every survivor's status counts its handovers since before)
+            survivors.update(watch.statuses_of({"m0", "m1"}))
+            return sum(m["handovers"]["in"] - before[n] for n, m in survivors.items())
+
+        assert _wait(lambda: taken() >= len(dead), 20), (before, survivors)
+        assert taken() == len(dead), (before, survivors)
         t0 = time.monotonic()
         time.sleep(1.5)
         for r in rigs:  # nobody twice, nobody never
@@ -264,10 +274,15 @@ def test_a_group_shares_rigs_hands_them_over_and_takes_a_new_member(tmp_path):
         moved = [r for r in rigs if ownership.owner(now_names, r) == "m3"]
         assert moved
         assert _wait(lambda: all("m3" in watch.services(r, t_join) for r in moved), 60)
-        time.sleep(2.0)
-        after = watch.statuses_of(now_names)
-        assert after["m3"]["handovers"]["in"] == len(moved)
-        assert after["m0"]["handovers"]["out"] + after["m1"]["handovers"]["out"] == len(moved)
+        after: dict[str, dict] = {}
+
+        def handed() -> tuple[int, int]:  # (m3's handovers in, the others' out)
+            after.update(watch.statuses_of(now_names))
+            out = after["m0"]["handovers"]["out"] + after["m1"]["handovers"]["out"]
+            return after["m3"]["handovers"]["in"], out
+
+        assert _wait(lambda: min(handed()) >= len(moved), 20), after
+        assert handed() == (len(moved), len(moved)), after
         t1 = time.monotonic()
         time.sleep(1.0)
         for r in rigs:
@@ -278,8 +293,9 @@ def test_a_group_shares_rigs_hands_them_over_and_takes_a_new_member(tmp_path):
             new_first = min(x[2] for x in rows if x[1] == "m3")
             assert new_first - old_end <= 4 * BATCH, (r, new_first - old_end)
             _check_offline(watch, r, "m3")  # a fresh stream from its first sample
-        for n in ("m0", "m1"):
+        for n in ("m0", "m1"):  # (both drain and close their recordings side by side)
             procs[n].send_signal(signal.SIGTERM)
+        for n in ("m0", "m1"):
             procs[n].communicate(timeout=60)
             assert procs[n].returncode == 0
     # the handover is in the new owner's Rerun log of that rig

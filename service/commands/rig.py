@@ -117,7 +117,7 @@ def run(args: argparse.Namespace) -> int:
     conf = zenoh_session.config_from_args(args)
     if longest > 0:  # a history fetched by age needs the samples' timestamps
         zenoh_session.timestamped(conf)
-        zenoh_session.holds_history_replies(conf)
+        zenoh_session.holds_bursts(conf)
     with (
         contextlib.closing(zenoh_session.open_session(conf, say)) as session,
         ProgressKeeper(session, source.rig_ids) as keeper,

@@ -238,7 +238,7 @@ def _running(args: argparse.Namespace, cfg, log):
     from ..live.service import Service
 
     conf = zenoh_session.config_from_args(args)  # a missing or broken --zenoh-config
-    zenoh_session.timestamped(conf)  # its estimates' history is fetched by age
+    zenoh_session.serving(conf)
     connects = bool(json.loads(conf.get_json("connect/endpoints") or "[]"))
     interval = args.status_interval
     if interval is None:

@@ -73,7 +73,13 @@ def make_config(
     return conf
 
 
-HISTORY_WAIT_BEFORE_DROP_US = 200_000  # us a full transmit queue holds a history's reply
+# How long a message waits for room in a full transmit queue before Zenoh drops it,
+# uncounted (its default: 1 ms). A burst (a history's replies; a pass that caught up)
+# meets a full queue whenever the link's sending thread does not get a core at once: on
+# a loaded host, 29 messages of 33 kB in a row lost 27 with 1 ms and none with 20 ms. A
+# link that stays congested costs one such wait: Zenoh then drops what comes for it at
+# once until its queue drains (a stopped subscriber: 300 puts in 2 ms after the first).
+WAIT_BEFORE_DROP_US = 200_000
 
 
 def timestamped(conf: zenoh.Config) -> None:
@@ -82,14 +88,22 @@ def timestamped(conf: zenoh.Config) -> None:
     conf.insert_json5("timestamping/enabled", "true")
 
 
-def holds_history_replies(conf: zenoh.Config) -> None:
-    """A history's replies (a burst of thousands of messages) wait for room in a full
-    transmit queue for :data:`HISTORY_WAIT_BEFORE_DROP_US` us before they are dropped
-    (Zenoh's 1 ms lost whole histories on a loaded host)."""
+def holds_bursts(conf: zenoh.Config) -> None:
+    """A message that finds its transmit queue full waits :data:`WAIT_BEFORE_DROP_US`
+    us for room before Zenoh drops it."""
     conf.insert_json5(
         "transport/link/tx/queue/congestion_control/drop/wait_before_drop",
-        str(HISTORY_WAIT_BEFORE_DROP_US),
+        str(WAIT_BEFORE_DROP_US),
     )
+
+
+def serving(conf: zenoh.Config) -> zenoh.Config:
+    """``conf`` as a service member's session needs it: timestamped (its estimates'
+    history is fetched by age) and holding bursts (a pass that caught up, a history's
+    replies)."""
+    timestamped(conf)
+    holds_bursts(conf)
+    return conf
 
 
 def add_arguments(p: argparse.ArgumentParser, listen: list[str], connect: list[str]) -> None:

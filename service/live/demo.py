@@ -71,7 +71,7 @@ def run(
         )
     with contextlib.ExitStack() as sessions:
         svc_session = sessions.enter_context(
-            zenoh_session.open_session(zenoh_session.make_config([endpoint]))
+            zenoh_session.open_session(zenoh_session.serving(zenoh_session.make_config([endpoint])))
         )
         service = Service(config, svc_session, recorder, log=lambda m: None).start()
         if before_publish is not None:

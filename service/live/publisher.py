@@ -27,11 +27,12 @@ from ..core.progress import attachment
 
 LEARNING_S = 1.0  # s after its declaration that a publisher may still be learning its matches
 # The most samples one estimates message covers (about 330 bytes a sample with four
-# methods: 33 kB). Zenoh sends a message under its default congestion control only if
-# it fits its transmit queue within its wait (1 ms, 50 ms for a message in pieces), and
-# drops it whole otherwise, uncounted: a long merged segment (a service that fell
-# behind, or a rig piped in flat out) goes out in messages that each fit one batch. (A
-# burst of many such messages into a full queue can still lose some, uncounted.)
+# methods: 33 kB). Zenoh drops a message that does not fit its transmit queue within
+# its wait, whole and uncounted: a long merged segment (a service that fell behind, or
+# a rig piped in flat out) goes out in messages that each fit one batch, and the
+# service's session waits for room longer than Zenoh's default
+# (:func:`~..core.zenoh_session.serving`). A subscriber too slow for its link still
+# loses what its queue cannot hold, uncounted here.
 MAX_MESSAGE_SAMPLES = 100
 
 

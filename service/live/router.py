@@ -22,7 +22,7 @@ def router_config(args: argparse.Namespace) -> zenoh.Config:
     """The command's Zenoh config (file, endpoints, loopback defaults) in router mode."""
     conf = zenoh_session.config_from_args(args)
     conf.insert_json5("mode", json.dumps("router"))
-    zenoh_session.holds_history_replies(conf)  # (it forwards the rigs' histories)
+    zenoh_session.holds_bursts(conf)  # (it forwards the rigs' histories)
     return conf
 
 

@@ -74,12 +74,15 @@ def make_config(
 
 
 # How long a message waits for room in a full transmit queue before Zenoh drops it,
-# uncounted (its default: 1 ms). A burst (a history's replies; a pass that caught up)
-# meets a full queue whenever the link's sending thread does not get a core at once: on
-# a loaded host, 29 messages of 33 kB in a row lost 27 with 1 ms and none with 20 ms. A
-# link that stays congested costs one such wait: Zenoh then drops what comes for it at
-# once until its queue drains (a stopped subscriber: 300 puts in 2 ms after the first).
-WAIT_BEFORE_DROP_US = 200_000
+# uncounted (its default: 1 ms). A burst meets a full queue whenever the link's sending
+# thread does not get a core at once: on a loaded host, 29 messages of 33 kB in a row
+# lost 27 with 1 ms and none with 20 ms. A link that stays congested costs one such wait:
+# Zenoh then drops what comes for it at once until its queue drains (300 puts to a
+# stopped subscriber in 2 ms after the first; 8 s of 1000 puts a second to one that
+# takes 200 blocked the publisher 0.19 s in all with 1 ms and with 20 ms, with one 20 ms
+# wait the longest; with 200 ms it blocked 0.33 s, one put 200 ms).
+HISTORY_WAIT_BEFORE_DROP_US = 200_000  # a rig's or router's history replies: thousands
+LIVE_WAIT_BEFORE_DROP_US = 20_000  # a service's estimates: a pass that caught up
 
 
 def timestamped(conf: zenoh.Config) -> None:
@@ -88,21 +91,21 @@ def timestamped(conf: zenoh.Config) -> None:
     conf.insert_json5("timestamping/enabled", "true")
 
 
-def holds_bursts(conf: zenoh.Config) -> None:
-    """A message that finds its transmit queue full waits :data:`WAIT_BEFORE_DROP_US`
-    us for room before Zenoh drops it."""
+def holds_bursts(conf: zenoh.Config, wait_us: int = HISTORY_WAIT_BEFORE_DROP_US) -> None:
+    """A message that finds its transmit queue full waits ``wait_us`` us for room
+    before Zenoh drops it."""
     conf.insert_json5(
-        "transport/link/tx/queue/congestion_control/drop/wait_before_drop",
-        str(WAIT_BEFORE_DROP_US),
+        "transport/link/tx/queue/congestion_control/drop/wait_before_drop", str(wait_us)
     )
 
 
 def serving(conf: zenoh.Config) -> zenoh.Config:
     """``conf`` as a service member's session needs it: timestamped (its estimates'
-    history is fetched by age) and holding bursts (a pass that caught up, a history's
-    replies)."""
+    history is fetched by age) and holding a caught-up pass's burst for
+    :data:`LIVE_WAIT_BEFORE_DROP_US` us (a slow subscriber costs its publications that
+    wait once per congestion, not the history's 200 ms)."""
     timestamped(conf)
-    holds_bursts(conf)
+    holds_bursts(conf, LIVE_WAIT_BEFORE_DROP_US)
     return conf
 
 

@@ -4,6 +4,7 @@ credentials are refused, and the refused side says so within seconds."""
 
 from __future__ import annotations
 
+import contextlib
 import datetime as dt
 import ipaddress
 import select
@@ -141,19 +142,20 @@ def _serve(conf: Path, rrd: Path):
     )
 
 
-def _good_rig(conf: Path) -> str:
+def _good_rig(conf: Path):
     cmd = derivscope_cmd("rig", "--zenoh-config", str(conf), "--duration", "0.5", "--wait", "30")
-    with running(cmd) as rig:
-        _, err = rig.communicate(timeout=60)
-    assert rig.returncode == 0, err
-    return err
+    return running(cmd)
 
 
-def _refused(conf: Path) -> str:
-    with running(derivscope_cmd("rig", "--zenoh-config", str(conf), "--duration", "0")) as rig:
-        t0 = time.monotonic()
-        err = _stderr_until(rig, "connected to no peer", timeout=20)
-        took = time.monotonic() - t0
+def _refused_rig(conf: Path):
+    return running(derivscope_cmd("rig", "--zenoh-config", str(conf), "--duration", "0"))
+
+
+def _said_refused(rig, t0: float) -> str:
+    """The refused rig's stderr once it said it reached no peer, within 10 s of ``t0``
+    (its start: read after another rig's, the time taken is if anything longer)."""
+    err = _stderr_until(rig, "connected to no peer", timeout=20)
+    took = time.monotonic() - t0
     assert "connected to no peer" in err, err
     assert took < 10
     return err
@@ -170,11 +172,19 @@ def test_secured_exchange_works_and_the_refused_side_says_why(mode, certs, tmp_p
         "mtls": [{"ca": True}],  # no client certificate
         "usrpwd": [{"scheme": "tcp", "user": "rig", "password": "nope"}, {"scheme": "tcp"}],
     }[mode]
-    with _serve(svc_conf, tmp_path / "svc.rrd") as svc:
-        err = _good_rig(_rig_conf(certs, tmp_path, port, "good", **ok))
-        assert "published 500 samples" in err and "unseen" not in err  # the service got it
-        for i, kw in enumerate(bad):
-            err = _refused(_rig_conf(certs, tmp_path, port, f"bad{i}", **kw))
+    confs = [_rig_conf(certs, tmp_path, port, f"bad{i}", **kw) for i, kw in enumerate(bad)]
+    good_conf = _rig_conf(certs, tmp_path, port, "good", **ok)
+    # the good rig and the refused ones at once: each refused rig waits out its own connect
+    # check, and the service serves the good rig while they knock
+    with _serve(svc_conf, tmp_path / "svc.rrd") as svc, contextlib.ExitStack() as rigs:
+        t0 = time.monotonic()
+        refused = [rigs.enter_context(_refused_rig(c)) for c in confs]
+        good = rigs.enter_context(_good_rig(good_conf))
+        for kw, rig in zip(bad, refused, strict=True):
+            err = _said_refused(rig, t0)
             if kw.get("scheme") == "tcp" and mode == "tls":
                 assert "tls/ vs tcp/" in err or "expect TLS" in err
+        _, err = good.communicate(timeout=60)
+        assert good.returncode == 0, err
+        assert "published 500 samples" in err and "unseen" not in err  # the service got it
         assert svc.poll() is None  # refused peers do not disturb the service

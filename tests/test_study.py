@@ -2,42 +2,36 @@
 
 from __future__ import annotations
 
+import contextlib
 import csv
-import subprocess
+import io
 
 import numpy as np
 import pytest
 
 import estimators
+from service.cli import main
 from service.core.config import load
 from service.lab import fitted, study, tune
 
 from . import rrd
-from .procs import derivscope_cmd
+
+
+def _study(*argv: str) -> str:
+    """`derivscope study ARGV` run in this process (its runs in its own pool of processes,
+    as from the command line); what it said on stderr. Exit 0 or the test fails."""
+    err = io.StringIO()
+    with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
+        code = main(["study", *argv])
+    assert code == 0, err.getvalue()
+    return err.getvalue()
 
 
 @pytest.fixture(scope="module")
 def short_study(tmp_path_factory):
     out = tmp_path_factory.mktemp("study")
-    proc = subprocess.run(
-        derivscope_cmd(
-            "study",
-            "--f",
-            "0.3",
-            "0.5",
-            "--duration",
-            "6",
-            "--steady-start",
-            "2",
-            "--out",
-            str(out),
-        ),
-        capture_output=True,
-        text=True,
-        timeout=600,
-    )
-    assert proc.returncode == 0, proc.stderr
-    assert "[4/4]" in proc.stderr  # progress
+    err = _study("--f", "0.3", "0.5", "--duration", "6", "--steady-start", "2", "--out", str(out))
+    assert "[4/4]" in err  # progress
     return out
 
 
@@ -167,18 +161,11 @@ JITTER_METHODS = ["backward", "sliding_mode", "kalman_smoother"]
 @pytest.fixture(scope="module")
 def jitter_study(tmp_path_factory):
     out = tmp_path_factory.mktemp("jitter_study")
-    proc = subprocess.run(
-        derivscope_cmd(
-            "study",
-            *("--f", "0.5", "--h", "1e-3", "--duration", "4", "--steady-start", "2"),
-            *("--jitter", "0", "0.5", "--methods", *JITTER_METHODS, "--out", str(out)),
-        ),
-        capture_output=True,
-        text=True,
-        timeout=600,
+    err = _study(
+        *("--f", "0.5", "--h", "1e-3", "--duration", "4", "--steady-start", "2"),
+        *("--jitter", "0", "0.5", "--methods", *JITTER_METHODS, "--out", str(out)),
     )
-    assert proc.returncode == 0, proc.stderr
-    assert "[2/2]" in proc.stderr and "] h = 1 ms, jitter 0.5, f = 0.5 Hz (" in proc.stderr
+    assert "[2/2]" in err and "] h = 1 ms, jitter 0.5, f = 0.5 Hz (" in err
     return out
 
 
@@ -260,14 +247,12 @@ def test_the_jitter_axis_zero_is_the_plain_grid_and_the_change_is_relative(jitte
         (["--feedback", "truth", "--jitter", "0.1"], "--jitter: the closed-loop study's"),
     ],
 )
-def test_a_bad_jitter_axis_exits_2(tmp_path, argv, message):
-    proc = subprocess.run(
-        derivscope_cmd("study", "--out", str(tmp_path), "--steady-start", "1", *argv),
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
-    assert proc.returncode == 2 and message in proc.stderr, proc.stderr
+def test_a_bad_jitter_axis_exits_2(tmp_path, argv, message, capsys):
+    out = tmp_path / "out"
+    assert main(["study", "--out", str(out), "--steady-start", "1", *argv]) == 2
+    err = capsys.readouterr().err
+    assert message in err, err
+    assert not out.exists()  # refused before anything ran
 
 
 def test_tuner_finds_the_analytic_backward_optimum():
@@ -303,34 +288,19 @@ def test_tuner_stays_within_its_bounds(method):
     estimators.create(method, h, **res.params)  # a valid setting
 
 
-def test_tune_command_writes_a_config_serve_accepts(tmp_path):
+def test_tune_command_writes_a_config_serve_accepts(tmp_path, capsys):
     out = tmp_path / "tuned.toml"
-    proc = subprocess.run(
-        derivscope_cmd(
-            "tune",
-            "--duration",
-            "6",
-            "--steady-start",
-            "2",
-            "--quantity",
-            "acceleration",
-            "--reference",
-            "analytic",
-            "--out",
-            str(out),
-        ),
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
-    assert proc.returncode == 0, proc.stderr
+    argv = ["tune", "--duration", "6", "--steady-start", "2", "--quantity", "acceleration"]
+    code = main([*argv, "--reference", "analytic", "--out", str(out)])
+    printed = capsys.readouterr()
+    assert code == 0, printed.err
     cfg = load(out)
     assert [m.name for m in cfg.methods] == estimators.causal_methods()  # tune: all, by default
     for m in estimators.causal_methods():
-        assert m in proc.stdout
+        assert m in printed.out
 
 
-def test_tune_on_a_recording_without_reference_uses_the_smoothed_reference(tmp_path):
+def test_tune_on_a_recording_without_reference_uses_the_smoothed_reference(tmp_path, capsys):
     import pandas as pd
 
     h = 1e-3
@@ -339,28 +309,10 @@ def test_tune_on_a_recording_without_reference_uses_the_smoothed_reference(tmp_p
     rec = tmp_path / "bench.csv"
     pd.DataFrame({"t": t, "y": y}).to_csv(rec, index=False)
     out = tmp_path / "t.toml"
-    proc = subprocess.run(
-        derivscope_cmd(
-            "tune",
-            "--file",
-            str(rec),
-            "--methods",
-            "backward",
-            "--steady-start",
-            "2",
-            "--out",
-            str(out),
-        ),
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
-    assert proc.returncode == 0, proc.stderr
-    assert "vs smoothed" in proc.stdout and load(out).methods[0].name == "backward"
-    proc = subprocess.run(
-        derivscope_cmd("tune", "--file", str(rec), "--reference", "truth"),
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
-    assert proc.returncode == 2 and "has no truth" in proc.stderr
+    argv = ["tune", "--file", str(rec), "--methods", "backward", "--steady-start", "2"]
+    code = main([*argv, "--out", str(out)])
+    printed = capsys.readouterr()
+    assert code == 0, printed.err
+    assert "vs smoothed" in printed.out and load(out).methods[0].name == "backward"
+    assert main(["tune", "--file", str(rec), "--reference", "truth"]) == 2
+    assert "has no truth" in capsys.readouterr().err

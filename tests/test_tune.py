@@ -282,35 +282,18 @@ def test_no_delay_budget_means_every_pick_runs_on_time(tmp_path):
 # --- the command ------------------------------------------------------------------------
 
 
-def test_tune_command_with_a_delay_budget_and_bounds(tmp_path):
+def test_tune_command_with_a_delay_budget_and_bounds(tmp_path, capsys):
+    from service.cli import main
+
     out = tmp_path / "tuned.toml"
-    proc = subprocess.run(
-        derivscope_cmd(
-            "tune",
-            "--duration",
-            "4",
-            "--steady-start",
-            "1",
-            "--methods",
-            "backward",
-            "algebraic",
-            "kalman_smoother",
-            "wiener_fir",
-            "--max-delay",
-            "0.02",
-            "--bounds",
-            "backward.H_samples=1:3",
-            "--out",
-            str(out),
-        ),
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
-    assert proc.returncode == 0, proc.stderr
-    assert "estimates up to 0.02 s late" in proc.stdout
-    assert "at the upper bound of H_samples (3): widen the box with --bounds" in proc.stdout
-    assert "ms late" in proc.stdout and "runs in" in proc.stdout
+    argv = ["tune", "--duration", "4", "--steady-start", "1", "--methods", "backward"]
+    argv += ["algebraic", "kalman_smoother", "wiener_fir", "--max-delay", "0.02"]
+    code = main([*argv, "--bounds", "backward.H_samples=1:3", "--out", str(out)])
+    printed = capsys.readouterr()
+    assert code == 0, printed.err
+    assert "estimates up to 0.02 s late" in printed.out
+    assert "at the upper bound of H_samples (3): widen the box with --bounds" in printed.out
+    assert "ms late" in printed.out and "runs in" in printed.out
     cfg = load(out)
     by_name = {m.name: m.params for m in cfg.methods}
     assert by_name["backward"]["H_samples"] == 3
@@ -318,7 +301,7 @@ def test_tune_command_with_a_delay_budget_and_bounds(tmp_path):
     assert -1.0 <= by_name["algebraic"]["theta"] <= 1.0
     fir = by_name["wiener_fir"]  # fitted taps: a TOML array the estimator takes back
     assert fir["lag_samples"] == 20 and len(fir["weights"]) > 20
-    assert "cross-validated over 5 blocks of time" in proc.stdout
+    assert "cross-validated over 5 blocks of time" in printed.out
     estimators.create("wiener_fir", 1e-3, **fir)
 
 

@@ -143,7 +143,7 @@ def test_cross_validation_holds_out_blocks_of_time():
 def test_tune_leaves_the_fitted_fir_out_against_the_smoothed_reference(tmp_path, capsys):
     from service.cli import main
 
-    argv = ["tune", "--duration", "4", "--steady-start", "1", "--reference", "smoothed"]
+    argv = ["tune", "--duration", "2", "--steady-start", "1", "--reference", "smoothed"]
     argv += ["--max-delay", "0.02", "--smoothed-window", "0.02", "--out", str(tmp_path / "t.toml")]
     assert main([*argv, "--methods", "backward", "delayed"]) == 0
     out = capsys.readouterr().out

@@ -5,6 +5,7 @@ hold to 1e-4, are refused by name."""
 
 from __future__ import annotations
 
+import concurrent.futures
 import re
 import shutil
 import subprocess
@@ -54,17 +55,20 @@ def _offered(ctype, method, params) -> bool:
 @pytest.fixture(scope="module")
 def exported(tmp_path_factory):
     """Every variant written in both types (but float's refused ones), and each type's
-    check program (one cc run each, with -pedantic)."""
-    out = {}
-    for ctype in export_c.CType:
-        folder = tmp_path_factory.mktemp(f"export_{ctype}")
-        written = [
-            files.write(export_c.export(m, H, p, name, ctype), folder, SECONDS)
-            for name, (m, p) in zip(_names(), VARIANTS, strict=True)
-            if _offered(ctype, m, p)
-        ]
-        out[ctype] = (folder, written, files.build_checks(written, folder, files.STRICT_CFLAGS))
-    return out
+    check program (one cc run each, with -pedantic). A type's cc runs in a thread while
+    the next type is written: the compiles (4 s each) overlap the writing and each other."""
+    out, programs = {}, {}
+    with concurrent.futures.ThreadPoolExecutor(len(export_c.CType)) as cc:
+        for ctype in export_c.CType:
+            folder = tmp_path_factory.mktemp(f"export_{ctype}")
+            written = [
+                files.write(export_c.export(m, H, p, name, ctype), folder, SECONDS)
+                for name, (m, p) in zip(_names(), VARIANTS, strict=True)
+                if _offered(ctype, m, p)
+            ]
+            out[ctype] = (folder, written)
+            programs[ctype] = cc.submit(files.build_checks, written, folder, files.STRICT_CFLAGS)
+    return {ctype: (*out[ctype], programs[ctype].result()) for ctype in out}
 
 
 @pytest.mark.parametrize("ctype", list(export_c.CType))
@@ -145,17 +149,22 @@ def test_no_allocation_no_global_state_math_h_only(exported, ctype):
     """The method's source includes math.h (and its header stdint.h) only, calls no
     allocator, and its object file has no data or bss symbol (read-only tables only)."""
     folder, written, _ = exported[ctype]
-    for w in written:
-        src, hdr = w.source.read_text(), w.header.read_text()
-        includes = re.findall(r"#include\s+(\S+)", src + hdr)
-        assert set(includes) == {"<math.h>", "<stdint.h>", f'"{w.exported.name}.h"'}
-        assert not re.search(r"\b(malloc|calloc|realloc|free|alloca)\s*\(", src)
+
+    def symbols(w) -> str:  # (on two threads: the compiles of two sources at once)
         obj = folder / f"{w.exported.name}.o"
         subprocess.run(
             ["cc", *files.STRICT_CFLAGS, "-c", str(w.source), "-o", str(obj)], check=True
         )
-        symbols = subprocess.run(["nm", str(obj)], capture_output=True, text=True).stdout
-        writable = [s for s in symbols.splitlines() if s.split()[-2] in "BbDdCGgSs"]
+        return subprocess.run(["nm", str(obj)], capture_output=True, text=True).stdout
+
+    with concurrent.futures.ThreadPoolExecutor(2) as pool:
+        found = list(pool.map(symbols, written))
+    for w, syms in zip(written, found, strict=True):
+        src, hdr = w.source.read_text(), w.header.read_text()
+        includes = re.findall(r"#include\s+(\S+)", src + hdr)
+        assert set(includes) == {"<math.h>", "<stdint.h>", f'"{w.exported.name}.h"'}
+        assert not re.search(r"\b(malloc|calloc|realloc|free|alloca)\s*\(", src)
+        writable = [s for s in syms.splitlines() if s.split()[-2] in "BbDdCGgSs"]
         assert not writable, f"{w.exported.name}: writable data: {writable}"
 
 

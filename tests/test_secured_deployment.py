@@ -7,7 +7,6 @@ publishing under another rig's name, is refused and says so on its side."""
 from __future__ import annotations
 
 import json
-import subprocess
 import time
 
 from cryptography.hazmat.primitives import serialization
@@ -46,18 +45,16 @@ def _intruder(d, port: int):
     return d / "intruder.json5"
 
 
-def test_the_secured_deployment_keeps_liars_out(tmp_path, port):
+def test_the_secured_deployment_keeps_liars_out(tmp_path, port, capsys):
+    from service.cli import main
+
     d = tmp_path / "lab"
-    init = derivscope_cmd(
-        *("security", "init", str(d), "--rigs", "rig0", "--members", "svc"),
-        *("--viewers", "v1", "--port", str(port)),
-    )
-    out = subprocess.run(init, capture_output=True, text=True, timeout=60)
-    assert out.returncode == 0, out.stderr
+    # `security init` and `security add` in this process: they only write the files
+    init = ["security", "init", str(d), "--rigs", "rig0", "--members", "svc"]
+    assert main([*init, "--viewers", "v1", "--port", str(port)]) == 0, capsys.readouterr().err
     # a second viewer and a second rig, added later: signed by the same CA
-    add = derivscope_cmd("security", "add", str(d), "--viewers", "v2", "--rigs", "rig1")
-    out = subprocess.run(add, capture_output=True, text=True, timeout=60)
-    assert out.returncode == 0, out.stderr
+    add = ["security", "add", str(d), "--viewers", "v2", "--rigs", "rig1"]
+    assert main(add) == 0, capsys.readouterr().err
     assert {p.name for p in d.glob("*.json5")} == {
         "rig0.json5",
         "rig1.json5",
@@ -101,19 +98,19 @@ def test_the_secured_deployment_keeps_liars_out(tmp_path, port):
                 *("rig", "--zenoh-config", str(_intruder(d, port)), "--rig-id", "rig0"),
                 *("--wait", "1", "--duration", "0"),
             )
-            with running(intruder, stderr=subprocess.PIPE) as bad:
-                t0 = time.monotonic()
-                err = _stderr_until(bad, "no service receives the samples", timeout=20)
-                said = time.monotonic() - t0
             # rig0's identity publishing as rig1: matched, refused by the members, and
             # told so by the silence of the services
             impostor = derivscope_cmd(
                 *("rig", "--zenoh-config", str(d / "rig0.json5"), "--first-rig", "1"),
                 *("--wait", "5", "--duration", "0"),
             )
-            with running(impostor, stderr=subprocess.PIPE) as bad:
+            # both at once, each timed from its start (the impostor's read after the
+            # intruder's: its time taken is if anything longer)
+            with running(intruder) as bad, running(impostor) as bad_impostor:
                 t0 = time.monotonic()
-                err_impostor = _stderr_until(bad, "no service serves rig1", timeout=30)
+                err = _stderr_until(bad, "no service receives the samples", timeout=20)
+                said = time.monotonic() - t0
+                err_impostor = _stderr_until(bad_impostor, "no service serves rig1", timeout=30)
                 said_impostor = time.monotonic() - t0
             time.sleep(1.0)
             st = None

@@ -13,7 +13,7 @@ import pytest
 import zenoh
 
 import estimators
-from service.cli import build_parser
+from service.cli import build_parser, main
 from service.commands.sources import make_source
 from service.core import messages
 from service.core.zenoh_session import make_config
@@ -55,33 +55,36 @@ class Tap:
         self.session.close()
 
 
-def _variant(listen: str, *args: str) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        derivscope_cmd("variant", *args, "--connect", listen),
-        capture_output=True,
-        text=True,
-        timeout=60,
-    )
+def _variant(capsys, listen: str, *args: str) -> subprocess.CompletedProcess:
+    """`derivscope variant ARGS` run in this process (the command's own code: its exit
+    status, what it prints on stdout and stderr), without a Python start of its own."""
+    code = main(["variant", *args, "--connect", listen])
+    out, err = capsys.readouterr()
+    return subprocess.CompletedProcess(["variant", *args], code, out, err)
 
 
-def test_a_variant_added_and_removed_while_a_rig_streams(tmp_path, port):
+STREAM = 8  # s of the rig while a variant is added, listed and removed (in about 2 s)
+
+
+def test_a_variant_added_and_removed_while_a_rig_streams(tmp_path, port, capsys):
     listen = f"tcp/127.0.0.1:{port}"
     out = tmp_path / "v.rrd"
     serve = derivscope_cmd(
         "serve", "--listen", listen, "--rrd", str(out), "--methods", "backward", "three_point"
     )
-    rig = derivscope_cmd("rig", "--duration", "12", "--connect", listen)
+    rig = derivscope_cmd("rig", "--duration", str(STREAM), "--connect", listen)
+    n = STREAM * 1000
     with running(serve) as svc:
         tap = Tap(listen)
         try:
             with running(rig) as pub:
                 assert wait_until(lambda: len(tap.est) > 100, 30)
-                add = _variant(listen, "add", "bw5", "backward", "H=0.005")
+                add = _variant(capsys, listen, "add", "bw5", "backward", "H=0.005")
                 assert add.returncode == 0, add.stderr
                 assert "bw5 = backward {'H': 0.005}" in add.stdout
-                listed = _variant(listen, "list")
+                listed = _variant(capsys, listen, "list")
                 assert "backward, three_point, bw5 = backward" in listed.stdout
-                gone = _variant(listen, "remove", "bw5")
+                gone = _variant(capsys, listen, "remove", "bw5")
                 assert gone.returncode == 0 and "bw5" not in gone.stdout
                 for args, why in (
                     (("add", "x", "nosuch"), "unknown method 'nosuch'"),
@@ -90,12 +93,12 @@ def test_a_variant_added_and_removed_while_a_rig_streams(tmp_path, port):
                     (("remove", "backward"), "'backward' is a configured method"),
                     (("remove", "bw5"), "no variant named 'bw5'"),
                 ):
-                    bad = _variant(listen, *args)
+                    bad = _variant(capsys, listen, *args)
                     assert bad.returncode == 1 and why in bad.stderr, (args, bad.stderr)
                 _, err = pub.communicate(timeout=60)
                 assert pub.returncode == 0, err
             # (the rig waited for its last sample's estimates: on their way here)
-            assert wait_until(lambda: tap.has_sample(12000 - 1), 10)
+            assert wait_until(lambda: tap.has_sample(n - 1), 10)
         finally:
             tap.close()
         svc.send_signal(signal.SIGTERM)
@@ -104,7 +107,7 @@ def test_a_variant_added_and_removed_while_a_rig_streams(tmp_path, port):
     with tap.lock:
         est = list(tap.est)
     # the rig's samples, offline: the same source the command line built
-    src = make_source(build_parser().parse_args(["rig", "--duration", "12"]))
+    src = make_source(build_parser().parse_args(["rig", "--duration", str(STREAM)]))
     y = src.read(src.total)[0].y
     # (while the routes to a new publisher settle, its first messages may not all reach the
     # tap (one of the first ten went missing twice on a loaded host): from the 50th on, before
@@ -113,7 +116,7 @@ def test_a_variant_added_and_removed_while_a_rig_streams(tmp_path, port):
     spans = sorted((m["seq"], m["seq"] + len(m["t"])) for m in est)
     start = spans[50][0]
     covered = [k for a, b in spans if a >= start for k in range(a, b)]
-    assert covered == list(range(start, 12000))
+    assert covered == list(range(start, n))
     # the configured methods' streams are untouched: the offline computation throughout
     for name in ("backward", "three_point"):
         v = np.full(len(y), np.nan)
@@ -128,7 +131,7 @@ def test_a_variant_added_and_removed_while_a_rig_streams(tmp_path, port):
     assert with_v, "the variant was never published"
     first = min(m["seq"] for m in with_v)
     last = max(m["seq"] + len(m["t"]) for m in with_v)
-    assert 0 < first and last < 12000  # added and removed mid-stream
+    assert 0 < first and last < n  # added and removed mid-stream
     got = np.full(last - first, np.nan)
     for m in with_v:
         got[m["seq"] - first : m["seq"] - first + len(m["t"])] = np.array(
@@ -143,30 +146,34 @@ def test_a_variant_added_and_removed_while_a_rig_streams(tmp_path, port):
     assert any(k.startswith("/rig/rig0/velocity") and k.endswith("bw5") for k in data), sorted(data)
 
 
-def test_a_delayed_variant_is_published_with_its_delay_and_recorded_at_its_time(tmp_path, port):
+def test_a_delayed_variant_is_published_with_its_delay_and_recorded_at_its_time(
+    tmp_path, port, capsys
+):
     listen = f"tcp/127.0.0.1:{port}"
     out = tmp_path / "late.rrd"
     serve = derivscope_cmd("serve", "--listen", listen, "--rrd", str(out), "--methods", "backward")
-    rig = derivscope_cmd("rig", "--duration", "6", "--connect", listen)
+    rig = derivscope_cmd("rig", "--duration", "4", "--connect", listen)
     with running(serve) as svc:
         tap = Tap(listen)
         try:
             with running(rig) as pub:
                 assert wait_until(lambda: len(tap.est) > 50, 30)
-                add = _variant(listen, "add", "ks", "kalman_smoother", "lag=0.02", "q=1e3")
+                add = _variant(capsys, listen, "add", "ks", "kalman_smoother", "lag=0.02", "q=1e3")
                 assert add.returncode == 0, add.stderr
                 taps = f"weights=[{', '.join(repr(x) for x in FIR_TAPS)}]"  # fitted-like
-                add = _variant(listen, "add", "wf", "wiener_fir", "lag=0.01", taps, "fit_h=1e-3")
+                add = _variant(
+                    capsys, listen, "add", "wf", "wiener_fir", "lag=0.01", taps, "fit_h=1e-3"
+                )
                 assert add.returncode == 0, add.stderr
                 assert "wf = wiener_fir {'lag': 0.01, 'weights': '<40 values>'" in add.stdout
                 _, err = pub.communicate(timeout=60)
                 assert pub.returncode == 0, err
-            assert wait_until(lambda: tap.has_sample(6000 - 1), 10)  # (as above)
+            assert wait_until(lambda: tap.has_sample(4000 - 1), 10)  # (as above)
         finally:
             tap.close()
         svc.send_signal(signal.SIGTERM)
         svc.communicate(timeout=60)
-    src = make_source(build_parser().parse_args(["rig", "--duration", "6"]))
+    src = make_source(build_parser().parse_args(["rig", "--duration", "4"]))
     b = src.read(src.total)[0]
     with tap.lock:
         late = [m for m in tap.est if "ks" in m["methods"]]
@@ -230,7 +237,7 @@ def test_a_request_asked_again_is_applied_once_and_answered_the_same(port):
         svc_session.close()
 
 
-def test_a_variant_reaches_every_member_of_a_group_and_every_rig(port):
+def test_a_variant_reaches_every_member_of_a_group_and_every_rig(port, capsys):
     """`serve --workers 2`: the request goes to both members (each answers for itself,
     none consolidated away; one the first query missed is asked again on its own key),
     and every rig's estimates carry the variant, whichever member serves it (rig0 and
@@ -274,7 +281,7 @@ def test_a_variant_reaches_every_member_of_a_group_and_every_rig(port):
                         return served == owners
 
                 assert wait_until(each_rig_by_its_owner, 60), (served, owners)
-                add = _variant(listen, "add", "bw5", "backward", "H=0.005")
+                add = _variant(capsys, listen, "add", "bw5", "backward", "H=0.005")
                 assert add.returncode == 0, add.stderr
                 lines = sorted(add.stdout.splitlines())
                 assert [line.split(":")[0] for line in lines] == sorted(members), lines
@@ -285,7 +292,7 @@ def test_a_variant_reaches_every_member_of_a_group_and_every_rig(port):
                         return all((name in ms[-1][1]) == present for ms in seen.values() if ms)
 
                 assert wait_until(lambda: every_rig_has("bw5", True), 20)
-                gone = _variant(listen, "remove", "bw5")
+                gone = _variant(capsys, listen, "remove", "bw5")
                 assert gone.returncode == 0 and len(gone.stdout.splitlines()) == 2, gone
                 assert wait_until(lambda: every_rig_has("bw5", False), 20)
                 pub.send_signal(signal.SIGTERM)

@@ -194,22 +194,20 @@ def test_a_bad_info_answer_is_refused_and_the_stream_served(port, answer, error)
         svc_session.close()
 
 
-def test_study_and_analyze_run_the_bench_a_file_describes(tmp_path):
+def test_study_and_analyze_run_the_bench_a_file_describes(tmp_path, capsys):
+    """The commands in this process (one run each: the study runs it here, not in a pool),
+    on 3 s runs: enough to tell the motions apart."""
     import csv
+
+    from service.cli import main
 
     path = tmp_path / "slow_valve.toml"
     path.write_text("[plant]\ntau_valve = 0.006\n")
     rows = {}
     for name, extra in (("default", []), ("file", ["--rig-config", str(path)])):
         out = tmp_path / name
-        argv = ["study", "--out", str(out), "--h", "0.001", "--f", "0.5", "--duration", "6"]
-        proc = subprocess.run(
-            derivscope_cmd(*argv, "--steady-start", "2", *extra),
-            capture_output=True,
-            text=True,
-            timeout=300,
-        )
-        assert proc.returncode == 0, proc.stderr
+        argv = ["study", "--out", str(out), "--h", "0.001", "--f", "0.5", "--duration", "3"]
+        assert main([*argv, "--steady-start", "1", *extra]) == 0, capsys.readouterr().err
         with open(out / "metrics.csv") as fh:
             rows[name] = {
                 (r["method"], r["quantity"], r["reference"]): float(r["mse"])
@@ -219,13 +217,9 @@ def test_study_and_analyze_run_the_bench_a_file_describes(tmp_path):
     assert rows["file"][key] != rows["default"][key]  # a slower valve: another motion
     bad = tmp_path / "bad.toml"
     bad.write_text("[plant]\ntau_valve = 1.0\n")
-    proc = subprocess.run(
-        derivscope_cmd("analyze", "--rig-config", str(bad), "--out", str(tmp_path / "a")),
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
-    assert proc.returncode == 2 and "plant.tau_valve = 1.0 is out of range" in proc.stderr
+    capsys.readouterr()
+    assert main(["analyze", "--rig-config", str(bad), "--out", str(tmp_path / "a")]) == 2
+    assert "plant.tau_valve = 1.0 is out of range" in capsys.readouterr().err
 
 
 def test_a_new_run_under_the_same_name_is_asked_again(port):

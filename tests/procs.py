@@ -25,15 +25,16 @@ def wait_until(pred, timeout: float) -> bool:
 
 
 def status_json(connect: str) -> dict:
-    """`derivscope status --json` of the group reached at ``connect``."""
+    """`derivscope status --json` of the group reached at ``connect``, run in this
+    process (the command's own code, without a Python start of its own)."""
+    import contextlib
+    import io
     import json
-    import subprocess
 
-    proc = subprocess.run(
-        derivscope_cmd("status", "--json", "--connect", connect),
-        capture_output=True,
-        text=True,
-        timeout=60,
-    )
-    assert proc.returncode == 0, proc.stderr
-    return json.loads(proc.stdout)
+    from service.cli import main
+
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        code = main(["status", "--json", "--connect", connect])
+    assert code == 0, err.getvalue()
+    return json.loads(out.getvalue())

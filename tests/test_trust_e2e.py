@@ -92,7 +92,8 @@ def test_ghosts_slots_and_a_tiny_h_leave_the_good_rig_alone(port):
             # 1. fifty member tokens with nothing behind them
             group = messages.status_key("x", "derivscope").rsplit("/member/", 1)[0]
             ghosts = [live.declare_token(f"{group}/member/ghost{i}") for i in range(50)]
-            time.sleep(1.0)
+            seen = lambda: client.status().get("unverified_members", {}).get("seen")  # noqa: E731
+            assert wait_until(lambda: seen() == 50, 10), seen()  # each asked, none answered
             assert _rate(client, "rig0", 2.0) > 90  # 100 messages/s: none taken away
             st = client.status()
             assert st["members"] == ["derivscope"]

@@ -7,17 +7,22 @@ from __future__ import annotations
 import contextlib
 import datetime as dt
 import ipaddress
+import os
 import select
 import time
 from pathlib import Path
 
 import pytest
+import zenoh
 from cryptography import x509
 from cryptography.hazmat.primitives import hashes, serialization
 from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
-from .procs import derivscope_cmd, running
+from service.core.zenoh_session import make_config
+
+from .procs import derivscope_cmd, running, wait_until
+from .test_service_e2e import _listening_addresses
 
 
 def _key_pem(key) -> bytes:
@@ -122,16 +127,19 @@ def _rig_conf(d: Path, tmp: Path, port: int, name: str, **kw) -> Path:
 
 
 def _stderr_until(proc, text: str, timeout: float) -> str:
-    """Read the child's stderr until ``text`` appears (or ``timeout`` s)."""
-    out, deadline = "", time.monotonic() + timeout
-    while time.monotonic() < deadline and text not in out:
-        ready, _, _ = select.select([proc.stderr], [], [], 0.2)
+    """Read the child's stderr until ``text`` appears (or ``timeout`` s). Raw reads of the
+    pipe: lines that came together are all seen (a buffered readline after select would
+    keep the later ones in its buffer, where select does not see them)."""
+    fd, want = proc.stderr.fileno(), text.encode()
+    out, deadline = b"", time.monotonic() + timeout
+    while time.monotonic() < deadline and want not in out:
+        ready, _, _ = select.select([fd], [], [], 0.2)
         if ready:
-            line = proc.stderr.readline()
-            if not line:
+            chunk = os.read(fd, 1 << 16)
+            if not chunk:
                 break
-            out += line
-    return out
+            out += chunk
+    return out.decode(errors="replace")
 
 
 def _serve(conf: Path, rrd: Path):
@@ -140,6 +148,18 @@ def _serve(conf: Path, rrd: Path):
             "serve", "--zenoh-config", str(conf), "--rrd", str(rrd), "--status-interval", "0"
         )
     )
+
+
+def _answers(conf: Path, timeout: float) -> bool:
+    """Whether the service answers a status query through ``conf`` (the good rig's
+    config) within ``timeout`` s: the rigs start at a service that is up, so a refused
+    rig was refused by its security, not by a service still starting."""
+    session = zenoh.open(make_config(None, None, conf))
+    try:
+        status = "derivscope/service/*/member/*/status"
+        return wait_until(lambda: any(r.ok for r in session.get(status, timeout=1.0)), timeout)
+    finally:
+        session.close()
 
 
 def _good_rig(conf: Path):
@@ -174,9 +194,11 @@ def test_secured_exchange_works_and_the_refused_side_says_why(mode, certs, tmp_p
     }[mode]
     confs = [_rig_conf(certs, tmp_path, port, f"bad{i}", **kw) for i, kw in enumerate(bad)]
     good_conf = _rig_conf(certs, tmp_path, port, "good", **ok)
-    # the good rig and the refused ones at once: each refused rig waits out its own connect
-    # check, and the service serves the good rig while they knock
+    # the good rig and the refused ones at once, once the service listens: each refused rig
+    # waits out its own connect check, and the service serves the good rig while they knock
     with _serve(svc_conf, tmp_path / "svc.rrd") as svc, contextlib.ExitStack() as rigs:
+        assert wait_until(lambda: _listening_addresses(port), 60), "the service never listened"
+        assert _answers(good_conf, 60), "the service did not answer"
         t0 = time.monotonic()
         refused = [rigs.enter_context(_refused_rig(c)) for c in confs]
         good = rigs.enter_context(_good_rig(good_conf))

@@ -98,19 +98,19 @@ def test_the_secured_deployment_keeps_liars_out(tmp_path, port, capsys):
                 *("rig", "--zenoh-config", str(_intruder(d, port)), "--rig-id", "rig0"),
                 *("--wait", "1", "--duration", "0"),
             )
+            with running(intruder) as bad:
+                t0 = time.monotonic()
+                err = _stderr_until(bad, "no service receives the samples", timeout=20)
+                said = time.monotonic() - t0
             # rig0's identity publishing as rig1: matched, refused by the members, and
             # told so by the silence of the services
             impostor = derivscope_cmd(
                 *("rig", "--zenoh-config", str(d / "rig0.json5"), "--first-rig", "1"),
                 *("--wait", "5", "--duration", "0"),
             )
-            # both at once, each timed from its start (the impostor's read after the
-            # intruder's: its time taken is if anything longer)
-            with running(intruder) as bad, running(impostor) as bad_impostor:
+            with running(impostor) as bad:
                 t0 = time.monotonic()
-                err = _stderr_until(bad, "no service receives the samples", timeout=20)
-                said = time.monotonic() - t0
-                err_impostor = _stderr_until(bad_impostor, "no service serves rig1", timeout=30)
+                err_impostor = _stderr_until(bad, "no service serves rig1", timeout=30)
                 said_impostor = time.monotonic() - t0
             time.sleep(1.0)
             st = None

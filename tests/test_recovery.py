@@ -79,6 +79,11 @@ class Watch:
         replies = self.session.get(f"derivscope/service/{group}/member/*/status", timeout=2)
         return sum(r.ok is not None for r in replies)
 
+    def members_seen(self, group: str) -> list[list[str]]:
+        """Each answering member's own list of the group's members."""
+        replies = self.session.get(f"derivscope/service/{group}/member/*/status", timeout=2)
+        return [json.loads(r.ok.payload.to_bytes())["members"] for r in replies if r.ok]
+
     def close(self) -> None:
         for s in self.subs:
             s.undeclare()
@@ -245,8 +250,9 @@ def test_a_handover_after_kill_9_leaves_no_gap_and_no_duplicate(tmp_path, port):
         procs = {m: stack.enter_context(running(member(m))) for m in names}
         watch = Watch(port)
         stack.callback(watch.close)
-        assert wait_until(lambda: watch.served("rectest") == 2, 60), "members did not come up"
-        time.sleep(1.0)  # (each sees the other before the rigs come)
+        # each sees the other before the rigs come
+        both = lambda: watch.members_seen("rectest") == [sorted(names)] * 2  # noqa: E731
+        assert wait_until(both, 60), watch.members_seen("rectest")
         r = stack.enter_context(running(rig))
         assert wait_until(lambda: min(map(watch.count, rigs)) > 1500, 60)
         os.killpg(procs["ma"].pid, signal.SIGKILL)

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import signal
-import subprocess
 import threading
 import time
 
@@ -14,6 +13,7 @@ import zenoh
 
 from plant import wire
 from plant.sources import SimulatedRig
+from service.cli import main
 from service.core.zenoh_session import make_config
 
 from .procs import derivscope_cmd, running
@@ -142,7 +142,7 @@ def test_sigterm_stops_the_publisher_cleanly(port):
         col.close()
 
 
-def test_a_zenoh_config_file_replaces_the_defaults(tmp_path, port):
+def test_a_zenoh_config_file_replaces_the_defaults(tmp_path, port, capsys):
     conf = tmp_path / "z.json5"
     conf.write_text(
         "{ mode: 'peer', scouting: { multicast: { enabled: false } },\n"
@@ -161,13 +161,9 @@ def test_a_zenoh_config_file_replaces_the_defaults(tmp_path, port):
     finally:
         col.close()
     assert [m["seq"] for _, m in col.messages] == list(range(0, 200, 10))
-    bad = subprocess.run(
-        derivscope_cmd("rig", "--zenoh-config", str(tmp_path / "nope.json5")),
-        capture_output=True,
-        text=True,
-        timeout=60,
-    )
-    assert bad.returncode == 2 and "no such file" in bad.stderr
+    capsys.readouterr()  # the refusal: the command's exit status, in this process
+    assert main(["rig", "--zenoh-config", str(tmp_path / "nope.json5")]) == 2
+    assert "no such file" in capsys.readouterr().err
 
 
 def test_a_zenoh_config_file_keeps_loopback_and_no_multicast_unless_it_says_so(tmp_path):
@@ -254,10 +250,8 @@ def test_a_precomputed_stream_hands_out_the_sources_own_blocks_then_ends():
         Precomputed(SimulatedRig(duration=None), 10)
 
 
-def test_precompute_refuses_an_endless_or_piped_stream_by_name():
+def test_precompute_refuses_an_endless_or_piped_stream_by_name(capsys):
     for extra in (["--duration", "0"], ["--source", "stdin"]):
-        cmd = derivscope_cmd("rig", "--precompute", "--wait", "0", *extra)
-        with running(cmd, stdin=subprocess.DEVNULL) as proc:
-            _, err = proc.communicate(timeout=60)
-        assert proc.returncode == 2, err
-        assert "--precompute reads the stream to its end" in err
+        assert main(["rig", "--precompute", "--wait", "0", *extra]) == 2
+        err = capsys.readouterr().err
+        assert "--precompute reads the stream to its end" in err, err

@@ -7,6 +7,7 @@ publishing under another rig's name, is refused and says so on its side."""
 from __future__ import annotations
 
 import json
+import subprocess
 import time
 
 from cryptography.hazmat.primitives import serialization
@@ -45,16 +46,18 @@ def _intruder(d, port: int):
     return d / "intruder.json5"
 
 
-def test_the_secured_deployment_keeps_liars_out(tmp_path, port, capsys):
-    from service.cli import main
-
+def test_the_secured_deployment_keeps_liars_out(tmp_path, port):
     d = tmp_path / "lab"
-    # `security init` and `security add` in this process: they only write the files
-    init = ["security", "init", str(d), "--rigs", "rig0", "--members", "svc"]
-    assert main([*init, "--viewers", "v1", "--port", str(port)]) == 0, capsys.readouterr().err
+    init = derivscope_cmd(
+        *("security", "init", str(d), "--rigs", "rig0", "--members", "svc"),
+        *("--viewers", "v1", "--port", str(port)),
+    )
+    out = subprocess.run(init, capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
     # a second viewer and a second rig, added later: signed by the same CA
-    add = ["security", "add", str(d), "--viewers", "v2", "--rigs", "rig1"]
-    assert main(add) == 0, capsys.readouterr().err
+    add = derivscope_cmd("security", "add", str(d), "--viewers", "v2", "--rigs", "rig1")
+    out = subprocess.run(add, capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
     assert {p.name for p in d.glob("*.json5")} == {
         "rig0.json5",
         "rig1.json5",
@@ -98,7 +101,7 @@ def test_the_secured_deployment_keeps_liars_out(tmp_path, port, capsys):
                 *("rig", "--zenoh-config", str(_intruder(d, port)), "--rig-id", "rig0"),
                 *("--wait", "1", "--duration", "0"),
             )
-            with running(intruder) as bad:
+            with running(intruder, stderr=subprocess.PIPE) as bad:
                 t0 = time.monotonic()
                 err = _stderr_until(bad, "no service receives the samples", timeout=20)
                 said = time.monotonic() - t0
@@ -108,7 +111,7 @@ def test_the_secured_deployment_keeps_liars_out(tmp_path, port, capsys):
                 *("rig", "--zenoh-config", str(d / "rig0.json5"), "--first-rig", "1"),
                 *("--wait", "5", "--duration", "0"),
             )
-            with running(impostor) as bad:
+            with running(impostor, stderr=subprocess.PIPE) as bad:
                 t0 = time.monotonic()
                 err_impostor = _stderr_until(bad, "no service serves rig1", timeout=30)
                 said_impostor = time.monotonic() - t0

@@ -4,19 +4,25 @@ credentials are refused, and the refused side says so within seconds."""
 
 from __future__ import annotations
 
+import contextlib
 import datetime as dt
 import ipaddress
+import os
 import select
 import time
 from pathlib import Path
 
 import pytest
+import zenoh
 from cryptography import x509
 from cryptography.hazmat.primitives import hashes, serialization
 from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
-from .procs import derivscope_cmd, running
+from service.core.zenoh_session import make_config
+
+from .procs import derivscope_cmd, running, wait_until
+from .test_service_e2e import _listening_addresses
 
 
 def _key_pem(key) -> bytes:
@@ -121,16 +127,19 @@ def _rig_conf(d: Path, tmp: Path, port: int, name: str, **kw) -> Path:
 
 
 def _stderr_until(proc, text: str, timeout: float) -> str:
-    """Read the child's stderr until ``text`` appears (or ``timeout`` s)."""
-    out, deadline = "", time.monotonic() + timeout
-    while time.monotonic() < deadline and text not in out:
-        ready, _, _ = select.select([proc.stderr], [], [], 0.2)
+    """Read the child's stderr until ``text`` appears (or ``timeout`` s). Raw reads of the
+    pipe: lines that came together are all seen (a buffered readline after select would
+    keep the later ones in its buffer, where select does not see them)."""
+    fd, want = proc.stderr.fileno(), text.encode()
+    out, deadline = b"", time.monotonic() + timeout
+    while time.monotonic() < deadline and want not in out:
+        ready, _, _ = select.select([fd], [], [], 0.2)
         if ready:
-            line = proc.stderr.readline()
-            if not line:
+            chunk = os.read(fd, 1 << 16)
+            if not chunk:
                 break
-            out += line
-    return out
+            out += chunk
+    return out.decode(errors="replace")
 
 
 def _serve(conf: Path, rrd: Path):
@@ -141,19 +150,32 @@ def _serve(conf: Path, rrd: Path):
     )
 
 
-def _good_rig(conf: Path) -> str:
+def _answers(conf: Path, timeout: float) -> bool:
+    """Whether the service answers a status query through ``conf`` (the good rig's
+    config) within ``timeout`` s: the rigs start at a service that is up, so a refused
+    rig was refused by its security, not by a service still starting."""
+    session = zenoh.open(make_config(None, None, conf))
+    try:
+        status = "derivscope/service/*/member/*/status"
+        return wait_until(lambda: any(r.ok for r in session.get(status, timeout=1.0)), timeout)
+    finally:
+        session.close()
+
+
+def _good_rig(conf: Path):
     cmd = derivscope_cmd("rig", "--zenoh-config", str(conf), "--duration", "0.5", "--wait", "30")
-    with running(cmd) as rig:
-        _, err = rig.communicate(timeout=60)
-    assert rig.returncode == 0, err
-    return err
+    return running(cmd)
 
 
-def _refused(conf: Path) -> str:
-    with running(derivscope_cmd("rig", "--zenoh-config", str(conf), "--duration", "0")) as rig:
-        t0 = time.monotonic()
-        err = _stderr_until(rig, "connected to no peer", timeout=20)
-        took = time.monotonic() - t0
+def _refused_rig(conf: Path):
+    return running(derivscope_cmd("rig", "--zenoh-config", str(conf), "--duration", "0"))
+
+
+def _said_refused(rig, t0: float) -> str:
+    """The refused rig's stderr once it said it reached no peer, within 10 s of ``t0``
+    (its start: read after another rig's, the time taken is if anything longer)."""
+    err = _stderr_until(rig, "connected to no peer", timeout=20)
+    took = time.monotonic() - t0
     assert "connected to no peer" in err, err
     assert took < 10
     return err
@@ -170,11 +192,21 @@ def test_secured_exchange_works_and_the_refused_side_says_why(mode, certs, tmp_p
         "mtls": [{"ca": True}],  # no client certificate
         "usrpwd": [{"scheme": "tcp", "user": "rig", "password": "nope"}, {"scheme": "tcp"}],
     }[mode]
-    with _serve(svc_conf, tmp_path / "svc.rrd") as svc:
-        err = _good_rig(_rig_conf(certs, tmp_path, port, "good", **ok))
-        assert "published 500 samples" in err and "unseen" not in err  # the service got it
-        for i, kw in enumerate(bad):
-            err = _refused(_rig_conf(certs, tmp_path, port, f"bad{i}", **kw))
+    confs = [_rig_conf(certs, tmp_path, port, f"bad{i}", **kw) for i, kw in enumerate(bad)]
+    good_conf = _rig_conf(certs, tmp_path, port, "good", **ok)
+    # the good rig and the refused ones at once, once the service listens: each refused rig
+    # waits out its own connect check, and the service serves the good rig while they knock
+    with _serve(svc_conf, tmp_path / "svc.rrd") as svc, contextlib.ExitStack() as rigs:
+        assert wait_until(lambda: _listening_addresses(port), 60), "the service never listened"
+        assert _answers(good_conf, 60), "the service did not answer"
+        t0 = time.monotonic()
+        refused = [rigs.enter_context(_refused_rig(c)) for c in confs]
+        good = rigs.enter_context(_good_rig(good_conf))
+        for kw, rig in zip(bad, refused, strict=True):
+            err = _said_refused(rig, t0)
             if kw.get("scheme") == "tcp" and mode == "tls":
                 assert "tls/ vs tcp/" in err or "expect TLS" in err
+        _, err = good.communicate(timeout=60)
+        assert good.returncode == 0, err
+        assert "published 500 samples" in err and "unseen" not in err  # the service got it
         assert svc.poll() is None  # refused peers do not disturb the service

@@ -74,10 +74,12 @@ def make_config(
 
 
 # How long a message waits for room in a full transmit queue before Zenoh drops it,
-# uncounted (its default: 1 ms). A burst meets a full queue whenever the link's sending
-# thread does not get a core at once: on a loaded host, 29 messages of 33 kB in a row
-# lost 27 with 1 ms and none with 20 ms. A link that stays congested costs one such wait:
-# Zenoh then drops what comes for it at once until its queue drains (300 puts to a
+# uncounted (its default: 1 ms). A burst meets a full queue when the link cannot take it
+# at once (a fresh link's socket, a sending thread that waits for a core): of 20 bursts
+# of 29 messages of 33 kB in a row, the first lost 27 with 1 ms in 5 runs of 6, with or
+# without two CPU hogs beside, and none was lost with 20 ms. A link that stays congested
+# costs one such wait: Zenoh then drops what comes for it at once until its queue
+# drains (300 puts to a
 # stopped subscriber in 2 ms after the first; 8 s of 1000 puts a second to one that
 # takes 200 blocked the publisher 0.19 s in all with 1 ms and with 20 ms, with one 20 ms
 # wait the longest; with 200 ms it blocked 0.33 s, one put 200 ms).

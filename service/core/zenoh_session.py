@@ -79,10 +79,9 @@ def make_config(
 # of 29 messages of 33 kB in a row, the first lost 27 with 1 ms in 5 runs of 6, with or
 # without two CPU hogs beside, and none was lost with 20 ms. A link that stays congested
 # costs one such wait: Zenoh then drops what comes for it at once until its queue
-# drains (300 puts to a
-# stopped subscriber in 2 ms after the first; 8 s of 1000 puts a second to one that
-# takes 200 blocked the publisher 0.19 s in all with 1 ms and with 20 ms, with one 20 ms
-# wait the longest; with 200 ms it blocked 0.33 s, one put 200 ms).
+# drains (300 puts to a stopped subscriber in 2 ms after the first; 8 s of 1000 puts a
+# second to one that takes 200 blocked the publisher 0.19 s in all with 1 ms and with
+# 20 ms, one 20 ms wait the longest; with 200 ms it blocked 0.33 s, one put 200 ms).
 HISTORY_WAIT_BEFORE_DROP_US = 200_000  # a rig's or router's history replies: thousands
 LIVE_WAIT_BEFORE_DROP_US = 20_000  # a service's estimates: a pass that caught up
 

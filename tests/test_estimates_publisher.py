@@ -14,7 +14,7 @@ import zenoh
 
 from estimators import Estimate
 from plant.wire import PositionBatch
-from service.core import messages
+from service.core import messages, zenoh_session
 from service.core.progress import read_attachment
 from service.core.zenoh_session import make_config, serving
 from service.live.publisher import MAX_MESSAGE_SAMPLES, Publisher
@@ -112,3 +112,17 @@ def test_a_burst_of_a_caught_up_pass_reaches_a_fresh_subscriber_whole(port):
     conf = serving(make_config([f"tcp/127.0.0.1:{port}"], []))
     got, sent = _burst_arrives(port, conf)
     assert got == sent, f"{got} of {sent} samples arrived"
+
+
+def test_the_service_session_waits_for_room_unless_a_config_file_says_otherwise(tmp_path):
+    wait = zenoh_session.WAIT_BEFORE_DROP
+    assert serving(make_config()).get_json(wait) == str(zenoh_session.LIVE_WAIT_BEFORE_DROP_US)
+    rig = make_config()
+    zenoh_session.holds_bursts(rig)  # a rig's or router's history replies
+    assert rig.get_json(wait) == str(zenoh_session.HISTORY_WAIT_BEFORE_DROP_US)
+    own = tmp_path / "zenoh.json5"
+    own.write_text(
+        "{ transport: { link: { tx: { queue: { congestion_control: "
+        "{ drop: { wait_before_drop: 3000 } } } } } } }"
+    )
+    assert serving(make_config(config_file=own)).get_json(wait) == "3000"

@@ -92,12 +92,15 @@ def timestamped(conf: zenoh.Config) -> None:
     conf.insert_json5("timestamping/enabled", "true")
 
 
+WAIT_BEFORE_DROP = "transport/link/tx/queue/congestion_control/drop/wait_before_drop"
+
+
 def holds_bursts(conf: zenoh.Config, wait_us: int = HISTORY_WAIT_BEFORE_DROP_US) -> None:
     """A message that finds its transmit queue full waits ``wait_us`` us for room
-    before Zenoh drops it."""
-    conf.insert_json5(
-        "transport/link/tx/queue/congestion_control/drop/wait_before_drop", str(wait_us)
-    )
+    before Zenoh drops it, unless ``conf`` (a ``--zenoh-config`` file) set a wait of its
+    own."""
+    if conf.get_json(WAIT_BEFORE_DROP) == zenoh.Config().get_json(WAIT_BEFORE_DROP):
+        conf.insert_json5(WAIT_BEFORE_DROP, str(wait_us))
 
 
 def serving(conf: zenoh.Config) -> zenoh.Config:

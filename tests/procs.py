@@ -2,16 +2,31 @@
 
 from __future__ import annotations
 
+import contextlib
+import io
+import subprocess
 import sys
 import time
 
 from service.core.processes import running  # TERM, then KILL, the child's whole group
 
-__all__ = ["derivscope_cmd", "running", "status_json", "wait_until"]
+__all__ = ["derivscope_cmd", "derivscope_main", "running", "status_json", "wait_until"]
 
 
 def derivscope_cmd(*args: str) -> list[str]:
     return [sys.executable, "-m", "service.cli", *args]
+
+
+def derivscope_main(*args: str) -> subprocess.CompletedProcess:
+    """`derivscope ARGS` run in this process (the command's own code, without a Python
+    start of its own): its exit status and what it printed on stdout and stderr, as
+    :func:`subprocess.run` gives them for :func:`derivscope_cmd`."""
+    from service.cli import main
+
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        code = main(list(args))
+    return subprocess.CompletedProcess(list(args), code, out.getvalue(), err.getvalue())
 
 
 def wait_until(pred, timeout: float) -> bool:
@@ -26,15 +41,9 @@ def wait_until(pred, timeout: float) -> bool:
 
 def status_json(connect: str) -> dict:
     """`derivscope status --json` of the group reached at ``connect``, run in this
-    process (the command's own code, without a Python start of its own)."""
-    import contextlib
-    import io
+    process."""
     import json
 
-    from service.cli import main
-
-    out, err = io.StringIO(), io.StringIO()
-    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-        code = main(["status", "--json", "--connect", connect])
-    assert code == 0, err.getvalue()
-    return json.loads(out.getvalue())
+    proc = derivscope_main("status", "--json", "--connect", connect)
+    assert proc.returncode == 0, proc.stderr
+    return json.loads(proc.stdout)

@@ -2,9 +2,7 @@
 
 from __future__ import annotations
 
-import contextlib
 import csv
-import io
 
 import numpy as np
 import pytest
@@ -15,16 +13,15 @@ from service.core.config import load
 from service.lab import fitted, study, tune
 
 from . import rrd
+from .procs import derivscope_main
 
 
 def _study(*argv: str) -> str:
     """`derivscope study ARGV` run in this process (its runs in its own pool of processes,
     as from the command line); what it said on stderr. Exit 0 or the test fails."""
-    err = io.StringIO()
-    with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
-        code = main(["study", *argv])
-    assert code == 0, err.getvalue()
-    return err.getvalue()
+    proc = derivscope_main("study", *argv)
+    assert proc.returncode == 0, proc.stderr
+    return proc.stderr
 
 
 @pytest.fixture(scope="module")

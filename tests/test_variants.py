@@ -13,13 +13,13 @@ import pytest
 import zenoh
 
 import estimators
-from service.cli import build_parser, main
+from service.cli import build_parser
 from service.commands.sources import make_source
 from service.core import messages
 from service.core.zenoh_session import make_config
 
 from . import rrd
-from .procs import derivscope_cmd, running, wait_until
+from .procs import derivscope_cmd, derivscope_main, running, wait_until
 
 
 def _smoothed_difference(taps: int = 40) -> tuple[float, ...]:
@@ -55,18 +55,15 @@ class Tap:
         self.session.close()
 
 
-def _variant(capsys, listen: str, *args: str) -> subprocess.CompletedProcess:
-    """`derivscope variant ARGS` run in this process (the command's own code: its exit
-    status, what it prints on stdout and stderr), without a Python start of its own."""
-    code = main(["variant", *args, "--connect", listen])
-    out, err = capsys.readouterr()
-    return subprocess.CompletedProcess(["variant", *args], code, out, err)
+def _variant(listen: str, *args: str) -> subprocess.CompletedProcess:
+    """`derivscope variant ARGS` run in this process (:func:`~.procs.derivscope_main`)."""
+    return derivscope_main("variant", *args, "--connect", listen)
 
 
 STREAM = 8  # s of the rig while a variant is added, listed and removed (in about 2 s)
 
 
-def test_a_variant_added_and_removed_while_a_rig_streams(tmp_path, port, capsys):
+def test_a_variant_added_and_removed_while_a_rig_streams(tmp_path, port):
     listen = f"tcp/127.0.0.1:{port}"
     out = tmp_path / "v.rrd"
     serve = derivscope_cmd(
@@ -79,12 +76,12 @@ def test_a_variant_added_and_removed_while_a_rig_streams(tmp_path, port, capsys)
         try:
             with running(rig) as pub:
                 assert wait_until(lambda: len(tap.est) > 100, 30)
-                add = _variant(capsys, listen, "add", "bw5", "backward", "H=0.005")
+                add = _variant(listen, "add", "bw5", "backward", "H=0.005")
                 assert add.returncode == 0, add.stderr
                 assert "bw5 = backward {'H': 0.005}" in add.stdout
-                listed = _variant(capsys, listen, "list")
+                listed = _variant(listen, "list")
                 assert "backward, three_point, bw5 = backward" in listed.stdout
-                gone = _variant(capsys, listen, "remove", "bw5")
+                gone = _variant(listen, "remove", "bw5")
                 assert gone.returncode == 0 and "bw5" not in gone.stdout
                 for args, why in (
                     (("add", "x", "nosuch"), "unknown method 'nosuch'"),
@@ -93,7 +90,7 @@ def test_a_variant_added_and_removed_while_a_rig_streams(tmp_path, port, capsys)
                     (("remove", "backward"), "'backward' is a configured method"),
                     (("remove", "bw5"), "no variant named 'bw5'"),
                 ):
-                    bad = _variant(capsys, listen, *args)
+                    bad = _variant(listen, *args)
                     assert bad.returncode == 1 and why in bad.stderr, (args, bad.stderr)
                 _, err = pub.communicate(timeout=60)
                 assert pub.returncode == 0, err
@@ -146,9 +143,7 @@ def test_a_variant_added_and_removed_while_a_rig_streams(tmp_path, port, capsys)
     assert any(k.startswith("/rig/rig0/velocity") and k.endswith("bw5") for k in data), sorted(data)
 
 
-def test_a_delayed_variant_is_published_with_its_delay_and_recorded_at_its_time(
-    tmp_path, port, capsys
-):
+def test_a_delayed_variant_is_published_with_its_delay_and_recorded_at_its_time(tmp_path, port):
     listen = f"tcp/127.0.0.1:{port}"
     out = tmp_path / "late.rrd"
     serve = derivscope_cmd("serve", "--listen", listen, "--rrd", str(out), "--methods", "backward")
@@ -158,12 +153,10 @@ def test_a_delayed_variant_is_published_with_its_delay_and_recorded_at_its_time(
         try:
             with running(rig) as pub:
                 assert wait_until(lambda: len(tap.est) > 50, 30)
-                add = _variant(capsys, listen, "add", "ks", "kalman_smoother", "lag=0.02", "q=1e3")
+                add = _variant(listen, "add", "ks", "kalman_smoother", "lag=0.02", "q=1e3")
                 assert add.returncode == 0, add.stderr
                 taps = f"weights=[{', '.join(repr(x) for x in FIR_TAPS)}]"  # fitted-like
-                add = _variant(
-                    capsys, listen, "add", "wf", "wiener_fir", "lag=0.01", taps, "fit_h=1e-3"
-                )
+                add = _variant(listen, "add", "wf", "wiener_fir", "lag=0.01", taps, "fit_h=1e-3")
                 assert add.returncode == 0, add.stderr
                 assert "wf = wiener_fir {'lag': 0.01, 'weights': '<40 values>'" in add.stdout
                 _, err = pub.communicate(timeout=60)
@@ -237,7 +230,7 @@ def test_a_request_asked_again_is_applied_once_and_answered_the_same(port):
         svc_session.close()
 
 
-def test_a_variant_reaches_every_member_of_a_group_and_every_rig(port, capsys):
+def test_a_variant_reaches_every_member_of_a_group_and_every_rig(port):
     """`serve --workers 2`: the request goes to both members (each answers for itself,
     none consolidated away; one the first query missed is asked again on its own key),
     and every rig's estimates carry the variant, whichever member serves it (rig0 and
@@ -281,7 +274,7 @@ def test_a_variant_reaches_every_member_of_a_group_and_every_rig(port, capsys):
                         return served == owners
 
                 assert wait_until(each_rig_by_its_owner, 60), (served, owners)
-                add = _variant(capsys, listen, "add", "bw5", "backward", "H=0.005")
+                add = _variant(listen, "add", "bw5", "backward", "H=0.005")
                 assert add.returncode == 0, add.stderr
                 lines = sorted(add.stdout.splitlines())
                 assert [line.split(":")[0] for line in lines] == sorted(members), lines
@@ -292,7 +285,7 @@ def test_a_variant_reaches_every_member_of_a_group_and_every_rig(port, capsys):
                         return all((name in ms[-1][1]) == present for ms in seen.values() if ms)
 
                 assert wait_until(lambda: every_rig_has("bw5", True), 20)
-                gone = _variant(capsys, listen, "remove", "bw5")
+                gone = _variant(listen, "remove", "bw5")
                 assert gone.returncode == 0 and len(gone.stdout.splitlines()) == 2, gone
                 assert wait_until(lambda: every_rig_has("bw5", False), 20)
                 pub.send_signal(signal.SIGTERM)

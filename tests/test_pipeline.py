@@ -9,8 +9,10 @@ import pytest
 
 import estimators
 from plant.sources import ReferenceSource, SimulatedRig
+from plant.wire import LoopSignals
 from service.core.config import ServiceConfig, load
 from service.core.pipeline import RigPipeline
+from service.core.segment import concat
 
 
 def _batches(src, n=10):
@@ -28,6 +30,49 @@ def test_estimates_equal_offline_batch():
         want = estimators.differentiate(y, 1e-3, m).velocity
         np.testing.assert_allclose(got, want, rtol=0, atol=1e-12 * np.nanmax(np.abs(want)))
         assert np.array_equal(np.isnan(got), np.isnan(want))
+
+
+@pytest.mark.parametrize("signals", [(), ("analytic",), ("analytic", "truth"), ("truth", "loop")])
+def test_a_segment_of_several_batches_is_their_fields_end_to_end(signals):
+    """``concat``: each field the batches' own values in order (a merged segment is what
+    the estimators and the scorer see), each a C-contiguous float64 row; the loop's last
+    feedback and state; one batch is itself."""
+    rng = np.random.default_rng(3)
+    bs = _batches(SimulatedRig(duration=0.05, seed=2), n=7)[:4]
+    keep = {"analytic": None, "truth": None, "loop": None} | {k: ... for k in signals}
+    bs = [
+        dataclasses.replace(
+            b,
+            analytic=b.analytic if keep["analytic"] else None,
+            truth=b.truth if keep["truth"] else None,
+            loop=LoopSignals(*rng.normal(size=(3, len(b))), f"fb{i}", f"why{i}")
+            if keep["loop"]
+            else None,
+        )
+        for i, b in enumerate(bs)
+    ]
+    assert concat(bs[:1]) is bs[0]
+    m = concat(bs)
+    assert (m.rig, m.seq, m.h) == (bs[0].rig, bs[0].seq, bs[0].h)
+    fields = [("t",), ("y",)] + [(s, k) for s in ("analytic", "truth") for k in "yva"]
+    fields += [("loop", k) for k in ("u", "sigma", "e")]
+    for path in fields:
+        if path[0] in ("analytic", "truth", "loop") and not keep[path[0]]:
+            assert getattr(m, path[0]) is None
+            continue
+        got = m
+        for k in path:
+            got = getattr(got, k)
+        want = []
+        for b in bs:
+            part = b
+            for k in path:
+                part = getattr(part, k)
+            want.append(part)
+        assert np.array_equal(got, np.concatenate(want)), path
+        assert got.dtype == np.float64 and got.flags.c_contiguous, path
+    if keep["loop"]:
+        assert (m.loop.feedback, m.loop.unstable) == ("fb3", "why3")
 
 
 def test_duplicate_and_older_batches_are_dropped():

@@ -46,32 +46,28 @@ class Segment:
 
 
 def concat(batches: list[PositionBatch]) -> PositionBatch:
-    """Contiguous batches of one rig (same ``h``, same signals) as one batch."""
+    """Contiguous batches of one rig (same ``h``, same signals) as one batch, its arrays
+    the float64 rows of one ``(fields, n)`` array: one concatenation for every field of
+    every batch (a busy worker merges a few messages of each rig in every pass)."""
     if len(batches) == 1:
         return batches[0]
     first = batches[0]
-
-    def signals(name: str) -> Signals | None:
-        if getattr(first, name) is None:
-            return None
-        parts = [getattr(b, name) for b in batches]
-        return Signals(*(np.concatenate([getattr(p, k) for p in parts]) for k in "yva"))
-
+    signals = [name for name in ("analytic", "truth") if getattr(first, name) is not None]
+    parts = [b.t for b in batches] + [b.y for b in batches]
+    for name in signals:
+        for k in "yva":
+            parts += [getattr(getattr(b, name), k) for b in batches]
+    if first.loop is not None:
+        for k in ("u", "sigma", "e"):
+            parts += [getattr(b.loop, k) for b in batches]
+    rows = np.concatenate(parts, dtype=np.float64).reshape(-1, sum(len(b) for b in batches))
+    row = iter(rows)
+    t, y = next(row), next(row)
+    merged = {name: Signals(next(row), next(row), next(row)) for name in signals}
     loop = None
     if first.loop is not None:
         last = batches[-1].loop
-        loop = LoopSignals(
-            *(np.concatenate([getattr(b.loop, k) for b in batches]) for k in ("u", "sigma", "e")),
-            last.feedback,
-            last.unstable,
-        )
+        loop = LoopSignals(next(row), next(row), next(row), last.feedback, last.unstable)
     return PositionBatch(
-        first.rig,
-        first.seq,
-        first.h,
-        np.concatenate([b.t for b in batches]),
-        np.concatenate([b.y for b in batches]),
-        signals("analytic"),
-        signals("truth"),
-        loop,
+        first.rig, first.seq, first.h, t, y, merged.get("analytic"), merged.get("truth"), loop
     )

@@ -105,3 +105,53 @@ def test_a_bench_with_only_its_position_is_scored_and_its_dashboard_shows_it(tmp
         assert res.metrics["bench"][m.name]["velocity"]["truth"]["steady"]["n"] == 0
     tables = rrd.texts(tmp_path / "b.rrd", "TextDocument:text")["/rig/bench/summary"]
     assert tables and "Rolling error vs smoothed" in tables[-1]
+
+
+def _exact_taps(w: int, order: int, deriv: int) -> list:
+    """The Savitzky-Golay taps (``delta = 1``) in exact rational arithmetic: the normal
+    equations ``G g = e_deriv`` on the integer offsets, ``c_i = deriv! sum_k g_k x_i^k``."""
+    import math
+    from fractions import Fraction
+
+    half = (w - 1) // 2
+    xs = [Fraction(i - half) for i in range(w)]
+    m = order + 1
+    rows = [
+        [sum(x ** (a + b) for x in xs) for b in range(m)] + [Fraction(a == deriv)] for a in range(m)
+    ]
+    for c in range(m):  # Gauss-Jordan (G is symmetric positive definite: no pivoting)
+        rows[c] = [v / rows[c][c] for v in rows[c]]
+        for r in range(m):
+            if r != c:
+                rows[r] = [v - rows[r][c] * p for v, p in zip(rows[r], rows[c], strict=True)]
+    g = [rows[k][m] for k in range(m)]
+    return [math.factorial(deriv) * sum(g[k] * x**k for k in range(m)) for x in xs]
+
+
+@pytest.mark.parametrize(("w", "order", "deriv"), [(5, 3, 1), (21, 3, 2), (101, 3, 1), (401, 4, 2)])
+def test_the_fits_taps_are_the_exact_least_squares_ones(w, order, deriv):
+    """Within 1e-13 of the taps in exact arithmetic, at windows where scipy's own
+    ``savgol_coeffs`` (a raw Vandermonde system) is off by up to 1e-8, and equal to it
+    where that is well conditioned."""
+    from scipy.signal import savgol_coeffs
+
+    h = 1e-3
+    want = np.array([float(c) for c in _exact_taps(w, order, deriv)]) / h**deriv
+    got = smoothed.savgol_taps(w, order, deriv, h)
+    scale = np.max(np.abs(want))
+    assert np.max(np.abs(got - want)) <= 1e-13 * scale
+    if w <= 21:
+        ref = savgol_coeffs(w, order, deriv=deriv, delta=h, use="dot")
+        assert np.max(np.abs(got - ref)) <= 1e-13 * scale
+
+
+def test_a_service_starts_without_scipy_signal():
+    """The live path's import chain leaves out scipy.signal (most of a second at every
+    start of a service): the smoothed reference computes its own taps."""
+    import subprocess
+    import sys
+
+    code = "import sys, service.live.service; print('scipy.signal' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "False"

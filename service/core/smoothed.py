@@ -20,9 +20,10 @@ sampling clock (a step longer than ``PAUSE_STEPS h``) gives no fit (NaN).
 
 from __future__ import annotations
 
+import math
+
 import numba
 import numpy as np
-from scipy.signal import savgol_coeffs
 
 from estimators.base import PAUSE_STEPS, SNAP
 
@@ -35,13 +36,26 @@ def window_samples(h: float, window: float) -> int:
     return max(ORDER + 2, int(round(window / h)) | 1)
 
 
+def savgol_taps(w: int, order: int, deriv: int, delta: float) -> np.ndarray:
+    """The ``w`` taps (oldest sample first; ``w`` odd) whose dot product with a window of
+    samples ``delta`` s apart is the ``deriv``-th derivative at its centre of their
+    least-squares polynomial of ``order`` (Savitzky-Golay): with the offsets
+    ``u_i = (i - D) / D`` (``D = (w - 1) / 2``, in ``[-1, 1]`` for a well-conditioned
+    fit), ``c = deriv! / (D delta)^deriv * pinv(U)[deriv]``, ``U_ik = u_i^k``. What
+    ``scipy.signal.savgol_coeffs(w, order, deriv, delta, use="dot")`` gives (to rounding),
+    without importing scipy.signal (most of a second at every start of a service)."""
+    d = (w - 1) // 2
+    u = (np.arange(w) - d) / d
+    vander = u[:, None] ** np.arange(order + 1)
+    return np.linalg.pinv(vander)[deriv] * (math.factorial(deriv) / (d * delta) ** deriv)
+
+
 def kernels(h: float, window: float) -> np.ndarray:
     """``(2, W)`` FIR kernels (tap ``i`` multiplies the sample ``i`` steps back) whose
     output at sample ``k + D`` is the fit's velocity (m/s) and acceleration (m/s^2) at
     sample ``k``."""
     w = window_samples(h, window)
-    rows = [savgol_coeffs(w, ORDER, deriv=d, delta=h, use="dot")[::-1] for d in (1, 2)]
-    return np.array(rows)
+    return np.array([savgol_taps(w, ORDER, d, h)[::-1] for d in (1, 2)])
 
 
 @numba.njit(cache=True)

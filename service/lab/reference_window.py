@@ -26,7 +26,8 @@ its corners, and lands between).
 from __future__ import annotations
 
 import numpy as np
-from scipy.signal import savgol_coeffs
+
+from ..core.smoothed import savgol_taps
 
 ORDER = 3
 BIAS_ORDER = {1: 4, 2: 2}  # the power of W in the cubic fit's velocity / acceleration bias
@@ -41,7 +42,7 @@ def noise_std(y: np.ndarray) -> float:
 
 
 def _kernel(w: int, deriv: int, h: float) -> np.ndarray:
-    return savgol_coeffs(w, ORDER, deriv=deriv, delta=h, use="dot")
+    return savgol_taps(w, ORDER, deriv, h)
 
 
 def _fit(y: np.ndarray, k: np.ndarray) -> np.ndarray:

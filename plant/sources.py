@@ -13,7 +13,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import pandas as pd
 
 from .daq import DaqClock, DaqStream, Samples, seed_sequence
 from .log_reader import (
@@ -457,6 +456,8 @@ def _entries(path: Path, reader: LogReader) -> Iterator[tuple[str, Callable, Any
     """``(where, how to read it, what)`` for each line of a text log or row of a table;
     the file is read (and a table's header taken) at once."""
     if reader.fmt is LogFormat.PARQUET:
+        import pandas as pd  # (only a Parquet table needs it: most of 0.4 s at every rig start)
+
         df = pd.read_parquet(path)
         reader.header([str(c) for c in df.columns])
         rows = zip(*(df[c].tolist() for c in df.columns), strict=True)  # (Python scalars)

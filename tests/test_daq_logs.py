@@ -378,3 +378,17 @@ def test_tune_refuses_a_free_running_log_saying_what_to_do(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "is not uniformly sampled" in err and "rig --source replay" in err
     assert not (tmp_path / "x.toml").exists()
+
+
+def test_a_rig_starts_without_pandas():
+    """A rig's import chain leaves pandas out (most of 0.4 s at every start); only a
+    Parquet replay loads it, when it reads its table."""
+    import sys
+
+    code = (
+        "import sys, service.commands.rig, plant.sources, plant.publisher; "
+        "print('pandas' in sys.modules)"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "False"

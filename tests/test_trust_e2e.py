@@ -166,16 +166,38 @@ def _served(client: Client, rig: str) -> int:
     return int(st.get("rigs", {}).get(rig, {}).get("samples", 0))
 
 
+def _attacker(attack: str, endpoint: str, seconds: float) -> list[str]:
+    """The attack bench's attacker (:mod:`service.bench.attacker`) in its own process,
+    which imports it at once and attacks once a line reaches its stdin (so that its
+    Python start is not part of the attack's window, nor of the test's time)."""
+    import sys
+
+    code = (
+        "import sys; from service.bench.attacker import Attack, run; sys.stdin.readline(); "
+        f"run(Attack({attack!r}), {endpoint!r}, {seconds!r})"
+    )
+    return [sys.executable, "-c", code]
+
+
 def test_h_flipping_heavy_variants_and_a_flood_leave_the_good_rig_alone(port):
     """The attack bench's attackers, each in its own process for 3 s, one after the other
     against one real service and a real 1 kHz rig: the rig is estimated at its rate
     during each and as the library estimates it throughout."""
-    import sys
+    import contextlib
+    import subprocess
 
     endpoint = f"tcp/127.0.0.1:{port}"
     serve = derivscope_cmd("serve", "--listen", endpoint, "--status-interval", "0")
     rig = derivscope_cmd("rig", "--duration", "0", "--connect", endpoint)
-    with running(serve) as svc, running(rig):
+    attacks = ("h_flip", "variant_heavy", "flood")
+    with contextlib.ExitStack() as stack:
+        svc = stack.enter_context(running(serve))
+        stack.enter_context(running(rig))
+        # (each attacker's process starts with the service and waits for its turn)
+        peers = {
+            a: stack.enter_context(running(_attacker(a, endpoint, 3.0), stdin=subprocess.PIPE))
+            for a in attacks
+        }
         client = Client(port)
         positions, watch = _watch_positions(client, "rig0")
         try:
@@ -186,13 +208,14 @@ def test_h_flipping_heavy_variants_and_a_flood_leave_the_good_rig_alone(port):
             # attack's growth is its own, not the first seconds' of any stream
             assert wait_until(lambda: _served(client, "rig0") >= WARM_SAMPLES, 30)
             rates, rss = {}, {}
-            for attack in ("h_flip", "variant_heavy", "flood"):
+            for attack in attacks:
                 before = rss_mb(svc.pid)
-                cmd = [sys.executable, "-m", "service.bench.attacker", attack, endpoint, "3"]
-                with running(cmd) as peer:
-                    time.sleep(0.5)
-                    rates[attack] = _samples_rate(client, "rig0", 2.0)
-                    peer.wait(timeout=60)
+                peer = peers[attack]
+                peer.stdin.write("go\n")
+                peer.stdin.close()
+                time.sleep(0.5)
+                rates[attack] = _samples_rate(client, "rig0", 2.0)
+                assert peer.wait(timeout=60) == 0, peer.stderr.read()
                 rss[attack] = rss_mb(svc.pid) - before
             assert wait_until(lambda: _samples_rate(client, "rig0", 0.5) > 900, 5)
             st = client.status()

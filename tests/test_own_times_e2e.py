@@ -11,7 +11,7 @@ import numpy as np
 
 import estimators
 
-from .procs import derivscope_cmd, running, wait_until
+from .procs import derivscope_cmd, derivscope_main, running, wait_until
 from .test_daq_logs import daq_log
 from .test_service_e2e import Client, _status_ok
 
@@ -220,14 +220,9 @@ def test_a_lab_of_rigs_that_pause_restart_and_get_a_variant_is_estimated_rig_by_
             with running(free) as r:
                 with running(derivscope_cmd(*clocked, *connect)) as first:
                     assert first.wait(timeout=60) == 0
-                add = subprocess.run(
-                    derivscope_cmd(
-                        *("variant", "add", "kal2", "kalman", "q=2000"),
-                        *("--connect", f"tcp/127.0.0.1:{port}"),
-                    ),
-                    capture_output=True,
-                    text=True,
-                    timeout=60,
+                add = derivscope_main(  # (the command run in this process)
+                    *("variant", "add", "kal2", "kalman", "q=2000"),
+                    *("--connect", f"tcp/127.0.0.1:{port}"),
                 )
                 assert add.returncode == 0, add.stderr
                 with running(derivscope_cmd(*clocked, "--seed", "9", *connect)) as again:

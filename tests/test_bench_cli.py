@@ -17,13 +17,13 @@ from service.cli import build_parser, main
 from service.core import messages, zenoh_session
 
 from .markdown import tables
-from .procs import derivscope_cmd, running
+from .procs import derivscope_main, running
 
 
-def _bench(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        derivscope_cmd("bench", *args), capture_output=True, text=True, timeout=timeout
-    )
+def _bench(*args: str) -> subprocess.CompletedProcess:
+    """`derivscope bench ARGS` run in this process (its output is what is checked here,
+    not a Python start of its own)."""
+    return derivscope_main("bench", *args)
 
 
 def _json_lines(text: str) -> list[dict]:

@@ -20,12 +20,21 @@ def derivscope_cmd(*args: str) -> list[str]:
 def derivscope_main(*args: str) -> subprocess.CompletedProcess:
     """`derivscope ARGS` run in this process (the command's own code, without a Python
     start of its own): its exit status and what it printed on stdout and stderr, as
-    :func:`subprocess.run` gives them for :func:`derivscope_cmd`."""
+    :func:`subprocess.run` gives them for :func:`derivscope_cmd`. A command stopped by a
+    signal (`view`, ...) installs its SIGINT and SIGTERM handlers: this process's own
+    are put back once it returns (so that pytest still stops on them)."""
+    import signal
+
     from service.cli import main
 
+    handlers = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
     out, err = io.StringIO(), io.StringIO()
-    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-        code = main(list(args))
+    try:
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+            code = main(list(args))
+    finally:
+        for s, handler in handlers.items():
+            signal.signal(s, handler)
     return subprocess.CompletedProcess(list(args), code, out.getvalue(), err.getvalue())
 
 

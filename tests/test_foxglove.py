@@ -31,7 +31,7 @@ from viewer import foxglove_layout, style
 from viewer import foxglove_topics as fx
 
 from . import rrd
-from .procs import derivscope_cmd, running, wait_until
+from .procs import derivscope_cmd, derivscope_main, running, wait_until
 
 SUBPROTOCOL = "foxglove.sdk.v1"  # what the SDK's server speaks (and the app offers)
 MESSAGE_DATA = 0x01  # binary opcode: u32 subscription id, u64 timestamp (ns), payload
@@ -134,6 +134,12 @@ class Served:
 def _derivscope(*args: str) -> subprocess.CompletedProcess:
     """``derivscope ARGS`` to its end, its output kept."""
     return subprocess.run(derivscope_cmd(*args), capture_output=True, text=True, timeout=120)
+
+
+def _convert(*args: str) -> subprocess.CompletedProcess:
+    """``derivscope convert ARGS`` run in this process (the conversion is checked here,
+    not a Python start of its own)."""
+    return derivscope_main("convert", *args)
 
 
 def _serve_args(port: int, *sinks: str) -> list[str]:
@@ -252,15 +258,16 @@ def test_mcap_holds_every_sample_of_every_method(served):
 
 def test_mcap_cut_by_sigterm_mid_stream(tmp_path, port):
     mcap = tmp_path / "cut.mcap"
-    with running(_serve(port, "--mcap", str(mcap))) as svc:
+    # (the rig, which waits for the service, starts with it: what the test's session
+    # misses of the first estimates is not checked, only that all it got are recorded)
+    with running(_serve(port, "--mcap", str(mcap))) as svc, running(_rig(port, "0")) as rig:
         est = ZenohEstimates(port)
         try:
-            with running(_rig(port, "0")) as rig:
-                assert wait_until(lambda: len(est) >= 800, 60), len(est)
-                svc.send_signal(signal.SIGTERM)  # the rig still streaming
-                _, err = svc.communicate(timeout=60)
-                assert svc.returncode == 0, err
-                assert rig.poll() is None
+            assert wait_until(lambda: len(est) >= 800, 60), len(est)
+            svc.send_signal(signal.SIGTERM)  # the rig still streaming
+            _, err = svc.communicate(timeout=60)
+            assert svc.returncode == 0, err
+            assert rig.poll() is None
         finally:
             est.close()
     assert not list(tmp_path.glob("*.rrd"))  # Foxglove alone: no default Rerun file
@@ -269,7 +276,7 @@ def test_mcap_cut_by_sigterm_mid_stream(tmp_path, port):
 
 def test_layout_names_every_channel_it_plots(served, tmp_path):
     path = tmp_path / "layout.json"
-    proc = _derivscope("view", "--foxglove-layout", str(path), "--rigs", "rig0")
+    proc = derivscope_main("view", "--foxglove-layout", str(path), "--rigs", "rig0")
     assert proc.returncode == 0, proc.stderr
     layout = json.loads(path.read_text())
     topics = foxglove_layout.topics_of(layout)
@@ -332,7 +339,7 @@ def test_bad_ports_and_paths_are_refused_at_start(tmp_path, port):
 
 def test_convert_rewrites_the_recording_as_the_mcap_serve_wrote(served, tmp_path):
     out = tmp_path / "converted.mcap"
-    proc = _derivscope("convert", str(served.rrd), "--mcap", str(out))
+    proc = _convert(str(served.rrd), "--mcap", str(out))
     assert proc.returncode == 0, proc.stderr
     schemas, converted = _read(out)
     live_schemas, live = _read(served.mcap)
@@ -349,7 +356,7 @@ def test_convert_rewrites_the_recording_as_the_mcap_serve_wrote(served, tmp_path
     logs = [m["message"] for _, m in converted[fx.rig_topic("rig0", "log")]]
     assert len([x for x in logs if "first sample" in x]) == 1
     back = tmp_path / "back.rrd"  # and the reverse: every recorded series comes back
-    proc = _derivscope("convert", str(out), "--rrd", str(back))
+    proc = _convert(str(out), "--rrd", str(back))
     assert proc.returncode == 0, proc.stderr
     before, after = rrd.scalars(served.rrd), rrd.scalars(back)
     assert set(after) == set(before) and len(before) > 20
@@ -357,7 +364,7 @@ def test_convert_rewrites_the_recording_as_the_mcap_serve_wrote(served, tmp_path
         assert np.allclose(after[key][0], t, rtol=0, atol=2e-9) and np.array_equal(
             after[key][1], v
         ), key
-    p = _derivscope("convert", str(tmp_path / "none.rrd"), "--mcap", str(out))
+    p = _convert(str(tmp_path / "none.rrd"), "--mcap", str(out))
     assert p.returncode == 2 and "no such recording" in p.stderr, p.stderr
 
 

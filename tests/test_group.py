@@ -19,7 +19,7 @@ from service.core import messages, ownership, status_client
 from service.core.zenoh_session import free_port, make_config, wait_connected
 
 from . import rrd
-from .procs import derivscope_cmd, running
+from .procs import derivscope_cmd, derivscope_main, running
 from .procs import wait_until as _wait
 
 GROUP = "testlab"
@@ -180,6 +180,15 @@ def _check_offline(watch: Watch, rig: str, service: str) -> int:
     return compared
 
 
+def _stop_together(*procs: subprocess.Popen) -> None:
+    """SIGTERM to each process still running, all at once, so that their shutdowns
+    (a member drains and closes its recording) overlap instead of adding up; each
+    ``running`` then waits for its own (and stops what is left of its group)."""
+    for p in procs:
+        if p.poll() is None:
+            p.send_signal(signal.SIGTERM)
+
+
 def test_a_group_shares_rigs_hands_them_over_and_takes_a_new_member(tmp_path):
     router = free_port()
     names = ["m0", "m1", "m2"]
@@ -192,24 +201,20 @@ def test_a_group_shares_rigs_hands_them_over_and_takes_a_new_member(tmp_path):
         stack.callback(watch.close)
         assert _wait(lambda: len(watch.members(1.0)) == 3, 60), "members did not come up"
         rigs = [f"rig{i}" for i in range(30)]
+        rig_procs = []
         for first in (0, 10, 20):
             # (long enough for a slow host: the rigs must still stream at the last check;
             # the stack stops them)
-            stack.enter_context(running(_rig_cmd(router, 10, first, 120)))
+            rig_procs.append(stack.enter_context(running(_rig_cmd(router, 10, first, 120))))
         assert _wait(lambda: all(watch.estimates(r) for r in rigs), 30), "not every rig served"
         # (the members' own status lists every rig before the CLI is asked for it)
         assert _wait(lambda: sum(len(m["rigs"]) for m in watch.members()) == 30, 30)
 
         # every rig estimated by exactly one member: the estimates' publishers, the
-        # members' status (asked by the CLI) and rendezvous hashing agree
-        out = subprocess.run(
-            derivscope_cmd(
-                "status", "--group", GROUP, "--json", "--connect", f"tcp/127.0.0.1:{router}"
-            ),
-            capture_output=True,
-            text=True,
-            timeout=60,
-        )
+        # members' status (asked by the `status` command, run in this process) and
+        # rendezvous hashing agree
+        connect = ("--connect", f"tcp/127.0.0.1:{router}")
+        out = derivscope_main("status", "--group", GROUP, "--json", *connect)
         assert out.returncode == 0, out.stderr
         members = json.loads(out.stdout)["members"]
         assert sorted(m["name"] for m in members) == names
@@ -217,12 +222,7 @@ def test_a_group_shares_rigs_hands_them_over_and_takes_a_new_member(tmp_path):
         assert sum(len(m["rigs"]) for m in members) == 30 and sorted(served) == sorted(rigs)
         for r in rigs:
             assert watch.services(r, 0.0) == {served[r]} == {ownership.owner(set(names), r)}, r
-        table = subprocess.run(
-            derivscope_cmd("status", "--group", GROUP, "--connect", f"tcp/127.0.0.1:{router}"),
-            capture_output=True,
-            text=True,
-            timeout=60,
-        ).stdout
+        table = derivscope_main("status", "--group", GROUP, *connect).stdout
         assert "3 member(s)" in table and all(n in table for n in names)
         assert table.splitlines()[-1].split()[:2] == ["total", "30"]
         # each member's estimates are what offline computation gives over what it received
@@ -269,7 +269,8 @@ def test_a_group_shares_rigs_hands_them_over_and_takes_a_new_member(tmp_path):
         # a new member joins: it takes its share, counted, losing no more than the
         # restart (the messages in flight while the members saw it join)
         t_join = time.monotonic()
-        stack.enter_context(running(_member_cmd("m3", router, tmp_path)))
+        procs["m3"] = stack.enter_context(running(_member_cmd("m3", router, tmp_path)))
+        stack.callback(_stop_together, procs["m3"], *rig_procs)  # (if a check fails)
         now_names = {"m0", "m1", "m3"}
         moved = [r for r in rigs if ownership.owner(now_names, r) == "m3"]
         assert moved
@@ -293,11 +294,11 @@ def test_a_group_shares_rigs_hands_them_over_and_takes_a_new_member(tmp_path):
             new_first = min(x[2] for x in rows if x[1] == "m3")
             assert new_first - old_end <= 4 * BATCH, (r, new_first - old_end)
             _check_offline(watch, r, "m3")  # a fresh stream from its first sample
-        for n in ("m0", "m1"):  # (both drain and close their recordings side by side)
-            procs[n].send_signal(signal.SIGTERM)
-        for n in ("m0", "m1"):
+        # the members drain and close their recordings side by side (the rigs stop too)
+        _stop_together(procs["m0"], procs["m1"], procs["m3"], *rig_procs)
+        for n in ("m0", "m1", "m3"):
             procs[n].communicate(timeout=60)
-            assert procs[n].returncode == 0
+            assert procs[n].returncode == 0, n
     # the handover is in the new owner's Rerun log of that rig
     logs = {}
     for n in ("m0", "m1"):
@@ -325,7 +326,8 @@ def test_a_stopped_member_keeps_its_rigs_until_its_lease_expires(tmp_path):
         stack.callback(watch.close)
         assert _wait(lambda: len(watch.members(1.0)) == 2, 60)
         rigs = [f"rig{i}" for i in range(8)]
-        stack.enter_context(running(_rig_cmd(router, 8, 0, 40)))
+        rig = stack.enter_context(running(_rig_cmd(router, 8, 0, 40)))
+        stack.callback(_stop_together, rig, *procs.values())  # (at the end, all at once)
         assert _wait(lambda: all(watch.estimates(r) for r in rigs), 30)
         of_b = [r for r in rigs if ownership.owner({"a", "b"}, r) == "b"]
         assert of_b
@@ -382,18 +384,18 @@ def test_serve_workers_starts_a_group_and_one_recording(tmp_path):
                 return status_client.query(session, "derivscope", 1.0)
 
             assert _wait(lambda: len(members()) == 2, 60)
-            rigs = derivscope_cmd(
-                "rig", "--rigs", "6", "--duration", "3", "--connect", f"tcp/127.0.0.1:{port}"
+            rigs = derivscope_cmd(  # (1 s of each: every sample once is the check)
+                "rig", "--rigs", "6", "--duration", "1", "--connect", f"tcp/127.0.0.1:{port}"
             )
             with running(rigs) as rig:
                 rig.communicate(timeout=60)
             assert _wait(lambda: sum(len(m["rigs"]) for m in members()) == 6, 20)
             # the status is a snapshot (at most 0.2 s old) and the last messages may still
             # be on their way when the rig exits: every sample, once, within seconds
-            assert _wait(lambda: sum(m["samples_in"] for m in members()) == 6 * 3000, 20)
+            assert _wait(lambda: sum(m["samples_in"] for m in members()) == 6 * 1000, 20)
             got = members()
             assert sorted(m["name"] for m in got) == ["derivscope-0", "derivscope-1"]
-            assert sum(m["samples_in"] for m in got) == 6 * 3000
+            assert sum(m["samples_in"] for m in got) == 6 * 1000
         finally:
             session.close()
         svc.send_signal(signal.SIGTERM)
@@ -408,12 +410,7 @@ def test_serve_workers_starts_a_group_and_one_recording(tmp_path):
 
         ids |= {r.recording_id for r in rc.RrdReader(str(f)).recordings()}
     assert len(ids) == 1  # one recording, two files
-    out = subprocess.run(
-        derivscope_cmd("view", str(run), "--save-blueprint", str(tmp_path / "d.rbl")),
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
+    out = derivscope_main("view", str(run), "--save-blueprint", str(tmp_path / "d.rbl"))
     assert out.returncode == 0, out.stderr
     assert "opening 2 files as one recording" in out.stdout
     assert all(f"rig{i}" in out.stdout for i in range(6))

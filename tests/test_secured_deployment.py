@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 import subprocess
 import time
+from concurrent.futures import ThreadPoolExecutor
 
 from cryptography.hazmat.primitives import serialization
 from cryptography.hazmat.primitives.asymmetric import ec
@@ -16,7 +17,7 @@ from cryptography.x509 import load_pem_x509_certificate
 
 from service.core import messages, security, zenoh_session
 
-from .procs import derivscope_cmd, running, wait_until
+from .procs import derivscope_cmd, derivscope_main, running, wait_until
 from .test_security import _stderr_until
 
 
@@ -46,17 +47,23 @@ def _intruder(d, port: int):
     return d / "intruder.json5"
 
 
+def _heard(proc, text: str, timeout: float, t0: float) -> tuple[str, float]:
+    """The child's stderr until ``text`` (or ``timeout`` s), and the s from ``t0`` (its
+    start) until then."""
+    err = _stderr_until(proc, text, timeout)
+    return err, time.monotonic() - t0
+
+
 def test_the_secured_deployment_keeps_liars_out(tmp_path, port):
     d = tmp_path / "lab"
-    init = derivscope_cmd(
+    # (the two `security` commands run in this process: they write files, nothing more)
+    out = derivscope_main(
         *("security", "init", str(d), "--rigs", "rig0", "--members", "svc"),
         *("--viewers", "v1", "--port", str(port)),
     )
-    out = subprocess.run(init, capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stderr
     # a second viewer and a second rig, added later: signed by the same CA
-    add = derivscope_cmd("security", "add", str(d), "--viewers", "v2", "--rigs", "rig1")
-    out = subprocess.run(add, capture_output=True, text=True, timeout=60)
+    out = derivscope_main("security", "add", str(d), "--viewers", "v2", "--rigs", "rig1")
     assert out.returncode == 0, out.stderr
     assert {p.name for p in d.glob("*.json5")} == {
         "rig0.json5",
@@ -90,31 +97,35 @@ def test_the_secured_deployment_keeps_liars_out(tmp_path, port):
             for _ in range(20):
                 v2.put(messages.estimates_key("rig0"), json.dumps({**forged, "seq": 0}))
             ghost = v2.liveliness().declare_token("derivscope/service/derivscope/member/ghost")
-            asked = list(
-                v2.get(
-                    messages.variants_key("svc", "derivscope"),
-                    payload=json.dumps({"op": "add", "name": "x", "method": "backward"}),
-                    timeout=2.0,
-                )
-            )
             intruder = derivscope_cmd(
                 *("rig", "--zenoh-config", str(_intruder(d, port)), "--rig-id", "rig0"),
                 *("--wait", "1", "--duration", "0"),
             )
-            with running(intruder, stderr=subprocess.PIPE) as bad:
-                t0 = time.monotonic()
-                err = _stderr_until(bad, "no service receives the samples", timeout=20)
-                said = time.monotonic() - t0
             # rig0's identity publishing as rig1: matched, refused by the members, and
             # told so by the silence of the services
             impostor = derivscope_cmd(
                 *("rig", "--zenoh-config", str(d / "rig0.json5"), "--first-rig", "1"),
                 *("--wait", "5", "--duration", "0"),
             )
-            with running(impostor, stderr=subprocess.PIPE) as bad:
+            # (the two refused rigs started together, each heard out from its start)
+            with (
+                running(intruder, stderr=subprocess.PIPE) as bad,
+                running(impostor, stderr=subprocess.PIPE) as bad_impostor,
+                ThreadPoolExecutor(2) as pool,
+            ):
                 t0 = time.monotonic()
-                err_impostor = _stderr_until(bad, "no service serves rig1", timeout=30)
-                said_impostor = time.monotonic() - t0
+                heard = pool.submit(_heard, bad, "no service receives the samples", 20, t0)
+                heard_impostor = pool.submit(_heard, bad_impostor, "no service serves rig1", 30, t0)
+                # (the viewer's variants request, asked while the refused rigs wait)
+                asked = list(
+                    v2.get(
+                        messages.variants_key("svc", "derivscope"),
+                        payload=json.dumps({"op": "add", "name": "x", "method": "backward"}),
+                        timeout=2.0,
+                    )
+                )
+                err, said = heard.result()
+                err_impostor, said_impostor = heard_impostor.result()
             time.sleep(1.0)
             st = None
             for reply in v1.get(messages.status_key("svc", "derivscope"), timeout=5.0):

@@ -474,14 +474,18 @@ def test_serve_with_a_broken_zenoh_config_fails_quietly(tmp_path):
 
 def test_serve_on_a_port_taken_fails_quietly(tmp_path, port):
     import socket
+    from concurrent.futures import ThreadPoolExecutor
 
-    with socket.socket() as taken:
+    with socket.socket() as taken, ThreadPoolExecutor(2) as pool:
         taken.bind(("127.0.0.1", port))
         taken.listen()
-        err = _failed_start("--listen", f"tcp/127.0.0.1:{port}", "--rrd", str(tmp_path / "a.rrd"))
-        assert "derivscope: error: cannot open a Zenoh session" in err and "in use" in err
+        # (the two refused starts side by side: each a process of its own)
+        zenoh_port = ["--listen", f"tcp/127.0.0.1:{port}", "--rrd", str(tmp_path / "a.rrd")]
         grpc = ["--listen", "tcp/127.0.0.1:0", "--rerun-server", str(port)]
-        err = _failed_start(*grpc)
+        refused = [pool.submit(_failed_start, *argv) for argv in (zenoh_port, grpc)]
+        err = refused[0].result()
+        assert "derivscope: error: cannot open a Zenoh session" in err and "in use" in err
+        err = refused[1].result()
         assert f"derivscope: error: --rerun-server {port} on 127.0.0.1: " in err
 
 
@@ -502,12 +506,10 @@ def test_serve_whose_name_is_taken_stops_its_recording_quietly(tmp_path, port):
 
 
 def _answers(connect: str) -> bool:
-    proc = subprocess.run(
-        derivscope_cmd("status", "--json", "--timeout", "1", "--connect", connect),
-        capture_output=True,
-        text=True,
-        timeout=60,
-    )
+    """Whether `derivscope status` (run in this process) gets an answer at ``connect``."""
+    from .procs import derivscope_main
+
+    proc = derivscope_main("status", "--json", "--timeout", "1", "--connect", connect)
     return proc.returncode == 0
 
 

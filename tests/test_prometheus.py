@@ -65,11 +65,11 @@ def test_the_scrape_agrees_with_the_status(port, tmp_path):
     rig = derivscope_cmd(
         "rig", "--rigs", "2", "--duration", "1", "--speed", "0", "--connect", listen
     )
-    with running(serve) as svc:
+    # (the rig, which waits for the service's subscriber, starts with it)
+    with running(serve) as svc, running(rig) as pub:
         assert wait_until(lambda: _alive(prom), 60), "no /metrics"
-        with running(rig) as pub:
-            _, err = pub.communicate(timeout=120)
-            assert pub.returncode == 0, err
+        _, err = pub.communicate(timeout=120)
+        assert pub.returncode == 0, err
         import zenoh
 
         from service.core.zenoh_session import make_config

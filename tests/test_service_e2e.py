@@ -92,57 +92,58 @@ def test_service_survives_every_bad_input_and_keeps_serving(tmp_path, port):
     rig_cmd = derivscope_cmd(
         "rig", "--duration", "0", "--speed", "1", "--connect", f"tcp/127.0.0.1:{port}"
     )
-    with running(svc_cmd) as svc:
+    # (the rig, which waits for the service's subscriber, starts with it)
+    with running(svc_cmd) as svc, running(rig_cmd) as rig:
         client = Client(port)
         try:
             assert _wait(lambda: _status_ok(client)), "service did not answer its status"
-            with running(rig_cmd) as rig:
-                assert _wait(lambda: len(client.estimates.get(("rig0", "backward"), [])) > 50)
-                good = 0
-                bad = [
-                    b"{not json",
-                    _b(_msg("bad", 0, schema="derivscope.position/9")),
-                    _b({k: v for k, v in _msg("bad", 0).items() if k != "h"}),
-                    _b(_msg("bad", 0, extra=True)),
-                    _b(_msg("bad", 0, y=[0.0] * 9)),
-                    _b(_msg("bad", 0, y=[float("nan")] * 10)),
-                    _b(_msg("bad", 0, t=[float("inf")] * 10)),
-                    _b(_msg("bad", 0, t=[0.0] * 10)),
-                    b"{" + b" " * 5000 + b"}",
-                ]
-                for p in bad:
-                    client.put("bad", p)
-                # a stream with a duplicate, a gap and an h change, then good data again
-                for seq in (0, 10, 10, 0, 40, 50):
-                    client.put("bad", _b(_msg("bad", seq)))
-                    good += 1
-                client.put("bad", _b(_msg("bad", 60, h=2e-3)))
-                # one spoofed message far ahead on the real rig's key: refused, not a gap
-                client.put("rig0", _b(_msg("rig0", 10**9)))
-                for extra in ("x1", "x2"):  # rig0 and bad fill the cap of 3 with x1
-                    client.put(extra, _b(_msg(extra, 0)))
-                kinds = (
-                    "not_json",
-                    "schema",
-                    "fields",
-                    "length",
-                    "nonfinite",
-                    "time",
-                    "oversize",
-                    "duplicate",
-                    "gap",
-                    "h_change",
-                    "too_many_rigs",
-                )
-                assert _wait(lambda: all(client.status()["rejected"][k] for k in kinds))
-                st = client.status()
-                n_before = len(client.estimates[("rig0", "backward")])
-                time.sleep(1.0)
-                assert len(client.estimates[("rig0", "backward")]) > n_before + 50  # still serving
-                svc.send_signal(signal.SIGTERM)  # mid-stream
-                _, err = svc.communicate(timeout=30)
-                assert svc.returncode == 0, err
-                assert rig.poll() is None  # the rig is unaffected
+            assert _wait(lambda: len(client.estimates.get(("rig0", "backward"), [])) > 50)
+            good = 0
+            bad = [
+                b"{not json",
+                _b(_msg("bad", 0, schema="derivscope.position/9")),
+                _b({k: v for k, v in _msg("bad", 0).items() if k != "h"}),
+                _b(_msg("bad", 0, extra=True)),
+                _b(_msg("bad", 0, y=[0.0] * 9)),
+                _b(_msg("bad", 0, y=[float("nan")] * 10)),
+                _b(_msg("bad", 0, t=[float("inf")] * 10)),
+                _b(_msg("bad", 0, t=[0.0] * 10)),
+                b"{" + b" " * 5000 + b"}",
+            ]
+            for p in bad:
+                client.put("bad", p)
+            # a stream with a duplicate, a gap and an h change, then good data again
+            for seq in (0, 10, 10, 0, 40, 50):
+                client.put("bad", _b(_msg("bad", seq)))
+                good += 1
+            client.put("bad", _b(_msg("bad", 60, h=2e-3)))
+            # one spoofed message far ahead on the real rig's key: refused, not a gap
+            client.put("rig0", _b(_msg("rig0", 10**9)))
+            for extra in ("x1", "x2"):  # rig0 and bad fill the cap of 3 with x1
+                client.put(extra, _b(_msg(extra, 0)))
+            kinds = (
+                "not_json",
+                "schema",
+                "fields",
+                "length",
+                "nonfinite",
+                "time",
+                "oversize",
+                "duplicate",
+                "gap",
+                "h_change",
+                "too_many_rigs",
+            )
+            assert _wait(lambda: all(client.status()["rejected"][k] for k in kinds))
+            st = client.status()
+            n_before = len(client.estimates[("rig0", "backward")])
+            # still serving at its pace: 50 more messages within 1 s
+            more = lambda: len(client.estimates[("rig0", "backward")]) > n_before + 50  # noqa: E731
+            assert _wait(more, 1.0)
+            svc.send_signal(signal.SIGTERM)  # mid-stream
+            _, err = svc.communicate(timeout=30)
+            assert svc.returncode == 0, err
+            assert rig.poll() is None  # the rig is unaffected
         finally:
             client.close()
     rej = st["rejected"]

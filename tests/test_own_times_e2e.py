@@ -8,8 +8,10 @@ import subprocess
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 import estimators
+from service.core.zenoh_session import free_port
 
 from .procs import derivscope_cmd, derivscope_main, running, wait_until
 from .test_daq_logs import daq_log
@@ -28,6 +30,15 @@ def _serve(port: int, rrd: Path, methods: tuple[str, ...] = METHODS) -> list[str
     )
 
 
+@pytest.fixture(scope="module")
+def serve_port(tmp_path_factory):
+    """One `serve` of :data:`METHODS` for the checks whose rigs are their own (by name):
+    its port. (The free-running rig's check serves one more method: its own service.)"""
+    port = free_port()
+    with running(_serve(port, tmp_path_factory.mktemp("served") / "serve.rrd")):
+        yield port
+
+
 def _joined(client: Client, rig: str, method: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``(seq, t, velocity)`` of every sample the service estimated for ``rig``."""
     with client.lock:
@@ -38,7 +49,7 @@ def _joined(client: Client, rig: str, method: str) -> tuple[np.ndarray, np.ndarr
     return seq, t, v
 
 
-def test_a_daq_log_replayed_and_piped_in_is_estimated_sample_for_sample(tmp_path, port):
+def test_a_daq_log_replayed_and_piped_in_is_estimated_sample_for_sample(tmp_path, serve_port):
     """A headerless tab-separated log in ms and mm, steps wandering between 0.6 h and
     1.8 h, two pauses of 0.3 s: every sample estimated at its own time, as the library
     estimates it, nothing refused; the pauses restart every method, once each."""
@@ -46,7 +57,7 @@ def test_a_daq_log_replayed_and_piped_in_is_estimated_sample_for_sample(tmp_path
     log = tmp_path / "log.tsv"
     log.write_text(text)
     layout = ("--columns", "t=0,y=1", "--units", "t=ms,y=mm")
-    connect = ("--connect", f"tcp/127.0.0.1:{port}", "--wait", "20")
+    connect = ("--connect", f"tcp/127.0.0.1:{serve_port}", "--wait", "20")
     replay = derivscope_cmd(
         "rig",
         "--source",
@@ -62,33 +73,30 @@ def test_a_daq_log_replayed_and_piped_in_is_estimated_sample_for_sample(tmp_path
     )
     piped = derivscope_cmd("rig", "--source", "stdin", "--rig-id", "piped", *layout, *connect)
     h = float(np.median(np.diff(t)))
-    with running(_serve(port, tmp_path / "serve.rrd")):
-        client = Client(port)
-        try:
-            assert wait_until(lambda: _status_ok(client), 30), "service did not answer"
-            with running(replay) as r, running(piped, stdin=subprocess.PIPE) as p:
-                p.communicate(text, timeout=120)
-                r.wait(timeout=120)
-                assert r.returncode == 0 and p.returncode == 0
+    client = Client(serve_port)
+    try:
+        assert wait_until(lambda: _status_ok(client), 30), "service did not answer"
+        with running(replay) as r, running(piped, stdin=subprocess.PIPE) as p:
+            p.communicate(text, timeout=120)
+            r.wait(timeout=120)
+            assert r.returncode == 0 and p.returncode == 0
 
-                def done() -> bool:
-                    st = client.status()["rigs"]
-                    return all(
-                        st.get(k, {}).get("samples") == len(t) for k in ("replayed", "piped")
-                    )
+            def done() -> bool:
+                st = client.status()["rigs"]
+                return all(st.get(k, {}).get("samples") == len(t) for k in ("replayed", "piped"))
 
-                assert wait_until(done, 60), client.status()["rigs"]
-                assert wait_until(
-                    lambda: all(
-                        len(_joined(client, rig, m)[0]) == len(t)
-                        for rig in ("replayed", "piped")
-                        for m in METHODS
-                    ),
-                    30,
-                )
-                st = client.status()
-        finally:
-            client.close()
+            assert wait_until(done, 60), client.status()["rigs"]
+            assert wait_until(
+                lambda: all(
+                    len(_joined(client, rig, m)[0]) == len(t)
+                    for rig in ("replayed", "piped")
+                    for m in METHODS
+                ),
+                30,
+            )
+            st = client.status()
+    finally:
+        client.close()
     for rig in ("replayed", "piped"):
         r = st["rigs"][rig]
         assert r["rejected"] == {} and r["lost_samples"] == 0, r
@@ -186,7 +194,7 @@ def _columns(msgs: list[dict], *keys: str) -> list[np.ndarray]:
     return [np.array(np.concatenate([m[k] for m in msgs]), dtype=float) for k in keys]
 
 
-def test_a_lab_of_rigs_that_pause_restart_and_get_a_variant_is_estimated_rig_by_rig(tmp_path, port):
+def test_a_lab_of_rigs_that_pause_restart_and_get_a_variant_is_estimated_rig_by_rig(serve_port):
     """Six rigs through one service, whose estimators are channels of shared banks: three
     free-running (jittered, lossy, stalled), three on a perfect clock that stop and run
     again (a new run each), and a variant added while they stream. Each rig's estimates of
@@ -205,45 +213,44 @@ def test_a_lab_of_rigs_that_pause_restart_and_get_a_variant_is_estimated_rig_by_
         with lock:
             seen.setdefault(m["rig"], []).append(m)
 
-    connect = ("--connect", f"tcp/127.0.0.1:{port}", "--wait", "20")
+    connect = ("--connect", f"tcp/127.0.0.1:{serve_port}", "--wait", "20")
     free = derivscope_cmd(
         *("rig", "--rigs", "3", "--duration", "14", "--speed", "2", "--seed", "5"),
         *("--jitter", "0.5", "--drop", "0.01", "--pause-every", "1.5", "--pause-length", "0.2"),
         *connect,
     )
     clocked = ("rig", "--rigs", "3", "--first-rig", "3", "--duration", "2", "--speed", "2")
-    with running(_serve(port, tmp_path / "serve.rrd")):
-        client = Client(port)
-        sub = client.session.declare_subscriber(wire.position_key("*"), on_position)
-        try:
-            assert wait_until(lambda: _status_ok(client), 30), "service did not answer"
-            with running(free) as r:
-                with running(derivscope_cmd(*clocked, *connect)) as first:
-                    assert first.wait(timeout=60) == 0
-                add = derivscope_main(  # (the command run in this process)
-                    *("variant", "add", "kal2", "kalman", "q=2000"),
-                    *("--connect", f"tcp/127.0.0.1:{port}"),
-                )
-                assert add.returncode == 0, add.stderr
-                with running(derivscope_cmd(*clocked, "--seed", "9", *connect)) as again:
-                    assert again.wait(timeout=60) == 0
-                assert r.wait(timeout=120) == 0
-            with lock:
-                totals = {rig: sum(len(m["t"]) for m in ms) for rig, ms in seen.items()}
-            assert sorted(totals) == [f"rig{i}" for i in range(6)]
+    client = Client(serve_port)
+    sub = client.session.declare_subscriber(wire.position_key("*"), on_position)
+    try:
+        assert wait_until(lambda: _status_ok(client), 30), "service did not answer"
+        with running(free) as r:
+            with running(derivscope_cmd(*clocked, *connect)) as first:
+                assert first.wait(timeout=60) == 0
+            add = derivscope_main(  # (the command run in this process)
+                *("variant", "add", "kal2", "kalman", "q=2000"),
+                *("--connect", f"tcp/127.0.0.1:{serve_port}"),
+            )
+            assert add.returncode == 0, add.stderr
+            with running(derivscope_cmd(*clocked, "--seed", "9", *connect)) as again:
+                assert again.wait(timeout=60) == 0
+            assert r.wait(timeout=120) == 0
+        with lock:
+            totals = {rig: sum(len(m["t"]) for m in ms) for rig, ms in seen.items()}
+        assert sorted(totals) == [f"rig{i}" for i in range(6)]
 
-            def all_estimated() -> bool:
-                with client.lock:
-                    got = {
-                        rig: sum(len(m["t"]) for m in client.estimates.get((rig, "kalman"), []))
-                        for rig in totals
-                    }
-                return got == totals
+        def all_estimated() -> bool:
+            with client.lock:
+                got = {
+                    rig: sum(len(m["t"]) for m in client.estimates.get((rig, "kalman"), []))
+                    for rig in totals
+                }
+            return got == totals
 
-            assert wait_until(all_estimated, 30)
-        finally:
-            sub.undeclare()
-            client.close()
+        assert wait_until(all_estimated, 30)
+    finally:
+        sub.undeclare()
+        client.close()
     h = 1e-3
     for rig, msgs in seen.items():
         runs = _runs(msgs)

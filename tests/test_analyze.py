@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import csv
-import subprocess
 
 import numpy as np
 import pytest
@@ -12,7 +11,7 @@ import estimators
 from service.core.config import MethodConfig
 from service.lab import analyze
 
-from .procs import derivscope_cmd
+from .procs import derivscope_main
 
 FREQS = np.geomspace(0.05, 100, 40)
 
@@ -52,11 +51,9 @@ def test_nonlinear_methods_are_measured_and_near_unity_in_band():
 
 
 def test_analyze_command_ranks_every_method(tmp_path):
-    proc = subprocess.run(
-        derivscope_cmd("analyze", "--duration", "8", "--steady-start", "3", "--out", str(tmp_path)),
-        capture_output=True,
-        text=True,
-        timeout=300,
+    # (run in the test's process: its files and table are checked, not a Python start)
+    proc = derivscope_main(
+        "analyze", "--duration", "8", "--steady-start", "3", "--out", str(tmp_path)
     )
     assert proc.returncode == 0, proc.stderr
     with (tmp_path / "analysis.csv").open() as fh:

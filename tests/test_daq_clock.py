@@ -5,7 +5,6 @@ settings through the command line, rig files and ``--print-config``."""
 from __future__ import annotations
 
 import re
-import subprocess
 import tomllib
 
 import numpy as np
@@ -23,7 +22,7 @@ from service.commands.options import UsageError
 from service.commands.sources import make_source
 
 from . import perfect_clock
-from .procs import derivscope_cmd
+from .procs import derivscope_main
 
 H = 1e-3
 
@@ -365,9 +364,7 @@ def test_the_flags_and_the_rig_files_daq_table_make_the_rigs_daq(tmp_path):
 
 
 def test_print_config_writes_the_daq_table_with_a_comment_per_key():
-    proc = subprocess.run(
-        derivscope_cmd("rig", "--print-config"), capture_output=True, text=True, timeout=120
-    )
+    proc = derivscope_main("rig", "--print-config")  # (in the test's process: the text counts)
     assert proc.returncode == 0, proc.stderr
     assert tomllib.loads(proc.stdout)["daq"] == {
         "jitter": 0.0,
@@ -417,12 +414,8 @@ def test_a_bad_daq_table_is_named(tmp_path, text, message):
     ],
 )
 def test_bad_daq_flags_exit_2_naming_the_option(argv, message):
-    proc = subprocess.run(
-        derivscope_cmd("rig", "--wait", "0", "--speed", "0", "--duration", "0.1", *argv),
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
+    # (the refusal, not a Python start: `rig` run in the test's process)
+    proc = derivscope_main("rig", "--wait", "0", "--speed", "0", "--duration", "0.1", *argv)
     assert proc.returncode == 2, proc.stderr
     assert message in proc.stderr and "usage: derivscope rig" in proc.stderr
 

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import os
 import shutil
-import subprocess
 from pathlib import Path
 
 import pytest
@@ -17,7 +16,7 @@ from service.live import demo
 from viewer import blueprint, style, view
 
 from . import browser, rrd
-from .procs import derivscope_cmd
+from .procs import derivscope_cmd, derivscope_main
 
 VIEWS_PER_RIG = 13  # 3 signals, 2 errors, 4 metrics, table, 2 bar charts, log
 
@@ -85,12 +84,8 @@ def test_recording_carries_the_blueprint(two_rig_recording):
 
 def test_rbl_round_trips(tmp_path, two_rig_recording):
     path = tmp_path / "dash.rbl"
-    proc = subprocess.run(
-        derivscope_cmd("view", str(two_rig_recording), "--save-blueprint", str(path)),
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
+    # (`view` run in the test's process: the file it writes is checked)
+    proc = derivscope_main("view", str(two_rig_recording), "--save-blueprint", str(path))
     assert proc.returncode == 0, proc.stderr
     assert rrd.blueprint_origins(path) == set(
         blueprint.view_origins(blueprint.build(["rig0", "rig1"]))
@@ -106,20 +101,14 @@ def test_live_blueprint_scrolls():
     assert "VisibleTimeRanges" not in whole.properties  # a recording opens on its range
 
 
-def test_view_without_display_points_to_web(tmp_path, two_rig_recording):
-    env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
-    proc = subprocess.run(
-        derivscope_cmd("view", str(two_rig_recording)),
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
+def test_view_without_display_points_to_web(tmp_path, two_rig_recording, monkeypatch):
+    # (the refusals run in the test's process, without a display in its environment)
+    for name in ("DISPLAY", "WAYLAND_DISPLAY"):
+        monkeypatch.delenv(name, raising=False)
+    proc = derivscope_main("view", str(two_rig_recording))
     assert proc.returncode == 2 and "no display" in proc.stderr and "--web" in proc.stderr
     bad = tmp_path / "nope.rrd"
-    proc = subprocess.run(
-        derivscope_cmd("view", str(bad), "--web"), capture_output=True, text=True, timeout=120
-    )
+    proc = derivscope_main("view", str(bad), "--web")
     assert proc.returncode == 2 and "no such recording" in proc.stderr
 
 

@@ -131,17 +131,6 @@ class Served:
     err: str
 
 
-def _derivscope(*args: str) -> subprocess.CompletedProcess:
-    """``derivscope ARGS`` to its end, its output kept."""
-    return subprocess.run(derivscope_cmd(*args), capture_output=True, text=True, timeout=120)
-
-
-def _convert(*args: str) -> subprocess.CompletedProcess:
-    """``derivscope convert ARGS`` run in this process (the conversion is checked here,
-    not a Python start of its own)."""
-    return derivscope_main("convert", *args)
-
-
 def _serve_args(port: int, *sinks: str) -> list[str]:
     return ["serve", "--listen", f"tcp/127.0.0.1:{port}", "--status-interval", "0", *sinks]
 
@@ -320,26 +309,28 @@ def _values(node, key: str) -> list[str]:
 
 
 def test_bad_ports_and_paths_are_refused_at_start(tmp_path, port):
+    # (each refusal run in the test's process: the refusal is checked, not a Python start)
     for bad, said in (("70000", "port must be in [0, 65535]"), ("x", "expected [HOST:]PORT")):
-        p = _derivscope("serve", "--foxglove", bad)
+        p = derivscope_main("serve", "--foxglove", bad)
         assert p.returncode == 2 and said in p.stderr, p.stderr
     with socket.socket() as taken:
         taken.bind(("127.0.0.1", 0))
         taken.listen()
         busy = taken.getsockname()[1]
-        p = _derivscope(*_serve_args(port, "--foxglove", str(busy)))
+        p = derivscope_main(*_serve_args(port, "--foxglove", str(busy)))
         assert p.returncode == 2 and f"--foxglove 127.0.0.1:{busy}" in p.stderr, p.stderr
-    p = _derivscope(*_serve_args(port, "--mcap", "/proc/no/such/run.mcap"))
+    p = derivscope_main(*_serve_args(port, "--mcap", "/proc/no/such/run.mcap"))
     assert p.returncode == 2 and "--mcap /proc/no/such/run.mcap" in p.stderr, p.stderr
-    p = _derivscope("view", "--foxglove-layout", "/proc/no/such/layout.json")
+    p = derivscope_main("view", "--foxglove-layout", "/proc/no/such/layout.json")
     assert p.returncode == 2 and "--foxglove-layout /proc/no/such" in p.stderr, p.stderr
-    p = _derivscope("serve", "--workers", "2", "--mcap", str(tmp_path / "x.mcap"))
+    p = derivscope_main("serve", "--workers", "2", "--mcap", str(tmp_path / "x.mcap"))
     assert p.returncode == 2 and "--workers" in p.stderr, p.stderr
 
 
 def test_convert_rewrites_the_recording_as_the_mcap_serve_wrote(served, tmp_path):
+    # (convert run in the test's process: the files it writes are checked)
     out = tmp_path / "converted.mcap"
-    proc = _convert(str(served.rrd), "--mcap", str(out))
+    proc = derivscope_main("convert", str(served.rrd), "--mcap", str(out))
     assert proc.returncode == 0, proc.stderr
     schemas, converted = _read(out)
     live_schemas, live = _read(served.mcap)
@@ -356,7 +347,7 @@ def test_convert_rewrites_the_recording_as_the_mcap_serve_wrote(served, tmp_path
     logs = [m["message"] for _, m in converted[fx.rig_topic("rig0", "log")]]
     assert len([x for x in logs if "first sample" in x]) == 1
     back = tmp_path / "back.rrd"  # and the reverse: every recorded series comes back
-    proc = _convert(str(out), "--rrd", str(back))
+    proc = derivscope_main("convert", str(out), "--rrd", str(back))
     assert proc.returncode == 0, proc.stderr
     before, after = rrd.scalars(served.rrd), rrd.scalars(back)
     assert set(after) == set(before) and len(before) > 20
@@ -364,7 +355,7 @@ def test_convert_rewrites_the_recording_as_the_mcap_serve_wrote(served, tmp_path
         assert np.allclose(after[key][0], t, rtol=0, atol=2e-9) and np.array_equal(
             after[key][1], v
         ), key
-    p = _convert(str(tmp_path / "none.rrd"), "--mcap", str(out))
+    p = derivscope_main("convert", str(tmp_path / "none.rrd"), "--mcap", str(out))
     assert p.returncode == 2 and "no such recording" in p.stderr, p.stderr
 
 

@@ -7,7 +7,6 @@ from __future__ import annotations
 import io
 import json
 import math
-import subprocess
 
 import numpy as np
 import pytest
@@ -21,7 +20,7 @@ from service.core.config import load
 from service.lab import reference_window, tune
 
 from .markdown import tables
-from .procs import derivscope_cmd
+from .procs import derivscope_main
 
 H = 1e-3
 
@@ -322,20 +321,10 @@ def test_tune_command_refuses_bad_bounds(tmp_path, capsys):
 
 def test_bench_tune_prints_a_row_and_the_summary():
     pytest.importorskip("pynumdiff")
-    proc = subprocess.run(
-        derivscope_cmd(
-            "bench",
-            "tune",
-            "--json",
-            "--problems",
-            "sine",
-            "--noise-levels",
-            "0.01",
-            "--no-pynumdiff",
-        ),
-        capture_output=True,
-        text=True,
-        timeout=600,
+    # (run in the test's process: its JSON lines are checked, not a Python start)
+    proc = derivscope_main(
+        *("bench", "tune", "--json", "--problems", "sine", "--noise-levels", "0.01"),
+        "--no-pynumdiff",
     )
     assert proc.returncode == 0, proc.stderr
     row, summary = (json.loads(line) for line in proc.stdout.splitlines())

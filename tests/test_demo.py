@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import subprocess
-
 import numpy as np
 import pytest
 
@@ -13,7 +11,7 @@ from service.core.config import ServiceConfig
 from service.live import demo
 
 from . import rrd
-from .procs import derivscope_cmd
+from .procs import derivscope_main
 
 
 def test_demo_records_exactly_what_offline_computation_gives(tmp_path):
@@ -55,12 +53,8 @@ def test_demo_records_exactly_what_offline_computation_gives(tmp_path):
 
 def test_demo_command_prints_the_table(tmp_path):
     out = tmp_path / "demo.rrd"
-    proc = subprocess.run(
-        derivscope_cmd("demo", "--duration", "6", "--rrd", str(out)),
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
+    # (run in the test's process: its table and file are checked, not a Python start)
+    proc = derivscope_main("demo", "--duration", "6", "--rrd", str(out))
     assert proc.returncode == 0, proc.stderr
     text = proc.stdout
     assert "velocity error over [5, 6] s" in text and "acceleration error over [5, 6] s" in text

@@ -199,12 +199,12 @@ def test_a_late_advanced_subscriber_gets_the_recent_estimates(port):
     ep = f"tcp/127.0.0.1:{port}"
     serve = derivscope_cmd("serve", "--listen", ep, "--status-interval", "0", "--history", "5")
     rig = derivscope_cmd("rig", "--duration", "2", "--connect", ep, "--wait", "30")
-    with running(serve):
+    # (the rig, which waits for the service's subscriber, starts with it)
+    with running(serve), running(rig) as r:
         session = zenoh.open(make_config(None, [ep]))
         try:
             assert wait_until(lambda: _answers(session), 60)
-            with running(rig) as r:
-                assert r.wait(60) == 0
+            assert r.wait(60) == 0
             got: list[int] = []
             sub = ext.declare_advanced_subscriber(
                 session,

@@ -8,7 +8,7 @@ import dataclasses
 import io
 import json
 import subprocess
-import time
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import pytest
@@ -32,8 +32,9 @@ from plant.sources import ReplaySource
 from plant.wire import PositionBatch
 from service.cli import build_parser, main
 from service.commands.sources import make_source
+from service.core.zenoh_session import free_port
 
-from .procs import derivscope_cmd, running
+from .procs import derivscope_cmd, running, wait_until
 from .test_rig_publisher import Collector
 
 MS_MM = LogLayout(units=Units(TimeUnit.MS, LengthUnit.MM))
@@ -116,12 +117,17 @@ def test_a_daq_log_piped_in_keeps_every_sample_and_infers_h_from_its_first_steps
     assert src.summary().startswith("4183 line(s) read, 4183 sample(s); refused: none; steps ")
 
 
-@pytest.mark.parametrize("source", ["replay", "stdin"])
-def test_a_daq_log_through_a_real_rig_process(tmp_path, port, source):
-    """`derivscope rig` as the user runs it: every sample reaches a subscriber with its time."""
-    text, t, y = daq_log()
+SOURCES = ("replay", "stdin")
+
+
+def _through_a_rig(source: str, tmp_path) -> tuple[int, str, list[dict], list[Exception]]:
+    """`derivscope rig --source SOURCE` of :func:`daq_log`, as the user runs it, on a port
+    of its own to a subscriber of the test's: its exit status, its stderr, the position
+    messages received (all of them: waited for once the rig has ended), the errors."""
+    text, t, _ = daq_log()
     path = tmp_path / "log.csv"  # (tab-separated all the same: the delimiter is detected)
     path.write_text(text)
+    port = free_port()
     col = Collector(port)
     try:
         args = ["--file", str(path)] if source == "replay" else []
@@ -131,12 +137,29 @@ def test_a_daq_log_through_a_real_rig_process(tmp_path, port, source):
         )
         with open(path) as stdin, running(cmd, stdin=stdin) as proc:
             _, err = proc.communicate(timeout=120)
-        assert proc.returncode == 0, err
-        time.sleep(0.3)
+        received = lambda: sum(len(m["t"]) for _, m in list(col.messages))  # noqa: E731
+        wait_until(lambda: received() >= len(t), 10)  # (the last ones on their way)
     finally:
         col.close()
-    assert not col.errors
-    got = [wire.decode_position(json.dumps(m).encode(), m["rig"]) for _, m in col.messages]
+    return proc.returncode, err, [m for _, m in col.messages], list(col.errors)
+
+
+@pytest.fixture(scope="module")
+def through_rigs(tmp_path_factory) -> dict[str, tuple[int, str, list[dict], list[Exception]]]:
+    """Each source's rig process (:func:`_through_a_rig`), the two side by side."""
+    with ThreadPoolExecutor(len(SOURCES)) as pool:
+        runs = {s: pool.submit(_through_a_rig, s, tmp_path_factory.mktemp(s)) for s in SOURCES}
+        return {s: f.result() for s, f in runs.items()}
+
+
+@pytest.mark.parametrize("source", SOURCES)
+def test_a_daq_log_through_a_real_rig_process(through_rigs, source):
+    """`derivscope rig` as the user runs it: every sample reaches a subscriber with its time."""
+    _, t, y = daq_log()
+    code, err, messages, errors = through_rigs[source]
+    assert code == 0, err
+    assert not errors
+    got = [wire.decode_position(json.dumps(m).encode(), m["rig"]) for m in messages]
     assert {b.rig for b in got} == {"log" if source == "replay" else "stdin"}
     got_t, got_y = _stream(sorted(got, key=lambda b: b.seq))
     np.testing.assert_array_equal(got_t, t)

@@ -212,7 +212,7 @@ def test_h_flipping_heavy_variants_and_a_flood_leave_the_good_rig_alone(port):
                 before = rss_mb(svc.pid)
                 peer = peers[attack]
                 peer.stdin.write("go\n")
-                peer.stdin.close()
+                peer.stdin.flush()
                 time.sleep(0.5)
                 rates[attack] = _samples_rate(client, "rig0", 2.0)
                 assert peer.wait(timeout=60) == 0, peer.stderr.read()

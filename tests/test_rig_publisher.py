@@ -184,23 +184,6 @@ def test_a_zenoh_config_file_keeps_loopback_and_no_multicast_unless_it_says_so(t
     assert conf.get_json("scouting/multicast/enabled") == "true"  # the file said so
 
 
-def test_a_session_tries_an_unreachable_endpoint_again_soon_unless_a_file_says_otherwise(
-    tmp_path,
-):
-    """Every session of derivscope retries a connect from 0.1 s up to every 0.5 s (Zenoh's
-    default: 1 s up to 4 s), with or without a config file; a file's own retry is kept."""
-    from service.core.zenoh_session import CONNECT_RETRY, make_config
-
-    bare = tmp_path / "bare.json5"
-    bare.write_text("{ mode: 'peer' }\n")
-    for conf in (make_config(), make_config(None, ["tcp/127.0.0.1:1"], bare)):
-        assert json.loads(conf.get_json("connect/retry")) == CONNECT_RETRY
-    own = tmp_path / "own.json5"
-    own.write_text("{ mode: 'peer', connect: { retry: { period_init_ms: 3000 } } }\n")
-    kept = json.loads(make_config(None, None, own).get_json("connect/retry"))
-    assert kept["period_init_ms"] == 3000 and kept["period_max_ms"] is None  # (Zenoh's own)
-
-
 def test_the_rig_says_how_many_samples_nobody_received(port):
     cmd = derivscope_cmd(
         "rig",

@@ -70,17 +70,7 @@ def make_config(
         conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
     if connect:
         conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
-    if conf.get_json("connect/retry") == "null":  # (a file's own retry is kept)
-        conf.insert_json5("connect/retry", json.dumps(CONNECT_RETRY))
     return conf
-
-
-# How soon a session tries an endpoint it could not reach again. Zenoh's default waits
-# 1 s, then twice as long up to 4 s: a rig started before its service, or cut off by the
-# service's restart, reached it 1.2-3.2 s after the service listened again (4 runs). From
-# 0.1 s doubling up to 0.5 s it is reached within 0.5 s, for two connects a second to an
-# endpoint that is down.
-CONNECT_RETRY = {"period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 2}
 
 
 # How long a message waits for room in a full transmit queue before Zenoh drops it,

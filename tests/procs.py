@@ -10,7 +10,14 @@ import time
 
 from service.core.processes import running  # TERM, then KILL, the child's whole group
 
-__all__ = ["derivscope_cmd", "derivscope_main", "running", "status_json", "wait_until"]
+__all__ = [
+    "derivscope_cmd",
+    "derivscope_main",
+    "loaded_by",
+    "running",
+    "status_json",
+    "wait_until",
+]
 
 
 def derivscope_cmd(*args: str) -> list[str]:
@@ -36,6 +43,18 @@ def derivscope_main(*args: str) -> subprocess.CompletedProcess:
         for s, handler in handlers.items():
             signal.signal(s, handler)
     return subprocess.CompletedProcess(list(args), code, out.getvalue(), err.getvalue())
+
+
+def loaded_by(imports: tuple[str, ...], modules: tuple[str, ...]) -> set[str]:
+    """Which of ``modules`` a fresh Python has loaded once it imported ``imports`` (what a
+    command's start pays for, without this process's own imports)."""
+    code = (
+        f"import sys\nfor m in {list(imports)!r}: __import__(m)\n"
+        f"print(' '.join(m for m in {list(modules)!r} if m in sys.modules))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    return set(out.stdout.split())
 
 
 def wait_until(pred, timeout: float) -> bool:

@@ -34,7 +34,7 @@ from service.cli import build_parser, main
 from service.commands.sources import make_source
 from service.core.zenoh_session import free_port
 
-from .procs import derivscope_cmd, running, wait_until
+from .procs import derivscope_cmd, loaded_by, running, wait_until
 from .test_rig_publisher import Collector
 
 MS_MM = LogLayout(units=Units(TimeUnit.MS, LengthUnit.MM))
@@ -403,15 +403,8 @@ def test_tune_refuses_a_free_running_log_saying_what_to_do(tmp_path, capsys):
     assert not (tmp_path / "x.toml").exists()
 
 
-def test_a_rig_starts_without_pandas():
-    """A rig's import chain leaves pandas out (most of 0.4 s at every start); only a
-    Parquet replay loads it, when it reads its table."""
-    import sys
-
-    code = (
-        "import sys, service.commands.rig, plant.sources, plant.publisher; "
-        "print('pandas' in sys.modules)"
-    )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
-    assert out.returncode == 0, out.stderr
-    assert out.stdout.strip() == "False"
+def test_a_rig_starts_without_pandas_or_scipy_signal():
+    """A rig's import chain leaves out pandas (most of 0.4 s at every start; only a
+    Parquet replay loads it, when it reads its table) and scipy.signal."""
+    imports = ("service.commands.rig", "plant.sources", "plant.publisher")
+    assert loaded_by(imports, ("pandas", "scipy.signal")) == set()

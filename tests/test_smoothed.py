@@ -14,6 +14,8 @@ from service.core.config import ServiceConfig
 from service.core.metrics import mse_std
 from service.core.pipeline import RigPipeline
 
+from .procs import loaded_by
+
 
 def test_the_fit_is_exact_on_a_cubic_and_streams_as_it_computes_offline():
     h, window = 1e-3, 0.051
@@ -145,13 +147,8 @@ def test_the_fits_taps_are_the_exact_least_squares_ones(w, order, deriv):
         assert np.max(np.abs(got - ref)) <= 1e-13 * scale
 
 
-def test_a_service_starts_without_scipy_signal():
-    """The live path's import chain leaves out scipy.signal (most of a second at every
-    start of a service): the smoothed reference computes its own taps."""
-    import subprocess
-    import sys
-
-    code = "import sys, service.live.service; print('scipy.signal' in sys.modules)"
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
-    assert out.returncode == 0, out.stderr
-    assert out.stdout.strip() == "False"
+def test_a_service_starts_without_scipy_signal_or_pandas():
+    """A service's import chain leaves out scipy.signal (most of a second at every start)
+    and pandas: the smoothed reference computes its own taps."""
+    imports = ("service.commands.serve", "service.live.service")
+    assert loaded_by(imports, ("scipy.signal", "pandas")) == set()

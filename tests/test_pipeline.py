@@ -39,14 +39,14 @@ def test_a_segment_of_several_batches_is_their_fields_end_to_end(signals):
     feedback and state; one batch is itself."""
     rng = np.random.default_rng(3)
     bs = _batches(SimulatedRig(duration=0.05, seed=2), n=7)[:4]
-    keep = {"analytic": None, "truth": None, "loop": None} | {k: ... for k in signals}
+    keep = set(signals)
     bs = [
         dataclasses.replace(
             b,
-            analytic=b.analytic if keep["analytic"] else None,
-            truth=b.truth if keep["truth"] else None,
+            analytic=b.analytic if "analytic" in keep else None,
+            truth=b.truth if "truth" in keep else None,
             loop=LoopSignals(*rng.normal(size=(3, len(b))), f"fb{i}", f"why{i}")
-            if keep["loop"]
+            if "loop" in keep
             else None,
         )
         for i, b in enumerate(bs)
@@ -57,7 +57,7 @@ def test_a_segment_of_several_batches_is_their_fields_end_to_end(signals):
     fields = [("t",), ("y",)] + [(s, k) for s in ("analytic", "truth") for k in "yva"]
     fields += [("loop", k) for k in ("u", "sigma", "e")]
     for path in fields:
-        if path[0] in ("analytic", "truth", "loop") and not keep[path[0]]:
+        if path[0] in ("analytic", "truth", "loop") and path[0] not in keep:
             assert getattr(m, path[0]) is None
             continue
         got = m
@@ -71,7 +71,7 @@ def test_a_segment_of_several_batches_is_their_fields_end_to_end(signals):
             want.append(part)
         assert np.array_equal(got, np.concatenate(want)), path
         assert got.dtype == np.float64 and got.flags.c_contiguous, path
-    if keep["loop"]:
+    if "loop" in keep:
         assert (m.loop.feedback, m.loop.unstable) == ("fb3", "why3")
 
 

@@ -10,6 +10,8 @@ import signal
 import subprocess
 import threading
 import time
+from collections import deque
+from collections.abc import Iterator
 
 import numpy as np
 import zenoh
@@ -28,44 +30,55 @@ BATCH = 50  # samples per message: 30 rigs at 1 kHz in few messages
 
 
 class Watch:
-    """Positions and estimates as they arrive (test's clock), per rig."""
+    """Positions and estimates as they arrive (test's clock), per rig. Zenoh's callbacks
+    only keep each message with its arrival time: decoding waits for a read, so that on
+    a loaded host this process still takes every message and every status reply."""
 
     def __init__(self, port: int) -> None:
         self.session = zenoh.open(make_config(None, [f"tcp/127.0.0.1:{port}"]))
         self.lock = threading.Lock()
+        self.raw: deque[tuple[float, bool, bytes]] = deque()  # (arrival, estimate?, payload)
         self.y: dict[str, dict[int, np.ndarray]] = {}  # rig -> seq -> samples
         self.start: dict[str, tuple[float, float]] = {}  # rig -> (clock at sample 0, h) s
         self.est: dict[tuple[str, str], list[tuple[float, str, int, list]]] = {}
-        self.subs = [self.session.declare_subscriber(messages.estimates_key("*"), self._on_est)]
-        self.subs.append(self.session.declare_subscriber("derivscope/rig/*/position", self._on_y))
+        declare = self.session.declare_subscriber
+        self.subs = [declare(messages.estimates_key("*"), self._keeper(True))]
+        self.subs.append(declare("derivscope/rig/*/position", self._keeper(False)))
         wait_connected(self.session, 10.0)
 
-    def _on_y(self, s: zenoh.Sample) -> None:
-        now = time.monotonic()
-        m = json.loads(s.payload.to_bytes())
+    def _keeper(self, is_estimate: bool):
+        def keep(s: zenoh.Sample) -> None:
+            self.raw.append((time.monotonic(), is_estimate, s.payload.to_bytes()))
+
+        return keep
+
+    @contextlib.contextmanager
+    def decoded(self) -> Iterator[None]:
+        """Held (``with``): every message kept so far decoded, and no other read."""
         with self.lock:
-            self.y.setdefault(m["rig"], {})[m["seq"]] = np.array(m["y"])
-            # the rig publishes in real time: its least-delayed message dates sample 0
-            start = (now - m["seq"] * m["h"], m["h"])
-            self.start[m["rig"]] = min(start, self.start.get(m["rig"], start))
+            while self.raw:
+                now, is_est, payload = self.raw.popleft()
+                m = json.loads(payload)
+                if is_est:
+                    for name, est in m["methods"].items():
+                        self.est.setdefault((m["rig"], name), []).append(
+                            (now, m["service"], m["seq"], est["velocity"])
+                        )
+                    continue
+                self.y.setdefault(m["rig"], {})[m["seq"]] = np.array(m["y"])
+                # the rig publishes in real time: its least-delayed message dates sample 0
+                start = (now - m["seq"] * m["h"], m["h"])
+                self.start[m["rig"]] = min(start, self.start.get(m["rig"], start))
+            yield
 
     def seq_at(self, rig: str, t: float) -> float:
         """The sample ``rig`` was publishing at ``t`` (test's clock)."""
-        with self.lock:
+        with self.decoded():
             t0, h = self.start[rig]
         return (t - t0) / h
 
-    def _on_est(self, s: zenoh.Sample) -> None:
-        now = time.monotonic()
-        m = json.loads(s.payload.to_bytes())
-        with self.lock:
-            for name, est in m["methods"].items():
-                self.est.setdefault((m["rig"], name), []).append(
-                    (now, m["service"], m["seq"], est["velocity"])
-                )
-
     def estimates(self, rig: str, method: str = METHODS[0]) -> list[tuple[float, str, int, list]]:
-        with self.lock:
+        with self.decoded():
             return list(self.est.get((rig, method), []))
 
     def services(self, rig: str, since: float, until: float = float("inf")) -> set[str]:
@@ -155,7 +168,7 @@ def _check_offline(watch: Watch, rig: str, service: str) -> int:
             raise AssertionError(
                 f"{rig} {method} by {service}: seqs [end, next) missing {missing}; {said}"
             )
-        with watch.lock:  # every sample the member estimated, as the test saw them
+        with watch.decoded():  # every sample the member estimated, as the test saw them
             ys = dict(watch.y[rig])
         if first not in ys:  # the test's subscription came too late for this rig's start
             return 0

@@ -10,6 +10,7 @@ still on their way) counts what it owns now as taken over, once.
 
 from __future__ import annotations
 
+import threading
 import time
 from collections import Counter
 from collections.abc import Callable
@@ -58,6 +59,7 @@ class GroupTracker:
         self.joined_at = time.monotonic()
         self.not_owned = 0  # messages of rigs another member owns (dropped by key)
         self.others: dict[str, float] = {}  # rig another member owns -> last seen (bounded)
+        self._others_lock = threading.Lock()  # (the callbacks write it, the worker reads)
         self.pending: dict[str, str] = {}  # rig taken over, not served yet -> from whom
         self.handovers: Counter = Counter()  # "in" / "out"
         self.by_rig: Counter = Counter()  # handovers per rig name, served now or not
@@ -70,7 +72,8 @@ class GroupTracker:
             return True
         self.not_owned += 1
         if rig in self.others or len(self.others) < 4 * self.max_rigs:
-            self.others[rig] = time.monotonic()
+            with self._others_lock:
+                self.others[rig] = time.monotonic()
         return False
 
     def member_seen(self, member: str, present: bool) -> bool:
@@ -136,14 +139,17 @@ class GroupTracker:
         self.by_rig[rig.name] += 1
         self.log(f"[{rig.name}] handed over to {to} ({why})")
         self.recording.warn(rig.name, rig.pipe.last_t, f"handed over to {to} ({why})")
-        self.others[rig.name] = time.monotonic()
+        with self._others_lock:
+            self.others[rig.name] = time.monotonic()
 
     def take_over(self, change: MemberChange, live: set[str]) -> list[str]:
         """Note the live rigs (``live``: by their tokens, or another member's recent
         messages) that ``change`` gave us, not served yet; returns them."""
         taken = []
         now = time.monotonic()
-        live = live | {r for r, t in self.others.items() if now - t < self.stale_after}
+        with self._others_lock:
+            seen = list(self.others.items())
+        live = live | {r for r, t in seen if now - t < self.stale_after}
         for rig in sorted(live):
             if (
                 rig in self.rigs
@@ -153,7 +159,8 @@ class GroupTracker:
                 continue
             before = owner(change.old, rig)
             if before is not None and before != self.name:
-                self.others.pop(rig, None)
+                with self._others_lock:
+                    self.others.pop(rig, None)
                 self.note_taken(rig, before, change.why)
                 taken.append(rig)
         return taken

@@ -54,13 +54,14 @@ class Split:
 class Recovery:
     """The resume points (:attr:`resume`, by rig), the rigs fed by their own catch-up
     subscriber (:attr:`catching`) and the messages not taken because they were
-    estimated already (:attr:`skipped`, by rig). Written by the worker and read by the
-    callbacks (one lock)."""
+    estimated already (:attr:`skipped`, by rig). Written by the worker, the catch-up
+    and the member check, read by the callbacks (one lock). :attr:`catching` is never
+    changed in place but replaced under the lock: any thread may test or iterate it."""
 
     def __init__(self) -> None:
         self._lock = threading.Lock()
         self.resume: dict[str, Progress] = {}
-        self.catching: set[str] = set()
+        self.catching: frozenset[str] = frozenset()
         self.skipped: Counter = Counter()  # rig -> messages estimated before, not taken
         self.missed: Counter = Counter()  # rig -> messages Zenoh said were missed for good
         self.historied: set[str] = set()  # rigs whose advanced publisher announced itself
@@ -100,11 +101,24 @@ class Recovery:
             self.resume.pop(rig, None)
         return Split(warm, rest, max(0, first_seqs[rest[0]] - n))
 
+    def start_catching(self, rig: str) -> bool:
+        """``rig``'s messages come from its catch-up from now on; False if they did."""
+        with self._lock:
+            if rig in self.catching:
+                return False
+            self.catching = self.catching | {rig}
+            return True
+
+    def stop_catching(self, rigs) -> None:
+        """The messages of ``rigs`` come from the shared subscription again."""
+        with self._lock:
+            self.catching = self.catching.difference(rigs)
+
     def forget(self, rig: str) -> None:
         """``rig`` is no longer ours: no resume point, no catch-up feed."""
         with self._lock:
             self.resume.pop(rig, None)
-            self.catching.discard(rig)
+            self.catching = self.catching - {rig}
 
 
 class CatchUp:
@@ -135,10 +149,8 @@ class CatchUp:
     def request(self, rig: str, settle: bool = False) -> None:
         """Any thread: ``rig`` is ours and has a history; from now on its messages come
         from its catch-up."""
-        if rig in self.recovery.catching:
-            return
-        self.recovery.catching.add(rig)
-        self._queue.put(("settle", rig) if settle else rig)
+        if self.recovery.start_catching(rig):
+            self._queue.put(("settle", rig) if settle else rig)
 
     def drop(self, rig: str) -> None:
         """``rig`` is ours no more: its catch-up subscription goes."""
@@ -171,7 +183,7 @@ class CatchUp:
                     self._settle(settle)
                 except Exception as exc:  # noqa: BLE001
                     self.log(f"catch-up of {', '.join(settle)} failed: {exc!r}; taken live")
-                    self.recovery.catching.difference_update(settle)
+                    self.recovery.stop_catching(settle)
             rigs = [j for j in jobs if isinstance(j, str)]
             rigs = [r for r in dict.fromkeys(rigs) if r not in self._subs]
             rigs = [r for r in rigs if r in self.recovery.catching]
@@ -180,7 +192,7 @@ class CatchUp:
                     self._subscribe(rigs)
                 except Exception as exc:  # noqa: BLE001 - the thread serves every later rig
                     self.log(f"catch-up of {', '.join(rigs)} failed: {exc!r}; taken live")
-                    self.recovery.catching.difference_update(rigs)
+                    self.recovery.stop_catching(rigs)
             if None in jobs:
                 return
 
@@ -249,5 +261,5 @@ class CatchUp:
             return True
         except Exception as exc:  # noqa: BLE001 - one rig's catch-up never stops the rest
             self.log(f"[{rig}] catch-up failed: {exc!r}; taken live")
-            self.recovery.catching.discard(rig)
+            self.recovery.stop_catching([rig])
             return False

@@ -15,9 +15,11 @@ from __future__ import annotations
 import math
 import threading
 import time
+import traceback
 from collections import Counter
 from collections.abc import Callable
 from enum import StrEnum
+from pathlib import Path
 
 from plant import wire
 
@@ -219,7 +221,7 @@ class Worker:
             self.file_shed(self.intake.take_shed())
             if items:
                 self.passes += 1
-                self.handle_items(items)
+                self.guarded("pass", self.handle_items, items)
             self.guarded("recording hand-over", self.recording.commit)
             now = time.monotonic()
             worked += now - began
@@ -242,16 +244,22 @@ class Worker:
                 self.guarded("status line", lambda: self.log(status.status_line(self.status())))
 
     def guarded(self, what: str, fn, *args) -> None:
-        """Run a housekeeping step; an error in it is counted (``internal_errors``) and
-        said the first time for each step, and the worker goes on serving (the samples
-        never wait for the status)."""
+        """Run a step of the loop; an error in it is counted (``internal_errors``) and
+        said, with where it was raised, the first time for each step, and the worker
+        goes on serving: a worker that died would leave the service up but deaf, its
+        callbacks blocked on a full queue."""
         try:
             fn(*args)
-        except Exception as exc:  # noqa: BLE001 - housekeeping never stops the worker
+        except Exception as exc:  # noqa: BLE001 - no step stops the worker
             self.counts["internal_errors"] += 1
             if what not in self._failed_steps:
                 self._failed_steps.add(what)
-                self.log(f"internal error in the {what} (counted, the worker goes on): {exc!r}")
+                frame = traceback.extract_tb(exc.__traceback__)[-1]
+                where = f"{Path(frame.filename).name}:{frame.lineno} in {frame.name}"
+                self.log(
+                    f"internal error in the {what} (counted, the worker goes on): "
+                    f"{exc!r} at {where}"
+                )
 
     # -- one take --------------------------------------------------------------------
     def handle_items(self, items: list[Item]) -> None:
@@ -295,7 +303,7 @@ class Worker:
                     self._serve(rig, entries)
                 pending.clear()
                 if kind == ItemKind.MEMBERS:
-                    self.serving.reconcile_members()
+                    self.guarded("member change", self.serving.reconcile_members)
                 else:
                     self._variant(item)
         if len(items) < YIELD_BACKLOG:

@@ -84,3 +84,42 @@ def test_sigterm_at_random_moments_always_ends_the_command(command, stopped):
         # ends the command cleanly
         assert code == 0, (code, err)
         assert took < 10, f"{command} took {took:.1f} s to stop"
+
+
+def test_a_stop_that_takes_long_writes_where_every_thread_waits(monkeypatch, capfd):
+    """`serve`'s stop watchdog: past its time it says so and writes every thread's stack
+    (so a hung stop shows where it waits); cancelled in time, it writes nothing."""
+    import threading
+
+    from service.commands import serve
+
+    monkeypatch.setattr(serve, "STOP_STACKS_AFTER", 0.2)
+    release = threading.Event()
+    waiting = threading.Thread(target=release.wait, name="a-stuck-stop", daemon=True)
+    waiting.start()
+    serve._stop_watchdog().cancel()
+    time.sleep(0.4)
+    assert capfd.readouterr().err == ""
+    serve._stop_watchdog()
+    time.sleep(0.6)
+    err = capfd.readouterr().err
+    release.set()
+    assert "derivscope serve: still stopping after 0.2 s; every thread:" in err
+    assert "in wait" in err and "threading.py" in err and "test_signals.py" in err, err
+
+
+def test_a_child_still_running_after_sigterm_is_killed_and_its_stderr_said(capfd):
+    """`running`: a child that ignores SIGTERM is killed (its whole group), and the end
+    of what it wrote on stderr is said, for the test report or the bench's log."""
+    import sys
+
+    from service.core import processes
+
+    ignore = "import signal, sys, time; signal.signal(signal.SIGTERM, signal.SIG_IGN);"
+    code = ignore + " print('waiting here', file=sys.stderr, flush=True); time.sleep(120)"
+    t0 = time.monotonic()
+    with processes.running([sys.executable, "-c", code], stop_timeout=1.0) as proc:
+        time.sleep(0.5)
+    assert proc.returncode == -signal.SIGKILL and time.monotonic() - t0 < 10
+    err = capfd.readouterr().err
+    assert "still running 1 s after SIGTERM, killed" in err and "waiting here" in err, err

@@ -39,6 +39,9 @@ FOXGLOVE_PORT = 8765  # the port the Foxglove app proposes for a WebSocket conne
 PROMETHEUS_PORT = "9464"  # the port Prometheus exporters conventionally take
 STATUS_INTERVAL_TTY = 5.0  # s between status lines on a terminal ...
 STATUS_INTERVAL_PIPE = 30.0  # ... and into a file or a pipe
+# s after a stop signal: a stop still running then writes every thread's stack to
+# stderr (where it waits), once; the stop goes on
+STOP_STACKS_AFTER = 20.0
 
 
 def add_parser(subparsers) -> None:
@@ -224,8 +227,30 @@ def run(args: argparse.Namespace) -> int:
                     pass
             else:
                 stop.wait()
+            watchdog = _stop_watchdog()
+        watchdog.cancel()
         log(service.status_line())
     return 0
+
+
+def _stop_watchdog():
+    """A timer that, should the stop take more than :data:`STOP_STACKS_AFTER` s, says so
+    and writes the stack of every thread to stderr, from its own thread (a pipe nobody
+    reads blocks only it); ``cancel()`` once stopped."""
+    import faulthandler
+    import threading
+
+    def dump() -> None:
+        sys.stderr.write(
+            f"derivscope serve: still stopping after {STOP_STACKS_AFTER:g} s; every thread:\n"
+        )
+        sys.stderr.flush()
+        faulthandler.dump_traceback(sys.stderr, all_threads=True)
+
+    timer = threading.Timer(STOP_STACKS_AFTER, dump)
+    timer.daemon = True
+    timer.start()
+    return timer
 
 
 @contextlib.contextmanager

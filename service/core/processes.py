@@ -7,14 +7,15 @@ import contextlib
 import os
 import signal
 import subprocess
+import sys
 from collections.abc import Iterator
 from pathlib import Path
 
 
 @contextlib.contextmanager
-def running(cmd: list[str], **kw) -> Iterator[subprocess.Popen]:
-    """A child in its own process group; on exit TERM, then KILL, the whole group (the
-    tests start their processes with this too)."""
+def running(cmd: list[str], stop_timeout: float = 30.0, **kw) -> Iterator[subprocess.Popen]:
+    """A child in its own process group; on exit TERM, then KILL after ``stop_timeout``
+    s, the whole group (the tests start their processes with this too)."""
     opts = {"stdout": subprocess.PIPE, "stderr": subprocess.PIPE, **kw}
     proc = subprocess.Popen(cmd, text=True, start_new_session=True, **opts)
     try:
@@ -24,13 +25,25 @@ def running(cmd: list[str], **kw) -> Iterator[subprocess.Popen]:
             with contextlib.suppress(ProcessLookupError):
                 os.killpg(proc.pid, signal.SIGTERM)
             try:
-                proc.communicate(timeout=30)
+                proc.communicate(timeout=stop_timeout)
             except subprocess.TimeoutExpired:
                 with contextlib.suppress(ProcessLookupError):
                     os.killpg(proc.pid, signal.SIGKILL)
-                proc.communicate(timeout=10)
+                _, err = proc.communicate(timeout=10)
+                _say_killed(proc, stop_timeout, err)
         with contextlib.suppress(ProcessLookupError, PermissionError):
             os.killpg(proc.pid, signal.SIGKILL)
+
+
+def _say_killed(proc: subprocess.Popen, waited: float, err) -> None:
+    """A child that did not stop on SIGTERM, killed: said on stderr with the end of its
+    own stderr (where a stop that hung says where it waited), when it was piped."""
+    tail = err[-8000:] if isinstance(err, str) else ""
+    print(
+        f"{' '.join(map(str, proc.args))[:300]}: still running {waited:g} s after SIGTERM, killed"
+        + (f"; the end of its stderr:\n{tail}" if tail else ""),
+        file=sys.stderr,
+    )
 
 
 def process_group(pgid: int) -> list[int]:

@@ -16,7 +16,8 @@ from service.live.group_tracker import GroupTracker, MemberChange
 from service.live.recovery import Recovery
 from service.live.rig import RigTable
 
-ROUNDS = 20_000  # writes by the other thread, while the worker reads as often as it can
+ROUNDS = 20_000  # writes by the other thread at least, while the worker reads ...
+READS = 20  # ... at least this many times
 
 
 @pytest.fixture
@@ -29,26 +30,29 @@ def fast_switching():
 
 
 def _while_writing(write, read) -> int:
-    """Run ``read`` over and over while another thread calls ``write(i)`` ``ROUNDS``
-    times; how many reads ran (an exception in either thread fails the test)."""
+    """Call ``read`` over and over while another thread calls ``write(i)`` for i = 0, 1,
+    ... : ``ROUNDS`` times, and on until ``read`` ran ``READS`` times; how many writes
+    (an exception in either thread fails the test)."""
     failed: list[BaseException] = []
+    reads = [0]
+    writes = [0]
 
     def writer() -> None:
         try:
-            for i in range(ROUNDS):
-                write(i)
+            while writes[0] < ROUNDS or reads[0] < READS:
+                write(writes[0])
+                writes[0] += 1
         except BaseException as exc:  # noqa: BLE001 - reported by the test
             failed.append(exc)
 
     t = threading.Thread(target=writer)
     t.start()
-    reads = 0
     while t.is_alive():
         read()
-        reads += 1
+        reads[0] += 1
     t.join()
     assert not failed, failed
-    return reads
+    return writes[0]
 
 
 def test_the_rigs_caught_up_are_read_whole_while_other_threads_change_them(fast_switching):
@@ -62,8 +66,8 @@ def test_the_rigs_caught_up_are_read_whole_while_other_threads_change_them(fast_
             recovery.forget(f"rig{(i + 11) % 50}")
 
     seen: list[int] = []
-    reads = _while_writing(write, lambda: seen.append(sum(1 for _ in recovery.catching)))
-    assert reads > 10 and max(seen) <= 50
+    _while_writing(write, lambda: seen.append(sum(1 for _ in recovery.catching)))
+    assert len(seen) >= READS and max(seen) <= 50
     recovery.stop_catching([f"rig{i}" for i in range(50)])
     assert recovery.catching == frozenset()
     assert recovery.start_catching("rig1") and not recovery.start_catching("rig1")
@@ -78,8 +82,8 @@ def test_a_take_over_reads_the_rigs_of_others_while_callbacks_note_them(fast_swi
     taken: list[str] = []
 
     def write(i: int) -> None:  # a callback: a message of a rig "a" owns, new each time
-        assert not group.is_ours(theirs[i])
+        assert not group.is_ours(theirs[i % len(theirs)])
 
-    reads = _while_writing(write, lambda: taken.extend(group.take_over(change, set())))
-    assert reads > 10 and taken == []  # (none of them is ours)
-    assert set(group.others) == set(theirs[:ROUNDS]) and group.not_owned == ROUNDS
+    writes = _while_writing(write, lambda: taken.extend(group.take_over(change, set())))
+    assert taken == []  # (none of them is ours)
+    assert set(group.others) == set(theirs[:writes]) and group.not_owned == writes

@@ -284,6 +284,38 @@ def _threads_once_recording(proc: RecorderProcess) -> list[int]:
 
 
 @pytest.mark.skipif(not hasattr(os, "SCHED_IDLE"), reason="Linux's scheduling policies")
+def test_a_recording_ends_at_nice_10_not_at_sched_idle(tmp_path, monkeypatch):
+    """Once its owner closes it, every thread of the recording process leaves
+    ``SCHED_IDLE`` for nice 10: at ``SCHED_IDLE`` on a machine with a busy task on every
+    core its end got so little CPU that it was killed for making no progress (seen in a
+    full test run beside two busy loops), its file cut."""
+    from service.core.recording import process
+
+    policies: list[tuple[int, int]] = []  # (policy, nice) of each thread, once lifted
+    lift = process._share_cpu_again
+
+    def lifted(pid: int) -> bool:
+        done = lift(pid)
+        for tid in (int(t) for t in os.listdir(f"/proc/{pid}/task")):
+            try:
+                policies.append((os.sched_getscheduler(tid), os.getpriority(os.PRIO_PROCESS, tid)))
+            except OSError:  # (a thread that just ended)
+                pass
+        return done
+
+    monkeypatch.setattr(process, "_share_cpu_again", lifted)
+    proc = RecorderProcess({"rrd": str(tmp_path / "end.rrd")}, ["backward"], 0.1)
+    try:
+        tasks = _threads_once_recording(proc)
+        assert {os.sched_getscheduler(t) for t in tasks} == {os.SCHED_IDLE}  # (while live)
+    finally:
+        proc.close()
+    assert len(policies) >= len(tasks) and set(policies) == {(os.SCHED_OTHER, NICE)}
+    assert proc._child.proc.exitcode == 0
+    assert rrd.verify(tmp_path / "end.rrd").returncode == 0
+
+
+@pytest.mark.skipif(not hasattr(os, "SCHED_IDLE"), reason="Linux's scheduling policies")
 def test_the_recording_process_and_its_threads_run_below_the_live_path(tmp_path):
     names = [m.name for m in ServiceConfig().methods]
     proc = RecorderProcess({"rrd": str(tmp_path / "idle.rrd")}, names, 0.1)

@@ -106,10 +106,15 @@ class _Child:
         self.timeout = 30.0  # s without progress after which an ending child is killed
 
     def end(self) -> None:
-        """The end mark after what is queued; wait while the child records the rest."""
+        """The end mark after what is queued; wait while the child records the rest, at
+        nice :data:`NICE` instead of ``SCHED_IDLE`` (this live path has stopped; another
+        on the machine still comes first, but no longer starves the ending)."""
         self.feeder.finish()
         last, since = self.consumed.value, time.monotonic()
+        shared = False
         while self.proc.is_alive():
+            if not shared and self.cpu.value:  # (once the child has set its own share)
+                shared = _share_cpu_again(self.proc.pid)
             self.proc.join(0.2)
             if self.consumed.value != last:
                 last, since = self.consumed.value, time.monotonic()
@@ -304,6 +309,24 @@ def _yield_cpu(share: str = "idle") -> str:
         with contextlib.suppress(OSError):
             os.nice(NICE)
     return f"nice {NICE}"
+
+
+def _share_cpu_again(pid: int) -> bool:
+    """Every thread of process ``pid`` to the normal policy at nice :data:`NICE` (threads
+    it starts later inherit it): at ``SCHED_IDLE`` an ending recording waits for every
+    other task of a busy machine, and is killed once it made no progress for its
+    timeout. True once done; where the OS does not allow it (an unprivileged user with
+    no ``RLIMIT_NICE`` may not leave ``SCHED_IDLE``), the child ends at its own share."""
+    try:
+        threads = [int(t) for t in os.listdir(f"/proc/{pid}/task")]
+    except OSError:
+        return True  # (not Linux, or the child is gone)
+    for tid in threads:
+        with contextlib.suppress(OSError):  # (a thread that just ended; not allowed)
+            os.setpriority(os.PRIO_PROCESS, tid, NICE)  # (what SCHED_OTHER will run at)
+            if hasattr(os, "SCHED_OTHER"):
+                os.sched_setscheduler(tid, os.SCHED_OTHER, os.sched_param(0))
+    return True
 
 
 def _recorder_main(

@@ -127,6 +127,32 @@ def _member_cmd(name: str, router: int, tmp, *extra: str) -> list[str]:
     )
 
 
+@contextlib.contextmanager
+def _member(name: str, router: int, tmp) -> Iterator[subprocess.Popen]:
+    """A member in its own process, its stderr in ``tmp/<name>.log`` (for the report of
+    a failed check: :func:`_group_lines`)."""
+    with (
+        (tmp / f"{name}.log").open("w") as log,
+        running(_member_cmd(name, router, tmp), stderr=log) as proc,
+    ):
+        yield proc
+
+
+def _counts(statuses: dict[str, dict]) -> dict[str, dict]:
+    """Each member's handover counts, as its status gives them."""
+    return {n: st["handovers"] for n, st in sorted(statuses.items())}
+
+
+def _group_lines(tmp, names: set[str]) -> str:
+    """What the members said of the group and its handovers (their logs)."""
+    words = ("group", "taken over", "handed over", "joined", "left", "error", "Traceback")
+    out = []
+    for n in sorted(names):
+        lines = (tmp / f"{n}.log").read_text(errors="replace").splitlines()
+        out += [f"{n}: {line}" for line in lines if any(w in line for w in words)]
+    return "\n".join(out[-200:])
+
+
 def _rig_cmd(router: int, rigs: int, first: int, seconds: float) -> list[str]:
     return derivscope_cmd(
         "rig",
@@ -209,7 +235,7 @@ def test_a_group_shares_rigs_hands_them_over_and_takes_a_new_member(tmp_path):
         stack.enter_context(
             running(derivscope_cmd("router", "--listen", f"tcp/127.0.0.1:{router}"))
         )
-        procs = {n: stack.enter_context(running(_member_cmd(n, router, tmp_path))) for n in names}
+        procs = {n: stack.enter_context(_member(n, router, tmp_path)) for n in names}
         watch = Watch(router)
         stack.callback(watch.close)
         assert _wait(lambda: len(watch.members(1.0)) == 3, 60), "members did not come up"
@@ -272,8 +298,9 @@ def test_a_group_shares_rigs_hands_them_over_and_takes_a_new_member(tmp_path):
             survivors.update(watch.statuses_of({"m0", "m1"}))
             return sum(m["handovers"]["in"] - before[n] for n, m in survivors.items())
 
-        assert _wait(lambda: taken() >= len(dead), 20), (before, survivors)
-        assert taken() == len(dead), (before, survivors)
+        said = lambda: (before, _counts(survivors), _group_lines(tmp_path, {"m0", "m1"}))  # noqa: E731
+        assert _wait(lambda: taken() >= len(dead), 20), said()
+        assert taken() == len(dead), said()
         t0 = time.monotonic()
         time.sleep(1.5)
         for r in rigs:  # nobody twice, nobody never
@@ -282,7 +309,7 @@ def test_a_group_shares_rigs_hands_them_over_and_takes_a_new_member(tmp_path):
         # a new member joins: it takes its share, counted, losing no more than the
         # restart (the messages in flight while the members saw it join)
         t_join = time.monotonic()
-        procs["m3"] = stack.enter_context(running(_member_cmd("m3", router, tmp_path)))
+        procs["m3"] = stack.enter_context(_member("m3", router, tmp_path))
         stack.callback(_stop_together, procs["m3"], *rig_procs)  # (if a check fails)
         now_names = {"m0", "m1", "m3"}
         moved = [r for r in rigs if ownership.owner(now_names, r) == "m3"]
@@ -295,8 +322,9 @@ def test_a_group_shares_rigs_hands_them_over_and_takes_a_new_member(tmp_path):
             out = after["m0"]["handovers"]["out"] + after["m1"]["handovers"]["out"]
             return after["m3"]["handovers"]["in"], out
 
-        assert _wait(lambda: min(handed()) >= len(moved), 20), after
-        assert handed() == (len(moved), len(moved)), after
+        said = lambda: (len(moved), _counts(after), _group_lines(tmp_path, now_names))  # noqa: E731
+        assert _wait(lambda: min(handed()) >= len(moved), 20), said()
+        assert handed() == (len(moved), len(moved)), said()
         t1 = time.monotonic()
         time.sleep(1.0)
         for r in rigs:

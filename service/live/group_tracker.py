@@ -21,10 +21,13 @@ from plant import wire
 from ..core.config import ServiceConfig
 from ..core.ownership import Membership, owner
 from ..core.recording.interface import Recording
+from .history_fetch import FETCH_S
+from .recovery import SETTLE_MAX
 from .rig import Rig, RigTable
 
 JOIN_WAIT = 5.0  # s a member that connects out waits for its first peer before joining
 JOIN_GRACE = 5.0  # s after start in which the first members seen were there before us
+CATCH_UP_S = SETTLE_MAX + FETCH_S  # s a joining member's catch-up of a rig takes at most
 
 
 @dataclass(frozen=True)
@@ -177,17 +180,21 @@ class GroupTracker:
         self.by_rig[rig] += 1
         self.log(f"[{rig}] taken over from {before} ({why})")
 
-    def claim(self, rig: Rig, seq: int) -> str | None:
-        """A rig served from now on (its first message has ``seq``): the member it was
-        taken over from, if any. A rig first seen mid-stream just after we joined a
-        running group was someone's, though no handover said so."""
+    def claim(self, rig: Rig, seq: int, resumed: bool = False) -> str | None:
+        """A rig served from now on, its stream picked up at ``seq`` (``resumed``: where
+        the group's estimates of it ended, after a catch-up): the member it was taken
+        over from, if any. A rig first seen mid-stream just after we joined a running
+        group was someone's, though no handover said so (the rigs the join saw alive
+        were counted then; a joining member's catch-up of the others may take
+        :data:`CATCH_UP_S` s more)."""
         before = self.pending.pop(rig.name, None)
         joined = self.joined_members
+        grace = JOIN_GRACE + (CATCH_UP_S if resumed else 0.0)
         if (
             before is None
             and joined
             and seq > 0
-            and time.monotonic() - self.joined_at < JOIN_GRACE
+            and time.monotonic() - self.joined_at < grace
             and rig.name not in self.by_rig
         ):
             before = owner(joined, rig.name)

@@ -155,11 +155,7 @@ class RigServing:
 
     def _admit(self, name: str, entries: Entries) -> _RigPass | None:
         """A rig's gate over its batches of this pass (None: nothing to estimate)."""
-        first = entries[0][0].seq
-        point = self.recovery.resume.get(name)
-        if point is not None:  # picked up where the group's estimates of it ended (its
-            first = max(first, point.next_seq)  # history may start at seq 0): mid-stream
-        rig = self._rig(name, first, resumed=point is not None)
+        rig = self._rig(name, entries[0][0].seq)
         if rig is None:
             for _ in entries:
                 text = f"already serving {self.config.max_rigs} rigs"
@@ -254,10 +250,9 @@ class RigServing:
         self.log(f"[{rig.name}] {text}")
         self.recording.warn(rig.name, rig.pipe.last_t, text)
 
-    def _rig(self, name: str, seq: int, resumed: bool = False) -> Rig | None:
+    def _rig(self, name: str, seq: int) -> Rig | None:
         """The served rig ``name``, served from now on if it is new (None: the table is
-        full); its stream is picked up at ``seq`` (``resumed``: at the group's resume
-        point, after a catch-up)."""
+        full); its first message has ``seq``."""
         rig = self.rigs.get(name)
         if rig is not None:
             return rig
@@ -268,7 +263,10 @@ class RigServing:
         if self.rigs.full() and not self._free_a_slot(name):
             return None
         rig = self.rigs.add(name, self.config)
-        before = self.group.claim(rig, seq, resumed)
+        point = self.recovery.resume.get(name)
+        if point is not None:  # picked up where the group's estimates of it ended (its
+            seq = max(seq, point.next_seq)  # history may start at seq 0): mid-stream
+        before = self.group.claim(rig, seq, resumed=point is not None)
         if before is not None:
             self.log(f"[{name}] taken over from {before}: its stream starts afresh")
             self.recording.warn(name, None, f"taken over from {before}: the stream starts afresh")

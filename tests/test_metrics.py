@@ -7,7 +7,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from service.core.metrics import FIRST_ROWS, RollingMoments, SteadyMoments
+from service.core.metrics import FIRST_ROWS, RollingMoments, SteadyMoments, rolling_recompute
 
 
 def _brute(e):
@@ -112,3 +112,23 @@ def test_a_gap_in_the_loop_keeps_its_steady_figures_and_restarts_its_filter():
     assert parts.steady.mse_std()[2][0] == 3000 == 1000 + fresh.steady.mse_std()[2][0]
     want = np.sqrt(np.mean(e[t >= 1.0] ** 2))
     assert got["rms_tracking"]["steady"] == pytest.approx(want, rel=1e-9)
+
+
+def test_the_exact_recompute_is_the_shifted_sums_of_the_finite_values():
+    ring = np.random.default_rng(3).normal(2.0, 0.1, (1000, 4))
+    ring[::3, 1] = np.nan
+    ring[:, 2] = np.nan  # a channel with nothing in its window: shift 0, sums 0
+    ring[5, 3] = np.inf
+    shift, s1, s2, count = (np.full(4, 7.0) for _ in range(4))
+    rolling_recompute(ring, shift, s1, s2, count)
+    finite = np.isfinite(ring)
+    want_count = finite.sum(axis=0)
+    np.testing.assert_array_equal(count, want_count)
+    x = np.where(finite, ring, 0.0)
+    with np.errstate(invalid="ignore"):
+        want_shift = np.where(want_count > 0, x.sum(axis=0) / want_count, 0.0)
+    d = np.where(finite, ring - want_shift, 0.0)
+    np.testing.assert_allclose(shift, want_shift, rtol=1e-13)
+    np.testing.assert_allclose(s1, d.sum(axis=0), atol=1e-11)
+    np.testing.assert_allclose(s2, (d * d).sum(axis=0), rtol=1e-12)
+    assert shift[2] == s1[2] == s2[2] == count[2] == 0.0

@@ -78,6 +78,33 @@ def steady_merge(t, e, start, n_acc, mean_acc, m2_acc):  # pragma: no cover - co
 
 
 @numba.njit(cache=True)
+def rolling_recompute(ring, shift, s1, s2, count):  # pragma: no cover - compiled
+    """The sums afresh from the ring's finite values, in place: per channel ``count``,
+    ``shift`` their mean (0 where there are none), ``s1 = sum(e - shift)``, ``s2 =
+    sum((e - shift)^2)`` (two passes, row by row)."""
+    rows, c = ring.shape
+    count[:] = 0.0
+    s1[:] = 0.0
+    s2[:] = 0.0
+    for i in range(rows):
+        for k in range(c):
+            x = ring[i, k]
+            if np.isfinite(x):
+                count[k] += 1.0
+                s1[k] += x
+    for k in range(c):
+        shift[k] = s1[k] / count[k] if count[k] > 0 else 0.0
+        s1[k] = 0.0
+    for i in range(rows):
+        for k in range(c):
+            x = ring[i, k]
+            if np.isfinite(x):
+                d = x - shift[k]
+                s1[k] += d
+                s2[k] += d * d
+
+
+@numba.njit(cache=True)
 def _rolling_figures(shift, s1, s2, count):  # pragma: no cover - compiled
     """Per channel of the shifted sums over ``count`` values: ``dm = s1 / count``,
     ``var = max(s2 / count - dm^2, 0)``, ``MSE = var + (shift + dm)^2``, ``STD =
@@ -182,12 +209,7 @@ class RollingMoments:
             self._exact()
 
     def _exact(self) -> None:
-        self.count = np.isfinite(self.ring).sum(axis=0).astype(float)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            self.shift = np.where(self.count > 0, np.nansum(self.ring, axis=0) / self.count, 0.0)
-        d = self.ring - self.shift
-        self.s1 = np.nansum(d, axis=0)
-        self.s2 = np.nansum(d * d, axis=0)
+        rolling_recompute(self.ring, self.shift, self.s1, self.s2, self.count)
         self.since_exact = 0
 
     def mse_std(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -49,6 +49,13 @@ def _joined(client: Client, rig: str, method: str) -> tuple[np.ndarray, np.ndarr
     return seq, t, v
 
 
+def _shortfall(rigs: dict, want: int, said: dict[str, str]) -> str:
+    """What a rig that was not estimated to the end got, and what each rig said."""
+    keys = ("state", "samples", "lost_samples", "rejected", "samples_live", "samples_recovered")
+    got = {rig: {k: rigs.get(rig, {}).get(k) for k in keys} for rig in said}
+    return f"want {want} samples a rig, got {got}; the rigs said: {said}"
+
+
 def test_a_daq_log_replayed_and_piped_in_is_estimated_sample_for_sample(tmp_path, serve_port):
     """A headerless tab-separated log in ms and mm, steps wandering between 0.6 h and
     1.8 h, two pauses of 0.3 s: every sample estimated at its own time, as the library
@@ -77,15 +84,15 @@ def test_a_daq_log_replayed_and_piped_in_is_estimated_sample_for_sample(tmp_path
     try:
         assert wait_until(lambda: _status_ok(client), 30), "service did not answer"
         with running(replay) as r, running(piped, stdin=subprocess.PIPE) as p:
-            p.communicate(text, timeout=120)
-            r.wait(timeout=120)
-            assert r.returncode == 0 and p.returncode == 0
+            said = {"piped": p.communicate(text, timeout=120)[1]}
+            said["replayed"] = r.communicate(timeout=120)[1]
+            assert r.returncode == 0 and p.returncode == 0, said
 
             def done() -> bool:
                 st = client.status()["rigs"]
                 return all(st.get(k, {}).get("samples") == len(t) for k in ("replayed", "piped"))
 
-            assert wait_until(done, 60), client.status()["rigs"]
+            assert wait_until(done, 60), _shortfall(client.status()["rigs"], len(t), said)
             assert wait_until(
                 lambda: all(
                     len(_joined(client, rig, m)[0]) == len(t)

@@ -369,3 +369,30 @@ def test_a_busy_worker_gathers_input_and_stops_when_the_load_goes():
     never = Service(ServiceConfig(max_gather=0.0), session=None, log=said.append).worker.gathering
     never.adapt(0.99, rigs=2)
     assert never.interval == 0.0
+
+
+def test_the_worker_counts_the_seconds_it_worked_and_was_saturated():
+    """The status's ``worker.busy_s`` and ``saturated_s`` (what `bench service` turns into
+    a step's ``worker_busy`` and ``saturated``): a period counts as saturated when it ran
+    at an interval past the latency bound."""
+    from service.core.config import ServiceConfig
+    from service.live.service import Service
+    from service.live.worker import BUSY_SATURATED, GatherState
+
+    svc = Service(ServiceConfig(max_gather=0.16), session=None, log=lambda m: None)
+    worker = svc.worker
+    gathering = worker.gathering
+    full = (1 + BUSY_SATURATED) / 2
+    periods = [(0.8, 0.5), (full, 0.5), (full, 0.25), (full, 0.5), (0.5, 0.5)]
+    states = []
+    for busy, period in periods:
+        gathering.adapt(busy, rigs=2, period=period)
+        states.append(gathering.state)
+    # 5 ms, then 7.5 (the bound: still busy), then 11.25 (saturated): the last two
+    # periods ran saturated
+    assert states == [GatherState.BUSY, GatherState.BUSY, *[GatherState.SATURATED] * 3]
+    assert gathering.saturated_s == 1.0
+    assert gathering.busy_s == pytest.approx(0.8 * 0.5 + full * 1.25 + 0.5 * 0.5)
+    worker.take_snapshot()
+    counts = worker.status()["worker"]
+    assert counts["busy_s"] == round(gathering.busy_s, 3) and counts["saturated_s"] == 1.0

@@ -6,7 +6,10 @@ batch 10, real time) as separate processes, runs them for ``--step-seconds`` and
 one row:
 
 ``rigs, samples_sent, samples_estimated, dropped, backlog_s, latency_p50_ms,
-latency_p99_ms, service_cpu, passes_per_s, rss_mb, rrd_kb_per_rig_s``
+latency_p99_ms, service_cpu, passes_per_s, worker_busy, saturated, rss_mb,
+rrd_kb_per_rig_s`` (``worker_busy``: the fraction of the step the worker spent in its
+passes; ``saturated``: the fraction it gathered input past the latency bound, so as not
+to fall behind)
 
 then a final row ``{"rigs_sustained", "dropped", "latency_p50_ms", "latency_p99_ms"}``:
 the largest step with nothing dropped and a backlog under 1 s, and the latency of one
@@ -46,6 +49,8 @@ STEP_KEYS = (
     "latency_p99_ms",
     "service_cpu",
     "passes_per_s",
+    "worker_busy",
+    "saturated",
     "rss_mb",
     "rrd_kb_per_rig_s",
 )

@@ -82,7 +82,10 @@ def merge(members: list[dict]) -> dict:
         "rejected": {},
         "rigs": {},
         "queue": {"messages": sum(m["queue"]["messages"] for m in members)},
-        "worker": {"passes": sum((m.get("worker") or {}).get("passes", 0) for m in members)},
+        "worker": {
+            k: sum((m.get("worker") or {}).get(k, 0) for m in members)
+            for k in ("passes", "busy_s", "saturated_s")
+        },
     }
     backlog, p50, p99 = 0.0, [], []
     for m in members:

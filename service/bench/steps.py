@@ -22,23 +22,31 @@ from .status import BATCH, H, StatusClient
 GROUP = "derivscope"  # the group `serve --workers` forms
 
 
-def _passes(st: dict | None) -> int | None:
-    """The worker passes a status counts (a group's merged: every member's)."""
-    return (st.get("worker") or {}).get("passes") if st else None
+WORKER_COUNTS = ("passes", "busy_s", "saturated_s")  # what a step reads of the worker
+
+
+def _worker(st: dict | None) -> tuple | None:
+    """The worker's :data:`WORKER_COUNTS` in a status (a group's merged: every member's
+    summed); None without them."""
+    worker = (st.get("worker") or {}) if st else {}
+    counts = tuple(worker.get(k) for k in WORKER_COUNTS)
+    return None if None in counts else counts
 
 
 def _watch(
-    svc, status: StatusClient, pubs: list[Publisher], rigs: int
-) -> tuple[float, list[float], float | None]:
+    svc, status: StatusClient, pubs: list[Publisher], rigs: int, members: int = 1
+) -> tuple[float, list[float], dict]:
     """While the publishers run: the service's CPU (cores, from the moment every one of
     the ``rigs`` streams, each publisher having simulated its stream first, or else from
-    its first estimated sample, to the publishers' end), its RSS (MB) every 0.5 s, and its
-    worker passes per s over the same time."""
-    rss, first, every = [], None, None  # (cpu s, monotonic s, passes) marks
+    its first estimated sample, to the publishers' end), its RSS (MB) every 0.5 s, and
+    over the same time its worker's passes per s, the fraction of the time it worked and
+    the fraction it gathered past the latency bound (saturated; a group: the mean over
+    its ``members``)."""
+    rss, first, every = [], None, None  # (cpu s, monotonic s, worker counts) marks
     while any(p.running() for p in pubs):
         if every is None:
             st = status.get(timeout=1.0) or {}
-            mark = (cpu_seconds(svc.pid), time.monotonic(), _passes(st))
+            mark = (cpu_seconds(svc.pid), time.monotonic(), _worker(st))
             if first is None and st.get("samples_in", 0) > 0:
                 first = mark
             if len(st.get("rigs") or {}) >= rigs:  # every stream is on: measure from here
@@ -46,12 +54,17 @@ def _watch(
         rss.append(rss_mb(svc.pid))
         time.sleep(0.5)
     # (a step in which some rig never streamed: from the first sample; none: NaN)
-    cpu0, t0, passes0 = every or first or (math.nan, time.monotonic(), None)
+    cpu0, t0, counts0 = every or first or (math.nan, time.monotonic(), None)
     elapsed = max(1e-9, time.monotonic() - t0)
     cpu = (cpu_seconds(svc.pid) - cpu0) / elapsed
-    passes1 = _passes(status.get(timeout=1.0))
-    rate = None if None in (passes0, passes1) else (passes1 - passes0) / elapsed
-    return cpu, rss, rate
+    counts1 = _worker(status.get(timeout=1.0))
+    worker = dict.fromkeys(("passes_per_s", "worker_busy", "saturated"))
+    if counts0 is not None and counts1 is not None:
+        passes, busy, saturated = (b - a for a, b in zip(counts0, counts1, strict=True))
+        worker["passes_per_s"] = round(passes / elapsed, 1)
+        worker["worker_busy"] = round(busy / elapsed / members, 3)
+        worker["saturated"] = round(saturated / elapsed / members, 3)
+    return cpu, rss, worker
 
 
 def _recording(rrd: Path, final: dict, rigs: int, workers: int) -> tuple[int, float]:
@@ -98,7 +111,7 @@ def run_step(
             status.wait_up()
             with contextlib.ExitStack() as stack:
                 pubs = start_rigs(stack, port, rigs, seconds, out, name, precompute=True)
-                cpu, rss, passes = _watch(svc, status, pubs, rigs)
+                cpu, rss, worker = _watch(svc, status, pubs, rigs, max(1, workers))
                 sent = samples_published(pubs)
             final = status.settle()
         svc.send_signal(signal.SIGTERM)
@@ -117,7 +130,9 @@ def run_step(
         "latency_p50_ms": round(lat["p50"], 3),
         "latency_p99_ms": round(lat["p99"], 3),
         "service_cpu": round(cpu, 3),
-        "passes_per_s": None if passes is None else round(passes, 1),
+        "passes_per_s": worker["passes_per_s"],
+        "worker_busy": worker["worker_busy"],
+        "saturated": worker["saturated"],
         "rss_mb": round(max(rss) if rss else float("nan"), 1),
         "rrd_kb_per_rig_s": round(size / 1024 / (rigs * seconds), 1),
     }

@@ -83,10 +83,16 @@ class Gathering:
         self.log = log
         self.interval = 0.0
         self.busy = 0.0  # fraction of the last BUSY_PERIOD the worker spent working
+        self.busy_s = 0.0  # s the worker spent working, all told (the periods measured)
+        self.saturated_s = 0.0  # s it gathered past GATHER_BOUND (saturated), all told
 
-    def adapt(self, busy: float, rigs: int) -> None:
-        """The worker was busy a fraction ``busy`` of the last period, serving ``rigs``."""
+    def adapt(self, busy: float, rigs: int, period: float = 0.0) -> None:
+        """The worker was busy a fraction ``busy`` of the last ``period`` s, serving
+        ``rigs``: the interval for the next period."""
         self.busy = busy
+        self.busy_s += busy * period
+        if self.state == GatherState.SATURATED:  # (the interval the period ran at)
+            self.saturated_s += period
         was, top = self.interval, self.top
         bound = min(top, GATHER_BOUND)
         if rigs <= 1 or top < GATHER_MIN:
@@ -227,7 +233,7 @@ class Worker:
             worked += now - began
             if now - period_start >= BUSY_PERIOD:
                 busy, rigs = worked / (now - period_start), len(self.serving.rigs)
-                self.gathering.adapt(busy, rigs)
+                self.gathering.adapt(busy, rigs, now - period_start)
                 self.metering.adapt(busy, rigs, now)
                 period_start, worked = now, 0.0
             gather = self.gathering.interval
@@ -377,6 +383,8 @@ class Worker:
                 "gather_s": g.interval,
                 "gathering": g.state,
                 "passes": self.passes,
+                "busy_s": round(g.busy_s, 3),
+                "saturated_s": round(g.saturated_s, 3),
             },
             samples_per_s=self.rate.per_s,
             recording=stats,

@@ -294,14 +294,13 @@ def test_a_recording_ends_at_nice_10_not_at_sched_idle(tmp_path, monkeypatch):
     policies: list[tuple[int, int]] = []  # (policy, nice) of each thread, once lifted
     lift = process._share_cpu_again
 
-    def lifted(pid: int) -> bool:
-        done = lift(pid)
-        for tid in (int(t) for t in os.listdir(f"/proc/{pid}/task")):
+    def lifted(pid: int) -> None:
+        lift(pid)
+        for tid in process._thread_ids(pid):
             try:
                 policies.append((os.sched_getscheduler(tid), os.getpriority(os.PRIO_PROCESS, tid)))
             except OSError:  # (a thread that just ended)
                 pass
-        return done
 
     monkeypatch.setattr(process, "_share_cpu_again", lifted)
     proc = RecorderProcess({"rrd": str(tmp_path / "end.rrd")}, ["backward"], 0.1)

@@ -11,6 +11,7 @@ from ..core import messages, status_client, zenoh_session
 
 BATCH = 10  # samples per message the bench's rigs send
 H = 1e-3  # s, their sampling period
+WORKER_COUNTS = ("passes", "busy_s", "saturated_s")  # the worker's running totals a step reads
 
 
 class StatusClient(contextlib.AbstractContextManager):
@@ -83,8 +84,7 @@ def merge(members: list[dict]) -> dict:
         "rigs": {},
         "queue": {"messages": sum(m["queue"]["messages"] for m in members)},
         "worker": {
-            k: sum((m.get("worker") or {}).get(k, 0) for m in members)
-            for k in ("passes", "busy_s", "saturated_s")
+            k: sum((m.get("worker") or {}).get(k, 0) for m in members) for k in WORKER_COUNTS
         },
     }
     backlog, p50, p99 = 0.0, [], []

@@ -17,12 +17,9 @@ from viewer.recording_files import member_files
 from ..core import zenoh_session
 from ..core.processes import cpu_seconds, rss_mb
 from .launch import Publisher, logged, samples_published, serve_cmd, start_rigs
-from .status import BATCH, H, StatusClient
+from .status import BATCH, WORKER_COUNTS, H, StatusClient
 
 GROUP = "derivscope"  # the group `serve --workers` forms
-
-
-WORKER_COUNTS = ("passes", "busy_s", "saturated_s")  # what a step reads of the worker
 
 
 def _worker(st: dict | None) -> tuple | None:

@@ -221,23 +221,17 @@ class Scorer:
         and steady moments; the smoothed reference's pairs; the loop's figures. Returns
         the errors against ``primary`` (None: no reference in the stream)."""
         n, m = len(b), len(self.names)
-        nan = None  # (a missing method's or reference's row, made when one is missing)
+        ests = [est.get(name) for name in self.names]
+        sigs = (b.analytic, b.truth)
+        missing = None in ests or None in sigs  # (neither kind equals None: no array compared)
+        nan = np.full(n, np.nan) if missing else None  # (a missing method's or reference's row)
         rows = []  # estimates: velocity, acceleration per method, one row each (2 m, n)
-        for name in self.names:
-            e = est.get(name)
-            if e is None:
-                nan = np.full(n, np.nan) if nan is None else nan
-                rows += (nan, nan)
-            else:
-                rows += (e.velocity, e.acceleration)
+        for e in ests:
+            rows += (nan, nan) if e is None else (e.velocity, e.acceleration)
         d2 = np.array(rows) if rows else np.empty((0, n))
         refs = []  # references: analytic v, a, truth v, a, one row each (4, n)
-        for sig in (b.analytic, b.truth):
-            if sig is None:
-                nan = np.full(n, np.nan) if nan is None else nan
-                refs += (nan, nan)
-            else:
-                refs += (sig.v, sig.a)
+        for sig in sigs:
+            refs += (nan, nan) if sig is None else (sig.v, sig.a)
         ref2 = np.array(refs)
         if not self.delays and self._one_call(n):
             err = self._score_in_one_call(b, d2, ref2).reshape(n, m, 2, 2)

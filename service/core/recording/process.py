@@ -114,7 +114,8 @@ class _Child:
         shared = False
         while self.proc.is_alive():
             if not shared and self.cpu.value:  # (once the child has set its own share)
-                shared = _share_cpu_again(self.proc.pid)
+                _share_cpu_again(self.proc.pid)
+                shared = True
             self.proc.join(0.2)
             if self.consumed.value != last:
                 last, since = self.consumed.value, time.monotonic()
@@ -290,10 +291,7 @@ def _yield_cpu(share: str = "idle") -> str:
     work; an idle-policy task is preempted at once. The cost: with no CPU to spare the
     recording gets almost none, falls behind and the hand-overs past
     :data:`MAX_IN_FLIGHT` are dropped and counted (``recording.dropped``)."""
-    try:
-        threads = [int(t) for t in os.listdir("/proc/self/task")]
-    except OSError:  # not Linux: the process as a whole
-        threads = []
+    threads = _thread_ids("self")  # (none: not Linux, the process as a whole below)
     if share == "idle" and threads and hasattr(os, "SCHED_IDLE"):
         try:
             for tid in threads:
@@ -311,22 +309,26 @@ def _yield_cpu(share: str = "idle") -> str:
     return f"nice {NICE}"
 
 
-def _share_cpu_again(pid: int) -> bool:
+def _thread_ids(pid: int | str) -> list[int]:
+    """The threads of process ``pid`` (``"self"``: this one); [] where ``/proc`` does not
+    list them (not Linux, or the process is gone)."""
+    try:
+        return [int(t) for t in os.listdir(f"/proc/{pid}/task")]
+    except OSError:
+        return []
+
+
+def _share_cpu_again(pid: int) -> None:
     """Every thread of process ``pid`` to the normal policy at nice :data:`NICE` (threads
     it starts later inherit it): at ``SCHED_IDLE`` an ending recording waits for every
     other task of a busy machine, and is killed once it made no progress for its
-    timeout. True once done; where the OS does not allow it (an unprivileged user with
-    no ``RLIMIT_NICE`` may not leave ``SCHED_IDLE``), the child ends at its own share."""
-    try:
-        threads = [int(t) for t in os.listdir(f"/proc/{pid}/task")]
-    except OSError:
-        return True  # (not Linux, or the child is gone)
-    for tid in threads:
+    timeout. Where the OS does not allow it (an unprivileged user with no
+    ``RLIMIT_NICE`` may not leave ``SCHED_IDLE``), the child ends at its own share."""
+    for tid in _thread_ids(pid):
         with contextlib.suppress(OSError):  # (a thread that just ended; not allowed)
             os.setpriority(os.PRIO_PROCESS, tid, NICE)  # (what SCHED_OTHER will run at)
             if hasattr(os, "SCHED_OTHER"):
                 os.sched_setscheduler(tid, os.SCHED_OTHER, os.sched_param(0))
-    return True
 
 
 def _recorder_main(
